@@ -1,0 +1,256 @@
+//! The synthetic demonstrator of SPEC §4: a seeded stand-in for the human pilot.
+//!
+//! It sees only what the camera view shows (the Table I quantities of past frames) and
+//! remembers the keys it pressed; it never reads the world's ground truth. It flies with the
+//! task's own action table and behaves like a person at a keyboard: it reacts to a frame that is
+//! one or two control steps old, holds a key a little longer than needed, and now and then
+//! presses late (keeps the previous key) or presses a wrong key.
+
+use serde::{Deserialize, Serialize};
+
+use crate::random::{Rng, derive_seed};
+use crate::sim::{CameraReading, ScenarioChoice, World, WorldConfig};
+use crate::task::{LATERAL_MOVES, LateralMove, Task, VerticalMove};
+
+/// How the demonstrator flies; every setting has a documented default.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DemonstratorConfig {
+    /// Reaction delay in control steps: the action at step t answers frame t − delay.
+    pub reaction_delay: usize,
+    /// Chance that a decision answers a frame one step older still.
+    pub extra_delay_probability: f64,
+    /// Chance of a late press: the previous key stays down for one more step.
+    pub late_press_probability: f64,
+    /// Chance of a wrong press: a random key of the task's table.
+    pub wrong_press_probability: f64,
+    /// How quickly the pilot wants a lateral offset gone, s.
+    pub tracking_time_constant: f64,
+    /// The group radius, m, that the pilot assumes when judging distances in the image.
+    pub assumed_group_radius: f64,
+    /// Smoothing of the pilot's estimate of the group's velocity (0: none, towards 1: heavy).
+    pub velocity_smoothing: f64,
+    /// Preference for the key already held, m/s of velocity mismatch it is worth.
+    pub key_hold_preference: f64,
+    /// How far ahead the pilot anticipates the radius error, s.
+    pub radius_lead_time: f64,
+    /// Relative radius error beyond which the pilot climbs or descends.
+    pub radius_dead_band: f64,
+}
+
+impl Default for DemonstratorConfig {
+    fn default() -> Self {
+        DemonstratorConfig {
+            reaction_delay: 1,
+            extra_delay_probability: 0.2,
+            late_press_probability: 0.04,
+            wrong_press_probability: 0.015,
+            tracking_time_constant: 2.5,
+            assumed_group_radius: 3.0,
+            velocity_smoothing: 0.5,
+            key_hold_preference: 0.06,
+            radius_lead_time: 1.0,
+            radius_dead_band: 0.06,
+        }
+    }
+}
+
+/// Frames kept: enough for the longest delay and one more for differences.
+const HISTORY: usize = 4;
+
+/// A seeded synthetic pilot for one task.
+#[derive(Debug, Clone)]
+pub struct Demonstrator {
+    task: Task,
+    config: DemonstratorConfig,
+    control_period: f64,
+    rng: Rng,
+    frames: [CameraReading; HISTORY],
+    keys: [usize; HISTORY],
+    seen: usize,
+    group_velocity: [f64; 2],
+    lateral: LateralMove,
+    vertical: VerticalMove,
+}
+
+impl Demonstrator {
+    /// A pilot for `task` flying at `control_period` seconds per key decision.
+    pub fn new(task: Task, config: DemonstratorConfig, control_period: f64, seed: u64) -> Self {
+        Demonstrator {
+            task,
+            config,
+            control_period,
+            rng: Rng::new(seed),
+            frames: [CameraReading::default(); HISTORY],
+            keys: [0; HISTORY],
+            seen: 0,
+            group_velocity: [0.0; 2],
+            lateral: LateralMove::Forward,
+            vertical: VerticalMove::Hold,
+        }
+    }
+
+    /// Forget everything seen and start a new episode with a new seed.
+    pub fn reset(&mut self, seed: u64) {
+        *self = Demonstrator::new(self.task, self.config, self.control_period, seed);
+    }
+
+    /// See a new frame and press a key: the action index in the task's table.
+    pub fn act(&mut self, frame: &CameraReading) -> usize {
+        self.frames.rotate_right(1);
+        self.frames[0] = *frame;
+        self.seen += 1;
+
+        let mut delay = self.config.reaction_delay;
+        if self.rng.chance(self.config.extra_delay_probability) {
+            delay += 1;
+        }
+        let delay = delay.min(self.seen - 1).min(HISTORY - 2);
+        let current = self.frames[delay];
+        let previous = if self.seen > delay + 1 { self.frames[delay + 1] } else { current };
+        // The key that was down while the image moved from `previous` to `current`.
+        let key_then = self.keys[delay];
+
+        let previous_key = self.keys[0];
+        let key = if self.seen > 1 && self.rng.chance(self.config.late_press_probability) {
+            previous_key
+        } else if self.rng.chance(self.config.wrong_press_probability) {
+            self.rng.below(self.task.action_count())
+        } else {
+            self.decide(&current, &previous, key_then)
+        };
+        self.keys.rotate_right(1);
+        self.keys[0] = key;
+        key
+    }
+
+    fn decide(&mut self, current: &CameraReading, previous: &CameraReading, key_then: usize) -> usize {
+        match self.task {
+            Task::FixedAltitude => {
+                self.lateral = self.decide_lateral(current, previous, key_then);
+                self.lateral as usize
+            }
+            Task::Climb | Task::Descend => {
+                self.vertical = self.decide_vertical(current, previous);
+                self.vertical as usize
+            }
+            Task::Combined => {
+                self.lateral = self.decide_lateral(current, previous, key_then);
+                self.vertical = self.decide_vertical(current, previous);
+                Task::combined_action_index(self.lateral, self.vertical)
+            }
+        }
+    }
+
+    /// Metres per pixel as the pilot judges it from the group's apparent size.
+    fn metres_per_pixel(&self, frame: &CameraReading) -> f64 {
+        self.config.assumed_group_radius / frame.ra_a.max(10.0)
+    }
+
+    fn decide_lateral(
+        &mut self,
+        current: &CameraReading,
+        previous: &CameraReading,
+        key_then: usize,
+    ) -> LateralMove {
+        let scale = self.metres_per_pixel(current);
+        // Image offsets to ground offsets: image right is world −y, image down is world −x.
+        let offset = [-(current.ugv_y - current.cy) * scale, -(current.ugv_x - current.cx) * scale];
+        let drift = [
+            -((current.ugv_y - current.cy) - (previous.ugv_y - previous.cy)) * scale
+                / self.control_period,
+            -((current.ugv_x - current.cx) - (previous.ugv_x - previous.cx)) * scale
+                / self.control_period,
+        ];
+        let own = self.own_horizontal_velocity(key_then);
+        let estimate = [own[0] + drift[0], own[1] + drift[1]];
+        let smoothing = if self.seen > 2 { self.config.velocity_smoothing } else { 0.0 };
+        for axis in 0..2 {
+            self.group_velocity[axis] =
+                smoothing * self.group_velocity[axis] + (1.0 - smoothing) * estimate[axis];
+        }
+        let wanted = [
+            self.group_velocity[0] + offset[0] / self.config.tracking_time_constant,
+            self.group_velocity[1] + offset[1] / self.config.tracking_time_constant,
+        ];
+        let mut best = self.lateral;
+        let mut best_cost = f64::INFINITY;
+        for lateral in LATERAL_MOVES {
+            let [p, r] = lateral.horizontal_velocity();
+            let mut cost = (p - wanted[0]).hypot(r - wanted[1]);
+            if lateral == self.lateral {
+                cost -= self.config.key_hold_preference;
+            }
+            if cost < best_cost {
+                best_cost = cost;
+                best = lateral;
+            }
+        }
+        best
+    }
+
+    fn own_horizontal_velocity(&self, key: usize) -> [f64; 2] {
+        match self.task.action(key) {
+            Some(action) => [action.velocity[0], action.velocity[1]],
+            None => [0.0, 0.0],
+        }
+    }
+
+    fn decide_vertical(&mut self, current: &CameraReading, previous: &CameraReading) -> VerticalMove {
+        let relative = |frame: &CameraReading| (frame.ra_a - frame.ra_i) / frame.ra_i;
+        let error = relative(current);
+        let rate = (error - relative(previous)) / self.control_period;
+        let predicted = error + rate * self.config.radius_lead_time;
+        let band = self.config.radius_dead_band;
+        // Keep a key down until the error has mostly gone (a human overshoots a little).
+        match self.vertical {
+            VerticalMove::Climb if predicted > band / 3.0 => VerticalMove::Climb,
+            VerticalMove::Descend if predicted < -band / 3.0 => VerticalMove::Descend,
+            _ if predicted > band => VerticalMove::Climb,
+            _ if predicted < -band => VerticalMove::Descend,
+            _ => VerticalMove::Hold,
+        }
+    }
+}
+
+/// One recorded episode: every frame the pilot saw (one more than its actions), its keys and
+/// the in-view flag of every frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordedEpisode {
+    /// Camera readings, `actions.len() + 1` of them.
+    pub frames: Vec<CameraReading>,
+    /// Action indices in the task's table.
+    pub actions: Vec<usize>,
+}
+
+/// Fly one episode of `task` with the demonstrator; `seed` fixes the scenario, the world's
+/// noise and the pilot's slips.
+pub fn fly_episode(
+    task: Task,
+    world_config: WorldConfig,
+    demonstrator_config: DemonstratorConfig,
+    seed: u64,
+    choice: ScenarioChoice,
+) -> Result<RecordedEpisode, crate::sim::scenario::Error> {
+    let mut world = World::new(task, world_config);
+    let mut frame = world.reset_with(derive_seed(seed, 0), choice)?;
+    let mut pilot = Demonstrator::new(
+        task,
+        demonstrator_config,
+        world_config.timing.control_period,
+        derive_seed(seed, 1),
+    );
+    let horizon = task.horizon();
+    let mut episode = RecordedEpisode {
+        frames: Vec::with_capacity(horizon + 1),
+        actions: Vec::with_capacity(horizon),
+    };
+    episode.frames.push(frame);
+    while !world.finished() {
+        let action = pilot.act(&frame);
+        frame = world.step(action);
+        episode.actions.push(action);
+        episode.frames.push(frame);
+    }
+    Ok(episode)
+}

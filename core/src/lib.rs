@@ -1,0 +1,10 @@
+//! The ABS domain, pure and synchronous: the UAV–UGV world, the four tasks, the synthetic
+//! demonstrator, demonstration formats and evaluation metrics. No I/O beyond byte buffers.
+
+pub mod demonstrator;
+pub mod metrics;
+pub mod random;
+pub mod sim;
+pub mod task;
+
+pub use task::Task;

@@ -1,0 +1,146 @@
+//! Per-step evaluation metrics (SPEC §9) and their summary statistics.
+//!
+//! Distance error `‖(cx, cy) − (UGVx, UGVy)‖` in px, radius error `(ra_i − ra_a)²` in px², and
+//! whether every UGV is in view. These are for evaluation only: learners never see them.
+
+use serde::{Deserialize, Serialize};
+
+use crate::sim::CameraReading;
+
+/// The distance error of one step, px.
+pub fn distance_error(cx: f64, cy: f64, ugv_x: f64, ugv_y: f64) -> f64 {
+    (cx - ugv_x).hypot(cy - ugv_y)
+}
+
+/// The radius error of one step, px².
+pub fn radius_error(ra_i: f64, ra_a: f64) -> f64 {
+    (ra_i - ra_a).powi(2)
+}
+
+/// The metrics of one step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepMetrics {
+    /// Distance error, px.
+    pub distance_error: f64,
+    /// Radius error, px².
+    pub radius_error: f64,
+    /// Whether all UGVs were in view.
+    pub all_in_view: bool,
+}
+
+impl StepMetrics {
+    /// The metrics of a camera reading.
+    pub fn of(reading: &CameraReading) -> StepMetrics {
+        StepMetrics {
+            distance_error: distance_error(reading.cx, reading.cy, reading.ugv_x, reading.ugv_y),
+            radius_error: radius_error(reading.ra_i, reading.ra_a),
+            all_in_view: reading.all_in_view,
+        }
+    }
+}
+
+/// Mean and standard deviation of a sample.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct MeanStd {
+    /// Sample mean.
+    pub mean: f64,
+    /// Sample standard deviation (n − 1 in the denominator; 0 for a single value).
+    pub std: f64,
+}
+
+/// Running mean and variance (Welford), numerically stable over long runs.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct RunningStats {
+    count: u64,
+    mean: f64,
+    sum_squares: f64,
+}
+
+impl RunningStats {
+    /// Add one value.
+    pub fn push(&mut self, value: f64) {
+        self.count += 1;
+        let delta = value - self.mean;
+        self.mean += delta / self.count as f64;
+        self.sum_squares += delta * (value - self.mean);
+    }
+
+    /// Number of values seen.
+    pub fn count(&self) -> u64 {
+        self.count
+    }
+
+    /// Mean and sample standard deviation, or `None` with no values.
+    pub fn summary(&self) -> Option<MeanStd> {
+        match self.count {
+            0 => None,
+            1 => Some(MeanStd { mean: self.mean, std: 0.0 }),
+            n => Some(MeanStd { mean: self.mean, std: (self.sum_squares / (n - 1) as f64).sqrt() }),
+        }
+    }
+}
+
+/// Accumulates step metrics into the summary of SPEC §9.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct MetricsAccumulator {
+    /// Distance errors seen.
+    pub distance: RunningStats,
+    /// Radius errors seen.
+    pub radius: RunningStats,
+    in_view_steps: u64,
+    view_steps: u64,
+}
+
+impl MetricsAccumulator {
+    /// Add one step.
+    pub fn push(&mut self, step: &StepMetrics) {
+        self.distance.push(step.distance_error);
+        self.radius.push(step.radius_error);
+        self.push_in_view(step.all_in_view);
+    }
+
+    /// Add one step's in-view flag alone.
+    pub fn push_in_view(&mut self, all_in_view: bool) {
+        self.view_steps += 1;
+        self.in_view_steps += u64::from(all_in_view);
+    }
+
+    /// Fraction of steps with all UGVs in view, or `None` with no flags seen.
+    pub fn in_view_rate(&self) -> Option<f64> {
+        (self.view_steps > 0).then(|| self.in_view_steps as f64 / self.view_steps as f64)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn errors_match_their_definitions() {
+        assert_eq!(distance_error(320.0, 180.0, 323.0, 184.0), 5.0);
+        assert_eq!(radius_error(90.0, 80.0), 100.0);
+    }
+
+    #[test]
+    fn running_stats_match_the_two_pass_formula() {
+        let values = [3.0, 7.0, 7.0, 19.0, 24.5];
+        let mut stats = RunningStats::default();
+        values.iter().for_each(|v| stats.push(*v));
+        let mean = values.iter().sum::<f64>() / 5.0;
+        let std = (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / 4.0).sqrt();
+        let summary = stats.summary().unwrap();
+        assert!((summary.mean - mean).abs() < 1e-12);
+        assert!((summary.std - std).abs() < 1e-12);
+        assert!(RunningStats::default().summary().is_none());
+    }
+
+    #[test]
+    fn in_view_rate_counts_flags() {
+        let mut accumulator = MetricsAccumulator::default();
+        assert_eq!(accumulator.in_view_rate(), None);
+        for flag in [true, true, false, true] {
+            accumulator.push_in_view(flag);
+        }
+        assert_eq!(accumulator.in_view_rate(), Some(0.75));
+    }
+}

@@ -1,0 +1,2 @@
+//! The `abs` command-line binary.
+fn main() {}
