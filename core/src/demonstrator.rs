@@ -8,6 +8,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::demonstration::{DemonstrationSet, Episode};
 use crate::random::{Rng, derive_seed};
 use crate::sim::{CameraReading, ScenarioChoice, World, WorldConfig};
 use crate::task::{LATERAL_MOVES, LateralMove, Task, VerticalMove};
@@ -253,4 +254,96 @@ pub fn fly_episode(
         episode.frames.push(frame);
     }
     Ok(episode)
+}
+
+impl RecordedEpisode {
+    /// The episode as stored in a demonstration set: states in `task`'s layout, with the full
+    /// camera reading and in-view flag of every frame.
+    pub fn to_episode(&self, task: Task) -> Episode {
+        let width = task.state_width();
+        Episode {
+            states: self
+                .frames
+                .iter()
+                .map(|frame| {
+                    let mut state = vec![0.0; width];
+                    frame.write_task_state(task, &mut state);
+                    state
+                })
+                .collect(),
+            actions: self.actions.iter().map(|a| *a as i64).collect(),
+            camera: Some(self.frames.iter().map(|frame| frame.state().to_vec()).collect()),
+            in_view: Some(self.frames.iter().map(|frame| frame.all_in_view).collect()),
+        }
+    }
+}
+
+/// What [`generate`] makes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GenerateOptions {
+    /// The task.
+    pub task: Task,
+    /// Number of episodes.
+    pub episodes: usize,
+    /// The set's seed: episode i uses `derive_seed(seed, i)`, so the set does not depend on
+    /// how many threads made it.
+    pub seed: u64,
+    /// Worker threads (1 or more).
+    pub threads: usize,
+    /// The world.
+    pub world: WorldConfig,
+    /// The pilot.
+    pub demonstrator: DemonstratorConfig,
+}
+
+impl GenerateOptions {
+    /// Defaults for everything but the task, size and seed; one thread per available core.
+    pub fn new(task: Task, episodes: usize, seed: u64) -> Self {
+        GenerateOptions {
+            task,
+            episodes,
+            seed,
+            threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            world: WorldConfig::default(),
+            demonstrator: DemonstratorConfig::default(),
+        }
+    }
+}
+
+/// Fly `options.episodes` demonstrator episodes and collect them as a demonstration set.
+pub fn generate(options: &GenerateOptions) -> DemonstrationSet {
+    let threads = options.threads.clamp(1, options.episodes.max(1));
+    let fly = |index: usize| -> Episode {
+        let seed = derive_seed(options.seed, index as u64);
+        // A random scenario always builds, so this cannot fail.
+        fly_episode(options.task, options.world, options.demonstrator, seed, ScenarioChoice::Random)
+            .map(|episode| episode.to_episode(options.task))
+            .unwrap_or_default()
+    };
+    let mut slots: Vec<Option<Episode>> = vec![None; options.episodes];
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..threads)
+            .map(|thread| {
+                scope.spawn(move || {
+                    (thread..options.episodes)
+                        .step_by(threads)
+                        .map(|index| (index, fly(index)))
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        for handle in handles {
+            if let Ok(results) = handle.join() {
+                for (index, episode) in results {
+                    slots[index] = Some(episode);
+                }
+            }
+        }
+    });
+    DemonstrationSet {
+        task: options.task,
+        name: format!("{}-synthetic-seed{}", options.task, options.seed),
+        source: "synthetic".to_owned(),
+        episodes: slots.into_iter().map(Option::unwrap_or_default).collect(),
+    }
 }
