@@ -6,6 +6,7 @@
 //! one or two control steps old, holds a key a little longer than needed, and now and then
 //! presses late (keeps the previous key) or presses a wrong key.
 
+use crate::math;
 use serde::{Deserialize, Serialize};
 
 use crate::demonstration::{DemonstrationSet, Episode};
@@ -125,7 +126,12 @@ impl Demonstrator {
         key
     }
 
-    fn decide(&mut self, current: &CameraReading, previous: &CameraReading, key_then: usize) -> usize {
+    fn decide(
+        &mut self,
+        current: &CameraReading,
+        previous: &CameraReading,
+        key_then: usize,
+    ) -> usize {
         match self.task {
             Task::FixedAltitude => {
                 self.lateral = self.decide_lateral(current, previous, key_then);
@@ -166,9 +172,8 @@ impl Demonstrator {
         let own = self.own_horizontal_velocity(key_then);
         let estimate = [own[0] + drift[0], own[1] + drift[1]];
         let smoothing = if self.seen > 2 { self.config.velocity_smoothing } else { 0.0 };
-        for axis in 0..2 {
-            self.group_velocity[axis] =
-                smoothing * self.group_velocity[axis] + (1.0 - smoothing) * estimate[axis];
+        for (velocity, estimate) in self.group_velocity.iter_mut().zip(estimate) {
+            *velocity = smoothing * *velocity + (1.0 - smoothing) * estimate;
         }
         let wanted = [
             self.group_velocity[0] + offset[0] / self.config.tracking_time_constant,
@@ -178,7 +183,7 @@ impl Demonstrator {
         let mut best_cost = f64::INFINITY;
         for lateral in LATERAL_MOVES {
             let [p, r] = lateral.horizontal_velocity();
-            let mut cost = (p - wanted[0]).hypot(r - wanted[1]);
+            let mut cost = math::hypot(p - wanted[0], r - wanted[1]);
             if lateral == self.lateral {
                 cost -= self.config.key_hold_preference;
             }
@@ -197,7 +202,11 @@ impl Demonstrator {
         }
     }
 
-    fn decide_vertical(&mut self, current: &CameraReading, previous: &CameraReading) -> VerticalMove {
+    fn decide_vertical(
+        &mut self,
+        current: &CameraReading,
+        previous: &CameraReading,
+    ) -> VerticalMove {
         let relative = |frame: &CameraReading| (frame.ra_a - frame.ra_i) / frame.ra_i;
         let error = relative(current);
         let rate = (error - relative(previous)) / self.control_period;

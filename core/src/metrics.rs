@@ -3,13 +3,14 @@
 //! Distance error `‖(cx, cy) − (UGVx, UGVy)‖` in px, radius error `(ra_i − ra_a)²` in px², and
 //! whether every UGV is in view. These are for evaluation only: learners never see them.
 
+use crate::math;
 use serde::{Deserialize, Serialize};
 
 use crate::sim::CameraReading;
 
 /// The distance error of one step, px.
 pub fn distance_error(cx: f64, cy: f64, ugv_x: f64, ugv_y: f64) -> f64 {
-    (cx - ugv_x).hypot(cy - ugv_y)
+    math::hypot(cx - ugv_x, cy - ugv_y)
 }
 
 /// The radius error of one step, px².

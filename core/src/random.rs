@@ -4,6 +4,8 @@
 //! a seed fixes a run bit for bit on every platform and thread count. Written out here rather
 //! than taken from a crate so that its stream can never change under a dependency upgrade.
 
+use crate::math;
+
 /// xoshiro256++ (Blackman & Vigna), with a cached second Gaussian from Box–Muller.
 #[derive(Debug, Clone)]
 pub struct Rng {
@@ -78,10 +80,10 @@ impl Rng {
         }
         let u1 = 1.0 - self.uniform(); // (0, 1]: keeps ln finite
         let u2 = self.uniform();
-        let radius = (-2.0 * u1.ln()).sqrt();
+        let radius = (-2.0 * math::ln(u1)).sqrt();
         let angle = std::f64::consts::TAU * u2;
-        self.spare_normal = Some(radius * angle.sin());
-        radius * angle.cos()
+        self.spare_normal = Some(radius * math::sin(angle));
+        radius * math::cos(angle)
     }
 
     /// Normal draw with the given mean and standard deviation.

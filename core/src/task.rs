@@ -69,7 +69,12 @@ impl Task {
         Some(match self {
             Task::FixedAltitude => {
                 let lateral = LATERAL_MOVES[index];
-                Action { index, lateral: Some(lateral), vertical: None, velocity: lateral.velocity(0.0) }
+                Action {
+                    index,
+                    lateral: Some(lateral),
+                    vertical: None,
+                    velocity: lateral.velocity(0.0),
+                }
             }
             Task::Climb | Task::Descend => {
                 let vertical = VERTICAL_MOVES[index];
@@ -400,9 +405,8 @@ mod tests {
 
     #[test]
     fn state_layouts_follow_table_one() {
-        let names = |task: Task| -> Vec<&str> {
-            task.state_layout().iter().map(|v| v.name()).collect()
-        };
+        let names =
+            |task: Task| -> Vec<&str> { task.state_layout().iter().map(|v| v.name()).collect() };
         assert_eq!(names(Task::FixedAltitude), ["cx", "cy", "ugv_x", "ugv_y"]);
         assert_eq!(names(Task::Climb), ["ra_i", "ra_a"]);
         assert_eq!(names(Task::Descend), ["ra_i", "ra_a"]);

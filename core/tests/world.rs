@@ -2,6 +2,7 @@
 //! demonstrator's quality, and that a step allocates nothing.
 
 #![allow(unsafe_code)] // the counting allocator below
+#![allow(clippy::unwrap_used)]
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -89,7 +90,8 @@ fn a_reset_world_replays_exactly_like_a_new_one() {
     while !fresh.finished() {
         expected.push(fresh.step(3).state());
     }
-    let bits = |rows: &[[f64; 6]]| -> Vec<u64> { rows.iter().flatten().map(|v| v.to_bits()).collect() };
+    let bits =
+        |rows: &[[f64; 6]]| -> Vec<u64> { rows.iter().flatten().map(|v| v.to_bits()).collect() };
     assert_eq!(bits(&replay), bits(&expected));
 }
 
@@ -167,7 +169,10 @@ fn climb_separates_descend_converges_fixed_altitude_keeps_its_radius() {
         assert!(change(climb[2]).abs() < 0.25 * change(climb[1]), "climb phase 3: {climb:?}");
 
         let descend = radius_by_segment(Task::Descend, seed, ScenarioChoice::Random);
-        assert!(-change(descend[1]) > 0.3 * descend[1].0, "descend phase 2 shrinks it: {descend:?}");
+        assert!(
+            -change(descend[1]) > 0.3 * descend[1].0,
+            "descend phase 2 shrinks it: {descend:?}"
+        );
         assert!(change(descend[0]).abs() < -0.25 * change(descend[1]), "descend 1: {descend:?}");
         assert!(change(descend[2]).abs() < -0.25 * change(descend[1]), "descend 3: {descend:?}");
 
@@ -175,7 +180,10 @@ fn climb_separates_descend_converges_fixed_altitude_keeps_its_radius() {
         let fixed = radius_by_segment(Task::FixedAltitude, seed, ScenarioChoice::Random);
         let first = fixed[0].0;
         for (start, end) in &fixed {
-            assert!((start / first - 1.0).abs() < 0.15 && (end / first - 1.0).abs() < 0.15, "{fixed:?}");
+            assert!(
+                (start / first - 1.0).abs() < 0.15 && (end / first - 1.0).abs() < 0.15,
+                "{fixed:?}"
+            );
         }
     }
 }

@@ -1,2 +1,117 @@
-//! The `abs` command-line binary.
-fn main() {}
+//! The `abs` command-line binary: parses flags and calls the commands, nothing more.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use abs_core::Task;
+use clap::{Args, Parser, Subcommand};
+
+mod commands;
+
+/// Apprenticeship Bootstrapping: learn to fly a UAV over three UGVs from demonstrations of
+/// simpler tasks.
+#[derive(Debug, Parser)]
+#[command(name = "abs", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Make, inspect and convert demonstration sets.
+    #[command(subcommand)]
+    Demo(DemoCommand),
+    /// Throughput benchmarks, printed as JSON lines.
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+#[derive(Debug, Subcommand)]
+enum DemoCommand {
+    /// Fly the synthetic demonstrator and save its episodes (format from the extension:
+    /// .json, .csv or .npz); prints the set's statistics as JSON.
+    Generate(GenerateArgs),
+    /// Print a demonstration file's statistics.
+    Stats(StatsArgs),
+    /// Convert a demonstration file to another format (from the output's extension).
+    Convert(ConvertArgs),
+}
+
+#[derive(Debug, Args)]
+struct GenerateArgs {
+    /// fixed-altitude, climb, descend or combined.
+    #[arg(long)]
+    task: Task,
+    /// Number of episodes.
+    #[arg(long)]
+    episodes: usize,
+    /// Seed of the set: the same seed makes the same file.
+    #[arg(long)]
+    seed: u64,
+    /// Output file (.json, .csv or .npz).
+    #[arg(long)]
+    out: PathBuf,
+    /// Threads to fly episodes on (default: one per core); the file does not depend on it.
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+#[derive(Debug, Args)]
+struct StatsArgs {
+    /// The demonstration file (.json, .csv or .npz).
+    file: PathBuf,
+    /// The task, for formats that do not record it (CSV, NPZ); must match a JSON file's own.
+    #[arg(long)]
+    task: Option<Task>,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Args)]
+struct ConvertArgs {
+    /// The input file (.json, .csv or .npz).
+    input: PathBuf,
+    /// The output file (.json, .csv or .npz).
+    output: PathBuf,
+    /// The task, for inputs that do not record it.
+    #[arg(long)]
+    task: Option<Task>,
+}
+
+#[derive(Debug, Subcommand)]
+enum BenchCommand {
+    /// Environment steps per second on one thread, physics included, one line per task.
+    Sim {
+        /// Environment steps per measurement.
+        #[arg(long, default_value_t = 50_000)]
+        steps: usize,
+        /// Measurements per task; the median is reported.
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Demo(DemoCommand::Generate(args)) => {
+            commands::demo_generate(args.task, args.episodes, args.seed, &args.out, args.threads)
+        }
+        Command::Demo(DemoCommand::Stats(args)) => {
+            commands::demo_stats(&args.file, args.task, args.json)
+        }
+        Command::Demo(DemoCommand::Convert(args)) => {
+            commands::demo_convert(&args.input, &args.output, args.task)
+        }
+        Command::Bench(BenchCommand::Sim { steps, repeats }) => commands::bench_sim(steps, repeats),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(error) => {
+            eprintln!("error: {error:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

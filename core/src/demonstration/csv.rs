@@ -43,13 +43,16 @@ fn parse_flag(text: &str, line: u64, at: &str) -> Result<bool, Error> {
     match text.trim() {
         "true" | "True" | "1" => Ok(true),
         "false" | "False" | "0" => Ok(false),
-        other => Err(csv_error(line, format!("{at}: in_view is {other:?}, expected true or false"))),
+        other => {
+            Err(csv_error(line, format!("{at}: in_view is {other:?}, expected true or false")))
+        }
     }
 }
 
 /// Parse (but do not validate) a CSV demonstration set for `task`.
 pub fn read(bytes: &[u8], task: Task, options: &ReadOptions) -> Result<DemonstrationSet, Error> {
-    let mut reader = ::csv::ReaderBuilder::new().has_headers(true).flexible(true).from_reader(bytes);
+    let mut reader =
+        ::csv::ReaderBuilder::new().has_headers(true).flexible(true).from_reader(bytes);
     let header: Vec<String> = reader
         .headers()
         .map_err(|error| csv_error(1, format!("cannot read the header: {error}")))?
@@ -78,14 +81,21 @@ pub fn read(bytes: &[u8], task: Task, options: &ReadOptions) -> Result<Demonstra
         if column != "in_view" && !camera_names.contains(column) {
             return Err(csv_error(
                 1,
-                format!("unknown column {column:?}: after action only in_view and camera_* columns may follow"),
+                format!(
+                    "unknown column {column:?}: after action only in_view and camera_* columns may follow"
+                ),
             ));
         }
     }
     let camera_positions: Option<Vec<usize>> = match camera_positions.iter().flatten().count() {
         0 => None,
         6 => Some(camera_positions.into_iter().flatten().collect()),
-        _ => return Err(csv_error(1, format!("camera columns come as a set of six: {}", camera_names.join(",")))),
+        _ => {
+            return Err(csv_error(
+                1,
+                format!("camera columns come as a set of six: {}", camera_names.join(",")),
+            ));
+        }
     };
 
     let width = task.state_width();
@@ -112,7 +122,9 @@ pub fn read(bytes: &[u8], task: Task, options: &ReadOptions) -> Result<Demonstra
             if !seen_episodes.insert(episode_id) {
                 return Err(csv_error(
                     line,
-                    format!("episode {episode_id} appears again after other episodes; keep each episode's rows together"),
+                    format!(
+                        "episode {episode_id} appears again after other episodes; keep each episode's rows together"
+                    ),
                 ));
             }
             current_id = Some(episode_id);
@@ -129,14 +141,18 @@ pub fn read(bytes: &[u8], task: Task, options: &ReadOptions) -> Result<Demonstra
         if step != expected_step {
             return Err(csv_error(
                 line,
-                format!("episode {episode_id}: step {step} where step {expected_step} was expected"),
+                format!(
+                    "episode {episode_id}: step {step} where step {expected_step} was expected"
+                ),
             ));
         }
         let at = format!("episode {episode_index}, step {step}");
         if final_seen {
             return Err(csv_error(
                 line,
-                format!("{at}: a row follows the episode's final observation (the row with no action)"),
+                format!(
+                    "{at}: a row follows the episode's final observation (the row with no action)"
+                ),
             ));
         }
         let mut state = Vec::with_capacity(width);

@@ -104,7 +104,11 @@ pub struct ReadOptions {
 }
 
 /// Parse and validate a demonstration set from bytes.
-pub fn read(format: Format, bytes: &[u8], options: &ReadOptions) -> Result<DemonstrationSet, Error> {
+pub fn read(
+    format: Format,
+    bytes: &[u8],
+    options: &ReadOptions,
+) -> Result<DemonstrationSet, Error> {
     let set = match format {
         Format::Json => json::read(bytes, options)?,
         Format::Csv => csv::read(bytes, required_task(options)?, options)?,
@@ -239,7 +243,9 @@ pub enum Error {
         expected: usize,
     },
     /// A camera row that is not six values.
-    #[error("{at}: the camera row has {found} values, but it has 6 (cx, cy, ugv_x, ugv_y, ra_i, ra_a)")]
+    #[error(
+        "{at}: the camera row has {found} values, but it has 6 (cx, cy, ugv_x, ugv_y, ra_i, ra_a)"
+    )]
     CameraWidth {
         /// Where.
         at: StepLocation,

@@ -117,7 +117,9 @@ fn decode(chunk: &[u8], element: ElementType, little_endian: bool) -> f64 {
         buffer[..size].reverse();
     }
     match element {
-        ElementType::Float(4) => f32::from_le_bytes([buffer[0], buffer[1], buffer[2], buffer[3]]) as f64,
+        ElementType::Float(4) => {
+            f32::from_le_bytes([buffer[0], buffer[1], buffer[2], buffer[3]]) as f64
+        }
         ElementType::Float(_) => f64::from_le_bytes(buffer),
         ElementType::Signed(size) => {
             // Sign-extend from `size` bytes.
@@ -261,7 +263,8 @@ mod tests {
         );
         let header = "{'descr': '<c16', 'fortran_order': False, 'shape': (1,), }";
         assert!(read(&write_raw(header, &[0u8; 16])).unwrap_err().contains("unsupported dtype"));
-        let header = "{'descr': '<f8', 'fortran_order': False, 'shape': (4294967296, 4294967296, 16), }";
+        let header =
+            "{'descr': '<f8', 'fortran_order': False, 'shape': (4294967296, 4294967296, 16), }";
         assert_eq!(read(&write_raw(header, &[])).unwrap_err(), "the .npy shape is too large");
         let header = "{'descr': '<f8', 'shape': (1,), }";
         assert!(read(&write_raw(header, &[0u8; 8])).unwrap_err().contains("fortran_order"));

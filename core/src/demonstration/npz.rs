@@ -63,7 +63,8 @@ fn integers(name: &str, array: &Array) -> Result<Vec<i64>, Error> {
     }
     if matches!(array.element, ElementType::Float(_)) {
         // Accept floats holding whole numbers (some tools save actions as floats).
-        if let Some(position) = array.values.iter().position(|v| v.fract() != 0.0 || !v.is_finite()) {
+        if let Some(position) = array.values.iter().position(|v| v.fract() != 0.0 || !v.is_finite())
+        {
             return Err(npz_error(format!(
                 "{name}[{position}] is {}, not a whole number",
                 array.values[position]

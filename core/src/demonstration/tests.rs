@@ -85,7 +85,10 @@ fn unknown_task_is_rejected() {
 fn task_given_that_differs_from_the_files_is_rejected() {
     let text = r#"{"task": "climb", "episodes": [{"states": [[90, 91]], "actions": [0]}]}"#;
     let result = read(Format::Json, text.as_bytes(), &options(Task::Descend));
-    assert_eq!(message(result), "the file is a climb demonstration, but descend was given as its task");
+    assert_eq!(
+        message(result),
+        "the file is a climb demonstration, but descend was given as its task"
+    );
 }
 
 #[test]
@@ -150,12 +153,14 @@ fn non_finite_values_name_episode_step_and_variable() {
 
 #[test]
 fn actions_outside_the_table_are_rejected() {
-    let text = r#"{"task": "climb", "episodes": [{"states": [[90, 91], [90, 91]], "actions": [2, 3]}]}"#;
+    let text =
+        r#"{"task": "climb", "episodes": [{"states": [[90, 91], [90, 91]], "actions": [2, 3]}]}"#;
     assert_eq!(
         message(read_json(text)),
         "episode 0, step 1: action 3 is outside climb's action table (0 to 2)"
     );
-    let text = r#"{"task": "combined", "episodes": [{"states": [[1,2,3,4,5,6]], "actions": [-1]}]}"#;
+    let text =
+        r#"{"task": "combined", "episodes": [{"states": [[1,2,3,4,5,6]], "actions": [-1]}]}"#;
     assert_eq!(
         message(read_json(text)),
         "episode 0, step 0: action -1 is outside combined's action table (0 to 23)"
@@ -204,7 +209,10 @@ fn states_and_actions_must_pair_up() {
     );
     let text = r#"{"task": "climb", "episodes": [{"states": [[90, 91], [90, 91]], "actions": [0],
         "in_view": [true]}]}"#;
-    assert_eq!(message(read_json(text)), "episode 0: in_view has 1 rows, but the episode has 2 states");
+    assert_eq!(
+        message(read_json(text)),
+        "episode 0: in_view has 1 rows, but the episode has 2 states"
+    );
     let text = r#"{"task": "climb", "episodes": [{"states": [[90, 91]], "actions": [0],
         "camera": [[1, 2, 3]]}]}"#;
     assert_eq!(
@@ -217,11 +225,17 @@ fn states_and_actions_must_pair_up() {
 fn json_structure_errors_say_where() {
     let text = r#"{"task": "climb", "episodes": [{"states": [[90, 91]], "actions": [0], "rewards": [1]}]}"#;
     let error = message(read_json(text));
-    assert!(error.starts_with("invalid JSON at episode 0 (rewards): unknown field `rewards`"), "{error}");
+    assert!(
+        error.starts_with("invalid JSON at episode 0 (rewards): unknown field `rewards`"),
+        "{error}"
+    );
     let error = message(read_json(r#"{"task": "climb", "episodes": [{"states": [[90, "#));
     assert!(error.starts_with("invalid JSON"), "{error}");
     let text = r#"{"format_version": 9, "task": "climb", "episodes": []}"#;
-    assert_eq!(message(read_json(text)), "unsupported format_version 9: this build reads version 1");
+    assert_eq!(
+        message(read_json(text)),
+        "unsupported format_version 9: this build reads version 1"
+    );
     let error = message(read_json(r#"{"task": "climb", "episodes": []} trailing"#));
     assert!(error.starts_with("invalid JSON: trailing characters"), "{error}");
 }
@@ -280,13 +294,13 @@ fn npz_structure_errors_say_what_is_missing() {
     );
     let without = rebuild_npz(&bytes, &["acts"], &[]);
     assert_eq!(read_npz(&without, Task::Climb), "NPZ: missing the acts array");
-    let bad_indices = rebuild_npz(&bytes, &["indices"], &[("indices", npy::write_i64(&[2], &[10, 5]))]);
+    let bad_indices =
+        rebuild_npz(&bytes, &["indices"], &[("indices", npy::write_i64(&[2], &[10, 5]))]);
     assert_eq!(
         read_npz(&bad_indices, Task::Climb),
         "NPZ: indices[1] is 5: episode starts must increase and stay below the 15 steps of acts"
     );
-    let short_obs =
-        rebuild_npz(&bytes, &["obs"], &[("obs", npy::write_f64(&[4, 2], &[90.0; 8]))]);
+    let short_obs = rebuild_npz(&bytes, &["obs"], &[("obs", npy::write_f64(&[4, 2], &[90.0; 8]))]);
     assert_eq!(
         read_npz(&short_obs, Task::Climb),
         "NPZ: obs has 4 rows for 15 steps in 3 episodes; expected 15 (one per step) or 18 (with each episode's final observation)"
@@ -304,7 +318,8 @@ fn npz_boundaries_from_start_offsets_or_per_step_terminal_flags() {
     }
     let bytes = write(Format::Npz, &plain).unwrap();
     // Start offsets with the leading 0.
-    let with_zero = rebuild_npz(&bytes, &["indices"], &[("indices", npy::write_i64(&[3], &[0, 5, 10]))]);
+    let with_zero =
+        rebuild_npz(&bytes, &["indices"], &[("indices", npy::write_i64(&[3], &[0, 5, 10]))]);
     let back = read(Format::Npz, &with_zero, &options(Task::Descend)).unwrap();
     assert_eq!(back.episodes, plain.episodes);
     // Per-step terminal flags instead of indices.
@@ -312,8 +327,11 @@ fn npz_boundaries_from_start_offsets_or_per_step_terminal_flags() {
     flags[4] = true;
     flags[9] = true;
     flags[14] = true;
-    let terminal =
-        rebuild_npz(&bytes, &["indices", "terminal"], &[("terminal", npy::write_bool(&[15], &flags))]);
+    let terminal = rebuild_npz(
+        &bytes,
+        &["indices", "terminal"],
+        &[("terminal", npy::write_bool(&[15], &flags))],
+    );
     let back = read(Format::Npz, &terminal, &options(Task::Descend)).unwrap();
     assert_eq!(back.episodes, plain.episodes);
 }

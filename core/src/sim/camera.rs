@@ -5,6 +5,7 @@
 //! towards the body's −y, so with a level UAV the image axes stay aligned with the world axes:
 //! image column u grows to the world's right (−y), image row v grows backwards (−x).
 
+use crate::math;
 use serde::{Deserialize, Serialize};
 
 /// The UAV's attitude: pitch about +y (positive tilts the nose down, towards +x) then roll
@@ -20,8 +21,8 @@ pub struct Attitude {
 impl Attitude {
     /// The body-to-world rotation matrix `R = R_y(pitch) · R_x(roll)`, row-major.
     pub fn matrix(self) -> [[f64; 3]; 3] {
-        let (sp, cp) = self.pitch.sin_cos();
-        let (sr, cr) = self.roll.sin_cos();
+        let (sp, cp) = math::sin_cos(self.pitch);
+        let (sr, cr) = math::sin_cos(self.roll);
         [[cp, sp * sr, sp * cr], [0.0, cr, -sr], [-sp, cp * sr, cp * cr]]
     }
 
@@ -61,7 +62,7 @@ impl Camera {
     /// A camera for the given intrinsics.
     pub fn new(config: CameraConfig) -> Self {
         let half_fov = config.vertical_fov_degrees.to_radians() / 2.0;
-        Camera { config, focal_pixels: config.height / 2.0 / half_fov.tan() }
+        Camera { config, focal_pixels: config.height / 2.0 / math::tan(half_fov) }
     }
 
     /// The focal length in pixels.

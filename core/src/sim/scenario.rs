@@ -5,6 +5,7 @@
 //! half-spacing (how far UGV2 and UGV3 stand either side of UGV1) changes at a constant rate.
 //! Each UGV then follows its slot in that frame with its own noisy (V, ω) drive.
 
+use crate::math;
 use serde::{Deserialize, Serialize};
 
 use crate::random::Rng;
@@ -39,8 +40,12 @@ pub enum Pattern {
 
 impl Pattern {
     /// The patterns by number.
-    pub const ALL: [Pattern; 4] =
-        [Pattern::SeparationLeft, Pattern::CohesionRight, Pattern::SeparationRight, Pattern::CohesionLeft];
+    pub const ALL: [Pattern; 4] = [
+        Pattern::SeparationLeft,
+        Pattern::CohesionRight,
+        Pattern::SeparationRight,
+        Pattern::CohesionLeft,
+    ];
 
     /// The pattern with this number (1–4).
     pub fn from_number(number: u8) -> Option<Pattern> {
@@ -122,7 +127,9 @@ impl Default for ScenarioConfig {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum Error {
     /// A pattern number outside 1–4.
-    #[error("pattern {0} is not one of 1 (separation-left), 2 (cohesion-right), 3 (separation-right), 4 (cohesion-left)")]
+    #[error(
+        "pattern {0} is not one of 1 (separation-left), 2 (cohesion-right), 3 (separation-right), 4 (cohesion-left)"
+    )]
     UnknownPattern(u8),
     /// A sequence that is not four patterns long.
     #[error("a combined sequence has 4 patterns, this one has {0}")]
@@ -336,7 +343,7 @@ pub struct FormationReference {
 impl FormationReference {
     /// Advance by `dt` seconds under `segment` at `speed`.
     pub fn advance(&mut self, segment: &Segment, speed: f64, dt: f64) {
-        let (sin, cos) = self.heading.sin_cos();
+        let (sin, cos) = math::sin_cos(self.heading);
         self.centre[0] += speed * cos * dt;
         self.centre[1] += speed * sin * dt;
         self.heading += segment.yaw_rate * dt;
@@ -353,10 +360,16 @@ impl FormationReference {
     }
 
     /// The world position of slot `index` and its reference velocity under `segment`.
-    pub fn slot(&self, index: usize, segment: &Segment, speed: f64, lead: f64) -> ([f64; 2], [f64; 2]) {
+    pub fn slot(
+        &self,
+        index: usize,
+        segment: &Segment,
+        speed: f64,
+        lead: f64,
+    ) -> ([f64; 2], [f64; 2]) {
         let offsets = Self::slot_offsets(self.spread, lead);
         let [forward, left] = offsets[index];
-        let (sin, cos) = self.heading.sin_cos();
+        let (sin, cos) = math::sin_cos(self.heading);
         let position = [
             self.centre[0] + cos * forward - sin * left,
             self.centre[1] + sin * forward + cos * left,
@@ -379,7 +392,7 @@ impl FormationReference {
     pub fn slot_radius(spread: f64, lead: f64) -> f64 {
         Self::slot_offsets(spread, lead)
             .iter()
-            .map(|[x, y]| x.hypot(*y))
+            .map(|[x, y]| math::hypot(*x, *y))
             .fold(0.0, f64::max)
     }
 }
@@ -423,9 +436,14 @@ mod tests {
         let config = ScenarioConfig::default();
         let mut rng = Rng::new(1);
         let sequence = parse_sequence(&[1, 2, 3, 4]).unwrap();
-        let scenario =
-            Scenario::build(Task::Combined, ScenarioChoice::Sequence(sequence), &config, 0.5, &mut rng)
-                .unwrap();
+        let scenario = Scenario::build(
+            Task::Combined,
+            ScenarioChoice::Sequence(sequence),
+            &config,
+            0.5,
+            &mut rng,
+        )
+        .unwrap();
         assert_eq!(scenario.patterns, Some(sequence));
         let signs: Vec<(f64, f64)> = scenario
             .segments()
@@ -455,10 +473,18 @@ mod tests {
             error.to_string(),
             "sequence [1, 3, 1, 3] cannot keep the group's half-spacing within [2 m, 5 m]: it spans 4 m"
         );
-        let error =
-            Scenario::build(Task::Climb, ScenarioChoice::Sequence(sequence), &config, 0.5, &mut rng)
-                .unwrap_err();
-        assert_eq!(error.to_string(), "a pattern sequence applies to the combined task only, not to climb");
+        let error = Scenario::build(
+            Task::Climb,
+            ScenarioChoice::Sequence(sequence),
+            &config,
+            0.5,
+            &mut rng,
+        )
+        .unwrap_err();
+        assert_eq!(
+            error.to_string(),
+            "a pattern sequence applies to the combined task only, not to climb"
+        );
     }
 
     #[test]
@@ -473,7 +499,10 @@ mod tests {
             let (after, _) = after_reference.slot(index, &segment, 0.5, 0.8);
             for axis in 0..2 {
                 let numeric = (after[axis] - before[axis]) / dt;
-                assert!((numeric - velocity[axis]).abs() < 1e-4, "slot {index}: {numeric} vs {velocity:?}");
+                assert!(
+                    (numeric - velocity[axis]).abs() < 1e-4,
+                    "slot {index}: {numeric} vs {velocity:?}"
+                );
             }
         }
         reference.advance(&segment, 0.5, 1.0);

@@ -7,6 +7,7 @@
 //! scripted formation with its own noisy (V, ω) drive. The camera reads Table I off the
 //! result. A world is deterministic for a seed, and a step allocates nothing.
 
+use crate::math;
 use rapier3d::prelude::{
     LockedAxes, PhysicsWorld, RigidBodyBuilder, RigidBodyHandle, Rotation, Vector,
 };
@@ -253,7 +254,20 @@ fn array(value: Vector) -> [f64; 3] {
 
 fn heading_of(rotation: &Rotation) -> f64 {
     // A pure yaw rotation q = (0, 0, sin ψ/2, cos ψ/2).
-    2.0 * (rotation.z as f64).atan2(rotation.w as f64)
+    2.0 * math::atan2(rotation.z as f64, rotation.w as f64)
+}
+
+/// The body rotation `R_y(pitch) · R_x(roll)` as a quaternion, built with portable math.
+fn attitude_rotation(attitude: Attitude) -> Rotation {
+    let (sin_pitch, cos_pitch) = math::sin_cos(attitude.pitch / 2.0);
+    let (sin_roll, cos_roll) = math::sin_cos(attitude.roll / 2.0);
+    // q_y(pitch) · q_x(roll), with q = (x, y, z, w).
+    Rotation::from_xyzw(
+        (cos_pitch * sin_roll) as f32,
+        (sin_pitch * cos_roll) as f32,
+        (-sin_pitch * sin_roll) as f32,
+        (cos_pitch * cos_roll) as f32,
+    )
 }
 
 fn wrap_angle(angle: f64) -> f64 {
@@ -278,9 +292,7 @@ impl World {
                 .can_sleep(false),
         );
         let ugvs = [(); 3].map(|_| {
-            physics
-                .bodies
-                .insert(RigidBodyBuilder::kinematic_velocity_based().can_sleep(false))
+            physics.bodies.insert(RigidBodyBuilder::kinematic_velocity_based().can_sleep(false))
         });
         let camera = Camera::new(config.camera);
         let mut world = World {
@@ -374,8 +386,11 @@ impl World {
         self.rng = rng;
         self.scenario = scenario;
         self.step_index = 0;
-        self.reference =
-            FormationReference { centre: [0.0, 0.0], heading: 0.0, spread: scenario.initial_spread };
+        self.reference = FormationReference {
+            centre: [0.0, 0.0],
+            heading: 0.0,
+            spread: scenario.initial_spread,
+        };
         let speed = self.config.scenario.group_speed;
         let lead = self.config.scenario.lead;
         let first = scenario.segment_at(0);
@@ -386,12 +401,8 @@ impl World {
             body.set_rotation(Rotation::IDENTITY, true);
             body.set_linvel(vector([speed, 0.0, 0.0]), true);
             body.set_angvel(Vector::ZERO, true);
-            self.drives[index] = UgvDrive {
-                speed,
-                yaw_rate: 0.0,
-                speed_command: speed,
-                yaw_rate_command: 0.0,
-            };
+            self.drives[index] =
+                UgvDrive { speed, yaw_rate: 0.0, speed_command: speed, yaw_rate_command: 0.0 };
         }
         // Start above the group at about the altitude where ra_a = ra_i, moving with it.
         let radius = FormationReference::slot_radius(scenario.initial_spread, lead);
@@ -400,11 +411,8 @@ impl World {
             * self.rng.uniform_in(1.0 - jitter, 1.0 + jitter);
         let altitude = altitude.clamp(self.config.uav.min_altitude, self.config.uav.max_altitude);
         let offset = self.config.view.start_offset;
-        let start = [
-            self.rng.uniform_in(-offset, offset),
-            self.rng.uniform_in(-offset, offset),
-            altitude,
-        ];
+        let start =
+            [self.rng.uniform_in(-offset, offset), self.rng.uniform_in(-offset, offset), altitude];
         self.hold_altitude = altitude;
         self.attitude = Attitude::default();
         self.gust = [0.0; 3];
@@ -469,7 +477,7 @@ impl World {
     fn advance_gusts(&mut self) {
         // Exact discretisation of an Ornstein–Uhlenbeck process over one control period.
         let uav = self.config.uav;
-        let decay = (-self.config.timing.control_period / uav.gust_time_constant).exp();
+        let decay = math::exp(-self.config.timing.control_period / uav.gust_time_constant);
         let kick = (1.0 - decay * decay).sqrt();
         for (axis, gust) in self.gust.iter_mut().enumerate() {
             // Vertical gusts are weaker than horizontal ones.
@@ -496,18 +504,18 @@ impl World {
         }
 
         // Horizontal: desired acceleration from the velocity error, limited by the tilt.
-        let max_acceleration = GRAVITY * uav.max_tilt_degrees.to_radians().tan();
+        let max_acceleration = GRAVITY * math::tan(uav.max_tilt_degrees.to_radians());
         let mut acceleration = [
             (self.velocity_command[0] - velocity[0]) / uav.velocity_time_constant,
             (self.velocity_command[1] - velocity[1]) / uav.velocity_time_constant,
         ];
-        let norm = acceleration[0].hypot(acceleration[1]);
+        let norm = math::hypot(acceleration[0], acceleration[1]);
         if norm > max_acceleration {
             acceleration[0] *= max_acceleration / norm;
             acceleration[1] *= max_acceleration / norm;
         }
-        let pitch_target = (acceleration[0] / GRAVITY).atan();
-        let roll_target = (-acceleration[1] / GRAVITY).atan();
+        let pitch_target = math::atan(acceleration[0] / GRAVITY);
+        let roll_target = math::atan(-acceleration[1] / GRAVITY);
         let blend = (dt / uav.tilt_time_constant).min(1.0);
         self.attitude.pitch += (pitch_target - self.attitude.pitch) * blend;
         self.attitude.roll += (roll_target - self.attitude.roll) * blend;
@@ -522,8 +530,7 @@ impl World {
             thrust * direction[1] + uav.mass * self.gust[1],
             thrust * direction[2] + uav.mass * self.gust[2],
         ];
-        let rotation = Rotation::from_rotation_y(self.attitude.pitch as f32)
-            * Rotation::from_rotation_x(self.attitude.roll as f32);
+        let rotation = attitude_rotation(self.attitude);
         let body = &mut self.physics.bodies[self.uav];
         body.reset_forces(false);
         body.add_force(vector(force), true);
@@ -546,9 +553,9 @@ impl World {
                 slot_velocity[0] + ugv.position_gain * (slot[0] - position[0]),
                 slot_velocity[1] + ugv.position_gain * (slot[1] - position[1]),
             ];
-            let heading_error = wrap_angle(desired[1].atan2(desired[0]) - heading);
-            let speed_command =
-                (desired[0].hypot(desired[1]) * heading_error.cos()).clamp(0.0, ugv.max_speed);
+            let heading_error = wrap_angle(math::atan2(desired[1], desired[0]) - heading);
+            let speed_command = (math::hypot(desired[0], desired[1]) * math::cos(heading_error))
+                .clamp(0.0, ugv.max_speed);
             let yaw_rate_command =
                 (ugv.heading_gain * heading_error).clamp(-ugv.max_yaw_rate, ugv.max_yaw_rate);
             let drive = &mut self.drives[index];
@@ -565,7 +572,7 @@ impl World {
             drive.yaw_rate += (drive.yaw_rate_command - drive.yaw_rate) * blend;
             let body = &mut self.physics.bodies[handle];
             let heading = heading_of(body.rotation());
-            let (sin, cos) = heading.sin_cos();
+            let (sin, cos) = math::sin_cos(heading);
             body.set_linvel(vector([drive.speed * cos, drive.speed * sin, 0.0]), true);
             body.set_angvel(vector([0.0, 0.0, drive.yaw_rate]), true);
         }
@@ -576,10 +583,9 @@ impl World {
         let position = array(uav.translation());
         let camera = &self.camera;
         let below = [position[0], position[1], 0.0];
-        let nadir = camera.project(position, self.attitude, below).unwrap_or([
-            camera.width() / 2.0,
-            camera.height() / 2.0,
-        ]);
+        let nadir = camera
+            .project(position, self.attitude, below)
+            .unwrap_or([camera.width() / 2.0, camera.height() / 2.0]);
         let mut reading = CameraReading {
             cx: nadir[0],
             cy: nadir[1],
@@ -611,7 +617,7 @@ impl World {
             .ugv_pixels
             .iter()
             .filter(|pixel| pixel[0].is_finite())
-            .map(|pixel| (pixel[0] - centre[0]).hypot(pixel[1] - centre[1]))
+            .map(|pixel| math::hypot(pixel[0] - centre[0], pixel[1] - centre[1]))
             .fold(0.0, f64::max);
         reading
     }

@@ -1,0 +1,157 @@
+//! The command-line commands that work on files and the simulator directly (no service).
+
+use std::io::Write;
+use std::path::Path;
+use std::time::Instant;
+
+use abs_core::Task;
+use abs_core::demonstration::{self, DemonstrationSet, Format, ReadOptions, Statistics};
+use abs_core::demonstrator::{GenerateOptions, generate};
+use abs_core::random::Rng;
+use abs_core::sim::{World, WorldConfig};
+use anyhow::{Context, Result, bail};
+use serde_json::json;
+
+/// `abs demo generate`.
+pub fn demo_generate(
+    task: Task,
+    episodes: usize,
+    seed: u64,
+    out: &Path,
+    threads: Option<usize>,
+) -> Result<()> {
+    if episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    let format = Format::from_path(out)?;
+    let mut options = GenerateOptions::new(task, episodes, seed);
+    if let Some(threads) = threads {
+        if threads == 0 {
+            bail!("--threads must be at least 1");
+        }
+        options.threads = threads;
+    }
+    let set = generate(&options);
+    let bytes = demonstration::write(format, &set)?;
+    write_atomically(out, &bytes)?;
+    eprintln!(
+        "wrote {} episodes ({} steps) of {task} to {}",
+        set.episodes.len(),
+        set.steps(),
+        out.display()
+    );
+    print_json_line(&statistics_json(&set.statistics()))
+}
+
+/// `abs demo stats`.
+pub fn demo_stats(file: &Path, task: Option<Task>, as_json: bool) -> Result<()> {
+    let set = read_file(file, task)?;
+    let statistics = set.statistics();
+    if as_json {
+        return print_json_line(&statistics_json(&statistics));
+    }
+    let mut out = std::io::stdout().lock();
+    let show = |summary: Option<abs_core::metrics::MeanStd>, unit: &str| match summary {
+        Some(s) => format!("{:.2} ± {:.2} {unit}", s.mean, s.std),
+        None => "not in this file".to_owned(),
+    };
+    writeln!(out, "task           {}", statistics.task)?;
+    writeln!(out, "episodes       {}", statistics.episodes)?;
+    writeln!(out, "steps          {}", statistics.steps)?;
+    writeln!(out, "distance error {}", show(statistics.distance_error, "px"))?;
+    writeln!(out, "radius error   {}", show(statistics.radius_error, "px²"))?;
+    match statistics.in_view_rate {
+        Some(rate) => writeln!(out, "all in view    {:.2}% of steps", rate * 100.0)?,
+        None => writeln!(out, "all in view    not in this file")?,
+    }
+    Ok(())
+}
+
+/// `abs demo convert`.
+pub fn demo_convert(input: &Path, output: &Path, task: Option<Task>) -> Result<()> {
+    let set = read_file(input, task)?;
+    let bytes = demonstration::write(Format::from_path(output)?, &set)?;
+    write_atomically(output, &bytes)?;
+    eprintln!("wrote {} episodes of {} to {}", set.episodes.len(), set.task, output.display());
+    Ok(())
+}
+
+/// `abs bench sim`: steps per second of each task's world on this thread, with an arbitrary
+/// (seeded) action sequence and a reset at every horizon.
+pub fn bench_sim(steps: usize, repeats: usize) -> Result<()> {
+    if steps == 0 || repeats == 0 {
+        bail!("--steps and --repeats must be at least 1");
+    }
+    let config = WorldConfig::default();
+    for task in Task::ALL {
+        let mut world = World::new(task, config);
+        let mut rng = Rng::new(1);
+        let mut episode_seed = 0u64;
+        let mut run = |count: usize| -> f64 {
+            let start = Instant::now();
+            let mut checksum = 0.0;
+            for _ in 0..count {
+                if world.finished() {
+                    episode_seed += 1;
+                    world.reset(episode_seed);
+                }
+                checksum += world.step(rng.below(task.action_count())).ra_a;
+            }
+            std::hint::black_box(checksum);
+            start.elapsed().as_secs_f64()
+        };
+        run(steps / 10 + 1); // warm up
+        let mut rates: Vec<f64> = (0..repeats).map(|_| steps as f64 / run(steps)).collect();
+        rates.sort_by(f64::total_cmp);
+        let median = rates[rates.len() / 2];
+        print_json_line(&json!({
+            "name": format!("sim/step/{task}"),
+            "per_second": median.round() as u64,
+            "min_per_second": rates[0].round() as u64,
+            "max_per_second": rates[rates.len() - 1].round() as u64,
+            "steps": steps,
+            "repeats": repeats,
+            "control_period_s": config.timing.control_period,
+            "physics_substeps": config.timing.substeps,
+            "threads": 1,
+        }))?;
+    }
+    Ok(())
+}
+
+fn read_file(path: &Path, task: Option<Task>) -> Result<DemonstrationSet> {
+    let format = Format::from_path(path)?;
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let options = ReadOptions { task, name: None, source: None };
+    demonstration::read(format, &bytes, &options)
+        .with_context(|| format!("{} is not a valid demonstration file", path.display()))
+}
+
+fn statistics_json(statistics: &Statistics) -> serde_json::Value {
+    json!({
+        "task": statistics.task,
+        "episodes": statistics.episodes,
+        "steps": statistics.steps,
+        "distance_error": statistics.distance_error,
+        "radius_error": statistics.radius_error,
+        "in_view_rate": statistics.in_view_rate,
+    })
+}
+
+fn print_json_line(value: &serde_json::Value) -> Result<()> {
+    let mut out = std::io::stdout().lock();
+    serde_json::to_writer(&mut out, value)?;
+    writeln!(out)?;
+    Ok(())
+}
+
+/// Write through a temporary file and a rename, so a failure never leaves half a file.
+fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
+    let mut temporary = path.as_os_str().to_owned();
+    temporary.push(".tmp");
+    let temporary = std::path::PathBuf::from(temporary);
+    std::fs::write(&temporary, bytes)
+        .with_context(|| format!("cannot write {}", temporary.display()))?;
+    std::fs::rename(&temporary, path)
+        .with_context(|| format!("cannot move {} into place", temporary.display()))
+}

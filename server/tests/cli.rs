@@ -1,0 +1,224 @@
+//! The `abs` binary run as a process: demo generate / stats / convert, bad input, the bundled
+//! data and the simulator benchmark.
+
+#![allow(clippy::unwrap_used)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use serde_json::Value;
+
+fn abs(arguments: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_abs")).args(arguments).output().expect("the abs binary runs")
+}
+
+fn stdout_of(output: &Output) -> String {
+    assert!(
+        output.status.success(),
+        "abs failed: {}\n{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+    String::from_utf8(output.stdout.clone()).expect("utf-8 output")
+}
+
+fn stderr_of_failure(output: &Output) -> String {
+    assert!(!output.status.success(), "abs should have failed");
+    String::from_utf8(output.stderr.clone()).expect("utf-8 output")
+}
+
+/// A fresh directory under the system's temporary directory.
+fn scratch(name: &str) -> PathBuf {
+    let directory = std::env::temp_dir().join(format!("abs-cli-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&directory);
+    std::fs::create_dir_all(&directory).expect("scratch directory");
+    directory
+}
+
+fn path(directory: &Path, file: &str) -> String {
+    directory.join(file).to_string_lossy().into_owned()
+}
+
+#[test]
+fn generate_then_stats_agree_in_every_format() {
+    let directory = scratch("formats");
+    let mut reference: Option<Value> = None;
+    for extension in ["json", "csv", "npz"] {
+        let file = path(&directory, &format!("descend.{extension}"));
+        let generated: Value = serde_json::from_str(&stdout_of(&abs(&[
+            "demo",
+            "generate",
+            "--task",
+            "descend",
+            "--episodes",
+            "3",
+            "--seed",
+            "5",
+            "--out",
+            &file,
+        ])))
+        .unwrap();
+        let mut arguments = vec!["demo", "stats", file.as_str(), "--json"];
+        if extension != "json" {
+            arguments.extend(["--task", "descend"]);
+        }
+        let stats: Value = serde_json::from_str(&stdout_of(&abs(&arguments))).unwrap();
+        assert_eq!(stats, generated, "{extension}");
+        assert_eq!(stats["task"], "descend");
+        assert_eq!(stats["episodes"], 3);
+        assert_eq!(stats["steps"], 3 * 132);
+        for key in ["distance_error", "radius_error"] {
+            assert!(stats[key]["mean"].as_f64().unwrap() > 0.0, "{key}: {stats}");
+            assert!(stats[key]["std"].as_f64().unwrap() > 0.0, "{key}: {stats}");
+        }
+        assert!(stats["in_view_rate"].as_f64().unwrap() >= 0.99);
+        match &reference {
+            None => reference = Some(stats),
+            Some(first) => assert_eq!(&stats, first, "same seed, same set, whatever the format"),
+        }
+    }
+}
+
+#[test]
+fn the_task_comes_from_the_file_or_the_flag_and_must_agree() {
+    let directory = scratch("task");
+    let json = path(&directory, "climb.json");
+    let csv = path(&directory, "climb.csv");
+    stdout_of(&abs(&[
+        "demo",
+        "generate",
+        "--task",
+        "climb",
+        "--episodes",
+        "1",
+        "--seed",
+        "1",
+        "--out",
+        &json,
+    ]));
+    stdout_of(&abs(&["demo", "convert", &json, &csv]));
+    let error = stderr_of_failure(&abs(&["demo", "stats", &json, "--task", "descend", "--json"]));
+    assert!(
+        error.contains("the file is a climb demonstration, but descend was given as its task"),
+        "{error}"
+    );
+    let error = stderr_of_failure(&abs(&["demo", "stats", &csv, "--json"]));
+    assert!(error.contains("this format does not record the task"), "{error}");
+    let stats: Value = serde_json::from_str(&stdout_of(&abs(&[
+        "demo", "stats", &csv, "--task", "climb", "--json",
+    ])))
+    .unwrap();
+    assert_eq!(stats["task"], "climb");
+    let error = stderr_of_failure(&abs(&["demo", "stats", &csv, "--task", "hover"]));
+    assert!(error.contains("unknown task \"hover\""), "{error}");
+}
+
+#[test]
+fn bad_files_are_reported_with_their_episode_and_step() {
+    let directory = scratch("bad");
+    let file = path(&directory, "bad.json");
+    std::fs::write(
+        &file,
+        r#"{"task": "climb", "episodes": [{"states": [[90, 91], [90, 92]], "actions": [0, 7]}]}"#,
+    )
+    .unwrap();
+    let error = stderr_of_failure(&abs(&["demo", "stats", &file]));
+    assert!(
+        error.contains("episode 0, step 1: action 7 is outside climb's action table (0 to 2)"),
+        "{error}"
+    );
+    let error = stderr_of_failure(&abs(&["demo", "stats", &path(&directory, "missing.json")]));
+    assert!(error.contains("cannot read"), "{error}");
+    let error = stderr_of_failure(&abs(&[
+        "demo",
+        "generate",
+        "--task",
+        "climb",
+        "--episodes",
+        "1",
+        "--seed",
+        "1",
+        "--out",
+        &path(&directory, "x.parquet"),
+    ]));
+    assert!(error.contains("unsupported format \"parquet\""), "{error}");
+}
+
+#[test]
+fn generation_does_not_depend_on_the_thread_count() {
+    let directory = scratch("threads");
+    let one = path(&directory, "one.npz");
+    let two = path(&directory, "two.npz");
+    for (file, threads) in [(&one, "1"), (&two, "2")] {
+        stdout_of(&abs(&[
+            "demo",
+            "generate",
+            "--task",
+            "combined",
+            "--episodes",
+            "4",
+            "--seed",
+            "9",
+            "--out",
+            file,
+            "--threads",
+            threads,
+        ]));
+    }
+    assert_eq!(std::fs::read(&one).unwrap(), std::fs::read(&two).unwrap());
+}
+
+/// The bundled sets are exactly what the README's commands make, with the paper's sizes.
+#[test]
+fn bundled_data_is_reproducible_and_has_the_papers_sizes() {
+    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../data");
+    let directory = scratch("bundled");
+    let paper = [
+        ("fixed-altitude", 23, 6742),
+        ("climb", 21, 2520),
+        ("descend", 24, 3164),
+        ("combined", 20, 2613),
+    ];
+    for (task, episodes, paper_steps) in paper {
+        let bundled = data.join(format!("{task}.json"));
+        let regenerated = path(&directory, &format!("{task}.json"));
+        let stats: Value = serde_json::from_str(&stdout_of(&abs(&[
+            "demo",
+            "generate",
+            "--task",
+            task,
+            "--episodes",
+            &episodes.to_string(),
+            "--seed",
+            "2018",
+            "--out",
+            &regenerated,
+        ])))
+        .unwrap();
+        assert!(
+            std::fs::read(&bundled).unwrap() == std::fs::read(&regenerated).unwrap(),
+            "data/{task}.json differs from what the simulator makes now: regenerate it as the README says"
+        );
+        assert_eq!(stats["episodes"], episodes);
+        let steps = stats["steps"].as_f64().unwrap();
+        assert!((steps / paper_steps as f64 - 1.0).abs() <= 0.2, "{task}: {steps} steps");
+        assert!(stats["in_view_rate"].as_f64().unwrap() >= 0.99, "{task}: {stats}");
+    }
+}
+
+#[test]
+fn bench_sim_prints_one_json_line_per_task() {
+    let output = stdout_of(&abs(&["bench", "sim", "--steps", "300", "--repeats", "1"]));
+    let names: Vec<String> = output
+        .lines()
+        .map(|line| {
+            let value: Value = serde_json::from_str(line).unwrap();
+            assert!(value["per_second"].as_f64().unwrap() > 0.0, "{value}");
+            value["name"].as_str().unwrap().to_owned()
+        })
+        .collect();
+    assert_eq!(
+        names,
+        ["sim/step/fixed-altitude", "sim/step/climb", "sim/step/descend", "sim/step/combined"]
+    );
+}
