@@ -50,7 +50,10 @@ fn transitive_dependencies(package: &str) -> BTreeSet<String> {
 #[test]
 fn core_never_depends_on_async_runtimes_databases_or_wire_formats() {
     let dependencies = transitive_dependencies("abs-core");
-    assert!(dependencies.contains("rapier3d"), "the check sees core's dependencies: {dependencies:?}");
+    assert!(
+        dependencies.contains("rapier3d"),
+        "the check sees core's dependencies: {dependencies:?}"
+    );
     for forbidden in ["tokio", "sqlx", "tonic", "axum", "prost", "hyper"] {
         assert!(!dependencies.contains(forbidden), "abs-core depends on {forbidden}");
     }
