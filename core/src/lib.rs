@@ -3,6 +3,7 @@
 
 pub mod demonstration;
 pub mod demonstrator;
+pub mod learner;
 pub mod math;
 pub mod metrics;
 pub mod random;

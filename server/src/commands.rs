@@ -155,3 +155,54 @@ fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
     std::fs::rename(&temporary, path)
         .with_context(|| format!("cannot move {} into place", temporary.display()))
 }
+
+/// `abs bench learner`: DQN updates per second (batch 32, Adam, Huber, target network) for
+/// the networks of SPEC §8, on this thread, with a replay memory of random transitions.
+pub fn bench_learner(updates: usize, repeats: usize) -> Result<()> {
+    use abs_core::learner::{Dqn, DqnConfig};
+    if updates == 0 || repeats == 0 {
+        bail!("--updates and --repeats must be at least 1");
+    }
+    for sizes in [[4usize, 100, 50, 8], [2, 100, 50, 3], [6, 300, 300, 24]] {
+        let mut rng = Rng::new(7);
+        let config = DqnConfig { warm_up: 0, ..DqnConfig::default() };
+        let mut dqn = Dqn::new(config, &sizes, &mut rng);
+        let mut state = vec![0.0f32; sizes[0]];
+        let mut next = vec![0.0f32; sizes[0]];
+        for _ in 0..10_000 {
+            state.iter_mut().for_each(|v| *v = rng.gaussian(0.0, 1.0) as f32);
+            next.iter_mut().for_each(|v| *v = rng.gaussian(0.0, 1.0) as f32);
+            let action = rng.below(sizes[3]);
+            dqn.observe_only(&state, action, rng.gaussian(0.0, 1.0) as f32, &next, rng.chance(0.05));
+        }
+        let mut run = |count: usize| -> f64 {
+            let start = Instant::now();
+            let mut loss = 0.0;
+            for _ in 0..count {
+                loss += dqn.update(&mut rng);
+            }
+            std::hint::black_box(loss);
+            start.elapsed().as_secs_f64()
+        };
+        run(updates / 10 + 1);
+        let mut rates: Vec<f64> = (0..repeats).map(|_| updates as f64 / run(updates)).collect();
+        rates.sort_by(f64::total_cmp);
+        let state = vec![0.5f32; sizes[0]];
+        let acting = Instant::now();
+        for _ in 0..updates {
+            std::hint::black_box(dqn.greedy(&state));
+        }
+        let act_microseconds = acting.elapsed().as_secs_f64() * 1e6 / updates as f64;
+        let name = sizes.map(|s| s.to_string()).join("-");
+        print_json_line(&json!({
+            "name": format!("learner/update/{name}"),
+            "per_second": rates[rates.len() / 2].round() as u64,
+            "min_per_second": rates[0].round() as u64,
+            "max_per_second": rates[rates.len() - 1].round() as u64,
+            "act_us": (act_microseconds * 100.0).round() / 100.0,
+            "batch": 32,
+            "threads": 1,
+        }))?;
+    }
+    Ok(())
+}

@@ -91,6 +91,15 @@ enum BenchCommand {
         #[arg(long, default_value_t = 3)]
         repeats: usize,
     },
+    /// DQN updates per second (batch 32) on one thread, one line per network.
+    Learner {
+        /// Updates per measurement.
+        #[arg(long, default_value_t = 3000)]
+        updates: usize,
+        /// Measurements per network; the median is reported.
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+    },
 }
 
 fn main() -> ExitCode {
@@ -106,6 +115,9 @@ fn main() -> ExitCode {
             commands::demo_convert(&args.input, &args.output, args.task)
         }
         Command::Bench(BenchCommand::Sim { steps, repeats }) => commands::bench_sim(steps, repeats),
+        Command::Bench(BenchCommand::Learner { updates, repeats }) => {
+            commands::bench_learner(updates, repeats)
+        }
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

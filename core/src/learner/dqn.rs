@@ -1,0 +1,312 @@
+//! The DQN of SPEC §8: online and target networks, a replay memory, Huber loss, ε-greedy
+//! exploration, and one gradient step per environment step.
+//!
+//! Transitions carry two flags: `terminal` (the absorbing lost state: no bootstrap) and
+//! time-limit truncation, which is not stored as terminal at all (the next state's value is
+//! bootstrapped), so the two are never confused.
+
+use serde::{Deserialize, Serialize};
+
+use super::mlp::{Mlp, Optimiser, OptimiserKind, Workspace};
+use crate::random::Rng;
+
+/// DQN settings; defaults are the paper's where it gives them (SPEC §8) and marked [choice]
+/// where it does not.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DqnConfig {
+    /// Hidden layer sizes; empty means the task's default (100, 50 or 300, 300).
+    pub hidden: Vec<usize>,
+    /// Replay memory capacity (100,000).
+    pub replay_capacity: usize,
+    /// Mini-batch size (32).
+    pub batch_size: usize,
+    /// Discount (0.99).
+    pub discount: f64,
+    /// Learning rate (0.00025).
+    pub learning_rate: f64,
+    /// Initial ε (1.0).
+    pub epsilon_start: f64,
+    /// Floor of ε (0.05).
+    pub epsilon_floor: f64,
+    /// ε is multiplied by this after every episode (0.995).
+    pub epsilon_decay: f64,
+    /// DQN episodes per IRL iteration (100).
+    pub episodes: usize,
+    /// [choice] Gradient steps between target-network copies (500).
+    pub target_sync: usize,
+    /// [choice] Transitions collected before learning starts (500).
+    pub warm_up: usize,
+    /// [choice] Adam or RMSprop.
+    pub optimiser: OptimiserKind,
+    /// [choice] Huber loss threshold (1.0).
+    pub huber_delta: f64,
+    /// [choice] Gradient steps per environment step (1).
+    pub updates_per_step: usize,
+    /// [choice] Double DQN targets (off: the paper's plain DQN).
+    pub double: bool,
+}
+
+impl Default for DqnConfig {
+    fn default() -> Self {
+        DqnConfig {
+            hidden: Vec::new(),
+            replay_capacity: 100_000,
+            batch_size: 32,
+            discount: 0.99,
+            learning_rate: 0.00025,
+            epsilon_start: 1.0,
+            epsilon_floor: 0.05,
+            epsilon_decay: 0.995,
+            episodes: 100,
+            target_sync: 500,
+            warm_up: 500,
+            optimiser: OptimiserKind::Adam,
+            huber_delta: 1.0,
+            updates_per_step: 1,
+            double: false,
+        }
+    }
+}
+
+/// A ring buffer of transitions, allocated once.
+#[derive(Debug, Clone)]
+pub struct ReplayMemory {
+    width: usize,
+    capacity: usize,
+    states: Vec<f32>,
+    next_states: Vec<f32>,
+    actions: Vec<u32>,
+    rewards: Vec<f32>,
+    terminal: Vec<bool>,
+    next: usize,
+    len: usize,
+}
+
+impl ReplayMemory {
+    /// Room for `capacity` transitions of `width`-wide states.
+    pub fn new(width: usize, capacity: usize) -> ReplayMemory {
+        let capacity = capacity.max(1);
+        ReplayMemory {
+            width,
+            capacity,
+            states: vec![0.0; width * capacity],
+            next_states: vec![0.0; width * capacity],
+            actions: vec![0; capacity],
+            rewards: vec![0.0; capacity],
+            terminal: vec![false; capacity],
+            next: 0,
+            len: 0,
+        }
+    }
+
+    /// Transitions held.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    /// Whether it holds nothing.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Store one transition, overwriting the oldest when full.
+    pub fn push(&mut self, state: &[f32], action: usize, reward: f32, next_state: &[f32], terminal: bool) {
+        let slot = self.next;
+        let range = slot * self.width..(slot + 1) * self.width;
+        self.states[range.clone()].copy_from_slice(state);
+        self.next_states[range].copy_from_slice(next_state);
+        self.actions[slot] = action as u32;
+        self.rewards[slot] = reward;
+        self.terminal[slot] = terminal;
+        self.next = (self.next + 1) % self.capacity;
+        self.len = (self.len + 1).min(self.capacity);
+    }
+}
+
+/// The learner: networks, optimiser, replay memory and the scratch space for an update.
+#[derive(Debug, Clone)]
+pub struct Dqn {
+    config: DqnConfig,
+    online: Mlp,
+    target: Mlp,
+    optimiser: Optimiser,
+    memory: ReplayMemory,
+    updates: u64,
+    batch_states: Vec<f32>,
+    batch_next_states: Vec<f32>,
+    batch_actions: Vec<usize>,
+    batch_rewards: Vec<f32>,
+    batch_terminal: Vec<bool>,
+    targets: Vec<f32>,
+    chosen: Vec<usize>,
+    output_gradient: Vec<f32>,
+    online_workspace: Workspace,
+    target_workspace: Workspace,
+    act_workspace: Workspace,
+}
+
+impl Dqn {
+    /// A learner with a fresh network of `sizes` (inputs, hidden..., actions).
+    pub fn new(config: DqnConfig, sizes: &[usize], rng: &mut Rng) -> Dqn {
+        Dqn::from_network(config, Mlp::new(sizes, rng))
+    }
+
+    /// A learner starting from `network` (warm start).
+    pub fn from_network(config: DqnConfig, network: Mlp) -> Dqn {
+        let batch = config.batch_size.max(1);
+        let inputs = network.inputs();
+        let outputs = network.outputs();
+        Dqn {
+            optimiser: Optimiser::new(config.optimiser, config.learning_rate as f32, &network),
+            memory: ReplayMemory::new(inputs, config.replay_capacity),
+            target: network.clone(),
+            online_workspace: Workspace::new(&network, batch),
+            target_workspace: Workspace::new(&network, batch),
+            act_workspace: Workspace::new(&network, 1),
+            online: network,
+            updates: 0,
+            batch_states: vec![0.0; batch * inputs],
+            batch_next_states: vec![0.0; batch * inputs],
+            batch_actions: vec![0; batch],
+            batch_rewards: vec![0.0; batch],
+            batch_terminal: vec![false; batch],
+            targets: vec![0.0; batch],
+            chosen: vec![0; batch],
+            output_gradient: vec![0.0; batch * outputs],
+            config,
+        }
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &DqnConfig {
+        &self.config
+    }
+
+    /// The online network.
+    pub fn network(&self) -> &Mlp {
+        &self.online
+    }
+
+    /// The replay memory.
+    pub fn memory(&self) -> &ReplayMemory {
+        &self.memory
+    }
+
+    /// Gradient steps taken.
+    pub fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    /// The greedy action for `state`.
+    pub fn greedy(&mut self, state: &[f32]) -> usize {
+        let q = self.online.forward(state, 1, &mut self.act_workspace);
+        argmax(q)
+    }
+
+    /// ε-greedy action for `state`.
+    pub fn act(&mut self, state: &[f32], epsilon: f64, rng: &mut Rng) -> usize {
+        if rng.chance(epsilon) {
+            rng.below(self.online.outputs())
+        } else {
+            self.greedy(state)
+        }
+    }
+
+    /// Store a transition and, past the warm-up, take the configured gradient steps; returns
+    /// the last step's mean loss, if any.
+    pub fn observe(
+        &mut self,
+        state: &[f32],
+        action: usize,
+        reward: f32,
+        next_state: &[f32],
+        terminal: bool,
+        rng: &mut Rng,
+    ) -> Option<f32> {
+        self.memory.push(state, action, reward, next_state, terminal);
+        if self.memory.len() < self.config.warm_up.max(self.config.batch_size) {
+            return None;
+        }
+        let mut loss = None;
+        for _ in 0..self.config.updates_per_step {
+            loss = Some(self.update(rng));
+        }
+        loss
+    }
+
+    /// Store a transition without learning (to fill the memory, e.g. in benchmarks).
+    pub fn observe_only(&mut self, state: &[f32], action: usize, reward: f32, next_state: &[f32], terminal: bool) {
+        self.memory.push(state, action, reward, next_state, terminal);
+    }
+
+    /// One gradient step on a mini-batch sampled uniformly from the replay memory; returns the
+    /// batch's mean Huber loss.
+    pub fn update(&mut self, rng: &mut Rng) -> f32 {
+        let batch = self.config.batch_size;
+        let width = self.memory.width;
+        let actions = self.online.outputs();
+        for row in 0..batch {
+            let index = rng.below(self.memory.len.max(1));
+            let source = index * width..(index + 1) * width;
+            let target = row * width..(row + 1) * width;
+            self.batch_states[target.clone()].copy_from_slice(&self.memory.states[source.clone()]);
+            self.batch_next_states[target].copy_from_slice(&self.memory.next_states[source]);
+            self.batch_actions[row] = self.memory.actions[index] as usize;
+            self.batch_rewards[row] = self.memory.rewards[index];
+            self.batch_terminal[row] = self.memory.terminal[index];
+        }
+        let discount = self.config.discount as f32;
+        if self.config.double {
+            // Double DQN: the online network picks the action, the target network values it.
+            let online_next =
+                self.online.forward(&self.batch_next_states, batch, &mut self.online_workspace);
+            for (chosen, values) in self.chosen.iter_mut().zip(online_next.chunks_exact(actions)) {
+                *chosen = argmax(values);
+            }
+        }
+        let next_q = self.target.forward(&self.batch_next_states, batch, &mut self.target_workspace);
+        if self.config.double {
+            for row in 0..batch {
+                let bootstrap = next_q[row * actions + self.chosen[row]];
+                self.targets[row] = self.batch_rewards[row]
+                    + if self.batch_terminal[row] { 0.0 } else { discount * bootstrap };
+            }
+        } else {
+            for (row, values) in next_q.chunks_exact(actions).enumerate() {
+                let bootstrap = values.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                self.targets[row] = self.batch_rewards[row]
+                    + if self.batch_terminal[row] { 0.0 } else { discount * bootstrap };
+            }
+        }
+        let q = self.online.forward(&self.batch_states, batch, &mut self.online_workspace);
+        let delta = self.config.huber_delta as f32;
+        let mut loss = 0.0f32;
+        self.output_gradient.fill(0.0);
+        for row in 0..batch {
+            let action = self.batch_actions[row];
+            let error = q[row * actions + action] - self.targets[row];
+            let magnitude = error.abs();
+            loss += if magnitude <= delta { 0.5 * error * error } else { delta * (magnitude - 0.5 * delta) };
+            self.output_gradient[row * actions + action] = error.clamp(-delta, delta) / batch as f32;
+        }
+        self.online.backward(&self.batch_states, batch, &self.output_gradient, &mut self.online_workspace);
+        self.optimiser.step(&mut self.online, &self.online_workspace.gradient);
+        self.updates += 1;
+        if self.config.target_sync > 0 && self.updates % self.config.target_sync as u64 == 0 {
+            self.target.copy_from(&self.online);
+        }
+        loss / batch as f32
+    }
+}
+
+/// Index of the largest value (the first on ties).
+pub fn argmax(values: &[f32]) -> usize {
+    let mut best = 0;
+    for (index, value) in values.iter().enumerate() {
+        if *value > values[best] {
+            best = index;
+        }
+    }
+    best
+}

@@ -1,0 +1,105 @@
+//! A safe, checked front for `matrixmultiply`'s single-precision GEMM, the one place in `core`
+//! that calls unsafe code.
+//!
+//! All matrices are row-major slices; a transposed operand is the stored matrix read with its
+//! strides swapped, so no transposition is ever copied.
+
+/// How an operand is read: as stored, or transposed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Op {
+    /// The stored matrix.
+    Plain,
+    /// Its transpose.
+    Transposed,
+}
+
+/// `c ← alpha · op(a) · op(b) + beta · c`, where `op(a)` is m × k, `op(b)` is k × n and `c`
+/// is m × n, all row-major.
+///
+/// # Panics
+/// If a slice is shorter than its dimensions need (a programming error, never data).
+#[allow(clippy::too_many_arguments)]
+pub fn gemm(
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: f32,
+    a: &[f32],
+    op_a: Op,
+    b: &[f32],
+    op_b: Op,
+    beta: f32,
+    c: &mut [f32],
+) {
+    assert!(a.len() >= m * k, "gemm: a holds {} values, needs {m}×{k}", a.len());
+    assert!(b.len() >= k * n, "gemm: b holds {} values, needs {k}×{n}", b.len());
+    assert!(c.len() >= m * n, "gemm: c holds {} values, needs {m}×{n}", c.len());
+    if m == 0 || n == 0 {
+        return;
+    }
+    // Strides of op(a) (m × k): stored as m × k (row stride k) or as k × m (column stride m).
+    let (row_stride_a, column_stride_a) = match op_a {
+        Op::Plain => (k as isize, 1),
+        Op::Transposed => (1, m as isize),
+    };
+    let (row_stride_b, column_stride_b) = match op_b {
+        Op::Plain => (n as isize, 1),
+        Op::Transposed => (1, k as isize),
+    };
+    #[allow(unsafe_code)]
+    // SAFETY: the assertions above guarantee that every element the strides address lies inside
+    // its slice (the largest offset of op(a) is (m−1)·k + (k−1) < m·k either way, and likewise
+    // for b and c), and `c` is borrowed mutably, so it aliases neither `a` nor `b`.
+    unsafe {
+        matrixmultiply::sgemm(
+            m,
+            k,
+            n,
+            alpha,
+            a.as_ptr(),
+            row_stride_a,
+            column_stride_a,
+            b.as_ptr(),
+            row_stride_b,
+            column_stride_b,
+            beta,
+            c.as_mut_ptr(),
+            n as isize,
+            1,
+        );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn naive(m: usize, k: usize, n: usize, a: &[f32], op_a: Op, b: &[f32], op_b: Op) -> Vec<f32> {
+        let at = |i: usize, j: usize| if op_a == Op::Plain { a[i * k + j] } else { a[j * m + i] };
+        let bt = |i: usize, j: usize| if op_b == Op::Plain { b[i * n + j] } else { b[j * k + i] };
+        let mut c = vec![0.0; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                c[i * n + j] = (0..k).map(|p| at(i, p) * bt(p, j)).sum();
+            }
+        }
+        c
+    }
+
+    #[test]
+    fn every_transposition_matches_the_naive_product() {
+        let (m, k, n) = (5, 7, 3);
+        let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin()).collect();
+        let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.11).cos()).collect();
+        for op_a in [Op::Plain, Op::Transposed] {
+            for op_b in [Op::Plain, Op::Transposed] {
+                let mut c = vec![1.0; m * n];
+                gemm(m, k, n, 2.0, &a, op_a, &b, op_b, 0.5, &mut c);
+                let expected = naive(m, k, n, &a, op_a, &b, op_b);
+                for (got, want) in c.iter().zip(&expected) {
+                    assert!((got - (2.0 * want + 0.5)).abs() < 1e-4, "{op_a:?} {op_b:?}");
+                }
+            }
+        }
+    }
+}

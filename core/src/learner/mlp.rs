@@ -1,0 +1,363 @@
+//! A fully connected ReLU network with its forward pass, backward pass and optimisers, built
+//! for speed on small batches: one GEMM per layer and direction, parameters and gradients in
+//! single flat buffers, and every buffer allocated once up front.
+
+use serde::{Deserialize, Serialize};
+
+use super::gemm::{Op, gemm};
+use crate::random::Rng;
+
+/// Position of one layer's parameters in the flat buffer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LayerShape {
+    /// Inputs of the layer.
+    pub inputs: usize,
+    /// Outputs of the layer.
+    pub outputs: usize,
+    /// Offset of the weights (outputs × inputs, row-major) in the parameters.
+    pub weights: usize,
+    /// Offset of the biases (outputs) in the parameters.
+    pub biases: usize,
+}
+
+/// A multilayer perceptron: ReLU after every layer but the last.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Mlp {
+    sizes: Vec<usize>,
+    layers: Vec<LayerShape>,
+    parameters: Vec<f32>,
+}
+
+impl Mlp {
+    /// A network with layer sizes `sizes` (inputs, hidden..., outputs), initialised as PyTorch
+    /// initialises `nn.Linear`: weights and biases uniform in ±1/√inputs.
+    pub fn new(sizes: &[usize], rng: &mut Rng) -> Mlp {
+        let mut network = Mlp::zeros(sizes);
+        for layer in network.layers.clone() {
+            let bound = 1.0 / (layer.inputs as f64).sqrt();
+            let end = layer.biases + layer.outputs;
+            for value in &mut network.parameters[layer.weights..end] {
+                *value = rng.uniform_in(-bound, bound) as f32;
+            }
+        }
+        network
+    }
+
+    /// A network of the given sizes with every parameter zero.
+    pub fn zeros(sizes: &[usize]) -> Mlp {
+        assert!(sizes.len() >= 2 && sizes.iter().all(|s| *s > 0), "bad layer sizes {sizes:?}");
+        let mut layers = Vec::with_capacity(sizes.len() - 1);
+        let mut offset = 0;
+        for pair in sizes.windows(2) {
+            let (inputs, outputs) = (pair[0], pair[1]);
+            layers.push(LayerShape {
+                inputs,
+                outputs,
+                weights: offset,
+                biases: offset + inputs * outputs,
+            });
+            offset += inputs * outputs + outputs;
+        }
+        Mlp { sizes: sizes.to_vec(), layers, parameters: vec![0.0; offset] }
+    }
+
+    /// Rebuild a network from its sizes and flat parameters.
+    pub fn from_parameters(sizes: &[usize], parameters: Vec<f32>) -> Option<Mlp> {
+        if sizes.len() < 2 || sizes.contains(&0) {
+            return None;
+        }
+        let mut network = Mlp::zeros(sizes);
+        if parameters.len() != network.parameters.len() {
+            return None;
+        }
+        network.parameters = parameters;
+        Some(network)
+    }
+
+    /// Layer sizes, inputs first.
+    pub fn sizes(&self) -> &[usize] {
+        &self.sizes
+    }
+
+    /// Where each layer's parameters are.
+    pub fn layers(&self) -> &[LayerShape] {
+        &self.layers
+    }
+
+    /// Number of inputs.
+    pub fn inputs(&self) -> usize {
+        self.sizes[0]
+    }
+
+    /// Number of outputs.
+    pub fn outputs(&self) -> usize {
+        self.sizes[self.sizes.len() - 1]
+    }
+
+    /// The flat parameters (per layer: weights row-major, then biases).
+    pub fn parameters(&self) -> &[f32] {
+        &self.parameters
+    }
+
+    /// Mutable flat parameters.
+    pub fn parameters_mut(&mut self) -> &mut [f32] {
+        &mut self.parameters
+    }
+
+    /// Copy another network's parameters into this one (same sizes).
+    pub fn copy_from(&mut self, other: &Mlp) {
+        self.parameters.copy_from_slice(&other.parameters);
+    }
+
+    /// Run a batch forward; the outputs (batch × outputs) stay in `workspace`.
+    pub fn forward<'w>(&self, input: &[f32], batch: usize, workspace: &'w mut Workspace) -> &'w [f32] {
+        workspace.ensure(self, batch);
+        let last = self.layers.len() - 1;
+        for (index, layer) in self.layers.iter().enumerate() {
+            let (before, rest) = workspace.activations.split_at_mut(index);
+            let previous: &[f32] = if index == 0 { input } else { &before[index - 1] };
+            let output = &mut rest[0][..batch * layer.outputs];
+            let biases = &self.parameters[layer.biases..layer.biases + layer.outputs];
+            for row in output.chunks_exact_mut(layer.outputs) {
+                row.copy_from_slice(biases);
+            }
+            let weights = &self.parameters[layer.weights..layer.biases];
+            gemm(batch, layer.inputs, layer.outputs, 1.0, previous, Op::Plain, weights, Op::Transposed, 1.0, output);
+            if index != last {
+                for value in output.iter_mut() {
+                    *value = value.max(0.0);
+                }
+            }
+        }
+        &workspace.activations[last][..batch * self.outputs()]
+    }
+
+    /// Back-propagate `output_gradient` (batch × outputs, ∂loss/∂output) through the batch of
+    /// the last [`Mlp::forward`] on the same `input`, writing ∂loss/∂parameters into
+    /// `workspace.gradient`.
+    pub fn backward(&self, input: &[f32], batch: usize, output_gradient: &[f32], workspace: &mut Workspace) {
+        let Workspace { activations, deltas, gradient, .. } = workspace;
+        let last = self.layers.len() - 1;
+        deltas[last][..batch * self.outputs()].copy_from_slice(&output_gradient[..batch * self.outputs()]);
+        for index in (0..self.layers.len()).rev() {
+            let layer = self.layers[index];
+            let previous: &[f32] = if index == 0 { input } else { &activations[index - 1] };
+            let (lower, upper) = deltas.split_at_mut(index);
+            let delta = &upper[0][..batch * layer.outputs];
+            // ∂W = δᵀ · previous (outputs × inputs); ∂b = column sums of δ.
+            gemm(
+                layer.outputs,
+                batch,
+                layer.inputs,
+                1.0,
+                delta,
+                Op::Transposed,
+                previous,
+                Op::Plain,
+                0.0,
+                &mut gradient[layer.weights..layer.biases],
+            );
+            let bias_gradient = &mut gradient[layer.biases..layer.biases + layer.outputs];
+            bias_gradient.fill(0.0);
+            for row in delta.chunks_exact(layer.outputs) {
+                for (sum, value) in bias_gradient.iter_mut().zip(row) {
+                    *sum += value;
+                }
+            }
+            if index > 0 {
+                // δ of the layer below = (δ · W) ⊙ ReLU′, with ReLU′ read off its output.
+                let below = &mut lower[index - 1][..batch * layer.inputs];
+                let weights = &self.parameters[layer.weights..layer.biases];
+                gemm(batch, layer.outputs, layer.inputs, 1.0, delta, Op::Plain, weights, Op::Plain, 0.0, below);
+                for (value, activation) in below.iter_mut().zip(&activations[index - 1]) {
+                    if *activation <= 0.0 {
+                        *value = 0.0;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Buffers for one batch size: activations, back-propagated deltas and the gradient.
+#[derive(Debug, Clone, Default)]
+pub struct Workspace {
+    batch: usize,
+    activations: Vec<Vec<f32>>,
+    deltas: Vec<Vec<f32>>,
+    /// ∂loss/∂parameters after [`Mlp::backward`], in the parameters' layout.
+    pub gradient: Vec<f32>,
+}
+
+impl Workspace {
+    /// Buffers for `network` with batches of up to `batch` rows.
+    pub fn new(network: &Mlp, batch: usize) -> Workspace {
+        let mut workspace = Workspace::default();
+        workspace.ensure(network, batch);
+        workspace
+    }
+
+    fn ensure(&mut self, network: &Mlp, batch: usize) {
+        let fits = self.batch >= batch
+            && self.activations.len() == network.layers.len()
+            && self.gradient.len() == network.parameters.len()
+            && self.activations.iter().zip(&network.layers).all(|(a, l)| a.len() >= batch * l.outputs);
+        if fits {
+            return;
+        }
+        self.batch = batch.max(self.batch);
+        self.activations = network.layers.iter().map(|l| vec![0.0; self.batch * l.outputs]).collect();
+        self.deltas = self.activations.clone();
+        self.gradient = vec![0.0; network.parameters.len()];
+    }
+}
+
+/// Which optimiser updates the parameters.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum OptimiserKind {
+    /// Adam (Kingma & Ba), as PyTorch implements it.
+    #[default]
+    Adam,
+    /// RMSprop (Hinton), as PyTorch implements it (no momentum, not centred).
+    Rmsprop,
+}
+
+/// Optimiser state for one network, allocated once.
+#[derive(Debug, Clone)]
+pub struct Optimiser {
+    kind: OptimiserKind,
+    learning_rate: f32,
+    first_moment: Vec<f32>,
+    second_moment: Vec<f32>,
+    steps: u64,
+}
+
+const ADAM_BETA1: f32 = 0.9;
+const ADAM_BETA2: f32 = 0.999;
+const ADAM_EPSILON: f32 = 1e-8;
+const RMSPROP_ALPHA: f32 = 0.99;
+const RMSPROP_EPSILON: f32 = 1e-8;
+
+impl Optimiser {
+    /// State for `network` with the given learning rate.
+    pub fn new(kind: OptimiserKind, learning_rate: f32, network: &Mlp) -> Optimiser {
+        let size = network.parameters.len();
+        Optimiser {
+            kind,
+            learning_rate,
+            first_moment: vec![0.0; size],
+            second_moment: vec![0.0; size],
+            steps: 0,
+        }
+    }
+
+    /// Apply one step of `gradient` to `network`'s parameters.
+    pub fn step(&mut self, network: &mut Mlp, gradient: &[f32]) {
+        self.steps += 1;
+        let rate = self.learning_rate;
+        let parameters = &mut network.parameters;
+        match self.kind {
+            OptimiserKind::Adam => {
+                let t = self.steps as i32;
+                let correction1 = 1.0 - ADAM_BETA1.powi(t);
+                let correction2_sqrt = (1.0 - ADAM_BETA2.powi(t)).sqrt();
+                let step_size = rate / correction1;
+                for (((p, g), m), v) in parameters
+                    .iter_mut()
+                    .zip(gradient)
+                    .zip(&mut self.first_moment)
+                    .zip(&mut self.second_moment)
+                {
+                    *m = ADAM_BETA1 * *m + (1.0 - ADAM_BETA1) * g;
+                    *v = ADAM_BETA2 * *v + (1.0 - ADAM_BETA2) * g * g;
+                    let denominator = v.sqrt() / correction2_sqrt + ADAM_EPSILON;
+                    *p -= step_size * *m / denominator;
+                }
+            }
+            OptimiserKind::Rmsprop => {
+                for ((p, g), v) in parameters.iter_mut().zip(gradient).zip(&mut self.second_moment) {
+                    *v = RMSPROP_ALPHA * *v + (1.0 - RMSPROP_ALPHA) * g * g;
+                    *p -= rate * g / (v.sqrt() + RMSPROP_EPSILON);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// ½‖output − target‖² summed in f64, and its gradient with respect to the output.
+    fn loss(network: &Mlp, input: &[f32], batch: usize, target: &[f32]) -> f64 {
+        let mut workspace = Workspace::new(network, batch);
+        let output = network.forward(input, batch, &mut workspace);
+        output.iter().zip(target).map(|(o, t)| 0.5 * (f64::from(*o) - f64::from(*t)).powi(2)).sum()
+    }
+
+    #[test]
+    fn gradients_match_finite_differences() {
+        let mut rng = Rng::new(4);
+        let sizes = [3, 7, 5, 4];
+        let mut network = Mlp::new(&sizes, &mut rng);
+        let batch = 6;
+        let input: Vec<f32> = (0..batch * 3).map(|_| rng.gaussian(0.0, 1.0) as f32).collect();
+        let target: Vec<f32> = (0..batch * 4).map(|_| rng.gaussian(0.0, 1.0) as f32).collect();
+        let mut workspace = Workspace::new(&network, batch);
+        let output = network.forward(&input, batch, &mut workspace).to_vec();
+        let output_gradient: Vec<f32> = output.iter().zip(&target).map(|(o, t)| o - t).collect();
+        network.backward(&input, batch, &output_gradient, &mut workspace);
+        let analytic = workspace.gradient.clone();
+
+        let epsilon = 1e-2f32;
+        let mut worst = 0.0f64;
+        for index in 0..network.parameters().len() {
+            let original = network.parameters()[index];
+            network.parameters_mut()[index] = original + epsilon;
+            let plus = loss(&network, &input, batch, &target);
+            network.parameters_mut()[index] = original - epsilon;
+            let minus = loss(&network, &input, batch, &target);
+            network.parameters_mut()[index] = original;
+            let numeric = (plus - minus) / (2.0 * f64::from(epsilon));
+            let error = (numeric - f64::from(analytic[index])).abs()
+                / (1e-3 + numeric.abs().max(f64::from(analytic[index]).abs()));
+            worst = worst.max(error);
+        }
+        assert!(worst < 2e-2, "worst relative gradient error {worst}");
+    }
+
+    #[test]
+    fn adam_and_rmsprop_fit_a_linear_map() {
+        for kind in [OptimiserKind::Adam, OptimiserKind::Rmsprop] {
+            let mut rng = Rng::new(9);
+            let mut network = Mlp::new(&[2, 16, 1], &mut rng);
+            let mut optimiser = Optimiser::new(kind, 1e-2, &network);
+            let batch = 32;
+            let mut workspace = Workspace::new(&network, batch);
+            let mut last_loss = f64::INFINITY;
+            for _ in 0..2000 {
+                let input: Vec<f32> = (0..batch * 2).map(|_| rng.uniform_in(-1.0, 1.0) as f32).collect();
+                let target: Vec<f32> = input.chunks(2).map(|x| 2.0 * x[0] - x[1] + 0.5).collect();
+                let output = network.forward(&input, batch, &mut workspace).to_vec();
+                let gradient: Vec<f32> =
+                    output.iter().zip(&target).map(|(o, t)| (o - t) / batch as f32).collect();
+                last_loss = output.iter().zip(&target).map(|(o, t)| f64::from((o - t).powi(2))).sum::<f64>()
+                    / batch as f64;
+                network.backward(&input, batch, &gradient, &mut workspace);
+                let gradient = workspace.gradient.clone();
+                optimiser.step(&mut network, &gradient);
+            }
+            assert!(last_loss < 1e-2, "{kind:?}: loss {last_loss}");
+        }
+    }
+
+    #[test]
+    fn parameters_round_trip_and_shapes_are_checked() {
+        let network = Mlp::new(&[6, 300, 300, 24], &mut Rng::new(1));
+        assert_eq!(network.parameters().len(), 6 * 300 + 300 + 300 * 300 + 300 + 300 * 24 + 24);
+        let copy = Mlp::from_parameters(network.sizes(), network.parameters().to_vec()).unwrap();
+        assert_eq!(copy, network);
+        assert!(Mlp::from_parameters(&[6, 300, 24], network.parameters().to_vec()).is_none());
+    }
+}
