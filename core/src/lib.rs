@@ -3,6 +3,8 @@
 
 pub mod demonstration;
 pub mod demonstrator;
+pub mod features;
+pub mod irl;
 pub mod learner;
 pub mod math;
 pub mod metrics;

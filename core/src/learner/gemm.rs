@@ -1,8 +1,10 @@
-//! A safe, checked front for `matrixmultiply`'s single-precision GEMM, the one place in `core`
-//! that calls unsafe code.
+//! The learner's numeric kernels, and the one place in `core` that calls unsafe code: a safe,
+//! checked front for `matrixmultiply`'s single-precision GEMM, and the Adam update compiled for
+//! AVX-512 and AVX2 as well as the baseline and picked at run time.
 //!
 //! All matrices are row-major slices; a transposed operand is the stored matrix read with its
-//! strides swapped, so no transposition is ever copied.
+//! strides swapped, so no transposition is ever copied. The Adam update is element-wise, so every
+//! variant computes bit-identical results.
 
 /// How an operand is read: as stored, or transposed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -68,6 +70,72 @@ pub fn gemm(
             1,
         );
     }
+}
+
+/// Adam's per-element coefficients for one step (PyTorch's formulation).
+#[derive(Debug, Clone, Copy)]
+pub struct AdamStep {
+    /// β₁.
+    pub beta1: f32,
+    /// β₂.
+    pub beta2: f32,
+    /// Learning rate over the first bias correction.
+    pub step_size: f32,
+    /// √ of the second bias correction.
+    pub correction2_sqrt: f32,
+    /// ε.
+    pub epsilon: f32,
+}
+
+#[inline(always)]
+fn adam_body(parameters: &mut [f32], gradient: &[f32], first: &mut [f32], second: &mut [f32], step: AdamStep) {
+    let n = parameters.len().min(gradient.len()).min(first.len()).min(second.len());
+    let (parameters, gradient) = (&mut parameters[..n], &gradient[..n]);
+    let (first, second) = (&mut first[..n], &mut second[..n]);
+    for i in 0..n {
+        let g = gradient[i];
+        let m = step.beta1 * first[i] + (1.0 - step.beta1) * g;
+        let v = step.beta2 * second[i] + (1.0 - step.beta2) * g * g;
+        first[i] = m;
+        second[i] = v;
+        parameters[i] -= step.step_size * m / (v.sqrt() / step.correction2_sqrt + step.epsilon);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn adam_avx512(parameters: &mut [f32], gradient: &[f32], first: &mut [f32], second: &mut [f32], step: AdamStep) {
+    adam_body(parameters, gradient, first, second, step);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn adam_avx2(parameters: &mut [f32], gradient: &[f32], first: &mut [f32], second: &mut [f32], step: AdamStep) {
+    adam_body(parameters, gradient, first, second, step);
+}
+
+/// One Adam step over flat buffers of equal length.
+pub fn adam(parameters: &mut [f32], gradient: &[f32], first: &mut [f32], second: &mut [f32], step: AdamStep) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            #[allow(unsafe_code)]
+            // SAFETY: the processor supports AVX-512F, checked just above.
+            unsafe {
+                adam_avx512(parameters, gradient, first, second, step)
+            };
+            return;
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            #[allow(unsafe_code)]
+            // SAFETY: the processor supports AVX2, checked just above.
+            unsafe {
+                adam_avx2(parameters, gradient, first, second, step)
+            };
+            return;
+        }
+    }
+    adam_body(parameters, gradient, first, second, step);
 }
 
 #[cfg(test)]

@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::gemm::{Op, gemm};
+use super::gemm::{AdamStep, Op, adam, gemm};
 use crate::random::Rng;
 
 /// Position of one layer's parameters in the flat buffer.
@@ -260,20 +260,14 @@ impl Optimiser {
         match self.kind {
             OptimiserKind::Adam => {
                 let t = self.steps as i32;
-                let correction1 = 1.0 - ADAM_BETA1.powi(t);
-                let correction2_sqrt = (1.0 - ADAM_BETA2.powi(t)).sqrt();
-                let step_size = rate / correction1;
-                for (((p, g), m), v) in parameters
-                    .iter_mut()
-                    .zip(gradient)
-                    .zip(&mut self.first_moment)
-                    .zip(&mut self.second_moment)
-                {
-                    *m = ADAM_BETA1 * *m + (1.0 - ADAM_BETA1) * g;
-                    *v = ADAM_BETA2 * *v + (1.0 - ADAM_BETA2) * g * g;
-                    let denominator = v.sqrt() / correction2_sqrt + ADAM_EPSILON;
-                    *p -= step_size * *m / denominator;
-                }
+                let step = AdamStep {
+                    beta1: ADAM_BETA1,
+                    beta2: ADAM_BETA2,
+                    step_size: rate / (1.0 - ADAM_BETA1.powi(t)),
+                    correction2_sqrt: (1.0 - ADAM_BETA2.powi(t)).sqrt(),
+                    epsilon: ADAM_EPSILON,
+                };
+                adam(parameters, gradient, &mut self.first_moment, &mut self.second_moment, step);
             }
             OptimiserKind::Rmsprop => {
                 for ((p, g), v) in parameters.iter_mut().zip(gradient).zip(&mut self.second_moment) {
@@ -310,7 +304,7 @@ mod tests {
         network.backward(&input, batch, &output_gradient, &mut workspace);
         let analytic = workspace.gradient.clone();
 
-        let epsilon = 1e-2f32;
+        let epsilon = 1e-3f32;
         let mut worst = 0.0f64;
         for index in 0..network.parameters().len() {
             let original = network.parameters()[index];

@@ -1,0 +1,416 @@
+//! Inverse RL pieces of SPEC §6–7: discounted feature expectations, ABS fusion, the projection
+//! method's updates and the final policy selection.
+
+use serde::{Deserialize, Serialize};
+
+use crate::demonstration::DemonstrationSet;
+use crate::features::{Block, FeatureMap};
+use crate::task::Task;
+
+/// Σ_{t<T} γ^t: the discounted mass every trajectory of horizon `horizon` puts in a block.
+pub fn horizon_mass(discount: f64, horizon: usize) -> f64 {
+    (0..horizon).fold((0.0, 1.0), |(sum, weight), _| (sum + weight, weight * discount)).0
+}
+
+/// Accumulates one trajectory's discounted feature sum step by step.
+#[derive(Debug, Clone)]
+pub struct TrajectoryFeatures {
+    discount: f64,
+    weight: f64,
+    sum: Vec<f64>,
+    scratch: Vec<f64>,
+}
+
+impl TrajectoryFeatures {
+    /// An empty sum over φ of `dimension` entries.
+    pub fn new(dimension: usize, discount: f64) -> TrajectoryFeatures {
+        TrajectoryFeatures { discount, weight: 1.0, sum: vec![0.0; dimension], scratch: vec![0.0; dimension] }
+    }
+
+    /// Start again.
+    pub fn clear(&mut self) {
+        self.weight = 1.0;
+        self.sum.fill(0.0);
+    }
+
+    /// Add the next state's φ.
+    pub fn push(&mut self, map: &FeatureMap, task: Task, state: &[f64], lost: bool) {
+        map.write(task, state, lost, &mut self.scratch);
+        for (sum, value) in self.sum.iter_mut().zip(&self.scratch) {
+            *sum += self.weight * value;
+        }
+        self.weight *= self.discount;
+    }
+
+    /// Add `steps` steps of the absorbing lost state.
+    pub fn push_lost(&mut self, map: &FeatureMap, task: Task, steps: usize) {
+        map.write(task, &[0.0; 6][..task.state_width()], true, &mut self.scratch);
+        for _ in 0..steps {
+            for (sum, value) in self.sum.iter_mut().zip(&self.scratch) {
+                *sum += self.weight * value;
+            }
+            self.weight *= self.discount;
+        }
+    }
+
+    /// The sum so far.
+    pub fn sum(&self) -> &[f64] {
+        &self.sum
+    }
+}
+
+/// A Monte-Carlo feature expectation: the mean over trajectories and each entry's spread.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FeatureExpectation {
+    /// μ: mean discounted feature sum.
+    pub mean: Vec<f64>,
+    /// Per-entry standard deviation over the trajectories (sample; 0 for one).
+    pub std: Vec<f64>,
+    /// Trajectories averaged.
+    pub trajectories: usize,
+}
+
+impl FeatureExpectation {
+    /// Mean and spread of per-trajectory sums.
+    pub fn from_sums(sums: &[Vec<f64>], dimension: usize) -> FeatureExpectation {
+        let n = sums.len();
+        let mut mean = vec![0.0; dimension];
+        for sum in sums {
+            for (m, v) in mean.iter_mut().zip(sum) {
+                *m += v / n.max(1) as f64;
+            }
+        }
+        let mut std = vec![0.0; dimension];
+        if n > 1 {
+            for sum in sums {
+                for ((s, v), m) in std.iter_mut().zip(sum).zip(&mean) {
+                    *s += (v - m).powi(2) / (n - 1) as f64;
+                }
+            }
+            std.iter_mut().for_each(|s| *s = s.sqrt());
+        }
+        FeatureExpectation { mean, std, trajectories: n }
+    }
+}
+
+/// μ_E of a demonstration set (eq. 5 and 7): each episode's discounted sum over its task's
+/// horizon with its task's mask. A frame flagged not in view starts the absorbing lost state
+/// for the rest of the horizon; an episode that stops early without a loss (truncation) has its
+/// sum rescaled to the full horizon's mass, so it counts as a sample of the visitation
+/// distribution rather than as a trajectory that went nowhere.
+pub fn expert_feature_expectation(
+    set: &DemonstrationSet,
+    map: &FeatureMap,
+    discount: f64,
+) -> FeatureExpectation {
+    let task = set.task;
+    let horizon = task.horizon();
+    let mut accumulator = TrajectoryFeatures::new(map.dimension(), discount);
+    let mut sums = Vec::with_capacity(set.episodes.len());
+    for episode in &set.episodes {
+        accumulator.clear();
+        let steps = episode.states.len().min(horizon);
+        let mut lost_at = None;
+        for (step, state) in episode.states.iter().take(steps).enumerate() {
+            let in_view = episode.in_view.as_ref().and_then(|flags| flags.get(step)).copied();
+            if in_view == Some(false) {
+                lost_at = Some(step);
+                break;
+            }
+            accumulator.push(map, task, state, false);
+        }
+        match lost_at {
+            Some(step) => accumulator.push_lost(map, task, horizon - step),
+            None if steps < horizon => {
+                let scale = horizon_mass(discount, horizon) / horizon_mass(discount, steps);
+                accumulator.sum.iter_mut().for_each(|v| *v *= scale);
+            }
+            None => {}
+        }
+        sums.push(accumulator.sum().to_vec());
+    }
+    FeatureExpectation::from_sums(&sums, map.dimension())
+}
+
+/// How ABS fuses the sub-tasks' expert feature expectations (SPEC §6).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Fusion {
+    /// The paper's eq. 8–10: the plain mean over the H sub-tasks.
+    #[default]
+    Mean,
+    /// Per block, the mean over the sub-tasks that own it, rescaled to the composite task's
+    /// horizon mass, so the target is reachable.
+    Block,
+}
+
+impl Fusion {
+    /// The fusion's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Fusion::Mean => "mean",
+            Fusion::Block => "block",
+        }
+    }
+}
+
+/// The error for sub-task demonstrations that cannot make an ABS target.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FusionError {
+    /// No sub-task owns a block of the composite task.
+    #[error("no sub-task demonstration owns the {0} block: ABS needs fixed-altitude and climb or descend demonstrations")]
+    UncoveredBlock(&'static str),
+    /// A combined-task set given as a sub-task.
+    #[error("ABS fuses sub-task demonstrations (fixed-altitude, climb, descend), not {0}")]
+    NotSubTask(Task),
+}
+
+/// μ_E^Primitive from the sub-tasks' expert feature expectations.
+pub fn fuse(
+    parts: &[(Task, FeatureExpectation)],
+    map: &FeatureMap,
+    fusion: Fusion,
+    discount: f64,
+) -> Result<Vec<f64>, FusionError> {
+    if let Some((task, _)) = parts.iter().find(|(task, _)| *task == Task::Combined) {
+        return Err(FusionError::NotSubTask(*task));
+    }
+    for block in Block::ALL {
+        if !parts.iter().any(|(task, _)| Block::owned_by(*task).contains(&block)) {
+            return Err(FusionError::UncoveredBlock(block.name()));
+        }
+    }
+    let dimension = map.dimension();
+    let mut fused = vec![0.0; dimension];
+    match fusion {
+        Fusion::Mean => {
+            for (_, expectation) in parts {
+                for (f, v) in fused.iter_mut().zip(&expectation.mean) {
+                    *f += v / parts.len() as f64;
+                }
+            }
+        }
+        Fusion::Block => {
+            let target_mass = horizon_mass(discount, Task::Combined.horizon());
+            for block in Block::ALL {
+                let range = map.block_range(block);
+                let owners: Vec<&FeatureExpectation> = parts
+                    .iter()
+                    .filter(|(task, _)| Block::owned_by(*task).contains(&block))
+                    .map(|(_, expectation)| expectation)
+                    .collect();
+                for owner in &owners {
+                    let mass: f64 = owner.mean[range.clone()].iter().sum();
+                    if mass <= 0.0 {
+                        continue;
+                    }
+                    for index in range.clone() {
+                        fused[index] += owner.mean[index] / mass * target_mass / owners.len() as f64;
+                    }
+                }
+            }
+        }
+    }
+    Ok(fused)
+}
+
+/// Euclidean norm.
+pub fn norm(vector: &[f64]) -> f64 {
+    vector.iter().map(|v| v * v).sum::<f64>().sqrt()
+}
+
+fn difference(a: &[f64], b: &[f64]) -> Vec<f64> {
+    a.iter().zip(b).map(|(x, y)| x - y).collect()
+}
+
+/// The projection method's state (SPEC §7, Abbeel & Ng 2004).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Projection {
+    /// μ_E.
+    pub expert: Vec<f64>,
+    /// μ̄⁽ⁱ⁾, the projection of μ_E onto the policies found so far.
+    pub projected: Vec<f64>,
+    /// w⁽ⁱ⁺¹⁾ = μ_E − μ̄⁽ⁱ⁾.
+    pub weights: Vec<f64>,
+    /// t⁽ⁱ⁺¹⁾ = ‖μ_E − μ̄⁽ⁱ⁾‖₂.
+    pub margin: f64,
+}
+
+impl Projection {
+    /// Step 3: from μ_E and the random policy's μ⁽⁰⁾.
+    pub fn start(expert: Vec<f64>, initial: &[f64]) -> Projection {
+        let weights = difference(&expert, initial);
+        let margin = norm(&weights);
+        Projection { projected: initial.to_vec(), weights, margin, expert }
+    }
+
+    /// Step 4's update with the new policy's μ⁽ⁱ⁾.
+    pub fn update(&mut self, policy: &[f64]) {
+        let x = difference(policy, &self.projected);
+        let y = difference(&self.expert, &self.projected);
+        let xx: f64 = x.iter().map(|v| v * v).sum();
+        if xx > 0.0 {
+            let ratio = x.iter().zip(&y).map(|(a, b)| a * b).sum::<f64>() / xx;
+            for (p, v) in self.projected.iter_mut().zip(&x) {
+                *p += ratio * v;
+            }
+        }
+        self.weights = difference(&self.expert, &self.projected);
+        self.margin = norm(&self.weights);
+    }
+
+    /// The reward weights scaled to unit norm (‖w‖₂ ≤ 1 in Abbeel & Ng; the optimal policy does
+    /// not depend on the scale, and unit rewards keep the DQN's values in a stable range).
+    pub fn unit_weights(&self) -> Vec<f64> {
+        let length = norm(&self.weights);
+        if length > 0.0 {
+            self.weights.iter().map(|w| w / length).collect()
+        } else {
+            self.weights.clone()
+        }
+    }
+}
+
+/// How the deployed policy is chosen from π⁽⁰…n⁾ (SPEC §7).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Selection {
+    /// The policy whose μ is closest to μ_E.
+    #[default]
+    Closest,
+    /// Abbeel & Ng's mixture: λ on the simplex minimising ‖μ_E − Σ λᵢ μ⁽ⁱ⁾‖.
+    Mixture,
+}
+
+/// Index of the μ closest to `expert`.
+pub fn closest(expert: &[f64], candidates: &[Vec<f64>]) -> Option<usize> {
+    candidates
+        .iter()
+        .enumerate()
+        .map(|(index, mu)| (index, norm(&difference(expert, mu))))
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .map(|(index, _)| index)
+}
+
+/// Mixture weights λ on the simplex minimising ‖μ_E − Σ λᵢ μᵢ‖² (Frank–Wolfe with exact line
+/// search: a small QP, solved to a fine tolerance in a few hundred iterations).
+pub fn mixture(expert: &[f64], candidates: &[Vec<f64>]) -> Vec<f64> {
+    let n = candidates.len();
+    if n == 0 {
+        return Vec::new();
+    }
+    let mut lambda = vec![0.0; n];
+    lambda[closest(expert, candidates).unwrap_or(0)] = 1.0;
+    let dimension = expert.len();
+    let combine = |lambda: &[f64]| -> Vec<f64> {
+        let mut point = vec![0.0; dimension];
+        for (weight, mu) in lambda.iter().zip(candidates) {
+            for (p, v) in point.iter_mut().zip(mu) {
+                *p += weight * v;
+            }
+        }
+        point
+    };
+    for _ in 0..2000 {
+        let point = combine(&lambda);
+        let residual = difference(&point, expert); // gradient / 2
+        // The vertex with the steepest descent.
+        let vertex = (0..n)
+            .min_by(|&a, &b| {
+                let ga: f64 = candidates[a].iter().zip(&residual).map(|(m, r)| m * r).sum();
+                let gb: f64 = candidates[b].iter().zip(&residual).map(|(m, r)| m * r).sum();
+                ga.total_cmp(&gb)
+            })
+            .unwrap_or(0);
+        let direction = difference(&candidates[vertex], &point);
+        let dd: f64 = direction.iter().map(|d| d * d).sum();
+        if dd <= 1e-18 {
+            break;
+        }
+        let step = (-direction.iter().zip(&residual).map(|(d, r)| d * r).sum::<f64>() / dd).clamp(0.0, 1.0);
+        if step <= 1e-12 {
+            break;
+        }
+        for (index, weight) in lambda.iter_mut().enumerate() {
+            *weight *= 1.0 - step;
+            if index == vertex {
+                *weight += step;
+            }
+        }
+    }
+    lambda
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn projection_matches_a_hand_worked_example() {
+        // μ_E = (1, 1), μ⁽⁰⁾ = (0, 0): w⁽¹⁾ = (1, 1), t⁽¹⁾ = √2.
+        let mut projection = Projection::start(vec![1.0, 1.0], &[0.0, 0.0]);
+        assert_eq!(projection.weights, [1.0, 1.0]);
+        assert!((projection.margin - 2f64.sqrt()).abs() < 1e-12);
+        // μ⁽¹⁾ = (2, 0): x = (2, 0), y = (1, 1), xᵀy/xᵀx = 2/4, μ̄⁽¹⁾ = (1, 0).
+        projection.update(&[2.0, 0.0]);
+        assert_eq!(projection.projected, [1.0, 0.0]);
+        assert_eq!(projection.weights, [0.0, 1.0]);
+        assert!((projection.margin - 1.0).abs() < 1e-12);
+        // μ⁽²⁾ = (0, 2): x = (−1, 2), y = (0, 1), ratio 2/5, μ̄⁽²⁾ = (0.6, 0.8), t = √0.2.
+        projection.update(&[0.0, 2.0]);
+        assert!((projection.projected[0] - 0.6).abs() < 1e-12);
+        assert!((projection.projected[1] - 0.8).abs() < 1e-12);
+        assert!((projection.margin - 0.2f64.sqrt()).abs() < 1e-12);
+        let unit = projection.unit_weights();
+        assert!((norm(&unit) - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn mixture_finds_the_convex_combination_and_closest_the_nearest_vertex() {
+        let candidates = vec![vec![2.0, 0.0], vec![0.0, 2.0], vec![5.0, 5.0]];
+        let expert = [1.0, 1.0];
+        let lambda = mixture(&expert, &candidates);
+        assert!((lambda.iter().sum::<f64>() - 1.0).abs() < 1e-9);
+        assert!((lambda[0] - 0.5).abs() < 1e-3 && (lambda[1] - 0.5).abs() < 1e-3, "{lambda:?}");
+        assert_eq!(closest(&expert, &candidates), Some(0));
+    }
+
+    #[test]
+    fn fusion_means_and_blocks() {
+        let map = FeatureMap::new(Default::default(), 360.0);
+        let dimension = map.dimension();
+        let distance = map.block_range(Block::Distance);
+        let radius = map.block_range(Block::Radius);
+        let mut fixed = vec![0.0; dimension];
+        fixed[distance.start + 24] = 90.0;
+        let mut climb = vec![0.0; dimension];
+        climb[radius.start + 4] = 70.0;
+        let mut descend = vec![0.0; dimension];
+        descend[radius.start + 5] = 70.0;
+        let expectation = |mean: Vec<f64>| FeatureExpectation { std: vec![0.0; mean.len()], mean, trajectories: 1 };
+        let parts = vec![
+            (Task::FixedAltitude, expectation(fixed)),
+            (Task::Climb, expectation(climb)),
+            (Task::Descend, expectation(descend)),
+        ];
+        let mean = fuse(&parts, &map, Fusion::Mean, 0.99).unwrap();
+        assert!((mean[distance.start + 24] - 30.0).abs() < 1e-12);
+        assert!((mean[radius.start + 4] - 70.0 / 3.0).abs() < 1e-12);
+        let block = fuse(&parts, &map, Fusion::Block, 0.99).unwrap();
+        let mass = horizon_mass(0.99, Task::Combined.horizon());
+        assert!((block[distance].iter().sum::<f64>() - mass).abs() < 1e-9);
+        assert!((block[radius.start + 4] - mass / 2.0).abs() < 1e-9);
+        assert!((block[radius.start + 5] - mass / 2.0).abs() < 1e-9);
+        let error = fuse(&parts[1..], &map, Fusion::Mean, 0.99).unwrap_err();
+        assert_eq!(
+            error.to_string(),
+            "no sub-task demonstration owns the distance block: ABS needs fixed-altitude and climb or descend demonstrations"
+        );
+    }
+
+    #[test]
+    fn horizon_mass_is_the_geometric_sum() {
+        let mass = horizon_mass(0.99, 131);
+        assert!((mass - (1.0 - 0.99f64.powi(131)) / 0.01).abs() < 1e-9);
+    }
+}
