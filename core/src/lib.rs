@@ -3,11 +3,14 @@
 
 pub mod demonstration;
 pub mod demonstrator;
+pub mod environment;
+pub mod evaluation;
 pub mod features;
 pub mod irl;
 pub mod learner;
 pub mod math;
 pub mod metrics;
+pub mod policy;
 pub mod random;
 pub mod sim;
 pub mod task;

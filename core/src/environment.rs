@@ -1,0 +1,190 @@
+//! The world as a learner sees it: normalised task states, rewards `w · φ(s)` only, and the
+//! absorbing lost state of SPEC §2.
+//!
+//! Reward of a transition is `w · φ(s′)`. When a UGV leaves the view at step t + 1 the episode
+//! enters the lost state for the rest of the horizon: the transition is terminal and its
+//! reward is `w · φ_lost · Σ_{k < T − t − 1} γ^k`, the lost reward summed over the remaining
+//! horizon, so the learner sees the same semantics as the feature expectations. Reaching the
+//! horizon is a time-limit truncation, not a terminal state. The learner never sees the
+//! evaluation metrics of SPEC §9.
+
+use serde::{Deserialize, Serialize};
+
+use crate::features::FeatureMap;
+use crate::irl::horizon_mass;
+use crate::sim::{CameraReading, ScenarioChoice, World, WorldConfig};
+use crate::task::{StateVariable, Task};
+
+/// Per-variable affine normalisation of task states: `(x − offset) / scale`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Normalisation {
+    /// Subtracted from each variable.
+    pub offset: Vec<f32>,
+    /// Divides each variable.
+    pub scale: Vec<f32>,
+}
+
+impl Normalisation {
+    /// Positions relative to the image centre in half image sizes; radii relative to the ideal
+    /// radius.
+    pub fn for_task(task: Task, config: &WorldConfig) -> Normalisation {
+        let half_width = (config.camera.width / 2.0) as f32;
+        let half_height = (config.camera.height / 2.0) as f32;
+        let ideal = (config.view.ideal_radius_fraction * config.camera.height / 2.0) as f32;
+        let (offset, scale) = task
+            .state_layout()
+            .iter()
+            .map(|variable| match variable {
+                StateVariable::Cx | StateVariable::UgvX => (half_width, half_width),
+                StateVariable::Cy | StateVariable::UgvY => (half_height, half_height),
+                StateVariable::RadiusIdeal | StateVariable::RadiusActual => (ideal, ideal),
+            })
+            .unzip();
+        Normalisation { offset, scale }
+    }
+
+    /// Normalise `state` into `out`.
+    pub fn apply(&self, state: &[f64], out: &mut [f32]) {
+        for (((o, x), offset), scale) in out.iter_mut().zip(state).zip(&self.offset).zip(&self.scale) {
+            *o = (*x as f32 - offset) / scale;
+        }
+    }
+}
+
+/// What one step did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Transition {
+    /// `w · φ(s′)`, or the lost reward over the rest of the horizon.
+    pub reward: f64,
+    /// The episode entered the absorbing lost state.
+    pub terminal: bool,
+    /// The horizon was reached (time limit; not terminal).
+    pub truncated: bool,
+}
+
+/// A task's world with normalised states and `w · φ` rewards.
+#[derive(Debug)]
+pub struct LearningEnv {
+    task: Task,
+    world: World,
+    map: FeatureMap,
+    normalisation: Normalisation,
+    discount: f64,
+    weights: Vec<f64>,
+    raw: Vec<f64>,
+    state: Vec<f32>,
+    previous: Vec<f32>,
+    phi: Vec<f64>,
+    lost: bool,
+}
+
+impl LearningEnv {
+    /// An environment for `task`.
+    pub fn new(task: Task, world_config: WorldConfig, map: FeatureMap, discount: f64) -> LearningEnv {
+        let width = task.state_width();
+        LearningEnv {
+            task,
+            normalisation: Normalisation::for_task(task, &world_config),
+            world: World::new(task, world_config),
+            discount,
+            weights: vec![0.0; map.dimension()],
+            raw: vec![0.0; width],
+            state: vec![0.0; width],
+            previous: vec![0.0; width],
+            phi: vec![0.0; map.dimension()],
+            map,
+            lost: false,
+        }
+    }
+
+    /// The task.
+    pub fn task(&self) -> Task {
+        self.task
+    }
+
+    /// The feature map.
+    pub fn feature_map(&self) -> &FeatureMap {
+        &self.map
+    }
+
+    /// The state normalisation.
+    pub fn normalisation(&self) -> &Normalisation {
+        &self.normalisation
+    }
+
+    /// Set the reward weights w.
+    pub fn set_weights(&mut self, weights: &[f64]) {
+        self.weights.copy_from_slice(weights);
+    }
+
+    /// Start an episode; returns the normalised state.
+    pub fn reset(&mut self, seed: u64, choice: ScenarioChoice) -> Result<&[f32], crate::sim::scenario::Error> {
+        let reading = self.world.reset_with(seed, choice)?;
+        self.lost = false;
+        self.absorb(&reading);
+        Ok(&self.state)
+    }
+
+    fn absorb(&mut self, reading: &CameraReading) {
+        reading.write_task_state(self.task, &mut self.raw);
+        self.normalisation.apply(&self.raw, &mut self.state);
+        self.lost |= !reading.all_in_view;
+        self.map.write(self.task, &self.raw, self.lost, &mut self.phi);
+    }
+
+    /// Take `action`.
+    pub fn step(&mut self, action: usize) -> Transition {
+        self.previous.copy_from_slice(&self.state);
+        let reading = self.world.step(action);
+        self.absorb(&reading);
+        let per_step: f64 = self.weights.iter().zip(&self.phi).map(|(w, p)| w * p).sum();
+        let remaining = self.task.horizon().saturating_sub(self.world.step_index());
+        if self.lost {
+            // This state and every later one of the horizon are lost (at least one step, so a
+            // loss at the very end still costs).
+            let reward = per_step * horizon_mass(self.discount, remaining.max(1));
+            return Transition { reward, terminal: true, truncated: false };
+        }
+        Transition { reward: per_step, terminal: false, truncated: self.world.finished() }
+    }
+
+    /// The current normalised state.
+    pub fn state(&self) -> &[f32] {
+        &self.state
+    }
+
+    /// The state before the last step.
+    pub fn previous_state(&self) -> &[f32] {
+        &self.previous
+    }
+
+    /// The current raw state in the task's layout.
+    pub fn raw_state(&self) -> &[f64] {
+        &self.raw
+    }
+
+    /// φ of the current state.
+    pub fn features(&self) -> &[f64] {
+        &self.phi
+    }
+
+    /// Whether the episode is in the lost state.
+    pub fn lost(&self) -> bool {
+        self.lost
+    }
+
+    /// The last camera reading.
+    pub fn reading(&self) -> &CameraReading {
+        self.world.reading()
+    }
+
+    /// Steps taken in this episode.
+    pub fn step_index(&self) -> usize {
+        self.world.step_index()
+    }
+
+    /// Whether the horizon is reached.
+    pub fn finished(&self) -> bool {
+        self.world.finished()
+    }
+}

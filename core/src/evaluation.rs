@@ -1,0 +1,350 @@
+//! Evaluation (SPEC §9): test cases, per-case metrics and trajectories for any agent (a
+//! learned policy or the demonstrator), and Welch's t-test against the demonstrator.
+//!
+//! Test-case seeds come from their own seed space (the top bit set), and every training or
+//! demonstration seed from the other half (top bit clear), so the two never meet.
+
+use serde::{Deserialize, Serialize};
+
+use crate::demonstrator::{Demonstrator, DemonstratorConfig};
+use crate::metrics::{MeanStd, MetricsAccumulator, StepMetrics};
+use crate::random::derive_seed;
+use crate::sim::scenario::{self, Pattern, ScenarioChoice};
+use crate::sim::{CameraReading, World, WorldConfig};
+use crate::task::Task;
+
+const EVALUATION_BIT: u64 = 1 << 63;
+
+/// A world seed for training or demonstrations: never equal to an evaluation seed.
+pub fn training_seed(seed: u64) -> u64 {
+    seed & !EVALUATION_BIT
+}
+
+/// A world seed for evaluation: never equal to a training seed.
+pub fn evaluation_seed(seed: u64) -> u64 {
+    seed | EVALUATION_BIT
+}
+
+/// One test case: a world seed and, for combined, the pattern sequence.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TestCase {
+    /// The world seed (in the evaluation half of the seed space when made by [`test_cases`]).
+    pub seed: u64,
+    /// Pattern numbers 1–4, for the combined task.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sequence: Option<[u8; 4]>,
+}
+
+impl TestCase {
+    /// The scenario choice for this case.
+    pub fn choice(&self, task: Task) -> Result<ScenarioChoice, scenario::Error> {
+        match (self.sequence, task) {
+            (Some(numbers), Task::Combined) => Ok(ScenarioChoice::Sequence(scenario::parse_sequence(&numbers)?)),
+            (Some(_), other) => Err(scenario::Error::NotCombined(other)),
+            (None, _) => Ok(ScenarioChoice::Random),
+        }
+    }
+}
+
+/// `count` test cases for `task` from `seed`: the same for every agent compared; for combined,
+/// random valid 4-period sequences.
+pub fn test_cases(task: Task, seed: u64, count: usize) -> Vec<TestCase> {
+    (0..count)
+        .map(|index| {
+            let case_seed = evaluation_seed(derive_seed(seed ^ 0x7E57_CA5E, index as u64));
+            let sequence = (task == Task::Combined).then(|| {
+                // Draw the sequence the way a random scenario would, then pin it.
+                let mut world = World::new(task, WorldConfig::default());
+                world.reset(case_seed);
+                world.scenario().patterns.map(|p| p.map(|pattern: Pattern| pattern as u8))
+            });
+            TestCase { seed: case_seed, sequence: sequence.flatten() }
+        })
+        .collect()
+}
+
+/// One step of a trajectory, for the paper's Fig. 5 (ideal vs actual circle).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TrajectoryPoint {
+    /// UAV centre, px.
+    pub cx: f64,
+    /// UAV centre, px.
+    pub cy: f64,
+    /// UGV centre of mass, px.
+    pub ugv_x: f64,
+    /// UGV centre of mass, px.
+    pub ugv_y: f64,
+    /// Ideal radius, px.
+    pub ra_i: f64,
+    /// Actual radius, px.
+    pub ra_a: f64,
+    /// All UGVs in view.
+    pub in_view: bool,
+}
+
+impl From<&CameraReading> for TrajectoryPoint {
+    fn from(reading: &CameraReading) -> Self {
+        TrajectoryPoint {
+            cx: reading.cx,
+            cy: reading.cy,
+            ugv_x: reading.ugv_x,
+            ugv_y: reading.ugv_y,
+            ra_i: reading.ra_i,
+            ra_a: reading.ra_a,
+            in_view: reading.all_in_view,
+        }
+    }
+}
+
+/// The metrics of one agent on one case.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CaseResult {
+    /// The case.
+    pub case: TestCase,
+    /// Distance error over the case's steps, px.
+    pub distance_error: MeanStd,
+    /// Radius error over the case's steps, px².
+    pub radius_error: MeanStd,
+    /// Fraction of steps with all UGVs in view.
+    pub in_view_rate: f64,
+    /// Steps flown.
+    pub steps: usize,
+    /// Every frame after each action.
+    pub trajectory: Vec<TrajectoryPoint>,
+}
+
+/// Fly one case with `agent` (which sees camera readings only) for the full horizon. A lost
+/// UGV does not end an evaluation: the agent flies on and the in-view rate counts the loss.
+pub fn run_case(
+    task: Task,
+    world_config: WorldConfig,
+    case: &TestCase,
+    agent: &mut dyn FnMut(&CameraReading) -> usize,
+) -> Result<CaseResult, scenario::Error> {
+    let mut world = World::new(task, world_config);
+    let mut reading = world.reset_with(case.seed, case.choice(task)?)?;
+    let mut accumulator = MetricsAccumulator::default();
+    let mut trajectory = Vec::with_capacity(task.horizon());
+    while !world.finished() {
+        let action = agent(&reading).min(task.action_count() - 1);
+        reading = world.step(action);
+        accumulator.push(&StepMetrics::of(&reading));
+        trajectory.push(TrajectoryPoint::from(&reading));
+    }
+    let zero = MeanStd { mean: 0.0, std: 0.0 };
+    Ok(CaseResult {
+        case: *case,
+        distance_error: accumulator.distance.summary().unwrap_or(zero),
+        radius_error: accumulator.radius.summary().unwrap_or(zero),
+        in_view_rate: accumulator.in_view_rate().unwrap_or(0.0),
+        steps: trajectory.len(),
+        trajectory,
+    })
+}
+
+/// The demonstrator as an agent, seeded per case from the case seed.
+pub fn demonstrator_agent(task: Task, world_config: &WorldConfig, case: &TestCase) -> impl FnMut(&CameraReading) -> usize {
+    let mut pilot = Demonstrator::new(
+        task,
+        DemonstratorConfig::default(),
+        world_config.timing.control_period,
+        derive_seed(case.seed, 1),
+    );
+    move |reading| pilot.act(reading)
+}
+
+/// Summary of an agent over all its cases, with the per-step samples pooled.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AgentSummary {
+    /// Distance error over all steps of all cases, px.
+    pub distance_error: MeanStd,
+    /// Radius error over all steps of all cases, px².
+    pub radius_error: MeanStd,
+    /// Fraction of steps with all UGVs in view.
+    pub in_view_rate: f64,
+}
+
+/// Pool per-step samples over cases.
+pub fn summarise(cases: &[CaseResult]) -> AgentSummary {
+    let mut accumulator = MetricsAccumulator::default();
+    for case in cases {
+        for point in &case.trajectory {
+            accumulator.push(&StepMetrics {
+                distance_error: crate::metrics::distance_error(point.cx, point.cy, point.ugv_x, point.ugv_y),
+                radius_error: crate::metrics::radius_error(point.ra_i, point.ra_a),
+                all_in_view: point.in_view,
+            });
+        }
+    }
+    let zero = MeanStd { mean: 0.0, std: 0.0 };
+    AgentSummary {
+        distance_error: accumulator.distance.summary().unwrap_or(zero),
+        radius_error: accumulator.radius.summary().unwrap_or(zero),
+        in_view_rate: accumulator.in_view_rate().unwrap_or(0.0),
+    }
+}
+
+/// Per-step samples of one metric over cases.
+pub fn samples(cases: &[CaseResult], radius: bool) -> Vec<f64> {
+    cases
+        .iter()
+        .flat_map(|case| case.trajectory.iter())
+        .map(|p| {
+            if radius {
+                crate::metrics::radius_error(p.ra_i, p.ra_a)
+            } else {
+                crate::metrics::distance_error(p.cx, p.cy, p.ugv_x, p.ugv_y)
+            }
+        })
+        .collect()
+}
+
+/// Welch's unequal-variance t-test: the two-sided p-value for equal means.
+pub fn welch_p_value(a: &[f64], b: &[f64]) -> f64 {
+    let moments = |x: &[f64]| {
+        let n = x.len() as f64;
+        let mean = x.iter().sum::<f64>() / n;
+        let variance = x.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0);
+        (n, mean, variance)
+    };
+    if a.len() < 2 || b.len() < 2 {
+        return 1.0;
+    }
+    let (na, ma, va) = moments(a);
+    let (nb, mb, vb) = moments(b);
+    let (sa, sb) = (va / na, vb / nb);
+    let standard_error = (sa + sb).sqrt();
+    if standard_error == 0.0 {
+        return if ma == mb { 1.0 } else { 0.0 };
+    }
+    let t = (ma - mb) / standard_error;
+    let freedom = (sa + sb).powi(2) / (sa * sa / (na - 1.0) + sb * sb / (nb - 1.0));
+    // Two-sided tail of Student's t: I_{ν/(ν+t²)}(ν/2, 1/2).
+    regularized_incomplete_beta(freedom / 2.0, 0.5, freedom / (freedom + t * t))
+}
+
+/// I_x(a, b), by Lentz's continued fraction (Numerical Recipes §6.4).
+pub fn regularized_incomplete_beta(a: f64, b: f64, x: f64) -> f64 {
+    if x <= 0.0 {
+        return 0.0;
+    }
+    if x >= 1.0 {
+        return 1.0;
+    }
+    let ln_front = ln_gamma(a + b) - ln_gamma(a) - ln_gamma(b) + a * crate::math::ln(x) + b * crate::math::ln(1.0 - x);
+    let front = crate::math::exp(ln_front);
+    if x < (a + 1.0) / (a + b + 2.0) {
+        front * beta_continued_fraction(a, b, x) / a
+    } else {
+        1.0 - front * beta_continued_fraction(b, a, 1.0 - x) / b
+    }
+}
+
+fn beta_continued_fraction(a: f64, b: f64, x: f64) -> f64 {
+    const TINY: f64 = 1e-300;
+    let mut c = 1.0;
+    let mut d = 1.0 - (a + b) * x / (a + 1.0);
+    if d.abs() < TINY {
+        d = TINY;
+    }
+    d = 1.0 / d;
+    let mut h = d;
+    for m in 1..500 {
+        let m = m as f64;
+        let numerator = m * (b - m) * x / ((a + 2.0 * m - 1.0) * (a + 2.0 * m));
+        d = 1.0 + numerator * d;
+        d = if d.abs() < TINY { TINY } else { d };
+        c = 1.0 + numerator / c;
+        c = if c.abs() < TINY { TINY } else { c };
+        d = 1.0 / d;
+        h *= d * c;
+        let numerator = -(a + m) * (a + b + m) * x / ((a + 2.0 * m) * (a + 2.0 * m + 1.0));
+        d = 1.0 + numerator * d;
+        d = if d.abs() < TINY { TINY } else { d };
+        c = 1.0 + numerator / c;
+        c = if c.abs() < TINY { TINY } else { c };
+        d = 1.0 / d;
+        let delta = d * c;
+        h *= delta;
+        if (delta - 1.0).abs() < 1e-14 {
+            break;
+        }
+    }
+    h
+}
+
+/// ln Γ(x) for x > 0 (Lanczos, g = 7, n = 9).
+pub fn ln_gamma(x: f64) -> f64 {
+    const COEFFICIENTS: [f64; 9] = [
+        0.999_999_999_999_809_9,
+        676.520_368_121_885_1,
+        -1_259.139_216_722_402_8,
+        771.323_428_777_653_1,
+        -176.615_029_162_140_6,
+        12.507_343_278_686_905,
+        -0.138_571_095_265_720_12,
+        9.984_369_578_019_572e-6,
+        1.505_632_735_149_311_6e-7,
+    ];
+    if x < 0.5 {
+        let pi = std::f64::consts::PI;
+        return crate::math::ln(pi / crate::math::sin(pi * x)) - ln_gamma(1.0 - x);
+    }
+    let x = x - 1.0;
+    let mut sum = COEFFICIENTS[0];
+    for (index, coefficient) in COEFFICIENTS.iter().enumerate().skip(1) {
+        sum += coefficient / (x + index as f64);
+    }
+    let t = x + 7.5;
+    0.5 * crate::math::ln(2.0 * std::f64::consts::PI) + (x + 0.5) * crate::math::ln(t) - t + crate::math::ln(sum)
+}
+
+/// The training world seed of stream `index` of `seed`.
+pub fn training_stream(seed: u64, index: u64) -> u64 {
+    training_seed(derive_seed(seed, index))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn welch_matches_reference_values() {
+        // scipy.stats.ttest_ind(a, b, equal_var=False).pvalue for these samples.
+        let p = welch_p_value(&[1.0, 2.0, 3.0, 4.0, 5.0], &[2.0, 4.0, 6.0, 8.0, 10.0, 12.0]);
+        assert!((p - 0.049_284_338_206_730_53).abs() < 1e-9, "{p}");
+        let p = welch_p_value(&[0.5, 1.5, 1.1, 0.9, 1.2, 0.8, 1.0], &[1.4, 1.9, 1.6, 2.2, 1.7]);
+        assert!((p - 0.002_352_529_857_455_937_8).abs() < 1e-9, "{p}");
+        let same = welch_p_value(&[1.0, 2.0, 3.0], &[1.0, 2.0, 3.0]);
+        assert!((same - 1.0).abs() < 1e-9);
+        assert!((ln_gamma(5.0) - 24f64.ln()).abs() < 1e-10);
+        assert!((regularized_incomplete_beta(2.0, 3.0, 0.4) - 0.5248).abs() < 1e-4);
+    }
+
+    #[test]
+    fn evaluation_seeds_never_meet_training_seeds() {
+        for seed in [0u64, 1, 2018, u64::MAX] {
+            assert_ne!(training_seed(seed), evaluation_seed(seed));
+            assert_eq!(training_seed(seed) >> 63, 0);
+            assert_eq!(evaluation_seed(seed) >> 63, 1);
+        }
+        let cases = test_cases(Task::Combined, 1, 5);
+        assert_eq!(cases.len(), 5);
+        assert!(cases.iter().all(|c| c.seed >> 63 == 1 && c.sequence.is_some()));
+        assert_eq!(cases, test_cases(Task::Combined, 1, 5));
+        assert!(test_cases(Task::Climb, 1, 5).iter().all(|c| c.sequence.is_none()));
+    }
+
+    #[test]
+    fn the_demonstrator_flies_every_case_in_view() {
+        let config = WorldConfig::default();
+        for task in Task::ALL {
+            for case in test_cases(task, 3, 2) {
+                let mut agent = demonstrator_agent(task, &config, &case);
+                let result = run_case(task, config, &case, &mut agent).unwrap();
+                assert_eq!(result.steps, task.horizon());
+                assert!(result.in_view_rate >= 0.99, "{task}: {}", result.in_view_rate);
+            }
+        }
+    }
+}
