@@ -42,6 +42,14 @@ impl TrajectoryFeatures {
         self.weight *= self.discount;
     }
 
+    /// Add the next state's φ, already computed.
+    pub fn push_features(&mut self, phi: &[f64]) {
+        for (sum, value) in self.sum.iter_mut().zip(phi) {
+            *sum += self.weight * value;
+        }
+        self.weight *= self.discount;
+    }
+
     /// Add `steps` steps of the absorbing lost state.
     pub fn push_lost(&mut self, map: &FeatureMap, task: Task, steps: usize) {
         map.write(task, &[0.0; 6][..task.state_width()], true, &mut self.scratch);

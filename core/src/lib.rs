@@ -5,6 +5,7 @@ pub mod demonstration;
 pub mod demonstrator;
 pub mod environment;
 pub mod evaluation;
+pub mod experiment;
 pub mod features;
 pub mod irl;
 pub mod learner;
@@ -14,5 +15,6 @@ pub mod policy;
 pub mod random;
 pub mod sim;
 pub mod task;
+pub mod training;
 
 pub use task::Task;

@@ -1,0 +1,126 @@
+//! One IRL iteration's work: train the DQN for the reward `w · φ`, and estimate a policy's
+//! feature expectation by Monte Carlo. These are the units the service will dispatch as jobs.
+
+use serde::{Deserialize, Serialize};
+
+use crate::environment::LearningEnv;
+use crate::evaluation::training_stream;
+use crate::irl::{FeatureExpectation, TrajectoryFeatures};
+use crate::learner::Dqn;
+use crate::random::Rng;
+use crate::sim::ScenarioChoice;
+
+/// The DQN's training curve over one iteration's episodes.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct TrainingCurve {
+    /// Undiscounted return (sum of `w · φ` rewards) of each episode.
+    pub returns: Vec<f64>,
+    /// Mean Huber loss of each episode's gradient steps (0 before learning starts).
+    pub losses: Vec<f64>,
+    /// ε used in each episode.
+    pub epsilons: Vec<f64>,
+}
+
+/// Seeds of one run's episodes: distinct per purpose and index, all in the training half of the
+/// seed space (never a test case's seed).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EpisodeSeeds {
+    base: u64,
+}
+
+impl EpisodeSeeds {
+    /// Seeds derived from a run's seed.
+    pub fn new(seed: u64) -> EpisodeSeeds {
+        EpisodeSeeds { base: seed }
+    }
+
+    /// The world seed of DQN episode `episode` of iteration `iteration`.
+    pub fn training(&self, iteration: usize, episode: usize) -> u64 {
+        training_stream(self.base ^ 0x7121_4A11, ((iteration as u64) << 32) | episode as u64)
+    }
+
+    /// The world seed of Monte-Carlo rollout `rollout` of iteration `iteration`.
+    pub fn rollout(&self, iteration: usize, rollout: usize) -> u64 {
+        training_stream(self.base ^ 0x4011_0u64, ((iteration as u64) << 32) | rollout as u64)
+    }
+}
+
+/// Train `dqn` for `episodes` episodes on `env` (whose reward weights are already set).
+/// `epsilon` carries the exploration rate across iterations (decayed per episode, floored).
+pub fn train_dqn(
+    dqn: &mut Dqn,
+    env: &mut LearningEnv,
+    episodes: usize,
+    epsilon: &mut f64,
+    seed_of_episode: &dyn Fn(usize) -> u64,
+    rng: &mut Rng,
+) -> TrainingCurve {
+    let config = dqn.config().clone();
+    let mut curve = TrainingCurve::default();
+    for episode in 0..episodes {
+        if env.reset(seed_of_episode(episode), ScenarioChoice::Random).is_err() {
+            continue;
+        }
+        let mut total = 0.0;
+        let mut loss_sum = 0.0;
+        let mut loss_count = 0usize;
+        loop {
+            let action = dqn.act(env.state(), *epsilon, rng);
+            let transition = env.step(action);
+            total += transition.reward;
+            if let Some(loss) = dqn.observe(
+                env.previous_state(),
+                action,
+                transition.reward as f32,
+                env.state(),
+                transition.terminal,
+                rng,
+            ) {
+                loss_sum += f64::from(loss);
+                loss_count += 1;
+            }
+            if transition.terminal || transition.truncated {
+                break;
+            }
+        }
+        curve.returns.push(total);
+        curve.losses.push(if loss_count > 0 { loss_sum / loss_count as f64 } else { 0.0 });
+        curve.epsilons.push(*epsilon);
+        *epsilon = (*epsilon * config.epsilon_decay).max(config.epsilon_floor);
+    }
+    curve
+}
+
+/// μ of a policy by Monte Carlo (eq. 5): `rollouts` episodes over the full horizon with the
+/// absorbing lost state, each trajectory's discounted φ sum averaged.
+pub fn policy_feature_expectation(
+    env: &mut LearningEnv,
+    policy: &mut dyn FnMut(&[f32]) -> usize,
+    rollouts: usize,
+    discount: f64,
+    seed_of_rollout: &dyn Fn(usize) -> u64,
+) -> FeatureExpectation {
+    let task = env.task();
+    let map = *env.feature_map();
+    let horizon = task.horizon();
+    let mut accumulator = TrajectoryFeatures::new(map.dimension(), discount);
+    let mut sums = Vec::with_capacity(rollouts);
+    for rollout in 0..rollouts {
+        accumulator.clear();
+        if env.reset(seed_of_rollout(rollout), ScenarioChoice::Random).is_err() {
+            continue;
+        }
+        accumulator.push_features(env.features());
+        for step in 1..horizon {
+            let action = policy(env.state());
+            env.step(action);
+            if env.lost() {
+                accumulator.push_lost(&map, task, horizon - step);
+                break;
+            }
+            accumulator.push_features(env.features());
+        }
+        sums.push(accumulator.sum().to_vec());
+    }
+    FeatureExpectation::from_sums(&sums, map.dimension())
+}
