@@ -72,6 +72,66 @@ pub fn gemm(
     }
 }
 
+#[inline(always)]
+fn matvec_body(weights: &[f32], inputs: usize, input: &[f32], output: &mut [f32]) {
+    // Sixteen independent partial sums per row: a fixed summation order that the compiler can
+    // keep in vector registers, whatever their width.
+    let input = &input[..inputs];
+    for (row, out) in weights.chunks_exact(inputs).zip(output.iter_mut()) {
+        let mut lanes = [0.0f32; 16];
+        let mut chunks = row.chunks_exact(16);
+        let mut values = input.chunks_exact(16);
+        for (w, x) in (&mut chunks).zip(&mut values) {
+            for lane in 0..16 {
+                lanes[lane] += w[lane] * x[lane];
+            }
+        }
+        let mut sum = 0.0f32;
+        for (w, x) in chunks.remainder().iter().zip(values.remainder()) {
+            sum += w * x;
+        }
+        *out += lanes.iter().sum::<f32>() + sum;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn matvec_avx512(weights: &[f32], inputs: usize, input: &[f32], output: &mut [f32]) {
+    matvec_body(weights, inputs, input, output);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn matvec_avx2(weights: &[f32], inputs: usize, input: &[f32], output: &mut [f32]) {
+    matvec_body(weights, inputs, input, output);
+}
+
+/// `output += W · input` for a row-major W of `output.len()` rows and `inputs` columns: the
+/// batch-of-one product used when acting, where a GEMM's packing costs more than the work.
+pub fn matvec(weights: &[f32], inputs: usize, input: &[f32], output: &mut [f32]) {
+    assert!(weights.len() >= inputs * output.len() && input.len() >= inputs, "matvec: shapes");
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            #[allow(unsafe_code)]
+            // SAFETY: the processor supports AVX-512F, checked just above.
+            unsafe {
+                matvec_avx512(weights, inputs, input, output)
+            };
+            return;
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            #[allow(unsafe_code)]
+            // SAFETY: the processor supports AVX2, checked just above.
+            unsafe {
+                matvec_avx2(weights, inputs, input, output)
+            };
+            return;
+        }
+    }
+    matvec_body(weights, inputs, input, output);
+}
+
 /// Adam's per-element coefficients for one step (PyTorch's formulation).
 #[derive(Debug, Clone, Copy)]
 pub struct AdamStep {
@@ -152,6 +212,19 @@ mod tests {
             }
         }
         c
+    }
+
+    #[test]
+    fn matvec_matches_the_naive_product() {
+        let (rows, columns) = (7, 37);
+        let w: Vec<f32> = (0..rows * columns).map(|i| (i as f32 * 0.37).sin()).collect();
+        let x: Vec<f32> = (0..columns).map(|i| (i as f32 * 0.11).cos()).collect();
+        let mut out = vec![1.0; rows];
+        matvec(&w, columns, &x, &mut out);
+        let expected = naive(rows, columns, 1, &w, Op::Plain, &x, Op::Plain);
+        for (got, want) in out.iter().zip(&expected) {
+            assert!((got - (want + 1.0)).abs() < 1e-4);
+        }
     }
 
     #[test]

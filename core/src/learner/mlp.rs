@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::gemm::{AdamStep, Op, adam, gemm};
+use super::gemm::{AdamStep, Op, adam, gemm, matvec};
 use crate::random::Rng;
 
 /// Position of one layer's parameters in the flat buffer.
@@ -122,7 +122,11 @@ impl Mlp {
                 row.copy_from_slice(biases);
             }
             let weights = &self.parameters[layer.weights..layer.biases];
-            gemm(batch, layer.inputs, layer.outputs, 1.0, previous, Op::Plain, weights, Op::Transposed, 1.0, output);
+            if batch == 1 {
+                matvec(weights, layer.inputs, previous, output);
+            } else {
+                gemm(batch, layer.inputs, layer.outputs, 1.0, previous, Op::Plain, weights, Op::Transposed, 1.0, output);
+            }
             if index != last {
                 for value in output.iter_mut() {
                     *value = value.max(0.0);
