@@ -206,3 +206,118 @@ pub fn bench_learner(updates: usize, repeats: usize) -> Result<()> {
     }
     Ok(())
 }
+
+/// `abs train`: one experiment from demonstration files; writes the policy, the iteration
+/// records and a plot of t into `out`.
+pub fn train(
+    method: abs_core::experiment::Method,
+    task: Task,
+    demos: &[std::path::PathBuf],
+    config: Option<&Path>,
+    seed: u64,
+    out: &Path,
+) -> Result<()> {
+    use std::io::IsTerminal;
+    let sets: Vec<DemonstrationSet> = demos.iter().map(|path| read_file(path, None)).collect::<Result<_>>()?;
+    let config = match config {
+        Some(path) => load_config(path)?,
+        None => abs_core::experiment::ExperimentConfig::default(),
+    };
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let references: Vec<&DemonstrationSet> = sets.iter().collect();
+    let interactive = std::io::stderr().is_terminal();
+    let outcome = abs_core::experiment::run(method, task, &references, &config, seed, &mut |progress| {
+        let per_iteration = if progress.iteration > 0 { progress.elapsed / progress.iteration as f64 } else { 0.0 };
+        let eta = per_iteration * (progress.iterations - progress.iteration) as f64;
+        let filled = progress.iteration * 30 / progress.iterations.max(1);
+        let bar = format!("[{}{}]", "#".repeat(filled), " ".repeat(30 - filled));
+        let line = format!(
+            "{bar} iteration {}/{}  t = {:.3}  eta {:.0}s",
+            progress.iteration, progress.iterations, progress.t, eta
+        );
+        if interactive { eprint!("\r\x1b[2K{line}") } else { eprintln!("{line}") }
+    })?;
+    if interactive {
+        eprintln!();
+    }
+    std::fs::write(out.join("policy.safetensors"), outcome.policy.to_safetensors()?)?;
+    let record = json!({
+        "method": outcome.method,
+        "task": outcome.task,
+        "seed": seed,
+        "config": outcome.config,
+        "expert_mu": outcome.expert,
+        "selected_iteration": outcome.selected,
+        "mixture": outcome.mixture,
+        "seconds": outcome.seconds,
+        "iterations": outcome.iterations,
+    });
+    std::fs::write(out.join("experiment.json"), serde_json::to_vec_pretty(&record)?)?;
+    let series = vec![(
+        format!("{} {}", outcome.method.name(), outcome.task),
+        outcome.iterations.iter().map(|i| (i.index as f64, i.t)).collect(),
+    )];
+    std::fs::write(out.join("t-per-iteration.svg"), crate::svg::line_chart("t per IRL iteration", "iteration", "t", &series))?;
+    eprintln!(
+        "trained {} on {} in {:.0} s; policy from iteration {} in {}",
+        outcome.method.name(),
+        outcome.task,
+        outcome.seconds,
+        outcome.selected,
+        out.display()
+    );
+    Ok(())
+}
+
+fn load_config(path: &Path) -> Result<abs_core::experiment::ExperimentConfig> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let extension = path.extension().and_then(|e| e.to_str()).unwrap_or("");
+    match extension {
+        "json" => serde_json::from_str(&text).with_context(|| format!("{} is not a valid experiment config", path.display())),
+        "toml" => toml::from_str(&text).with_context(|| format!("{} is not a valid experiment config", path.display())),
+        other => bail!("unsupported config format {other:?}: expected .toml or .json"),
+    }
+}
+
+/// `abs evaluate`: fly one test case with a saved policy and print its metrics.
+pub fn evaluate(policy_path: &Path, task: Task, sequence: Option<&str>, seed: u64, as_json: bool) -> Result<()> {
+    use abs_core::evaluation::{TestCase, evaluation_seed, run_case};
+    let bytes = std::fs::read(policy_path).with_context(|| format!("cannot read {}", policy_path.display()))?;
+    let policy = abs_core::policy::Policy::from_safetensors(&bytes)
+        .with_context(|| format!("{} is not a valid policy file", policy_path.display()))?;
+    if policy.task != task {
+        bail!("the policy flies {}, but --task is {task}", policy.task);
+    }
+    let sequence = match sequence {
+        Some(text) => {
+            let numbers = text
+                .split(',')
+                .map(|part| part.trim().parse::<u8>().map_err(|_| anyhow::anyhow!("--sequence {text:?}: pattern numbers 1-4, comma-separated")))
+                .collect::<Result<Vec<u8>>>()?;
+            abs_core::sim::scenario::parse_sequence(&numbers)?;
+            if task != Task::Combined {
+                bail!("--sequence applies to the combined task only");
+            }
+            Some([numbers[0], numbers[1], numbers[2], numbers[3]])
+        }
+        None => None,
+    };
+    let case = TestCase { seed: evaluation_seed(seed), sequence };
+    let mut actor = abs_core::policy::Actor::new(policy);
+    let result = run_case(task, WorldConfig::default(), &case, &mut |reading| actor.act(reading))?;
+    let value = json!({
+        "distance_error": result.distance_error,
+        "radius_error": result.radius_error,
+        "in_view_rate": result.in_view_rate,
+        "steps": result.steps,
+    });
+    if as_json {
+        return print_json_line(&value);
+    }
+    let mut out = std::io::stdout().lock();
+    writeln!(out, "distance error {:.2} ± {:.2} px", result.distance_error.mean, result.distance_error.std)?;
+    writeln!(out, "radius error   {:.2} ± {:.2} px²", result.radius_error.mean, result.radius_error.std)?;
+    writeln!(out, "all in view    {:.2}% of {} steps", result.in_view_rate * 100.0, result.steps)?;
+    Ok(())
+}
+

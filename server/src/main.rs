@@ -6,7 +6,10 @@ use std::process::ExitCode;
 use abs_core::Task;
 use clap::{Args, Parser, Subcommand};
 
+mod bundled;
 mod commands;
+mod reproduce;
+mod svg;
 
 /// Apprenticeship Bootstrapping: learn to fly a UAV over three UGVs from demonstrations of
 /// simpler tasks.
@@ -22,6 +25,12 @@ enum Command {
     /// Make, inspect and convert demonstration sets.
     #[command(subcommand)]
     Demo(DemoCommand),
+    /// Learn one policy from demonstration files (abs, irl or bc).
+    Train(TrainArgs),
+    /// Fly one test case with a saved policy and print its metrics.
+    Evaluate(EvaluateArgs),
+    /// The paper's whole protocol on the bundled data: Tables II and III, policies and plots.
+    Reproduce(ReproduceArgs),
     /// Throughput benchmarks, printed as JSON lines.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -80,6 +89,70 @@ struct ConvertArgs {
     task: Option<Task>,
 }
 
+#[derive(Debug, Args)]
+struct TrainArgs {
+    /// abs (sub-task demonstrations, combined task), irl or bc (demonstrations of the task).
+    #[arg(long)]
+    method: MethodArg,
+    /// The task to learn.
+    #[arg(long)]
+    task: Task,
+    /// Demonstration files (.json; CSV and NPZ need `abs demo convert` to JSON first).
+    #[arg(long, num_args = 1.., required = true)]
+    demos: Vec<PathBuf>,
+    /// Experiment settings (TOML or JSON); unset fields take the paper's defaults.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Seed of the run.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Output directory: policy.safetensors, experiment.json, t-per-iteration.svg.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum MethodArg {
+    Abs,
+    Irl,
+    Bc,
+}
+
+#[derive(Debug, Args)]
+struct EvaluateArgs {
+    /// A policy file written by `abs train` or `abs reproduce`.
+    #[arg(long)]
+    policy: PathBuf,
+    /// The task (must be the policy's).
+    #[arg(long)]
+    task: Task,
+    /// Combined only: the four patterns, e.g. 1,2,3,4 (default: drawn from the seed).
+    #[arg(long)]
+    sequence: Option<String>,
+    /// The test case's seed (in the evaluation seed space, never a training seed).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Args)]
+struct ReproduceArgs {
+    /// The shortened protocol (a few minutes) instead of the paper's.
+    #[arg(long)]
+    quick: bool,
+    /// Output directory.
+    #[arg(long, default_value = "reproduce")]
+    out: PathBuf,
+    /// Seed of the protocol.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Runs in parallel (default: one per core).
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
 #[derive(Debug, Subcommand)]
 enum BenchCommand {
     /// Environment steps per second on one thread, physics included, one line per task.
@@ -113,6 +186,28 @@ fn main() -> ExitCode {
         }
         Command::Demo(DemoCommand::Convert(args)) => {
             commands::demo_convert(&args.input, &args.output, args.task)
+        }
+        Command::Train(args) => {
+            let method = match args.method {
+                MethodArg::Abs => abs_core::experiment::Method::Abs,
+                MethodArg::Irl => abs_core::experiment::Method::Irl,
+                MethodArg::Bc => abs_core::experiment::Method::Bc,
+            };
+            commands::train(method, args.task, &args.demos, args.config.as_deref(), args.seed, &args.out)
+        }
+        Command::Evaluate(args) => {
+            commands::evaluate(&args.policy, args.task, args.sequence.as_deref(), args.seed, args.json)
+        }
+        Command::Reproduce(args) => {
+            let protocol = if args.quick {
+                reproduce::Protocol::quick(args.seed)
+            } else {
+                reproduce::Protocol::full(args.seed)
+            };
+            let threads = args
+                .threads
+                .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            reproduce::reproduce(protocol, &args.out, threads)
         }
         Command::Bench(BenchCommand::Sim { steps, repeats }) => commands::bench_sim(steps, repeats),
         Command::Bench(BenchCommand::Learner { updates, repeats }) => {

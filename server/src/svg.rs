@@ -1,0 +1,263 @@
+//! A small SVG writer for the report's plots: line charts, error bars and the paper's Fig. 5
+//! circles. Text only; no fonts or rendering libraries needed.
+
+use std::fmt::Write;
+
+/// Colours for series, in order.
+pub const PALETTE: [&str; 8] =
+    ["#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf"];
+
+fn escape(text: &str) -> String {
+    text.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
+}
+
+/// A plot area with linear axes.
+struct Frame {
+    width: f64,
+    height: f64,
+    left: f64,
+    right: f64,
+    top: f64,
+    bottom: f64,
+    x_range: (f64, f64),
+    y_range: (f64, f64),
+}
+
+impl Frame {
+    fn x(&self, value: f64) -> f64 {
+        let (low, high) = self.x_range;
+        self.left + (value - low) / (high - low).max(1e-12) * (self.width - self.left - self.right)
+    }
+
+    fn y(&self, value: f64) -> f64 {
+        let (low, high) = self.y_range;
+        self.height - self.bottom - (value - low) / (high - low).max(1e-12) * (self.height - self.top - self.bottom)
+    }
+
+    fn axes(&self, out: &mut String, title: &str, x_label: &str, y_label: &str) {
+        let (x0, x1) = (self.left, self.width - self.right);
+        let (y0, y1) = (self.height - self.bottom, self.top);
+        let _ = write!(
+            out,
+            r##"<text x="{:.1}" y="18" font-size="14" text-anchor="middle" font-family="sans-serif">{}</text>"##,
+            self.width / 2.0,
+            escape(title)
+        );
+        let _ = write!(out, r##"<line x1="{x0:.1}" y1="{y0:.1}" x2="{x1:.1}" y2="{y0:.1}" stroke="#333"/>"##);
+        let _ = write!(out, r##"<line x1="{x0:.1}" y1="{y0:.1}" x2="{x0:.1}" y2="{y1:.1}" stroke="#333"/>"##);
+        for tick in 0..=4 {
+            let fraction = tick as f64 / 4.0;
+            let xv = self.x_range.0 + fraction * (self.x_range.1 - self.x_range.0);
+            let yv = self.y_range.0 + fraction * (self.y_range.1 - self.y_range.0);
+            let _ = write!(
+                out,
+                r##"<text x="{:.1}" y="{:.1}" font-size="10" text-anchor="middle" font-family="sans-serif">{}</text>"##,
+                self.x(xv),
+                y0 + 14.0,
+                format_tick(xv)
+            );
+            let _ = write!(
+                out,
+                r##"<text x="{:.1}" y="{:.1}" font-size="10" text-anchor="end" font-family="sans-serif">{}</text>"##,
+                x0 - 4.0,
+                self.y(yv) + 3.0,
+                format_tick(yv)
+            );
+        }
+        let _ = write!(
+            out,
+            r##"<text x="{:.1}" y="{:.1}" font-size="11" text-anchor="middle" font-family="sans-serif">{}</text>"##,
+            (x0 + x1) / 2.0,
+            self.height - 6.0,
+            escape(x_label)
+        );
+        let _ = write!(
+            out,
+            r##"<text x="14" y="{:.1}" font-size="11" text-anchor="middle" font-family="sans-serif" transform="rotate(-90 14 {:.1})">{}</text>"##,
+            (y0 + y1) / 2.0,
+            (y0 + y1) / 2.0,
+            escape(y_label)
+        );
+    }
+}
+
+fn format_tick(value: f64) -> String {
+    if value.abs() >= 100.0 || value == value.round() {
+        format!("{value:.0}")
+    } else {
+        format!("{value:.2}")
+    }
+}
+
+fn document(width: f64, height: f64, body: &str) -> String {
+    format!(
+        r##"<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" viewBox="0 0 {width} {height}"><rect width="100%" height="100%" fill="white"/>{body}</svg>"##
+    )
+}
+
+/// A line chart of named series of (x, y) points.
+pub fn line_chart(title: &str, x_label: &str, y_label: &str, series: &[(String, Vec<(f64, f64)>)]) -> String {
+    let points = series.iter().flat_map(|(_, points)| points.iter());
+    let (mut x_low, mut x_high, mut y_low, mut y_high) = (f64::INFINITY, f64::NEG_INFINITY, 0.0f64, f64::NEG_INFINITY);
+    for (x, y) in points {
+        x_low = x_low.min(*x);
+        x_high = x_high.max(*x);
+        y_low = y_low.min(*y);
+        y_high = y_high.max(*y);
+    }
+    if !x_low.is_finite() {
+        (x_low, x_high, y_high) = (0.0, 1.0, 1.0);
+    }
+    let frame = Frame {
+        width: 720.0,
+        height: 400.0,
+        left: 60.0,
+        right: 170.0,
+        top: 30.0,
+        bottom: 40.0,
+        x_range: (x_low, x_high.max(x_low + 1.0)),
+        y_range: (y_low, y_high.max(y_low + 1e-9) * 1.05),
+    };
+    let mut body = String::new();
+    frame.axes(&mut body, title, x_label, y_label);
+    for (index, (name, points)) in series.iter().enumerate() {
+        let colour = PALETTE[index % PALETTE.len()];
+        let path: Vec<String> = points.iter().map(|(x, y)| format!("{:.1},{:.1}", frame.x(*x), frame.y(*y))).collect();
+        let _ = write!(body, r##"<polyline fill="none" stroke="{colour}" stroke-width="1.5" points="{}"/>"##, path.join(" "));
+        let legend_y = frame.top + 16.0 * index as f64 + 10.0;
+        let legend_x = frame.width - frame.right + 12.0;
+        let _ = write!(
+            body,
+            r##"<line x1="{legend_x:.1}" y1="{legend_y:.1}" x2="{:.1}" y2="{legend_y:.1}" stroke="{colour}" stroke-width="3"/><text x="{:.1}" y="{:.1}" font-size="11" font-family="sans-serif">{}</text>"##,
+            legend_x + 18.0,
+            legend_x + 24.0,
+            legend_y + 4.0,
+            escape(name)
+        );
+    }
+    document(frame.width, frame.height, &body)
+}
+
+/// Bars with ±σ error bars, one group per category, one bar per series.
+pub fn error_bars(title: &str, y_label: &str, categories: &[String], series: &[(String, Vec<(f64, f64)>)]) -> String {
+    let y_high = series
+        .iter()
+        .flat_map(|(_, values)| values.iter().map(|(mean, std)| mean + std))
+        .fold(1e-9, f64::max);
+    let frame = Frame {
+        width: 720.0,
+        height: 360.0,
+        left: 60.0,
+        right: 170.0,
+        top: 30.0,
+        bottom: 40.0,
+        x_range: (0.0, categories.len().max(1) as f64),
+        y_range: (0.0, y_high * 1.1),
+    };
+    let mut body = String::new();
+    let _ = write!(
+        body,
+        r##"<text x="{:.1}" y="18" font-size="14" text-anchor="middle" font-family="sans-serif">{}</text>"##,
+        frame.width / 2.0,
+        escape(title)
+    );
+    let base = frame.y(0.0);
+    let _ = write!(body, r##"<line x1="{:.1}" y1="{base:.1}" x2="{:.1}" y2="{base:.1}" stroke="#333"/>"##, frame.left, frame.width - frame.right);
+    let group_width = frame.x(1.0) - frame.x(0.0);
+    let bar_width = group_width * 0.8 / series.len().max(1) as f64;
+    for (category_index, category) in categories.iter().enumerate() {
+        let _ = write!(
+            body,
+            r##"<text x="{:.1}" y="{:.1}" font-size="11" text-anchor="middle" font-family="sans-serif">{}</text>"##,
+            frame.x(category_index as f64 + 0.5),
+            base + 16.0,
+            escape(category)
+        );
+        for (series_index, (_, values)) in series.iter().enumerate() {
+            let Some(&(mean, std)) = values.get(category_index) else { continue };
+            if !mean.is_finite() {
+                continue;
+            }
+            let colour = PALETTE[series_index % PALETTE.len()];
+            let x = frame.x(category_index as f64) + group_width * 0.1 + bar_width * series_index as f64;
+            let top = frame.y(mean);
+            let _ = write!(body, r##"<rect x="{x:.1}" y="{top:.1}" width="{:.1}" height="{:.1}" fill="{colour}" opacity="0.8"/>"##, bar_width * 0.9, (base - top).max(0.0));
+            let centre = x + bar_width * 0.45;
+            let (high, low) = (frame.y(mean + std), frame.y((mean - std).max(0.0)));
+            let _ = write!(body, r##"<line x1="{centre:.1}" y1="{high:.1}" x2="{centre:.1}" y2="{low:.1}" stroke="#000"/>"##);
+        }
+    }
+    for (index, (name, _)) in series.iter().enumerate() {
+        let colour = PALETTE[index % PALETTE.len()];
+        let y = frame.top + 16.0 * index as f64 + 10.0;
+        let x = frame.width - frame.right + 12.0;
+        let _ = write!(
+            body,
+            r##"<rect x="{x:.1}" y="{:.1}" width="12" height="10" fill="{colour}"/><text x="{:.1}" y="{:.1}" font-size="11" font-family="sans-serif">{}</text>"##,
+            y - 6.0,
+            x + 18.0,
+            y + 4.0,
+            escape(name)
+        );
+    }
+    let _ = write!(
+        body,
+        r##"<text x="14" y="{:.1}" font-size="11" text-anchor="middle" font-family="sans-serif" transform="rotate(-90 14 {:.1})">{}</text>"##,
+        frame.height / 2.0,
+        frame.height / 2.0,
+        escape(y_label)
+    );
+    document(frame.width, frame.height, &body)
+}
+
+/// One panel per agent: the camera image with the ideal circle (image centre, `ra_i`) and the
+/// actual circle (UGV centre of mass, `ra_a`) drawn every few steps, darker as time goes on.
+pub struct CirclePanel {
+    /// The agent's name.
+    pub name: String,
+    /// Per step: (ugv_x, ugv_y, ra_a, ra_i).
+    pub circles: Vec<(f64, f64, f64, f64)>,
+}
+
+/// The paper's Fig. 5: ideal vs actual circles over time, panels side by side.
+pub fn circles(title: &str, image: (f64, f64), panels: &[CirclePanel], every: usize) -> String {
+    let scale = 0.5;
+    let (panel_width, panel_height) = (image.0 * scale, image.1 * scale);
+    let gap = 16.0;
+    let width = panels.len().max(1) as f64 * (panel_width + gap) + gap;
+    let height = panel_height + 70.0;
+    let mut body = String::new();
+    let _ = write!(body, r##"<text x="{:.1}" y="18" font-size="14" text-anchor="middle" font-family="sans-serif">{}</text>"##, width / 2.0, escape(title));
+    for (index, panel) in panels.iter().enumerate() {
+        let left = gap + index as f64 * (panel_width + gap);
+        let top = 40.0;
+        let _ = write!(body, r##"<rect x="{left:.1}" y="{top:.1}" width="{panel_width:.1}" height="{panel_height:.1}" fill="#f4f4f4" stroke="#999"/>"##);
+        let _ = write!(body, r##"<text x="{:.1}" y="{:.1}" font-size="12" text-anchor="middle" font-family="sans-serif">{}</text>"##, left + panel_width / 2.0, top - 6.0, escape(&panel.name));
+        let steps = panel.circles.len().max(1);
+        if let Some(&(_, _, _, ideal)) = panel.circles.first() {
+            let _ = write!(
+                body,
+                r##"<circle cx="{:.1}" cy="{:.1}" r="{:.1}" fill="none" stroke="#2ca02c" stroke-width="2" stroke-dasharray="4 2"/>"##,
+                left + image.0 / 2.0 * scale,
+                top + image.1 / 2.0 * scale,
+                ideal * scale
+            );
+        }
+        for (step, &(x, y, radius, _)) in panel.circles.iter().enumerate().step_by(every.max(1)) {
+            let opacity = 0.15 + 0.85 * step as f64 / steps as f64;
+            let _ = write!(
+                body,
+                r##"<circle cx="{:.1}" cy="{:.1}" r="{:.1}" fill="none" stroke="#d62728" stroke-opacity="{opacity:.2}"/>"##,
+                left + x.clamp(0.0, image.0) * scale,
+                top + y.clamp(0.0, image.1) * scale,
+                radius * scale
+            );
+        }
+    }
+    let _ = write!(
+        body,
+        r##"<text x="{gap:.1}" y="{:.1}" font-size="11" font-family="sans-serif">green dashed: ideal circle (image centre, ra_i); red: actual circle (UGV centre of mass, ra_a), every {every} steps, darker later</text>"##,
+        height - 10.0
+    );
+    document(width, height, &body)
+}
