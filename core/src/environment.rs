@@ -45,7 +45,9 @@ impl Normalisation {
 
     /// Normalise `state` into `out`.
     pub fn apply(&self, state: &[f64], out: &mut [f32]) {
-        for (((o, x), offset), scale) in out.iter_mut().zip(state).zip(&self.offset).zip(&self.scale) {
+        for (((o, x), offset), scale) in
+            out.iter_mut().zip(state).zip(&self.offset).zip(&self.scale)
+        {
             *o = (*x as f32 - offset) / scale;
         }
     }
@@ -80,7 +82,12 @@ pub struct LearningEnv {
 
 impl LearningEnv {
     /// An environment for `task`.
-    pub fn new(task: Task, world_config: WorldConfig, map: FeatureMap, discount: f64) -> LearningEnv {
+    pub fn new(
+        task: Task,
+        world_config: WorldConfig,
+        map: FeatureMap,
+        discount: f64,
+    ) -> LearningEnv {
         let width = task.state_width();
         LearningEnv {
             task,
@@ -118,7 +125,11 @@ impl LearningEnv {
     }
 
     /// Start an episode; returns the normalised state.
-    pub fn reset(&mut self, seed: u64, choice: ScenarioChoice) -> Result<&[f32], crate::sim::scenario::Error> {
+    pub fn reset(
+        &mut self,
+        seed: u64,
+        choice: ScenarioChoice,
+    ) -> Result<&[f32], crate::sim::scenario::Error> {
         let reading = self.world.reset_with(seed, choice)?;
         self.lost = false;
         self.absorb(&reading);

@@ -39,7 +39,9 @@ impl TestCase {
     /// The scenario choice for this case.
     pub fn choice(&self, task: Task) -> Result<ScenarioChoice, scenario::Error> {
         match (self.sequence, task) {
-            (Some(numbers), Task::Combined) => Ok(ScenarioChoice::Sequence(scenario::parse_sequence(&numbers)?)),
+            (Some(numbers), Task::Combined) => {
+                Ok(ScenarioChoice::Sequence(scenario::parse_sequence(&numbers)?))
+            }
             (Some(_), other) => Err(scenario::Error::NotCombined(other)),
             (None, _) => Ok(ScenarioChoice::Random),
         }
@@ -143,7 +145,11 @@ pub fn run_case(
 }
 
 /// The demonstrator as an agent, seeded per case from the case seed.
-pub fn demonstrator_agent(task: Task, world_config: &WorldConfig, case: &TestCase) -> impl FnMut(&CameraReading) -> usize {
+pub fn demonstrator_agent(
+    task: Task,
+    world_config: &WorldConfig,
+    case: &TestCase,
+) -> impl FnMut(&CameraReading) -> usize {
     let mut pilot = Demonstrator::new(
         task,
         DemonstratorConfig::default(),
@@ -170,7 +176,12 @@ pub fn summarise(cases: &[CaseResult]) -> AgentSummary {
     for case in cases {
         for point in &case.trajectory {
             accumulator.push(&StepMetrics {
-                distance_error: crate::metrics::distance_error(point.cx, point.cy, point.ugv_x, point.ugv_y),
+                distance_error: crate::metrics::distance_error(
+                    point.cx,
+                    point.cy,
+                    point.ugv_x,
+                    point.ugv_y,
+                ),
                 radius_error: crate::metrics::radius_error(point.ra_i, point.ra_a),
                 all_in_view: point.in_view,
             });
@@ -231,7 +242,9 @@ pub fn regularized_incomplete_beta(a: f64, b: f64, x: f64) -> f64 {
     if x >= 1.0 {
         return 1.0;
     }
-    let ln_front = ln_gamma(a + b) - ln_gamma(a) - ln_gamma(b) + a * crate::math::ln(x) + b * crate::math::ln(1.0 - x);
+    let ln_front = ln_gamma(a + b) - ln_gamma(a) - ln_gamma(b)
+        + a * crate::math::ln(x)
+        + b * crate::math::ln(1.0 - x);
     let front = crate::math::exp(ln_front);
     if x < (a + 1.0) / (a + b + 2.0) {
         front * beta_continued_fraction(a, b, x) / a
@@ -296,7 +309,8 @@ pub fn ln_gamma(x: f64) -> f64 {
         sum += coefficient / (x + index as f64);
     }
     let t = x + 7.5;
-    0.5 * crate::math::ln(2.0 * std::f64::consts::PI) + (x + 0.5) * crate::math::ln(t) - t + crate::math::ln(sum)
+    0.5 * crate::math::ln(2.0 * std::f64::consts::PI) + (x + 0.5) * crate::math::ln(t) - t
+        + crate::math::ln(sum)
 }
 
 /// The training world seed of stream `index` of `seed`.

@@ -112,9 +112,10 @@ impl ExperimentConfig {
     /// Fill every unset field with the default for `task` (SPEC §7–8).
     pub fn resolve(&self, task: Task) -> ResolvedConfig {
         let primitive = task != Task::Combined;
-        let hidden = self.hidden.clone().unwrap_or_else(|| {
-            if primitive { vec![100, 50] } else { vec![300, 300] }
-        });
+        let hidden = self
+            .hidden
+            .clone()
+            .unwrap_or_else(|| if primitive { vec![100, 50] } else { vec![300, 300] });
         let dqn_episodes = self.dqn_episodes.unwrap_or(100);
         let mut dqn = self.dqn.clone().unwrap_or_default();
         dqn.hidden.clone_from(&hidden);
@@ -279,13 +280,19 @@ fn network_sizes(task: Task, hidden: &[usize]) -> Vec<usize> {
 
 fn validate(config: &ResolvedConfig) -> Result<(), Error> {
     if config.hidden.is_empty() || config.hidden.contains(&0) {
-        return Err(Error::Config(format!("hidden layers must be positive, got {:?}", config.hidden)));
+        return Err(Error::Config(format!(
+            "hidden layers must be positive, got {:?}",
+            config.hidden
+        )));
     }
     if config.dqn.batch_size == 0 || config.dqn.replay_capacity < config.dqn.batch_size {
         return Err(Error::Config("the replay memory must hold at least one batch".into()));
     }
     if !(0.0..1.0).contains(&config.dqn.discount) {
-        return Err(Error::Config(format!("discount must be in [0, 1), got {}", config.dqn.discount)));
+        return Err(Error::Config(format!(
+            "discount must be in [0, 1), got {}",
+            config.dqn.discount
+        )));
     }
     Ok(())
 }
@@ -350,7 +357,12 @@ pub fn run(
         seconds: iteration_start.elapsed().as_secs_f64(),
     }];
     let mut networks = vec![dqn.network().clone()];
-    progress(&Progress { iteration: 0, iterations: config.irl_iterations, t: projection.margin, elapsed: started.elapsed().as_secs_f64() });
+    progress(&Progress {
+        iteration: 0,
+        iterations: config.irl_iterations,
+        t: projection.margin,
+        elapsed: started.elapsed().as_secs_f64(),
+    });
 
     for index in 1..=config.irl_iterations {
         if projection.margin <= config.epsilon {
@@ -367,7 +379,8 @@ pub fn run(
         // trains in place; more train on copies.
         let mut train_candidate = |trial: &mut Dqn, candidate: usize| {
             let mut trial_epsilon = epsilon;
-            let mut trial_rng = Rng::new(derive_seed(seed, ((index as u64) << 16) | candidate as u64));
+            let mut trial_rng =
+                Rng::new(derive_seed(seed, ((index as u64) << 16) | candidate as u64));
             let curve = train_dqn(
                 trial,
                 &mut env,
@@ -425,12 +438,17 @@ pub fn run(
     }
 
     // Select among the learned policies (π⁽⁰⁾ is random and never deployed).
-    let learned: Vec<Vec<f64>> = iterations.iter().skip(1).map(|record| record.mu.clone()).collect();
+    let learned: Vec<Vec<f64>> =
+        iterations.iter().skip(1).map(|record| record.mu.clone()).collect();
     let (selected, mixture) = match config.selection {
         Selection::Closest => (irl::closest(&expert, &learned).map_or(0, |i| i + 1), None),
         Selection::Mixture => {
             let lambda = irl::mixture(&expert, &learned);
-            let largest = lambda.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).map_or(0, |(i, _)| i + 1);
+            let largest = lambda
+                .iter()
+                .enumerate()
+                .max_by(|a, b| a.1.total_cmp(b.1))
+                .map_or(0, |(i, _)| i + 1);
             let mut full = vec![0.0];
             full.extend(lambda);
             (largest, Some(full))
@@ -461,7 +479,12 @@ pub fn run(
 
 /// Behavioural cloning: the same network, trained with softmax cross-entropy to predict the
 /// demonstrated actions from the normalised states.
-pub fn behavioural_cloning(task: Task, sets: &[&DemonstrationSet], config: &ResolvedConfig, seed: u64) -> Policy {
+pub fn behavioural_cloning(
+    task: Task,
+    sets: &[&DemonstrationSet],
+    config: &ResolvedConfig,
+    seed: u64,
+) -> Policy {
     let normalisation = Normalisation::for_task(task, &config.world);
     let width = task.state_width();
     let actions = task.action_count();
@@ -487,7 +510,12 @@ pub fn behavioural_cloning(task: Task, sets: &[&DemonstrationSet], config: &Reso
     let mut gradient = vec![0.0f32; batch * actions];
     let samples = labels.len();
     if samples == 0 {
-        return Policy { task, network, normalisation, provenance: serde_json::json!({"method": "bc"}) };
+        return Policy {
+            task,
+            network,
+            normalisation,
+            provenance: serde_json::json!({"method": "bc"}),
+        };
     }
     let mut order: Vec<usize> = (0..samples).collect();
     for _ in 0..config.bc_epochs {
@@ -511,7 +539,12 @@ pub fn behavioural_cloning(task: Task, sets: &[&DemonstrationSet], config: &Reso
                     gradient[slot * actions + action] = (probability - target) / rows as f32;
                 }
             }
-            network.backward(&batch_inputs[..rows * width], rows, &gradient[..rows * actions], &mut workspace);
+            network.backward(
+                &batch_inputs[..rows * width],
+                rows,
+                &gradient[..rows * actions],
+                &mut workspace,
+            );
             optimiser.step(&mut network, &workspace.gradient);
         }
     }

@@ -157,15 +157,18 @@ impl FeatureMap {
                 Block::Distance => {
                     let bins = self.config.distance_bins;
                     let reach = self.config.distance_range;
-                    let dx = (value(StateVariable::UgvX) - value(StateVariable::Cx)) / self.half_height;
-                    let dy = (value(StateVariable::UgvY) - value(StateVariable::Cy)) / self.half_height;
+                    let dx =
+                        (value(StateVariable::UgvX) - value(StateVariable::Cx)) / self.half_height;
+                    let dy =
+                        (value(StateVariable::UgvY) - value(StateVariable::Cy)) / self.half_height;
                     let cell = Self::bin(dy, reach, bins) * bins + Self::bin(dx, reach, bins);
                     out[range.start + cell] = 1.0;
                 }
                 Block::Radius => {
                     let ideal = value(StateVariable::RadiusIdeal).max(1e-9);
                     let relative = (value(StateVariable::RadiusActual) - ideal) / ideal;
-                    let bin = Self::bin(relative, self.config.radius_range, self.config.radius_bins);
+                    let bin =
+                        Self::bin(relative, self.config.radius_range, self.config.radius_bins);
                     out[range.start + bin] = 1.0;
                 }
             }

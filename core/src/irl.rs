@@ -24,7 +24,12 @@ pub struct TrajectoryFeatures {
 impl TrajectoryFeatures {
     /// An empty sum over φ of `dimension` entries.
     pub fn new(dimension: usize, discount: f64) -> TrajectoryFeatures {
-        TrajectoryFeatures { discount, weight: 1.0, sum: vec![0.0; dimension], scratch: vec![0.0; dimension] }
+        TrajectoryFeatures {
+            discount,
+            weight: 1.0,
+            sum: vec![0.0; dimension],
+            scratch: vec![0.0; dimension],
+        }
     }
 
     /// Start again.
@@ -166,7 +171,9 @@ impl Fusion {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum FusionError {
     /// No sub-task owns a block of the composite task.
-    #[error("no sub-task demonstration owns the {0} block: ABS needs fixed-altitude and climb or descend demonstrations")]
+    #[error(
+        "no sub-task demonstration owns the {0} block: ABS needs fixed-altitude and climb or descend demonstrations"
+    )]
     UncoveredBlock(&'static str),
     /// A combined-task set given as a sub-task.
     #[error("ABS fuses sub-task demonstrations (fixed-altitude, climb, descend), not {0}")]
@@ -213,7 +220,8 @@ pub fn fuse(
                         continue;
                     }
                     for index in range.clone() {
-                        fused[index] += owner.mean[index] / mass * target_mass / owners.len() as f64;
+                        fused[index] +=
+                            owner.mean[index] / mass * target_mass / owners.len() as f64;
                     }
                 }
             }
@@ -335,7 +343,8 @@ pub fn mixture(expert: &[f64], candidates: &[Vec<f64>]) -> Vec<f64> {
         if dd <= 1e-18 {
             break;
         }
-        let step = (-direction.iter().zip(&residual).map(|(d, r)| d * r).sum::<f64>() / dd).clamp(0.0, 1.0);
+        let step = (-direction.iter().zip(&residual).map(|(d, r)| d * r).sum::<f64>() / dd)
+            .clamp(0.0, 1.0);
         if step <= 1e-12 {
             break;
         }
@@ -395,7 +404,11 @@ mod tests {
         climb[radius.start + 4] = 70.0;
         let mut descend = vec![0.0; dimension];
         descend[radius.start + 5] = 70.0;
-        let expectation = |mean: Vec<f64>| FeatureExpectation { std: vec![0.0; mean.len()], mean, trajectories: 1 };
+        let expectation = |mean: Vec<f64>| FeatureExpectation {
+            std: vec![0.0; mean.len()],
+            mean,
+            trajectories: 1,
+        };
         let parts = vec![
             (Task::FixedAltitude, expectation(fixed)),
             (Task::Climb, expectation(climb)),

@@ -69,8 +69,16 @@ impl Policy {
             ));
         }
         let width = self.normalisation.offset.len();
-        buffers.push(("normalisation.offset".into(), vec![width], f32_bytes(&self.normalisation.offset)));
-        buffers.push(("normalisation.scale".into(), vec![width], f32_bytes(&self.normalisation.scale)));
+        buffers.push((
+            "normalisation.offset".into(),
+            vec![width],
+            f32_bytes(&self.normalisation.offset),
+        ));
+        buffers.push((
+            "normalisation.scale".into(),
+            vec![width],
+            f32_bytes(&self.normalisation.scale),
+        ));
         let views = buffers
             .iter()
             .map(|(name, shape, bytes)| {
@@ -91,23 +99,28 @@ impl Policy {
             ("activation".to_owned(), "relu".to_owned()),
             ("provenance".to_owned(), self.provenance.to_string()),
         ]);
-        safetensors::serialize(views, Some(metadata)).map_err(|error| Error::Format(error.to_string()))
+        safetensors::serialize(views, Some(metadata))
+            .map_err(|error| Error::Format(error.to_string()))
     }
 
     /// Read a policy written by [`Policy::to_safetensors`] (or by anyone following its names).
     pub fn from_safetensors(bytes: &[u8]) -> Result<Policy, Error> {
-        let tensors = SafeTensors::deserialize(bytes).map_err(|error| Error::Format(error.to_string()))?;
+        let tensors =
+            SafeTensors::deserialize(bytes).map_err(|error| Error::Format(error.to_string()))?;
         let (_, metadata) =
             SafeTensors::read_metadata(bytes).map_err(|error| Error::Format(error.to_string()))?;
         let metadata = metadata.metadata().clone().unwrap_or_default();
         let entry = |key: &str| -> Result<&String, Error> {
             metadata.get(key).ok_or_else(|| Error::Content(format!("no {key} in the metadata")))
         };
-        let task: Task = entry("task")?.parse().map_err(|error: crate::task::UnknownTask| Error::Content(error.to_string()))?;
+        let task: Task = entry("task")?
+            .parse()
+            .map_err(|error: crate::task::UnknownTask| Error::Content(error.to_string()))?;
         let sizes: Vec<usize> = serde_json::from_str(entry("layer_sizes")?)
             .map_err(|error| Error::Content(format!("layer_sizes: {error}")))?;
         let read = |name: &str, shape: &[usize]| -> Result<Vec<f32>, Error> {
-            let view = tensors.tensor(name).map_err(|_| Error::Content(format!("no tensor {name}")))?;
+            let view =
+                tensors.tensor(name).map_err(|_| Error::Content(format!("no tensor {name}")))?;
             if view.dtype() != Dtype::F32 || view.shape() != shape {
                 return Err(Error::Content(format!(
                     "tensor {name} is {:?} {:?}, expected F32 {shape:?}",
@@ -115,10 +128,19 @@ impl Policy {
                     view.shape()
                 )));
             }
-            Ok(view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
+            Ok(view
+                .data()
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect())
         };
-        if sizes.len() < 2 || sizes[0] != task.state_width() || sizes[sizes.len() - 1] != task.action_count() {
-            return Err(Error::Content(format!("layer_sizes {sizes:?} do not fit the {task} task")));
+        if sizes.len() < 2
+            || sizes[0] != task.state_width()
+            || sizes[sizes.len() - 1] != task.action_count()
+        {
+            return Err(Error::Content(format!(
+                "layer_sizes {sizes:?} do not fit the {task} task"
+            )));
         }
         let mut parameters = Vec::new();
         for (index, pair) in sizes.windows(2).enumerate() {
@@ -153,7 +175,12 @@ impl Actor {
     /// An actor for `policy`.
     pub fn new(policy: Policy) -> Actor {
         let width = policy.task.state_width();
-        Actor { workspace: Workspace::new(&policy.network, 1), raw: vec![0.0; width], input: vec![0.0; width], policy }
+        Actor {
+            workspace: Workspace::new(&policy.network, 1),
+            raw: vec![0.0; width],
+            input: vec![0.0; width],
+            policy,
+        }
     }
 
     /// The policy.
@@ -204,7 +231,12 @@ mod tests {
 
     #[test]
     fn bad_policy_files_are_rejected() {
-        assert!(Policy::from_safetensors(b"nonsense").unwrap_err().to_string().starts_with("not a safetensors file"));
+        assert!(
+            Policy::from_safetensors(b"nonsense")
+                .unwrap_err()
+                .to_string()
+                .starts_with("not a safetensors file")
+        );
         let network = Mlp::new(&[2, 8, 3], &mut Rng::new(3));
         let policy = Policy {
             task: Task::Climb,

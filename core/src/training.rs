@@ -41,7 +41,7 @@ impl EpisodeSeeds {
 
     /// The world seed of Monte-Carlo rollout `rollout` of iteration `iteration`.
     pub fn rollout(&self, iteration: usize, rollout: usize) -> u64 {
-        training_stream(self.base ^ 0x4011_0u64, ((iteration as u64) << 32) | rollout as u64)
+        training_stream(self.base ^ 0x0004_0110_u64, ((iteration as u64) << 32) | rollout as u64)
     }
 }
 

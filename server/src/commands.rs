@@ -173,7 +173,13 @@ pub fn bench_learner(updates: usize, repeats: usize) -> Result<()> {
             state.iter_mut().for_each(|v| *v = rng.gaussian(0.0, 1.0) as f32);
             next.iter_mut().for_each(|v| *v = rng.gaussian(0.0, 1.0) as f32);
             let action = rng.below(sizes[3]);
-            dqn.observe_only(&state, action, rng.gaussian(0.0, 1.0) as f32, &next, rng.chance(0.05));
+            dqn.observe_only(
+                &state,
+                action,
+                rng.gaussian(0.0, 1.0) as f32,
+                &next,
+                rng.chance(0.05),
+            );
         }
         let mut run = |count: usize| -> f64 {
             let start = Instant::now();
@@ -218,7 +224,8 @@ pub fn train(
     out: &Path,
 ) -> Result<()> {
     use std::io::IsTerminal;
-    let sets: Vec<DemonstrationSet> = demos.iter().map(|path| read_file(path, None)).collect::<Result<_>>()?;
+    let sets: Vec<DemonstrationSet> =
+        demos.iter().map(|path| read_file(path, None)).collect::<Result<_>>()?;
     let config = match config {
         Some(path) => load_config(path)?,
         None => abs_core::experiment::ExperimentConfig::default(),
@@ -226,17 +233,22 @@ pub fn train(
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let references: Vec<&DemonstrationSet> = sets.iter().collect();
     let interactive = std::io::stderr().is_terminal();
-    let outcome = abs_core::experiment::run(method, task, &references, &config, seed, &mut |progress| {
-        let per_iteration = if progress.iteration > 0 { progress.elapsed / progress.iteration as f64 } else { 0.0 };
-        let eta = per_iteration * (progress.iterations - progress.iteration) as f64;
-        let filled = progress.iteration * 30 / progress.iterations.max(1);
-        let bar = format!("[{}{}]", "#".repeat(filled), " ".repeat(30 - filled));
-        let line = format!(
-            "{bar} iteration {}/{}  t = {:.3}  eta {:.0}s",
-            progress.iteration, progress.iterations, progress.t, eta
-        );
-        if interactive { eprint!("\r\x1b[2K{line}") } else { eprintln!("{line}") }
-    })?;
+    let outcome =
+        abs_core::experiment::run(method, task, &references, &config, seed, &mut |progress| {
+            let per_iteration = if progress.iteration > 0 {
+                progress.elapsed / progress.iteration as f64
+            } else {
+                0.0
+            };
+            let eta = per_iteration * (progress.iterations - progress.iteration) as f64;
+            let filled = progress.iteration * 30 / progress.iterations.max(1);
+            let bar = format!("[{}{}]", "#".repeat(filled), " ".repeat(30 - filled));
+            let line = format!(
+                "{bar} iteration {}/{}  t = {:.3}  eta {:.0}s",
+                progress.iteration, progress.iterations, progress.t, eta
+            );
+            if interactive { eprint!("\r\x1b[2K{line}") } else { eprintln!("{line}") }
+        })?;
     if interactive {
         eprintln!();
     }
@@ -257,7 +269,10 @@ pub fn train(
         format!("{} {}", outcome.method.name(), outcome.task),
         outcome.iterations.iter().map(|i| (i.index as f64, i.t)).collect(),
     )];
-    std::fs::write(out.join("t-per-iteration.svg"), crate::svg::line_chart("t per IRL iteration", "iteration", "t", &series))?;
+    std::fs::write(
+        out.join("t-per-iteration.svg"),
+        crate::svg::line_chart("t per IRL iteration", "iteration", "t", &series),
+    )?;
     eprintln!(
         "trained {} on {} in {:.0} s; policy from iteration {} in {}",
         outcome.method.name(),
@@ -270,19 +285,29 @@ pub fn train(
 }
 
 fn load_config(path: &Path) -> Result<abs_core::experiment::ExperimentConfig> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
     let extension = path.extension().and_then(|e| e.to_str()).unwrap_or("");
     match extension {
-        "json" => serde_json::from_str(&text).with_context(|| format!("{} is not a valid experiment config", path.display())),
-        "toml" => toml::from_str(&text).with_context(|| format!("{} is not a valid experiment config", path.display())),
+        "json" => serde_json::from_str(&text)
+            .with_context(|| format!("{} is not a valid experiment config", path.display())),
+        "toml" => toml::from_str(&text)
+            .with_context(|| format!("{} is not a valid experiment config", path.display())),
         other => bail!("unsupported config format {other:?}: expected .toml or .json"),
     }
 }
 
 /// `abs evaluate`: fly one test case with a saved policy and print its metrics.
-pub fn evaluate(policy_path: &Path, task: Task, sequence: Option<&str>, seed: u64, as_json: bool) -> Result<()> {
+pub fn evaluate(
+    policy_path: &Path,
+    task: Task,
+    sequence: Option<&str>,
+    seed: u64,
+    as_json: bool,
+) -> Result<()> {
     use abs_core::evaluation::{TestCase, evaluation_seed, run_case};
-    let bytes = std::fs::read(policy_path).with_context(|| format!("cannot read {}", policy_path.display()))?;
+    let bytes = std::fs::read(policy_path)
+        .with_context(|| format!("cannot read {}", policy_path.display()))?;
     let policy = abs_core::policy::Policy::from_safetensors(&bytes)
         .with_context(|| format!("{} is not a valid policy file", policy_path.display()))?;
     if policy.task != task {
@@ -292,7 +317,11 @@ pub fn evaluate(policy_path: &Path, task: Task, sequence: Option<&str>, seed: u6
         Some(text) => {
             let numbers = text
                 .split(',')
-                .map(|part| part.trim().parse::<u8>().map_err(|_| anyhow::anyhow!("--sequence {text:?}: pattern numbers 1-4, comma-separated")))
+                .map(|part| {
+                    part.trim().parse::<u8>().map_err(|_| {
+                        anyhow::anyhow!("--sequence {text:?}: pattern numbers 1-4, comma-separated")
+                    })
+                })
                 .collect::<Result<Vec<u8>>>()?;
             abs_core::sim::scenario::parse_sequence(&numbers)?;
             if task != Task::Combined {
@@ -315,9 +344,16 @@ pub fn evaluate(policy_path: &Path, task: Task, sequence: Option<&str>, seed: u6
         return print_json_line(&value);
     }
     let mut out = std::io::stdout().lock();
-    writeln!(out, "distance error {:.2} ± {:.2} px", result.distance_error.mean, result.distance_error.std)?;
-    writeln!(out, "radius error   {:.2} ± {:.2} px²", result.radius_error.mean, result.radius_error.std)?;
+    writeln!(
+        out,
+        "distance error {:.2} ± {:.2} px",
+        result.distance_error.mean, result.distance_error.std
+    )?;
+    writeln!(
+        out,
+        "radius error   {:.2} ± {:.2} px²",
+        result.radius_error.mean, result.radius_error.std
+    )?;
     writeln!(out, "all in view    {:.2}% of {} steps", result.in_view_rate * 100.0, result.steps)?;
     Ok(())
 }
-

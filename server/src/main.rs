@@ -148,9 +148,22 @@ struct ReproduceArgs {
     /// Seed of the protocol.
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// Runs in parallel (default: one per core).
+    /// Runs at once (default: all of them, sharing the cores, which balances the three long
+    /// combined runs over any number of cores).
     #[arg(long)]
     threads: Option<usize>,
+    /// Override the IRL iterations of the primitive tasks.
+    #[arg(long)]
+    primitive_iterations: Option<usize>,
+    /// Override the IRL iterations of the combined task.
+    #[arg(long)]
+    combined_iterations: Option<usize>,
+    /// Override the DQN episodes per iteration.
+    #[arg(long)]
+    dqn_episodes: Option<usize>,
+    /// Override the Monte-Carlo rollouts per feature-expectation estimate.
+    #[arg(long)]
+    monte_carlo_episodes: Option<usize>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -193,21 +206,36 @@ fn main() -> ExitCode {
                 MethodArg::Irl => abs_core::experiment::Method::Irl,
                 MethodArg::Bc => abs_core::experiment::Method::Bc,
             };
-            commands::train(method, args.task, &args.demos, args.config.as_deref(), args.seed, &args.out)
+            commands::train(
+                method,
+                args.task,
+                &args.demos,
+                args.config.as_deref(),
+                args.seed,
+                &args.out,
+            )
         }
-        Command::Evaluate(args) => {
-            commands::evaluate(&args.policy, args.task, args.sequence.as_deref(), args.seed, args.json)
-        }
+        Command::Evaluate(args) => commands::evaluate(
+            &args.policy,
+            args.task,
+            args.sequence.as_deref(),
+            args.seed,
+            args.json,
+        ),
         Command::Reproduce(args) => {
-            let protocol = if args.quick {
+            let mut protocol = if args.quick {
                 reproduce::Protocol::quick(args.seed)
             } else {
                 reproduce::Protocol::full(args.seed)
             };
-            let threads = args
-                .threads
-                .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-            reproduce::reproduce(protocol, &args.out, threads)
+            protocol.primitive_iterations =
+                args.primitive_iterations.unwrap_or(protocol.primitive_iterations);
+            protocol.combined_iterations =
+                args.combined_iterations.unwrap_or(protocol.combined_iterations);
+            protocol.dqn_episodes = args.dqn_episodes.unwrap_or(protocol.dqn_episodes);
+            protocol.monte_carlo_episodes =
+                args.monte_carlo_episodes.unwrap_or(protocol.monte_carlo_episodes);
+            reproduce::reproduce(protocol, &args.out, args.threads)
         }
         Command::Bench(BenchCommand::Sim { steps, repeats }) => commands::bench_sim(steps, repeats),
         Command::Bench(BenchCommand::Learner { updates, repeats }) => {

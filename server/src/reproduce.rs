@@ -48,12 +48,24 @@ pub struct Protocol {
 impl Protocol {
     /// The paper's protocol.
     pub fn full(seed: u64) -> Protocol {
-        Protocol { primitive_iterations: 16, combined_iterations: 50, dqn_episodes: 100, monte_carlo_episodes: 10, seed }
+        Protocol {
+            primitive_iterations: 16,
+            combined_iterations: 50,
+            dqn_episodes: 100,
+            monte_carlo_episodes: 10,
+            seed,
+        }
     }
 
     /// A shortened protocol for a quick look (a few minutes on two cores).
     pub fn quick(seed: u64) -> Protocol {
-        Protocol { primitive_iterations: 6, combined_iterations: 12, dqn_episodes: 40, monte_carlo_episodes: 5, seed }
+        Protocol {
+            primitive_iterations: 6,
+            combined_iterations: 12,
+            dqn_episodes: 40,
+            monte_carlo_episodes: 5,
+            seed,
+        }
     }
 }
 
@@ -72,24 +84,29 @@ struct RunSpec {
 
 fn plan(protocol: &Protocol) -> Vec<RunSpec> {
     let mut runs = Vec::new();
-    let mut add = |name: String, method: Method, task: Task, fusion: Option<Fusion>, sets: Vec<Task>| {
-        let iterations = if task == Task::Combined { protocol.combined_iterations } else { protocol.primitive_iterations };
-        let config = ExperimentConfig {
-            irl_iterations: Some(iterations),
-            dqn_episodes: Some(protocol.dqn_episodes),
-            monte_carlo_episodes: Some(protocol.monte_carlo_episodes),
-            fusion,
-            ..ExperimentConfig::default()
+    let mut add =
+        |name: String, method: Method, task: Task, fusion: Option<Fusion>, sets: Vec<Task>| {
+            let iterations = if task == Task::Combined {
+                protocol.combined_iterations
+            } else {
+                protocol.primitive_iterations
+            };
+            let config = ExperimentConfig {
+                irl_iterations: Some(iterations),
+                dqn_episodes: Some(protocol.dqn_episodes),
+                monte_carlo_episodes: Some(protocol.monte_carlo_episodes),
+                fusion,
+                ..ExperimentConfig::default()
+            };
+            // Relative cost for scheduling: updates times network size.
+            let network = if task == Task::Combined { 10.0 } else { 1.0 };
+            let cost = match method {
+                Method::Bc => 0.1,
+                _ => (iterations * protocol.dqn_episodes * task.horizon()) as f64 * network,
+            };
+            let seed = derive_seed(protocol.seed, runs.len() as u64 + 1);
+            runs.push(RunSpec { name, method, task, fusion, sets, config, seed, cost });
         };
-        // Relative cost for scheduling: updates times network size.
-        let network = if task == Task::Combined { 10.0 } else { 1.0 };
-        let cost = match method {
-            Method::Bc => 0.1,
-            _ => (iterations * protocol.dqn_episodes * task.horizon()) as f64 * network,
-        };
-        let seed = derive_seed(protocol.seed, runs.len() as u64 + 1);
-        runs.push(RunSpec { name, method, task, fusion, sets, config, seed, cost });
-    };
     for task in Task::ALL {
         add(format!("irl-{task}"), Method::Irl, task, None, vec![task]);
     }
@@ -132,7 +149,8 @@ struct ProgressBoard {
 
 impl ProgressBoard {
     fn report(&self, name: &str, progress: &Progress) {
-        let per_iteration = if progress.iteration > 0 { progress.elapsed / progress.iteration as f64 } else { 0.0 };
+        let per_iteration =
+            if progress.iteration > 0 { progress.elapsed / progress.iteration as f64 } else { 0.0 };
         let remaining = per_iteration * (progress.iterations - progress.iteration) as f64;
         let line = format!(
             "[{name}] iteration {}/{}  t = {:.3}  elapsed {:.0}s  eta {:.0}s",
@@ -151,28 +169,48 @@ impl ProgressBoard {
 }
 
 /// Run the protocol and write the report into `out`.
-pub fn reproduce(protocol: Protocol, out: &Path, threads: usize) -> Result<()> {
+pub fn reproduce(protocol: Protocol, out: &Path, threads: Option<usize>) -> Result<()> {
     let started = Instant::now();
-    std::fs::create_dir_all(out.join("policies")).with_context(|| format!("cannot create {}", out.display()))?;
+    std::fs::create_dir_all(out.join("policies"))
+        .with_context(|| format!("cannot create {}", out.display()))?;
     std::fs::create_dir_all(out.join("plots"))?;
     let data = bundled::all()?;
     let set_of = |task: Task| -> &DemonstrationSet {
         data.iter().find(|set| set.task == task).expect("every task has a bundled set")
     };
-    let queue = Mutex::new(plan(&protocol).into_iter().collect::<VecDeque<_>>());
+    let runs = plan(&protocol);
+    // One thread per run by default: the OS shares the cores among them, so the three long
+    // combined runs finish together instead of one waiting for a free core.
+    let threads = threads.unwrap_or(runs.len()).clamp(1, runs.len());
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let queue = Mutex::new(runs.into_iter().collect::<VecDeque<_>>());
     let finished = Mutex::new(Vec::<Finished>::new());
     let failures = Mutex::new(Vec::<String>::new());
-    let board = ProgressBoard { interactive: std::io::stderr().is_terminal(), lines: Mutex::new(Vec::new()) };
-    eprintln!("abs reproduce: {} runs on {threads} threads", queue.lock().map(|q| q.len()).unwrap_or(0));
+    let board = ProgressBoard {
+        interactive: std::io::stderr().is_terminal(),
+        lines: Mutex::new(Vec::new()),
+    };
+    eprintln!(
+        "abs reproduce: {} runs, {threads} at a time, on {cores} cores",
+        queue.lock().map(|q| q.len()).unwrap_or(0)
+    );
     std::thread::scope(|scope| {
         for _ in 0..threads.max(1) {
             scope.spawn(|| {
                 loop {
                     let next = queue.lock().ok().and_then(|mut q| q.pop_front());
                     let Some(spec) = next else { break };
-                    let sets: Vec<&DemonstrationSet> = spec.sets.iter().map(|t| set_of(*t)).collect();
+                    let sets: Vec<&DemonstrationSet> =
+                        spec.sets.iter().map(|t| set_of(*t)).collect();
                     let name = spec.name.clone();
-                    let result = experiment::run(spec.method, spec.task, &sets, &spec.config, spec.seed, &mut |p| board.report(&name, p));
+                    let result = experiment::run(
+                        spec.method,
+                        spec.task,
+                        &sets,
+                        &spec.config,
+                        spec.seed,
+                        &mut |p| board.report(&name, p),
+                    );
                     match result {
                         Ok(outcome) => {
                             if let Ok(mut done) = finished.lock() {
@@ -216,13 +254,30 @@ pub fn reproduce(protocol: Protocol, out: &Path, threads: usize) -> Result<()> {
             .collect::<Result<_, _>>()?;
         let demo_distance = evaluation::samples(&demonstrator, false);
         let demo_radius = evaluation::samples(&demonstrator, true);
-        let mut rows = vec![row(task, "demonstrator", None, None, &demonstrator, &demo_distance, &demo_radius)];
+        let mut rows = vec![row(
+            task,
+            "demonstrator",
+            None,
+            None,
+            &demonstrator,
+            &demo_distance,
+            &demo_radius,
+        )];
         trajectories.push((task, "demonstrator".into(), demonstrator[0].clone()));
         for run in finished.iter().filter(|run| run.spec.task == task) {
             let results = evaluate(&run.outcome, task, world, &cases)?;
             let agent = run.spec.method.name();
-            let fusion = run.spec.fusion.filter(|_| run.spec.method == Method::Abs).map(Fusion::name);
-            rows.push(row(task, agent, fusion, Some(run.spec.name.clone()), &results, &demo_distance, &demo_radius));
+            let fusion =
+                run.spec.fusion.filter(|_| run.spec.method == Method::Abs).map(Fusion::name);
+            rows.push(row(
+                task,
+                agent,
+                fusion,
+                Some(run.spec.name.clone()),
+                &results,
+                &demo_distance,
+                &demo_radius,
+            ));
             trajectories.push((task, run.spec.name.clone(), results[0].clone()));
         }
         if task == Task::Combined {
@@ -256,6 +311,7 @@ pub fn reproduce(protocol: Protocol, out: &Path, threads: usize) -> Result<()> {
         "wall_seconds": wall_seconds,
         "training_seconds": training_seconds,
         "threads": threads,
+        "cores": cores,
         "protocol": {
             "primitive_iterations": protocol.primitive_iterations,
             "combined_iterations": protocol.combined_iterations,
@@ -275,11 +331,20 @@ pub fn reproduce(protocol: Protocol, out: &Path, threads: usize) -> Result<()> {
     std::fs::write(out.join("report.md"), &report)?;
     let mut stdout = std::io::stdout().lock();
     writeln!(stdout, "{}", tables_text(&table2, &table3))?;
-    writeln!(stdout, "wall time {wall_seconds:.0} s; report in {}", out.join("report.md").display())?;
+    writeln!(
+        stdout,
+        "wall time {wall_seconds:.0} s; report in {}",
+        out.join("report.md").display()
+    )?;
     Ok(())
 }
 
-fn evaluate(outcome: &Outcome, task: Task, world: WorldConfig, cases: &[TestCase]) -> Result<Vec<CaseResult>> {
+fn evaluate(
+    outcome: &Outcome,
+    task: Task,
+    world: WorldConfig,
+    cases: &[TestCase],
+) -> Result<Vec<CaseResult>> {
     let mut results = Vec::with_capacity(cases.len());
     for (index, case) in cases.iter().enumerate() {
         // A mixture draws one of its policies per case; otherwise the selected policy flies.
@@ -295,7 +360,10 @@ fn evaluate(outcome: &Outcome, task: Task, world: WorldConfig, cases: &[TestCase
                     }
                     draw -= w;
                 }
-                abs_core::policy::Policy { network: outcome.networks[chosen].clone(), ..outcome.policy.clone() }
+                abs_core::policy::Policy {
+                    network: outcome.networks[chosen].clone(),
+                    ..outcome.policy.clone()
+                }
             }
             None => outcome.policy.clone(),
         };
@@ -316,8 +384,16 @@ fn row(
 ) -> Row {
     let summary = evaluation::summarise(results);
     let is_demonstrator = run.is_none();
-    let p_distance = if is_demonstrator { 1.0 } else { evaluation::welch_p_value(&evaluation::samples(results, false), demo_distance) };
-    let p_radius = if is_demonstrator { 1.0 } else { evaluation::welch_p_value(&evaluation::samples(results, true), demo_radius) };
+    let p_distance = if is_demonstrator {
+        1.0
+    } else {
+        evaluation::welch_p_value(&evaluation::samples(results, false), demo_distance)
+    };
+    let p_radius = if is_demonstrator {
+        1.0
+    } else {
+        evaluation::welch_p_value(&evaluation::samples(results, true), demo_radius)
+    };
     Row {
         task,
         agent,
@@ -349,8 +425,13 @@ fn cell(value: MeanStd, significant: bool) -> String {
 }
 
 fn tables_text(table2: &[Row], table3: &[Row]) -> String {
-    let mut text = String::from("Table II: primitive tasks (** = differs from the demonstrator, Welch p < 0.05)\n");
-    text.push_str(&format!("{:<16} {:<16} {:>22} {:>22} {:>9}\n", "task", "agent", "distance (px)", "radius (px²)", "in view"));
+    let mut text = String::from(
+        "Table II: primitive tasks (** = differs from the demonstrator, Welch p < 0.05)\n",
+    );
+    text.push_str(&format!(
+        "{:<16} {:<16} {:>22} {:>22} {:>9}\n",
+        "task", "agent", "distance (px)", "radius (px²)", "in view"
+    ));
     for row in table2 {
         text.push_str(&format!(
             "{:<16} {:<16} {:>22} {:>22} {:>8.1}%\n",
@@ -362,7 +443,10 @@ fn tables_text(table2: &[Row], table3: &[Row]) -> String {
         ));
     }
     text.push_str("\nTable III: combined task\n");
-    text.push_str(&format!("{:<22} {:>22} {:>22} {:>9}\n", "agent", "distance (px)", "radius (px²)", "in view"));
+    text.push_str(&format!(
+        "{:<22} {:>22} {:>22} {:>9}\n",
+        "agent", "distance (px)", "radius (px²)", "in view"
+    ));
     for row in table3 {
         text.push_str(&format!(
             "{:<22} {:>22} {:>22} {:>8.1}%\n",
@@ -375,7 +459,13 @@ fn tables_text(table2: &[Row], table3: &[Row]) -> String {
     text
 }
 
-fn markdown(protocol: &Protocol, wall_seconds: f64, table2: &[Row], table3: &[Row], finished: &[Finished]) -> String {
+fn markdown(
+    protocol: &Protocol,
+    wall_seconds: f64,
+    table2: &[Row],
+    table3: &[Row],
+    finished: &[Finished],
+) -> String {
     let mut text = String::from("# ABS reproduction report\n\n");
     text.push_str(&format!(
         "Protocol: {} IRL iterations on each primitive task, {} on combined, {} DQN episodes per iteration, {} Monte-Carlo rollouts per μ, seed {}; {} test cases per task (seeds no training used). Wall time {:.0} s.\n\n",
@@ -397,7 +487,10 @@ fn markdown(protocol: &Protocol, wall_seconds: f64, table2: &[Row], table3: &[Ro
     let demo = table3.iter().find(|row| row.agent == "demonstrator");
     for row in table3 {
         let (distance_ratio, radius_ratio) = match demo {
-            Some(demo) => (row.distance_error.mean / demo.distance_error.mean, row.radius_error.mean / demo.radius_error.mean),
+            Some(demo) => (
+                row.distance_error.mean / demo.distance_error.mean,
+                row.radius_error.mean / demo.radius_error.mean,
+            ),
             None => (f64::NAN, f64::NAN),
         };
         text.push_str(&format!(
@@ -437,19 +530,33 @@ fn write_plots(
     let series: Vec<(String, Vec<(f64, f64)>)> = finished
         .iter()
         .filter(|run| run.spec.method != Method::Bc)
-        .map(|run| (run.spec.name.clone(), run.outcome.iterations.iter().map(|i| (i.index as f64, i.t)).collect()))
+        .map(|run| {
+            (
+                run.spec.name.clone(),
+                run.outcome.iterations.iter().map(|i| (i.index as f64, i.t)).collect(),
+            )
+        })
         .collect();
-    std::fs::write(out.join("plots/t-per-iteration.svg"), svg::line_chart("t = ‖μ_E − μ̄‖ per IRL iteration", "iteration", "t", &series))?;
+    std::fs::write(
+        out.join("plots/t-per-iteration.svg"),
+        svg::line_chart("t = ‖μ_E − μ̄‖ per IRL iteration", "iteration", "t", &series),
+    )?;
     let panels: Vec<svg::CirclePanel> = trajectories
         .iter()
-        .filter(|(task, name, _)| *task == Task::Combined && (name == "demonstrator" || name == "irl-combined" || name.starts_with("abs")))
+        .filter(|(task, name, _)| {
+            *task == Task::Combined
+                && (name == "demonstrator" || name == "irl-combined" || name.starts_with("abs"))
+        })
         .map(|(_, name, result)| svg::CirclePanel {
             name: name.clone(),
             circles: result.trajectory.iter().map(|p| (p.ugv_x, p.ugv_y, p.ra_a, p.ra_i)).collect(),
         })
         .collect();
     let image = (world.camera.width, world.camera.height);
-    std::fs::write(out.join("plots/fig5-combined.svg"), svg::circles("Combined task, first test case", image, &panels, 10))?;
+    std::fs::write(
+        out.join("plots/fig5-combined.svg"),
+        svg::circles("Combined task, first test case", image, &panels, 10),
+    )?;
     let rows: Vec<&Row> = table2.iter().chain(table3).collect();
     let categories: Vec<String> = Task::ALL.iter().map(|t| t.name().to_owned()).collect();
     let mut labels: Vec<String> = Vec::new();
@@ -459,7 +566,10 @@ fn write_plots(
             labels.push(label);
         }
     }
-    for (file, radius, title, unit) in [("distance-errors.svg", false, "Distance error", "px"), ("radius-errors.svg", true, "Radius error", "px²")] {
+    for (file, radius, title, unit) in [
+        ("distance-errors.svg", false, "Distance error", "px"),
+        ("radius-errors.svg", true, "Radius error", "px²"),
+    ] {
         let series: Vec<(String, Vec<(f64, f64)>)> = labels
             .iter()
             .map(|label| {
@@ -467,9 +577,13 @@ fn write_plots(
                     .iter()
                     .map(|task| {
                         rows.iter()
-                            .find(|row| row.task == *task && agent_label(row).replace("composite IRL", "IRL") == *label)
+                            .find(|row| {
+                                row.task == *task
+                                    && agent_label(row).replace("composite IRL", "IRL") == *label
+                            })
                             .map(|row| {
-                                let value = if radius { row.radius_error } else { row.distance_error };
+                                let value =
+                                    if radius { row.radius_error } else { row.distance_error };
                                 (value.mean, value.std)
                             })
                             .unwrap_or((f64::NAN, 0.0))
@@ -478,7 +592,15 @@ fn write_plots(
                 (label.clone(), values)
             })
             .collect();
-        std::fs::write(out.join("plots").join(file), svg::error_bars(&format!("{title}, μ ± σ over the test cases"), unit, &categories, &series))?;
+        std::fs::write(
+            out.join("plots").join(file),
+            svg::error_bars(
+                &format!("{title}, μ ± σ over the test cases"),
+                unit,
+                &categories,
+                &series,
+            ),
+        )?;
     }
     Ok(())
 }

@@ -31,7 +31,9 @@ impl Frame {
 
     fn y(&self, value: f64) -> f64 {
         let (low, high) = self.y_range;
-        self.height - self.bottom - (value - low) / (high - low).max(1e-12) * (self.height - self.top - self.bottom)
+        self.height
+            - self.bottom
+            - (value - low) / (high - low).max(1e-12) * (self.height - self.top - self.bottom)
     }
 
     fn axes(&self, out: &mut String, title: &str, x_label: &str, y_label: &str) {
@@ -43,8 +45,14 @@ impl Frame {
             self.width / 2.0,
             escape(title)
         );
-        let _ = write!(out, r##"<line x1="{x0:.1}" y1="{y0:.1}" x2="{x1:.1}" y2="{y0:.1}" stroke="#333"/>"##);
-        let _ = write!(out, r##"<line x1="{x0:.1}" y1="{y0:.1}" x2="{x0:.1}" y2="{y1:.1}" stroke="#333"/>"##);
+        let _ = write!(
+            out,
+            r##"<line x1="{x0:.1}" y1="{y0:.1}" x2="{x1:.1}" y2="{y0:.1}" stroke="#333"/>"##
+        );
+        let _ = write!(
+            out,
+            r##"<line x1="{x0:.1}" y1="{y0:.1}" x2="{x0:.1}" y2="{y1:.1}" stroke="#333"/>"##
+        );
         for tick in 0..=4 {
             let fraction = tick as f64 / 4.0;
             let xv = self.x_range.0 + fraction * (self.x_range.1 - self.x_range.0);
@@ -96,9 +104,15 @@ fn document(width: f64, height: f64, body: &str) -> String {
 }
 
 /// A line chart of named series of (x, y) points.
-pub fn line_chart(title: &str, x_label: &str, y_label: &str, series: &[(String, Vec<(f64, f64)>)]) -> String {
+pub fn line_chart(
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[(String, Vec<(f64, f64)>)],
+) -> String {
     let points = series.iter().flat_map(|(_, points)| points.iter());
-    let (mut x_low, mut x_high, mut y_low, mut y_high) = (f64::INFINITY, f64::NEG_INFINITY, 0.0f64, f64::NEG_INFINITY);
+    let (mut x_low, mut x_high, mut y_low, mut y_high) =
+        (f64::INFINITY, f64::NEG_INFINITY, 0.0f64, f64::NEG_INFINITY);
     for (x, y) in points {
         x_low = x_low.min(*x);
         x_high = x_high.max(*x);
@@ -122,8 +136,13 @@ pub fn line_chart(title: &str, x_label: &str, y_label: &str, series: &[(String, 
     frame.axes(&mut body, title, x_label, y_label);
     for (index, (name, points)) in series.iter().enumerate() {
         let colour = PALETTE[index % PALETTE.len()];
-        let path: Vec<String> = points.iter().map(|(x, y)| format!("{:.1},{:.1}", frame.x(*x), frame.y(*y))).collect();
-        let _ = write!(body, r##"<polyline fill="none" stroke="{colour}" stroke-width="1.5" points="{}"/>"##, path.join(" "));
+        let path: Vec<String> =
+            points.iter().map(|(x, y)| format!("{:.1},{:.1}", frame.x(*x), frame.y(*y))).collect();
+        let _ = write!(
+            body,
+            r##"<polyline fill="none" stroke="{colour}" stroke-width="1.5" points="{}"/>"##,
+            path.join(" ")
+        );
         let legend_y = frame.top + 16.0 * index as f64 + 10.0;
         let legend_x = frame.width - frame.right + 12.0;
         let _ = write!(
@@ -139,7 +158,12 @@ pub fn line_chart(title: &str, x_label: &str, y_label: &str, series: &[(String, 
 }
 
 /// Bars with ±σ error bars, one group per category, one bar per series.
-pub fn error_bars(title: &str, y_label: &str, categories: &[String], series: &[(String, Vec<(f64, f64)>)]) -> String {
+pub fn error_bars(
+    title: &str,
+    y_label: &str,
+    categories: &[String],
+    series: &[(String, Vec<(f64, f64)>)],
+) -> String {
     let y_high = series
         .iter()
         .flat_map(|(_, values)| values.iter().map(|(mean, std)| mean + std))
@@ -162,7 +186,12 @@ pub fn error_bars(title: &str, y_label: &str, categories: &[String], series: &[(
         escape(title)
     );
     let base = frame.y(0.0);
-    let _ = write!(body, r##"<line x1="{:.1}" y1="{base:.1}" x2="{:.1}" y2="{base:.1}" stroke="#333"/>"##, frame.left, frame.width - frame.right);
+    let _ = write!(
+        body,
+        r##"<line x1="{:.1}" y1="{base:.1}" x2="{:.1}" y2="{base:.1}" stroke="#333"/>"##,
+        frame.left,
+        frame.width - frame.right
+    );
     let group_width = frame.x(1.0) - frame.x(0.0);
     let bar_width = group_width * 0.8 / series.len().max(1) as f64;
     for (category_index, category) in categories.iter().enumerate() {
@@ -179,12 +208,22 @@ pub fn error_bars(title: &str, y_label: &str, categories: &[String], series: &[(
                 continue;
             }
             let colour = PALETTE[series_index % PALETTE.len()];
-            let x = frame.x(category_index as f64) + group_width * 0.1 + bar_width * series_index as f64;
+            let x = frame.x(category_index as f64)
+                + group_width * 0.1
+                + bar_width * series_index as f64;
             let top = frame.y(mean);
-            let _ = write!(body, r##"<rect x="{x:.1}" y="{top:.1}" width="{:.1}" height="{:.1}" fill="{colour}" opacity="0.8"/>"##, bar_width * 0.9, (base - top).max(0.0));
+            let _ = write!(
+                body,
+                r##"<rect x="{x:.1}" y="{top:.1}" width="{:.1}" height="{:.1}" fill="{colour}" opacity="0.8"/>"##,
+                bar_width * 0.9,
+                (base - top).max(0.0)
+            );
             let centre = x + bar_width * 0.45;
             let (high, low) = (frame.y(mean + std), frame.y((mean - std).max(0.0)));
-            let _ = write!(body, r##"<line x1="{centre:.1}" y1="{high:.1}" x2="{centre:.1}" y2="{low:.1}" stroke="#000"/>"##);
+            let _ = write!(
+                body,
+                r##"<line x1="{centre:.1}" y1="{high:.1}" x2="{centre:.1}" y2="{low:.1}" stroke="#000"/>"##
+            );
         }
     }
     for (index, (name, _)) in series.iter().enumerate() {
@@ -227,12 +266,26 @@ pub fn circles(title: &str, image: (f64, f64), panels: &[CirclePanel], every: us
     let width = panels.len().max(1) as f64 * (panel_width + gap) + gap;
     let height = panel_height + 70.0;
     let mut body = String::new();
-    let _ = write!(body, r##"<text x="{:.1}" y="18" font-size="14" text-anchor="middle" font-family="sans-serif">{}</text>"##, width / 2.0, escape(title));
+    let _ = write!(
+        body,
+        r##"<text x="{:.1}" y="18" font-size="14" text-anchor="middle" font-family="sans-serif">{}</text>"##,
+        width / 2.0,
+        escape(title)
+    );
     for (index, panel) in panels.iter().enumerate() {
         let left = gap + index as f64 * (panel_width + gap);
         let top = 40.0;
-        let _ = write!(body, r##"<rect x="{left:.1}" y="{top:.1}" width="{panel_width:.1}" height="{panel_height:.1}" fill="#f4f4f4" stroke="#999"/>"##);
-        let _ = write!(body, r##"<text x="{:.1}" y="{:.1}" font-size="12" text-anchor="middle" font-family="sans-serif">{}</text>"##, left + panel_width / 2.0, top - 6.0, escape(&panel.name));
+        let _ = write!(
+            body,
+            r##"<rect x="{left:.1}" y="{top:.1}" width="{panel_width:.1}" height="{panel_height:.1}" fill="#f4f4f4" stroke="#999"/>"##
+        );
+        let _ = write!(
+            body,
+            r##"<text x="{:.1}" y="{:.1}" font-size="12" text-anchor="middle" font-family="sans-serif">{}</text>"##,
+            left + panel_width / 2.0,
+            top - 6.0,
+            escape(&panel.name)
+        );
         let steps = panel.circles.len().max(1);
         if let Some(&(_, _, _, ideal)) = panel.circles.first() {
             let _ = write!(

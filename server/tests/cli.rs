@@ -222,3 +222,125 @@ fn bench_sim_prints_one_json_line_per_task() {
         ["sim/step/fixed-altitude", "sim/step/climb", "sim/step/descend", "sim/step/combined"]
     );
 }
+
+#[test]
+fn train_then_evaluate_a_policy() {
+    let directory = scratch("train");
+    let config = directory.join("config.toml");
+    std::fs::write(
+        &config,
+        "irl_iterations = 2\ndqn_episodes = 3\nmonte_carlo_episodes = 2\nhidden = [16, 8]\n",
+    )
+    .unwrap();
+    let out = path(&directory, "run");
+    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/climb.json");
+    let data = data.to_string_lossy();
+    stdout_of(&abs(&[
+        "train",
+        "--method",
+        "irl",
+        "--task",
+        "climb",
+        "--demos",
+        &data,
+        "--config",
+        &config.to_string_lossy(),
+        "--out",
+        &out,
+    ]));
+    let record: Value =
+        serde_json::from_slice(&std::fs::read(directory.join("run/experiment.json")).unwrap())
+            .unwrap();
+    assert_eq!(record["iterations"].as_array().unwrap().len(), 3);
+    assert_eq!(record["config"]["hidden"], serde_json::json!([16, 8]));
+    let policy = path(&directory, "run/policy.safetensors");
+    let metrics: Value = serde_json::from_str(&stdout_of(&abs(&[
+        "evaluate", "--policy", &policy, "--task", "climb", "--seed", "4", "--json",
+    ])))
+    .unwrap();
+    assert_eq!(metrics["steps"], 120);
+    for key in ["distance_error", "radius_error"] {
+        assert!(metrics[key]["mean"].as_f64().unwrap() >= 0.0, "{metrics}");
+    }
+    assert!(metrics["in_view_rate"].as_f64().is_some());
+    let error = stderr_of_failure(&abs(&["evaluate", "--policy", &policy, "--task", "descend"]));
+    assert!(error.contains("the policy flies climb, but --task is descend"), "{error}");
+    std::fs::write(&config, "irl_iterations = 2\niterations = 9\n").unwrap();
+    let error = stderr_of_failure(&abs(&[
+        "train",
+        "--method",
+        "irl",
+        "--task",
+        "climb",
+        "--demos",
+        &data,
+        "--config",
+        &config.to_string_lossy(),
+        "--out",
+        &out,
+    ]));
+    assert!(error.contains("unknown field `iterations`"), "{error}");
+}
+
+#[test]
+fn a_tiny_reproduction_writes_tables_policies_and_plots() {
+    let directory = scratch("reproduce");
+    let out = path(&directory, "out");
+    let stdout = stdout_of(&abs(&[
+        "reproduce",
+        "--out",
+        &out,
+        "--primitive-iterations",
+        "1",
+        "--combined-iterations",
+        "1",
+        "--dqn-episodes",
+        "2",
+        "--monte-carlo-episodes",
+        "1",
+    ]));
+    assert!(stdout.contains("Table II") && stdout.contains("Table III"), "{stdout}");
+    let results: Value =
+        serde_json::from_slice(&std::fs::read(directory.join("out/results.json")).unwrap())
+            .unwrap();
+    assert!(results["wall_seconds"].as_f64().unwrap() > 0.0);
+    let table2 = results["table2"].as_array().unwrap();
+    let table3 = results["table3"].as_array().unwrap();
+    for task in ["fixed-altitude", "climb", "descend"] {
+        let agents: Vec<&str> = table2
+            .iter()
+            .filter(|row| row["task"] == task)
+            .map(|row| row["agent"].as_str().unwrap())
+            .collect();
+        assert_eq!(agents.len(), 3, "{task}: {agents:?}");
+        for agent in ["demonstrator", "irl", "bc"] {
+            assert!(agents.contains(&agent), "{task}: {agents:?}");
+        }
+    }
+    let fusions: Vec<&str> = table3.iter().filter_map(|row| row["fusion"].as_str()).collect();
+    assert_eq!(fusions.len(), 2);
+    assert!(fusions.contains(&"mean") && fusions.contains(&"block"));
+    for row in table2.iter().chain(table3) {
+        for key in ["distance_error", "radius_error"] {
+            assert!(row[key]["mean"].is_number() && row[key]["std"].is_number(), "{row}");
+        }
+        assert!(
+            row["in_view_rate"].is_number() && row["significant_distance"].is_boolean(),
+            "{row}"
+        );
+    }
+    for file in [
+        "report.md",
+        "policies/abs.safetensors",
+        "policies/abs-block.safetensors",
+        "policies/irl-combined.safetensors",
+        "policies/irl-climb.safetensors",
+        "plots/t-per-iteration.svg",
+        "plots/fig5-combined.svg",
+        "plots/distance-errors.svg",
+    ] {
+        assert!(directory.join("out").join(file).is_file(), "{file} missing");
+    }
+    let svg = std::fs::read_to_string(directory.join("out/plots/fig5-combined.svg")).unwrap();
+    assert!(svg.starts_with("<svg") && svg.contains("<circle"), "{svg}");
+}

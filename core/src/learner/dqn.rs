@@ -111,7 +111,14 @@ impl ReplayMemory {
     }
 
     /// Store one transition, overwriting the oldest when full.
-    pub fn push(&mut self, state: &[f32], action: usize, reward: f32, next_state: &[f32], terminal: bool) {
+    pub fn push(
+        &mut self,
+        state: &[f32],
+        action: usize,
+        reward: f32,
+        next_state: &[f32],
+        terminal: bool,
+    ) {
         let slot = self.next;
         let range = slot * self.width..(slot + 1) * self.width;
         self.states[range.clone()].copy_from_slice(state);
@@ -206,11 +213,7 @@ impl Dqn {
 
     /// ε-greedy action for `state`.
     pub fn act(&mut self, state: &[f32], epsilon: f64, rng: &mut Rng) -> usize {
-        if rng.chance(epsilon) {
-            rng.below(self.online.outputs())
-        } else {
-            self.greedy(state)
-        }
+        if rng.chance(epsilon) { rng.below(self.online.outputs()) } else { self.greedy(state) }
     }
 
     /// Store a transition and, past the warm-up, take the configured gradient steps; returns
@@ -236,7 +239,14 @@ impl Dqn {
     }
 
     /// Store a transition without learning (to fill the memory, e.g. in benchmarks).
-    pub fn observe_only(&mut self, state: &[f32], action: usize, reward: f32, next_state: &[f32], terminal: bool) {
+    pub fn observe_only(
+        &mut self,
+        state: &[f32],
+        action: usize,
+        reward: f32,
+        next_state: &[f32],
+        terminal: bool,
+    ) {
         self.memory.push(state, action, reward, next_state, terminal);
     }
 
@@ -265,7 +275,8 @@ impl Dqn {
                 *chosen = argmax(values);
             }
         }
-        let next_q = self.target.forward(&self.batch_next_states, batch, &mut self.target_workspace);
+        let next_q =
+            self.target.forward(&self.batch_next_states, batch, &mut self.target_workspace);
         if self.config.double {
             for row in 0..batch {
                 let bootstrap = next_q[row * actions + self.chosen[row]];
@@ -287,13 +298,25 @@ impl Dqn {
             let action = self.batch_actions[row];
             let error = q[row * actions + action] - self.targets[row];
             let magnitude = error.abs();
-            loss += if magnitude <= delta { 0.5 * error * error } else { delta * (magnitude - 0.5 * delta) };
-            self.output_gradient[row * actions + action] = error.clamp(-delta, delta) / batch as f32;
+            loss += if magnitude <= delta {
+                0.5 * error * error
+            } else {
+                delta * (magnitude - 0.5 * delta)
+            };
+            self.output_gradient[row * actions + action] =
+                error.clamp(-delta, delta) / batch as f32;
         }
-        self.online.backward(&self.batch_states, batch, &self.output_gradient, &mut self.online_workspace);
+        self.online.backward(
+            &self.batch_states,
+            batch,
+            &self.output_gradient,
+            &mut self.online_workspace,
+        );
         self.optimiser.step(&mut self.online, &self.online_workspace.gradient);
         self.updates += 1;
-        if self.config.target_sync > 0 && self.updates % self.config.target_sync as u64 == 0 {
+        if self.config.target_sync > 0
+            && self.updates.is_multiple_of(self.config.target_sync as u64)
+        {
             self.target.copy_from(&self.online);
         }
         loss / batch as f32

@@ -3,8 +3,9 @@
 //! AVX-512 and AVX2 as well as the baseline and picked at run time.
 //!
 //! All matrices are row-major slices; a transposed operand is the stored matrix read with its
-//! strides swapped, so no transposition is ever copied. The Adam update is element-wise, so every
-//! variant computes bit-identical results.
+//! strides swapped, so no transposition is ever copied. The baseline and AVX2 Adam updates
+//! compute identical results; the AVX-512 one replaces the square root and division by
+//! refined estimates (see `adam_avx512`).
 
 /// How an operand is read: as stored, or transposed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -148,7 +149,13 @@ pub struct AdamStep {
 }
 
 #[inline(always)]
-fn adam_body(parameters: &mut [f32], gradient: &[f32], first: &mut [f32], second: &mut [f32], step: AdamStep) {
+fn adam_body(
+    parameters: &mut [f32],
+    gradient: &[f32],
+    first: &mut [f32],
+    second: &mut [f32],
+    step: AdamStep,
+) {
     let n = parameters.len().min(gradient.len()).min(first.len()).min(second.len());
     let (parameters, gradient) = (&mut parameters[..n], &gradient[..n]);
     let (first, second) = (&mut first[..n], &mut second[..n]);
@@ -162,20 +169,99 @@ fn adam_body(parameters: &mut [f32], gradient: &[f32], first: &mut [f32], second
     }
 }
 
+/// AVX-512 Adam: the square root and the division, whose throughput bounds the exact loop,
+/// become `rsqrt14`/`rcp14` estimates refined by one Newton step each (relative error below
+/// 1e-6 of the step, far inside Adam's own ε-level noise).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-fn adam_avx512(parameters: &mut [f32], gradient: &[f32], first: &mut [f32], second: &mut [f32], step: AdamStep) {
-    adam_body(parameters, gradient, first, second, step);
+fn adam_avx512(
+    parameters: &mut [f32],
+    gradient: &[f32],
+    first: &mut [f32],
+    second: &mut [f32],
+    step: AdamStep,
+) {
+    use std::arch::x86_64::*;
+    let n = parameters.len().min(gradient.len()).min(first.len()).min(second.len());
+    let vectors = n / 16;
+    let beta1 = _mm512_set1_ps(step.beta1);
+    let one_minus_beta1 = _mm512_set1_ps(1.0 - step.beta1);
+    let beta2 = _mm512_set1_ps(step.beta2);
+    let one_minus_beta2 = _mm512_set1_ps(1.0 - step.beta2);
+    let inverse_correction2 = _mm512_set1_ps(1.0 / step.correction2_sqrt);
+    let epsilon = _mm512_set1_ps(step.epsilon);
+    let step_size = _mm512_set1_ps(step.step_size);
+    let half = _mm512_set1_ps(0.5);
+    let three_halves = _mm512_set1_ps(1.5);
+    let two = _mm512_set1_ps(2.0);
+    let tiny = _mm512_set1_ps(1e-30);
+    for index in 0..vectors {
+        let offset = index * 16;
+        // SAFETY: offset + 16 ≤ n, which every slice's length bounds, so each unaligned load and
+        // store stays inside its slice.
+        #[allow(unsafe_code)]
+        unsafe {
+            let g = _mm512_loadu_ps(gradient.as_ptr().add(offset));
+            let m = _mm512_fmadd_ps(
+                beta1,
+                _mm512_loadu_ps(first.as_ptr().add(offset)),
+                _mm512_mul_ps(one_minus_beta1, g),
+            );
+            let v = _mm512_fmadd_ps(
+                beta2,
+                _mm512_loadu_ps(second.as_ptr().add(offset)),
+                _mm512_mul_ps(one_minus_beta2, _mm512_mul_ps(g, g)),
+            );
+            _mm512_storeu_ps(first.as_mut_ptr().add(offset), m);
+            _mm512_storeu_ps(second.as_mut_ptr().add(offset), v);
+            // √v = v · rsqrt(v), with one Newton step on rsqrt; v = 0 gives 0.
+            let safe = _mm512_max_ps(v, tiny);
+            let mut r = _mm512_rsqrt14_ps(safe);
+            r = _mm512_mul_ps(
+                r,
+                _mm512_fnmadd_ps(_mm512_mul_ps(half, safe), _mm512_mul_ps(r, r), three_halves),
+            );
+            let denominator = _mm512_fmadd_ps(_mm512_mul_ps(v, r), inverse_correction2, epsilon);
+            // 1 / denominator, with one Newton step on rcp.
+            let mut q = _mm512_rcp14_ps(denominator);
+            q = _mm512_mul_ps(q, _mm512_fnmadd_ps(denominator, q, two));
+            let p = _mm512_loadu_ps(parameters.as_ptr().add(offset));
+            _mm512_storeu_ps(
+                parameters.as_mut_ptr().add(offset),
+                _mm512_fnmadd_ps(_mm512_mul_ps(step_size, m), q, p),
+            );
+        }
+    }
+    let tail = vectors * 16;
+    adam_body(
+        &mut parameters[tail..n],
+        &gradient[tail..n],
+        &mut first[tail..n],
+        &mut second[tail..n],
+        step,
+    );
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-fn adam_avx2(parameters: &mut [f32], gradient: &[f32], first: &mut [f32], second: &mut [f32], step: AdamStep) {
+fn adam_avx2(
+    parameters: &mut [f32],
+    gradient: &[f32],
+    first: &mut [f32],
+    second: &mut [f32],
+    step: AdamStep,
+) {
     adam_body(parameters, gradient, first, second, step);
 }
 
 /// One Adam step over flat buffers of equal length.
-pub fn adam(parameters: &mut [f32], gradient: &[f32], first: &mut [f32], second: &mut [f32], step: AdamStep) {
+pub fn adam(
+    parameters: &mut [f32],
+    gradient: &[f32],
+    first: &mut [f32],
+    second: &mut [f32],
+    step: AdamStep,
+) {
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx512f") {
@@ -212,6 +298,39 @@ mod tests {
             }
         }
         c
+    }
+
+    #[test]
+    fn every_adam_variant_agrees_with_the_exact_update() {
+        let n = 1000 + 7;
+        let gradient: Vec<f32> = (0..n).map(|i| ((i as f32) * 0.71).sin() * 1e-2).collect();
+        let step = AdamStep {
+            beta1: 0.9,
+            beta2: 0.999,
+            step_size: 2.5e-4 / 0.1,
+            correction2_sqrt: 0.0316,
+            epsilon: 1e-8,
+        };
+        let mut exact = (vec![0.5f32; n], vec![0.01f32; n], vec![0.0001f32; n]);
+        adam_body(&mut exact.0, &gradient, &mut exact.1, &mut exact.2, step);
+        let mut fast = (vec![0.5f32; n], vec![0.01f32; n], vec![0.0001f32; n]);
+        adam(&mut fast.0, &gradient, &mut fast.1, &mut fast.2, step);
+        for i in 0..n {
+            let moved = (exact.0[i] - 0.5).abs();
+            // Within a millionth of the step, or one rounding of the parameter itself.
+            let tolerance = 1e-6 * moved + f32::EPSILON * exact.0[i].abs();
+            assert!(
+                (fast.0[i] - exact.0[i]).abs() <= tolerance,
+                "{i}: {} vs {}",
+                fast.0[i],
+                exact.0[i]
+            );
+            assert!((fast.1[i] - exact.1[i]).abs() <= 1e-6 * exact.1[i].abs(), "{i}");
+        }
+        // v = 0 (a parameter that never had a gradient) stays put.
+        let mut zero = (vec![1.0f32; 32], vec![0.0f32; 32], vec![0.0f32; 32]);
+        adam(&mut zero.0, &[0.0; 32], &mut zero.1, &mut zero.2, step);
+        assert!(zero.0.iter().all(|p| *p == 1.0));
     }
 
     #[test]

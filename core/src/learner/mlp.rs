@@ -110,7 +110,12 @@ impl Mlp {
     }
 
     /// Run a batch forward; the outputs (batch × outputs) stay in `workspace`.
-    pub fn forward<'w>(&self, input: &[f32], batch: usize, workspace: &'w mut Workspace) -> &'w [f32] {
+    pub fn forward<'w>(
+        &self,
+        input: &[f32],
+        batch: usize,
+        workspace: &'w mut Workspace,
+    ) -> &'w [f32] {
         workspace.ensure(self, batch);
         let last = self.layers.len() - 1;
         for (index, layer) in self.layers.iter().enumerate() {
@@ -125,7 +130,18 @@ impl Mlp {
             if batch == 1 {
                 matvec(weights, layer.inputs, previous, output);
             } else {
-                gemm(batch, layer.inputs, layer.outputs, 1.0, previous, Op::Plain, weights, Op::Transposed, 1.0, output);
+                gemm(
+                    batch,
+                    layer.inputs,
+                    layer.outputs,
+                    1.0,
+                    previous,
+                    Op::Plain,
+                    weights,
+                    Op::Transposed,
+                    1.0,
+                    output,
+                );
             }
             if index != last {
                 for value in output.iter_mut() {
@@ -139,10 +155,17 @@ impl Mlp {
     /// Back-propagate `output_gradient` (batch × outputs, ∂loss/∂output) through the batch of
     /// the last [`Mlp::forward`] on the same `input`, writing ∂loss/∂parameters into
     /// `workspace.gradient`.
-    pub fn backward(&self, input: &[f32], batch: usize, output_gradient: &[f32], workspace: &mut Workspace) {
+    pub fn backward(
+        &self,
+        input: &[f32],
+        batch: usize,
+        output_gradient: &[f32],
+        workspace: &mut Workspace,
+    ) {
         let Workspace { activations, deltas, gradient, .. } = workspace;
         let last = self.layers.len() - 1;
-        deltas[last][..batch * self.outputs()].copy_from_slice(&output_gradient[..batch * self.outputs()]);
+        deltas[last][..batch * self.outputs()]
+            .copy_from_slice(&output_gradient[..batch * self.outputs()]);
         for index in (0..self.layers.len()).rev() {
             let layer = self.layers[index];
             let previous: &[f32] = if index == 0 { input } else { &activations[index - 1] };
@@ -172,7 +195,18 @@ impl Mlp {
                 // δ of the layer below = (δ · W) ⊙ ReLU′, with ReLU′ read off its output.
                 let below = &mut lower[index - 1][..batch * layer.inputs];
                 let weights = &self.parameters[layer.weights..layer.biases];
-                gemm(batch, layer.outputs, layer.inputs, 1.0, delta, Op::Plain, weights, Op::Plain, 0.0, below);
+                gemm(
+                    batch,
+                    layer.outputs,
+                    layer.inputs,
+                    1.0,
+                    delta,
+                    Op::Plain,
+                    weights,
+                    Op::Plain,
+                    0.0,
+                    below,
+                );
                 for (value, activation) in below.iter_mut().zip(&activations[index - 1]) {
                     if *activation <= 0.0 {
                         *value = 0.0;
@@ -205,12 +239,17 @@ impl Workspace {
         let fits = self.batch >= batch
             && self.activations.len() == network.layers.len()
             && self.gradient.len() == network.parameters.len()
-            && self.activations.iter().zip(&network.layers).all(|(a, l)| a.len() >= batch * l.outputs);
+            && self
+                .activations
+                .iter()
+                .zip(&network.layers)
+                .all(|(a, l)| a.len() >= batch * l.outputs);
         if fits {
             return;
         }
         self.batch = batch.max(self.batch);
-        self.activations = network.layers.iter().map(|l| vec![0.0; self.batch * l.outputs]).collect();
+        self.activations =
+            network.layers.iter().map(|l| vec![0.0; self.batch * l.outputs]).collect();
         self.deltas = self.activations.clone();
         self.gradient = vec![0.0; network.parameters.len()];
     }
@@ -274,7 +313,8 @@ impl Optimiser {
                 adam(parameters, gradient, &mut self.first_moment, &mut self.second_moment, step);
             }
             OptimiserKind::Rmsprop => {
-                for ((p, g), v) in parameters.iter_mut().zip(gradient).zip(&mut self.second_moment) {
+                for ((p, g), v) in parameters.iter_mut().zip(gradient).zip(&mut self.second_moment)
+                {
                     *v = RMSPROP_ALPHA * *v + (1.0 - RMSPROP_ALPHA) * g * g;
                     *p -= rate * g / (v.sqrt() + RMSPROP_EPSILON);
                 }
@@ -310,6 +350,7 @@ mod tests {
 
         let epsilon = 1e-3f32;
         let mut worst = 0.0f64;
+        #[allow(clippy::needless_range_loop)] // the index also addresses the parameters
         for index in 0..network.parameters().len() {
             let original = network.parameters()[index];
             network.parameters_mut()[index] = original + epsilon;
@@ -335,12 +376,17 @@ mod tests {
             let mut workspace = Workspace::new(&network, batch);
             let mut last_loss = f64::INFINITY;
             for _ in 0..2000 {
-                let input: Vec<f32> = (0..batch * 2).map(|_| rng.uniform_in(-1.0, 1.0) as f32).collect();
+                let input: Vec<f32> =
+                    (0..batch * 2).map(|_| rng.uniform_in(-1.0, 1.0) as f32).collect();
                 let target: Vec<f32> = input.chunks(2).map(|x| 2.0 * x[0] - x[1] + 0.5).collect();
                 let output = network.forward(&input, batch, &mut workspace).to_vec();
                 let gradient: Vec<f32> =
                     output.iter().zip(&target).map(|(o, t)| (o - t) / batch as f32).collect();
-                last_loss = output.iter().zip(&target).map(|(o, t)| f64::from((o - t).powi(2))).sum::<f64>()
+                last_loss = output
+                    .iter()
+                    .zip(&target)
+                    .map(|(o, t)| f64::from((o - t).powi(2)))
+                    .sum::<f64>()
                     / batch as f64;
                 network.backward(&input, batch, &gradient, &mut workspace);
                 let gradient = workspace.gradient.clone();

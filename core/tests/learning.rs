@@ -1,0 +1,181 @@
+//! The learning pieces on problems whose answers are known: a chain MDP for the DQN, the
+//! apprenticeship loop against a demonstrator whose reward it never sees, and behavioural
+//! cloning on its own training data.
+
+#![allow(clippy::unwrap_used)]
+
+use abs_core::Task;
+use abs_core::demonstration::{self, DemonstrationSet, Format, ReadOptions};
+use abs_core::experiment::{self, ExperimentConfig, Method};
+use abs_core::learner::{Dqn, DqnConfig};
+use abs_core::random::Rng;
+
+/// A corridor of `LENGTH` cells: the right end pays 1, the left end 0.1, both end the episode.
+const LENGTH: usize = 7;
+
+fn one_hot(position: usize) -> Vec<f32> {
+    let mut state = vec![0.0; LENGTH];
+    state[position] = 1.0;
+    state
+}
+
+#[test]
+fn dqn_finds_the_optimal_policy_of_a_chain() {
+    let config = DqnConfig {
+        learning_rate: 1e-3,
+        warm_up: 64,
+        target_sync: 100,
+        discount: 0.9,
+        epsilon_decay: 0.99,
+        replay_capacity: 5_000,
+        ..DqnConfig::default()
+    };
+    let mut rng = Rng::new(5);
+    let mut dqn = Dqn::new(config, &[LENGTH, 32, 2], &mut rng);
+    let mut epsilon = 1.0f64;
+    for _ in 0..400 {
+        let mut position = 1 + rng.below(LENGTH - 2);
+        for _ in 0..30 {
+            let state = one_hot(position);
+            let action = dqn.act(&state, epsilon, &mut rng);
+            position = if action == 0 { position - 1 } else { position + 1 };
+            let (reward, terminal) = match position {
+                0 => (0.1, true),
+                p if p == LENGTH - 1 => (1.0, true),
+                _ => (0.0, false),
+            };
+            dqn.observe(&state, action, reward, &one_hot(position), terminal, &mut rng);
+            if terminal {
+                break;
+            }
+        }
+        epsilon = (epsilon * 0.99).max(0.05);
+    }
+    // From every inner cell, right is optimal: 0.9^(steps) · 1 beats 0.1 even next to the left end.
+    for position in 1..LENGTH - 1 {
+        assert_eq!(dqn.greedy(&one_hot(position)), 1, "cell {position} should go right");
+    }
+}
+
+fn bundled(task: Task) -> DemonstrationSet {
+    let path = format!("{}/../data/{task}.json", env!("CARGO_MANIFEST_DIR"));
+    demonstration::read(Format::Json, &std::fs::read(path).unwrap(), &ReadOptions::default())
+        .unwrap()
+}
+
+#[test]
+fn the_loop_closes_in_on_a_demonstrator_whose_reward_it_never_sees() {
+    // The demonstrator flies by rules the learner never sees; the loop only gets its μ_E.
+    let set = bundled(Task::Climb);
+    let config = ExperimentConfig {
+        irl_iterations: Some(5),
+        dqn_episodes: Some(20),
+        monte_carlo_episodes: Some(4),
+        ..ExperimentConfig::default()
+    };
+    let outcome =
+        experiment::run(Method::Irl, Task::Climb, &[&set], &config, 3, &mut |_| {}).unwrap();
+    let t: Vec<f64> = outcome.iterations.iter().map(|record| record.t).collect();
+    assert_eq!(t.len(), 6, "π⁽⁰⁾ and five iterations: {t:?}");
+    for pair in t.windows(2) {
+        assert!(pair[1] <= pair[0] + 1e-9, "t never increases under projection: {t:?}");
+    }
+    assert!(t[5] < 0.5 * t[0], "t falls well below the random policy's: {t:?}");
+    assert!(outcome.selected >= 1, "a learned policy is deployed, not π⁽⁰⁾");
+    for record in &outcome.iterations[1..] {
+        assert_eq!(record.dqn.returns.len(), 20);
+        assert!((abs_core::irl::norm(&record.w) - 1.0).abs() < 1e-9);
+    }
+}
+
+#[test]
+fn behavioural_cloning_fits_its_own_training_demonstrations() {
+    // Labels that are a function of the state (a dead-band rule on the radius) can be fitted
+    // exactly; the demonstrator's own labels depend on frames BC never sees (reaction delay,
+    // image motion, held keys), so there it must only beat always pressing its favourite key.
+    let mut set = bundled(Task::Climb);
+    let demonstrator = set.clone();
+    for episode in &mut set.episodes {
+        for (state, action) in episode.states.iter().zip(episode.actions.iter_mut()) {
+            let relative = (state[1] - state[0]) / state[0];
+            *action = if relative > 0.05 {
+                0
+            } else if relative < -0.05 {
+                1
+            } else {
+                2
+            };
+        }
+    }
+    let config = ExperimentConfig { bc_epochs: Some(60), ..ExperimentConfig::default() };
+    let outcome =
+        experiment::run(Method::Bc, Task::Climb, &[&set], &config, 1, &mut |_| {}).unwrap();
+    let accuracy = experiment::accuracy(&outcome.policy, &set);
+    assert!(accuracy >= 0.97, "accuracy {accuracy} on state-determined labels");
+
+    let outcome =
+        experiment::run(Method::Bc, Task::Climb, &[&demonstrator], &config, 1, &mut |_| {})
+            .unwrap();
+    let accuracy = experiment::accuracy(&outcome.policy, &demonstrator);
+    let mut counts = [0usize; 3];
+    demonstrator.episodes.iter().flat_map(|e| &e.actions).for_each(|a| counts[*a as usize] += 1);
+    let majority = *counts.iter().max().unwrap() as f64 / counts.iter().sum::<usize>() as f64;
+    assert!(accuracy > majority + 0.05, "accuracy {accuracy}, majority class {majority}");
+}
+
+#[test]
+fn experiments_refuse_demonstrations_that_do_not_fit() {
+    let climb = bundled(Task::Climb);
+    let combined = bundled(Task::Combined);
+    let config = ExperimentConfig::default();
+    let error =
+        experiment::run(Method::Abs, Task::Climb, &[&climb], &config, 1, &mut |_| {}).unwrap_err();
+    assert_eq!(
+        error.to_string(),
+        "abs learns the combined task from sub-task demonstrations; use irl for climb"
+    );
+    let error = experiment::run(Method::Irl, Task::Combined, &[&climb], &config, 1, &mut |_| {})
+        .unwrap_err();
+    assert_eq!(
+        error.to_string(),
+        "irl on combined needs combined demonstrations, but a climb set was given"
+    );
+    let error = experiment::run(Method::Abs, Task::Combined, &[&climb], &config, 1, &mut |_| {})
+        .unwrap_err();
+    assert_eq!(
+        error.to_string(),
+        "no sub-task demonstration owns the distance block: ABS needs fixed-altitude and climb or descend demonstrations"
+    );
+    let error = experiment::run(Method::Abs, Task::Combined, &[&combined], &config, 1, &mut |_| {})
+        .unwrap_err();
+    assert_eq!(
+        error.to_string(),
+        "ABS fuses sub-task demonstrations (fixed-altitude, climb, descend), not combined"
+    );
+    let error =
+        experiment::run(Method::Irl, Task::Climb, &[], &config, 1, &mut |_| {}).unwrap_err();
+    assert_eq!(error.to_string(), "the experiment needs demonstrations");
+    let bad = ExperimentConfig { hidden: Some(vec![0]), ..ExperimentConfig::default() };
+    let error =
+        experiment::run(Method::Irl, Task::Climb, &[&climb], &bad, 1, &mut |_| {}).unwrap_err();
+    assert_eq!(error.to_string(), "invalid config: hidden layers must be positive, got [0]");
+}
+
+#[test]
+fn resolved_configs_take_the_papers_defaults_per_task() {
+    let primitive = ExperimentConfig::default().resolve(Task::Climb);
+    assert_eq!((primitive.irl_iterations, primitive.hidden.clone()), (16, vec![100, 50]));
+    let combined = ExperimentConfig::default().resolve(Task::Combined);
+    assert_eq!((combined.irl_iterations, combined.hidden.clone()), (50, vec![300, 300]));
+    assert_eq!(combined.dqn_episodes, 100);
+    assert_eq!(combined.dqn.replay_capacity, 100_000);
+    assert_eq!(combined.dqn.batch_size, 32);
+    assert!((combined.dqn.discount - 0.99).abs() < 1e-12);
+    assert!((combined.dqn.learning_rate - 0.00025).abs() < 1e-12);
+    assert!((combined.dqn.epsilon_decay - 0.995).abs() < 1e-12);
+    assert!((combined.dqn.epsilon_floor - 0.05).abs() < 1e-12);
+    let parsed: ExperimentConfig =
+        serde_json::from_str(r#"{"irl_iterations": 3, "fusion": "block"}"#).unwrap();
+    assert_eq!(parsed.resolve(Task::Combined).irl_iterations, 3);
+    assert!(serde_json::from_str::<ExperimentConfig>(r#"{"iterations": 3}"#).is_err());
+}
