@@ -306,13 +306,13 @@ impl Dqn {
             self.output_gradient[row * actions + action] =
                 error.clamp(-delta, delta) / batch as f32;
         }
-        self.online.backward(
+        self.online.backward_and_step(
             &self.batch_states,
             batch,
             &self.output_gradient,
             &mut self.online_workspace,
+            &mut self.optimiser,
         );
-        self.optimiser.step(&mut self.online, &self.online_workspace.gradient);
         self.updates += 1;
         if self.config.target_sync > 0
             && self.updates.is_multiple_of(self.config.target_sync as u64)

@@ -162,55 +162,89 @@ impl Mlp {
         output_gradient: &[f32],
         workspace: &mut Workspace,
     ) {
-        let Workspace { activations, deltas, gradient, .. } = workspace;
-        let last = self.layers.len() - 1;
-        deltas[last][..batch * self.outputs()]
-            .copy_from_slice(&output_gradient[..batch * self.outputs()]);
+        self.seed_backward(batch, output_gradient, workspace);
         for index in (0..self.layers.len()).rev() {
+            self.backward_layer(index, input, batch, workspace);
+        }
+    }
+
+    /// [`Mlp::backward`] with the optimiser's step fused in: each layer is updated as soon as
+    /// its gradient is complete and the layer below no longer needs its weights, while the
+    /// gradient is still in cache.
+    pub fn backward_and_step(
+        &mut self,
+        input: &[f32],
+        batch: usize,
+        output_gradient: &[f32],
+        workspace: &mut Workspace,
+        optimiser: &mut Optimiser,
+    ) {
+        self.seed_backward(batch, output_gradient, workspace);
+        optimiser.begin_step();
+        for index in (0..self.layers.len()).rev() {
+            self.backward_layer(index, input, batch, workspace);
             let layer = self.layers[index];
-            let previous: &[f32] = if index == 0 { input } else { &activations[index - 1] };
-            let (lower, upper) = deltas.split_at_mut(index);
-            let delta = &upper[0][..batch * layer.outputs];
-            // ∂W = δᵀ · previous (outputs × inputs); ∂b = column sums of δ.
+            let range = layer.weights..layer.biases + layer.outputs;
+            optimiser.apply(
+                &mut self.parameters[range.clone()],
+                &workspace.gradient[range.clone()],
+                range,
+            );
+        }
+    }
+
+    fn seed_backward(&self, batch: usize, output_gradient: &[f32], workspace: &mut Workspace) {
+        let last = self.layers.len() - 1;
+        let count = batch * self.outputs();
+        workspace.deltas[last][..count].copy_from_slice(&output_gradient[..count]);
+    }
+
+    /// Gradients of layer `index` from its δ, and the δ of the layer below.
+    fn backward_layer(&self, index: usize, input: &[f32], batch: usize, workspace: &mut Workspace) {
+        let Workspace { activations, deltas, gradient, .. } = workspace;
+        let layer = self.layers[index];
+        let previous: &[f32] = if index == 0 { input } else { &activations[index - 1] };
+        let (lower, upper) = deltas.split_at_mut(index);
+        let delta = &upper[0][..batch * layer.outputs];
+        // ∂W = δᵀ · previous (outputs × inputs); ∂b = column sums of δ.
+        gemm(
+            layer.outputs,
+            batch,
+            layer.inputs,
+            1.0,
+            delta,
+            Op::Transposed,
+            previous,
+            Op::Plain,
+            0.0,
+            &mut gradient[layer.weights..layer.biases],
+        );
+        let bias_gradient = &mut gradient[layer.biases..layer.biases + layer.outputs];
+        bias_gradient.fill(0.0);
+        for row in delta.chunks_exact(layer.outputs) {
+            for (sum, value) in bias_gradient.iter_mut().zip(row) {
+                *sum += value;
+            }
+        }
+        if index > 0 {
+            // δ of the layer below = (δ · W) ⊙ ReLU′, with ReLU′ read off its output.
+            let below = &mut lower[index - 1][..batch * layer.inputs];
+            let weights = &self.parameters[layer.weights..layer.biases];
             gemm(
-                layer.outputs,
                 batch,
+                layer.outputs,
                 layer.inputs,
                 1.0,
                 delta,
-                Op::Transposed,
-                previous,
+                Op::Plain,
+                weights,
                 Op::Plain,
                 0.0,
-                &mut gradient[layer.weights..layer.biases],
+                below,
             );
-            let bias_gradient = &mut gradient[layer.biases..layer.biases + layer.outputs];
-            bias_gradient.fill(0.0);
-            for row in delta.chunks_exact(layer.outputs) {
-                for (sum, value) in bias_gradient.iter_mut().zip(row) {
-                    *sum += value;
-                }
-            }
-            if index > 0 {
-                // δ of the layer below = (δ · W) ⊙ ReLU′, with ReLU′ read off its output.
-                let below = &mut lower[index - 1][..batch * layer.inputs];
-                let weights = &self.parameters[layer.weights..layer.biases];
-                gemm(
-                    batch,
-                    layer.outputs,
-                    layer.inputs,
-                    1.0,
-                    delta,
-                    Op::Plain,
-                    weights,
-                    Op::Plain,
-                    0.0,
-                    below,
-                );
-                for (value, activation) in below.iter_mut().zip(&activations[index - 1]) {
-                    if *activation <= 0.0 {
-                        *value = 0.0;
-                    }
+            for (value, activation) in below.iter_mut().zip(&activations[index - 1]) {
+                if *activation <= 0.0 {
+                    *value = 0.0;
                 }
             }
         }
@@ -297,12 +331,29 @@ impl Optimiser {
 
     /// Apply one step of `gradient` to `network`'s parameters.
     pub fn step(&mut self, network: &mut Mlp, gradient: &[f32]) {
+        self.begin_step();
+        let range = 0..network.parameters.len();
+        self.apply(&mut network.parameters, gradient, range);
+    }
+
+    /// Start a step whose parameters are then updated range by range with [`Optimiser::apply`].
+    pub fn begin_step(&mut self) {
         self.steps += 1;
+    }
+
+    /// Update `parameters`, the slice `range` of the network's parameters, with its gradient.
+    pub fn apply(
+        &mut self,
+        parameters: &mut [f32],
+        gradient: &[f32],
+        range: std::ops::Range<usize>,
+    ) {
         let rate = self.learning_rate;
-        let parameters = &mut network.parameters;
+        let first = &mut self.first_moment[range.clone()];
+        let second = &mut self.second_moment[range];
         match self.kind {
             OptimiserKind::Adam => {
-                let t = self.steps as i32;
+                let t = self.steps.min(i32::MAX as u64) as i32;
                 let step = AdamStep {
                     beta1: ADAM_BETA1,
                     beta2: ADAM_BETA2,
@@ -310,11 +361,10 @@ impl Optimiser {
                     correction2_sqrt: (1.0 - ADAM_BETA2.powi(t)).sqrt(),
                     epsilon: ADAM_EPSILON,
                 };
-                adam(parameters, gradient, &mut self.first_moment, &mut self.second_moment, step);
+                adam(parameters, gradient, first, second, step);
             }
             OptimiserKind::Rmsprop => {
-                for ((p, g), v) in parameters.iter_mut().zip(gradient).zip(&mut self.second_moment)
-                {
+                for ((p, g), v) in parameters.iter_mut().zip(gradient).zip(second) {
                     *v = RMSPROP_ALPHA * *v + (1.0 - RMSPROP_ALPHA) * g * g;
                     *p -= rate * g / (v.sqrt() + RMSPROP_EPSILON);
                 }
@@ -364,6 +414,36 @@ mod tests {
             worst = worst.max(error);
         }
         assert!(worst < 2e-2, "worst relative gradient error {worst}");
+    }
+
+    #[test]
+    fn the_fused_step_matches_backward_then_step() {
+        for kind in [OptimiserKind::Adam, OptimiserKind::Rmsprop] {
+            let mut rng = Rng::new(12);
+            let mut separate = Mlp::new(&[4, 9, 6, 3], &mut rng);
+            let mut fused = separate.clone();
+            let mut separate_optimiser = Optimiser::new(kind, 1e-2, &separate);
+            let mut fused_optimiser = Optimiser::new(kind, 1e-2, &fused);
+            let mut workspace = Workspace::new(&separate, 5);
+            for _ in 0..3 {
+                let input: Vec<f32> = (0..20).map(|_| rng.gaussian(0.0, 1.0) as f32).collect();
+                let gradient: Vec<f32> = (0..15).map(|_| rng.gaussian(0.0, 1.0) as f32).collect();
+                separate.forward(&input, 5, &mut workspace);
+                separate.backward(&input, 5, &gradient, &mut workspace);
+                let step = workspace.gradient.clone();
+                separate_optimiser.step(&mut separate, &step);
+                fused.forward(&input, 5, &mut workspace);
+                fused.backward_and_step(&input, 5, &gradient, &mut workspace, &mut fused_optimiser);
+                // Equal up to rounding: the vectorised Adam splits the buffer differently when
+                // it runs layer by layer.
+                for (a, b) in separate.parameters().iter().zip(fused.parameters()) {
+                    assert!(
+                        (a - b).abs() <= 4.0 * f32::EPSILON * a.abs().max(1e-3),
+                        "{kind:?}: {a} vs {b}"
+                    );
+                }
+            }
+        }
     }
 
     #[test]
