@@ -224,8 +224,22 @@ pub fn train(
     out: &Path,
 ) -> Result<()> {
     use std::io::IsTerminal;
-    let sets: Vec<DemonstrationSet> =
-        demos.iter().map(|path| read_file(path, None)).collect::<Result<_>>()?;
+    // A demonstration argument is PATH or TASK:PATH; CSV and NPZ files need their task from
+    // the prefix, or (irl, bc) from the experiment's own task.
+    let default_task = (method != abs_core::experiment::Method::Abs).then_some(task);
+    let sets: Vec<DemonstrationSet> = demos
+        .iter()
+        .map(|argument| {
+            let text = argument.to_string_lossy();
+            match text.split_once(':').map(|(prefix, rest)| (prefix.parse::<Task>(), rest)) {
+                Some((Ok(prefix), rest)) => read_file(Path::new(rest), Some(prefix)),
+                _ => {
+                    let format = Format::from_path(argument)?;
+                    read_file(argument, if format.carries_task() { None } else { default_task })
+                }
+            }
+        })
+        .collect::<Result<_>>()?;
     let config = match config {
         Some(path) => load_config(path)?,
         None => abs_core::experiment::ExperimentConfig::default(),

@@ -97,7 +97,8 @@ struct TrainArgs {
     /// The task to learn.
     #[arg(long)]
     task: Task,
-    /// Demonstration files (.json; CSV and NPZ need `abs demo convert` to JSON first).
+    /// Demonstration files (.json, .csv, .npz), each as PATH or TASK:PATH; CSV and NPZ files
+    /// take their task from the prefix or, for irl and bc, from --task.
     #[arg(long, num_args = 1.., required = true)]
     demos: Vec<PathBuf>,
     /// Experiment settings (TOML or JSON); unset fields take the paper's defaults.

@@ -263,6 +263,32 @@ fn train_then_evaluate_a_policy() {
         assert!(metrics[key]["mean"].as_f64().unwrap() >= 0.0, "{metrics}");
     }
     assert!(metrics["in_view_rate"].as_f64().is_some());
+    // Sub-task demonstrations in CSV and NPZ, tasks given by prefix, for abs.
+    let data_directory = Path::new(env!("CARGO_MANIFEST_DIR")).join("../data");
+    let fixed_csv = path(&directory, "fixed.csv");
+    let climb_npz = path(&directory, "climb.npz");
+    stdout_of(&abs(&[
+        "demo",
+        "convert",
+        &data_directory.join("fixed-altitude.json").to_string_lossy(),
+        &fixed_csv,
+    ]));
+    stdout_of(&abs(&["demo", "convert", &data, &climb_npz]));
+    stdout_of(&abs(&[
+        "train",
+        "--method",
+        "abs",
+        "--task",
+        "combined",
+        "--demos",
+        &format!("fixed-altitude:{fixed_csv}"),
+        &format!("climb:{climb_npz}"),
+        "--config",
+        &config.to_string_lossy(),
+        "--out",
+        &path(&directory, "abs"),
+    ]));
+    assert!(directory.join("abs/policy.safetensors").is_file());
     let error = stderr_of_failure(&abs(&["evaluate", "--policy", &policy, "--task", "descend"]));
     assert!(error.contains("the policy flies climb, but --task is descend"), "{error}");
     std::fs::write(&config, "irl_iterations = 2\niterations = 9\n").unwrap();
