@@ -57,10 +57,19 @@ impl Policy {
         let mut buffers: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
         let parameters = self.network.parameters();
         for (index, layer) in self.network.layers().iter().enumerate() {
+            // Stored input-major; written as PyTorch's (outputs × inputs).
+            let weights = &parameters[layer.weights..layer.biases];
+            let mut transposed = vec![0.0f32; weights.len()];
+            for input in 0..layer.inputs {
+                for output in 0..layer.outputs {
+                    transposed[output * layer.inputs + input] =
+                        weights[input * layer.outputs + output];
+                }
+            }
             buffers.push((
                 format!("layers.{index}.weight"),
                 vec![layer.outputs, layer.inputs],
-                f32_bytes(&parameters[layer.weights..layer.biases]),
+                f32_bytes(&transposed),
             ));
             buffers.push((
                 format!("layers.{index}.bias"),
@@ -144,7 +153,13 @@ impl Policy {
         }
         let mut parameters = Vec::new();
         for (index, pair) in sizes.windows(2).enumerate() {
-            parameters.extend(read(&format!("layers.{index}.weight"), &[pair[1], pair[0]])?);
+            let (inputs, outputs) = (pair[0], pair[1]);
+            let weights = read(&format!("layers.{index}.weight"), &[outputs, inputs])?;
+            for input in 0..inputs {
+                for output in 0..outputs {
+                    parameters.push(weights[output * inputs + input]);
+                }
+            }
             parameters.extend(read(&format!("layers.{index}.bias"), &[pair[1]])?);
         }
         let network = Mlp::from_parameters(&sizes, parameters)

@@ -1,6 +1,7 @@
 //! The learner's numeric kernels, and the one place in `core` that calls unsafe code: a safe,
-//! checked front for `matrixmultiply`'s single-precision GEMM, and the Adam update compiled for
-//! AVX-512 and AVX2 as well as the baseline and picked at run time.
+//! checked front for `matrixmultiply`'s single-precision GEMM, a broadcast-FMA GEMM that
+//! multiplies by a row-major operand without packing it, and the Adam update, compiled for
+//! AVX-512 (and AVX2) as well as the baseline and picked at run time.
 //!
 //! All matrices are row-major slices; a transposed operand is the stored matrix read with its
 //! strides swapped, so no transposition is ever copied. The baseline and AVX2 Adam updates
@@ -73,64 +74,167 @@ pub fn gemm(
     }
 }
 
-#[inline(always)]
-fn matvec_body(weights: &[f32], inputs: usize, input: &[f32], output: &mut [f32]) {
-    // Sixteen independent partial sums per row: a fixed summation order that the compiler can
-    // keep in vector registers, whatever their width.
-    let input = &input[..inputs];
-    for (row, out) in weights.chunks_exact(inputs).zip(output.iter_mut()) {
-        let mut lanes = [0.0f32; 16];
-        let mut chunks = row.chunks_exact(16);
-        let mut values = input.chunks_exact(16);
-        for (w, x) in (&mut chunks).zip(&mut values) {
-            for lane in 0..16 {
-                lanes[lane] += w[lane] * x[lane];
+/// `c (m × n) ← [c +] A · B` where B is k × n row-major (contiguous along n) and A's element
+/// (row, column) sits at `a[row · a_row_stride + column · a_column_stride]`. The broadcast-FMA
+/// form: each A element multiplies a contiguous row of B, so B is streamed as it is stored and
+/// never packed; with AVX-512, 8 rows × 32 columns of C live in registers.
+#[allow(clippy::too_many_arguments)]
+pub fn broadcast_gemm(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    a_row_stride: usize,
+    a_column_stride: usize,
+    b: &[f32],
+    c: &mut [f32],
+    accumulate: bool,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    let last_a = (m - 1) * a_row_stride + k.saturating_sub(1) * a_column_stride;
+    assert!(
+        k == 0 || a.len() > last_a,
+        "broadcast_gemm: a holds {} values, needs {}",
+        a.len(),
+        last_a + 1
+    );
+    assert!(b.len() >= k * n, "broadcast_gemm: b holds {} values, needs {k}×{n}", b.len());
+    assert!(c.len() >= m * n, "broadcast_gemm: c holds {} values, needs {m}×{n}", c.len());
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            #[allow(unsafe_code)]
+            // SAFETY: the processor supports AVX-512F, checked just above; the assertions above
+            // bound every index the kernel touches.
+            unsafe {
+                broadcast_gemm_avx512(m, k, n, a, a_row_stride, a_column_stride, b, c, accumulate)
+            };
+            return;
+        }
+    }
+    broadcast_gemm_portable(m, k, n, a, a_row_stride, a_column_stride, b, c, accumulate);
+}
+
+#[allow(clippy::too_many_arguments)]
+fn broadcast_gemm_portable(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    a_row_stride: usize,
+    a_column_stride: usize,
+    b: &[f32],
+    c: &mut [f32],
+    accumulate: bool,
+) {
+    for row in 0..m {
+        let out = &mut c[row * n..(row + 1) * n];
+        if !accumulate {
+            out.fill(0.0);
+        }
+        for inner in 0..k {
+            let scale = a[row * a_row_stride + inner * a_column_stride];
+            for (value, factor) in out.iter_mut().zip(&b[inner * n..(inner + 1) * n]) {
+                *value += scale * factor;
             }
         }
-        let mut sum = 0.0f32;
-        for (w, x) in chunks.remainder().iter().zip(values.remainder()) {
-            sum += w * x;
-        }
-        *out += lanes.iter().sum::<f32>() + sum;
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-fn matvec_avx512(weights: &[f32], inputs: usize, input: &[f32], output: &mut [f32]) {
-    matvec_body(weights, inputs, input, output);
+#[allow(clippy::too_many_arguments)]
+fn broadcast_gemm_avx512(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    a_row_stride: usize,
+    a_column_stride: usize,
+    b: &[f32],
+    c: &mut [f32],
+    accumulate: bool,
+) {
+    let mut row = 0;
+    while row < m {
+        let rows = (m - row).min(8);
+        let mut column = 0;
+        while column < n {
+            let columns = (n - column).min(32);
+            let block =
+                Block { row, column, columns, k, n, a_row_stride, a_column_stride, accumulate };
+            match rows {
+                8 => block_avx512::<8>(block, a, b, c),
+                7 => block_avx512::<7>(block, a, b, c),
+                6 => block_avx512::<6>(block, a, b, c),
+                5 => block_avx512::<5>(block, a, b, c),
+                4 => block_avx512::<4>(block, a, b, c),
+                3 => block_avx512::<3>(block, a, b, c),
+                2 => block_avx512::<2>(block, a, b, c),
+                _ => block_avx512::<1>(block, a, b, c),
+            }
+            column += 32;
+        }
+        row += 8;
+    }
+}
+
+/// One register block of [`broadcast_gemm`]: where it sits and the operands' shapes.
+#[derive(Clone, Copy)]
+struct Block {
+    row: usize,
+    column: usize,
+    columns: usize,
+    k: usize,
+    n: usize,
+    a_row_stride: usize,
+    a_column_stride: usize,
+    accumulate: bool,
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn matvec_avx2(weights: &[f32], inputs: usize, input: &[f32], output: &mut [f32]) {
-    matvec_body(weights, inputs, input, output);
-}
-
-/// `output += W · input` for a row-major W of `output.len()` rows and `inputs` columns: the
-/// batch-of-one product used when acting, where a GEMM's packing costs more than the work.
-pub fn matvec(weights: &[f32], inputs: usize, input: &[f32], output: &mut [f32]) {
-    assert!(weights.len() >= inputs * output.len() && input.len() >= inputs, "matvec: shapes");
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            #[allow(unsafe_code)]
-            // SAFETY: the processor supports AVX-512F, checked just above.
-            unsafe {
-                matvec_avx512(weights, inputs, input, output)
-            };
-            return;
+#[target_feature(enable = "avx512f")]
+#[inline]
+fn block_avx512<const ROWS: usize>(block: Block, a: &[f32], b: &[f32], c: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let Block { row, column, columns, k, n, a_row_stride, a_column_stride, accumulate } = block;
+    let mask = |count: usize| -> __mmask16 {
+        if count >= 16 { 0xFFFF } else { ((1u32 << count) - 1) as __mmask16 }
+    };
+    let low = mask(columns);
+    let high = mask(columns.saturating_sub(16));
+    let mut sums = [[_mm512_setzero_ps(); 2]; ROWS];
+    // SAFETY: the caller's assertions give c.len() ≥ m·n, b.len() ≥ k·n and bound a's indices;
+    // rows row..row+ROWS are below m, columns column..column+columns are within n, and the
+    // masks keep every load and store inside those columns.
+    #[allow(unsafe_code)]
+    unsafe {
+        if accumulate {
+            for (r, sum) in sums.iter_mut().enumerate() {
+                let pointer = c.as_ptr().add((row + r) * n + column);
+                sum[0] = _mm512_maskz_loadu_ps(low, pointer);
+                sum[1] = _mm512_maskz_loadu_ps(high, pointer.add(16));
+            }
         }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            #[allow(unsafe_code)]
-            // SAFETY: the processor supports AVX2, checked just above.
-            unsafe {
-                matvec_avx2(weights, inputs, input, output)
-            };
-            return;
+        for inner in 0..k {
+            let pointer = b.as_ptr().add(inner * n + column);
+            let b0 = _mm512_maskz_loadu_ps(low, pointer);
+            let b1 = _mm512_maskz_loadu_ps(high, pointer.add(16));
+            for (r, sum) in sums.iter_mut().enumerate() {
+                let index = (row + r) * a_row_stride + inner * a_column_stride;
+                let scale = _mm512_set1_ps(*a.get_unchecked(index));
+                sum[0] = _mm512_fmadd_ps(scale, b0, sum[0]);
+                sum[1] = _mm512_fmadd_ps(scale, b1, sum[1]);
+            }
+        }
+        for (r, sum) in sums.iter().enumerate() {
+            let pointer = c.as_mut_ptr().add((row + r) * n + column);
+            _mm512_mask_storeu_ps(pointer, low, sum[0]);
+            _mm512_mask_storeu_ps(pointer.add(16), high, sum[1]);
         }
     }
-    matvec_body(weights, inputs, input, output);
 }
 
 /// Adam's per-element coefficients for one step (PyTorch's formulation).
@@ -148,6 +252,20 @@ pub struct AdamStep {
     pub epsilon: f32,
 }
 
+/// Below this magnitude moments and gradients are taken as zero. Moments of parameters whose
+/// gradient stays zero (dead ReLU units) decay geometrically into the subnormal range, where
+/// x86 arithmetic takes microcode assists and runs tens of times slower; flushing them changes
+/// nothing Adam could resolve (ε = 1e-8).
+const FLUSH_BELOW: f32 = 1e-30;
+/// Gradients below this are zero too, so that g² never goes subnormal; Adam's step for such a
+/// gradient is below 1e-7 of the learning rate either way.
+const GRADIENT_FLUSH_BELOW: f32 = 1e-15;
+
+#[inline(always)]
+fn flush(value: f32) -> f32 {
+    if value.abs() < FLUSH_BELOW { 0.0 } else { value }
+}
+
 #[inline(always)]
 fn adam_body(
     parameters: &mut [f32],
@@ -160,9 +278,9 @@ fn adam_body(
     let (parameters, gradient) = (&mut parameters[..n], &gradient[..n]);
     let (first, second) = (&mut first[..n], &mut second[..n]);
     for i in 0..n {
-        let g = gradient[i];
-        let m = step.beta1 * first[i] + (1.0 - step.beta1) * g;
-        let v = step.beta2 * second[i] + (1.0 - step.beta2) * g * g;
+        let g = if gradient[i].abs() < GRADIENT_FLUSH_BELOW { 0.0 } else { gradient[i] };
+        let m = flush(step.beta1 * first[i] + (1.0 - step.beta1) * g);
+        let v = flush(step.beta2 * second[i] + (1.0 - step.beta2) * g * g);
         first[i] = m;
         second[i] = v;
         parameters[i] -= step.step_size * m / (v.sqrt() / step.correction2_sqrt + step.epsilon);
@@ -195,23 +313,31 @@ fn adam_avx512(
     let three_halves = _mm512_set1_ps(1.5);
     let two = _mm512_set1_ps(2.0);
     let tiny = _mm512_set1_ps(1e-30);
+    let flush_below = _mm512_set1_ps(FLUSH_BELOW);
+    let gradient_flush_below = _mm512_set1_ps(GRADIENT_FLUSH_BELOW);
     for index in 0..vectors {
         let offset = index * 16;
         // SAFETY: offset + 16 ≤ n, which every slice's length bounds, so each unaligned load and
         // store stays inside its slice.
         #[allow(unsafe_code)]
         unsafe {
-            let g = _mm512_loadu_ps(gradient.as_ptr().add(offset));
-            let m = _mm512_fmadd_ps(
+            let keep_above = |x: __m512, threshold: __m512| {
+                let magnitude = _mm512_abs_ps(x);
+                _mm512_maskz_mov_ps(_mm512_cmp_ps_mask::<_CMP_GE_OQ>(magnitude, threshold), x)
+            };
+            let keep = |x: __m512| keep_above(x, flush_below);
+            let g =
+                keep_above(_mm512_loadu_ps(gradient.as_ptr().add(offset)), gradient_flush_below);
+            let m = keep(_mm512_fmadd_ps(
                 beta1,
                 _mm512_loadu_ps(first.as_ptr().add(offset)),
                 _mm512_mul_ps(one_minus_beta1, g),
-            );
-            let v = _mm512_fmadd_ps(
+            ));
+            let v = keep(_mm512_fmadd_ps(
                 beta2,
                 _mm512_loadu_ps(second.as_ptr().add(offset)),
                 _mm512_mul_ps(one_minus_beta2, _mm512_mul_ps(g, g)),
-            );
+            ));
             _mm512_storeu_ps(first.as_mut_ptr().add(offset), m);
             _mm512_storeu_ps(second.as_mut_ptr().add(offset), v);
             // √v = v · rsqrt(v), with one Newton step on rsqrt; v = 0 gives 0.
@@ -334,16 +460,56 @@ mod tests {
     }
 
     #[test]
-    fn matvec_matches_the_naive_product() {
-        let (rows, columns) = (7, 37);
-        let w: Vec<f32> = (0..rows * columns).map(|i| (i as f32 * 0.37).sin()).collect();
-        let x: Vec<f32> = (0..columns).map(|i| (i as f32 * 0.11).cos()).collect();
-        let mut out = vec![1.0; rows];
-        matvec(&w, columns, &x, &mut out);
-        let expected = naive(rows, columns, 1, &w, Op::Plain, &x, Op::Plain);
-        for (got, want) in out.iter().zip(&expected) {
-            assert!((got - (want + 1.0)).abs() < 1e-4);
+    fn broadcast_gemm_matches_the_naive_product_on_every_tail() {
+        for (m, k, n) in [
+            (1, 1, 1),
+            (3, 5, 17),
+            (8, 6, 32),
+            (9, 13, 33),
+            (32, 30, 70),
+            (17, 1, 48),
+            (1, 40, 300),
+        ] {
+            let a: Vec<f32> = (0..m * k).map(|i| ((i as f32) * 0.37).sin()).collect();
+            let b: Vec<f32> = (0..k * n).map(|i| ((i as f32) * 0.11).cos()).collect();
+            for transposed in [false, true] {
+                // A read either as stored (m × k) or as the transpose of a stored k × m.
+                let (stored, row_stride, column_stride) =
+                    if transposed { (transpose(&a, m, k), 1, m) } else { (a.clone(), k, 1) };
+                for accumulate in [false, true] {
+                    let mut c = vec![0.5; m * n];
+                    broadcast_gemm(
+                        m,
+                        k,
+                        n,
+                        &stored,
+                        row_stride,
+                        column_stride,
+                        &b,
+                        &mut c,
+                        accumulate,
+                    );
+                    let expected = naive(m, k, n, &a, Op::Plain, &b, Op::Plain);
+                    for (got, want) in c.iter().zip(&expected) {
+                        let want = want + if accumulate { 0.5 } else { 0.0 };
+                        assert!(
+                            (got - want).abs() < 1e-4,
+                            "{m}×{k}×{n} {transposed} {accumulate}: {got} vs {want}"
+                        );
+                    }
+                }
+            }
         }
+    }
+
+    fn transpose(values: &[f32], rows: usize, columns: usize) -> Vec<f32> {
+        let mut out = vec![0.0; values.len()];
+        for row in 0..rows {
+            for column in 0..columns {
+                out[column * rows + row] = values[row * columns + column];
+            }
+        }
+        out
     }
 
     #[test]

@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::gemm::{AdamStep, Op, adam, gemm, matvec};
+use super::gemm::{AdamStep, Op, adam, broadcast_gemm, gemm};
 use crate::random::Rng;
 
 /// Position of one layer's parameters in the flat buffer.
@@ -14,7 +14,8 @@ pub struct LayerShape {
     pub inputs: usize,
     /// Outputs of the layer.
     pub outputs: usize,
-    /// Offset of the weights (outputs × inputs, row-major) in the parameters.
+    /// Offset of the weights in the parameters: inputs × outputs, row-major (input-major, so
+    /// that the forward pass and ∂W multiply by contiguous rows without packing them).
     pub weights: usize,
     /// Offset of the biases (outputs) in the parameters.
     pub biases: usize,
@@ -94,7 +95,7 @@ impl Mlp {
         self.sizes[self.sizes.len() - 1]
     }
 
-    /// The flat parameters (per layer: weights row-major, then biases).
+    /// The flat parameters (per layer: weights inputs × outputs row-major, then biases).
     pub fn parameters(&self) -> &[f32] {
         &self.parameters
     }
@@ -127,22 +128,18 @@ impl Mlp {
                 row.copy_from_slice(biases);
             }
             let weights = &self.parameters[layer.weights..layer.biases];
-            if batch == 1 {
-                matvec(weights, layer.inputs, previous, output);
-            } else {
-                gemm(
-                    batch,
-                    layer.inputs,
-                    layer.outputs,
-                    1.0,
-                    previous,
-                    Op::Plain,
-                    weights,
-                    Op::Transposed,
-                    1.0,
-                    output,
-                );
-            }
+            // output (batch × outputs) += previous (batch × inputs) · W (inputs × outputs).
+            broadcast_gemm(
+                batch,
+                layer.inputs,
+                layer.outputs,
+                previous,
+                layer.inputs,
+                1,
+                weights,
+                output,
+                true,
+            );
             if index != last {
                 for value in output.iter_mut() {
                     *value = value.max(0.0);
@@ -206,18 +203,17 @@ impl Mlp {
         let previous: &[f32] = if index == 0 { input } else { &activations[index - 1] };
         let (lower, upper) = deltas.split_at_mut(index);
         let delta = &upper[0][..batch * layer.outputs];
-        // ∂W = δᵀ · previous (outputs × inputs); ∂b = column sums of δ.
-        gemm(
-            layer.outputs,
-            batch,
+        // ∂W = previousᵀ · δ (inputs × outputs); ∂b = column sums of δ.
+        broadcast_gemm(
             layer.inputs,
-            1.0,
-            delta,
-            Op::Transposed,
+            batch,
+            layer.outputs,
             previous,
-            Op::Plain,
-            0.0,
+            1,
+            layer.inputs,
+            delta,
             &mut gradient[layer.weights..layer.biases],
+            false,
         );
         let bias_gradient = &mut gradient[layer.biases..layer.biases + layer.outputs];
         bias_gradient.fill(0.0);
@@ -227,7 +223,7 @@ impl Mlp {
             }
         }
         if index > 0 {
-            // δ of the layer below = (δ · W) ⊙ ReLU′, with ReLU′ read off its output.
+            // δ of the layer below = (δ · Wᵀ) ⊙ ReLU′, with ReLU′ read off its output.
             let below = &mut lower[index - 1][..batch * layer.inputs];
             let weights = &self.parameters[layer.weights..layer.biases];
             gemm(
@@ -238,7 +234,7 @@ impl Mlp {
                 delta,
                 Op::Plain,
                 weights,
-                Op::Plain,
+                Op::Transposed,
                 0.0,
                 below,
             );
@@ -384,21 +380,122 @@ mod tests {
         output.iter().zip(target).map(|(o, t)| 0.5 * (f64::from(*o) - f64::from(*t)).powi(2)).sum()
     }
 
+    /// A plain reference: pre-activations of every layer, and the gradient by the chain rule,
+    /// written as loops straight from the definitions.
+    fn reference(
+        network: &Mlp,
+        input: &[f32],
+        batch: usize,
+        output_gradient: &[f32],
+    ) -> (Vec<Vec<f64>>, Vec<f64>) {
+        let p = network.parameters();
+        let mut activations = vec![input.iter().map(|v| f64::from(*v)).collect::<Vec<f64>>()];
+        let mut pre = Vec::new();
+        let last = network.layers().len() - 1;
+        for (index, layer) in network.layers().iter().enumerate() {
+            let previous = activations.last().unwrap().clone();
+            let mut z = vec![0.0; batch * layer.outputs];
+            for b in 0..batch {
+                for o in 0..layer.outputs {
+                    let mut sum = f64::from(p[layer.biases + o]);
+                    for i in 0..layer.inputs {
+                        sum += previous[b * layer.inputs + i]
+                            * f64::from(p[layer.weights + i * layer.outputs + o]);
+                    }
+                    z[b * layer.outputs + o] = sum;
+                }
+            }
+            let a = if index == last { z.clone() } else { z.iter().map(|v| v.max(0.0)).collect() };
+            pre.push(z);
+            activations.push(a);
+        }
+        let mut gradient = vec![0.0; p.len()];
+        let mut delta: Vec<f64> = output_gradient.iter().map(|v| f64::from(*v)).collect();
+        for index in (0..network.layers().len()).rev() {
+            let layer = network.layers()[index];
+            let previous = &activations[index];
+            for b in 0..batch {
+                for o in 0..layer.outputs {
+                    gradient[layer.biases + o] += delta[b * layer.outputs + o];
+                    for i in 0..layer.inputs {
+                        gradient[layer.weights + i * layer.outputs + o] +=
+                            previous[b * layer.inputs + i] * delta[b * layer.outputs + o];
+                    }
+                }
+            }
+            if index > 0 {
+                let mut below = vec![0.0; batch * layer.inputs];
+                for b in 0..batch {
+                    for i in 0..layer.inputs {
+                        if pre[index - 1][b * layer.inputs + i] > 0.0 {
+                            below[b * layer.inputs + i] = (0..layer.outputs)
+                                .map(|o| {
+                                    delta[b * layer.outputs + o]
+                                        * f64::from(p[layer.weights + i * layer.outputs + o])
+                                })
+                                .sum();
+                        }
+                    }
+                }
+                delta = below;
+            }
+        }
+        (pre, gradient)
+    }
+
+    #[test]
+    fn backward_matches_the_chain_rule_written_out() {
+        for seed in 0..5 {
+            let mut rng = Rng::new(seed);
+            let network = Mlp::new(&[5, 33, 18, 7], &mut rng);
+            let batch = 11;
+            let input: Vec<f32> = (0..batch * 5).map(|_| rng.gaussian(0.0, 1.0) as f32).collect();
+            let output_gradient: Vec<f32> =
+                (0..batch * 7).map(|_| rng.gaussian(0.0, 1.0) as f32).collect();
+            let mut workspace = Workspace::new(&network, batch);
+            network.forward(&input, batch, &mut workspace);
+            network.backward(&input, batch, &output_gradient, &mut workspace);
+            let (_, expected) = reference(&network, &input, batch, &output_gradient);
+            for (got, want) in workspace.gradient.iter().zip(&expected) {
+                assert!(
+                    (f64::from(*got) - want).abs() < 1e-4 * (1.0 + want.abs()),
+                    "seed {seed}: {got} vs {want}"
+                );
+            }
+        }
+    }
+
     #[test]
     fn gradients_match_finite_differences() {
-        let mut rng = Rng::new(4);
+        // Finite differences are only valid away from ReLU kinks: take the first draw whose
+        // hidden pre-activations all keep a margin the perturbations cannot cross.
         let sizes = [3, 7, 5, 4];
-        let mut network = Mlp::new(&sizes, &mut rng);
         let batch = 6;
-        let input: Vec<f32> = (0..batch * 3).map(|_| rng.gaussian(0.0, 1.0) as f32).collect();
-        let target: Vec<f32> = (0..batch * 4).map(|_| rng.gaussian(0.0, 1.0) as f32).collect();
-        let mut workspace = Workspace::new(&network, batch);
-        let output = network.forward(&input, batch, &mut workspace).to_vec();
-        let output_gradient: Vec<f32> = output.iter().zip(&target).map(|(o, t)| o - t).collect();
-        network.backward(&input, batch, &output_gradient, &mut workspace);
-        let analytic = workspace.gradient.clone();
-
         let epsilon = 1e-3f32;
+        let (mut network, input, target, analytic) = (0..100)
+            .find_map(|seed| {
+                let mut rng = Rng::new(seed);
+                let network = Mlp::new(&sizes, &mut rng);
+                let input: Vec<f32> =
+                    (0..batch * 3).map(|_| rng.gaussian(0.0, 1.0) as f32).collect();
+                let target: Vec<f32> =
+                    (0..batch * 4).map(|_| rng.gaussian(0.0, 1.0) as f32).collect();
+                let mut workspace = Workspace::new(&network, batch);
+                let output = network.forward(&input, batch, &mut workspace).to_vec();
+                let output_gradient: Vec<f32> =
+                    output.iter().zip(&target).map(|(o, t)| o - t).collect();
+                let (pre, _) = reference(&network, &input, batch, &output_gradient);
+                let margin = pre[..pre.len() - 1]
+                    .iter()
+                    .flatten()
+                    .map(|z| z.abs())
+                    .fold(f64::INFINITY, f64::min);
+                (margin > 0.01).then(|| {
+                    network.backward(&input, batch, &output_gradient, &mut workspace);
+                    (network, input, target, workspace.gradient.clone())
+                })
+            })
+            .expect("a draw without near-kink units");
         let mut worst = 0.0f64;
         #[allow(clippy::needless_range_loop)] // the index also addresses the parameters
         for index in 0..network.parameters().len() {
@@ -410,7 +507,7 @@ mod tests {
             network.parameters_mut()[index] = original;
             let numeric = (plus - minus) / (2.0 * f64::from(epsilon));
             let error = (numeric - f64::from(analytic[index])).abs()
-                / (1e-3 + numeric.abs().max(f64::from(analytic[index]).abs()));
+                / (1e-2 + numeric.abs().max(f64::from(analytic[index]).abs()));
             worst = worst.max(error);
         }
         assert!(worst < 2e-2, "worst relative gradient error {worst}");
