@@ -102,6 +102,7 @@ pub fn broadcast_gemm(
     );
     assert!(b.len() >= k * n, "broadcast_gemm: b holds {} values, needs {k}×{n}", b.len());
     assert!(c.len() >= m * n, "broadcast_gemm: c holds {} values, needs {m}×{n}", c.len());
+    let shape = Shape { m, k, n, a_row_stride, a_column_stride, accumulate };
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx512f") {
@@ -109,26 +110,27 @@ pub fn broadcast_gemm(
             // SAFETY: the processor supports AVX-512F, checked just above; the assertions above
             // bound every index the kernel touches.
             unsafe {
-                broadcast_gemm_avx512(m, k, n, a, a_row_stride, a_column_stride, b, c, accumulate)
+                broadcast_gemm_avx512(&shape, a, b, c)
             };
             return;
         }
     }
-    broadcast_gemm_portable(m, k, n, a, a_row_stride, a_column_stride, b, c, accumulate);
+    broadcast_gemm_portable(&shape, a, b, c);
 }
 
-#[allow(clippy::too_many_arguments)]
-fn broadcast_gemm_portable(
+/// The shape of one [`broadcast_gemm`]: dimensions, A's strides, and whether C accumulates.
+#[derive(Clone, Copy)]
+struct Shape {
     m: usize,
     k: usize,
     n: usize,
-    a: &[f32],
     a_row_stride: usize,
     a_column_stride: usize,
-    b: &[f32],
-    c: &mut [f32],
     accumulate: bool,
-) {
+}
+
+fn broadcast_gemm_portable(shape: &Shape, a: &[f32], b: &[f32], c: &mut [f32]) {
+    let Shape { m, k, n, a_row_stride, a_column_stride, accumulate } = *shape;
     for row in 0..m {
         let out = &mut c[row * n..(row + 1) * n];
         if !accumulate {
@@ -145,26 +147,15 @@ fn broadcast_gemm_portable(
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-#[allow(clippy::too_many_arguments)]
-fn broadcast_gemm_avx512(
-    m: usize,
-    k: usize,
-    n: usize,
-    a: &[f32],
-    a_row_stride: usize,
-    a_column_stride: usize,
-    b: &[f32],
-    c: &mut [f32],
-    accumulate: bool,
-) {
+fn broadcast_gemm_avx512(shape: &Shape, a: &[f32], b: &[f32], c: &mut [f32]) {
+    let Shape { m, n, .. } = *shape;
     let mut row = 0;
     while row < m {
         let rows = (m - row).min(8);
         let mut column = 0;
         while column < n {
             let columns = (n - column).min(32);
-            let block =
-                Block { row, column, columns, k, n, a_row_stride, a_column_stride, accumulate };
+            let block = Block { row, column, columns, shape: *shape };
             match rows {
                 8 => block_avx512::<8>(block, a, b, c),
                 7 => block_avx512::<7>(block, a, b, c),
@@ -187,11 +178,7 @@ struct Block {
     row: usize,
     column: usize,
     columns: usize,
-    k: usize,
-    n: usize,
-    a_row_stride: usize,
-    a_column_stride: usize,
-    accumulate: bool,
+    shape: Shape,
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -199,7 +186,8 @@ struct Block {
 #[inline]
 fn block_avx512<const ROWS: usize>(block: Block, a: &[f32], b: &[f32], c: &mut [f32]) {
     use std::arch::x86_64::*;
-    let Block { row, column, columns, k, n, a_row_stride, a_column_stride, accumulate } = block;
+    let Block { row, column, columns, shape } = block;
+    let Shape { k, n, a_row_stride, a_column_stride, accumulate, .. } = shape;
     let mask = |count: usize| -> __mmask16 {
         if count >= 16 { 0xFFFF } else { ((1u32 << count) - 1) as __mmask16 }
     };
