@@ -169,11 +169,6 @@ impl LearningEnv {
         &self.previous
     }
 
-    /// The current raw state in the task's layout.
-    pub fn raw_state(&self) -> &[f64] {
-        &self.raw
-    }
-
     /// φ of the current state.
     pub fn features(&self) -> &[f64] {
         &self.phi
@@ -182,20 +177,5 @@ impl LearningEnv {
     /// Whether the episode is in the lost state.
     pub fn lost(&self) -> bool {
         self.lost
-    }
-
-    /// The last camera reading.
-    pub fn reading(&self) -> &CameraReading {
-        self.world.reading()
-    }
-
-    /// Steps taken in this episode.
-    pub fn step_index(&self) -> usize {
-        self.world.step_index()
-    }
-
-    /// Whether the horizon is reached.
-    pub fn finished(&self) -> bool {
-        self.world.finished()
     }
 }

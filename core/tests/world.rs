@@ -5,7 +5,6 @@
 #![allow(clippy::unwrap_used)]
 
 use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use abs_core::Task;
 use abs_core::demonstrator::{DemonstratorConfig, GenerateOptions, fly_episode, generate};
@@ -13,19 +12,19 @@ use abs_core::metrics::{MetricsAccumulator, StepMetrics};
 use abs_core::sim::scenario::parse_sequence;
 use abs_core::sim::{ScenarioChoice, World, WorldConfig};
 
-/// Counts allocations made by the current thread while `COUNTING` names it.
+/// Counts allocations made by the current thread while its `COUNTING` flag is set, into its
+/// own counter, so tests running in parallel do not count each other's.
 struct CountingAllocator;
-
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
 
 thread_local! {
     static COUNTING: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+    static ALLOCATIONS: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
 }
 
 unsafe impl GlobalAlloc for CountingAllocator {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
         if COUNTING.with(|counting| counting.get()) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+            ALLOCATIONS.with(|count| count.set(count.get() + 1));
         }
         // SAFETY: forwarded unchanged to the system allocator.
         unsafe { System.alloc(layout) }
@@ -120,7 +119,7 @@ fn a_step_allocates_nothing_beyond_rapiers_own_bookkeeping() {
         let mut world = World::new(task, WorldConfig::default());
         world.reset(1);
         world.step(0); // let lazily sized buffers settle
-        ALLOCATIONS.store(0, Ordering::Relaxed);
+        ALLOCATIONS.with(|count| count.set(0));
         COUNTING.with(|counting| counting.set(true));
         let mut step = 1;
         while !world.finished() {
@@ -129,7 +128,7 @@ fn a_step_allocates_nothing_beyond_rapiers_own_bookkeeping() {
         }
         COUNTING.with(|counting| counting.set(false));
         let substeps = (step - 1) * world.config().timing.substeps;
-        let allocations = ALLOCATIONS.load(Ordering::Relaxed);
+        let allocations = ALLOCATIONS.with(|count| count.get());
         assert!(
             allocations <= RAPIER_ALLOCATIONS_PER_SUBSTEP * substeps,
             "{task}: {allocations} allocations in {substeps} physics sub-steps"
@@ -281,4 +280,39 @@ fn the_demonstrator_keeps_every_ugv_in_view_with_plausible_errors() {
         assert!((5.0..60.0).contains(&distance.mean), "{task}: distance {distance:?}");
         assert!(radius.mean < 400.0, "{task}: radius error {radius:?} (20 px off on average)");
     }
+}
+
+/// The learner's own buffers are sized once; what remains per update is matrixmultiply's
+/// packing buffer for the δ · Wᵀ product, one per layer below the output. Acting allocates
+/// nothing at all.
+#[test]
+fn a_dqn_update_allocates_only_the_sgemm_packing_buffers() {
+    use abs_core::learner::{Dqn, DqnConfig};
+    let mut rng = abs_core::random::Rng::new(1);
+    let config = DqnConfig { warm_up: 0, replay_capacity: 1000, ..DqnConfig::default() };
+    let sizes = [6, 300, 300, 24];
+    let mut dqn = Dqn::new(config, &sizes, &mut rng);
+    for _ in 0..100 {
+        dqn.observe_only(&[0.1; 6], 3, 0.5, &[0.2; 6], false);
+    }
+    dqn.update(&mut rng);
+    let count = |work: &mut dyn FnMut()| {
+        ALLOCATIONS.with(|count| count.set(0));
+        COUNTING.with(|counting| counting.set(true));
+        work();
+        COUNTING.with(|counting| counting.set(false));
+        ALLOCATIONS.with(|count| count.get())
+    };
+    let updates = count(&mut || {
+        for _ in 0..10 {
+            dqn.update(&mut rng);
+        }
+    });
+    assert_eq!(updates, 10 * (sizes.len() - 2), "allocations in 10 updates");
+    let acting = count(&mut || {
+        for _ in 0..10 {
+            dqn.greedy(&[0.3; 6]);
+        }
+    });
+    assert_eq!(acting, 0, "allocations while acting");
 }

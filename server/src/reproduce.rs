@@ -424,6 +424,16 @@ fn cell(value: MeanStd, significant: bool) -> String {
     if significant { format!("**{text}**") } else { text }
 }
 
+/// A row's cells as both outputs print them: agent, distance, radius, in-view rate.
+fn row_cells(row: &Row) -> [String; 4] {
+    [
+        agent_label(row),
+        cell(row.distance_error, row.significant_distance),
+        cell(row.radius_error, row.significant_radius),
+        format!("{:.1}%", row.in_view_rate * 100.0),
+    ]
+}
+
 fn tables_text(table2: &[Row], table3: &[Row]) -> String {
     let mut text = String::from(
         "Table II: primitive tasks (** = differs from the demonstrator, Welch p < 0.05)\n",
@@ -433,13 +443,10 @@ fn tables_text(table2: &[Row], table3: &[Row]) -> String {
         "task", "agent", "distance (px)", "radius (px²)", "in view"
     ));
     for row in table2 {
+        let [agent, distance, radius, in_view] = row_cells(row);
+        let task = row.task.name();
         text.push_str(&format!(
-            "{:<16} {:<16} {:>22} {:>22} {:>8.1}%\n",
-            row.task.name(),
-            agent_label(row),
-            cell(row.distance_error, row.significant_distance),
-            cell(row.radius_error, row.significant_radius),
-            row.in_view_rate * 100.0
+            "{task:<16} {agent:<16} {distance:>22} {radius:>22} {in_view:>9}\n"
         ));
     }
     text.push_str("\nTable III: combined task\n");
@@ -448,13 +455,8 @@ fn tables_text(table2: &[Row], table3: &[Row]) -> String {
         "agent", "distance (px)", "radius (px²)", "in view"
     ));
     for row in table3 {
-        text.push_str(&format!(
-            "{:<22} {:>22} {:>22} {:>8.1}%\n",
-            agent_label(row),
-            cell(row.distance_error, row.significant_distance),
-            cell(row.radius_error, row.significant_radius),
-            row.in_view_rate * 100.0
-        ));
+        let [agent, distance, radius, in_view] = row_cells(row);
+        text.push_str(&format!("{agent:<22} {distance:>22} {radius:>22} {in_view:>9}\n"));
     }
     text
 }
@@ -474,13 +476,10 @@ fn markdown(
     text.push_str("μ ± σ over every step of the test cases; **bold**: differs from the demonstrator on the same cases (Welch's t-test on per-step errors, α = 0.05).\n\n");
     text.push_str("## Table II: primitive tasks\n\n| task | agent | distance error (px) | radius error (px²) | all in view |\n|---|---|---|---|---|\n");
     for row in table2 {
+        let [agent, distance, radius, in_view] = row_cells(row);
         text.push_str(&format!(
-            "| {} | {} | {} | {} | {:.1}% |\n",
-            row.task.name(),
-            agent_label(row),
-            cell(row.distance_error, row.significant_distance),
-            cell(row.radius_error, row.significant_radius),
-            row.in_view_rate * 100.0
+            "| {} | {agent} | {distance} | {radius} | {in_view} |\n",
+            row.task.name()
         ));
     }
     text.push_str("\n## Table III: combined task\n\n| agent | distance error (px) | radius error (px²) | all in view | distance / demonstrator | radius / demonstrator |\n|---|---|---|---|---|---|\n");
@@ -493,14 +492,9 @@ fn markdown(
             ),
             None => (f64::NAN, f64::NAN),
         };
+        let [agent, distance, radius, in_view] = row_cells(row);
         text.push_str(&format!(
-            "| {} | {} | {} | {:.1}% | {:.2}× | {:.2}× |\n",
-            agent_label(row),
-            cell(row.distance_error, row.significant_distance),
-            cell(row.radius_error, row.significant_radius),
-            row.in_view_rate * 100.0,
-            distance_ratio,
-            radius_ratio
+            "| {agent} | {distance} | {radius} | {in_view} | {distance_ratio:.2}× | {radius_ratio:.2}× |\n"
         ));
     }
     text.push_str("\n## Runs\n\n| run | iterations | final t | selected iteration | seconds |\n|---|---|---|---|---|\n");

@@ -180,12 +180,7 @@ pub fn read(bytes: &[u8], task: Task, options: &ReadOptions) -> Result<Demonstra
             rows.push(row);
         }
     }
-    Ok(DemonstrationSet {
-        task,
-        name: options.name.clone().unwrap_or_default(),
-        source: options.source.clone().unwrap_or_default(),
-        episodes,
-    })
+    Ok(DemonstrationSet::from_episodes(task, options, episodes))
 }
 
 /// Serialise a validated set as CSV (optional columns only if every episode has them).

@@ -274,6 +274,17 @@ pub enum Error {
 }
 
 impl DemonstrationSet {
+    /// A set of `episodes` for a format that records neither name nor source: both come from
+    /// the read options.
+    pub(crate) fn from_episodes(task: Task, options: &ReadOptions, episodes: Vec<Episode>) -> Self {
+        DemonstrationSet {
+            task,
+            name: options.name.clone().unwrap_or_default(),
+            source: options.source.clone().unwrap_or_default(),
+            episodes,
+        }
+    }
+
     /// Check every rule of DESIGN.md; the first violation is returned.
     pub fn validate(&self) -> Result<(), Error> {
         let task = self.task;

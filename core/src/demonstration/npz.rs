@@ -185,12 +185,7 @@ pub fn read(bytes: &[u8], task: Task, options: &ReadOptions) -> Result<Demonstra
                 .map(|array| array.values[row_start..row_end].iter().map(|v| *v != 0.0).collect()),
         });
     }
-    Ok(DemonstrationSet {
-        task,
-        name: options.name.clone().unwrap_or_default(),
-        source: options.source.clone().unwrap_or_default(),
-        episodes,
-    })
+    Ok(DemonstrationSet::from_episodes(task, options, episodes))
 }
 
 /// Serialise a validated set in `imitation`'s layout.
