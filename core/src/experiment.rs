@@ -297,6 +297,314 @@ fn validate(config: &ResolvedConfig) -> Result<(), Error> {
     Ok(())
 }
 
+/// One iteration's work order: everything it takes to run it anywhere, besides the learner
+/// state it warm-starts from. Iteration 0 estimates μ of the uniformly random policy π⁽⁰⁾ and
+/// trains nothing.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct IterationJob {
+    /// The task.
+    pub task: Task,
+    /// The experiment's resolved settings.
+    pub config: ResolvedConfig,
+    /// The experiment's seed.
+    pub seed: u64,
+    /// The iteration (0 for π⁽⁰⁾).
+    pub index: usize,
+    /// Which of the iteration's candidates (0-based).
+    pub candidate: usize,
+    /// Reward weights w⁽ⁱ⁾ (unit norm; empty for iteration 0).
+    pub weights: Vec<f64>,
+    /// ε at the start of the iteration.
+    pub epsilon: f64,
+}
+
+/// What one iteration produced.
+#[derive(Debug, Clone)]
+pub struct IterationOutput {
+    /// μ of the trained policy, by Monte Carlo.
+    pub mu: FeatureExpectation,
+    /// The DQN's training curve.
+    pub curve: TrainingCurve,
+    /// ε after the iteration.
+    pub epsilon: f64,
+    /// The learner after training; its online network is the iteration's policy.
+    pub dqn: Dqn,
+}
+
+/// The learner an experiment starts from at iteration `index` without a warm start.
+pub fn fresh_learner(task: Task, config: &ResolvedConfig, seed: u64, index: usize) -> Dqn {
+    let base = derive_seed(seed, 0x1EA2);
+    let mut rng = Rng::new(if index <= 1 { base } else { derive_seed(base, index as u64) });
+    Dqn::new(config.dqn.clone(), &network_sizes(task, &config.hidden), &mut rng)
+}
+
+/// Run one iteration: train the DQN (warm-started from `warm`, or fresh) for the reward
+/// `w · φ`, then estimate its policy's μ. The same job and learner state give the same output,
+/// bit for bit, wherever it runs.
+pub fn run_iteration(job: &IterationJob, warm: Option<Dqn>) -> IterationOutput {
+    let config = &job.config;
+    let discount = config.dqn.discount;
+    let map = FeatureMap::new(config.features, config.world.camera.height);
+    let mut env = LearningEnv::new(job.task, config.world, map, discount);
+    let seeds = EpisodeSeeds::new(job.seed);
+    let index = job.index;
+    let mut dqn = warm.unwrap_or_else(|| fresh_learner(job.task, config, job.seed, index));
+    if index == 0 {
+        let actions = job.task.action_count();
+        let mut random_rng = Rng::new(derive_seed(job.seed, 0x2A4D));
+        let mu = policy_feature_expectation(
+            &mut env,
+            &mut |_| random_rng.below(actions),
+            config.monte_carlo_episodes,
+            discount,
+            &|rollout| seeds.rollout(0, rollout),
+        );
+        return IterationOutput { mu, curve: TrainingCurve::default(), epsilon: job.epsilon, dqn };
+    }
+    env.set_weights(&job.weights);
+    let candidate = job.candidate;
+    let mut epsilon = job.epsilon;
+    let mut rng = Rng::new(derive_seed(job.seed, ((index as u64) << 16) | candidate as u64));
+    let curve = train_dqn(
+        &mut dqn,
+        &mut env,
+        config.dqn_episodes,
+        &mut epsilon,
+        &|episode| seeds.training(index, episode + candidate * 1_000_000),
+        &mut rng,
+    );
+    let mu = policy_feature_expectation(
+        &mut env,
+        &mut |state| dqn.greedy(state),
+        config.monte_carlo_episodes,
+        discount,
+        &|rollout| seeds.rollout(index, rollout),
+    );
+    IterationOutput { mu, curve, epsilon, dqn }
+}
+
+/// The apprenticeship-learning loop of SPEC §7 as a state machine: it hands out iteration jobs
+/// and takes their results, so the same loop runs in process ([`run`]) or as jobs on workers,
+/// and can be rebuilt from its stored records after a restart ([`Apprenticeship::resume`]).
+#[derive(Debug, Clone)]
+pub struct Apprenticeship {
+    method: Method,
+    task: Task,
+    config: ResolvedConfig,
+    seed: u64,
+    expert: Vec<f64>,
+    projection: Option<Projection>,
+    iterations: Vec<IterationRecord>,
+    epsilon: f64,
+}
+
+impl Apprenticeship {
+    /// A loop for `method` (abs or irl) on `task`, aiming at the demonstrations' μ_E.
+    pub fn new(
+        method: Method,
+        task: Task,
+        sets: &[&DemonstrationSet],
+        config: &ResolvedConfig,
+        seed: u64,
+    ) -> Result<Apprenticeship, Error> {
+        validate(config)?;
+        if method == Method::Bc {
+            return Err(Error::Config("behavioural cloning has no apprenticeship loop".into()));
+        }
+        let map = FeatureMap::new(config.features, config.world.camera.height);
+        let expert = expert_target(method, task, sets, &map, config.fusion, config.dqn.discount)?;
+        Ok(Apprenticeship::resume(method, task, config.clone(), seed, expert, Vec::new()))
+    }
+
+    /// The loop rebuilt from μ_E and the iterations recorded so far (in order, π⁽⁰⁾ first).
+    pub fn resume(
+        method: Method,
+        task: Task,
+        config: ResolvedConfig,
+        seed: u64,
+        expert: Vec<f64>,
+        iterations: Vec<IterationRecord>,
+    ) -> Apprenticeship {
+        let mut projection: Option<Projection> = None;
+        let mut epsilon = config.dqn.epsilon_start;
+        for record in &iterations {
+            match projection.as_mut() {
+                None => projection = Some(Projection::start(expert.clone(), &record.mu)),
+                Some(projection) => projection.update(&record.mu),
+            }
+            epsilon = next_epsilon(&config, &record.dqn, epsilon);
+        }
+        Apprenticeship { method, task, config, seed, expert, projection, iterations, epsilon }
+    }
+
+    /// μ_E.
+    pub fn expert(&self) -> &[f64] {
+        &self.expert
+    }
+
+    /// The iterations recorded so far.
+    pub fn iterations(&self) -> &[IterationRecord] {
+        &self.iterations
+    }
+
+    /// The resolved settings.
+    pub fn config(&self) -> &ResolvedConfig {
+        &self.config
+    }
+
+    /// Current t (infinite before π⁽⁰⁾).
+    pub fn margin(&self) -> f64 {
+        self.projection.as_ref().map_or(f64::INFINITY, |p| p.margin)
+    }
+
+    /// The next iteration's index, or `None` once t ≤ ε or the iteration cap is reached.
+    pub fn next_index(&self) -> Option<usize> {
+        let index = self.iterations.len();
+        if index > self.config.irl_iterations || self.margin() <= self.config.epsilon {
+            return None;
+        }
+        Some(index)
+    }
+
+    /// Candidates the iteration `index` trains (1 for π⁽⁰⁾).
+    pub fn candidates(&self, index: usize) -> usize {
+        if index == 0 { 1 } else { self.config.candidates }
+    }
+
+    /// The job for candidate `candidate` of the next iteration, if there is one.
+    pub fn job(&self, candidate: usize) -> Option<IterationJob> {
+        let index = self.next_index()?;
+        let weights = match &self.projection {
+            Some(projection) if index > 0 => projection.unit_weights(),
+            _ => Vec::new(),
+        };
+        let epsilon = if self.config.warm_start || index == 0 {
+            self.epsilon
+        } else {
+            self.config.dqn.epsilon_start
+        };
+        Some(IterationJob {
+            task: self.task,
+            config: self.config.clone(),
+            seed: self.seed,
+            index,
+            candidate,
+            weights,
+            epsilon,
+        })
+    }
+
+    /// Whether the next iteration warm-starts from the last one's learner.
+    pub fn warm_starts(&self) -> bool {
+        self.config.warm_start
+    }
+
+    /// t if an iteration with policy μ `mu` were recorded now (candidates are ranked by it).
+    pub fn margin_with(&self, mu: &[f64]) -> f64 {
+        match &self.projection {
+            None => Projection::start(self.expert.clone(), mu).margin,
+            Some(projection) => {
+                let mut trial = projection.clone();
+                trial.update(mu);
+                trial.margin
+            }
+        }
+    }
+
+    /// Among candidate μs of one iteration, the one that lowers t most (the first on ties).
+    pub fn best_candidate(&self, mus: &[&[f64]]) -> Option<usize> {
+        let mut best: Option<(usize, f64)> = None;
+        for (index, mu) in mus.iter().enumerate() {
+            let margin = self.margin_with(mu);
+            if best.is_none_or(|(_, best_margin)| margin < best_margin) {
+                best = Some((index, margin));
+            }
+        }
+        best.map(|(index, _)| index)
+    }
+
+    /// Record the chosen result of iteration `job.index`; returns the record.
+    pub fn record(
+        &mut self,
+        job: &IterationJob,
+        mu: &FeatureExpectation,
+        curve: TrainingCurve,
+        seconds: f64,
+    ) -> &IterationRecord {
+        match self.projection.as_mut() {
+            None => self.projection = Some(Projection::start(self.expert.clone(), &mu.mean)),
+            Some(projection) => projection.update(&mu.mean),
+        }
+        self.epsilon = next_epsilon(&self.config, &curve, job.epsilon);
+        self.iterations.push(IterationRecord {
+            index: job.index,
+            t: self.margin(),
+            w: job.weights.clone(),
+            mu: mu.mean.clone(),
+            mu_std: mu.std.clone(),
+            dqn: curve,
+            seconds,
+        });
+        &self.iterations[self.iterations.len() - 1]
+    }
+
+    /// The deployed iteration (closest μ, or the mixture's largest weight) and, with
+    /// `Selection::Mixture`, the mixture's weights over all iterations. π⁽⁰⁾ is random and never
+    /// deployed.
+    pub fn select(&self) -> (usize, Option<Vec<f64>>) {
+        let learned: Vec<Vec<f64>> =
+            self.iterations.iter().skip(1).map(|record| record.mu.clone()).collect();
+        match self.config.selection {
+            Selection::Closest => (irl::closest(&self.expert, &learned).map_or(0, |i| i + 1), None),
+            Selection::Mixture => {
+                let lambda = irl::mixture(&self.expert, &learned);
+                let largest = lambda
+                    .iter()
+                    .enumerate()
+                    .max_by(|a, b| a.1.total_cmp(b.1))
+                    .map_or(0, |(i, _)| i + 1);
+                let mut full = vec![0.0];
+                full.extend(lambda);
+                (largest, Some(full))
+            }
+        }
+    }
+
+    /// The policy of a learned network, with its provenance.
+    pub fn policy(&self, network: Mlp, iteration: usize) -> Policy {
+        policy_of(self.method, self.task, &self.config, self.seed, network, iteration)
+    }
+}
+
+/// The policy of an apprenticeship run's network, with its provenance.
+pub fn policy_of(
+    method: Method,
+    task: Task,
+    config: &ResolvedConfig,
+    seed: u64,
+    network: Mlp,
+    iteration: usize,
+) -> Policy {
+    Policy {
+        task,
+        network,
+        normalisation: Normalisation::for_task(task, &config.world),
+        provenance: serde_json::json!({
+            "method": method.name(), "task": task.name(), "seed": seed, "iteration": iteration,
+            "fusion": (method == Method::Abs).then(|| config.fusion.name()),
+        }),
+    }
+}
+
+/// ε after an iteration that started at `start` and trained `curve`: the last episode's ε
+/// decayed once more, floored (unchanged when nothing trained).
+fn next_epsilon(config: &ResolvedConfig, curve: &TrainingCurve, start: f64) -> f64 {
+    match curve.epsilons.last() {
+        Some(last) => (last * config.dqn.epsilon_decay).max(config.dqn.epsilon_floor),
+        None => start,
+    }
+}
+
 /// Run one experiment to the end. `progress` hears about every iteration.
 pub fn run(
     method: Method,
@@ -309,8 +617,6 @@ pub fn run(
     let config = config.resolve(task);
     validate(&config)?;
     let started = Instant::now();
-    let map = FeatureMap::new(config.features, config.world.camera.height);
-    let discount = config.dqn.discount;
     if method == Method::Bc {
         check_task(method, task, sets)?;
         let policy = behavioural_cloning(task, sets, &config, seed);
@@ -327,147 +633,44 @@ pub fn run(
             config,
         });
     }
-    let expert = expert_target(method, task, sets, &map, config.fusion, discount)?;
-    let seeds = EpisodeSeeds::new(seed);
-    let mut rng = Rng::new(derive_seed(seed, 0x1EA2));
-    let mut env = LearningEnv::new(task, config.world, map, discount);
-    let sizes = network_sizes(task, &config.hidden);
-    let mut dqn = Dqn::new(config.dqn.clone(), &sizes, &mut rng);
-    let mut epsilon = config.dqn.epsilon_start;
-
-    // π⁽⁰⁾: uniformly random actions.
-    let iteration_start = Instant::now();
-    let actions = task.action_count();
-    let mut random_rng = Rng::new(derive_seed(seed, 0x2A4D));
-    let initial = policy_feature_expectation(
-        &mut env,
-        &mut |_| random_rng.below(actions),
-        config.monte_carlo_episodes,
-        discount,
-        &|rollout| seeds.rollout(0, rollout),
-    );
-    let mut projection = Projection::start(expert.clone(), &initial.mean);
-    let mut iterations = vec![IterationRecord {
-        index: 0,
-        t: projection.margin,
-        w: Vec::new(),
-        mu: initial.mean,
-        mu_std: initial.std,
-        dqn: TrainingCurve::default(),
-        seconds: iteration_start.elapsed().as_secs_f64(),
-    }];
-    let mut networks = vec![dqn.network().clone()];
-    progress(&Progress {
-        iteration: 0,
-        iterations: config.irl_iterations,
-        t: projection.margin,
-        elapsed: started.elapsed().as_secs_f64(),
-    });
-
-    for index in 1..=config.irl_iterations {
-        if projection.margin <= config.epsilon {
-            break;
-        }
+    let mut state = Apprenticeship::new(method, task, sets, &config, seed)?;
+    let mut learner: Option<Dqn> = None;
+    let mut networks = Vec::new();
+    while let Some(index) = state.next_index() {
         let iteration_start = Instant::now();
-        let weights = projection.unit_weights();
-        env.set_weights(&weights);
-        if !config.warm_start {
-            dqn = Dqn::new(config.dqn.clone(), &sizes, &mut rng);
-            epsilon = config.dqn.epsilon_start;
+        let mut outputs = Vec::new();
+        for candidate in 0..state.candidates(index) {
+            let Some(job) = state.job(candidate) else { break };
+            // Candidates start from the same learner; the last one may take it over.
+            let warm = if !state.warm_starts() {
+                None
+            } else if candidate + 1 == state.candidates(index) {
+                learner.take()
+            } else {
+                learner.clone()
+            };
+            outputs.push((job.clone(), run_iteration(&job, warm)));
         }
-        // K candidates from the same start; keep the one whose μ lowers t most. One candidate
-        // trains in place; more train on copies.
-        let mut train_candidate = |trial: &mut Dqn, candidate: usize| {
-            let mut trial_epsilon = epsilon;
-            let mut trial_rng =
-                Rng::new(derive_seed(seed, ((index as u64) << 16) | candidate as u64));
-            let curve = train_dqn(
-                trial,
-                &mut env,
-                config.dqn_episodes,
-                &mut trial_epsilon,
-                &|episode| seeds.training(index, episode + candidate * 1_000_000),
-                &mut trial_rng,
-            );
-            let mu = policy_feature_expectation(
-                &mut env,
-                &mut |state| trial.greedy(state),
-                config.monte_carlo_episodes,
-                discount,
-                &|rollout| seeds.rollout(index, rollout),
-            );
-            let mut trial_projection = projection.clone();
-            trial_projection.update(&mu.mean);
-            (trial_projection.margin, trial_epsilon, curve, mu)
-        };
-        let (curve, mu) = if config.candidates == 1 {
-            let (_, trial_epsilon, curve, mu) = train_candidate(&mut dqn, 0);
-            epsilon = trial_epsilon;
-            (curve, mu)
-        } else {
-            let mut best: Option<(f64, Dqn, f64, TrainingCurve, FeatureExpectation)> = None;
-            for candidate in 0..config.candidates {
-                let mut trial = dqn.clone();
-                let (margin, trial_epsilon, curve, mu) = train_candidate(&mut trial, candidate);
-                if best.as_ref().is_none_or(|(best_margin, ..)| margin < *best_margin) {
-                    best = Some((margin, trial, trial_epsilon, curve, mu));
-                }
-            }
-            let Some((_, chosen, chosen_epsilon, curve, mu)) = best else { break };
-            dqn = chosen;
-            epsilon = chosen_epsilon;
-            (curve, mu)
-        };
-        projection.update(&mu.mean);
-        networks.push(dqn.network().clone());
-        iterations.push(IterationRecord {
-            index,
-            t: projection.margin,
-            w: weights,
-            mu: mu.mean,
-            mu_std: mu.std,
-            dqn: curve,
-            seconds: iteration_start.elapsed().as_secs_f64(),
-        });
+        let mus: Vec<&[f64]> = outputs.iter().map(|(_, output)| &output.mu.mean[..]).collect();
+        let Some(best) = state.best_candidate(&mus) else { break };
+        let (job, output) = outputs.swap_remove(best);
+        state.record(&job, &output.mu, output.curve, iteration_start.elapsed().as_secs_f64());
+        networks.push(output.dqn.network().clone());
+        learner = Some(output.dqn);
         progress(&Progress {
             iteration: index,
             iterations: config.irl_iterations,
-            t: projection.margin,
+            t: state.margin(),
             elapsed: started.elapsed().as_secs_f64(),
         });
     }
-
-    // Select among the learned policies (π⁽⁰⁾ is random and never deployed).
-    let learned: Vec<Vec<f64>> =
-        iterations.iter().skip(1).map(|record| record.mu.clone()).collect();
-    let (selected, mixture) = match config.selection {
-        Selection::Closest => (irl::closest(&expert, &learned).map_or(0, |i| i + 1), None),
-        Selection::Mixture => {
-            let lambda = irl::mixture(&expert, &learned);
-            let largest = lambda
-                .iter()
-                .enumerate()
-                .max_by(|a, b| a.1.total_cmp(b.1))
-                .map_or(0, |(i, _)| i + 1);
-            let mut full = vec![0.0];
-            full.extend(lambda);
-            (largest, Some(full))
-        }
-    };
-    let policy = Policy {
-        task,
-        network: networks[selected].clone(),
-        normalisation: env.normalisation().clone(),
-        provenance: serde_json::json!({
-            "method": method.name(), "task": task.name(), "seed": seed, "iteration": selected,
-            "fusion": (method == Method::Abs).then(|| config.fusion.name()),
-        }),
-    };
+    let (selected, mixture) = state.select();
+    let policy = state.policy(networks[selected].clone(), selected);
     Ok(Outcome {
         method,
         task,
-        expert,
-        iterations,
+        expert: state.expert.clone(),
+        iterations: state.iterations.clone(),
         selected,
         mixture,
         policy,

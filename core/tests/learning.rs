@@ -179,3 +179,51 @@ fn resolved_configs_take_the_papers_defaults_per_task() {
     assert_eq!(parsed.resolve(Task::Combined).irl_iterations, 3);
     assert!(serde_json::from_str::<ExperimentConfig>(r#"{"iterations": 3}"#).is_err());
 }
+
+/// A learner saved to bytes and restored trains on exactly as the original does, and a loop
+/// rebuilt from its records hands out the same next job: what lets iterations run as jobs on
+/// any worker and an experiment resume after a restart.
+#[test]
+fn iterations_resume_from_saved_learner_state_and_records_bit_for_bit() {
+    use abs_core::experiment::{Apprenticeship, run_iteration};
+    let config = ExperimentConfig {
+        irl_iterations: Some(3),
+        dqn_episodes: Some(3),
+        monte_carlo_episodes: Some(2),
+        hidden: Some(vec![16, 16]),
+        ..ExperimentConfig::default()
+    }
+    .resolve(Task::Climb);
+    let set = bundled(Task::Climb);
+    let mut state = Apprenticeship::new(Method::Irl, Task::Climb, &[&set], &config, 4).unwrap();
+    let mut learner = None;
+    for _ in 0..2 {
+        let job = state.job(0).unwrap();
+        let output = run_iteration(&job, learner.take());
+        state.record(&job, &output.mu, output.curve, 0.0);
+        learner = Some(output.dqn);
+    }
+    let learner = learner.unwrap();
+    let bytes = learner.to_bytes();
+    let restored = Dqn::from_bytes(config.dqn.clone(), &bytes).unwrap();
+    assert!(restored.to_bytes() == bytes, "a restored learner saves the same bytes");
+    assert!(Dqn::from_bytes(DqnConfig { batch_size: 7, ..config.dqn.clone() }, &bytes).is_err());
+    assert!(Dqn::from_bytes(config.dqn.clone(), &bytes[..bytes.len() / 2]).is_err());
+
+    let rebuilt = Apprenticeship::resume(
+        Method::Irl,
+        Task::Climb,
+        config.clone(),
+        4,
+        state.expert().to_vec(),
+        state.iterations().to_vec(),
+    );
+    let job = state.job(0).unwrap();
+    assert_eq!(rebuilt.job(0).unwrap(), job);
+    assert_eq!(job.index, 2);
+    let original = run_iteration(&job, Some(learner));
+    let resumed = run_iteration(&job, Some(restored));
+    assert_eq!(original.mu.mean, resumed.mu.mean);
+    assert_eq!(original.curve, resumed.curve);
+    assert!(original.dqn.to_bytes() == resumed.dqn.to_bytes(), "the learners end the same");
+}

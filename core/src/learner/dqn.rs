@@ -333,3 +333,176 @@ pub fn argmax(values: &[f32]) -> usize {
     }
     best
 }
+
+/// Version of the learner-state layout written by [`Dqn::to_bytes`].
+pub const DQN_STATE_VERSION: u32 = 1;
+
+/// What can be wrong with a saved learner state.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("learner state: {0}")]
+pub struct StateError(String);
+
+fn f32_le(values: &[f32]) -> Vec<u8> {
+    values.iter().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+impl Dqn {
+    /// The learner's whole state — online and target networks, optimiser moments and step
+    /// count, the replay memory's filled part, the update count — as safetensors bytes, so an
+    /// iteration can warm-start from it on another machine exactly as it would in process.
+    /// Scratch buffers are not part of it.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        use safetensors::tensor::{Dtype, TensorView};
+        let memory = &self.memory;
+        let held = memory.len;
+        let width = memory.width;
+        let actions: Vec<u8> =
+            memory.actions[..held].iter().flat_map(|a| a.to_le_bytes()).collect();
+        let terminal: Vec<u8> = memory.terminal[..held].iter().map(|t| u8::from(*t)).collect();
+        let parameters = self.online.parameters().len();
+        let (first, second, steps) = self.optimiser.moments();
+        let buffers: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)> = vec![
+            ("online", Dtype::F32, vec![parameters], f32_le(self.online.parameters())),
+            ("target", Dtype::F32, vec![parameters], f32_le(self.target.parameters())),
+            ("optimiser.first_moment", Dtype::F32, vec![parameters], f32_le(first)),
+            ("optimiser.second_moment", Dtype::F32, vec![parameters], f32_le(second)),
+            (
+                "replay.states",
+                Dtype::F32,
+                vec![held, width],
+                f32_le(&memory.states[..held * width]),
+            ),
+            (
+                "replay.next_states",
+                Dtype::F32,
+                vec![held, width],
+                f32_le(&memory.next_states[..held * width]),
+            ),
+            ("replay.actions", Dtype::U32, vec![held], actions),
+            ("replay.rewards", Dtype::F32, vec![held], f32_le(&memory.rewards[..held])),
+            ("replay.terminal", Dtype::U8, vec![held], terminal),
+        ];
+        let views: Vec<(String, TensorView<'_>)> = buffers
+            .iter()
+            .filter_map(|(name, dtype, shape, bytes)| {
+                TensorView::new(*dtype, shape.clone(), bytes).ok().map(|v| ((*name).to_owned(), v))
+            })
+            .collect();
+        // One metadata entry, so the bytes do not depend on a hash map's order.
+        let header = serde_json::json!({
+            "format": "abs-dqn-state",
+            "format_version": DQN_STATE_VERSION,
+            "layer_sizes": self.online.sizes(),
+            "config": self.config,
+            "optimiser_steps": steps,
+            "replay_next": memory.next,
+            "updates": self.updates,
+        });
+        let metadata = std::collections::HashMap::from([("state".to_owned(), header.to_string())]);
+        // Every view was built from a buffer of exactly its shape's size, so this cannot fail.
+        safetensors::serialize(views, Some(metadata)).unwrap_or_default()
+    }
+
+    /// A learner restored from [`Dqn::to_bytes`]; `config` must be the one it was saved with
+    /// (the state's own copy is checked against it).
+    pub fn from_bytes(config: DqnConfig, bytes: &[u8]) -> Result<Dqn, StateError> {
+        use safetensors::tensor::{Dtype, SafeTensors};
+        let error = |message: String| StateError(message);
+        let tensors = SafeTensors::deserialize(bytes).map_err(|e| error(e.to_string()))?;
+        let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| error(e.to_string()))?;
+        let metadata = header.metadata().clone().unwrap_or_default();
+        let header: serde_json::Value = metadata
+            .get("state")
+            .and_then(|text| serde_json::from_str(text).ok())
+            .ok_or_else(|| error("no state in the metadata".into()))?;
+        if header["format"] != "abs-dqn-state" {
+            return Err(error("not an abs-dqn-state file".into()));
+        }
+        if header["format_version"] != DQN_STATE_VERSION {
+            return Err(error(format!(
+                "format_version {} is not {DQN_STATE_VERSION}",
+                header["format_version"]
+            )));
+        }
+        let number = |key: &str| -> Result<u64, StateError> {
+            header[key].as_u64().ok_or_else(|| error(format!("{key} is not a number")))
+        };
+        let saved: DqnConfig = serde_json::from_value(header["config"].clone())
+            .map_err(|e| error(format!("config: {e}")))?;
+        if saved != config {
+            return Err(error("saved with another DQN configuration".into()));
+        }
+        let sizes: Vec<usize> = serde_json::from_value(header["layer_sizes"].clone())
+            .map_err(|e| error(format!("layer_sizes: {e}")))?;
+        let raw = |name: &str, dtype: Dtype| -> Result<&[u8], StateError> {
+            let view = tensors.tensor(name).map_err(|_| error(format!("no tensor {name}")))?;
+            if view.dtype() != dtype {
+                return Err(error(format!(
+                    "tensor {name} is {:?}, expected {dtype:?}",
+                    view.dtype()
+                )));
+            }
+            Ok(view.data())
+        };
+        let floats = |name: &str| -> Result<Vec<f32>, StateError> {
+            Ok(raw(name, Dtype::F32)?
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect())
+        };
+        let network = |name: &str| {
+            if sizes.len() < 2 || sizes.contains(&0) {
+                return Err(error(format!("bad layer sizes {sizes:?}")));
+            }
+            Mlp::from_parameters(&sizes, floats(name)?)
+                .ok_or_else(|| error(format!("{name} does not fit layer sizes {sizes:?}")))
+        };
+        let online = network("online")?;
+        let target = network("target")?;
+        let mut dqn = Dqn::from_network(config, online);
+        dqn.target = target;
+        let parameters = dqn.online.parameters().len();
+        let first = floats("optimiser.first_moment")?;
+        let second = floats("optimiser.second_moment")?;
+        if first.len() != parameters || second.len() != parameters {
+            return Err(error("optimiser moments do not fit the network".into()));
+        }
+        dqn.optimiser.restore(first, second, number("optimiser_steps")?);
+        dqn.updates = number("updates")?;
+        let states = floats("replay.states")?;
+        let next_states = floats("replay.next_states")?;
+        let rewards = floats("replay.rewards")?;
+        let actions: Vec<u32> = raw("replay.actions", Dtype::U32)?
+            .chunks_exact(4)
+            .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        let terminal = raw("replay.terminal", Dtype::U8)?;
+        let memory = &mut dqn.memory;
+        let held = rewards.len();
+        let width = memory.width;
+        let next = number("replay_next")? as usize;
+        if held > memory.capacity
+            || states.len() != held * width
+            || next_states.len() != held * width
+            || actions.len() != held
+            || terminal.len() != held
+            || next >= memory.capacity
+            || (held < memory.capacity && next != held % memory.capacity)
+        {
+            return Err(error("replay memory does not fit the configuration".into()));
+        }
+        if actions.iter().any(|a| *a as usize >= dqn.online.outputs()) {
+            return Err(error("replay memory holds an action outside the network".into()));
+        }
+        memory.states[..held * width].copy_from_slice(&states);
+        memory.next_states[..held * width].copy_from_slice(&next_states);
+        memory.actions[..held].copy_from_slice(&actions);
+        memory.rewards[..held].copy_from_slice(&rewards);
+        for (slot, flag) in memory.terminal[..held].iter_mut().zip(terminal) {
+            *slot = *flag != 0;
+        }
+        memory.len = held;
+        memory.next = next;
+        Ok(dqn)
+    }
+}

@@ -325,6 +325,19 @@ impl Optimiser {
         }
     }
 
+    /// The moments and the step count, for saving a learner's state.
+    pub fn moments(&self) -> (&[f32], &[f32], u64) {
+        (&self.first_moment, &self.second_moment, self.steps)
+    }
+
+    /// Put back moments and a step count saved with [`Optimiser::moments`] (same sizes).
+    pub fn restore(&mut self, first: Vec<f32>, second: Vec<f32>, steps: u64) {
+        debug_assert_eq!(first.len(), self.first_moment.len());
+        self.first_moment = first;
+        self.second_moment = second;
+        self.steps = steps;
+    }
+
     /// Apply one step of `gradient` to `network`'s parameters.
     pub fn step(&mut self, network: &mut Mlp, gradient: &[f32]) {
         self.begin_step();
