@@ -1,0 +1,252 @@
+//! Conversions between the protocol's messages and `abs-core`'s types. Nothing else in the
+//! workspace builds or takes apart a protocol message field by field.
+
+use abs_core::Task;
+use abs_core::evaluation::{CaseResult, TestCase, TrajectoryPoint};
+use abs_core::experiment::{IterationJob, ResolvedConfig};
+use abs_core::irl::FeatureExpectation;
+use abs_core::metrics::MeanStd;
+use abs_core::training::TrainingCurve;
+
+use crate::v1;
+
+/// A message that does not make sense.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Invalid(pub String);
+
+impl std::fmt::Display for Invalid {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for Invalid {}
+
+fn task(name: &str) -> Result<Task, Invalid> {
+    name.parse().map_err(|_| Invalid(format!("unknown task {name:?}")))
+}
+
+/// The message of an iteration job, with the learner state to warm-start from.
+pub fn train_iteration(job: &IterationJob, warm_start: Vec<u8>) -> v1::TrainIteration {
+    v1::TrainIteration {
+        task: job.task.name().to_owned(),
+        config_json: serde_json::to_string(&job.config).unwrap_or_default(),
+        seed: job.seed,
+        iteration: job.index as u32,
+        candidate: job.candidate as u32,
+        weights: job.weights.clone(),
+        epsilon: job.epsilon,
+        warm_start,
+    }
+}
+
+/// The iteration job a message describes.
+pub fn iteration_job(message: &v1::TrainIteration) -> Result<IterationJob, Invalid> {
+    let config: ResolvedConfig = serde_json::from_str(&message.config_json)
+        .map_err(|error| Invalid(format!("config_json: {error}")))?;
+    let task = task(&message.task)?;
+    if message.iteration > 0 && message.weights.len() != expected_dimension(&config) {
+        return Err(Invalid(format!(
+            "weights has {} entries, the feature map {}",
+            message.weights.len(),
+            expected_dimension(&config)
+        )));
+    }
+    Ok(IterationJob {
+        task,
+        config,
+        seed: message.seed,
+        index: message.iteration as usize,
+        candidate: message.candidate as usize,
+        weights: message.weights.clone(),
+        epsilon: message.epsilon,
+    })
+}
+
+fn expected_dimension(config: &ResolvedConfig) -> usize {
+    abs_core::features::FeatureMap::new(config.features, config.world.camera.height).dimension()
+}
+
+/// What a worker sends back for an iteration.
+pub struct IterationResult {
+    /// μ of the iteration's policy.
+    pub mu: FeatureExpectation,
+    /// The DQN's curve.
+    pub curve: TrainingCurve,
+    /// ε after the iteration.
+    pub epsilon: f64,
+    /// The policy (abs-policy safetensors).
+    pub policy: Vec<u8>,
+    /// The learner state (abs-dqn-state safetensors).
+    pub learner_state: Vec<u8>,
+    /// Seconds the worker spent.
+    pub seconds: f64,
+}
+
+/// The message of an iteration's result.
+pub fn train_iteration_result(result: IterationResult) -> v1::TrainIterationResult {
+    v1::TrainIterationResult {
+        rollouts: result.mu.trajectories as u32,
+        mu: result.mu.mean,
+        mu_std: result.mu.std,
+        returns: result.curve.returns,
+        losses: result.curve.losses,
+        epsilons: result.curve.epsilons,
+        epsilon: result.epsilon,
+        policy: result.policy,
+        learner_state: result.learner_state,
+        seconds: result.seconds,
+    }
+}
+
+/// An iteration's result from its message, checked against the feature dimension.
+pub fn iteration_result(
+    message: v1::TrainIterationResult,
+    dimension: usize,
+) -> Result<IterationResult, Invalid> {
+    if message.mu.len() != dimension || message.mu_std.len() != dimension {
+        return Err(Invalid(format!(
+            "mu has {} entries and mu_std {}, the feature map {dimension}",
+            message.mu.len(),
+            message.mu_std.len()
+        )));
+    }
+    if message.mu.iter().chain(&message.mu_std).any(|v| !v.is_finite()) {
+        return Err(Invalid("mu holds a value that is not finite".into()));
+    }
+    let episodes = message.returns.len();
+    if message.losses.len() != episodes || message.epsilons.len() != episodes {
+        return Err(Invalid("the training curve's series differ in length".into()));
+    }
+    Ok(IterationResult {
+        mu: FeatureExpectation {
+            mean: message.mu,
+            std: message.mu_std,
+            trajectories: message.rollouts as usize,
+        },
+        curve: TrainingCurve {
+            returns: message.returns,
+            losses: message.losses,
+            epsilons: message.epsilons,
+        },
+        epsilon: message.epsilon,
+        policy: message.policy,
+        learner_state: message.learner_state,
+        seconds: message.seconds,
+    })
+}
+
+/// A test case's message.
+pub fn test_case(case: &TestCase) -> v1::TestCase {
+    v1::TestCase {
+        seed: case.seed,
+        sequence: case
+            .sequence
+            .map(|s| s.iter().map(|p| u32::from(*p)).collect())
+            .unwrap_or_default(),
+    }
+}
+
+/// The test case a message describes.
+pub fn case(message: &v1::TestCase) -> Result<TestCase, Invalid> {
+    let sequence = match message.sequence.as_slice() {
+        [] => None,
+        [a, b, c, d] => {
+            let patterns = [*a, *b, *c, *d];
+            if patterns.iter().any(|p| !(1..=4).contains(p)) {
+                return Err(Invalid(format!("sequence {patterns:?}: patterns are 1 to 4")));
+            }
+            Some(patterns.map(|p| p as u8))
+        }
+        other => return Err(Invalid(format!("sequence has {} patterns, not 4", other.len()))),
+    };
+    Ok(TestCase { seed: message.seed, sequence })
+}
+
+/// A case result's message.
+pub fn case_result(result: &CaseResult) -> v1::CaseResult {
+    v1::CaseResult {
+        case: Some(test_case(&result.case)),
+        distance_mean: result.distance_error.mean,
+        distance_std: result.distance_error.std,
+        radius_mean: result.radius_error.mean,
+        radius_std: result.radius_error.std,
+        in_view_rate: result.in_view_rate,
+        steps: result.steps as u32,
+        trajectory: result
+            .trajectory
+            .iter()
+            .map(|p| v1::TrajectoryPoint {
+                cx: p.cx,
+                cy: p.cy,
+                ugv_x: p.ugv_x,
+                ugv_y: p.ugv_y,
+                ra_i: p.ra_i,
+                ra_a: p.ra_a,
+                in_view: p.in_view,
+            })
+            .collect(),
+    }
+}
+
+/// The case result a message carries.
+pub fn result_of_case(message: &v1::CaseResult) -> Result<CaseResult, Invalid> {
+    let case =
+        case(message.case.as_ref().ok_or_else(|| Invalid("a case result has no case".into()))?)?;
+    Ok(CaseResult {
+        case,
+        distance_error: MeanStd { mean: message.distance_mean, std: message.distance_std },
+        radius_error: MeanStd { mean: message.radius_mean, std: message.radius_std },
+        in_view_rate: message.in_view_rate,
+        steps: message.steps as usize,
+        trajectory: message
+            .trajectory
+            .iter()
+            .map(|p| TrajectoryPoint {
+                cx: p.cx,
+                cy: p.cy,
+                ugv_x: p.ugv_x,
+                ugv_y: p.ugv_y,
+                ra_i: p.ra_i,
+                ra_a: p.ra_a,
+                in_view: p.in_view,
+            })
+            .collect(),
+    })
+}
+
+/// The task a message names.
+pub fn task_named(name: &str) -> Result<Task, Invalid> {
+    task(name)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use abs_core::experiment::ExperimentConfig;
+
+    #[test]
+    fn iteration_jobs_and_cases_survive_the_round_trip() {
+        let job = IterationJob {
+            task: Task::Climb,
+            config: ExperimentConfig::default().resolve(Task::Climb),
+            seed: 9,
+            index: 3,
+            candidate: 1,
+            weights: vec![
+                0.1;
+                expected_dimension(&ExperimentConfig::default().resolve(Task::Climb))
+            ],
+            epsilon: 0.5,
+        };
+        let message = train_iteration(&job, vec![1, 2]);
+        assert_eq!(iteration_job(&message), Ok(job));
+        let mut short = message.clone();
+        short.weights.pop();
+        assert!(iteration_job(&short).unwrap_err().0.contains("weights has"));
+        let case_ = TestCase { seed: 5, sequence: Some([1, 2, 3, 4]) };
+        assert_eq!(case(&test_case(&case_)), Ok(case_));
+        let bad = v1::TestCase { seed: 1, sequence: vec![1, 5, 2, 3] };
+        assert!(case(&bad).is_err());
+    }
+}
