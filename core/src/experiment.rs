@@ -297,6 +297,19 @@ fn validate(config: &ResolvedConfig) -> Result<(), Error> {
     Ok(())
 }
 
+/// Check an experiment before it starts — settings in range, demonstrations that fit the
+/// method and task — and compute the μ_E it aims at (for bc, that of its demonstrations).
+pub fn prepare(
+    method: Method,
+    task: Task,
+    sets: &[&DemonstrationSet],
+    config: &ResolvedConfig,
+) -> Result<Vec<f64>, Error> {
+    validate(config)?;
+    let map = FeatureMap::new(config.features, config.world.camera.height);
+    expert_target(method, task, sets, &map, config.fusion, config.dqn.discount)
+}
+
 /// One iteration's work order: everything it takes to run it anywhere, besides the learner
 /// state it warm-starts from. Iteration 0 estimates μ of the uniformly random policy π⁽⁰⁾ and
 /// trains nothing.
@@ -407,12 +420,10 @@ impl Apprenticeship {
         config: &ResolvedConfig,
         seed: u64,
     ) -> Result<Apprenticeship, Error> {
-        validate(config)?;
         if method == Method::Bc {
             return Err(Error::Config("behavioural cloning has no apprenticeship loop".into()));
         }
-        let map = FeatureMap::new(config.features, config.world.camera.height);
-        let expert = expert_target(method, task, sets, &map, config.fusion, config.dqn.discount)?;
+        let expert = prepare(method, task, sets, config)?;
         Ok(Apprenticeship::resume(method, task, config.clone(), seed, expert, Vec::new()))
     }
 

@@ -6,10 +6,17 @@ use std::process::ExitCode;
 use abs_core::Task;
 use clap::{Args, Parser, Subcommand};
 
+mod api;
 mod bundled;
 mod commands;
+mod engine;
+mod grpc;
+mod openapi;
 mod reproduce;
+mod serve;
+mod store;
 mod svg;
+mod web;
 
 /// Apprenticeship Bootstrapping: learn to fly a UAV over three UGVs from demonstrations of
 /// simpler tasks.
@@ -34,6 +41,73 @@ enum Command {
     /// Throughput benchmarks, printed as JSON lines.
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// The coordinator on SQLite with local workers and the bundled demonstrations.
+    Up(UpArgs),
+    /// The coordinator only (REST + gRPC), for multi-host deployments.
+    Serve(ServeArgs),
+    /// One worker process: pulls jobs from a coordinator over gRPC.
+    Worker(WorkerArgs),
+}
+
+#[derive(Debug, Args)]
+struct ServeArgs {
+    /// `sqlite://PATH` (created if missing) or `postgres://...`.
+    #[arg(long, env = "ABS_DATABASE_URL")]
+    database_url: Option<String>,
+    /// REST address [default: 127.0.0.1:8080].
+    #[arg(long, env = "ABS_HTTP")]
+    http: Option<std::net::SocketAddr>,
+    /// gRPC address for workers [default: 127.0.0.1:50051].
+    #[arg(long, env = "ABS_GRPC")]
+    grpc: Option<std::net::SocketAddr>,
+    /// Serve a non-loopback address without tokens.
+    #[arg(long, env = "ABS_ALLOW_INSECURE")]
+    allow_insecure: bool,
+    /// Lease length in seconds: a job whose worker stops heartbeating is leased again after it
+    /// [default: 30].
+    #[arg(long, env = "ABS_LEASE_SECONDS")]
+    lease_seconds: Option<f64>,
+    /// Seconds between lease sweeps [default: 5].
+    #[arg(long, env = "ABS_SWEEP_SECONDS")]
+    sweep_seconds: Option<f64>,
+    /// Attempts per job before its experiment fails [default: 5].
+    #[arg(long, env = "ABS_MAX_ATTEMPTS")]
+    max_attempts: Option<i64>,
+    /// First retry delay in seconds, doubled per attempt [default: 1].
+    #[arg(long, env = "ABS_RETRY_SECONDS")]
+    retry_seconds: Option<f64>,
+    /// Largest request body in bytes [default: 67108864].
+    #[arg(long, env = "ABS_MAX_BODY_BYTES")]
+    max_body_bytes: Option<usize>,
+    /// A TOML file with any of the settings above (snake_case keys); flags and ABS_*
+    /// variables take precedence.
+    #[arg(long, env = "ABS_CONFIG")]
+    config: Option<PathBuf>,
+}
+
+#[derive(Debug, Args)]
+struct UpArgs {
+    #[command(flatten)]
+    serve: ServeArgs,
+    /// Where the SQLite database lives unless --database-url is given.
+    #[arg(long, env = "ABS_DATA_DIR", default_value = "abs-data")]
+    data_dir: PathBuf,
+    /// Local workers [default: one per core].
+    #[arg(long, env = "ABS_WORKERS")]
+    workers: Option<usize>,
+}
+
+#[derive(Debug, Args)]
+struct WorkerArgs {
+    /// The coordinator's gRPC address, e.g. http://127.0.0.1:50051.
+    #[arg(long, env = "ABS_COORDINATOR")]
+    coordinator: String,
+    /// Jobs at once, one thread each.
+    #[arg(long, default_value_t = 1)]
+    jobs: usize,
+    /// The worker's id (default: host name and a random suffix).
+    #[arg(long)]
+    id: Option<String>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -189,7 +263,86 @@ enum BenchCommand {
     },
 }
 
+/// The settings a TOML file may give.
+#[derive(Debug, Default, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ServeFile {
+    database_url: Option<String>,
+    http: Option<std::net::SocketAddr>,
+    grpc: Option<std::net::SocketAddr>,
+    allow_insecure: Option<bool>,
+    lease_seconds: Option<f64>,
+    sweep_seconds: Option<f64>,
+    max_attempts: Option<i64>,
+    retry_seconds: Option<f64>,
+    max_body_bytes: Option<usize>,
+}
+
+fn seconds(value: f64, flag: &str) -> anyhow::Result<std::time::Duration> {
+    if !(value.is_finite() && value > 0.0) {
+        anyhow::bail!("--{flag} must be a positive number of seconds, got {value}");
+    }
+    Ok(std::time::Duration::from_secs_f64(value))
+}
+
+fn coordinator_options(args: ServeArgs, embedded: bool) -> anyhow::Result<serve::CoordinatorOptions> {
+    use anyhow::Context;
+    let file: ServeFile = match &args.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("cannot read {}", path.display()))?;
+            toml::from_str(&text).with_context(|| format!("{}", path.display()))?
+        }
+        None => ServeFile::default(),
+    };
+    let database_url = args.database_url.or(file.database_url);
+    let database_url = match database_url {
+        Some(url) => url,
+        // abs up fills in its data directory.
+        None if embedded => String::new(),
+        None => anyhow::bail!("abs serve needs --database-url (sqlite://PATH or postgres://...)"),
+    };
+    let defaults = engine::Settings::default();
+    let max_attempts = args.max_attempts.or(file.max_attempts).unwrap_or(defaults.max_attempts);
+    if max_attempts < 1 {
+        anyhow::bail!("--max-attempts must be at least 1, got {max_attempts}");
+    }
+    let token = |name: &str| std::env::var(name).ok().filter(|t| !t.is_empty());
+    Ok(serve::CoordinatorOptions {
+        database_url,
+        http: args.http.or(file.http).unwrap_or_else(|| ([127, 0, 0, 1], 8080).into()),
+        grpc: args.grpc.or(file.grpc).unwrap_or_else(|| ([127, 0, 0, 1], 50051).into()),
+        api_token: token("ABS_API_TOKEN"),
+        worker_token: token("ABS_WORKER_TOKEN"),
+        allow_insecure: args.allow_insecure || file.allow_insecure.unwrap_or(false),
+        settings: engine::Settings {
+            lease: args.lease_seconds.or(file.lease_seconds).map_or(Ok(defaults.lease), |s| seconds(s, "lease-seconds"))?,
+            sweep: args.sweep_seconds.or(file.sweep_seconds).map_or(Ok(defaults.sweep), |s| seconds(s, "sweep-seconds"))?,
+            max_attempts,
+            backoff: args.retry_seconds.or(file.retry_seconds).map_or(Ok(defaults.backoff), |s| seconds(s, "retry-seconds"))?,
+        },
+        body_limit: args.max_body_bytes.or(file.max_body_bytes).unwrap_or(api::DEFAULT_BODY_LIMIT),
+    })
+}
+
+/// Run an async command on a multi-threaded runtime.
+fn runtime<F, Fut>(command: F) -> anyhow::Result<()>
+where
+    F: FnOnce() -> Fut,
+    Fut: Future<Output = anyhow::Result<()>>,
+{
+    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    runtime.block_on(command())
+}
+
 fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("ABS_LOG")
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn,abs_worker=info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Demo(DemoCommand::Generate(args)) => {
@@ -238,6 +391,29 @@ fn main() -> ExitCode {
                 args.monte_carlo_episodes.unwrap_or(protocol.monte_carlo_episodes);
             reproduce::reproduce(protocol, &args.out, args.threads)
         }
+        Command::Up(args) => {
+            let workers =
+                args.workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            coordinator_options(args.serve, true).and_then(|coordinator| {
+                runtime(move || {
+                    serve::up(serve::UpOptions { coordinator, data_dir: args.data_dir, workers })
+                })
+            })
+        }
+        Command::Serve(args) => coordinator_options(args, false)
+            .and_then(|options| runtime(move || serve::serve(options))),
+        Command::Worker(args) => runtime(move || async move {
+            let shutdown = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+            tokio::spawn(serve::shutdown_signal(shutdown.clone()));
+            abs_worker::run(abs_worker::Options {
+                coordinator: args.coordinator,
+                token: std::env::var("ABS_WORKER_TOKEN").ok().filter(|t| !t.is_empty()),
+                jobs: args.jobs,
+                id: args.id,
+                shutdown,
+            })
+            .await
+        }),
         Command::Bench(BenchCommand::Sim { steps, repeats }) => commands::bench_sim(steps, repeats),
         Command::Bench(BenchCommand::Learner { updates, repeats }) => {
             commands::bench_learner(updates, repeats)

@@ -127,7 +127,7 @@ struct Finished {
 
 /// One row of Table II or III.
 #[derive(Debug, Clone, Serialize)]
-struct Row {
+pub(crate) struct Row {
     task: Task,
     agent: &'static str,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -373,7 +373,7 @@ fn evaluate(
     Ok(results)
 }
 
-fn row(
+pub(crate) fn row(
     task: Task,
     agent: &'static str,
     fusion: Option<&'static str>,

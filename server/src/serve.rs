@@ -1,0 +1,224 @@
+//! `abs serve` and `abs up`: the coordinator's start-up (store, engine, recovery, sweeper, REST
+//! and gRPC listeners, graceful shutdown), and the embedded deployment with local workers.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+use tokio::net::TcpListener;
+
+use crate::api::{self, AppState};
+use crate::engine::{Engine, Settings};
+use crate::store::Store;
+use crate::{bundled, grpc};
+
+/// The coordinator's settings (`abs serve`'s flags).
+#[derive(Debug, Clone)]
+pub struct CoordinatorOptions {
+    /// `sqlite://PATH` or `postgres://...`.
+    pub database_url: String,
+    /// REST address.
+    pub http: SocketAddr,
+    /// gRPC address.
+    pub grpc: SocketAddr,
+    /// Token for mutating REST calls.
+    pub api_token: Option<String>,
+    /// Token for workers.
+    pub worker_token: Option<String>,
+    /// Serve a non-loopback address without tokens.
+    pub allow_insecure: bool,
+    /// Lease, sweep and retry settings.
+    pub settings: Settings,
+    /// Largest request body.
+    pub body_limit: usize,
+}
+
+/// A running coordinator.
+pub struct Coordinator {
+    /// The engine.
+    pub engine: Arc<Engine>,
+    /// Where REST listens.
+    pub http: SocketAddr,
+    /// Where gRPC listens.
+    pub grpc: SocketAddr,
+    servers: Vec<tokio::task::JoinHandle<Result<()>>>,
+}
+
+fn check_exposure(address: SocketAddr, token: &Option<String>, what: &str, allow: bool) -> Result<()> {
+    if !address.ip().is_loopback() && token.is_none() && !allow {
+        bail!(
+            "refusing to serve {what} on the non-loopback address {address} without a token: set \
+             {} or pass --allow-insecure",
+            if what == "REST" { "ABS_API_TOKEN" } else { "ABS_WORKER_TOKEN" }
+        );
+    }
+    Ok(())
+}
+
+/// Wait for SIGTERM or Ctrl-C, then set `flag`.
+pub async fn shutdown_signal(flag: Arc<AtomicBool>) {
+    let terminate = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut signal) => {
+                signal.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => {}
+        _ = terminate => {}
+    }
+    flag.store(true, Ordering::SeqCst);
+}
+
+impl Coordinator {
+    /// Open the store, recover, and start serving.
+    pub async fn start(options: &CoordinatorOptions, shutdown: Arc<AtomicBool>) -> Result<Coordinator> {
+        check_exposure(options.http, &options.api_token, "REST", options.allow_insecure)?;
+        check_exposure(options.grpc, &options.worker_token, "gRPC", options.allow_insecure)?;
+        let store = Store::connect(&options.database_url).await?;
+        let engine = Engine::new(store, options.settings);
+        engine.recover().await.context("recovering unfinished experiments")?;
+        tokio::spawn(engine.clone().run_sweeper());
+
+        let http_listener = TcpListener::bind(options.http)
+            .await
+            .with_context(|| format!("cannot listen on {}", options.http))?;
+        let grpc_listener = TcpListener::bind(options.grpc)
+            .await
+            .with_context(|| format!("cannot listen on {}", options.grpc))?;
+        let http = http_listener.local_addr()?;
+        let grpc = grpc_listener.local_addr()?;
+
+        let state = AppState {
+            engine: engine.clone(),
+            token: options.api_token.clone(),
+            requests: Arc::new(AtomicU64::new(0)),
+        };
+        let router = api::router(state, options.body_limit);
+        let wait = {
+            let shutdown = shutdown.clone();
+            move || {
+                let shutdown = shutdown.clone();
+                async move {
+                    while !shutdown.load(Ordering::SeqCst) {
+                        tokio::time::sleep(Duration::from_millis(100)).await;
+                    }
+                }
+            }
+        };
+        let http_server = {
+            let wait = wait.clone();
+            tokio::spawn(async move {
+                axum::serve(http_listener, router).with_graceful_shutdown(wait()).await?;
+                Ok(())
+            })
+        };
+        let (health, health_service) = tonic_health::server::health_reporter();
+        health
+            .set_serving::<abs_proto::v1::worker_server::WorkerServer<grpc::WorkerService>>()
+            .await;
+        let worker_service = grpc::server(engine.clone(), options.worker_token.clone());
+        let grpc_server = tokio::spawn(async move {
+            tonic::transport::Server::builder()
+                .add_service(health_service)
+                .add_service(worker_service)
+                .serve_with_incoming_shutdown(
+                    tonic::transport::server::TcpIncoming::from(grpc_listener).with_nodelay(Some(true)),
+                    wait(),
+                )
+                .await?;
+            Ok(())
+        });
+        Ok(Coordinator { engine, http, grpc, servers: vec![http_server, grpc_server] })
+    }
+
+    /// Wait for both servers to stop (after shutdown).
+    pub async fn join(self) -> Result<()> {
+        for server in self.servers {
+            server.await.context("a server task panicked")??;
+        }
+        Ok(())
+    }
+}
+
+/// `abs serve`.
+pub async fn serve(options: CoordinatorOptions) -> Result<()> {
+    let shutdown = Arc::new(AtomicBool::new(false));
+    tokio::spawn(shutdown_signal(shutdown.clone()));
+    let coordinator = Coordinator::start(&options, shutdown).await?;
+    eprintln!("abs: coordinator on {} (REST http://{}, gRPC {})", options.database_url, coordinator.http, coordinator.grpc);
+    eprintln!("abs: listening http={} grpc={}", coordinator.http, coordinator.grpc);
+    coordinator.join().await?;
+    eprintln!("abs: coordinator stopped");
+    Ok(())
+}
+
+/// `abs up`'s own settings.
+#[derive(Debug, Clone)]
+pub struct UpOptions {
+    /// The coordinator.
+    pub coordinator: CoordinatorOptions,
+    /// Where the SQLite database lives (when no --database-url is given).
+    pub data_dir: PathBuf,
+    /// Local workers.
+    pub workers: usize,
+}
+
+/// `abs up`: the coordinator, local workers over loopback gRPC, and the bundled data.
+pub async fn up(mut options: UpOptions) -> Result<()> {
+    if options.coordinator.database_url.is_empty() {
+        std::fs::create_dir_all(&options.data_dir)
+            .with_context(|| format!("cannot create {}", options.data_dir.display()))?;
+        options.coordinator.database_url = format!("sqlite://{}", options.data_dir.join("abs.db").display());
+    }
+    let shutdown = Arc::new(AtomicBool::new(false));
+    tokio::spawn(shutdown_signal(shutdown.clone()));
+    let coordinator = Coordinator::start(&options.coordinator, shutdown.clone()).await?;
+    let loaded = load_bundled(&coordinator.engine).await?;
+    if loaded > 0 {
+        eprintln!("abs: loaded the {loaded} bundled demonstration sets");
+    }
+    let mut workers = Vec::new();
+    for index in 0..options.workers.max(1) {
+        let worker = abs_worker::Options {
+            coordinator: format!("http://{}", coordinator.grpc),
+            token: options.coordinator.worker_token.clone(),
+            jobs: 1,
+            id: Some(format!("local-{}", index + 1)),
+            shutdown: shutdown.clone(),
+        };
+        workers.push(tokio::spawn(abs_worker::run(worker)));
+    }
+    eprintln!(
+        "abs: {} local worker(s); database {}; gRPC {}",
+        options.workers.max(1),
+        options.coordinator.database_url,
+        coordinator.grpc
+    );
+    eprintln!("abs: listening http={} grpc={}", coordinator.http, coordinator.grpc);
+    println!("Dashboard: http://{}/", coordinator.http);
+    for worker in workers {
+        worker.await.context("a local worker panicked")??;
+    }
+    coordinator.join().await?;
+    eprintln!("abs: stopped");
+    Ok(())
+}
+
+/// Load the bundled demonstration sets into an empty store; returns how many were added.
+pub async fn load_bundled(engine: &Engine) -> Result<usize> {
+    if !engine.store().list_demonstrations(0, 1).await?.is_empty() {
+        return Ok(0);
+    }
+    let mut added = 0;
+    for set in bundled::all()? {
+        let (_, created) = api::store_set(engine, &set).await.map_err(|p| anyhow::anyhow!("{p:?}"))?;
+        added += usize::from(created);
+    }
+    Ok(added)
+}

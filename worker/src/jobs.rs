@@ -1,0 +1,104 @@
+//! What a worker does with each kind of job: pure `abs-core` calls on the calling (blocking)
+//! thread, turned into result messages.
+
+use std::time::Instant;
+
+use abs_core::demonstration::{self, DemonstrationSet, Format, ReadOptions};
+use abs_core::evaluation::{self, CaseResult};
+use abs_core::experiment::{self, ResolvedConfig};
+use abs_core::learner::Dqn;
+use abs_core::policy::{Actor, Policy};
+use abs_core::sim::WorldConfig;
+use abs_proto::convert::{self, IterationResult};
+use abs_proto::v1;
+use anyhow::{Context, Result, anyhow};
+
+/// Run one job's payload to its result.
+pub fn run(payload: v1::job::Payload) -> Result<v1::complete_request::Result> {
+    use v1::complete_request::Result as R;
+    Ok(match payload {
+        v1::job::Payload::TrainIteration(message) => R::TrainIteration(train(&message)?),
+        v1::job::Payload::Evaluate(message) => R::Evaluate(evaluate(&message)?),
+        v1::job::Payload::CloneBehaviour(message) => R::CloneBehaviour(clone(&message)?),
+    })
+}
+
+/// One apprenticeship iteration.
+pub fn train(message: &v1::TrainIteration) -> Result<v1::TrainIterationResult> {
+    let started = Instant::now();
+    let job = convert::iteration_job(message).map_err(|e| anyhow!("train_iteration: {e}"))?;
+    let warm = if message.warm_start.is_empty() {
+        None
+    } else {
+        Some(Dqn::from_bytes(job.config.dqn.clone(), &message.warm_start)?)
+    };
+    let output = experiment::run_iteration(&job, warm);
+    let policy = Policy {
+        task: job.task,
+        network: output.dqn.network().clone(),
+        normalisation: abs_core::environment::Normalisation::for_task(job.task, &job.config.world),
+        provenance: serde_json::json!({
+            "task": job.task.name(), "seed": job.seed, "iteration": job.index,
+            "candidate": job.candidate,
+        }),
+    };
+    Ok(convert::train_iteration_result(IterationResult {
+        mu: output.mu,
+        curve: output.curve,
+        epsilon: output.epsilon,
+        policy: policy.to_safetensors()?,
+        learner_state: output.dqn.to_bytes(),
+        seconds: started.elapsed().as_secs_f64(),
+    }))
+}
+
+/// Fly test cases with a policy, or with the demonstrator when none is given.
+pub fn evaluate(message: &v1::Evaluate) -> Result<v1::EvaluateResult> {
+    let started = Instant::now();
+    let task = convert::task_named(&message.task).map_err(|e| anyhow!("evaluate: {e}"))?;
+    let world: WorldConfig =
+        serde_json::from_str(&message.world_json).context("evaluate: world_json")?;
+    let mut actor = if message.policy.is_empty() {
+        None
+    } else {
+        Some(Actor::new(Policy::from_safetensors(&message.policy)?))
+    };
+    let mut results: Vec<CaseResult> = Vec::new();
+    for case in &message.cases {
+        let case = convert::case(case).map_err(|e| anyhow!("evaluate: {e}"))?;
+        let result = match actor.as_mut() {
+            Some(actor) => evaluation::run_case(task, world, &case, &mut |r| actor.act(r))?,
+            None => {
+                let mut pilot = evaluation::demonstrator_agent(task, &world, &case);
+                evaluation::run_case(task, world, &case, &mut pilot)?
+            }
+        };
+        results.push(result);
+    }
+    Ok(v1::EvaluateResult {
+        cases: results.iter().map(convert::case_result).collect(),
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// Behavioural cloning.
+pub fn clone(message: &v1::CloneBehaviour) -> Result<v1::CloneBehaviourResult> {
+    let started = Instant::now();
+    let task = convert::task_named(&message.task).map_err(|e| anyhow!("clone_behaviour: {e}"))?;
+    let config: ResolvedConfig =
+        serde_json::from_str(&message.config_json).context("clone_behaviour: config_json")?;
+    let sets: Vec<DemonstrationSet> = message
+        .demonstrations
+        .iter()
+        .map(|bytes| demonstration::read(Format::Json, bytes, &ReadOptions::default()))
+        .collect::<Result<_, _>>()?;
+    let references: Vec<&DemonstrationSet> = sets.iter().collect();
+    let policy = experiment::behavioural_cloning(task, &references, &config, message.seed);
+    let accuracy = sets.iter().map(|set| experiment::accuracy(&policy, set)).sum::<f64>()
+        / sets.len().max(1) as f64;
+    Ok(v1::CloneBehaviourResult {
+        policy: policy.to_safetensors()?,
+        accuracy,
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}
