@@ -34,7 +34,7 @@ CREATE TABLE experiments (
     learner_state BLOB,
     selected BIGINT,
     mixture TEXT,
-    cancel_requested BOOLEAN NOT NULL DEFAULT FALSE,
+    cancel_requested BIGINT NOT NULL DEFAULT 0,
     created_at BIGINT NOT NULL,
     updated_at BIGINT NOT NULL
 );

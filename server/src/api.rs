@@ -189,11 +189,9 @@ impl Page {
         }
         let after = match &self.page_token {
             None => 0,
-            Some(token) => token
-                .parse::<i64>()
-                .ok()
-                .filter(|v| *v >= 0)
-                .ok_or_else(|| Problem::bad_request(format!("page_token {token:?} is not valid")))?,
+            Some(token) => token.parse::<i64>().ok().filter(|v| *v >= 0).ok_or_else(|| {
+                Problem::bad_request(format!("page_token {token:?} is not valid"))
+            })?,
         };
         Ok((after, size))
     }
@@ -242,7 +240,8 @@ pub fn router(state: AppState, body_limit: usize) -> Router {
 /// Count requests and require the token on mutations.
 pub(crate) async fn guard(State(state): State<AppState>, request: Request, next: Next) -> Response {
     state.requests.fetch_add(1, Ordering::Relaxed);
-    let mutating = !matches!(*request.method(), HttpMethod::GET | HttpMethod::HEAD | HttpMethod::OPTIONS);
+    let mutating =
+        !matches!(*request.method(), HttpMethod::GET | HttpMethod::HEAD | HttpMethod::OPTIONS);
     if mutating && let Some(token) = &state.token {
         let given = request
             .headers()
@@ -256,7 +255,9 @@ pub(crate) async fn guard(State(state): State<AppState>, request: Request, next:
                 "this request needs Authorization: Bearer <ABS_API_TOKEN>",
             )
             .into_response();
-            response.headers_mut().insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+            response
+                .headers_mut()
+                .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
             return response;
         }
     }
@@ -321,7 +322,9 @@ pub fn parse_upload(
         }
     };
     let task = match task {
-        Some(name) => Some(name.parse::<Task>().map_err(|e| Problem::unprocessable(format!("task: {e}")))?),
+        Some(name) => {
+            Some(name.parse::<Task>().map_err(|e| Problem::unprocessable(format!("task: {e}")))?)
+        }
         None => None,
     };
     if format != Format::Json && task.is_none() {
@@ -355,8 +358,12 @@ pub fn parse_upload(
 }
 
 /// Store a validated set (idempotently, by content hash).
-pub async fn store_set(engine: &Engine, set: &DemonstrationSet) -> ApiResult<(store::DemonstrationRow, bool)> {
-    let data = demonstration::write(Format::Json, set).map_err(|e| Problem::unprocessable(e.to_string()))?;
+pub async fn store_set(
+    engine: &Engine,
+    set: &DemonstrationSet,
+) -> ApiResult<(store::DemonstrationRow, bool)> {
+    let data = demonstration::write(Format::Json, set)
+        .map_err(|e| Problem::unprocessable(e.to_string()))?;
     let sha = Sha256::digest(&data).iter().map(|b| format!("{b:02x}")).collect::<String>();
     let statistics = serde_json::to_value(set.statistics()).map_err(Problem::internal)?;
     Ok(engine
@@ -399,7 +406,10 @@ pub(crate) async fn upload(
 }
 
 #[utoipa::path(get, path = "/api/v1/demonstrations", responses((status = 200, description = "Demonstration sets, paginated"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
-pub(crate) async fn list_demonstrations(State(state): State<AppState>, Query(paging): Query<Page>) -> ApiResult<Json<Value>> {
+pub(crate) async fn list_demonstrations(
+    State(state): State<AppState>,
+    Query(paging): Query<Page>,
+) -> ApiResult<Json<Value>> {
     let (after, size) = paging.resolve()?;
     let rows = state.engine.store().list_demonstrations(after, size).await?;
     let last = rows.last().and_then(|r| r.id.parse().ok());
@@ -407,7 +417,10 @@ pub(crate) async fn list_demonstrations(State(state): State<AppState>, Query(pag
 }
 
 #[utoipa::path(get, path = "/api/v1/demonstrations/{id}", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "A demonstration set's metadata and statistics"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
-pub(crate) async fn get_demonstration(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<Value>> {
+pub(crate) async fn get_demonstration(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<Json<Value>> {
     let key = id_of(&id, "demonstration set")?;
     let row = state
         .engine
@@ -419,7 +432,10 @@ pub(crate) async fn get_demonstration(State(state): State<AppState>, Path(id): P
 }
 
 #[utoipa::path(get, path = "/api/v1/demonstrations/{id}/episodes", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "A demonstration set's episodes (JSON document)"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
-pub(crate) async fn get_episodes(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<Response> {
+pub(crate) async fn get_episodes(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<Response> {
     let key = id_of(&id, "demonstration set")?;
     let data = state
         .engine
@@ -431,7 +447,10 @@ pub(crate) async fn get_episodes(State(state): State<AppState>, Path(id): Path<S
 }
 
 #[utoipa::path(delete, path = "/api/v1/demonstrations/{id}", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "Delete a demonstration set (409 while an unfinished experiment uses it)"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
-pub(crate) async fn delete_demonstration(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<Response> {
+pub(crate) async fn delete_demonstration(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<Response> {
     let key = id_of(&id, "demonstration set")?;
     match state.engine.store().delete_demonstration(key).await? {
         DeleteOutcome::Deleted => Ok(StatusCode::NO_CONTENT.into_response()),
@@ -462,7 +481,9 @@ impl EvaluationSpec {
     fn cases(&self, task: Task) -> ApiResult<Vec<TestCase>> {
         let count = self.cases.unwrap_or(FINAL_CASES);
         if !(1..=100).contains(&count) {
-            return Err(Problem::unprocessable(format!("evaluation.cases must be 1 to 100, got {count}")));
+            return Err(Problem::unprocessable(format!(
+                "evaluation.cases must be 1 to 100, got {count}"
+            )));
         }
         Ok(test_cases(task, self.seed.unwrap_or(1), count))
     }
@@ -487,7 +508,11 @@ fn demonstration_ids(ids: &[String], field: &str) -> ApiResult<Vec<i64>> {
     ids.iter()
         .enumerate()
         .map(|(index, id)| {
-            parse_id(id).ok_or_else(|| Problem::unprocessable(format!("{field}[{index}]: {id:?} is not a demonstration id")))
+            parse_id(id).ok_or_else(|| {
+                Problem::unprocessable(format!(
+                    "{field}[{index}]: {id:?} is not a demonstration id"
+                ))
+            })
         })
         .collect()
 }
@@ -502,7 +527,9 @@ pub(crate) async fn launch(
     let request: LaunchBody = parse_json(&headers, &bytes)?;
     let seed = request.seed.unwrap_or(1);
     let launch = Launch {
-        name: request.name.unwrap_or_else(|| format!("{}-{}-seed{seed}", request.method.name(), request.task.name())),
+        name: request.name.unwrap_or_else(|| {
+            format!("{}-{}-seed{seed}", request.method.name(), request.task.name())
+        }),
         method: request.method,
         task: request.task,
         demonstrations: demonstration_ids(&request.demonstrations, "demonstrations")?,
@@ -515,19 +542,26 @@ pub(crate) async fn launch(
         other => other.into(),
     })?;
     let body = experiment_json(&state.engine, id, true).await?;
-    Ok((StatusCode::CREATED, [(header::LOCATION, format!("/api/v1/experiments/{id}"))], Json(body)).into_response())
+    Ok((StatusCode::CREATED, [(header::LOCATION, format!("/api/v1/experiments/{id}"))], Json(body))
+        .into_response())
 }
 
 /// An experiment as the API shows it; `full` adds iterations and evaluations.
 pub async fn experiment_json(engine: &Engine, id: i64, full: bool) -> ApiResult<Value> {
     let mut tx = engine.store().begin().await?;
-    let row = q::experiment(&mut tx, id).await?.ok_or_else(|| Problem::not_found(format!("no experiment {id}")))?;
+    let row = q::experiment(&mut tx, id)
+        .await?
+        .ok_or_else(|| Problem::not_found(format!("no experiment {id}")))?;
     let value = experiment_value(&mut tx, &row, full).await?;
     tx.commit().await.map_err(Problem::internal)?;
     Ok(value)
 }
 
-pub(crate) async fn experiment_value(tx: &mut store::Tx, row: &store::ExperimentRow, full: bool) -> ApiResult<Value> {
+pub(crate) async fn experiment_value(
+    tx: &mut store::Tx,
+    row: &store::ExperimentRow,
+    full: bool,
+) -> ApiResult<Value> {
     let config: Value = serde_json::from_str(&row.config).map_err(Problem::internal)?;
     let planned = config["irl_iterations"].as_u64().unwrap_or(0);
     let (done, t) = q::iteration_count(tx, row.id).await?;
@@ -542,7 +576,9 @@ pub(crate) async fn experiment_value(tx: &mut store::Tx, row: &store::Experiment
     });
     let policy = q::policy(tx, row.id).await?;
     value["policy"] = match &policy {
-        Some((iteration, _)) => json!({"iteration": iteration, "url": format!("/api/v1/experiments/{}/policy", row.id)}),
+        Some((iteration, _)) => {
+            json!({"iteration": iteration, "url": format!("/api/v1/experiments/{}/policy", row.id)})
+        }
         None => Value::Null,
     };
     let evaluations = q::evaluations_of(tx, Some(row.id), None).await?;
@@ -555,7 +591,11 @@ pub(crate) async fn experiment_value(tx: &mut store::Tx, row: &store::Experiment
         value["config"] = config;
         value["expert"] = serde_json::from_str(&row.expert).map_err(Problem::internal)?;
         value["selected"] = json!(row.selected);
-        value["mixture"] = row.mixture.as_deref().map_or(Ok(Value::Null), serde_json::from_str).map_err(Problem::internal)?;
+        value["mixture"] = row
+            .mixture
+            .as_deref()
+            .map_or(Ok(Value::Null), serde_json::from_str)
+            .map_err(Problem::internal)?;
         let iterations = q::iterations(tx, row.id).await?;
         value["iterations"] = iterations
             .iter()
@@ -625,8 +665,12 @@ pub(crate) struct ListQuery {
 }
 
 #[utoipa::path(get, path = "/api/v1/experiments", responses((status = 200, description = "Experiments, paginated"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
-pub(crate) async fn list_experiments(State(state): State<AppState>, Query(query): Query<ListQuery>) -> ApiResult<Json<Value>> {
-    let (after, size) = Page { page_size: query.page_size, page_token: query.page_token }.resolve()?;
+pub(crate) async fn list_experiments(
+    State(state): State<AppState>,
+    Query(query): Query<ListQuery>,
+) -> ApiResult<Json<Value>> {
+    let (after, size) =
+        Page { page_size: query.page_size, page_token: query.page_token }.resolve()?;
     let comparison = query.comparison.as_deref().map(|c| id_of(c, "comparison")).transpose()?;
     let mut tx = state.engine.store().begin().await?;
     let rows = q::experiments(&mut tx, after, size, comparison).await?;
@@ -651,13 +695,19 @@ pub async fn experiment_list(engine: &Engine, after: i64, size: i64) -> ApiResul
 }
 
 #[utoipa::path(get, path = "/api/v1/experiments/{id}", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "An experiment with its iterations, policy and evaluation"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
-pub(crate) async fn get_experiment(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<Value>> {
+pub(crate) async fn get_experiment(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<Json<Value>> {
     let key = id_of(&id, "experiment")?;
     Ok(Json(experiment_json(&state.engine, key, true).await?))
 }
 
 #[utoipa::path(post, path = "/api/v1/experiments/{id}/cancel", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "Cancel an experiment"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
-pub(crate) async fn cancel(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<Value>> {
+pub(crate) async fn cancel(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<Json<Value>> {
     let key = id_of(&id, "experiment")?;
     let status = state.engine.cancel(key).await?;
     Ok(Json(json!({"id": id, "status": status})))
@@ -697,7 +747,10 @@ pub(crate) async fn evaluate(
         let sequence = match &case.sequence {
             None => None,
             Some(s) => Some(<[u8; 4]>::try_from(s.as_slice()).map_err(|_| {
-                Problem::unprocessable(format!("cases[{index}].sequence: give 4 patterns, got {}", s.len()))
+                Problem::unprocessable(format!(
+                    "cases[{index}].sequence: give 4 patterns, got {}",
+                    s.len()
+                ))
             })?),
         };
         // Test cases live in the evaluation half of the seed space.
@@ -706,7 +759,9 @@ pub(crate) async fn evaluate(
     let wait = Duration::from_secs(request.wait_seconds.unwrap_or(120).min(600));
     let (evaluation, row) = state.engine.evaluate(key, cases, wait).await?;
     match row {
-        Some(row) if row.status == "succeeded" => Ok((StatusCode::OK, Json(evaluation_value(&row, true)?)).into_response()),
+        Some(row) if row.status == "succeeded" => {
+            Ok((StatusCode::OK, Json(evaluation_value(&row, true)?)).into_response())
+        }
         Some(row) => Err(Problem::internal(format!("evaluation {} {}", row.id, row.status))),
         None => Ok((
             StatusCode::ACCEPTED,
@@ -718,18 +773,30 @@ pub(crate) async fn evaluate(
 }
 
 #[utoipa::path(get, path = "/api/v1/experiments/{id}/policy", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "The selected policy as safetensors"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
-pub(crate) async fn policy(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<Response> {
+pub(crate) async fn policy(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<Response> {
     let key = id_of(&id, "experiment")?;
     let mut tx = state.engine.store().begin().await?;
-    let row = q::experiment(&mut tx, key).await?.ok_or_else(|| Problem::not_found(format!("no experiment {id}")))?;
+    let row = q::experiment(&mut tx, key)
+        .await?
+        .ok_or_else(|| Problem::not_found(format!("no experiment {id}")))?;
     let (_, data) = q::policy(&mut tx, key).await?.ok_or_else(|| {
-        Problem::new(StatusCode::CONFLICT, "conflict", format!("experiment {id} has no policy yet (status {})", row.status))
+        Problem::new(
+            StatusCode::CONFLICT,
+            "conflict",
+            format!("experiment {id} has no policy yet (status {})", row.status),
+        )
     })?;
     tx.commit().await.map_err(Problem::internal)?;
     Ok((
         [
             (header::CONTENT_TYPE, "application/octet-stream".to_owned()),
-            (header::CONTENT_DISPOSITION, format!("attachment; filename=\"{}.safetensors\"", row.name)),
+            (
+                header::CONTENT_DISPOSITION,
+                format!("attachment; filename=\"{}.safetensors\"", row.name),
+            ),
         ],
         data,
     )
@@ -737,10 +804,15 @@ pub(crate) async fn policy(State(state): State<AppState>, Path(id): Path<String>
 }
 
 #[utoipa::path(get, path = "/api/v1/experiments/{id}/jobs", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "An experiment's jobs and their attempts"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
-pub(crate) async fn experiment_jobs(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<Value>> {
+pub(crate) async fn experiment_jobs(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<Json<Value>> {
     let key = id_of(&id, "experiment")?;
     let mut tx = state.engine.store().begin().await?;
-    q::experiment(&mut tx, key).await?.ok_or_else(|| Problem::not_found(format!("no experiment {id}")))?;
+    q::experiment(&mut tx, key)
+        .await?
+        .ok_or_else(|| Problem::not_found(format!("no experiment {id}")))?;
     let jobs = q::experiment_jobs(&mut tx, key).await?;
     let mut items = Vec::new();
     for job in &jobs {
@@ -763,7 +835,11 @@ fn sse_event(event: &Event) -> SseEvent {
 }
 
 #[utoipa::path(get, path = "/api/v1/experiments/{id}/events", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "Server-Sent Events: the experiment's progress"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
-pub(crate) async fn events(State(state): State<AppState>, Path(id): Path<String>, headers: HeaderMap) -> ApiResult<Sse<impl Stream<Item = Result<SseEvent, Infallible>>>> {
+pub(crate) async fn events(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+) -> ApiResult<Sse<impl Stream<Item = Result<SseEvent, Infallible>>>> {
     let key = id_of(&id, "experiment")?;
     let after = headers
         .get("last-event-id")
@@ -773,7 +849,9 @@ pub(crate) async fn events(State(state): State<AppState>, Path(id): Path<String>
     // Subscribe first, then read the stored events, so nothing falls between the two.
     let live = state.engine.subscribe();
     let mut tx = state.engine.store().begin().await?;
-    q::experiment(&mut tx, key).await?.ok_or_else(|| Problem::not_found(format!("no experiment {id}")))?;
+    q::experiment(&mut tx, key)
+        .await?
+        .ok_or_else(|| Problem::not_found(format!("no experiment {id}")))?;
     let stored = q::events(&mut tx, key, after).await?;
     tx.commit().await.map_err(Problem::internal)?;
     let backlog: Vec<Event> = stored
@@ -801,7 +879,10 @@ pub(crate) async fn events(State(state): State<AppState>, Path(id): Path<String>
                     Ok(_) => {}
                     Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => {
                         // Fell behind: tell the client to reconnect from its last id.
-                        return Some((Ok(SseEvent::default().event("lagged").data("{}")), (backlog, live, last)));
+                        return Some((
+                            Ok(SseEvent::default().event("lagged").data("{}")),
+                            (backlog, live, last),
+                        ));
                     }
                     Err(tokio::sync::broadcast::error::RecvError::Closed) => return None,
                 }
@@ -841,22 +922,29 @@ pub(crate) async fn launch_comparison(
 ) -> ApiResult<Response> {
     let bytes = body(bytes)?;
     let request: ComparisonBody = parse_json(&headers, &bytes)?;
-    let raw: Value = serde_json::from_slice(&bytes).map_err(|e| Problem::bad_request(e.to_string()))?;
+    let raw: Value =
+        serde_json::from_slice(&bytes).map_err(|e| Problem::bad_request(e.to_string()))?;
     let mut by_task: BTreeMap<Task, Vec<i64>> = BTreeMap::new();
     for (task, ids) in &request.demonstrations {
-        let parsed: Task = task.parse().map_err(|e| Problem::unprocessable(format!("demonstrations.{task}: {e}")))?;
+        let parsed: Task = task
+            .parse()
+            .map_err(|e| Problem::unprocessable(format!("demonstrations.{task}: {e}")))?;
         by_task.insert(parsed, demonstration_ids(ids, &format!("demonstrations.{task}"))?);
     }
     let combined = by_task.get(&Task::Combined).cloned().unwrap_or_default();
     if combined.is_empty() {
-        return Err(Problem::unprocessable("demonstrations.combined: composite IRL needs combined demonstrations"));
+        return Err(Problem::unprocessable(
+            "demonstrations.combined: composite IRL needs combined demonstrations",
+        ));
     }
     let subtasks: Vec<i64> = [Task::FixedAltitude, Task::Climb, Task::Descend]
         .iter()
         .flat_map(|t| by_task.get(t).cloned().unwrap_or_default())
         .collect();
     if subtasks.is_empty() {
-        return Err(Problem::unprocessable("demonstrations: ABS needs fixed-altitude, climb and descend demonstrations"));
+        return Err(Problem::unprocessable(
+            "demonstrations: ABS needs fixed-altitude, climb and descend demonstrations",
+        ));
     }
     let seeds = request.seeds.clone().unwrap_or_else(|| vec![1]);
     if seeds.is_empty() || seeds.len() > 32 {
@@ -871,7 +959,12 @@ pub(crate) async fn launch_comparison(
     let mut launches = Vec::new();
     let mut demonstrator = vec![(Task::Combined, combined_cases.clone())];
     for seed in &seeds {
-        let experiment = |method: Method, task: Task, ids: Vec<i64>, config: ExperimentConfig, label: String, cases: Vec<TestCase>| Launch {
+        let experiment = |method: Method,
+                          task: Task,
+                          ids: Vec<i64>,
+                          config: ExperimentConfig,
+                          label: String,
+                          cases: Vec<TestCase>| Launch {
             name: format!("{name}/{label}-seed{seed}"),
             method,
             task,
@@ -880,34 +973,78 @@ pub(crate) async fn launch_comparison(
             config,
             cases,
         };
-        launches.push(("irl".to_owned(), experiment(Method::Irl, Task::Combined, combined.clone(), request.config.clone(), "irl-combined".into(), combined_cases.clone())));
+        launches.push((
+            "irl".to_owned(),
+            experiment(
+                Method::Irl,
+                Task::Combined,
+                combined.clone(),
+                request.config.clone(),
+                "irl-combined".into(),
+                combined_cases.clone(),
+            ),
+        ));
         for fusion in &fusions {
             let config = ExperimentConfig { fusion: Some(*fusion), ..request.config.clone() };
-            launches.push((format!("abs-{}", fusion.name()), experiment(Method::Abs, Task::Combined, subtasks.clone(), config, format!("abs-{}", fusion.name()), combined_cases.clone())));
+            launches.push((
+                format!("abs-{}", fusion.name()),
+                experiment(
+                    Method::Abs,
+                    Task::Combined,
+                    subtasks.clone(),
+                    config,
+                    format!("abs-{}", fusion.name()),
+                    combined_cases.clone(),
+                ),
+            ));
         }
         if request.bc {
-            launches.push(("bc".to_owned(), experiment(Method::Bc, Task::Combined, combined.clone(), request.config.clone(), "bc".into(), combined_cases.clone())));
+            launches.push((
+                "bc".to_owned(),
+                experiment(
+                    Method::Bc,
+                    Task::Combined,
+                    combined.clone(),
+                    request.config.clone(),
+                    "bc".into(),
+                    combined_cases.clone(),
+                ),
+            ));
         }
         if request.primitive_irl {
             for task in [Task::FixedAltitude, Task::Climb, Task::Descend] {
                 let Some(ids) = by_task.get(&task).filter(|ids| !ids.is_empty()) else { continue };
-                let config = request.primitive_config.clone().unwrap_or_else(|| ExperimentConfig { hidden: None, ..request.config.clone() });
+                let config = request
+                    .primitive_config
+                    .clone()
+                    .unwrap_or_else(|| ExperimentConfig { hidden: None, ..request.config.clone() });
                 let cases = request.evaluation.cases(task)?;
-                launches.push(("irl".to_owned(), experiment(Method::Irl, task, ids.clone(), config, format!("irl-{}", task.name()), cases.clone())));
+                launches.push((
+                    "irl".to_owned(),
+                    experiment(
+                        Method::Irl,
+                        task,
+                        ids.clone(),
+                        config,
+                        format!("irl-{}", task.name()),
+                        cases.clone(),
+                    ),
+                ));
                 if *seed == seeds[0] {
                     demonstrator.push((task, cases));
                 }
             }
         }
     }
-    let (group, ids) = state
-        .engine
-        .launch_comparison(&name, &raw, &launches, &demonstrator)
-        .await
-        .map_err(|refusal| match refusal {
-            Refusal::NotFound(detail) => Problem::unprocessable(format!("demonstrations: {detail}")),
-            other => other.into(),
-        })?;
+    let (group, ids) =
+        state.engine.launch_comparison(&name, &raw, &launches, &demonstrator).await.map_err(
+            |refusal| match refusal {
+                Refusal::NotFound(detail) => {
+                    Problem::unprocessable(format!("demonstrations: {detail}"))
+                }
+                other => other.into(),
+            },
+        )?;
     Ok((
         StatusCode::CREATED,
         [(header::LOCATION, format!("/api/v1/comparisons/{group}"))],
@@ -919,7 +1056,9 @@ pub(crate) async fn launch_comparison(
 /// A comparison with its Tables II and III.
 pub async fn comparison_json(engine: &Engine, id: i64) -> ApiResult<Value> {
     let mut tx = engine.store().begin().await?;
-    let (name, _, created_at) = q::comparison(&mut tx, id).await?.ok_or_else(|| Problem::not_found(format!("no comparison {id}")))?;
+    let (name, _, created_at) = q::comparison(&mut tx, id)
+        .await?
+        .ok_or_else(|| Problem::not_found(format!("no comparison {id}")))?;
     let rows = q::experiments(&mut tx, 0, 10_000, Some(id)).await?;
     let mut experiments = Vec::new();
     // Per task: the demonstrator's results, and each role's results pooled over seeds.
@@ -931,7 +1070,10 @@ pub async fn comparison_json(engine: &Engine, id: i64) -> ApiResult<Value> {
             if evaluation.purpose == "final"
                 && let Some(cases) = case_results(&evaluation)?
             {
-                results.entry((task, row.role.clone().unwrap_or_else(|| row.method.clone()))).or_default().extend(cases);
+                results
+                    .entry((task, row.role.clone().unwrap_or_else(|| row.method.clone())))
+                    .or_default()
+                    .extend(cases);
             }
         }
     }
@@ -939,7 +1081,8 @@ pub async fn comparison_json(engine: &Engine, id: i64) -> ApiResult<Value> {
         if evaluation.agent == "demonstrator"
             && let Some(cases) = case_results(&evaluation)?
         {
-            let task: Task = evaluation.task.parse().map_err(|_| Problem::internal("stored task"))?;
+            let task: Task =
+                evaluation.task.parse().map_err(|_| Problem::internal("stored task"))?;
             results.entry((task, "demonstrator".into())).or_default().extend(cases);
         }
     }
@@ -951,7 +1094,15 @@ pub async fn comparison_json(engine: &Engine, id: i64) -> ApiResult<Value> {
         let demo_distance = abs_core::evaluation::samples(demo, false);
         let demo_radius = abs_core::evaluation::samples(demo, true);
         let table = if task == Task::Combined { &mut table3 } else { &mut table2 };
-        table.push(reproduce::row(task, "demonstrator", None, None, demo, &demo_distance, &demo_radius));
+        table.push(reproduce::row(
+            task,
+            "demonstrator",
+            None,
+            None,
+            demo,
+            &demo_distance,
+            &demo_radius,
+        ));
         for ((row_task, role), cases) in &results {
             if *row_task != task || role == "demonstrator" {
                 continue;
@@ -962,15 +1113,23 @@ pub async fn comparison_json(engine: &Engine, id: i64) -> ApiResult<Value> {
                 "bc" => ("bc", None),
                 _ => ("irl", None),
             };
-            table.push(reproduce::row(task, agent, fusion, Some(role.clone()), cases, &demo_distance, &demo_radius));
+            table.push(reproduce::row(
+                task,
+                agent,
+                fusion,
+                Some(role.clone()),
+                cases,
+                &demo_distance,
+                &demo_radius,
+            ));
         }
     }
     let statuses: Vec<&str> = rows.iter().map(|r| r.status.as_str()).collect();
-    let status = if statuses.iter().any(|s| *s == "failed") {
+    let status = if statuses.contains(&"failed") {
         "failed"
     } else if statuses.iter().all(|s| *s == "succeeded") {
         "succeeded"
-    } else if statuses.iter().any(|s| *s == "running") {
+    } else if statuses.contains(&"running") {
         "running"
     } else if statuses.iter().all(|s| *s == "cancelled" || *s == "succeeded") {
         "cancelled"
@@ -984,7 +1143,10 @@ pub async fn comparison_json(engine: &Engine, id: i64) -> ApiResult<Value> {
 }
 
 #[utoipa::path(get, path = "/api/v1/comparisons/{id}", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "A comparison with Tables II and III"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
-pub(crate) async fn get_comparison(State(state): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<Value>> {
+pub(crate) async fn get_comparison(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<Json<Value>> {
     let key = id_of(&id, "comparison")?;
     Ok(Json(comparison_json(&state.engine, key).await?))
 }
@@ -1007,7 +1169,8 @@ pub(crate) async fn readyz(State(state): State<AppState>) -> Response {
     if state.engine.store().ping().await {
         Json(json!({"status": "ready"})).into_response()
     } else {
-        Problem::new(StatusCode::SERVICE_UNAVAILABLE, "not ready", "the database does not answer").into_response()
+        Problem::new(StatusCode::SERVICE_UNAVAILABLE, "not ready", "the database does not answer")
+            .into_response()
     }
 }
 
@@ -1018,12 +1181,36 @@ pub(crate) async fn metrics(State(state): State<AppState>) -> ApiResult<Response
     let mut counter = |name: &str, help: &str, value: u64| {
         text.push_str(&format!("# HELP {name} {help}\n# TYPE {name} counter\n{name} {value}\n"));
     };
-    counter("abs_http_requests_total", "HTTP requests served.", state.requests.load(Ordering::Relaxed));
-    counter("abs_jobs_claimed_total", "Jobs leased to workers.", counters.claims.load(Ordering::Relaxed));
-    counter("abs_jobs_completed_total", "Job results accepted.", counters.completions.load(Ordering::Relaxed));
-    counter("abs_jobs_failed_total", "Failures reported by workers.", counters.failures.load(Ordering::Relaxed));
-    counter("abs_leases_expired_total", "Leases that ran out.", counters.expired.load(Ordering::Relaxed));
-    counter("abs_stale_attempts_total", "Calls refused for a stale attempt.", counters.stale.load(Ordering::Relaxed));
+    counter(
+        "abs_http_requests_total",
+        "HTTP requests served.",
+        state.requests.load(Ordering::Relaxed),
+    );
+    counter(
+        "abs_jobs_claimed_total",
+        "Jobs leased to workers.",
+        counters.claims.load(Ordering::Relaxed),
+    );
+    counter(
+        "abs_jobs_completed_total",
+        "Job results accepted.",
+        counters.completions.load(Ordering::Relaxed),
+    );
+    counter(
+        "abs_jobs_failed_total",
+        "Failures reported by workers.",
+        counters.failures.load(Ordering::Relaxed),
+    );
+    counter(
+        "abs_leases_expired_total",
+        "Leases that ran out.",
+        counters.expired.load(Ordering::Relaxed),
+    );
+    counter(
+        "abs_stale_attempts_total",
+        "Calls refused for a stale attempt.",
+        counters.stale.load(Ordering::Relaxed),
+    );
     counter(
         "abs_completion_seconds_total",
         "Seconds spent storing job results.",

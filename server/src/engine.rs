@@ -97,7 +97,7 @@ pub enum JobSpec {
         /// The task.
         task: Task,
         /// The world.
-        world: WorldConfig,
+        world: Box<WorldConfig>,
         /// The cases.
         cases: Vec<TestCase>,
     },
@@ -337,7 +337,8 @@ impl Engine {
     ) -> Result<i64, Refusal> {
         let sets = self.load_sets(tx, &launch.demonstrations).await?;
         let (config, expert) = Self::prepare(launch, &sets)?;
-        let config_json = serde_json::to_string(&config).map_err(|e| Refusal::Internal(e.into()))?;
+        let config_json =
+            serde_json::to_string(&config).map_err(|e| Refusal::Internal(e.into()))?;
         let id = q::insert_experiment(
             tx,
             &NewExperiment {
@@ -409,7 +410,7 @@ impl Engine {
             let spec = JobSpec::Evaluate {
                 evaluation,
                 task: *task,
-                world: WorldConfig::default(),
+                world: Box::default(),
                 cases: cases.clone(),
             };
             let job = self.queue(&mut tx, None, Some(group), &spec).await?;
@@ -457,11 +458,8 @@ impl Engine {
         let task: Task = row.task.parse().map_err(|_| anyhow!("stored task {}", row.task))?;
         let config: experiment::ResolvedConfig = serde_json::from_str(&row.config)?;
         let expert: Vec<f64> = serde_json::from_str(&row.expert)?;
-        let records = q::iterations(tx, row.id)
-            .await?
-            .iter()
-            .map(record_of)
-            .collect::<Result<Vec<_>>>()?;
+        let records =
+            q::iterations(tx, row.id).await?.iter().map(record_of).collect::<Result<Vec<_>>>()?;
         Ok(Apprenticeship::resume(method, task, config, row.seed as u64, expert, records))
     }
 
@@ -494,8 +492,12 @@ impl Engine {
             let cases: Vec<TestCase> = serde_json::from_str(&evaluation.cases)?;
             let task: Task = row.task.parse().map_err(|_| anyhow!("stored task"))?;
             let config: experiment::ResolvedConfig = serde_json::from_str(&row.config)?;
-            let spec =
-                JobSpec::Evaluate { evaluation: evaluation.id, task, world: config.world, cases };
+            let spec = JobSpec::Evaluate {
+                evaluation: evaluation.id,
+                task,
+                world: Box::new(config.world),
+                cases,
+            };
             let job = self.queue(tx, Some(id), None, &spec).await?;
             q::set_evaluation_job(tx, evaluation.id, job).await?;
             return Ok(());
@@ -503,11 +505,8 @@ impl Engine {
         if row.method == "bc" {
             let task: Task = row.task.parse().map_err(|_| anyhow!("stored task"))?;
             let config: experiment::ResolvedConfig = serde_json::from_str(&row.config)?;
-            let spec = JobSpec::CloneBehaviour {
-                task,
-                config: Box::new(config),
-                seed: row.seed as u64,
-            };
+            let spec =
+                JobSpec::CloneBehaviour { task, config: Box::new(config), seed: row.seed as u64 };
             self.queue(tx, Some(id), None, &spec).await?;
             return Ok(());
         }
@@ -536,9 +535,10 @@ impl Engine {
             }
             None => {
                 let (selected, mixture) = state.select();
-                let policy = q::iteration_policy(tx, id, selected as i64)
-                    .await?
-                    .ok_or_else(|| anyhow!("iteration {selected} of experiment {id} has no policy"))?;
+                let policy =
+                    q::iteration_policy(tx, id, selected as i64).await?.ok_or_else(|| {
+                        anyhow!("iteration {selected} of experiment {id} has no policy")
+                    })?;
                 q::insert_policy(tx, id, selected as i64, &policy).await?;
                 let mixture = mixture.map(|m| json_list(&m));
                 q::set_selection(tx, id, selected as i64, mixture.as_deref()).await?;
@@ -643,16 +643,27 @@ impl Engine {
                 return Ok(None);
             }
             // Wake on a new job, or poll again soon for jobs whose backoff ran out.
-            let _ = tokio::time::timeout((deadline - now).min(Duration::from_millis(500)), notified)
-                .await;
+            let _ =
+                tokio::time::timeout((deadline - now).min(Duration::from_millis(500)), notified)
+                    .await;
         }
     }
 
-    async fn try_claim(&self, worker: &v1::WorkerInfo, kinds: &[String]) -> Result<Option<Claimed>> {
+    async fn try_claim(
+        &self,
+        worker: &v1::WorkerInfo,
+        kinds: &[String],
+    ) -> Result<Option<Claimed>> {
         let _guard = self.lock.lock().await;
         let mut tx = self.store.begin().await?;
-        q::touch_worker(&mut tx, &worker.worker_id, &worker.host, &worker.version, i64::from(worker.slots))
-            .await?;
+        q::touch_worker(
+            &mut tx,
+            &worker.worker_id,
+            &worker.host,
+            &worker.version,
+            i64::from(worker.slots),
+        )
+        .await?;
         let Some(job) = q::next_queued(&mut tx, kinds).await? else {
             tx.commit().await?;
             return Ok(None);
@@ -689,7 +700,8 @@ impl Engine {
         let spec: JobSpec = serde_json::from_str(&job.spec)?;
         Ok(match spec {
             JobSpec::TrainIteration { job: iteration } => {
-                let experiment = job.experiment_id.ok_or_else(|| anyhow!("training job without experiment"))?;
+                let experiment =
+                    job.experiment_id.ok_or_else(|| anyhow!("training job without experiment"))?;
                 let warm = if iteration.index > 0 && iteration.config.warm_start {
                     q::learner_state(tx, experiment)
                         .await?
@@ -715,7 +727,8 @@ impl Engine {
                 })
             }
             JobSpec::CloneBehaviour { task, config, seed } => {
-                let experiment = job.experiment_id.ok_or_else(|| anyhow!("cloning job without experiment"))?;
+                let experiment =
+                    job.experiment_id.ok_or_else(|| anyhow!("cloning job without experiment"))?;
                 let mut demonstrations = Vec::new();
                 for id in q::experiment_demonstrations(tx, experiment).await? {
                     demonstrations.push(
@@ -837,7 +850,8 @@ impl Engine {
                     abs_core::policy::Policy::from_safetensors(&checked.policy)
                         .map_err(|e| WorkerRefusal::Invalid(format!("policy: {e}")))?;
                 }
-                q::finish_job(tx, row.id, "succeeded", Some(&message.encode_to_vec()), None).await?;
+                q::finish_job(tx, row.id, "succeeded", Some(&message.encode_to_vec()), None)
+                    .await?;
                 Ok(checked.seconds)
             }
             (JobSpec::Evaluate { evaluation, task, cases, .. }, R::Evaluate(message)) => {
@@ -878,12 +892,19 @@ impl Engine {
             (JobSpec::CloneBehaviour { .. }, R::CloneBehaviour(message)) => {
                 abs_core::policy::Policy::from_safetensors(&message.policy)
                     .map_err(|e| WorkerRefusal::Invalid(format!("policy: {e}")))?;
-                let experiment = row.experiment_id.ok_or_else(|| anyhow!("cloning job without experiment"))?;
+                let experiment =
+                    row.experiment_id.ok_or_else(|| anyhow!("cloning job without experiment"))?;
                 q::finish_job(tx, row.id, "succeeded", None, None).await?;
                 q::insert_policy(tx, experiment, 0, &message.policy).await?;
                 q::set_selection(tx, experiment, 0, None).await?;
-                self.emit(tx, pending, Some(experiment), "selected", json!({"iteration": 0, "accuracy": message.accuracy}))
-                    .await?;
+                self.emit(
+                    tx,
+                    pending,
+                    Some(experiment),
+                    "selected",
+                    json!({"iteration": 0, "accuracy": message.accuracy}),
+                )
+                .await?;
                 Ok(message.seconds)
             }
             (spec, _) => Err(WorkerRefusal::Invalid(format!(
@@ -992,10 +1013,8 @@ impl Engine {
             if let Some(worker) = &row.worker_id {
                 q::set_worker_job(&mut tx, worker, None).await?;
             }
-            let error = format!(
-                "the lease of worker {} ran out",
-                row.worker_id.as_deref().unwrap_or("?")
-            );
+            let error =
+                format!("the lease of worker {} ran out", row.worker_id.as_deref().unwrap_or("?"));
             self.retry_or_fail(&mut tx, &mut pending, row, &error, true).await?;
         }
         tx.commit().await?;
@@ -1061,13 +1080,13 @@ impl Engine {
             }
             let task: Task = row.task.parse().map_err(|_| anyhow!("stored task"))?;
             for (index, case) in cases.iter().enumerate() {
-                case.choice(task).map_err(|e| {
-                    Refusal::Unprocessable(format!("cases[{index}]: {e}"))
-                })?;
+                case.choice(task)
+                    .map_err(|e| Refusal::Unprocessable(format!("cases[{index}]: {e}")))?;
             }
             let config: experiment::ResolvedConfig =
                 serde_json::from_str(&row.config).map_err(|e| Refusal::Internal(e.into()))?;
-            let cases_json = serde_json::to_string(&cases).map_err(|e| Refusal::Internal(e.into()))?;
+            let cases_json =
+                serde_json::to_string(&cases).map_err(|e| Refusal::Internal(e.into()))?;
             let evaluation = q::insert_evaluation(
                 &mut tx,
                 Some(experiment),
@@ -1078,7 +1097,7 @@ impl Engine {
                 &cases_json,
             )
             .await?;
-            let spec = JobSpec::Evaluate { evaluation, task, world: config.world, cases };
+            let spec = JobSpec::Evaluate { evaluation, task, world: Box::new(config.world), cases };
             let job = self.queue(&mut tx, Some(experiment), None, &spec).await?;
             q::set_evaluation_job(&mut tx, evaluation, job).await?;
             tx.commit().await.map_err(|e| Refusal::Internal(e.into()))?;
@@ -1095,8 +1114,11 @@ impl Engine {
             if now >= deadline {
                 return Ok((evaluation, None));
             }
-            let _ = tokio::time::timeout((deadline - now).min(Duration::from_millis(500)), events.recv())
-                .await;
+            let _ = tokio::time::timeout(
+                (deadline - now).min(Duration::from_millis(500)),
+                events.recv(),
+            )
+            .await;
         }
     }
 

@@ -285,7 +285,10 @@ fn seconds(value: f64, flag: &str) -> anyhow::Result<std::time::Duration> {
     Ok(std::time::Duration::from_secs_f64(value))
 }
 
-fn coordinator_options(args: ServeArgs, embedded: bool) -> anyhow::Result<serve::CoordinatorOptions> {
+fn coordinator_options(
+    args: ServeArgs,
+    embedded: bool,
+) -> anyhow::Result<serve::CoordinatorOptions> {
     use anyhow::Context;
     let file: ServeFile = match &args.config {
         Some(path) => {
@@ -316,10 +319,19 @@ fn coordinator_options(args: ServeArgs, embedded: bool) -> anyhow::Result<serve:
         worker_token: token("ABS_WORKER_TOKEN"),
         allow_insecure: args.allow_insecure || file.allow_insecure.unwrap_or(false),
         settings: engine::Settings {
-            lease: args.lease_seconds.or(file.lease_seconds).map_or(Ok(defaults.lease), |s| seconds(s, "lease-seconds"))?,
-            sweep: args.sweep_seconds.or(file.sweep_seconds).map_or(Ok(defaults.sweep), |s| seconds(s, "sweep-seconds"))?,
+            lease: args
+                .lease_seconds
+                .or(file.lease_seconds)
+                .map_or(Ok(defaults.lease), |s| seconds(s, "lease-seconds"))?,
+            sweep: args
+                .sweep_seconds
+                .or(file.sweep_seconds)
+                .map_or(Ok(defaults.sweep), |s| seconds(s, "sweep-seconds"))?,
             max_attempts,
-            backoff: args.retry_seconds.or(file.retry_seconds).map_or(Ok(defaults.backoff), |s| seconds(s, "retry-seconds"))?,
+            backoff: args
+                .retry_seconds
+                .or(file.retry_seconds)
+                .map_or(Ok(defaults.backoff), |s| seconds(s, "retry-seconds"))?,
         },
         body_limit: args.max_body_bytes.or(file.max_body_bytes).unwrap_or(api::DEFAULT_BODY_LIMIT),
     })
@@ -392,8 +404,9 @@ fn main() -> ExitCode {
             reproduce::reproduce(protocol, &args.out, args.threads)
         }
         Command::Up(args) => {
-            let workers =
-                args.workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            let workers = args
+                .workers
+                .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
             coordinator_options(args.serve, true).and_then(|coordinator| {
                 runtime(move || {
                     serve::up(serve::UpOptions { coordinator, data_dir: args.data_dir, workers })

@@ -8,7 +8,10 @@ use crate::api;
 /// The API's OpenAPI description.
 #[derive(OpenApi)]
 #[openapi(
-    info(title = "ABS experiment service", description = "Apprenticeship Bootstrapping: demonstrations, experiments, comparisons and workers."),
+    info(
+        title = "ABS experiment service",
+        description = "Apprenticeship Bootstrapping: demonstrations, experiments, comparisons and workers."
+    ),
     paths(
         api::tasks,
         api::upload,

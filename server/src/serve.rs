@@ -47,7 +47,12 @@ pub struct Coordinator {
     servers: Vec<tokio::task::JoinHandle<Result<()>>>,
 }
 
-fn check_exposure(address: SocketAddr, token: &Option<String>, what: &str, allow: bool) -> Result<()> {
+fn check_exposure(
+    address: SocketAddr,
+    token: &Option<String>,
+    what: &str,
+    allow: bool,
+) -> Result<()> {
     if !address.ip().is_loopback() && token.is_none() && !allow {
         bail!(
             "refusing to serve {what} on the non-loopback address {address} without a token: set \
@@ -77,7 +82,10 @@ pub async fn shutdown_signal(flag: Arc<AtomicBool>) {
 
 impl Coordinator {
     /// Open the store, recover, and start serving.
-    pub async fn start(options: &CoordinatorOptions, shutdown: Arc<AtomicBool>) -> Result<Coordinator> {
+    pub async fn start(
+        options: &CoordinatorOptions,
+        shutdown: Arc<AtomicBool>,
+    ) -> Result<Coordinator> {
         check_exposure(options.http, &options.api_token, "REST", options.allow_insecure)?;
         check_exposure(options.grpc, &options.worker_token, "gRPC", options.allow_insecure)?;
         let store = Store::connect(&options.database_url).await?;
@@ -128,7 +136,8 @@ impl Coordinator {
                 .add_service(health_service)
                 .add_service(worker_service)
                 .serve_with_incoming_shutdown(
-                    tonic::transport::server::TcpIncoming::from(grpc_listener).with_nodelay(Some(true)),
+                    tonic::transport::server::TcpIncoming::from(grpc_listener)
+                        .with_nodelay(Some(true)),
                     wait(),
                 )
                 .await?;
@@ -151,7 +160,10 @@ pub async fn serve(options: CoordinatorOptions) -> Result<()> {
     let shutdown = Arc::new(AtomicBool::new(false));
     tokio::spawn(shutdown_signal(shutdown.clone()));
     let coordinator = Coordinator::start(&options, shutdown).await?;
-    eprintln!("abs: coordinator on {} (REST http://{}, gRPC {})", options.database_url, coordinator.http, coordinator.grpc);
+    eprintln!(
+        "abs: coordinator on {} (REST http://{}, gRPC {})",
+        options.database_url, coordinator.http, coordinator.grpc
+    );
     eprintln!("abs: listening http={} grpc={}", coordinator.http, coordinator.grpc);
     coordinator.join().await?;
     eprintln!("abs: coordinator stopped");
@@ -174,7 +186,8 @@ pub async fn up(mut options: UpOptions) -> Result<()> {
     if options.coordinator.database_url.is_empty() {
         std::fs::create_dir_all(&options.data_dir)
             .with_context(|| format!("cannot create {}", options.data_dir.display()))?;
-        options.coordinator.database_url = format!("sqlite://{}", options.data_dir.join("abs.db").display());
+        options.coordinator.database_url =
+            format!("sqlite://{}", options.data_dir.join("abs.db").display());
     }
     let shutdown = Arc::new(AtomicBool::new(false));
     tokio::spawn(shutdown_signal(shutdown.clone()));
@@ -201,7 +214,12 @@ pub async fn up(mut options: UpOptions) -> Result<()> {
         coordinator.grpc
     );
     eprintln!("abs: listening http={} grpc={}", coordinator.http, coordinator.grpc);
-    println!("Dashboard: http://{}/", coordinator.http);
+    {
+        use std::io::Write;
+        let mut out = std::io::stdout().lock();
+        writeln!(out, "Dashboard: http://{}/", coordinator.http)?;
+        out.flush()?;
+    }
     for worker in workers {
         worker.await.context("a local worker panicked")??;
     }
@@ -217,7 +235,8 @@ pub async fn load_bundled(engine: &Engine) -> Result<usize> {
     }
     let mut added = 0;
     for set in bundled::all()? {
-        let (_, created) = api::store_set(engine, &set).await.map_err(|p| anyhow::anyhow!("{p:?}"))?;
+        let (_, created) =
+            api::store_set(engine, &set).await.map_err(|p| anyhow::anyhow!("{p:?}"))?;
         added += usize::from(created);
     }
     Ok(added)

@@ -54,7 +54,8 @@ impl Store {
         };
         let pool = match backend {
             Backend::Sqlite => {
-                let url = if url.contains('?') { url.to_owned() } else { format!("{url}?mode=rwc") };
+                let url =
+                    if url.contains('?') { url.to_owned() } else { format!("{url}?mode=rwc") };
                 // Check the URL with the SQLite driver's own parser for a clear error.
                 sqlx::sqlite::SqliteConnectOptions::from_str(&url)
                     .with_context(|| format!("bad SQLite URL {url:?}"))?;
@@ -105,7 +106,7 @@ impl Store {
         let mut tx = self.begin().await?;
         if self.backend == Backend::Postgres {
             // One coordinator migrates at a time.
-            sqlx::query("SELECT pg_advisory_xact_lock(7_2018_0001)").execute(&mut *tx).await?;
+            sqlx::query("SELECT pg_advisory_xact_lock(72018001)").execute(&mut *tx).await?;
         }
         tx.execute(
             "CREATE TABLE IF NOT EXISTS abs_schema_migrations (version BIGINT PRIMARY KEY, \
@@ -383,7 +384,7 @@ impl ExperimentRow {
             expert: row.try_get("expert")?,
             selected: row.try_get("selected")?,
             mixture: row.try_get("mixture")?,
-            cancel_requested: row.try_get("cancel_requested")?,
+            cancel_requested: row.try_get::<i64, _>("cancel_requested")? != 0,
             created_at: row.try_get("created_at")?,
             updated_at: row.try_get("updated_at")?,
         })
@@ -591,7 +592,7 @@ pub mod q {
         let row = sqlx::query(
             "INSERT INTO experiments (name, method, task, seed, config, status, comparison_id, \
              role, expert, cancel_requested, created_at, updated_at) \
-             VALUES ($1, $2, $3, $4, $5, 'pending', $6, $7, $8, FALSE, $9, $9) RETURNING id",
+             VALUES ($1, $2, $3, $4, $5, 'pending', $6, $7, $8, 0, $9, $9) RETURNING id",
         )
         .bind(new.name)
         .bind(new.method)
@@ -699,13 +700,15 @@ pub mod q {
         status: &str,
         reason: Option<&str>,
     ) -> Result<()> {
-        sqlx::query("UPDATE experiments SET status = $1, reason = $2, updated_at = $3 WHERE id = $4")
-            .bind(status)
-            .bind(reason)
-            .bind(now_ms())
-            .bind(id)
-            .execute(&mut **tx)
-            .await?;
+        sqlx::query(
+            "UPDATE experiments SET status = $1, reason = $2, updated_at = $3 WHERE id = $4",
+        )
+        .bind(status)
+        .bind(reason)
+        .bind(now_ms())
+        .bind(id)
+        .execute(&mut **tx)
+        .await?;
         Ok(())
     }
 
@@ -725,13 +728,11 @@ pub mod q {
 
     /// Ask for an experiment to be cancelled.
     pub async fn request_cancel(tx: &mut Tx, id: i64) -> Result<()> {
-        sqlx::query(
-            "UPDATE experiments SET cancel_requested = TRUE, updated_at = $1 WHERE id = $2",
-        )
-        .bind(now_ms())
-        .bind(id)
-        .execute(&mut **tx)
-        .await?;
+        sqlx::query("UPDATE experiments SET cancel_requested = 1, updated_at = $1 WHERE id = $2")
+            .bind(now_ms())
+            .bind(id)
+            .execute(&mut **tx)
+            .await?;
         Ok(())
     }
 
@@ -937,7 +938,7 @@ pub mod q {
         .await?;
         for row in &rows {
             let job = JobRow::from_row(row)?;
-            if kinds.is_empty() || kinds.iter().any(|k| *k == job.kind) {
+            if kinds.is_empty() || kinds.contains(&job.kind) {
                 return Ok(Some(job));
             }
         }
@@ -1329,11 +1330,10 @@ pub mod q {
     pub async fn counts(tx: &mut Tx) -> Result<Vec<(String, String, i64)>> {
         let mut out = Vec::new();
         for (table, column) in [("experiments", "status"), ("jobs", "state")] {
-            let rows = sqlx::query(&format!(
-                "SELECT {column}, COUNT(*) FROM {table} GROUP BY {column}"
-            ))
-            .fetch_all(&mut **tx)
-            .await?;
+            let rows =
+                sqlx::query(&format!("SELECT {column}, COUNT(*) FROM {table} GROUP BY {column}"))
+                    .fetch_all(&mut **tx)
+                    .await?;
             for row in rows {
                 out.push((table.to_owned(), row.try_get(0)?, row.try_get(1)?));
             }

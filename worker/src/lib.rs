@@ -65,7 +65,16 @@ impl Client {
 
 /// Whether a call failed for a reason that may go away (coordinator restarting, network).
 fn transient(status: &tonic::Status) -> bool {
-    matches!(status.code(), Code::Unavailable | Code::Unknown | Code::Internal | Code::DeadlineExceeded | Code::Cancelled | Code::ResourceExhausted | Code::Aborted)
+    matches!(
+        status.code(),
+        Code::Unavailable
+            | Code::Unknown
+            | Code::Internal
+            | Code::DeadlineExceeded
+            | Code::Cancelled
+            | Code::ResourceExhausted
+            | Code::Aborted
+    )
 }
 
 /// Run the worker until shutdown.
@@ -83,10 +92,9 @@ pub async fn run(options: Options) -> Result<()> {
             .max_encoding_message_size(MAX_MESSAGE_BYTES),
         token: options.token.clone(),
     };
-    let id = options
-        .id
-        .clone()
-        .unwrap_or_else(|| format!("{}-{}", host_name(), &uuid::Uuid::new_v4().simple().to_string()[..8]));
+    let id = options.id.clone().unwrap_or_else(|| {
+        format!("{}-{}", host_name(), &uuid::Uuid::new_v4().simple().to_string()[..8])
+    });
     let info = v1::WorkerInfo {
         worker_id: id.clone(),
         host: host_name(),
@@ -114,7 +122,11 @@ async fn slot(mut client: Client, info: v1::WorkerInfo, shutdown: Arc<AtomicBool
         let request = client.request(v1::ClaimRequest {
             worker: Some(info.clone()),
             capabilities: Some(v1::Capabilities {
-                job_kinds: vec!["train_iteration".into(), "evaluate".into(), "clone_behaviour".into()],
+                job_kinds: vec![
+                    "train_iteration".into(),
+                    "evaluate".into(),
+                    "clone_behaviour".into(),
+                ],
                 learner: "native".into(),
             }),
             wait_ms: 2_000,
@@ -187,7 +199,8 @@ async fn run_job(client: &mut Client, job: v1::Job) {
             return;
         }
         Err(panic) => {
-            report_failure(client, &job_id, &attempt, &format!("the job panicked: {panic}"), true).await;
+            report_failure(client, &job_id, &attempt, &format!("the job panicked: {panic}"), true)
+                .await;
             return;
         }
     };
@@ -209,14 +222,23 @@ async fn run_job(client: &mut Client, job: v1::Job) {
                 delay = (delay * 2).min(Duration::from_secs(5));
             }
             Err(status) => {
-                tracing::warn!("job {job_id}: the coordinator refused the result: {}", status.message());
+                tracing::warn!(
+                    "job {job_id}: the coordinator refused the result: {}",
+                    status.message()
+                );
                 return;
             }
         }
     }
 }
 
-async fn report_failure(client: &mut Client, job: &str, attempt: &str, error: &str, retryable: bool) {
+async fn report_failure(
+    client: &mut Client,
+    job: &str,
+    attempt: &str,
+    error: &str,
+    retryable: bool,
+) {
     for _ in 0..20 {
         let request = client.request(v1::FailRequest {
             job_id: job.to_owned(),
@@ -225,7 +247,9 @@ async fn report_failure(client: &mut Client, job: &str, attempt: &str, error: &s
             retryable,
         });
         match client.inner.fail(request).await {
-            Err(status) if transient(&status) => tokio::time::sleep(Duration::from_millis(500)).await,
+            Err(status) if transient(&status) => {
+                tokio::time::sleep(Duration::from_millis(500)).await
+            }
             _ => return,
         }
     }

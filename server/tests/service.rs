@@ -1,0 +1,650 @@
+//! End-to-end tests of the experiment service: the real `abs serve` and `abs worker` processes
+//! on loopback, a real SQLite file or Postgres database, uploads in every format, comparisons
+//! watched over SSE, and the lease promises under SIGKILL and SIGSTOP.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+
+use std::io::{BufRead, BufReader};
+use std::time::{Duration, Instant};
+
+use abs_core::Task;
+use abs_core::demonstration::{self, Format, ReadOptions};
+use common::*;
+use serde_json::{Value, json};
+
+fn bundled(task: &str) -> demonstration::DemonstrationSet {
+    let path = format!("{}/../data/{task}.json", env!("CARGO_MANIFEST_DIR"));
+    demonstration::read(Format::Json, &std::fs::read(path).unwrap(), &ReadOptions::default())
+        .unwrap()
+}
+
+/// A tiny configuration: the loop's shape, seconds of work.
+fn tiny() -> Value {
+    json!({"irl_iterations": 2, "dqn_episodes": 2, "monte_carlo_episodes": 2, "hidden": [16, 16], "bc_epochs": 2})
+}
+
+/// Read an experiment's SSE stream until `until`; returns the event kinds seen, in order.
+fn watch(
+    coordinator: &Coordinator,
+    id: &str,
+    until: &str,
+    timeout: Duration,
+) -> std::thread::JoinHandle<Vec<String>> {
+    let url = coordinator.url(&format!("/api/v1/experiments/{id}/events"));
+    let until = until.to_owned();
+    std::thread::spawn(move || {
+        let response = agent().get(&url).header("accept", "text/event-stream").call().unwrap();
+        assert_eq!(response.headers().get("content-type").unwrap(), "text/event-stream");
+        let reader = BufReader::new(response.into_body().into_reader());
+        let started = Instant::now();
+        let mut kinds = Vec::new();
+        let mut last_id = 0i64;
+        for line in reader.lines() {
+            let line = line.unwrap();
+            if let Some(id) = line.strip_prefix("id: ") {
+                let id: i64 = id.parse().unwrap();
+                assert!(id > last_id, "event ids increase");
+                last_id = id;
+            }
+            if let Some(kind) = line.strip_prefix("event: ") {
+                kinds.push(kind.to_owned());
+                if kind == until || kind == "failed" {
+                    break;
+                }
+            }
+            assert!(started.elapsed() < timeout, "no {until} event within {timeout:?}: {kinds:?}");
+        }
+        kinds
+    })
+}
+
+fn comparison_end_to_end(database: &Database) {
+    let coordinator = Coordinator::start(database, &Settings::default());
+    let _a = coordinator.worker("worker-a");
+    let _b = coordinator.worker("worker-b");
+    let uploads = coordinator.url("/api/v1/demonstrations");
+
+    // Each format: JSON, CSV and NPZ (with the task and name as query parameters).
+    let combined = upload_bundled(&coordinator, "combined");
+    let fixed = upload_bundled(&coordinator, "fixed-altitude");
+    let csv = demonstration::write(Format::Csv, &bundled("climb")).unwrap();
+    let climb = post(&format!("{uploads}?task=climb&name=climb-csv"), "text/csv", &csv);
+    assert_eq!(climb.status, 201, "{}", String::from_utf8_lossy(&climb.body));
+    assert_eq!(climb.json()["steps"], 2520);
+    let npz = demonstration::write(Format::Npz, &bundled("descend")).unwrap();
+    let descend =
+        post(&format!("{uploads}?task=descend&name=descend-npz"), "application/octet-stream", &npz);
+    assert_eq!(descend.status, 201, "{}", String::from_utf8_lossy(&descend.body));
+    assert_eq!(descend.json()["task"], "descend");
+    // The same content again: the same id, nothing new stored.
+    let again =
+        post(&format!("{uploads}?task=descend&name=descend-npz"), "application/octet-stream", &npz);
+    assert_eq!(again.status, 200);
+    assert_eq!(again.json()["id"], descend.json()["id"]);
+    let listed = get(&uploads).json();
+    assert_eq!(listed["items"].as_array().unwrap().len(), 4);
+    // Paging.
+    let first = get(&format!("{uploads}?page_size=3")).json();
+    assert_eq!(first["items"].as_array().unwrap().len(), 3);
+    let token = first["next_page_token"].as_str().unwrap();
+    let second = get(&format!("{uploads}?page_size=3&page_token={token}")).json();
+    assert_eq!(second["items"].as_array().unwrap().len(), 1);
+    assert!(second.get("next_page_token").is_none());
+    let episodes = get(&format!("{uploads}/{}/episodes", climb.json()["id"].as_str().unwrap()));
+    assert_eq!(episodes.json()["episodes"].as_array().unwrap().len(), 21);
+
+    let launched = post_json(
+        &coordinator.url("/api/v1/comparisons"),
+        &json!({
+            "name": "e2e",
+            "demonstrations": {
+                "combined": [combined],
+                "fixed-altitude": [fixed],
+                "climb": [climb.json()["id"]],
+                "descend": [descend.json()["id"]],
+            },
+            "seeds": [3],
+            "bc": true,
+            "config": tiny(),
+            "evaluation": {"cases": 2},
+        }),
+    );
+    assert_eq!(launched.status, 201, "{}", String::from_utf8_lossy(&launched.body));
+    let group = launched.json();
+    let experiments: Vec<String> = group["experiments"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e.as_str().unwrap().to_owned())
+        .collect();
+    assert_eq!(experiments.len(), 4, "composite IRL, ABS with each fusion, BC");
+    let watcher = watch(&coordinator, &experiments[1], "succeeded", Duration::from_secs(300));
+
+    let comparison_url =
+        coordinator.url(&format!("/api/v1/comparisons/{}", group["id"].as_str().unwrap()));
+    let comparison = wait_for(Duration::from_secs(300), "the comparison", || {
+        let comparison = get(&comparison_url).json();
+        assert_ne!(comparison["status"], "failed", "{comparison:#}");
+        (comparison["status"] == "succeeded"
+            && !comparison["table3"].as_array().unwrap().is_empty())
+        .then_some(comparison)
+    });
+    let kinds = watcher.join().unwrap();
+    assert!(kinds.contains(&"iteration".to_owned()), "{kinds:?}");
+    assert_eq!(kinds.first().map(String::as_str), Some("created"));
+    assert_eq!(kinds.last().map(String::as_str), Some("succeeded"));
+
+    let rows = comparison["table3"].as_array().unwrap();
+    let agents: Vec<String> = rows
+        .iter()
+        .map(|r| {
+            format!(
+                "{}{}",
+                r["agent"].as_str().unwrap(),
+                r["fusion"].as_str().map(|f| format!("-{f}")).unwrap_or_default()
+            )
+        })
+        .collect();
+    for agent in ["demonstrator", "irl", "abs-mean", "abs-block", "bc"] {
+        assert!(agents.contains(&agent.to_owned()), "table III has {agent}: {agents:?}");
+    }
+    for row in rows {
+        assert!(row["in_view_rate"].as_f64().unwrap() >= 0.0);
+        assert!(row["distance_error"]["mean"].as_f64().unwrap().is_finite());
+        assert!(row["significant_distance"].is_boolean());
+    }
+
+    // The selected policy downloads as safetensors for the combined task.
+    let policy = get(&coordinator.url(&format!("/api/v1/experiments/{}/policy", experiments[1])));
+    assert_eq!(policy.status, 200);
+    let loaded = abs_core::policy::Policy::from_safetensors(&policy.body).unwrap();
+    assert_eq!(loaded.task, Task::Combined);
+
+    // The service's composite IRL run equals the same run in process, bit for bit.
+    let irl = get(&coordinator.url(&format!("/api/v1/experiments/{}", experiments[0]))).json();
+    assert_eq!(irl["role"], "irl");
+    assert_iterations_once(&irl);
+    let config: abs_core::experiment::ExperimentConfig = serde_json::from_value(tiny()).unwrap();
+    let set = bundled("combined");
+    let local = abs_core::experiment::run(
+        abs_core::experiment::Method::Irl,
+        Task::Combined,
+        &[&set],
+        &config,
+        3,
+        &mut |_| {},
+    )
+    .unwrap();
+    let remote: Vec<f64> =
+        irl["iterations"].as_array().unwrap().iter().map(|i| i["t"].as_f64().unwrap()).collect();
+    let expected: Vec<f64> = local.iterations.iter().map(|i| i.t).collect();
+    assert_eq!(remote, expected, "the service runs the same loop as abs train");
+    assert_eq!(irl["selected"], local.selected);
+
+    // An evaluation on given cases answers per-case metrics and trajectories.
+    let evaluated = post_json(
+        &coordinator.url(&format!("/api/v1/experiments/{}/evaluations", experiments[1])),
+        &json!({"cases": [{"sequence": [1, 2, 3, 4], "seed": 7}]}),
+    );
+    assert_eq!(evaluated.status, 200, "{}", String::from_utf8_lossy(&evaluated.body));
+    let evaluated = evaluated.json();
+    let steps = evaluated["results"][0]["steps"].as_u64().unwrap();
+    assert!(
+        steps + 1 >= Task::Combined.horizon() as u64,
+        "the case is flown to the horizon: {steps}"
+    );
+    assert_eq!(evaluated["results"][0]["trajectory"].as_array().unwrap().len() as u64, steps);
+    assert_eq!(evaluated["results"][0]["case"]["sequence"], json!([1, 2, 3, 4]));
+
+    // Both workers took part.
+    let mut workers_used = std::collections::BTreeSet::new();
+    for id in &experiments {
+        for job in jobs(&coordinator, id) {
+            for attempt in job["attempts"].as_array().unwrap() {
+                workers_used.insert(attempt["worker"].as_str().unwrap().to_owned());
+            }
+        }
+    }
+    assert_eq!(workers_used.len(), 2, "{workers_used:?}");
+    let workers = get(&coordinator.url("/api/v1/workers")).json();
+    assert_eq!(workers["items"].as_array().unwrap().len(), 2);
+    let health = get(&coordinator.url("/readyz"));
+    assert_eq!(health.status, 200);
+    let metrics = String::from_utf8(get(&coordinator.url("/metrics")).body).unwrap();
+    assert!(metrics.contains("abs_experiments{status=\"succeeded\"} 4"), "{metrics}");
+    let openapi = get(&coordinator.url("/api/v1/openapi.json")).json();
+    for path in
+        ["/api/v1/demonstrations", "/api/v1/experiments/{id}/events", "/api/v1/comparisons/{id}"]
+    {
+        assert!(openapi["paths"].get(path).is_some(), "OpenAPI documents {path}");
+    }
+}
+
+#[test]
+fn a_comparison_runs_end_to_end_on_sqlite() {
+    let _serial = serial();
+    comparison_end_to_end(&Database::sqlite());
+}
+
+#[test]
+fn a_comparison_runs_end_to_end_on_postgres() {
+    let _serial = serial();
+    let Some(database) = Database::postgres() else { return };
+    comparison_end_to_end(&database);
+}
+
+/// An experiment whose training jobs take a few seconds each.
+fn slow_experiment(coordinator: &Coordinator, demonstrations: &str, iterations: u64) -> String {
+    let launched = post_json(
+        &coordinator.url("/api/v1/experiments"),
+        &json!({"method": "irl", "task": "climb", "demonstrations": [demonstrations], "seed": 2,
+                "config": {"irl_iterations": iterations, "dqn_episodes": 80, "monte_carlo_episodes": 2, "hidden": [64, 64]},
+                "evaluation": {"cases": 1}}),
+    );
+    assert_eq!(launched.status, 201, "{}", String::from_utf8_lossy(&launched.body));
+    launched.json()["id"].as_str().unwrap().to_owned()
+}
+
+/// The job a worker holds, once it holds a training job past iteration 0.
+fn held_training_job(coordinator: &Coordinator, experiment: &str, worker: &str) -> Value {
+    wait_for(Duration::from_secs(120), "a leased training job", || {
+        jobs(coordinator, experiment).into_iter().find(|job| {
+            job["state"] == "leased"
+                && job["worker"] == worker
+                && job["iteration"].as_u64().unwrap_or(0) > 0
+        })
+    })
+}
+
+#[test]
+fn a_worker_killed_mid_job_loses_only_that_attempt() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let settings = Settings { lease_seconds: 2.0, sweep_seconds: 0.5, ..Settings::default() };
+    let coordinator = Coordinator::start(&database, &settings);
+    let climb = upload_bundled(&coordinator, "climb");
+    let mut doomed = coordinator.worker("doomed");
+    let experiment = slow_experiment(&coordinator, &climb, 3);
+    let job = held_training_job(&coordinator, &experiment, "doomed");
+    doomed.kill9();
+    let killed_at = Instant::now();
+    let _survivor = coordinator.worker("survivor");
+    let job_id = job["id"].as_str().unwrap().to_owned();
+    // Leased again within lease + sweep (plus the claim's own latency).
+    wait_for(Duration::from_secs(30), "the job to be leased again", || {
+        jobs(&coordinator, &experiment).into_iter().find(|j| {
+            j["id"] == job_id.as_str()
+                && j["attempts"].as_array().unwrap().iter().any(|a| a["worker"] == "survivor")
+        })
+    });
+    let releashed_after = killed_at.elapsed();
+    assert!(
+        releashed_after < Duration::from_secs_f64(2.0 + 0.5 + 2.5),
+        "re-leased after {releashed_after:?}"
+    );
+    let finished = wait_finished(&coordinator, &experiment, Duration::from_secs(300));
+    assert_eq!(finished["status"], "succeeded", "{finished:#}");
+    assert_iterations_once(&finished);
+    assert_eq!(finished["iterations"].as_array().unwrap().len(), 4);
+    let attempts = jobs(&coordinator, &experiment)
+        .into_iter()
+        .find(|j| j["id"] == job_id.as_str())
+        .unwrap()["attempts"]
+        .as_array()
+        .unwrap()
+        .clone();
+    assert_eq!(attempts[0]["worker"], "doomed");
+    assert_eq!(attempts[0]["outcome"], "expired");
+    assert_eq!(attempts.last().unwrap()["outcome"], "succeeded");
+}
+
+#[test]
+fn a_paused_worker_that_wakes_late_cannot_overwrite_the_result() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let settings = Settings { lease_seconds: 2.0, sweep_seconds: 0.5, ..Settings::default() };
+    let coordinator = Coordinator::start(&database, &settings);
+    let climb = upload_bundled(&coordinator, "climb");
+    let sleeper = coordinator.worker("sleeper");
+    let experiment = slow_experiment(&coordinator, &climb, 2);
+    let job = held_training_job(&coordinator, &experiment, "sleeper");
+    let job_id = job["id"].as_str().unwrap().to_owned();
+    sleeper.signal("STOP");
+    let other = coordinator.worker("other");
+    // The other worker finishes the job while the first one sleeps past its lease.
+    wait_for(Duration::from_secs(120), "the other worker's result", || {
+        jobs(&coordinator, &experiment).into_iter().find(|j| {
+            j["id"] == job_id.as_str()
+                && j["attempts"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .any(|a| a["worker"] == "other" && a["outcome"] == "succeeded")
+        })
+    });
+    let stored_before = get(&coordinator.url(&format!("/api/v1/experiments/{experiment}"))).json();
+    drop(other);
+    sleeper.signal("CONT");
+    // The sleeper wakes, finds its attempt stale and is refused.
+    wait_for(Duration::from_secs(60), "the stale attempt to be refused", || {
+        let metrics = String::from_utf8(get(&coordinator.url("/metrics")).body).unwrap();
+        metrics
+            .lines()
+            .any(|l| l.starts_with("abs_stale_attempts_total ") && !l.ends_with(" 0"))
+            .then_some(())
+    });
+    let finished = wait_finished(&coordinator, &experiment, Duration::from_secs(300));
+    assert_eq!(finished["status"], "succeeded");
+    assert_iterations_once(&finished);
+    // The iteration the job produced is the other worker's, unchanged.
+    let index = job["iteration"].as_u64().unwrap() as usize;
+    assert_eq!(finished["iterations"][index], stored_before["iterations"][index]);
+    let attempts = jobs(&coordinator, &experiment)
+        .into_iter()
+        .find(|j| j["id"] == job_id.as_str())
+        .unwrap()["attempts"]
+        .as_array()
+        .unwrap()
+        .clone();
+    let sleeper_attempt = attempts.iter().find(|a| a["worker"] == "sleeper").unwrap();
+    assert_eq!(sleeper_attempt["outcome"], "expired");
+    assert!(sleeper.log_text().contains("no longer current"), "{}", sleeper.log_text());
+}
+
+#[test]
+fn a_healthy_job_longer_than_several_leases_is_never_taken_away() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let settings = Settings { lease_seconds: 0.6, sweep_seconds: 0.1, ..Settings::default() };
+    let coordinator = Coordinator::start(&database, &settings);
+    let climb = upload_bundled(&coordinator, "climb");
+    let _worker = coordinator.worker("steady");
+    let launched = post_json(
+        &coordinator.url("/api/v1/experiments"),
+        &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "seed": 5,
+                "config": {"irl_iterations": 1, "dqn_episodes": 120, "monte_carlo_episodes": 2, "hidden": [64, 64]},
+                "evaluation": {"cases": 1}}),
+    )
+    .json();
+    let id = launched["id"].as_str().unwrap();
+    let finished = wait_finished(&coordinator, id, Duration::from_secs(300));
+    assert_eq!(finished["status"], "succeeded");
+    let longest = finished["iterations"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|i| i["seconds"].as_f64().unwrap())
+        .fold(0.0, f64::max);
+    assert!(longest > 3.0 * 0.6, "the training job ran {longest} s, several leases");
+    for job in jobs(&coordinator, id) {
+        assert_eq!(job["attempts"].as_array().unwrap().len(), 1, "job re-leased: {job:#}");
+    }
+}
+
+#[test]
+fn a_coordinator_killed_mid_experiment_resumes_every_experiment() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let mut settings = Settings { lease_seconds: 2.0, sweep_seconds: 0.5, ..Settings::default() };
+    let mut coordinator = Coordinator::start(&database, &settings);
+    let climb = upload_bundled(&coordinator, "climb");
+    let descend = upload_bundled(&coordinator, "descend");
+    let _worker = coordinator.worker("resilient");
+    let first = slow_experiment(&coordinator, &climb, 3);
+    let second = post_json(
+        &coordinator.url("/api/v1/experiments"),
+        &json!({"method": "irl", "task": "descend", "demonstrations": [descend], "seed": 1,
+                "config": {"irl_iterations": 2, "dqn_episodes": 10, "monte_carlo_episodes": 2, "hidden": [16, 16]},
+                "evaluation": {"cases": 1}}),
+    )
+    .json()["id"]
+    .as_str()
+    .unwrap()
+    .to_owned();
+    wait_for(Duration::from_secs(120), "an iteration", || {
+        let e = get(&coordinator.url(&format!("/api/v1/experiments/{first}"))).json();
+        (e["iterations"].as_array().unwrap().len() >= 2).then_some(())
+    });
+    coordinator.process.kill9();
+    // Same database, same ports: the worker reconnects by itself.
+    settings.http = coordinator.http.clone();
+    settings.grpc = coordinator.grpc.clone();
+    std::thread::sleep(Duration::from_millis(300));
+    coordinator = Coordinator::start(&database, &settings);
+    for id in [&first, &second] {
+        let finished = wait_finished(&coordinator, id, Duration::from_secs(300));
+        assert_eq!(finished["status"], "succeeded", "{finished:#}");
+        assert_iterations_once(&finished);
+    }
+    let listed = get(&coordinator.url("/api/v1/demonstrations")).json();
+    assert_eq!(listed["items"].as_array().unwrap().len(), 2, "no accepted upload is lost");
+}
+
+#[test]
+fn bad_input_answers_a_problem_and_stores_nothing() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let settings = Settings {
+        extra: vec!["--max-body-bytes".into(), "2000000".into()],
+        ..Settings::default()
+    };
+    let coordinator = Coordinator::start(&database, &settings);
+    let uploads = coordinator.url("/api/v1/demonstrations");
+    let climb = upload_bundled(&coordinator, "climb");
+    let good = |states: Value, actions: Value| json!({"task": "climb", "name": "bad", "source": "test", "episodes": [{"states": states, "actions": actions}]});
+    let cases: Vec<(&str, Vec<u8>, &str, u16, &str)> = vec![
+        (
+            "wrong task",
+            json!({"task": "hover", "name": "x", "episodes": []}).to_string().into_bytes(),
+            "application/json",
+            422,
+            "hover",
+        ),
+        (
+            "wrong row width",
+            good(json!([[90.0, 91.0, 3.0]]), json!([0])).to_string().into_bytes(),
+            "application/json",
+            422,
+            "episode 0",
+        ),
+        (
+            "action outside the table",
+            good(json!([[90.0, 91.0]]), json!([7])).to_string().into_bytes(),
+            "application/json",
+            422,
+            "step 0",
+        ),
+        (
+            "empty episode",
+            good(json!([]), json!([])).to_string().into_bytes(),
+            "application/json",
+            422,
+            "episode 0",
+        ),
+        (
+            "no episodes",
+            json!({"task": "climb", "name": "x", "episodes": []}).to_string().into_bytes(),
+            "application/json",
+            422,
+            "episodes",
+        ),
+        ("not JSON", b"{\"task\": ".to_vec(), "application/json", 422, ""),
+        (
+            "unknown field",
+            json!({"task": "climb", "name": "x", "episodes": [], "colour": 1})
+                .to_string()
+                .into_bytes(),
+            "application/json",
+            422,
+            "colour",
+        ),
+        ("wrong content type", b"hello".to_vec(), "text/plain", 415, "text/plain"),
+        (
+            "CSV without a task",
+            b"episode,step,ra_i,ra_a,action\n0,0,90,91,0\n".to_vec(),
+            "text/csv",
+            422,
+            "task",
+        ),
+        (
+            "CSV with a bad value",
+            b"episode,step,ra_i,ra_a,action\n0,0,90,abc,0\n".to_vec(),
+            "text/csv",
+            422,
+            "",
+        ),
+        ("NPZ that is not a zip", b"PK-not-really".to_vec(), "application/octet-stream", 422, ""),
+        ("over the size limit", vec![b' '; 2_100_000], "application/json", 413, "limit"),
+    ];
+    for (what, body, content_type, status, needle) in &cases {
+        let url = if *what == "CSV with a bad value" || *what == "NPZ that is not a zip" {
+            format!("{uploads}?task=climb")
+        } else {
+            uploads.clone()
+        };
+        let answer = post(&url, content_type, body);
+        let detail = answer.problem(*status);
+        assert!(detail.contains(needle), "{what}: {detail:?} should mention {needle:?}");
+    }
+    // NaN cannot be written in JSON; CSV can carry it.
+    let nan = post(
+        &format!("{uploads}?task=climb"),
+        "text/csv",
+        b"episode,step,ra_i,ra_a,action\n0,0,90,NaN,0\n",
+    );
+    let detail = nan.problem(422);
+    assert!(detail.contains("step 0"), "{detail}");
+    let listed = get(&uploads).json();
+    assert_eq!(listed["items"].as_array().unwrap().len(), 1, "nothing stored on error");
+
+    let experiments = coordinator.url("/api/v1/experiments");
+    let launches: Vec<(Value, u16, &str)> = vec![
+        (json!({"method": "irl", "task": "climb", "demonstrations": ["999"]}), 422, "999"),
+        (json!({"method": "abs", "task": "climb", "demonstrations": [climb]}), 422, "abs"),
+        (json!({"method": "irl", "task": "descend", "demonstrations": [climb]}), 422, "descend"),
+        (json!({"method": "irl", "task": "climb", "demonstrations": []}), 422, "demonstrations"),
+        (json!({"method": "dqn", "task": "climb", "demonstrations": [climb]}), 422, "method"),
+        (
+            json!({"method": "irl", "task": "climb", "demonstrations": [climb], "config": {"hidden": [0]}}),
+            422,
+            "hidden",
+        ),
+        (
+            json!({"method": "irl", "task": "climb", "demonstrations": [climb], "config": {"irl_iterations": 0}}),
+            422,
+            "irl_iterations",
+        ),
+        (
+            json!({"method": "irl", "task": "climb", "demonstrations": [climb], "config": {"learning_rate": 1}}),
+            422,
+            "learning_rate",
+        ),
+        (
+            json!({"method": "irl", "task": "climb", "demonstrations": [climb], "evaluation": {"cases": 0}}),
+            422,
+            "evaluation.cases",
+        ),
+    ];
+    for (body, status, needle) in &launches {
+        let detail = post_json(&experiments, body).problem(*status);
+        assert!(detail.contains(needle), "{body}: {detail:?} should mention {needle:?}");
+    }
+    assert_eq!(
+        get(&experiments).json()["items"].as_array().unwrap().len(),
+        0,
+        "no experiment stored"
+    );
+    assert!(get(&format!("{experiments}?page_size=0")).problem(400).contains("page_size"));
+    assert!(get(&format!("{experiments}?page_token=x")).problem(400).contains("page_token"));
+    assert!(get(&format!("{experiments}/42")).problem(404).contains("42"));
+    assert!(get(&format!("{experiments}/nope/policy")).problem(404).contains("nope"));
+    let comparison = post_json(
+        &coordinator.url("/api/v1/comparisons"),
+        &json!({"demonstrations": {"climb": [climb]}}),
+    );
+    assert!(comparison.problem(422).contains("combined"));
+
+    // In use: a pending experiment keeps its demonstrations, and has no policy yet.
+    let launched = post_json(
+        &experiments,
+        &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "config": {"irl_iterations": 1, "dqn_episodes": 1}}),
+    );
+    assert_eq!(launched.status, 201);
+    let id = launched.json()["id"].as_str().unwrap().to_owned();
+    assert!(delete(&format!("{uploads}/{climb}")).problem(409).contains(&id));
+    assert!(
+        post_json(&format!("{experiments}/{id}/evaluations"), &json!({"cases": [{"seed": 1}]}))
+            .problem(409)
+            .contains("no policy")
+    );
+    assert!(get(&format!("{experiments}/{id}/policy")).problem(409).contains("no policy"));
+    let cancelled = post(&format!("{experiments}/{id}/cancel"), "application/json", b"");
+    assert_eq!(cancelled.json()["status"], "cancelled");
+    assert_eq!(delete(&format!("{uploads}/{climb}")).status, 204);
+    assert!(delete(&format!("{uploads}/{climb}")).problem(404).contains(&climb));
+}
+
+#[test]
+fn tokens_guard_mutations_and_the_worker_protocol() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let settings = Settings {
+        env: vec![
+            ("ABS_API_TOKEN".into(), "api-secret".into()),
+            ("ABS_WORKER_TOKEN".into(), "worker-secret".into()),
+        ],
+        ..Settings::default()
+    };
+    let coordinator = Coordinator::start(&database, &settings);
+    let bytes =
+        std::fs::read(format!("{}/../data/climb.json", env!("CARGO_MANIFEST_DIR"))).unwrap();
+    let uploads = coordinator.url("/api/v1/demonstrations");
+    post(&uploads, "application/json", &bytes).problem(401);
+    post_with(&uploads, "application/json", &bytes, &[("authorization", "Bearer wrong")])
+        .problem(401);
+    let created =
+        post_with(&uploads, "application/json", &bytes, &[("authorization", "Bearer api-secret")]);
+    assert_eq!(created.status, 201);
+    assert_eq!(get(&uploads).status, 200, "reads stay open");
+    let id = created.json()["id"].as_str().unwrap().to_owned();
+    let launch = json!({"method": "irl", "task": "climb", "demonstrations": [id], "config": tiny(), "evaluation": {"cases": 1}});
+    let launched = post_with(
+        &coordinator.url("/api/v1/experiments"),
+        "application/json",
+        launch.to_string().as_bytes(),
+        &[("authorization", "Bearer api-secret")],
+    );
+    assert_eq!(launched.status, 201);
+    let experiment = launched.json()["id"].as_str().unwrap().to_owned();
+    let mut intruder = coordinator.worker_with("intruder", &[("ABS_WORKER_TOKEN", "wrong")]);
+    let status = wait_for(Duration::from_secs(30), "the intruder to give up", || {
+        intruder.child.try_wait().unwrap()
+    });
+    assert!(!status.success());
+    assert!(intruder.log_text().contains("refused the worker token"), "{}", intruder.log_text());
+    let _worker = coordinator.worker_with("trusted", &[("ABS_WORKER_TOKEN", "worker-secret")]);
+    let finished = wait_finished(&coordinator, &experiment, Duration::from_secs(120));
+    assert_eq!(finished["status"], "succeeded");
+}
+
+#[test]
+fn a_non_loopback_address_without_a_token_is_refused() {
+    let output = std::process::Command::new(ABS)
+        .args([
+            "serve",
+            "--database-url",
+            "sqlite::memory:",
+            "--http",
+            "0.0.0.0:0",
+            "--grpc",
+            "127.0.0.1:0",
+        ])
+        .env_remove("ABS_API_TOKEN")
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("ABS_API_TOKEN"), "{stderr}");
+}
