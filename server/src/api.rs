@@ -42,6 +42,8 @@ pub struct AppState {
     pub token: Option<String>,
     /// Request counter for /metrics.
     pub requests: Arc<std::sync::atomic::AtomicU64>,
+    /// Largest request body.
+    pub body_limit: usize,
 }
 
 /// Largest request body by default.
@@ -249,6 +251,8 @@ pub(crate) async fn guard(State(state): State<AppState>, request: Request, next:
             .and_then(|v| v.to_str().ok())
             .and_then(|v| v.strip_prefix("Bearer "));
         if !given.is_some_and(|given| constant_time_eq(given, token)) {
+            // Read the body first, so the client is not cut off mid-upload and sees the answer.
+            let _ = axum::body::to_bytes(request.into_body(), state.body_limit).await;
             let mut response = Problem::new(
                 StatusCode::UNAUTHORIZED,
                 "unauthorized",

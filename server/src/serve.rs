@@ -106,6 +106,7 @@ impl Coordinator {
             engine: engine.clone(),
             token: options.api_token.clone(),
             requests: Arc::new(AtomicU64::new(0)),
+            body_limit: options.body_limit,
         };
         let router = api::router(state, options.body_limit);
         let wait = {

@@ -648,3 +648,70 @@ fn a_non_loopback_address_without_a_token_is_refused() {
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(stderr.contains("ABS_API_TOKEN"), "{stderr}");
 }
+
+/// The protocol's promises, spoken to directly over gRPC: a retried Complete of the same
+/// attempt is idempotent, and a Complete or Heartbeat from an attempt whose lease ran out is
+/// refused and changes nothing.
+#[test]
+fn attempt_ids_fence_late_results_and_completes_are_idempotent() {
+    use abs_proto::v1;
+    use abs_proto::v1::worker_client::WorkerClient;
+    let _serial = serial();
+    let database = Database::sqlite();
+    let settings = Settings { lease_seconds: 1.0, sweep_seconds: 0.2, ..Settings::default() };
+    let coordinator = Coordinator::start(&database, &settings);
+    let climb = upload_bundled(&coordinator, "climb");
+    let launched = post_json(
+        &coordinator.url("/api/v1/experiments"),
+        &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "config": tiny(), "evaluation": {"cases": 1}}),
+    );
+    let experiment = launched.json()["id"].as_str().unwrap().to_owned();
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    let grpc = format!("http://{}", coordinator.grpc);
+    runtime.block_on(async {
+        let mut client = WorkerClient::connect(grpc).await.unwrap().max_decoding_message_size(1 << 28);
+        let info = v1::WorkerInfo { worker_id: "ghost".into(), host: "test".into(), version: "0".into(), slots: 1 };
+        let claim = |client: &mut WorkerClient<tonic::transport::Channel>| {
+            let request = v1::ClaimRequest { worker: Some(info.clone()), capabilities: None, wait_ms: 3000 };
+            let mut client = client.clone();
+            async move { client.claim(request).await.unwrap().into_inner().job.expect("a job") }
+        };
+        // Iteration 0, run here and reported twice.
+        let job = claim(&mut client).await;
+        let result = abs_worker::jobs::run(job.payload.clone().unwrap()).unwrap();
+        let complete = |job: &v1::Job, result: &v1::complete_request::Result| v1::CompleteRequest {
+            job_id: job.job_id.clone(),
+            attempt_id: job.attempt_id.clone(),
+            result: Some(result.clone()),
+        };
+        let first = client.complete(complete(&job, &result)).await.unwrap().into_inner();
+        assert!(!first.duplicate);
+        let again = client.complete(complete(&job, &result)).await.unwrap().into_inner();
+        assert!(again.duplicate, "a retried Complete of the same attempt is idempotent");
+
+        // Iteration 1: claimed, then left to expire while a real worker does it.
+        let stale = claim(&mut client).await;
+        let stale_result = abs_worker::jobs::run(stale.payload.clone().unwrap()).unwrap();
+        let worker = coordinator.worker("real");
+        wait_for(Duration::from_secs(60), "the real worker's result", || {
+            jobs(&coordinator, &experiment).into_iter().find(|j| {
+                j["id"] == stale.job_id.as_str()
+                    && j["attempts"].as_array().unwrap().iter().any(|a| a["worker"] == "real" && a["outcome"] == "succeeded")
+            })
+        });
+        let before = get(&coordinator.url(&format!("/api/v1/experiments/{experiment}"))).json()["iterations"][1].clone();
+        let refused = client.complete(complete(&stale, &stale_result)).await.unwrap_err();
+        assert_eq!(refused.code(), tonic::Code::FailedPrecondition, "{refused:?}");
+        let heartbeat = client
+            .heartbeat(v1::HeartbeatRequest { job_id: stale.job_id.clone(), attempt_id: stale.attempt_id.clone(), progress: None })
+            .await
+            .unwrap_err();
+        assert_eq!(heartbeat.code(), tonic::Code::FailedPrecondition);
+        let after = get(&coordinator.url(&format!("/api/v1/experiments/{experiment}"))).json()["iterations"][1].clone();
+        assert_eq!(before, after, "the late result changed nothing");
+        let finished = wait_finished(&coordinator, &experiment, Duration::from_secs(120));
+        assert_eq!(finished["status"], "succeeded");
+        assert_iterations_once(&finished);
+        drop(worker);
+    });
+}
