@@ -16,7 +16,6 @@ use abs_core::features::{Block, FeatureMap};
 use abs_core::irl::Fusion;
 use abs_core::sim::WorldConfig;
 use axum::body::{Body, Bytes};
-use axum::extract::rejection::BytesRejection;
 use axum::extract::{DefaultBodyLimit, Path, Query, Request, State};
 use axum::http::{HeaderMap, HeaderValue, Method as HttpMethod, StatusCode, header};
 use axum::middleware::{self, Next};
@@ -128,15 +127,30 @@ impl From<anyhow::Error> for Problem {
 
 type ApiResult<T> = Result<T, Problem>;
 
-fn body(bytes: Result<Bytes, BytesRejection>) -> ApiResult<Bytes> {
-    bytes.map_err(|rejection| {
-        let status = rejection.status();
-        if status == StatusCode::PAYLOAD_TOO_LARGE {
-            Problem::new(status, "payload too large", "the request body is over the size limit")
-        } else {
-            Problem::new(status, "bad request body", rejection.body_text())
+/// Read a request body of at most `limit` bytes. A larger body is read to its end (up to
+/// four times the limit) and discarded, so the client hears the 413 instead of a reset.
+async fn read_body(body: Body, limit: usize) -> ApiResult<Bytes> {
+    use futures_util::StreamExt;
+    let mut stream = body.into_data_stream();
+    let mut kept: Vec<u8> = Vec::new();
+    let mut total = 0usize;
+    while let Some(chunk) = stream.next().await {
+        let chunk = chunk.map_err(|e| Problem::bad_request(format!("reading the body: {e}")))?;
+        total += chunk.len();
+        if total <= limit {
+            kept.extend_from_slice(&chunk);
+        } else if total > limit.saturating_mul(4) {
+            break;
         }
-    })
+    }
+    if total > limit {
+        return Err(Problem::new(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "payload too large",
+            format!("the request body is over the size limit of {limit} bytes"),
+        ));
+    }
+    Ok(Bytes::from(kept))
 }
 
 /// Parse a JSON body into `T`, naming the field at fault.
@@ -210,7 +224,7 @@ fn page(items: Vec<Value>, last: Option<i64>, size: i64) -> Value {
 }
 
 /// The router.
-pub fn router(state: AppState, body_limit: usize) -> Router {
+pub fn router(state: AppState) -> Router {
     let api = Router::new()
         .route("/tasks", get(tasks))
         .route("/demonstrations", post(upload).get(list_demonstrations))
@@ -234,7 +248,7 @@ pub fn router(state: AppState, body_limit: usize) -> Router {
         .route("/healthz", get(|| async { Json(json!({"status": "ok"})) }))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
-        .layer(DefaultBodyLimit::max(body_limit))
+        .layer(DefaultBodyLimit::disable())
         .layer(middleware::from_fn_with_state(state.clone(), guard))
         .with_state(state)
 }
@@ -390,9 +404,9 @@ pub(crate) async fn upload(
     State(state): State<AppState>,
     Query(query): Query<UploadQuery>,
     headers: HeaderMap,
-    bytes: Result<Bytes, BytesRejection>,
+    raw: Body,
 ) -> ApiResult<Response> {
-    let bytes = body(bytes)?;
+    let bytes = read_body(raw, state.body_limit).await?;
     let set = parse_upload(
         &content_type(&headers),
         &bytes,
@@ -525,9 +539,9 @@ fn demonstration_ids(ids: &[String], field: &str) -> ApiResult<Vec<i64>> {
 pub(crate) async fn launch(
     State(state): State<AppState>,
     headers: HeaderMap,
-    bytes: Result<Bytes, BytesRejection>,
+    raw: Body,
 ) -> ApiResult<Response> {
-    let bytes = body(bytes)?;
+    let bytes = read_body(raw, state.body_limit).await?;
     let request: LaunchBody = parse_json(&headers, &bytes)?;
     let seed = request.seed.unwrap_or(1);
     let launch = Launch {
@@ -738,10 +752,10 @@ pub(crate) async fn evaluate(
     State(state): State<AppState>,
     Path(id): Path<String>,
     headers: HeaderMap,
-    bytes: Result<Bytes, BytesRejection>,
+    raw: Body,
 ) -> ApiResult<Response> {
     let key = id_of(&id, "experiment")?;
-    let bytes = body(bytes)?;
+    let bytes = read_body(raw, state.body_limit).await?;
     let request: EvaluateBody = parse_json(&headers, &bytes)?;
     if request.cases.is_empty() || request.cases.len() > 100 {
         return Err(Problem::unprocessable("cases: give 1 to 100 cases"));
@@ -922,9 +936,9 @@ struct ComparisonBody {
 pub(crate) async fn launch_comparison(
     State(state): State<AppState>,
     headers: HeaderMap,
-    bytes: Result<Bytes, BytesRejection>,
+    raw: Body,
 ) -> ApiResult<Response> {
-    let bytes = body(bytes)?;
+    let bytes = read_body(raw, state.body_limit).await?;
     let request: ComparisonBody = parse_json(&headers, &bytes)?;
     let raw: Value =
         serde_json::from_slice(&bytes).map_err(|e| Problem::bad_request(e.to_string()))?;

@@ -79,6 +79,8 @@ pub struct Counters {
     pub stale: AtomicU64,
     /// Microseconds spent in completion transactions.
     pub completion_micros: AtomicU64,
+    /// Microseconds spent in claim transactions that leased a job.
+    pub claim_micros: AtomicU64,
 }
 
 /// What a job does, as stored.
@@ -466,6 +468,17 @@ impl Engine {
     /// Move an experiment on from wherever it stands: queue its next jobs, record a finished
     /// iteration, select and evaluate its policy, or finish it.
     async fn advance(&self, tx: &mut Tx, pending: &mut Vec<Event>, id: i64) -> Result<()> {
+        self.advance_with(tx, pending, id, None).await
+    }
+
+    /// [`Engine::advance`], with a training result just taken (and not stored on its job).
+    async fn advance_with(
+        &self,
+        tx: &mut Tx,
+        pending: &mut Vec<Event>,
+        id: i64,
+        fresh: Option<(i64, v1::TrainIterationResult)>,
+    ) -> Result<()> {
         let Some(row) = q::experiment(tx, id).await? else { return Ok(()) };
         if row.status != "pending" && row.status != "running" {
             return Ok(());
@@ -522,7 +535,7 @@ impl Engine {
                 })
                 .collect();
             if done.len() >= state.candidates(index) {
-                self.record_iteration(tx, pending, &row, &mut state, &done).await?;
+                self.record_iteration(tx, pending, &row, &mut state, &done, fresh).await?;
             }
         }
         match state.next_index() {
@@ -550,7 +563,7 @@ impl Engine {
                     json!({"iteration": selected, "t": state.margin()}),
                 )
                 .await?;
-                Box::pin(self.advance(tx, pending, id)).await?;
+                Box::pin(self.advance_with(tx, pending, id, None)).await?;
             }
         }
         Ok(())
@@ -563,14 +576,20 @@ impl Engine {
         row: &store::ExperimentRow,
         state: &mut Apprenticeship,
         done: &[&store::JobRow],
+        mut fresh: Option<(i64, v1::TrainIterationResult)>,
     ) -> Result<()> {
         let map = FeatureMap::new(state.config().features, state.config().world.camera.height);
         let mut results = Vec::new();
         for job in done {
-            let bytes = q::job_result(tx, job.id)
-                .await?
-                .ok_or_else(|| anyhow!("job {} succeeded without a result", job.id))?;
-            let message = v1::TrainIterationResult::decode(bytes.as_slice())?;
+            let message = match fresh.take_if(|(fresh_job, _)| *fresh_job == job.id) {
+                Some((_, message)) => message,
+                None => {
+                    let bytes = q::job_result(tx, job.id)
+                        .await?
+                        .ok_or_else(|| anyhow!("job {} succeeded without a result", job.id))?;
+                    v1::TrainIterationResult::decode(bytes.as_slice())?
+                }
+            };
             let result = convert::iteration_result(message, map.dimension())
                 .map_err(|e| anyhow!("stored result of job {}: {e}", job.id))?;
             let spec: JobSpec = serde_json::from_str(&job.spec)?;
@@ -654,6 +673,7 @@ impl Engine {
         worker: &v1::WorkerInfo,
         kinds: &[String],
     ) -> Result<Option<Claimed>> {
+        let started = std::time::Instant::now();
         let _guard = self.lock.lock().await;
         let mut tx = self.store.begin().await?;
         q::touch_worker(
@@ -685,6 +705,9 @@ impl Engine {
         tx.commit().await?;
         self.publish(pending);
         self.counters.claims.fetch_add(1, Ordering::Relaxed);
+        self.counters
+            .claim_micros
+            .fetch_add(started.elapsed().as_micros() as u64, Ordering::Relaxed);
         Ok(Some(Claimed {
             job: v1::Job {
                 job_id: job.id.to_string(),
@@ -814,13 +837,13 @@ impl Engine {
             }
         }
         let mut pending = Vec::new();
-        let seconds = self.apply_result(&mut tx, &mut pending, &row, result).await?;
+        let (seconds, fresh) = self.apply_result(&mut tx, &mut pending, &row, result).await?;
         q::end_attempt(&mut tx, attempt, "succeeded").await?;
         if let Some(worker) = &row.worker_id {
             q::worker_done(&mut tx, worker, seconds).await?;
         }
         if let Some(experiment) = row.experiment_id {
-            self.advance(&mut tx, &mut pending, experiment).await?;
+            self.advance_with(&mut tx, &mut pending, experiment, fresh).await?;
         }
         tx.commit().await.map_err(anyhow::Error::from)?;
         self.publish(pending);
@@ -838,7 +861,7 @@ impl Engine {
         pending: &mut Vec<Event>,
         row: &store::JobRow,
         result: v1::complete_request::Result,
-    ) -> Result<f64, WorkerRefusal> {
+    ) -> Result<(f64, Option<(i64, v1::TrainIterationResult)>), WorkerRefusal> {
         let spec: JobSpec = serde_json::from_str(&row.spec).map_err(anyhow::Error::from)?;
         use v1::complete_request::Result as R;
         match (spec, result) {
@@ -850,9 +873,16 @@ impl Engine {
                     abs_core::policy::Policy::from_safetensors(&checked.policy)
                         .map_err(|e| WorkerRefusal::Invalid(format!("policy: {e}")))?;
                 }
-                q::finish_job(tx, row.id, "succeeded", Some(&message.encode_to_vec()), None)
-                    .await?;
-                Ok(checked.seconds)
+                // With one candidate the iteration is recorded in this same transaction, so the
+                // result need not be stored on the job; with several it waits for the others.
+                if job.config.candidates > 1 {
+                    q::finish_job(tx, row.id, "succeeded", Some(&message.encode_to_vec()), None)
+                        .await?;
+                    Ok((checked.seconds, None))
+                } else {
+                    q::finish_job(tx, row.id, "succeeded", None, None).await?;
+                    Ok((checked.seconds, Some((row.id, message))))
+                }
             }
             (JobSpec::Evaluate { evaluation, task, cases, .. }, R::Evaluate(message)) => {
                 let results = message
@@ -887,7 +917,7 @@ impl Engine {
                            "in_view_rate": summary.in_view_rate}),
                 )
                 .await?;
-                Ok(message.seconds)
+                Ok((message.seconds, None))
             }
             (JobSpec::CloneBehaviour { .. }, R::CloneBehaviour(message)) => {
                 abs_core::policy::Policy::from_safetensors(&message.policy)
@@ -905,7 +935,7 @@ impl Engine {
                     json!({"iteration": 0, "accuracy": message.accuracy}),
                 )
                 .await?;
-                Ok(message.seconds)
+                Ok((message.seconds, None))
             }
             (spec, _) => Err(WorkerRefusal::Invalid(format!(
                 "a {} job needs a {} result",

@@ -252,6 +252,22 @@ enum BenchCommand {
         #[arg(long, default_value_t = 3)]
         repeats: usize,
     },
+    /// A batch of small experiments through the embedded coordinator with 1 and N local
+    /// workers: wall time, speed-up and coordinator time per job.
+    Service {
+        /// Independent experiments in the batch.
+        #[arg(long, default_value_t = 4)]
+        experiments: usize,
+        /// Workers of the second measurement.
+        #[arg(long, default_value_t = 2)]
+        workers: usize,
+        /// IRL iterations per experiment.
+        #[arg(long, default_value_t = 4)]
+        iterations: usize,
+        /// DQN episodes per iteration.
+        #[arg(long, default_value_t = 50)]
+        episodes: usize,
+    },
     /// DQN updates per second (batch 32) on one thread, one line per network.
     Learner {
         /// Updates per measurement.
@@ -427,6 +443,9 @@ fn main() -> ExitCode {
             })
             .await
         }),
+        Command::Bench(BenchCommand::Service { experiments, workers, iterations, episodes }) => {
+            runtime(move || serve::bench_service(experiments, workers, iterations, episodes))
+        }
         Command::Bench(BenchCommand::Sim { steps, repeats }) => commands::bench_sim(steps, repeats),
         Command::Bench(BenchCommand::Learner { updates, repeats }) => {
             commands::bench_learner(updates, repeats)

@@ -108,7 +108,7 @@ impl Coordinator {
             requests: Arc::new(AtomicU64::new(0)),
             body_limit: options.body_limit,
         };
-        let router = api::router(state, options.body_limit);
+        let router = api::router(state);
         let wait = {
             let shutdown = shutdown.clone();
             move || {
@@ -241,4 +241,131 @@ pub async fn load_bundled(engine: &Engine) -> Result<usize> {
         added += usize::from(created);
     }
     Ok(added)
+}
+
+/// `abs bench service`: a batch of small independent experiments through the embedded
+/// coordinator (SQLite in a temporary directory) with 1 and then `workers` local workers over
+/// loopback gRPC; prints the wall time of each, the speed-up, and the coordinator's own time per
+/// dispatched job.
+pub async fn bench_service(
+    experiments: usize,
+    workers: usize,
+    iterations: usize,
+    episodes: usize,
+) -> Result<()> {
+    use std::io::Write;
+    let mut results = Vec::new();
+    let counts: Vec<usize> = if workers > 1 { vec![1, workers] } else { vec![1] };
+    for &count in &counts {
+        let directory =
+            std::env::temp_dir().join(format!("abs-bench-{}-{count}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&directory);
+        std::fs::create_dir_all(&directory)?;
+        let shutdown = Arc::new(AtomicBool::new(false));
+        let options = CoordinatorOptions {
+            database_url: format!("sqlite://{}", directory.join("abs.db").display()),
+            http: ([127, 0, 0, 1], 0).into(),
+            grpc: ([127, 0, 0, 1], 0).into(),
+            api_token: None,
+            worker_token: None,
+            allow_insecure: false,
+            settings: Settings::default(),
+            body_limit: api::DEFAULT_BODY_LIMIT,
+        };
+        let coordinator = Coordinator::start(&options, shutdown.clone()).await?;
+        load_bundled(&coordinator.engine).await?;
+        let climb = coordinator
+            .engine
+            .store()
+            .list_demonstrations(0, 10)
+            .await?
+            .into_iter()
+            .find(|row| row.task == "climb")
+            .context("the bundled climb set")?;
+        let mut handles = Vec::new();
+        for index in 0..count {
+            handles.push(tokio::spawn(abs_worker::run(abs_worker::Options {
+                coordinator: format!("http://{}", coordinator.grpc),
+                token: None,
+                jobs: 1,
+                id: Some(format!("bench-{}", index + 1)),
+                shutdown: shutdown.clone(),
+            })));
+        }
+        let mut events = coordinator.engine.subscribe();
+        let started = std::time::Instant::now();
+        let mut ids = Vec::new();
+        for seed in 0..experiments {
+            let launch = crate::engine::Launch {
+                name: format!("bench-{seed}"),
+                method: abs_core::experiment::Method::Irl,
+                task: abs_core::Task::Climb,
+                demonstrations: vec![climb.id.parse()?],
+                seed: seed as u64 + 1,
+                config: abs_core::experiment::ExperimentConfig {
+                    irl_iterations: Some(iterations),
+                    dqn_episodes: Some(episodes),
+                    ..Default::default()
+                },
+                cases: abs_core::evaluation::test_cases(abs_core::Task::Climb, 1, 1),
+            };
+            ids.push(coordinator.engine.launch(launch).await.map_err(|e| anyhow::anyhow!("{e}"))?);
+        }
+        // Wait on the engine's events rather than polling the store, which would compete with
+        // the workers for the cores.
+        let mut finished = std::collections::BTreeSet::new();
+        while finished.len() < ids.len() {
+            match events.recv().await {
+                Ok(event) if event.kind == "succeeded" => {
+                    finished.insert(event.experiment_id);
+                }
+                Ok(event) if event.kind == "failed" || event.kind == "cancelled" => {
+                    bail!(
+                        "benchmark experiment {:?} {}: {}",
+                        event.experiment_id,
+                        event.kind,
+                        event.data
+                    )
+                }
+                Ok(_) => {}
+                Err(error) => bail!("lost the engine's events: {error}"),
+            }
+        }
+        let seconds = started.elapsed().as_secs_f64();
+        let counters = &coordinator.engine.counters;
+        let jobs = counters.completions.load(Ordering::Relaxed).max(1);
+        let coordinator_ms = (counters.claim_micros.load(Ordering::Relaxed)
+            + counters.completion_micros.load(Ordering::Relaxed))
+            as f64
+            / 1000.0
+            / jobs as f64;
+        shutdown.store(true, Ordering::SeqCst);
+        for handle in handles {
+            handle.await??;
+        }
+        coordinator.join().await?;
+        let _ = std::fs::remove_dir_all(&directory);
+        let mut out = std::io::stdout().lock();
+        writeln!(
+            out,
+            "{}",
+            serde_json::json!({
+                "name": format!("service/batch-{experiments}/workers-{count}"),
+                "per_second": experiments as f64 / seconds,
+                "seconds": seconds,
+                "jobs": jobs,
+                "coordinator_ms_per_job": coordinator_ms,
+            })
+        )?;
+        results.push(seconds);
+    }
+    if results.len() == 2 {
+        let mut out = std::io::stdout().lock();
+        writeln!(
+            out,
+            "{}",
+            serde_json::json!({"name": format!("service/speedup-{workers}-workers"), "ratio": results[0] / results[1]})
+        )?;
+    }
+    Ok(())
 }

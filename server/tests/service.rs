@@ -20,9 +20,9 @@ fn bundled(task: &str) -> demonstration::DemonstrationSet {
         .unwrap()
 }
 
-/// A tiny configuration: the loop's shape, seconds of work.
+/// A tiny configuration: the loop's shape (two candidates per iteration), seconds of work.
 fn tiny() -> Value {
-    json!({"irl_iterations": 2, "dqn_episodes": 2, "monte_carlo_episodes": 2, "hidden": [16, 16], "bc_epochs": 2})
+    json!({"irl_iterations": 2, "dqn_episodes": 2, "monte_carlo_episodes": 2, "hidden": [16, 16], "bc_epochs": 2, "candidates": 2})
 }
 
 /// Read an experiment's SSE stream until `until`; returns the event kinds seen, in order.

@@ -159,7 +159,7 @@ async fn run_job(client: &mut Client, job: v1::Job) {
     let attempt = job.attempt_id.clone();
     let period = Duration::from_millis(u64::from(job.lease_ms.max(300)) / 3);
     let started = Instant::now();
-    tracing::info!("job {job_id} attempt {attempt}: started");
+    tracing::debug!("job {job_id} attempt {attempt}: started");
     let Some(payload) = job.payload else {
         report_failure(client, &job_id, &attempt, "the job has no payload", false).await;
         return;
@@ -213,7 +213,7 @@ async fn run_job(client: &mut Client, job: v1::Job) {
         });
         match client.inner.complete(request).await {
             Ok(_) => {
-                tracing::info!("job {job_id}: done in {:.1} s", started.elapsed().as_secs_f64());
+                tracing::debug!("job {job_id}: done in {:.1} s", started.elapsed().as_secs_f64());
                 return;
             }
             Err(status) if transient(&status) => {
