@@ -715,3 +715,82 @@ fn attempt_ids_fence_late_results_and_completes_are_idempotent() {
         drop(worker);
     });
 }
+
+/// `abs up`: the bundled sets loaded once, local workers over gRPC, the dashboard URL printed,
+/// and a clean exit on SIGTERM.
+#[test]
+fn abs_up_serves_the_bundled_data_with_local_workers_and_stops_on_sigterm() {
+    let _serial = serial();
+    let directory = tempdir::Dir::new("up");
+    let start = || {
+        let mut child = std::process::Command::new(ABS)
+            .args(["up", "--workers", "1", "--http", "127.0.0.1:0", "--grpc", "127.0.0.1:0"])
+            .arg("--data-dir")
+            .arg(directory.0.join("data"))
+            .env_remove("ABS_API_TOKEN")
+            .env_remove("ABS_WORKER_TOKEN")
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let stdout = BufReader::new(child.stdout.take().unwrap());
+        let dashboard = stdout
+            .lines()
+            .map_while(Result::ok)
+            .find_map(|line| line.strip_prefix("Dashboard: ").map(str::to_owned))
+            .unwrap();
+        (child, dashboard.trim_end_matches('/').to_owned())
+    };
+    let (mut child, base) = start();
+    let listed = get(&format!("{base}/api/v1/demonstrations")).json();
+    let tasks: Vec<&str> =
+        listed["items"].as_array().unwrap().iter().map(|d| d["task"].as_str().unwrap()).collect();
+    assert_eq!(tasks, ["fixed-altitude", "climb", "descend", "combined"]);
+    let page = String::from_utf8(get(&format!("{base}/")).body).unwrap();
+    assert!(page.contains("ABS experiments"));
+    let climb = listed["items"][1]["id"].as_str().unwrap().to_owned();
+    let launched = post_json(
+        &format!("{base}/api/v1/experiments"),
+        &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "config": tiny(), "evaluation": {"cases": 1}}),
+    );
+    let id = launched.json()["id"].as_str().unwrap().to_owned();
+    wait_for(Duration::from_secs(120), "the experiment", || {
+        (get(&format!("{base}/api/v1/experiments/{id}")).json()["status"] == "succeeded")
+            .then_some(())
+    });
+    let status = std::process::Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let exit = wait_for(Duration::from_secs(30), "abs up to stop", || child.try_wait().unwrap());
+    assert!(exit.success(), "abs up exits cleanly on SIGTERM: {exit:?}");
+    // A second start finds its data and loads nothing again.
+    let (mut child, base) = start();
+    let listed = get(&format!("{base}/api/v1/demonstrations")).json();
+    assert_eq!(listed["items"].as_array().unwrap().len(), 4);
+    assert_eq!(get(&format!("{base}/api/v1/experiments/{id}")).json()["status"], "succeeded");
+    let _ = child.kill();
+    let _ = child.wait();
+}
+
+/// A worker told to stop (SIGTERM) finishes the job in hand, reports it, and exits.
+#[test]
+fn a_worker_stopped_with_sigterm_finishes_its_job_first() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let coordinator = Coordinator::start(&database, &Settings::default());
+    let climb = upload_bundled(&coordinator, "climb");
+    let mut worker = coordinator.worker("polite");
+    let experiment = slow_experiment(&coordinator, &climb, 2);
+    let job = held_training_job(&coordinator, &experiment, "polite");
+    worker.signal("TERM");
+    let exit = wait_for(Duration::from_secs(60), "the worker to stop", || {
+        worker.child.try_wait().unwrap()
+    });
+    assert!(exit.success(), "{exit:?}\n{}", worker.log_text());
+    let finished =
+        jobs(&coordinator, &experiment).into_iter().find(|j| j["id"] == job["id"]).unwrap();
+    assert_eq!(finished["state"], "succeeded", "the job in hand was finished: {finished:#}");
+    assert_eq!(finished["attempts"].as_array().unwrap().len(), 1);
+}
