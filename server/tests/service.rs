@@ -210,6 +210,23 @@ fn comparison_end_to_end(database: &Database) {
     assert_eq!(workers_used.len(), 2, "{workers_used:?}");
     let workers = get(&coordinator.url("/api/v1/workers")).json();
     assert_eq!(workers["items"].as_array().unwrap().len(), 2);
+    let tasks = get(&coordinator.url("/api/v1/tasks")).json();
+    let actions: Vec<(String, usize)> = tasks["items"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| (t["name"].as_str().unwrap().to_owned(), t["actions"].as_array().unwrap().len()))
+        .collect();
+    assert_eq!(
+        actions,
+        [
+            ("fixed-altitude".into(), 8),
+            ("climb".into(), 3),
+            ("descend".into(), 3),
+            ("combined".into(), 24)
+        ]
+    );
+    assert_eq!(tasks["items"][1]["state_layout"][0], json!({"name": "ra_i", "unit": "px"}));
     let health = get(&coordinator.url("/readyz"));
     assert_eq!(health.status, 200);
     let metrics = String::from_utf8(get(&coordinator.url("/metrics")).body).unwrap();
@@ -357,14 +374,14 @@ fn a_paused_worker_that_wakes_late_cannot_overwrite_the_result() {
 fn a_healthy_job_longer_than_several_leases_is_never_taken_away() {
     let _serial = serial();
     let database = Database::sqlite();
-    let settings = Settings { lease_seconds: 0.6, sweep_seconds: 0.1, ..Settings::default() };
+    let settings = Settings { lease_seconds: 0.5, sweep_seconds: 0.1, ..Settings::default() };
     let coordinator = Coordinator::start(&database, &settings);
     let climb = upload_bundled(&coordinator, "climb");
     let _worker = coordinator.worker("steady");
     let launched = post_json(
         &coordinator.url("/api/v1/experiments"),
         &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "seed": 5,
-                "config": {"irl_iterations": 1, "dqn_episodes": 120, "monte_carlo_episodes": 2, "hidden": [64, 64]},
+                "config": {"irl_iterations": 1, "dqn_episodes": 250, "monte_carlo_episodes": 2, "hidden": [64, 64]},
                 "evaluation": {"cases": 1}}),
     )
     .json();
@@ -377,18 +394,28 @@ fn a_healthy_job_longer_than_several_leases_is_never_taken_away() {
         .iter()
         .map(|i| i["seconds"].as_f64().unwrap())
         .fold(0.0, f64::max);
-    assert!(longest > 3.0 * 0.6, "the training job ran {longest} s, several leases");
+    assert!(longest > 4.0 * 0.5, "the training job ran {longest} s, several leases");
     for job in jobs(&coordinator, id) {
         assert_eq!(job["attempts"].as_array().unwrap().len(), 1, "job re-leased: {job:#}");
     }
 }
 
 #[test]
-fn a_coordinator_killed_mid_experiment_resumes_every_experiment() {
+fn a_coordinator_killed_mid_experiment_resumes_every_experiment_on_sqlite() {
     let _serial = serial();
-    let database = Database::sqlite();
+    restart(&Database::sqlite());
+}
+
+#[test]
+fn a_coordinator_killed_mid_experiment_resumes_every_experiment_on_postgres() {
+    let _serial = serial();
+    let Some(database) = Database::postgres() else { return };
+    restart(&database);
+}
+
+fn restart(database: &Database) {
     let mut settings = Settings { lease_seconds: 2.0, sweep_seconds: 0.5, ..Settings::default() };
-    let mut coordinator = Coordinator::start(&database, &settings);
+    let mut coordinator = Coordinator::start(database, &settings);
     let climb = upload_bundled(&coordinator, "climb");
     let descend = upload_bundled(&coordinator, "descend");
     let _worker = coordinator.worker("resilient");
@@ -412,7 +439,7 @@ fn a_coordinator_killed_mid_experiment_resumes_every_experiment() {
     settings.http = coordinator.http.clone();
     settings.grpc = coordinator.grpc.clone();
     std::thread::sleep(Duration::from_millis(300));
-    coordinator = Coordinator::start(&database, &settings);
+    coordinator = Coordinator::start(database, &settings);
     for id in [&first, &second] {
         let finished = wait_finished(&coordinator, id, Duration::from_secs(300));
         assert_eq!(finished["status"], "succeeded", "{finished:#}");
@@ -423,14 +450,24 @@ fn a_coordinator_killed_mid_experiment_resumes_every_experiment() {
 }
 
 #[test]
-fn bad_input_answers_a_problem_and_stores_nothing() {
+fn bad_input_answers_a_problem_and_stores_nothing_on_sqlite() {
     let _serial = serial();
-    let database = Database::sqlite();
+    bad_input(&Database::sqlite());
+}
+
+#[test]
+fn bad_input_answers_a_problem_and_stores_nothing_on_postgres() {
+    let _serial = serial();
+    let Some(database) = Database::postgres() else { return };
+    bad_input(&database);
+}
+
+fn bad_input(database: &Database) {
     let settings = Settings {
         extra: vec!["--max-body-bytes".into(), "2000000".into()],
         ..Settings::default()
     };
-    let coordinator = Coordinator::start(&database, &settings);
+    let coordinator = Coordinator::start(database, &settings);
     let uploads = coordinator.url("/api/v1/demonstrations");
     let climb = upload_bundled(&coordinator, "climb");
     let good = |states: Value, actions: Value| json!({"task": "climb", "name": "bad", "source": "test", "episodes": [{"states": states, "actions": actions}]});
@@ -580,6 +617,13 @@ fn bad_input_answers_a_problem_and_stores_nothing() {
             .contains("no policy")
     );
     assert!(get(&format!("{experiments}/{id}/policy")).problem(409).contains("no policy"));
+    let bad_sequence = post_json(
+        &format!("{experiments}/{id}/evaluations"),
+        &json!({"cases": [{"seed": 1, "sequence": [1, 2]}]}),
+    );
+    assert!(bad_sequence.problem(422).contains("sequence"));
+    let no_cases = post_json(&format!("{experiments}/{id}/evaluations"), &json!({"cases": []}));
+    assert!(no_cases.problem(422).contains("cases"));
     let cancelled = post(&format!("{experiments}/{id}/cancel"), "application/json", b"");
     assert_eq!(cancelled.json()["status"], "cancelled");
     assert_eq!(delete(&format!("{uploads}/{climb}")).status, 204);
@@ -653,13 +697,23 @@ fn a_non_loopback_address_without_a_token_is_refused() {
 /// attempt is idempotent, and a Complete or Heartbeat from an attempt whose lease ran out is
 /// refused and changes nothing.
 #[test]
-fn attempt_ids_fence_late_results_and_completes_are_idempotent() {
+fn attempt_ids_fence_late_results_and_completes_are_idempotent_on_sqlite() {
+    let _serial = serial();
+    fencing(&Database::sqlite());
+}
+
+#[test]
+fn attempt_ids_fence_late_results_and_completes_are_idempotent_on_postgres() {
+    let _serial = serial();
+    let Some(database) = Database::postgres() else { return };
+    fencing(&database);
+}
+
+fn fencing(database: &Database) {
     use abs_proto::v1;
     use abs_proto::v1::worker_client::WorkerClient;
-    let _serial = serial();
-    let database = Database::sqlite();
     let settings = Settings { lease_seconds: 1.0, sweep_seconds: 0.2, ..Settings::default() };
-    let coordinator = Coordinator::start(&database, &settings);
+    let coordinator = Coordinator::start(database, &settings);
     let climb = upload_bundled(&coordinator, "climb");
     let launched = post_json(
         &coordinator.url("/api/v1/experiments"),
@@ -669,7 +723,17 @@ fn attempt_ids_fence_late_results_and_completes_are_idempotent() {
     let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
     let grpc = format!("http://{}", coordinator.grpc);
     runtime.block_on(async {
-        let mut client = WorkerClient::connect(grpc).await.unwrap().max_decoding_message_size(1 << 28);
+        let channel = tonic::transport::Endpoint::from_shared(grpc).unwrap().connect().await.unwrap();
+        // The gRPC health service reports the worker service as serving.
+        let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
+        let status = health
+            .check(tonic_health::pb::HealthCheckRequest { service: "abs.v1.Worker".into() })
+            .await
+            .unwrap()
+            .into_inner()
+            .status;
+        assert_eq!(status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
+        let mut client = WorkerClient::new(channel).max_decoding_message_size(1 << 28);
         let info = v1::WorkerInfo { worker_id: "ghost".into(), host: "test".into(), version: "0".into(), slots: 1 };
         let claim = |client: &mut WorkerClient<tonic::transport::Channel>| {
             let request = v1::ClaimRequest { worker: Some(info.clone()), capabilities: None, wait_ms: 3000 };
@@ -793,4 +857,43 @@ fn a_worker_stopped_with_sigterm_finishes_its_job_first() {
         jobs(&coordinator, &experiment).into_iter().find(|j| j["id"] == job["id"]).unwrap();
     assert_eq!(finished["state"], "succeeded", "the job in hand was finished: {finished:#}");
     assert_eq!(finished["attempts"].as_array().unwrap().len(), 1);
+}
+
+/// Cancelling a running experiment: its leased job hears of it on the next heartbeat, nothing
+/// more is queued, and the worker moves on.
+#[test]
+fn a_cancel_reaches_the_running_job_through_its_heartbeat() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let settings = Settings { lease_seconds: 1.5, sweep_seconds: 0.2, ..Settings::default() };
+    let coordinator = Coordinator::start(&database, &settings);
+    let climb = upload_bundled(&coordinator, "climb");
+    let _worker = coordinator.worker("busy");
+    let experiment = slow_experiment(&coordinator, &climb, 4);
+    let job = held_training_job(&coordinator, &experiment, "busy");
+    let cancelled = post(
+        &coordinator.url(&format!("/api/v1/experiments/{experiment}/cancel")),
+        "application/json",
+        b"",
+    );
+    assert_eq!(cancelled.json()["status"], "cancelled");
+    let attempt = wait_for(Duration::from_secs(30), "the worker to drop the job", || {
+        let job =
+            jobs(&coordinator, &experiment).into_iter().find(|j| j["id"] == job["id"]).unwrap();
+        let attempt = job["attempts"][0].clone();
+        (!attempt["outcome"].is_null()).then_some(attempt)
+    });
+    assert_eq!(attempt["outcome"], "cancelled");
+    let all = jobs(&coordinator, &experiment);
+    assert!(all.iter().all(|j| j["state"] != "queued" && j["state"] != "leased"), "{all:#?}");
+    let after = get(&coordinator.url(&format!("/api/v1/experiments/{experiment}"))).json();
+    assert_eq!(after["status"], "cancelled");
+    assert_eq!(after["reason"], "cancelled on request");
+    // The worker is free for the next experiment.
+    let next = post_json(
+        &coordinator.url("/api/v1/experiments"),
+        &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "config": tiny(), "evaluation": {"cases": 1}}),
+    );
+    let next = next.json()["id"].as_str().unwrap().to_owned();
+    assert_eq!(wait_finished(&coordinator, &next, Duration::from_secs(120))["status"], "succeeded");
 }
