@@ -240,10 +240,12 @@ pub fn router(state: AppState) -> Router {
         .route("/comparisons", post(launch_comparison))
         .route("/comparisons/{id}", get(get_comparison))
         .route("/workers", get(workers))
+        .route("/events", get(all_events))
         .route("/openapi.json", get(crate::openapi::document))
         .fallback(|| async { Problem::not_found("no such endpoint") });
     Router::new()
         .route("/", get(crate::web::overview))
+        .route("/assets/{name}", get(crate::web::asset))
         .nest("/api/v1", api)
         .route("/healthz", get(|| async { Json(json!({"status": "ok"})) }))
         .route("/readyz", get(readyz))
@@ -700,10 +702,10 @@ pub(crate) async fn list_experiments(
     Ok(Json(page(items, rows.last().map(|r| r.id), size)))
 }
 
-/// A page of experiment summaries.
-pub async fn experiment_list(engine: &Engine, after: i64, size: i64) -> ApiResult<Vec<Value>> {
+/// The newest `limit` experiment summaries, newest first.
+pub async fn latest_experiments(engine: &Engine, limit: i64) -> ApiResult<Vec<Value>> {
     let mut tx = engine.store().begin().await?;
-    let rows = q::experiments(&mut tx, after, size, None).await?;
+    let rows = q::latest_experiments(&mut tx, limit).await?;
     let mut items = Vec::with_capacity(rows.len());
     for row in &rows {
         items.push(experiment_value(&mut tx, row, false).await?);
@@ -852,36 +854,63 @@ fn sse_event(event: &Event) -> SseEvent {
         .data(json!({"experiment": event.experiment_id.map(|e| e.to_string()), "kind": event.kind, "data": event.data}).to_string())
 }
 
-#[utoipa::path(get, path = "/api/v1/experiments/{id}/events", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "Server-Sent Events: the experiment's progress"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/api/v1/experiments/{id}/events", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "Server-Sent Events: the experiment's progress, replayed from the start (or after Last-Event-ID), then live"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
 pub(crate) async fn events(
     State(state): State<AppState>,
     Path(id): Path<String>,
     headers: HeaderMap,
 ) -> ApiResult<Sse<impl Stream<Item = Result<SseEvent, Infallible>>>> {
     let key = id_of(&id, "experiment")?;
-    let after = headers
-        .get("last-event-id")
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.parse::<i64>().ok())
-        .unwrap_or(0);
-    // Subscribe first, then read the stored events, so nothing falls between the two.
-    let live = state.engine.subscribe();
     let mut tx = state.engine.store().begin().await?;
     q::experiment(&mut tx, key)
         .await?
         .ok_or_else(|| Problem::not_found(format!("no experiment {id}")))?;
-    let stored = q::events(&mut tx, key, after).await?;
     tx.commit().await.map_err(Problem::internal)?;
-    let backlog: Vec<Event> = stored
-        .into_iter()
-        .map(|e| Event {
-            id: e.id,
-            experiment_id: e.experiment_id,
-            kind: e.kind,
-            data: serde_json::from_str(&e.data).unwrap_or(Value::Null),
-        })
-        .collect();
-    let last = backlog.last().map_or(after, |e| e.id);
+    event_stream(&state, Some(key), last_event_id(&headers).unwrap_or(0)).await
+}
+
+#[utoipa::path(get, path = "/api/v1/events", responses((status = 200, description = "Server-Sent Events of every experiment: live, or replayed after Last-Event-ID")))]
+pub(crate) async fn all_events(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+) -> ApiResult<Sse<impl Stream<Item = Result<SseEvent, Infallible>>>> {
+    // Without Last-Event-ID the stream starts now; with it, it replays what was missed.
+    let after = match last_event_id(&headers) {
+        Some(after) => after,
+        None => i64::MAX,
+    };
+    event_stream(&state, None, after).await
+}
+
+fn last_event_id(headers: &HeaderMap) -> Option<i64> {
+    headers.get("last-event-id").and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<i64>().ok())
+}
+
+/// Stored events after `after` (of one experiment, or all), then live ones.
+async fn event_stream(
+    state: &AppState,
+    experiment: Option<i64>,
+    after: i64,
+) -> ApiResult<Sse<impl Stream<Item = Result<SseEvent, Infallible>> + use<>>> {
+    // Subscribe first, then read the stored events, so nothing falls between the two.
+    let live = state.engine.subscribe();
+    let backlog: Vec<Event> = if after == i64::MAX {
+        Vec::new()
+    } else {
+        let mut tx = state.engine.store().begin().await?;
+        let stored = q::events(&mut tx, experiment, after).await?;
+        tx.commit().await.map_err(Problem::internal)?;
+        stored
+            .into_iter()
+            .map(|e| Event {
+                id: e.id,
+                experiment_id: e.experiment_id,
+                kind: e.kind,
+                data: serde_json::from_str(&e.data).unwrap_or(Value::Null),
+            })
+            .collect()
+    };
+    let last = backlog.last().map_or(if after == i64::MAX { 0 } else { after }, |e| e.id);
     let stream = futures_util::stream::unfold(
         (std::collections::VecDeque::from(backlog), live, last),
         move |(mut backlog, mut live, mut last)| async move {
@@ -890,13 +919,16 @@ pub(crate) async fn events(
             }
             loop {
                 match live.recv().await {
-                    Ok(event) if event.experiment_id == Some(key) && event.id > last => {
+                    Ok(event)
+                        if experiment.is_none_or(|e| event.experiment_id == Some(e))
+                            && event.id > last =>
+                    {
                         last = event.id;
                         return Some((Ok(sse_event(&event)), (backlog, live, last)));
                     }
                     Ok(_) => {}
                     Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => {
-                        // Fell behind: tell the client to reconnect from its last id.
+                        // Fell behind: the client reconnects from its last id and replays.
                         return Some((
                             Ok(SseEvent::default().event("lagged").data("{}")),
                             (backlog, live, last),

@@ -23,6 +23,7 @@ use crate::api;
         api::list_experiments,
         api::get_experiment,
         api::events,
+        api::all_events,
         api::cancel,
         api::evaluate,
         api::policy,

@@ -662,6 +662,17 @@ pub mod q {
         rows.iter().map(ExperimentRow::from_row).collect()
     }
 
+    /// The newest `limit` experiments, newest first.
+    pub async fn latest_experiments(tx: &mut Tx, limit: i64) -> Result<Vec<ExperimentRow>> {
+        let rows = sqlx::query(&format!(
+            "SELECT {EXPERIMENT_COLUMNS} FROM experiments ORDER BY id DESC LIMIT $1"
+        ))
+        .bind(limit)
+        .fetch_all(&mut **tx)
+        .await?;
+        rows.iter().map(ExperimentRow::from_row).collect()
+    }
+
     /// Ids of experiments not yet finished.
     pub async fn unfinished_experiments(tx: &mut Tx) -> Result<Vec<i64>> {
         let rows = sqlx::query(
@@ -1304,16 +1315,28 @@ pub mod q {
         Ok(row.try_get(0)?)
     }
 
-    /// An experiment's events after id `after`.
-    pub async fn events(tx: &mut Tx, experiment: i64, after: i64) -> Result<Vec<EventRow>> {
-        let rows = sqlx::query(
-            "SELECT id, experiment_id, kind, data FROM events WHERE experiment_id = $1 \
-             AND id > $2 ORDER BY id",
-        )
-        .bind(experiment)
-        .bind(after)
-        .fetch_all(&mut **tx)
-        .await?;
+    /// An experiment's events (or everyone's) after id `after`.
+    pub async fn events(tx: &mut Tx, experiment: Option<i64>, after: i64) -> Result<Vec<EventRow>> {
+        let rows =
+            match experiment {
+                Some(experiment) => {
+                    sqlx::query(
+                        "SELECT id, experiment_id, kind, data FROM events WHERE experiment_id = $1 \
+                     AND id > $2 ORDER BY id",
+                    )
+                    .bind(experiment)
+                    .bind(after)
+                    .fetch_all(&mut **tx)
+                    .await?
+                }
+                None => sqlx::query(
+                    "SELECT id, experiment_id, kind, data FROM events WHERE id > $1 ORDER BY id \
+                     LIMIT 10000",
+                )
+                .bind(after)
+                .fetch_all(&mut **tx)
+                .await?,
+            };
         rows.iter()
             .map(|row| {
                 Ok(EventRow {

@@ -115,10 +115,16 @@ pub struct Process {
 }
 
 impl Process {
+    /// Start any command, its stderr collected.
+    pub fn spawn_command(command: &mut Command) -> Process {
+        Process::spawn(command)
+    }
+
     fn spawn(command: &mut Command) -> Process {
         let mut child = command
             .stdout(Stdio::null())
             .stderr(Stdio::piped())
+            .stdin(Stdio::null())
             .spawn()
             .expect("start the abs binary");
         let stderr = child.stderr.take().unwrap();

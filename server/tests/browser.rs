@@ -1,0 +1,164 @@
+//! Browser tests: the coordinator's pages in real headless Chromium (Debian's `chromium` and
+//! `chromium-driver`), driven over WebDriver. Screenshots of each page are kept under
+//! `target/tmp/screenshots/`.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+use base64::Engine as _;
+use common::*;
+use serde_json::{Value, json};
+
+const CHROMIUM: &str = "/usr/bin/chromium";
+const CHROMEDRIVER: &str = "/usr/bin/chromedriver";
+
+/// A WebDriver session on a chromedriver process of its own.
+struct Browser {
+    _driver: Process,
+    base: String,
+    session: String,
+    _profile: tempdir::Dir,
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+impl Browser {
+    /// A headless Chromium, or `None` where it is not installed (outside CI only).
+    fn start() -> Option<Browser> {
+        if !std::path::Path::new(CHROMEDRIVER).exists() || !std::path::Path::new(CHROMIUM).exists()
+        {
+            assert!(
+                std::env::var("CI").as_deref() != Ok("true"),
+                "CI must install chromium and chromium-driver (see .ci/run)"
+            );
+            eprintln!("skipping: no {CHROMIUM} / {CHROMEDRIVER}");
+            return None;
+        }
+        let port = free_port();
+        let driver = Process::spawn_command(
+            Command::new(CHROMEDRIVER).arg(format!("--port={port}")).stdout(Stdio::null()),
+        );
+        let base = format!("http://127.0.0.1:{port}");
+        wait_for(Duration::from_secs(20), "chromedriver", || {
+            agent()
+                .get(&format!("{base}/status"))
+                .call()
+                .ok()
+                .filter(|r| r.status() == 200)
+                .map(|_| ())
+        });
+        let profile = tempdir::Dir::new("chromium");
+        let capabilities = json!({"capabilities": {"alwaysMatch": {
+            "browserName": "chrome",
+            "goog:chromeOptions": {"binary": CHROMIUM, "args": [
+                "--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+                "--disable-quic", "--no-first-run", "--disable-background-networking",
+                "--disable-component-update", "--disable-sync", "--window-size=1280,900",
+                format!("--user-data-dir={}", profile.0.display()),
+            ]}
+        }}});
+        let created = post_json(&format!("{base}/session"), &capabilities);
+        assert_eq!(created.status, 200, "new session: {}", String::from_utf8_lossy(&created.body));
+        let session = created.json()["value"]["sessionId"].as_str().unwrap().to_owned();
+        Some(Browser { _driver: driver, base, session, _profile: profile })
+    }
+
+    fn command(&self, path: &str, body: &Value) -> Value {
+        let answer = post_json(&format!("{}/session/{}/{path}", self.base, self.session), body);
+        assert_eq!(answer.status, 200, "{path}: {}", String::from_utf8_lossy(&answer.body));
+        answer.json()["value"].clone()
+    }
+
+    fn open(&self, url: &str) {
+        self.command("url", &json!({"url": url}));
+    }
+
+    fn script(&self, script: &str) -> Value {
+        self.command("execute/sync", &json!({"script": script, "args": []}))
+    }
+
+    fn text(&self, selector: &str) -> Option<String> {
+        let value = self.script(&format!(
+            "const e = document.querySelector({}); return e ? e.textContent : null;",
+            json!(selector)
+        ));
+        value.as_str().map(str::to_owned)
+    }
+
+    /// Save a screenshot as a test artifact; returns its path.
+    fn screenshot(&self, name: &str) -> std::path::PathBuf {
+        let answer = get(&format!("{}/session/{}/screenshot", self.base, self.session));
+        let png = base64::engine::general_purpose::STANDARD
+            .decode(answer.json()["value"].as_str().unwrap())
+            .unwrap();
+        assert_eq!(&png[1..4], b"PNG");
+        let directory = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("screenshots");
+        std::fs::create_dir_all(&directory).unwrap();
+        let path = directory.join(format!("{name}.png"));
+        std::fs::write(&path, png).unwrap();
+        path
+    }
+}
+
+impl Drop for Browser {
+    fn drop(&mut self) {
+        let _ = agent().delete(&format!("{}/session/{}", self.base, self.session)).call();
+    }
+}
+
+#[test]
+fn the_overview_shows_progress_as_it_happens_without_a_reload() {
+    let _serial = serial();
+    let Some(browser) = Browser::start() else { return };
+    let database = Database::sqlite();
+    let coordinator = Coordinator::start(&database, &Settings::default());
+    let climb = upload_bundled(&coordinator, "climb");
+    browser.open(&coordinator.url("/"));
+    wait_for(Duration::from_secs(20), "the live stream", || {
+        (browser.text("#live").as_deref() == Some("live")).then_some(())
+    });
+    assert!(browser.text("#experiments .empty").unwrap().contains("No experiments yet"));
+    browser.screenshot("overview-empty");
+    // Mark this page; a reload would lose the mark.
+    browser.script("window.absMark = 'still here';");
+
+    let launched = post_json(
+        &coordinator.url("/api/v1/experiments"),
+        &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "name": "live-climb",
+                "config": {"irl_iterations": 4, "dqn_episodes": 20, "monte_carlo_episodes": 2, "hidden": [32, 32]},
+                "evaluation": {"cases": 1}}),
+    );
+    let id = launched.json()["id"].as_str().unwrap().to_owned();
+    let row = format!("#experiment-{id}");
+    // The row appears from the `created` event, before any worker runs.
+    wait_for(Duration::from_secs(20), "the new row", || {
+        browser
+            .text(&format!("{row} [data-field=name]"))
+            .filter(|name| name == "live-climb")
+            .map(|_| ())
+    });
+    assert_eq!(browser.text(&format!("{row} [data-field=status]")).as_deref(), Some("pending"));
+    let _worker = coordinator.worker("browser-worker");
+    let mut seen = std::collections::BTreeSet::new();
+    wait_for(Duration::from_secs(120), "the experiment to finish on the page", || {
+        if let Some(iteration) = browser.text(&format!("{row} [data-field=iteration]")) {
+            seen.insert(iteration);
+        }
+        (browser.text(&format!("{row} [data-field=status]")).as_deref() == Some("succeeded"))
+            .then_some(())
+    });
+    assert!(seen.contains("4 / 4"), "the iteration count reached the end: {seen:?}");
+    assert!(seen.len() >= 2, "the page showed progress along the way: {seen:?}");
+    let t = browser.text(&format!("{row} [data-field=t]")).unwrap();
+    let stored = get(&coordinator.url(&format!("/api/v1/experiments/{id}"))).json();
+    let last_t = stored["iterations"].as_array().unwrap().last().unwrap()["t"].as_f64().unwrap();
+    assert_eq!(t, format!("{last_t:.3}"), "the page shows the stored t");
+    assert_eq!(browser.script("return window.absMark;"), json!("still here"), "no reload");
+    browser.screenshot("overview-live");
+}
