@@ -875,10 +875,7 @@ pub(crate) async fn all_events(
     headers: HeaderMap,
 ) -> ApiResult<Sse<impl Stream<Item = Result<SseEvent, Infallible>>>> {
     // Without Last-Event-ID the stream starts now; with it, it replays what was missed.
-    let after = match last_event_id(&headers) {
-        Some(after) => after,
-        None => i64::MAX,
-    };
+    let after = last_event_id(&headers).unwrap_or(i64::MAX);
     event_stream(&state, None, after).await
 }
 
