@@ -271,6 +271,14 @@ impl Engine {
         }
     }
 
+    /// Commit a transition, then tell the world: its events go out and waiting claims wake.
+    async fn commit(&self, tx: Tx, pending: Vec<Event>) -> Result<()> {
+        tx.commit().await?;
+        self.publish(pending);
+        self.job_ready.notify_waiters();
+        Ok(())
+    }
+
     /// After a restart: give leased jobs a fresh lease so live workers can reconnect, and
     /// advance any unfinished experiment that has nothing queued.
     pub async fn recover(&self) -> Result<()> {
@@ -281,9 +289,7 @@ impl Engine {
         for id in q::unfinished_experiments(&mut tx).await? {
             self.advance(&mut tx, &mut pending, id).await?;
         }
-        tx.commit().await?;
-        self.publish(pending);
-        self.job_ready.notify_waiters();
+        self.commit(tx, pending).await?;
         Ok(())
     }
 
@@ -304,9 +310,7 @@ impl Engine {
         let mut tx = self.store.begin().await.map_err(Refusal::Internal)?;
         let mut pending = Vec::new();
         let id = self.launch_in(&mut tx, &mut pending, &launch, None).await?;
-        tx.commit().await.map_err(|e| Refusal::Internal(e.into()))?;
-        self.publish(pending);
-        self.job_ready.notify_waiters();
+        self.commit(tx, pending).await?;
         Ok(id)
     }
 
@@ -418,9 +422,7 @@ impl Engine {
             let job = self.queue(&mut tx, None, Some(group), &spec).await?;
             q::set_evaluation_job(&mut tx, evaluation, job).await?;
         }
-        tx.commit().await.map_err(|e| Refusal::Internal(e.into()))?;
-        self.publish(pending);
-        self.job_ready.notify_waiters();
+        self.commit(tx, pending).await?;
         Ok((group, ids))
     }
 
@@ -845,9 +847,7 @@ impl Engine {
         if let Some(experiment) = row.experiment_id {
             self.advance_with(&mut tx, &mut pending, experiment, fresh).await?;
         }
-        tx.commit().await.map_err(anyhow::Error::from)?;
-        self.publish(pending);
-        self.job_ready.notify_waiters();
+        self.commit(tx, pending).await?;
         self.counters.completions.fetch_add(1, Ordering::Relaxed);
         self.counters
             .completion_micros
@@ -972,9 +972,7 @@ impl Engine {
         }
         let mut pending = Vec::new();
         self.retry_or_fail(&mut tx, &mut pending, &row, error, retryable).await?;
-        tx.commit().await.map_err(anyhow::Error::from)?;
-        self.publish(pending);
-        self.job_ready.notify_waiters();
+        self.commit(tx, pending).await?;
         self.counters.failures.fetch_add(1, Ordering::Relaxed);
         Ok(())
     }
