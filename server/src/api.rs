@@ -79,6 +79,14 @@ impl Problem {
     fn not_found(detail: impl Into<String>) -> Problem {
         Problem::new(StatusCode::NOT_FOUND, "not found", detail)
     }
+    /// A 500 for the pages.
+    pub fn internal_error(error: impl std::fmt::Display) -> Problem {
+        Problem::internal(error)
+    }
+    /// A 404 for a page's id.
+    pub fn not_found_page(id: &str) -> Problem {
+        Problem::not_found(format!("no comparison {id:?}"))
+    }
     fn internal(error: impl std::fmt::Display) -> Problem {
         tracing::error!("request failed: {error}");
         Problem::new(StatusCode::INTERNAL_SERVER_ERROR, "internal error", error.to_string())
@@ -246,6 +254,8 @@ pub fn router(state: AppState) -> Router {
     Router::new()
         .route("/", get(crate::web::overview))
         .route("/assets/{name}", get(crate::web::asset))
+        .route("/launch", get(crate::web::launch))
+        .route("/comparisons/{id}", get(crate::web::comparison))
         .nest("/api/v1", api)
         .route("/healthz", get(|| async { Json(json!({"status": "ok"})) }))
         .route("/readyz", get(readyz))

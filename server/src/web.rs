@@ -6,11 +6,17 @@ use axum::extract::{Path, State};
 use axum::http::{StatusCode, header};
 use axum::response::{Html, IntoResponse, Response};
 
-use crate::api::{AppState, Problem, latest_experiments, workers_json};
+use abs_core::Task;
+use abs_core::experiment::ExperimentConfig;
+
+use crate::api::{AppState, Problem, comparison_json, latest_experiments, workers_json};
+use crate::store::parse_id;
 
 /// The assets: name, content type, bytes.
 const ASSETS: &[(&str, &str, &str)] = &[
     ("overview.js", "text/javascript; charset=utf-8", include_str!("../../web/overview.js")),
+    ("launch.js", "text/javascript; charset=utf-8", include_str!("../../web/launch.js")),
+    ("comparison.js", "text/javascript; charset=utf-8", include_str!("../../web/comparison.js")),
     ("style.css", "text/css; charset=utf-8", include_str!("../../web/style.css")),
 ];
 
@@ -82,7 +88,7 @@ pub async fn overview(State(state): State<AppState>) -> Result<Response, Problem
         "<!doctype html><html lang=\"en\"><head><meta charset=\"utf-8\">\
          <meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">\
          <title>ABS experiments</title><link rel=\"stylesheet\" href=\"/assets/style.css\">\
-         <script type=\"module\" src=\"/assets/overview.js\"></script></head><body>\
+         <script type=\"module\" src=\"/assets/overview.js\"></script></head><body>{NAV}\
          <h1>ABS experiments <span id=\"live\">connecting…</span></h1>\
          <table id=\"experiments\"><thead><tr><th>id</th><th>name</th><th>method</th><th>task</th>\
          <th>status</th><th>iteration</th><th>t</th></tr></thead><tbody>{rows}</tbody></table>\
@@ -93,4 +99,124 @@ pub async fn overview(State(state): State<AppState>) -> Result<Response, Problem
          <a href=\"/api/v1/workers\">workers</a> · <a href=\"/metrics\">metrics</a></p></body></html>"
     );
     Ok(Html(page).into_response())
+}
+
+/// The links at the top of every page.
+const NAV: &str =
+    "<nav><a href=\"/\">Overview</a><a href=\"/launch\">Launch a comparison</a></nav>";
+
+fn shell(title: &str, script: &str, body: &str) -> Response {
+    Html(format!(
+        "<!doctype html><html lang=\"en\"><head><meta charset=\"utf-8\">\
+         <meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">\
+         <title>{title}</title><link rel=\"stylesheet\" href=\"/assets/style.css\">\
+         <script type=\"module\" src=\"/assets/{script}\"></script></head><body>{NAV}{body}</body></html>",
+        title = escape(title),
+    ))
+    .into_response()
+}
+
+/// `GET /launch`: the comparison form, with the demonstrations per role and the paper's
+/// defaults it resolves to.
+pub async fn launch(State(state): State<AppState>) -> Result<Response, Problem> {
+    let sets = state.engine.store().list_demonstrations(0, 500).await?;
+    let mut roles = String::new();
+    for task in [Task::Combined, Task::FixedAltitude, Task::Climb, Task::Descend] {
+        let of_task: Vec<_> = sets.iter().filter(|d| d.task == task.name()).collect();
+        let mut options = String::new();
+        for (index, set) in of_task.iter().enumerate() {
+            // The newest set of each task is chosen to begin with.
+            let chosen = if index + 1 == of_task.len() { " selected" } else { "" };
+            options.push_str(&format!(
+                "<option value=\"{id}\"{chosen}>{id}: {name} ({episodes} episodes)</option>",
+                id = escape(&set.id),
+                name = escape(&set.name),
+                episodes = set.episodes,
+            ));
+        }
+        let role = if task == Task::Combined { "composite IRL and BC" } else { "ABS sub-task" };
+        roles.push_str(&format!(
+            "<label>{task} — {role}<br><select multiple name=\"{task}\" id=\"demos-{task}\">{options}</select></label>",
+            task = task.name(),
+        ));
+    }
+    let combined =
+        serde_json::to_string_pretty(&ExperimentConfig::default().resolve(Task::Combined))
+            .map_err(Problem::internal_error)?;
+    let primitive = serde_json::to_string_pretty(&ExperimentConfig::default().resolve(Task::Climb))
+        .map_err(Problem::internal_error)?;
+    let body = format!(
+        "<h1>Launch a comparison</h1>\
+         <p>ABS (sub-task demonstrations, fused) against composite IRL (combined demonstrations), \
+         as in the paper; optionally BC and IRL on each primitive task. Empty fields take the \
+         defaults below.</p>\
+         <div id=\"errors\" role=\"alert\" tabindex=\"-1\" hidden></div>\
+         <form id=\"launch\" class=\"launch\">\
+         <fieldset><legend>Demonstrations</legend>{roles}</fieldset>\
+         <fieldset><legend>Runs</legend>\
+         <label>Name <input name=\"name\" value=\"comparison\"></label>\
+         <label>Seeds <input name=\"seeds\" value=\"1\" size=\"10\"></label>\
+         <label><input type=\"checkbox\" name=\"fusion\" value=\"mean\" checked> mean fusion</label>\
+         <label><input type=\"checkbox\" name=\"fusion\" value=\"block\" checked> block fusion</label>\
+         <label><input type=\"checkbox\" name=\"bc\"> BC baseline</label>\
+         <label><input type=\"checkbox\" name=\"primitive_irl\"> IRL on each primitive task</label></fieldset>\
+         <fieldset><legend>Settings</legend>\
+         <label>IRL iterations <input name=\"irl_iterations\" placeholder=\"50\" size=\"5\"></label>\
+         <label>DQN episodes <input name=\"dqn_episodes\" placeholder=\"100\" size=\"5\"></label>\
+         <label>Hidden layers <input name=\"hidden\" placeholder=\"300, 300\" size=\"8\"></label>\
+         <label>Candidates <input name=\"candidates\" placeholder=\"1\" size=\"3\"></label>\
+         <label>Rollouts per μ <input name=\"monte_carlo_episodes\" placeholder=\"10\" size=\"3\"></label>\
+         <label>Test cases <input name=\"cases\" value=\"5\" size=\"3\"></label>\
+         <label>API token <input type=\"password\" name=\"token\" autocomplete=\"off\" placeholder=\"if ABS_API_TOKEN is set\"></label>\
+         </fieldset><button type=\"submit\">Launch</button></form>\
+         <h2>Defaults (SPEC §7–8)</h2><p>Combined task:</p><pre class=\"defaults\">{combined}</pre>\
+         <p>Primitive tasks (climb shown):</p><pre class=\"defaults\">{primitive}</pre>",
+        combined = escape(&combined),
+        primitive = escape(&primitive),
+    );
+    Ok(shell("Launch a comparison", "launch.js", &body))
+}
+
+/// `GET /comparisons/{id}`: its experiments' progress and Tables II and III, kept live.
+pub async fn comparison(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, Problem> {
+    let key = parse_id(&id).ok_or_else(|| Problem::not_found_page(&id))?;
+    let comparison = comparison_json(&state.engine, key).await?;
+    let mut rows = String::new();
+    let mut ids = Vec::new();
+    for e in comparison["experiments"].as_array().into_iter().flatten() {
+        let text = |key: &str| escape(e[key].as_str().unwrap_or(""));
+        let progress = &e["progress"];
+        let t = progress["t"].as_f64().map_or("–".to_owned(), |t| format!("{t:.3}"));
+        ids.push(text("id"));
+        rows.push_str(&format!(
+            "<tr id=\"experiment-{id}\"><td><a href=\"/api/v1/experiments/{id}\">{id}</a></td>\
+             <td>{role}</td><td>{task}</td><td>{seed}</td><td data-field=\"status\" class=\"{status}\">{status}</td>\
+             <td data-field=\"iteration\">{i} / {n}</td><td data-field=\"t\">{t}</td></tr>",
+            id = text("id"),
+            role = text("role"),
+            task = text("task"),
+            seed = e["seed"],
+            status = text("status"),
+            i = progress["iteration"],
+            n = progress["iterations"],
+        ));
+    }
+    let body = format!(
+        "<div id=\"comparison\" data-id=\"{key}\" data-experiments=\"{ids}\">\
+         <h1>{name} <span id=\"live\">connecting…</span></h1>\
+         <p>Status: <strong id=\"comparison-status\">{status}</strong></p>\
+         <table id=\"members\"><thead><tr><th>experiment</th><th>role</th><th>task</th><th>seed</th>\
+         <th>status</th><th>iteration</th><th>t</th></tr></thead><tbody>{rows}</tbody></table>\
+         <h2>Table II: primitive tasks</h2><div id=\"table2\"></div>\
+         <h2>Table III: the combined task</h2><div id=\"table3\"></div>\
+         <p>* differs from the demonstrator (Welch's t-test, p &lt; {alpha}).</p></div>",
+        ids = ids.join(","),
+        name = escape(comparison["name"].as_str().unwrap_or("")),
+        status = escape(comparison["status"].as_str().unwrap_or("")),
+        alpha = comparison["alpha"],
+    );
+    Ok(shell(&format!("Comparison {key}"), "comparison.js", &body))
 }

@@ -91,6 +91,31 @@ impl Browser {
         value.as_str().map(str::to_owned)
     }
 
+    /// The WebDriver id of the element `selector` finds.
+    fn find(&self, selector: &str) -> String {
+        let value = self.command("element", &json!({"using": "css selector", "value": selector}));
+        value.as_object().unwrap().values().next().unwrap().as_str().unwrap().to_owned()
+    }
+
+    fn click(&self, selector: &str) {
+        let element = self.find(selector);
+        self.command(&format!("element/{element}/click"), &json!({}));
+    }
+
+    /// Clear a field and type `text` into it, as a user would.
+    fn type_into(&self, selector: &str, text: &str) {
+        let element = self.find(selector);
+        self.command(&format!("element/{element}/clear"), &json!({}));
+        if !text.is_empty() {
+            self.command(&format!("element/{element}/value"), &json!({"text": text}));
+        }
+    }
+
+    fn current_url(&self) -> String {
+        let answer = get(&format!("{}/session/{}/url", self.base, self.session));
+        answer.json()["value"].as_str().unwrap().to_owned()
+    }
+
     /// Save a screenshot as a test artifact; returns its path.
     fn screenshot(&self, name: &str) -> std::path::PathBuf {
         let answer = get(&format!("{}/session/{}/screenshot", self.base, self.session));
@@ -161,4 +186,72 @@ fn the_overview_shows_progress_as_it_happens_without_a_reload() {
     assert_eq!(t, format!("{last_t:.3}"), "the page shows the stored t");
     assert_eq!(browser.script("return window.absMark;"), json!("still here"), "no reload");
     browser.screenshot("overview-live");
+}
+
+#[test]
+fn a_comparison_launched_from_the_form_shows_progress_and_its_tables() {
+    let _serial = serial();
+    let Some(browser) = Browser::start() else { return };
+    let database = Database::sqlite();
+    let coordinator = Coordinator::start(&database, &Settings::default());
+    for task in ["fixed-altitude", "climb", "descend", "combined"] {
+        upload_bundled(&coordinator, task);
+    }
+    browser.open(&coordinator.url("/launch"));
+    assert!(
+        browser.text("pre.defaults").unwrap().contains("\"irl_iterations\": 50"),
+        "the defaults are shown"
+    );
+    browser.screenshot("launch");
+    // A mistake first: no seeds. The API's problem is shown on the page, nothing is launched.
+    browser.type_into("input[name=seeds]", "");
+    browser.click("#launch button");
+    let error = wait_for(Duration::from_secs(20), "the inline error", || {
+        browser.text("#errors").filter(|text| !text.is_empty())
+    });
+    assert!(error.contains("seeds"), "{error}");
+    browser.screenshot("launch-error");
+    assert_eq!(
+        get(&coordinator.url("/api/v1/experiments")).json()["items"].as_array().unwrap().len(),
+        0
+    );
+
+    browser.type_into("input[name=seeds]", "4");
+    browser.type_into("input[name=irl_iterations]", "3");
+    browser.type_into("input[name=dqn_episodes]", "3");
+    browser.type_into("input[name=hidden]", "16, 16");
+    browser.type_into("input[name=monte_carlo_episodes]", "2");
+    browser.type_into("input[name=cases]", "1");
+    browser.click("input[name=bc]");
+    browser.click("#launch button");
+    let url = wait_for(Duration::from_secs(20), "the comparison page", || {
+        Some(browser.current_url()).filter(|url| url.contains("/comparisons/"))
+    });
+    wait_for(Duration::from_secs(20), "the live stream", || {
+        (browser.text("#live").as_deref() == Some("live")).then_some(())
+    });
+    browser.script("window.absMark = 'still here';");
+    let statuses = browser.script("return Array.from(document.querySelectorAll('#members [data-field=status]')).map(e => e.textContent);");
+    assert_eq!(
+        statuses,
+        json!(["pending", "pending", "pending", "pending"]),
+        "nothing runs before a worker comes"
+    );
+    let _worker = coordinator.worker("form-worker");
+    let rows = wait_for(Duration::from_secs(180), "Table III on the page", || {
+        let rows = browser.script("return Array.from(document.querySelectorAll('#table3 tbody tr')).map(r => r.cells[1].textContent);");
+        (rows.as_array().unwrap().len() == 5).then_some(rows)
+    });
+    for agent in ["demonstrator", "composite IRL", "ABS (mean fusion)", "ABS (block fusion)", "BC"]
+    {
+        assert!(rows.as_array().unwrap().iter().any(|r| r == agent), "{agent} in {rows}");
+    }
+    wait_for(Duration::from_secs(60), "the comparison to succeed on the page", || {
+        (browser.text("#comparison-status").as_deref() == Some("succeeded")).then_some(())
+    });
+    let statuses = browser.script("return Array.from(document.querySelectorAll('#members [data-field=status]')).map(e => e.textContent);");
+    assert_eq!(statuses, json!(["succeeded", "succeeded", "succeeded", "succeeded"]));
+    assert_eq!(browser.script("return window.absMark;"), json!("still here"), "no reload");
+    assert_eq!(browser.current_url(), url);
+    browser.screenshot("comparison");
 }

@@ -1,0 +1,96 @@
+// A comparison's page: its experiments' progress from /api/v1/events, and Tables II and III
+// fetched again from the API whenever one of them finishes.
+
+const root = document.querySelector("#comparison");
+const id = root.dataset.id;
+const members = new Set(root.dataset.experiments.split(",").filter((s) => s !== ""));
+const live = document.querySelector("#live");
+
+function cell(experiment, field) {
+  return document.querySelector(`#experiment-${experiment} [data-field="${field}"]`);
+}
+
+function fmt(value) {
+  return `${value.mean.toFixed(1)} ± ${value.std.toFixed(1)}`;
+}
+
+function label(row) {
+  if (row.agent === "abs") return `ABS (${row.fusion} fusion)`;
+  if (row.agent === "irl") return row.task === "combined" ? "composite IRL" : "IRL";
+  if (row.agent === "bc") return "BC";
+  return row.agent;
+}
+
+function renderTable(target, rows) {
+  target.replaceChildren();
+  if (!rows.length) {
+    const p = document.createElement("p");
+    p.textContent = "Waiting for evaluations…";
+    target.append(p);
+    return;
+  }
+  const table = document.createElement("table");
+  table.innerHTML = "<thead><tr><th>task</th><th>agent</th><th>distance error (px)</th><th>radius error (px²)</th><th>all in view</th></tr></thead>";
+  const body = document.createElement("tbody");
+  for (const row of rows) {
+    const tr = document.createElement("tr");
+    const values = [
+      row.task, label(row),
+      fmt(row.distance_error) + (row.significant_distance ? " *" : ""),
+      fmt(row.radius_error) + (row.significant_radius ? " *" : ""),
+      `${(row.in_view_rate * 100).toFixed(1)}%`,
+    ];
+    for (const value of values) {
+      const td = document.createElement("td");
+      td.textContent = value;
+      tr.append(td);
+    }
+    body.append(tr);
+  }
+  table.append(body);
+  target.append(table);
+}
+
+async function refreshTables() {
+  const response = await fetch(`/api/v1/comparisons/${id}`);
+  if (!response.ok) return;
+  const comparison = await response.json();
+  document.querySelector("#comparison-status").textContent = comparison.status;
+  renderTable(document.querySelector("#table2"), comparison.table2);
+  renderTable(document.querySelector("#table3"), comparison.table3);
+}
+
+function apply(event) {
+  const message = JSON.parse(event.data);
+  const data = message.data ?? {};
+  if (message.kind === "evaluated" && data.comparison === Number(id)) {
+    refreshTables();
+    return;
+  }
+  const experiment = message.experiment;
+  if (!experiment || !members.has(experiment)) return;
+  switch (message.kind) {
+    case "running":
+    case "failed":
+    case "cancelled":
+      cell(experiment, "status").textContent = message.kind;
+      cell(experiment, "status").className = message.kind;
+      break;
+    case "succeeded":
+      cell(experiment, "status").textContent = "succeeded";
+      cell(experiment, "status").className = "succeeded";
+      refreshTables();
+      break;
+    case "iteration":
+      cell(experiment, "iteration").textContent = `${data.index} / ${data.iterations}`;
+      cell(experiment, "t").textContent = Number(data.t).toFixed(3);
+      break;
+  }
+}
+
+const source = new EventSource("/api/v1/events");
+for (const kind of ["running", "iteration", "evaluated", "succeeded", "failed", "cancelled"]) {
+  source.addEventListener(kind, apply);
+}
+source.addEventListener("open", () => { live.textContent = "live"; live.className = "on"; refreshTables(); });
+source.addEventListener("error", () => { live.textContent = "reconnecting…"; live.className = "off"; });
