@@ -25,7 +25,7 @@ function rowFor(id, data) {
     td.dataset.field = name;
     if (name === "id") {
       const link = document.createElement("a");
-      link.href = `/api/v1/experiments/${id}`;
+      link.href = `/experiments/${id}`;
       link.textContent = value;
       td.append(link);
     } else {

@@ -85,7 +85,7 @@ impl Problem {
     }
     /// A 404 for a page's id.
     pub fn not_found_page(id: &str) -> Problem {
-        Problem::not_found(format!("no comparison {id:?}"))
+        Problem::not_found(format!("nothing called {id:?} here"))
     }
     fn internal(error: impl std::fmt::Display) -> Problem {
         tracing::error!("request failed: {error}");
@@ -256,6 +256,8 @@ pub fn router(state: AppState) -> Router {
         .route("/assets/{name}", get(crate::web::asset))
         .route("/launch", get(crate::web::launch))
         .route("/comparisons/{id}", get(crate::web::comparison))
+        .route("/experiments/{id}", get(crate::web::experiment))
+        .route("/experiments/{id}/charts/{name}", get(crate::web::chart))
         .nest("/api/v1", api)
         .route("/healthz", get(|| async { Json(json!({"status": "ok"})) }))
         .route("/readyz", get(readyz))

@@ -8,15 +8,20 @@ use axum::response::{Html, IntoResponse, Response};
 
 use abs_core::Task;
 use abs_core::experiment::ExperimentConfig;
+use serde_json::Value;
 
-use crate::api::{AppState, Problem, comparison_json, latest_experiments, workers_json};
+use crate::api::{
+    AppState, Problem, comparison_json, experiment_json, latest_experiments, workers_json,
+};
 use crate::store::parse_id;
+use crate::svg;
 
 /// The assets: name, content type, bytes.
 const ASSETS: &[(&str, &str, &str)] = &[
     ("overview.js", "text/javascript; charset=utf-8", include_str!("../../web/overview.js")),
     ("launch.js", "text/javascript; charset=utf-8", include_str!("../../web/launch.js")),
     ("comparison.js", "text/javascript; charset=utf-8", include_str!("../../web/comparison.js")),
+    ("experiment.js", "text/javascript; charset=utf-8", include_str!("../../web/experiment.js")),
     ("style.css", "text/css; charset=utf-8", include_str!("../../web/style.css")),
 ];
 
@@ -49,7 +54,7 @@ pub async fn overview(State(state): State<AppState>) -> Result<Response, Problem
         let progress = &e["progress"];
         let t = progress["t"].as_f64().map_or("–".to_owned(), |t| format!("{t:.3}"));
         rows.push_str(&format!(
-            "<tr id=\"experiment-{id}\"><td data-field=\"id\"><a href=\"/api/v1/experiments/{id}\">{id}</a></td>\
+            "<tr id=\"experiment-{id}\"><td data-field=\"id\"><a href=\"/experiments/{id}\">{id}</a></td>\
              <td data-field=\"name\">{name}</td><td data-field=\"method\">{method}</td>\
              <td data-field=\"task\">{task}</td><td data-field=\"status\" class=\"{status}\">{status}</td>\
              <td data-field=\"iteration\">{i} / {n}</td><td data-field=\"t\">{t}</td></tr>\n",
@@ -192,7 +197,7 @@ pub async fn comparison(
         let t = progress["t"].as_f64().map_or("–".to_owned(), |t| format!("{t:.3}"));
         ids.push(text("id"));
         rows.push_str(&format!(
-            "<tr id=\"experiment-{id}\"><td><a href=\"/api/v1/experiments/{id}\">{id}</a></td>\
+            "<tr id=\"experiment-{id}\"><td><a href=\"/experiments/{id}\">{id}</a></td>\
              <td>{role}</td><td>{task}</td><td>{seed}</td><td data-field=\"status\" class=\"{status}\">{status}</td>\
              <td data-field=\"iteration\">{i} / {n}</td><td data-field=\"t\">{t}</td></tr>",
             id = text("id"),
@@ -219,4 +224,162 @@ pub async fn comparison(
         alpha = comparison["alpha"],
     );
     Ok(shell(&format!("Comparison {key}"), "comparison.js", &body))
+}
+
+/// `GET /experiments/{id}`: live iterations, charts, status, cancel, the policy and its
+/// evaluation.
+pub async fn experiment(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, Problem> {
+    let key = parse_id(&id).ok_or_else(|| Problem::not_found_page(&id))?;
+    let e = experiment_json(&state.engine, key, true).await?;
+    let text = |key: &str| escape(e[key].as_str().unwrap_or(""));
+    let mut rows = String::new();
+    for it in e["iterations"].as_array().into_iter().flatten() {
+        let returns: Vec<f64> = it["dqn"]["returns"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter_map(Value::as_f64)
+            .collect();
+        let mean = if returns.is_empty() {
+            0.0
+        } else {
+            returns.iter().sum::<f64>() / returns.len() as f64
+        };
+        rows.push_str(&format!(
+            "<tr id=\"iteration-{i}\"><td>{i}</td><td>{t:.4}</td><td>{s:.2}</td><td>{mean:.3}</td></tr>",
+            i = it["index"],
+            t = it["t"].as_f64().unwrap_or(f64::NAN),
+            s = it["seconds"].as_f64().unwrap_or(0.0),
+        ));
+    }
+    if rows.is_empty() {
+        rows.push_str("<tr class=\"empty\"><td colspan=\"4\">No iteration recorded yet.</td></tr>");
+    }
+    let policy = match e["policy"]["url"].as_str() {
+        Some(url) => format!(
+            "<a id=\"policy\" href=\"{}\">policy of iteration {} (safetensors)</a>",
+            escape(url),
+            e["policy"]["iteration"]
+        ),
+        None => "<a id=\"policy\" hidden>policy</a>".to_owned(),
+    };
+    let evaluation = match e["evaluation"]["summary"].as_object() {
+        Some(summary) => format!(
+            "distance error {:.1} ± {:.1} px, radius error {:.1} ± {:.1} px², all UGVs in view {:.1}% of steps",
+            summary["distance_error"]["mean"].as_f64().unwrap_or(0.0),
+            summary["distance_error"]["std"].as_f64().unwrap_or(0.0),
+            summary["radius_error"]["mean"].as_f64().unwrap_or(0.0),
+            summary["radius_error"]["std"].as_f64().unwrap_or(0.0),
+            summary["in_view_rate"].as_f64().unwrap_or(0.0) * 100.0,
+        ),
+        None => "not evaluated yet".to_owned(),
+    };
+    let charts = ["t", "returns", "seconds", "trajectory"]
+        .iter()
+        .map(|chart| {
+            format!(
+                "<img class=\"chart\" id=\"chart-{chart}\" alt=\"{chart} chart\" \
+                 src=\"/experiments/{key}/charts/{chart}.svg\" data-src=\"/experiments/{key}/charts/{chart}.svg\">"
+            )
+        })
+        .collect::<String>();
+    let body = format!(
+        "<div id=\"experiment\" data-id=\"{key}\"><h1>{name} <span id=\"live\">connecting…</span></h1>\
+         <p>{method} on {task}, seed {seed}. Status: <strong id=\"status\" class=\"{status}\">{status}</strong> \
+         <span id=\"reason\">{reason}</span></p>\
+         <p><label>API token <input type=\"password\" id=\"token\" autocomplete=\"off\" placeholder=\"if ABS_API_TOKEN is set\"></label> \
+         <button id=\"cancel\"{disabled}>Cancel</button></p>\
+         <p>{policy}</p><p>Evaluation: <span id=\"evaluation\">{evaluation}</span></p>\
+         <div class=\"charts\">{charts}</div>\
+         <h2>Iterations</h2><table id=\"iterations\"><thead><tr><th>iteration</th><th>t</th><th>seconds</th>\
+         <th>mean DQN return</th></tr></thead><tbody>{rows}</tbody></table></div>",
+        name = text("name"),
+        method = text("method"),
+        task = text("task"),
+        seed = e["seed"],
+        status = text("status"),
+        reason = text("reason"),
+        disabled = if matches!(e["status"].as_str(), Some("pending" | "running")) {
+            ""
+        } else {
+            " disabled"
+        },
+    );
+    Ok(shell(&format!("Experiment {key}"), "experiment.js", &body))
+}
+
+/// `GET /experiments/{id}/charts/{name}.svg`: t per iteration, DQN return per episode,
+/// iteration durations, and the paper's Fig. 5 circles of the first evaluation case.
+pub async fn chart(
+    State(state): State<AppState>,
+    Path((id, name)): Path<(String, String)>,
+) -> Result<Response, Problem> {
+    let key = parse_id(&id).ok_or_else(|| Problem::not_found_page(&id))?;
+    let e = experiment_json(&state.engine, key, true).await?;
+    let iterations: Vec<&Value> = e["iterations"].as_array().into_iter().flatten().collect();
+    let number = |v: &Value| v.as_f64().unwrap_or(0.0);
+    let svg = match name.as_str() {
+        "t.svg" => {
+            let points =
+                iterations.iter().map(|it| (number(&it["index"]), number(&it["t"]))).collect();
+            svg::line_chart("t per IRL iteration", "iteration", "t", &[("t".to_owned(), points)])
+        }
+        "returns.svg" => {
+            let mut points = Vec::new();
+            for it in &iterations {
+                for value in it["dqn"]["returns"].as_array().into_iter().flatten() {
+                    points.push((points.len() as f64, number(value)));
+                }
+            }
+            svg::line_chart(
+                "DQN return per episode",
+                "episode",
+                "return (w · φ)",
+                &[("return".to_owned(), points)],
+            )
+        }
+        "seconds.svg" => {
+            let points = iterations
+                .iter()
+                .map(|it| (number(&it["index"]), number(&it["seconds"])))
+                .collect();
+            svg::line_chart(
+                "Iteration durations",
+                "iteration",
+                "seconds",
+                &[("seconds".to_owned(), points)],
+            )
+        }
+        "trajectory.svg" => {
+            let trajectory = &e["evaluation"]["results"][0]["trajectory"];
+            let circles: Vec<(f64, f64, f64, f64)> = trajectory
+                .as_array()
+                .into_iter()
+                .flatten()
+                .map(|p| {
+                    (
+                        number(&p["ugv_x"]),
+                        number(&p["ugv_y"]),
+                        number(&p["ra_a"]),
+                        number(&p["ra_i"]),
+                    )
+                })
+                .collect();
+            let world = abs_core::sim::WorldConfig::default();
+            let panel =
+                svg::CirclePanel { name: e["name"].as_str().unwrap_or("").to_owned(), circles };
+            svg::circles(
+                "Ideal vs actual circle over time (first test case)",
+                (world.camera.width, world.camera.height),
+                &[panel],
+                10,
+            )
+        }
+        other => return Err(Problem::not_found_page(other)),
+    };
+    Ok(([(header::CONTENT_TYPE, "image/svg+xml"), (header::CACHE_CONTROL, "no-cache")], svg)
+        .into_response())
 }

@@ -255,3 +255,68 @@ fn a_comparison_launched_from_the_form_shows_progress_and_its_tables() {
     assert_eq!(browser.current_url(), url);
     browser.screenshot("comparison");
 }
+
+#[test]
+fn the_experiment_page_follows_its_iterations_and_cancels() {
+    let _serial = serial();
+    let Some(browser) = Browser::start() else { return };
+    let database = Database::sqlite();
+    let coordinator = Coordinator::start(&database, &Settings::default());
+    let climb = upload_bundled(&coordinator, "climb");
+    let launch = |iterations: u64, episodes: u64| {
+        let launched = post_json(
+            &coordinator.url("/api/v1/experiments"),
+            &json!({"method": "irl", "task": "climb", "demonstrations": [climb],
+                    "config": {"irl_iterations": iterations, "dqn_episodes": episodes, "monte_carlo_episodes": 2, "hidden": [32, 32]},
+                    "evaluation": {"cases": 1}}),
+        );
+        launched.json()["id"].as_str().unwrap().to_owned()
+    };
+    let id = launch(3, 10);
+    browser.open(&coordinator.url(&format!("/experiments/{id}")));
+    wait_for(Duration::from_secs(20), "the live stream", || {
+        (browser.text("#live").as_deref() == Some("live")).then_some(())
+    });
+    assert_eq!(browser.text("#status").as_deref(), Some("pending"));
+    browser.script("window.absMark = 'still here';");
+    let worker = coordinator.worker("page-worker");
+    wait_for(Duration::from_secs(120), "the experiment to finish on the page", || {
+        (browser.text("#status").as_deref() == Some("succeeded")).then_some(())
+    });
+    let rows = browser.script("return document.querySelectorAll('#iterations tbody tr').length;");
+    assert_eq!(rows, json!(4), "π⁽⁰⁾ and three iterations, appended live");
+    wait_for(Duration::from_secs(20), "the policy link and evaluation", || {
+        let shown = browser.script("return !document.querySelector('#policy').hidden;");
+        (shown == json!(true)
+            && browser.text("#evaluation").is_some_and(|t| t.contains("distance error")))
+        .then_some(())
+    });
+    let charts = wait_for(Duration::from_secs(20), "the charts", || {
+        let sizes = browser.script("return Array.from(document.querySelectorAll('img.chart')).map(i => i.complete ? i.naturalWidth : 0);");
+        sizes.as_array().unwrap().iter().all(|w| w.as_u64().unwrap_or(0) > 0).then_some(sizes)
+    });
+    assert_eq!(charts.as_array().unwrap().len(), 4);
+    let svg = get(&coordinator.url(&format!("/experiments/{id}/charts/t.svg")));
+    assert_eq!(svg.content_type, "image/svg+xml");
+    assert!(String::from_utf8(svg.body).unwrap().contains("<polyline"));
+    assert_eq!(browser.script("return window.absMark;"), json!("still here"), "no reload");
+    browser.screenshot("experiment");
+    drop(worker);
+
+    // Cancel from the page.
+    let slow = launch(6, 60);
+    let _worker = coordinator.worker("page-worker-2");
+    browser.open(&coordinator.url(&format!("/experiments/{slow}")));
+    wait_for(Duration::from_secs(60), "the slow experiment to run", || {
+        (browser.text("#status").as_deref() == Some("running")).then_some(())
+    });
+    browser.click("#cancel");
+    wait_for(Duration::from_secs(20), "the cancel", || {
+        (browser.text("#status").as_deref() == Some("cancelled")).then_some(())
+    });
+    assert_eq!(
+        get(&coordinator.url(&format!("/api/v1/experiments/{slow}"))).json()["status"],
+        "cancelled"
+    );
+    browser.screenshot("experiment-cancelled");
+}

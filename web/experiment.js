@@ -1,0 +1,80 @@
+// An experiment's page: iterations appended as they are recorded (SSE), the charts redrawn by
+// the server on each one, the status kept current, and the cancel button.
+
+const root = document.querySelector("#experiment");
+const id = root.dataset.id;
+const rows = document.querySelector("#iterations tbody");
+const live = document.querySelector("#live");
+const status = document.querySelector("#status");
+
+function refreshCharts(version) {
+  for (const img of document.querySelectorAll("img.chart")) {
+    img.src = `${img.dataset.src}?v=${version}`;
+  }
+}
+
+function setStatus(text) {
+  status.textContent = text;
+  status.className = text;
+  const cancel = document.querySelector("#cancel");
+  if (cancel && !["pending", "running"].includes(text)) cancel.disabled = true;
+}
+
+async function refreshPolicy() {
+  const response = await fetch(`/api/v1/experiments/${id}`);
+  if (!response.ok) return;
+  const experiment = await response.json();
+  setStatus(experiment.status);
+  document.querySelector("#reason").textContent = experiment.reason ?? "";
+  if (experiment.policy) {
+    const link = document.querySelector("#policy");
+    link.href = experiment.policy.url;
+    link.textContent = `policy of iteration ${experiment.policy.iteration} (safetensors)`;
+    link.hidden = false;
+  }
+  const summary = experiment.evaluation?.summary;
+  if (summary) {
+    document.querySelector("#evaluation").textContent =
+      `distance error ${summary.distance_error.mean.toFixed(1)} ± ${summary.distance_error.std.toFixed(1)} px, ` +
+      `radius error ${summary.radius_error.mean.toFixed(1)} ± ${summary.radius_error.std.toFixed(1)} px², ` +
+      `all UGVs in view ${(summary.in_view_rate * 100).toFixed(1)}% of steps`;
+  }
+}
+
+function addIteration(data) {
+  if (document.getElementById(`iteration-${data.index}`)) return;
+  const empty = rows.querySelector(".empty");
+  if (empty) empty.remove();
+  const tr = document.createElement("tr");
+  tr.id = `iteration-${data.index}`;
+  for (const value of [data.index, Number(data.t).toFixed(4), Number(data.seconds).toFixed(2), Number(data.mean_return).toFixed(3)]) {
+    const td = document.createElement("td");
+    td.textContent = value;
+    tr.append(td);
+  }
+  rows.append(tr);
+}
+
+const source = new EventSource(`/api/v1/experiments/${id}/events`);
+source.addEventListener("iteration", (event) => {
+  addIteration(JSON.parse(event.data).data);
+  refreshCharts(event.lastEventId);
+});
+for (const kind of ["running", "failed", "cancelled"]) {
+  source.addEventListener(kind, () => setStatus(kind));
+}
+for (const kind of ["selected", "evaluated", "succeeded", "failed"]) {
+  source.addEventListener(kind, (event) => { refreshPolicy(); refreshCharts(event.lastEventId); });
+}
+source.addEventListener("open", () => { live.textContent = "live"; live.className = "on"; });
+source.addEventListener("error", () => { live.textContent = "reconnecting…"; live.className = "off"; });
+
+document.querySelector("#cancel")?.addEventListener("click", async () => {
+  const headers = {};
+  const token = document.querySelector("#token").value.trim();
+  if (token) headers.Authorization = `Bearer ${token}`;
+  const response = await fetch(`/api/v1/experiments/${id}/cancel`, { method: "POST", headers });
+  const answer = await response.json();
+  if (response.ok) setStatus(answer.status);
+  else document.querySelector("#reason").textContent = `${answer.title}: ${answer.detail}`;
+});
