@@ -22,6 +22,12 @@ const ASSETS: &[(&str, &str, &str)] = &[
     ("launch.js", "text/javascript; charset=utf-8", include_str!("../../web/launch.js")),
     ("comparison.js", "text/javascript; charset=utf-8", include_str!("../../web/comparison.js")),
     ("experiment.js", "text/javascript; charset=utf-8", include_str!("../../web/experiment.js")),
+    (
+        "demonstrations.js",
+        "text/javascript; charset=utf-8",
+        include_str!("../../web/demonstrations.js"),
+    ),
+    ("replay.js", "text/javascript; charset=utf-8", include_str!("../../web/replay.js")),
     ("style.css", "text/css; charset=utf-8", include_str!("../../web/style.css")),
 ];
 
@@ -111,11 +117,16 @@ const NAV: &str =
     "<nav><a href=\"/\">Overview</a><a href=\"/launch\">Launch a comparison</a></nav>";
 
 fn shell(title: &str, script: &str, body: &str) -> Response {
+    let script = if script.is_empty() {
+        String::new()
+    } else {
+        format!("<script type=\"module\" src=\"/assets/{script}\"></script>")
+    };
     Html(format!(
         "<!doctype html><html lang=\"en\"><head><meta charset=\"utf-8\">\
          <meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">\
          <title>{title}</title><link rel=\"stylesheet\" href=\"/assets/style.css\">\
-         <script type=\"module\" src=\"/assets/{script}\"></script></head><body>{NAV}{body}</body></html>",
+         {script}</head><body>{NAV}{body}</body></html>",
         title = escape(title),
     ))
     .into_response()
@@ -382,4 +393,115 @@ pub async fn chart(
     };
     Ok(([(header::CONTENT_TYPE, "image/svg+xml"), (header::CACHE_CONTROL, "no-cache")], svg)
         .into_response())
+}
+
+fn summary_cell(value: &Value, unit: &str) -> String {
+    match (value["mean"].as_f64(), value["std"].as_f64()) {
+        (Some(mean), Some(std)) => format!("{mean:.1} ± {std:.1} {unit}"),
+        _ => "–".to_owned(),
+    }
+}
+
+/// `GET /demonstrations`: every set with its statistics, and the upload form.
+pub async fn demonstrations(State(state): State<AppState>) -> Result<Response, Problem> {
+    let sets = state.engine.store().list_demonstrations(0, 500).await?;
+    let mut rows = String::new();
+    for set in &sets {
+        let statistics = &set.statistics;
+        let in_view = statistics["in_view_rate"]
+            .as_f64()
+            .map_or("–".to_owned(), |r| format!("{:.1}%", r * 100.0));
+        rows.push_str(&format!(
+            "<tr id=\"demonstration-{id}\"><td>{id}</td><td>{name}</td><td>{task}</td><td>{source}</td>\
+             <td>{episodes}</td><td>{steps}</td><td>{distance}</td><td>{radius}</td><td>{in_view}</td>\
+             <td><a href=\"/demonstrations/{id}/replay\">replay</a></td></tr>",
+            id = escape(&set.id),
+            name = escape(&set.name),
+            task = escape(&set.task),
+            source = escape(&set.source),
+            episodes = set.episodes,
+            steps = set.steps,
+            distance = summary_cell(&statistics["distance_error"], "px"),
+            radius = summary_cell(&statistics["radius_error"], "px²"),
+        ));
+    }
+    if rows.is_empty() {
+        rows.push_str("<tr class=\"empty\"><td colspan=\"10\">No demonstration sets yet: upload one below.</td></tr>");
+    }
+    let tasks: String =
+        Task::ALL.iter().map(|t| format!("<option value=\"{0}\">{0}</option>", t.name())).collect();
+    let body = format!(
+        "<h1>Demonstrations</h1>\
+         <table id=\"demonstrations\"><thead><tr><th>id</th><th>name</th><th>task</th><th>source</th>\
+         <th>episodes</th><th>steps</th><th>distance error</th><th>radius error</th><th>all in view</th><th></th></tr>\
+         </thead><tbody>{rows}</tbody></table>\
+         <h2>Upload</h2><p>JSON files carry their task; CSV and NPZ need it chosen here. Validation \
+         errors name the episode and step at fault; nothing is stored then.</p>\
+         <div id=\"upload-errors\" role=\"alert\" tabindex=\"-1\" hidden></div><p id=\"upload-done\" role=\"status\"></p>\
+         <form id=\"upload\" class=\"launch\"><fieldset>\
+         <label>File <input type=\"file\" name=\"file\" accept=\".json,.csv,.npz\"></label>\
+         <label>Task <select name=\"task\"><option value=\"\">from the file (JSON)</option>{tasks}</select></label>\
+         <label>Name <input name=\"name\" placeholder=\"the file's name\"></label>\
+         <label>API token <input type=\"password\" name=\"token\" autocomplete=\"off\" placeholder=\"if ABS_API_TOKEN is set\"></label>\
+         <button type=\"submit\">Upload</button></fieldset>\
+         <div id=\"drop\">…or drop a .json, .csv or .npz file here</div></form>"
+    );
+    Ok(shell("Demonstrations", "demonstrations.js", &body))
+}
+
+/// `GET /demonstrations/{id}/replay`: an episode in the camera view.
+pub async fn replay(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, Problem> {
+    let key = parse_id(&id).ok_or_else(|| Problem::not_found_page(&id))?;
+    let set = state
+        .engine
+        .store()
+        .demonstration(key)
+        .await?
+        .ok_or_else(|| Problem::not_found_page(&id))?;
+    let body = format!(
+        "<div id=\"replay\" data-id=\"{key}\"><h1>{name}</h1><p>{task}, {episodes} episodes. The \
+         green circle is where the UGVs should be (image centre, ra_i); the orange one is where they \
+         are (their centre, ra_a).</p><p><label>Episode <select id=\"episode\"></select></label> \
+         <span id=\"frame\" role=\"status\"></span></p>\
+         <canvas id=\"camera\" width=\"640\" height=\"360\"></canvas></div>",
+        name = escape(&set.name),
+        task = escape(&set.task),
+        episodes = set.episodes,
+    );
+    Ok(shell(&format!("Replay of {}", set.name), "replay.js", &body))
+}
+
+/// `GET /workers`: connected workers, their current job, last heartbeat and throughput.
+pub async fn workers(State(state): State<AppState>) -> Result<Response, Problem> {
+    let workers = workers_json(&state.engine).await?;
+    let now = crate::store::now_ms();
+    let mut rows = String::new();
+    for w in workers["items"].as_array().into_iter().flatten() {
+        let done = w["jobs_done"].as_i64().unwrap_or(0);
+        let busy = w["busy_seconds"].as_f64().unwrap_or(0.0);
+        let per_job =
+            if done > 0 { format!("{:.2} s", busy / done as f64) } else { "–".to_owned() };
+        rows.push_str(&format!(
+            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.1} s ago</td><td>{done}</td><td>{per_job}</td></tr>",
+            escape(w["id"].as_str().unwrap_or("")),
+            escape(w["host"].as_str().unwrap_or("")),
+            escape(w["version"].as_str().unwrap_or("")),
+            escape(w["current_job"].as_str().unwrap_or("idle")),
+            (now - w["last_heartbeat"].as_i64().unwrap_or(now)) as f64 / 1000.0,
+        ));
+    }
+    if rows.is_empty() {
+        rows.push_str(
+            "<tr><td colspan=\"7\">No workers heard from in the last two minutes.</td></tr>",
+        );
+    }
+    let body = format!(
+        "<h1>Workers</h1><table id=\"worker-list\"><thead><tr><th>id</th><th>host</th><th>version</th>\
+         <th>current job</th><th>last heard</th><th>jobs done</th><th>time per job</th></tr></thead>\
+         <tbody>{rows}</tbody></table>"
+    );
+    Ok(shell("Workers", "", &body))
 }

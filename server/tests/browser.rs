@@ -320,3 +320,74 @@ fn the_experiment_page_follows_its_iterations_and_cancels() {
     );
     browser.screenshot("experiment-cancelled");
 }
+
+#[test]
+fn demonstrations_upload_with_their_errors_shown_and_replay_in_the_camera_view() {
+    let _serial = serial();
+    let Some(browser) = Browser::start() else { return };
+    let database = Database::sqlite();
+    let coordinator = Coordinator::start(&database, &Settings::default());
+    let climb = upload_bundled(&coordinator, "climb");
+    let files = tempdir::Dir::new("uploads");
+    browser.open(&coordinator.url("/demonstrations"));
+    assert!(browser.text(&format!("#demonstration-{climb}")).unwrap().contains("climb-synthetic"));
+
+    // A CSV whose second step takes an action climb does not have.
+    let bad = files.0.join("bad-climb.csv");
+    std::fs::write(&bad, "episode,step,ra_i,ra_a,action\n0,0,90,91,0\n0,1,90,91,7\n").unwrap();
+    browser.script("document.querySelector('select[name=task]').value = 'climb';");
+    browser.type_into("input[name=file]", bad.to_str().unwrap());
+    browser.click("#upload button");
+    let error = wait_for(Duration::from_secs(20), "the upload error", || {
+        browser.text("#upload-errors").filter(|t| {
+            !t.is_empty()
+                && browser.script("return !document.querySelector('#upload-errors').hidden;")
+                    == json!(true)
+        })
+    });
+    assert!(error.contains("bad-climb.csv") && error.contains("step 1"), "{error}");
+    browser.screenshot("demonstrations-error");
+    assert_eq!(
+        get(&coordinator.url("/api/v1/demonstrations")).json()["items"].as_array().unwrap().len(),
+        1
+    );
+
+    // A good one, in NPZ.
+    let set = abs_core::demonstration::read(
+        abs_core::demonstration::Format::Json,
+        &std::fs::read(format!("{}/../data/descend.json", env!("CARGO_MANIFEST_DIR"))).unwrap(),
+        &Default::default(),
+    )
+    .unwrap();
+    let good = files.0.join("descend-small.npz");
+    std::fs::write(
+        &good,
+        abs_core::demonstration::write(abs_core::demonstration::Format::Npz, &set).unwrap(),
+    )
+    .unwrap();
+    browser.script("document.querySelector('select[name=task]').value = 'descend';");
+    browser.type_into("input[name=file]", good.to_str().unwrap());
+    browser.click("#upload button");
+    let done = wait_for(Duration::from_secs(20), "the upload", || {
+        browser.text("#upload-done").filter(|t| !t.is_empty())
+    });
+    assert!(done.contains("descend-small") && done.contains("24 episodes"), "{done}");
+    let listed = get(&coordinator.url("/api/v1/demonstrations")).json();
+    let items = listed["items"].as_array().unwrap();
+    assert_eq!(items.len(), 2);
+    let id = items[1]["id"].as_str().unwrap();
+    assert!(browser.text(&format!("#demonstration-{id}")).unwrap().contains("descend"));
+    browser.screenshot("demonstrations");
+
+    browser.open(&coordinator.url(&format!("/demonstrations/{climb}/replay")));
+    let first = wait_for(Duration::from_secs(20), "the replay", || {
+        browser.text("#frame").filter(|t| t.starts_with("step"))
+    });
+    let later = wait_for(Duration::from_secs(20), "the replay to move on", || {
+        browser.text("#frame").filter(|t| *t != first)
+    });
+    let episodes = get(&coordinator.url(&format!("/api/v1/demonstrations/{climb}/episodes"))).json();
+    let frames = episodes["episodes"][0]["camera"].as_array().unwrap().len();
+    assert!(later.ends_with(&format!("/ {frames}")), "{later} of {frames} frames");
+    browser.screenshot("replay");
+}
