@@ -923,27 +923,34 @@ async fn event_stream(
             .collect()
     };
     let last = backlog.last().map_or(if after == i64::MAX { 0 } else { after }, |e| e.id);
+    // The stream ends when the coordinator shuts down, so a graceful shutdown does not wait
+    // on open event streams.
+    let closed = Box::pin(state.engine.closed());
     let stream = futures_util::stream::unfold(
-        (std::collections::VecDeque::from(backlog), live, last),
-        move |(mut backlog, mut live, mut last)| async move {
+        (std::collections::VecDeque::from(backlog), live, last, closed),
+        move |(mut backlog, mut live, mut last, mut closed)| async move {
             if let Some(event) = backlog.pop_front() {
-                return Some((Ok(sse_event(&event)), (backlog, live, last)));
+                return Some((Ok(sse_event(&event)), (backlog, live, last, closed)));
             }
             loop {
-                match live.recv().await {
+                let received = tokio::select! {
+                    received = live.recv() => received,
+                    () = &mut closed => return None,
+                };
+                match received {
                     Ok(event)
                         if experiment.is_none_or(|e| event.experiment_id == Some(e))
                             && event.id > last =>
                     {
                         last = event.id;
-                        return Some((Ok(sse_event(&event)), (backlog, live, last)));
+                        return Some((Ok(sse_event(&event)), (backlog, live, last, closed)));
                     }
                     Ok(_) => {}
                     Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => {
                         // Fell behind: the client reconnects from its last id and replays.
                         return Some((
                             Ok(SseEvent::default().event("lagged").data("{}")),
-                            (backlog, live, last),
+                            (backlog, live, last, closed),
                         ));
                     }
                     Err(tokio::sync::broadcast::error::RecvError::Closed) => return None,

@@ -195,6 +195,7 @@ pub struct Engine {
     lock: Mutex<()>,
     job_ready: Notify,
     events: broadcast::Sender<Event>,
+    closing: tokio::sync::watch::Sender<bool>,
     /// Counters for /metrics.
     pub counters: Counters,
 }
@@ -238,6 +239,7 @@ impl Engine {
             lock: Mutex::new(()),
             job_ready: Notify::new(),
             events,
+            closing: tokio::sync::watch::Sender::new(false),
             counters: Counters::default(),
         })
     }
@@ -250,6 +252,19 @@ impl Engine {
     /// Live events.
     pub fn subscribe(&self) -> broadcast::Receiver<Event> {
         self.events.subscribe()
+    }
+
+    /// Tell long-lived streams that the coordinator is shutting down.
+    pub fn close(&self) {
+        self.closing.send_replace(true);
+    }
+
+    /// Resolves once [`Engine::close`] has been called.
+    pub fn closed(&self) -> impl Future<Output = ()> + Send + use<> {
+        let mut closing = self.closing.subscribe();
+        async move {
+            let _ = closing.wait_for(|closed| *closed).await;
+        }
     }
 
     async fn emit(
@@ -638,7 +653,7 @@ impl Engine {
             "iteration",
             json!({
                 "index": record.index, "t": record.t, "seconds": record.seconds,
-                "iterations": state.config().irl_iterations,
+                "iterations": state.config().irl_iterations, "recorded_at": now_ms(),
                 "mean_return": if returns.is_empty() { 0.0 } else { returns.iter().sum::<f64>() / returns.len() as f64 },
             }),
         )

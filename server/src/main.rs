@@ -268,6 +268,16 @@ enum BenchCommand {
         #[arg(long, default_value_t = 50)]
         episodes: usize,
     },
+    /// The overview's server time with many experiments stored, and the delay from an
+    /// iteration's transaction to an SSE client.
+    Dashboard {
+        /// Experiments stored.
+        #[arg(long, default_value_t = 1000)]
+        experiments: usize,
+        /// Overview requests; the median is reported.
+        #[arg(long, default_value_t = 5)]
+        repeats: usize,
+    },
     /// DQN updates per second (batch 32) on one thread, one line per network.
     Learner {
         /// Updates per measurement.
@@ -446,6 +456,9 @@ fn main() -> ExitCode {
         }),
         Command::Bench(BenchCommand::Service { experiments, workers, iterations, episodes }) => {
             runtime(move || serve::bench_service(experiments, workers, iterations, episodes))
+        }
+        Command::Bench(BenchCommand::Dashboard { experiments, repeats }) => {
+            runtime(move || serve::bench_dashboard(experiments, repeats))
         }
         Command::Bench(BenchCommand::Sim { steps, repeats }) => commands::bench_sim(steps, repeats),
         Command::Bench(BenchCommand::Learner { updates, repeats }) => {

@@ -111,12 +111,15 @@ impl Coordinator {
         let router = api::router(state);
         let wait = {
             let shutdown = shutdown.clone();
+            let engine = engine.clone();
             move || {
                 let shutdown = shutdown.clone();
+                let engine = engine.clone();
                 async move {
                     while !shutdown.load(Ordering::SeqCst) {
                         tokio::time::sleep(Duration::from_millis(100)).await;
                     }
+                    engine.close();
                 }
             }
         };
@@ -367,5 +370,140 @@ pub async fn bench_service(
             serde_json::json!({"name": format!("service/speedup-{workers}-workers"), "ratio": results[0] / results[1]})
         )?;
     }
+    Ok(())
+}
+
+/// `abs bench dashboard`: the overview's server time with `experiments` experiments stored, and
+/// how long an iteration's event takes from its transaction to a client of the SSE stream.
+pub async fn bench_dashboard(experiments: usize, repeats: usize) -> Result<()> {
+    use std::io::Write;
+    use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
+    let directory =
+        std::env::temp_dir().join(format!("abs-bench-dashboard-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&directory);
+    std::fs::create_dir_all(&directory)?;
+    let shutdown = Arc::new(AtomicBool::new(false));
+    let options = CoordinatorOptions {
+        database_url: format!("sqlite://{}", directory.join("abs.db").display()),
+        http: ([127, 0, 0, 1], 0).into(),
+        grpc: ([127, 0, 0, 1], 0).into(),
+        api_token: None,
+        worker_token: None,
+        allow_insecure: false,
+        settings: Settings::default(),
+        body_limit: api::DEFAULT_BODY_LIMIT,
+    };
+    let coordinator = Coordinator::start(&options, shutdown.clone()).await?;
+    load_bundled(&coordinator.engine).await?;
+    let climb: i64 = coordinator
+        .engine
+        .store()
+        .list_demonstrations(0, 10)
+        .await?
+        .into_iter()
+        .find(|row| row.task == "climb")
+        .context("the bundled climb set")?
+        .id
+        .parse()?;
+    let launch = |seed: usize, iterations: usize| crate::engine::Launch {
+        name: format!("dashboard-{seed}"),
+        method: abs_core::experiment::Method::Irl,
+        task: abs_core::Task::Climb,
+        demonstrations: vec![climb],
+        seed: seed as u64 + 1,
+        config: abs_core::experiment::ExperimentConfig {
+            irl_iterations: Some(iterations),
+            dqn_episodes: Some(20),
+            ..Default::default()
+        },
+        cases: abs_core::evaluation::test_cases(abs_core::Task::Climb, 1, 1),
+    };
+    for seed in 0..experiments {
+        coordinator.engine.launch(launch(seed, 50)).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    }
+    // The overview, over HTTP, as a browser asks for it.
+    let mut times = Vec::new();
+    for _ in 0..repeats.max(1) {
+        let mut stream = tokio::net::TcpStream::connect(coordinator.http).await?;
+        let started = std::time::Instant::now();
+        stream
+            .write_all(
+                format!(
+                    "GET / HTTP/1.1\r\nHost: {}\r\nConnection: close\r\n\r\n",
+                    coordinator.http
+                )
+                .as_bytes(),
+            )
+            .await?;
+        let mut body = Vec::new();
+        tokio::io::AsyncReadExt::read_to_end(&mut stream, &mut body).await?;
+        times.push(started.elapsed().as_secs_f64() * 1000.0);
+        if !String::from_utf8_lossy(&body).contains("ABS experiments") {
+            bail!("the overview did not render");
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    let median = times[times.len() / 2];
+    // The stream: one small experiment run by a local worker while a client listens.
+    let mut stream = tokio::net::TcpStream::connect(coordinator.http).await?;
+    stream
+        .write_all(
+            format!(
+                "GET /api/v1/events HTTP/1.1\r\nHost: {}\r\nAccept: text/event-stream\r\n\r\n",
+                coordinator.http
+            )
+            .as_bytes(),
+        )
+        .await?;
+    let mut lines = BufReader::new(stream).lines();
+    let worker = tokio::spawn(abs_worker::run(abs_worker::Options {
+        coordinator: format!("http://{}", coordinator.grpc),
+        token: None,
+        jobs: 1,
+        id: Some("dashboard-bench".into()),
+        shutdown: shutdown.clone(),
+    }));
+    // The stored experiments are queued first; cancel them so the worker takes the new one.
+    for id in 1..=experiments as i64 {
+        coordinator.engine.cancel(id).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    }
+    let target = coordinator
+        .engine
+        .launch(launch(experiments, 5))
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let mut latencies = Vec::new();
+    while latencies.len() < 6 {
+        let Some(line) =
+            tokio::time::timeout(Duration::from_secs(120), lines.next_line()).await??
+        else {
+            bail!("the event stream ended");
+        };
+        let Some(data) = line.strip_prefix("data: ") else { continue };
+        let event: serde_json::Value = serde_json::from_str(data)?;
+        if event["kind"] == "iteration" && event["experiment"] == target.to_string() {
+            let recorded = event["data"]["recorded_at"].as_i64().unwrap_or(0);
+            latencies.push((crate::store::now_ms() - recorded) as f64);
+        }
+    }
+    drop(lines);
+    shutdown.store(true, Ordering::SeqCst);
+    worker.await??;
+    coordinator.join().await?;
+    let _ = std::fs::remove_dir_all(&directory);
+    let mut out = std::io::stdout().lock();
+    writeln!(
+        out,
+        "{}",
+        serde_json::json!({"name": format!("dashboard/overview/{experiments}-experiments"),
+                           "median_ms": median, "max_ms": times[times.len() - 1], "repeats": times.len()})
+    )?;
+    let worst = latencies.iter().copied().fold(0.0f64, f64::max);
+    let mean = latencies.iter().sum::<f64>() / latencies.len() as f64;
+    writeln!(
+        out,
+        "{}",
+        serde_json::json!({"name": "dashboard/iteration-event-latency", "mean_ms": mean, "max_ms": worst, "events": latencies.len()})
+    )?;
     Ok(())
 }

@@ -113,8 +113,8 @@ pub async fn overview(State(state): State<AppState>) -> Result<Response, Problem
 }
 
 /// The links at the top of every page.
-const NAV: &str =
-    "<nav><a href=\"/\">Overview</a><a href=\"/launch\">Launch a comparison</a></nav>";
+const NAV: &str = "<nav><a href=\"/\">Overview</a><a href=\"/launch\">Launch a comparison</a>\
+    <a href=\"/demonstrations\">Demonstrations</a><a href=\"/workers\">Workers</a></nav>";
 
 fn shell(title: &str, script: &str, body: &str) -> Response {
     let script = if script.is_empty() {

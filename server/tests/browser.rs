@@ -386,7 +386,8 @@ fn demonstrations_upload_with_their_errors_shown_and_replay_in_the_camera_view()
     let later = wait_for(Duration::from_secs(20), "the replay to move on", || {
         browser.text("#frame").filter(|t| *t != first)
     });
-    let episodes = get(&coordinator.url(&format!("/api/v1/demonstrations/{climb}/episodes"))).json();
+    let episodes =
+        get(&coordinator.url(&format!("/api/v1/demonstrations/{climb}/episodes"))).json();
     let frames = episodes["episodes"][0]["camera"].as_array().unwrap().len();
     assert!(later.ends_with(&format!("/ {frames}")), "{later} of {frames} frames");
     browser.screenshot("replay");

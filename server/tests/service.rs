@@ -897,3 +897,27 @@ fn a_cancel_reaches_the_running_job_through_its_heartbeat() {
     let next = next.json()["id"].as_str().unwrap().to_owned();
     assert_eq!(wait_finished(&coordinator, &next, Duration::from_secs(120))["status"], "succeeded");
 }
+
+/// SIGTERM stops the coordinator promptly even while event streams are open: they end, and
+/// the listeners close.
+#[test]
+fn the_coordinator_stops_on_sigterm_with_event_streams_open() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let mut coordinator = Coordinator::start(&database, &Settings::default());
+    let url = coordinator.url("/api/v1/events");
+    let reader = std::thread::spawn(move || {
+        let response = agent().get(&url).call().unwrap();
+        let mut body = response.into_body().into_reader();
+        let mut sink = Vec::new();
+        // Returns once the server ends the stream.
+        let _ = std::io::Read::read_to_end(&mut body, &mut sink);
+    });
+    std::thread::sleep(Duration::from_millis(300));
+    coordinator.process.signal("TERM");
+    let exit = wait_for(Duration::from_secs(15), "the coordinator to stop", || {
+        coordinator.process.child.try_wait().unwrap()
+    });
+    assert!(exit.success(), "{exit:?}\n{}", coordinator.process.log_text());
+    reader.join().unwrap();
+}
