@@ -472,6 +472,7 @@ pub async fn bench_dashboard(experiments: usize, repeats: usize) -> Result<()> {
         .launch(launch(experiments, 5))
         .await
         .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let target_id = target.to_string();
     let mut latencies = Vec::new();
     while latencies.len() < 6 {
         let Some(line) =
@@ -481,7 +482,8 @@ pub async fn bench_dashboard(experiments: usize, repeats: usize) -> Result<()> {
         };
         let Some(data) = line.strip_prefix("data: ") else { continue };
         let event: serde_json::Value = serde_json::from_str(data)?;
-        if event["kind"] == "iteration" && event["experiment"] == target.to_string() {
+        if event["kind"] == "iteration" && event["experiment"].as_str() == Some(target_id.as_str())
+        {
             let recorded = event["data"]["recorded_at"].as_i64().unwrap_or(0);
             latencies.push((crate::store::now_ms() - recorded) as f64);
         }
