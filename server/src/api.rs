@@ -249,6 +249,7 @@ pub fn router(state: AppState) -> Router {
         .route("/comparisons/{id}", get(get_comparison))
         .route("/workers", get(workers))
         .route("/events", get(all_events))
+        .route("/teleop", get(crate::teleop::teleop))
         .route("/openapi.json", get(crate::openapi::document))
         .fallback(|| async { Problem::not_found("no such endpoint") });
     Router::new()
@@ -261,6 +262,7 @@ pub fn router(state: AppState) -> Router {
         .route("/demonstrations", get(crate::web::demonstrations))
         .route("/demonstrations/{id}/replay", get(crate::web::replay))
         .route("/workers", get(crate::web::workers))
+        .route("/teleop", get(crate::web::teleop))
         .nest("/api/v1", api)
         .route("/healthz", get(|| async { Json(json!({"status": "ok"})) }))
         .route("/readyz", get(readyz))

@@ -16,6 +16,7 @@ mod reproduce;
 mod serve;
 mod store;
 mod svg;
+mod teleop;
 mod web;
 
 /// Apprenticeship Bootstrapping: learn to fly a UAV over three UGVs from demonstrations of

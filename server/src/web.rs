@@ -28,6 +28,7 @@ const ASSETS: &[(&str, &str, &str)] = &[
         include_str!("../../web/demonstrations.js"),
     ),
     ("replay.js", "text/javascript; charset=utf-8", include_str!("../../web/replay.js")),
+    ("teleop.js", "text/javascript; charset=utf-8", include_str!("../../web/teleop.js")),
     ("style.css", "text/css; charset=utf-8", include_str!("../../web/style.css")),
 ];
 
@@ -114,7 +115,7 @@ pub async fn overview(State(state): State<AppState>) -> Result<Response, Problem
 
 /// The links at the top of every page.
 const NAV: &str = "<nav><a href=\"/\">Overview</a><a href=\"/launch\">Launch a comparison</a>\
-    <a href=\"/demonstrations\">Demonstrations</a><a href=\"/workers\">Workers</a></nav>";
+    <a href=\"/demonstrations\">Demonstrations</a><a href=\"/workers\">Workers</a><a href=\"/teleop\">Fly</a></nav>";
 
 fn shell(title: &str, script: &str, body: &str) -> Response {
     let script = if script.is_empty() {
@@ -504,4 +505,30 @@ pub async fn workers(State(state): State<AppState>) -> Result<Response, Problem>
          <tbody>{rows}</tbody></table>"
     );
     Ok(shell("Workers", "", &body))
+}
+
+/// `GET /teleop`: fly the UAV from the camera view and record demonstrations.
+pub async fn teleop() -> Response {
+    let tasks: String =
+        Task::ALL.iter().map(|t| format!("<option value=\"{0}\">{0}</option>", t.name())).collect();
+    let body = format!(
+        "<h1>Fly the UAV</h1>\
+         <p>You see only what the UAV's down-facing camera sees: keep the UGVs' circle (orange) on \
+         the ideal one (green) — centred, and the same size.</p>\
+         <p><label>Task <select id=\"task\">{tasks}</select></label> \
+         <button id=\"start\">Start an episode</button> \
+         <button id=\"record\" disabled>Record</button> \
+         <label>Set name <input id=\"name\" value=\"teleop\"></label> <button id=\"save\" disabled>Save the recorded episodes</button></p>\
+         <p id=\"status\" role=\"status\">Choose a task and start.</p>\
+         <canvas id=\"camera\" width=\"640\" height=\"360\" tabindex=\"0\" aria-label=\"camera view; use the keys below\"></canvas>\
+         <p id=\"readout\"></p>\
+         <h2>Keys</h2><table><tbody>\
+         <tr><td>↑ ↓ ← →</td><td>forward, backward, left, right (fixed-altitude, combined); otherwise forward</td></tr>\
+         <tr><td>Shift</td><td>the fast version of the lateral move</td></tr>\
+         <tr><td>W / S</td><td>climb / descend while held (climb, descend, combined); altitude holds otherwise</td></tr>\
+         <tr><td>R</td><td>start or stop recording</td></tr></tbody></table>\
+         <p>The simulator steps every 0.5 s, as in the paper; the key held at each step is the \
+         recorded action. Episodes end at the task's horizon.</p>"
+    );
+    shell("Fly the UAV", "teleop.js", &body)
 }

@@ -392,3 +392,101 @@ fn demonstrations_upload_with_their_errors_shown_and_replay_in_the_camera_view()
     assert!(later.ends_with(&format!("/ {frames}")), "{later} of {frames} frames");
     browser.screenshot("replay");
 }
+
+impl Browser {
+    /// Hold `key` down for `millis`, through WebDriver's actions (real key events).
+    fn hold_key(&self, key: &str, millis: u64) {
+        self.command(
+            "actions",
+            &json!({"actions": [{"type": "key", "id": "keyboard", "actions": [
+                {"type": "keyDown", "value": key}, {"type": "pause", "duration": millis}, {"type": "keyUp", "value": key}
+            ]}]}),
+        );
+    }
+
+    fn press_key(&self, key: &str) {
+        self.hold_key(key, 10);
+    }
+
+    /// Radius of the UGV group at each step of the episode so far.
+    fn radii(&self) -> std::collections::BTreeMap<u64, f64> {
+        let history = self.script("return window.teleopHistory;");
+        history
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|f| (f["step"].as_u64().unwrap(), f["radius"].as_f64().unwrap()))
+            .collect()
+    }
+}
+
+#[test]
+fn teleop_keys_change_the_camera_view_and_a_recorded_episode_is_saved() {
+    let _serial = serial();
+    let Some(browser) = Browser::start() else { return };
+    let database = Database::sqlite();
+    let coordinator = Coordinator::start(&database, &Settings::default());
+    browser.open(&coordinator.url("/teleop?speed=20&seed=5"));
+    browser.script("document.querySelector('#task').value = 'climb';");
+    let horizon = abs_core::Task::Climb.horizon() as u64;
+
+    // Two episodes of the same world: one flown hands-off, one with W (climb) held.
+    let fly = |key: Option<&str>| {
+        browser.click("#start");
+        wait_for(Duration::from_secs(20), "frames", || (browser.radii().len() > 2).then_some(()));
+        if let Some(key) = key {
+            browser.hold_key(key, 1500);
+        }
+        wait_for(Duration::from_secs(30), "step 40", || {
+            (browser.radii().keys().max().copied().unwrap_or(0) >= 40).then_some(())
+        });
+        browser.radii()
+    };
+    let still = fly(None);
+    let climbing = fly(Some("w"));
+    assert!(
+        climbing[&40] < still[&40] - 1.0,
+        "climbing makes the group look smaller: {} vs {}",
+        climbing[&40],
+        still[&40]
+    );
+    browser.screenshot("teleop");
+
+    // Record a whole episode (R toggles recording), then save it from the page.
+    browser.click("#start");
+    wait_for(Duration::from_secs(20), "frames", || (!browser.radii().is_empty()).then_some(()));
+    browser.click("#camera");
+    browser.press_key("r");
+    wait_for(Duration::from_secs(30), "the episode's end", || {
+        browser.text("#status").filter(|s| s.contains("episode over")).map(|_| ())
+    });
+    let recorded: u64 = browser
+        .script("return document.querySelector('#status').dataset.recordedSteps;")
+        .as_str()
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!(recorded > 0 && recorded <= horizon, "{recorded} steps recorded");
+    browser.type_into("#name", "teleop-climb");
+    browser.click("#save");
+    let saved = wait_for(Duration::from_secs(20), "the save", || {
+        browser
+            .script("return document.querySelector('#status').dataset.saved ?? null;")
+            .as_str()
+            .map(str::to_owned)
+    });
+    let listed = get(&coordinator.url("/api/v1/demonstrations")).json();
+    let set = listed["items"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|d| d["id"] == saved.as_str())
+        .expect("the saved set is listed")
+        .clone();
+    assert_eq!(set["task"], "climb");
+    assert_eq!(set["name"], "teleop-climb");
+    assert_eq!(set["source"], "teleop");
+    assert_eq!(set["steps"].as_u64().unwrap(), recorded);
+    assert_eq!(set["episodes"], 1);
+    browser.screenshot("teleop-saved");
+}

@@ -1,0 +1,120 @@
+// Teleoperation: the camera view streamed over a WebSocket, the keyboard mapped to the task's
+// action table (names from GET /api/v1/tasks), recording and saving.
+
+const canvas = document.querySelector("#camera");
+const context = canvas.getContext("2d");
+const status = document.querySelector("#status");
+const readout = document.querySelector("#readout");
+const record = document.querySelector("#record");
+const save = document.querySelector("#save");
+const params = new URLSearchParams(window.location.search);
+// ?speed=N runs the simulator N times faster than real time; ?seed=S fixes the episode's world.
+const speed = Number(params.get("speed") ?? "1");
+const seed = params.has("seed") ? Number(params.get("seed")) : undefined;
+// The episode so far (step, radius), for inspection from the console.
+window.teleopHistory = [];
+
+const tasks = Object.fromEntries((await (await fetch("/api/v1/tasks")).json()).items.map((t) => [t.name, t]));
+const held = new Set();
+let task = null;
+let recording = false;
+let lastAction = null;
+
+const socket = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/api/v1/teleop`);
+const send = (message) => socket.readyState === WebSocket.OPEN && socket.send(JSON.stringify(message));
+
+function actionName() {
+  const fast = held.has("Shift");
+  let lateral = "forward";
+  if (held.has("ArrowUp")) lateral = "forward";
+  if (held.has("ArrowDown")) lateral = "backward";
+  if (held.has("ArrowLeft")) lateral = "left";
+  if (held.has("ArrowRight")) lateral = "right";
+  if (fast) lateral += "-fast";
+  let vertical = "hold";
+  if (held.has("w")) vertical = "climb";
+  if (held.has("s")) vertical = "descend";
+  if (task === "fixed-altitude") return lateral;
+  if (task === "combined") return `${lateral}-${vertical}`;
+  return `${vertical}-forward`;
+}
+
+function sendAction() {
+  if (!task) return;
+  const name = actionName();
+  const action = tasks[task].actions.find((a) => a.name === name);
+  if (action && action.index !== lastAction) {
+    lastAction = action.index;
+    send({ type: "action", index: action.index });
+  }
+}
+
+function draw(frame) {
+  const [cx, cy, ugvX, ugvY, raI, raA] = frame.camera;
+  const scale = canvas.width / (2 * cx);
+  context.fillStyle = "#1b2a1b";
+  context.fillRect(0, 0, canvas.width, canvas.height);
+  context.lineWidth = 2;
+  context.strokeStyle = "#8fd18f";
+  context.beginPath();
+  context.arc(cx * scale, cy * scale, raI * scale, 0, 2 * Math.PI);
+  context.stroke();
+  context.fillStyle = "#e8e8e8";
+  for (const [x, y] of frame.ugvs) context.fillRect(x * scale - 4, y * scale - 4, 8, 8);
+  context.strokeStyle = "#ffb347";
+  context.beginPath();
+  context.arc(ugvX * scale, ugvY * scale, raA * scale, 0, 2 * Math.PI);
+  context.stroke();
+  readout.textContent = `step ${frame.step} / ${frame.horizon} · offset ${(ugvX - cx).toFixed(1)}, ${(ugvY - cy).toFixed(1)} px · radius ${raA.toFixed(1)} of ${raI.toFixed(1)} px` +
+    (frame.in_view ? "" : " · a UGV is out of view");
+  window.teleopHistory.push({ step: frame.step, radius: raA });
+}
+
+socket.addEventListener("message", (event) => {
+  const message = JSON.parse(event.data);
+  if (message.type === "frame") {
+    draw(message);
+    recording = message.recording;
+    record.textContent = recording ? "Stop recording" : "Record";
+    record.disabled = message.done;
+    save.disabled = message.recorded_steps === 0;
+    status.textContent = `${message.task}: ${message.done ? "episode over" : recording ? "recording" : "flying"}; ` +
+      `${message.episodes} episode(s), ${message.recorded_steps} step(s) recorded`;
+    status.dataset.recordedSteps = message.recorded_steps;
+  } else if (message.type === "saved") {
+    status.textContent = `Saved as demonstration set ${message.id}: ${message.episodes} episode(s), ${message.steps} steps.`;
+    status.dataset.saved = message.id;
+    save.disabled = true;
+  } else if (message.type === "error") {
+    status.textContent = `Error: ${message.detail}`;
+  }
+});
+socket.addEventListener("close", () => { status.textContent = "Disconnected from the coordinator."; });
+
+document.querySelector("#start").addEventListener("click", () => {
+  task = document.querySelector("#task").value;
+  lastAction = null;
+  window.teleopHistory = [];
+  send({ type: "start", task, speed, seed });
+  canvas.focus();
+});
+record.addEventListener("click", () => { send({ type: "record", on: !recording }); canvas.focus(); });
+save.addEventListener("click", () => send({ type: "save", name: document.querySelector("#name").value }));
+
+const KEYS = new Set(["ArrowUp", "ArrowDown", "ArrowLeft", "ArrowRight", "Shift", "w", "s"]);
+window.addEventListener("keydown", (event) => {
+  const key = event.key.length === 1 ? event.key.toLowerCase() : event.key;
+  if (key === "r" && !event.repeat && task && document.activeElement?.tagName !== "INPUT") {
+    send({ type: "record", on: !recording });
+    return;
+  }
+  if (!KEYS.has(key) || document.activeElement?.tagName === "INPUT") return;
+  event.preventDefault();
+  held.add(key);
+  sendAction();
+});
+window.addEventListener("keyup", (event) => {
+  const key = event.key.length === 1 ? event.key.toLowerCase() : event.key;
+  held.delete(key);
+  sendAction();
+});
