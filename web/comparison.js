@@ -58,6 +58,9 @@ async function refreshTables() {
   document.querySelector("#comparison-status").textContent = comparison.status;
   renderTable(document.querySelector("#table2"), comparison.table2);
   renderTable(document.querySelector("#table3"), comparison.table3);
+  for (const img of document.querySelectorAll("img.chart")) {
+    img.src = `${img.dataset.src}?v=${Date.now()}`;
+  }
 }
 
 function apply(event) {

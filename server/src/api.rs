@@ -257,6 +257,7 @@ pub fn router(state: AppState) -> Router {
         .route("/assets/{name}", get(crate::web::asset))
         .route("/launch", get(crate::web::launch))
         .route("/comparisons/{id}", get(crate::web::comparison))
+        .route("/comparisons/{id}/charts/{name}", get(crate::web::comparison_chart))
         .route("/experiments/{id}", get(crate::web::experiment))
         .route("/experiments/{id}/charts/{name}", get(crate::web::chart))
         .route("/demonstrations", get(crate::web::demonstrations))
@@ -1124,18 +1125,61 @@ pub(crate) async fn launch_comparison(
         .into_response())
 }
 
-/// A comparison with its Tables II and III.
-pub async fn comparison_json(engine: &Engine, id: i64) -> ApiResult<Value> {
+/// Per task and role, the final evaluations' case results of a comparison (runs of a role
+/// pooled over seeds; the demonstrator's under "demonstrator").
+pub type ComparisonResults = BTreeMap<(Task, String), Vec<CaseResult>>;
+
+/// Tables II and III from a comparison's results.
+fn tables(results: &ComparisonResults) -> (Vec<reproduce::Row>, Vec<reproduce::Row>) {
+    let mut table2 = Vec::new();
+    let mut table3 = Vec::new();
+    for task in Task::ALL {
+        let Some(demo) = results.get(&(task, "demonstrator".to_owned())) else { continue };
+        let demo_distance = abs_core::evaluation::samples(demo, false);
+        let demo_radius = abs_core::evaluation::samples(demo, true);
+        let table = if task == Task::Combined { &mut table3 } else { &mut table2 };
+        table.push(reproduce::row(
+            task,
+            "demonstrator",
+            None,
+            None,
+            demo,
+            &demo_distance,
+            &demo_radius,
+        ));
+        for ((row_task, role), cases) in results {
+            if *row_task != task || role == "demonstrator" {
+                continue;
+            }
+            let (agent, fusion) = match role.as_str() {
+                "abs-mean" => ("abs", Some("mean")),
+                "abs-block" => ("abs", Some("block")),
+                "bc" => ("bc", None),
+                _ => ("irl", None),
+            };
+            table.push(reproduce::row(
+                task,
+                agent,
+                fusion,
+                Some(role.clone()),
+                cases,
+                &demo_distance,
+                &demo_radius,
+            ));
+        }
+    }
+    (table2, table3)
+}
+
+/// A comparison's results, for its tables and charts.
+pub async fn comparison_results(engine: &Engine, id: i64) -> ApiResult<ComparisonResults> {
     let mut tx = engine.store().begin().await?;
-    let (name, _, created_at) = q::comparison(&mut tx, id)
+    q::comparison(&mut tx, id)
         .await?
         .ok_or_else(|| Problem::not_found(format!("no comparison {id}")))?;
     let rows = q::experiments(&mut tx, 0, 10_000, Some(id)).await?;
-    let mut experiments = Vec::new();
-    // Per task: the demonstrator's results, and each role's results pooled over seeds.
-    let mut results: BTreeMap<(Task, String), Vec<CaseResult>> = BTreeMap::new();
+    let mut results: ComparisonResults = BTreeMap::new();
     for row in &rows {
-        experiments.push(experiment_value(&mut tx, row, false).await?);
         let task: Task = row.task.parse().map_err(|_| Problem::internal("stored task"))?;
         for evaluation in q::evaluations_of(&mut tx, Some(row.id), None).await? {
             if evaluation.purpose == "final"
@@ -1158,43 +1202,23 @@ pub async fn comparison_json(engine: &Engine, id: i64) -> ApiResult<Value> {
         }
     }
     tx.commit().await.map_err(Problem::internal)?;
-    let mut table2 = Vec::new();
-    let mut table3 = Vec::new();
-    for task in Task::ALL {
-        let Some(demo) = results.get(&(task, "demonstrator".to_owned())) else { continue };
-        let demo_distance = abs_core::evaluation::samples(demo, false);
-        let demo_radius = abs_core::evaluation::samples(demo, true);
-        let table = if task == Task::Combined { &mut table3 } else { &mut table2 };
-        table.push(reproduce::row(
-            task,
-            "demonstrator",
-            None,
-            None,
-            demo,
-            &demo_distance,
-            &demo_radius,
-        ));
-        for ((row_task, role), cases) in &results {
-            if *row_task != task || role == "demonstrator" {
-                continue;
-            }
-            let (agent, fusion) = match role.as_str() {
-                "abs-mean" => ("abs", Some("mean")),
-                "abs-block" => ("abs", Some("block")),
-                "bc" => ("bc", None),
-                _ => ("irl", None),
-            };
-            table.push(reproduce::row(
-                task,
-                agent,
-                fusion,
-                Some(role.clone()),
-                cases,
-                &demo_distance,
-                &demo_radius,
-            ));
-        }
+    Ok(results)
+}
+
+/// A comparison with its Tables II and III.
+pub async fn comparison_json(engine: &Engine, id: i64) -> ApiResult<Value> {
+    let mut tx = engine.store().begin().await?;
+    let (name, _, created_at) = q::comparison(&mut tx, id)
+        .await?
+        .ok_or_else(|| Problem::not_found(format!("no comparison {id}")))?;
+    let rows = q::experiments(&mut tx, 0, 10_000, Some(id)).await?;
+    let mut experiments = Vec::new();
+    for row in &rows {
+        experiments.push(experiment_value(&mut tx, row, false).await?);
     }
+    tx.commit().await.map_err(Problem::internal)?;
+    let results = comparison_results(engine, id).await?;
+    let (table2, table3) = tables(&results);
     let statuses: Vec<&str> = rows.iter().map(|r| r.status.as_str()).collect();
     let status = if statuses.contains(&"failed") {
         "failed"

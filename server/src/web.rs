@@ -11,7 +11,8 @@ use abs_core::experiment::ExperimentConfig;
 use serde_json::Value;
 
 use crate::api::{
-    AppState, Problem, comparison_json, experiment_json, latest_experiments, workers_json,
+    AppState, Problem, comparison_json, comparison_results, experiment_json, latest_experiments,
+    workers_json,
 };
 use crate::store::parse_id;
 use crate::svg;
@@ -229,7 +230,13 @@ pub async fn comparison(
          <th>status</th><th>iteration</th><th>t</th></tr></thead><tbody>{rows}</tbody></table>\
          <h2>Table II: primitive tasks</h2><div id=\"table2\"></div>\
          <h2>Table III: the combined task</h2><div id=\"table3\"></div>\
-         <p>* differs from the demonstrator (Welch's t-test, p &lt; {alpha}).</p></div>",
+         <p>* differs from the demonstrator (Welch's t-test, p &lt; {alpha}).</p>\
+         <div class=\"charts\"><img class=\"chart\" id=\"chart-distance\" alt=\"distance error bars\" \
+         src=\"/comparisons/{key}/charts/distance.svg\" data-src=\"/comparisons/{key}/charts/distance.svg\">\
+         <img class=\"chart\" id=\"chart-radius\" alt=\"radius error bars\" \
+         src=\"/comparisons/{key}/charts/radius.svg\" data-src=\"/comparisons/{key}/charts/radius.svg\">\
+         <img class=\"chart\" id=\"chart-trajectories\" alt=\"trajectories side by side\" \
+         src=\"/comparisons/{key}/charts/trajectories.svg\" data-src=\"/comparisons/{key}/charts/trajectories.svg\"></div></div>",
         ids = ids.join(","),
         name = escape(comparison["name"].as_str().unwrap_or("")),
         status = escape(comparison["status"].as_str().unwrap_or("")),
@@ -531,4 +538,95 @@ pub async fn teleop() -> Response {
          recorded action. Episodes end at the task's horizon.</p>"
     );
     shell("Fly the UAV", "teleop.js", &body)
+}
+
+fn role_label(role: &str) -> String {
+    match role {
+        "abs-mean" => "ABS (mean)".into(),
+        "abs-block" => "ABS (block)".into(),
+        "irl" => "IRL".into(),
+        "bc" => "BC".into(),
+        other => other.into(),
+    }
+}
+
+/// `GET /comparisons/{id}/charts/{name}.svg`: error bars of both errors per task and agent, and
+/// the combined task's first test case flown by every agent, side by side (the paper's Fig. 5).
+pub async fn comparison_chart(
+    State(state): State<AppState>,
+    Path((id, name)): Path<(String, String)>,
+) -> Result<Response, Problem> {
+    let key = parse_id(&id).ok_or_else(|| Problem::not_found_page(&id))?;
+    let results = comparison_results(&state.engine, key).await?;
+    let svg = match name.as_str() {
+        "distance.svg" | "radius.svg" => {
+            let radius = name == "radius.svg";
+            let tasks: Vec<Task> = Task::ALL
+                .into_iter()
+                .filter(|t| results.keys().any(|(task, _)| task == t))
+                .collect();
+            let mut roles: Vec<String> = Vec::new();
+            for (_, role) in results.keys() {
+                if !roles.contains(role) {
+                    roles.push(role.clone());
+                }
+            }
+            let series: Vec<(String, Vec<(f64, f64)>)> = roles
+                .iter()
+                .map(|role| {
+                    let values = tasks
+                        .iter()
+                        .map(|task| match results.get(&(*task, role.clone())) {
+                            Some(cases) => {
+                                let summary = abs_core::evaluation::summarise(cases);
+                                let value = if radius {
+                                    summary.radius_error
+                                } else {
+                                    summary.distance_error
+                                };
+                                (value.mean, value.std)
+                            }
+                            None => (f64::NAN, 0.0),
+                        })
+                        .collect();
+                    (role_label(role), values)
+                })
+                .collect();
+            let categories: Vec<String> = tasks.iter().map(|t| t.name().to_owned()).collect();
+            let (title, unit) =
+                if radius { ("Radius error", "px²") } else { ("Distance error", "px") };
+            svg::error_bars(
+                &format!("{title}, μ ± σ over the test cases"),
+                unit,
+                &categories,
+                &series,
+            )
+        }
+        "trajectories.svg" => {
+            let panels: Vec<svg::CirclePanel> = results
+                .iter()
+                .filter(|((task, _), _)| *task == Task::Combined)
+                .filter_map(|((_, role), cases)| {
+                    cases.first().map(|case| svg::CirclePanel {
+                        name: role_label(role),
+                        circles: case
+                            .trajectory
+                            .iter()
+                            .map(|p| (p.ugv_x, p.ugv_y, p.ra_a, p.ra_i))
+                            .collect(),
+                    })
+                })
+                .collect();
+            let world = abs_core::sim::WorldConfig::default();
+            svg::circles(
+                "Combined task, first test case",
+                (world.camera.width, world.camera.height),
+                &panels,
+                10,
+            )
+        }
+        other => return Err(Problem::not_found_page(other)),
+    };
+    Ok(([(header::CONTENT_TYPE, "image/svg+xml"), (header::CACHE_CONTROL, "no-cache")], svg)
+        .into_response())
 }

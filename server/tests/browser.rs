@@ -253,7 +253,25 @@ fn a_comparison_launched_from_the_form_shows_progress_and_its_tables() {
     assert_eq!(statuses, json!(["succeeded", "succeeded", "succeeded", "succeeded"]));
     assert_eq!(browser.script("return window.absMark;"), json!("still here"), "no reload");
     assert_eq!(browser.current_url(), url);
+    // Error bars and the trajectories side by side, drawn by the server.
+    wait_for(Duration::from_secs(20), "the comparison's charts", || {
+        let sizes = browser.script("return Array.from(document.querySelectorAll('img.chart')).map(i => i.complete ? i.naturalWidth : 0);");
+        (sizes.as_array().unwrap().len() == 3
+            && sizes.as_array().unwrap().iter().all(|w| w.as_u64().unwrap_or(0) > 0))
+        .then_some(())
+    });
+    let id = url.rsplit('/').next().unwrap();
+    let trajectories = String::from_utf8(
+        get(&coordinator.url(&format!("/comparisons/{id}/charts/trajectories.svg"))).body,
+    )
+    .unwrap();
+    for agent in ["demonstrator", "IRL", "ABS (mean)", "ABS (block)", "BC"] {
+        assert!(trajectories.contains(agent), "the trajectory panels include {agent}");
+    }
     browser.screenshot("comparison");
+    browser.open(&coordinator.url("/workers"));
+    assert!(browser.text("#worker-list").unwrap().contains("form-worker"));
+    browser.screenshot("workers");
 }
 
 #[test]
