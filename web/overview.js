@@ -18,7 +18,7 @@ function rowFor(id, data) {
   const fields = [
     ["id", id], ["name", data.name ?? ""], ["method", data.method ?? ""],
     ["task", data.task ?? ""], ["status", "pending"],
-    ["iteration", `0 / ${data.iterations ?? 0}`], ["t", "–"],
+    ["iteration", `0 / ${data.iterations ?? 0}`], ["t", "–"], ["eta", "–"],
   ];
   for (const [name, value] of fields) {
     const td = document.createElement("td");
@@ -52,15 +52,21 @@ function apply(event) {
   if (!row) return;
   switch (message.kind) {
     case "running":
+      setStatus(row, message.kind);
+      break;
     case "succeeded":
     case "failed":
     case "cancelled":
       setStatus(row, message.kind);
+      cell(row, "eta").textContent = "–";
       break;
     case "iteration": {
       const planned = data.iterations ?? "";
       cell(row, "iteration").textContent = `${data.index} / ${planned}`;
       cell(row, "t").textContent = Number(data.t).toFixed(3);
+      // The iterations left at this one's pace (the loop may stop earlier, once t ≤ ε).
+      const left = Math.max(0, (data.iterations ?? 0) - data.index);
+      cell(row, "eta").textContent = `${Math.round(left * Number(data.seconds))} s`;
       break;
     }
   }

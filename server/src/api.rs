@@ -602,14 +602,19 @@ pub(crate) async fn experiment_value(
 ) -> ApiResult<Value> {
     let config: Value = serde_json::from_str(&row.config).map_err(Problem::internal)?;
     let planned = config["irl_iterations"].as_u64().unwrap_or(0);
-    let (done, t) = q::iteration_count(tx, row.id).await?;
+    let (done, t, spent) = q::iteration_count(tx, row.id).await?;
+    // ETA: the iterations still planned at the mean pace so far (the loop may stop earlier,
+    // once t ≤ ε).
+    let remaining = (planned as i64 + 1 - done).max(0);
+    let eta = (done > 0 && matches!(row.status.as_str(), "pending" | "running"))
+        .then(|| spent / done as f64 * remaining as f64);
     let demonstrations = q::experiment_demonstrations(tx, row.id).await?;
     let mut value = json!({
         "id": row.id.to_string(), "name": row.name, "method": row.method, "task": row.task,
         "seed": row.seed, "status": row.status, "reason": row.reason,
         "comparison": row.comparison_id.map(|c| c.to_string()), "role": row.role,
         "demonstrations": demonstrations.iter().map(i64::to_string).collect::<Vec<_>>(),
-        "progress": {"iteration": (done - 1).max(0), "iterations": if row.method == "bc" { 0 } else { planned }, "t": t},
+        "progress": {"iteration": (done - 1).max(0), "iterations": if row.method == "bc" { 0 } else { planned }, "t": t, "eta_seconds": eta},
         "created_at": row.created_at, "updated_at": row.updated_at,
     });
     let policy = q::policy(tx, row.id).await?;
@@ -720,16 +725,46 @@ pub(crate) async fn list_experiments(
     Ok(Json(page(items, rows.last().map(|r| r.id), size)))
 }
 
-/// The newest `limit` experiment summaries, newest first.
-pub async fn latest_experiments(engine: &Engine, limit: i64) -> ApiResult<Vec<Value>> {
+/// The newest `limit` experiment summaries older than id `before`, newest first.
+pub async fn latest_experiments(engine: &Engine, before: i64, limit: i64) -> ApiResult<Vec<Value>> {
     let mut tx = engine.store().begin().await?;
-    let rows = q::latest_experiments(&mut tx, limit).await?;
+    let rows = q::latest_experiments(&mut tx, before, limit).await?;
     let mut items = Vec::with_capacity(rows.len());
     for row in &rows {
         items.push(experiment_value(&mut tx, row, false).await?);
     }
     tx.commit().await.map_err(Problem::internal)?;
     Ok(items)
+}
+
+/// The newest comparisons with their status: id, name, status, experiments.
+pub async fn latest_comparisons(engine: &Engine, limit: i64) -> ApiResult<Vec<Value>> {
+    let mut tx = engine.store().begin().await?;
+    let groups = q::latest_comparisons(&mut tx, limit).await?;
+    let mut items = Vec::new();
+    for (id, name, created_at) in groups {
+        let members = q::experiments(&mut tx, 0, 10_000, Some(id)).await?;
+        let statuses: Vec<&str> = members.iter().map(|m| m.status.as_str()).collect();
+        items.push(json!({"id": id.to_string(), "name": name, "created_at": created_at,
+                          "status": group_status(&statuses), "experiments": members.len()}));
+    }
+    tx.commit().await.map_err(Problem::internal)?;
+    Ok(items)
+}
+
+/// A group's status from its members'.
+fn group_status(statuses: &[&str]) -> &'static str {
+    if statuses.contains(&"failed") {
+        "failed"
+    } else if statuses.iter().all(|s| *s == "succeeded") {
+        "succeeded"
+    } else if statuses.contains(&"running") {
+        "running"
+    } else if statuses.iter().all(|s| *s == "cancelled" || *s == "succeeded") {
+        "cancelled"
+    } else {
+        "pending"
+    }
 }
 
 #[utoipa::path(get, path = "/api/v1/experiments/{id}", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "An experiment with its iterations, policy and evaluation"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
@@ -1220,17 +1255,7 @@ pub async fn comparison_json(engine: &Engine, id: i64) -> ApiResult<Value> {
     let results = comparison_results(engine, id).await?;
     let (table2, table3) = tables(&results);
     let statuses: Vec<&str> = rows.iter().map(|r| r.status.as_str()).collect();
-    let status = if statuses.contains(&"failed") {
-        "failed"
-    } else if statuses.iter().all(|s| *s == "succeeded") {
-        "succeeded"
-    } else if statuses.contains(&"running") {
-        "running"
-    } else if statuses.iter().all(|s| *s == "cancelled" || *s == "succeeded") {
-        "cancelled"
-    } else {
-        "pending"
-    };
+    let status = group_status(&statuses);
     Ok(json!({
         "id": id.to_string(), "name": name, "status": status, "created_at": created_at,
         "experiments": experiments, "table2": table2, "table3": table3, "alpha": reproduce::ALPHA,

@@ -662,11 +662,16 @@ pub mod q {
         rows.iter().map(ExperimentRow::from_row).collect()
     }
 
-    /// The newest `limit` experiments, newest first.
-    pub async fn latest_experiments(tx: &mut Tx, limit: i64) -> Result<Vec<ExperimentRow>> {
+    /// The newest `limit` experiments older than id `before`, newest first.
+    pub async fn latest_experiments(
+        tx: &mut Tx,
+        before: i64,
+        limit: i64,
+    ) -> Result<Vec<ExperimentRow>> {
         let rows = sqlx::query(&format!(
-            "SELECT {EXPERIMENT_COLUMNS} FROM experiments ORDER BY id DESC LIMIT $1"
+            "SELECT {EXPERIMENT_COLUMNS} FROM experiments WHERE id < $1 ORDER BY id DESC LIMIT $2"
         ))
+        .bind(before)
         .bind(limit)
         .fetch_all(&mut **tx)
         .await?;
@@ -841,16 +846,26 @@ pub mod q {
             .collect()
     }
 
-    /// The number of iterations of each experiment in `ids`.
-    pub async fn iteration_count(tx: &mut Tx, experiment: i64) -> Result<(i64, Option<f64>)> {
+    /// An experiment's iterations so far, the latest t and the seconds they took in all.
+    pub async fn iteration_count(tx: &mut Tx, experiment: i64) -> Result<(i64, Option<f64>, f64)> {
         let row = sqlx::query(
             "SELECT COUNT(*), (SELECT t FROM iterations WHERE experiment_id = $1 \
-             ORDER BY idx DESC LIMIT 1) FROM iterations WHERE experiment_id = $1",
+             ORDER BY idx DESC LIMIT 1), SUM(seconds) FROM iterations WHERE experiment_id = $1",
         )
         .bind(experiment)
         .fetch_one(&mut **tx)
         .await?;
-        Ok((row.try_get(0)?, row.try_get(1)?))
+        Ok((row.try_get(0)?, row.try_get(1)?, row.try_get::<Option<f64>, _>(2)?.unwrap_or(0.0)))
+    }
+
+    /// The newest `limit` comparisons (id, name, creation time), newest first.
+    pub async fn latest_comparisons(tx: &mut Tx, limit: i64) -> Result<Vec<(i64, String, i64)>> {
+        let rows =
+            sqlx::query("SELECT id, name, created_at FROM comparisons ORDER BY id DESC LIMIT $1")
+                .bind(limit)
+                .fetch_all(&mut **tx)
+                .await?;
+        rows.iter().map(|row| Ok((row.try_get(0)?, row.try_get(1)?, row.try_get(2)?))).collect()
     }
 
     /// An iteration's policy.

@@ -2,7 +2,7 @@
 //! answers, with their assets from `web/` compiled in. The overview at `/` lists experiments
 //! (newest first) and workers, and its script keeps the rows live from `GET /api/v1/events`.
 
-use axum::extract::{Path, State};
+use axum::extract::{Path, Query, State};
 use axum::http::{StatusCode, header};
 use axum::response::{Html, IntoResponse, Response};
 
@@ -11,8 +11,8 @@ use abs_core::experiment::ExperimentConfig;
 use serde_json::Value;
 
 use crate::api::{
-    AppState, Problem, comparison_json, comparison_results, experiment_json, latest_experiments,
-    workers_json,
+    AppState, Problem, comparison_json, comparison_results, experiment_json, latest_comparisons,
+    latest_experiments, workers_json,
 };
 use crate::store::parse_id;
 use crate::svg;
@@ -49,23 +49,36 @@ pub async fn asset(Path(name): Path<String>) -> Response {
     }
 }
 
+/// The overview's page: experiments older than `before`.
+#[derive(Debug, serde::Deserialize)]
+pub struct OverviewPage {
+    before: Option<i64>,
+}
+
 /// Rows shown on the overview.
 pub const OVERVIEW_ROWS: i64 = 200;
 
 /// `GET /`: experiments with status and progress, and the workers online.
-pub async fn overview(State(state): State<AppState>) -> Result<Response, Problem> {
-    let experiments = latest_experiments(&state.engine, OVERVIEW_ROWS).await?;
+pub async fn overview(
+    State(state): State<AppState>,
+    Query(page): Query<OverviewPage>,
+) -> Result<Response, Problem> {
+    let before = page.before.unwrap_or(i64::MAX);
+    let experiments = latest_experiments(&state.engine, before, OVERVIEW_ROWS).await?;
+    let comparisons = latest_comparisons(&state.engine, 20).await?;
     let workers = workers_json(&state.engine).await?;
     let mut rows = String::new();
     for e in &experiments {
         let text = |key: &str| escape(e[key].as_str().unwrap_or(""));
         let progress = &e["progress"];
         let t = progress["t"].as_f64().map_or("–".to_owned(), |t| format!("{t:.3}"));
+        let eta =
+            progress["eta_seconds"].as_f64().map_or("–".to_owned(), |s| format!("{s:.0} s"));
         rows.push_str(&format!(
             "<tr id=\"experiment-{id}\"><td data-field=\"id\"><a href=\"/experiments/{id}\">{id}</a></td>\
              <td data-field=\"name\">{name}</td><td data-field=\"method\">{method}</td>\
              <td data-field=\"task\">{task}</td><td data-field=\"status\" class=\"{status}\">{status}</td>\
-             <td data-field=\"iteration\">{i} / {n}</td><td data-field=\"t\">{t}</td></tr>\n",
+             <td data-field=\"iteration\">{i} / {n}</td><td data-field=\"t\">{t}</td><td data-field=\"eta\">{eta}</td></tr>\n",
             id = text("id"),
             name = text("name"),
             method = text("method"),
@@ -77,9 +90,29 @@ pub async fn overview(State(state): State<AppState>) -> Result<Response, Problem
     }
     if rows.is_empty() {
         rows.push_str(
-            "<tr class=\"empty\"><td colspan=\"7\">No experiments yet: launch one with POST \
+            "<tr class=\"empty\"><td colspan=\"8\">No experiments yet: launch one with POST \
              /api/v1/experiments or /api/v1/comparisons.</td></tr>",
         );
+    }
+    // Older experiments, a page at a time.
+    let older = match experiments.last().and_then(|e| e["id"].as_str()) {
+        Some(last) if experiments.len() as i64 == OVERVIEW_ROWS => {
+            format!("<p><a href=\"/?before={}\">Older experiments</a></p>", escape(last))
+        }
+        _ => String::new(),
+    };
+    let mut comparison_rows = String::new();
+    for c in &comparisons {
+        comparison_rows.push_str(&format!(
+            "<tr><td><a href=\"/comparisons/{id}\">{id}</a></td><td>{name}</td><td class=\"{status}\">{status}</td><td>{n}</td></tr>",
+            id = escape(c["id"].as_str().unwrap_or("")),
+            name = escape(c["name"].as_str().unwrap_or("")),
+            status = escape(c["status"].as_str().unwrap_or("")),
+            n = c["experiments"],
+        ));
+    }
+    if comparison_rows.is_empty() {
+        comparison_rows.push_str("<tr><td colspan=\"4\">No comparisons yet: <a href=\"/launch\">launch one</a>.</td></tr>");
     }
     let mut worker_rows = String::new();
     for w in workers["items"].as_array().into_iter().flatten() {
@@ -104,7 +137,9 @@ pub async fn overview(State(state): State<AppState>) -> Result<Response, Problem
          <script type=\"module\" src=\"/assets/overview.js\"></script></head><body>{NAV}\
          <h1>ABS experiments <span id=\"live\">connecting…</span></h1>\
          <table id=\"experiments\"><thead><tr><th>id</th><th>name</th><th>method</th><th>task</th>\
-         <th>status</th><th>iteration</th><th>t</th></tr></thead><tbody>{rows}</tbody></table>\
+         <th>status</th><th>iteration</th><th>t</th><th>ETA</th></tr></thead><tbody>{rows}</tbody></table>{older}\
+         <h2>Comparisons</h2><table id=\"comparisons\"><thead><tr><th>id</th><th>name</th><th>status</th>\
+         <th>experiments</th></tr></thead><tbody>{comparison_rows}</tbody></table>\
          <h2>Workers</h2><table id=\"workers\"><thead><tr><th>id</th><th>host</th><th>job</th>\
          <th>jobs done</th></tr></thead><tbody>{worker_rows}</tbody></table>\
          <p>API: <a href=\"/api/v1/openapi.json\">OpenAPI</a> · \
