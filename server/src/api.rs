@@ -606,8 +606,9 @@ pub(crate) async fn experiment_value(
     // ETA: the iterations still planned at the mean pace so far (the loop may stop earlier,
     // once t ≤ ε).
     let remaining = (planned as i64 + 1 - done).max(0);
-    let eta = (done > 0 && matches!(row.status.as_str(), "pending" | "running"))
-        .then(|| spent / done as f64 * remaining as f64);
+    let trained = done - 1;
+    let eta = (trained > 0 && matches!(row.status.as_str(), "pending" | "running"))
+        .then(|| spent / trained as f64 * remaining as f64);
     let demonstrations = q::experiment_demonstrations(tx, row.id).await?;
     let mut value = json!({
         "id": row.id.to_string(), "name": row.name, "method": row.method, "task": row.task,

@@ -846,11 +846,13 @@ pub mod q {
             .collect()
     }
 
-    /// An experiment's iterations so far, the latest t and the seconds they took in all.
+    /// An experiment's iterations so far, the latest t, and the seconds the trained ones (all
+    /// but π⁽⁰⁾) took in all.
     pub async fn iteration_count(tx: &mut Tx, experiment: i64) -> Result<(i64, Option<f64>, f64)> {
         let row = sqlx::query(
             "SELECT COUNT(*), (SELECT t FROM iterations WHERE experiment_id = $1 \
-             ORDER BY idx DESC LIMIT 1), SUM(seconds) FROM iterations WHERE experiment_id = $1",
+             ORDER BY idx DESC LIMIT 1), SUM(CASE WHEN idx > 0 THEN seconds ELSE 0 END) \
+             FROM iterations WHERE experiment_id = $1",
         )
         .bind(experiment)
         .fetch_one(&mut **tx)
