@@ -851,7 +851,7 @@ pub mod q {
     pub async fn iteration_count(tx: &mut Tx, experiment: i64) -> Result<(i64, Option<f64>, f64)> {
         let row = sqlx::query(
             "SELECT COUNT(*), (SELECT t FROM iterations WHERE experiment_id = $1 \
-             ORDER BY idx DESC LIMIT 1), SUM(CASE WHEN idx > 0 THEN seconds ELSE 0 END) \
+             ORDER BY idx DESC LIMIT 1), SUM(CASE WHEN idx > 0 THEN seconds ELSE 0.0 END) \
              FROM iterations WHERE experiment_id = $1",
         )
         .bind(experiment)
