@@ -752,6 +752,13 @@ fn fencing(database: &Database) {
         assert!(!first.duplicate);
         let again = client.complete(complete(&job, &result)).await.unwrap().into_inner();
         assert!(again.duplicate, "a retried Complete of the same attempt is idempotent");
+        // With only π⁽⁰⁾ recorded there is a t but no pace for an ETA yet.
+        let early = get(&coordinator.url(&format!("/api/v1/experiments/{experiment}")));
+        assert_eq!(early.status, 200, "{}", String::from_utf8_lossy(&early.body));
+        let early = early.json();
+        assert_eq!(early["progress"]["iteration"], 0);
+        assert!(early["progress"]["t"].as_f64().is_some());
+        assert!(early["progress"]["eta_seconds"].is_null());
 
         // Iteration 1: claimed, then left to expire while a real worker does it.
         let stale = claim(&mut client).await;
