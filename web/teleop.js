@@ -1,8 +1,9 @@
 // Teleoperation: the camera view streamed over a WebSocket, the keyboard mapped to the task's
 // action table (names from GET /api/v1/tasks), recording and saving.
 
+import { drawCamera } from "/assets/camera.js";
+
 const canvas = document.querySelector("#camera");
-const context = canvas.getContext("2d");
 const status = document.querySelector("#status");
 const readout = document.querySelector("#readout");
 const record = document.querySelector("#record");
@@ -51,20 +52,7 @@ function sendAction() {
 
 function draw(frame) {
   const [cx, cy, ugvX, ugvY, raI, raA] = frame.camera;
-  const scale = canvas.width / (2 * cx);
-  context.fillStyle = "#1b2a1b";
-  context.fillRect(0, 0, canvas.width, canvas.height);
-  context.lineWidth = 2;
-  context.strokeStyle = "#8fd18f";
-  context.beginPath();
-  context.arc(cx * scale, cy * scale, raI * scale, 0, 2 * Math.PI);
-  context.stroke();
-  context.fillStyle = "#e8e8e8";
-  for (const [x, y] of frame.ugvs) context.fillRect(x * scale - 4, y * scale - 4, 8, 8);
-  context.strokeStyle = "#ffb347";
-  context.beginPath();
-  context.arc(ugvX * scale, ugvY * scale, raA * scale, 0, 2 * Math.PI);
-  context.stroke();
+  drawCamera(canvas, frame.camera, frame.ugvs);
   readout.textContent = `step ${frame.step} / ${frame.horizon} · offset ${(ugvX - cx).toFixed(1)}, ${(ugvY - cy).toFixed(1)} px · radius ${raA.toFixed(1)} of ${raI.toFixed(1)} px` +
     (frame.in_view ? "" : " · a UGV is out of view");
   window.teleopHistory.push({ step: frame.step, radius: raA });

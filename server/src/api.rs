@@ -79,15 +79,12 @@ impl Problem {
     fn not_found(detail: impl Into<String>) -> Problem {
         Problem::new(StatusCode::NOT_FOUND, "not found", detail)
     }
-    /// A 500 for the pages.
-    pub fn internal_error(error: impl std::fmt::Display) -> Problem {
-        Problem::internal(error)
-    }
     /// A 404 for a page's id.
     pub fn not_found_page(id: &str) -> Problem {
         Problem::not_found(format!("nothing called {id:?} here"))
     }
-    fn internal(error: impl std::fmt::Display) -> Problem {
+    /// A 500, logged.
+    pub fn internal(error: impl std::fmt::Display) -> Problem {
         tracing::error!("request failed: {error}");
         Problem::new(StatusCode::INTERNAL_SERVER_ERROR, "internal error", error.to_string())
     }

@@ -13,9 +13,7 @@ use abs_core::demonstration::{self, DemonstrationSet, Format, ReadOptions};
 use abs_core::evaluation::{self, CaseResult, TestCase};
 use abs_core::experiment::{self, Apprenticeship, ExperimentConfig, IterationRecord, Method};
 use abs_core::features::FeatureMap;
-use abs_core::irl::FeatureExpectation;
 use abs_core::sim::WorldConfig;
-use abs_core::training::TrainingCurve;
 use abs_proto::convert;
 use abs_proto::v1;
 use anyhow::{Result, anyhow};
@@ -494,7 +492,7 @@ impl Engine {
         tx: &mut Tx,
         pending: &mut Vec<Event>,
         id: i64,
-        fresh: Option<(i64, v1::TrainIterationResult)>,
+        fresh: Option<(i64, convert::IterationResult)>,
     ) -> Result<()> {
         let Some(row) = q::experiment(tx, id).await? else { return Ok(()) };
         if row.status != "pending" && row.status != "running" {
@@ -593,22 +591,22 @@ impl Engine {
         row: &store::ExperimentRow,
         state: &mut Apprenticeship,
         done: &[&store::JobRow],
-        mut fresh: Option<(i64, v1::TrainIterationResult)>,
+        mut fresh: Option<(i64, convert::IterationResult)>,
     ) -> Result<()> {
         let map = FeatureMap::new(state.config().features, state.config().world.camera.height);
         let mut results = Vec::new();
         for job in done {
-            let message = match fresh.take_if(|(fresh_job, _)| *fresh_job == job.id) {
-                Some((_, message)) => message,
+            let result = match fresh.take_if(|(fresh_job, _)| *fresh_job == job.id) {
+                Some((_, result)) => result,
                 None => {
                     let bytes = q::job_result(tx, job.id)
                         .await?
                         .ok_or_else(|| anyhow!("job {} succeeded without a result", job.id))?;
-                    v1::TrainIterationResult::decode(bytes.as_slice())?
+                    let message = v1::TrainIterationResult::decode(bytes.as_slice())?;
+                    convert::iteration_result(message, map.dimension())
+                        .map_err(|e| anyhow!("stored result of job {}: {e}", job.id))?
                 }
             };
-            let result = convert::iteration_result(message, map.dimension())
-                .map_err(|e| anyhow!("stored result of job {}: {e}", job.id))?;
             let spec: JobSpec = serde_json::from_str(&job.spec)?;
             let JobSpec::TrainIteration { job: iteration_job } = spec else {
                 return Err(anyhow!("job {} is not a training job", job.id));
@@ -618,18 +616,7 @@ impl Engine {
         let mus: Vec<&[f64]> = results.iter().map(|(_, _, r)| &r.mu.mean[..]).collect();
         let best = state.best_candidate(&mus).ok_or_else(|| anyhow!("no candidates"))?;
         let (job_id, job, result) = results.swap_remove(best);
-        let record = state
-            .record(
-                &job,
-                &FeatureExpectation {
-                    mean: result.mu.mean.clone(),
-                    std: result.mu.std.clone(),
-                    trajectories: result.mu.trajectories,
-                },
-                TrainingCurve { ..result.curve.clone() },
-                result.seconds,
-            )
-            .clone();
+        let record = state.record(&job, &result.mu, result.curve, result.seconds).clone();
         let iteration = IterationRow {
             index: record.index as i64,
             t: record.t,
@@ -862,8 +849,9 @@ impl Engine {
         if let Some(experiment) = row.experiment_id {
             self.advance_with(&mut tx, &mut pending, experiment, fresh).await?;
         }
-        self.commit(tx, pending).await?;
+        // Counted before the events go out, so a listener that sees them sees the count too.
         self.counters.completions.fetch_add(1, Ordering::Relaxed);
+        self.commit(tx, pending).await?;
         self.counters
             .completion_micros
             .fetch_add(started.elapsed().as_micros() as u64, Ordering::Relaxed);
@@ -876,28 +864,25 @@ impl Engine {
         pending: &mut Vec<Event>,
         row: &store::JobRow,
         result: v1::complete_request::Result,
-    ) -> Result<(f64, Option<(i64, v1::TrainIterationResult)>), WorkerRefusal> {
+    ) -> Result<(f64, Option<(i64, convert::IterationResult)>), WorkerRefusal> {
         let spec: JobSpec = serde_json::from_str(&row.spec).map_err(anyhow::Error::from)?;
         use v1::complete_request::Result as R;
         match (spec, result) {
             (JobSpec::TrainIteration { job }, R::TrainIteration(message)) => {
+                // With one candidate the iteration is recorded in this same transaction, so the
+                // result need not be stored on the job; with several it waits for the others,
+                // stored as it came (encoded before the conversion takes the message apart).
+                let stored = (job.config.candidates > 1).then(|| message.encode_to_vec());
                 let map = FeatureMap::new(job.config.features, job.config.world.camera.height);
-                let checked = convert::iteration_result(message.clone(), map.dimension())
+                let checked = convert::iteration_result(message, map.dimension())
                     .map_err(|e| WorkerRefusal::Invalid(e.0))?;
                 if job.index > 0 {
                     abs_core::policy::Policy::from_safetensors(&checked.policy)
                         .map_err(|e| WorkerRefusal::Invalid(format!("policy: {e}")))?;
                 }
-                // With one candidate the iteration is recorded in this same transaction, so the
-                // result need not be stored on the job; with several it waits for the others.
-                if job.config.candidates > 1 {
-                    q::finish_job(tx, row.id, "succeeded", Some(&message.encode_to_vec()), None)
-                        .await?;
-                    Ok((checked.seconds, None))
-                } else {
-                    q::finish_job(tx, row.id, "succeeded", None, None).await?;
-                    Ok((checked.seconds, Some((row.id, message))))
-                }
+                q::finish_job(tx, row.id, "succeeded", stored.as_deref(), None).await?;
+                let seconds = checked.seconds;
+                Ok((seconds, stored.is_none().then_some((row.id, checked))))
             }
             (JobSpec::Evaluate { evaluation, task, cases, .. }, R::Evaluate(message)) => {
                 let results = message

@@ -246,22 +246,19 @@ pub async fn load_bundled(engine: &Engine) -> Result<usize> {
     Ok(added)
 }
 
-/// `abs bench service`: a batch of small independent experiments through the embedded
-/// coordinator (SQLite in a temporary directory) with 1 and then `workers` local workers over
-/// loopback gRPC; prints the wall time of each, the speed-up, and the coordinator's own time per
-/// dispatched job.
-pub async fn bench_service(
-    experiments: usize,
-    workers: usize,
-    iterations: usize,
-    episodes: usize,
-) -> Result<()> {
-    use std::io::Write;
-    let mut results = Vec::new();
-    let counts: Vec<usize> = if workers > 1 { vec![1, workers] } else { vec![1] };
-    for &count in &counts {
+/// An embedded coordinator for the benchmarks: SQLite in a temporary directory, the bundled
+/// sets loaded, local workers on demand.
+struct BenchCoordinator {
+    coordinator: Coordinator,
+    directory: PathBuf,
+    shutdown: Arc<AtomicBool>,
+    climb: i64,
+}
+
+impl BenchCoordinator {
+    async fn start(tag: &str) -> Result<BenchCoordinator> {
         let directory =
-            std::env::temp_dir().join(format!("abs-bench-{}-{count}", std::process::id()));
+            std::env::temp_dir().join(format!("abs-bench-{tag}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&directory);
         std::fs::create_dir_all(&directory)?;
         let shutdown = Arc::new(AtomicBool::new(false));
@@ -284,35 +281,86 @@ pub async fn bench_service(
             .await?
             .into_iter()
             .find(|row| row.task == "climb")
-            .context("the bundled climb set")?;
-        let mut handles = Vec::new();
-        for index in 0..count {
-            handles.push(tokio::spawn(abs_worker::run(abs_worker::Options {
-                coordinator: format!("http://{}", coordinator.grpc),
-                token: None,
-                jobs: 1,
-                id: Some(format!("bench-{}", index + 1)),
-                shutdown: shutdown.clone(),
-            })));
+            .context("the bundled climb set")?
+            .id
+            .parse()?;
+        Ok(BenchCoordinator { coordinator, directory, shutdown, climb })
+    }
+
+    /// A local worker over loopback gRPC.
+    fn worker(&self, id: String) -> tokio::task::JoinHandle<Result<()>> {
+        tokio::spawn(abs_worker::run(abs_worker::Options {
+            coordinator: format!("http://{}", self.coordinator.grpc),
+            token: None,
+            jobs: 1,
+            id: Some(id),
+            shutdown: self.shutdown.clone(),
+        }))
+    }
+
+    /// Launch an IRL experiment on the bundled climb set.
+    async fn launch(
+        &self,
+        name: String,
+        seed: u64,
+        iterations: usize,
+        episodes: usize,
+    ) -> Result<i64> {
+        let launch = crate::engine::Launch {
+            name,
+            method: abs_core::experiment::Method::Irl,
+            task: abs_core::Task::Climb,
+            demonstrations: vec![self.climb],
+            seed,
+            config: abs_core::experiment::ExperimentConfig {
+                irl_iterations: Some(iterations),
+                dqn_episodes: Some(episodes),
+                ..Default::default()
+            },
+            cases: abs_core::evaluation::test_cases(abs_core::Task::Climb, 1, 1),
+        };
+        self.coordinator.engine.launch(launch).await.map_err(|e| anyhow::anyhow!("{e}"))
+    }
+
+    /// Stop the workers (awaited) and the coordinator, and remove the directory.
+    async fn stop(self, workers: Vec<tokio::task::JoinHandle<Result<()>>>) -> Result<()> {
+        self.shutdown.store(true, Ordering::SeqCst);
+        for worker in workers {
+            worker.await??;
         }
+        self.coordinator.join().await?;
+        let _ = std::fs::remove_dir_all(&self.directory);
+        Ok(())
+    }
+}
+
+/// `abs bench service`: a batch of small independent experiments through the embedded
+/// coordinator (SQLite in a temporary directory) with 1 and then `workers` local workers over
+/// loopback gRPC; prints the wall time of each, the speed-up, and the coordinator's own time per
+/// dispatched job.
+pub async fn bench_service(
+    experiments: usize,
+    workers: usize,
+    iterations: usize,
+    episodes: usize,
+) -> Result<()> {
+    use std::io::Write;
+    let mut results = Vec::new();
+    let counts: Vec<usize> = if workers > 1 { vec![1, workers] } else { vec![1] };
+    for &count in &counts {
+        let bench = BenchCoordinator::start(&format!("service-{count}")).await?;
+        let handles: Vec<_> =
+            (0..count).map(|index| bench.worker(format!("bench-{}", index + 1))).collect();
+        let coordinator = &bench.coordinator;
         let mut events = coordinator.engine.subscribe();
         let started = std::time::Instant::now();
         let mut ids = Vec::new();
         for seed in 0..experiments {
-            let launch = crate::engine::Launch {
-                name: format!("bench-{seed}"),
-                method: abs_core::experiment::Method::Irl,
-                task: abs_core::Task::Climb,
-                demonstrations: vec![climb.id.parse()?],
-                seed: seed as u64 + 1,
-                config: abs_core::experiment::ExperimentConfig {
-                    irl_iterations: Some(iterations),
-                    dqn_episodes: Some(episodes),
-                    ..Default::default()
-                },
-                cases: abs_core::evaluation::test_cases(abs_core::Task::Climb, 1, 1),
-            };
-            ids.push(coordinator.engine.launch(launch).await.map_err(|e| anyhow::anyhow!("{e}"))?);
+            ids.push(
+                bench
+                    .launch(format!("bench-{seed}"), seed as u64 + 1, iterations, episodes)
+                    .await?,
+            );
         }
         // Wait on the engine's events rather than polling the store, which would compete with
         // the workers for the cores.
@@ -342,12 +390,7 @@ pub async fn bench_service(
             as f64
             / 1000.0
             / jobs as f64;
-        shutdown.store(true, Ordering::SeqCst);
-        for handle in handles {
-            handle.await??;
-        }
-        coordinator.join().await?;
-        let _ = std::fs::remove_dir_all(&directory);
+        bench.stop(handles).await?;
         let mut out = std::io::stdout().lock();
         writeln!(
             out,
@@ -378,48 +421,10 @@ pub async fn bench_service(
 pub async fn bench_dashboard(experiments: usize, repeats: usize) -> Result<()> {
     use std::io::Write;
     use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
-    let directory =
-        std::env::temp_dir().join(format!("abs-bench-dashboard-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&directory);
-    std::fs::create_dir_all(&directory)?;
-    let shutdown = Arc::new(AtomicBool::new(false));
-    let options = CoordinatorOptions {
-        database_url: format!("sqlite://{}", directory.join("abs.db").display()),
-        http: ([127, 0, 0, 1], 0).into(),
-        grpc: ([127, 0, 0, 1], 0).into(),
-        api_token: None,
-        worker_token: None,
-        allow_insecure: false,
-        settings: Settings::default(),
-        body_limit: api::DEFAULT_BODY_LIMIT,
-    };
-    let coordinator = Coordinator::start(&options, shutdown.clone()).await?;
-    load_bundled(&coordinator.engine).await?;
-    let climb: i64 = coordinator
-        .engine
-        .store()
-        .list_demonstrations(0, 10)
-        .await?
-        .into_iter()
-        .find(|row| row.task == "climb")
-        .context("the bundled climb set")?
-        .id
-        .parse()?;
-    let launch = |seed: usize, iterations: usize| crate::engine::Launch {
-        name: format!("dashboard-{seed}"),
-        method: abs_core::experiment::Method::Irl,
-        task: abs_core::Task::Climb,
-        demonstrations: vec![climb],
-        seed: seed as u64 + 1,
-        config: abs_core::experiment::ExperimentConfig {
-            irl_iterations: Some(iterations),
-            dqn_episodes: Some(20),
-            ..Default::default()
-        },
-        cases: abs_core::evaluation::test_cases(abs_core::Task::Climb, 1, 1),
-    };
+    let bench = BenchCoordinator::start("dashboard").await?;
+    let coordinator = &bench.coordinator;
     for seed in 0..experiments {
-        coordinator.engine.launch(launch(seed, 50)).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        bench.launch(format!("dashboard-{seed}"), seed as u64 + 1, 50, 20).await?;
     }
     // The overview, over HTTP, as a browser asks for it.
     let mut times = Vec::new();
@@ -456,22 +461,13 @@ pub async fn bench_dashboard(experiments: usize, repeats: usize) -> Result<()> {
         )
         .await?;
     let mut lines = BufReader::new(stream).lines();
-    let worker = tokio::spawn(abs_worker::run(abs_worker::Options {
-        coordinator: format!("http://{}", coordinator.grpc),
-        token: None,
-        jobs: 1,
-        id: Some("dashboard-bench".into()),
-        shutdown: shutdown.clone(),
-    }));
+    let worker = bench.worker("dashboard-bench".into());
     // The stored experiments are queued first; cancel them so the worker takes the new one.
     for id in 1..=experiments as i64 {
         coordinator.engine.cancel(id).await.map_err(|e| anyhow::anyhow!("{e}"))?;
     }
-    let target = coordinator
-        .engine
-        .launch(launch(experiments, 5))
-        .await
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let target =
+        bench.launch(format!("dashboard-{experiments}"), experiments as u64 + 1, 5, 20).await?;
     let target_id = target.to_string();
     let mut latencies = Vec::new();
     while latencies.len() < 6 {
@@ -489,10 +485,7 @@ pub async fn bench_dashboard(experiments: usize, repeats: usize) -> Result<()> {
         }
     }
     drop(lines);
-    shutdown.store(true, Ordering::SeqCst);
-    worker.await??;
-    coordinator.join().await?;
-    let _ = std::fs::remove_dir_all(&directory);
+    bench.stop(vec![worker]).await?;
     let mut out = std::io::stdout().lock();
     writeln!(
         out,

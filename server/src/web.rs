@@ -30,6 +30,7 @@ const ASSETS: &[(&str, &str, &str)] = &[
     ),
     ("replay.js", "text/javascript; charset=utf-8", include_str!("../../web/replay.js")),
     ("teleop.js", "text/javascript; charset=utf-8", include_str!("../../web/teleop.js")),
+    ("camera.js", "text/javascript; charset=utf-8", include_str!("../../web/camera.js")),
     ("style.css", "text/css; charset=utf-8", include_str!("../../web/style.css")),
 ];
 
@@ -195,9 +196,9 @@ pub async fn launch(State(state): State<AppState>) -> Result<Response, Problem> 
     }
     let combined =
         serde_json::to_string_pretty(&ExperimentConfig::default().resolve(Task::Combined))
-            .map_err(Problem::internal_error)?;
+            .map_err(Problem::internal)?;
     let primitive = serde_json::to_string_pretty(&ExperimentConfig::default().resolve(Task::Climb))
-        .map_err(Problem::internal_error)?;
+        .map_err(Problem::internal)?;
     let body = format!(
         "<h1>Launch a comparison</h1>\
          <p>ABS (sub-task demonstrations, fused) against composite IRL (combined demonstrations), \

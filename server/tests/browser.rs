@@ -41,7 +41,7 @@ impl Browser {
             return None;
         }
         let port = free_port();
-        let driver = Process::spawn_command(
+        let driver = Process::spawn(
             Command::new(CHROMEDRIVER).arg(format!("--port={port}")).stdout(Stdio::null()),
         );
         let base = format!("http://127.0.0.1:{port}");

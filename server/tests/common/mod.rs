@@ -115,12 +115,8 @@ pub struct Process {
 }
 
 impl Process {
-    /// Start any command, its stderr collected.
-    pub fn spawn_command(command: &mut Command) -> Process {
-        Process::spawn(command)
-    }
-
-    fn spawn(command: &mut Command) -> Process {
+    /// Start a command, its stderr collected.
+    pub fn spawn(command: &mut Command) -> Process {
         let mut child = command
             .stdout(Stdio::null())
             .stderr(Stdio::piped())
