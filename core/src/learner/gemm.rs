@@ -1,78 +1,13 @@
-//! The learner's numeric kernels, and the one place in `core` that calls unsafe code: a safe,
-//! checked front for `matrixmultiply`'s single-precision GEMM, a broadcast-FMA GEMM that
-//! multiplies by a row-major operand without packing it, and the Adam update, compiled for
-//! AVX-512 (and AVX2) as well as the baseline and picked at run time.
+//! The learner's numeric kernels, and the one place in `core` that calls unsafe code: a
+//! broadcast-FMA GEMM that multiplies by a row-major operand without packing it (AVX-512, with
+//! `matrixmultiply`'s single-precision GEMM behind a safe, checked front where AVX-512 is
+//! missing), and the Adam update, compiled for AVX-512 (and AVX2) as well as the baseline and
+//! picked at run time.
 //!
-//! All matrices are row-major slices; a transposed operand is the stored matrix read with its
-//! strides swapped, so no transposition is ever copied. The baseline and AVX2 Adam updates
+//! All matrices are row-major slices; an operand read transposed is the stored matrix read
+//! with its strides swapped. The baseline and AVX2 Adam updates
 //! compute identical results; the AVX-512 one replaces the square root and division by
 //! refined estimates (see `adam_avx512`).
-
-/// How an operand is read: as stored, or transposed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Op {
-    /// The stored matrix.
-    Plain,
-    /// Its transpose.
-    Transposed,
-}
-
-/// `c ← alpha · op(a) · op(b) + beta · c`, where `op(a)` is m × k, `op(b)` is k × n and `c`
-/// is m × n, all row-major.
-///
-/// # Panics
-/// If a slice is shorter than its dimensions need (a programming error, never data).
-#[allow(clippy::too_many_arguments)]
-pub fn gemm(
-    m: usize,
-    k: usize,
-    n: usize,
-    alpha: f32,
-    a: &[f32],
-    op_a: Op,
-    b: &[f32],
-    op_b: Op,
-    beta: f32,
-    c: &mut [f32],
-) {
-    assert!(a.len() >= m * k, "gemm: a holds {} values, needs {m}×{k}", a.len());
-    assert!(b.len() >= k * n, "gemm: b holds {} values, needs {k}×{n}", b.len());
-    assert!(c.len() >= m * n, "gemm: c holds {} values, needs {m}×{n}", c.len());
-    if m == 0 || n == 0 {
-        return;
-    }
-    // Strides of op(a) (m × k): stored as m × k (row stride k) or as k × m (column stride m).
-    let (row_stride_a, column_stride_a) = match op_a {
-        Op::Plain => (k as isize, 1),
-        Op::Transposed => (1, m as isize),
-    };
-    let (row_stride_b, column_stride_b) = match op_b {
-        Op::Plain => (n as isize, 1),
-        Op::Transposed => (1, k as isize),
-    };
-    #[allow(unsafe_code)]
-    // SAFETY: the assertions above guarantee that every element the strides address lies inside
-    // its slice (the largest offset of op(a) is (m−1)·k + (k−1) < m·k either way, and likewise
-    // for b and c), and `c` is borrowed mutably, so it aliases neither `a` nor `b`.
-    unsafe {
-        matrixmultiply::sgemm(
-            m,
-            k,
-            n,
-            alpha,
-            a.as_ptr(),
-            row_stride_a,
-            column_stride_a,
-            b.as_ptr(),
-            row_stride_b,
-            column_stride_b,
-            beta,
-            c.as_mut_ptr(),
-            n as isize,
-            1,
-        );
-    }
-}
 
 /// `c (m × n) ← [c +] A · B` where B is k × n row-major (contiguous along n) and A's element
 /// (row, column) sits at `a[row · a_row_stride + column · a_column_stride]`. The broadcast-FMA
@@ -129,19 +64,31 @@ struct Shape {
     accumulate: bool,
 }
 
+/// Without AVX-512: `matrixmultiply`, which packs both operands and picks its own kernels
+/// (AVX2 and FMA where present).
 fn broadcast_gemm_portable(shape: &Shape, a: &[f32], b: &[f32], c: &mut [f32]) {
     let Shape { m, k, n, a_row_stride, a_column_stride, accumulate } = *shape;
-    for row in 0..m {
-        let out = &mut c[row * n..(row + 1) * n];
-        if !accumulate {
-            out.fill(0.0);
-        }
-        for inner in 0..k {
-            let scale = a[row * a_row_stride + inner * a_column_stride];
-            for (value, factor) in out.iter_mut().zip(&b[inner * n..(inner + 1) * n]) {
-                *value += scale * factor;
-            }
-        }
+    #[allow(unsafe_code)]
+    // SAFETY: the caller's assertions bound every element the strides address inside its slice
+    // (A's largest offset (m−1)·row stride + (k−1)·column stride, B's k·n, C's m·n), and `c` is
+    // borrowed mutably, so it aliases neither `a` nor `b`. With beta = 0, C is only written.
+    unsafe {
+        matrixmultiply::sgemm(
+            m,
+            k,
+            n,
+            1.0,
+            a.as_ptr(),
+            a_row_stride as isize,
+            a_column_stride as isize,
+            b.as_ptr(),
+            n as isize,
+            1,
+            if accumulate { 1.0 } else { 0.0 },
+            c.as_mut_ptr(),
+            n as isize,
+            1,
+        );
     }
 }
 
@@ -402,13 +349,11 @@ pub fn adam(
 mod tests {
     use super::*;
 
-    fn naive(m: usize, k: usize, n: usize, a: &[f32], op_a: Op, b: &[f32], op_b: Op) -> Vec<f32> {
-        let at = |i: usize, j: usize| if op_a == Op::Plain { a[i * k + j] } else { a[j * m + i] };
-        let bt = |i: usize, j: usize| if op_b == Op::Plain { b[i * n + j] } else { b[j * k + i] };
+    fn naive(m: usize, k: usize, n: usize, a: &[f32], b: &[f32]) -> Vec<f32> {
         let mut c = vec![0.0; m * n];
         for i in 0..m {
             for j in 0..n {
-                c[i * n + j] = (0..k).map(|p| at(i, p) * bt(p, j)).sum();
+                c[i * n + j] = (0..k).map(|p| a[i * k + p] * b[p * n + j]).sum();
             }
         }
         c
@@ -477,12 +422,23 @@ mod tests {
                         &mut c,
                         accumulate,
                     );
-                    let expected = naive(m, k, n, &a, Op::Plain, &b, Op::Plain);
-                    for (got, want) in c.iter().zip(&expected) {
+                    // The fallback, whichever kernel the processor picks above.
+                    let mut portable = vec![0.5; m * n];
+                    let shape = Shape {
+                        m,
+                        k,
+                        n,
+                        a_row_stride: row_stride,
+                        a_column_stride: column_stride,
+                        accumulate,
+                    };
+                    broadcast_gemm_portable(&shape, &stored, &b, &mut portable);
+                    let expected = naive(m, k, n, &a, &b);
+                    for ((got, fallback), want) in c.iter().zip(&portable).zip(&expected) {
                         let want = want + if accumulate { 0.5 } else { 0.0 };
                         assert!(
-                            (got - want).abs() < 1e-4,
-                            "{m}×{k}×{n} {transposed} {accumulate}: {got} vs {want}"
+                            (got - want).abs() < 1e-4 && (fallback - want).abs() < 1e-4,
+                            "{m}×{k}×{n} {transposed} {accumulate}: {got}, {fallback} vs {want}"
                         );
                     }
                 }
@@ -498,22 +454,5 @@ mod tests {
             }
         }
         out
-    }
-
-    #[test]
-    fn every_transposition_matches_the_naive_product() {
-        let (m, k, n) = (5, 7, 3);
-        let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin()).collect();
-        let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.11).cos()).collect();
-        for op_a in [Op::Plain, Op::Transposed] {
-            for op_b in [Op::Plain, Op::Transposed] {
-                let mut c = vec![1.0; m * n];
-                gemm(m, k, n, 2.0, &a, op_a, &b, op_b, 0.5, &mut c);
-                let expected = naive(m, k, n, &a, op_a, &b, op_b);
-                for (got, want) in c.iter().zip(&expected) {
-                    assert!((got - (2.0 * want + 0.5)).abs() < 1e-4, "{op_a:?} {op_b:?}");
-                }
-            }
-        }
     }
 }

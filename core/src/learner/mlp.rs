@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::gemm::{AdamStep, Op, adam, broadcast_gemm, gemm};
+use super::gemm::{AdamStep, adam, broadcast_gemm};
 use crate::random::Rng;
 
 /// Position of one layer's parameters in the flat buffer.
@@ -193,12 +193,19 @@ impl Mlp {
     fn seed_backward(&self, batch: usize, output_gradient: &[f32], workspace: &mut Workspace) {
         let last = self.layers.len() - 1;
         let count = batch * self.outputs();
+        let outputs = self.outputs();
         workspace.deltas[last][..count].copy_from_slice(&output_gradient[..count]);
+        let transposed = &mut workspace.transposed_deltas[last];
+        for (row, values) in output_gradient[..count].chunks_exact(outputs).enumerate() {
+            for (output, value) in values.iter().enumerate() {
+                transposed[output * batch + row] = *value;
+            }
+        }
     }
 
     /// Gradients of layer `index` from its δ, and the δ of the layer below.
     fn backward_layer(&self, index: usize, input: &[f32], batch: usize, workspace: &mut Workspace) {
-        let Workspace { activations, deltas, gradient, .. } = workspace;
+        let Workspace { activations, deltas, transposed_deltas, gradient, .. } = workspace;
         let layer = self.layers[index];
         let previous: &[f32] = if index == 0 { input } else { &activations[index - 1] };
         let (lower, upper) = deltas.split_at_mut(index);
@@ -223,24 +230,43 @@ impl Mlp {
             }
         }
         if index > 0 {
-            // δ of the layer below = (δ · Wᵀ) ⊙ ReLU′, with ReLU′ read off its output.
-            let below = &mut lower[index - 1][..batch * layer.inputs];
+            // δ of the layer below = (δ · Wᵀ) ⊙ ReLU′, with ReLU′ read off its output. It is
+            // computed transposed, δ_belowᵀ = W · δᵀ, so that W (inputs × outputs, row-major)
+            // is streamed as stored by the broadcast kernel instead of being packed.
+            let (lower_transposed, upper_transposed) = transposed_deltas.split_at_mut(index);
+            let below_transposed = &mut lower_transposed[index - 1][..batch * layer.inputs];
             let weights = &self.parameters[layer.weights..layer.biases];
-            gemm(
-                batch,
-                layer.outputs,
+            broadcast_gemm(
                 layer.inputs,
-                1.0,
-                delta,
-                Op::Plain,
+                layer.outputs,
+                batch,
                 weights,
-                Op::Transposed,
-                0.0,
-                below,
+                layer.outputs,
+                1,
+                &upper_transposed[0][..batch * layer.outputs],
+                below_transposed,
+                false,
             );
-            for (value, activation) in below.iter_mut().zip(&activations[index - 1]) {
-                if *activation <= 0.0 {
-                    *value = 0.0;
+            // Back to batch-major, masked: branch-free, since about half the units are off
+            // and a branch on each would be mispredicted half the time.
+            let below = &mut lower[index - 1][..batch * layer.inputs];
+            let activation = &activations[index - 1][..batch * layer.inputs];
+            for (row, (values, active)) in below
+                .chunks_exact_mut(layer.inputs)
+                .zip(activation.chunks_exact(layer.inputs))
+                .enumerate()
+            {
+                for (input, (value, active)) in values.iter_mut().zip(active).enumerate() {
+                    let keep = if *active > 0.0 { 1.0 } else { 0.0 };
+                    *value = keep * below_transposed[input * batch + row];
+                }
+            }
+            if index > 1 {
+                // The layer below multiplies by this δ too: mask the transposed copy as well.
+                for (row, values) in below.chunks_exact(layer.inputs).enumerate() {
+                    for (input, value) in values.iter().enumerate() {
+                        below_transposed[input * batch + row] = *value;
+                    }
                 }
             }
         }
@@ -253,6 +279,8 @@ pub struct Workspace {
     batch: usize,
     activations: Vec<Vec<f32>>,
     deltas: Vec<Vec<f32>>,
+    /// The deltas again, transposed (outputs × batch): the operand of the next δ · Wᵀ.
+    transposed_deltas: Vec<Vec<f32>>,
     /// ∂loss/∂parameters after [`Mlp::backward`], in the parameters' layout.
     pub gradient: Vec<f32>,
 }
@@ -281,6 +309,7 @@ impl Workspace {
         self.activations =
             network.layers.iter().map(|l| vec![0.0; self.batch * l.outputs]).collect();
         self.deltas = self.activations.clone();
+        self.transposed_deltas = self.activations.clone();
         self.gradient = vec![0.0; network.parameters.len()];
     }
 }
