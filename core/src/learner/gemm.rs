@@ -172,6 +172,161 @@ fn block_avx512<const ROWS: usize>(block: Block, a: &[f32], b: &[f32], c: &mut [
     }
 }
 
+/// A back-propagated δ from its transpose, through ReLU′: for a batch × width matrix,
+/// `out[row][column] = transposed[column][row]` where `active[row][column] > 0`, else 0. With
+/// `write_back`, the masked values also replace `transposed`'s. AVX-512 moves 16 × 16 tiles
+/// through registers; the edges, and processors without it, go element by element.
+///
+/// # Panics
+/// If a slice holds fewer than batch × width values.
+pub fn mask_transposed(
+    batch: usize,
+    width: usize,
+    transposed: &mut [f32],
+    active: &[f32],
+    out: &mut [f32],
+    write_back: bool,
+) {
+    let size = batch * width;
+    assert!(
+        transposed.len() >= size && active.len() >= size && out.len() >= size,
+        "mask_transposed: buffers of {}, {} and {} values for {batch}×{width}",
+        transposed.len(),
+        active.len(),
+        out.len()
+    );
+    let tiles = Tiles { batch, width, write_back };
+    let (mut full_rows, mut full_columns) = (0, 0);
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            (full_rows, full_columns) = (batch / 16 * 16, width / 16 * 16);
+            #[allow(unsafe_code)]
+            // SAFETY: the processor supports AVX-512F, checked just above; the assertion above
+            // gives every buffer batch × width values, and only whole tiles inside that are
+            // touched.
+            unsafe {
+                mask_transposed_avx512(&tiles, full_rows, full_columns, transposed, active, out)
+            };
+        }
+    }
+    // What the tiles left: the last rows, whole, and the last columns of the tiled rows.
+    mask_transposed_range(&tiles, full_rows..batch, 0..width, transposed, active, out);
+    mask_transposed_range(&tiles, 0..full_rows, full_columns..width, transposed, active, out);
+}
+
+/// The shape of one [`mask_transposed`].
+#[derive(Clone, Copy)]
+struct Tiles {
+    batch: usize,
+    width: usize,
+    write_back: bool,
+}
+
+fn mask_transposed_range(
+    tiles: &Tiles,
+    rows: std::ops::Range<usize>,
+    columns: std::ops::Range<usize>,
+    transposed: &mut [f32],
+    active: &[f32],
+    out: &mut [f32],
+) {
+    let Tiles { batch, width, write_back } = *tiles;
+    for row in rows {
+        for column in columns.clone() {
+            let value = transposed[column * batch + row];
+            // A select, not a branch: about half the units are off, unpredictably.
+            let value = if active[row * width + column] > 0.0 { value } else { 0.0 };
+            out[row * width + column] = value;
+            if write_back {
+                transposed[column * batch + row] = value;
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn mask_transposed_avx512(
+    tiles: &Tiles,
+    full_rows: usize,
+    full_columns: usize,
+    transposed: &mut [f32],
+    active: &[f32],
+    out: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    let Tiles { batch, width, write_back } = *tiles;
+    for row in (0..full_rows).step_by(16) {
+        for column in (0..full_columns).step_by(16) {
+            // SAFETY: row + 16 ≤ batch and column + 16 ≤ width, so every 16-value load and
+            // store below stays inside its batch × width buffer.
+            #[allow(unsafe_code)]
+            unsafe {
+                let mut tile = [_mm512_setzero_ps(); 16];
+                for (i, vector) in tile.iter_mut().enumerate() {
+                    *vector = _mm512_loadu_ps(transposed.as_ptr().add((column + i) * batch + row));
+                }
+                let mut tile = transpose_16x16(tile);
+                for (j, vector) in tile.iter_mut().enumerate() {
+                    let at = (row + j) * width + column;
+                    let on = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(
+                        _mm512_loadu_ps(active.as_ptr().add(at)),
+                        _mm512_setzero_ps(),
+                    );
+                    *vector = _mm512_maskz_mov_ps(on, *vector);
+                    _mm512_storeu_ps(out.as_mut_ptr().add(at), *vector);
+                }
+                if write_back {
+                    for (i, vector) in transpose_16x16(tile).iter().enumerate() {
+                        let at = (column + i) * batch + row;
+                        _mm512_storeu_ps(transposed.as_mut_ptr().add(at), *vector);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The transpose of 16 rows of 16 values, in registers: unpacks within 128-bit lanes, then
+/// shuffles of lanes (64 shuffles in all).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+fn transpose_16x16(rows: [std::arch::x86_64::__m512; 16]) -> [std::arch::x86_64::__m512; 16] {
+    use std::arch::x86_64::*;
+    let zero = _mm512_setzero_ps();
+    // Within each 128-bit lane L: pairs of rows interleaved, then the 4 × 4 blocks transposed,
+    // so that quads[4g + c], lane L, holds column 4L + c of rows 4g..4g + 4.
+    let mut pairs = [zero; 16];
+    for i in 0..8 {
+        pairs[2 * i] = _mm512_unpacklo_ps(rows[2 * i], rows[2 * i + 1]);
+        pairs[2 * i + 1] = _mm512_unpackhi_ps(rows[2 * i], rows[2 * i + 1]);
+    }
+    let mut quads = [zero; 16];
+    for g in 0..4 {
+        let (low, high) = (pairs[4 * g], pairs[4 * g + 1]);
+        let (next_low, next_high) = (pairs[4 * g + 2], pairs[4 * g + 3]);
+        quads[4 * g] = _mm512_shuffle_ps::<0x44>(low, next_low);
+        quads[4 * g + 1] = _mm512_shuffle_ps::<0xEE>(low, next_low);
+        quads[4 * g + 2] = _mm512_shuffle_ps::<0x44>(high, next_high);
+        quads[4 * g + 3] = _mm512_shuffle_ps::<0xEE>(high, next_high);
+    }
+    // Gather lane L of quads[c], quads[4 + c], quads[8 + c] and quads[12 + c]: column 4L + c.
+    let mut columns = [zero; 16];
+    for c in 0..4 {
+        let even_low = _mm512_shuffle_f32x4::<0x88>(quads[c], quads[4 + c]);
+        let odd_low = _mm512_shuffle_f32x4::<0xDD>(quads[c], quads[4 + c]);
+        let even_high = _mm512_shuffle_f32x4::<0x88>(quads[8 + c], quads[12 + c]);
+        let odd_high = _mm512_shuffle_f32x4::<0xDD>(quads[8 + c], quads[12 + c]);
+        columns[c] = _mm512_shuffle_f32x4::<0x88>(even_low, even_high);
+        columns[8 + c] = _mm512_shuffle_f32x4::<0xDD>(even_low, even_high);
+        columns[4 + c] = _mm512_shuffle_f32x4::<0x88>(odd_low, odd_high);
+        columns[12 + c] = _mm512_shuffle_f32x4::<0xDD>(odd_low, odd_high);
+    }
+    columns
+}
+
 /// Adam's per-element coefficients for one step (PyTorch's formulation).
 #[derive(Debug, Clone, Copy)]
 pub struct AdamStep {
@@ -454,5 +609,36 @@ mod tests {
             }
         }
         out
+    }
+
+    #[test]
+    fn mask_transposed_matches_the_definition_on_every_edge() {
+        for (batch, width) in [(1, 1), (16, 16), (32, 300), (17, 33), (5, 40), (48, 15)] {
+            let size = batch * width;
+            let transposed: Vec<f32> = (0..size).map(|i| (i as f32 * 0.37).sin()).collect();
+            let active: Vec<f32> = (0..size).map(|i| (i as f32 * 0.91).cos()).collect();
+            for write_back in [false, true] {
+                let mut got_transposed = transposed.clone();
+                let mut out = vec![f32::NAN; size];
+                mask_transposed(batch, width, &mut got_transposed, &active, &mut out, write_back);
+                for row in 0..batch {
+                    for column in 0..width {
+                        let want = if active[row * width + column] > 0.0 {
+                            transposed[column * batch + row]
+                        } else {
+                            0.0
+                        };
+                        assert_eq!(
+                            out[row * width + column],
+                            want,
+                            "{batch}×{width} {row},{column}"
+                        );
+                        let stored = got_transposed[column * batch + row];
+                        let kept = if write_back { want } else { transposed[column * batch + row] };
+                        assert_eq!(stored, kept, "{batch}×{width} {row},{column} {write_back}");
+                    }
+                }
+            }
+        }
     }
 }

@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::gemm::{AdamStep, adam, broadcast_gemm};
+use super::gemm::{AdamStep, adam, broadcast_gemm, mask_transposed};
 use crate::random::Rng;
 
 /// Position of one layer's parameters in the flat buffer.
@@ -247,28 +247,16 @@ impl Mlp {
                 below_transposed,
                 false,
             );
-            // Back to batch-major, masked: branch-free, since about half the units are off
-            // and a branch on each would be mispredicted half the time.
-            let below = &mut lower[index - 1][..batch * layer.inputs];
-            let activation = &activations[index - 1][..batch * layer.inputs];
-            for (row, (values, active)) in below
-                .chunks_exact_mut(layer.inputs)
-                .zip(activation.chunks_exact(layer.inputs))
-                .enumerate()
-            {
-                for (input, (value, active)) in values.iter_mut().zip(active).enumerate() {
-                    let keep = if *active > 0.0 { 1.0 } else { 0.0 };
-                    *value = keep * below_transposed[input * batch + row];
-                }
-            }
-            if index > 1 {
-                // The layer below multiplies by this δ too: mask the transposed copy as well.
-                for (row, values) in below.chunks_exact(layer.inputs).enumerate() {
-                    for (input, value) in values.iter().enumerate() {
-                        below_transposed[input * batch + row] = *value;
-                    }
-                }
-            }
+            // Back to batch-major, masked (and the transposed copy masked too where the layer
+            // below multiplies by it).
+            mask_transposed(
+                batch,
+                layer.inputs,
+                below_transposed,
+                &activations[index - 1][..batch * layer.inputs],
+                &mut lower[index - 1][..batch * layer.inputs],
+                index > 1,
+            );
         }
     }
 }
@@ -487,10 +475,12 @@ mod tests {
 
     #[test]
     fn backward_matches_the_chain_rule_written_out() {
-        for seed in 0..5 {
+        // Batches of 11 use the kernels' edge paths only; 37 × 40 also whole 16 × 16 tiles.
+        for (seed, hidden, batch) in
+            [(0, 33, 11), (1, 33, 11), (2, 33, 11), (3, 40, 37), (4, 40, 37)]
+        {
             let mut rng = Rng::new(seed);
-            let network = Mlp::new(&[5, 33, 18, 7], &mut rng);
-            let batch = 11;
+            let network = Mlp::new(&[5, hidden, 18, 7], &mut rng);
             let input: Vec<f32> = (0..batch * 5).map(|_| rng.gaussian(0.0, 1.0) as f32).collect();
             let output_gradient: Vec<f32> =
                 (0..batch * 7).map(|_| rng.gaussian(0.0, 1.0) as f32).collect();
