@@ -12,6 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::features::FeatureMap;
 use crate::irl::horizon_mass;
+use crate::learner::RewardFeatures;
 use crate::sim::{CameraReading, ScenarioChoice, World, WorldConfig};
 use crate::task::{StateVariable, Task};
 
@@ -58,6 +59,9 @@ impl Normalisation {
 pub struct Transition {
     /// `w · φ(s′)`, or the lost reward over the rest of the horizon.
     pub reward: f64,
+    /// How `reward` follows from w, so that a stored transition can be relabelled for other
+    /// weights; `reward` is exactly `features.reward(w)` whenever the features are known.
+    pub features: RewardFeatures,
     /// The episode entered the absorbing lost state.
     pub terminal: bool,
     /// The horizon was reached (time limit; not terminal).
@@ -143,20 +147,31 @@ impl LearningEnv {
         self.map.write(self.task, &self.raw, self.lost, &mut self.phi);
     }
 
+    /// The reward weights w.
+    pub fn weights(&self) -> &[f64] {
+        &self.weights
+    }
+
     /// Take `action`.
     pub fn step(&mut self, action: usize) -> Transition {
         self.previous.copy_from_slice(&self.state);
         let reading = self.world.step(action);
         self.absorb(&reading);
-        let per_step: f64 = self.weights.iter().zip(&self.phi).map(|(w, p)| w * p).sum();
         let remaining = self.task.horizon().saturating_sub(self.world.step_index());
+        // This state and, when lost, every later one of the horizon (at least one step, so a
+        // loss at the very end still costs).
+        let scale = if self.lost { horizon_mass(self.discount, remaining.max(1)) } else { 1.0 };
+        let (reward, features) = match RewardFeatures::new(&self.phi, scale) {
+            Some(features) => (features.reward(&self.weights).unwrap_or(0.0), features),
+            None => {
+                let per_step: f64 = self.weights.iter().zip(&self.phi).map(|(w, p)| w * p).sum();
+                (per_step * scale, RewardFeatures::UNKNOWN)
+            }
+        };
         if self.lost {
-            // This state and every later one of the horizon are lost (at least one step, so a
-            // loss at the very end still costs).
-            let reward = per_step * horizon_mass(self.discount, remaining.max(1));
-            return Transition { reward, terminal: true, truncated: false };
+            return Transition { reward, features, terminal: true, truncated: false };
         }
-        Transition { reward: per_step, terminal: false, truncated: self.world.finished() }
+        Transition { reward, features, terminal: false, truncated: self.world.finished() }
     }
 
     /// The current normalised state.

@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 use crate::environment::LearningEnv;
 use crate::evaluation::training_stream;
 use crate::irl::{FeatureExpectation, TrajectoryFeatures};
-use crate::learner::Dqn;
+use crate::learner::{Dqn, Experience};
 use crate::random::Rng;
 use crate::sim::ScenarioChoice;
 
@@ -47,6 +47,8 @@ impl EpisodeSeeds {
 
 /// Train `dqn` for `episodes` episodes on `env` (whose reward weights are already set).
 /// `epsilon` carries the exploration rate across iterations (decayed per episode, floored).
+/// A warm-started learner's replay memory is relabelled for `env`'s weights first, so every
+/// transition it learns from carries the current reward.
 pub fn train_dqn(
     dqn: &mut Dqn,
     env: &mut LearningEnv,
@@ -56,6 +58,7 @@ pub fn train_dqn(
     rng: &mut Rng,
 ) -> TrainingCurve {
     let config = dqn.config().clone();
+    dqn.relabel(env.weights());
     let mut curve = TrainingCurve::default();
     for episode in 0..episodes {
         if env.reset(seed_of_episode(episode), ScenarioChoice::Random).is_err() {
@@ -68,14 +71,15 @@ pub fn train_dqn(
             let action = dqn.act(env.state(), *epsilon, rng);
             let transition = env.step(action);
             total += transition.reward;
-            if let Some(loss) = dqn.observe(
-                env.previous_state(),
+            let experience = Experience {
+                state: env.previous_state(),
                 action,
-                transition.reward as f32,
-                env.state(),
-                transition.terminal,
-                rng,
-            ) {
+                reward: transition.reward as f32,
+                features: transition.features,
+                next_state: env.state(),
+                terminal: transition.terminal,
+            };
+            if let Some(loss) = dqn.observe(&experience, rng) {
                 loss_sum += f64::from(loss);
                 loss_count += 1;
             }

@@ -7,7 +7,7 @@
 use abs_core::Task;
 use abs_core::demonstration::{self, DemonstrationSet, Format, ReadOptions};
 use abs_core::experiment::{self, ExperimentConfig, Method};
-use abs_core::learner::{Dqn, DqnConfig};
+use abs_core::learner::{Dqn, DqnConfig, Experience, RewardFeatures};
 use abs_core::random::Rng;
 
 /// A corridor of `LENGTH` cells: the right end pays 1, the left end 0.1, both end the episode.
@@ -44,7 +44,15 @@ fn dqn_finds_the_optimal_policy_of_a_chain() {
                 p if p == LENGTH - 1 => (1.0, true),
                 _ => (0.0, false),
             };
-            dqn.observe(&state, action, reward, &one_hot(position), terminal, &mut rng);
+            let experience = Experience {
+                state: &state,
+                action,
+                reward,
+                features: RewardFeatures::UNKNOWN,
+                next_state: &one_hot(position),
+                terminal,
+            };
+            dqn.observe(&experience, &mut rng);
             if terminal {
                 break;
             }
@@ -226,4 +234,102 @@ fn iterations_resume_from_saved_learner_state_and_records_bit_for_bit() {
     assert_eq!(original.mu.mean, resumed.mu.mean);
     assert_eq!(original.curve, resumed.curve);
     assert!(original.dqn.to_bytes() == resumed.dqn.to_bytes(), "the learners end the same");
+}
+
+/// Every reward the environment pays can be recomputed from the transition's features; when
+/// the weights change, a learner's memory is relabelled to exactly what the environment now
+/// pays for the same flights, losses included, while transitions of unknown features keep
+/// their rewards; and a learner state saved before features were stored (version 1) loads.
+#[test]
+fn replayed_rewards_follow_the_current_weights() {
+    use abs_core::environment::LearningEnv;
+    use abs_core::evaluation::training_seed;
+    use abs_core::features::FeatureMap;
+    use abs_core::sim::ScenarioChoice;
+    let config = ExperimentConfig { hidden: Some(vec![8]), ..ExperimentConfig::default() }
+        .resolve(Task::Combined);
+    let map = FeatureMap::new(config.features, config.world.camera.height);
+    let mut rng = Rng::new(11);
+    let mut weights = || -> Vec<f64> { (0..map.dimension()).map(|_| rng.normal()).collect() };
+    let (first, second) = (weights(), weights());
+    let mut env = LearningEnv::new(Task::Combined, config.world, map, 0.99);
+    // Random flights, which lose UGVs now and then; the same seeds and actions replay them.
+    let mut rng = Rng::new(12);
+    let actions: Vec<Vec<usize>> =
+        (0..8).map(|_| (0..Task::Combined.horizon()).map(|_| rng.below(24)).collect()).collect();
+    let fly = |env: &mut LearningEnv, weights: &[f64], dqn: Option<&mut Dqn>| {
+        env.set_weights(weights);
+        let mut rewards = Vec::new();
+        let mut losses = 0;
+        let mut dqn = dqn;
+        for (episode, plan) in actions.iter().enumerate() {
+            env.reset(training_seed(900 + episode as u64), ScenarioChoice::Random).unwrap();
+            for action in plan {
+                let transition = env.step(*action);
+                assert_eq!(transition.features.reward(weights), Some(transition.reward));
+                rewards.push(transition.reward as f32);
+                if let Some(dqn) = dqn.as_deref_mut() {
+                    dqn.observe_only(&Experience {
+                        state: env.previous_state(),
+                        action: *action,
+                        reward: transition.reward as f32,
+                        features: transition.features,
+                        next_state: env.state(),
+                        terminal: transition.terminal,
+                    });
+                }
+                losses += usize::from(transition.terminal);
+                if transition.terminal || transition.truncated {
+                    break;
+                }
+            }
+        }
+        (rewards, losses)
+    };
+    let mut dqn = Dqn::new(config.dqn.clone(), &[6, 8, 24], &mut Rng::new(13));
+    let (paid_first, losses) = fly(&mut env, &first, Some(&mut dqn));
+    assert!(losses > 0, "random flights lose UGVs, so the lost reward is covered");
+    let (paid_second, _) = fly(&mut env, &second, None);
+    assert_ne!(paid_first, paid_second);
+    assert_eq!(dqn.memory().rewards(), &paid_first[..]);
+    let unknown = Experience {
+        state: &[0.0; 6],
+        action: 0,
+        reward: 0.25,
+        features: RewardFeatures::UNKNOWN,
+        next_state: &[0.0; 6],
+        terminal: false,
+    };
+    dqn.observe_only(&unknown);
+    assert_eq!(dqn.relabel(&second), paid_first.len());
+    assert_eq!(&dqn.memory().rewards()[..paid_first.len()], &paid_second[..]);
+    assert_eq!(dqn.memory().rewards()[paid_first.len()], 0.25);
+
+    // The features travel with the learner's state; a version-1 state, without them, loads
+    // with every transition's reward as stored.
+    let bytes = dqn.to_bytes();
+    let mut restored = Dqn::from_bytes(config.dqn.clone(), &bytes).unwrap();
+    assert_eq!(restored.relabel(&first), paid_first.len());
+    assert_eq!(&restored.memory().rewards()[..paid_first.len()], &paid_first[..]);
+    let old = version_one(&bytes);
+    let mut restored = Dqn::from_bytes(config.dqn.clone(), &old).unwrap();
+    assert_eq!(restored.relabel(&first), 0);
+    assert_eq!(&restored.memory().rewards()[..paid_first.len()], &paid_second[..]);
+}
+
+/// A learner state as version 1 wrote it: without the replay's reward features.
+fn version_one(bytes: &[u8]) -> Vec<u8> {
+    use safetensors::SafeTensors;
+    let tensors = SafeTensors::deserialize(bytes).unwrap();
+    let (_, header) = SafeTensors::read_metadata(bytes).unwrap();
+    let mut state: serde_json::Value =
+        serde_json::from_str(&header.metadata().clone().unwrap()["state"]).unwrap();
+    state["format_version"] = 1.into();
+    let kept: Vec<(String, safetensors::tensor::TensorView<'_>)> = tensors
+        .tensors()
+        .into_iter()
+        .filter(|(name, _)| !name.starts_with("replay.reward_"))
+        .collect();
+    let metadata = std::collections::HashMap::from([("state".to_owned(), state.to_string())]);
+    safetensors::serialize(kept, Some(metadata)).unwrap()
 }

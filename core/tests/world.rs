@@ -282,18 +282,26 @@ fn the_demonstrator_keeps_every_ugv_in_view_with_plausible_errors() {
     }
 }
 
-/// The learner's own buffers are sized once; what remains per update is matrixmultiply's
-/// packing buffer for the δ · Wᵀ product, one per layer below the output. Acting allocates
-/// nothing at all.
+/// The learner's own buffers are sized once: with AVX-512 an update allocates nothing at all.
+/// Without it, matrixmultiply stands in for the kernels and allocates a packing buffer per
+/// product (two forward passes and a backward pass of three layers: 3 + 3 + 3 + 2). Acting
+/// allocates nothing on any processor.
 #[test]
-fn a_dqn_update_allocates_only_the_sgemm_packing_buffers() {
-    use abs_core::learner::{Dqn, DqnConfig};
+fn a_dqn_update_allocates_nothing_beyond_the_fallbacks_packing() {
+    use abs_core::learner::{Dqn, DqnConfig, Experience, RewardFeatures};
     let mut rng = abs_core::random::Rng::new(1);
     let config = DqnConfig { warm_up: 0, replay_capacity: 1000, ..DqnConfig::default() };
     let sizes = [6, 300, 300, 24];
     let mut dqn = Dqn::new(config, &sizes, &mut rng);
     for _ in 0..100 {
-        dqn.observe_only(&[0.1; 6], 3, 0.5, &[0.2; 6], false);
+        dqn.observe_only(&Experience {
+            state: &[0.1; 6],
+            action: 3,
+            reward: 0.5,
+            features: RewardFeatures::UNKNOWN,
+            next_state: &[0.2; 6],
+            terminal: false,
+        });
     }
     dqn.update(&mut rng);
     let count = |work: &mut dyn FnMut()| {
@@ -308,7 +316,15 @@ fn a_dqn_update_allocates_only_the_sgemm_packing_buffers() {
             dqn.update(&mut rng);
         }
     });
-    assert_eq!(updates, 10 * (sizes.len() - 2), "allocations in 10 updates");
+    #[cfg(target_arch = "x86_64")]
+    let kernels = std::arch::is_x86_feature_detected!("avx512f");
+    #[cfg(not(target_arch = "x86_64"))]
+    let kernels = false;
+    if kernels {
+        assert_eq!(updates, 0, "allocations in 10 updates");
+    } else {
+        assert!(updates <= 10 * 11, "{updates} allocations in 10 updates");
+    }
     let acting = count(&mut || {
         for _ in 0..10 {
             dqn.greedy(&[0.3; 6]);

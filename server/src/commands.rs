@@ -159,7 +159,7 @@ fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
 /// `abs bench learner`: DQN updates per second (batch 32, Adam, Huber, target network) for
 /// the networks of SPEC §8, on this thread, with a replay memory of random transitions.
 pub fn bench_learner(updates: usize, repeats: usize) -> Result<()> {
-    use abs_core::learner::{Dqn, DqnConfig};
+    use abs_core::learner::{Dqn, DqnConfig, Experience, RewardFeatures};
     if updates == 0 || repeats == 0 {
         bail!("--updates and --repeats must be at least 1");
     }
@@ -173,13 +173,14 @@ pub fn bench_learner(updates: usize, repeats: usize) -> Result<()> {
             state.iter_mut().for_each(|v| *v = rng.gaussian(0.0, 1.0) as f32);
             next.iter_mut().for_each(|v| *v = rng.gaussian(0.0, 1.0) as f32);
             let action = rng.below(sizes[3]);
-            dqn.observe_only(
-                &state,
+            dqn.observe_only(&Experience {
+                state: &state,
                 action,
-                rng.gaussian(0.0, 1.0) as f32,
-                &next,
-                rng.chance(0.05),
-            );
+                reward: rng.gaussian(0.0, 1.0) as f32,
+                features: RewardFeatures::UNKNOWN,
+                next_state: &next,
+                terminal: rng.chance(0.05),
+            });
         }
         let mut run = |count: usize| -> f64 {
             let start = Instant::now();

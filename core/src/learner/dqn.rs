@@ -4,6 +4,11 @@
 //! Transitions carry two flags: `terminal` (the absorbing lost state: no bootstrap) and
 //! time-limit truncation, which is not stored as terminal at all (the next state's value is
 //! bootstrapped), so the two are never confused.
+//!
+//! Each stored transition also keeps how its reward follows from the reward weights
+//! ([`RewardFeatures`]), so that when the weights change between IRL iterations the whole
+//! memory is relabelled ([`Dqn::relabel`]) and a warm-started learner trains on the current
+//! reward only, never on the rewards of earlier iterations.
 
 use serde::{Deserialize, Serialize};
 
@@ -69,6 +74,82 @@ impl Default for DqnConfig {
     }
 }
 
+/// How a transition's reward follows from the reward weights w: `scale · Σ w[i]` over the
+/// `active` entries of a binary φ (at most two: one per block of SPEC §5), so that a stored
+/// transition can be relabelled when w changes. The scale is 1 for an ordinary step and the
+/// remaining horizon's discounted mass for the step into the absorbing lost state.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RewardFeatures {
+    active: [u16; MAX_ACTIVE],
+    scale: f32,
+}
+
+/// Most entries a binary φ has set: one per block.
+const MAX_ACTIVE: usize = 2;
+/// An unused slot of [`RewardFeatures::active`].
+const INACTIVE: u16 = u16::MAX;
+
+impl RewardFeatures {
+    /// A transition whose reward cannot be recomputed (random transitions in benchmarks and
+    /// tests, or a learner state saved before rewards could be): relabelling keeps its reward.
+    pub const UNKNOWN: RewardFeatures =
+        RewardFeatures { active: [INACTIVE; MAX_ACTIVE], scale: 0.0 };
+
+    /// The features of a binary `phi` scaled by `scale`; `None` unless every entry is 0 or 1,
+    /// at most two are 1 and φ is shorter than 65,535 entries.
+    pub fn new(phi: &[f64], scale: f64) -> Option<RewardFeatures> {
+        if phi.len() >= usize::from(INACTIVE) {
+            return None;
+        }
+        let mut active = [INACTIVE; MAX_ACTIVE];
+        let mut count = 0;
+        for (index, value) in phi.iter().enumerate() {
+            if *value == 1.0 {
+                *active.get_mut(count)? = index as u16;
+                count += 1;
+            } else if *value != 0.0 {
+                return None;
+            }
+        }
+        Some(RewardFeatures { active, scale: scale as f32 })
+    }
+
+    /// Whether the reward can be recomputed from weights.
+    pub fn is_known(&self) -> bool {
+        *self != RewardFeatures::UNKNOWN
+    }
+
+    /// The reward under `weights`; `None` for [`RewardFeatures::UNKNOWN`] or when an active
+    /// entry lies outside `weights`.
+    pub fn reward(&self, weights: &[f64]) -> Option<f64> {
+        if !self.is_known() {
+            return None;
+        }
+        let mut sum = 0.0;
+        for index in self.active.iter().filter(|i| **i != INACTIVE) {
+            sum += weights.get(usize::from(*index))?;
+        }
+        Some(f64::from(self.scale) * sum)
+    }
+}
+
+/// One transition, as the learner is given it.
+#[derive(Debug, Clone, Copy)]
+pub struct Experience<'a> {
+    /// The state acted in.
+    pub state: &'a [f32],
+    /// The action taken.
+    pub action: usize,
+    /// Its reward.
+    pub reward: f32,
+    /// How the reward follows from the reward weights.
+    pub features: RewardFeatures,
+    /// The state reached.
+    pub next_state: &'a [f32],
+    /// Whether that state is absorbing (no bootstrap).
+    pub terminal: bool,
+}
+
 /// A ring buffer of transitions, allocated once.
 #[derive(Debug, Clone)]
 pub struct ReplayMemory {
@@ -78,6 +159,7 @@ pub struct ReplayMemory {
     next_states: Vec<f32>,
     actions: Vec<u32>,
     rewards: Vec<f32>,
+    features: Vec<RewardFeatures>,
     terminal: Vec<bool>,
     next: usize,
     len: usize,
@@ -94,6 +176,7 @@ impl ReplayMemory {
             next_states: vec![0.0; width * capacity],
             actions: vec![0; capacity],
             rewards: vec![0.0; capacity],
+            features: vec![RewardFeatures::UNKNOWN; capacity],
             terminal: vec![false; capacity],
             next: 0,
             len: 0,
@@ -111,23 +194,35 @@ impl ReplayMemory {
     }
 
     /// Store one transition, overwriting the oldest when full.
-    pub fn push(
-        &mut self,
-        state: &[f32],
-        action: usize,
-        reward: f32,
-        next_state: &[f32],
-        terminal: bool,
-    ) {
+    pub fn push(&mut self, experience: &Experience<'_>) {
         let slot = self.next;
         let range = slot * self.width..(slot + 1) * self.width;
-        self.states[range.clone()].copy_from_slice(state);
-        self.next_states[range].copy_from_slice(next_state);
-        self.actions[slot] = action as u32;
-        self.rewards[slot] = reward;
-        self.terminal[slot] = terminal;
+        self.states[range.clone()].copy_from_slice(experience.state);
+        self.next_states[range].copy_from_slice(experience.next_state);
+        self.actions[slot] = experience.action as u32;
+        self.rewards[slot] = experience.reward;
+        self.features[slot] = experience.features;
+        self.terminal[slot] = experience.terminal;
         self.next = (self.next + 1) % self.capacity;
         self.len = (self.len + 1).min(self.capacity);
+    }
+
+    /// The stored rewards, oldest slot first (slot order, not age order once full).
+    pub fn rewards(&self) -> &[f32] {
+        &self.rewards[..self.len]
+    }
+
+    /// Recompute every stored reward whose features are known for the weights `weights`;
+    /// returns how many were recomputed.
+    pub fn relabel(&mut self, weights: &[f64]) -> usize {
+        let mut relabelled = 0;
+        for (reward, features) in self.rewards[..self.len].iter_mut().zip(&self.features) {
+            if let Some(value) = features.reward(weights) {
+                *reward = value as f32;
+                relabelled += 1;
+            }
+        }
+        relabelled
     }
 }
 
@@ -218,16 +313,8 @@ impl Dqn {
 
     /// Store a transition and, past the warm-up, take the configured gradient steps; returns
     /// the last step's mean loss, if any.
-    pub fn observe(
-        &mut self,
-        state: &[f32],
-        action: usize,
-        reward: f32,
-        next_state: &[f32],
-        terminal: bool,
-        rng: &mut Rng,
-    ) -> Option<f32> {
-        self.memory.push(state, action, reward, next_state, terminal);
+    pub fn observe(&mut self, experience: &Experience<'_>, rng: &mut Rng) -> Option<f32> {
+        self.memory.push(experience);
         if self.memory.len() < self.config.warm_up.max(self.config.batch_size) {
             return None;
         }
@@ -239,15 +326,14 @@ impl Dqn {
     }
 
     /// Store a transition without learning (to fill the memory, e.g. in benchmarks).
-    pub fn observe_only(
-        &mut self,
-        state: &[f32],
-        action: usize,
-        reward: f32,
-        next_state: &[f32],
-        terminal: bool,
-    ) {
-        self.memory.push(state, action, reward, next_state, terminal);
+    pub fn observe_only(&mut self, experience: &Experience<'_>) {
+        self.memory.push(experience);
+    }
+
+    /// Recompute the stored rewards for new reward weights (see [`ReplayMemory::relabel`]);
+    /// returns how many were recomputed.
+    pub fn relabel(&mut self, weights: &[f64]) -> usize {
+        self.memory.relabel(weights)
     }
 
     /// One gradient step on a mini-batch sampled uniformly from the replay memory; returns the
@@ -334,8 +420,10 @@ pub fn argmax(values: &[f32]) -> usize {
     best
 }
 
-/// Version of the learner-state layout written by [`Dqn::to_bytes`].
-pub const DQN_STATE_VERSION: u32 = 1;
+/// Version of the learner-state layout written by [`Dqn::to_bytes`]. Version 2 added the
+/// replay memory's reward features; version 1 states still load, their transitions keeping
+/// the rewards they were stored with.
+pub const DQN_STATE_VERSION: u32 = 2;
 
 /// What can be wrong with a saved learner state.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -359,6 +447,10 @@ impl Dqn {
         let actions: Vec<u8> =
             memory.actions[..held].iter().flat_map(|a| a.to_le_bytes()).collect();
         let terminal: Vec<u8> = memory.terminal[..held].iter().map(|t| u8::from(*t)).collect();
+        let features = &memory.features[..held];
+        let active: Vec<u8> =
+            features.iter().flat_map(|f| f.active).flat_map(|i| i.to_le_bytes()).collect();
+        let scales: Vec<f32> = features.iter().map(|f| f.scale).collect();
         let parameters = self.online.parameters().len();
         let (first, second, steps) = self.optimiser.moments();
         let buffers: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)> = vec![
@@ -381,6 +473,8 @@ impl Dqn {
             ("replay.actions", Dtype::U32, vec![held], actions),
             ("replay.rewards", Dtype::F32, vec![held], f32_le(&memory.rewards[..held])),
             ("replay.terminal", Dtype::U8, vec![held], terminal),
+            ("replay.reward_features", Dtype::U16, vec![held, MAX_ACTIVE], active),
+            ("replay.reward_scales", Dtype::F32, vec![held], f32_le(&scales)),
         ];
         let views: Vec<(String, TensorView<'_>)> = buffers
             .iter()
@@ -418,9 +512,10 @@ impl Dqn {
         if header["format"] != "abs-dqn-state" {
             return Err(error("not an abs-dqn-state file".into()));
         }
-        if header["format_version"] != DQN_STATE_VERSION {
+        let version = header["format_version"].as_u64();
+        if !matches!(version, Some(1 | 2)) {
             return Err(error(format!(
-                "format_version {} is not {DQN_STATE_VERSION}",
+                "format_version {} is not 1 or {DQN_STATE_VERSION}",
                 header["format_version"]
             )));
         }
@@ -477,8 +572,28 @@ impl Dqn {
             .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
             .collect();
         let terminal = raw("replay.terminal", Dtype::U8)?;
-        let memory = &mut dqn.memory;
         let held = rewards.len();
+        let features: Vec<RewardFeatures> = if version == Some(1) {
+            vec![RewardFeatures::UNKNOWN; held]
+        } else {
+            let active: Vec<u16> = raw("replay.reward_features", Dtype::U16)?
+                .chunks_exact(2)
+                .map(|b| u16::from_le_bytes([b[0], b[1]]))
+                .collect();
+            let scales = floats("replay.reward_scales")?;
+            if active.len() != held * MAX_ACTIVE || scales.len() != held {
+                return Err(error("replay reward features do not fit the memory".into()));
+            }
+            active
+                .chunks_exact(MAX_ACTIVE)
+                .zip(scales)
+                .map(|(indices, scale)| RewardFeatures {
+                    active: indices.try_into().unwrap_or([INACTIVE; MAX_ACTIVE]),
+                    scale,
+                })
+                .collect()
+        };
+        let memory = &mut dqn.memory;
         let width = memory.width;
         let next = number("replay_next")? as usize;
         if held > memory.capacity
@@ -498,6 +613,7 @@ impl Dqn {
         memory.next_states[..held * width].copy_from_slice(&next_states);
         memory.actions[..held].copy_from_slice(&actions);
         memory.rewards[..held].copy_from_slice(&rewards);
+        memory.features[..held].copy_from_slice(&features);
         for (slot, flag) in memory.terminal[..held].iter_mut().zip(terminal) {
             *slot = *flag != 0;
         }

@@ -64,10 +64,26 @@ struct Shape {
     accumulate: bool,
 }
 
-/// Without AVX-512: `matrixmultiply`, which packs both operands and picks its own kernels
-/// (AVX2 and FMA where present).
+/// Without AVX-512: `matrixmultiply` for batches, which packs both operands and picks its own
+/// kernels (AVX2 and FMA where present); a plain loop for fewer than 8 rows (acting), which
+/// needs no packing buffer and so allocates nothing.
 fn broadcast_gemm_portable(shape: &Shape, a: &[f32], b: &[f32], c: &mut [f32]) {
     let Shape { m, k, n, a_row_stride, a_column_stride, accumulate } = *shape;
+    if m < 8 {
+        for row in 0..m {
+            let out = &mut c[row * n..(row + 1) * n];
+            if !accumulate {
+                out.fill(0.0);
+            }
+            for inner in 0..k {
+                let scale = a[row * a_row_stride + inner * a_column_stride];
+                for (value, factor) in out.iter_mut().zip(&b[inner * n..(inner + 1) * n]) {
+                    *value += scale * factor;
+                }
+            }
+        }
+        return;
+    }
     #[allow(unsafe_code)]
     // SAFETY: the caller's assertions bound every element the strides address inside its slice
     // (A's largest offset (m−1)·row stride + (k−1)·column stride, B's k·n, C's m·n), and `c` is

@@ -5,5 +5,5 @@ pub mod dqn;
 pub mod gemm;
 pub mod mlp;
 
-pub use dqn::{Dqn, DqnConfig, ReplayMemory};
+pub use dqn::{Dqn, DqnConfig, Experience, ReplayMemory, RewardFeatures};
 pub use mlp::{Mlp, Optimiser, OptimiserKind, Workspace};
