@@ -291,7 +291,8 @@ impl Projection {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum Selection {
-    /// The policy whose μ is closest to μ_E.
+    /// The policy whose μ is closest to μ_E, among those whose Monte-Carlo rollouts lost UGVs
+    /// no more than the demonstrations did (see [`closest_in_view`]).
     #[default]
     Closest,
     /// Abbeel & Ng's mixture: λ on the simplex minimising ‖μ_E − Σ λᵢ μ⁽ⁱ⁾‖.
@@ -306,6 +307,30 @@ pub fn closest(expert: &[f64], candidates: &[Vec<f64>]) -> Option<usize> {
         .map(|(index, mu)| (index, norm(&difference(expert, mu))))
         .min_by(|a, b| a.1.total_cmp(&b.1))
         .map(|(index, _)| index)
+}
+
+/// Index of the μ closest to `expert` among the candidates that lost UGVs no more than the
+/// expert did: whose mass on the `lost` entries of φ exceeds the expert's by at most
+/// `tolerance`; the closest of all when none qualifies. Plain L2 closeness can prefer a policy
+/// that loses the UGVs in half its flights to ones that track more tightly than the
+/// demonstrator, because concentrating the visits on a few bins costs more distance than
+/// losing does: the lost entries are where φ records the task's failure, so a policy that fails
+/// where the demonstrations never did is not deployed while one that does not is at hand.
+pub fn closest_in_view(
+    expert: &[f64],
+    candidates: &[Vec<f64>],
+    lost: &[usize],
+    tolerance: f64,
+) -> Option<usize> {
+    let lost_mass = |mu: &[f64]| lost.iter().filter_map(|i| mu.get(*i)).sum::<f64>();
+    let allowed = lost_mass(expert) + tolerance;
+    let kept: Vec<usize> =
+        (0..candidates.len()).filter(|i| lost_mass(&candidates[*i]) <= allowed).collect();
+    if kept.is_empty() {
+        return closest(expert, candidates);
+    }
+    let subset: Vec<Vec<f64>> = kept.iter().map(|i| candidates[*i].clone()).collect();
+    closest(expert, &subset).map(|index| kept[index])
 }
 
 /// Mixture weights λ on the simplex minimising ‖μ_E − Σ λᵢ μᵢ‖² (Frank–Wolfe with exact line
@@ -390,6 +415,27 @@ mod tests {
         assert!((lambda.iter().sum::<f64>() - 1.0).abs() < 1e-9);
         assert!((lambda[0] - 0.5).abs() < 1e-3 && (lambda[1] - 0.5).abs() < 1e-3, "{lambda:?}");
         assert_eq!(closest(&expert, &candidates), Some(0));
+    }
+
+    #[test]
+    fn closest_in_view_passes_over_a_policy_that_loses_where_the_expert_never_did() {
+        // Entries: three bins and a lost bit. The expert spreads over the bins and never loses;
+        // the first candidate loses a third of the time but is nearer in L2 than the second,
+        // which stays in view on one bin.
+        let expert = [3.0, 3.0, 3.0, 0.0];
+        let losing = vec![2.0, 2.0, 2.0, 3.0];
+        let tight = vec![0.0, 9.0, 0.0, 0.0];
+        let far = vec![0.0, 0.0, 9.0, 0.0];
+        let candidates = vec![losing.clone(), tight, far];
+        assert_eq!(closest(&expert, &candidates), Some(0));
+        assert_eq!(closest_in_view(&expert, &candidates, &[3], 0.5), Some(1));
+        // A loss within the tolerance still counts as in view.
+        assert_eq!(closest_in_view(&expert, &candidates, &[3], 3.0), Some(0));
+        // When every candidate loses, the closest of all.
+        assert_eq!(
+            closest_in_view(&expert, &[losing, vec![0.0, 0.0, 5.0, 4.0]], &[3], 0.5),
+            Some(0)
+        );
     }
 
     #[test]
