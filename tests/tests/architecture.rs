@@ -7,10 +7,24 @@ use std::process::Command;
 
 use serde_json::Value;
 
+/// The triple `rustc` builds for by default here.
+fn host_triple() -> String {
+    let rustc = std::env::var("RUSTC").unwrap_or_else(|_| "rustc".to_owned());
+    let output = Command::new(rustc).arg("-vV").output().expect("rustc -vV runs");
+    let text = String::from_utf8_lossy(&output.stdout).into_owned();
+    text.lines()
+        .find_map(|line| line.strip_prefix("host: "))
+        .map(str::to_owned)
+        .expect("rustc -vV names its host")
+}
+
 /// Every package name that `package` depends on, directly or not (normal dependencies).
 fn transitive_dependencies(package: &str) -> BTreeSet<String> {
+    // Resolved for this machine only: cargo then needs no manifests of other platforms'
+    // packages (Windows-only crates), which a fresh cache offline does not have.
+    let host = host_triple();
     let output = Command::new(env!("CARGO"))
-        .args(["metadata", "--format-version", "1", "--offline"])
+        .args(["metadata", "--format-version", "1", "--offline", "--filter-platform", &host])
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .output()
         .expect("cargo metadata runs");
