@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::demonstration::DemonstrationSet;
 use crate::environment::{LearningEnv, Normalisation};
-use crate::features::{Block, FeatureConfig, FeatureMap};
+use crate::features::{FeatureConfig, FeatureMap};
 use crate::irl::{self, FeatureExpectation, Fusion, Projection, Selection};
 use crate::learner::dqn::argmax;
 use crate::learner::mlp::{Optimiser, Workspace};
@@ -567,14 +567,10 @@ impl Apprenticeship {
             self.iterations.iter().skip(1).map(|record| record.mu.clone()).collect();
         match self.config.selection {
             Selection::Closest => {
-                // Lost entries: the last of each block the task owns. A loss of 1% of one
-                // block's horizon mass is within what a single late loss in one of the
-                // rollouts adds.
+                // A loss of 1% of one block's horizon mass is within what a single late loss
+                // in one of the rollouts adds.
                 let map = FeatureMap::new(self.config.features, self.config.world.camera.height);
-                let lost: Vec<usize> = Block::owned_by(self.task)
-                    .iter()
-                    .map(|block| map.block_range(*block).end - 1)
-                    .collect();
+                let lost: Vec<usize> = map.lost_entries(self.task).collect();
                 let mass = irl::horizon_mass(self.config.dqn.discount, self.task.horizon());
                 let chosen = irl::closest_in_view(&self.expert, &learned, &lost, 0.01 * mass);
                 (chosen.map_or(0, |i| i + 1), None)

@@ -113,6 +113,12 @@ impl FeatureMap {
         }
     }
 
+    /// The lost bits of the blocks `task` owns (the last entry of each): where φ records that
+    /// a UGV left the view.
+    pub fn lost_entries(&self, task: Task) -> impl Iterator<Item = usize> + '_ {
+        Block::owned_by(task).iter().map(|block| self.block_range(*block).end - 1)
+    }
+
     /// Describe the blocks, for `GET /tasks` and the docs.
     pub fn describe(&self) -> Vec<BlockDescription> {
         Block::ALL
@@ -147,12 +153,14 @@ impl FeatureMap {
         let value = |variable: StateVariable| {
             layout.iter().position(|v| *v == variable).map_or(0.0, |index| state[index])
         };
+        if lost {
+            for entry in self.lost_entries(task) {
+                out[entry] = 1.0;
+            }
+            return;
+        }
         for &block in Block::owned_by(task) {
             let range = self.block_range(block);
-            if lost {
-                out[range.end - 1] = 1.0;
-                continue;
-            }
             match block {
                 Block::Distance => {
                     let bins = self.config.distance_bins;
