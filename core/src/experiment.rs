@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use crate::demonstration::DemonstrationSet;
 use crate::environment::{LearningEnv, Normalisation};
 use crate::features::{FeatureConfig, FeatureMap};
-use crate::irl::{self, FeatureExpectation, Fusion, Projection, Selection};
+use crate::irl::{self, FeatureExpectation, Fusion, Norm, Projection, Selection};
 use crate::learner::dqn::argmax;
 use crate::learner::mlp::{Optimiser, Workspace};
 use crate::learner::{Dqn, DqnConfig, Mlp};
@@ -566,13 +566,16 @@ impl Apprenticeship {
         let learned: Vec<Vec<f64>> =
             self.iterations.iter().skip(1).map(|record| record.mu.clone()).collect();
         match self.config.selection {
-            Selection::Closest => {
+            Selection::Closest | Selection::Euclidean => {
+                let norm =
+                    if self.config.selection == Selection::Closest { Norm::L1 } else { Norm::L2 };
                 // A loss of 1% of one block's horizon mass is within what a single late loss
                 // in one of the rollouts adds.
                 let map = FeatureMap::new(self.config.features, self.config.world.camera.height);
                 let lost: Vec<usize> = map.lost_entries(self.task).collect();
                 let mass = irl::horizon_mass(self.config.dqn.discount, self.task.horizon());
-                let chosen = irl::closest_in_view(&self.expert, &learned, &lost, 0.01 * mass);
+                let chosen =
+                    irl::closest_in_view(norm, &self.expert, &learned, &lost, 0.01 * mass);
                 (chosen.map_or(0, |i| i + 1), None)
             }
             Selection::Mixture => {

@@ -291,32 +291,70 @@ impl Projection {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum Selection {
-    /// The policy whose μ is closest to μ_E, among those whose Monte-Carlo rollouts lost UGVs
-    /// no more than the demonstrations did (see [`closest_in_view`]).
+    /// The policy whose μ is closest to μ_E in L1 (total variation between the occupancy
+    /// measures), among those whose Monte-Carlo rollouts lost UGVs no more than the
+    /// demonstrations did (see [`closest_in_view`]).
     #[default]
     Closest,
+    /// The same with L2, the loop's own norm (see [`Norm`] for why it is not the default).
+    Euclidean,
     /// Abbeel & Ng's mixture: λ on the simplex minimising ‖μ_E − Σ λᵢ μ⁽ⁱ⁾‖.
     Mixture,
 }
 
-/// Index of the μ closest to `expert`.
+/// How the distance between two feature expectations is measured when a policy is selected.
+///
+/// The loop itself works in L2 (SPEC §7). For selection L1 is the better reading of "closest":
+/// μ is the discounted occupancy of φ's bins, and ‖μ_E − μ‖₁ bounds the difference in return
+/// for every reward with |wᵢ| ≤ 1 — each bin rewarded or penalised by at most one, the natural
+/// box for one-hot bins — where L2 bounds it for the unit ball. L2 also rewards scattering:
+/// a policy that spreads a little of its mass over many bins the expert never visits is
+/// nearer in L2 than one that misplaces the same mass in one lump, though the first overlaps
+/// the expert's visits less (a loosely tracking policy, whose offsets wander over the whole
+/// distance grid, beats a tight tracker that way).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Norm {
+    /// Σ |xᵢ|.
+    L1,
+    /// √Σ xᵢ².
+    L2,
+}
+
+impl Norm {
+    /// The distance between `a` and `b`.
+    pub fn distance(self, a: &[f64], b: &[f64]) -> f64 {
+        let pairs = a.iter().zip(b);
+        match self {
+            Norm::L1 => pairs.map(|(x, y)| (x - y).abs()).sum(),
+            Norm::L2 => pairs.map(|(x, y)| (x - y) * (x - y)).sum::<f64>().sqrt(),
+        }
+    }
+}
+
+/// Index of the μ closest to `expert` in L2 (the first on ties).
 pub fn closest(expert: &[f64], candidates: &[Vec<f64>]) -> Option<usize> {
+    closest_by(Norm::L2, expert, candidates)
+}
+
+/// Index of the μ closest to `expert` in `norm` (the first on ties).
+pub fn closest_by(norm: Norm, expert: &[f64], candidates: &[Vec<f64>]) -> Option<usize> {
     candidates
         .iter()
         .enumerate()
-        .map(|(index, mu)| (index, norm(&difference(expert, mu))))
+        .map(|(index, mu)| (index, norm.distance(expert, mu)))
         .min_by(|a, b| a.1.total_cmp(&b.1))
         .map(|(index, _)| index)
 }
 
-/// Index of the μ closest to `expert` among the candidates that lost UGVs no more than the
-/// expert did: whose mass on the `lost` entries of φ exceeds the expert's by at most
-/// `tolerance`; the closest of all when none qualifies. Plain L2 closeness can prefer a policy
+/// Index of the μ closest to `expert` in `norm` among the candidates that lost UGVs no more than
+/// the expert did: whose mass on the `lost` entries of φ exceeds the expert's by at most
+/// `tolerance`; the closest of all when none qualifies. Closeness alone can prefer a policy
 /// that loses the UGVs in half its flights to ones that track more tightly than the
 /// demonstrator, because concentrating the visits on a few bins costs more distance than
 /// losing does: the lost entries are where φ records the task's failure, so a policy that fails
 /// where the demonstrations never did is not deployed while one that does not is at hand.
 pub fn closest_in_view(
+    norm: Norm,
     expert: &[f64],
     candidates: &[Vec<f64>],
     lost: &[usize],
@@ -327,10 +365,10 @@ pub fn closest_in_view(
     let kept: Vec<usize> =
         (0..candidates.len()).filter(|i| lost_mass(&candidates[*i]) <= allowed).collect();
     if kept.is_empty() {
-        return closest(expert, candidates);
+        return closest_by(norm, expert, candidates);
     }
     let subset: Vec<Vec<f64>> = kept.iter().map(|i| candidates[*i].clone()).collect();
-    closest(expert, &subset).map(|index| kept[index])
+    closest_by(norm, expert, &subset).map(|index| kept[index])
 }
 
 /// Mixture weights λ on the simplex minimising ‖μ_E − Σ λᵢ μᵢ‖² (Frank–Wolfe with exact line
@@ -427,15 +465,32 @@ mod tests {
         let tight = vec![0.0, 9.0, 0.0, 0.0];
         let far = vec![0.0, 0.0, 9.0, 0.0];
         let candidates = vec![losing.clone(), tight, far];
-        assert_eq!(closest(&expert, &candidates), Some(0));
-        assert_eq!(closest_in_view(&expert, &candidates, &[3], 0.5), Some(1));
-        // A loss within the tolerance still counts as in view.
-        assert_eq!(closest_in_view(&expert, &candidates, &[3], 3.0), Some(0));
-        // When every candidate loses, the closest of all.
-        assert_eq!(
-            closest_in_view(&expert, &[losing, vec![0.0, 0.0, 5.0, 4.0]], &[3], 0.5),
-            Some(0)
-        );
+        for norm in [Norm::L1, Norm::L2] {
+            assert_eq!(closest_by(norm, &expert, &candidates), Some(0));
+            assert_eq!(closest_in_view(norm, &expert, &candidates, &[3], 0.5), Some(1));
+            // A loss within the tolerance still counts as in view.
+            assert_eq!(closest_in_view(norm, &expert, &candidates, &[3], 3.0), Some(0));
+            // When every candidate loses, the closest of all.
+            let every_one_loses = [losing.clone(), vec![0.0, 0.0, 5.0, 4.0]];
+            assert_eq!(closest_in_view(norm, &expert, &every_one_loses, &[3], 0.5), Some(0));
+        }
+    }
+
+    #[test]
+    fn l1_closeness_does_not_reward_visits_scattered_over_bins_the_expert_never_visits() {
+        // Ten bins. The first candidate moves 3 of the expert's 12 units from bin 0 to bin 1
+        // (L1 6, L2 √18 ≈ 4.24); the second moves one unit from each of bins 2–5 to bins 6–9,
+        // which the expert never visits (L1 8, L2 √8 ≈ 2.83). L2 prefers the scattered one.
+        let expert = [4.0, 4.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0];
+        let lump = vec![1.0, 7.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0];
+        let scattered = vec![4.0, 4.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0];
+        assert!((Norm::L1.distance(&expert, &lump) - 6.0).abs() < 1e-12);
+        assert!((Norm::L1.distance(&expert, &scattered) - 8.0).abs() < 1e-12);
+        assert!((Norm::L2.distance(&expert, &lump) - 18f64.sqrt()).abs() < 1e-12);
+        assert!((Norm::L2.distance(&expert, &scattered) - 8f64.sqrt()).abs() < 1e-12);
+        let candidates = vec![scattered, lump];
+        assert_eq!(closest_in_view(Norm::L1, &expert, &candidates, &[], 0.0), Some(1));
+        assert_eq!(closest_in_view(Norm::L2, &expert, &candidates, &[], 0.0), Some(0));
     }
 
     #[test]
