@@ -574,8 +574,7 @@ impl Apprenticeship {
                 let map = FeatureMap::new(self.config.features, self.config.world.camera.height);
                 let lost: Vec<usize> = map.lost_entries(self.task).collect();
                 let mass = irl::horizon_mass(self.config.dqn.discount, self.task.horizon());
-                let chosen =
-                    irl::closest_in_view(norm, &self.expert, &learned, &lost, 0.01 * mass);
+                let chosen = irl::closest_in_view(norm, &self.expert, &learned, &lost, 0.01 * mass);
                 (chosen.map_or(0, |i| i + 1), None)
             }
             Selection::Mixture => {

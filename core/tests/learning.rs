@@ -188,6 +188,62 @@ fn resolved_configs_take_the_papers_defaults_per_task() {
     assert!(serde_json::from_str::<ExperimentConfig>(r#"{"iterations": 3}"#).is_err());
 }
 
+/// The deployed policy is the closest in L1 among those that stay in view (`closest`), or in
+/// L2 with `euclidean`; π⁽⁰⁾ is never deployed. μ_E spreads over four of the distance bins; one
+/// policy misplaces mass in one lump, one scatters it over bins μ_E never visits (nearer in L2),
+/// and one is nearest of all but loses the UGVs.
+#[test]
+fn selection_takes_the_closest_policy_in_view_in_l1_or_as_asked_in_l2() {
+    use abs_core::experiment::{Apprenticeship, IterationRecord};
+    use abs_core::features::FeatureMap;
+    use abs_core::irl::Selection;
+    let task = Task::Combined;
+    let config = ExperimentConfig::default().resolve(task);
+    let map = FeatureMap::new(config.features, config.world.camera.height);
+    let lost: Vec<usize> = map.lost_entries(task).collect();
+    let mu = |bins: &[f64], lost_mass: f64| {
+        let mut mu = vec![0.0; map.dimension()];
+        mu[..bins.len()].copy_from_slice(bins);
+        for entry in &lost {
+            mu[*entry] = lost_mass;
+        }
+        mu
+    };
+    let expert = mu(&[4.0, 4.0, 1.0, 1.0, 1.0, 1.0], 0.0);
+    let records: Vec<IterationRecord> = [
+        mu(&[0.0; 10], 0.0), // π⁽⁰⁾, never deployed
+        mu(&[4.0, 4.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0], 0.0), // scattered
+        mu(&[1.0, 7.0, 1.0, 1.0, 1.0, 1.0], 0.0), // one lump
+        mu(&[4.0, 4.0, 1.0, 1.0, 1.0, 1.0], 5.0), // loses
+    ]
+    .into_iter()
+    .enumerate()
+    .map(|(index, mu)| IterationRecord {
+        index,
+        t: 0.0,
+        w: Vec::new(),
+        mu_std: vec![0.0; mu.len()],
+        mu,
+        dqn: Default::default(),
+        seconds: 0.0,
+    })
+    .collect();
+    let selected = |selection: Selection| {
+        let config = experiment::ResolvedConfig { selection, ..config.clone() };
+        let state =
+            Apprenticeship::resume(Method::Abs, task, config, 1, expert.clone(), records.clone());
+        state.select()
+    };
+    assert_eq!(selected(Selection::Closest), (2, None));
+    assert_eq!(selected(Selection::Euclidean), (1, None));
+    let (largest, mixture) = selected(Selection::Mixture);
+    let mixture = mixture.unwrap();
+    assert_eq!((mixture.len(), mixture[0]), (4, 0.0), "π⁽⁰⁾ has no weight: {mixture:?}");
+    assert!(largest >= 1 && (mixture.iter().sum::<f64>() - 1.0).abs() < 1e-9);
+    let parsed: ExperimentConfig = serde_json::from_str(r#"{"selection": "euclidean"}"#).unwrap();
+    assert_eq!(parsed.resolve(task).selection, Selection::Euclidean);
+}
+
 /// A learner saved to bytes and restored trains on exactly as the original does, and a loop
 /// rebuilt from its records hands out the same next job: what lets iterations run as jobs on
 /// any worker and an experiment resume after a restart.
