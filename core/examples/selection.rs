@@ -1,0 +1,161 @@
+//! How the deployed policy would be chosen, and how each candidate flies, for one run of the
+//! `abs reproduce` protocol — on training-half flights only, never on the test cases.
+//!
+//! ```text
+//! cargo run --release -p abs-core --example selection -- SEED RUN [ITERATIONS]
+//! ```
+//!
+//! `SEED` is the protocol's seed (`abs reproduce --seed`), `RUN` one of `abs`, `abs-block` and
+//! `irl-<task>`, with the seed reproduce derives for it. The run is trained as reproduce trains
+//! it (100 DQN episodes per iteration, 10 rollouts per μ); then every iteration's policy gets
+//! 50 further Monte-Carlo rollouts and flies 8 validation cases drawn from the training half of
+//! the seed space beside the demonstrator. It prints, per iteration, the L1 and L2 distances of
+//! both μ estimates to μ_E with their lost mass, and the validation errors as ratios to the
+//! demonstrator's; then which iteration each selection rule deploys.
+
+use std::error::Error;
+use std::io::Write;
+
+use abs_core::demonstration::{self, DemonstrationSet, Format, ReadOptions};
+use abs_core::environment::LearningEnv;
+use abs_core::evaluation::{self, TestCase, training_seed};
+use abs_core::experiment::{self, ExperimentConfig, Method};
+use abs_core::features::FeatureMap;
+use abs_core::irl::{self, Fusion, Norm};
+use abs_core::learner::dqn::argmax;
+use abs_core::learner::mlp::Workspace;
+use abs_core::policy::Actor;
+use abs_core::random::derive_seed;
+use abs_core::task::Task;
+use abs_core::training::{EpisodeSeeds, policy_feature_expectation};
+
+const VALIDATION_CASES: u64 = 8;
+const EXTRA_ROLLOUTS: usize = 50;
+
+fn main() -> Result<(), Box<dyn Error>> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let usage = "usage: selection SEED RUN [ITERATIONS] (RUN: abs, abs-block, irl-<task>)";
+    let (Some(seed), Some(run)) = (args.first(), args.get(1)) else {
+        return Err(usage.into());
+    };
+    let protocol_seed: u64 = seed.parse().map_err(|_| format!("SEED: {seed:?} {usage}"))?;
+    // The run's place in reproduce's plan gives its seed: irl on each task, then the fusions.
+    let (method, task, fusion, place) = match run.as_str() {
+        "abs" => (Method::Abs, Task::Combined, Some(Fusion::Mean), 5),
+        "abs-block" => (Method::Abs, Task::Combined, Some(Fusion::Block), 6),
+        other => {
+            let name = other.strip_prefix("irl-").ok_or(usage)?;
+            let position = Task::ALL
+                .iter()
+                .position(|task| task.name() == name)
+                .ok_or_else(|| format!("RUN: no task {name:?}"))?;
+            (Method::Irl, Task::ALL[position], None, position as u64 + 1)
+        }
+    };
+    let combined = task == Task::Combined;
+    let iterations = match args.get(2) {
+        Some(value) => value.parse().map_err(|_| format!("ITERATIONS: {value:?}"))?,
+        None if combined => 50,
+        None => 16,
+    };
+    let load = |task: Task| -> Result<DemonstrationSet, Box<dyn Error>> {
+        let path = format!("{}/../data/{}.json", env!("CARGO_MANIFEST_DIR"), task.name());
+        let bytes = std::fs::read(&path).map_err(|e| format!("{path}: {e}"))?;
+        Ok(demonstration::read(Format::Json, &bytes, &ReadOptions::default())?)
+    };
+    let sets = match method {
+        Method::Abs => vec![load(Task::FixedAltitude)?, load(Task::Climb)?, load(Task::Descend)?],
+        _ => vec![load(task)?],
+    };
+    let sets: Vec<&DemonstrationSet> = sets.iter().collect();
+    let seed = derive_seed(protocol_seed, place);
+    let config = ExperimentConfig {
+        irl_iterations: Some(iterations),
+        dqn_episodes: Some(100),
+        monte_carlo_episodes: Some(10),
+        fusion,
+        ..ExperimentConfig::default()
+    };
+    let outcome = experiment::run(method, task, &sets, &config, seed, &mut |progress| {
+        eprint!("\riteration {}/{}  t = {:.3}", progress.iteration, iterations, progress.t);
+    })?;
+    eprintln!();
+
+    let resolved = &outcome.config;
+    let discount = resolved.dqn.discount;
+    let world = resolved.world;
+    let map = FeatureMap::new(resolved.features, world.camera.height);
+    let lost: Vec<usize> = map.lost_entries(task).collect();
+    let lost_mass = |mu: &[f64]| lost.iter().map(|entry| mu[*entry]).sum::<f64>();
+    let expert = &outcome.expert;
+    let cases: Vec<TestCase> = (0..VALIDATION_CASES)
+        .map(|index| TestCase {
+            seed: training_seed(derive_seed(seed ^ 0x7A11_DA7E, index)),
+            sequence: None,
+        })
+        .collect();
+    let demonstrator = cases
+        .iter()
+        .map(|case| {
+            let mut agent = evaluation::demonstrator_agent(task, &world, case);
+            evaluation::run_case(task, world, case, &mut agent)
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let demonstrator = evaluation::summarise(&demonstrator);
+    let mut env = LearningEnv::new(task, world, map, discount);
+    let extra_seeds = EpisodeSeeds::new(seed ^ 0x5E1E_C700);
+
+    let mut out = std::io::stdout().lock();
+    writeln!(out, "{run}, protocol seed {protocol_seed}: deployed iteration {}", outcome.selected)?;
+    writeln!(
+        out,
+        "iteration  t  | 10 rollouts: L1 L2 lost | {EXTRA_ROLLOUTS} more: L1 L2 lost | \
+         validation: distance radius in-view"
+    )?;
+    let mut extra = Vec::new();
+    for (index, record) in outcome.iterations.iter().enumerate().skip(1) {
+        let network = &outcome.networks[index];
+        let mut workspace = Workspace::new(network, 1);
+        let mu = policy_feature_expectation(
+            &mut env,
+            &mut |state| argmax(network.forward(state, 1, &mut workspace)),
+            EXTRA_ROLLOUTS,
+            discount,
+            &|rollout| extra_seeds.rollout(index, rollout),
+        )
+        .mean;
+        let mut actor =
+            Actor::new(experiment::policy_of(method, task, resolved, seed, network.clone(), index));
+        let flights = cases
+            .iter()
+            .map(|case| evaluation::run_case(task, world, case, &mut |r| actor.act(r)))
+            .collect::<Result<Vec<_>, _>>()?;
+        let flown = evaluation::summarise(&flights);
+        writeln!(
+            out,
+            "{index:3} {:7.3} | {:7.2} {:6.2} {:6.2} | {:7.2} {:6.2} {:6.2} | {:5.2}× {:6.2}× {:6.1}%",
+            record.t,
+            Norm::L1.distance(expert, &record.mu),
+            Norm::L2.distance(expert, &record.mu),
+            lost_mass(&record.mu),
+            Norm::L1.distance(expert, &mu),
+            Norm::L2.distance(expert, &mu),
+            lost_mass(&mu),
+            flown.distance_error.mean / demonstrator.distance_error.mean,
+            flown.radius_error.mean / demonstrator.radius_error.mean,
+            100.0 * flown.in_view_rate,
+        )?;
+        extra.push(mu);
+    }
+    let recorded: Vec<Vec<f64>> =
+        outcome.iterations.iter().skip(1).map(|record| record.mu.clone()).collect();
+    let tolerance = 0.01 * irl::horizon_mass(discount, task.horizon());
+    for (name, candidates) in [("10 rollouts", &recorded), ("+50 rollouts", &extra)] {
+        for norm in [Norm::L1, Norm::L2] {
+            let chosen = irl::closest_in_view(norm, expert, candidates, &lost, tolerance);
+            let chosen = chosen.map_or(0, |index| index + 1);
+            writeln!(out, "in view, closest in {norm:?}, {name}: iteration {chosen}")?;
+        }
+    }
+    Ok(())
+}
