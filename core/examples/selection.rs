@@ -21,7 +21,7 @@ use abs_core::environment::LearningEnv;
 use abs_core::evaluation::{self, TestCase, training_seed};
 use abs_core::experiment::{self, ExperimentConfig, Method};
 use abs_core::features::FeatureMap;
-use abs_core::irl::{self, Fusion, Norm};
+use abs_core::irl::{Fusion, Norm};
 use abs_core::learner::dqn::argmax;
 use abs_core::learner::mlp::Workspace;
 use abs_core::policy::Actor;
@@ -149,10 +149,9 @@ fn main() -> Result<(), Box<dyn Error>> {
     }
     let recorded: Vec<Vec<f64>> =
         outcome.iterations.iter().skip(1).map(|record| record.mu.clone()).collect();
-    let tolerance = 0.01 * irl::horizon_mass(discount, task.horizon());
     for (name, candidates) in [("10 rollouts", &recorded), ("+50 rollouts", &extra)] {
         for norm in [Norm::L1, Norm::L2] {
-            let chosen = irl::closest_in_view(norm, expert, candidates, &lost, tolerance);
+            let chosen = experiment::closest_in_view(task, resolved, norm, expert, candidates);
             let chosen = chosen.map_or(0, |index| index + 1);
             writeln!(out, "in view, closest in {norm:?}, {name}: iteration {chosen}")?;
         }

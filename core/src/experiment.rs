@@ -569,12 +569,7 @@ impl Apprenticeship {
             Selection::Closest | Selection::Euclidean => {
                 let norm =
                     if self.config.selection == Selection::Closest { Norm::L1 } else { Norm::L2 };
-                // A loss of 1% of one block's horizon mass is within what a single late loss
-                // in one of the rollouts adds.
-                let map = FeatureMap::new(self.config.features, self.config.world.camera.height);
-                let lost: Vec<usize> = map.lost_entries(self.task).collect();
-                let mass = irl::horizon_mass(self.config.dqn.discount, self.task.horizon());
-                let chosen = irl::closest_in_view(norm, &self.expert, &learned, &lost, 0.01 * mass);
+                let chosen = closest_in_view(self.task, &self.config, norm, &self.expert, &learned);
                 (chosen.map_or(0, |i| i + 1), None)
             }
             Selection::Mixture => {
@@ -595,6 +590,22 @@ impl Apprenticeship {
     pub fn policy(&self, network: Mlp, iteration: usize) -> Policy {
         policy_of(self.method, self.task, &self.config, self.seed, network, iteration)
     }
+}
+
+/// Index of the candidate μ that selection in `norm` deploys for `task` under `config`: the
+/// closest to `expert` among those that lost UGVs no more than the expert did. A loss of 1% of
+/// one block's horizon mass is within what a single late loss in one of the rollouts adds.
+pub fn closest_in_view(
+    task: Task,
+    config: &ResolvedConfig,
+    norm: Norm,
+    expert: &[f64],
+    candidates: &[Vec<f64>],
+) -> Option<usize> {
+    let map = FeatureMap::new(config.features, config.world.camera.height);
+    let lost: Vec<usize> = map.lost_entries(task).collect();
+    let tolerance = 0.01 * irl::horizon_mass(config.dqn.discount, task.horizon());
+    irl::closest_in_view(norm, expert, candidates, &lost, tolerance)
 }
 
 /// The policy of an apprenticeship run's network, with its provenance.
