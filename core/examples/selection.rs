@@ -16,15 +16,17 @@
 use std::error::Error;
 use std::io::Write;
 
+use abs_core::cancel::Cancel;
 use abs_core::demonstration::{self, DemonstrationSet, Format, ReadOptions};
 use abs_core::environment::LearningEnv;
 use abs_core::evaluation::{self, TestCase, training_seed};
-use abs_core::experiment::{self, ExperimentConfig, Method};
+use abs_core::experiment::{self, Method};
 use abs_core::features::FeatureMap;
-use abs_core::irl::{Fusion, Norm};
+use abs_core::irl::Norm;
 use abs_core::learner::dqn::argmax;
 use abs_core::learner::mlp::Workspace;
 use abs_core::policy::Actor;
+use abs_core::protocol::{Protocol, plan};
 use abs_core::random::derive_seed;
 use abs_core::task::Task;
 use abs_core::training::{EpisodeSeeds, policy_feature_expectation};
@@ -39,43 +41,26 @@ fn main() -> Result<(), Box<dyn Error>> {
         return Err(usage.into());
     };
     let protocol_seed: u64 = seed.parse().map_err(|_| format!("SEED: {seed:?} {usage}"))?;
-    // The run's place in reproduce's plan gives its seed: irl on each task, then the fusions.
-    let (method, task, fusion, place) = match run.as_str() {
-        "abs" => (Method::Abs, Task::Combined, Some(Fusion::Mean), 5),
-        "abs-block" => (Method::Abs, Task::Combined, Some(Fusion::Block), 6),
-        other => {
-            let name = other.strip_prefix("irl-").ok_or(usage)?;
-            let position = Task::ALL
-                .iter()
-                .position(|task| task.name() == name)
-                .ok_or_else(|| format!("RUN: no task {name:?}"))?;
-            (Method::Irl, Task::ALL[position], None, position as u64 + 1)
-        }
-    };
-    let combined = task == Task::Combined;
-    let iterations = match args.get(2) {
-        Some(value) => value.parse().map_err(|_| format!("ITERATIONS: {value:?}"))?,
-        None if combined => 50,
-        None => 16,
-    };
+    // The run as reproduce's plan has it: its method, task, fusion, settings and seed.
+    let mut protocol = Protocol::full(protocol_seed);
+    if let Some(value) = args.get(2) {
+        let iterations: usize = value.parse().map_err(|_| format!("ITERATIONS: {value:?}"))?;
+        protocol.primitive_iterations = iterations;
+        protocol.combined_iterations = iterations;
+    }
+    let spec = plan(&protocol)
+        .into_iter()
+        .find(|spec| spec.name == *run && spec.method != Method::Bc)
+        .ok_or_else(|| format!("RUN: no run {run:?} in the protocol; {usage}"))?;
+    let (method, task, seed, config) = (spec.method, spec.task, spec.seed, spec.config);
+    let iterations = config.irl_iterations.unwrap_or(0);
     let load = |task: Task| -> Result<DemonstrationSet, Box<dyn Error>> {
         let path = format!("{}/../data/{}.json", env!("CARGO_MANIFEST_DIR"), task.name());
         let bytes = std::fs::read(&path).map_err(|e| format!("{path}: {e}"))?;
         Ok(demonstration::read(Format::Json, &bytes, &ReadOptions::default())?)
     };
-    let sets = match method {
-        Method::Abs => vec![load(Task::FixedAltitude)?, load(Task::Climb)?, load(Task::Descend)?],
-        _ => vec![load(task)?],
-    };
+    let sets = spec.sets.iter().map(|task| load(*task)).collect::<Result<Vec<_>, _>>()?;
     let sets: Vec<&DemonstrationSet> = sets.iter().collect();
-    let seed = derive_seed(protocol_seed, place);
-    let config = ExperimentConfig {
-        irl_iterations: Some(iterations),
-        dqn_episodes: Some(100),
-        monte_carlo_episodes: Some(10),
-        fusion,
-        ..ExperimentConfig::default()
-    };
     let outcome = experiment::run(method, task, &sets, &config, seed, &mut |progress| {
         eprint!("\riteration {}/{}  t = {:.3}", progress.iteration, iterations, progress.t);
     })?;
@@ -122,7 +107,8 @@ fn main() -> Result<(), Box<dyn Error>> {
             EXTRA_ROLLOUTS,
             discount,
             &|rollout| extra_seeds.rollout(index, rollout),
-        )
+            &Cancel::never(),
+        )?
         .mean;
         let mut actor =
             Actor::new(experiment::policy_of(method, task, resolved, seed, network.clone(), index));

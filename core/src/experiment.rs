@@ -7,6 +7,7 @@ use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
+use crate::cancel::{Cancel, Cancelled};
 use crate::demonstration::DemonstrationSet;
 use crate::environment::{LearningEnv, Normalisation};
 use crate::features::{FeatureConfig, FeatureMap};
@@ -353,8 +354,12 @@ pub fn fresh_learner(task: Task, config: &ResolvedConfig, seed: u64, index: usiz
 
 /// Run one iteration: train the DQN (warm-started from `warm`, or fresh) for the reward
 /// `w · φ`, then estimate its policy's μ. The same job and learner state give the same output,
-/// bit for bit, wherever it runs.
-pub fn run_iteration(job: &IterationJob, warm: Option<Dqn>) -> IterationOutput {
+/// bit for bit, wherever it runs. `cancel` is checked before every DQN episode and rollout.
+pub fn run_iteration(
+    job: &IterationJob,
+    warm: Option<Dqn>,
+    cancel: &Cancel,
+) -> Result<IterationOutput, Cancelled> {
     let config = &job.config;
     let discount = config.dqn.discount;
     let map = FeatureMap::new(config.features, config.world.camera.height);
@@ -371,8 +376,14 @@ pub fn run_iteration(job: &IterationJob, warm: Option<Dqn>) -> IterationOutput {
             config.monte_carlo_episodes,
             discount,
             &|rollout| seeds.rollout(0, rollout),
-        );
-        return IterationOutput { mu, curve: TrainingCurve::default(), epsilon: job.epsilon, dqn };
+            cancel,
+        )?;
+        return Ok(IterationOutput {
+            mu,
+            curve: TrainingCurve::default(),
+            epsilon: job.epsilon,
+            dqn,
+        });
     }
     env.set_weights(&job.weights);
     let candidate = job.candidate;
@@ -385,15 +396,17 @@ pub fn run_iteration(job: &IterationJob, warm: Option<Dqn>) -> IterationOutput {
         &mut epsilon,
         &|episode| seeds.training(index, episode + candidate * 1_000_000),
         &mut rng,
-    );
+        cancel,
+    )?;
     let mu = policy_feature_expectation(
         &mut env,
         &mut |state| dqn.greedy(state),
         config.monte_carlo_episodes,
         discount,
         &|rollout| seeds.rollout(index, rollout),
-    );
-    IterationOutput { mu, curve, epsilon, dqn }
+        cancel,
+    )?;
+    Ok(IterationOutput { mu, curve, epsilon, dqn })
 }
 
 /// The apprenticeship-learning loop of SPEC §7 as a state machine: it hands out iteration jobs
@@ -408,7 +421,23 @@ pub struct Apprenticeship {
     expert: Vec<f64>,
     projection: Option<Projection>,
     iterations: Vec<IterationRecord>,
+    /// Iterations recorded, including any before a [`Apprenticeship::restore`] (whose records
+    /// the restored loop does not hold).
+    recorded: usize,
     epsilon: f64,
+}
+
+/// What the loop needs to hand out its next job without its records: the projection's state, ε
+/// and how many iterations are recorded. Stored once per iteration, so a coordinator moves an
+/// experiment on without reading back every iteration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Checkpoint {
+    /// The projection after the last recorded iteration (none before π⁽⁰⁾).
+    pub projection: Option<Projection>,
+    /// ε for the next iteration.
+    pub epsilon: f64,
+    /// Iterations recorded.
+    pub recorded: usize,
 }
 
 impl Apprenticeship {
@@ -445,7 +474,51 @@ impl Apprenticeship {
             }
             epsilon = next_epsilon(&config, &record.dqn, epsilon);
         }
-        Apprenticeship { method, task, config, seed, expert, projection, iterations, epsilon }
+        let recorded = iterations.len();
+        Apprenticeship {
+            method,
+            task,
+            config,
+            seed,
+            expert,
+            projection,
+            iterations,
+            recorded,
+            epsilon,
+        }
+    }
+
+    /// The loop's state after its last recorded iteration.
+    pub fn checkpoint(&self) -> Checkpoint {
+        Checkpoint {
+            projection: self.projection.clone(),
+            epsilon: self.epsilon,
+            recorded: self.recorded,
+        }
+    }
+
+    /// The loop rebuilt from a [`Checkpoint`]: it hands out the same jobs, ranks candidates and
+    /// records the same way as the loop that made the checkpoint, but holds no earlier records,
+    /// so [`Apprenticeship::select`] needs a loop rebuilt with [`Apprenticeship::resume`].
+    pub fn restore(
+        method: Method,
+        task: Task,
+        config: ResolvedConfig,
+        seed: u64,
+        expert: Vec<f64>,
+        checkpoint: Checkpoint,
+    ) -> Apprenticeship {
+        Apprenticeship {
+            method,
+            task,
+            config,
+            seed,
+            expert,
+            projection: checkpoint.projection,
+            iterations: Vec::new(),
+            recorded: checkpoint.recorded,
+            epsilon: checkpoint.epsilon,
+        }
     }
 
     /// μ_E.
@@ -453,7 +526,7 @@ impl Apprenticeship {
         &self.expert
     }
 
-    /// The iterations recorded so far.
+    /// The iterations recorded so far (since the restore, for a restored loop).
     pub fn iterations(&self) -> &[IterationRecord] {
         &self.iterations
     }
@@ -470,7 +543,7 @@ impl Apprenticeship {
 
     /// The next iteration's index, or `None` once t ≤ ε or the iteration cap is reached.
     pub fn next_index(&self) -> Option<usize> {
-        let index = self.iterations.len();
+        let index = self.recorded;
         if index > self.config.irl_iterations || self.margin() <= self.config.epsilon {
             return None;
         }
@@ -556,6 +629,7 @@ impl Apprenticeship {
             dqn: curve,
             seconds,
         });
+        self.recorded += 1;
         &self.iterations[self.iterations.len() - 1]
     }
 
@@ -637,6 +711,14 @@ fn next_epsilon(config: &ResolvedConfig, curve: &TrainingCurve, start: f64) -> f
     }
 }
 
+/// The value of a computation run with [`Cancel::never`], which cannot be cancelled.
+fn uncancelled<T>(result: Result<T, Cancelled>) -> T {
+    match result {
+        Ok(value) => value,
+        Err(Cancelled) => unreachable!("Cancel::never() is never set"),
+    }
+}
+
 /// Run one experiment to the end. `progress` hears about every iteration.
 pub fn run(
     method: Method,
@@ -651,7 +733,7 @@ pub fn run(
     let started = Instant::now();
     if method == Method::Bc {
         check_task(method, task, sets)?;
-        let policy = behavioural_cloning(task, sets, &config, seed);
+        let policy = uncancelled(behavioural_cloning(task, sets, &config, seed, &Cancel::never()));
         return Ok(Outcome {
             method,
             task,
@@ -681,7 +763,8 @@ pub fn run(
             } else {
                 learner.clone()
             };
-            outputs.push((job.clone(), run_iteration(&job, warm)));
+            let output = uncancelled(run_iteration(&job, warm, &Cancel::never()));
+            outputs.push((job.clone(), output));
         }
         let mus: Vec<&[f64]> = outputs.iter().map(|(_, output)| &output.mu.mean[..]).collect();
         let Some(best) = state.best_candidate(&mus) else { break };
@@ -713,13 +796,14 @@ pub fn run(
 }
 
 /// Behavioural cloning: the same network, trained with softmax cross-entropy to predict the
-/// demonstrated actions from the normalised states.
+/// demonstrated actions from the normalised states. `cancel` is checked before every epoch.
 pub fn behavioural_cloning(
     task: Task,
     sets: &[&DemonstrationSet],
     config: &ResolvedConfig,
     seed: u64,
-) -> Policy {
+    cancel: &Cancel,
+) -> Result<Policy, Cancelled> {
     let normalisation = Normalisation::for_task(task, &config.world);
     let width = task.state_width();
     let actions = task.action_count();
@@ -745,15 +829,16 @@ pub fn behavioural_cloning(
     let mut gradient = vec![0.0f32; batch * actions];
     let samples = labels.len();
     if samples == 0 {
-        return Policy {
+        return Ok(Policy {
             task,
             network,
             normalisation,
             provenance: serde_json::json!({"method": "bc"}),
-        };
+        });
     }
     let mut order: Vec<usize> = (0..samples).collect();
     for _ in 0..config.bc_epochs {
+        cancel.check()?;
         for i in (1..samples).rev() {
             order.swap(i, rng.below(i + 1));
         }
@@ -783,12 +868,12 @@ pub fn behavioural_cloning(
             optimiser.step(&mut network, &workspace.gradient);
         }
     }
-    Policy {
+    Ok(Policy {
         task,
         network,
         normalisation,
         provenance: serde_json::json!({"method": "bc", "task": task.name(), "seed": seed, "epochs": config.bc_epochs}),
-    }
+    })
 }
 
 /// Fraction of a set's steps where `policy` picks the demonstrated action.

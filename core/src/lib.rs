@@ -1,6 +1,7 @@
 //! The ABS domain, pure and synchronous: the UAV–UGV world, the four tasks, the synthetic
 //! demonstrator, demonstration formats and evaluation metrics. No I/O beyond byte buffers.
 
+pub mod cancel;
 pub mod demonstration;
 pub mod demonstrator;
 pub mod environment;
@@ -12,6 +13,7 @@ pub mod learner;
 pub mod math;
 pub mod metrics;
 pub mod policy;
+pub mod protocol;
 pub mod random;
 pub mod sim;
 pub mod task;

@@ -3,6 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::cancel::{Cancel, Cancelled};
 use crate::environment::LearningEnv;
 use crate::evaluation::training_stream;
 use crate::irl::{FeatureExpectation, TrajectoryFeatures};
@@ -48,7 +49,8 @@ impl EpisodeSeeds {
 /// Train `dqn` for `episodes` episodes on `env` (whose reward weights are already set).
 /// `epsilon` carries the exploration rate across iterations (decayed per episode, floored).
 /// A warm-started learner's replay memory is relabelled for `env`'s weights first, so every
-/// transition it learns from carries the current reward.
+/// transition it learns from carries the current reward. `cancel` is checked before every
+/// episode.
 pub fn train_dqn(
     dqn: &mut Dqn,
     env: &mut LearningEnv,
@@ -56,11 +58,13 @@ pub fn train_dqn(
     epsilon: &mut f64,
     seed_of_episode: &dyn Fn(usize) -> u64,
     rng: &mut Rng,
-) -> TrainingCurve {
+    cancel: &Cancel,
+) -> Result<TrainingCurve, Cancelled> {
     let config = dqn.config().clone();
     dqn.relabel(env.weights());
     let mut curve = TrainingCurve::default();
     for episode in 0..episodes {
+        cancel.check()?;
         if env.reset(seed_of_episode(episode), ScenarioChoice::Random).is_err() {
             continue;
         }
@@ -92,24 +96,27 @@ pub fn train_dqn(
         curve.epsilons.push(*epsilon);
         *epsilon = (*epsilon * config.epsilon_decay).max(config.epsilon_floor);
     }
-    curve
+    Ok(curve)
 }
 
 /// μ of a policy by Monte Carlo (eq. 5): `rollouts` episodes over the full horizon with the
-/// absorbing lost state, each trajectory's discounted φ sum averaged.
+/// absorbing lost state, each trajectory's discounted φ sum averaged. `cancel` is checked
+/// before every rollout.
 pub fn policy_feature_expectation(
     env: &mut LearningEnv,
     policy: &mut dyn FnMut(&[f32]) -> usize,
     rollouts: usize,
     discount: f64,
     seed_of_rollout: &dyn Fn(usize) -> u64,
-) -> FeatureExpectation {
+    cancel: &Cancel,
+) -> Result<FeatureExpectation, Cancelled> {
     let task = env.task();
     let map = *env.feature_map();
     let horizon = task.horizon();
     let mut accumulator = TrajectoryFeatures::new(map.dimension(), discount);
     let mut sums = Vec::with_capacity(rollouts);
     for rollout in 0..rollouts {
+        cancel.check()?;
         accumulator.clear();
         if env.reset(seed_of_rollout(rollout), ScenarioChoice::Random).is_err() {
             continue;
@@ -126,5 +133,5 @@ pub fn policy_feature_expectation(
         }
         sums.push(accumulator.sum().to_vec());
     }
-    FeatureExpectation::from_sums(&sums, map.dimension())
+    Ok(FeatureExpectation::from_sums(&sums, map.dimension()))
 }

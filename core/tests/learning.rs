@@ -5,6 +5,7 @@
 #![allow(clippy::unwrap_used)]
 
 use abs_core::Task;
+use abs_core::cancel::{Cancel, Cancelled};
 use abs_core::demonstration::{self, DemonstrationSet, Format, ReadOptions};
 use abs_core::experiment::{self, ExperimentConfig, Method};
 use abs_core::learner::{Dqn, DqnConfig, Experience, RewardFeatures};
@@ -263,7 +264,7 @@ fn iterations_resume_from_saved_learner_state_and_records_bit_for_bit() {
     let mut learner = None;
     for _ in 0..2 {
         let job = state.job(0).unwrap();
-        let output = run_iteration(&job, learner.take());
+        let output = run_iteration(&job, learner.take(), &Cancel::never()).unwrap();
         state.record(&job, &output.mu, output.curve, 0.0);
         learner = Some(output.dqn);
     }
@@ -285,8 +286,24 @@ fn iterations_resume_from_saved_learner_state_and_records_bit_for_bit() {
     let job = state.job(0).unwrap();
     assert_eq!(rebuilt.job(0).unwrap(), job);
     assert_eq!(job.index, 2);
-    let original = run_iteration(&job, Some(learner));
-    let resumed = run_iteration(&job, Some(restored));
+    // A loop restored from its checkpoint (through JSON, as the coordinator stores it) hands out
+    // the same job and ranks candidates the same.
+    let checkpoint: experiment::Checkpoint =
+        serde_json::from_str(&serde_json::to_string(&state.checkpoint()).unwrap()).unwrap();
+    let restored_loop = Apprenticeship::restore(
+        Method::Irl,
+        Task::Climb,
+        config.clone(),
+        4,
+        state.expert().to_vec(),
+        checkpoint,
+    );
+    assert_eq!(restored_loop.job(0).unwrap(), job);
+    assert_eq!(restored_loop.margin(), state.margin());
+    let trial = &state.iterations()[1].mu;
+    assert_eq!(restored_loop.margin_with(trial), state.margin_with(trial));
+    let original = run_iteration(&job, Some(learner), &Cancel::never()).unwrap();
+    let resumed = run_iteration(&job, Some(restored), &Cancel::never()).unwrap();
     assert_eq!(original.mu.mean, resumed.mu.mean);
     assert_eq!(original.curve, resumed.curve);
     assert!(original.dqn.to_bytes() == resumed.dqn.to_bytes(), "the learners end the same");
@@ -388,4 +405,41 @@ fn version_one(bytes: &[u8]) -> Vec<u8> {
         .collect();
     let metadata = std::collections::HashMap::from([("state".to_owned(), state.to_string())]);
     safetensors::serialize(kept, Some(metadata)).unwrap()
+}
+
+/// A cancelled flag stops an iteration at its next episode or rollout: set before the start it
+/// runs nothing, and set from another thread it ends a run that would otherwise take hours.
+#[test]
+fn a_cancelled_iteration_stops_at_its_next_episode() {
+    use abs_core::experiment::{Apprenticeship, run_iteration};
+    let config = ExperimentConfig {
+        irl_iterations: Some(2),
+        dqn_episodes: Some(1_000_000),
+        monte_carlo_episodes: Some(2),
+        hidden: Some(vec![16, 16]),
+        ..ExperimentConfig::default()
+    }
+    .resolve(Task::Climb);
+    let set = bundled(Task::Climb);
+    let mut state = Apprenticeship::new(Method::Irl, Task::Climb, &[&set], &config, 4).unwrap();
+    let first = state.job(0).unwrap();
+    let output = run_iteration(&first, None, &Cancel::never()).unwrap();
+    state.record(&first, &output.mu, output.curve, 0.0);
+    let job = state.job(0).unwrap();
+    assert_eq!(job.index, 1);
+
+    let cancel = Cancel::new();
+    cancel.cancel();
+    assert_eq!(run_iteration(&job, None, &cancel).err(), Some(Cancelled));
+
+    let cancel = Cancel::new();
+    let stopper = {
+        let cancel = cancel.clone();
+        std::thread::spawn(move || {
+            std::thread::sleep(std::time::Duration::from_millis(200));
+            cancel.cancel();
+        })
+    };
+    assert_eq!(run_iteration(&job, None, &cancel).err(), Some(Cancelled));
+    stopper.join().unwrap();
 }

@@ -27,7 +27,11 @@ fn task(name: &str) -> Result<Task, Invalid> {
 }
 
 /// The message of an iteration job, with the learner state to warm-start from.
-pub fn train_iteration(job: &IterationJob, warm_start: Vec<u8>) -> v1::TrainIteration {
+pub fn train_iteration(
+    job: &IterationJob,
+    warm_start: Vec<u8>,
+    warm_start_attempt: String,
+) -> v1::TrainIteration {
     v1::TrainIteration {
         task: job.task.name().to_owned(),
         config_json: serde_json::to_string(&job.config).unwrap_or_default(),
@@ -37,6 +41,7 @@ pub fn train_iteration(job: &IterationJob, warm_start: Vec<u8>) -> v1::TrainIter
         weights: job.weights.clone(),
         epsilon: job.epsilon,
         warm_start,
+        warm_start_attempt,
     }
 }
 
@@ -239,7 +244,7 @@ mod tests {
             ],
             epsilon: 0.5,
         };
-        let message = train_iteration(&job, vec![1, 2]);
+        let message = train_iteration(&job, vec![1, 2], "a".into());
         assert_eq!(iteration_job(&message), Ok(job));
         let mut short = message.clone();
         short.weights.pop();

@@ -8,7 +8,8 @@ use abs_proto::v1;
 use abs_proto::v1::worker_server::{Worker, WorkerServer};
 use tonic::{Request, Response, Status};
 
-use crate::engine::{Engine, WorkerRefusal};
+use crate::coordinator::jobs::ClaimRequest;
+use crate::coordinator::{Engine, WorkerRefusal};
 
 /// Longest a Claim waits for a job.
 pub const MAX_CLAIM_WAIT: Duration = Duration::from_secs(5);
@@ -32,12 +33,8 @@ pub fn server(engine: Arc<Engine>, token: Option<String>) -> WorkerServer<Worker
 impl WorkerService {
     fn authorise<T>(&self, request: &Request<T>) -> Result<(), Status> {
         let Some(token) = &self.token else { return Ok(()) };
-        let given = request
-            .metadata()
-            .get("authorization")
-            .and_then(|value| value.to_str().ok())
-            .and_then(|value| value.strip_prefix("Bearer "));
-        if given.is_some_and(|given| crate::api::constant_time_eq(given, token)) {
+        let given = request.metadata().get("authorization").and_then(|value| value.to_str().ok());
+        if crate::auth::bearer_matches(given, token) {
             Ok(())
         } else {
             Err(Status::unauthenticated("a valid worker token (ABS_WORKER_TOKEN) is required"))
@@ -69,11 +66,20 @@ impl Worker for WorkerService {
             .worker
             .filter(|w| !w.worker_id.is_empty())
             .ok_or_else(|| Status::invalid_argument("worker.worker_id is required"))?;
-        let kinds = request.capabilities.map(|c| c.job_kinds).unwrap_or_default();
+        let capabilities = request.capabilities.unwrap_or_default();
+        let described = serde_json::json!({
+            "job_kinds": capabilities.job_kinds, "learner": capabilities.learner,
+        });
         let wait = Duration::from_millis(u64::from(request.wait_ms)).min(MAX_CLAIM_WAIT);
+        let claim = ClaimRequest {
+            worker: &worker,
+            kinds: &capabilities.job_kinds,
+            held_states: &request.held_learner_states,
+            capabilities: &described,
+        };
         let claimed = self
             .engine
-            .claim(&worker, &kinds, wait)
+            .claim(&claim, wait)
             .await
             .map_err(|error| status(WorkerRefusal::Internal(error)))?;
         Ok(Response::new(v1::ClaimResponse { job: claimed.map(|c| c.job) }))
@@ -116,7 +122,13 @@ impl Worker for WorkerService {
         self.authorise(&request)?;
         let request = request.into_inner();
         self.engine
-            .fail(&request.job_id, &request.attempt_id, &request.error, request.retryable)
+            .fail(
+                &request.job_id,
+                &request.attempt_id,
+                &request.error,
+                request.retryable,
+                request.released,
+            )
             .await
             .map_err(status)?;
         Ok(Response::new(v1::FailResponse {}))

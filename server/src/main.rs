@@ -6,18 +6,16 @@ use std::process::ExitCode;
 use abs_core::Task;
 use clap::{Args, Parser, Subcommand};
 
-mod api;
+mod auth;
 mod bundled;
-mod commands;
-mod engine;
+mod cli;
+mod coordinator;
 mod grpc;
-mod openapi;
-mod reproduce;
-mod serve;
-mod store;
+mod http;
+mod service;
 mod svg;
-mod teleop;
-mod web;
+
+use cli::{bench, commands, reproduce};
 
 /// Apprenticeship Bootstrapping: learn to fly a UAV over three UGVs from demonstrations of
 /// simpler tasks.
@@ -100,9 +98,10 @@ struct UpArgs {
 
 #[derive(Debug, Args)]
 struct WorkerArgs {
-    /// The coordinator's gRPC address, e.g. http://127.0.0.1:50051.
-    #[arg(long, env = "ABS_COORDINATOR")]
-    coordinator: String,
+    /// The coordinators' gRPC addresses, comma-separated (replicas on one database), e.g.
+    /// http://10.0.0.1:50051,http://10.0.0.2:50051: the worker fails over between them.
+    #[arg(long, env = "ABS_COORDINATOR", value_delimiter = ',', required = true)]
+    coordinator: Vec<String>,
     /// Jobs at once, one thread each.
     #[arg(long, default_value_t = 1)]
     jobs: usize,
@@ -315,7 +314,7 @@ fn seconds(value: f64, flag: &str) -> anyhow::Result<std::time::Duration> {
 fn coordinator_options(
     args: ServeArgs,
     embedded: bool,
-) -> anyhow::Result<serve::CoordinatorOptions> {
+) -> anyhow::Result<service::CoordinatorOptions> {
     use anyhow::Context;
     let file: ServeFile = match &args.config {
         Some(path) => {
@@ -332,20 +331,20 @@ fn coordinator_options(
         None if embedded => String::new(),
         None => anyhow::bail!("abs serve needs --database-url (sqlite://PATH or postgres://...)"),
     };
-    let defaults = engine::Settings::default();
+    let defaults = coordinator::Settings::default();
     let max_attempts = args.max_attempts.or(file.max_attempts).unwrap_or(defaults.max_attempts);
     if max_attempts < 1 {
         anyhow::bail!("--max-attempts must be at least 1, got {max_attempts}");
     }
     let token = |name: &str| std::env::var(name).ok().filter(|t| !t.is_empty());
-    Ok(serve::CoordinatorOptions {
+    Ok(service::CoordinatorOptions {
         database_url,
         http: args.http.or(file.http).unwrap_or_else(|| ([127, 0, 0, 1], 8080).into()),
         grpc: args.grpc.or(file.grpc).unwrap_or_else(|| ([127, 0, 0, 1], 50051).into()),
         api_token: token("ABS_API_TOKEN"),
         worker_token: token("ABS_WORKER_TOKEN"),
         allow_insecure: args.allow_insecure || file.allow_insecure.unwrap_or(false),
-        settings: engine::Settings {
+        settings: coordinator::Settings {
             lease: args
                 .lease_seconds
                 .or(file.lease_seconds)
@@ -360,7 +359,7 @@ fn coordinator_options(
                 .or(file.retry_seconds)
                 .map_or(Ok(defaults.backoff), |s| seconds(s, "retry-seconds"))?,
         },
-        body_limit: args.max_body_bytes.or(file.max_body_bytes).unwrap_or(api::DEFAULT_BODY_LIMIT),
+        body_limit: args.max_body_bytes.or(file.max_body_bytes).unwrap_or(http::DEFAULT_BODY_LIMIT),
     })
 }
 
@@ -437,17 +436,21 @@ fn main() -> ExitCode {
                 .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
             coordinator_options(args.serve, true).and_then(|coordinator| {
                 runtime(move || {
-                    serve::up(serve::UpOptions { coordinator, data_dir: args.data_dir, workers })
+                    service::up(service::UpOptions {
+                        coordinator,
+                        data_dir: args.data_dir,
+                        workers,
+                    })
                 })
             })
         }
         Command::Serve(args) => coordinator_options(args, false)
-            .and_then(|options| runtime(move || serve::serve(options))),
+            .and_then(|options| runtime(move || service::serve(options))),
         Command::Worker(args) => runtime(move || async move {
-            let shutdown = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-            tokio::spawn(serve::shutdown_signal(shutdown.clone()));
+            let shutdown = tokio_util::sync::CancellationToken::new();
+            service::on_signals(shutdown.clone());
             abs_worker::run(abs_worker::Options {
-                coordinator: args.coordinator,
+                coordinators: args.coordinator,
                 token: std::env::var("ABS_WORKER_TOKEN").ok().filter(|t| !t.is_empty()),
                 jobs: args.jobs,
                 id: args.id,
@@ -456,10 +459,10 @@ fn main() -> ExitCode {
             .await
         }),
         Command::Bench(BenchCommand::Service { experiments, workers, iterations, episodes }) => {
-            runtime(move || serve::bench_service(experiments, workers, iterations, episodes))
+            runtime(move || bench::bench_service(experiments, workers, iterations, episodes))
         }
         Command::Bench(BenchCommand::Dashboard { experiments, repeats }) => {
-            runtime(move || serve::bench_dashboard(experiments, repeats))
+            runtime(move || bench::bench_dashboard(experiments, repeats))
         }
         Command::Bench(BenchCommand::Sim { steps, repeats }) => commands::bench_sim(steps, repeats),
         Command::Bench(BenchCommand::Learner { updates, repeats }) => {

@@ -709,6 +709,15 @@ fn attempt_ids_fence_late_results_and_completes_are_idempotent_on_postgres() {
     fencing(&database);
 }
 
+/// Run a job's payload here, as a worker would (with the learner state it was sent).
+fn run_payload(payload: abs_proto::v1::job::Payload) -> abs_proto::v1::complete_request::Result {
+    let warm = match &payload {
+        abs_proto::v1::job::Payload::TrainIteration(message) => Some(message.warm_start.clone()),
+        _ => None,
+    };
+    abs_worker::jobs::run(payload, warm.as_deref(), &abs_core::cancel::Cancel::never()).unwrap()
+}
+
 fn fencing(database: &Database) {
     use abs_proto::v1;
     use abs_proto::v1::worker_client::WorkerClient;
@@ -736,13 +745,13 @@ fn fencing(database: &Database) {
         let mut client = WorkerClient::new(channel).max_decoding_message_size(1 << 28);
         let info = v1::WorkerInfo { worker_id: "ghost".into(), host: "test".into(), version: "0".into(), slots: 1 };
         let claim = |client: &mut WorkerClient<tonic::transport::Channel>| {
-            let request = v1::ClaimRequest { worker: Some(info.clone()), capabilities: None, wait_ms: 3000 };
+            let request = v1::ClaimRequest { worker: Some(info.clone()), capabilities: None, wait_ms: 3000, held_learner_states: Vec::new() };
             let mut client = client.clone();
             async move { client.claim(request).await.unwrap().into_inner().job.expect("a job") }
         };
         // Iteration 0, run here and reported twice.
         let job = claim(&mut client).await;
-        let result = abs_worker::jobs::run(job.payload.clone().unwrap()).unwrap();
+        let result = run_payload(job.payload.clone().unwrap());
         let complete = |job: &v1::Job, result: &v1::complete_request::Result| v1::CompleteRequest {
             job_id: job.job_id.clone(),
             attempt_id: job.attempt_id.clone(),
@@ -762,7 +771,7 @@ fn fencing(database: &Database) {
 
         // Iteration 1: claimed, then left to expire while a real worker does it.
         let stale = claim(&mut client).await;
-        let stale_result = abs_worker::jobs::run(stale.payload.clone().unwrap()).unwrap();
+        let stale_result = run_payload(stale.payload.clone().unwrap());
         let worker = coordinator.worker("real");
         wait_for(Duration::from_secs(60), "the real worker's result", || {
             jobs(&coordinator, &experiment).into_iter().find(|j| {

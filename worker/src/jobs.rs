@@ -1,8 +1,10 @@
 //! What a worker does with each kind of job: pure `abs-core` calls on the calling (blocking)
-//! thread, turned into result messages.
+//! thread, turned into result messages. Each checks its cancellation flag at least once per
+//! DQN episode, Monte-Carlo rollout, evaluation case and cloning epoch.
 
 use std::time::Instant;
 
+use abs_core::cancel::Cancel;
 use abs_core::demonstration::{self, DemonstrationSet, Format, ReadOptions};
 use abs_core::evaluation::{self, CaseResult};
 use abs_core::experiment::{self, ResolvedConfig};
@@ -13,26 +15,36 @@ use abs_proto::convert::{self, IterationResult};
 use abs_proto::v1;
 use anyhow::{Context, Result, anyhow};
 
-/// Run one job's payload to its result.
-pub fn run(payload: v1::job::Payload) -> Result<v1::complete_request::Result> {
+/// Run one job's payload to its result; `warm` is the learner state a training job starts
+/// from, when it has one (sent with the job, or held by the worker).
+pub fn run(
+    payload: v1::job::Payload,
+    warm: Option<&[u8]>,
+    cancel: &Cancel,
+) -> Result<v1::complete_request::Result> {
     use v1::complete_request::Result as R;
     Ok(match payload {
-        v1::job::Payload::TrainIteration(message) => R::TrainIteration(train(&message)?),
-        v1::job::Payload::Evaluate(message) => R::Evaluate(evaluate(&message)?),
-        v1::job::Payload::CloneBehaviour(message) => R::CloneBehaviour(clone(&message)?),
+        v1::job::Payload::TrainIteration(message) => {
+            R::TrainIteration(train(&message, warm, cancel)?)
+        }
+        v1::job::Payload::Evaluate(message) => R::Evaluate(evaluate(&message, cancel)?),
+        v1::job::Payload::CloneBehaviour(message) => R::CloneBehaviour(clone(&message, cancel)?),
     })
 }
 
 /// One apprenticeship iteration.
-pub fn train(message: &v1::TrainIteration) -> Result<v1::TrainIterationResult> {
+pub fn train(
+    message: &v1::TrainIteration,
+    warm: Option<&[u8]>,
+    cancel: &Cancel,
+) -> Result<v1::TrainIterationResult> {
     let started = Instant::now();
     let job = convert::iteration_job(message).map_err(|e| anyhow!("train_iteration: {e}"))?;
-    let warm = if message.warm_start.is_empty() {
-        None
-    } else {
-        Some(Dqn::from_bytes(job.config.dqn.clone(), &message.warm_start)?)
+    let warm = match warm {
+        Some(bytes) if !bytes.is_empty() => Some(Dqn::from_bytes(job.config.dqn.clone(), bytes)?),
+        _ => None,
     };
-    let output = experiment::run_iteration(&job, warm);
+    let output = experiment::run_iteration(&job, warm, cancel)?;
     let policy = Policy {
         task: job.task,
         network: output.dqn.network().clone(),
@@ -53,7 +65,7 @@ pub fn train(message: &v1::TrainIteration) -> Result<v1::TrainIterationResult> {
 }
 
 /// Fly test cases with a policy, or with the demonstrator when none is given.
-pub fn evaluate(message: &v1::Evaluate) -> Result<v1::EvaluateResult> {
+pub fn evaluate(message: &v1::Evaluate, cancel: &Cancel) -> Result<v1::EvaluateResult> {
     let started = Instant::now();
     let task = convert::task_named(&message.task).map_err(|e| anyhow!("evaluate: {e}"))?;
     let world: WorldConfig =
@@ -65,6 +77,7 @@ pub fn evaluate(message: &v1::Evaluate) -> Result<v1::EvaluateResult> {
     };
     let mut results: Vec<CaseResult> = Vec::new();
     for case in &message.cases {
+        cancel.check()?;
         let case = convert::case(case).map_err(|e| anyhow!("evaluate: {e}"))?;
         let result = match actor.as_mut() {
             Some(actor) => evaluation::run_case(task, world, &case, &mut |r| actor.act(r))?,
@@ -82,7 +95,7 @@ pub fn evaluate(message: &v1::Evaluate) -> Result<v1::EvaluateResult> {
 }
 
 /// Behavioural cloning.
-pub fn clone(message: &v1::CloneBehaviour) -> Result<v1::CloneBehaviourResult> {
+pub fn clone(message: &v1::CloneBehaviour, cancel: &Cancel) -> Result<v1::CloneBehaviourResult> {
     let started = Instant::now();
     let task = convert::task_named(&message.task).map_err(|e| anyhow!("clone_behaviour: {e}"))?;
     let config: ResolvedConfig =
@@ -93,7 +106,7 @@ pub fn clone(message: &v1::CloneBehaviour) -> Result<v1::CloneBehaviourResult> {
         .map(|bytes| demonstration::read(Format::Json, bytes, &ReadOptions::default()))
         .collect::<Result<_, _>>()?;
     let references: Vec<&DemonstrationSet> = sets.iter().collect();
-    let policy = experiment::behavioural_cloning(task, &references, &config, message.seed);
+    let policy = experiment::behavioural_cloning(task, &references, &config, message.seed, cancel)?;
     let accuracy = sets.iter().map(|set| experiment::accuracy(&policy, set)).sum::<f64>()
         / sets.len().max(1) as f64;
     Ok(v1::CloneBehaviourResult {

@@ -1,39 +1,60 @@
-//! The worker library and its run loop (`abs worker --coordinator URL`): claims DQN-training,
-//! evaluation and cloning jobs from the coordinator over gRPC and runs them with `abs-core` on
-//! blocking threads, heartbeating while they run.
+//! The worker library and its run loop (`abs worker --coordinator URL[,URL...]`): claims
+//! DQN-training, evaluation and cloning jobs over gRPC and runs them with `abs-core` on blocking
+//! threads, heartbeating while they run.
 //!
-//! A worker is stateless: if it dies, the coordinator leases its job again once the lease runs
-//! out. It reconnects by itself when the coordinator restarts, and on SIGTERM (or when
-//! [`Options::shutdown`] fires) it stops claiming, finishes the jobs in hand and exits.
+//! A worker holds nothing the coordinator needs: if it dies, the coordinator leases its job
+//! again once the lease runs out. Given several coordinators (replicas on one database), it
+//! fails over to the next when one cannot be reached and carries on the attempt in hand, since
+//! any replica answers any call. Cancel and fencing stop the computation within one DQN episode
+//! or rollout; on shutdown ([`Options::shutdown`]) it stops claiming, stops the jobs in hand and
+//! gives them back unfinished (a job that has already finished is reported), and exits.
+//!
+//! Learner states it produced or received are kept for a while: the coordinator offers the
+//! next iteration of the same experiment to this worker first and then sends only the state's
+//! name instead of its megabytes.
 
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::collections::VecDeque;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use abs_core::cancel::Cancel;
 use abs_proto::v1;
 use abs_proto::v1::worker_client::WorkerClient;
 use anyhow::{Context, Result};
+use tokio_util::sync::CancellationToken;
 use tonic::transport::{Channel, Endpoint};
-use tonic::{Code, Request};
+use tonic::{Code, Request, Status};
 
 pub mod jobs;
 
 /// Largest message sent or accepted.
 const MAX_MESSAGE_BYTES: usize = 256 * 1024 * 1024;
 
+/// How long a claim asks the coordinator to wait for a job.
+const CLAIM_WAIT: Duration = Duration::from_secs(2);
+
+/// Longest interval between heartbeats (shorter when a third of the lease is shorter): the
+/// heartbeat is how a cancel reaches the job.
+const HEARTBEAT_EVERY: Duration = Duration::from_secs(1);
+
+/// How long a stopping worker keeps trying to report a result it already has.
+const REPORT_GRACE: Duration = Duration::from_secs(3);
+
 /// How a worker runs.
 #[derive(Debug, Clone)]
 pub struct Options {
-    /// The coordinator's gRPC address, e.g. `http://127.0.0.1:50051`.
-    pub coordinator: String,
-    /// The worker token, if the coordinator requires one.
+    /// The coordinators' gRPC addresses, e.g. `http://127.0.0.1:50051`: replicas on one
+    /// database, tried in order, the next when one cannot be reached.
+    pub coordinators: Vec<String>,
+    /// The worker token, if the coordinators require one.
     pub token: Option<String>,
     /// Jobs at once (one blocking thread each).
     pub jobs: usize,
     /// The worker's id (default: host name and a random suffix).
     pub id: Option<String>,
-    /// Set to stop claiming and exit once the jobs in hand are done.
-    pub shutdown: Arc<AtomicBool>,
+    /// Cancelled to stop: the jobs in hand are stopped and given back, and [`run`] returns.
+    pub shutdown: CancellationToken,
 }
 
 fn host_name() -> String {
@@ -45,26 +66,9 @@ fn host_name() -> String {
         .unwrap_or_else(|| "localhost".to_owned())
 }
 
-#[derive(Clone)]
-struct Client {
-    inner: WorkerClient<Channel>,
-    token: Option<String>,
-}
-
-impl Client {
-    fn request<T>(&self, message: T) -> Request<T> {
-        let mut request = Request::new(message);
-        if let Some(token) = &self.token
-            && let Ok(value) = format!("Bearer {token}").parse()
-        {
-            request.metadata_mut().insert("authorization", value);
-        }
-        request
-    }
-}
-
-/// Whether a call failed for a reason that may go away (coordinator restarting, network).
-fn transient(status: &tonic::Status) -> bool {
+/// Whether a call failed for a reason that may go away (coordinator restarting, network,
+/// database trouble on that replica).
+fn transient(status: &Status) -> bool {
     matches!(
         status.code(),
         Code::Unavailable
@@ -77,180 +81,447 @@ fn transient(status: &tonic::Status) -> bool {
     )
 }
 
+/// The coordinators, with the one that answered last tried first.
+struct Coordinators {
+    clients: Vec<(String, WorkerClient<Channel>)>,
+    current: AtomicUsize,
+    token: Option<String>,
+}
+
+impl Coordinators {
+    fn connect(addresses: &[String], token: Option<String>) -> Result<Coordinators> {
+        if addresses.is_empty() {
+            anyhow::bail!("--coordinator: give at least one address");
+        }
+        let mut clients = Vec::new();
+        for address in addresses {
+            let endpoint = Endpoint::from_shared(address.clone())
+                .with_context(|| format!("bad coordinator address {address:?}"))?
+                .connect_timeout(Duration::from_secs(3))
+                .tcp_nodelay(true)
+                .http2_keep_alive_interval(Duration::from_secs(10))
+                .keep_alive_timeout(Duration::from_secs(5));
+            // Connects lazily and reconnects by itself, so a coordinator that is down or
+            // restarting only delays (or redirects) the next call.
+            let client = WorkerClient::new(endpoint.connect_lazy())
+                .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(MAX_MESSAGE_BYTES);
+            clients.push((address.clone(), client));
+        }
+        Ok(Coordinators { clients, current: AtomicUsize::new(0), token })
+    }
+
+    fn request<T>(&self, message: T, timeout: Duration) -> Request<T> {
+        let mut request = Request::new(message);
+        request.set_timeout(timeout);
+        if let Some(token) = &self.token
+            && let Ok(value) = format!("Bearer {token}").parse()
+        {
+            request.metadata_mut().insert("authorization", value);
+        }
+        request
+    }
+
+    /// Make a call on the current coordinator, then on each other one while the failure is
+    /// transient; returns the last failure when none answered.
+    async fn call<M, R, F, Fut>(&self, message: &M, timeout: Duration, call: F) -> Result<R, Status>
+    where
+        M: Clone,
+        F: Fn(WorkerClient<Channel>, Request<M>) -> Fut,
+        Fut: Future<Output = Result<tonic::Response<R>, Status>>,
+    {
+        let count = self.clients.len();
+        let start = self.current.load(Ordering::Relaxed) % count;
+        let mut last = Status::unavailable("no coordinator");
+        for step in 0..count {
+            let index = (start + step) % count;
+            let (address, client) = &self.clients[index];
+            let request = self.request(message.clone(), timeout);
+            // Bounded here too: a coordinator that hangs must not hold the worker.
+            let answer = tokio::time::timeout(
+                timeout + Duration::from_secs(1),
+                call(client.clone(), request),
+            )
+            .await
+            .unwrap_or_else(|_| {
+                Err(Status::deadline_exceeded(format!("{address} did not answer")))
+            });
+            match answer {
+                Ok(response) => {
+                    if index != start {
+                        tracing::info!(coordinator = %address, "failed over");
+                        self.current.store(index, Ordering::Relaxed);
+                    }
+                    return Ok(response.into_inner());
+                }
+                Err(status) if transient(&status) => {
+                    tracing::debug!(coordinator = %address, %status, "call failed");
+                    last = status;
+                }
+                Err(status) => return Err(status),
+            }
+        }
+        Err(last)
+    }
+}
+
+/// Learner states this worker produced or received, by the attempt that produced them; the
+/// newest few are kept.
+struct StateCache {
+    entries: Mutex<VecDeque<(String, Arc<Vec<u8>>)>>,
+    capacity: usize,
+}
+
+impl StateCache {
+    fn new(capacity: usize) -> StateCache {
+        StateCache { entries: Mutex::new(VecDeque::new()), capacity }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, VecDeque<(String, Arc<Vec<u8>>)>> {
+        self.entries.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
+
+    fn held(&self) -> Vec<String> {
+        self.lock().iter().map(|(attempt, _)| attempt.clone()).collect()
+    }
+
+    fn get(&self, attempt: &str) -> Option<Arc<Vec<u8>>> {
+        self.lock().iter().find(|(held, _)| held == attempt).map(|(_, state)| state.clone())
+    }
+
+    fn insert(&self, attempt: String, state: Arc<Vec<u8>>) {
+        if state.is_empty() || attempt.is_empty() {
+            return;
+        }
+        let mut entries = self.lock();
+        entries.retain(|(held, _)| *held != attempt);
+        entries.push_back((attempt, state));
+        while entries.len() > self.capacity {
+            entries.pop_front();
+        }
+    }
+}
+
 /// Run the worker until shutdown.
 pub async fn run(options: Options) -> Result<()> {
-    let endpoint = Endpoint::from_shared(options.coordinator.clone())
-        .with_context(|| format!("bad coordinator address {:?}", options.coordinator))?
-        .connect_timeout(Duration::from_secs(5))
-        .tcp_nodelay(true);
-    // Connects lazily and reconnects by itself, so a coordinator that is down or restarting
-    // only delays the next call.
-    let channel = endpoint.connect_lazy();
-    let client = Client {
-        inner: WorkerClient::new(channel)
-            .max_decoding_message_size(MAX_MESSAGE_BYTES)
-            .max_encoding_message_size(MAX_MESSAGE_BYTES),
-        token: options.token.clone(),
-    };
+    let coordinators =
+        Arc::new(Coordinators::connect(&options.coordinators, options.token.clone())?);
     let id = options.id.clone().unwrap_or_else(|| {
         format!("{}-{}", host_name(), &uuid::Uuid::new_v4().simple().to_string()[..8])
     });
+    let slots = options.jobs.max(1);
     let info = v1::WorkerInfo {
         worker_id: id.clone(),
         host: host_name(),
         version: env!("CARGO_PKG_VERSION").to_owned(),
-        slots: options.jobs.max(1) as u32,
+        slots: slots as u32,
     };
-    tracing::info!("worker {id} pulling from {} with {} slot(s)", options.coordinator, info.slots);
-    let mut slots = Vec::new();
-    for _ in 0..options.jobs.max(1) {
-        let client = client.clone();
-        let info = info.clone();
-        let shutdown = options.shutdown.clone();
-        slots.push(tokio::spawn(async move { slot(client, info, shutdown).await }));
+    tracing::info!(worker = %id, coordinators = ?options.coordinators, slots, "worker pulling");
+    let cache = Arc::new(StateCache::new(slots * 2));
+    let mut handles = Vec::new();
+    for _ in 0..slots {
+        let slot = Slot {
+            coordinators: coordinators.clone(),
+            info: info.clone(),
+            shutdown: options.shutdown.clone(),
+            cache: cache.clone(),
+        };
+        handles.push(tokio::spawn(slot.run()));
     }
-    for slot in slots {
-        slot.await.context("a worker slot panicked")??;
+    for handle in handles {
+        handle.await.context("a worker slot panicked")??;
     }
-    tracing::info!("worker {id} stopped");
+    tracing::info!(worker = %id, "worker stopped");
     Ok(())
 }
 
-async fn slot(mut client: Client, info: v1::WorkerInfo, shutdown: Arc<AtomicBool>) -> Result<()> {
-    let mut delay = Duration::from_millis(200);
-    while !shutdown.load(Ordering::SeqCst) {
-        let request = client.request(v1::ClaimRequest {
-            worker: Some(info.clone()),
-            capabilities: Some(v1::Capabilities {
-                job_kinds: vec![
-                    "train_iteration".into(),
-                    "evaluate".into(),
-                    "clone_behaviour".into(),
-                ],
-                learner: "native".into(),
-            }),
-            wait_ms: 2_000,
-        });
-        let job = match client.inner.claim(request).await {
-            Ok(response) => {
-                delay = Duration::from_millis(200);
-                response.into_inner().job
+/// Why a job in hand is being stopped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Stop {
+    /// Its experiment was cancelled.
+    Cancelled,
+    /// Its attempt is no longer the job's current one.
+    Fenced,
+    /// The worker is shutting down.
+    Shutdown,
+}
+
+struct Slot {
+    coordinators: Arc<Coordinators>,
+    info: v1::WorkerInfo,
+    shutdown: CancellationToken,
+    cache: Arc<StateCache>,
+}
+
+impl Slot {
+    async fn run(self) -> Result<()> {
+        let mut delay = Duration::from_millis(200);
+        while !self.shutdown.is_cancelled() {
+            let message = v1::ClaimRequest {
+                worker: Some(self.info.clone()),
+                capabilities: Some(v1::Capabilities {
+                    job_kinds: vec![
+                        "train_iteration".into(),
+                        "evaluate".into(),
+                        "clone_behaviour".into(),
+                    ],
+                    learner: "native".into(),
+                }),
+                wait_ms: CLAIM_WAIT.as_millis() as u32,
+                held_learner_states: self.cache.held(),
+            };
+            let claim = self.coordinators.call(
+                &message,
+                CLAIM_WAIT * 3,
+                |mut client, request| async move { client.claim(request).await },
+            );
+            tokio::pin!(claim);
+            let answer = tokio::select! {
+                answer = &mut claim => answer,
+                () = self.shutdown.cancelled() => {
+                    // A claim under way may already hold a lease: take its answer (it comes
+                    // within the claim's wait) and give the job back.
+                    if let Ok(Ok(response)) = tokio::time::timeout(CLAIM_WAIT * 2, &mut claim).await
+                        && let Some(job) = response.job
+                    {
+                        self.report_failure(&job.job_id, &job.attempt_id, "the worker is stopping", false, true).await;
+                    }
+                    break;
+                }
+            };
+            let job = match answer {
+                Ok(response) => {
+                    delay = Duration::from_millis(200);
+                    response.job
+                }
+                Err(status) if status.code() == Code::Unauthenticated => {
+                    anyhow::bail!("the coordinator refused the worker token: {}", status.message());
+                }
+                Err(status) => {
+                    tracing::debug!(%status, ?delay, "claim failed; retrying");
+                    tokio::select! {
+                        () = tokio::time::sleep(delay) => {}
+                        () = self.shutdown.cancelled() => break,
+                    }
+                    delay = (delay * 2).min(Duration::from_secs(5));
+                    continue;
+                }
+            };
+            if let Some(job) = job {
+                self.run_job(job).await;
             }
-            Err(status) if status.code() == Code::Unauthenticated => {
-                anyhow::bail!("the coordinator refused the worker token: {}", status.message());
+        }
+        Ok(())
+    }
+
+    /// Run one job: the work on a blocking thread, heartbeats alongside, then the report.
+    async fn run_job(&self, job: v1::Job) {
+        let job_id = job.job_id.clone();
+        let attempt = job.attempt_id.clone();
+        let period =
+            Duration::from_millis(u64::from(job.lease_ms.max(300)) / 3).min(HEARTBEAT_EVERY);
+        let started = Instant::now();
+        tracing::debug!(job = %job_id, %attempt, "started");
+        let Some(payload) = job.payload else {
+            self.report_failure(&job_id, &attempt, "the job has no payload", false, false).await;
+            return;
+        };
+        // A warm start the coordinator did not send comes from this worker's own states.
+        let warm = match &payload {
+            v1::job::Payload::TrainIteration(message)
+                if message.warm_start.is_empty() && !message.warm_start_attempt.is_empty() =>
+            {
+                match self.cache.get(&message.warm_start_attempt) {
+                    Some(state) => Some(state),
+                    None => {
+                        // Dropped from the cache since the claim: give the job back, and the
+                        // next claim says this worker no longer holds the state.
+                        self.report_failure(
+                            &job_id,
+                            &attempt,
+                            "the learner state is no longer held here",
+                            false,
+                            true,
+                        )
+                        .await;
+                        return;
+                    }
+                }
             }
-            Err(status) => {
-                tracing::debug!("claim failed ({status}); retrying in {delay:?}");
-                tokio::time::sleep(delay).await;
-                delay = (delay * 2).min(Duration::from_secs(5));
-                continue;
+            v1::job::Payload::TrainIteration(message) if !message.warm_start.is_empty() => {
+                let state = Arc::new(message.warm_start.clone());
+                self.cache.insert(message.warm_start_attempt.clone(), state.clone());
+                Some(state)
+            }
+            _ => None,
+        };
+        let cancel = Cancel::new();
+        let work = {
+            let cancel = cancel.clone();
+            tokio::task::spawn_blocking(move || {
+                jobs::run(payload, warm.as_deref().map(|s| s.as_slice()), &cancel)
+            })
+        };
+        tokio::pin!(work);
+        let mut ticker = tokio::time::interval(period);
+        ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        ticker.tick().await;
+        let mut stop: Option<Stop> = None;
+        let outcome = loop {
+            tokio::select! {
+                done = &mut work => break done,
+                () = self.shutdown.cancelled(), if stop.is_none() => {
+                    tracing::info!(job = %job_id, "stopping the job: the worker is shutting down");
+                    stop = Some(Stop::Shutdown);
+                    cancel.cancel();
+                }
+                _ = ticker.tick(), if stop.is_none() => {
+                    let message = v1::HeartbeatRequest {
+                        job_id: job_id.clone(),
+                        attempt_id: attempt.clone(),
+                        progress: None,
+                    };
+                    let answer = self.coordinators.call(&message, Duration::from_secs(5), |mut client, request| async move {
+                        client.heartbeat(request).await
+                    }).await;
+                    match answer {
+                        Ok(response) if response.cancel_requested => {
+                            tracing::info!(job = %job_id, "cancelled by the coordinator; stopping");
+                            stop = Some(Stop::Cancelled);
+                            cancel.cancel();
+                        }
+                        Ok(_) => {}
+                        Err(status) if matches!(status.code(), Code::FailedPrecondition | Code::NotFound) => {
+                            tracing::warn!(job = %job_id, %attempt, reason = %status.message(), "attempt no longer current; stopping it");
+                            stop = Some(Stop::Fenced);
+                            cancel.cancel();
+                        }
+                        Err(status) => tracing::debug!(job = %job_id, %status, "heartbeat failed; will retry"),
+                    }
+                }
             }
         };
-        if let Some(job) = job {
-            run_job(&mut client, job).await;
+        let result = match (outcome, stop) {
+            (_, Some(Stop::Fenced)) => return,
+            (_, Some(Stop::Cancelled)) => {
+                self.report_failure(&job_id, &attempt, "cancelled", false, false).await;
+                return;
+            }
+            (Ok(Ok(result)), _) => result,
+            (Ok(Err(_)), Some(Stop::Shutdown)) | (Err(_), Some(Stop::Shutdown)) => {
+                self.report_failure(&job_id, &attempt, "the worker is stopping", false, true).await;
+                return;
+            }
+            (Ok(Err(error)), None) => {
+                self.report_failure(&job_id, &attempt, &format!("{error:#}"), false, false).await;
+                return;
+            }
+            (Err(panic), None) => {
+                self.report_failure(
+                    &job_id,
+                    &attempt,
+                    &format!("the job panicked: {panic}"),
+                    true,
+                    false,
+                )
+                .await;
+                return;
+            }
+        };
+        if let v1::complete_request::Result::TrainIteration(message) = &result {
+            self.cache.insert(attempt.clone(), Arc::new(message.learner_state.clone()));
         }
+        self.report_result(&job_id, &attempt, result, started).await;
     }
-    Ok(())
-}
 
-/// Run one job: the work on a blocking thread, heartbeats alongside, then the report.
-async fn run_job(client: &mut Client, job: v1::Job) {
-    let job_id = job.job_id.clone();
-    let attempt = job.attempt_id.clone();
-    let period = Duration::from_millis(u64::from(job.lease_ms.max(300)) / 3);
-    let started = Instant::now();
-    tracing::debug!("job {job_id} attempt {attempt}: started");
-    let Some(payload) = job.payload else {
-        report_failure(client, &job_id, &attempt, "the job has no payload", false).await;
-        return;
-    };
-    let mut work = tokio::task::spawn_blocking(move || jobs::run(payload));
-    let mut ticker = tokio::time::interval(period);
-    ticker.tick().await;
-    let outcome = loop {
-        tokio::select! {
-            done = &mut work => break done,
-            _ = ticker.tick() => {
-                let request = client.request(v1::HeartbeatRequest {
-                    job_id: job_id.clone(),
-                    attempt_id: attempt.clone(),
-                    progress: None,
-                });
-                match client.inner.heartbeat(request).await {
-                    Ok(response) if response.get_ref().cancel_requested => {
-                        tracing::info!("job {job_id}: cancelled by the coordinator");
-                        report_failure(client, &job_id, &attempt, "cancelled", false).await;
-                        return;
+    /// Report a result: retried while the coordinators cannot be reached, for a short grace
+    /// only once the worker is stopping (the lease then runs out and the job runs again).
+    async fn report_result(
+        &self,
+        job_id: &str,
+        attempt: &str,
+        result: v1::complete_request::Result,
+        started: Instant,
+    ) {
+        let message = v1::CompleteRequest {
+            job_id: job_id.to_owned(),
+            attempt_id: attempt.to_owned(),
+            result: Some(result),
+        };
+        let stopped = async {
+            self.shutdown.cancelled().await;
+            tokio::time::sleep(REPORT_GRACE).await;
+        };
+        tokio::pin!(stopped);
+        let mut delay = Duration::from_millis(200);
+        loop {
+            let call = self.coordinators.call(
+                &message,
+                Duration::from_secs(60),
+                |mut client, request| async move { client.complete(request).await },
+            );
+            let answer = tokio::select! {
+                answer = call => answer,
+                () = &mut stopped => {
+                    tracing::warn!(job = %job_id, "stopping without reporting the result: no coordinator answered");
+                    return;
+                }
+            };
+            match answer {
+                Ok(_) => {
+                    tracing::debug!(job = %job_id, seconds = started.elapsed().as_secs_f64(), "done");
+                    return;
+                }
+                Err(status) if transient(&status) => {
+                    tracing::debug!(job = %job_id, %status, ?delay, "complete failed; retrying");
+                    tokio::select! {
+                        () = tokio::time::sleep(delay) => {}
+                        () = &mut stopped => {
+                            tracing::warn!(job = %job_id, "stopping without reporting the result: no coordinator answered");
+                            return;
+                        }
                     }
-                    Ok(_) => {}
-                    Err(status) if status.code() == Code::FailedPrecondition || status.code() == Code::NotFound => {
-                        tracing::warn!("job {job_id}: attempt {attempt} is no longer current ({}); dropping it", status.message());
-                        return;
-                    }
-                    Err(status) => tracing::debug!("job {job_id}: heartbeat failed ({status}); will retry"),
+                    delay = (delay * 2).min(Duration::from_secs(5));
+                }
+                Err(status) => {
+                    tracing::warn!(job = %job_id, reason = %status.message(), "the coordinator refused the result");
+                    return;
                 }
             }
         }
-    };
-    let result = match outcome {
-        Ok(Ok(result)) => result,
-        Ok(Err(error)) => {
-            report_failure(client, &job_id, &attempt, &format!("{error:#}"), false).await;
-            return;
-        }
-        Err(panic) => {
-            report_failure(client, &job_id, &attempt, &format!("the job panicked: {panic}"), true)
-                .await;
-            return;
-        }
-    };
-    let mut delay = Duration::from_millis(200);
-    loop {
-        let request = client.request(v1::CompleteRequest {
-            job_id: job_id.clone(),
-            attempt_id: attempt.clone(),
-            result: Some(result.clone()),
-        });
-        match client.inner.complete(request).await {
-            Ok(_) => {
-                tracing::debug!("job {job_id}: done in {:.1} s", started.elapsed().as_secs_f64());
-                return;
-            }
-            Err(status) if transient(&status) => {
-                tracing::debug!("job {job_id}: complete failed ({status}); retrying in {delay:?}");
-                tokio::time::sleep(delay).await;
-                delay = (delay * 2).min(Duration::from_secs(5));
-            }
-            Err(status) => {
-                tracing::warn!(
-                    "job {job_id}: the coordinator refused the result: {}",
-                    status.message()
-                );
-                return;
-            }
-        }
     }
-}
 
-async fn report_failure(
-    client: &mut Client,
-    job: &str,
-    attempt: &str,
-    error: &str,
-    retryable: bool,
-) {
-    for _ in 0..20 {
-        let request = client.request(v1::FailRequest {
+    async fn report_failure(
+        &self,
+        job: &str,
+        attempt: &str,
+        error: &str,
+        retryable: bool,
+        released: bool,
+    ) {
+        let message = v1::FailRequest {
             job_id: job.to_owned(),
             attempt_id: attempt.to_owned(),
             error: error.to_owned(),
             retryable,
-        });
-        match client.inner.fail(request).await {
-            Err(status) if transient(&status) => {
-                tokio::time::sleep(Duration::from_millis(500)).await
+            released,
+        };
+        let started = Instant::now();
+        loop {
+            let answer = self
+                .coordinators
+                .call(&message, Duration::from_secs(5), |mut client, request| async move {
+                    client.fail(request).await
+                })
+                .await;
+            let limit =
+                if self.shutdown.is_cancelled() { REPORT_GRACE } else { Duration::from_secs(30) };
+            match answer {
+                Err(status) if transient(&status) && started.elapsed() < limit => {
+                    tokio::time::sleep(Duration::from_millis(300)).await;
+                }
+                _ => return,
             }
-            _ => return,
         }
     }
 }

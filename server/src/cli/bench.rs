@@ -1,257 +1,24 @@
-//! `abs serve` and `abs up`: the coordinator's start-up (store, engine, recovery, sweeper, REST
-//! and gRPC listeners, graceful shutdown), and the embedded deployment with local workers.
+//! The service benchmarks: `abs bench service` (a batch of small experiments through the
+//! embedded coordinator with 1 and N local workers) and `abs bench dashboard` (the overview's
+//! server time and the delay of iteration events).
 
-use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::Ordering;
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
-use tokio::net::TcpListener;
+use tokio_util::sync::CancellationToken;
 
-use crate::api::{self, AppState};
-use crate::engine::{Engine, Settings};
-use crate::store::Store;
-use crate::{bundled, grpc};
-
-/// The coordinator's settings (`abs serve`'s flags).
-#[derive(Debug, Clone)]
-pub struct CoordinatorOptions {
-    /// `sqlite://PATH` or `postgres://...`.
-    pub database_url: String,
-    /// REST address.
-    pub http: SocketAddr,
-    /// gRPC address.
-    pub grpc: SocketAddr,
-    /// Token for mutating REST calls.
-    pub api_token: Option<String>,
-    /// Token for workers.
-    pub worker_token: Option<String>,
-    /// Serve a non-loopback address without tokens.
-    pub allow_insecure: bool,
-    /// Lease, sweep and retry settings.
-    pub settings: Settings,
-    /// Largest request body.
-    pub body_limit: usize,
-}
-
-/// A running coordinator.
-pub struct Coordinator {
-    /// The engine.
-    pub engine: Arc<Engine>,
-    /// Where REST listens.
-    pub http: SocketAddr,
-    /// Where gRPC listens.
-    pub grpc: SocketAddr,
-    servers: Vec<tokio::task::JoinHandle<Result<()>>>,
-}
-
-fn check_exposure(
-    address: SocketAddr,
-    token: &Option<String>,
-    what: &str,
-    allow: bool,
-) -> Result<()> {
-    if !address.ip().is_loopback() && token.is_none() && !allow {
-        bail!(
-            "refusing to serve {what} on the non-loopback address {address} without a token: set \
-             {} or pass --allow-insecure",
-            if what == "REST" { "ABS_API_TOKEN" } else { "ABS_WORKER_TOKEN" }
-        );
-    }
-    Ok(())
-}
-
-/// Wait for SIGTERM or Ctrl-C, then set `flag`.
-pub async fn shutdown_signal(flag: Arc<AtomicBool>) {
-    let terminate = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut signal) => {
-                signal.recv().await;
-            }
-            Err(_) => std::future::pending::<()>().await,
-        }
-    };
-    tokio::select! {
-        _ = tokio::signal::ctrl_c() => {}
-        _ = terminate => {}
-    }
-    flag.store(true, Ordering::SeqCst);
-}
-
-impl Coordinator {
-    /// Open the store, recover, and start serving.
-    pub async fn start(
-        options: &CoordinatorOptions,
-        shutdown: Arc<AtomicBool>,
-    ) -> Result<Coordinator> {
-        check_exposure(options.http, &options.api_token, "REST", options.allow_insecure)?;
-        check_exposure(options.grpc, &options.worker_token, "gRPC", options.allow_insecure)?;
-        let store = Store::connect(&options.database_url).await?;
-        let engine = Engine::new(store, options.settings);
-        engine.recover().await.context("recovering unfinished experiments")?;
-        tokio::spawn(engine.clone().run_sweeper());
-
-        let http_listener = TcpListener::bind(options.http)
-            .await
-            .with_context(|| format!("cannot listen on {}", options.http))?;
-        let grpc_listener = TcpListener::bind(options.grpc)
-            .await
-            .with_context(|| format!("cannot listen on {}", options.grpc))?;
-        let http = http_listener.local_addr()?;
-        let grpc = grpc_listener.local_addr()?;
-
-        let state = AppState {
-            engine: engine.clone(),
-            token: options.api_token.clone(),
-            requests: Arc::new(AtomicU64::new(0)),
-            body_limit: options.body_limit,
-        };
-        let router = api::router(state);
-        let wait = {
-            let shutdown = shutdown.clone();
-            let engine = engine.clone();
-            move || {
-                let shutdown = shutdown.clone();
-                let engine = engine.clone();
-                async move {
-                    while !shutdown.load(Ordering::SeqCst) {
-                        tokio::time::sleep(Duration::from_millis(100)).await;
-                    }
-                    engine.close();
-                }
-            }
-        };
-        let http_server = {
-            let wait = wait.clone();
-            tokio::spawn(async move {
-                axum::serve(http_listener, router).with_graceful_shutdown(wait()).await?;
-                Ok(())
-            })
-        };
-        let (health, health_service) = tonic_health::server::health_reporter();
-        health
-            .set_serving::<abs_proto::v1::worker_server::WorkerServer<grpc::WorkerService>>()
-            .await;
-        let worker_service = grpc::server(engine.clone(), options.worker_token.clone());
-        let grpc_server = tokio::spawn(async move {
-            tonic::transport::Server::builder()
-                .add_service(health_service)
-                .add_service(worker_service)
-                .serve_with_incoming_shutdown(
-                    tonic::transport::server::TcpIncoming::from(grpc_listener)
-                        .with_nodelay(Some(true)),
-                    wait(),
-                )
-                .await?;
-            Ok(())
-        });
-        Ok(Coordinator { engine, http, grpc, servers: vec![http_server, grpc_server] })
-    }
-
-    /// Wait for both servers to stop (after shutdown).
-    pub async fn join(self) -> Result<()> {
-        for server in self.servers {
-            server.await.context("a server task panicked")??;
-        }
-        Ok(())
-    }
-}
-
-/// `abs serve`.
-pub async fn serve(options: CoordinatorOptions) -> Result<()> {
-    let shutdown = Arc::new(AtomicBool::new(false));
-    tokio::spawn(shutdown_signal(shutdown.clone()));
-    let coordinator = Coordinator::start(&options, shutdown).await?;
-    eprintln!(
-        "abs: coordinator on {} (REST http://{}, gRPC {})",
-        options.database_url, coordinator.http, coordinator.grpc
-    );
-    eprintln!("abs: listening http={} grpc={}", coordinator.http, coordinator.grpc);
-    coordinator.join().await?;
-    eprintln!("abs: coordinator stopped");
-    Ok(())
-}
-
-/// `abs up`'s own settings.
-#[derive(Debug, Clone)]
-pub struct UpOptions {
-    /// The coordinator.
-    pub coordinator: CoordinatorOptions,
-    /// Where the SQLite database lives (when no --database-url is given).
-    pub data_dir: PathBuf,
-    /// Local workers.
-    pub workers: usize,
-}
-
-/// `abs up`: the coordinator, local workers over loopback gRPC, and the bundled data.
-pub async fn up(mut options: UpOptions) -> Result<()> {
-    if options.coordinator.database_url.is_empty() {
-        std::fs::create_dir_all(&options.data_dir)
-            .with_context(|| format!("cannot create {}", options.data_dir.display()))?;
-        options.coordinator.database_url =
-            format!("sqlite://{}", options.data_dir.join("abs.db").display());
-    }
-    let shutdown = Arc::new(AtomicBool::new(false));
-    tokio::spawn(shutdown_signal(shutdown.clone()));
-    let coordinator = Coordinator::start(&options.coordinator, shutdown.clone()).await?;
-    let loaded = load_bundled(&coordinator.engine).await?;
-    if loaded > 0 {
-        eprintln!("abs: loaded the {loaded} bundled demonstration sets");
-    }
-    let mut workers = Vec::new();
-    for index in 0..options.workers.max(1) {
-        let worker = abs_worker::Options {
-            coordinator: format!("http://{}", coordinator.grpc),
-            token: options.coordinator.worker_token.clone(),
-            jobs: 1,
-            id: Some(format!("local-{}", index + 1)),
-            shutdown: shutdown.clone(),
-        };
-        workers.push(tokio::spawn(abs_worker::run(worker)));
-    }
-    eprintln!(
-        "abs: {} local worker(s); database {}; gRPC {}",
-        options.workers.max(1),
-        options.coordinator.database_url,
-        coordinator.grpc
-    );
-    eprintln!("abs: listening http={} grpc={}", coordinator.http, coordinator.grpc);
-    {
-        use std::io::Write;
-        let mut out = std::io::stdout().lock();
-        writeln!(out, "Dashboard: http://{}/", coordinator.http)?;
-        out.flush()?;
-    }
-    for worker in workers {
-        worker.await.context("a local worker panicked")??;
-    }
-    coordinator.join().await?;
-    eprintln!("abs: stopped");
-    Ok(())
-}
-
-/// Load the bundled demonstration sets into an empty store; returns how many were added.
-pub async fn load_bundled(engine: &Engine) -> Result<usize> {
-    if !engine.store().list_demonstrations(0, 1).await?.is_empty() {
-        return Ok(0);
-    }
-    let mut added = 0;
-    for set in bundled::all()? {
-        let (_, created) =
-            api::store_set(engine, &set).await.map_err(|p| anyhow::anyhow!("{p:?}"))?;
-        added += usize::from(created);
-    }
-    Ok(added)
-}
+use crate::coordinator::Settings;
+use crate::http::DEFAULT_BODY_LIMIT;
+use crate::service::{Coordinator, CoordinatorOptions, load_bundled};
 
 /// An embedded coordinator for the benchmarks: SQLite in a temporary directory, the bundled
 /// sets loaded, local workers on demand.
 struct BenchCoordinator {
     coordinator: Coordinator,
     directory: PathBuf,
-    shutdown: Arc<AtomicBool>,
+    shutdown: CancellationToken,
     climb: i64,
 }
 
@@ -261,7 +28,7 @@ impl BenchCoordinator {
             std::env::temp_dir().join(format!("abs-bench-{tag}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&directory);
         std::fs::create_dir_all(&directory)?;
-        let shutdown = Arc::new(AtomicBool::new(false));
+        let shutdown = CancellationToken::new();
         let options = CoordinatorOptions {
             database_url: format!("sqlite://{}", directory.join("abs.db").display()),
             http: ([127, 0, 0, 1], 0).into(),
@@ -270,9 +37,9 @@ impl BenchCoordinator {
             worker_token: None,
             allow_insecure: false,
             settings: Settings::default(),
-            body_limit: api::DEFAULT_BODY_LIMIT,
+            body_limit: DEFAULT_BODY_LIMIT,
         };
-        let coordinator = Coordinator::start(&options, shutdown.clone()).await?;
+        let coordinator = Coordinator::start(&options).await?;
         load_bundled(&coordinator.engine).await?;
         let climb = coordinator
             .engine
@@ -290,7 +57,7 @@ impl BenchCoordinator {
     /// A local worker over loopback gRPC.
     fn worker(&self, id: String) -> tokio::task::JoinHandle<Result<()>> {
         tokio::spawn(abs_worker::run(abs_worker::Options {
-            coordinator: format!("http://{}", self.coordinator.grpc),
+            coordinators: vec![format!("http://{}", self.coordinator.grpc)],
             token: None,
             jobs: 1,
             id: Some(id),
@@ -306,7 +73,7 @@ impl BenchCoordinator {
         iterations: usize,
         episodes: usize,
     ) -> Result<i64> {
-        let launch = crate::engine::Launch {
+        let launch = crate::coordinator::Launch {
             name,
             method: abs_core::experiment::Method::Irl,
             task: abs_core::Task::Climb,
@@ -324,11 +91,11 @@ impl BenchCoordinator {
 
     /// Stop the workers (awaited) and the coordinator, and remove the directory.
     async fn stop(self, workers: Vec<tokio::task::JoinHandle<Result<()>>>) -> Result<()> {
-        self.shutdown.store(true, Ordering::SeqCst);
+        self.shutdown.cancel();
         for worker in workers {
             worker.await??;
         }
-        self.coordinator.join().await?;
+        self.coordinator.stop().await?;
         let _ = std::fs::remove_dir_all(&self.directory);
         Ok(())
     }
@@ -481,7 +248,7 @@ pub async fn bench_dashboard(experiments: usize, repeats: usize) -> Result<()> {
         if event["kind"] == "iteration" && event["experiment"].as_str() == Some(target_id.as_str())
         {
             let recorded = event["data"]["recorded_at"].as_i64().unwrap_or(0);
-            latencies.push((crate::store::now_ms() - recorded) as f64);
+            latencies.push((crate::coordinator::store::now_ms() - recorded) as f64);
         }
     }
     drop(lines);

@@ -10,28 +10,26 @@ use abs_core::Task;
 use abs_core::experiment::ExperimentConfig;
 use serde_json::Value;
 
-use crate::api::{
-    AppState, Problem, comparison_json, comparison_results, experiment_json, latest_comparisons,
-    latest_experiments, workers_json,
-};
-use crate::store::parse_id;
+use super::AppState;
+use super::problem::Problem;
+use crate::coordinator::store::{now_ms, parse_id};
 use crate::svg;
 
 /// The assets: name, content type, bytes.
 const ASSETS: &[(&str, &str, &str)] = &[
-    ("overview.js", "text/javascript; charset=utf-8", include_str!("../../web/overview.js")),
-    ("launch.js", "text/javascript; charset=utf-8", include_str!("../../web/launch.js")),
-    ("comparison.js", "text/javascript; charset=utf-8", include_str!("../../web/comparison.js")),
-    ("experiment.js", "text/javascript; charset=utf-8", include_str!("../../web/experiment.js")),
+    ("overview.js", "text/javascript; charset=utf-8", include_str!("../../../web/overview.js")),
+    ("launch.js", "text/javascript; charset=utf-8", include_str!("../../../web/launch.js")),
+    ("comparison.js", "text/javascript; charset=utf-8", include_str!("../../../web/comparison.js")),
+    ("experiment.js", "text/javascript; charset=utf-8", include_str!("../../../web/experiment.js")),
     (
         "demonstrations.js",
         "text/javascript; charset=utf-8",
-        include_str!("../../web/demonstrations.js"),
+        include_str!("../../../web/demonstrations.js"),
     ),
-    ("replay.js", "text/javascript; charset=utf-8", include_str!("../../web/replay.js")),
-    ("teleop.js", "text/javascript; charset=utf-8", include_str!("../../web/teleop.js")),
-    ("camera.js", "text/javascript; charset=utf-8", include_str!("../../web/camera.js")),
-    ("style.css", "text/css; charset=utf-8", include_str!("../../web/style.css")),
+    ("replay.js", "text/javascript; charset=utf-8", include_str!("../../../web/replay.js")),
+    ("teleop.js", "text/javascript; charset=utf-8", include_str!("../../../web/teleop.js")),
+    ("camera.js", "text/javascript; charset=utf-8", include_str!("../../../web/camera.js")),
+    ("style.css", "text/css; charset=utf-8", include_str!("../../../web/style.css")),
 ];
 
 /// Escape text for HTML.
@@ -65,9 +63,9 @@ pub async fn overview(
     Query(page): Query<OverviewPage>,
 ) -> Result<Response, Problem> {
     let before = page.before.unwrap_or(i64::MAX);
-    let experiments = latest_experiments(&state.engine, before, OVERVIEW_ROWS).await?;
-    let comparisons = latest_comparisons(&state.engine, 20).await?;
-    let workers = workers_json(&state.engine).await?;
+    let experiments = state.engine.latest_experiments(before, OVERVIEW_ROWS).await?;
+    let comparisons = state.engine.latest_comparisons(20).await?;
+    let workers = state.engine.workers_view().await?;
     let mut rows = String::new();
     for e in &experiments {
         let text = |key: &str| escape(e[key].as_str().unwrap_or(""));
@@ -237,7 +235,7 @@ pub async fn comparison(
     Path(id): Path<String>,
 ) -> Result<Response, Problem> {
     let key = parse_id(&id).ok_or_else(|| Problem::not_found_page(&id))?;
-    let comparison = comparison_json(&state.engine, key).await?;
+    let comparison = state.engine.comparison_view(key).await?;
     let mut rows = String::new();
     let mut ids = Vec::new();
     for e in comparison["experiments"].as_array().into_iter().flatten() {
@@ -288,7 +286,7 @@ pub async fn experiment(
     Path(id): Path<String>,
 ) -> Result<Response, Problem> {
     let key = parse_id(&id).ok_or_else(|| Problem::not_found_page(&id))?;
-    let e = experiment_json(&state.engine, key, true).await?;
+    let e = state.engine.experiment_view(key, true).await?;
     let text = |key: &str| escape(e[key].as_str().unwrap_or(""));
     let mut rows = String::new();
     for it in e["iterations"].as_array().into_iter().flatten() {
@@ -373,7 +371,7 @@ pub async fn chart(
     Path((id, name)): Path<(String, String)>,
 ) -> Result<Response, Problem> {
     let key = parse_id(&id).ok_or_else(|| Problem::not_found_page(&id))?;
-    let e = experiment_json(&state.engine, key, true).await?;
+    let e = state.engine.experiment_view(key, true).await?;
     let iterations: Vec<&Value> = e["iterations"].as_array().into_iter().flatten().collect();
     let number = |v: &Value| v.as_f64().unwrap_or(0.0);
     let svg = match name.as_str() {
@@ -448,10 +446,10 @@ fn summary_cell(value: &Value, unit: &str) -> String {
 
 /// `GET /demonstrations`: every set with its statistics, and the upload form.
 pub async fn demonstrations(State(state): State<AppState>) -> Result<Response, Problem> {
-    let sets = state.engine.store().list_demonstrations(0, 500).await?;
+    let (sets, _) = state.engine.demonstrations_view(0, 500).await?;
     let mut rows = String::new();
     for set in &sets {
-        let statistics = &set.statistics;
+        let statistics = &set["statistics"];
         let in_view = statistics["in_view_rate"]
             .as_f64()
             .map_or("–".to_owned(), |r| format!("{:.1}%", r * 100.0));
@@ -459,12 +457,12 @@ pub async fn demonstrations(State(state): State<AppState>) -> Result<Response, P
             "<tr id=\"demonstration-{id}\"><td>{id}</td><td>{name}</td><td>{task}</td><td>{source}</td>\
              <td>{episodes}</td><td>{steps}</td><td>{distance}</td><td>{radius}</td><td>{in_view}</td>\
              <td><a href=\"/demonstrations/{id}/replay\">replay</a></td></tr>",
-            id = escape(&set.id),
-            name = escape(&set.name),
-            task = escape(&set.task),
-            source = escape(&set.source),
-            episodes = set.episodes,
-            steps = set.steps,
+            id = escape(set["id"].as_str().unwrap_or("")),
+            name = escape(set["name"].as_str().unwrap_or("")),
+            task = escape(set["task"].as_str().unwrap_or("")),
+            source = escape(set["source"].as_str().unwrap_or("")),
+            episodes = set["episodes"],
+            steps = set["steps"],
             distance = summary_cell(&statistics["distance_error"], "px"),
             radius = summary_cell(&statistics["radius_error"], "px²"),
         ));
@@ -499,29 +497,26 @@ pub async fn replay(
     Path(id): Path<String>,
 ) -> Result<Response, Problem> {
     let key = parse_id(&id).ok_or_else(|| Problem::not_found_page(&id))?;
-    let set = state
-        .engine
-        .store()
-        .demonstration(key)
-        .await?
-        .ok_or_else(|| Problem::not_found_page(&id))?;
+    let set =
+        state.engine.demonstration_view(key).await.map_err(|_| Problem::not_found_page(&id))?;
+    let name = set["name"].as_str().unwrap_or("");
     let body = format!(
         "<div id=\"replay\" data-id=\"{key}\"><h1>{name}</h1><p>{task}, {episodes} episodes. The \
          green circle is where the UGVs should be (image centre, ra_i); the orange one is where they \
          are (their centre, ra_a).</p><p><label>Episode <select id=\"episode\"></select></label> \
          <span id=\"frame\" role=\"status\"></span></p>\
          <canvas id=\"camera\" width=\"640\" height=\"360\"></canvas></div>",
-        name = escape(&set.name),
-        task = escape(&set.task),
-        episodes = set.episodes,
+        name = escape(name),
+        task = escape(set["task"].as_str().unwrap_or("")),
+        episodes = set["episodes"],
     );
-    Ok(shell(&format!("Replay of {}", set.name), "replay.js", &body))
+    Ok(shell(&format!("Replay of {name}"), "replay.js", &body))
 }
 
 /// `GET /workers`: connected workers, their current job, last heartbeat and throughput.
 pub async fn workers(State(state): State<AppState>) -> Result<Response, Problem> {
-    let workers = workers_json(&state.engine).await?;
-    let now = crate::store::now_ms();
+    let workers = state.engine.workers_view().await?;
+    let now = now_ms();
     let mut rows = String::new();
     for w in workers["items"].as_array().into_iter().flatten() {
         let done = w["jobs_done"].as_i64().unwrap_or(0);
@@ -593,7 +588,7 @@ pub async fn comparison_chart(
     Path((id, name)): Path<(String, String)>,
 ) -> Result<Response, Problem> {
     let key = parse_id(&id).ok_or_else(|| Problem::not_found_page(&id))?;
-    let results = comparison_results(&state.engine, key).await?;
+    let results = state.engine.comparison_results(key).await?;
     let svg = match name.as_str() {
         "distance.svg" | "radius.svg" => {
             let radius = name == "radius.svg";

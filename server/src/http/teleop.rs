@@ -21,7 +21,8 @@ use axum::response::Response;
 use serde::Deserialize;
 use serde_json::json;
 
-use crate::api::{AppState, store_set};
+use super::AppState;
+use crate::coordinator::store::now_ms;
 
 #[derive(Debug, Deserialize)]
 #[serde(tag = "type", rename_all = "lowercase")]
@@ -171,7 +172,7 @@ async fn run(state: AppState, mut socket: WebSocket) {
                             Some(error("speed must be between 0.1 and 50"))
                         } else {
                             // A new episode of the same task keeps what was recorded so far.
-                            let seed = seed.unwrap_or_else(|| crate::store::now_ms() as u64);
+                            let seed = seed.unwrap_or_else(|| now_ms() as u64);
                             let mut fresh = Session::new(task, seed, speed);
                             if let Some(mut previous) = session.take()
                                 && previous.task == task
@@ -216,12 +217,12 @@ async fn run(state: AppState, mut socket: WebSocket) {
                                     source: "teleop".into(),
                                     episodes: s.episodes.clone(),
                                 };
-                                match store_set(&state.engine, &set).await {
-                                    Ok((row, _)) => {
+                                match state.engine.store_demonstration(&set).await {
+                                    Ok((view, id, _)) => {
                                         s.episodes.clear();
-                                        Some(Message::Text(json!({"type": "saved", "id": row.id, "episodes": row.episodes, "steps": row.steps}).to_string().into()))
+                                        Some(Message::Text(json!({"type": "saved", "id": id, "episodes": view["episodes"], "steps": view["steps"]}).to_string().into()))
                                     }
-                                    Err(problem) => Some(error(format!("{problem:?}"))),
+                                    Err(refusal) => Some(error(refusal.to_string())),
                                 }
                             }
                         }

@@ -12,134 +12,23 @@ use std::time::Instant;
 use abs_core::Task;
 use abs_core::demonstration::DemonstrationSet;
 use abs_core::evaluation::{self, CaseResult, TestCase};
-use abs_core::experiment::{self, ExperimentConfig, Method, Outcome, Progress};
+use abs_core::experiment::{self, Method, Outcome, Progress};
 use abs_core::irl::Fusion;
 use abs_core::metrics::MeanStd;
 use abs_core::policy::Actor;
+pub use abs_core::protocol::Protocol;
+use abs_core::protocol::{ALPHA, CASES, Row, RunSpec, plan, row};
 use abs_core::random::derive_seed;
 use abs_core::sim::WorldConfig;
 use anyhow::{Context, Result};
-use serde::Serialize;
 use serde_json::json;
 
 use crate::bundled;
 use crate::svg;
 
-/// Significance level of the comparisons with the demonstrator.
-pub const ALPHA: f64 = 0.05;
-/// Test cases per task.
-pub const CASES: usize = 5;
-
-/// The protocol's size.
-#[derive(Debug, Clone, Copy)]
-pub struct Protocol {
-    /// IRL iterations on the primitive tasks (paper: 16).
-    pub primitive_iterations: usize,
-    /// IRL iterations on combined (paper: 50).
-    pub combined_iterations: usize,
-    /// DQN episodes per iteration (paper: 100).
-    pub dqn_episodes: usize,
-    /// Monte-Carlo rollouts per μ estimate.
-    pub monte_carlo_episodes: usize,
-    /// The protocol's seed: runs and test cases derive theirs from it.
-    pub seed: u64,
-}
-
-impl Protocol {
-    /// The paper's protocol.
-    pub fn full(seed: u64) -> Protocol {
-        Protocol {
-            primitive_iterations: 16,
-            combined_iterations: 50,
-            dqn_episodes: 100,
-            monte_carlo_episodes: 10,
-            seed,
-        }
-    }
-
-    /// A shortened protocol for a quick look (a few minutes on two cores).
-    pub fn quick(seed: u64) -> Protocol {
-        Protocol {
-            primitive_iterations: 6,
-            combined_iterations: 12,
-            dqn_episodes: 40,
-            monte_carlo_episodes: 5,
-            seed,
-        }
-    }
-}
-
-/// One run of the protocol.
-#[derive(Debug, Clone)]
-struct RunSpec {
-    name: String,
-    method: Method,
-    task: Task,
-    fusion: Option<Fusion>,
-    sets: Vec<Task>,
-    config: ExperimentConfig,
-    seed: u64,
-    cost: f64,
-}
-
-fn plan(protocol: &Protocol) -> Vec<RunSpec> {
-    let mut runs = Vec::new();
-    let mut add =
-        |name: String, method: Method, task: Task, fusion: Option<Fusion>, sets: Vec<Task>| {
-            let iterations = if task == Task::Combined {
-                protocol.combined_iterations
-            } else {
-                protocol.primitive_iterations
-            };
-            let config = ExperimentConfig {
-                irl_iterations: Some(iterations),
-                dqn_episodes: Some(protocol.dqn_episodes),
-                monte_carlo_episodes: Some(protocol.monte_carlo_episodes),
-                fusion,
-                ..ExperimentConfig::default()
-            };
-            // Relative cost for scheduling: updates times network size.
-            let network = if task == Task::Combined { 10.0 } else { 1.0 };
-            let cost = match method {
-                Method::Bc => 0.1,
-                _ => (iterations * protocol.dqn_episodes * task.horizon()) as f64 * network,
-            };
-            let seed = derive_seed(protocol.seed, runs.len() as u64 + 1);
-            runs.push(RunSpec { name, method, task, fusion, sets, config, seed, cost });
-        };
-    for task in Task::ALL {
-        add(format!("irl-{task}"), Method::Irl, task, None, vec![task]);
-    }
-    let sub_tasks = vec![Task::FixedAltitude, Task::Climb, Task::Descend];
-    add("abs".into(), Method::Abs, Task::Combined, Some(Fusion::Mean), sub_tasks.clone());
-    add("abs-block".into(), Method::Abs, Task::Combined, Some(Fusion::Block), sub_tasks);
-    for task in Task::ALL {
-        add(format!("bc-{task}"), Method::Bc, task, None, vec![task]);
-    }
-    runs.sort_by(|a, b| b.cost.total_cmp(&a.cost));
-    runs
-}
-
 struct Finished {
     spec: RunSpec,
     outcome: Outcome,
-}
-
-/// One row of Table II or III.
-#[derive(Debug, Clone, Serialize)]
-pub(crate) struct Row {
-    task: Task,
-    agent: &'static str,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    fusion: Option<&'static str>,
-    run: Option<String>,
-    distance_error: MeanStd,
-    radius_error: MeanStd,
-    in_view_rate: f64,
-    significant_distance: bool,
-    significant_radius: bool,
-    p_distance: f64,
-    p_radius: f64,
 }
 
 struct ProgressBoard {
@@ -371,42 +260,6 @@ fn evaluate(
         results.push(evaluation::run_case(task, world, case, &mut |reading| actor.act(reading))?);
     }
     Ok(results)
-}
-
-pub(crate) fn row(
-    task: Task,
-    agent: &'static str,
-    fusion: Option<&'static str>,
-    run: Option<String>,
-    results: &[CaseResult],
-    demo_distance: &[f64],
-    demo_radius: &[f64],
-) -> Row {
-    let summary = evaluation::summarise(results);
-    let is_demonstrator = run.is_none();
-    let p_distance = if is_demonstrator {
-        1.0
-    } else {
-        evaluation::welch_p_value(&evaluation::samples(results, false), demo_distance)
-    };
-    let p_radius = if is_demonstrator {
-        1.0
-    } else {
-        evaluation::welch_p_value(&evaluation::samples(results, true), demo_radius)
-    };
-    Row {
-        task,
-        agent,
-        fusion,
-        run,
-        distance_error: summary.distance_error,
-        radius_error: summary.radius_error,
-        in_view_rate: summary.in_view_rate,
-        significant_distance: p_distance < ALPHA,
-        significant_radius: p_radius < ALPHA,
-        p_distance,
-        p_radius,
-    }
 }
 
 fn agent_label(row: &Row) -> String {

@@ -3,7 +3,7 @@
 use axum::Json;
 use utoipa::OpenApi;
 
-use crate::api;
+use super::api;
 
 /// The API's OpenAPI description.
 #[derive(OpenApi)]

@@ -1,0 +1,706 @@
+//! Jobs and leases: claims (`SKIP LOCKED` on Postgres), heartbeats, completions, failures and
+//! releases, fenced by attempt, and the lease sweep. Every write is conditional on the job's
+//! state and attempt, so any replica can answer any call of any attempt and any number of
+//! sweepers can run at once.
+//!
+//! Lock order: the experiment row, then its jobs. A claim is the one transaction that finds
+//! its job first; it takes the experiment's lock only if nobody holds it (`SKIP LOCKED`) and
+//! otherwise tries another job, so it never waits in the wrong order.
+
+use std::pin::Pin;
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+
+use abs_core::evaluation::{self, CaseResult};
+use abs_core::features::FeatureMap;
+use abs_proto::convert;
+use abs_proto::v1;
+use anyhow::{Result, anyhow};
+use prost::Message;
+use serde_json::json;
+
+use super::events::{JOB_KINDS, Pending, kind_index};
+use super::machine::Fresh;
+use super::store::{self, JobRow, Tx, q};
+use super::{Claimed, Engine, JobSpec, WorkerRefusal};
+
+/// How often a waiting claim looks at the queue even when nothing woke it (jobs whose retry
+/// delay ran out, and notifications that were lost).
+const CLAIM_POLL: Duration = Duration::from_secs(1);
+
+/// Claims that find their experiment locked try this many other jobs before waiting.
+const CLAIM_TRIES: usize = 4;
+
+/// What a worker says when it asks for work.
+pub struct ClaimRequest<'a> {
+    /// Who it is.
+    pub worker: &'a v1::WorkerInfo,
+    /// The job kinds it runs (empty: all).
+    pub kinds: &'a [String],
+    /// Attempts whose learner states it holds.
+    pub held_states: &'a [String],
+    /// Its capabilities as reported, for the workers page.
+    pub capabilities: &'a serde_json::Value,
+}
+
+fn evaluation_of(row: &JobRow) -> Option<i64> {
+    match serde_json::from_str::<JobSpec>(&row.spec) {
+        Ok(JobSpec::Evaluate { evaluation, .. }) => Some(evaluation),
+        _ => None,
+    }
+}
+
+impl Engine {
+    /// Lease the next job to a worker, waiting up to `wait` for one. Waiting costs no write:
+    /// the claim sleeps until a job of one of its kinds is queued on any replica (or a poll
+    /// interval passes).
+    pub async fn claim(
+        &self,
+        request: &ClaimRequest<'_>,
+        wait: Duration,
+    ) -> Result<Option<Claimed>> {
+        self.touch_worker(request).await;
+        let deadline = tokio::time::Instant::now() + wait;
+        let kinds: Vec<usize> = if request.kinds.is_empty() {
+            (0..JOB_KINDS.len()).collect()
+        } else {
+            request.kinds.iter().filter_map(|kind| kind_index(kind)).collect()
+        };
+        let closed = self.closed();
+        tokio::pin!(closed);
+        loop {
+            let mut wakes: Vec<Pin<Box<tokio::sync::futures::Notified<'_>>>> =
+                kinds.iter().map(|index| Box::pin(self.fanout.ready(*index).notified())).collect();
+            for wake in &mut wakes {
+                wake.as_mut().enable();
+            }
+            if let Some(claimed) = self.try_claim(request).await? {
+                return Ok(Some(claimed));
+            }
+            let now = tokio::time::Instant::now();
+            if now >= deadline {
+                return Ok(None);
+            }
+            let nap = tokio::time::sleep((deadline - now).min(CLAIM_POLL));
+            if wakes.is_empty() {
+                tokio::select! {
+                    () = nap => {}
+                    () = &mut closed => return Ok(None),
+                }
+            } else {
+                tokio::select! {
+                    _ = futures_util::future::select_all(wakes) => {}
+                    () = nap => {}
+                    () = &mut closed => return Ok(None),
+                }
+            }
+        }
+    }
+
+    async fn touch_worker(&self, request: &ClaimRequest<'_>) {
+        if !self.presence_due(&request.worker.worker_id) {
+            return;
+        }
+        let worker = request.worker;
+        let write = async {
+            let mut tx = self.store.write().await?;
+            q::touch_worker(
+                &mut tx,
+                &worker.worker_id,
+                &worker.host,
+                &worker.version,
+                i64::from(worker.slots),
+                &request.capabilities.to_string(),
+            )
+            .await?;
+            tx.commit().await
+        };
+        if let Err(error) = write.await {
+            tracing::debug!(error = %format!("{error:#}"), "cannot record a worker's presence");
+        }
+    }
+
+    async fn try_claim(&self, request: &ClaimRequest<'_>) -> Result<Option<Claimed>> {
+        let worker = &request.worker.worker_id;
+        // A plain read first: an idle worker's poll writes nothing.
+        let mut tx = self.store.read().await?;
+        let ready = q::any_claimable(&mut tx, worker, request.kinds).await?;
+        tx.commit().await?;
+        if !ready {
+            return Ok(None);
+        }
+        let mut skipped = Vec::new();
+        for _ in 0..CLAIM_TRIES {
+            let started = std::time::Instant::now();
+            let mut tx = self.store.write().await?;
+            let Some(job) = q::claim_candidate(&mut tx, worker, request.kinds, &skipped).await?
+            else {
+                tx.commit().await?;
+                return Ok(None);
+            };
+            if let Some(experiment) = job.experiment_id
+                && !q::try_lock_experiment(&mut tx, experiment).await?
+            {
+                // A transition of its experiment is under way; leave the job to it.
+                skipped.push(job.id);
+                continue;
+            }
+            let attempt = uuid::Uuid::new_v4().to_string();
+            let lease_ms = self.settings.lease.as_millis() as i64;
+            let Some((_, lease_until)) =
+                q::lease(&mut tx, job.id, &attempt, worker, lease_ms).await?
+            else {
+                skipped.push(job.id);
+                continue;
+            };
+            let mut pending = Pending::default();
+            if let Some(experiment) = job.experiment_id
+                && q::mark_running(&mut tx, experiment).await?
+            {
+                self.emit(&mut tx, &mut pending, Some(experiment), "running", json!({})).await?;
+            }
+            self.commit(tx, pending).await?;
+            self.counters.claims.fetch_add(1, Ordering::Relaxed);
+            self.counters
+                .claim_micros
+                .fetch_add(started.elapsed().as_micros() as u64, Ordering::Relaxed);
+            // The payload (megabytes of learner state, a policy, demonstrations) is read after
+            // the commit: those rows never change once written.
+            return match self.payload(&job, request.held_states).await {
+                Ok(payload) => Ok(Some(Claimed {
+                    job: v1::Job {
+                        job_id: job.id.to_string(),
+                        attempt_id: attempt,
+                        lease_deadline_ms: lease_until,
+                        lease_ms: lease_ms as u32,
+                        payload: Some(payload),
+                    },
+                })),
+                Err(error) => {
+                    let message = format!("the coordinator could not build the job: {error:#}");
+                    tracing::error!(job = job.id, %message);
+                    let _ = self.fail(&job.id.to_string(), &attempt, &message, true, false).await;
+                    Ok(None)
+                }
+            };
+        }
+        Ok(None)
+    }
+
+    async fn payload(&self, job: &JobRow, held: &[String]) -> Result<v1::job::Payload> {
+        let spec: JobSpec = serde_json::from_str(&job.spec)?;
+        let mut tx = self.store.read().await?;
+        let payload = match spec {
+            JobSpec::TrainIteration { job: iteration } => {
+                let experiment =
+                    job.experiment_id.ok_or_else(|| anyhow!("training job without experiment"))?;
+                let (warm, reference) = if iteration.index > 0 && iteration.config.warm_start {
+                    let row = q::experiment(&mut tx, experiment)
+                        .await?
+                        .ok_or_else(|| anyhow!("experiment {experiment} is gone"))?;
+                    match row.learner_attempt {
+                        Some(attempt) if held.contains(&attempt) => {
+                            self.counters.states_reused.fetch_add(1, Ordering::Relaxed);
+                            (Vec::new(), attempt)
+                        }
+                        attempt => {
+                            let bytes = q::learner_state(&mut tx, experiment, attempt.as_deref())
+                                .await?
+                                .ok_or_else(|| {
+                                    anyhow!("experiment {experiment} lost its learner state")
+                                })?;
+                            self.counters.states_sent.fetch_add(1, Ordering::Relaxed);
+                            (bytes, attempt.unwrap_or_default())
+                        }
+                    }
+                } else {
+                    (Vec::new(), String::new())
+                };
+                v1::job::Payload::TrainIteration(convert::train_iteration(
+                    &iteration, warm, reference,
+                ))
+            }
+            JobSpec::Evaluate { task, world, cases, .. } => {
+                let policy = match job.experiment_id {
+                    Some(experiment) => q::policy(&mut tx, experiment)
+                        .await?
+                        .map(|(_, data)| data)
+                        .ok_or_else(|| anyhow!("experiment {experiment} has no policy"))?,
+                    None => Vec::new(),
+                };
+                v1::job::Payload::Evaluate(v1::Evaluate {
+                    task: task.name().to_owned(),
+                    policy,
+                    world_json: serde_json::to_string(&world)?,
+                    cases: cases.iter().map(convert::test_case).collect(),
+                })
+            }
+            JobSpec::CloneBehaviour { task, config, seed } => {
+                let experiment =
+                    job.experiment_id.ok_or_else(|| anyhow!("cloning job without experiment"))?;
+                let mut demonstrations = Vec::new();
+                for id in q::experiment_demonstrations(&mut tx, experiment).await? {
+                    demonstrations.push(
+                        q::demonstration_data(&mut tx, id)
+                            .await?
+                            .ok_or_else(|| anyhow!("demonstration set {id} is gone"))?,
+                    );
+                }
+                v1::job::Payload::CloneBehaviour(v1::CloneBehaviour {
+                    task: task.name().to_owned(),
+                    config_json: serde_json::to_string(&config)?,
+                    seed,
+                    demonstrations,
+                })
+            }
+        };
+        tx.commit().await?;
+        Ok(payload)
+    }
+
+    fn parse_job_id(job: &str) -> Result<i64, WorkerRefusal> {
+        store::parse_id(job).ok_or_else(|| WorkerRefusal::NoJob(job.to_owned()))
+    }
+
+    fn stale(&self, job: &str, attempt: &str) -> WorkerRefusal {
+        self.counters.stale.fetch_add(1, Ordering::Relaxed);
+        WorkerRefusal::Stale { job: job.to_owned(), attempt: attempt.to_owned() }
+    }
+
+    /// A heartbeat: extends the lease (when a third of it has passed, so frequent heartbeats
+    /// mostly read) and says whether the job was cancelled. Returns the lease's end.
+    pub async fn heartbeat(&self, job: &str, attempt: &str) -> Result<(i64, bool), WorkerRefusal> {
+        let id = Self::parse_job_id(job)?;
+        let lease = self.settings.lease.as_millis() as i64;
+        let mut tx = self.store.write().await?;
+        let found = q::heartbeat(&mut tx, id, attempt, lease, lease * 2 / 3).await?;
+        let Some(beat) = found else {
+            let exists = q::job(&mut tx, id).await?.is_some();
+            tx.commit().await?;
+            return Err(if exists {
+                self.stale(job, attempt)
+            } else {
+                WorkerRefusal::NoJob(job.to_owned())
+            });
+        };
+        if let Some(worker) = beat.worker.as_deref().filter(|w| self.presence_due(w)) {
+            q::seen_worker(&mut tx, worker).await?;
+        }
+        tx.commit().await?;
+        Ok((beat.lease_until, beat.cancelled))
+    }
+
+    /// Take a job's result; `Ok(true)` when this attempt's result was already stored.
+    pub async fn complete(
+        &self,
+        job: &str,
+        attempt: &str,
+        result: v1::complete_request::Result,
+    ) -> Result<bool, WorkerRefusal> {
+        let id = Self::parse_job_id(job)?;
+        let started = std::time::Instant::now();
+        // An unlocked look first, so a stale or repeated completion is answered without
+        // checking or storing its result.
+        let mut tx = self.store.read().await?;
+        let seen =
+            q::job(&mut tx, id).await?.ok_or_else(|| WorkerRefusal::NoJob(job.to_owned()))?;
+        tx.commit().await?;
+        if seen.current_attempt.as_deref() != Some(attempt) {
+            return Err(self.stale(job, attempt));
+        }
+        match seen.state.as_str() {
+            "succeeded" => return Ok(true),
+            "leased" | "cancelled" => {}
+            _ => return Err(self.stale(job, attempt)),
+        }
+        // Check the result and store the learner state with no lock held (a cancelled job's
+        // result is not wanted).
+        let checked = if seen.state == "leased" {
+            Some(self.check_result(&seen, attempt, result).await?)
+        } else {
+            None
+        };
+        let mut tx = self.store.write().await?;
+        let experiment = match seen.experiment_id {
+            Some(experiment) => q::lock_experiment(&mut tx, experiment).await?,
+            None => None,
+        };
+        let row =
+            q::lock_job(&mut tx, id).await?.ok_or_else(|| WorkerRefusal::NoJob(job.to_owned()))?;
+        if row.current_attempt.as_deref() != Some(attempt) {
+            drop(tx);
+            self.forget_state(attempt).await;
+            return Err(self.stale(job, attempt));
+        }
+        match row.state.as_str() {
+            "succeeded" => return Ok(true),
+            "cancelled" => {
+                q::end_attempt(&mut tx, attempt, "cancelled").await?;
+                tx.commit().await?;
+                self.forget_state(attempt).await;
+                return Ok(false);
+            }
+            "leased" if checked.is_some() => {}
+            _ => {
+                drop(tx);
+                self.forget_state(attempt).await;
+                return Err(self.stale(job, attempt));
+            }
+        }
+        let Some(checked) = checked else { return Err(self.stale(job, attempt)) };
+        let mut pending = Pending::default();
+        let fresh = self.apply_result(&mut tx, &mut pending, &row, attempt, checked).await?;
+        q::end_attempt(&mut tx, attempt, "succeeded").await?;
+        if let Some(experiment) = &experiment {
+            self.advance(&mut tx, &mut pending, experiment, fresh).await?;
+        }
+        // Counted before the events go out, so a listener that sees them sees the count too.
+        self.counters.completions.fetch_add(1, Ordering::Relaxed);
+        self.commit(tx, pending).await?;
+        self.counters
+            .completion_micros
+            .fetch_add(started.elapsed().as_micros() as u64, Ordering::Relaxed);
+        Ok(false)
+    }
+
+    async fn forget_state(&self, attempt: &str) {
+        if let Err(error) = self.store.delete_learner_state(attempt).await {
+            tracing::debug!(error = %format!("{error:#}"), "cannot drop a refused learner state");
+        }
+    }
+
+    /// Check a result against its job (shapes, the policy's bytes) and store its learner state,
+    /// outside any transaction.
+    async fn check_result(
+        &self,
+        row: &JobRow,
+        attempt: &str,
+        result: v1::complete_request::Result,
+    ) -> Result<Checked, WorkerRefusal> {
+        use v1::complete_request::Result as R;
+        let spec: JobSpec = serde_json::from_str(&row.spec).map_err(anyhow::Error::from)?;
+        match (spec, result) {
+            (JobSpec::TrainIteration { job }, R::TrainIteration(mut message)) => {
+                let state = std::mem::take(&mut message.learner_state);
+                // With several candidates the result waits on its job for the others (without
+                // its learner state, which has its own table).
+                let stored = (job.config.candidates > 1).then(|| message.encode_to_vec());
+                let map = FeatureMap::new(job.config.features, job.config.world.camera.height);
+                let index = job.index;
+                let dimension = map.dimension();
+                let checked = tokio::task::spawn_blocking(move || {
+                    let checked = convert::iteration_result(message, dimension)
+                        .map_err(|e| WorkerRefusal::Invalid(e.0))?;
+                    if index > 0 {
+                        abs_core::policy::Policy::from_safetensors(&checked.policy)
+                            .map_err(|e| WorkerRefusal::Invalid(format!("policy: {e}")))?;
+                    }
+                    Ok::<_, WorkerRefusal>(checked)
+                })
+                .await
+                .map_err(|e| anyhow!("checking a result: {e}"))??;
+                if let Some(experiment) = row.experiment_id
+                    && !state.is_empty()
+                {
+                    self.store.insert_learner_state(attempt, row.id, experiment, &state).await?;
+                }
+                Ok(Checked::Train { result: Box::new(checked), stored })
+            }
+            (JobSpec::Evaluate { evaluation, task, cases, .. }, R::Evaluate(message)) => {
+                let results = message
+                    .cases
+                    .iter()
+                    .map(convert::result_of_case)
+                    .collect::<Result<Vec<CaseResult>, _>>()
+                    .map_err(|e| WorkerRefusal::Invalid(e.0))?;
+                if results.len() != cases.len() {
+                    return Err(WorkerRefusal::Invalid(format!(
+                        "{} case results for {} cases",
+                        results.len(),
+                        cases.len()
+                    )));
+                }
+                Ok(Checked::Evaluate { evaluation, task, results })
+            }
+            (JobSpec::CloneBehaviour { .. }, R::CloneBehaviour(message)) => {
+                abs_core::policy::Policy::from_safetensors(&message.policy)
+                    .map_err(|e| WorkerRefusal::Invalid(format!("policy: {e}")))?;
+                Ok(Checked::Clone { policy: message.policy, accuracy: message.accuracy })
+            }
+            (spec, _) => Err(WorkerRefusal::Invalid(format!(
+                "a {} job needs a {} result",
+                spec.kind(),
+                spec.kind()
+            ))),
+        }
+    }
+
+    async fn apply_result(
+        &self,
+        tx: &mut Tx,
+        pending: &mut Pending,
+        row: &JobRow,
+        attempt: &str,
+        checked: Checked,
+    ) -> Result<Option<Fresh>, WorkerRefusal> {
+        match checked {
+            Checked::Train { result, stored } => {
+                if !q::finish_job(tx, row.id, attempt, "succeeded", stored.as_deref(), None).await?
+                {
+                    return Err(self.stale(&row.id.to_string(), attempt));
+                }
+                // With one candidate the iteration is recorded in this transaction from the
+                // result in hand.
+                Ok(stored.is_none().then_some(Fresh { job: row.id, result: *result }))
+            }
+            Checked::Evaluate { evaluation, task, results } => {
+                let summary = evaluation::summarise(&results);
+                if !q::finish_job(tx, row.id, attempt, "succeeded", None, None).await? {
+                    return Err(self.stale(&row.id.to_string(), attempt));
+                }
+                q::finish_evaluation(
+                    tx,
+                    evaluation,
+                    "succeeded",
+                    Some(&serde_json::to_string(&results).map_err(anyhow::Error::from)?),
+                )
+                .await?;
+                self.emit(
+                    tx,
+                    pending,
+                    row.experiment_id,
+                    "evaluated",
+                    json!({"evaluation": evaluation, "task": task.name(), "comparison": row.comparison_id,
+                           "distance_error": summary.distance_error, "radius_error": summary.radius_error,
+                           "in_view_rate": summary.in_view_rate}),
+                )
+                .await?;
+                Ok(None)
+            }
+            Checked::Clone { policy, accuracy } => {
+                let experiment =
+                    row.experiment_id.ok_or_else(|| anyhow!("cloning job without experiment"))?;
+                if !q::finish_job(tx, row.id, attempt, "succeeded", None, None).await? {
+                    return Err(self.stale(&row.id.to_string(), attempt));
+                }
+                q::insert_policy(tx, experiment, 0, &policy).await?;
+                q::set_selection(tx, experiment, 0, None).await?;
+                self.emit(
+                    tx,
+                    pending,
+                    Some(experiment),
+                    "selected",
+                    json!({"iteration": 0, "accuracy": accuracy}),
+                )
+                .await?;
+                Ok(None)
+            }
+        }
+    }
+
+    /// A worker gave up on an attempt, or (`released`) gives it back unfinished because it is
+    /// shutting down: the job is queued again at once and the attempt counts as no failure.
+    pub async fn fail(
+        &self,
+        job: &str,
+        attempt: &str,
+        error: &str,
+        retryable: bool,
+        released: bool,
+    ) -> Result<(), WorkerRefusal> {
+        let id = Self::parse_job_id(job)?;
+        let mut tx = self.store.read().await?;
+        let seen =
+            q::job(&mut tx, id).await?.ok_or_else(|| WorkerRefusal::NoJob(job.to_owned()))?;
+        tx.commit().await?;
+        let mut tx = self.store.write().await?;
+        let experiment = match seen.experiment_id {
+            Some(experiment) => q::lock_experiment(&mut tx, experiment).await?,
+            None => None,
+        };
+        let row =
+            q::lock_job(&mut tx, id).await?.ok_or_else(|| WorkerRefusal::NoJob(job.to_owned()))?;
+        if row.current_attempt.as_deref() != Some(attempt) {
+            return Err(self.stale(job, attempt));
+        }
+        match row.state.as_str() {
+            "cancelled" => {
+                q::end_attempt(&mut tx, attempt, "cancelled").await?;
+                tx.commit().await?;
+                return Ok(());
+            }
+            "leased" => {}
+            _ => return Err(self.stale(job, attempt)),
+        }
+        let mut pending = Pending::default();
+        if released {
+            q::requeue(&mut tx, id, attempt, 0, None, false).await?;
+            q::end_attempt(&mut tx, attempt, "released").await?;
+            pending.job_ready(&row.kind);
+            self.counters.releases.fetch_add(1, Ordering::Relaxed);
+        } else {
+            q::end_attempt(&mut tx, attempt, "failed").await?;
+            self.retry_or_fail(
+                &mut tx,
+                &mut pending,
+                &row,
+                experiment.as_ref(),
+                attempt,
+                error,
+                retryable,
+            )
+            .await?;
+            self.counters.failures.fetch_add(1, Ordering::Relaxed);
+        }
+        self.commit(tx, pending).await?;
+        Ok(())
+    }
+
+    /// After a failed attempt (the job and its experiment locked): queue the job again with
+    /// backoff, or end it and whatever it fails.
+    #[allow(clippy::too_many_arguments)]
+    async fn retry_or_fail(
+        &self,
+        tx: &mut Tx,
+        pending: &mut Pending,
+        row: &JobRow,
+        experiment: Option<&store::ExperimentRow>,
+        attempt: &str,
+        error: &str,
+        retryable: bool,
+    ) -> Result<()> {
+        let failures = row.failures + 1;
+        if retryable && failures < row.max_attempts {
+            let factor = 1i64 << (failures - 1).clamp(0, 4);
+            let delay = self.settings.backoff.as_millis() as i64 * factor;
+            q::requeue(tx, row.id, attempt, delay, Some(error), true).await?;
+            self.emit(
+                tx,
+                pending,
+                row.experiment_id,
+                "retry",
+                json!({"job": row.id.to_string(), "attempt": row.attempts, "error": error, "delay_ms": delay}),
+            )
+            .await?;
+            return Ok(());
+        }
+        let reason = format!(
+            "job {} ({}) failed after {} attempt(s): {error}",
+            row.id, row.kind, row.attempts
+        );
+        q::finish_job(tx, row.id, attempt, "failed", None, Some(error)).await?;
+        let mut fails_experiment = true;
+        if let Some(evaluation) = evaluation_of(row) {
+            q::finish_evaluation(tx, evaluation, "failed", None).await?;
+            // An evaluation asked for after the fact fails alone.
+            fails_experiment =
+                q::evaluation(tx, evaluation).await?.is_none_or(|e| e.purpose != "request");
+        }
+        if let Some(experiment) = experiment {
+            if fails_experiment {
+                self.fail_experiment(tx, pending, experiment.id, &reason).await?;
+            } else {
+                self.advance(tx, pending, experiment, None).await?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Give back every job leased to `workers` (workers known to be gone, such as `abs up`'s
+    /// own after it was killed): queued again at once, counted as no failure.
+    pub async fn release_jobs_of(&self, workers: &[String]) -> Result<usize> {
+        let mut tx = self.store.read().await?;
+        let held = q::jobs_leased_to(&mut tx, workers).await?;
+        tx.commit().await?;
+        let mut released = 0;
+        for (job, _) in held {
+            let mut tx = self.store.read().await?;
+            let Some(row) = q::job(&mut tx, job).await? else { continue };
+            tx.commit().await?;
+            if let Some(attempt) = &row.current_attempt
+                && self.fail(&job.to_string(), attempt, "released", false, true).await.is_ok()
+            {
+                released += 1;
+            }
+        }
+        Ok(released)
+    }
+
+    /// One sweep: move the control plane's clock on (pushing every lease back by any time
+    /// nobody could reach the database), then re-queue or fail every job whose lease ran out,
+    /// each in its own transaction with its experiment locked and its state checked again.
+    /// Returns how many leases ran out.
+    pub async fn sweep(&self) -> Result<usize> {
+        let gap = (self.settings.sweep * 2 + Duration::from_secs(1)).as_millis() as i64;
+        let mut tx = self.store.write().await?;
+        let pushed = q::tick(&mut tx, gap).await?;
+        tx.commit().await?;
+        if pushed > 0 {
+            tracing::warn!(
+                seconds = pushed as f64 / 1000.0,
+                "no coordinator reached the database for a while; leases pushed back by that time"
+            );
+        }
+        let mut tx = self.store.read().await?;
+        let expired = q::expired_leases(&mut tx).await?;
+        tx.commit().await?;
+        let mut count = 0;
+        for (job, experiment) in expired {
+            let mut tx = self.store.write().await?;
+            let locked = match experiment {
+                Some(experiment) => q::lock_experiment(&mut tx, experiment).await?,
+                None => None,
+            };
+            let Some(row) = q::lock_job(&mut tx, job).await? else { continue };
+            if !q::lease_expired(&mut tx, job).await? {
+                continue;
+            }
+            let Some(attempt) = row.current_attempt.clone() else { continue };
+            let mut pending = Pending::default();
+            q::end_attempt(&mut tx, &attempt, "expired").await?;
+            let error =
+                format!("the lease of worker {} ran out", row.worker_id.as_deref().unwrap_or("?"));
+            self.retry_or_fail(
+                &mut tx,
+                &mut pending,
+                &row,
+                locked.as_ref(),
+                &attempt,
+                &error,
+                true,
+            )
+            .await?;
+            self.commit(tx, pending).await?;
+            count += 1;
+        }
+        if count > 0 {
+            self.counters.expired.fetch_add(count as u64, Ordering::Relaxed);
+        }
+        Ok(count)
+    }
+
+    /// Sweep every sweep interval until the coordinator closes. Every replica runs one: each
+    /// sweep's writes are conditional, so two sweepers never both act on a lease.
+    pub async fn run_sweeper(self: std::sync::Arc<Engine>) {
+        let mut interval = tokio::time::interval(self.settings.sweep);
+        interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let closed = self.closed();
+        tokio::pin!(closed);
+        loop {
+            tokio::select! {
+                _ = interval.tick() => {}
+                () = &mut closed => return,
+            }
+            if let Err(error) = self.sweep().await {
+                tracing::warn!(error = %format!("{error:#}"), "lease sweep failed");
+            }
+        }
+    }
+}
+
+/// A result checked against its job, ready to apply.
+enum Checked {
+    Train { result: Box<convert::IterationResult>, stored: Option<Vec<u8>> },
+    Evaluate { evaluation: i64, task: abs_core::Task, results: Vec<CaseResult> },
+    Clone { policy: Vec<u8>, accuracy: f64 },
+}

@@ -1,0 +1,574 @@
+//! The experiment state machine: launching experiments and comparisons, moving an experiment
+//! on from wherever the store says it stands (`advance`), recording iterations, cancel,
+//! requested evaluations and recovery after a restart. Every transition here runs inside a
+//! transaction that holds the experiment's row lock, so transitions of one experiment never
+//! interleave, whichever replica makes them.
+
+use std::collections::HashSet;
+use std::time::Duration;
+
+use abs_core::Task;
+use abs_core::demonstration::{self, DemonstrationSet, Format, ReadOptions};
+use abs_core::evaluation::TestCase;
+use abs_core::experiment::{self, Apprenticeship, Checkpoint, IterationRecord, Method};
+use abs_core::features::FeatureMap;
+use abs_proto::convert;
+use abs_proto::v1;
+use anyhow::{Result, anyhow};
+use prost::Message;
+use serde_json::json;
+
+use super::events::Pending;
+use super::store::{self, ExperimentRow, IterationRow, JobRow, NewExperiment, Tx, now_ms, q};
+use super::{Engine, JobSpec, Launch, Refusal, json_list};
+
+/// A training result taken by the completion that is advancing the experiment, not stored on
+/// its job: the job, the attempt that produced it, and the result.
+pub(super) struct Fresh {
+    pub job: i64,
+    pub result: convert::IterationResult,
+}
+
+fn parse_sets(blobs: &[Vec<u8>]) -> Result<Vec<DemonstrationSet>> {
+    blobs
+        .iter()
+        .map(|bytes| {
+            demonstration::read(Format::Json, bytes, &ReadOptions::default())
+                .map_err(|e| anyhow!("stored demonstration set does not parse: {e}"))
+        })
+        .collect()
+}
+
+fn record_of(row: &IterationRow) -> Result<IterationRecord> {
+    Ok(IterationRecord {
+        index: row.index as usize,
+        t: row.t,
+        w: serde_json::from_str(&row.w)?,
+        mu: serde_json::from_str(&row.mu)?,
+        mu_std: serde_json::from_str(&row.mu_std)?,
+        dqn: serde_json::from_str(&row.dqn)?,
+        seconds: row.seconds,
+    })
+}
+
+fn is_active(job: &JobRow) -> bool {
+    job.state == "queued" || job.state == "leased"
+}
+
+/// The ids of an experiment's requested evaluations' jobs: they run beside the experiment and
+/// never hold it back.
+async fn requested_jobs(tx: &mut Tx, experiment: i64) -> Result<HashSet<i64>> {
+    Ok(q::evaluations_of(tx, Some(experiment), None)
+        .await?
+        .iter()
+        .filter(|e| e.purpose == "request")
+        .filter_map(|e| e.job_id)
+        .collect())
+}
+
+impl Engine {
+    async fn load_sets(&self, ids: &[i64]) -> Result<Vec<DemonstrationSet>, Refusal> {
+        let mut tx = self.store.read().await?;
+        let mut blobs = Vec::new();
+        for id in ids {
+            match q::demonstration_data(&mut tx, *id).await? {
+                Some(bytes) => blobs.push(bytes),
+                None => return Err(Refusal::NotFound(format!("no demonstration set {id}"))),
+            }
+        }
+        tx.commit().await?;
+        Ok(parse_sets(&blobs)?)
+    }
+
+    /// Check a launch and compute what it aims at, off the async runtime (μ_E of large sets
+    /// takes a while), before any transaction begins.
+    async fn prepare(
+        &self,
+        launch: &Launch,
+    ) -> Result<(experiment::ResolvedConfig, Vec<f64>), Refusal> {
+        let sets = self.load_sets(&launch.demonstrations).await?;
+        let launch = launch.clone();
+        tokio::task::spawn_blocking(move || {
+            let config = launch.config.resolve(launch.task);
+            if launch.demonstrations.is_empty() {
+                return Err(Refusal::Unprocessable("demonstrations: give at least one set".into()));
+            }
+            if config.irl_iterations == 0 && launch.method != Method::Bc {
+                return Err(Refusal::Unprocessable(
+                    "config.irl_iterations must be at least 1".into(),
+                ));
+            }
+            if config.dqn_episodes == 0 && launch.method != Method::Bc {
+                return Err(Refusal::Unprocessable(
+                    "config.dqn_episodes must be at least 1".into(),
+                ));
+            }
+            let references: Vec<&DemonstrationSet> = sets.iter().collect();
+            let expert = experiment::prepare(launch.method, launch.task, &references, &config)
+                .map_err(|e| Refusal::Unprocessable(e.to_string()))?;
+            Ok((config, expert))
+        })
+        .await
+        .map_err(|e| Refusal::Internal(anyhow!("preparing the launch: {e}")))?
+    }
+
+    /// Launch one experiment (in its own transaction).
+    pub async fn launch(&self, launch: Launch) -> Result<i64, Refusal> {
+        let prepared = self.prepare(&launch).await?;
+        let mut tx = self.store.write().await?;
+        let mut pending = Pending::default();
+        let id = self.launch_in(&mut tx, &mut pending, &launch, prepared, None).await?;
+        self.commit(tx, pending).await?;
+        Ok(id)
+    }
+
+    async fn launch_in(
+        &self,
+        tx: &mut Tx,
+        pending: &mut Pending,
+        launch: &Launch,
+        (config, expert): (experiment::ResolvedConfig, Vec<f64>),
+        comparison: Option<(i64, &str)>,
+    ) -> Result<i64, Refusal> {
+        let config_json =
+            serde_json::to_string(&config).map_err(|e| Refusal::Internal(e.into()))?;
+        let id = q::insert_experiment(
+            tx,
+            &NewExperiment {
+                name: &launch.name,
+                method: launch.method.name(),
+                task: launch.task.name(),
+                seed: launch.seed as i64,
+                config: &config_json,
+                expert: &json_list(&expert),
+                comparison,
+                demonstrations: &launch.demonstrations,
+            },
+        )
+        .await?;
+        // The final evaluation's cases are fixed at launch.
+        q::insert_evaluation(
+            tx,
+            Some(id),
+            None,
+            launch.task.name(),
+            "policy",
+            "final",
+            &serde_json::to_string(&launch.cases).map_err(|e| Refusal::Internal(e.into()))?,
+        )
+        .await?;
+        self.emit(
+            tx,
+            pending,
+            Some(id),
+            "created",
+            json!({"name": launch.name, "method": launch.method.name(), "task": launch.task.name(),
+                   "iterations": config.irl_iterations}),
+        )
+        .await?;
+        let row = q::lock_experiment(tx, id)
+            .await?
+            .ok_or_else(|| Refusal::Internal(anyhow!("experiment {id} vanished at launch")))?;
+        self.advance(tx, pending, &row, None).await?;
+        Ok(id)
+    }
+
+    /// Launch a comparison: its experiments and the demonstrator's evaluations, in one
+    /// transaction.
+    pub async fn launch_comparison(
+        &self,
+        name: &str,
+        request: &serde_json::Value,
+        launches: &[(String, Launch)],
+        demonstrator_cases: &[(Task, Vec<TestCase>)],
+    ) -> Result<(i64, Vec<i64>), Refusal> {
+        let mut prepared = Vec::new();
+        for (_, launch) in launches {
+            prepared.push(self.prepare(launch).await?);
+        }
+        let mut tx = self.store.write().await?;
+        let mut pending = Pending::default();
+        let group = q::insert_comparison(&mut tx, name, &request.to_string()).await?;
+        let mut ids = Vec::new();
+        for ((role, launch), prepared) in launches.iter().zip(prepared) {
+            ids.push(
+                self.launch_in(&mut tx, &mut pending, launch, prepared, Some((group, role)))
+                    .await?,
+            );
+        }
+        for (task, cases) in demonstrator_cases {
+            let cases_json =
+                serde_json::to_string(cases).map_err(|e| Refusal::Internal(e.into()))?;
+            let evaluation = q::insert_evaluation(
+                &mut tx,
+                None,
+                Some(group),
+                task.name(),
+                "demonstrator",
+                "demonstrator",
+                &cases_json,
+            )
+            .await?;
+            let spec = JobSpec::Evaluate {
+                evaluation,
+                task: *task,
+                world: Box::default(),
+                cases: cases.clone(),
+            };
+            let job = self.queue(&mut tx, &mut pending, None, Some(group), &spec, None).await?;
+            q::set_evaluation_job(&mut tx, evaluation, job).await?;
+        }
+        self.commit(tx, pending).await?;
+        Ok((group, ids))
+    }
+
+    /// The loop of an experiment as far as it is recorded: from its checkpoint when it has one
+    /// (no iteration rows read), else rebuilt from every iteration.
+    async fn apprenticeship(
+        &self,
+        tx: &mut Tx,
+        row: &ExperimentRow,
+        full: bool,
+    ) -> Result<Apprenticeship> {
+        let method: Method = serde_json::from_value(json!(row.method))?;
+        let task: Task = row.task.parse().map_err(|_| anyhow!("stored task {}", row.task))?;
+        let config: experiment::ResolvedConfig = serde_json::from_str(&row.config)?;
+        let expert: Vec<f64> = serde_json::from_str(&row.expert)?;
+        if !full && let Some(checkpoint) = &row.checkpoint {
+            let checkpoint: Checkpoint = serde_json::from_str(checkpoint)?;
+            return Ok(Apprenticeship::restore(
+                method,
+                task,
+                config,
+                row.seed as u64,
+                expert,
+                checkpoint,
+            ));
+        }
+        let records =
+            q::iterations(tx, row.id).await?.iter().map(record_of).collect::<Result<Vec<_>>>()?;
+        Ok(Apprenticeship::resume(method, task, config, row.seed as u64, expert, records))
+    }
+
+    /// Move a locked experiment on from wherever it stands: queue its next jobs, record a
+    /// finished iteration, select and evaluate its policy, or finish it. Doing nothing when a
+    /// job of its own is queued or leased makes it safe to call any number of times.
+    pub(super) async fn advance(
+        &self,
+        tx: &mut Tx,
+        pending: &mut Pending,
+        row: &ExperimentRow,
+        mut fresh: Option<Fresh>,
+    ) -> Result<()> {
+        let id = row.id;
+        if row.status != "pending" && row.status != "running" {
+            return Ok(());
+        }
+        let jobs = q::experiment_jobs(tx, id).await?;
+        let requested = requested_jobs(tx, id).await?;
+        if jobs.iter().any(|j| is_active(j) && !requested.contains(&j.id)) {
+            return Ok(());
+        }
+        let evaluations = q::evaluations_of(tx, Some(id), None).await?;
+        let final_evaluation = evaluations.iter().find(|e| e.purpose == "final");
+        // The final evaluation finished: the experiment is done.
+        if let Some(evaluation) = final_evaluation
+            && evaluation.status == "succeeded"
+        {
+            q::set_status(tx, id, "succeeded", None).await?;
+            q::drop_learner_states(tx, id).await?;
+            self.emit(tx, pending, Some(id), "succeeded", json!({})).await?;
+            return Ok(());
+        }
+        let task: Task = row.task.parse().map_err(|_| anyhow!("stored task"))?;
+        let config: experiment::ResolvedConfig = serde_json::from_str(&row.config)?;
+        // A policy is deployed: evaluate it.
+        if q::has_policy(tx, id).await? {
+            let Some(evaluation) = final_evaluation else {
+                return Err(anyhow!("experiment {id} has no final evaluation"));
+            };
+            let cases: Vec<TestCase> = serde_json::from_str(&evaluation.cases)?;
+            let spec = JobSpec::Evaluate {
+                evaluation: evaluation.id,
+                task,
+                world: Box::new(config.world),
+                cases,
+            };
+            let job = self.queue(tx, pending, Some(id), None, &spec, None).await?;
+            q::set_evaluation_job(tx, evaluation.id, job).await?;
+            return Ok(());
+        }
+        if row.method == "bc" {
+            let spec =
+                JobSpec::CloneBehaviour { task, config: Box::new(config), seed: row.seed as u64 };
+            self.queue(tx, pending, Some(id), None, &spec, None).await?;
+            return Ok(());
+        }
+        let mut state = self.apprenticeship(tx, row, false).await?;
+        let mut preferred = None;
+        // Candidates of the next iteration that finished but were not yet recorded.
+        if let Some(index) = state.next_index() {
+            let done: Vec<&JobRow> = jobs
+                .iter()
+                .filter(|j| {
+                    j.kind == "train_iteration"
+                        && j.iteration == Some(index as i64)
+                        && j.state == "succeeded"
+                })
+                .collect();
+            if done.len() >= state.candidates(index) {
+                preferred = self
+                    .record_iteration(tx, pending, row, &mut state, &done, fresh.take())
+                    .await?;
+            }
+        }
+        match state.next_index() {
+            Some(index) => {
+                for candidate in 0..state.candidates(index) {
+                    let Some(job) = state.job(candidate) else { break };
+                    // The worker holding the learner state is offered the first candidate.
+                    let offer = (candidate == 0 && job.config.warm_start && index > 1)
+                        .then_some(preferred.as_deref())
+                        .flatten();
+                    let spec = JobSpec::TrainIteration { job: Box::new(job) };
+                    self.queue(tx, pending, Some(id), None, &spec, offer).await?;
+                }
+            }
+            None => {
+                // Selection needs every iteration's μ: the one time the rows are read back.
+                let full = self.apprenticeship(tx, row, true).await?;
+                let (selected, mixture) = full.select();
+                let policy =
+                    q::iteration_policy(tx, id, selected as i64).await?.ok_or_else(|| {
+                        anyhow!("iteration {selected} of experiment {id} has no policy")
+                    })?;
+                q::insert_policy(tx, id, selected as i64, &policy).await?;
+                let mixture = mixture.map(|m| json_list(&m));
+                q::set_selection(tx, id, selected as i64, mixture.as_deref()).await?;
+                self.emit(
+                    tx,
+                    pending,
+                    Some(id),
+                    "selected",
+                    json!({"iteration": selected, "t": full.margin()}),
+                )
+                .await?;
+                Box::pin(self.advance(tx, pending, row, None)).await?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Record the next iteration from its finished candidates (the one that lowers t most);
+    /// returns the worker that trained it, which holds its learner state.
+    async fn record_iteration(
+        &self,
+        tx: &mut Tx,
+        pending: &mut Pending,
+        row: &ExperimentRow,
+        state: &mut Apprenticeship,
+        done: &[&JobRow],
+        mut fresh: Option<Fresh>,
+    ) -> Result<Option<String>> {
+        let map = FeatureMap::new(state.config().features, state.config().world.camera.height);
+        let mut results = Vec::new();
+        for job in done {
+            let result = match fresh.take_if(|fresh| fresh.job == job.id) {
+                Some(fresh) => fresh.result,
+                None => {
+                    let bytes = q::job_result(tx, job.id)
+                        .await?
+                        .ok_or_else(|| anyhow!("job {} succeeded without a result", job.id))?;
+                    let message = v1::TrainIterationResult::decode(bytes.as_slice())?;
+                    convert::iteration_result(message, map.dimension())
+                        .map_err(|e| anyhow!("stored result of job {}: {e}", job.id))?
+                }
+            };
+            let spec: JobSpec = serde_json::from_str(&job.spec)?;
+            let JobSpec::TrainIteration { job: iteration_job } = spec else {
+                return Err(anyhow!("job {} is not a training job", job.id));
+            };
+            results.push((*job, iteration_job, result));
+        }
+        let mus: Vec<&[f64]> = results.iter().map(|(_, _, r)| &r.mu.mean[..]).collect();
+        let best = state.best_candidate(&mus).ok_or_else(|| anyhow!("no candidates"))?;
+        let (job_row, job, result) = results.swap_remove(best);
+        let record = state.record(&job, &result.mu, result.curve, result.seconds).clone();
+        let iteration = IterationRow {
+            index: record.index as i64,
+            t: record.t,
+            w: json_list(&record.w),
+            mu: json_list(&record.mu),
+            mu_std: json_list(&record.mu_std),
+            dqn: serde_json::to_string(&record.dqn)?,
+            seconds: record.seconds,
+        };
+        let policy = (job.index > 0).then_some(result.policy.as_slice());
+        if !q::insert_iteration(tx, row.id, &iteration, policy, job_row.id).await? {
+            return Err(anyhow!("iteration {} of experiment {} recorded twice", job.index, row.id));
+        }
+        let checkpoint = serde_json::to_string(&state.checkpoint())?;
+        q::set_progress(tx, row.id, &checkpoint, job_row.current_attempt.as_deref()).await?;
+        q::clear_results(tx, row.id, job.index as i64).await?;
+        let returns = &record.dqn.returns;
+        self.emit(
+            tx,
+            pending,
+            Some(row.id),
+            "iteration",
+            json!({
+                "index": record.index, "t": record.t, "seconds": record.seconds,
+                "iterations": state.config().irl_iterations, "recorded_at": now_ms(),
+                "mean_return": if returns.is_empty() { 0.0 } else { returns.iter().sum::<f64>() / returns.len() as f64 },
+            }),
+        )
+        .await?;
+        Ok(job_row.worker_id.clone())
+    }
+
+    /// End a locked experiment as failed: its jobs cancelled (running ones hear it on their
+    /// next heartbeat), its pending evaluations failed, its learner states dropped.
+    pub(super) async fn fail_experiment(
+        &self,
+        tx: &mut Tx,
+        pending: &mut Pending,
+        experiment: i64,
+        reason: &str,
+    ) -> Result<()> {
+        q::cancel_jobs(tx, experiment).await?;
+        q::end_evaluations(tx, experiment, "failed").await?;
+        if q::set_status(tx, experiment, "failed", Some(reason)).await? {
+            q::drop_learner_states(tx, experiment).await?;
+            self.emit(tx, pending, Some(experiment), "failed", json!({"reason": reason})).await?;
+        }
+        Ok(())
+    }
+
+    /// Cancel an experiment: its jobs and pending evaluations end with it. Returns its status
+    /// after the call.
+    pub async fn cancel(&self, id: i64) -> Result<String, Refusal> {
+        let mut tx = self.store.write().await?;
+        let row = q::lock_experiment(&mut tx, id)
+            .await?
+            .ok_or_else(|| Refusal::NotFound(format!("no experiment {id}")))?;
+        if row.status != "pending" && row.status != "running" {
+            return Ok(row.status);
+        }
+        let mut pending = Pending::default();
+        q::request_cancel(&mut tx, id).await?;
+        q::cancel_jobs(&mut tx, id).await?;
+        q::end_evaluations(&mut tx, id, "cancelled").await?;
+        q::set_status(&mut tx, id, "cancelled", Some("cancelled on request")).await?;
+        q::drop_learner_states(&mut tx, id).await?;
+        self.emit(&mut tx, &mut pending, Some(id), "cancelled", json!({})).await?;
+        self.commit(tx, pending).await?;
+        Ok("cancelled".into())
+    }
+
+    /// Evaluate an experiment's policy on `cases`; waits up to `wait` for the result and
+    /// returns the evaluation id (and its row once finished).
+    pub async fn evaluate(
+        &self,
+        experiment: i64,
+        cases: Vec<TestCase>,
+        wait: Duration,
+    ) -> Result<(i64, Option<store::EvaluationRow>), Refusal> {
+        let mut events = self.subscribe();
+        let evaluation = {
+            let mut tx = self.store.write().await?;
+            let row = q::lock_experiment(&mut tx, experiment)
+                .await?
+                .ok_or_else(|| Refusal::NotFound(format!("no experiment {experiment}")))?;
+            if !q::has_policy(&mut tx, experiment).await? {
+                return Err(Refusal::Conflict(format!(
+                    "experiment {experiment} has no policy yet (status {})",
+                    row.status
+                )));
+            }
+            let task: Task = row.task.parse().map_err(|_| anyhow!("stored task"))?;
+            for (index, case) in cases.iter().enumerate() {
+                case.choice(task)
+                    .map_err(|e| Refusal::Unprocessable(format!("cases[{index}]: {e}")))?;
+            }
+            let config: experiment::ResolvedConfig =
+                serde_json::from_str(&row.config).map_err(|e| Refusal::Internal(e.into()))?;
+            let cases_json =
+                serde_json::to_string(&cases).map_err(|e| Refusal::Internal(e.into()))?;
+            let evaluation = q::insert_evaluation(
+                &mut tx,
+                Some(experiment),
+                None,
+                task.name(),
+                "policy",
+                "request",
+                &cases_json,
+            )
+            .await?;
+            let spec = JobSpec::Evaluate { evaluation, task, world: Box::new(config.world), cases };
+            let mut pending = Pending::default();
+            let job =
+                self.queue(&mut tx, &mut pending, Some(experiment), None, &spec, None).await?;
+            q::set_evaluation_job(&mut tx, evaluation, job).await?;
+            self.commit(tx, pending).await?;
+            evaluation
+        };
+        let deadline = tokio::time::Instant::now() + wait;
+        loop {
+            let row = self.evaluation(evaluation).await?;
+            if row.as_ref().is_some_and(|r| r.status != "pending") {
+                return Ok((evaluation, row));
+            }
+            let now = tokio::time::Instant::now();
+            if now >= deadline {
+                return Ok((evaluation, None));
+            }
+            let _ = tokio::time::timeout(
+                (deadline - now).min(Duration::from_millis(500)),
+                events.recv(),
+            )
+            .await;
+        }
+    }
+
+    /// One evaluation.
+    pub async fn evaluation(&self, id: i64) -> Result<Option<store::EvaluationRow>> {
+        let mut tx = self.store.read().await?;
+        let row = q::evaluation(&mut tx, id).await?;
+        tx.commit().await?;
+        Ok(row)
+    }
+
+    /// After a start: advance every unfinished experiment that has nothing queued, each in a
+    /// transaction of its own. One that cannot be moved on is failed with the reason, and the
+    /// rest still start. Returns how many were failed.
+    pub async fn recover(&self) -> Result<usize> {
+        let mut tx = self.store.read().await?;
+        let unfinished = q::unfinished_experiments(&mut tx).await?;
+        tx.commit().await?;
+        let mut failed = 0;
+        for id in unfinished {
+            if let Err(error) = self.advance_one(id).await {
+                let reason = format!("could not be recovered after a restart: {error:#}");
+                tracing::error!(experiment = id, %reason, "recovery failed");
+                let mut tx = self.store.write().await?;
+                let mut pending = Pending::default();
+                if q::lock_experiment(&mut tx, id).await?.is_some() {
+                    self.fail_experiment(&mut tx, &mut pending, id, &reason).await?;
+                }
+                self.commit(tx, pending).await?;
+                failed += 1;
+            }
+        }
+        Ok(failed)
+    }
+
+    /// Advance one experiment in its own transaction.
+    pub(super) async fn advance_one(&self, id: i64) -> Result<()> {
+        let mut tx = self.store.write().await?;
+        let mut pending = Pending::default();
+        if let Some(row) = q::lock_experiment(&mut tx, id).await? {
+            self.advance(&mut tx, &mut pending, &row, None).await?;
+        }
+        self.commit(tx, pending).await
+    }
+}

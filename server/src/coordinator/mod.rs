@@ -1,0 +1,431 @@
+//! The coordinator's control plane: every experiment a persisted state machine over the loop
+//! of SPEC §7, driven by jobs that workers lease. Correctness lives in the database, not in
+//! this process: each transition is one transaction that locks what it reads (the experiment
+//! row first, then its jobs), every write is conditional on the state it read, and events and
+//! claim wake-ups fan out to every replica through the database. Any number of coordinators
+//! can share one Postgres database and any of them can die; SQLite serves exactly one.
+//!
+//! - `store`: the only module that writes SQL (queries, the SQLite file lock, the Postgres
+//!   listener).
+//! - `machine`: launches, advancing an experiment, cancel, evaluations, recovery.
+//! - `jobs`: claims, heartbeats, completions, failures and releases, the lease sweep.
+//! - `events`: the fan-out of events and claim wake-ups.
+//! - `views`: what the HTTP side reads (experiments, comparisons, workers).
+
+use std::collections::HashMap;
+use std::sync::Arc;
+use std::sync::atomic::AtomicU64;
+use std::time::{Duration, Instant};
+
+use abs_core::Task;
+use abs_core::evaluation::TestCase;
+use abs_core::experiment::{self, ExperimentConfig, Method};
+use abs_core::sim::WorldConfig;
+use abs_proto::v1;
+use anyhow::Result;
+use serde::{Deserialize, Serialize};
+
+pub mod events;
+pub mod jobs;
+mod machine;
+pub mod store;
+pub mod views;
+
+pub use events::Event;
+use events::{Fanout, Pending};
+use store::{NewJob, Store, Tx, q};
+
+/// Timing and retry settings.
+#[derive(Debug, Clone, Copy)]
+pub struct Settings {
+    /// How long a lease lasts without a heartbeat.
+    pub lease: Duration,
+    /// How often the sweeper looks for expired leases.
+    pub sweep: Duration,
+    /// Failed attempts per job before its experiment fails.
+    pub max_attempts: i64,
+    /// First retry delay; doubled per failed attempt, capped at 16×.
+    pub backoff: Duration,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Settings {
+            lease: Duration::from_secs(30),
+            sweep: Duration::from_secs(5),
+            max_attempts: 5,
+            backoff: Duration::from_secs(1),
+        }
+    }
+}
+
+/// How long a job that warm-starts from a learner state is offered only to the worker holding
+/// that state (it claims again the moment it reports, so this is rarely waited out).
+const AFFINITY: Duration = Duration::from_secs(2);
+
+/// Counters for /metrics (this replica's).
+#[derive(Debug, Default)]
+pub struct Counters {
+    /// Jobs leased.
+    pub claims: AtomicU64,
+    /// Jobs completed.
+    pub completions: AtomicU64,
+    /// Failures reported.
+    pub failures: AtomicU64,
+    /// Attempts given back unfinished.
+    pub releases: AtomicU64,
+    /// Leases that ran out.
+    pub expired: AtomicU64,
+    /// Completions or heartbeats refused as stale.
+    pub stale: AtomicU64,
+    /// Microseconds spent in completion transactions.
+    pub completion_micros: AtomicU64,
+    /// Microseconds spent in claim transactions that leased a job.
+    pub claim_micros: AtomicU64,
+    /// Learner states sent to workers in full.
+    pub states_sent: AtomicU64,
+    /// Learner states a worker already held (only their attempt was sent).
+    pub states_reused: AtomicU64,
+}
+
+/// What a job does, as stored.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum JobSpec {
+    /// One candidate of one iteration.
+    TrainIteration {
+        /// The iteration job.
+        job: Box<experiment::IterationJob>,
+    },
+    /// Fly test cases.
+    Evaluate {
+        /// The evaluation row.
+        evaluation: i64,
+        /// The task.
+        task: Task,
+        /// The world.
+        world: Box<WorldConfig>,
+        /// The cases.
+        cases: Vec<TestCase>,
+    },
+    /// Behavioural cloning.
+    CloneBehaviour {
+        /// The task.
+        task: Task,
+        /// The resolved config.
+        config: Box<experiment::ResolvedConfig>,
+        /// The seed.
+        seed: u64,
+    },
+}
+
+impl JobSpec {
+    fn kind(&self) -> &'static str {
+        match self {
+            JobSpec::TrainIteration { .. } => "train_iteration",
+            JobSpec::Evaluate { .. } => "evaluate",
+            JobSpec::CloneBehaviour { .. } => "clone_behaviour",
+        }
+    }
+}
+
+/// Errors the API maps to 4xx answers.
+#[derive(Debug, thiserror::Error)]
+pub enum Refusal {
+    /// Something named does not exist.
+    #[error("{0}")]
+    NotFound(String),
+    /// The request is well formed but cannot be carried out.
+    #[error("{0}")]
+    Unprocessable(String),
+    /// The request conflicts with the current state.
+    #[error("{0}")]
+    Conflict(String),
+    /// Anything else.
+    #[error(transparent)]
+    Internal(#[from] anyhow::Error),
+}
+
+/// A request to launch one experiment.
+#[derive(Debug, Clone)]
+pub struct Launch {
+    /// Name.
+    pub name: String,
+    /// Method.
+    pub method: Method,
+    /// Task.
+    pub task: Task,
+    /// Demonstration ids.
+    pub demonstrations: Vec<i64>,
+    /// Seed.
+    pub seed: u64,
+    /// Config as given.
+    pub config: ExperimentConfig,
+    /// Test cases of its final evaluation.
+    pub cases: Vec<TestCase>,
+}
+
+/// What a worker is told when it asks for work.
+pub struct Claimed {
+    /// The job message.
+    pub job: v1::Job,
+}
+
+/// Why a worker's call was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum WorkerRefusal {
+    /// No such job.
+    #[error("no job {0}")]
+    NoJob(String),
+    /// The attempt is not the job's current one.
+    #[error("attempt {attempt} is not the current attempt of job {job}")]
+    Stale {
+        /// Job.
+        job: String,
+        /// Attempt.
+        attempt: String,
+    },
+    /// The result does not fit the job.
+    #[error("invalid result: {0}")]
+    Invalid(String),
+    /// Store trouble.
+    #[error(transparent)]
+    Internal(#[from] anyhow::Error),
+}
+
+/// The engine, shared by the REST API, the gRPC service, the sweeper and the listener.
+pub struct Engine {
+    store: Store,
+    settings: Settings,
+    fanout: Fanout,
+    /// When each worker's row was last written, so a claim or heartbeat writes it at most
+    /// every few seconds (presence only: nothing depends on it for correctness).
+    presence: std::sync::Mutex<HashMap<String, Instant>>,
+    /// Counters for /metrics.
+    pub counters: Counters,
+}
+
+/// Default test cases of an experiment's final evaluation.
+pub const FINAL_CASES: usize = 5;
+
+/// How often a worker's presence is written at most.
+const PRESENCE_EVERY: Duration = Duration::from_secs(5);
+
+fn json_list(values: &[f64]) -> String {
+    serde_json::to_string(values).unwrap_or_else(|_| "[]".into())
+}
+
+impl Engine {
+    /// An engine over `store`.
+    pub fn new(store: Store, settings: Settings) -> Arc<Engine> {
+        Arc::new(Engine {
+            store,
+            settings,
+            fanout: Fanout::new(),
+            presence: std::sync::Mutex::new(HashMap::new()),
+            counters: Counters::default(),
+        })
+    }
+
+    /// The store.
+    pub fn store(&self) -> &Store {
+        &self.store
+    }
+
+    /// Live events (this replica's and, on Postgres, every other's).
+    pub fn subscribe(&self) -> tokio::sync::broadcast::Receiver<Event> {
+        self.fanout.subscribe()
+    }
+
+    /// Tell long-lived streams and waiting claims that the coordinator is shutting down.
+    pub fn close(&self) {
+        self.fanout.close();
+    }
+
+    /// Resolves once [`Engine::close`] has been called.
+    pub fn closed(&self) -> impl Future<Output = ()> + Send + use<> {
+        self.fanout.closed()
+    }
+
+    async fn emit(
+        &self,
+        tx: &mut Tx,
+        pending: &mut Pending,
+        experiment: Option<i64>,
+        kind: &str,
+        data: serde_json::Value,
+    ) -> Result<()> {
+        let id = q::insert_event(tx, experiment, kind, &data.to_string()).await?;
+        pending.events.push(Event { id, experiment_id: experiment, kind: kind.to_owned(), data });
+        Ok(())
+    }
+
+    /// Commit a transition, then tell the world: its events go to this replica's subscribers,
+    /// the claimers of the jobs it made ready wake, and (Postgres) the notification sent inside
+    /// the transaction reaches every other replica at the commit.
+    async fn commit(&self, mut tx: Tx, pending: Pending) -> Result<()> {
+        if let Some(notice) = self.fanout.notice(&pending) {
+            q::notify(&mut tx, store::postgres::CHANNEL, &notice).await?;
+        }
+        tx.commit().await?;
+        self.fanout.publish(pending.events);
+        self.fanout.wake(&pending.ready);
+        Ok(())
+    }
+
+    async fn queue(
+        &self,
+        tx: &mut Tx,
+        pending: &mut Pending,
+        experiment: Option<i64>,
+        comparison: Option<i64>,
+        spec: &JobSpec,
+        preferred: Option<&str>,
+    ) -> Result<i64> {
+        let (iteration, candidate) = match spec {
+            JobSpec::TrainIteration { job } => (Some(job.index as i64), Some(job.candidate as i64)),
+            _ => (None, None),
+        };
+        let id = q::insert_job(
+            tx,
+            &NewJob {
+                experiment_id: experiment,
+                comparison_id: comparison,
+                kind: spec.kind(),
+                iteration,
+                candidate,
+                spec: &serde_json::to_string(spec)?,
+                max_attempts: self.settings.max_attempts,
+                preferred: preferred.map(|worker| (worker, AFFINITY.as_millis() as i64)),
+            },
+        )
+        .await?;
+        pending.job_ready(spec.kind());
+        Ok(id)
+    }
+
+    /// Whether a worker's presence is due to be written (at most every few seconds).
+    fn presence_due(&self, worker: &str) -> bool {
+        let mut presence = self.presence.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        let now = Instant::now();
+        match presence.get(worker) {
+            Some(last) if now.duration_since(*last) < PRESENCE_EVERY => false,
+            _ => {
+                if presence.len() > 100_000 {
+                    presence.clear();
+                }
+                presence.insert(worker.to_owned(), now);
+                true
+            }
+        }
+    }
+
+    /// Hear the other replicas until the coordinator closes: publish their events, wake
+    /// claimers for the jobs they queued, and catch up from the events table after a lost
+    /// connection and every few seconds (a notification can be lost; the tables cannot).
+    pub async fn run_listener(self: Arc<Engine>) {
+        use store::postgres::Heard;
+        let closed = self.closed();
+        tokio::pin!(closed);
+        let mut catch_up = tokio::time::interval(Duration::from_secs(2));
+        let mut listener = None;
+        loop {
+            if listener.is_none() {
+                match self.store.listener().await {
+                    Ok(Some(connected)) => {
+                        listener = Some(connected);
+                        self.catch_up().await;
+                        self.fanout.wake_all();
+                    }
+                    Ok(None) => return,
+                    Err(error) => {
+                        tracing::warn!(error = %format!("{error:#}"), "cannot listen for other coordinators; retrying");
+                        tokio::select! {
+                            () = &mut closed => return,
+                            () = tokio::time::sleep(Duration::from_secs(1)) => continue,
+                        }
+                    }
+                }
+            }
+            let Some(connected) = listener.as_mut() else { continue };
+            tokio::select! {
+                () = &mut closed => return,
+                _ = catch_up.tick() => self.catch_up().await,
+                heard = connected.next() => match heard {
+                    Ok(Heard::Notification { payload, .. }) => self.heard(&payload).await,
+                    Ok(Heard::Lost) => {
+                        tracing::info!("lost the notification connection; catching up");
+                        self.catch_up().await;
+                        self.fanout.wake_all();
+                    }
+                    Err(error) => {
+                        tracing::warn!(error = %format!("{error:#}"), "notification connection failed");
+                        listener = None;
+                        tokio::time::sleep(Duration::from_millis(500)).await;
+                    }
+                },
+            }
+        }
+    }
+
+    async fn heard(&self, payload: &str) {
+        let notice: events::Notice = match serde_json::from_str(payload) {
+            Ok(notice) => notice,
+            Err(error) => {
+                tracing::warn!(%error, "a notification that does not parse");
+                return;
+            }
+        };
+        if notice.origin == self.fanout.origin {
+            return;
+        }
+        self.fanout.publish(notice.events);
+        if !notice.ids.is_empty() {
+            match self.events_by_id(&notice.ids).await {
+                Ok(events) => self.fanout.publish(events),
+                Err(error) => {
+                    tracing::warn!(error = %format!("{error:#}"), "cannot read notified events")
+                }
+            }
+        }
+        self.fanout.wake(&notice.ready);
+    }
+
+    async fn events_by_id(&self, ids: &[i64]) -> Result<Vec<Event>> {
+        let mut tx = self.store.read().await?;
+        let rows = q::events_by_id(&mut tx, ids).await?;
+        tx.commit().await?;
+        Ok(rows.into_iter().map(events_of_row).collect())
+    }
+
+    /// Publish what was stored after the newest event this replica has published.
+    async fn catch_up(&self) {
+        let after = self.fanout.newest();
+        let read = async {
+            let mut tx = self.store.read().await?;
+            let rows = if after == 0 {
+                // Nothing published yet: start from now, not from the beginning of time.
+                let newest = q::last_event_id(&mut tx).await?;
+                q::events(&mut tx, None, newest.saturating_sub(1), 1).await?
+            } else {
+                q::events(&mut tx, None, after, 1000).await?
+            };
+            tx.commit().await?;
+            anyhow::Ok(rows)
+        };
+        match read.await {
+            Ok(rows) => self.fanout.publish(rows.into_iter().map(events_of_row)),
+            Err(error) => tracing::debug!(error = %format!("{error:#}"), "event catch-up failed"),
+        }
+    }
+}
+
+/// A stored event as published.
+pub fn events_of_row(row: store::EventRow) -> Event {
+    Event {
+        id: row.id,
+        experiment_id: row.experiment_id,
+        kind: row.kind,
+        data: serde_json::from_str(&row.data).unwrap_or(serde_json::Value::Null),
+    }
+}

@@ -1,0 +1,721 @@
+//! The coordinator's store: the only place that writes SQL. One schema, run through sqlx's
+//! `Any` driver on SQLite (the embedded default: WAL, a busy timeout, foreign keys, one writer
+//! at a time) or Postgres, with each backend's migrations from `migrations/` applied at
+//! start-up.
+//!
+//! Where the dialects differ the queries say so through [`Tx::backend`]: on Postgres every
+//! transition locks the rows it reads (`FOR NO KEY UPDATE`, claims with `SKIP LOCKED`) and
+//! announces what it did with `pg_notify`; on SQLite a write transaction takes the database's
+//! one write lock up front (`BEGIN IMMEDIATE`), which serialises transitions the same way.
+//! Lease arithmetic uses the database's clock ([`now_sql`]), so coordinators' clocks never
+//! matter.
+
+use std::str::FromStr;
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+use sqlx::AnyConnection;
+use sqlx::any::{AnyPoolOptions, AnyRow};
+use sqlx::{Any, AnyPool, Executor, Row, Transaction};
+
+pub mod postgres;
+pub mod q;
+pub mod sqlite;
+
+/// Which database is behind the pool.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Backend {
+    /// SQLite, embedded.
+    Sqlite,
+    /// PostgreSQL.
+    Postgres,
+}
+
+impl Backend {
+    /// The backend a database URL names.
+    pub fn of_url(url: &str) -> Result<Backend> {
+        if url.starts_with("sqlite:") {
+            Ok(Backend::Sqlite)
+        } else if url.starts_with("postgres:") || url.starts_with("postgresql:") {
+            Ok(Backend::Postgres)
+        } else {
+            bail!("--database-url must start with sqlite:// or postgres://, got {url:?}")
+        }
+    }
+}
+
+/// The database's clock in Unix milliseconds, as an SQL expression.
+pub fn now_sql(backend: Backend) -> &'static str {
+    match backend {
+        Backend::Postgres => "(EXTRACT(EPOCH FROM clock_timestamp()) * 1000)::BIGINT",
+        Backend::Sqlite => "CAST((julianday('now') - 2440587.5) * 86400000.0 AS INTEGER)",
+    }
+}
+
+/// The row lock a transition takes on what it reads (nothing on SQLite, whose write
+/// transactions hold the whole database).
+fn row_lock(backend: Backend) -> &'static str {
+    match backend {
+        Backend::Postgres => " FOR NO KEY UPDATE",
+        Backend::Sqlite => "",
+    }
+}
+
+const SQLITE_MIGRATIONS: &[(i64, &str, &str)] = &[
+    (1, "initial", include_str!("../../../../migrations/sqlite/0001_initial.sql")),
+    (2, "control_plane", include_str!("../../../../migrations/sqlite/0002_control_plane.sql")),
+];
+const POSTGRES_MIGRATIONS: &[(i64, &str, &str)] = &[
+    (1, "initial", include_str!("../../../../migrations/postgres/0001_initial.sql")),
+    (2, "control_plane", include_str!("../../../../migrations/postgres/0002_control_plane.sql")),
+];
+
+/// The store: a connection pool and its backend.
+#[derive(Debug, Clone)]
+pub struct Store {
+    pool: AnyPool,
+    backend: Backend,
+    url: String,
+}
+
+/// A transaction on the store, knowing its dialect.
+pub struct Tx {
+    inner: Transaction<'static, Any>,
+    backend: Backend,
+}
+
+impl Tx {
+    /// The database behind it.
+    pub fn backend(&self) -> Backend {
+        self.backend
+    }
+
+    /// Commit.
+    pub async fn commit(self) -> Result<()> {
+        self.inner.commit().await?;
+        Ok(())
+    }
+
+    fn connection(&mut self) -> &mut AnyConnection {
+        &mut self.inner
+    }
+}
+
+/// Now, in Unix milliseconds, by this process's clock (creation times and the like; leases use
+/// the database's, [`now_sql`]).
+pub fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as i64)
+}
+
+impl Store {
+    /// Connect to `url` (`sqlite://PATH`, created if missing, or `postgres://...`). Nothing is
+    /// written until [`Store::migrate`].
+    pub async fn connect(url: &str) -> Result<Store> {
+        sqlx::any::install_default_drivers();
+        let backend = Backend::of_url(url)?;
+        let pool = match backend {
+            Backend::Sqlite => {
+                let url =
+                    if url.contains('?') { url.to_owned() } else { format!("{url}?mode=rwc") };
+                // Check the URL with the SQLite driver's own parser for a clear error.
+                sqlx::sqlite::SqliteConnectOptions::from_str(&url)
+                    .with_context(|| format!("bad SQLite URL {url:?}"))?;
+                AnyPoolOptions::new()
+                    .max_connections(8)
+                    .after_connect(|connection, _| {
+                        Box::pin(async move {
+                            connection
+                                .execute(
+                                    "PRAGMA journal_mode = WAL; PRAGMA busy_timeout = 10000; \
+                                     PRAGMA foreign_keys = ON; PRAGMA synchronous = NORMAL;",
+                                )
+                                .await?;
+                            Ok(())
+                        })
+                    })
+                    .connect(&url)
+                    .await
+                    .with_context(|| format!("cannot open the SQLite database {url}"))?
+            }
+            Backend::Postgres => AnyPoolOptions::new()
+                .max_connections(24)
+                .min_connections(2)
+                .acquire_timeout(Duration::from_secs(10))
+                .connect(url)
+                .await
+                .with_context(|| format!("cannot connect to {url}"))?,
+        };
+        Ok(Store { pool, backend, url: url.to_owned() })
+    }
+
+    /// Begin a transaction that only reads.
+    pub async fn read(&self) -> Result<Tx> {
+        Ok(Tx { inner: self.pool.begin().await?, backend: self.backend })
+    }
+
+    /// Begin a transaction that writes: on SQLite it takes the database's write lock at once
+    /// (`BEGIN IMMEDIATE`), so a read followed by a write never finds the database changed
+    /// under it.
+    pub async fn write(&self) -> Result<Tx> {
+        let inner = match self.backend {
+            Backend::Sqlite => self.pool.begin_with("BEGIN IMMEDIATE").await?,
+            Backend::Postgres => self.pool.begin().await?,
+        };
+        Ok(Tx { inner, backend: self.backend })
+    }
+
+    /// Whether the database answers.
+    pub async fn ping(&self) -> bool {
+        sqlx::query("SELECT 1").execute(&self.pool).await.is_ok()
+    }
+
+    /// Bring the schema up to date.
+    pub async fn migrate(&self) -> Result<()> {
+        let migrations = match self.backend {
+            Backend::Sqlite => SQLITE_MIGRATIONS,
+            Backend::Postgres => POSTGRES_MIGRATIONS,
+        };
+        let mut tx = self.write().await?;
+        if self.backend == Backend::Postgres {
+            // One coordinator migrates at a time.
+            sqlx::query("SELECT pg_advisory_xact_lock(72018001)").execute(tx.connection()).await?;
+        }
+        tx.connection()
+            .execute(
+                "CREATE TABLE IF NOT EXISTS abs_schema_migrations (version BIGINT PRIMARY KEY, \
+                 name TEXT NOT NULL, applied_at BIGINT NOT NULL)",
+            )
+            .await?;
+        let applied: Vec<i64> = sqlx::query("SELECT version FROM abs_schema_migrations")
+            .fetch_all(tx.connection())
+            .await?
+            .iter()
+            .map(|row| row.get::<i64, _>(0))
+            .collect();
+        if let Some(newest) = applied.iter().max()
+            && *newest > migrations.iter().map(|m| m.0).max().unwrap_or(0)
+        {
+            bail!("the database has schema version {newest}, newer than this coordinator knows");
+        }
+        for (version, name, sql) in migrations {
+            if applied.contains(version) {
+                continue;
+            }
+            sqlx::raw_sql(sql)
+                .execute(tx.connection())
+                .await
+                .with_context(|| format!("migration {version} ({name})"))?;
+            sqlx::query(
+                "INSERT INTO abs_schema_migrations (version, name, applied_at) VALUES ($1, $2, $3)",
+            )
+            .bind(*version)
+            .bind(*name)
+            .bind(now_ms())
+            .execute(tx.connection())
+            .await?;
+        }
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// A listener for the coordinators' notifications (Postgres only).
+    pub async fn listener(&self) -> Result<Option<postgres::Listener>> {
+        match self.backend {
+            Backend::Postgres => Ok(Some(postgres::Listener::connect(&self.url).await?)),
+            Backend::Sqlite => Ok(None),
+        }
+    }
+}
+
+/// A stored demonstration set's metadata.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct DemonstrationRow {
+    /// Id.
+    pub id: String,
+    /// Name.
+    pub name: String,
+    /// Task.
+    pub task: String,
+    /// Source.
+    pub source: String,
+    /// SHA-256 of the canonical content.
+    pub sha256: String,
+    /// Episodes.
+    pub episodes: i64,
+    /// Steps.
+    pub steps: i64,
+    /// Statistics (as `abs demo stats --json`).
+    pub statistics: serde_json::Value,
+    /// Creation time, Unix ms.
+    pub created_at: i64,
+}
+
+impl DemonstrationRow {
+    fn from_row(row: &AnyRow) -> Result<DemonstrationRow> {
+        Ok(DemonstrationRow {
+            id: row.try_get::<i64, _>("id")?.to_string(),
+            name: row.try_get("name")?,
+            task: row.try_get("task")?,
+            source: row.try_get("source")?,
+            sha256: row.try_get("sha256")?,
+            episodes: row.try_get("episodes")?,
+            steps: row.try_get("steps")?,
+            statistics: serde_json::from_str(&row.try_get::<String, _>("statistics")?)?,
+            created_at: row.try_get("created_at")?,
+        })
+    }
+}
+
+const DEMONSTRATION_COLUMNS: &str =
+    "id, name, task, source, sha256, episodes, steps, statistics, created_at";
+
+/// A new demonstration set to store.
+pub struct NewDemonstration<'a> {
+    /// Name.
+    pub name: &'a str,
+    /// Task.
+    pub task: &'a str,
+    /// Source.
+    pub source: &'a str,
+    /// SHA-256 of `data`.
+    pub sha256: &'a str,
+    /// Episodes.
+    pub episodes: i64,
+    /// Steps.
+    pub steps: i64,
+    /// Statistics JSON.
+    pub statistics: &'a serde_json::Value,
+    /// The canonical JSON document.
+    pub data: &'a [u8],
+}
+
+/// Parse an id from the API.
+pub fn parse_id(text: &str) -> Option<i64> {
+    text.parse::<i64>().ok().filter(|id| *id > 0)
+}
+
+impl Store {
+    /// Store a demonstration set; the same content again returns the existing row (`false`).
+    pub async fn insert_demonstration(
+        &self,
+        new: &NewDemonstration<'_>,
+    ) -> Result<(DemonstrationRow, bool)> {
+        let mut tx = self.write().await?;
+        let inserted = sqlx::query(
+            "INSERT INTO demonstrations (name, task, source, sha256, episodes, steps, statistics, \
+             data, created_at) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9) \
+             ON CONFLICT (sha256) DO NOTHING",
+        )
+        .bind(new.name)
+        .bind(new.task)
+        .bind(new.source)
+        .bind(new.sha256)
+        .bind(new.episodes)
+        .bind(new.steps)
+        .bind(new.statistics.to_string())
+        .bind(new.data.to_vec())
+        .bind(now_ms())
+        .execute(tx.connection())
+        .await?
+        .rows_affected()
+            == 1;
+        let row = sqlx::query(&format!(
+            "SELECT {DEMONSTRATION_COLUMNS} FROM demonstrations WHERE sha256 = $1"
+        ))
+        .bind(new.sha256)
+        .fetch_one(tx.connection())
+        .await?;
+        tx.commit().await?;
+        Ok((DemonstrationRow::from_row(&row)?, inserted))
+    }
+
+    /// A page of demonstration sets after id `after`, oldest first.
+    pub async fn list_demonstrations(
+        &self,
+        after: i64,
+        limit: i64,
+    ) -> Result<Vec<DemonstrationRow>> {
+        let rows = sqlx::query(&format!(
+            "SELECT {DEMONSTRATION_COLUMNS} FROM demonstrations WHERE id > $1 ORDER BY id LIMIT $2"
+        ))
+        .bind(after)
+        .bind(limit)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter().map(DemonstrationRow::from_row).collect()
+    }
+
+    /// One demonstration set's metadata.
+    pub async fn demonstration(&self, id: i64) -> Result<Option<DemonstrationRow>> {
+        let row = sqlx::query(&format!(
+            "SELECT {DEMONSTRATION_COLUMNS} FROM demonstrations WHERE id = $1"
+        ))
+        .bind(id)
+        .fetch_optional(&self.pool)
+        .await?;
+        row.as_ref().map(DemonstrationRow::from_row).transpose()
+    }
+
+    /// One demonstration set's canonical JSON document.
+    pub async fn demonstration_data(&self, id: i64) -> Result<Option<Vec<u8>>> {
+        let row = sqlx::query("SELECT data FROM demonstrations WHERE id = $1")
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?;
+        Ok(row.map(|row| row.get::<Vec<u8>, _>(0)))
+    }
+
+    /// Delete a demonstration set: `Ok(false)` if there is none, an error naming the
+    /// experiments if unfinished experiments use it. Finished experiments keep their stored
+    /// target and lose only the link.
+    pub async fn delete_demonstration(&self, id: i64) -> Result<DeleteOutcome> {
+        let mut tx = self.write().await?;
+        let users: Vec<i64> = sqlx::query(
+            "SELECT e.id FROM experiment_demonstrations l JOIN experiments e \
+             ON e.id = l.experiment_id WHERE l.demonstration_id = $1 \
+             AND e.status IN ('pending', 'running') ORDER BY e.id",
+        )
+        .bind(id)
+        .fetch_all(tx.connection())
+        .await?
+        .iter()
+        .map(|row| row.get::<i64, _>(0))
+        .collect();
+        if !users.is_empty() {
+            return Ok(DeleteOutcome::InUse(users));
+        }
+        sqlx::query("DELETE FROM experiment_demonstrations WHERE demonstration_id = $1")
+            .bind(id)
+            .execute(tx.connection())
+            .await?;
+        let deleted = sqlx::query("DELETE FROM demonstrations WHERE id = $1")
+            .bind(id)
+            .execute(tx.connection())
+            .await?
+            .rows_affected();
+        tx.commit().await?;
+        Ok(if deleted == 1 { DeleteOutcome::Deleted } else { DeleteOutcome::NotFound })
+    }
+}
+
+/// What deleting a demonstration set did.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum DeleteOutcome {
+    /// Gone.
+    Deleted,
+    /// There was none.
+    NotFound,
+    /// Unfinished experiments use it.
+    InUse(Vec<i64>),
+}
+
+/// A stored experiment.
+#[derive(Debug, Clone)]
+pub struct ExperimentRow {
+    /// Id.
+    pub id: i64,
+    /// Name.
+    pub name: String,
+    /// abs, irl or bc.
+    pub method: String,
+    /// Task name.
+    pub task: String,
+    /// Seed.
+    pub seed: i64,
+    /// The resolved config (JSON).
+    pub config: String,
+    /// pending, running, succeeded, failed or cancelled.
+    pub status: String,
+    /// Why it failed.
+    pub reason: Option<String>,
+    /// Its comparison, if any.
+    pub comparison_id: Option<i64>,
+    /// Its role in the comparison.
+    pub role: Option<String>,
+    /// μ_E (JSON list).
+    pub expert: String,
+    /// Selected iteration.
+    pub selected: Option<i64>,
+    /// Mixture weights (JSON).
+    pub mixture: Option<String>,
+    /// The loop's checkpoint after the last recorded iteration (JSON), where stored.
+    pub checkpoint: Option<String>,
+    /// The attempt whose learner state the next iteration warm-starts from.
+    pub learner_attempt: Option<String>,
+    /// Created, Unix ms.
+    pub created_at: i64,
+    /// Last changed, Unix ms.
+    pub updated_at: i64,
+}
+
+const EXPERIMENT_COLUMNS: &str = "id, name, method, task, seed, config, status, reason, \
+    comparison_id, role, expert, selected, mixture, cancel_requested, checkpoint, learner_attempt, \
+    created_at, updated_at";
+
+impl ExperimentRow {
+    fn from_row(row: &AnyRow) -> Result<ExperimentRow> {
+        Ok(ExperimentRow {
+            id: row.try_get("id")?,
+            name: row.try_get("name")?,
+            method: row.try_get("method")?,
+            task: row.try_get("task")?,
+            seed: row.try_get("seed")?,
+            config: row.try_get("config")?,
+            status: row.try_get("status")?,
+            reason: row.try_get("reason")?,
+            comparison_id: row.try_get("comparison_id")?,
+            role: row.try_get("role")?,
+            expert: row.try_get("expert")?,
+            selected: row.try_get("selected")?,
+            mixture: row.try_get("mixture")?,
+            checkpoint: row.try_get("checkpoint")?,
+            learner_attempt: row.try_get("learner_attempt")?,
+            created_at: row.try_get("created_at")?,
+            updated_at: row.try_get("updated_at")?,
+        })
+    }
+}
+
+/// A new experiment.
+pub struct NewExperiment<'a> {
+    /// Name.
+    pub name: &'a str,
+    /// Method.
+    pub method: &'a str,
+    /// Task.
+    pub task: &'a str,
+    /// Seed.
+    pub seed: i64,
+    /// Resolved config JSON.
+    pub config: &'a str,
+    /// μ_E JSON.
+    pub expert: &'a str,
+    /// Comparison and role.
+    pub comparison: Option<(i64, &'a str)>,
+    /// Demonstration ids.
+    pub demonstrations: &'a [i64],
+}
+
+/// A stored iteration.
+#[derive(Debug, Clone)]
+pub struct IterationRow {
+    /// Index.
+    pub index: i64,
+    /// t.
+    pub t: f64,
+    /// w JSON.
+    pub w: String,
+    /// μ JSON.
+    pub mu: String,
+    /// μ spread JSON.
+    pub mu_std: String,
+    /// The training curve JSON.
+    pub dqn: String,
+    /// Seconds.
+    pub seconds: f64,
+}
+
+/// A stored job.
+#[derive(Debug, Clone)]
+pub struct JobRow {
+    /// Id.
+    pub id: i64,
+    /// Its experiment.
+    pub experiment_id: Option<i64>,
+    /// Its comparison (demonstrator evaluations).
+    pub comparison_id: Option<i64>,
+    /// train_iteration, evaluate or clone_behaviour.
+    pub kind: String,
+    /// Iteration (train jobs).
+    pub iteration: Option<i64>,
+    /// Candidate (train jobs).
+    pub candidate: Option<i64>,
+    /// The job's spec JSON.
+    pub spec: String,
+    /// queued, leased, succeeded, failed or cancelled.
+    pub state: String,
+    /// Attempts so far (leases granted; the number of the latest attempt).
+    pub attempts: i64,
+    /// Attempts that failed or whose lease ran out (released ones do not count).
+    pub failures: i64,
+    /// Failed attempts allowed.
+    pub max_attempts: i64,
+    /// Lease end, Unix ms.
+    pub lease_expires_at: Option<i64>,
+    /// The current attempt's id (the fencing token).
+    pub current_attempt: Option<String>,
+    /// The worker holding it.
+    pub worker_id: Option<String>,
+    /// The last error.
+    pub error: Option<String>,
+}
+
+const JOB_COLUMNS: &str = "id, experiment_id, comparison_id, kind, iteration, candidate, spec, \
+    state, attempts, failures, max_attempts, lease_expires_at, current_attempt, worker_id, error";
+
+impl JobRow {
+    fn from_row(row: &AnyRow) -> Result<JobRow> {
+        Ok(JobRow {
+            id: row.try_get("id")?,
+            experiment_id: row.try_get("experiment_id")?,
+            comparison_id: row.try_get("comparison_id")?,
+            kind: row.try_get("kind")?,
+            iteration: row.try_get("iteration")?,
+            candidate: row.try_get("candidate")?,
+            spec: row.try_get("spec")?,
+            state: row.try_get("state")?,
+            attempts: row.try_get("attempts")?,
+            failures: row.try_get("failures")?,
+            max_attempts: row.try_get("max_attempts")?,
+            lease_expires_at: row.try_get("lease_expires_at")?,
+            current_attempt: row.try_get("current_attempt")?,
+            worker_id: row.try_get("worker_id")?,
+            error: row.try_get("error")?,
+        })
+    }
+}
+
+/// A new job.
+pub struct NewJob<'a> {
+    /// Experiment.
+    pub experiment_id: Option<i64>,
+    /// Comparison.
+    pub comparison_id: Option<i64>,
+    /// Kind.
+    pub kind: &'a str,
+    /// Iteration.
+    pub iteration: Option<i64>,
+    /// Candidate.
+    pub candidate: Option<i64>,
+    /// Spec JSON.
+    pub spec: &'a str,
+    /// Failed attempts allowed.
+    pub max_attempts: i64,
+    /// A worker offered the job first (the one holding the learner state it warm-starts from),
+    /// and for how many milliseconds.
+    pub preferred: Option<(&'a str, i64)>,
+}
+
+/// A stored evaluation.
+#[derive(Debug, Clone)]
+pub struct EvaluationRow {
+    /// Id.
+    pub id: i64,
+    /// Experiment (policy evaluations).
+    pub experiment_id: Option<i64>,
+    /// Comparison (demonstrator evaluations).
+    pub comparison_id: Option<i64>,
+    /// Task.
+    pub task: String,
+    /// policy or demonstrator.
+    pub agent: String,
+    /// final, request or demonstrator.
+    pub purpose: String,
+    /// The cases (JSON).
+    pub cases: String,
+    /// pending, succeeded, failed or cancelled.
+    pub status: String,
+    /// Per-case results (JSON).
+    pub results: Option<String>,
+    /// Its job.
+    pub job_id: Option<i64>,
+}
+
+const EVALUATION_COLUMNS: &str =
+    "id, experiment_id, comparison_id, task, agent, purpose, cases, status, results, job_id";
+
+impl EvaluationRow {
+    fn from_row(row: &AnyRow) -> Result<EvaluationRow> {
+        Ok(EvaluationRow {
+            id: row.try_get("id")?,
+            experiment_id: row.try_get("experiment_id")?,
+            comparison_id: row.try_get("comparison_id")?,
+            task: row.try_get("task")?,
+            agent: row.try_get("agent")?,
+            purpose: row.try_get("purpose")?,
+            cases: row.try_get("cases")?,
+            status: row.try_get("status")?,
+            results: row.try_get("results")?,
+            job_id: row.try_get("job_id")?,
+        })
+    }
+}
+
+/// A registered worker.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct WorkerRow {
+    /// Id.
+    pub id: String,
+    /// Host.
+    pub host: String,
+    /// Version.
+    pub version: String,
+    /// Slots.
+    pub slots: i64,
+    /// What it said it can run (JSON: job kinds, learner).
+    pub capabilities: serde_json::Value,
+    /// A job it holds (the oldest, when it holds several).
+    pub current_job: Option<String>,
+    /// Every job it holds.
+    pub current_jobs: Vec<String>,
+    /// Last heard from, Unix ms.
+    pub last_heartbeat: i64,
+    /// Jobs finished.
+    pub jobs_done: i64,
+    /// Seconds spent on finished jobs.
+    pub busy_seconds: f64,
+}
+
+/// A stored event.
+#[derive(Debug, Clone)]
+pub struct EventRow {
+    /// Id (increasing).
+    pub id: i64,
+    /// Experiment.
+    pub experiment_id: Option<i64>,
+    /// Kind.
+    pub kind: String,
+    /// Data JSON.
+    pub data: String,
+}
+
+impl Store {
+    /// Store the learner state a training attempt produced, in a statement of its own before
+    /// the completion's transaction, so the megabytes it weighs are written while no lock is
+    /// held. Storing it twice (a retried completion) keeps the first.
+    pub async fn insert_learner_state(
+        &self,
+        attempt: &str,
+        job: i64,
+        experiment: i64,
+        data: &[u8],
+    ) -> Result<()> {
+        sqlx::query(
+            "INSERT INTO learner_states (attempt_id, job_id, experiment_id, bytes, data, \
+             created_at) VALUES ($1, $2, $3, $4, $5, $6) ON CONFLICT (attempt_id) DO NOTHING",
+        )
+        .bind(attempt)
+        .bind(job)
+        .bind(experiment)
+        .bind(data.len() as i64)
+        .bind(data.to_vec())
+        .bind(now_ms())
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    /// Drop a learner state whose completion was refused.
+    pub async fn delete_learner_state(&self, attempt: &str) -> Result<()> {
+        sqlx::query(
+            "DELETE FROM learner_states WHERE attempt_id = $1 AND attempt_id NOT IN \
+             (SELECT learner_attempt FROM experiments WHERE learner_attempt IS NOT NULL)",
+        )
+        .bind(attempt)
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+}

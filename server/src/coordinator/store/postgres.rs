@@ -1,0 +1,48 @@
+//! Postgres's LISTEN side: one connection per coordinator that hears every replica's
+//! `pg_notify`s (events, and jobs made ready), reconnecting by itself. A lost connection is
+//! reported, since notifications sent while it was down are gone and the caller must catch up
+//! from the tables.
+
+use anyhow::Result;
+use sqlx::postgres::PgListener;
+
+/// The channel every replica notifies and listens on: events, and jobs made ready.
+pub const CHANNEL: &str = "abs_control_plane";
+
+/// What the listener heard.
+#[derive(Debug)]
+pub enum Heard {
+    /// A notification on one of the channels.
+    Notification {
+        /// Its payload.
+        payload: String,
+    },
+    /// The connection was lost (and is being re-established): notifications may be missed.
+    Lost,
+}
+
+/// A listening connection.
+pub struct Listener {
+    inner: PgListener,
+}
+
+impl Listener {
+    /// Connect to `url` and listen on the control plane's channel.
+    pub async fn connect(url: &str) -> Result<Listener> {
+        let mut inner = PgListener::connect(url).await?;
+        inner.listen(CHANNEL).await?;
+        Ok(Listener { inner })
+    }
+
+    /// The next notification, or word that the connection was lost. An error means the
+    /// database cannot be reached now; calling again retries.
+    pub async fn next(&mut self) -> Result<Heard> {
+        match self.inner.try_recv().await {
+            Ok(Some(notification)) => {
+                Ok(Heard::Notification { payload: notification.payload().to_owned() })
+            }
+            Ok(None) => Ok(Heard::Lost),
+            Err(error) => Err(error.into()),
+        }
+    }
+}

@@ -1,0 +1,1118 @@
+//! The experiment, job, iteration, evaluation, worker and event queries, each inside the
+//! caller's transaction. Writes that depend on a state read earlier say so in their `WHERE`
+//! and report whether they matched, so a caller can tell a lost race from a transition.
+
+use anyhow::Result;
+use sqlx::Row;
+
+use super::{
+    Backend, EVALUATION_COLUMNS, EXPERIMENT_COLUMNS, EvaluationRow, EventRow, ExperimentRow,
+    IterationRow, JOB_COLUMNS, JobRow, NewExperiment, NewJob, Tx, WorkerRow, now_ms, now_sql,
+    row_lock,
+};
+
+/// Send a notification to every coordinator's listener when the transaction commits
+/// (Postgres; nothing on SQLite, where there is one coordinator).
+pub async fn notify(tx: &mut Tx, channel: &str, payload: &str) -> Result<()> {
+    if tx.backend() == Backend::Postgres {
+        sqlx::query("SELECT pg_notify($1, $2)")
+            .bind(channel)
+            .bind(payload)
+            .execute(tx.connection())
+            .await?;
+    }
+    Ok(())
+}
+
+/// Insert an experiment with its demonstration links; returns its id.
+pub async fn insert_experiment(tx: &mut Tx, new: &NewExperiment<'_>) -> Result<i64> {
+    let now = now_ms();
+    let row = sqlx::query(
+        "INSERT INTO experiments (name, method, task, seed, config, status, comparison_id, \
+         role, expert, cancel_requested, created_at, updated_at) \
+         VALUES ($1, $2, $3, $4, $5, 'pending', $6, $7, $8, 0, $9, $9) RETURNING id",
+    )
+    .bind(new.name)
+    .bind(new.method)
+    .bind(new.task)
+    .bind(new.seed)
+    .bind(new.config)
+    .bind(new.comparison.map(|c| c.0))
+    .bind(new.comparison.map(|c| c.1.to_owned()))
+    .bind(new.expert)
+    .bind(now)
+    .fetch_one(tx.connection())
+    .await?;
+    let id: i64 = row.try_get(0)?;
+    for demonstration in new.demonstrations {
+        sqlx::query(
+            "INSERT INTO experiment_demonstrations (experiment_id, demonstration_id) \
+             VALUES ($1, $2) ON CONFLICT DO NOTHING",
+        )
+        .bind(id)
+        .bind(*demonstration)
+        .execute(tx.connection())
+        .await?;
+    }
+    Ok(id)
+}
+
+/// An experiment, unlocked.
+pub async fn experiment(tx: &mut Tx, id: i64) -> Result<Option<ExperimentRow>> {
+    let sql = format!("SELECT {EXPERIMENT_COLUMNS} FROM experiments WHERE id = $1");
+    let row = sqlx::query(&sql).bind(id).fetch_optional(tx.connection()).await?;
+    row.as_ref().map(ExperimentRow::from_row).transpose()
+}
+
+/// An experiment, locked for the rest of the transaction: every transition of an experiment
+/// and of its jobs takes this lock first, so transitions of one experiment never interleave.
+pub async fn lock_experiment(tx: &mut Tx, id: i64) -> Result<Option<ExperimentRow>> {
+    let sql = format!(
+        "SELECT {EXPERIMENT_COLUMNS} FROM experiments WHERE id = $1{}",
+        row_lock(tx.backend())
+    );
+    let row = sqlx::query(&sql).bind(id).fetch_optional(tx.connection()).await?;
+    row.as_ref().map(ExperimentRow::from_row).transpose()
+}
+
+/// Lock an experiment unless another transaction holds it (`false` then). A claim takes its
+/// job's lock before the experiment's, so it must never wait for the experiment: that is the
+/// other order, and two transactions taking the two locks in opposite orders could deadlock.
+pub async fn try_lock_experiment(tx: &mut Tx, id: i64) -> Result<bool> {
+    let sql = match tx.backend() {
+        Backend::Postgres => {
+            "SELECT id FROM experiments WHERE id = $1 FOR NO KEY UPDATE SKIP LOCKED"
+        }
+        Backend::Sqlite => "SELECT id FROM experiments WHERE id = $1",
+    };
+    Ok(sqlx::query(sql).bind(id).fetch_optional(tx.connection()).await?.is_some())
+}
+
+/// A page of experiments after id `after`; `comparison` limits it to one group.
+pub async fn experiments(
+    tx: &mut Tx,
+    after: i64,
+    limit: i64,
+    comparison: Option<i64>,
+) -> Result<Vec<ExperimentRow>> {
+    let rows =
+        match comparison {
+            Some(group) => {
+                sqlx::query(&format!(
+                    "SELECT {EXPERIMENT_COLUMNS} FROM experiments WHERE comparison_id = $1 \
+                 AND id > $2 ORDER BY id LIMIT $3"
+                ))
+                .bind(group)
+                .bind(after)
+                .bind(limit)
+                .fetch_all(tx.connection())
+                .await?
+            }
+            None => sqlx::query(&format!(
+                "SELECT {EXPERIMENT_COLUMNS} FROM experiments WHERE id > $1 ORDER BY id LIMIT $2"
+            ))
+            .bind(after)
+            .bind(limit)
+            .fetch_all(tx.connection())
+            .await?,
+        };
+    rows.iter().map(ExperimentRow::from_row).collect()
+}
+
+/// The newest `limit` experiments older than id `before`, newest first.
+pub async fn latest_experiments(
+    tx: &mut Tx,
+    before: i64,
+    limit: i64,
+) -> Result<Vec<ExperimentRow>> {
+    let rows = sqlx::query(&format!(
+        "SELECT {EXPERIMENT_COLUMNS} FROM experiments WHERE id < $1 ORDER BY id DESC LIMIT $2"
+    ))
+    .bind(before)
+    .bind(limit)
+    .fetch_all(tx.connection())
+    .await?;
+    rows.iter().map(ExperimentRow::from_row).collect()
+}
+
+/// Ids of experiments not yet finished.
+pub async fn unfinished_experiments(tx: &mut Tx) -> Result<Vec<i64>> {
+    let rows = sqlx::query(
+        "SELECT id FROM experiments WHERE status IN ('pending', 'running') ORDER BY id",
+    )
+    .fetch_all(tx.connection())
+    .await?;
+    Ok(rows.iter().map(|row| row.get::<i64, _>(0)).collect())
+}
+
+/// The demonstration ids an experiment learns from.
+pub async fn experiment_demonstrations(tx: &mut Tx, id: i64) -> Result<Vec<i64>> {
+    let rows = sqlx::query(
+        "SELECT demonstration_id FROM experiment_demonstrations WHERE experiment_id = $1 \
+         ORDER BY demonstration_id",
+    )
+    .bind(id)
+    .fetch_all(tx.connection())
+    .await?;
+    Ok(rows.iter().map(|row| row.get::<i64, _>(0)).collect())
+}
+
+/// A demonstration set's data.
+pub async fn demonstration_data(tx: &mut Tx, id: i64) -> Result<Option<Vec<u8>>> {
+    let row = sqlx::query("SELECT data FROM demonstrations WHERE id = $1")
+        .bind(id)
+        .fetch_optional(tx.connection())
+        .await?;
+    Ok(row.map(|row| row.get::<Vec<u8>, _>(0)))
+}
+
+/// Move an unfinished experiment to `status` (and reason); `false` if it had already ended.
+pub async fn set_status(tx: &mut Tx, id: i64, status: &str, reason: Option<&str>) -> Result<bool> {
+    Ok(sqlx::query(
+        "UPDATE experiments SET status = $1, reason = $2, updated_at = $3 WHERE id = $4 \
+         AND status IN ('pending', 'running')",
+    )
+    .bind(status)
+    .bind(reason)
+    .bind(now_ms())
+    .bind(id)
+    .execute(tx.connection())
+    .await?
+    .rows_affected()
+        == 1)
+}
+
+/// Mark an experiment running if it is pending.
+pub async fn mark_running(tx: &mut Tx, id: i64) -> Result<bool> {
+    Ok(sqlx::query(
+        "UPDATE experiments SET status = 'running', updated_at = $1 WHERE id = $2 \
+         AND status = 'pending'",
+    )
+    .bind(now_ms())
+    .bind(id)
+    .execute(tx.connection())
+    .await?
+    .rows_affected()
+        == 1)
+}
+
+/// Ask for an experiment to be cancelled.
+pub async fn request_cancel(tx: &mut Tx, id: i64) -> Result<()> {
+    sqlx::query("UPDATE experiments SET cancel_requested = 1, updated_at = $1 WHERE id = $2")
+        .bind(now_ms())
+        .bind(id)
+        .execute(tx.connection())
+        .await?;
+    Ok(())
+}
+
+/// The learner state an attempt produced; before the learner-state table, the experiment's own
+/// column (`attempt` absent).
+pub async fn learner_state(
+    tx: &mut Tx,
+    experiment: i64,
+    attempt: Option<&str>,
+) -> Result<Option<Vec<u8>>> {
+    let row = match attempt {
+        Some(attempt) => {
+            sqlx::query("SELECT data FROM learner_states WHERE attempt_id = $1")
+                .bind(attempt)
+                .fetch_optional(tx.connection())
+                .await?
+        }
+        None => {
+            sqlx::query("SELECT learner_state FROM experiments WHERE id = $1")
+                .bind(experiment)
+                .fetch_optional(tx.connection())
+                .await?
+        }
+    };
+    Ok(row.and_then(|row| row.get::<Option<Vec<u8>>, _>(0)))
+}
+
+/// After an iteration is recorded: the loop's checkpoint, and the attempt whose learner state
+/// the next iteration warm-starts from (the other candidates' states and older ones go).
+pub async fn set_progress(
+    tx: &mut Tx,
+    id: i64,
+    checkpoint: &str,
+    learner_attempt: Option<&str>,
+) -> Result<()> {
+    sqlx::query(
+        "UPDATE experiments SET checkpoint = $1, learner_attempt = $2, learner_state = NULL, \
+         updated_at = $3 WHERE id = $4",
+    )
+    .bind(checkpoint)
+    .bind(learner_attempt)
+    .bind(now_ms())
+    .bind(id)
+    .execute(tx.connection())
+    .await?;
+    sqlx::query("DELETE FROM learner_states WHERE experiment_id = $1 AND attempt_id <> $2")
+        .bind(id)
+        .bind(learner_attempt.unwrap_or(""))
+        .execute(tx.connection())
+        .await?;
+    Ok(())
+}
+
+/// Drop every learner state of an experiment (it has ended, or selected its policy).
+pub async fn drop_learner_states(tx: &mut Tx, id: i64) -> Result<()> {
+    sqlx::query("DELETE FROM learner_states WHERE experiment_id = $1")
+        .bind(id)
+        .execute(tx.connection())
+        .await?;
+    sqlx::query(
+        "UPDATE experiments SET learner_state = NULL, learner_attempt = NULL WHERE id = $1",
+    )
+    .bind(id)
+    .execute(tx.connection())
+    .await?;
+    Ok(())
+}
+
+/// Record the selection.
+pub async fn set_selection(
+    tx: &mut Tx,
+    id: i64,
+    selected: i64,
+    mixture: Option<&str>,
+) -> Result<()> {
+    sqlx::query(
+        "UPDATE experiments SET selected = $1, mixture = $2, updated_at = $3 WHERE id = $4",
+    )
+    .bind(selected)
+    .bind(mixture)
+    .bind(now_ms())
+    .bind(id)
+    .execute(tx.connection())
+    .await?;
+    drop_learner_states(tx, id).await
+}
+
+/// Insert an iteration; `Ok(false)` if it was already recorded.
+pub async fn insert_iteration(
+    tx: &mut Tx,
+    experiment: i64,
+    row: &IterationRow,
+    policy: Option<&[u8]>,
+    job: i64,
+) -> Result<bool> {
+    Ok(sqlx::query(
+        "INSERT INTO iterations (experiment_id, idx, t, w, mu, mu_std, dqn, seconds, policy, \
+         job_id, created_at) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11) \
+         ON CONFLICT (experiment_id, idx) DO NOTHING",
+    )
+    .bind(experiment)
+    .bind(row.index)
+    .bind(row.t)
+    .bind(&row.w)
+    .bind(&row.mu)
+    .bind(&row.mu_std)
+    .bind(&row.dqn)
+    .bind(row.seconds)
+    .bind(policy.map(<[u8]>::to_vec))
+    .bind(job)
+    .bind(now_ms())
+    .execute(tx.connection())
+    .await?
+    .rows_affected()
+        == 1)
+}
+
+/// An experiment's iterations, in order.
+pub async fn iterations(tx: &mut Tx, experiment: i64) -> Result<Vec<IterationRow>> {
+    let rows = sqlx::query(
+        "SELECT idx, t, w, mu, mu_std, dqn, seconds FROM iterations WHERE experiment_id = $1 \
+         ORDER BY idx",
+    )
+    .bind(experiment)
+    .fetch_all(tx.connection())
+    .await?;
+    rows.iter()
+        .map(|row| {
+            Ok(IterationRow {
+                index: row.try_get("idx")?,
+                t: row.try_get("t")?,
+                w: row.try_get("w")?,
+                mu: row.try_get("mu")?,
+                mu_std: row.try_get("mu_std")?,
+                dqn: row.try_get("dqn")?,
+                seconds: row.try_get("seconds")?,
+            })
+        })
+        .collect()
+}
+
+/// An experiment's iterations so far, the latest t, and the seconds the trained ones (all but
+/// π⁽⁰⁾) took in all.
+pub async fn iteration_count(tx: &mut Tx, experiment: i64) -> Result<(i64, Option<f64>, f64)> {
+    let row = sqlx::query(
+        "SELECT COUNT(*), (SELECT t FROM iterations WHERE experiment_id = $1 \
+         ORDER BY idx DESC LIMIT 1), SUM(CASE WHEN idx > 0 THEN seconds ELSE 0.0 END) \
+         FROM iterations WHERE experiment_id = $1",
+    )
+    .bind(experiment)
+    .fetch_one(tx.connection())
+    .await?;
+    Ok((row.try_get(0)?, row.try_get(1)?, row.try_get::<Option<f64>, _>(2)?.unwrap_or(0.0)))
+}
+
+/// The newest `limit` comparisons (id, name, creation time), newest first.
+pub async fn latest_comparisons(tx: &mut Tx, limit: i64) -> Result<Vec<(i64, String, i64)>> {
+    let rows =
+        sqlx::query("SELECT id, name, created_at FROM comparisons ORDER BY id DESC LIMIT $1")
+            .bind(limit)
+            .fetch_all(tx.connection())
+            .await?;
+    rows.iter().map(|row| Ok((row.try_get(0)?, row.try_get(1)?, row.try_get(2)?))).collect()
+}
+
+/// An iteration's policy.
+pub async fn iteration_policy(tx: &mut Tx, experiment: i64, index: i64) -> Result<Option<Vec<u8>>> {
+    let row = sqlx::query("SELECT policy FROM iterations WHERE experiment_id = $1 AND idx = $2")
+        .bind(experiment)
+        .bind(index)
+        .fetch_optional(tx.connection())
+        .await?;
+    Ok(row.and_then(|row| row.get::<Option<Vec<u8>>, _>(0)))
+}
+
+/// Store an experiment's deployed policy.
+pub async fn insert_policy(
+    tx: &mut Tx,
+    experiment: i64,
+    iteration: i64,
+    data: &[u8],
+) -> Result<()> {
+    sqlx::query(
+        "INSERT INTO policies (experiment_id, iteration, data, created_at) \
+         VALUES ($1, $2, $3, $4) ON CONFLICT (experiment_id) DO NOTHING",
+    )
+    .bind(experiment)
+    .bind(iteration)
+    .bind(data.to_vec())
+    .bind(now_ms())
+    .execute(tx.connection())
+    .await?;
+    Ok(())
+}
+
+/// An experiment's deployed policy and its iteration.
+pub async fn policy(tx: &mut Tx, experiment: i64) -> Result<Option<(i64, Vec<u8>)>> {
+    let row = sqlx::query("SELECT iteration, data FROM policies WHERE experiment_id = $1")
+        .bind(experiment)
+        .fetch_optional(tx.connection())
+        .await?;
+    row.map(|row| Ok((row.try_get(0)?, row.try_get(1)?))).transpose()
+}
+
+/// Whether an experiment has a deployed policy.
+pub async fn has_policy(tx: &mut Tx, experiment: i64) -> Result<bool> {
+    Ok(sqlx::query("SELECT 1 FROM policies WHERE experiment_id = $1")
+        .bind(experiment)
+        .fetch_optional(tx.connection())
+        .await?
+        .is_some())
+}
+
+/// Queue a job; returns its id.
+pub async fn insert_job(tx: &mut Tx, new: &NewJob<'_>) -> Result<i64> {
+    let now = now_ms();
+    let sql = format!(
+        "INSERT INTO jobs (experiment_id, comparison_id, kind, iteration, candidate, spec, \
+         state, attempts, failures, max_attempts, available_at, preferred_worker, \
+         preferred_until, created_at, updated_at) \
+         VALUES ($1, $2, $3, $4, $5, $6, 'queued', 0, 0, $7, {now_db}, $8, {now_db} + $9, $10, $10) \
+         RETURNING id",
+        now_db = now_sql(tx.backend())
+    );
+    let row = sqlx::query(&sql)
+        .bind(new.experiment_id)
+        .bind(new.comparison_id)
+        .bind(new.kind)
+        .bind(new.iteration)
+        .bind(new.candidate)
+        .bind(new.spec)
+        .bind(new.max_attempts)
+        .bind(new.preferred.map(|(worker, _)| worker.to_owned()))
+        .bind(new.preferred.map_or(0, |(_, ms)| ms))
+        .bind(now)
+        .fetch_one(tx.connection())
+        .await?;
+    Ok(row.try_get(0)?)
+}
+
+/// A job, unlocked.
+pub async fn job(tx: &mut Tx, id: i64) -> Result<Option<JobRow>> {
+    let sql = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1");
+    let row = sqlx::query(&sql).bind(id).fetch_optional(tx.connection()).await?;
+    row.as_ref().map(JobRow::from_row).transpose()
+}
+
+/// A job, locked for the rest of the transaction (after its experiment's lock).
+pub async fn lock_job(tx: &mut Tx, id: i64) -> Result<Option<JobRow>> {
+    let sql = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1{}", row_lock(tx.backend()));
+    let row = sqlx::query(&sql).bind(id).fetch_optional(tx.connection()).await?;
+    row.as_ref().map(JobRow::from_row).transpose()
+}
+
+/// An experiment's jobs.
+pub async fn experiment_jobs(tx: &mut Tx, experiment: i64) -> Result<Vec<JobRow>> {
+    let rows = sqlx::query(&format!(
+        "SELECT {JOB_COLUMNS} FROM jobs WHERE experiment_id = $1 ORDER BY id"
+    ))
+    .bind(experiment)
+    .fetch_all(tx.connection())
+    .await?;
+    rows.iter().map(JobRow::from_row).collect()
+}
+
+fn claimable(backend: Backend, kinds: usize, excluded: usize) -> String {
+    let now = now_sql(backend);
+    let mut sql = format!(
+        "SELECT {JOB_COLUMNS} FROM jobs WHERE state = 'queued' AND available_at <= {now} \
+         AND (preferred_worker IS NULL OR preferred_worker = $1 OR preferred_until <= {now})"
+    );
+    let mut next = 2;
+    if kinds > 0 {
+        let list: Vec<String> = (0..kinds).map(|i| format!("${}", next + i)).collect();
+        sql.push_str(&format!(" AND kind IN ({})", list.join(", ")));
+        next += kinds;
+    }
+    if excluded > 0 {
+        let list: Vec<String> = (0..excluded).map(|i| format!("${}", next + i)).collect();
+        sql.push_str(&format!(" AND id NOT IN ({})", list.join(", ")));
+    }
+    sql.push_str(
+        " ORDER BY CASE WHEN preferred_worker = $1 THEN 0 ELSE 1 END, available_at, id LIMIT 1",
+    );
+    sql
+}
+
+/// Whether any job is ready for `worker` (a plain read: idle claimers poll with it, so an
+/// empty queue costs no write).
+pub async fn any_claimable(tx: &mut Tx, worker: &str, kinds: &[String]) -> Result<bool> {
+    let sql = claimable(tx.backend(), kinds.len(), 0);
+    let mut query = sqlx::query(&sql).bind(worker);
+    for kind in kinds {
+        query = query.bind(kind);
+    }
+    Ok(query.fetch_optional(tx.connection()).await?.is_some())
+}
+
+/// The next job ready for `worker`, locked; jobs other claimers hold are skipped (Postgres's
+/// `SKIP LOCKED`), as are the `excluded` ids. The worker's own warm starts come first.
+pub async fn claim_candidate(
+    tx: &mut Tx,
+    worker: &str,
+    kinds: &[String],
+    excluded: &[i64],
+) -> Result<Option<JobRow>> {
+    let mut sql = claimable(tx.backend(), kinds.len(), excluded.len());
+    if tx.backend() == Backend::Postgres {
+        sql.push_str(" FOR NO KEY UPDATE SKIP LOCKED");
+    }
+    let mut query = sqlx::query(&sql).bind(worker);
+    for kind in kinds {
+        query = query.bind(kind);
+    }
+    for id in excluded {
+        query = query.bind(*id);
+    }
+    let row = query.fetch_optional(tx.connection()).await?;
+    row.as_ref().map(JobRow::from_row).transpose()
+}
+
+/// Lease a queued job to a worker under a new attempt; returns the attempt's number and the
+/// lease's end (the database's clock), or `None` if the job was not queued.
+pub async fn lease(
+    tx: &mut Tx,
+    job: i64,
+    attempt: &str,
+    worker: &str,
+    lease_ms: i64,
+) -> Result<Option<(i64, i64)>> {
+    let now = now_ms();
+    let sql = format!(
+        "UPDATE jobs SET state = 'leased', attempts = attempts + 1, current_attempt = $1, \
+         worker_id = $2, lease_expires_at = {} + $3, preferred_worker = NULL, updated_at = $4 \
+         WHERE id = $5 AND state = 'queued' RETURNING attempts, lease_expires_at",
+        now_sql(tx.backend())
+    );
+    let Some(row) = sqlx::query(&sql)
+        .bind(attempt)
+        .bind(worker)
+        .bind(lease_ms)
+        .bind(now)
+        .bind(job)
+        .fetch_optional(tx.connection())
+        .await?
+    else {
+        return Ok(None);
+    };
+    let number: i64 = row.try_get(0)?;
+    let until: i64 = row.try_get(1)?;
+    sqlx::query(
+        "INSERT INTO attempts (id, job_id, worker_id, started_at, number) \
+         VALUES ($1, $2, $3, $4, $5)",
+    )
+    .bind(attempt)
+    .bind(job)
+    .bind(worker)
+    .bind(now)
+    .bind(number)
+    .execute(tx.connection())
+    .await?;
+    Ok(Some((number, until)))
+}
+
+/// What a heartbeat found: the lease's end, whether the job was cancelled, and its worker.
+#[derive(Debug, Clone)]
+pub struct Heartbeat {
+    /// The lease's end (the database's clock).
+    pub lease_until: i64,
+    /// The job or its experiment was cancelled.
+    pub cancelled: bool,
+    /// The worker holding it.
+    pub worker: Option<String>,
+}
+
+/// Extend the lease of `attempt` on `job` to `lease_ms` from now when less than `renew_below`
+/// of it is left (so frequent heartbeats mostly read); `None` when the attempt is not the
+/// job's current one. One statement, no lock held before it.
+pub async fn heartbeat(
+    tx: &mut Tx,
+    job: i64,
+    attempt: &str,
+    lease_ms: i64,
+    renew_below: i64,
+) -> Result<Option<Heartbeat>> {
+    let now = now_sql(tx.backend());
+    let sql = format!(
+        "UPDATE jobs SET lease_expires_at = {now} + $1 WHERE id = $2 AND current_attempt = $3 \
+         AND state = 'leased' AND lease_expires_at < {now} + $4"
+    );
+    sqlx::query(&sql)
+        .bind(lease_ms)
+        .bind(job)
+        .bind(attempt)
+        .bind(renew_below)
+        .execute(tx.connection())
+        .await?;
+    let row = sqlx::query(
+        "SELECT j.state, j.lease_expires_at, COALESCE(e.cancel_requested, 0), j.worker_id FROM jobs j \
+         LEFT JOIN experiments e ON e.id = j.experiment_id \
+         WHERE j.id = $1 AND j.current_attempt = $2",
+    )
+    .bind(job)
+    .bind(attempt)
+    .fetch_optional(tx.connection())
+    .await?;
+    let Some(row) = row else { return Ok(None) };
+    let state: String = row.try_get(0)?;
+    let cancel_requested: i64 = row.try_get(2)?;
+    let worker: Option<String> = row.try_get(3)?;
+    match state.as_str() {
+        "leased" => Ok(Some(Heartbeat {
+            lease_until: row.try_get::<Option<i64>, _>(1)?.unwrap_or(0),
+            cancelled: cancel_requested != 0,
+            worker,
+        })),
+        "cancelled" => Ok(Some(Heartbeat { lease_until: 0, cancelled: true, worker })),
+        _ => Ok(None),
+    }
+}
+
+/// End an attempt.
+pub async fn end_attempt(tx: &mut Tx, attempt: &str, outcome: &str) -> Result<()> {
+    sqlx::query(
+        "UPDATE attempts SET ended_at = $1, outcome = $2 WHERE id = $3 AND ended_at IS NULL",
+    )
+    .bind(now_ms())
+    .bind(outcome)
+    .bind(attempt)
+    .execute(tx.connection())
+    .await?;
+    Ok(())
+}
+
+/// Finish a job held by `attempt`: succeeded (with its result kept for the engine), failed or
+/// cancelled; `false` if the job was no longer leased to that attempt.
+pub async fn finish_job(
+    tx: &mut Tx,
+    job: i64,
+    attempt: &str,
+    state: &str,
+    result: Option<&[u8]>,
+    error: Option<&str>,
+) -> Result<bool> {
+    Ok(sqlx::query(
+        "UPDATE jobs SET state = $1, result = $2, error = $3, lease_expires_at = NULL, \
+         updated_at = $4 WHERE id = $5 AND current_attempt = $6 AND state = 'leased'",
+    )
+    .bind(state)
+    .bind(result.map(<[u8]>::to_vec))
+    .bind(error)
+    .bind(now_ms())
+    .bind(job)
+    .bind(attempt)
+    .execute(tx.connection())
+    .await?
+    .rows_affected()
+        == 1)
+}
+
+/// Put a job held by `attempt` back in the queue, available again `delay_ms` from now; a
+/// failed attempt counts against the job's allowance, a released one does not. `false` if the
+/// attempt no longer held it.
+pub async fn requeue(
+    tx: &mut Tx,
+    job: i64,
+    attempt: &str,
+    delay_ms: i64,
+    error: Option<&str>,
+    counts_as_failure: bool,
+) -> Result<bool> {
+    let sql = format!(
+        "UPDATE jobs SET state = 'queued', current_attempt = NULL, worker_id = NULL, \
+         lease_expires_at = NULL, available_at = {} + $1, error = COALESCE($2, error), \
+         failures = failures + $3, updated_at = $4 \
+         WHERE id = $5 AND current_attempt = $6 AND state = 'leased'",
+        now_sql(tx.backend())
+    );
+    Ok(sqlx::query(&sql)
+        .bind(delay_ms)
+        .bind(error)
+        .bind(i64::from(counts_as_failure))
+        .bind(now_ms())
+        .bind(job)
+        .bind(attempt)
+        .execute(tx.connection())
+        .await?
+        .rows_affected()
+        == 1)
+}
+
+/// A finished job's result.
+pub async fn job_result(tx: &mut Tx, job: i64) -> Result<Option<Vec<u8>>> {
+    let row = sqlx::query("SELECT result FROM jobs WHERE id = $1")
+        .bind(job)
+        .fetch_optional(tx.connection())
+        .await?;
+    Ok(row.and_then(|row| row.get::<Option<Vec<u8>>, _>(0)))
+}
+
+/// Drop the results of an experiment's train jobs (their iteration is recorded).
+pub async fn clear_results(tx: &mut Tx, experiment: i64, iteration: i64) -> Result<()> {
+    sqlx::query(
+        "UPDATE jobs SET result = NULL WHERE experiment_id = $1 AND iteration = $2 \
+         AND kind = 'train_iteration' AND result IS NOT NULL",
+    )
+    .bind(experiment)
+    .bind(iteration)
+    .execute(tx.connection())
+    .await?;
+    Ok(())
+}
+
+/// Cancel an experiment's queued and leased jobs (leased ones hear of it on their next
+/// heartbeat); returns how many.
+pub async fn cancel_jobs(tx: &mut Tx, experiment: i64) -> Result<u64> {
+    Ok(sqlx::query(
+        "UPDATE jobs SET state = 'cancelled', updated_at = $1 WHERE experiment_id = $2 \
+         AND state IN ('queued', 'leased')",
+    )
+    .bind(now_ms())
+    .bind(experiment)
+    .execute(tx.connection())
+    .await?
+    .rows_affected())
+}
+
+/// Leased jobs whose lease ran out (read without locks; the sweep locks and checks each).
+pub async fn expired_leases(tx: &mut Tx) -> Result<Vec<(i64, Option<i64>)>> {
+    let sql = format!(
+        "SELECT id, experiment_id FROM jobs WHERE state = 'leased' AND lease_expires_at < {} \
+         ORDER BY id",
+        now_sql(tx.backend())
+    );
+    let rows = sqlx::query(&sql).fetch_all(tx.connection()).await?;
+    rows.iter().map(|row| Ok((row.try_get(0)?, row.try_get(1)?))).collect()
+}
+
+/// Whether a locked job's lease has run out (by the database's clock).
+pub async fn lease_expired(tx: &mut Tx, job: i64) -> Result<bool> {
+    let sql = format!(
+        "SELECT 1 FROM jobs WHERE id = $1 AND state = 'leased' AND lease_expires_at < {}",
+        now_sql(tx.backend())
+    );
+    Ok(sqlx::query(&sql).bind(job).fetch_optional(tx.connection()).await?.is_some())
+}
+
+/// Jobs leased to any of `workers` (ids and experiments).
+pub async fn jobs_leased_to(tx: &mut Tx, workers: &[String]) -> Result<Vec<(i64, Option<i64>)>> {
+    if workers.is_empty() {
+        return Ok(Vec::new());
+    }
+    let list: Vec<String> = (1..=workers.len()).map(|i| format!("${i}")).collect();
+    let sql = format!(
+        "SELECT id, experiment_id FROM jobs WHERE state = 'leased' AND worker_id IN ({}) \
+         ORDER BY id",
+        list.join(", ")
+    );
+    let mut query = sqlx::query(&sql);
+    for worker in workers {
+        query = query.bind(worker);
+    }
+    let rows = query.fetch_all(tx.connection()).await?;
+    rows.iter().map(|row| Ok((row.try_get(0)?, row.try_get(1)?))).collect()
+}
+
+/// Advance the control plane's clock to now. When nobody reached the database for longer than
+/// `gap_ms` (an outage, or every coordinator down), every lease is pushed back by the time
+/// nobody could have heard a heartbeat; returns that time (0 when there was no gap).
+pub async fn tick(tx: &mut Tx, gap_ms: i64) -> Result<i64> {
+    let now = now_sql(tx.backend());
+    let sql = format!(
+        "SELECT last_tick, {now} FROM control_clock WHERE id = 1{}",
+        row_lock(tx.backend())
+    );
+    let row = sqlx::query(&sql).fetch_one(tx.connection()).await?;
+    let last: i64 = row.try_get(0)?;
+    let current: i64 = row.try_get(1)?;
+    let silent = current - last;
+    let pushed = if last > 0 && silent > gap_ms { silent } else { 0 };
+    if pushed > 0 {
+        sqlx::query(
+            "UPDATE jobs SET lease_expires_at = lease_expires_at + $1 WHERE state = 'leased'",
+        )
+        .bind(pushed)
+        .execute(tx.connection())
+        .await?;
+    }
+    sqlx::query("UPDATE control_clock SET last_tick = $1 WHERE id = 1 AND last_tick < $1")
+        .bind(current)
+        .execute(tx.connection())
+        .await?;
+    Ok(pushed)
+}
+
+/// Insert an evaluation; returns its id.
+#[allow(clippy::too_many_arguments)]
+pub async fn insert_evaluation(
+    tx: &mut Tx,
+    experiment: Option<i64>,
+    comparison: Option<i64>,
+    task: &str,
+    agent: &str,
+    purpose: &str,
+    cases: &str,
+) -> Result<i64> {
+    let row = sqlx::query(
+        "INSERT INTO evaluations (experiment_id, comparison_id, task, agent, purpose, cases, \
+         status, created_at) VALUES ($1, $2, $3, $4, $5, $6, 'pending', $7) RETURNING id",
+    )
+    .bind(experiment)
+    .bind(comparison)
+    .bind(task)
+    .bind(agent)
+    .bind(purpose)
+    .bind(cases)
+    .bind(now_ms())
+    .fetch_one(tx.connection())
+    .await?;
+    Ok(row.try_get(0)?)
+}
+
+/// Attach an evaluation's job.
+pub async fn set_evaluation_job(tx: &mut Tx, evaluation: i64, job: i64) -> Result<()> {
+    sqlx::query("UPDATE evaluations SET job_id = $1 WHERE id = $2")
+        .bind(job)
+        .bind(evaluation)
+        .execute(tx.connection())
+        .await?;
+    Ok(())
+}
+
+/// Finish a pending evaluation.
+pub async fn finish_evaluation(
+    tx: &mut Tx,
+    evaluation: i64,
+    status: &str,
+    results: Option<&str>,
+) -> Result<()> {
+    sqlx::query(
+        "UPDATE evaluations SET status = $1, results = $2 WHERE id = $3 AND status = 'pending'",
+    )
+    .bind(status)
+    .bind(results)
+    .bind(evaluation)
+    .execute(tx.connection())
+    .await?;
+    Ok(())
+}
+
+/// End every pending evaluation of an experiment with `status`.
+pub async fn end_evaluations(tx: &mut Tx, experiment: i64, status: &str) -> Result<()> {
+    sqlx::query(
+        "UPDATE evaluations SET status = $1 WHERE experiment_id = $2 AND status = 'pending'",
+    )
+    .bind(status)
+    .bind(experiment)
+    .execute(tx.connection())
+    .await?;
+    Ok(())
+}
+
+/// An evaluation.
+pub async fn evaluation(tx: &mut Tx, id: i64) -> Result<Option<EvaluationRow>> {
+    let row = sqlx::query(&format!("SELECT {EVALUATION_COLUMNS} FROM evaluations WHERE id = $1"))
+        .bind(id)
+        .fetch_optional(tx.connection())
+        .await?;
+    row.as_ref().map(EvaluationRow::from_row).transpose()
+}
+
+/// The evaluations of an experiment or a comparison.
+pub async fn evaluations_of(
+    tx: &mut Tx,
+    experiment: Option<i64>,
+    comparison: Option<i64>,
+) -> Result<Vec<EvaluationRow>> {
+    let rows = sqlx::query(&format!(
+        "SELECT {EVALUATION_COLUMNS} FROM evaluations WHERE (experiment_id = $1 OR \
+         comparison_id = $2) ORDER BY id"
+    ))
+    .bind(experiment.unwrap_or(-1))
+    .bind(comparison.unwrap_or(-1))
+    .fetch_all(tx.connection())
+    .await?;
+    rows.iter().map(EvaluationRow::from_row).collect()
+}
+
+/// Insert a comparison; returns its id.
+pub async fn insert_comparison(tx: &mut Tx, name: &str, request: &str) -> Result<i64> {
+    let row = sqlx::query(
+        "INSERT INTO comparisons (name, request, created_at) VALUES ($1, $2, $3) RETURNING id",
+    )
+    .bind(name)
+    .bind(request)
+    .bind(now_ms())
+    .fetch_one(tx.connection())
+    .await?;
+    Ok(row.try_get(0)?)
+}
+
+/// A comparison's name, request and creation time.
+pub async fn comparison(tx: &mut Tx, id: i64) -> Result<Option<(String, String, i64)>> {
+    let row = sqlx::query("SELECT name, request, created_at FROM comparisons WHERE id = $1")
+        .bind(id)
+        .fetch_optional(tx.connection())
+        .await?;
+    row.map(|row| Ok((row.try_get(0)?, row.try_get(1)?, row.try_get(2)?))).transpose()
+}
+
+/// Record that a worker was heard from, with what it can run.
+pub async fn touch_worker(
+    tx: &mut Tx,
+    id: &str,
+    host: &str,
+    version: &str,
+    slots: i64,
+    capabilities: &str,
+) -> Result<()> {
+    sqlx::query(
+        "INSERT INTO workers (id, host, version, slots, last_seen, capabilities) \
+         VALUES ($1, $2, $3, $4, $5, $6) ON CONFLICT (id) DO UPDATE SET host = $2, \
+         version = $3, slots = $4, last_seen = $5, capabilities = $6",
+    )
+    .bind(id)
+    .bind(host)
+    .bind(version)
+    .bind(slots)
+    .bind(now_ms())
+    .bind(capabilities)
+    .execute(tx.connection())
+    .await?;
+    Ok(())
+}
+
+/// Record that a worker was heard from (a heartbeat).
+pub async fn seen_worker(tx: &mut Tx, id: &str) -> Result<()> {
+    sqlx::query("UPDATE workers SET last_seen = $1 WHERE id = $2")
+        .bind(now_ms())
+        .bind(id)
+        .execute(tx.connection())
+        .await?;
+    Ok(())
+}
+
+/// Workers heard from since `since`, with the jobs they hold and what they finished (from the
+/// jobs and attempts tables, so nothing but a heartbeat writes a worker's row).
+pub async fn workers(tx: &mut Tx, since: i64) -> Result<Vec<WorkerRow>> {
+    let rows = sqlx::query(
+        "SELECT w.id, w.host, w.version, w.slots, w.capabilities, w.last_seen, \
+         (SELECT COUNT(*) FROM attempts a WHERE a.worker_id = w.id AND a.outcome = 'succeeded'), \
+         (SELECT SUM(a.ended_at - a.started_at) FROM attempts a WHERE a.worker_id = w.id \
+          AND a.outcome = 'succeeded') \
+         FROM workers w WHERE w.last_seen >= $1 ORDER BY w.id",
+    )
+    .bind(since)
+    .fetch_all(tx.connection())
+    .await?;
+    let mut workers = Vec::new();
+    for row in &rows {
+        let id: String = row.try_get(0)?;
+        let held = sqlx::query(
+            "SELECT id FROM jobs WHERE worker_id = $1 AND state = 'leased' ORDER BY id",
+        )
+        .bind(&id)
+        .fetch_all(tx.connection())
+        .await?;
+        let current_jobs: Vec<String> =
+            held.iter().map(|r| r.get::<i64, _>(0).to_string()).collect();
+        let capabilities: String = row.try_get(4)?;
+        workers.push(WorkerRow {
+            host: row.try_get(1)?,
+            version: row.try_get(2)?,
+            slots: row.try_get(3)?,
+            capabilities: serde_json::from_str(&capabilities).unwrap_or_default(),
+            current_job: current_jobs.first().cloned(),
+            current_jobs,
+            last_heartbeat: row.try_get(5)?,
+            jobs_done: row.try_get(6)?,
+            busy_seconds: row.try_get::<Option<i64>, _>(7)?.unwrap_or(0) as f64 / 1000.0,
+            id,
+        });
+    }
+    Ok(workers)
+}
+
+/// Append an event; returns its id.
+pub async fn insert_event(
+    tx: &mut Tx,
+    experiment: Option<i64>,
+    kind: &str,
+    data: &str,
+) -> Result<i64> {
+    let row = sqlx::query(
+        "INSERT INTO events (experiment_id, kind, data, created_at) VALUES ($1, $2, $3, $4) \
+         RETURNING id",
+    )
+    .bind(experiment)
+    .bind(kind)
+    .bind(data)
+    .bind(now_ms())
+    .fetch_one(tx.connection())
+    .await?;
+    Ok(row.try_get(0)?)
+}
+
+fn event_rows(rows: &[sqlx::any::AnyRow]) -> Result<Vec<EventRow>> {
+    rows.iter()
+        .map(|row| {
+            Ok(EventRow {
+                id: row.try_get(0)?,
+                experiment_id: row.try_get(1)?,
+                kind: row.try_get(2)?,
+                data: row.try_get(3)?,
+            })
+        })
+        .collect()
+}
+
+/// An experiment's events (or everyone's, at most `limit`) after id `after`.
+pub async fn events(
+    tx: &mut Tx,
+    experiment: Option<i64>,
+    after: i64,
+    limit: i64,
+) -> Result<Vec<EventRow>> {
+    let rows = match experiment {
+        Some(experiment) => {
+            sqlx::query(
+                "SELECT id, experiment_id, kind, data FROM events WHERE experiment_id = $1 \
+                 AND id > $2 ORDER BY id LIMIT $3",
+            )
+            .bind(experiment)
+            .bind(after)
+            .bind(limit)
+            .fetch_all(tx.connection())
+            .await?
+        }
+        None => {
+            sqlx::query(
+                "SELECT id, experiment_id, kind, data FROM events WHERE id > $1 ORDER BY id \
+                 LIMIT $2",
+            )
+            .bind(after)
+            .bind(limit)
+            .fetch_all(tx.connection())
+            .await?
+        }
+    };
+    event_rows(&rows)
+}
+
+/// Events by id (a notification too large to carry its events names them).
+pub async fn events_by_id(tx: &mut Tx, ids: &[i64]) -> Result<Vec<EventRow>> {
+    let mut out = Vec::new();
+    for chunk in ids.chunks(100) {
+        let list: Vec<String> = (1..=chunk.len()).map(|i| format!("${i}")).collect();
+        let sql = format!(
+            "SELECT id, experiment_id, kind, data FROM events WHERE id IN ({}) ORDER BY id",
+            list.join(", ")
+        );
+        let mut query = sqlx::query(&sql);
+        for id in chunk {
+            query = query.bind(*id);
+        }
+        out.extend(event_rows(&query.fetch_all(tx.connection()).await?)?);
+    }
+    Ok(out)
+}
+
+/// The newest event's id (0 when there is none).
+pub async fn last_event_id(tx: &mut Tx) -> Result<i64> {
+    let row = sqlx::query("SELECT MAX(id) FROM events").fetch_one(tx.connection()).await?;
+    Ok(row.try_get::<Option<i64>, _>(0)?.unwrap_or(0))
+}
+
+/// Counts of experiments by status and jobs by state, for /metrics.
+pub async fn counts(tx: &mut Tx) -> Result<Vec<(String, String, i64)>> {
+    let mut out = Vec::new();
+    for (table, column) in [("experiments", "status"), ("jobs", "state")] {
+        let rows =
+            sqlx::query(&format!("SELECT {column}, COUNT(*) FROM {table} GROUP BY {column}"))
+                .fetch_all(tx.connection())
+                .await?;
+        for row in rows {
+            out.push((table.to_owned(), row.try_get(0)?, row.try_get(1)?));
+        }
+    }
+    Ok(out)
+}
+
+/// A job's attempts: id, number, worker, outcome, start and end.
+pub async fn job_attempts(tx: &mut Tx, job: i64) -> Result<Vec<serde_json::Value>> {
+    let rows = sqlx::query(
+        "SELECT id, number, worker_id, outcome, started_at, ended_at FROM attempts \
+         WHERE job_id = $1 ORDER BY number, started_at, id",
+    )
+    .bind(job)
+    .fetch_all(tx.connection())
+    .await?;
+    rows.iter()
+        .map(|row| {
+            Ok(serde_json::json!({
+                "id": row.try_get::<String, _>(0)?,
+                "number": row.try_get::<i64, _>(1)?,
+                "worker": row.try_get::<String, _>(2)?,
+                "outcome": row.try_get::<Option<String>, _>(3)?,
+                "started_at": row.try_get::<i64, _>(4)?,
+                "ended_at": row.try_get::<Option<i64>, _>(5)?,
+            }))
+        })
+        .collect()
+}

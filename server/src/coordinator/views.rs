@@ -1,0 +1,446 @@
+//! What the HTTP side reads: experiments, their jobs and evaluations, comparisons with their
+//! Tables II and III, workers, events and counts, each read in one transaction. The REST API
+//! and the pages both show these views, so neither opens a transaction or writes a query.
+
+use std::collections::BTreeMap;
+
+use abs_core::Task;
+use abs_core::demonstration::{self, DemonstrationSet, Format};
+use abs_core::evaluation::CaseResult;
+use abs_core::protocol::{self, Row};
+use anyhow::anyhow;
+use serde_json::{Value, json};
+use sha2::{Digest, Sha256};
+
+use super::store::{self, DemonstrationRow, NewDemonstration, Tx, now_ms, q};
+use super::{Engine, Event, Refusal, events_of_row};
+
+type ViewResult<T> = Result<T, Refusal>;
+
+fn internal(error: impl std::fmt::Display) -> Refusal {
+    Refusal::Internal(anyhow!("{error}"))
+}
+
+/// Per task and role, the final evaluations' case results of a comparison (runs of a role
+/// pooled over seeds; the demonstrator's under "demonstrator").
+pub type ComparisonResults = BTreeMap<(Task, String), Vec<CaseResult>>;
+
+/// A group's status from its members'.
+fn group_status(statuses: &[&str]) -> &'static str {
+    if statuses.contains(&"failed") {
+        "failed"
+    } else if statuses.iter().all(|s| *s == "succeeded") {
+        "succeeded"
+    } else if statuses.contains(&"running") {
+        "running"
+    } else if statuses.iter().all(|s| *s == "cancelled" || *s == "succeeded") {
+        "cancelled"
+    } else {
+        "pending"
+    }
+}
+
+fn case_results(row: &store::EvaluationRow) -> ViewResult<Option<Vec<CaseResult>>> {
+    row.results.as_deref().map(serde_json::from_str).transpose().map_err(internal)
+}
+
+/// An evaluation as the API shows it; `trajectories` adds every case's flight.
+pub fn evaluation_value(row: &store::EvaluationRow, trajectories: bool) -> ViewResult<Value> {
+    let results = case_results(row)?;
+    let mut value = json!({
+        "id": row.id.to_string(), "status": row.status, "agent": row.agent, "task": row.task,
+        "experiment": row.experiment_id.map(|e| e.to_string()),
+        "comparison": row.comparison_id.map(|c| c.to_string()), "purpose": row.purpose,
+        "cases": serde_json::from_str::<Value>(&row.cases).map_err(internal)?,
+    });
+    if let Some(results) = results {
+        let summary = abs_core::evaluation::summarise(&results);
+        value["summary"] = json!({
+            "distance_error": summary.distance_error, "radius_error": summary.radius_error,
+            "in_view_rate": summary.in_view_rate,
+        });
+        value["results"] = results
+            .iter()
+            .map(|r| {
+                let mut case = json!({
+                    "case": r.case, "distance_error": r.distance_error, "radius_error": r.radius_error,
+                    "in_view_rate": r.in_view_rate, "steps": r.steps,
+                });
+                if trajectories {
+                    case["trajectory"] = json!(r.trajectory);
+                }
+                case
+            })
+            .collect::<Vec<_>>()
+            .into();
+    }
+    Ok(value)
+}
+
+async fn experiment_value(
+    tx: &mut Tx,
+    row: &store::ExperimentRow,
+    full: bool,
+) -> ViewResult<Value> {
+    let config: Value = serde_json::from_str(&row.config).map_err(internal)?;
+    let planned = config["irl_iterations"].as_u64().unwrap_or(0);
+    let (done, t, spent) = q::iteration_count(tx, row.id).await?;
+    // ETA: the iterations still planned at the mean pace so far (the loop may stop earlier,
+    // once t ≤ ε).
+    let remaining = (planned as i64 + 1 - done).max(0);
+    let trained = done - 1;
+    let eta = (trained > 0 && matches!(row.status.as_str(), "pending" | "running"))
+        .then(|| spent / trained as f64 * remaining as f64);
+    let demonstrations = q::experiment_demonstrations(tx, row.id).await?;
+    let mut value = json!({
+        "id": row.id.to_string(), "name": row.name, "method": row.method, "task": row.task,
+        "seed": row.seed, "status": row.status, "reason": row.reason,
+        "comparison": row.comparison_id.map(|c| c.to_string()), "role": row.role,
+        "demonstrations": demonstrations.iter().map(i64::to_string).collect::<Vec<_>>(),
+        "progress": {"iteration": (done - 1).max(0), "iterations": if row.method == "bc" { 0 } else { planned }, "t": t, "eta_seconds": eta},
+        "created_at": row.created_at, "updated_at": row.updated_at,
+    });
+    let policy = q::policy(tx, row.id).await?;
+    value["policy"] = match &policy {
+        Some((iteration, _)) => {
+            json!({"iteration": iteration, "url": format!("/api/v1/experiments/{}/policy", row.id)})
+        }
+        None => Value::Null,
+    };
+    let evaluations = q::evaluations_of(tx, Some(row.id), None).await?;
+    let final_evaluation = evaluations.iter().find(|e| e.purpose == "final");
+    value["evaluation"] = match final_evaluation {
+        Some(e) => evaluation_value(e, full)?,
+        None => Value::Null,
+    };
+    if full {
+        value["config"] = config;
+        value["expert"] = serde_json::from_str(&row.expert).map_err(internal)?;
+        value["selected"] = json!(row.selected);
+        value["mixture"] = row
+            .mixture
+            .as_deref()
+            .map_or(Ok(Value::Null), serde_json::from_str)
+            .map_err(internal)?;
+        let iterations = q::iterations(tx, row.id).await?;
+        value["iterations"] = iterations
+            .iter()
+            .map(|it| -> ViewResult<Value> {
+                Ok(json!({
+                    "index": it.index, "t": it.t,
+                    "w": serde_json::from_str::<Value>(&it.w).map_err(internal)?,
+                    "mu": serde_json::from_str::<Value>(&it.mu).map_err(internal)?,
+                    "mu_std": serde_json::from_str::<Value>(&it.mu_std).map_err(internal)?,
+                    "dqn": serde_json::from_str::<Value>(&it.dqn).map_err(internal)?,
+                    "seconds": it.seconds,
+                }))
+            })
+            .collect::<ViewResult<Vec<Value>>>()?
+            .into();
+        value["evaluations"] = evaluations
+            .iter()
+            .filter(|e| e.purpose == "request")
+            .map(|e| evaluation_value(e, false))
+            .collect::<ViewResult<Vec<Value>>>()?
+            .into();
+    }
+    Ok(value)
+}
+
+/// Tables II and III from a comparison's results.
+fn tables(results: &ComparisonResults) -> (Vec<Row>, Vec<Row>) {
+    let mut table2 = Vec::new();
+    let mut table3 = Vec::new();
+    for task in Task::ALL {
+        let Some(demo) = results.get(&(task, "demonstrator".to_owned())) else { continue };
+        let demo_distance = abs_core::evaluation::samples(demo, false);
+        let demo_radius = abs_core::evaluation::samples(demo, true);
+        let table = if task == Task::Combined { &mut table3 } else { &mut table2 };
+        table.push(protocol::row(
+            task,
+            "demonstrator",
+            None,
+            None,
+            demo,
+            &demo_distance,
+            &demo_radius,
+        ));
+        for ((row_task, role), cases) in results {
+            if *row_task != task || role == "demonstrator" {
+                continue;
+            }
+            let (agent, fusion) = match role.as_str() {
+                "abs-mean" => ("abs", Some("mean")),
+                "abs-block" => ("abs", Some("block")),
+                "bc" => ("bc", None),
+                _ => ("irl", None),
+            };
+            table.push(protocol::row(
+                task,
+                agent,
+                fusion,
+                Some(role.clone()),
+                cases,
+                &demo_distance,
+                &demo_radius,
+            ));
+        }
+    }
+    (table2, table3)
+}
+
+fn demonstration_json(row: &DemonstrationRow) -> Value {
+    json!({
+        "id": row.id, "name": row.name, "task": row.task, "source": row.source,
+        "sha256": row.sha256, "episodes": row.episodes, "steps": row.steps,
+        "statistics": row.statistics, "created_at": row.created_at,
+    })
+}
+
+impl Engine {
+    /// Whether the database answers.
+    pub async fn ping(&self) -> bool {
+        self.store.ping().await
+    }
+
+    /// An experiment as the API shows it; `full` adds iterations and evaluations.
+    pub async fn experiment_view(&self, id: i64, full: bool) -> ViewResult<Value> {
+        let mut tx = self.store.read().await?;
+        let row = q::experiment(&mut tx, id)
+            .await?
+            .ok_or_else(|| Refusal::NotFound(format!("no experiment {id}")))?;
+        let value = experiment_value(&mut tx, &row, full).await?;
+        tx.commit().await?;
+        Ok(value)
+    }
+
+    /// A page of experiment summaries after id `after` (of one comparison, or all), and the
+    /// last id on it.
+    pub async fn experiments_view(
+        &self,
+        after: i64,
+        size: i64,
+        comparison: Option<i64>,
+    ) -> ViewResult<(Vec<Value>, Option<i64>)> {
+        let mut tx = self.store.read().await?;
+        let rows = q::experiments(&mut tx, after, size, comparison).await?;
+        let mut items = Vec::with_capacity(rows.len());
+        for row in &rows {
+            items.push(experiment_value(&mut tx, row, false).await?);
+        }
+        tx.commit().await?;
+        Ok((items, rows.last().map(|r| r.id)))
+    }
+
+    /// The newest `limit` experiment summaries older than id `before`, newest first.
+    pub async fn latest_experiments(&self, before: i64, limit: i64) -> ViewResult<Vec<Value>> {
+        let mut tx = self.store.read().await?;
+        let rows = q::latest_experiments(&mut tx, before, limit).await?;
+        let mut items = Vec::with_capacity(rows.len());
+        for row in &rows {
+            items.push(experiment_value(&mut tx, row, false).await?);
+        }
+        tx.commit().await?;
+        Ok(items)
+    }
+
+    /// The newest comparisons with their status: id, name, status, experiments.
+    pub async fn latest_comparisons(&self, limit: i64) -> ViewResult<Vec<Value>> {
+        let mut tx = self.store.read().await?;
+        let groups = q::latest_comparisons(&mut tx, limit).await?;
+        let mut items = Vec::new();
+        for (id, name, created_at) in groups {
+            let members = q::experiments(&mut tx, 0, 10_000, Some(id)).await?;
+            let statuses: Vec<&str> = members.iter().map(|m| m.status.as_str()).collect();
+            items.push(json!({"id": id.to_string(), "name": name, "created_at": created_at,
+                              "status": group_status(&statuses), "experiments": members.len()}));
+        }
+        tx.commit().await?;
+        Ok(items)
+    }
+
+    /// The selected policy's name and bytes.
+    pub async fn policy_view(&self, id: i64) -> ViewResult<(String, Vec<u8>)> {
+        let mut tx = self.store.read().await?;
+        let row = q::experiment(&mut tx, id)
+            .await?
+            .ok_or_else(|| Refusal::NotFound(format!("no experiment {id}")))?;
+        let (_, data) = q::policy(&mut tx, id).await?.ok_or_else(|| {
+            Refusal::Conflict(format!("experiment {id} has no policy yet (status {})", row.status))
+        })?;
+        tx.commit().await?;
+        Ok((row.name, data))
+    }
+
+    /// An experiment's jobs with their attempts.
+    pub async fn jobs_view(&self, id: i64) -> ViewResult<Value> {
+        let mut tx = self.store.read().await?;
+        q::experiment(&mut tx, id)
+            .await?
+            .ok_or_else(|| Refusal::NotFound(format!("no experiment {id}")))?;
+        let jobs = q::experiment_jobs(&mut tx, id).await?;
+        let mut items = Vec::new();
+        for job in &jobs {
+            let attempts = q::job_attempts(&mut tx, job.id).await?;
+            items.push(json!({
+                "id": job.id.to_string(), "kind": job.kind, "iteration": job.iteration,
+                "candidate": job.candidate, "state": job.state, "attempts": attempts,
+                "failures": job.failures, "worker": job.worker_id, "error": job.error,
+                "lease_expires_at": job.lease_expires_at,
+            }));
+        }
+        tx.commit().await?;
+        Ok(json!({"items": items}))
+    }
+
+    /// A comparison's results, for its tables and charts.
+    pub async fn comparison_results(&self, id: i64) -> ViewResult<ComparisonResults> {
+        let mut tx = self.store.read().await?;
+        q::comparison(&mut tx, id)
+            .await?
+            .ok_or_else(|| Refusal::NotFound(format!("no comparison {id}")))?;
+        let rows = q::experiments(&mut tx, 0, 10_000, Some(id)).await?;
+        let mut results: ComparisonResults = BTreeMap::new();
+        for row in &rows {
+            let task: Task = row.task.parse().map_err(|_| internal("stored task"))?;
+            for evaluation in q::evaluations_of(&mut tx, Some(row.id), None).await? {
+                if evaluation.purpose == "final"
+                    && let Some(cases) = case_results(&evaluation)?
+                {
+                    results
+                        .entry((task, row.role.clone().unwrap_or_else(|| row.method.clone())))
+                        .or_default()
+                        .extend(cases);
+                }
+            }
+        }
+        for evaluation in q::evaluations_of(&mut tx, None, Some(id)).await? {
+            if evaluation.agent == "demonstrator"
+                && let Some(cases) = case_results(&evaluation)?
+            {
+                let task: Task = evaluation.task.parse().map_err(|_| internal("stored task"))?;
+                results.entry((task, "demonstrator".into())).or_default().extend(cases);
+            }
+        }
+        tx.commit().await?;
+        Ok(results)
+    }
+
+    /// A comparison with its Tables II and III.
+    pub async fn comparison_view(&self, id: i64) -> ViewResult<Value> {
+        let mut tx = self.store.read().await?;
+        let (name, _, created_at) = q::comparison(&mut tx, id)
+            .await?
+            .ok_or_else(|| Refusal::NotFound(format!("no comparison {id}")))?;
+        let rows = q::experiments(&mut tx, 0, 10_000, Some(id)).await?;
+        let mut experiments = Vec::new();
+        for row in &rows {
+            experiments.push(experiment_value(&mut tx, row, false).await?);
+        }
+        tx.commit().await?;
+        let results = self.comparison_results(id).await?;
+        let (table2, table3) = tables(&results);
+        let statuses: Vec<&str> = rows.iter().map(|r| r.status.as_str()).collect();
+        let status = group_status(&statuses);
+        Ok(json!({
+            "id": id.to_string(), "name": name, "status": status, "created_at": created_at,
+            "experiments": experiments, "table2": table2, "table3": table3, "alpha": protocol::ALPHA,
+        }))
+    }
+
+    /// Workers heard from in the last two minutes.
+    pub async fn workers_view(&self) -> ViewResult<Value> {
+        let mut tx = self.store.read().await?;
+        let rows = q::workers(&mut tx, now_ms() - 120_000).await?;
+        tx.commit().await?;
+        Ok(json!({"items": rows}))
+    }
+
+    /// Stored events after id `after`, of one experiment (which must exist) or of all (at most
+    /// `limit`).
+    pub async fn stored_events(
+        &self,
+        experiment: Option<i64>,
+        after: i64,
+        limit: i64,
+    ) -> ViewResult<Vec<Event>> {
+        let mut tx = self.store.read().await?;
+        if let Some(id) = experiment {
+            q::experiment(&mut tx, id)
+                .await?
+                .ok_or_else(|| Refusal::NotFound(format!("no experiment {id}")))?;
+        }
+        let rows = q::events(&mut tx, experiment, after, limit).await?;
+        tx.commit().await?;
+        Ok(rows.into_iter().map(events_of_row).collect())
+    }
+
+    /// Experiments by status and jobs by state, and workers heard from in the last 30 s.
+    pub async fn counts_view(&self) -> ViewResult<(Vec<(String, String, i64)>, usize)> {
+        let mut tx = self.store.read().await?;
+        let counts = q::counts(&mut tx).await?;
+        let online = q::workers(&mut tx, now_ms() - 30_000).await?.len();
+        tx.commit().await?;
+        Ok((counts, online))
+    }
+
+    /// Store a validated set (idempotently, by content hash); returns its view and whether it
+    /// is new.
+    pub async fn store_demonstration(
+        &self,
+        set: &DemonstrationSet,
+    ) -> ViewResult<(Value, String, bool)> {
+        let data = demonstration::write(Format::Json, set)
+            .map_err(|e| Refusal::Unprocessable(e.to_string()))?;
+        let sha = Sha256::digest(&data).iter().map(|b| format!("{b:02x}")).collect::<String>();
+        let statistics = serde_json::to_value(set.statistics()).map_err(internal)?;
+        let (row, created) = self
+            .store
+            .insert_demonstration(&NewDemonstration {
+                name: &set.name,
+                task: set.task.name(),
+                source: &set.source,
+                sha256: &sha,
+                episodes: set.episodes.len() as i64,
+                steps: set.steps() as i64,
+                statistics: &statistics,
+                data: &data,
+            })
+            .await?;
+        Ok((demonstration_json(&row), row.id.clone(), created))
+    }
+
+    /// A page of demonstration sets after id `after`, and the last id on it.
+    pub async fn demonstrations_view(
+        &self,
+        after: i64,
+        size: i64,
+    ) -> ViewResult<(Vec<Value>, Option<i64>)> {
+        let rows = self.store.list_demonstrations(after, size).await?;
+        let last = rows.last().and_then(|r| r.id.parse().ok());
+        Ok((rows.iter().map(demonstration_json).collect(), last))
+    }
+
+    /// One demonstration set's metadata.
+    pub async fn demonstration_view(&self, id: i64) -> ViewResult<Value> {
+        let row = self
+            .store
+            .demonstration(id)
+            .await?
+            .ok_or_else(|| Refusal::NotFound(format!("no demonstration set {id}")))?;
+        Ok(demonstration_json(&row))
+    }
+
+    /// One demonstration set's data (the canonical JSON document).
+    pub async fn demonstration_data(&self, id: i64) -> ViewResult<Vec<u8>> {
+        self.store
+            .demonstration_data(id)
+            .await?
+            .ok_or_else(|| Refusal::NotFound(format!("no demonstration set {id}")))
+    }
+
+    /// Delete a demonstration set (refused while unfinished experiments use it).
+    pub async fn delete_demonstration(&self, id: i64) -> ViewResult<store::DeleteOutcome> {
+        Ok(self.store.delete_demonstration(id).await?)
+    }
+}

@@ -1,0 +1,192 @@
+//! Problem documents (RFC 9457) and the request plumbing every handler shares: bounded body
+//! reads, JSON parsing that names the field at fault, ids and paging.
+
+use axum::Json;
+use axum::body::{Body, Bytes};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use serde::Deserialize;
+use serde_json::{Value, json};
+
+use crate::coordinator::Refusal;
+use crate::coordinator::store::parse_id;
+
+/// An RFC 9457 problem document.
+#[derive(Debug)]
+pub struct Problem {
+    status: StatusCode,
+    title: &'static str,
+    detail: String,
+    extra: Option<Value>,
+}
+
+impl Problem {
+    pub(crate) fn new(
+        status: StatusCode,
+        title: &'static str,
+        detail: impl Into<String>,
+    ) -> Problem {
+        Problem { status, title, detail: detail.into(), extra: None }
+    }
+    pub(crate) fn bad_request(detail: impl Into<String>) -> Problem {
+        Problem::new(StatusCode::BAD_REQUEST, "bad request", detail)
+    }
+    pub(crate) fn unprocessable(detail: impl Into<String>) -> Problem {
+        Problem::new(StatusCode::UNPROCESSABLE_ENTITY, "unprocessable content", detail)
+    }
+    pub(crate) fn not_found(detail: impl Into<String>) -> Problem {
+        Problem::new(StatusCode::NOT_FOUND, "not found", detail)
+    }
+    /// A 404 for a page's id.
+    pub fn not_found_page(id: &str) -> Problem {
+        Problem::not_found(format!("nothing called {id:?} here"))
+    }
+    /// A 500, logged.
+    pub fn internal(error: impl std::fmt::Display) -> Problem {
+        tracing::error!("request failed: {error}");
+        Problem::new(StatusCode::INTERNAL_SERVER_ERROR, "internal error", error.to_string())
+    }
+    pub(crate) fn with(mut self, extra: Value) -> Problem {
+        self.extra = Some(extra);
+        self
+    }
+}
+
+impl IntoResponse for Problem {
+    fn into_response(self) -> Response {
+        let mut body = json!({
+            "type": "about:blank",
+            "title": self.title,
+            "status": self.status.as_u16(),
+            "detail": self.detail,
+        });
+        if let (Some(Value::Object(extra)), Some(object)) = (self.extra, body.as_object_mut()) {
+            object.extend(extra);
+        }
+        let mut response = (self.status, Json(body)).into_response();
+        response
+            .headers_mut()
+            .insert(header::CONTENT_TYPE, HeaderValue::from_static("application/problem+json"));
+        response
+    }
+}
+
+impl From<Refusal> for Problem {
+    fn from(refusal: Refusal) -> Problem {
+        match refusal {
+            Refusal::NotFound(detail) => Problem::not_found(detail),
+            Refusal::Unprocessable(detail) => Problem::unprocessable(detail),
+            Refusal::Conflict(detail) => Problem::new(StatusCode::CONFLICT, "conflict", detail),
+            Refusal::Internal(error) => Problem::internal(format!("{error:#}")),
+        }
+    }
+}
+
+impl From<anyhow::Error> for Problem {
+    fn from(error: anyhow::Error) -> Problem {
+        Problem::internal(format!("{error:#}"))
+    }
+}
+
+pub(crate) type ApiResult<T> = Result<T, Problem>;
+
+/// Read a request body of at most `limit` bytes. A larger body is read to its end (up to
+/// four times the limit) and discarded, so the client hears the 413 instead of a reset.
+pub(crate) async fn read_body(body: Body, limit: usize) -> ApiResult<Bytes> {
+    use futures_util::StreamExt;
+    let mut stream = body.into_data_stream();
+    let mut kept: Vec<u8> = Vec::new();
+    let mut total = 0usize;
+    while let Some(chunk) = stream.next().await {
+        let chunk = chunk.map_err(|e| Problem::bad_request(format!("reading the body: {e}")))?;
+        total += chunk.len();
+        if total <= limit {
+            kept.extend_from_slice(&chunk);
+        } else if total > limit.saturating_mul(4) {
+            break;
+        }
+    }
+    if total > limit {
+        return Err(Problem::new(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "payload too large",
+            format!("the request body is over the size limit of {limit} bytes"),
+        ));
+    }
+    Ok(Bytes::from(kept))
+}
+
+/// Parse a JSON body into `T`, naming the field at fault.
+pub(crate) fn parse_json<T: serde::de::DeserializeOwned>(
+    headers: &HeaderMap,
+    bytes: &[u8],
+) -> ApiResult<T> {
+    let content_type = content_type(headers);
+    if content_type != "application/json" {
+        return Err(Problem::new(
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported media type",
+            format!("expected application/json, got {content_type:?}"),
+        ));
+    }
+    let mut deserializer = serde_json::Deserializer::from_slice(bytes);
+    serde_path_to_error::deserialize(&mut deserializer).map_err(|error| {
+        let path = error.path().to_string();
+        let inner = error.into_inner();
+        let detail = if path == "." { inner.to_string() } else { format!("{path}: {inner}") };
+        if inner.is_syntax() || inner.is_eof() {
+            Problem::bad_request(detail)
+        } else {
+            Problem::unprocessable(detail)
+        }
+    })
+}
+
+pub(crate) fn content_type(headers: &HeaderMap) -> String {
+    headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .map(|v| v.split(';').next().unwrap_or("").trim().to_ascii_lowercase())
+        .unwrap_or_default()
+}
+
+pub(crate) fn id_of(text: &str, what: &str) -> ApiResult<i64> {
+    parse_id(text).ok_or_else(|| Problem::not_found(format!("no {what} {text:?}")))
+}
+
+/// Paging parameters of every list endpoint.
+#[derive(Debug, Deserialize)]
+pub struct Page {
+    /// Items per page (1–500, default 50).
+    pub page_size: Option<i64>,
+    /// The `next_page_token` of the page before.
+    pub page_token: Option<String>,
+}
+
+impl Page {
+    pub(crate) fn resolve(&self) -> ApiResult<(i64, i64)> {
+        let size = self.page_size.unwrap_or(50);
+        if !(1..=500).contains(&size) {
+            return Err(Problem::bad_request(format!(
+                "page_size must be between 1 and 500, got {size}"
+            )));
+        }
+        let after = match &self.page_token {
+            None => 0,
+            Some(token) => token.parse::<i64>().ok().filter(|v| *v >= 0).ok_or_else(|| {
+                Problem::bad_request(format!("page_token {token:?} is not valid"))
+            })?,
+        };
+        Ok((after, size))
+    }
+}
+
+pub(crate) fn page(items: Vec<Value>, last: Option<i64>, size: i64) -> Value {
+    let mut out = json!({"items": items});
+    if let Some(last) = last
+        && out["items"].as_array().is_some_and(|items| items.len() as i64 == size)
+    {
+        out["next_page_token"] = json!(last.to_string());
+    }
+    out
+}

@@ -1,0 +1,317 @@
+//! `abs serve` and `abs up`: the coordinator's start-up (the SQLite lock, both listeners
+//! bound before anything changes state, the store, per-experiment recovery, the sweeper and
+//! the listener for other replicas, REST and gRPC), its stop, and the embedded deployment with
+//! local workers. A first SIGTERM or SIGINT stops gracefully within seconds; a second exits at
+//! once.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::AtomicU64;
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+use tokio::net::TcpListener;
+use tokio_util::sync::CancellationToken;
+
+use crate::coordinator::store::{Backend, Store, sqlite};
+use crate::coordinator::{Engine, Settings};
+use crate::http::{self, AppState};
+use crate::{bundled, grpc};
+
+/// The coordinator's settings (`abs serve`'s flags).
+#[derive(Debug, Clone)]
+pub struct CoordinatorOptions {
+    /// `sqlite://PATH` or `postgres://...`.
+    pub database_url: String,
+    /// REST address.
+    pub http: SocketAddr,
+    /// gRPC address.
+    pub grpc: SocketAddr,
+    /// Token for mutating REST calls.
+    pub api_token: Option<String>,
+    /// Token for workers.
+    pub worker_token: Option<String>,
+    /// Serve a non-loopback address without tokens.
+    pub allow_insecure: bool,
+    /// Lease, sweep and retry settings.
+    pub settings: Settings,
+    /// Largest request body.
+    pub body_limit: usize,
+}
+
+/// How long a stopping coordinator waits for its servers to drain before it exits anyway.
+const DRAIN: Duration = Duration::from_secs(5);
+
+/// How long `abs up` waits for its local workers to give their jobs back.
+const WORKERS_STOP: Duration = Duration::from_secs(6);
+
+/// A running coordinator.
+pub struct Coordinator {
+    /// The engine.
+    pub engine: Arc<Engine>,
+    /// Where REST listens.
+    pub http: SocketAddr,
+    /// Where gRPC listens.
+    pub grpc: SocketAddr,
+    stop: CancellationToken,
+    health: tonic_health::server::HealthReporter,
+    servers: Vec<tokio::task::JoinHandle<Result<()>>>,
+    _lock: Option<sqlite::FileLock>,
+}
+
+fn check_exposure(
+    address: SocketAddr,
+    token: &Option<String>,
+    what: &str,
+    allow: bool,
+) -> Result<()> {
+    if !address.ip().is_loopback() && token.is_none() && !allow {
+        bail!(
+            "refusing to serve {what} on the non-loopback address {address} without a token: set \
+             {} or pass --allow-insecure",
+            if what == "REST" { "ABS_API_TOKEN" } else { "ABS_WORKER_TOKEN" }
+        );
+    }
+    Ok(())
+}
+
+/// Cancel `token` on the first SIGTERM or SIGINT; exit the process at once on the second.
+pub fn on_signals(token: CancellationToken) {
+    tokio::spawn(async move {
+        use tokio::signal::unix::{SignalKind, signal};
+        let (Ok(mut terminate), Ok(mut interrupt)) =
+            (signal(SignalKind::terminate()), signal(SignalKind::interrupt()))
+        else {
+            return;
+        };
+        for count in 0.. {
+            tokio::select! {
+                _ = terminate.recv() => {}
+                _ = interrupt.recv() => {}
+            }
+            if count == 0 {
+                eprintln!("abs: stopping (a second signal exits at once)");
+                token.cancel();
+            } else {
+                eprintln!("abs: exiting at once");
+                std::process::exit(130);
+            }
+        }
+    });
+}
+
+impl Coordinator {
+    /// Take the database (SQLite: its lock, refused when another coordinator holds it), bind
+    /// both listeners, and only then open the store, migrate, recover and start serving.
+    pub async fn start(options: &CoordinatorOptions) -> Result<Coordinator> {
+        check_exposure(options.http, &options.api_token, "REST", options.allow_insecure)?;
+        check_exposure(options.grpc, &options.worker_token, "gRPC", options.allow_insecure)?;
+        let backend = Backend::of_url(&options.database_url)?;
+        let lock = match backend {
+            Backend::Sqlite => sqlite::lock_database(&options.database_url)?,
+            Backend::Postgres => None,
+        };
+        let http_listener = TcpListener::bind(options.http)
+            .await
+            .with_context(|| format!("cannot listen on {}", options.http))?;
+        let grpc_listener = TcpListener::bind(options.grpc)
+            .await
+            .with_context(|| format!("cannot listen on {}", options.grpc))?;
+        let http = http_listener.local_addr()?;
+        let grpc = grpc_listener.local_addr()?;
+
+        let store = Store::connect(&options.database_url).await?;
+        store.migrate().await.context("migrating the database")?;
+        let engine = Engine::new(store, options.settings);
+        let failed = engine.recover().await.context("recovering unfinished experiments")?;
+        if failed > 0 {
+            eprintln!("abs: {failed} experiment(s) could not be recovered and were failed");
+        }
+        tokio::spawn(engine.clone().run_sweeper());
+        tokio::spawn(engine.clone().run_listener());
+
+        let stop = CancellationToken::new();
+        let state = AppState {
+            engine: engine.clone(),
+            token: options.api_token.clone(),
+            requests: Arc::new(AtomicU64::new(0)),
+            body_limit: options.body_limit,
+        };
+        let router = http::router(state);
+        let http_server = {
+            let stop = stop.clone();
+            tokio::spawn(async move {
+                axum::serve(http_listener, router)
+                    .with_graceful_shutdown(async move { stop.cancelled().await })
+                    .await?;
+                Ok(())
+            })
+        };
+        let (health, health_service) = tonic_health::server::health_reporter();
+        health
+            .set_serving::<abs_proto::v1::worker_server::WorkerServer<grpc::WorkerService>>()
+            .await;
+        let worker_service = grpc::server(engine.clone(), options.worker_token.clone());
+        let grpc_server = {
+            let stop = stop.clone();
+            tokio::spawn(async move {
+                tonic::transport::Server::builder()
+                    .add_service(health_service)
+                    .add_service(worker_service)
+                    .serve_with_incoming_shutdown(
+                        tonic::transport::server::TcpIncoming::from(grpc_listener)
+                            .with_nodelay(Some(true)),
+                        async move { stop.cancelled().await },
+                    )
+                    .await?;
+                Ok(())
+            })
+        };
+        Ok(Coordinator {
+            engine,
+            http,
+            grpc,
+            stop,
+            health,
+            servers: vec![http_server, grpc_server],
+            _lock: lock,
+        })
+    }
+
+    /// Stop serving: health turns NOT_SERVING, streams and waiting claims end, the listeners
+    /// close and in-flight calls finish (for a few seconds at most).
+    pub async fn stop(self) -> Result<()> {
+        self.health
+            .set_not_serving::<abs_proto::v1::worker_server::WorkerServer<grpc::WorkerService>>()
+            .await;
+        self.engine.close();
+        self.stop.cancel();
+        let servers = async {
+            for server in self.servers {
+                server.await.context("a server task panicked")??;
+            }
+            anyhow::Ok(())
+        };
+        match tokio::time::timeout(DRAIN, servers).await {
+            Ok(result) => result,
+            Err(_) => {
+                eprintln!("abs: calls still in flight after {DRAIN:?}; stopping anyway");
+                Ok(())
+            }
+        }
+    }
+}
+
+/// `abs serve`.
+pub async fn serve(options: CoordinatorOptions) -> Result<()> {
+    let shutdown = CancellationToken::new();
+    on_signals(shutdown.clone());
+    let coordinator = Coordinator::start(&options).await?;
+    eprintln!(
+        "abs: coordinator on {} (REST http://{}, gRPC {})",
+        options.database_url, coordinator.http, coordinator.grpc
+    );
+    eprintln!("abs: listening http={} grpc={}", coordinator.http, coordinator.grpc);
+    shutdown.cancelled().await;
+    coordinator.stop().await?;
+    eprintln!("abs: coordinator stopped");
+    Ok(())
+}
+
+/// `abs up`'s own settings.
+#[derive(Debug, Clone)]
+pub struct UpOptions {
+    /// The coordinator.
+    pub coordinator: CoordinatorOptions,
+    /// Where the SQLite database lives (when no --database-url is given).
+    pub data_dir: PathBuf,
+    /// Local workers.
+    pub workers: usize,
+}
+
+fn local_worker_id(index: usize) -> String {
+    format!("local-{}", index + 1)
+}
+
+/// `abs up`: the coordinator, local workers over loopback gRPC, and the bundled data. On a
+/// signal the local workers stop first (giving their jobs back), then the coordinator.
+pub async fn up(mut options: UpOptions) -> Result<()> {
+    if options.coordinator.database_url.is_empty() {
+        std::fs::create_dir_all(&options.data_dir)
+            .with_context(|| format!("cannot create {}", options.data_dir.display()))?;
+        options.coordinator.database_url =
+            format!("sqlite://{}", options.data_dir.join("abs.db").display());
+    }
+    let shutdown = CancellationToken::new();
+    on_signals(shutdown.clone());
+    let coordinator = Coordinator::start(&options.coordinator).await?;
+    let workers = options.workers.max(1);
+    // The local workers of an earlier run that was killed cannot be alive (this process holds
+    // the database, and they lived in that one): their jobs go back to the queue at once.
+    if Backend::of_url(&options.coordinator.database_url)? == Backend::Sqlite {
+        let ids: Vec<String> = (0..workers.max(64)).map(local_worker_id).collect();
+        let released = coordinator.engine.release_jobs_of(&ids).await?;
+        if released > 0 {
+            eprintln!("abs: {released} job(s) of the last run's local workers queued again");
+        }
+    }
+    let loaded = load_bundled(&coordinator.engine).await?;
+    if loaded > 0 {
+        eprintln!("abs: loaded the {loaded} bundled demonstration sets");
+    }
+    let stop_workers = CancellationToken::new();
+    let mut handles = Vec::new();
+    for index in 0..workers {
+        let worker = abs_worker::Options {
+            coordinators: vec![format!("http://{}", coordinator.grpc)],
+            token: options.coordinator.worker_token.clone(),
+            jobs: 1,
+            id: Some(local_worker_id(index)),
+            shutdown: stop_workers.clone(),
+        };
+        handles.push(tokio::spawn(abs_worker::run(worker)));
+    }
+    eprintln!(
+        "abs: {workers} local worker(s); database {}; gRPC {}",
+        options.coordinator.database_url, coordinator.grpc
+    );
+    eprintln!("abs: listening http={} grpc={}", coordinator.http, coordinator.grpc);
+    {
+        use std::io::Write;
+        let mut out = std::io::stdout().lock();
+        writeln!(out, "Dashboard: http://{}/", coordinator.http)?;
+        out.flush()?;
+    }
+    shutdown.cancelled().await;
+    stop_workers.cancel();
+    let stopped = async {
+        for handle in handles {
+            handle.await.context("a local worker panicked")??;
+        }
+        anyhow::Ok(())
+    };
+    match tokio::time::timeout(WORKERS_STOP, stopped).await {
+        Ok(result) => result?,
+        Err(_) => {
+            eprintln!("abs: local workers still busy after {WORKERS_STOP:?}; stopping anyway")
+        }
+    }
+    coordinator.stop().await?;
+    eprintln!("abs: stopped");
+    Ok(())
+}
+
+/// Load the bundled demonstration sets into an empty store; returns how many were added.
+pub async fn load_bundled(engine: &Engine) -> Result<usize> {
+    if !engine.store().list_demonstrations(0, 1).await?.is_empty() {
+        return Ok(0);
+    }
+    let mut added = 0;
+    for set in bundled::all()? {
+        let (_, _, created) =
+            engine.store_demonstration(&set).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        added += usize::from(created);
+    }
+    Ok(added)
+}
