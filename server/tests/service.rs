@@ -854,9 +854,10 @@ fn abs_up_serves_the_bundled_data_with_local_workers_and_stops_on_sigterm() {
     let _ = child.wait();
 }
 
-/// A worker told to stop (SIGTERM) finishes the job in hand, reports it, and exits.
+/// A worker told to stop (SIGTERM) stops the job in hand within seconds, gives it back (no
+/// failure counted), and exits; another worker takes the job at once and finishes it.
 #[test]
-fn a_worker_stopped_with_sigterm_finishes_its_job_first() {
+fn a_worker_stopped_with_sigterm_gives_its_job_back_and_exits_within_seconds() {
     let _serial = serial();
     let database = Database::sqlite();
     let coordinator = Coordinator::start(&database, &Settings::default());
@@ -864,15 +865,32 @@ fn a_worker_stopped_with_sigterm_finishes_its_job_first() {
     let mut worker = coordinator.worker("polite");
     let experiment = slow_experiment(&coordinator, &climb, 2);
     let job = held_training_job(&coordinator, &experiment, "polite");
+    let signalled = Instant::now();
     worker.signal("TERM");
-    let exit = wait_for(Duration::from_secs(60), "the worker to stop", || {
+    let exit = wait_for(Duration::from_secs(30), "the worker to stop", || {
         worker.child.try_wait().unwrap()
     });
+    let took = signalled.elapsed();
     assert!(exit.success(), "{exit:?}\n{}", worker.log_text());
-    let finished =
+    assert!(took < Duration::from_secs(10), "the worker took {took:?} to stop");
+    let given_back =
         jobs(&coordinator, &experiment).into_iter().find(|j| j["id"] == job["id"]).unwrap();
-    assert_eq!(finished["state"], "succeeded", "the job in hand was finished: {finished:#}");
-    assert_eq!(finished["attempts"].as_array().unwrap().len(), 1);
+    assert_eq!(given_back["state"], "queued", "{given_back:#}");
+    assert_eq!(given_back["attempts"][0]["outcome"], "released", "{given_back:#}");
+    assert_eq!(given_back["failures"], 0, "a released attempt is no failure");
+    let _other = coordinator.worker("other");
+    let finished = wait_finished(&coordinator, &experiment, Duration::from_secs(180));
+    assert_eq!(finished["status"], "succeeded");
+    let done = jobs(&coordinator, &experiment).into_iter().find(|j| j["id"] == job["id"]).unwrap();
+    let numbers: Vec<u64> = done["attempts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| a["number"].as_u64().unwrap())
+        .collect();
+    assert_eq!(numbers, vec![1, 2], "{done:#}");
+    assert_eq!(done["attempts"][1]["worker"], "other");
+    assert_no_stuck_states(&coordinator);
 }
 
 /// Cancelling a running experiment: its leased job hears of it on the next heartbeat, nothing
@@ -884,15 +902,25 @@ fn a_cancel_reaches_the_running_job_through_its_heartbeat() {
     let settings = Settings { lease_seconds: 1.5, sweep_seconds: 0.2, ..Settings::default() };
     let coordinator = Coordinator::start(&database, &settings);
     let climb = upload_bundled(&coordinator, "climb");
-    let _worker = coordinator.worker("busy");
+    let worker = coordinator.worker("busy");
     let experiment = slow_experiment(&coordinator, &climb, 4);
     let job = held_training_job(&coordinator, &experiment, "busy");
+    // The worker computes: its CPU time grows.
+    let busy = cpu_seconds(worker.pid());
+    std::thread::sleep(Duration::from_millis(800));
+    assert!(cpu_seconds(worker.pid()) - busy > 0.3, "the worker is busy before the cancel");
     let cancelled = post(
         &coordinator.url(&format!("/api/v1/experiments/{experiment}/cancel")),
         "application/json",
         b"",
     );
     assert_eq!(cancelled.json()["status"], "cancelled");
+    // Within 2 s the computation has stopped: the CPU time no longer grows.
+    std::thread::sleep(Duration::from_secs(2));
+    let stopped = cpu_seconds(worker.pid());
+    std::thread::sleep(Duration::from_millis(1500));
+    let idle = cpu_seconds(worker.pid()) - stopped;
+    assert!(idle < 0.2, "the worker spent {idle:.2} s of CPU after its job was cancelled");
     let attempt = wait_for(Duration::from_secs(30), "the worker to drop the job", || {
         let job =
             jobs(&coordinator, &experiment).into_iter().find(|j| j["id"] == job["id"]).unwrap();
@@ -912,6 +940,9 @@ fn a_cancel_reaches_the_running_job_through_its_heartbeat() {
     );
     let next = next.json()["id"].as_str().unwrap().to_owned();
     assert_eq!(wait_finished(&coordinator, &next, Duration::from_secs(120))["status"], "succeeded");
+    let taken = jobs(&coordinator, &next);
+    assert!(taken.iter().all(|j| j["attempts"][0]["worker"] == "busy"), "{taken:#?}");
+    assert_no_stuck_states(&coordinator);
 }
 
 /// SIGTERM stops the coordinator promptly even while event streams are open: they end, and

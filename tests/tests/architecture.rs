@@ -72,3 +72,151 @@ fn core_never_depends_on_async_runtimes_databases_or_wire_formats() {
         assert!(!dependencies.contains(forbidden), "abs-core depends on {forbidden}");
     }
 }
+
+/// Every Rust file under `server/src`, with its path relative to it.
+fn server_sources() -> Vec<(String, String)> {
+    fn walk(directory: &std::path::Path, base: &std::path::Path, out: &mut Vec<(String, String)>) {
+        for entry in std::fs::read_dir(directory).unwrap() {
+            let path = entry.unwrap().path();
+            if path.is_dir() {
+                walk(&path, base, out);
+            } else if path.extension().is_some_and(|e| e == "rs") {
+                let relative =
+                    path.strip_prefix(base).unwrap().to_string_lossy().replace('\\', "/");
+                out.push((relative, std::fs::read_to_string(&path).unwrap()));
+            }
+        }
+    }
+    let base = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../server/src");
+    let mut out = Vec::new();
+    walk(&base, &base, &mut out);
+    out.sort();
+    assert!(
+        out.iter().any(|(path, _)| path == "coordinator/store/q.rs"),
+        "the scan sees the server"
+    );
+    out
+}
+
+/// The source with comments and string literals' contents dropped, so prose never counts as
+/// a dependency.
+fn code_of(source: &str) -> String {
+    source
+        .lines()
+        .map(|line| {
+            let line = line.trim_start();
+            if line.starts_with("//") { "" } else { line.split(" //").next().unwrap_or("") }
+        })
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+/// The rooms (`crate::<room>`) a file refers to.
+fn rooms_used(code: &str) -> BTreeSet<String> {
+    let mut rooms = BTreeSet::new();
+    for (index, _) in code.match_indices("crate::") {
+        let rest = &code[index + "crate::".len()..];
+        let name: String = rest.chars().take_while(|c| c.is_alphanumeric() || *c == '_').collect();
+        if !name.is_empty() {
+            rooms.insert(name);
+        }
+    }
+    // `use crate::{a, b}`.
+    for (index, _) in code.match_indices("crate::{") {
+        let rest = &code[index + "crate::{".len()..];
+        let list = rest.split('}').next().unwrap_or("");
+        for name in list.split(',') {
+            let name: String =
+                name.trim().chars().take_while(|c| c.is_alphanumeric() || *c == '_').collect();
+            if !name.is_empty() {
+                rooms.insert(name);
+            }
+        }
+    }
+    rooms.remove("{");
+    rooms
+}
+
+/// The room a file lives in (`coordinator` for `coordinator/store/q.rs`, `auth` for `auth.rs`).
+fn room_of(path: &str) -> String {
+    path.split('/').next().unwrap().trim_end_matches(".rs").to_owned()
+}
+
+#[test]
+fn only_the_store_writes_sql() {
+    for (path, source) in server_sources() {
+        if path.starts_with("coordinator/store/") {
+            continue;
+        }
+        let code = code_of(&source);
+        assert!(!code.contains("sqlx::") && !code.contains("use sqlx"), "{path} uses sqlx");
+        for statement in ["SELECT ", "INSERT INTO", "UPDATE jobs", "DELETE FROM"] {
+            assert!(!code.contains(statement), "{path} writes SQL ({statement:?})");
+        }
+    }
+}
+
+#[test]
+fn the_coordinators_rooms_point_one_way() {
+    // Which rooms each room may use; `main` (the binary) uses them all.
+    let allowed: HashMap<&str, &[&str]> = HashMap::from([
+        ("auth", &[][..]),
+        ("svg", &[][..]),
+        ("bundled", &[][..]),
+        ("coordinator", &[][..]),
+        ("grpc", &["coordinator", "auth"][..]),
+        ("http", &["coordinator", "auth", "svg"][..]),
+        ("service", &["coordinator", "http", "grpc", "bundled"][..]),
+        ("cli", &["coordinator", "http", "service", "svg", "bundled"][..]),
+    ]);
+    for (path, source) in server_sources() {
+        let room = room_of(&path);
+        if room == "main" {
+            continue;
+        }
+        let permitted = allowed
+            .get(room.as_str())
+            .unwrap_or_else(|| panic!("{path}: a room ARCHITECTURE.md does not name"));
+        for used in rooms_used(&code_of(&source)) {
+            if used != room {
+                assert!(permitted.contains(&used.as_str()), "{path} ({room}) uses crate::{used}");
+            }
+        }
+    }
+}
+
+#[test]
+fn handlers_and_pages_call_the_engine_and_never_each_other_or_the_queries() {
+    for (path, source) in server_sources() {
+        if !path.starts_with("http/") {
+            continue;
+        }
+        let code = code_of(&source);
+        assert!(!code.contains("store::q") && !code.contains("q::"), "{path} calls queries");
+        assert!(!code.contains(".store()"), "{path} reaches into the store");
+        assert!(!code.contains("Tx"), "{path} opens transactions");
+        if path == "http/pages.rs" || path == "http/teleop.rs" {
+            assert!(!code.contains("api::"), "{path} uses the API's handlers");
+        }
+        if path == "http/api.rs" {
+            for sibling in ["pages::", "teleop::", "openapi::"] {
+                assert!(!code.contains(sibling), "{path} uses {sibling}");
+            }
+        }
+    }
+}
+
+#[test]
+fn the_store_knows_nothing_of_the_engine_above_it() {
+    for (path, source) in server_sources() {
+        if !path.starts_with("coordinator/store/") {
+            continue;
+        }
+        let code = code_of(&source);
+        for above in
+            ["super::super", "crate::coordinator::", "Engine", "machine::", "jobs::", "events::"]
+        {
+            assert!(!code.contains(above), "{path} refers to {above}");
+        }
+    }
+}

@@ -171,19 +171,19 @@ fn shell(title: &str, script: &str, body: &str) -> Response {
 /// `GET /launch`: the comparison form, with the demonstrations per role and the paper's
 /// defaults it resolves to.
 pub async fn launch(State(state): State<AppState>) -> Result<Response, Problem> {
-    let sets = state.engine.store().list_demonstrations(0, 500).await?;
+    let (sets, _) = state.engine.demonstrations_view(0, 500).await?;
     let mut roles = String::new();
     for task in [Task::Combined, Task::FixedAltitude, Task::Climb, Task::Descend] {
-        let of_task: Vec<_> = sets.iter().filter(|d| d.task == task.name()).collect();
+        let of_task: Vec<_> = sets.iter().filter(|d| d["task"] == task.name()).collect();
         let mut options = String::new();
         for (index, set) in of_task.iter().enumerate() {
             // The newest set of each task is chosen to begin with.
             let chosen = if index + 1 == of_task.len() { " selected" } else { "" };
             options.push_str(&format!(
                 "<option value=\"{id}\"{chosen}>{id}: {name} ({episodes} episodes)</option>",
-                id = escape(&set.id),
-                name = escape(&set.name),
-                episodes = set.episodes,
+                id = escape(set["id"].as_str().unwrap_or("")),
+                name = escape(set["name"].as_str().unwrap_or("")),
+                episodes = set["episodes"],
             ));
         }
         let role = if task == Task::Combined { "composite IRL and BC" } else { "ABS sub-task" };

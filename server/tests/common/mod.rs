@@ -400,3 +400,122 @@ pub fn assert_iterations_once(experiment: &Value) {
     let expected: Vec<u64> = (0..indices.len() as u64).collect();
     assert_eq!(indices, expected, "iterations recorded once each, in order");
 }
+
+/// CPU time (user + system) a process has used, in seconds, from /proc.
+pub fn cpu_seconds(pid: u32) -> f64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+    // Fields after the parenthesised command name: state is 3rd, utime 14th, stime 15th.
+    let rest = stat.rsplit_once(')').map_or("", |(_, rest)| rest);
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |index: usize| fields.get(index).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    // utime and stime are fields 14 and 15; `rest` starts at field 3.
+    (ticks(11) + ticks(12)) / 100.0
+}
+
+/// Every experiment's id, status and document (all pages).
+pub fn all_experiments(coordinator: &Coordinator) -> Vec<Value> {
+    let mut out = Vec::new();
+    let mut token: Option<String> = None;
+    loop {
+        let url = match &token {
+            Some(token) => {
+                coordinator.url(&format!("/api/v1/experiments?page_size=500&page_token={token}"))
+            }
+            None => coordinator.url("/api/v1/experiments?page_size=500"),
+        };
+        let page = get(&url).json();
+        out.extend(page["items"].as_array().unwrap().iter().cloned());
+        match page["next_page_token"].as_str() {
+            Some(next) => token = Some(next.to_owned()),
+            None => return out,
+        }
+    }
+}
+
+/// The no-stuck-state invariant: every experiment that is not terminal has a queued or leased
+/// job (a retry waiting on its due time is a queued job), and every pending evaluation of an
+/// experiment has an evaluation job queued or leased.
+pub fn assert_no_stuck_states(coordinator: &Coordinator) {
+    for summary in all_experiments(coordinator) {
+        let id = summary["id"].as_str().unwrap().to_owned();
+        let experiment = get(&coordinator.url(&format!("/api/v1/experiments/{id}"))).json();
+        let status = experiment["status"].as_str().unwrap_or("");
+        let all = jobs(coordinator, &id);
+        let active = |kind: Option<&str>| {
+            all.iter()
+                .filter(|j| j["state"] == "queued" || j["state"] == "leased")
+                .filter(|j| kind.is_none_or(|k| j["kind"] == k))
+                .count()
+        };
+        if !matches!(status, "succeeded" | "failed" | "cancelled") {
+            assert!(
+                active(None) > 0,
+                "experiment {id} is {status} with no job queued or leased: {all:#?}"
+            );
+        }
+        let mut pending = usize::from(
+            experiment["evaluation"]["status"] == "pending" && experiment["policy"].is_object(),
+        );
+        pending += experiment["evaluations"]
+            .as_array()
+            .map_or(0, |e| e.iter().filter(|e| e["status"] == "pending").count());
+        assert!(
+            active(Some("evaluate")) >= pending,
+            "experiment {id} ({status}) has {pending} pending evaluation(s) and no job for them: {all:#?}"
+        );
+    }
+}
+
+/// A client of the global event stream, collecting every event it hears.
+pub struct EventLog {
+    pub events: std::sync::Arc<std::sync::Mutex<Vec<Value>>>,
+    stream: std::net::TcpStream,
+}
+
+impl EventLog {
+    /// Connect to `GET /api/v1/events` of the coordinator at `http` and collect in the
+    /// background.
+    pub fn connect(http: &str) -> EventLog {
+        use std::io::Write;
+        let mut stream = std::net::TcpStream::connect(http).unwrap();
+        write!(
+            stream,
+            "GET /api/v1/events HTTP/1.1\r\nHost: {http}\r\nAccept: text/event-stream\r\n\r\n"
+        )
+        .unwrap();
+        let events = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let reader = BufReader::new(stream.try_clone().unwrap());
+        let kept = events.clone();
+        std::thread::spawn(move || {
+            for line in reader.lines().map_while(Result::ok) {
+                if let Some(data) = line.strip_prefix("data: ")
+                    && let Ok(event) = serde_json::from_str::<Value>(data)
+                {
+                    kept.lock().unwrap().push(event);
+                }
+            }
+        });
+        EventLog { events, stream }
+    }
+
+    /// The events heard so far.
+    pub fn snapshot(&self) -> Vec<Value> {
+        self.events.lock().unwrap().clone()
+    }
+}
+
+impl Drop for EventLog {
+    fn drop(&mut self) {
+        let _ = self.stream.shutdown(std::net::Shutdown::Both);
+    }
+}
+
+/// A worker process given several coordinators' gRPC addresses.
+pub fn worker_of(grpc: &[&str], id: &str) -> Process {
+    let addresses: Vec<String> = grpc.iter().map(|g| format!("http://{g}")).collect();
+    let mut command = Command::new(ABS);
+    command
+        .args(["worker", "--coordinator", &addresses.join(","), "--id", id])
+        .env("ABS_LOG", "info");
+    Process::spawn(&mut command)
+}

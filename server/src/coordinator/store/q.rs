@@ -954,8 +954,8 @@ pub async fn workers(tx: &mut Tx, since: i64) -> Result<Vec<WorkerRow>> {
     let rows = sqlx::query(
         "SELECT w.id, w.host, w.version, w.slots, w.capabilities, w.last_seen, \
          (SELECT COUNT(*) FROM attempts a WHERE a.worker_id = w.id AND a.outcome = 'succeeded'), \
-         (SELECT SUM(a.ended_at - a.started_at) FROM attempts a WHERE a.worker_id = w.id \
-          AND a.outcome = 'succeeded') \
+         (SELECT CAST(SUM(a.ended_at - a.started_at) AS BIGINT) FROM attempts a \
+          WHERE a.worker_id = w.id AND a.outcome = 'succeeded') \
          FROM workers w WHERE w.last_seen >= $1 ORDER BY w.id",
     )
     .bind(since)
