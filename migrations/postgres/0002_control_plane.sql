@@ -5,6 +5,11 @@ ALTER TABLE jobs ADD COLUMN failures BIGINT NOT NULL DEFAULT 0;
 ALTER TABLE jobs ADD COLUMN preferred_worker TEXT;
 ALTER TABLE jobs ADD COLUMN preferred_until BIGINT;
 CREATE INDEX jobs_worker ON jobs(worker_id, state);
+-- A transition reads an experiment's active jobs and one iteration's candidates, never all.
+CREATE INDEX jobs_experiment_state ON jobs(experiment_id, state);
+CREATE INDEX jobs_experiment_iteration ON jobs(experiment_id, iteration);
+CREATE INDEX evaluations_experiment ON evaluations(experiment_id);
+CREATE INDEX evaluations_comparison ON evaluations(comparison_id);
 
 ALTER TABLE attempts ADD COLUMN number BIGINT NOT NULL DEFAULT 0;
 
@@ -22,6 +27,11 @@ CREATE TABLE learner_states (
     created_at BIGINT NOT NULL
 );
 CREATE INDEX learner_states_experiment ON learner_states(experiment_id);
+-- Policies and learner states are float arrays that barely compress: store them as they are
+-- rather than have every write try.
+ALTER TABLE learner_states ALTER COLUMN data SET STORAGE EXTERNAL;
+ALTER TABLE iterations ALTER COLUMN policy SET STORAGE EXTERNAL;
+ALTER TABLE jobs ALTER COLUMN result SET STORAGE EXTERNAL;
 
 -- The last time any coordinator reached the database (Unix ms, the database's clock). A gap
 -- means nobody could have heard a heartbeat, so leases are pushed back by it.

@@ -5,6 +5,11 @@ ALTER TABLE jobs ADD COLUMN failures BIGINT NOT NULL DEFAULT 0;
 ALTER TABLE jobs ADD COLUMN preferred_worker TEXT;
 ALTER TABLE jobs ADD COLUMN preferred_until BIGINT;
 CREATE INDEX jobs_worker ON jobs(worker_id, state);
+-- A transition reads an experiment's active jobs and one iteration's candidates, never all.
+CREATE INDEX jobs_experiment_state ON jobs(experiment_id, state);
+CREATE INDEX jobs_experiment_iteration ON jobs(experiment_id, iteration);
+CREATE INDEX evaluations_experiment ON evaluations(experiment_id);
+CREATE INDEX evaluations_comparison ON evaluations(comparison_id);
 
 ALTER TABLE attempts ADD COLUMN number BIGINT NOT NULL DEFAULT 0;
 

@@ -278,6 +278,26 @@ enum BenchCommand {
         #[arg(long, default_value_t = 5)]
         repeats: usize,
     },
+    /// The control plane under load: coordinators (`abs serve` processes) driven by simulated
+    /// workers over real gRPC that complete every job at once with realistic payloads;
+    /// completions per second and CPU per job, on SQLite and on Postgres with one and two
+    /// replicas, with small and default-size learner states.
+    ControlPlane {
+        /// Simulated workers, comma-separated (one measurement each).
+        #[arg(long, value_delimiter = ',', default_value = "16,64")]
+        workers: Vec<usize>,
+        /// Seconds measured per configuration, after 2 s of warm-up.
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        /// A Postgres server on which scratch databases are made (its URL names any existing
+        /// database); without it, SQLite only.
+        #[arg(long, env = "ABS_BENCH_POSTGRES")]
+        postgres: Option<String>,
+        /// Learner-state sizes: small (the climb learner, 1,000 transitions) and default (the
+        /// combined learner with its full default replay memory, ≈ 8 MB).
+        #[arg(long, value_delimiter = ',', default_value = "small,default")]
+        states: Vec<String>,
+    },
     /// DQN updates per second (batch 32) on one thread, one line per network.
     Learner {
         /// Updates per measurement.
@@ -463,6 +483,16 @@ fn main() -> ExitCode {
         }
         Command::Bench(BenchCommand::Dashboard { experiments, repeats }) => {
             runtime(move || bench::bench_dashboard(experiments, repeats))
+        }
+        Command::Bench(BenchCommand::ControlPlane { workers, seconds, postgres, states }) => {
+            runtime(move || {
+                bench::bench_control_plane(bench::ControlPlaneBench {
+                    workers,
+                    seconds,
+                    postgres,
+                    states,
+                })
+            })
         }
         Command::Bench(BenchCommand::Sim { steps, repeats }) => commands::bench_sim(steps, repeats),
         Command::Bench(BenchCommand::Learner { updates, repeats }) => {

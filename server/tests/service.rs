@@ -903,7 +903,14 @@ fn a_cancel_reaches_the_running_job_through_its_heartbeat() {
     let coordinator = Coordinator::start(&database, &settings);
     let climb = upload_bundled(&coordinator, "climb");
     let worker = coordinator.worker("busy");
-    let experiment = slow_experiment(&coordinator, &climb, 4);
+    // Iterations long enough to be cancelled mid-way.
+    let launched = post_json(
+        &coordinator.url("/api/v1/experiments"),
+        &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "seed": 2,
+                "config": {"irl_iterations": 4, "dqn_episodes": 5000, "monte_carlo_episodes": 2, "hidden": [64, 64]},
+                "evaluation": {"cases": 1}}),
+    );
+    let experiment = launched.json()["id"].as_str().unwrap().to_owned();
     let job = held_training_job(&coordinator, &experiment, "busy");
     // The worker computes: its CPU time grows.
     let busy = cpu_seconds(worker.pid());

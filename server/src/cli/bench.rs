@@ -269,3 +269,393 @@ pub async fn bench_dashboard(experiments: usize, repeats: usize) -> Result<()> {
     )?;
     Ok(())
 }
+
+/// What `abs bench control-plane` measures.
+#[derive(Debug, Clone)]
+pub struct ControlPlaneBench {
+    /// Simulated workers per measurement.
+    pub workers: Vec<usize>,
+    /// Seconds measured per configuration (after a warm-up).
+    pub seconds: f64,
+    /// The Postgres server to make scratch databases on (`None`: SQLite only).
+    pub postgres: Option<String>,
+    /// Learner-state sizes: `small`, `default`.
+    pub states: Vec<String>,
+}
+
+/// The payload a simulated worker reports: a real policy and learner state of the sizes asked
+/// for, a μ of the right dimension.
+struct Payload {
+    policy: Vec<u8>,
+    state: Vec<u8>,
+    dimension: usize,
+}
+
+impl Payload {
+    /// A learner of `task` with its replay memory filled with `transitions` transitions.
+    fn new(task: abs_core::Task, capacity: usize, transitions: usize) -> Payload {
+        use abs_core::experiment::ExperimentConfig;
+        use abs_core::learner::{Experience, RewardFeatures};
+        let mut config = ExperimentConfig::default().resolve(task);
+        config.dqn.replay_capacity = capacity;
+        let mut dqn = abs_core::experiment::fresh_learner(task, &config, 1, 1);
+        let width = task.state_width();
+        let mut rng = abs_core::random::Rng::new(7);
+        let mut state = vec![0.0f32; width];
+        let mut next = vec![0.0f32; width];
+        for _ in 0..transitions {
+            for value in state.iter_mut().chain(next.iter_mut()) {
+                *value = rng.uniform() as f32;
+            }
+            dqn.observe_only(&Experience {
+                state: &state,
+                action: rng.below(task.action_count()),
+                reward: rng.uniform() as f32,
+                features: RewardFeatures::UNKNOWN,
+                next_state: &next,
+                terminal: false,
+            });
+        }
+        let policy = abs_core::policy::Policy {
+            task,
+            network: dqn.network().clone(),
+            normalisation: abs_core::environment::Normalisation::for_task(task, &config.world),
+            provenance: serde_json::json!({"benchmark": true}),
+        };
+        let map = abs_core::features::FeatureMap::new(config.features, config.world.camera.height);
+        Payload {
+            policy: policy.to_safetensors().unwrap_or_default(),
+            state: dqn.to_bytes(),
+            dimension: map.dimension(),
+        }
+    }
+}
+
+/// CPU seconds a process has used (user + system), from /proc.
+fn cpu_seconds(pid: &str) -> f64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+    let rest = stat.rsplit_once(')').map_or("", |(_, rest)| rest);
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |index: usize| fields.get(index).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    (ticks(11) + ticks(12)) / 100.0
+}
+
+/// CPU seconds of every process named `postgres` (the database server's backends).
+fn database_cpu_seconds() -> f64 {
+    let Ok(entries) = std::fs::read_dir("/proc") else { return 0.0 };
+    entries
+        .filter_map(Result::ok)
+        .filter_map(|entry| entry.file_name().into_string().ok())
+        .filter(|pid| pid.chars().all(|c| c.is_ascii_digit()))
+        .filter(|pid| {
+            std::fs::read_to_string(format!("/proc/{pid}/comm"))
+                .is_ok_and(|c| c.trim() == "postgres")
+        })
+        .map(|pid| cpu_seconds(&pid))
+        .sum()
+}
+
+/// A coordinator process (`abs serve`) of this binary.
+struct Replica {
+    child: std::process::Child,
+    http: String,
+    grpc: String,
+}
+
+impl Replica {
+    fn start(database_url: &str) -> Result<Replica> {
+        use std::io::BufRead;
+        let mut child = std::process::Command::new(std::env::current_exe()?)
+            .args(["serve", "--database-url", database_url, "--http", "127.0.0.1:0"])
+            .args(["--grpc", "127.0.0.1:0", "--lease-seconds", "60"])
+            .env_remove("ABS_API_TOKEN")
+            .env_remove("ABS_WORKER_TOKEN")
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()?;
+        let stderr = child.stderr.take().context("the coordinator's stderr")?;
+        let (sender, receiver) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
+                let _ = sender.send(line);
+            }
+        });
+        loop {
+            let line = receiver
+                .recv_timeout(Duration::from_secs(60))
+                .context("the coordinator did not start")?;
+            if let Some(rest) = line.strip_prefix("abs: listening ") {
+                let mut http = String::new();
+                let mut grpc = String::new();
+                for part in rest.split_whitespace() {
+                    if let Some(value) = part.strip_prefix("http=") {
+                        value.clone_into(&mut http);
+                    }
+                    if let Some(value) = part.strip_prefix("grpc=") {
+                        value.clone_into(&mut grpc);
+                    }
+                }
+                return Ok(Replica { child, http, grpc });
+            }
+            if line.starts_with("error") {
+                bail!("the coordinator did not start: {line}");
+            }
+        }
+    }
+
+    fn pid(&self) -> String {
+        self.child.id().to_string()
+    }
+
+    fn stop(mut self) {
+        let _ = std::process::Command::new("kill").args(["-TERM", &self.pid()]).status();
+        let deadline = std::time::Instant::now() + Duration::from_secs(10);
+        while std::time::Instant::now() < deadline {
+            if self.child.try_wait().ok().flatten().is_some() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// One HTTP request with a JSON body over a fresh connection; returns the status and body.
+async fn http_post(
+    address: &str,
+    path: &str,
+    content_type: &str,
+    body: &[u8],
+) -> Result<(u16, String)> {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut stream = tokio::net::TcpStream::connect(address).await?;
+    let head = format!(
+        "POST {path} HTTP/1.1\r\nHost: {address}\r\nContent-Type: {content_type}\r\n\
+         Content-Length: {}\r\nConnection: close\r\n\r\n",
+        body.len()
+    );
+    stream.write_all(head.as_bytes()).await?;
+    stream.write_all(body).await?;
+    let mut answer = Vec::new();
+    stream.read_to_end(&mut answer).await?;
+    let text = String::from_utf8_lossy(&answer).into_owned();
+    let status = text.split_whitespace().nth(1).and_then(|s| s.parse().ok()).unwrap_or(0);
+    let body = text.split_once("\r\n\r\n").map_or(String::new(), |(_, body)| body.to_owned());
+    Ok((status, body))
+}
+
+/// A simulated worker: claims, and completes each job at once with the payload.
+async fn simulated_worker(
+    grpc: String,
+    id: String,
+    payload: std::sync::Arc<Payload>,
+    completions: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    stop: CancellationToken,
+) -> Result<()> {
+    use abs_proto::v1;
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{grpc}"))?
+        .tcp_nodelay(true)
+        .connect()
+        .await?;
+    let mut client = v1::worker_client::WorkerClient::new(channel)
+        .max_decoding_message_size(256 << 20)
+        .max_encoding_message_size(256 << 20);
+    let info =
+        v1::WorkerInfo { worker_id: id, host: "bench".into(), version: "0".into(), slots: 1 };
+    let mut held: Vec<String> = Vec::new();
+    while !stop.is_cancelled() {
+        let request = v1::ClaimRequest {
+            worker: Some(info.clone()),
+            capabilities: None,
+            wait_ms: 1000,
+            held_learner_states: held.clone(),
+        };
+        let Some(job) = client.claim(request).await?.into_inner().job else { continue };
+        let result = match job.payload {
+            Some(v1::job::Payload::TrainIteration(message)) => {
+                v1::complete_request::Result::TrainIteration(v1::TrainIterationResult {
+                    mu: vec![0.0; payload.dimension],
+                    mu_std: vec![0.0; payload.dimension],
+                    rollouts: 1,
+                    returns: vec![0.0],
+                    losses: vec![0.0],
+                    epsilons: vec![message.epsilon],
+                    epsilon: message.epsilon,
+                    policy: payload.policy.clone(),
+                    learner_state: payload.state.clone(),
+                    seconds: 0.001,
+                })
+            }
+            _ => bail!("the benchmark queues training jobs only"),
+        };
+        let request = v1::CompleteRequest {
+            job_id: job.job_id.clone(),
+            attempt_id: job.attempt_id.clone(),
+            result: Some(result),
+        };
+        client.complete(request).await?;
+        held = vec![job.attempt_id];
+        completions.fetch_add(1, Ordering::Relaxed);
+    }
+    Ok(())
+}
+
+/// One configuration: coordinators on `database_url`, `workers` simulated workers spread over
+/// them, as many experiments as workers (each a long chain of warm-started iterations).
+async fn control_plane_run(
+    database_url: &str,
+    replicas: usize,
+    workers: usize,
+    payload: std::sync::Arc<Payload>,
+    seconds: f64,
+) -> Result<serde_json::Value> {
+    let coordinators =
+        (0..replicas).map(|_| Replica::start(database_url)).collect::<Result<Vec<_>>>()?;
+    let http = coordinators[0].http.clone();
+    let set = crate::bundled::all()?
+        .into_iter()
+        .find(|set| set.task == abs_core::Task::Climb)
+        .context("the bundled climb set")?;
+    let document = abs_core::demonstration::write(abs_core::demonstration::Format::Json, &set)?;
+    let (status, body) =
+        http_post(&http, "/api/v1/demonstrations", "application/json", &document).await?;
+    if status != 201 && status != 200 {
+        bail!("uploading the climb set: {status} {body}");
+    }
+    let uploaded: serde_json::Value = serde_json::from_str(&body)?;
+    let demonstrations = uploaded["id"].as_str().context("the set's id")?.to_owned();
+    for index in 0..workers {
+        let launch = serde_json::json!({
+            "name": format!("bench-{index}"), "method": "irl", "task": "climb",
+            "demonstrations": [demonstrations], "seed": index + 1,
+            "config": {"irl_iterations": 100000, "dqn_episodes": 1, "monte_carlo_episodes": 1},
+            "evaluation": {"cases": 1},
+        });
+        let address = &coordinators[index % replicas].http;
+        let (status, body) = http_post(
+            address,
+            "/api/v1/experiments",
+            "application/json",
+            launch.to_string().as_bytes(),
+        )
+        .await?;
+        if status != 201 {
+            bail!("launching: {status} {body}");
+        }
+    }
+    let completions = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let stop = CancellationToken::new();
+    let mut handles = Vec::new();
+    for index in 0..workers {
+        handles.push(tokio::spawn(simulated_worker(
+            coordinators[index % replicas].grpc.clone(),
+            format!("bench-{index}"),
+            payload.clone(),
+            completions.clone(),
+            stop.clone(),
+        )));
+    }
+    // Warm up, then measure.
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let pids: Vec<String> = coordinators.iter().map(Replica::pid).collect();
+    let coordinator_cpu = || pids.iter().map(|pid| cpu_seconds(pid)).sum::<f64>();
+    let (jobs0, cpu0, database0, own0) = (
+        completions.load(Ordering::Relaxed),
+        coordinator_cpu(),
+        database_cpu_seconds(),
+        cpu_seconds("self"),
+    );
+    let started = std::time::Instant::now();
+    tokio::time::sleep(Duration::from_secs_f64(seconds)).await;
+    let elapsed = started.elapsed().as_secs_f64();
+    let jobs = completions.load(Ordering::Relaxed) - jobs0;
+    let coordinator = coordinator_cpu() - cpu0;
+    let database = database_cpu_seconds() - database0;
+    let own = cpu_seconds("self") - own0;
+    stop.cancel();
+    for handle in handles {
+        if let Ok(Err(error)) = handle.await {
+            tracing::debug!(error = %format!("{error:#}"), "a simulated worker stopped");
+        }
+    }
+    for replica in coordinators {
+        replica.stop();
+    }
+    let per_job = |cpu: f64| if jobs > 0 { cpu * 1000.0 / jobs as f64 } else { 0.0 };
+    Ok(serde_json::json!({
+        "per_second": jobs as f64 / elapsed,
+        "jobs": jobs,
+        "seconds": elapsed,
+        "coordinator_cpu_ms_per_job": per_job(coordinator),
+        "database_cpu_ms_per_job": per_job(database),
+        "workers_cpu_ms_per_job": per_job(own),
+        "learner_state_bytes": payload.state.len(),
+        "policy_bytes": payload.policy.len(),
+    }))
+}
+
+/// `abs bench control-plane`: completions per second and CPU per job of coordinators driven by
+/// simulated workers over real gRPC, on SQLite and on Postgres with one and two replicas, with
+/// small and default-size learner states; one JSON line per configuration.
+pub async fn bench_control_plane(bench: ControlPlaneBench) -> Result<()> {
+    use std::io::Write;
+    let mut backends: Vec<(&str, usize)> = vec![("sqlite", 1)];
+    if bench.postgres.is_some() {
+        backends.push(("postgres", 1));
+        backends.push(("postgres", 2));
+    }
+    for state in &bench.states {
+        let payload = std::sync::Arc::new(match state.as_str() {
+            // The climb network with a replay memory of 1,000 transitions.
+            "small" => Payload::new(abs_core::Task::Climb, 1_000, 1_000),
+            // The combined task's learner at the default replay size, full.
+            "default" => Payload::new(abs_core::Task::Combined, 100_000, 100_000),
+            other => bail!("--states: {other:?} is not small or default"),
+        });
+        for (backend, replicas) in &backends {
+            for &workers in &bench.workers {
+                let tag = format!(
+                    "abs_bench_{}_{}",
+                    std::process::id(),
+                    crate::coordinator::store::now_ms()
+                );
+                let directory = std::env::temp_dir().join(&tag);
+                let url = match *backend {
+                    "sqlite" => {
+                        std::fs::create_dir_all(&directory)?;
+                        format!("sqlite://{}", directory.join("abs.db").display())
+                    }
+                    _ => {
+                        let server = bench.postgres.as_deref().context("--postgres")?;
+                        crate::coordinator::store::postgres::create_database(server, &tag).await?
+                    }
+                };
+                let result =
+                    control_plane_run(&url, *replicas, workers, payload.clone(), bench.seconds)
+                        .await;
+                match *backend {
+                    "sqlite" => {
+                        let _ = std::fs::remove_dir_all(&directory);
+                    }
+                    _ => {
+                        if let Some(server) = &bench.postgres {
+                            let _ =
+                                crate::coordinator::store::postgres::drop_database(server, &tag)
+                                    .await;
+                        }
+                    }
+                }
+                let mut line = result?;
+                line["name"] = serde_json::json!(format!(
+                    "control-plane/{backend}-{replicas}-replica{}/{state}-state/workers-{workers}",
+                    if *replicas == 1 { "" } else { "s" }
+                ));
+                let mut out = std::io::stdout().lock();
+                writeln!(out, "{line}")?;
+                out.flush()?;
+            }
+        }
+    }
+    Ok(())
+}

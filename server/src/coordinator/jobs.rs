@@ -123,10 +123,7 @@ impl Engine {
     async fn try_claim(&self, request: &ClaimRequest<'_>) -> Result<Option<Claimed>> {
         let worker = &request.worker.worker_id;
         // A plain read first: an idle worker's poll writes nothing.
-        let mut tx = self.store.read().await?;
-        let ready = q::any_claimable(&mut tx, worker, request.kinds).await?;
-        tx.commit().await?;
-        if !ready {
+        if !self.store.any_claimable(worker, request.kinds).await? {
             return Ok(None);
         }
         let mut skipped = Vec::new();
@@ -614,9 +611,7 @@ impl Engine {
         tx.commit().await?;
         let mut released = 0;
         for (job, _) in held {
-            let mut tx = self.store.read().await?;
-            let Some(row) = q::job(&mut tx, job).await? else { continue };
-            tx.commit().await?;
+            let Some(row) = self.store.job(job).await? else { continue };
             if let Some(attempt) = &row.current_attempt
                 && self.fail(&job.to_string(), attempt, "released", false, true).await.is_ok()
             {

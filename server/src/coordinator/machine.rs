@@ -51,21 +51,6 @@ fn record_of(row: &IterationRow) -> Result<IterationRecord> {
     })
 }
 
-fn is_active(job: &JobRow) -> bool {
-    job.state == "queued" || job.state == "leased"
-}
-
-/// The ids of an experiment's requested evaluations' jobs: they run beside the experiment and
-/// never hold it back.
-async fn requested_jobs(tx: &mut Tx, experiment: i64) -> Result<HashSet<i64>> {
-    Ok(q::evaluations_of(tx, Some(experiment), None)
-        .await?
-        .iter()
-        .filter(|e| e.purpose == "request")
-        .filter_map(|e| e.job_id)
-        .collect())
-}
-
 impl Engine {
     async fn load_sets(&self, ids: &[i64]) -> Result<Vec<DemonstrationSet>, Refusal> {
         let mut tx = self.store.read().await?;
@@ -264,12 +249,13 @@ impl Engine {
         if row.status != "pending" && row.status != "running" {
             return Ok(());
         }
-        let jobs = q::experiment_jobs(tx, id).await?;
-        let requested = requested_jobs(tx, id).await?;
-        if jobs.iter().any(|j| is_active(j) && !requested.contains(&j.id)) {
+        let evaluations = q::evaluations_of(tx, Some(id), None).await?;
+        // Requested evaluations run beside the experiment and never hold it back.
+        let requested: HashSet<i64> =
+            evaluations.iter().filter(|e| e.purpose == "request").filter_map(|e| e.job_id).collect();
+        if q::active_jobs(tx, id).await?.iter().any(|job| !requested.contains(job)) {
             return Ok(());
         }
-        let evaluations = q::evaluations_of(tx, Some(id), None).await?;
         let final_evaluation = evaluations.iter().find(|e| e.purpose == "final");
         // The final evaluation finished: the experiment is done.
         if let Some(evaluation) = final_evaluation
@@ -308,14 +294,8 @@ impl Engine {
         let mut preferred = None;
         // Candidates of the next iteration that finished but were not yet recorded.
         if let Some(index) = state.next_index() {
-            let done: Vec<&JobRow> = jobs
-                .iter()
-                .filter(|j| {
-                    j.kind == "train_iteration"
-                        && j.iteration == Some(index as i64)
-                        && j.state == "succeeded"
-                })
-                .collect();
+            let candidates = q::iteration_jobs(tx, id, index as i64).await?;
+            let done: Vec<&JobRow> = candidates.iter().filter(|j| j.state == "succeeded").collect();
             if done.len() >= state.candidates(index) {
                 preferred = self
                     .record_iteration(tx, pending, row, &mut state, &done, fresh.take())

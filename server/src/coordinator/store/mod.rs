@@ -682,6 +682,24 @@ pub struct EventRow {
 }
 
 impl Store {
+    /// A job, read in one statement outside any transaction (a first look before one).
+    pub async fn job(&self, id: i64) -> Result<Option<JobRow>> {
+        let sql = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1");
+        let row = sqlx::query(&sql).bind(id).fetch_optional(&self.pool).await?;
+        row.as_ref().map(JobRow::from_row).transpose()
+    }
+
+    /// Whether any job is ready for `worker`: one plain read, so an idle claimer's poll
+    /// writes nothing.
+    pub async fn any_claimable(&self, worker: &str, kinds: &[String]) -> Result<bool> {
+        let sql = q::claimable(self.backend, kinds.len(), 0);
+        let mut query = sqlx::query(&sql).bind(worker);
+        for kind in kinds {
+            query = query.bind(kind);
+        }
+        Ok(query.fetch_optional(&self.pool).await?.is_some())
+    }
+
     /// Store the learner state a training attempt produced, in a statement of its own before
     /// the completion's transaction, so the megabytes it weighs are written while no lock is
     /// held. Storing it twice (a retried completion) keeps the first.

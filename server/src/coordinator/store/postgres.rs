@@ -46,3 +46,32 @@ impl Listener {
         }
     }
 }
+
+/// Create an empty database `name` on the server of `url` (a benchmark's scratch database);
+/// returns its URL.
+pub async fn create_database(url: &str, name: &str) -> Result<String> {
+    use sqlx::Connection;
+    anyhow::ensure!(
+        name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_'),
+        "database name {name:?}: letters, digits and _ only"
+    );
+    let mut connection = sqlx::PgConnection::connect(url).await?;
+    sqlx::raw_sql(&format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)"))
+        .execute(&mut connection)
+        .await?;
+    sqlx::raw_sql(&format!("CREATE DATABASE {name}")).execute(&mut connection).await?;
+    connection.close().await?;
+    let base = url.rsplit_once('/').map_or(url, |(base, _)| base);
+    Ok(format!("{base}/{name}"))
+}
+
+/// Drop the database `name` on the server of `url`.
+pub async fn drop_database(url: &str, name: &str) -> Result<()> {
+    use sqlx::Connection;
+    let mut connection = sqlx::PgConnection::connect(url).await?;
+    sqlx::raw_sql(&format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)"))
+        .execute(&mut connection)
+        .await?;
+    connection.close().await?;
+    Ok(())
+}

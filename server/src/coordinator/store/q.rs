@@ -457,6 +457,30 @@ pub async fn lock_job(tx: &mut Tx, id: i64) -> Result<Option<JobRow>> {
     row.as_ref().map(JobRow::from_row).transpose()
 }
 
+/// The ids of an experiment's queued and leased jobs.
+pub async fn active_jobs(tx: &mut Tx, experiment: i64) -> Result<Vec<i64>> {
+    let rows = sqlx::query(
+        "SELECT id FROM jobs WHERE experiment_id = $1 AND state IN ('queued', 'leased')",
+    )
+    .bind(experiment)
+    .fetch_all(tx.connection())
+    .await?;
+    Ok(rows.iter().map(|row| row.get::<i64, _>(0)).collect())
+}
+
+/// The training jobs of one iteration of an experiment (its candidates, and their retries).
+pub async fn iteration_jobs(tx: &mut Tx, experiment: i64, iteration: i64) -> Result<Vec<JobRow>> {
+    let rows = sqlx::query(&format!(
+        "SELECT {JOB_COLUMNS} FROM jobs WHERE experiment_id = $1 AND iteration = $2 \
+         AND kind = 'train_iteration' ORDER BY id"
+    ))
+    .bind(experiment)
+    .bind(iteration)
+    .fetch_all(tx.connection())
+    .await?;
+    rows.iter().map(JobRow::from_row).collect()
+}
+
 /// An experiment's jobs.
 pub async fn experiment_jobs(tx: &mut Tx, experiment: i64) -> Result<Vec<JobRow>> {
     let rows = sqlx::query(&format!(
@@ -468,7 +492,7 @@ pub async fn experiment_jobs(tx: &mut Tx, experiment: i64) -> Result<Vec<JobRow>
     rows.iter().map(JobRow::from_row).collect()
 }
 
-fn claimable(backend: Backend, kinds: usize, excluded: usize) -> String {
+pub(super) fn claimable(backend: Backend, kinds: usize, excluded: usize) -> String {
     let now = now_sql(backend);
     let mut sql = format!(
         "SELECT {JOB_COLUMNS} FROM jobs WHERE state = 'queued' AND available_at <= {now} \
@@ -488,17 +512,6 @@ fn claimable(backend: Backend, kinds: usize, excluded: usize) -> String {
         " ORDER BY CASE WHEN preferred_worker = $1 THEN 0 ELSE 1 END, available_at, id LIMIT 1",
     );
     sql
-}
-
-/// Whether any job is ready for `worker` (a plain read: idle claimers poll with it, so an
-/// empty queue costs no write).
-pub async fn any_claimable(tx: &mut Tx, worker: &str, kinds: &[String]) -> Result<bool> {
-    let sql = claimable(tx.backend(), kinds.len(), 0);
-    let mut query = sqlx::query(&sql).bind(worker);
-    for kind in kinds {
-        query = query.bind(kind);
-    }
-    Ok(query.fetch_optional(tx.connection()).await?.is_some())
 }
 
 /// The next job ready for `worker`, locked; jobs other claimers hold are skipped (Postgres's
@@ -874,18 +887,22 @@ pub async fn evaluation(tx: &mut Tx, id: i64) -> Result<Option<EvaluationRow>> {
     row.as_ref().map(EvaluationRow::from_row).transpose()
 }
 
-/// The evaluations of an experiment or a comparison.
+/// The evaluations of an experiment, or (without one) of a comparison.
 pub async fn evaluations_of(
     tx: &mut Tx,
     experiment: Option<i64>,
     comparison: Option<i64>,
 ) -> Result<Vec<EvaluationRow>> {
+    // One indexed column per query (an OR of two would scan the table).
+    let (column, id) = match (experiment, comparison) {
+        (Some(experiment), _) => ("experiment_id", experiment),
+        (None, Some(comparison)) => ("comparison_id", comparison),
+        (None, None) => return Ok(Vec::new()),
+    };
     let rows = sqlx::query(&format!(
-        "SELECT {EVALUATION_COLUMNS} FROM evaluations WHERE (experiment_id = $1 OR \
-         comparison_id = $2) ORDER BY id"
+        "SELECT {EVALUATION_COLUMNS} FROM evaluations WHERE {column} = $1 ORDER BY id"
     ))
-    .bind(experiment.unwrap_or(-1))
-    .bind(comparison.unwrap_or(-1))
+    .bind(id)
     .fetch_all(tx.connection())
     .await?;
     rows.iter().map(EvaluationRow::from_row).collect()
