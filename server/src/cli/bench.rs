@@ -292,29 +292,50 @@ struct Payload {
 }
 
 impl Payload {
-    /// A learner of `task` with its replay memory filled with `transitions` transitions.
+    /// A learner of `task` whose replay memory holds `transitions` real transitions (the
+    /// world flown with random actions, rewarded and featured as training would), at most
+    /// `capacity`.
     fn new(task: abs_core::Task, capacity: usize, transitions: usize) -> Payload {
         use abs_core::experiment::ExperimentConfig;
-        use abs_core::learner::{Experience, RewardFeatures};
+        use abs_core::learner::Experience;
         let mut config = ExperimentConfig::default().resolve(task);
         config.dqn.replay_capacity = capacity;
         let mut dqn = abs_core::experiment::fresh_learner(task, &config, 1, 1);
-        let width = task.state_width();
+        let map = abs_core::features::FeatureMap::new(config.features, config.world.camera.height);
+        let mut env =
+            abs_core::environment::LearningEnv::new(task, config.world, map, config.dqn.discount);
         let mut rng = abs_core::random::Rng::new(7);
-        let mut state = vec![0.0f32; width];
-        let mut next = vec![0.0f32; width];
-        for _ in 0..transitions {
-            for value in state.iter_mut().chain(next.iter_mut()) {
-                *value = rng.uniform() as f32;
+        let weights: Vec<f64> = (0..map.dimension()).map(|_| rng.uniform() - 0.5).collect();
+        env.set_weights(&weights);
+        let mut stored = 0;
+        let mut episode = 0;
+        while stored < transitions {
+            episode += 1;
+            if env
+                .reset(
+                    abs_core::evaluation::training_seed(episode),
+                    abs_core::sim::ScenarioChoice::Random,
+                )
+                .is_err()
+            {
+                continue;
             }
-            dqn.observe_only(&Experience {
-                state: &state,
-                action: rng.below(task.action_count()),
-                reward: rng.uniform() as f32,
-                features: RewardFeatures::UNKNOWN,
-                next_state: &next,
-                terminal: false,
-            });
+            loop {
+                let action = rng.below(task.action_count());
+                let transition = env.step(action);
+                dqn.observe_only(&Experience {
+                    state: env.previous_state(),
+                    action,
+                    reward: transition.reward as f32,
+                    features: transition.features,
+                    next_state: env.state(),
+                    terminal: transition.terminal,
+                });
+                stored += 1;
+                if transition.terminal || transition.truncated || stored >= transitions {
+                    break;
+                }
+            }
         }
         let policy = abs_core::policy::Policy {
             task,
@@ -322,12 +343,33 @@ impl Payload {
             normalisation: abs_core::environment::Normalisation::for_task(task, &config.world),
             provenance: serde_json::json!({"benchmark": true}),
         };
-        let map = abs_core::features::FeatureMap::new(config.features, config.world.camera.height);
         Payload {
             policy: policy.to_safetensors().unwrap_or_default(),
             state: dqn.to_bytes(),
             dimension: map.dimension(),
         }
+    }
+
+    /// What deflate makes of the learner state: the ratio of sizes and the milliseconds to
+    /// compress (fast level) and to decompress.
+    fn compression(&self) -> serde_json::Value {
+        use std::io::{Read, Write};
+        let started = std::time::Instant::now();
+        let mut encoder =
+            flate2::write::DeflateEncoder::new(Vec::new(), flate2::Compression::fast());
+        let _ = encoder.write_all(&self.state);
+        let compressed = encoder.finish().unwrap_or_default();
+        let compress_ms = started.elapsed().as_secs_f64() * 1000.0;
+        let started = std::time::Instant::now();
+        let mut restored = Vec::with_capacity(self.state.len());
+        let _ = flate2::read::DeflateDecoder::new(compressed.as_slice()).read_to_end(&mut restored);
+        let decompress_ms = started.elapsed().as_secs_f64() * 1000.0;
+        serde_json::json!({
+            "bytes": self.state.len(), "compressed_bytes": compressed.len(),
+            "ratio": compressed.len() as f64 / self.state.len().max(1) as f64,
+            "compress_ms": compress_ms, "decompress_ms": decompress_ms,
+            "round_trip": restored == self.state,
+        })
     }
 }
 
@@ -613,6 +655,12 @@ pub async fn bench_control_plane(bench: ControlPlaneBench) -> Result<()> {
             "default" => Payload::new(abs_core::Task::Combined, 100_000, 100_000),
             other => bail!("--states: {other:?} is not small or default"),
         });
+        {
+            let mut line = payload.compression();
+            line["name"] = serde_json::json!(format!("control-plane/{state}-state/deflate"));
+            let mut out = std::io::stdout().lock();
+            writeln!(out, "{line}")?;
+        }
         for (backend, replicas) in &backends {
             for &workers in &bench.workers {
                 let tag = format!(

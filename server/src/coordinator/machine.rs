@@ -251,8 +251,11 @@ impl Engine {
         }
         let evaluations = q::evaluations_of(tx, Some(id), None).await?;
         // Requested evaluations run beside the experiment and never hold it back.
-        let requested: HashSet<i64> =
-            evaluations.iter().filter(|e| e.purpose == "request").filter_map(|e| e.job_id).collect();
+        let requested: HashSet<i64> = evaluations
+            .iter()
+            .filter(|e| e.purpose == "request")
+            .filter_map(|e| e.job_id)
+            .collect();
         if q::active_jobs(tx, id).await?.iter().any(|job| !requested.contains(job)) {
             return Ok(());
         }
