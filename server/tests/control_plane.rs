@@ -583,3 +583,29 @@ fn one_experiment_that_cannot_be_recovered_is_failed_and_the_rest_start() {
     assert_eq!(finished["status"], "succeeded");
     assert_no_stuck_states(&coordinator);
 }
+
+fn metric(coordinator: &Coordinator, name: &str) -> u64 {
+    let text = String::from_utf8(get(&coordinator.url("/metrics")).body).unwrap();
+    text.lines()
+        .find_map(|line| line.strip_prefix(name).and_then(|rest| rest.trim().parse().ok()))
+        .unwrap_or_else(|| panic!("no {name} in\n{text}"))
+}
+
+/// The worker that trained an iteration holds its learner state: the next iteration is
+/// offered to it and sent without the state.
+#[test]
+fn the_worker_holding_the_learner_state_gets_the_next_iteration_without_it() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let coordinator = Coordinator::start(&database, &Settings::default());
+    let climb = upload_bundled(&coordinator, "climb");
+    let _worker = coordinator.worker("keeper");
+    let id = launch(&coordinator, &climb, 4, steady(3));
+    let finished = wait_finished(&coordinator, &id, Duration::from_secs(180));
+    assert_eq!(finished["status"], "succeeded");
+    let iterations = finished["iterations"].as_array().unwrap().len() as u64;
+    // Every iteration after π⁽⁰⁾ warm-starts from the one before, which this worker trained.
+    assert_eq!(metric(&coordinator, "abs_learner_states_reused_total"), iterations - 1);
+    assert_eq!(metric(&coordinator, "abs_learner_states_sent_total"), 0);
+    assert_no_stuck_states(&coordinator);
+}

@@ -310,7 +310,7 @@ impl Engine {
                 for candidate in 0..state.candidates(index) {
                     let Some(job) = state.job(candidate) else { break };
                     // The worker holding the learner state is offered the first candidate.
-                    let offer = (candidate == 0 && job.config.warm_start && index > 1)
+                    let offer = (candidate == 0 && job.config.warm_start && index > 0)
                         .then_some(preferred.as_deref())
                         .flatten();
                     let spec = JobSpec::TrainIteration { job: Box::new(job) };
@@ -496,6 +496,8 @@ impl Engine {
             evaluation
         };
         let deadline = tokio::time::Instant::now() + wait;
+        let closed = self.closed();
+        tokio::pin!(closed);
         loop {
             let row = self.evaluation(evaluation).await?;
             if row.as_ref().is_some_and(|r| r.status != "pending") {
@@ -505,11 +507,12 @@ impl Engine {
             if now >= deadline {
                 return Ok((evaluation, None));
             }
-            let _ = tokio::time::timeout(
-                (deadline - now).min(Duration::from_millis(500)),
-                events.recv(),
-            )
-            .await;
+            // Woken by any event (this evaluation's, most likely), or looking again soon; a
+            // coordinator shutting down answers at once (the evaluation goes on).
+            tokio::select! {
+                _ = tokio::time::timeout((deadline - now).min(Duration::from_millis(500)), events.recv()) => {}
+                () = &mut closed => return Ok((evaluation, None)),
+            }
         }
     }
 
