@@ -237,6 +237,7 @@ fn comparison_end_to_end(database: &Database) {
     {
         assert!(openapi["paths"].get(path).is_some(), "OpenAPI documents {path}");
     }
+    assert_no_stuck_states(&coordinator);
 }
 
 #[test]
@@ -315,6 +316,7 @@ fn a_worker_killed_mid_job_loses_only_that_attempt() {
     assert_eq!(attempts[0]["worker"], "doomed");
     assert_eq!(attempts[0]["outcome"], "expired");
     assert_eq!(attempts.last().unwrap()["outcome"], "succeeded");
+    assert_no_stuck_states(&coordinator);
 }
 
 #[test]
@@ -368,6 +370,7 @@ fn a_paused_worker_that_wakes_late_cannot_overwrite_the_result() {
     let sleeper_attempt = attempts.iter().find(|a| a["worker"] == "sleeper").unwrap();
     assert_eq!(sleeper_attempt["outcome"], "expired");
     assert!(sleeper.log_text().contains("no longer current"), "{}", sleeper.log_text());
+    assert_no_stuck_states(&coordinator);
 }
 
 #[test]
@@ -398,6 +401,7 @@ fn a_healthy_job_longer_than_several_leases_is_never_taken_away() {
     for job in jobs(&coordinator, id) {
         assert_eq!(job["attempts"].as_array().unwrap().len(), 1, "job re-leased: {job:#}");
     }
+    assert_no_stuck_states(&coordinator);
 }
 
 #[test]
@@ -447,6 +451,7 @@ fn restart(database: &Database) {
     }
     let listed = get(&coordinator.url("/api/v1/demonstrations")).json();
     assert_eq!(listed["items"].as_array().unwrap().len(), 2, "no accepted upload is lost");
+    assert_no_stuck_states(&coordinator);
 }
 
 #[test]
@@ -628,6 +633,7 @@ fn bad_input(database: &Database) {
     assert_eq!(cancelled.json()["status"], "cancelled");
     assert_eq!(delete(&format!("{uploads}/{climb}")).status, 204);
     assert!(delete(&format!("{uploads}/{climb}")).problem(404).contains(&climb));
+    assert_no_stuck_states(&coordinator);
 }
 
 #[test]
@@ -671,6 +677,7 @@ fn tokens_guard_mutations_and_the_worker_protocol() {
     let _worker = coordinator.worker_with("trusted", &[("ABS_WORKER_TOKEN", "worker-secret")]);
     let finished = wait_finished(&coordinator, &experiment, Duration::from_secs(120));
     assert_eq!(finished["status"], "succeeded");
+    assert_no_stuck_states(&coordinator);
 }
 
 #[test]
@@ -794,6 +801,7 @@ fn fencing(database: &Database) {
         assert_iterations_once(&finished);
         drop(worker);
     });
+    assert_no_stuck_states(&coordinator);
 }
 
 /// `abs up`: the bundled sets loaded once, local workers over gRPC, the dashboard URL printed,
