@@ -43,6 +43,20 @@ pub struct ClaimRequest<'a> {
     pub capabilities: &'a serde_json::Value,
 }
 
+/// Lock a job for a transition in the one order every transition takes: its experiment's row
+/// (`experiment`, read beforehand: a job's experiment never changes), then the job's row.
+async fn lock_job(
+    tx: &mut Tx,
+    job: i64,
+    experiment: Option<i64>,
+) -> Result<(Option<store::ExperimentRow>, Option<JobRow>)> {
+    let experiment = match experiment {
+        Some(experiment) => q::lock_experiment(tx, experiment).await?,
+        None => None,
+    };
+    Ok((experiment, q::lock_job(tx, job).await?))
+}
+
 fn evaluation_of(row: &JobRow) -> Option<i64> {
     match serde_json::from_str::<JobSpec>(&row.spec) {
         Ok(JobSpec::Evaluate { evaluation, .. }) => Some(evaluation),
@@ -318,12 +332,8 @@ impl Engine {
             None
         };
         let mut tx = self.store.write().await?;
-        let experiment = match seen.experiment_id {
-            Some(experiment) => q::lock_experiment(&mut tx, experiment).await?,
-            None => None,
-        };
-        let row =
-            q::lock_job(&mut tx, id).await?.ok_or_else(|| WorkerRefusal::NoJob(job.to_owned()))?;
+        let (experiment, row) = lock_job(&mut tx, id, seen.experiment_id).await?;
+        let row = row.ok_or_else(|| WorkerRefusal::NoJob(job.to_owned()))?;
         if row.current_attempt.as_deref() != Some(attempt) {
             drop(tx);
             self.forget_state(attempt).await;
@@ -506,17 +516,10 @@ impl Engine {
         released: bool,
     ) -> Result<(), WorkerRefusal> {
         let id = Self::parse_job_id(job)?;
-        let mut tx = self.store.read().await?;
-        let seen =
-            q::job(&mut tx, id).await?.ok_or_else(|| WorkerRefusal::NoJob(job.to_owned()))?;
-        tx.commit().await?;
+        let seen = self.store.job(id).await?.ok_or_else(|| WorkerRefusal::NoJob(job.to_owned()))?;
         let mut tx = self.store.write().await?;
-        let experiment = match seen.experiment_id {
-            Some(experiment) => q::lock_experiment(&mut tx, experiment).await?,
-            None => None,
-        };
-        let row =
-            q::lock_job(&mut tx, id).await?.ok_or_else(|| WorkerRefusal::NoJob(job.to_owned()))?;
+        let (experiment, row) = lock_job(&mut tx, id, seen.experiment_id).await?;
+        let row = row.ok_or_else(|| WorkerRefusal::NoJob(job.to_owned()))?;
         if row.current_attempt.as_deref() != Some(attempt) {
             return Err(self.stale(job, attempt));
         }
@@ -642,11 +645,8 @@ impl Engine {
         let mut count = 0;
         for (job, experiment) in expired {
             let mut tx = self.store.write().await?;
-            let locked = match experiment {
-                Some(experiment) => q::lock_experiment(&mut tx, experiment).await?,
-                None => None,
-            };
-            let Some(row) = q::lock_job(&mut tx, job).await? else { continue };
+            let (locked, row) = lock_job(&mut tx, job, experiment).await?;
+            let Some(row) = row else { continue };
             if !q::lease_expired(&mut tx, job).await? {
                 continue;
             }

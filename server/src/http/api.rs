@@ -668,63 +668,41 @@ pub(crate) async fn readyz(State(state): State<AppState>) -> Response {
 pub(crate) async fn metrics(State(state): State<AppState>) -> ApiResult<Response> {
     let counters = &state.engine.counters;
     let mut text = String::new();
-    let mut counter = |name: &str, help: &str, value: u64| {
+    let load = |counter: &std::sync::atomic::AtomicU64| counter.load(Ordering::Relaxed);
+    let counted = [
+        ("abs_http_requests_total", "HTTP requests served.", load(&state.requests)),
+        ("abs_jobs_claimed_total", "Jobs leased to workers.", load(&counters.claims)),
+        ("abs_jobs_completed_total", "Job results accepted.", load(&counters.completions)),
+        ("abs_jobs_failed_total", "Failures reported by workers.", load(&counters.failures)),
+        ("abs_leases_expired_total", "Leases that ran out.", load(&counters.expired)),
+        (
+            "abs_attempts_released_total",
+            "Attempts given back unfinished by workers shutting down.",
+            load(&counters.releases),
+        ),
+        (
+            "abs_learner_states_sent_total",
+            "Learner states sent to workers in full.",
+            load(&counters.states_sent),
+        ),
+        (
+            "abs_learner_states_reused_total",
+            "Warm starts from a learner state the worker already held.",
+            load(&counters.states_reused),
+        ),
+        ("abs_stale_attempts_total", "Calls refused for a stale attempt.", load(&counters.stale)),
+        (
+            "abs_completion_seconds_total",
+            "Seconds spent storing job results.",
+            load(&counters.completion_micros) / 1_000_000,
+        ),
+    ];
+    for (name, help, value) in counted {
         text.push_str(&format!("# HELP {name} {help}\n# TYPE {name} counter\n{name} {value}\n"));
-    };
-    counter(
-        "abs_http_requests_total",
-        "HTTP requests served.",
-        state.requests.load(Ordering::Relaxed),
-    );
-    counter(
-        "abs_jobs_claimed_total",
-        "Jobs leased to workers.",
-        counters.claims.load(Ordering::Relaxed),
-    );
-    counter(
-        "abs_jobs_completed_total",
-        "Job results accepted.",
-        counters.completions.load(Ordering::Relaxed),
-    );
-    counter(
-        "abs_jobs_failed_total",
-        "Failures reported by workers.",
-        counters.failures.load(Ordering::Relaxed),
-    );
-    counter(
-        "abs_leases_expired_total",
-        "Leases that ran out.",
-        counters.expired.load(Ordering::Relaxed),
-    );
-    counter(
-        "abs_attempts_released_total",
-        "Attempts given back unfinished by workers shutting down.",
-        counters.releases.load(Ordering::Relaxed),
-    );
-    counter(
-        "abs_learner_states_sent_total",
-        "Learner states sent to workers in full.",
-        counters.states_sent.load(Ordering::Relaxed),
-    );
-    counter(
-        "abs_learner_states_reused_total",
-        "Warm starts from a learner state the worker already held.",
-        counters.states_reused.load(Ordering::Relaxed),
-    );
-    counter(
-        "abs_stale_attempts_total",
-        "Calls refused for a stale attempt.",
-        counters.stale.load(Ordering::Relaxed),
-    );
-    counter(
-        "abs_completion_seconds_total",
-        "Seconds spent storing job results.",
-        counters.completion_micros.load(Ordering::Relaxed) / 1_000_000,
-    );
+    }
     let (counts, online) = state.engine.counts_view().await?;
     text.push_str("# HELP abs_experiments Experiments by status.\n# TYPE abs_experiments gauge\n");
-    for (table, key, value) in counts.iter().filter(|c| c.0 == "experiments") {
-        let _ = table;
+    for (_, key, value) in counts.iter().filter(|c| c.0 == "experiments") {
         text.push_str(&format!("abs_experiments{{status=\"{key}\"}} {value}\n"));
     }
     text.push_str("# HELP abs_jobs Jobs by state.\n# TYPE abs_jobs gauge\n");
