@@ -161,8 +161,8 @@ pub enum Error {
     /// The sub-task demonstrations do not cover the composite task.
     #[error(transparent)]
     Fusion(#[from] irl::FusionError),
-    /// A setting out of range.
-    #[error("invalid config: {0}")]
+    /// A setting out of range (the message names the field).
+    #[error("{0}")]
     Config(String),
 }
 
@@ -280,22 +280,7 @@ fn network_sizes(task: Task, hidden: &[usize]) -> Vec<usize> {
 }
 
 fn validate(config: &ResolvedConfig) -> Result<(), Error> {
-    if config.hidden.is_empty() || config.hidden.contains(&0) {
-        return Err(Error::Config(format!(
-            "hidden layers must be positive, got {:?}",
-            config.hidden
-        )));
-    }
-    if config.dqn.batch_size == 0 || config.dqn.replay_capacity < config.dqn.batch_size {
-        return Err(Error::Config("the replay memory must hold at least one batch".into()));
-    }
-    if !(0.0..1.0).contains(&config.dqn.discount) {
-        return Err(Error::Config(format!(
-            "discount must be in [0, 1), got {}",
-            config.dqn.discount
-        )));
-    }
-    Ok(())
+    crate::bounds::check(config).map_err(|error| Error::Config(error.to_string()))
 }
 
 /// Check an experiment before it starts — settings in range, demonstrations that fit the

@@ -1,6 +1,7 @@
 //! The ABS domain, pure and synchronous: the UAV–UGV world, the four tasks, the synthetic
 //! demonstrator, demonstration formats and evaluation metrics. No I/O beyond byte buffers.
 
+pub mod bounds;
 pub mod cancel;
 pub mod demonstration;
 pub mod demonstrator;

@@ -167,7 +167,7 @@ fn experiments_refuse_demonstrations_that_do_not_fit() {
     let bad = ExperimentConfig { hidden: Some(vec![0]), ..ExperimentConfig::default() };
     let error =
         experiment::run(Method::Irl, Task::Climb, &[&climb], &bad, 1, &mut |_| {}).unwrap_err();
-    assert_eq!(error.to_string(), "invalid config: hidden layers must be positive, got [0]");
+    assert_eq!(error.to_string(), "config.hidden[0]: must be 1 to 2048, got 0");
 }
 
 #[test]
@@ -414,7 +414,7 @@ fn a_cancelled_iteration_stops_at_its_next_episode() {
     use abs_core::experiment::{Apprenticeship, run_iteration};
     let config = ExperimentConfig {
         irl_iterations: Some(2),
-        dqn_episodes: Some(1_000_000),
+        dqn_episodes: Some(100_000),
         monte_carlo_episodes: Some(2),
         hidden: Some(vec![16, 16]),
         ..ExperimentConfig::default()

@@ -983,3 +983,60 @@ fn the_coordinator_stops_on_sigterm_with_event_streams_open() {
     assert!(exit.success(), "{exit:?}\n{}", coordinator.process.log_text());
     reader.join().unwrap();
 }
+
+/// Every setting a client controls has a bound: each bomb is refused at launch with a 422 that
+/// names its field, nothing is stored, and the coordinator keeps answering.
+#[test]
+fn config_bombs_are_refused_by_name_and_the_coordinator_keeps_answering() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let coordinator = Coordinator::start(&database, &Settings::default());
+    let climb = upload_bundled(&coordinator, "climb");
+    let combined = upload_bundled(&coordinator, "combined");
+    let bombs = [
+        (
+            json!({"features": {"distance_bins": 100000, "distance_range": 0.4, "radius_bins": 9, "radius_range": 0.3}}),
+            "features.distance_bins",
+        ),
+        (json!({"hidden": [300, 1000000]}), "hidden[1]"),
+        (json!({"hidden": vec![8; 64]}), "hidden"),
+        (json!({"monte_carlo_episodes": 1_000_000_000u64}), "monte_carlo_episodes"),
+        (json!({"candidates": 100000}), "candidates"),
+        (json!({"irl_iterations": 1_000_000_000u64}), "irl_iterations"),
+        (json!({"dqn_episodes": 1_000_000_000u64}), "dqn_episodes"),
+        (json!({"bc_epochs": 1_000_000_000u64}), "bc_epochs"),
+    ];
+    for (config, field) in &bombs {
+        let answer = post_json(
+            &coordinator.url("/api/v1/experiments"),
+            &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "config": config}),
+        );
+        let detail = answer.problem(422);
+        assert!(detail.contains(&format!("config.{field}")), "{field}: {detail}");
+        assert_eq!(get(&coordinator.url("/healthz")).status, 200);
+    }
+    // The DQN's own settings, resolved in full, and the world's.
+    let mut dqn = serde_json::to_value(abs_core::learner::DqnConfig::default()).unwrap();
+    dqn["replay_capacity"] = json!(u64::MAX);
+    let mut world = serde_json::to_value(abs_core::sim::WorldConfig::default()).unwrap();
+    world["timing"]["substeps"] = json!(1_000_000_000u64);
+    for (config, field) in [
+        (json!({"dqn": dqn}), "dqn.replay_capacity"),
+        (json!({"world": world}), "world.timing.substeps"),
+    ] {
+        let answer = post_json(
+            &coordinator.url("/api/v1/experiments"),
+            &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "config": config}),
+        );
+        assert!(answer.problem(422).contains(&format!("config.{field}")), "{field}");
+    }
+    // A comparison checks its runs the same way.
+    let answer = post_json(
+        &coordinator.url("/api/v1/comparisons"),
+        &json!({"demonstrations": {"combined": [combined], "climb": [climb]},
+                "config": {"features": {"distance_bins": 100000, "distance_range": 0.4, "radius_bins": 9, "radius_range": 0.3}}}),
+    );
+    assert!(answer.problem(422).contains("config.features.distance_bins"));
+    assert!(all_experiments(&coordinator).is_empty(), "nothing was stored");
+    assert_eq!(get(&coordinator.url("/readyz")).status, 200);
+}

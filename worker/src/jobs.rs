@@ -40,6 +40,8 @@ pub fn train(
 ) -> Result<v1::TrainIterationResult> {
     let started = Instant::now();
     let job = convert::iteration_job(message).map_err(|e| anyhow!("train_iteration: {e}"))?;
+    // Checked again here, before anything is allocated: a job is only as sound as its sender.
+    abs_core::bounds::check(&job.config)?;
     let warm = match warm {
         Some(bytes) if !bytes.is_empty() => Some(Dqn::from_bytes(job.config.dqn.clone(), bytes)?),
         _ => None,
@@ -70,6 +72,7 @@ pub fn evaluate(message: &v1::Evaluate, cancel: &Cancel) -> Result<v1::EvaluateR
     let task = convert::task_named(&message.task).map_err(|e| anyhow!("evaluate: {e}"))?;
     let world: WorldConfig =
         serde_json::from_str(&message.world_json).context("evaluate: world_json")?;
+    abs_core::bounds::check_world(&world)?;
     let mut actor = if message.policy.is_empty() {
         None
     } else {
@@ -100,6 +103,7 @@ pub fn clone(message: &v1::CloneBehaviour, cancel: &Cancel) -> Result<v1::CloneB
     let task = convert::task_named(&message.task).map_err(|e| anyhow!("clone_behaviour: {e}"))?;
     let config: ResolvedConfig =
         serde_json::from_str(&message.config_json).context("clone_behaviour: config_json")?;
+    abs_core::bounds::check(&config)?;
     let sets: Vec<DemonstrationSet> = message
         .demonstrations
         .iter()
@@ -114,4 +118,30 @@ pub fn clone(message: &v1::CloneBehaviour, cancel: &Cancel) -> Result<v1::CloneB
         accuracy,
         seconds: started.elapsed().as_secs_f64(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A worker checks a job's settings before it allocates anything, whoever sent the job.
+    #[test]
+    fn a_job_with_settings_out_of_range_is_refused_before_anything_is_allocated() {
+        use abs_core::Task;
+        use abs_core::experiment::{ExperimentConfig, IterationJob};
+        let mut config = ExperimentConfig::default().resolve(Task::Climb);
+        config.dqn.replay_capacity = usize::MAX / 2;
+        let job = IterationJob {
+            task: Task::Climb,
+            config,
+            seed: 1,
+            index: 0,
+            candidate: 0,
+            weights: Vec::new(),
+            epsilon: 1.0,
+        };
+        let message = convert::train_iteration(&job, Vec::new(), String::new());
+        let error = train(&message, None, &Cancel::never()).unwrap_err();
+        assert!(error.to_string().contains("config.dqn.replay_capacity"), "{error:#}");
+    }
 }
