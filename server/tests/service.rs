@@ -237,6 +237,14 @@ fn comparison_end_to_end(database: &Database) {
     {
         assert!(openapi["paths"].get(path).is_some(), "OpenAPI documents {path}");
     }
+    // Every page names its icon, and a browser asking for /favicon.ico gets it too.
+    let page = String::from_utf8(get(&coordinator.url("/")).body).unwrap();
+    assert!(page.contains("rel=\"icon\" href=\"/assets/icon.svg\""), "{page}");
+    for path in ["/favicon.ico", "/assets/icon.svg"] {
+        let icon = get(&coordinator.url(path));
+        assert_eq!((icon.status, icon.content_type.as_str()), (200, "image/svg+xml"), "{path}");
+        assert!(String::from_utf8_lossy(&icon.body).starts_with("<svg"));
+    }
     assert_no_stuck_states(&coordinator);
 }
 

@@ -67,6 +67,7 @@ pub fn router(state: AppState) -> Router {
     Router::new()
         .route("/", get(pages::overview))
         .route("/assets/{name}", get(pages::asset))
+        .route("/favicon.ico", get(pages::favicon))
         .route("/launch", get(pages::launch))
         .route("/comparisons/{id}", get(pages::comparison))
         .route("/comparisons/{id}/charts/{name}", get(pages::comparison_chart))

@@ -30,7 +30,12 @@ const ASSETS: &[(&str, &str, &str)] = &[
     ("teleop.js", "text/javascript; charset=utf-8", include_str!("../../../web/teleop.js")),
     ("camera.js", "text/javascript; charset=utf-8", include_str!("../../../web/camera.js")),
     ("style.css", "text/css; charset=utf-8", include_str!("../../../web/style.css")),
+    ("icon.svg", "image/svg+xml", include_str!("../../../web/icon.svg")),
 ];
+
+/// What every page's head links: the style sheet and the icon (compiled in, like the rest).
+const LINKS: &str = "<link rel=\"stylesheet\" href=\"/assets/style.css\">\
+     <link rel=\"icon\" href=\"/assets/icon.svg\" type=\"image/svg+xml\">";
 
 /// Escape text for HTML.
 pub fn escape(text: &str) -> String {
@@ -46,6 +51,11 @@ pub async fn asset(Path(name): Path<String>) -> Response {
         }
         None => (StatusCode::NOT_FOUND, "no such asset").into_response(),
     }
+}
+
+/// `GET /favicon.ico`: the icon, for clients that ask for it there whatever the page says.
+pub async fn favicon() -> Response {
+    asset(Path("icon.svg".to_owned())).await
 }
 
 /// The overview's page: experiments older than `before`.
@@ -132,7 +142,7 @@ pub async fn overview(
     let page = format!(
         "<!doctype html><html lang=\"en\"><head><meta charset=\"utf-8\">\
          <meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">\
-         <title>ABS experiments</title><link rel=\"stylesheet\" href=\"/assets/style.css\">\
+         <title>ABS experiments</title>{LINKS}\
          <script type=\"module\" src=\"/assets/overview.js\"></script></head><body>{NAV}\
          <h1>ABS experiments <span id=\"live\">connecting…</span></h1>\
          <table id=\"experiments\"><thead><tr><th>id</th><th>name</th><th>method</th><th>task</th>\
@@ -161,7 +171,7 @@ fn shell(title: &str, script: &str, body: &str) -> Response {
     Html(format!(
         "<!doctype html><html lang=\"en\"><head><meta charset=\"utf-8\">\
          <meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">\
-         <title>{title}</title><link rel=\"stylesheet\" href=\"/assets/style.css\">\
+         <title>{title}</title>{LINKS}\
          {script}</head><body>{NAV}{body}</body></html>",
         title = escape(title),
     ))
