@@ -662,6 +662,21 @@ fn tokens_guard_mutations_and_the_worker_protocol() {
     post(&uploads, "application/json", &bytes).problem(401);
     post_with(&uploads, "application/json", &bytes, &[("authorization", "Bearer wrong")])
         .problem(401);
+    // Answered at once: a client announcing 60 MB and sending none of it hears the 401.
+    {
+        use std::io::{Read, Write};
+        let mut stream = std::net::TcpStream::connect(&coordinator.http).unwrap();
+        stream.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+        write!(
+            stream,
+            "POST /api/v1/demonstrations HTTP/1.1\r\nHost: {}\r\nContent-Type: application/json\r\nContent-Length: 60000000\r\n\r\n",
+            coordinator.http
+        )
+        .unwrap();
+        let mut answer = [0u8; 12];
+        stream.read_exact(&mut answer).expect("an answer before the body");
+        assert_eq!(&answer, b"HTTP/1.1 401");
+    }
     let created =
         post_with(&uploads, "application/json", &bytes, &[("authorization", "Bearer api-secret")]);
     assert_eq!(created.status, 201);

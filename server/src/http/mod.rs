@@ -94,17 +94,17 @@ async fn guard(State(state): State<AppState>, request: Request, next: Next) -> R
     if mutating && let Some(token) = &state.token {
         let given = request.headers().get(header::AUTHORIZATION).and_then(|v| v.to_str().ok());
         if !crate::auth::bearer_matches(given, token) {
-            // Read the body first, so the client is not cut off mid-upload and sees the answer.
-            let _ = axum::body::to_bytes(request.into_body(), state.body_limit).await;
+            // Answered at once, before any of the body is read: an unauthenticated client gets
+            // nothing out of the coordinator but this (the connection closes after it).
             let mut response = Problem::new(
                 StatusCode::UNAUTHORIZED,
                 "unauthorized",
                 "this request needs Authorization: Bearer <ABS_API_TOKEN>",
             )
             .into_response();
-            response
-                .headers_mut()
-                .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+            let headers = response.headers_mut();
+            headers.insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+            headers.insert(header::CONNECTION, HeaderValue::from_static("close"));
             return response;
         }
     }
