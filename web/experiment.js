@@ -70,10 +70,10 @@ source.addEventListener("open", () => { live.textContent = "live"; live.classNam
 source.addEventListener("error", () => { live.textContent = "reconnecting…"; live.className = "off"; });
 
 document.querySelector("#cancel")?.addEventListener("click", async () => {
-  const headers = {};
+  const headers = { "Content-Type": "application/json" };
   const token = document.querySelector("#token").value.trim();
   if (token) headers.Authorization = `Bearer ${token}`;
-  const response = await fetch(`/api/v1/experiments/${id}/cancel`, { method: "POST", headers });
+  const response = await fetch(`/api/v1/experiments/${id}/cancel`, { method: "POST", headers, body: "{}" });
   const answer = await response.json();
   if (response.ok) setStatus(answer.status);
   else document.querySelector("#reason").textContent = `${answer.title}: ${answer.detail}`;

@@ -78,6 +78,10 @@ struct ServeArgs {
     /// Largest request body in bytes [default: 67108864].
     #[arg(long, env = "ABS_MAX_BODY_BYTES")]
     max_body_bytes: Option<usize>,
+    /// The URLs clients reach the REST API at, comma-separated (e.g. https://abs.example.org),
+    /// besides loopback and the bound address: requests naming any other host get 421.
+    #[arg(long, env = "ABS_PUBLIC_URL", value_delimiter = ',')]
+    public_url: Vec<String>,
     /// A TOML file with any of the settings above (snake_case keys); flags and ABS_*
     /// variables take precedence.
     #[arg(long, env = "ABS_CONFIG")]
@@ -322,6 +326,7 @@ struct ServeFile {
     max_attempts: Option<i64>,
     retry_seconds: Option<f64>,
     max_body_bytes: Option<usize>,
+    public_url: Option<Vec<String>>,
 }
 
 fn seconds(value: f64, flag: &str) -> anyhow::Result<std::time::Duration> {
@@ -380,6 +385,11 @@ fn coordinator_options(
                 .map_or(Ok(defaults.backoff), |s| seconds(s, "retry-seconds"))?,
         },
         body_limit: args.max_body_bytes.or(file.max_body_bytes).unwrap_or(http::DEFAULT_BODY_LIMIT),
+        public_urls: if args.public_url.is_empty() {
+            file.public_url.unwrap_or_default()
+        } else {
+            args.public_url
+        },
     })
 }
 

@@ -38,6 +38,9 @@ pub struct CoordinatorOptions {
     pub settings: Settings,
     /// Largest request body.
     pub body_limit: usize,
+    /// The URLs clients reach the coordinator at besides loopback and the bound address
+    /// (their hosts are the names it answers to).
+    pub public_urls: Vec<String>,
 }
 
 /// How long a stopping coordinator waits for its servers to drain before it exits anyway.
@@ -107,6 +110,8 @@ impl Coordinator {
     pub async fn start(options: &CoordinatorOptions) -> Result<Coordinator> {
         check_exposure(options.http, &options.api_token, "REST", options.allow_insecure)?;
         check_exposure(options.grpc, &options.worker_token, "gRPC", options.allow_insecure)?;
+        let hosts = http::AllowedHosts::new(options.http.ip(), &options.public_urls)
+            .map_err(anyhow::Error::msg)?;
         let backend = Backend::of_url(&options.database_url)?;
         let lock = match backend {
             Backend::Sqlite => sqlite::lock_database(&options.database_url)?,
@@ -137,6 +142,7 @@ impl Coordinator {
             token: options.api_token.clone(),
             requests: Arc::new(AtomicU64::new(0)),
             body_limit: options.body_limit,
+            hosts: Arc::new(hosts),
         };
         let router = http::router(state);
         let http_server = {

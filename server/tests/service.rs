@@ -1063,3 +1063,57 @@ fn config_bombs_are_refused_by_name_and_the_coordinator_keeps_answering() {
     assert!(all_experiments(&coordinator).is_empty(), "nothing was stored");
     assert_eq!(get(&coordinator.url("/readyz")).status, 200);
 }
+
+/// Cross-site requests and DNS rebinding: a host the coordinator does not answer to gets 421,
+/// a mutation from another origin 403, a cancel sent as a form 415; its own pages, its public
+/// URL and clients without an Origin pass.
+#[test]
+fn foreign_hosts_and_origins_are_refused_and_its_own_pass() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let settings = Settings {
+        extra: vec!["--public-url".into(), "https://abs.lab.example:8443/".into()],
+        ..Settings::default()
+    };
+    let coordinator = Coordinator::start(&database, &settings);
+    let climb = upload_bundled(&coordinator, "climb");
+    let launched = post_json(
+        &coordinator.url("/api/v1/experiments"),
+        &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "config": tiny()}),
+    );
+    let id = launched.json()["id"].as_str().unwrap().to_owned();
+    let cancel = coordinator.url(&format!("/api/v1/experiments/{id}/cancel"));
+    // DNS rebinding: the page of evil.example reaches the coordinator under its own name.
+    let rebound =
+        answer_of(agent().get(&coordinator.url("/")).header("host", "evil.example").call());
+    assert!(rebound.problem(421).contains("evil.example"));
+    let public = agent()
+        .get(&coordinator.url("/api/v1/tasks"))
+        .header("host", "abs.lab.example:8443")
+        .call();
+    assert_eq!(answer_of(public).status, 200, "the public URL's host is answered");
+    // A cross-site form (and a cross-site fetch) cannot cancel.
+    let form = post_with(&cancel, "application/x-www-form-urlencoded", b"", &[]);
+    assert!(form.problem(415).contains("application/json"));
+    let foreign = post_with(&cancel, "application/json", b"", &[("origin", "http://evil.example")]);
+    assert!(foreign.problem(403).contains("evil.example"));
+    let sandboxed = post_with(&cancel, "application/json", b"", &[("origin", "null")]);
+    sandboxed.problem(403);
+    let upload = post_with(
+        &coordinator.url("/api/v1/demonstrations"),
+        "application/json",
+        b"{}",
+        &[("origin", "http://evil.example")],
+    );
+    upload.problem(403);
+    assert_eq!(
+        get(&coordinator.url(&format!("/api/v1/experiments/{id}"))).json()["status"],
+        "pending"
+    );
+    // Its own pages, and clients that send no Origin, may.
+    let own = format!("http://{}", coordinator.http);
+    let from_page = post_with(&cancel, "application/json", b"", &[("origin", &own)]);
+    assert_eq!(from_page.status, 200, "{}", String::from_utf8_lossy(&from_page.body));
+    assert_eq!(from_page.json()["status"], "cancelled");
+    assert_no_stuck_states(&coordinator);
+}

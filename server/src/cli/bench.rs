@@ -38,6 +38,7 @@ impl BenchCoordinator {
             allow_insecure: false,
             settings: Settings::default(),
             body_limit: DEFAULT_BODY_LIMIT,
+            public_urls: Vec::new(),
         };
         let coordinator = Coordinator::start(&options).await?;
         load_bundled(&coordinator.engine).await?;

@@ -300,7 +300,17 @@ pub(crate) async fn get_experiment(
 pub(crate) async fn cancel(
     State(state): State<AppState>,
     Path(id): Path<String>,
+    headers: HeaderMap,
 ) -> ApiResult<Json<Value>> {
+    // A JSON endpoint (its body, if any, is ignored): a cross-site form cannot send this type.
+    let given = content_type(&headers);
+    if given != "application/json" {
+        return Err(Problem::new(
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported media type",
+            format!("expected application/json, got {given:?}"),
+        ));
+    }
     let key = id_of(&id, "experiment")?;
     let status = state.engine.cancel(key).await?;
     Ok(Json(json!({"id": id, "status": status})))

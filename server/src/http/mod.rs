@@ -35,7 +35,65 @@ pub struct AppState {
     pub requests: Arc<AtomicU64>,
     /// Largest request body.
     pub body_limit: usize,
+    /// The host names requests may address (the `Host` header) and pages may come from (the
+    /// `Origin` of a mutation or a WebSocket).
+    pub hosts: Arc<AllowedHosts>,
 }
+
+/// The names this coordinator answers to: the loopback names, the address it is bound to
+/// (unless that is every address), and the hosts of its public URLs (`--public-url`). A
+/// request naming another host is refused (421), which defeats DNS rebinding; a mutation or
+/// WebSocket from a page of another origin is refused (403), which defeats cross-site forms.
+#[derive(Debug, Clone)]
+pub struct AllowedHosts {
+    names: Vec<String>,
+}
+
+impl AllowedHosts {
+    /// The names for a coordinator bound to `bound` and reached at `public_urls`.
+    pub fn new(bound: std::net::IpAddr, public_urls: &[String]) -> Result<AllowedHosts, String> {
+        let mut names: Vec<String> = vec!["localhost".into(), "127.0.0.1".into(), "::1".into()];
+        if !bound.is_unspecified() {
+            names.push(bound.to_string());
+        }
+        for url in public_urls {
+            let host = url
+                .split_once("://")
+                .map(|(_, rest)| rest)
+                .and_then(|rest| host_of(rest.split('/').next().unwrap_or("")))
+                .filter(|host| !host.is_empty())
+                .ok_or_else(|| {
+                    format!("--public-url {url:?}: give a URL such as https://abs.example.org")
+                })?;
+            names.push(host);
+        }
+        Ok(AllowedHosts { names })
+    }
+
+    /// Whether `host` (a Host header or an origin's authority, with or without a port) is one of
+    /// them.
+    pub fn allows(&self, authority: &str) -> bool {
+        host_of(authority)
+            .is_some_and(|host| self.names.iter().any(|name| name.eq_ignore_ascii_case(&host)))
+    }
+
+    /// The names, for messages.
+    pub fn names(&self) -> &[String] {
+        &self.names
+    }
+}
+
+/// The host of an authority (`name`, `name:port`, `[v6]`, `[v6]:port`).
+fn host_of(authority: &str) -> Option<String> {
+    let authority = authority.trim();
+    if let Some(rest) = authority.strip_prefix('[') {
+        return rest.split_once(']').map(|(host, _)| host.to_owned());
+    }
+    Some(authority.rsplit_once(':').map_or(authority, |(host, _)| host).to_owned())
+}
+
+/// Most of an unauthenticated request's body read before it is answered.
+const UNAUTHORIZED_DRAIN: usize = 4 << 20;
 
 /// Largest request body by default.
 pub const DEFAULT_BODY_LIMIT: usize = 64 * 1024 * 1024;
@@ -86,16 +144,68 @@ pub fn router(state: AppState) -> Router {
         .with_state(state)
 }
 
-/// Count requests and require the token on mutations.
+/// Count requests; refuse hosts this coordinator does not answer to, mutations and WebSockets
+/// from other origins, and mutations without the token when one is set.
 async fn guard(State(state): State<AppState>, request: Request, next: Next) -> Response {
     state.requests.fetch_add(1, Ordering::Relaxed);
+    let host = request
+        .headers()
+        .get(header::HOST)
+        .and_then(|v| v.to_str().ok())
+        .map(str::to_owned)
+        .or_else(|| request.uri().authority().map(|a| a.to_string()));
+    if let Some(host) = host
+        && !state.hosts.allows(&host)
+    {
+        return Problem::new(
+            StatusCode::MISDIRECTED_REQUEST,
+            "misdirected request",
+            format!(
+                "this coordinator does not answer to the host {host:?} (it answers to {}; add \
+                 its public URL with --public-url)",
+                state.hosts.names().join(", ")
+            ),
+        )
+        .into_response();
+    }
     let mutating =
         !matches!(*request.method(), HttpMethod::GET | HttpMethod::HEAD | HttpMethod::OPTIONS);
+    let websocket = request
+        .headers()
+        .get(header::UPGRADE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.eq_ignore_ascii_case("websocket"));
+    if (mutating || websocket)
+        && let Some(origin) = request.headers().get(header::ORIGIN)
+    {
+        let origin = origin.to_str().unwrap_or("");
+        let own = origin
+            .split_once("://")
+            .is_some_and(|(_, authority)| state.hosts.allows(authority.trim_end_matches('/')));
+        if !own {
+            return Problem::new(
+                StatusCode::FORBIDDEN,
+                "forbidden",
+                format!("requests that change state must come from this coordinator's own pages, not from {origin:?}"),
+            )
+            .into_response();
+        }
+    }
     if mutating && let Some(token) = &state.token {
         let given = request.headers().get(header::AUTHORIZATION).and_then(|v| v.to_str().ok());
         if !crate::auth::bearer_matches(given, token) {
-            // Answered at once, before any of the body is read: an unauthenticated client gets
-            // nothing out of the coordinator but this (the connection closes after it).
+            // Answered without reading more than a small body (so an ordinary client, still
+            // sending, hears the answer rather than a reset): one announcing more, or taking
+            // its time, is answered at once, and the connection closes after it.
+            let declared = request
+                .headers()
+                .get(header::CONTENT_LENGTH)
+                .and_then(|v| v.to_str().ok())
+                .and_then(|v| v.parse::<usize>().ok());
+            if declared.is_some_and(|length| length <= UNAUTHORIZED_DRAIN) {
+                let drain = axum::body::to_bytes(request.into_body(), UNAUTHORIZED_DRAIN);
+                let _ = tokio::time::timeout(std::time::Duration::from_secs(2), drain).await;
+            }
             let mut response = Problem::new(
                 StatusCode::UNAUTHORIZED,
                 "unauthorized",

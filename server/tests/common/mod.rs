@@ -310,7 +310,7 @@ impl Answer {
     }
 }
 
-fn answer(response: Result<ureq::http::Response<ureq::Body>, ureq::Error>) -> Answer {
+pub fn answer_of(response: Result<ureq::http::Response<ureq::Body>, ureq::Error>) -> Answer {
     let mut response = response.expect("HTTP request");
     let status = response.status().as_u16();
     let content_type = response
@@ -324,11 +324,11 @@ fn answer(response: Result<ureq::http::Response<ureq::Body>, ureq::Error>) -> An
 }
 
 pub fn get(url: &str) -> Answer {
-    answer(agent().get(url).call())
+    answer_of(agent().get(url).call())
 }
 
 pub fn post(url: &str, content_type: &str, body: &[u8]) -> Answer {
-    answer(agent().post(url).header("content-type", content_type).send(body))
+    answer_of(agent().post(url).header("content-type", content_type).send(body))
 }
 
 pub fn post_with(url: &str, content_type: &str, body: &[u8], headers: &[(&str, &str)]) -> Answer {
@@ -336,7 +336,7 @@ pub fn post_with(url: &str, content_type: &str, body: &[u8], headers: &[(&str, &
     for (key, value) in headers {
         request = request.header(*key, *value);
     }
-    answer(request.send(body))
+    answer_of(request.send(body))
 }
 
 pub fn post_json(url: &str, body: &Value) -> Answer {
@@ -344,7 +344,7 @@ pub fn post_json(url: &str, body: &Value) -> Answer {
 }
 
 pub fn delete(url: &str) -> Answer {
-    answer(agent().delete(url).call())
+    answer_of(agent().delete(url).call())
 }
 
 /// Poll `probe` until it returns `Some`, or panic after `timeout`.
