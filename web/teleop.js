@@ -21,8 +21,24 @@ let task = null;
 let recording = false;
 let lastAction = null;
 
-const socket = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/api/v1/teleop`);
-const send = (message) => socket.readyState === WebSocket.OPEN && socket.send(JSON.stringify(message));
+const url = `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/api/v1/teleop`;
+let socket = null;
+const send = (message) => socket?.readyState === WebSocket.OPEN && socket.send(JSON.stringify(message));
+
+// The API token (when the coordinator has one) travels as a subprotocol, never in the URL.
+function hex(text) {
+  return Array.from(new TextEncoder().encode(text), (b) => b.toString(16).padStart(2, "0")).join("");
+}
+
+function connect() {
+  const protocols = ["abs-teleop"];
+  const token = document.querySelector("#token").value.trim();
+  if (token) protocols.push(`abs-token.${hex(token)}`);
+  socket = new WebSocket(url, protocols);
+  socket.addEventListener("message", onMessage);
+  socket.addEventListener("close", () => { status.textContent = "Disconnected from the coordinator (a token needed, or every session in use?)."; });
+  return new Promise((resolve) => socket.addEventListener("open", resolve, { once: true }));
+}
 
 function actionName() {
   const fast = held.has("Shift");
@@ -58,7 +74,7 @@ function draw(frame) {
   window.teleopHistory.push({ step: frame.step, radius: raA });
 }
 
-socket.addEventListener("message", (event) => {
+function onMessage(event) {
   const message = JSON.parse(event.data);
   if (message.type === "frame") {
     draw(message);
@@ -76,10 +92,10 @@ socket.addEventListener("message", (event) => {
   } else if (message.type === "error") {
     status.textContent = `Error: ${message.detail}`;
   }
-});
-socket.addEventListener("close", () => { status.textContent = "Disconnected from the coordinator."; });
+}
 
-document.querySelector("#start").addEventListener("click", () => {
+document.querySelector("#start").addEventListener("click", async () => {
+  if (!socket || socket.readyState > WebSocket.OPEN) await connect();
   task = document.querySelector("#task").value;
   lastAction = null;
   window.teleopHistory = [];

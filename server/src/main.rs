@@ -82,6 +82,9 @@ struct ServeArgs {
     /// besides loopback and the bound address: requests naming any other host get 421.
     #[arg(long, env = "ABS_PUBLIC_URL", value_delimiter = ',')]
     public_url: Vec<String>,
+    /// Teleoperation sessions at once (1–1,000) [default: 8].
+    #[arg(long, env = "ABS_TELEOP_SESSIONS")]
+    teleop_sessions: Option<usize>,
     /// A TOML file with any of the settings above (snake_case keys); flags and ABS_*
     /// variables take precedence.
     #[arg(long, env = "ABS_CONFIG")]
@@ -327,6 +330,7 @@ struct ServeFile {
     retry_seconds: Option<f64>,
     max_body_bytes: Option<usize>,
     public_url: Option<Vec<String>>,
+    teleop_sessions: Option<usize>,
 }
 
 fn seconds(value: f64, flag: &str) -> anyhow::Result<std::time::Duration> {
@@ -361,6 +365,11 @@ fn coordinator_options(
     if max_attempts < 1 {
         anyhow::bail!("--max-attempts must be at least 1, got {max_attempts}");
     }
+    let teleop_sessions =
+        args.teleop_sessions.or(file.teleop_sessions).unwrap_or(http::DEFAULT_TELEOP_SESSIONS);
+    if !(1..=1_000).contains(&teleop_sessions) {
+        anyhow::bail!("--teleop-sessions must be 1 to 1000, got {teleop_sessions}");
+    }
     let token = |name: &str| std::env::var(name).ok().filter(|t| !t.is_empty());
     Ok(service::CoordinatorOptions {
         database_url,
@@ -385,6 +394,7 @@ fn coordinator_options(
                 .map_or(Ok(defaults.backoff), |s| seconds(s, "retry-seconds"))?,
         },
         body_limit: args.max_body_bytes.or(file.max_body_bytes).unwrap_or(http::DEFAULT_BODY_LIMIT),
+        teleop_sessions,
         public_urls: if args.public_url.is_empty() {
             file.public_url.unwrap_or_default()
         } else {

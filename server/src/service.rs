@@ -41,6 +41,8 @@ pub struct CoordinatorOptions {
     /// The URLs clients reach the coordinator at besides loopback and the bound address
     /// (their hosts are the names it answers to).
     pub public_urls: Vec<String>,
+    /// Teleoperation sessions at once.
+    pub teleop_sessions: usize,
 }
 
 /// How long a stopping coordinator waits for its servers to drain before it exits anyway.
@@ -143,6 +145,7 @@ impl Coordinator {
             requests: Arc::new(AtomicU64::new(0)),
             body_limit: options.body_limit,
             hosts: Arc::new(hosts),
+            teleop_sessions: Arc::new(tokio::sync::Semaphore::new(options.teleop_sessions)),
         };
         let router = http::router(state);
         let http_server = {

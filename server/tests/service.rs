@@ -1117,3 +1117,73 @@ fn foreign_hosts_and_origins_are_refused_and_its_own_pass() {
     assert_eq!(from_page.json()["status"], "cancelled");
     assert_no_stuck_states(&coordinator);
 }
+
+/// Open the teleop WebSocket with these subprotocols and headers; the handshake's status, and
+/// the socket when it upgraded.
+fn teleop_socket(
+    coordinator: &Coordinator,
+    protocols: &str,
+    origin: Option<&str>,
+) -> (u16, Option<tungstenite::WebSocket<std::net::TcpStream>>) {
+    use tungstenite::client::IntoClientRequest;
+    let mut request =
+        format!("ws://{}/api/v1/teleop", coordinator.http).into_client_request().unwrap();
+    if !protocols.is_empty() {
+        request.headers_mut().insert("sec-websocket-protocol", protocols.parse().unwrap());
+    }
+    if let Some(origin) = origin {
+        request.headers_mut().insert("origin", origin.parse().unwrap());
+    }
+    let stream = std::net::TcpStream::connect(&coordinator.http).unwrap();
+    match tungstenite::client(request, stream) {
+        Ok((socket, response)) => {
+            assert_eq!(response.headers()["sec-websocket-protocol"], "abs-teleop");
+            (101, Some(socket))
+        }
+        Err(tungstenite::HandshakeError::Failure(tungstenite::Error::Http(response))) => {
+            (response.status().as_u16(), None)
+        }
+        Err(other) => panic!("teleop handshake: {other}"),
+    }
+}
+
+/// The teleop WebSocket saves demonstration sets, so with a token set it needs the token (as a
+/// subprotocol, never in the URL), refuses other origins, and takes only so many sessions.
+#[test]
+fn teleop_needs_the_token_its_own_origin_and_a_free_session() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let settings = Settings {
+        env: vec![("ABS_API_TOKEN".into(), "s3cret".into())],
+        extra: vec!["--teleop-sessions".into(), "2".into()],
+        ..Settings::default()
+    };
+    let coordinator = Coordinator::start(&database, &settings);
+    let token: String = "s3cret".bytes().map(|b| format!("{b:02x}")).collect();
+    let with_token = format!("abs-teleop, abs-token.{token}");
+    assert_eq!(teleop_socket(&coordinator, "abs-teleop", None).0, 401, "no token");
+    assert_eq!(teleop_socket(&coordinator, "abs-teleop, abs-token.77726f6e67", None).0, 401);
+    let own = format!("http://{}", coordinator.http);
+    assert_eq!(teleop_socket(&coordinator, &with_token, Some("http://evil.example")).0, 403);
+    let (status, first) = teleop_socket(&coordinator, &with_token, Some(&own));
+    assert_eq!(status, 101);
+    let mut first = first.unwrap();
+    first
+        .send(tungstenite::Message::text(
+            json!({"type": "start", "task": "climb", "seed": 3, "speed": 50}).to_string(),
+        ))
+        .unwrap();
+    let frame: Value = serde_json::from_str(first.read().unwrap().to_text().unwrap()).unwrap();
+    assert_eq!(frame["type"], "frame");
+    let (_, second) = teleop_socket(&coordinator, &with_token, None);
+    assert!(second.is_some());
+    assert_eq!(teleop_socket(&coordinator, &with_token, None).0, 503, "two sessions at most");
+    // A session that ends frees its slot.
+    first.close(None).unwrap();
+    while first.read().is_ok() {}
+    let third = wait_for(Duration::from_secs(10), "a free session", || {
+        teleop_socket(&coordinator, &with_token, None).1
+    });
+    drop(third);
+    assert_eq!(get(&coordinator.url("/healthz")).status, 200);
+}

@@ -39,6 +39,7 @@ impl BenchCoordinator {
             settings: Settings::default(),
             body_limit: DEFAULT_BODY_LIMIT,
             public_urls: Vec::new(),
+            teleop_sessions: crate::http::DEFAULT_TELEOP_SESSIONS,
         };
         let coordinator = Coordinator::start(&options).await?;
         load_bundled(&coordinator.engine).await?;

@@ -38,6 +38,8 @@ pub struct AppState {
     /// The host names requests may address (the `Host` header) and pages may come from (the
     /// `Origin` of a mutation or a WebSocket).
     pub hosts: Arc<AllowedHosts>,
+    /// Teleoperation sessions still free (`--teleop-sessions`).
+    pub teleop_sessions: Arc<tokio::sync::Semaphore>,
 }
 
 /// The names this coordinator answers to: the loopback names, the address it is bound to
@@ -94,6 +96,9 @@ fn host_of(authority: &str) -> Option<String> {
 
 /// Most of an unauthenticated request's body read before it is answered.
 const UNAUTHORIZED_DRAIN: usize = 4 << 20;
+
+/// Teleoperation sessions at once by default.
+pub const DEFAULT_TELEOP_SESSIONS: usize = 8;
 
 /// Largest request body by default.
 pub const DEFAULT_BODY_LIMIT: usize = 64 * 1024 * 1024;

@@ -566,7 +566,8 @@ pub async fn teleop() -> Response {
          <p><label>Task <select id=\"task\">{tasks}</select></label> \
          <button id=\"start\">Start an episode</button> \
          <button id=\"record\" disabled>Record</button> \
-         <label>Set name <input id=\"name\" value=\"teleop\"></label> <button id=\"save\" disabled>Save the recorded episodes</button></p>\
+         <label>Set name <input id=\"name\" value=\"teleop\"></label> <button id=\"save\" disabled>Save the recorded episodes</button> \
+         <label>API token <input type=\"password\" id=\"token\" autocomplete=\"off\" placeholder=\"if ABS_API_TOKEN is set\"></label></p>\
          <p id=\"status\" role=\"status\">Choose a task and start.</p>\
          <canvas id=\"camera\" width=\"640\" height=\"360\" tabindex=\"0\" aria-label=\"camera view; use the keys below\"></canvas>\
          <p id=\"readout\"></p>\

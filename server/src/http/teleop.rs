@@ -9,6 +9,12 @@
 //! "camera": [cx, cy, ugv_x, ugv_y, ra_i, ra_a], "ugvs": [[x, y] × 3], "in_view", "action",
 //! "recording", "episodes", "recorded_steps", "done"}`, `{"type": "saved", "id", "episodes",
 //! "steps"}` and `{"type": "error", "detail"}`.
+//!
+//! Saving changes state, so with an API token set the WebSocket needs it — in the
+//! `Sec-WebSocket-Protocol` header (never the URL, which gets logged), as the subprotocol
+//! `abs-token.<the token's bytes in hex>` beside `abs-teleop`. Sessions are capped
+//! (`--teleop-sessions`), each session's recording is bounded, and the world steps on the
+//! blocking pool, so no number of pilots delays REST or gRPC.
 
 use std::time::Duration;
 
@@ -17,11 +23,13 @@ use abs_core::demonstration::{DemonstrationSet, Episode};
 use abs_core::sim::{CameraReading, World, WorldConfig};
 use axum::extract::State;
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
-use axum::response::Response;
+use axum::http::{HeaderMap, StatusCode, header};
+use axum::response::{IntoResponse, Response};
 use serde::Deserialize;
 use serde_json::json;
 
 use super::AppState;
+use super::problem::Problem;
 use crate::coordinator::store::now_ms;
 
 #[derive(Debug, Deserialize)]
@@ -44,6 +52,12 @@ enum ClientMessage {
         name: String,
     },
 }
+
+/// The subprotocol the teleop WebSocket speaks.
+pub const PROTOCOL: &str = "abs-teleop";
+
+/// Most steps one session keeps recorded before it must save (about 75 combined episodes).
+pub const MAX_RECORDED_STEPS: usize = 10_000;
 
 /// One pilot's session: the world, the held action and the recording.
 struct Session {
@@ -92,10 +106,19 @@ impl Session {
         }
     }
 
+    fn recorded_steps(&self) -> usize {
+        self.episodes.iter().map(Episode::steps).sum::<usize>()
+            + self.recording.as_ref().map_or(0, Episode::steps)
+    }
+
     fn step(&mut self) {
         if self.world.finished() {
             self.stop_recording();
             return;
+        }
+        if self.recording.is_some() && self.recorded_steps() >= MAX_RECORDED_STEPS {
+            // Full: the episode so far is kept; saving empties the recording.
+            self.stop_recording();
         }
         let before = self.reading;
         self.reading = self.world.step(self.action);
@@ -126,17 +149,58 @@ impl Session {
             "horizon": self.task.horizon(), "camera": r.state(), "ugvs": r.ugv_pixels,
             "in_view": r.all_in_view, "action": self.action, "recording": self.recording.is_some(),
             "episodes": self.episodes.len(),
-            "recorded_steps": self.episodes.iter().map(Episode::steps).sum::<usize>()
-                + self.recording.as_ref().map_or(0, Episode::steps),
+            "recorded_steps": self.recorded_steps(),
             "done": self.world.finished(),
         })
         .to_string()
     }
 }
 
-/// `GET /api/v1/teleop`: upgrade to the teleoperation WebSocket.
-pub async fn teleop(State(state): State<AppState>, upgrade: WebSocketUpgrade) -> Response {
-    upgrade.on_upgrade(move |socket| run(state, socket))
+/// The token a client offers as a subprotocol (`abs-token.<hex>`), decoded.
+fn offered_token(headers: &HeaderMap) -> Option<String> {
+    let offered = headers.get(header::SEC_WEBSOCKET_PROTOCOL)?.to_str().ok()?;
+    let hex = offered.split(',').find_map(|p| p.trim().strip_prefix("abs-token."))?;
+    if hex.len() % 2 != 0 {
+        return None;
+    }
+    let bytes: Option<Vec<u8>> = (0..hex.len())
+        .step_by(2)
+        .map(|i| u8::from_str_radix(hex.get(i..i + 2)?, 16).ok())
+        .collect();
+    String::from_utf8(bytes?).ok()
+}
+
+/// `GET /api/v1/teleop`: upgrade to the teleoperation WebSocket (with the token when one is
+/// set, and while a session slot is free).
+pub async fn teleop(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    upgrade: WebSocketUpgrade,
+) -> Response {
+    if let Some(token) = &state.token {
+        let given = offered_token(&headers);
+        if !given.is_some_and(|given| crate::auth::constant_time_eq(&given, token)) {
+            return Problem::new(
+                StatusCode::UNAUTHORIZED,
+                "unauthorized",
+                "teleoperation needs the API token, offered as the WebSocket subprotocol \
+                 abs-token.<the token in hex> beside abs-teleop",
+            )
+            .into_response();
+        }
+    }
+    let Ok(slot) = state.teleop_sessions.clone().try_acquire_owned() else {
+        return Problem::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "too many sessions",
+            "every teleoperation session is in use (--teleop-sessions); try again later",
+        )
+        .into_response();
+    };
+    upgrade.protocols([PROTOCOL]).on_upgrade(move |socket| async move {
+        run(state, socket).await;
+        drop(slot);
+    })
 }
 
 fn error(detail: impl Into<String>) -> Message {
@@ -152,11 +216,19 @@ async fn run(state: AppState, mut socket: WebSocket) {
         tokio::select! {
             () = &mut closed => return,
             _ = ticker.tick() => {
-                if let Some(session) = session.as_mut()
-                    && !session.world.finished()
-                {
-                    session.step();
-                    if socket.send(Message::Text(session.frame().into())).await.is_err() {
+                if let Some(mut stepping) = session.take_if(|s| !s.world.finished()) {
+                    // The world steps on the blocking pool, never on the async runtime.
+                    let Ok((stepped, frame)) = tokio::task::spawn_blocking(move || {
+                        stepping.step();
+                        let frame = stepping.frame();
+                        (stepping, frame)
+                    })
+                    .await
+                    else {
+                        return;
+                    };
+                    session = Some(stepped);
+                    if socket.send(Message::Text(frame.into())).await.is_err() {
                         return;
                     }
                 }
@@ -193,6 +265,9 @@ async fn run(state: AppState, mut socket: WebSocket) {
                         None => Some(error("start a session first")),
                     },
                     Ok(ClientMessage::Record { on }) => match session.as_mut() {
+                        Some(s) if on && s.recorded_steps() >= MAX_RECORDED_STEPS => Some(error(format!(
+                            "the recording holds {MAX_RECORDED_STEPS} steps, as much as a session keeps: save it first"
+                        ))),
                         Some(s) => {
                             if on && s.recording.is_none() && !s.world.finished() {
                                 s.recording = Some(Episode::default());
@@ -236,5 +311,35 @@ async fn run(state: AppState, mut socket: WebSocket) {
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_recording_stops_when_the_session_holds_its_most_steps() {
+        let mut session = Session::new(Task::Climb, 1, 1.0);
+        let mut episodes = 0;
+        while session.recorded_steps() < MAX_RECORDED_STEPS && episodes < 1_000 {
+            session = Session {
+                episodes: std::mem::take(&mut session.episodes),
+                ..Session::new(Task::Climb, episodes, 1.0)
+            };
+            session.recording = Some(Episode::default());
+            while !session.world.finished() && session.recording.is_some() {
+                session.step();
+            }
+            episodes += 1;
+        }
+        assert!(session.recorded_steps() <= MAX_RECORDED_STEPS + 1, "{}", session.recorded_steps());
+        assert!(session.recorded_steps() >= MAX_RECORDED_STEPS - Task::Climb.horizon());
+        // Full: stepping on records nothing more.
+        session.recording = Some(Episode::default());
+        let before = session.recorded_steps();
+        session.step();
+        assert!(session.recording.is_none());
+        assert_eq!(session.recorded_steps(), before);
     }
 }
