@@ -10,7 +10,7 @@
 //! | `irl_iterations` | 0–1,000 |
 //! | `dqn_episodes` | 0–100,000 |
 //! | `epsilon` | 0–1,000 |
-//! | `hidden` | 1–8 layers of 1–2,048 units |
+//! | `hidden` | 1–8 layers of 1–2,048 units, at most 4,000,000 weights (counted with the widest task's 6 inputs and 24 actions) |
 //! | `candidates` | 1–16 |
 //! | `monte_carlo_episodes` | 1–10,000 |
 //! | `bc_epochs` | 0–10,000 |
@@ -34,6 +34,13 @@
 
 use crate::experiment::ResolvedConfig;
 use crate::sim::WorldConfig;
+
+/// Most weights a network may have (counted for the widest task).
+pub const MAX_WEIGHTS: usize = 4_000_000;
+/// The widest task state (combined: cx, cy, ugv_x, ugv_y, ra_i, ra_a).
+const WIDEST_INPUT: usize = 6;
+/// The largest action table (combined).
+const MOST_ACTIONS: usize = 24;
 
 /// A setting out of its range: the field and what is wrong.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -78,6 +85,22 @@ pub fn check(config: &ResolvedConfig) -> Result<(), OutOfRange> {
     count("hidden", config.hidden.len(), 1, 8)?;
     for (index, units) in config.hidden.iter().enumerate() {
         count(&format!("hidden[{index}]"), *units, 1, 2_048)?;
+    }
+    // A learner state holds four copies of the network (online, target, Adam's moments): this
+    // keeps the largest one, with the largest replay memory, well inside a worker message.
+    let mut weights = 0;
+    let mut inputs = WIDEST_INPUT;
+    for units in config.hidden.iter().chain(std::iter::once(&MOST_ACTIONS)) {
+        weights += (inputs + 1) * units;
+        inputs = *units;
+    }
+    if weights > MAX_WEIGHTS {
+        return Err(OutOfRange {
+            field: "hidden".into(),
+            problem: format!(
+                "{weights} weights with {WIDEST_INPUT} inputs and {MOST_ACTIONS} actions, more than {MAX_WEIGHTS}"
+            ),
+        });
     }
     count("candidates", config.candidates, 1, 16)?;
     count("monte_carlo_episodes", config.monte_carlo_episodes, 1, 10_000)?;
@@ -174,6 +197,7 @@ mod tests {
             ("features.distance_bins", |c| c.features.distance_bins = 100_000),
             ("features.radius_bins", |c| c.features.radius_bins = 0),
             ("hidden[1]", |c| c.hidden = vec![300, 1 << 20]),
+            ("hidden", |c| c.hidden = vec![2_048; 8]),
             ("hidden", |c| c.hidden = vec![4; 100]),
             ("dqn.replay_capacity", |c| c.dqn.replay_capacity = usize::MAX),
             ("dqn.batch_size", |c| c.dqn.batch_size = 1 << 30),

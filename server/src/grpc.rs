@@ -14,8 +14,10 @@ use crate::coordinator::{Engine, WorkerRefusal};
 /// Longest a Claim waits for a job.
 pub const MAX_CLAIM_WAIT: Duration = Duration::from_secs(5);
 
-/// Largest message accepted or sent (learner states of the big network are a few MB).
-pub const MAX_MESSAGE_BYTES: usize = 256 * 1024 * 1024;
+/// Largest message accepted or sent: the largest result the settings' bounds allow (a learner
+/// state of 4 × 4,000,000 weights, 64 MB, plus a full 1,000,000-transition replay memory of
+/// the combined task, about 65 MB, plus its policy, 16 MB), with room to spare.
+pub const MAX_MESSAGE_BYTES: usize = 192 * 1024 * 1024;
 
 /// The service.
 pub struct WorkerService {
@@ -48,8 +50,10 @@ fn status(refusal: WorkerRefusal) -> Status {
         WorkerRefusal::Stale { .. } => Status::failed_precondition(refusal.to_string()),
         WorkerRefusal::Invalid(_) => Status::invalid_argument(refusal.to_string()),
         WorkerRefusal::Internal(error) => {
-            tracing::error!("worker call failed: {error:#}");
-            Status::internal(format!("{error:#}"))
+            // The details go to the log only; the worker retries (or fails over) either way.
+            let id = uuid::Uuid::new_v4().simple().to_string();
+            tracing::error!(error_id = %id, "worker call failed: {error:#}");
+            Status::internal(format!("the coordinator failed (error {id}); its log says why"))
         }
     }
 }
@@ -132,5 +136,43 @@ impl Worker for WorkerService {
             .await
             .map_err(status)?;
         Ok(Response::new(v1::FailResponse {}))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The message limit holds the largest learner state the settings' bounds allow: the
+    /// combined task's network at (nearly) the most weights, with a full replay memory of the
+    /// most transitions.
+    #[test]
+    fn the_largest_learner_state_the_bounds_allow_fits_a_message() {
+        use abs_core::Task;
+        use abs_core::experiment::ExperimentConfig;
+        use abs_core::learner::{Experience, RewardFeatures};
+        let mut config = ExperimentConfig {
+            hidden: Some(vec![2_048, 1_900]),
+            ..ExperimentConfig::default()
+        }
+        .resolve(Task::Combined);
+        config.dqn.replay_capacity = 1_000_000;
+        abs_core::bounds::check(&config).unwrap();
+        let mut dqn = abs_core::experiment::fresh_learner(Task::Combined, &config, 1, 1);
+        let state = [0.5f32; 6];
+        for index in 0..config.dqn.replay_capacity {
+            dqn.observe_only(&Experience {
+                state: &state,
+                action: index % 24,
+                reward: 1.0,
+                features: RewardFeatures::UNKNOWN,
+                next_state: &state,
+                terminal: false,
+            });
+        }
+        let bytes = dqn.to_bytes().len();
+        // The policy (one copy of the network) travels with it.
+        let policy = bytes / 4;
+        assert!(bytes + policy < MAX_MESSAGE_BYTES * 9 / 10, "{bytes} bytes of learner state");
     }
 }

@@ -1187,3 +1187,46 @@ fn teleop_needs_the_token_its_own_origin_and_a_free_session() {
     drop(third);
     assert_eq!(get(&coordinator.url("/healthz")).status, 200);
 }
+
+/// Every response carries a request id; an internal error shows the client that id and nothing
+/// of its cause, which goes to the log under the same id.
+#[test]
+fn internal_errors_show_a_request_id_and_keep_their_details_in_the_log() {
+    let _serial = serial();
+    let Some(database) = Database::postgres() else { return };
+    let coordinator = Coordinator::start(&database, &Settings::default());
+    let climb = upload_bundled(&coordinator, "climb");
+    let tasks = answer_of(agent().get(&coordinator.url("/api/v1/tasks")).call());
+    assert_eq!(tasks.status, 200);
+    let name = database.url().rsplit('/').next().unwrap().to_owned();
+    let psql = |sql: &str| {
+        let status = std::process::Command::new("psql")
+            .args(["-h", "127.0.0.1", "-p", "5432", "-d", &name, "-q", "-c", sql])
+            .status()
+            .unwrap();
+        assert!(status.success(), "{sql}");
+    };
+    psql("ALTER TABLE events RENAME TO events_elsewhere");
+    let response = agent()
+        .post(&coordinator.url("/api/v1/experiments"))
+        .header("content-type", "application/json")
+        .send(
+            json!({"method": "irl", "task": "climb", "demonstrations": [climb], "config": tiny()})
+                .to_string(),
+        )
+        .unwrap();
+    let header = response.headers()["x-request-id"].to_str().unwrap().to_owned();
+    let failed = answer_of(Ok(response));
+    psql("ALTER TABLE events_elsewhere RENAME TO events");
+    let detail = failed.problem(500);
+    let body = failed.json();
+    assert_eq!(body["request_id"], header.as_str());
+    assert!(detail.contains(&header), "{detail}");
+    assert!(!detail.contains("events") && !detail.contains("relation"), "no internals: {detail}");
+    let log = wait_for(Duration::from_secs(5), "the error in the log", || {
+        let log = coordinator.process.log_text();
+        log.contains(&header).then_some(log)
+    });
+    assert!(log.contains("events"), "the log says why: {log}");
+    assert!(all_experiments(&coordinator).is_empty(), "nothing was stored");
+}

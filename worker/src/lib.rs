@@ -28,8 +28,9 @@ use tonic::{Code, Request, Status};
 
 pub mod jobs;
 
-/// Largest message sent or accepted.
-const MAX_MESSAGE_BYTES: usize = 256 * 1024 * 1024;
+/// Largest message sent or accepted (the coordinator's limit: the largest result the
+/// settings' bounds allow, with room to spare).
+const MAX_MESSAGE_BYTES: usize = 192 * 1024 * 1024;
 
 /// How long a claim asks the coordinator to wait for a job.
 const CLAIM_WAIT: Duration = Duration::from_secs(2);

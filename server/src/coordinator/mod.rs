@@ -232,6 +232,11 @@ impl Engine {
         &self.store
     }
 
+    /// This replica's id (in notifications and request ids).
+    pub fn replica(&self) -> &str {
+        &self.fanout.origin[..8]
+    }
+
     /// Live events (this replica's and, on Postgres, every other's).
     pub fn subscribe(&self) -> tokio::sync::broadcast::Receiver<Event> {
         self.fanout.subscribe()

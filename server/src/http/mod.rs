@@ -149,10 +149,21 @@ pub fn router(state: AppState) -> Router {
         .with_state(state)
 }
 
-/// Count requests; refuse hosts this coordinator does not answer to, mutations and WebSockets
-/// from other origins, and mutations without the token when one is set.
+/// Give every request an id (`x-request-id` on the response, `request_id` in problem
+/// documents and the log), then [`check`] it.
 async fn guard(State(state): State<AppState>, request: Request, next: Next) -> Response {
-    state.requests.fetch_add(1, Ordering::Relaxed);
+    let number = state.requests.fetch_add(1, Ordering::Relaxed);
+    let id = format!("{}-{number}", state.engine.replica());
+    let mut response = problem::REQUEST_ID.scope(id.clone(), check(state, request, next)).await;
+    if let Ok(value) = HeaderValue::from_str(&id) {
+        response.headers_mut().insert("x-request-id", value);
+    }
+    response
+}
+
+/// Refuse hosts this coordinator does not answer to, mutations and WebSockets from other
+/// origins, and mutations without the token when one is set.
+async fn check(state: AppState, request: Request, next: Next) -> Response {
     let host = request
         .headers()
         .get(header::HOST)

@@ -9,6 +9,17 @@ use serde::Deserialize;
 use serde_json::{Value, json};
 
 use crate::coordinator::Refusal;
+
+tokio::task_local! {
+    /// The id of the request being answered (set by the router's guard; every response
+    /// carries it as `x-request-id`, every problem document as `request_id`).
+    pub static REQUEST_ID: String;
+}
+
+/// The id of the request being answered, inside the router.
+pub fn request_id() -> Option<String> {
+    REQUEST_ID.try_with(Clone::clone).ok()
+}
 use crate::coordinator::store::parse_id;
 
 /// An RFC 9457 problem document.
@@ -41,10 +52,15 @@ impl Problem {
     pub fn not_found_page(id: &str) -> Problem {
         Problem::not_found(format!("nothing called {id:?} here"))
     }
-    /// A 500, logged.
+    /// A 500: the error goes to the log with the request's id, the client gets the id only.
     pub fn internal(error: impl std::fmt::Display) -> Problem {
-        tracing::error!("request failed: {error}");
-        Problem::new(StatusCode::INTERNAL_SERVER_ERROR, "internal error", error.to_string())
+        let id = request_id().unwrap_or_default();
+        tracing::error!(request_id = %id, "request failed: {error}");
+        Problem::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            "internal error",
+            format!("the coordinator failed to answer (request {id}); its log says why"),
+        )
     }
     pub(crate) fn with(mut self, extra: Value) -> Problem {
         self.extra = Some(extra);
@@ -62,6 +78,9 @@ impl IntoResponse for Problem {
         });
         if let (Some(Value::Object(extra)), Some(object)) = (self.extra, body.as_object_mut()) {
             object.extend(extra);
+        }
+        if let Some(id) = request_id() {
+            body["request_id"] = json!(id);
         }
         let mut response = (self.status, Json(body)).into_response();
         response
