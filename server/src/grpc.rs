@@ -151,11 +151,9 @@ mod tests {
         use abs_core::Task;
         use abs_core::experiment::ExperimentConfig;
         use abs_core::learner::{Experience, RewardFeatures};
-        let mut config = ExperimentConfig {
-            hidden: Some(vec![2_048, 1_900]),
-            ..ExperimentConfig::default()
-        }
-        .resolve(Task::Combined);
+        let mut config =
+            ExperimentConfig { hidden: Some(vec![2_048, 1_900]), ..ExperimentConfig::default() }
+                .resolve(Task::Combined);
         config.dqn.replay_capacity = 1_000_000;
         abs_core::bounds::check(&config).unwrap();
         let mut dqn = abs_core::experiment::fresh_learner(Task::Combined, &config, 1, 1);

@@ -85,6 +85,9 @@ struct ServeArgs {
     /// Teleoperation sessions at once (1–1,000) [default: 8].
     #[arg(long, env = "ABS_TELEOP_SESSIONS")]
     teleop_sessions: Option<usize>,
+    /// Server-Sent Event streams open at once (1–100,000) [default: 256].
+    #[arg(long, env = "ABS_MAX_EVENT_STREAMS")]
+    max_event_streams: Option<usize>,
     /// A TOML file with any of the settings above (snake_case keys); flags and ABS_*
     /// variables take precedence.
     #[arg(long, env = "ABS_CONFIG")]
@@ -331,6 +334,7 @@ struct ServeFile {
     max_body_bytes: Option<usize>,
     public_url: Option<Vec<String>>,
     teleop_sessions: Option<usize>,
+    max_event_streams: Option<usize>,
 }
 
 fn seconds(value: f64, flag: &str) -> anyhow::Result<std::time::Duration> {
@@ -370,6 +374,11 @@ fn coordinator_options(
     if !(1..=1_000).contains(&teleop_sessions) {
         anyhow::bail!("--teleop-sessions must be 1 to 1000, got {teleop_sessions}");
     }
+    let event_streams =
+        args.max_event_streams.or(file.max_event_streams).unwrap_or(http::DEFAULT_EVENT_STREAMS);
+    if !(1..=100_000).contains(&event_streams) {
+        anyhow::bail!("--max-event-streams must be 1 to 100000, got {event_streams}");
+    }
     let token = |name: &str| std::env::var(name).ok().filter(|t| !t.is_empty());
     Ok(service::CoordinatorOptions {
         database_url,
@@ -395,6 +404,7 @@ fn coordinator_options(
         },
         body_limit: args.max_body_bytes.or(file.max_body_bytes).unwrap_or(http::DEFAULT_BODY_LIMIT),
         teleop_sessions,
+        event_streams,
         public_urls: if args.public_url.is_empty() {
             file.public_url.unwrap_or_default()
         } else {

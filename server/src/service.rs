@@ -43,6 +43,8 @@ pub struct CoordinatorOptions {
     pub public_urls: Vec<String>,
     /// Teleoperation sessions at once.
     pub teleop_sessions: usize,
+    /// Event streams open at once.
+    pub event_streams: usize,
 }
 
 /// How long a stopping coordinator waits for its servers to drain before it exits anyway.
@@ -146,6 +148,10 @@ impl Coordinator {
             body_limit: options.body_limit,
             hosts: Arc::new(hosts),
             teleop_sessions: Arc::new(tokio::sync::Semaphore::new(options.teleop_sessions)),
+            event_streams: Arc::new(tokio::sync::Semaphore::new(options.event_streams)),
+            heavy: Arc::new(tokio::sync::Semaphore::new(
+                std::thread::available_parallelism().map_or(2, |n| n.get().max(2)),
+            )),
         };
         let router = http::router(state);
         let http_server = {

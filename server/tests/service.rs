@@ -1230,3 +1230,27 @@ fn internal_errors_show_a_request_id_and_keep_their_details_in_the_log() {
     assert!(log.contains("events"), "the log says why: {log}");
     assert!(all_experiments(&coordinator).is_empty(), "nothing was stored");
 }
+
+/// Open event streams are capped: past the cap a client gets 503, and a stream that ends frees
+/// its slot.
+#[test]
+fn event_streams_are_capped_and_a_closed_one_frees_its_slot() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let settings =
+        Settings { extra: vec!["--max-event-streams".into(), "2".into()], ..Settings::default() };
+    let coordinator = Coordinator::start(&database, &settings);
+    let first = EventLog::connect(&coordinator.http);
+    let _second = EventLog::connect(&coordinator.http);
+    let third = wait_for(Duration::from_secs(10), "the cap to be reached", || {
+        let answer = get(&coordinator.url("/api/v1/events"));
+        (answer.status == 503).then_some(answer)
+    });
+    assert!(third.problem(503).contains("--max-event-streams"));
+    drop(first);
+    wait_for(Duration::from_secs(10), "a free stream", || {
+        let response = agent().get(&coordinator.url("/api/v1/events")).call().ok()?;
+        (response.status() == 200).then_some(())
+    });
+    assert_eq!(get(&coordinator.url("/healthz")).status, 200);
+}

@@ -40,6 +40,7 @@ impl BenchCoordinator {
             body_limit: DEFAULT_BODY_LIMIT,
             public_urls: Vec::new(),
             teleop_sessions: crate::http::DEFAULT_TELEOP_SESSIONS,
+            event_streams: crate::http::DEFAULT_EVENT_STREAMS,
         };
         let coordinator = Coordinator::start(&options).await?;
         load_bundled(&coordinator.engine).await?;

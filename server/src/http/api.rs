@@ -25,7 +25,9 @@ use serde::Deserialize;
 use serde_json::{Value, json};
 
 use super::AppState;
-use super::problem::{ApiResult, Page, Problem, content_type, id_of, page, parse_json, read_body};
+use super::problem::{
+    ApiResult, Page, Problem, content_type, heavy_turn, id_of, page, parse_json, read_body,
+};
 use crate::coordinator::store::{DeleteOutcome, parse_id};
 use crate::coordinator::views::evaluation_value;
 use crate::coordinator::{Event, FINAL_CASES, Launch, Refusal};
@@ -123,13 +125,20 @@ pub(crate) async fn upload(
     raw: Body,
 ) -> ApiResult<Response> {
     let bytes = read_body(raw, state.body_limit).await?;
-    let set = parse_upload(
-        &content_type(&headers),
-        &bytes,
-        query.task.as_deref(),
-        query.name.as_deref(),
-        query.source.as_deref(),
-    )?;
+    let _turn = heavy_turn(&state.heavy).await?;
+    // Reading and checking a large set takes a while: off the async runtime.
+    let content = content_type(&headers);
+    let set = tokio::task::spawn_blocking(move || {
+        parse_upload(
+            &content,
+            &bytes,
+            query.task.as_deref(),
+            query.name.as_deref(),
+            query.source.as_deref(),
+        )
+    })
+    .await
+    .map_err(Problem::internal)??;
     let (view, id, created) = state.engine.store_demonstration(&set).await?;
     let status = if created { StatusCode::CREATED } else { StatusCode::OK };
     let mut response = (status, Json(view)).into_response();
@@ -247,6 +256,7 @@ pub(crate) async fn launch(
 ) -> ApiResult<Response> {
     let bytes = read_body(raw, state.body_limit).await?;
     let request: LaunchBody = parse_json(&headers, &bytes)?;
+    let _turn = heavy_turn(&state.heavy).await?;
     let seed = request.seed.unwrap_or(1);
     let launch = Launch {
         name: request.name.unwrap_or_else(|| {
@@ -442,6 +452,13 @@ async fn event_stream(
     experiment: Option<i64>,
     after: i64,
 ) -> ApiResult<Sse<impl Stream<Item = Result<SseEvent, Infallible>> + use<>>> {
+    let Ok(permit) = state.event_streams.clone().try_acquire_owned() else {
+        return Err(Problem::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "too many streams",
+            "every event stream is in use (--max-event-streams); try again later",
+        ));
+    };
     // Subscribe first, then read the stored events, so nothing falls between the two; a live
     // event that the backlog already held is dropped by its id. Ids are not in commit order
     // across experiments, so the live side is filtered by what the backlog held, not by id.
@@ -456,10 +473,11 @@ async fn event_stream(
     // on open event streams.
     let closed = Box::pin(state.engine.closed());
     let stream = futures_util::stream::unfold(
-        (std::collections::VecDeque::from(backlog), live, replayed, closed),
-        move |(mut backlog, mut live, replayed, mut closed)| async move {
+        // The stream's slot (`permit`) is held for as long as the stream lives.
+        (std::collections::VecDeque::from(backlog), live, replayed, closed, permit),
+        move |(mut backlog, mut live, replayed, mut closed, permit)| async move {
             if let Some(event) = backlog.pop_front() {
-                return Some((Ok(sse_event(&event)), (backlog, live, replayed, closed)));
+                return Some((Ok(sse_event(&event)), (backlog, live, replayed, closed, permit)));
             }
             loop {
                 let received = tokio::select! {
@@ -471,14 +489,17 @@ async fn event_stream(
                         if experiment.is_none_or(|e| event.experiment_id == Some(e))
                             && !replayed.contains(&event.id) =>
                     {
-                        return Some((Ok(sse_event(&event)), (backlog, live, replayed, closed)));
+                        return Some((
+                            Ok(sse_event(&event)),
+                            (backlog, live, replayed, closed, permit),
+                        ));
                     }
                     Ok(_) => {}
                     Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => {
                         // Fell behind: the client reconnects from its last id and replays.
                         return Some((
                             Ok(SseEvent::default().event("lagged").data("{}")),
-                            (backlog, live, replayed, closed),
+                            (backlog, live, replayed, closed, permit),
                         ));
                     }
                     Err(tokio::sync::broadcast::error::RecvError::Closed) => return None,
@@ -519,6 +540,7 @@ pub(crate) async fn launch_comparison(
 ) -> ApiResult<Response> {
     let bytes = read_body(raw, state.body_limit).await?;
     let request: ComparisonBody = parse_json(&headers, &bytes)?;
+    let _turn = heavy_turn(&state.heavy).await?;
     let raw: Value =
         serde_json::from_slice(&bytes).map_err(|e| Problem::bad_request(e.to_string()))?;
     let mut by_task: BTreeMap<Task, Vec<i64>> = BTreeMap::new();

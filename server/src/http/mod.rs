@@ -40,6 +40,10 @@ pub struct AppState {
     pub hosts: Arc<AllowedHosts>,
     /// Teleoperation sessions still free (`--teleop-sessions`).
     pub teleop_sessions: Arc<tokio::sync::Semaphore>,
+    /// Event streams still free (`--max-event-streams`).
+    pub event_streams: Arc<tokio::sync::Semaphore>,
+    /// Uploads, launches and evaluation requests handled at once (one per core); more wait.
+    pub heavy: Arc<tokio::sync::Semaphore>,
 }
 
 /// The names this coordinator answers to: the loopback names, the address it is bound to
@@ -96,6 +100,9 @@ fn host_of(authority: &str) -> Option<String> {
 
 /// Most of an unauthenticated request's body read before it is answered.
 const UNAUTHORIZED_DRAIN: usize = 4 << 20;
+
+/// Open event streams by default.
+pub const DEFAULT_EVENT_STREAMS: usize = 256;
 
 /// Teleoperation sessions at once by default.
 pub const DEFAULT_TELEOP_SESSIONS: usize = 8;

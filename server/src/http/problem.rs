@@ -16,6 +16,25 @@ tokio::task_local! {
     pub static REQUEST_ID: String;
 }
 
+/// How long a request waits for its turn among the uploads, launches and evaluations handled
+/// at once before it is told to come back.
+const HEAVY_WAIT: std::time::Duration = std::time::Duration::from_secs(30);
+
+/// Wait for a turn among the uploads, launches and evaluations handled at once (they parse,
+/// check and compute before they store); 503 after a while.
+pub(crate) async fn heavy_turn(
+    heavy: &std::sync::Arc<tokio::sync::Semaphore>,
+) -> ApiResult<tokio::sync::OwnedSemaphorePermit> {
+    match tokio::time::timeout(HEAVY_WAIT, heavy.clone().acquire_owned()).await {
+        Ok(Ok(permit)) => Ok(permit),
+        _ => Err(Problem::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "busy",
+            "the coordinator is handling as many uploads and launches as it has cores; try again",
+        )),
+    }
+}
+
 /// The id of the request being answered, inside the router.
 pub fn request_id() -> Option<String> {
     REQUEST_ID.try_with(Clone::clone).ok()
