@@ -436,16 +436,7 @@ impl Hand {
     }
 
     fn complete(&mut self, job: &abs_proto::v1::Job) {
-        let payload = job.payload.clone().unwrap();
-        let warm = match &payload {
-            abs_proto::v1::job::Payload::TrainIteration(message) => {
-                Some(message.warm_start.clone())
-            }
-            _ => None,
-        };
-        let result =
-            abs_worker::jobs::run(payload, warm.as_deref(), &abs_core::cancel::Cancel::never())
-                .unwrap();
+        let result = run_payload(job.payload.clone().unwrap());
         let request = abs_proto::v1::CompleteRequest {
             job_id: job.job_id.clone(),
             attempt_id: job.attempt_id.clone(),

@@ -739,15 +739,6 @@ fn attempt_ids_fence_late_results_and_completes_are_idempotent_on_postgres() {
     fencing(&database);
 }
 
-/// Run a job's payload here, as a worker would (with the learner state it was sent).
-fn run_payload(payload: abs_proto::v1::job::Payload) -> abs_proto::v1::complete_request::Result {
-    let warm = match &payload {
-        abs_proto::v1::job::Payload::TrainIteration(message) => Some(message.warm_start.clone()),
-        _ => None,
-    };
-    abs_worker::jobs::run(payload, warm.as_deref(), &abs_core::cancel::Cancel::never()).unwrap()
-}
-
 fn fencing(database: &Database) {
     use abs_proto::v1;
     use abs_proto::v1::worker_client::WorkerClient;

@@ -519,3 +519,14 @@ pub fn worker_of(grpc: &[&str], id: &str) -> Process {
         .env("ABS_LOG", "info");
     Process::spawn(&mut command)
 }
+
+/// Run a job's payload here, as a worker would (with the learner state it was sent).
+pub fn run_payload(
+    payload: abs_proto::v1::job::Payload,
+) -> abs_proto::v1::complete_request::Result {
+    let warm = match &payload {
+        abs_proto::v1::job::Payload::TrainIteration(message) => Some(message.warm_start.clone()),
+        _ => None,
+    };
+    abs_worker::jobs::run(payload, warm.as_deref(), &abs_core::cancel::Cancel::never()).unwrap()
+}
