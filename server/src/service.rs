@@ -167,6 +167,36 @@ impl Coordinator {
         health
             .set_serving::<abs_proto::v1::worker_server::WorkerServer<grpc::WorkerService>>()
             .await;
+        // The worker service is SERVING only while the database answers (as `/readyz` says).
+        {
+            let health = health.clone();
+            let engine = engine.clone();
+            let stop = stop.clone();
+            tokio::spawn(async move {
+                let mut serving = true;
+                loop {
+                    tokio::select! {
+                        () = stop.cancelled() => return,
+                        () = tokio::time::sleep(Duration::from_secs(1)) => {}
+                    }
+                    let reachable = engine.ping().await;
+                    if stop.is_cancelled() {
+                        return;
+                    }
+                    if reachable != serving {
+                        serving = reachable;
+                        type Service =
+                            abs_proto::v1::worker_server::WorkerServer<grpc::WorkerService>;
+                        if serving {
+                            health.set_serving::<Service>().await;
+                        } else {
+                            tracing::warn!("the database does not answer: gRPC health NOT_SERVING");
+                            health.set_not_serving::<Service>().await;
+                        }
+                    }
+                }
+            });
+        }
         let worker_service = grpc::server(engine.clone(), options.worker_token.clone());
         let grpc_server = {
             let stop = stop.clone();

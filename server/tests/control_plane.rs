@@ -346,7 +346,17 @@ fn a_postgres_outage_longer_than_a_lease_costs_no_healthy_worker_its_lease() {
     });
     // Down for longer than a lease: nobody can hear a heartbeat meanwhile.
     let outage = Outage::begin(&version);
-    std::thread::sleep(Duration::from_secs_f64(settings.lease_seconds * 2.0));
+    let began = Instant::now();
+    // Meanwhile both coordinators say they are not ready, over REST and over gRPC health.
+    use tonic_health::pb::health_check_response::ServingStatus;
+    std::thread::sleep(Duration::from_millis(2500));
+    for coordinator in [&first, &second] {
+        assert_eq!(get(&coordinator.url("/readyz")).status, 503, "not ready without the database");
+        assert_eq!(grpc_health(&coordinator.grpc), ServingStatus::NotServing as i32);
+    }
+    std::thread::sleep(
+        Duration::from_secs_f64(settings.lease_seconds * 2.0).saturating_sub(began.elapsed()),
+    );
     drop(outage);
     // Several sweeps later the job is still the worker's, under its first attempt.
     std::thread::sleep(Duration::from_secs(3));
@@ -391,8 +401,12 @@ fn a_postgres_outage_longer_than_a_lease_costs_no_healthy_worker_its_lease() {
         "the job in hand kept its lease: {job:#}"
     );
     // Both coordinators work again without a manual step.
-    assert_eq!(get(&first.url("/readyz")).status, 200);
-    assert_eq!(get(&second.url("/readyz")).status, 200);
+    for coordinator in [&first, &second] {
+        assert_eq!(get(&coordinator.url("/readyz")).status, 200);
+        wait_for(Duration::from_secs(10), "gRPC health SERVING again", || {
+            (grpc_health(&coordinator.grpc) == ServingStatus::Serving as i32).then_some(())
+        });
+    }
     assert_no_stuck_states(&second);
 }
 

@@ -530,3 +530,20 @@ pub fn run_payload(
     };
     abs_worker::jobs::run(payload, warm.as_deref(), &abs_core::cancel::Cancel::never()).unwrap()
 }
+
+/// The gRPC health status of a coordinator's worker service (tonic-health's enum as i32).
+pub fn grpc_health(grpc: &str) -> i32 {
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    let address = format!("http://{grpc}");
+    runtime.block_on(async {
+        let channel =
+            tonic::transport::Endpoint::from_shared(address).unwrap().connect().await.unwrap();
+        let mut client = tonic_health::pb::health_client::HealthClient::new(channel);
+        client
+            .check(tonic_health::pb::HealthCheckRequest { service: "abs.v1.Worker".into() })
+            .await
+            .unwrap()
+            .into_inner()
+            .status
+    })
+}
