@@ -1245,3 +1245,77 @@ fn event_streams_are_capped_and_a_closed_one_frees_its_slot() {
     });
     assert_eq!(get(&coordinator.url("/healthz")).status, 200);
 }
+
+fn deleting(database: &Database) {
+    let coordinator = Coordinator::start(database, &Settings::default());
+    let climb = upload_bundled(&coordinator, "climb");
+    let combined = upload_bundled(&coordinator, "combined");
+    let lateral = upload_bundled(&coordinator, "fixed-altitude");
+    let experiments = coordinator.url("/api/v1/experiments");
+    let launched = post_json(
+        &experiments,
+        &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "config": tiny(), "evaluation": {"cases": 1}}),
+    );
+    let id = launched.json()["id"].as_str().unwrap().to_owned();
+    // Pending (no worker yet): refused, and nothing goes.
+    assert!(delete(&format!("{experiments}/{id}")).problem(409).contains("cancel it"));
+    assert_eq!(get(&format!("{experiments}/{id}")).status, 200);
+    post(&format!("{experiments}/{id}/cancel"), "application/json", b"");
+    assert_eq!(delete(&format!("{experiments}/{id}")).status, 204);
+    for path in ["", "/jobs", "/policy"] {
+        assert_eq!(get(&format!("{experiments}/{id}{path}")).status, 404, "{path}");
+    }
+    assert!(delete(&format!("{experiments}/{id}")).problem(404).contains(&id));
+    // A comparison, run to the end, goes with its experiments; the list pages.
+    let comparisons = coordinator.url("/api/v1/comparisons");
+    let mut groups = Vec::new();
+    for name in ["first", "second"] {
+        let launched = post_json(
+            &comparisons,
+            &json!({"name": name, "demonstrations": {"combined": [combined], "climb": [climb], "fixed-altitude": [lateral]},
+                    "fusions": ["block"], "config": tiny(), "evaluation": {"cases": 1}}),
+        );
+        assert_eq!(launched.status, 201, "{}", String::from_utf8_lossy(&launched.body));
+        groups.push(launched.json());
+    }
+    let members: Vec<String> = groups[0]["experiments"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e.as_str().unwrap().to_owned())
+        .collect();
+    let group = groups[0]["id"].as_str().unwrap().to_owned();
+    assert!(delete(&format!("{comparisons}/{group}")).problem(409).contains("cancel them"));
+    assert!(delete(&format!("{experiments}/{}", members[0])).problem(409).contains("cancel it"));
+    let _worker = coordinator.worker("deleter");
+    for member in &members {
+        assert_eq!(
+            wait_finished(&coordinator, member, Duration::from_secs(180))["status"],
+            "succeeded"
+        );
+    }
+    wait_for(Duration::from_secs(120), "the demonstrator's evaluation", || {
+        (delete(&format!("{comparisons}/{group}")).status == 204).then_some(())
+    });
+    assert_eq!(get(&format!("{comparisons}/{group}")).status, 404);
+    for member in &members {
+        assert_eq!(get(&format!("{experiments}/{member}")).status, 404);
+    }
+    let page = get(&format!("{comparisons}?page_size=1")).json();
+    assert_eq!(page["items"].as_array().unwrap().len(), 1);
+    assert_eq!(page["items"][0]["id"], groups[1]["id"]);
+    assert_no_stuck_states(&coordinator);
+}
+
+#[test]
+fn deleting_takes_everything_an_experiment_or_comparison_owns_on_sqlite() {
+    let _serial = serial();
+    deleting(&Database::sqlite());
+}
+
+#[test]
+fn deleting_takes_everything_an_experiment_or_comparison_owns_on_postgres() {
+    let _serial = serial();
+    let Some(database) = Database::postgres() else { return };
+    deleting(&database);
+}

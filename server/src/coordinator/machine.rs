@@ -448,6 +448,70 @@ impl Engine {
         Ok("cancelled".into())
     }
 
+    /// Delete a finished experiment with everything it owns. One that is pending or running
+    /// must be cancelled first, and one that belongs to a comparison goes with its comparison.
+    pub async fn delete_experiment(&self, id: i64) -> Result<(), Refusal> {
+        let mut tx = self.store.write().await?;
+        let row = q::lock_experiment(&mut tx, id)
+            .await?
+            .ok_or_else(|| Refusal::NotFound(format!("no experiment {id}")))?;
+        if row.status == "pending" || row.status == "running" {
+            return Err(Refusal::Conflict(format!(
+                "experiment {id} is {}: cancel it before deleting it",
+                row.status
+            )));
+        }
+        if let Some(comparison) = row.comparison_id {
+            return Err(Refusal::Conflict(format!(
+                "experiment {id} belongs to comparison {comparison}: delete the comparison"
+            )));
+        }
+        if !q::active_jobs(&mut tx, id).await?.is_empty() {
+            return Err(Refusal::Conflict(format!(
+                "experiment {id} is still evaluating its policy: wait for the evaluation"
+            )));
+        }
+        q::delete_experiment(&mut tx, id).await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// Delete a comparison with its experiments and everything they own, once none of them is
+    /// pending or running (nor any of its demonstrator evaluations).
+    pub async fn delete_comparison(&self, id: i64) -> Result<(), Refusal> {
+        let mut tx = self.store.write().await?;
+        if q::comparison(&mut tx, id).await?.is_none() {
+            return Err(Refusal::NotFound(format!("no comparison {id}")));
+        }
+        let members = q::experiments(&mut tx, 0, 100_000, Some(id)).await?;
+        let mut running = Vec::new();
+        for member in &members {
+            let locked = q::lock_experiment(&mut tx, member.id).await?;
+            let unfinished =
+                locked.is_some_and(|row| row.status == "pending" || row.status == "running");
+            if unfinished || !q::active_jobs(&mut tx, member.id).await?.is_empty() {
+                running.push(member.id.to_string());
+            }
+        }
+        if !running.is_empty() {
+            return Err(Refusal::Conflict(format!(
+                "comparison {id} still runs experiment(s) {}: cancel them before deleting it",
+                running.join(", ")
+            )));
+        }
+        if q::evaluations_of(&mut tx, None, Some(id)).await?.iter().any(|e| e.status == "pending") {
+            return Err(Refusal::Conflict(format!(
+                "comparison {id} is still evaluating the demonstrator"
+            )));
+        }
+        for member in &members {
+            q::delete_experiment(&mut tx, member.id).await?;
+        }
+        q::delete_comparison(&mut tx, id).await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
     /// Evaluate an experiment's policy on `cases`; waits up to `wait` for the result and
     /// returns the evaluation id (and its row once finished).
     pub async fn evaluate(

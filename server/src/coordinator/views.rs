@@ -259,6 +259,26 @@ impl Engine {
         Ok(items)
     }
 
+    /// A page of comparison summaries after id `after` (oldest first), and the last id on it.
+    pub async fn comparisons_view(
+        &self,
+        after: i64,
+        size: i64,
+    ) -> ViewResult<(Vec<Value>, Option<i64>)> {
+        let mut tx = self.store.read().await?;
+        let groups = q::comparisons(&mut tx, after, size).await?;
+        let mut items = Vec::new();
+        for (id, name, created_at) in &groups {
+            let members = q::experiments(&mut tx, 0, 10_000, Some(*id)).await?;
+            let statuses: Vec<&str> = members.iter().map(|m| m.status.as_str()).collect();
+            items.push(json!({"id": id.to_string(), "name": name, "created_at": created_at,
+                              "status": group_status(&statuses),
+                              "experiments": members.iter().map(|m| m.id.to_string()).collect::<Vec<_>>()}));
+        }
+        tx.commit().await?;
+        Ok((items, groups.last().map(|g| g.0)))
+    }
+
     /// The selected policy's name and bytes.
     pub async fn policy_view(&self, id: i64) -> ViewResult<(String, Vec<u8>)> {
         let mut tx = self.store.read().await?;

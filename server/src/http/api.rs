@@ -672,6 +672,36 @@ pub(crate) async fn launch_comparison(
         .into_response())
 }
 
+#[utoipa::path(delete, path = "/api/v1/experiments/{id}", params(("id" = String, Path, description = "The id")), responses((status = 204, description = "Deleted, with its jobs, attempts, iterations, policies, evaluations and events"), (status = 409, description = "Pending or running (cancel it first), or part of a comparison", content_type = "application/problem+json"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+pub(crate) async fn delete_experiment(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<Response> {
+    let key = id_of(&id, "experiment")?;
+    state.engine.delete_experiment(key).await?;
+    Ok(StatusCode::NO_CONTENT.into_response())
+}
+
+#[utoipa::path(get, path = "/api/v1/comparisons", responses((status = 200, description = "Comparisons, paginated"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+pub(crate) async fn list_comparisons(
+    State(state): State<AppState>,
+    Query(paging): Query<Page>,
+) -> ApiResult<Json<Value>> {
+    let (after, size) = paging.resolve()?;
+    let (items, last) = state.engine.comparisons_view(after, size).await?;
+    Ok(Json(page(items, last, size)))
+}
+
+#[utoipa::path(delete, path = "/api/v1/comparisons/{id}", params(("id" = String, Path, description = "The id")), responses((status = 204, description = "Deleted, with its experiments and everything they own"), (status = 409, description = "An experiment of it is pending or running", content_type = "application/problem+json"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+pub(crate) async fn delete_comparison(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> ApiResult<Response> {
+    let key = id_of(&id, "comparison")?;
+    state.engine.delete_comparison(key).await?;
+    Ok(StatusCode::NO_CONTENT.into_response())
+}
+
 #[utoipa::path(get, path = "/api/v1/comparisons/{id}", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "A comparison with Tables II and III"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
 pub(crate) async fn get_comparison(
     State(state): State<AppState>,

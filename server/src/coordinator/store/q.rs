@@ -1133,3 +1133,48 @@ pub async fn job_attempts(tx: &mut Tx, job: i64) -> Result<Vec<serde_json::Value
         })
         .collect()
 }
+
+/// Delete an experiment with everything it owns: its jobs and their attempts, iterations,
+/// policy, evaluations, learner states, events and demonstration links.
+pub async fn delete_experiment(tx: &mut Tx, id: i64) -> Result<()> {
+    for sql in [
+        "DELETE FROM attempts WHERE job_id IN (SELECT id FROM jobs WHERE experiment_id = $1)",
+        "DELETE FROM jobs WHERE experiment_id = $1",
+        "DELETE FROM iterations WHERE experiment_id = $1",
+        "DELETE FROM policies WHERE experiment_id = $1",
+        "DELETE FROM evaluations WHERE experiment_id = $1",
+        "DELETE FROM learner_states WHERE experiment_id = $1",
+        "DELETE FROM events WHERE experiment_id = $1",
+        "DELETE FROM experiment_demonstrations WHERE experiment_id = $1",
+        "DELETE FROM experiments WHERE id = $1",
+    ] {
+        sqlx::query(sql).bind(id).execute(tx.connection()).await?;
+    }
+    Ok(())
+}
+
+/// Delete a comparison's own rows (its demonstrator evaluations and their jobs) and the
+/// comparison; its experiments go first, with [`delete_experiment`].
+pub async fn delete_comparison(tx: &mut Tx, id: i64) -> Result<()> {
+    for sql in [
+        "DELETE FROM attempts WHERE job_id IN (SELECT id FROM jobs WHERE comparison_id = $1)",
+        "DELETE FROM jobs WHERE comparison_id = $1",
+        "DELETE FROM evaluations WHERE comparison_id = $1",
+        "DELETE FROM comparisons WHERE id = $1",
+    ] {
+        sqlx::query(sql).bind(id).execute(tx.connection()).await?;
+    }
+    Ok(())
+}
+
+/// A page of comparisons after id `after`, oldest first: id, name, creation time.
+pub async fn comparisons(tx: &mut Tx, after: i64, limit: i64) -> Result<Vec<(i64, String, i64)>> {
+    let rows = sqlx::query(
+        "SELECT id, name, created_at FROM comparisons WHERE id > $1 ORDER BY id LIMIT $2",
+    )
+    .bind(after)
+    .bind(limit)
+    .fetch_all(tx.connection())
+    .await?;
+    rows.iter().map(|row| Ok((row.try_get(0)?, row.try_get(1)?, row.try_get(2)?))).collect()
+}
