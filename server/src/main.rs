@@ -88,6 +88,10 @@ struct ServeArgs {
     /// Server-Sent Event streams open at once (1–100,000) [default: 256].
     #[arg(long, env = "ABS_MAX_EVENT_STREAMS")]
     max_event_streams: Option<usize>,
+    /// What an experiment keeps of its iterations' policies once it ends: `all`, or `selected`
+    /// (only the deployed one; the iteration records stay) [default: all].
+    #[arg(long, env = "ABS_RETENTION")]
+    retention: Option<String>,
     /// A TOML file with any of the settings above (snake_case keys); flags and ABS_*
     /// variables take precedence.
     #[arg(long, env = "ABS_CONFIG")]
@@ -335,6 +339,7 @@ struct ServeFile {
     public_url: Option<Vec<String>>,
     teleop_sessions: Option<usize>,
     max_event_streams: Option<usize>,
+    retention: Option<String>,
 }
 
 fn seconds(value: f64, flag: &str) -> anyhow::Result<std::time::Duration> {
@@ -379,6 +384,11 @@ fn coordinator_options(
     if !(1..=100_000).contains(&event_streams) {
         anyhow::bail!("--max-event-streams must be 1 to 100000, got {event_streams}");
     }
+    let retention = match args.retention.or(file.retention).as_deref() {
+        None | Some("all") => coordinator::Retention::All,
+        Some("selected") => coordinator::Retention::Selected,
+        Some(other) => anyhow::bail!("--retention must be all or selected, got {other:?}"),
+    };
     let token = |name: &str| std::env::var(name).ok().filter(|t| !t.is_empty());
     Ok(service::CoordinatorOptions {
         database_url,
@@ -401,6 +411,7 @@ fn coordinator_options(
                 .retry_seconds
                 .or(file.retry_seconds)
                 .map_or(Ok(defaults.backoff), |s| seconds(s, "retry-seconds"))?,
+            retention,
         },
         body_limit: args.max_body_bytes.or(file.max_body_bytes).unwrap_or(http::DEFAULT_BODY_LIMIT),
         teleop_sessions,

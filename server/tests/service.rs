@@ -1319,3 +1319,50 @@ fn deleting_takes_everything_an_experiment_or_comparison_owns_on_postgres() {
     let Some(database) = Database::postgres() else { return };
     deleting(&database);
 }
+
+/// `--retention selected`: once an experiment has chosen its policy, its iterations keep their
+/// records but not their policies; the deployed one stays, and so does everything else.
+#[test]
+fn retention_keeps_only_the_deployed_policy_when_asked() {
+    let _serial = serial();
+    let Some(database) = Database::postgres() else { return };
+    let name = database.url().rsplit('/').next().unwrap().to_owned();
+    let kept = |experiment: &str| -> (u64, u64) {
+        let output = std::process::Command::new("psql")
+            .args(["-h", "127.0.0.1", "-p", "5432", "-d", &name, "-At", "-c"])
+            .arg(format!(
+                "SELECT count(*), count(policy) FROM iterations WHERE experiment_id = {experiment}"
+            ))
+            .output()
+            .unwrap();
+        let text = String::from_utf8(output.stdout).unwrap();
+        let (rows, policies) = text.trim().split_once('|').unwrap();
+        (rows.parse().unwrap(), policies.parse().unwrap())
+    };
+    let run = |settings: &Settings| {
+        let coordinator = Coordinator::start(&database, settings);
+        let climb = upload_bundled(&coordinator, "climb");
+        let launched = post_json(
+            &coordinator.url("/api/v1/experiments"),
+            &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "config": tiny(), "evaluation": {"cases": 1}}),
+        );
+        let id = launched.json()["id"].as_str().unwrap().to_owned();
+        let _worker = coordinator.worker("retainer");
+        assert_eq!(
+            wait_finished(&coordinator, &id, Duration::from_secs(120))["status"],
+            "succeeded"
+        );
+        assert_eq!(get(&coordinator.url(&format!("/api/v1/experiments/{id}/policy"))).status, 200);
+        id
+    };
+    let everything = run(&Settings::default());
+    let (rows, policies) = kept(&everything);
+    assert_eq!(policies, rows - 1, "by default every trained iteration keeps its policy");
+    let selected = run(&Settings {
+        extra: vec!["--retention".into(), "selected".into()],
+        ..Settings::default()
+    });
+    let (rows, policies) = kept(&selected);
+    assert!(rows >= 3, "the iteration records stay");
+    assert_eq!(policies, 0, "only the deployed policy stays, apart");
+}

@@ -328,6 +328,7 @@ impl Engine {
                 q::insert_policy(tx, id, selected as i64, &policy).await?;
                 let mixture = mixture.map(|m| json_list(&m));
                 q::set_selection(tx, id, selected as i64, mixture.as_deref()).await?;
+                self.retain(tx, id).await?;
                 self.emit(
                     tx,
                     pending,
@@ -409,6 +410,15 @@ impl Engine {
         Ok(job_row.worker_id.clone())
     }
 
+    /// Drop what the retention setting does not keep of an experiment whose policy is chosen
+    /// (or that ended without one).
+    async fn retain(&self, tx: &mut Tx, id: i64) -> Result<()> {
+        if self.settings.retention == super::Retention::Selected {
+            q::drop_iteration_policies(tx, id).await?;
+        }
+        Ok(())
+    }
+
     /// End a locked experiment as failed: its jobs cancelled (running ones hear it on their
     /// next heartbeat), its pending evaluations failed, its learner states dropped.
     pub(super) async fn fail_experiment(
@@ -422,6 +432,7 @@ impl Engine {
         q::end_evaluations(tx, experiment, "failed").await?;
         if q::set_status(tx, experiment, "failed", Some(reason)).await? {
             q::drop_learner_states(tx, experiment).await?;
+            self.retain(tx, experiment).await?;
             self.emit(tx, pending, Some(experiment), "failed", json!({"reason": reason})).await?;
         }
         Ok(())
@@ -443,6 +454,7 @@ impl Engine {
         q::end_evaluations(&mut tx, id, "cancelled").await?;
         q::set_status(&mut tx, id, "cancelled", Some("cancelled on request")).await?;
         q::drop_learner_states(&mut tx, id).await?;
+        self.retain(&mut tx, id).await?;
         self.emit(&mut tx, &mut pending, Some(id), "cancelled", json!({})).await?;
         self.commit(tx, pending).await?;
         Ok("cancelled".into())

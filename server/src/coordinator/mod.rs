@@ -46,6 +46,20 @@ pub struct Settings {
     pub max_attempts: i64,
     /// First retry delay; doubled per failed attempt, capped at 16×.
     pub backoff: Duration,
+    /// What an experiment keeps of its iterations' policies once it ends.
+    pub retention: Retention,
+}
+
+/// What an experiment keeps of its iterations' policies once it ends (the iteration records —
+/// w, t, μ, the training curve — always stay).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Retention {
+    /// Every iteration's policy.
+    #[default]
+    All,
+    /// Only the deployed one (kept apart as the experiment's policy): the others are dropped
+    /// when the policy is selected, or when the experiment fails or is cancelled.
+    Selected,
 }
 
 impl Default for Settings {
@@ -55,6 +69,7 @@ impl Default for Settings {
             sweep: Duration::from_secs(5),
             max_attempts: 5,
             backoff: Duration::from_secs(1),
+            retention: Retention::All,
         }
     }
 }
