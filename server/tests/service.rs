@@ -483,6 +483,11 @@ fn bad_input(database: &Database) {
     let coordinator = Coordinator::start(database, &settings);
     let uploads = coordinator.url("/api/v1/demonstrations");
     let climb = upload_bundled(&coordinator, "climb");
+    // Bad query parameters and methods get problem documents too.
+    assert!(get(&format!("{uploads}?page_size=abc")).problem(400).contains("page_size"));
+    assert!(get(&format!("{uploads}?page_size=0")).problem(400).contains("page_size"));
+    let put = answer_of(agent().put(&coordinator.url("/api/v1/tasks")).send(""));
+    assert!(put.problem(405).contains("PUT"));
     let good = |states: Value, actions: Value| json!({"task": "climb", "name": "bad", "source": "test", "episodes": [{"states": states, "actions": actions}]});
     let cases: Vec<(&str, Vec<u8>, &str, u16, &str)> = vec![
         (

@@ -16,7 +16,7 @@ use abs_core::irl::Fusion;
 use abs_core::sim::WorldConfig;
 use axum::Json;
 use axum::body::Body;
-use axum::extract::{Path, Query, State};
+use axum::extract::{Path, State};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::sse::{Event as SseEvent, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
@@ -26,7 +26,8 @@ use serde_json::{Value, json};
 
 use super::AppState;
 use super::problem::{
-    ApiResult, Page, Problem, content_type, heavy_turn, id_of, page, parse_json, read_body,
+    ApiQuery, ApiResult, Page, Problem, content_type, heavy_turn, id_of, page, parse_json,
+    read_body,
 };
 use crate::coordinator::store::{DeleteOutcome, parse_id};
 use crate::coordinator::views::evaluation_value;
@@ -120,7 +121,7 @@ pub fn parse_upload(
 #[utoipa::path(post, path = "/api/v1/demonstrations", request_body(content = Object, description = "A demonstration set: JSON (application/json), CSV (text/csv, with ?task=&name=) or NPZ (application/octet-stream, with ?task=&name=)"), responses((status = 200, description = "Upload a demonstration set (JSON, CSV or NPZ); 201 new, 200 the same content again"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
 pub(crate) async fn upload(
     State(state): State<AppState>,
-    Query(query): Query<UploadQuery>,
+    ApiQuery(query): ApiQuery<UploadQuery>,
     headers: HeaderMap,
     raw: Body,
 ) -> ApiResult<Response> {
@@ -151,7 +152,7 @@ pub(crate) async fn upload(
 #[utoipa::path(get, path = "/api/v1/demonstrations", responses((status = 200, description = "Demonstration sets, paginated"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
 pub(crate) async fn list_demonstrations(
     State(state): State<AppState>,
-    Query(paging): Query<Page>,
+    ApiQuery(paging): ApiQuery<Page>,
 ) -> ApiResult<Json<Value>> {
     let (after, size) = paging.resolve()?;
     let (items, last) = state.engine.demonstrations_view(after, size).await?;
@@ -288,7 +289,7 @@ pub(crate) struct ListQuery {
 #[utoipa::path(get, path = "/api/v1/experiments", responses((status = 200, description = "Experiments, paginated"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
 pub(crate) async fn list_experiments(
     State(state): State<AppState>,
-    Query(query): Query<ListQuery>,
+    ApiQuery(query): ApiQuery<ListQuery>,
 ) -> ApiResult<Json<Value>> {
     let (after, size) =
         Page { page_size: query.page_size, page_token: query.page_token }.resolve()?;
@@ -685,7 +686,7 @@ pub(crate) async fn delete_experiment(
 #[utoipa::path(get, path = "/api/v1/comparisons", responses((status = 200, description = "Comparisons, paginated"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
 pub(crate) async fn list_comparisons(
     State(state): State<AppState>,
-    Query(paging): Query<Page>,
+    ApiQuery(paging): ApiQuery<Page>,
 ) -> ApiResult<Json<Value>> {
     let (after, size) = paging.resolve()?;
     let (items, last) = state.engine.comparisons_view(after, size).await?;

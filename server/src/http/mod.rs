@@ -151,6 +151,13 @@ pub fn router(state: AppState) -> Router {
         .route("/healthz", get(|| async { Json(json!({"status": "ok"})) }))
         .route("/readyz", get(api::readyz))
         .route("/metrics", get(api::metrics))
+        .method_not_allowed_fallback(|method: HttpMethod| async move {
+            Problem::new(
+                StatusCode::METHOD_NOT_ALLOWED,
+                "method not allowed",
+                format!("{method} is not one of this path's methods"),
+            )
+        })
         .layer(DefaultBodyLimit::disable())
         .layer(middleware::from_fn_with_state(state.clone(), guard))
         .with_state(state)

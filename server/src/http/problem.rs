@@ -35,6 +35,36 @@ pub(crate) async fn heavy_turn(
     }
 }
 
+/// Query parameters, parsed like `axum::extract::Query` but refused with a problem document
+/// that names what is wrong (`?page_size=abc` gets a 400 saying so).
+pub struct ApiQuery<T>(pub T);
+
+impl<T, S> axum::extract::FromRequestParts<S> for ApiQuery<T>
+where
+    T: serde::de::DeserializeOwned,
+    S: Send + Sync,
+{
+    type Rejection = Problem;
+
+    async fn from_request_parts(
+        parts: &mut axum::http::request::Parts,
+        _state: &S,
+    ) -> Result<Self, Self::Rejection> {
+        let query = parts.uri.query().unwrap_or("");
+        serde_urlencoded_query(query).map(ApiQuery)
+    }
+}
+
+fn serde_urlencoded_query<T: serde::de::DeserializeOwned>(query: &str) -> ApiResult<T> {
+    axum::extract::Query::<T>::try_from_uri(
+        &format!("/?{query}")
+            .parse()
+            .map_err(|_| Problem::bad_request("the query string does not parse"))?,
+    )
+    .map(|axum::extract::Query(value)| value)
+    .map_err(|rejection| Problem::bad_request(format!("query: {}", rejection.body_text())))
+}
+
 /// The id of the request being answered, inside the router.
 pub fn request_id() -> Option<String> {
     REQUEST_ID.try_with(Clone::clone).ok()
