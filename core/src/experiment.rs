@@ -459,18 +459,10 @@ impl Apprenticeship {
             }
             epsilon = next_epsilon(&config, &record.dqn, epsilon);
         }
-        let recorded = iterations.len();
-        Apprenticeship {
-            method,
-            task,
-            config,
-            seed,
-            expert,
-            projection,
-            iterations,
-            recorded,
-            epsilon,
-        }
+        let checkpoint = Checkpoint { projection, epsilon, recorded: iterations.len() };
+        let mut restored = Apprenticeship::restore(method, task, config, seed, expert, checkpoint);
+        restored.iterations = iterations;
+        restored
     }
 
     /// The loop's state after its last recorded iteration.
@@ -622,6 +614,11 @@ impl Apprenticeship {
     /// `Selection::Mixture`, the mixture's weights over all iterations. π⁽⁰⁾ is random and never
     /// deployed.
     pub fn select(&self) -> (usize, Option<Vec<f64>>) {
+        debug_assert_eq!(
+            self.iterations.len(),
+            self.recorded,
+            "selection needs every record: rebuild the loop with Apprenticeship::resume"
+        );
         let learned: Vec<Vec<f64>> =
             self.iterations.iter().skip(1).map(|record| record.mu.clone()).collect();
         match self.config.selection {

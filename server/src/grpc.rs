@@ -11,6 +11,15 @@ use tonic::{Request, Response, Status};
 use crate::coordinator::jobs::ClaimRequest;
 use crate::coordinator::{Engine, WorkerRefusal};
 
+/// Longest worker id, host, version or learner name accepted.
+const MAX_NAME_BYTES: usize = 256;
+
+/// Most learner states a claim may say it holds.
+const MAX_HELD_STATES: usize = 64;
+
+/// Longest failure text kept (the rest is cut).
+const MAX_ERROR_BYTES: usize = 4096;
+
 /// Longest a Claim waits for a job.
 pub const MAX_CLAIM_WAIT: Duration = Duration::from_secs(5);
 
@@ -70,14 +79,48 @@ impl Worker for WorkerService {
             .worker
             .filter(|w| !w.worker_id.is_empty())
             .ok_or_else(|| Status::invalid_argument("worker.worker_id is required"))?;
+        for (field, value) in [
+            ("worker.worker_id", &worker.worker_id),
+            ("worker.host", &worker.host),
+            ("worker.version", &worker.version),
+        ] {
+            if value.len() > MAX_NAME_BYTES {
+                return Err(Status::invalid_argument(format!(
+                    "{field} is over {MAX_NAME_BYTES} bytes"
+                )));
+            }
+        }
         let capabilities = request.capabilities.unwrap_or_default();
-        let described = serde_json::json!({
-            "job_kinds": capabilities.job_kinds, "learner": capabilities.learner,
-        });
+        // Kinds the coordinator knows, once each (the claim's query names every one); a kind it
+        // does not know is one it never queues.
+        let mut kinds: Vec<String> = Vec::new();
+        for kind in &capabilities.job_kinds {
+            if crate::coordinator::events::kind_index(kind).is_some() && !kinds.contains(kind) {
+                kinds.push(kind.clone());
+            }
+        }
         let wait = Duration::from_millis(u64::from(request.wait_ms)).min(MAX_CLAIM_WAIT);
+        if kinds.is_empty() && !capabilities.job_kinds.is_empty() {
+            tokio::time::sleep(wait).await;
+            return Ok(Response::new(v1::ClaimResponse { job: None }));
+        }
+        if request.held_learner_states.len() > MAX_HELD_STATES {
+            return Err(Status::invalid_argument(format!(
+                "held_learner_states: at most {MAX_HELD_STATES}, got {}",
+                request.held_learner_states.len()
+            )));
+        }
+        if capabilities.learner.len() > MAX_NAME_BYTES {
+            return Err(Status::invalid_argument(format!(
+                "capabilities.learner is over {MAX_NAME_BYTES} bytes"
+            )));
+        }
+        let described = serde_json::json!({
+            "job_kinds": kinds, "learner": capabilities.learner,
+        });
         let claim = ClaimRequest {
             worker: &worker,
-            kinds: &capabilities.job_kinds,
+            kinds: &kinds,
             held_states: &request.held_learner_states,
             capabilities: &described,
         };
@@ -125,14 +168,16 @@ impl Worker for WorkerService {
     ) -> Result<Response<v1::FailResponse>, Status> {
         self.authorise(&request)?;
         let request = request.into_inner();
+        let mut error = request.error;
+        if error.len() > MAX_ERROR_BYTES {
+            let mut end = MAX_ERROR_BYTES;
+            while !error.is_char_boundary(end) {
+                end -= 1;
+            }
+            error.truncate(end);
+        }
         self.engine
-            .fail(
-                &request.job_id,
-                &request.attempt_id,
-                &request.error,
-                request.retryable,
-                request.released,
-            )
+            .fail(&request.job_id, &request.attempt_id, &error, request.retryable, request.released)
             .await
             .map_err(status)?;
         Ok(Response::new(v1::FailResponse {}))

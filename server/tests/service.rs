@@ -488,6 +488,17 @@ fn bad_input(database: &Database) {
     assert!(get(&format!("{uploads}?page_size=0")).problem(400).contains("page_size"));
     let put = answer_of(agent().put(&coordinator.url("/api/v1/tasks")).send(""));
     assert!(put.problem(405).contains("PUT"));
+    // Names have a bound.
+    let long = "n".repeat(300);
+    let named = post_json(
+        &coordinator.url("/api/v1/experiments"),
+        &json!({"name": long, "method": "irl", "task": "climb", "demonstrations": [climb]}),
+    );
+    assert!(named.problem(422).contains("name: at most 200"));
+    let bytes =
+        std::fs::read(format!("{}/../data/climb.json", env!("CARGO_MANIFEST_DIR"))).unwrap();
+    let renamed = post(&format!("{uploads}?name={long}"), "application/json", &bytes);
+    assert!(renamed.problem(422).contains("name: at most 200"));
     let good = |states: Value, actions: Value| json!({"task": "climb", "name": "bad", "source": "test", "episodes": [{"states": states, "actions": actions}]});
     let cases: Vec<(&str, Vec<u8>, &str, u16, &str)> = vec![
         (
@@ -1172,8 +1183,15 @@ fn teleop_needs_the_token_its_own_origin_and_a_free_session() {
     let frame: Value = serde_json::from_str(first.read().unwrap().to_text().unwrap()).unwrap();
     assert_eq!(frame["type"], "frame");
     let (_, second) = teleop_socket(&coordinator, &with_token, None);
-    assert!(second.is_some());
+    let mut second = second.unwrap();
     assert_eq!(teleop_socket(&coordinator, &with_token, None).0, 503, "two sessions at most");
+    // A pilot's messages are small: a large one ends the session.
+    second.send(tungstenite::Message::text("x".repeat(100_000))).unwrap();
+    assert!(
+        std::iter::from_fn(|| second.read().ok()).all(|m| !m.is_text()),
+        "the oversized message got no answer but the close"
+    );
+
     // A session that ends frees its slot.
     first.close(None).unwrap();
     while first.read().is_ok() {}
@@ -1370,4 +1388,83 @@ fn retention_keeps_only_the_deployed_policy_when_asked() {
     let (rows, policies) = kept(&selected);
     assert!(rows >= 3, "the iteration records stay");
     assert_eq!(policies, 0, "only the deployed policy stays, apart");
+}
+
+/// What a worker sends is bounded too: too many held states or an oversized id is refused, a
+/// training curve longer than the job's episodes is refused (the job stays leased), and a
+/// failure's text is cut before it is stored.
+#[test]
+fn worker_messages_out_of_bounds_are_refused_or_cut() {
+    use abs_proto::v1;
+    let _serial = serial();
+    let database = Database::sqlite();
+    let coordinator = Coordinator::start(&database, &Settings::default());
+    let climb = upload_bundled(&coordinator, "climb");
+    let launched = post_json(
+        &coordinator.url("/api/v1/experiments"),
+        &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "config": tiny(), "evaluation": {"cases": 1}}),
+    );
+    let experiment = launched.json()["id"].as_str().unwrap().to_owned();
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    let grpc = format!("http://{}", coordinator.grpc);
+    runtime.block_on(async {
+        let channel =
+            tonic::transport::Endpoint::from_shared(grpc).unwrap().connect().await.unwrap();
+        let mut client =
+            v1::worker_client::WorkerClient::new(channel).max_decoding_message_size(1 << 28);
+        let info = |id: String| v1::WorkerInfo {
+            worker_id: id,
+            host: "test".into(),
+            version: "0".into(),
+            slots: 1,
+        };
+        let claim = |id: String, held: Vec<String>| v1::ClaimRequest {
+            worker: Some(info(id)),
+            capabilities: None,
+            wait_ms: 3000,
+            held_learner_states: held,
+        };
+        let hoard =
+            client.claim(claim("bounded".into(), vec!["x".into(); 1000])).await.unwrap_err();
+        assert_eq!(hoard.code(), tonic::Code::InvalidArgument, "{hoard:?}");
+        let long = client.claim(claim("w".repeat(10_000), Vec::new())).await.unwrap_err();
+        assert_eq!(long.code(), tonic::Code::InvalidArgument, "{long:?}");
+        // π⁽⁰⁾ trains nothing: a curve of any length is too long for it.
+        let job = client
+            .claim(claim("bounded".into(), Vec::new()))
+            .await
+            .unwrap()
+            .into_inner()
+            .job
+            .unwrap();
+        let mut result = run_payload(job.payload.clone().unwrap());
+        if let v1::complete_request::Result::TrainIteration(message) = &mut result {
+            message.returns = vec![0.0; 10_000];
+            message.losses = vec![0.0; 10_000];
+            message.epsilons = vec![0.0; 10_000];
+        }
+        let refused = client
+            .complete(v1::CompleteRequest {
+                job_id: job.job_id.clone(),
+                attempt_id: job.attempt_id.clone(),
+                result: Some(result),
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(refused.code(), tonic::Code::InvalidArgument, "{refused:?}");
+        client
+            .fail(v1::FailRequest {
+                job_id: job.job_id.clone(),
+                attempt_id: job.attempt_id.clone(),
+                error: "e".repeat(1 << 20),
+                retryable: true,
+                released: false,
+            })
+            .await
+            .unwrap();
+    });
+    let stored = jobs(&coordinator, &experiment).into_iter().next().unwrap();
+    let error = stored["error"].as_str().unwrap();
+    assert!(error.len() <= 4096 && error.starts_with("eee"), "{} bytes kept", error.len());
+    assert_no_stuck_states(&coordinator);
 }

@@ -395,6 +395,14 @@ impl Engine {
                 let map = FeatureMap::new(job.config.features, job.config.world.camera.height);
                 let index = job.index;
                 let dimension = map.dimension();
+                // One entry per DQN episode at most: the curve is stored with the iteration.
+                if message.returns.len() > job.config.dqn_episodes {
+                    return Err(WorkerRefusal::Invalid(format!(
+                        "a training curve of {} episodes for {} DQN episodes",
+                        message.returns.len(),
+                        job.config.dqn_episodes
+                    )));
+                }
                 let checked = tokio::task::spawn_blocking(move || {
                     let checked = convert::iteration_result(message, dimension)
                         .map_err(|e| WorkerRefusal::Invalid(e.0))?;
@@ -425,6 +433,16 @@ impl Engine {
                         "{} case results for {} cases",
                         results.len(),
                         cases.len()
+                    )));
+                }
+                // A flight is at most the task's horizon: the trajectories are stored.
+                if let Some(long) = results.iter().find(|r| r.trajectory.len() > task.horizon() + 1)
+                {
+                    return Err(WorkerRefusal::Invalid(format!(
+                        "a trajectory of {} steps for {}'s horizon of {}",
+                        long.trajectory.len(),
+                        task.name(),
+                        task.horizon()
                     )));
                 }
                 Ok(Checked::Evaluate { evaluation, task, results })

@@ -26,8 +26,8 @@ use serde_json::{Value, json};
 
 use super::AppState;
 use super::problem::{
-    ApiQuery, ApiResult, Page, Problem, content_type, heavy_turn, id_of, page, parse_json,
-    read_body,
+    ApiQuery, ApiResult, Page, Problem, bounded_name, content_type, heavy_turn, id_of, page,
+    parse_json, read_body,
 };
 use crate::coordinator::store::{DeleteOutcome, parse_id};
 use crate::coordinator::views::evaluation_value;
@@ -115,6 +115,8 @@ pub fn parse_upload(
     if set.name.trim().is_empty() {
         return Err(Problem::unprocessable("name: must not be empty"));
     }
+    bounded_name("name", &set.name)?;
+    bounded_name("source", &set.source)?;
     Ok(set)
 }
 
@@ -257,6 +259,9 @@ pub(crate) async fn launch(
 ) -> ApiResult<Response> {
     let bytes = read_body(raw, state.body_limit).await?;
     let request: LaunchBody = parse_json(&headers, &bytes)?;
+    if let Some(name) = &request.name {
+        bounded_name("name", name)?;
+    }
     let _turn = heavy_turn(&state.heavy).await?;
     let seed = request.seed.unwrap_or(1);
     let launch = Launch {
@@ -541,6 +546,9 @@ pub(crate) async fn launch_comparison(
 ) -> ApiResult<Response> {
     let bytes = read_body(raw, state.body_limit).await?;
     let request: ComparisonBody = parse_json(&headers, &bytes)?;
+    if let Some(name) = &request.name {
+        bounded_name("name", name)?;
+    }
     let _turn = heavy_turn(&state.heavy).await?;
     let raw: Value =
         serde_json::from_slice(&bytes).map_err(|e| Problem::bad_request(e.to_string()))?;

@@ -65,6 +65,21 @@ fn serde_urlencoded_query<T: serde::de::DeserializeOwned>(query: &str) -> ApiRes
     .map_err(|rejection| Problem::bad_request(format!("query: {}", rejection.body_text())))
 }
 
+/// Longest name (of a set, an experiment, a comparison) or source accepted, in characters.
+pub const MAX_NAME_CHARS: usize = 200;
+
+/// A name a client gave, refused with a 422 naming `field` when it is longer than
+/// [`MAX_NAME_CHARS`].
+pub(crate) fn bounded_name(field: &str, name: &str) -> ApiResult<()> {
+    let length = name.chars().count();
+    if length > MAX_NAME_CHARS {
+        return Err(Problem::unprocessable(format!(
+            "{field}: at most {MAX_NAME_CHARS} characters, got {length}"
+        )));
+    }
+    Ok(())
+}
+
 /// The id of the request being answered, inside the router.
 pub fn request_id() -> Option<String> {
     REQUEST_ID.try_with(Clone::clone).ok()

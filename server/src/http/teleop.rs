@@ -56,6 +56,9 @@ enum ClientMessage {
 /// The subprotocol the teleop WebSocket speaks.
 pub const PROTOCOL: &str = "abs-teleop";
 
+/// Largest message a pilot may send.
+const MAX_MESSAGE_BYTES: usize = 4096;
+
 /// Most steps one session keeps recorded before it must save (about 75 combined episodes).
 pub const MAX_RECORDED_STEPS: usize = 10_000;
 
@@ -197,10 +200,13 @@ pub async fn teleop(
         )
         .into_response();
     };
-    upgrade.protocols([PROTOCOL]).on_upgrade(move |socket| async move {
-        run(state, socket).await;
-        drop(slot);
-    })
+    // A pilot's messages are a few dozen bytes.
+    upgrade.protocols([PROTOCOL]).max_message_size(MAX_MESSAGE_BYTES).on_upgrade(
+        move |socket| async move {
+            run(state, socket).await;
+            drop(slot);
+        },
+    )
 }
 
 fn error(detail: impl Into<String>) -> Message {
@@ -285,6 +291,8 @@ async fn run(state: AppState, mut socket: WebSocket) {
                                 Some(error("nothing recorded yet"))
                             } else if name.trim().is_empty() {
                                 Some(error("name the set"))
+                            } else if name.chars().count() > super::problem::MAX_NAME_CHARS {
+                                Some(error(format!("a set's name has at most {} characters", super::problem::MAX_NAME_CHARS)))
                             } else {
                                 let set = DemonstrationSet {
                                     task: s.task,
