@@ -77,6 +77,12 @@ fn two_coordinators_share_the_work_and_lose_nothing_when_one_is_killed() {
         assert_eq!(finished["status"], "succeeded", "{finished:#}");
         assert_iterations_once(&finished);
         assert_attempts_increase(&second, id);
+        // Workers whose coordinator died carried on with the other: no lease ran out.
+        for job in jobs(&second, id) {
+            for attempt in job["attempts"].as_array().unwrap() {
+                assert_ne!(attempt["outcome"], "expired", "job {}: {job:#}", job["id"]);
+            }
+        }
     }
     // The survivor's stream saw every iteration of every experiment, including those launched
     // through the coordinator that died.
@@ -613,4 +619,61 @@ fn the_worker_holding_the_learner_state_gets_the_next_iteration_without_it() {
     assert_eq!(metric(&coordinator, "abs_learner_states_reused_total"), iterations - 1);
     assert_eq!(metric(&coordinator, "abs_learner_states_sent_total"), 0);
     assert_no_stuck_states(&coordinator);
+}
+
+/// An idle worker's claims look at the queue without writing: over several polls the
+/// coordinator begins at most one write transaction (the worker's presence, every 5 s).
+#[test]
+fn an_idle_worker_polls_without_writing() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let settings = Settings { sweep_seconds: 600.0, ..Settings::default() };
+    let coordinator = Coordinator::start(&database, &settings);
+    let _worker = coordinator.worker("idle");
+    wait_for(Duration::from_secs(30), "the worker's first polls", || {
+        (metric(&coordinator, "abs_claim_polls_total") >= 2).then_some(())
+    });
+    let (polls, writes) = (
+        metric(&coordinator, "abs_claim_polls_total"),
+        metric(&coordinator, "abs_store_write_transactions_total"),
+    );
+    std::thread::sleep(Duration::from_millis(3500));
+    let polled = metric(&coordinator, "abs_claim_polls_total") - polls;
+    let written = metric(&coordinator, "abs_store_write_transactions_total") - writes;
+    assert!(polled >= 3, "the worker polled {polled} times");
+    assert!(written <= 1, "{written} write transactions over {polled} polls");
+}
+
+/// `abs up` killed with a job in hand: started again, it gives its old local workers' jobs
+/// back at once (their attempt `released`, not left to expire).
+#[test]
+fn abs_up_killed_with_a_job_in_hand_gives_it_back_when_started_again() {
+    let _serial = serial();
+    let directory = tempdir::Dir::new("up-kill");
+    let data = directory.0.join("data");
+    let mut up = abs_up(&data);
+    let listed = get(&format!("{}/api/v1/demonstrations", up.base)).json();
+    let climb = listed["items"][1]["id"].as_str().unwrap().to_owned();
+    let launched = post_json(
+        &format!("{}/api/v1/experiments", up.base),
+        &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "seed": 3,
+                "config": {"irl_iterations": 2, "dqn_episodes": 2000, "monte_carlo_episodes": 2, "hidden": [64, 64]},
+                "evaluation": {"cases": 1}}),
+    );
+    let id = launched.json()["id"].as_str().unwrap().to_owned();
+    let held = wait_for(Duration::from_secs(120), "a training job in hand", || {
+        get(&format!("{}/api/v1/experiments/{id}/jobs", up.base)).json()["items"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|j| j["state"] == "leased" && j["iteration"].as_u64().unwrap_or(0) > 0)
+            .cloned()
+    });
+    let _ = up.child.kill();
+    let _ = up.child.wait();
+    let up = abs_up(&data);
+    let jobs = get(&format!("{}/api/v1/experiments/{id}/jobs", up.base)).json();
+    let job = jobs["items"].as_array().unwrap().iter().find(|j| j["id"] == held["id"]).unwrap();
+    assert_eq!(job["attempts"][0]["outcome"], "released", "{job:#}");
+    assert_eq!(job["failures"], 0);
 }

@@ -1468,3 +1468,54 @@ fn worker_messages_out_of_bounds_are_refused_or_cut() {
     assert!(error.len() <= 4096 && error.starts_with("eee"), "{} bytes kept", error.len());
     assert_no_stuck_states(&coordinator);
 }
+
+/// A second signal exits at once: a worker stopping (its coordinator frozen, so giving the job
+/// back waits) exits with 130 the moment it gets another SIGTERM.
+#[test]
+fn a_second_signal_exits_at_once() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let coordinator = Coordinator::start(&database, &Settings::default());
+    let climb = upload_bundled(&coordinator, "climb");
+    let mut worker = coordinator.worker("twice");
+    let experiment = slow_experiment(&coordinator, &climb, 2);
+    held_training_job(&coordinator, &experiment, "twice");
+    coordinator.process.signal("STOP");
+    worker.signal("TERM");
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(worker.child.try_wait().unwrap().is_none(), "still giving the job back");
+    let second = Instant::now();
+    worker.signal("TERM");
+    let exit = wait_for(Duration::from_secs(10), "the worker to exit", || {
+        worker.child.try_wait().unwrap()
+    });
+    coordinator.process.signal("CONT");
+    assert!(second.elapsed() < Duration::from_secs(1), "took {:?}", second.elapsed());
+    assert_eq!(exit.code(), Some(130), "{}", worker.log_text());
+}
+
+/// Uploads beyond what the coordinator handles at once wait for their turn: eight at once on
+/// two cores all succeed.
+#[test]
+fn concurrent_uploads_wait_their_turn_and_all_succeed() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let coordinator = Coordinator::start(&database, &Settings::default());
+    let bytes =
+        std::fs::read(format!("{}/../data/fixed-altitude.json", env!("CARGO_MANIFEST_DIR")))
+            .unwrap();
+    let uploads = coordinator.url("/api/v1/demonstrations");
+    let statuses: Vec<u16> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..8)
+            .map(|index| {
+                let (uploads, bytes) = (&uploads, &bytes);
+                scope.spawn(move || {
+                    post(&format!("{uploads}?name=set-{index}"), "application/json", bytes).status
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    assert_eq!(statuses, vec![201; 8]);
+    assert_eq!(get(&uploads).json()["items"].as_array().unwrap().len(), 8);
+}

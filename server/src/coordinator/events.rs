@@ -221,6 +221,29 @@ mod tests {
         assert_eq!(fanout.newest(), 3);
     }
 
+    /// A job made ready wakes one claimer of its kind, and none of the others.
+    #[tokio::test]
+    async fn a_ready_job_wakes_one_claimer_of_its_kind_only() {
+        use std::future::Future;
+        use std::task::{Context, Waker};
+        let fanout = Fanout::new();
+        let mut training = Box::pin(fanout.ready(0).notified());
+        let mut evaluating = Box::pin(fanout.ready(1).notified());
+        let mut evaluating_too = Box::pin(fanout.ready(1).notified());
+        for waiting in [&mut training, &mut evaluating, &mut evaluating_too] {
+            waiting.as_mut().enable();
+        }
+        fanout.wake(&[0, 1, 0]);
+        let mut context = Context::from_waker(Waker::noop());
+        let woken =
+            |future: &mut std::pin::Pin<Box<tokio::sync::futures::Notified<'_>>>,
+             context: &mut Context<'_>| { future.as_mut().poll(context).is_ready() };
+        assert!(!woken(&mut training, &mut context), "another kind's claimer sleeps on");
+        let evaluators =
+            [woken(&mut evaluating, &mut context), woken(&mut evaluating_too, &mut context)];
+        assert_eq!(evaluators.iter().filter(|w| **w).count(), 1, "one claimer per job");
+    }
+
     #[test]
     fn a_large_notice_names_its_events_instead_of_carrying_them() {
         let fanout = Fanout::new();

@@ -137,6 +137,7 @@ impl Engine {
     async fn try_claim(&self, request: &ClaimRequest<'_>) -> Result<Option<Claimed>> {
         let worker = &request.worker.worker_id;
         // A plain read first: an idle worker's poll writes nothing.
+        self.counters.claim_polls.fetch_add(1, Ordering::Relaxed);
         if !self.store.any_claimable(worker, request.kinds).await? {
             return Ok(None);
         }
@@ -158,8 +159,7 @@ impl Engine {
             }
             let attempt = uuid::Uuid::new_v4().to_string();
             let lease_ms = self.settings.lease.as_millis() as i64;
-            let Some((_, lease_until)) =
-                q::lease(&mut tx, job.id, &attempt, worker, lease_ms).await?
+            let Some(lease_until) = q::lease(&mut tx, job.id, &attempt, worker, lease_ms).await?
             else {
                 skipped.push(job.id);
                 continue;

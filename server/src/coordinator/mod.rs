@@ -10,7 +10,8 @@
 //! - `machine`: launches, advancing an experiment, cancel, evaluations, recovery.
 //! - `jobs`: claims, heartbeats, completions, failures and releases, the lease sweep.
 //! - `events`: the fan-out of events and claim wake-ups.
-//! - `views`: what the HTTP side reads (experiments, comparisons, workers).
+//! - `demonstrations`: storing and deleting demonstration sets.
+//! - `views`: what the HTTP side reads (experiments, comparisons, workers, sets).
 
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -25,6 +26,7 @@ use abs_proto::v1;
 use anyhow::Result;
 use serde::{Deserialize, Serialize};
 
+mod demonstrations;
 pub mod events;
 pub mod jobs;
 mod machine;
@@ -83,6 +85,8 @@ const AFFINITY: Duration = Duration::from_secs(2);
 pub struct Counters {
     /// Jobs leased.
     pub claims: AtomicU64,
+    /// Looks at the queue by waiting claims (each a plain read).
+    pub claim_polls: AtomicU64,
     /// Jobs completed.
     pub completions: AtomicU64,
     /// Failures reported.

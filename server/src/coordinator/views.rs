@@ -1,18 +1,17 @@
 //! What the HTTP side reads: experiments, their jobs and evaluations, comparisons with their
-//! Tables II and III, workers, events and counts, each read in one transaction. The REST API
+//! Tables II and III, workers, events, counts and demonstration sets, each read in one
+//! transaction. The REST API
 //! and the pages both show these views, so neither opens a transaction or writes a query.
 
 use std::collections::BTreeMap;
 
 use abs_core::Task;
-use abs_core::demonstration::{self, DemonstrationSet, Format};
 use abs_core::evaluation::CaseResult;
 use abs_core::protocol::{self, Row};
 use anyhow::anyhow;
 use serde_json::{Value, json};
-use sha2::{Digest, Sha256};
 
-use super::store::{self, DemonstrationRow, NewDemonstration, Tx, now_ms, q};
+use super::store::{self, DemonstrationRow, Tx, now_ms, q};
 use super::{Engine, Event, Refusal, events_of_row};
 
 type ViewResult<T> = Result<T, Refusal>;
@@ -189,7 +188,7 @@ fn tables(results: &ComparisonResults) -> (Vec<Row>, Vec<Row>) {
     (table2, table3)
 }
 
-fn demonstration_json(row: &DemonstrationRow) -> Value {
+pub(super) fn demonstration_json(row: &DemonstrationRow) -> Value {
     json!({
         "id": row.id, "name": row.name, "task": row.task, "source": row.source,
         "sha256": row.sha256, "episodes": row.episodes, "steps": row.steps,
@@ -198,6 +197,11 @@ fn demonstration_json(row: &DemonstrationRow) -> Value {
 }
 
 impl Engine {
+    /// Write transactions this coordinator has begun.
+    pub fn write_transactions(&self) -> u64 {
+        self.store.write_transactions()
+    }
+
     /// Whether the database answers.
     pub async fn ping(&self) -> bool {
         self.store.ping().await
@@ -404,32 +408,6 @@ impl Engine {
         Ok((counts, online))
     }
 
-    /// Store a validated set (idempotently, by content hash); returns its view and whether it
-    /// is new.
-    pub async fn store_demonstration(
-        &self,
-        set: &DemonstrationSet,
-    ) -> ViewResult<(Value, String, bool)> {
-        let data = demonstration::write(Format::Json, set)
-            .map_err(|e| Refusal::Unprocessable(e.to_string()))?;
-        let sha = Sha256::digest(&data).iter().map(|b| format!("{b:02x}")).collect::<String>();
-        let statistics = serde_json::to_value(set.statistics()).map_err(internal)?;
-        let (row, created) = self
-            .store
-            .insert_demonstration(&NewDemonstration {
-                name: &set.name,
-                task: set.task.name(),
-                source: &set.source,
-                sha256: &sha,
-                episodes: set.episodes.len() as i64,
-                steps: set.steps() as i64,
-                statistics: &statistics,
-                data: &data,
-            })
-            .await?;
-        Ok((demonstration_json(&row), row.id.clone(), created))
-    }
-
     /// A page of demonstration sets after id `after`, and the last id on it.
     pub async fn demonstrations_view(
         &self,
@@ -457,10 +435,5 @@ impl Engine {
             .demonstration_data(id)
             .await?
             .ok_or_else(|| Refusal::NotFound(format!("no demonstration set {id}")))
-    }
-
-    /// Delete a demonstration set (refused while unfinished experiments use it).
-    pub async fn delete_demonstration(&self, id: i64) -> ViewResult<store::DeleteOutcome> {
-        Ok(self.store.delete_demonstration(id).await?)
     }
 }

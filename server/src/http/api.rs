@@ -743,6 +743,16 @@ pub(crate) async fn metrics(State(state): State<AppState>) -> ApiResult<Response
     let counted = [
         ("abs_http_requests_total", "HTTP requests served.", load(&state.requests)),
         ("abs_jobs_claimed_total", "Jobs leased to workers.", load(&counters.claims)),
+        (
+            "abs_claim_polls_total",
+            "Looks at the queue by waiting claims.",
+            load(&counters.claim_polls),
+        ),
+        (
+            "abs_store_write_transactions_total",
+            "Write transactions begun on the database.",
+            state.engine.write_transactions(),
+        ),
         ("abs_jobs_completed_total", "Job results accepted.", load(&counters.completions)),
         ("abs_jobs_failed_total", "Failures reported by workers.", load(&counters.failures)),
         ("abs_leases_expired_total", "Leases that ran out.", load(&counters.expired)),

@@ -76,6 +76,7 @@ pub struct Store {
     pool: AnyPool,
     backend: Backend,
     url: String,
+    writes: std::sync::Arc<std::sync::atomic::AtomicU64>,
 }
 
 /// A transaction on the store, knowing its dialect.
@@ -147,7 +148,7 @@ impl Store {
                 .await
                 .with_context(|| format!("cannot connect to {url}"))?,
         };
-        Ok(Store { pool, backend, url: url.to_owned() })
+        Ok(Store { pool, backend, url: url.to_owned(), writes: Default::default() })
     }
 
     /// Begin a transaction that only reads.
@@ -159,11 +160,17 @@ impl Store {
     /// (`BEGIN IMMEDIATE`), so a read followed by a write never finds the database changed
     /// under it.
     pub async fn write(&self) -> Result<Tx> {
+        self.writes.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let inner = match self.backend {
             Backend::Sqlite => self.pool.begin_with("BEGIN IMMEDIATE").await?,
             Backend::Postgres => self.pool.begin().await?,
         };
         Ok(Tx { inner, backend: self.backend })
+    }
+
+    /// Write transactions begun so far (for /metrics).
+    pub fn write_transactions(&self) -> u64 {
+        self.writes.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     /// Whether the database answers.

@@ -548,15 +548,15 @@ pub async fn claim_candidate(
     row.as_ref().map(JobRow::from_row).transpose()
 }
 
-/// Lease a queued job to a worker under a new attempt; returns the attempt's number and the
-/// lease's end (the database's clock), or `None` if the job was not queued.
+/// Lease a queued job to a worker under a new attempt (numbered after the job's last); returns
+/// the lease's end (the database's clock), or `None` if the job was not queued.
 pub async fn lease(
     tx: &mut Tx,
     job: i64,
     attempt: &str,
     worker: &str,
     lease_ms: i64,
-) -> Result<Option<(i64, i64)>> {
+) -> Result<Option<i64>> {
     let now = now_ms();
     let sql = format!(
         "UPDATE jobs SET state = 'leased', attempts = attempts + 1, current_attempt = $1, \
@@ -588,7 +588,7 @@ pub async fn lease(
     .bind(number)
     .execute(tx.connection())
     .await?;
-    Ok(Some((number, until)))
+    Ok(Some(until))
 }
 
 /// What a heartbeat found: the lease's end, whether the job was cancelled, and its worker.
