@@ -4,7 +4,7 @@
 //! transaction that holds the experiment's row lock, so transitions of one experiment never
 //! interleave, whichever replica makes them.
 
-use std::collections::HashSet;
+use std::collections::{HashMap, HashSet};
 use std::time::Duration;
 
 use abs_core::Task;
@@ -167,9 +167,26 @@ impl Engine {
         launches: &[(String, Launch)],
         demonstrator_cases: &[(Task, Vec<TestCase>)],
     ) -> Result<(i64, Vec<i64>), Refusal> {
+        // Runs that differ only in their seed aim at the same μ_E: prepared once.
         let mut prepared = Vec::new();
+        let mut done: HashMap<String, (experiment::ResolvedConfig, Vec<f64>)> = HashMap::new();
         for (_, launch) in launches {
-            prepared.push(self.prepare(launch).await?);
+            let key = serde_json::to_string(&(
+                launch.method,
+                launch.task,
+                &launch.demonstrations,
+                &launch.config,
+            ))
+            .map_err(|e| Refusal::Internal(e.into()))?;
+            let result = match done.get(&key) {
+                Some(result) => result.clone(),
+                None => {
+                    let result = self.prepare(launch).await?;
+                    done.insert(key, result.clone());
+                    result
+                }
+            };
+            prepared.push(result);
         }
         let mut tx = self.store.write().await?;
         let mut pending = Pending::default();

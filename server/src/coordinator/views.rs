@@ -188,6 +188,22 @@ fn tables(results: &ComparisonResults) -> (Vec<Row>, Vec<Row>) {
     (table2, table3)
 }
 
+/// Comparisons (id, name, creation time) with their status and experiments' ids.
+async fn comparison_summaries(
+    tx: &mut Tx,
+    groups: &[(i64, String, i64)],
+) -> ViewResult<Vec<Value>> {
+    let mut items = Vec::new();
+    for (id, name, created_at) in groups {
+        let members = q::experiments(tx, 0, 10_000, Some(*id)).await?;
+        let statuses: Vec<&str> = members.iter().map(|m| m.status.as_str()).collect();
+        items.push(json!({"id": id.to_string(), "name": name, "created_at": created_at,
+                          "status": group_status(&statuses),
+                          "experiments": members.iter().map(|m| m.id.to_string()).collect::<Vec<_>>()}));
+    }
+    Ok(items)
+}
+
 pub(super) fn demonstration_json(row: &DemonstrationRow) -> Value {
     json!({
         "id": row.id, "name": row.name, "task": row.task, "source": row.source,
@@ -248,17 +264,11 @@ impl Engine {
         Ok(items)
     }
 
-    /// The newest comparisons with their status: id, name, status, experiments.
+    /// The newest comparisons with their status, newest first.
     pub async fn latest_comparisons(&self, limit: i64) -> ViewResult<Vec<Value>> {
         let mut tx = self.store.read().await?;
         let groups = q::latest_comparisons(&mut tx, limit).await?;
-        let mut items = Vec::new();
-        for (id, name, created_at) in groups {
-            let members = q::experiments(&mut tx, 0, 10_000, Some(id)).await?;
-            let statuses: Vec<&str> = members.iter().map(|m| m.status.as_str()).collect();
-            items.push(json!({"id": id.to_string(), "name": name, "created_at": created_at,
-                              "status": group_status(&statuses), "experiments": members.len()}));
-        }
+        let items = comparison_summaries(&mut tx, &groups).await?;
         tx.commit().await?;
         Ok(items)
     }
@@ -271,14 +281,7 @@ impl Engine {
     ) -> ViewResult<(Vec<Value>, Option<i64>)> {
         let mut tx = self.store.read().await?;
         let groups = q::comparisons(&mut tx, after, size).await?;
-        let mut items = Vec::new();
-        for (id, name, created_at) in &groups {
-            let members = q::experiments(&mut tx, 0, 10_000, Some(*id)).await?;
-            let statuses: Vec<&str> = members.iter().map(|m| m.status.as_str()).collect();
-            items.push(json!({"id": id.to_string(), "name": name, "created_at": created_at,
-                              "status": group_status(&statuses),
-                              "experiments": members.iter().map(|m| m.id.to_string()).collect::<Vec<_>>()}));
-        }
+        let items = comparison_summaries(&mut tx, &groups).await?;
         tx.commit().await?;
         Ok((items, groups.last().map(|g| g.0)))
     }

@@ -117,7 +117,7 @@ pub async fn overview(
             id = escape(c["id"].as_str().unwrap_or("")),
             name = escape(c["name"].as_str().unwrap_or("")),
             status = escape(c["status"].as_str().unwrap_or("")),
-            n = c["experiments"],
+            n = c["experiments"].as_array().map_or(0, Vec::len),
         ));
     }
     if comparison_rows.is_empty() {

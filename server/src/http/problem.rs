@@ -51,11 +51,11 @@ where
         _state: &S,
     ) -> Result<Self, Self::Rejection> {
         let query = parts.uri.query().unwrap_or("");
-        serde_urlencoded_query(query).map(ApiQuery)
+        parse_query(query).map(ApiQuery)
     }
 }
 
-fn serde_urlencoded_query<T: serde::de::DeserializeOwned>(query: &str) -> ApiResult<T> {
+fn parse_query<T: serde::de::DeserializeOwned>(query: &str) -> ApiResult<T> {
     axum::extract::Query::<T>::try_from_uri(
         &format!("/?{query}")
             .parse()
