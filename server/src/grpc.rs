@@ -7,9 +7,11 @@ use std::time::Duration;
 use abs_proto::v1;
 use abs_proto::v1::worker_server::{Worker, WorkerServer};
 use tonic::{Request, Response, Status};
+use tracing::Instrument;
 
 use crate::coordinator::jobs::ClaimRequest;
 use crate::coordinator::{Engine, WorkerRefusal};
+use crate::metrics::CallTimer;
 
 /// Longest worker id, host, version or learner name accepted.
 const MAX_NAME_BYTES: usize = 256;
@@ -53,6 +55,13 @@ impl WorkerService {
     }
 }
 
+/// The span a worker call's log lines carry (the job's and the attempt's ids, as sent; both
+/// bounded by the message limit, and cut here to ids' length).
+fn call_span(method: &'static str, job: &str, attempt: &str) -> tracing::Span {
+    let cut = |id: &str| id.chars().take(64).collect::<String>();
+    tracing::info_span!("grpc", method, job = %cut(job), attempt = %cut(attempt))
+}
+
 fn status(refusal: WorkerRefusal) -> Status {
     match refusal {
         WorkerRefusal::NoJob(_) => Status::not_found(refusal.to_string()),
@@ -73,6 +82,7 @@ impl Worker for WorkerService {
         &self,
         request: Request<v1::ClaimRequest>,
     ) -> Result<Response<v1::ClaimResponse>, Status> {
+        let _timer = CallTimer::start(&self.engine.latencies.grpc, "Claim");
         self.authorise(&request)?;
         let request = request.into_inner();
         let worker = request
@@ -127,6 +137,7 @@ impl Worker for WorkerService {
         let claimed = self
             .engine
             .claim(&claim, wait)
+            .instrument(tracing::info_span!("grpc", method = "Claim", worker = %worker.worker_id))
             .await
             .map_err(|error| status(WorkerRefusal::Internal(error)))?;
         Ok(Response::new(v1::ClaimResponse { job: claimed.map(|c| c.job) }))
@@ -136,10 +147,15 @@ impl Worker for WorkerService {
         &self,
         request: Request<v1::HeartbeatRequest>,
     ) -> Result<Response<v1::HeartbeatResponse>, Status> {
+        let _timer = CallTimer::start(&self.engine.latencies.grpc, "Heartbeat");
         self.authorise(&request)?;
         let request = request.into_inner();
-        let (until, cancel) =
-            self.engine.heartbeat(&request.job_id, &request.attempt_id).await.map_err(status)?;
+        let (until, cancel) = self
+            .engine
+            .heartbeat(&request.job_id, &request.attempt_id)
+            .instrument(call_span("Heartbeat", &request.job_id, &request.attempt_id))
+            .await
+            .map_err(status)?;
         Ok(Response::new(v1::HeartbeatResponse {
             lease_deadline_ms: until,
             cancel_requested: cancel,
@@ -150,6 +166,7 @@ impl Worker for WorkerService {
         &self,
         request: Request<v1::CompleteRequest>,
     ) -> Result<Response<v1::CompleteResponse>, Status> {
+        let _timer = CallTimer::start(&self.engine.latencies.grpc, "Complete");
         self.authorise(&request)?;
         let request = request.into_inner();
         let result =
@@ -157,6 +174,7 @@ impl Worker for WorkerService {
         let duplicate = self
             .engine
             .complete(&request.job_id, &request.attempt_id, result)
+            .instrument(call_span("Complete", &request.job_id, &request.attempt_id))
             .await
             .map_err(status)?;
         Ok(Response::new(v1::CompleteResponse { duplicate }))
@@ -166,6 +184,7 @@ impl Worker for WorkerService {
         &self,
         request: Request<v1::FailRequest>,
     ) -> Result<Response<v1::FailResponse>, Status> {
+        let _timer = CallTimer::start(&self.engine.latencies.grpc, "Fail");
         self.authorise(&request)?;
         let request = request.into_inner();
         let mut error = request.error;
@@ -178,6 +197,7 @@ impl Worker for WorkerService {
         }
         self.engine
             .fail(&request.job_id, &request.attempt_id, &error, request.retryable, request.released)
+            .instrument(call_span("Fail", &request.job_id, &request.attempt_id))
             .await
             .map_err(status)?;
         Ok(Response::new(v1::FailResponse {}))

@@ -12,8 +12,10 @@ mod cli;
 mod coordinator;
 mod grpc;
 mod http;
+mod metrics;
 mod service;
 mod svg;
+mod tls;
 
 use cli::{bench, commands, reproduce};
 
@@ -22,8 +24,18 @@ use cli::{bench, commands, reproduce};
 #[derive(Debug, Parser)]
 #[command(name = "abs", version, about)]
 struct Cli {
+    /// How log lines are written to stderr: `text`, or `json` (one object a line, with the
+    /// span's fields: request, experiment, job, attempt, worker) [default: text].
+    #[arg(long, global = true, env = "ABS_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
+    log_format: LogFormat,
     #[command(subcommand)]
     command: Command,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum LogFormat {
+    Text,
+    Json,
 }
 
 #[derive(Debug, Subcommand)]
@@ -92,6 +104,16 @@ struct ServeArgs {
     /// (only the deployed one; the iteration records stay) [default: all].
     #[arg(long, env = "ABS_RETENTION")]
     retention: Option<String>,
+    /// Serve REST and gRPC over TLS with this PEM certificate chain (needs --tls-key).
+    #[arg(long, env = "ABS_TLS_CERT", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// The PEM private key of --tls-cert.
+    #[arg(long, env = "ABS_TLS_KEY", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// Uploads, launches and evaluation requests one client address may make a minute
+    /// (0–100,000; 0: no limit), a minute's worth at once at most [default: 600].
+    #[arg(long, env = "ABS_RATE_LIMIT")]
+    rate_limit: Option<u32>,
     /// A TOML file with any of the settings above (snake_case keys); flags and ABS_*
     /// variables take precedence.
     #[arg(long, env = "ABS_CONFIG")]
@@ -108,6 +130,11 @@ struct UpArgs {
     /// Local workers [default: one per core].
     #[arg(long, env = "ABS_WORKERS")]
     workers: Option<usize>,
+    /// With --tls-cert: the CA certificate the local workers check it against [default: the
+    /// certificate itself, for a self-signed one]. The certificate must name localhost (or the
+    /// gRPC address, when that is neither loopback nor every address).
+    #[arg(long, env = "ABS_TLS_CA")]
+    tls_ca: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -122,6 +149,9 @@ struct WorkerArgs {
     /// The worker's id (default: host name and a random suffix).
     #[arg(long)]
     id: Option<String>,
+    /// The PEM CA certificate that https:// coordinators' certificates are checked against.
+    #[arg(long, env = "ABS_TLS_CA")]
+    tls_ca: Option<PathBuf>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -340,6 +370,9 @@ struct ServeFile {
     teleop_sessions: Option<usize>,
     max_event_streams: Option<usize>,
     retention: Option<String>,
+    tls_cert: Option<PathBuf>,
+    tls_key: Option<PathBuf>,
+    rate_limit: Option<u32>,
 }
 
 fn seconds(value: f64, flag: &str) -> anyhow::Result<std::time::Duration> {
@@ -389,8 +422,19 @@ fn coordinator_options(
         Some("selected") => coordinator::Retention::Selected,
         Some(other) => anyhow::bail!("--retention must be all or selected, got {other:?}"),
     };
+    let tls = match (args.tls_cert.or(file.tls_cert), args.tls_key.or(file.tls_key)) {
+        (Some(cert), Some(key)) => Some(tls::TlsFiles { cert, key }),
+        (None, None) => None,
+        _ => anyhow::bail!("--tls-cert and --tls-key go together: give both or neither"),
+    };
+    let client_rate = args.rate_limit.or(file.rate_limit).unwrap_or(http::DEFAULT_CLIENT_RATE);
+    if client_rate > 100_000 {
+        anyhow::bail!("--rate-limit must be 0 to 100000 a minute, got {client_rate}");
+    }
     let token = |name: &str| std::env::var(name).ok().filter(|t| !t.is_empty());
     Ok(service::CoordinatorOptions {
+        tls,
+        client_rate,
         database_url,
         http: args.http.or(file.http).unwrap_or_else(|| ([127, 0, 0, 1], 8080).into()),
         grpc: args.grpc.or(file.grpc).unwrap_or_else(|| ([127, 0, 0, 1], 50051).into()),
@@ -434,16 +478,25 @@ where
     runtime.block_on(command())
 }
 
+/// The service's own events at `info`, its dependencies' at `warn`, unless `ABS_LOG` says
+/// otherwise (an `EnvFilter` directive, e.g. `debug` or `warn,abs::http=info`).
+const DEFAULT_LOG: &str = "warn,abs=info,abs_server=info,abs_worker=info,abs_core=info";
+
+fn init_logs(format: LogFormat) {
+    let filter = tracing_subscriber::EnvFilter::try_from_env("ABS_LOG")
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(DEFAULT_LOG));
+    let logs = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    match format {
+        LogFormat::Text => {
+            logs.with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr())).init();
+        }
+        LogFormat::Json => logs.json().with_current_span(true).with_span_list(false).init(),
+    }
+}
+
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_env("ABS_LOG")
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn,abs_worker=info")),
-        )
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
     let cli = Cli::parse();
+    init_logs(cli.log_format);
     let result = match cli.command {
         Command::Demo(DemoCommand::Generate(args)) => {
             commands::demo_generate(args.task, args.episodes, args.seed, &args.out, args.threads)
@@ -501,6 +554,7 @@ fn main() -> ExitCode {
                         coordinator,
                         data_dir: args.data_dir,
                         workers,
+                        tls_ca: args.tls_ca,
                     })
                 })
             })
@@ -510,9 +564,16 @@ fn main() -> ExitCode {
         Command::Worker(args) => runtime(move || async move {
             let shutdown = tokio_util::sync::CancellationToken::new();
             service::on_signals(shutdown.clone());
+            let tls_ca = match &args.tls_ca {
+                Some(path) => Some(std::fs::read(path).map_err(|error| {
+                    anyhow::anyhow!("cannot read --tls-ca {}: {error}", path.display())
+                })?),
+                None => None,
+            };
             abs_worker::run(abs_worker::Options {
                 coordinators: args.coordinator,
                 token: std::env::var("ABS_WORKER_TOKEN").ok().filter(|t| !t.is_empty()),
+                tls_ca,
                 jobs: args.jobs,
                 id: args.id,
                 shutdown,

@@ -17,7 +17,7 @@ use tokio_util::sync::CancellationToken;
 use crate::coordinator::store::{Backend, Store, sqlite};
 use crate::coordinator::{Engine, Settings};
 use crate::http::{self, AppState};
-use crate::{bundled, grpc};
+use crate::{bundled, grpc, tls};
 
 /// The coordinator's settings (`abs serve`'s flags).
 #[derive(Debug, Clone)]
@@ -45,6 +45,10 @@ pub struct CoordinatorOptions {
     pub teleop_sessions: usize,
     /// Event streams open at once.
     pub event_streams: usize,
+    /// Serve both listeners over TLS with this certificate and key.
+    pub tls: Option<tls::TlsFiles>,
+    /// Uploads and launches one client may make per minute (0: no limit).
+    pub client_rate: u32,
 }
 
 /// How long a stopping coordinator waits for its servers to drain before it exits anyway.
@@ -61,6 +65,7 @@ pub struct Coordinator {
     pub http: SocketAddr,
     /// Where gRPC listens.
     pub grpc: SocketAddr,
+    tls: bool,
     stop: CancellationToken,
     health: tonic_health::server::HealthReporter,
     servers: Vec<tokio::task::JoinHandle<Result<()>>>,
@@ -116,6 +121,7 @@ impl Coordinator {
         check_exposure(options.grpc, &options.worker_token, "gRPC", options.allow_insecure)?;
         let hosts = http::AllowedHosts::new(options.http.ip(), &options.public_urls)
             .map_err(anyhow::Error::msg)?;
+        let tls = options.tls.as_ref().map(tls::ServerTls::load).transpose()?;
         let backend = Backend::of_url(&options.database_url)?;
         let lock = match backend {
             Backend::Sqlite => sqlite::lock_database(&options.database_url)?,
@@ -149,19 +155,17 @@ impl Coordinator {
             hosts: Arc::new(hosts),
             teleop_sessions: Arc::new(tokio::sync::Semaphore::new(options.teleop_sessions)),
             event_streams: Arc::new(tokio::sync::Semaphore::new(options.event_streams)),
+            client_rate: Arc::new(http::rate::ClientRate::new(options.client_rate)),
             heavy: Arc::new(tokio::sync::Semaphore::new(
                 std::thread::available_parallelism().map_or(2, |n| n.get().max(2)),
             )),
         };
         let router = http::router(state);
-        let http_server = {
-            let stop = stop.clone();
-            tokio::spawn(async move {
-                axum::serve(http_listener, router)
-                    .with_graceful_shutdown(async move { stop.cancelled().await })
-                    .await?;
-                Ok(())
-            })
+        let http_server = match &tls {
+            Some(tls) => {
+                tokio::spawn(serve_http(tls.listener(http_listener)?, router, stop.clone()))
+            }
+            None => tokio::spawn(serve_http(http_listener, router, stop.clone())),
         };
         let (health, health_service) = tonic_health::server::health_reporter();
         health
@@ -198,10 +202,15 @@ impl Coordinator {
             });
         }
         let worker_service = grpc::server(engine.clone(), options.worker_token.clone());
+        let grpc_tls = tls.as_ref().map(tls::ServerTls::grpc);
         let grpc_server = {
             let stop = stop.clone();
             tokio::spawn(async move {
-                tonic::transport::Server::builder()
+                let mut builder = tonic::transport::Server::builder();
+                if let Some(config) = grpc_tls {
+                    builder = builder.tls_config(config)?;
+                }
+                builder
                     .add_service(health_service)
                     .add_service(worker_service)
                     .serve_with_incoming_shutdown(
@@ -217,11 +226,17 @@ impl Coordinator {
             engine,
             http,
             grpc,
+            tls: tls.is_some(),
             stop,
             health,
             servers: vec![http_server, grpc_server],
             _lock: lock,
         })
+    }
+
+    /// `https` when serving over TLS, else `http`.
+    pub fn scheme(&self) -> &'static str {
+        if self.tls { "https" } else { "http" }
     }
 
     /// Stop serving: health turns NOT_SERVING, streams and waiting claims end, the listeners
@@ -248,14 +263,30 @@ impl Coordinator {
     }
 }
 
+/// Serve REST on `listener` until `stop`, with each client's address known to the handlers.
+async fn serve_http<L>(listener: L, router: axum::Router, stop: CancellationToken) -> Result<()>
+where
+    L: axum::serve::Listener<Addr = SocketAddr>,
+    http::ClientAddr:
+        for<'a> axum::extract::connect_info::Connected<axum::serve::IncomingStream<'a, L>>,
+{
+    axum::serve(listener, router.into_make_service_with_connect_info::<http::ClientAddr>())
+        .with_graceful_shutdown(async move { stop.cancelled().await })
+        .await?;
+    Ok(())
+}
+
 /// `abs serve`.
 pub async fn serve(options: CoordinatorOptions) -> Result<()> {
     let shutdown = CancellationToken::new();
     on_signals(shutdown.clone());
     let coordinator = Coordinator::start(&options).await?;
     eprintln!(
-        "abs: coordinator on {} (REST http://{}, gRPC {})",
-        options.database_url, coordinator.http, coordinator.grpc
+        "abs: coordinator on {} (REST {scheme}://{}, gRPC {scheme}://{})",
+        options.database_url,
+        coordinator.http,
+        coordinator.grpc,
+        scheme = coordinator.scheme()
     );
     eprintln!("abs: listening http={} grpc={}", coordinator.http, coordinator.grpc);
     shutdown.cancelled().await;
@@ -273,6 +304,9 @@ pub struct UpOptions {
     pub data_dir: PathBuf,
     /// Local workers.
     pub workers: usize,
+    /// With TLS: the CA the local workers check the certificate against (default: the
+    /// certificate itself).
+    pub tls_ca: Option<PathBuf>,
 }
 
 fn local_worker_id(index: usize) -> String {
@@ -305,12 +339,38 @@ pub async fn up(mut options: UpOptions) -> Result<()> {
     if loaded > 0 {
         eprintln!("abs: loaded the {loaded} bundled demonstration sets");
     }
+    // Over TLS the local workers check the certificate like any other worker: once here, so
+    // that one they cannot trust stops `abs up` with the reason rather than idling them.
+    let (address, tls_ca) = match &options.coordinator.tls {
+        None => (format!("http://{}", coordinator.grpc), None),
+        Some(files) => {
+            let ca_path = options.tls_ca.as_ref().unwrap_or(&files.cert);
+            let ca = std::fs::read(ca_path)
+                .with_context(|| format!("cannot read --tls-ca {}", ca_path.display()))?;
+            let ip = coordinator.grpc.ip();
+            let host = match ip {
+                _ if ip.is_loopback() || ip.is_unspecified() => "localhost".to_owned(),
+                std::net::IpAddr::V4(ip) => ip.to_string(),
+                std::net::IpAddr::V6(ip) => format!("[{ip}]"),
+            };
+            let address = format!("https://{host}:{}", coordinator.grpc.port());
+            abs_worker::endpoint(&address, Some(&ca))?.connect().await.with_context(|| {
+                format!(
+                    "the local workers cannot reach {address} over TLS (the certificate must \
+                     name {host} and be signed by {})",
+                    ca_path.display()
+                )
+            })?;
+            (address, Some(ca))
+        }
+    };
     let stop_workers = CancellationToken::new();
     let mut handles = Vec::new();
     for index in 0..workers {
         let worker = abs_worker::Options {
-            coordinators: vec![format!("http://{}", coordinator.grpc)],
+            coordinators: vec![address.clone()],
             token: options.coordinator.worker_token.clone(),
+            tls_ca: tls_ca.clone(),
             jobs: 1,
             id: Some(local_worker_id(index)),
             shutdown: stop_workers.clone(),
@@ -325,7 +385,7 @@ pub async fn up(mut options: UpOptions) -> Result<()> {
     {
         use std::io::Write;
         let mut out = std::io::stdout().lock();
-        writeln!(out, "Dashboard: http://{}/", coordinator.http)?;
+        writeln!(out, "Dashboard: {}://{}/", coordinator.scheme(), coordinator.http)?;
         out.flush()?;
     }
     shutdown.cancelled().await;

@@ -163,10 +163,12 @@ fn the_coordinators_rooms_point_one_way() {
         ("auth", &[][..]),
         ("svg", &[][..]),
         ("bundled", &[][..]),
-        ("coordinator", &[][..]),
-        ("grpc", &["coordinator", "auth"][..]),
-        ("http", &["coordinator", "auth", "svg"][..]),
-        ("service", &["coordinator", "http", "grpc", "bundled"][..]),
+        ("metrics", &[][..]),
+        ("tls", &["http"][..]),
+        ("coordinator", &["metrics"][..]),
+        ("grpc", &["coordinator", "auth", "metrics"][..]),
+        ("http", &["coordinator", "auth", "svg", "metrics"][..]),
+        ("service", &["coordinator", "http", "grpc", "bundled", "tls"][..]),
         ("cli", &["coordinator", "http", "service", "svg", "bundled"][..]),
     ]);
     for (path, source) in server_sources() {

@@ -50,6 +50,9 @@ pub struct Options {
     pub coordinators: Vec<String>,
     /// The worker token, if the coordinators require one.
     pub token: Option<String>,
+    /// The CA certificate(s), PEM, that `https://` coordinators' certificates are checked
+    /// against.
+    pub tls_ca: Option<Vec<u8>>,
     /// Jobs at once (one blocking thread each).
     pub jobs: usize,
     /// The worker's id (default: host name and a random suffix).
@@ -82,6 +85,36 @@ fn transient(status: &Status) -> bool {
     )
 }
 
+/// How a worker reaches the coordinator at `address` (`http://` or `https://`; the latter
+/// checked against `tls_ca`).
+pub fn endpoint(address: &str, tls_ca: Option<&[u8]>) -> Result<Endpoint> {
+    let mut endpoint = Endpoint::from_shared(address.to_owned())
+        .with_context(|| format!("bad coordinator address {address:?}"))?
+        .connect_timeout(Duration::from_secs(3))
+        .tcp_nodelay(true)
+        .http2_keep_alive_interval(Duration::from_secs(10))
+        .keep_alive_timeout(Duration::from_secs(5));
+    match (endpoint.uri().scheme_str(), tls_ca) {
+        (Some("https"), Some(ca)) => {
+            endpoint = endpoint
+                .tls_config(
+                    tonic::transport::ClientTlsConfig::new()
+                        .ca_certificate(tonic::transport::Certificate::from_pem(ca)),
+                )
+                .with_context(|| format!("TLS settings for {address}"))?;
+        }
+        (Some("https"), None) => anyhow::bail!(
+            "{address}: an https coordinator needs --tls-ca FILE (the CA certificate its \
+             certificate is checked against)"
+        ),
+        (Some("http"), _) => {}
+        _ => anyhow::bail!(
+            "bad coordinator address {address:?}: give http://HOST:PORT or https://HOST:PORT"
+        ),
+    }
+    Ok(endpoint)
+}
+
 /// The coordinators, with the one that answered last tried first.
 struct Coordinators {
     clients: Vec<(String, WorkerClient<Channel>)>,
@@ -90,18 +123,17 @@ struct Coordinators {
 }
 
 impl Coordinators {
-    fn connect(addresses: &[String], token: Option<String>) -> Result<Coordinators> {
+    fn connect(
+        addresses: &[String],
+        token: Option<String>,
+        tls_ca: Option<&[u8]>,
+    ) -> Result<Coordinators> {
         if addresses.is_empty() {
             anyhow::bail!("--coordinator: give at least one address");
         }
         let mut clients = Vec::new();
         for address in addresses {
-            let endpoint = Endpoint::from_shared(address.clone())
-                .with_context(|| format!("bad coordinator address {address:?}"))?
-                .connect_timeout(Duration::from_secs(3))
-                .tcp_nodelay(true)
-                .http2_keep_alive_interval(Duration::from_secs(10))
-                .keep_alive_timeout(Duration::from_secs(5));
+            let endpoint = endpoint(address, tls_ca)?;
             // Connects lazily and reconnects by itself, so a coordinator that is down or
             // restarting only delays (or redirects) the next call.
             let client = WorkerClient::new(endpoint.connect_lazy())
@@ -205,8 +237,11 @@ impl StateCache {
 
 /// Run the worker until shutdown.
 pub async fn run(options: Options) -> Result<()> {
-    let coordinators =
-        Arc::new(Coordinators::connect(&options.coordinators, options.token.clone())?);
+    let coordinators = Arc::new(Coordinators::connect(
+        &options.coordinators,
+        options.token.clone(),
+        options.tls_ca.as_deref(),
+    )?);
     let id = options.id.clone().unwrap_or_else(|| {
         format!("{}-{}", host_name(), &uuid::Uuid::new_v4().simple().to_string()[..8])
     });
@@ -218,7 +253,8 @@ pub async fn run(options: Options) -> Result<()> {
         slots: slots as u32,
     };
     tracing::info!(worker = %id, coordinators = ?options.coordinators, slots, "worker pulling");
-    let cache = Arc::new(StateCache::new(slots * 2));
+    // Two states a slot, and no more than a claim may name (the coordinator takes 64).
+    let cache = Arc::new(StateCache::new((slots * 2).min(64)));
     let mut handles = Vec::new();
     for _ in 0..slots {
         let slot = Slot {

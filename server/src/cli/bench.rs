@@ -41,6 +41,8 @@ impl BenchCoordinator {
             public_urls: Vec::new(),
             teleop_sessions: crate::http::DEFAULT_TELEOP_SESSIONS,
             event_streams: crate::http::DEFAULT_EVENT_STREAMS,
+            tls: None,
+            client_rate: 0,
         };
         let coordinator = Coordinator::start(&options).await?;
         load_bundled(&coordinator.engine).await?;
@@ -62,6 +64,7 @@ impl BenchCoordinator {
         tokio::spawn(abs_worker::run(abs_worker::Options {
             coordinators: vec![format!("http://{}", self.coordinator.grpc)],
             token: None,
+            tls_ca: None,
             jobs: 1,
             id: Some(id),
             shutdown: self.shutdown.clone(),

@@ -172,6 +172,15 @@ impl Engine {
             }
             self.commit(tx, pending).await?;
             self.counters.claims.fetch_add(1, Ordering::Relaxed);
+            tracing::info!(
+                experiment = job.experiment_id,
+                job = job.id,
+                %attempt,
+                worker = %worker,
+                kind = %job.kind,
+                number = job.attempts + 1,
+                "leased"
+            );
             self.counters
                 .claim_micros
                 .fetch_add(started.elapsed().as_micros() as u64, Ordering::Relaxed);
@@ -357,13 +366,19 @@ impl Engine {
         let Some(checked) = checked else { return Err(self.stale(job, attempt)) };
         let mut pending = Pending::default();
         let fresh = self.apply_result(&mut tx, &mut pending, &row, attempt, checked).await?;
-        q::end_attempt(&mut tx, attempt, "succeeded").await?;
+        let took = q::end_attempt(&mut tx, attempt, "succeeded").await?;
         if let Some(experiment) = &experiment {
             self.advance(&mut tx, &mut pending, experiment, fresh).await?;
         }
         // Counted before the events go out, so a listener that sees them sees the count too.
         self.counters.completions.fetch_add(1, Ordering::Relaxed);
         self.commit(tx, pending).await?;
+        if let Some(took) = took {
+            self.latencies.jobs.observe(
+                format!("kind=\"{}\"", crate::metrics::label(&row.kind)),
+                Duration::from_millis(took.max(0) as u64),
+            );
+        }
         self.counters
             .completion_micros
             .fetch_add(started.elapsed().as_micros() as u64, Ordering::Relaxed);
@@ -592,6 +607,7 @@ impl Engine {
             let factor = 1i64 << (failures - 1).clamp(0, 4);
             let delay = self.settings.backoff.as_millis() as i64 * factor;
             q::requeue(tx, row.id, attempt, delay, Some(error), true).await?;
+            self.counters.retries.fetch_add(1, Ordering::Relaxed);
             self.emit(
                 tx,
                 pending,

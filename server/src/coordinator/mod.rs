@@ -95,6 +95,8 @@ pub struct Counters {
     pub releases: AtomicU64,
     /// Leases that ran out.
     pub expired: AtomicU64,
+    /// Jobs queued again after a failed or expired attempt.
+    pub retries: AtomicU64,
     /// Completions or heartbeats refused as stale.
     pub stale: AtomicU64,
     /// Microseconds spent in completion transactions.
@@ -222,6 +224,8 @@ pub struct Engine {
     presence: std::sync::Mutex<HashMap<String, Instant>>,
     /// Counters for /metrics.
     pub counters: Counters,
+    /// Latency histograms for /metrics.
+    pub latencies: crate::metrics::Latencies,
 }
 
 /// Default test cases of an experiment's final evaluation.
@@ -243,6 +247,7 @@ impl Engine {
             fanout: Fanout::new(),
             presence: std::sync::Mutex::new(HashMap::new()),
             counters: Counters::default(),
+            latencies: crate::metrics::Latencies::default(),
         })
     }
 
@@ -292,6 +297,18 @@ impl Engine {
             q::notify(&mut tx, store::postgres::CHANNEL, &notice).await?;
         }
         tx.commit().await?;
+        for event in &pending.events {
+            let field = |name: &str| event.data.get(name).map(ToString::to_string);
+            tracing::info!(
+                experiment = event.experiment_id,
+                event = %event.kind,
+                job = field("job"),
+                attempt = field("attempt"),
+                iteration = field("iteration"),
+                error = field("error"),
+                "event"
+            );
+        }
         self.fanout.publish(pending.events);
         self.fanout.wake(&pending.ready);
         Ok(())

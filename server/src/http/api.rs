@@ -757,6 +757,11 @@ pub(crate) async fn metrics(State(state): State<AppState>) -> ApiResult<Response
         ("abs_jobs_failed_total", "Failures reported by workers.", load(&counters.failures)),
         ("abs_leases_expired_total", "Leases that ran out.", load(&counters.expired)),
         (
+            "abs_attempts_retried_total",
+            "Jobs queued again after a failed or expired attempt.",
+            load(&counters.retries),
+        ),
+        (
             "abs_attempts_released_total",
             "Attempts given back unfinished by workers shutting down.",
             load(&counters.releases),
@@ -791,5 +796,6 @@ pub(crate) async fn metrics(State(state): State<AppState>) -> ApiResult<Response
         text.push_str(&format!("abs_jobs{{state=\"{key}\"}} {value}\n"));
     }
     text.push_str(&format!("# HELP abs_workers_online Workers heard from in the last 30 s.\n# TYPE abs_workers_online gauge\nabs_workers_online {online}\n"));
+    state.engine.latencies.render(&mut text);
     Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], Body::from(text)).into_response())
 }

@@ -6,20 +6,23 @@
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use axum::extract::{DefaultBodyLimit, Request, State};
+use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
 use axum::http::{HeaderValue, Method as HttpMethod, StatusCode, header};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
 use serde_json::json;
+use tracing::Instrument;
 
 use crate::coordinator::Engine;
+use crate::metrics;
 
 pub mod api;
 pub mod openapi;
 pub mod pages;
 pub mod problem;
+pub mod rate;
 pub mod teleop;
 
 use problem::Problem;
@@ -44,6 +47,8 @@ pub struct AppState {
     pub event_streams: Arc<tokio::sync::Semaphore>,
     /// Uploads, launches and evaluation requests handled at once (one per core); more wait.
     pub heavy: Arc<tokio::sync::Semaphore>,
+    /// Uploads, launches and evaluation requests each client may make a minute.
+    pub client_rate: Arc<rate::ClientRate>,
 }
 
 /// The names this coordinator answers to: the loopback names, the address it is bound to
@@ -110,6 +115,9 @@ pub const DEFAULT_TELEOP_SESSIONS: usize = 8;
 /// Largest request body by default.
 pub const DEFAULT_BODY_LIMIT: usize = 64 * 1024 * 1024;
 
+/// Uploads, launches and evaluation requests a client may make a minute by default.
+pub const DEFAULT_CLIENT_RATE: u32 = 600;
+
 /// The router.
 pub fn router(state: AppState) -> Router {
     let api = Router::new()
@@ -166,13 +174,77 @@ pub fn router(state: AppState) -> Router {
 /// Give every request an id (`x-request-id` on the response, `request_id` in problem
 /// documents and the log), then [`check`] it.
 async fn guard(State(state): State<AppState>, request: Request, next: Next) -> Response {
+    let started = std::time::Instant::now();
     let number = state.requests.fetch_add(1, Ordering::Relaxed);
     let id = format!("{}-{number}", state.engine.replica());
-    let mut response = problem::REQUEST_ID.scope(id.clone(), check(state, request, next)).await;
+    let method = request.method().clone();
+    // The route's template (`/api/v1/experiments/{id}`), never the path itself, so the
+    // histogram's labels stay few.
+    let route = request
+        .extensions()
+        .get::<MatchedPath>()
+        .map_or("unmatched", |path| path.as_str())
+        .to_owned();
+    let client = client_of(&request);
+    let span = tracing::info_span!("request", request = %id, %method, %route);
+    let mut response = problem::REQUEST_ID
+        .scope(id.clone(), check(state.clone(), request, next).instrument(span.clone()))
+        .await;
     if let Ok(value) = HeaderValue::from_str(&id) {
         response.headers_mut().insert("x-request-id", value);
     }
+    let elapsed = started.elapsed();
+    let status = response.status().as_u16();
+    state.engine.latencies.http.observe(
+        format!(
+            "method=\"{}\",route=\"{}\",status=\"{}xx\"",
+            metrics::label(method.as_str()),
+            metrics::label(&route),
+            status / 100
+        ),
+        elapsed,
+    );
+    span.in_scope(|| {
+        tracing::info!(
+            target: "abs::http::requests",
+            status,
+            ms = elapsed.as_secs_f64() * 1e3,
+            client = client.map(|ip| ip.to_string()),
+            "request"
+        );
+    });
     response
+}
+
+/// The client's address, as the connection gives it (over TCP or TLS).
+#[derive(Debug, Clone, Copy)]
+pub struct ClientAddr(pub std::net::SocketAddr);
+
+impl
+    axum::extract::connect_info::Connected<axum::serve::IncomingStream<'_, tokio::net::TcpListener>>
+    for ClientAddr
+{
+    fn connect_info(
+        stream: axum::serve::IncomingStream<'_, tokio::net::TcpListener>,
+    ) -> ClientAddr {
+        ClientAddr(*stream.remote_addr())
+    }
+}
+
+fn client_of(request: &Request) -> Option<std::net::IpAddr> {
+    request.extensions().get::<axum::extract::ConnectInfo<ClientAddr>>().map(|info| info.0.0.ip())
+}
+
+/// Whether a request is one of the expensive ones each client's rate limit counts: an upload,
+/// a launch, a comparison or an evaluation request.
+fn rate_limited(method: &HttpMethod, path: &str) -> bool {
+    method == HttpMethod::POST
+        && path.strip_prefix("/api/v1/").is_some_and(|rest| {
+            rest == "demonstrations"
+                || rest == "experiments"
+                || rest == "comparisons"
+                || (rest.starts_with("experiments/") && rest.ends_with("/evaluations"))
+        })
 }
 
 /// Refuse hosts this coordinator does not answer to, mutations and WebSockets from other
@@ -247,6 +319,25 @@ async fn check(state: AppState, request: Request, next: Next) -> Response {
             headers.insert(header::CONNECTION, HeaderValue::from_static("close"));
             return response;
         }
+    }
+    if rate_limited(request.method(), request.uri().path())
+        && let Some(client) = client_of(&request)
+        && let Err(wait) = state.client_rate.take(client)
+    {
+        let seconds = wait.as_secs().max(1);
+        let mut response = Problem::new(
+            StatusCode::TOO_MANY_REQUESTS,
+            "too many requests",
+            format!(
+                "this client has made its uploads, launches and evaluation requests for the \
+                 minute; try again in {seconds} s"
+            ),
+        )
+        .into_response();
+        if let Ok(value) = HeaderValue::from_str(&seconds.to_string()) {
+            response.headers_mut().insert(header::RETRY_AFTER, value);
+        }
+        return response;
     }
     next.run(request).await
 }

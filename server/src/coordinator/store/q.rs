@@ -648,17 +648,19 @@ pub async fn heartbeat(
     }
 }
 
-/// End an attempt.
-pub async fn end_attempt(tx: &mut Tx, attempt: &str, outcome: &str) -> Result<()> {
-    sqlx::query(
-        "UPDATE attempts SET ended_at = $1, outcome = $2 WHERE id = $3 AND ended_at IS NULL",
+/// End an attempt; returns how long it ran (ms), or nothing when it had already ended.
+pub async fn end_attempt(tx: &mut Tx, attempt: &str, outcome: &str) -> Result<Option<i64>> {
+    let now = now_ms();
+    let started: Option<i64> = sqlx::query_scalar(
+        "UPDATE attempts SET ended_at = $1, outcome = $2 WHERE id = $3 AND ended_at IS NULL \
+         RETURNING started_at",
     )
-    .bind(now_ms())
+    .bind(now)
     .bind(outcome)
     .bind(attempt)
-    .execute(tx.connection())
+    .fetch_optional(tx.connection())
     .await?;
-    Ok(())
+    Ok(started.map(|started| now - started))
 }
 
 /// Finish a job held by `attempt`: succeeded (with its result kept for the engine), failed or
