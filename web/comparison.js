@@ -1,5 +1,7 @@
 // A comparison's page: its experiments' progress from /api/v1/events, and Tables II and III
-// fetched again from the API whenever one of them finishes.
+// fetched again from the API whenever one of them finishes; the delete button.
+
+import { deleteButton } from "./remove.js";
 
 const root = document.querySelector("#comparison");
 const id = root.dataset.id;
@@ -97,3 +99,5 @@ for (const kind of ["running", "iteration", "evaluated", "succeeded", "failed", 
 }
 source.addEventListener("open", () => { live.textContent = "live"; live.className = "on"; refreshTables(); });
 source.addEventListener("error", () => { live.textContent = "reconnecting…"; live.className = "off"; });
+
+deleteButton(`/api/v1/comparisons/${id}`, `comparison ${id} and its experiments`);

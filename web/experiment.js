@@ -1,5 +1,7 @@
 // An experiment's page: iterations appended as they are recorded (SSE), the charts redrawn by
-// the server on each one, the status kept current, and the cancel button.
+// the server on each one, the status kept current, and the cancel and delete buttons.
+
+import { deleteButton } from "./remove.js";
 
 const root = document.querySelector("#experiment");
 const id = root.dataset.id;
@@ -18,6 +20,8 @@ function setStatus(text) {
   status.className = text;
   const cancel = document.querySelector("#cancel");
   if (cancel && !["pending", "running"].includes(text)) cancel.disabled = true;
+  const remove = document.querySelector("#delete");
+  if (remove && !["pending", "running"].includes(text) && root.dataset.comparison === "") remove.disabled = false;
 }
 
 async function refreshPolicy() {
@@ -78,3 +82,5 @@ document.querySelector("#cancel")?.addEventListener("click", async () => {
   if (response.ok) setStatus(answer.status);
   else document.querySelector("#reason").textContent = `${answer.title}: ${answer.detail}`;
 });
+
+deleteButton(`/api/v1/experiments/${id}`, `experiment ${id}`);

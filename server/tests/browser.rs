@@ -111,6 +111,15 @@ impl Browser {
         }
     }
 
+    /// Wait for a `confirm()` dialog, then accept or dismiss it.
+    fn answer_prompt(&self, accept: bool) {
+        let url = format!("{}/session/{}/alert/text", self.base, self.session);
+        wait_for(Duration::from_secs(10), "the confirmation dialog", || {
+            (get(&url).status == 200).then_some(())
+        });
+        self.command(if accept { "alert/accept" } else { "alert/dismiss" }, &json!({}));
+    }
+
     fn current_url(&self) -> String {
         let answer = get(&format!("{}/session/{}/url", self.base, self.session));
         answer.json()["value"].as_str().unwrap().to_owned()
@@ -337,6 +346,27 @@ fn the_experiment_page_follows_its_iterations_and_cancels() {
         "cancelled"
     );
     browser.screenshot("experiment-cancelled");
+
+    // Delete from the page: it asks first; dismissed, nothing happens; accepted, the
+    // experiment is gone and the page goes back to the overview.
+    wait_for(Duration::from_secs(20), "the delete button", || {
+        (browser.script("return document.querySelector('#delete').disabled;") == json!(false))
+            .then_some(())
+    });
+    browser.click("#delete");
+    browser.answer_prompt(false);
+    std::thread::sleep(Duration::from_millis(500));
+    assert_eq!(get(&coordinator.url(&format!("/api/v1/experiments/{slow}"))).status, 200);
+    browser.click("#delete");
+    browser.answer_prompt(true);
+    wait_for(Duration::from_secs(20), "the overview after the delete", || {
+        (browser.current_url() == coordinator.url("/")).then_some(())
+    });
+    assert_eq!(get(&coordinator.url(&format!("/api/v1/experiments/{slow}"))).status, 404);
+    // A page of an experiment still running offers no delete.
+    let running = launch(6, 60);
+    browser.open(&coordinator.url(&format!("/experiments/{running}")));
+    assert_eq!(browser.script("return document.querySelector('#delete').disabled;"), json!(true));
 }
 
 #[test]

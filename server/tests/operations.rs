@@ -406,3 +406,49 @@ fn the_compose_file_runs_postgres_two_coordinators_and_scalable_workers_with_rea
     assert!(dockerfile.contains("USER abs"), "runs as a non-root user");
     assert!(dockerfile.contains("cargo build --release --locked --bin abs"));
 }
+
+/// The schemathesis command: `ABS_SCHEMATHESIS`, or the virtual environment `.ci/run` makes.
+fn schemathesis() -> Option<std::path::PathBuf> {
+    if let Ok(path) = std::env::var("ABS_SCHEMATHESIS") {
+        return Some(path.into());
+    }
+    let home = std::env::var("HOME").ok()?;
+    let path = std::path::Path::new(&home).join(".cache/abs-schemathesis/bin/schemathesis");
+    path.exists().then_some(path)
+}
+
+/// The REST API against its own OpenAPI document, fuzzed by schemathesis in a bounded run
+/// with a fixed seed: no 5xx, every status and content type documented (every error a problem
+/// document), every schema-violating request refused. Not checked: that every schema-valid
+/// request is accepted (an id must also exist, a set must also be valid).
+#[test]
+fn the_rest_api_holds_to_its_openapi_document_under_schemathesis() {
+    let _serial = serial();
+    let Some(command) = schemathesis() else {
+        assert!(std::env::var("CI").is_err(), "CI must install schemathesis (see .ci/run)");
+        eprintln!("skipped: no schemathesis (pip install schemathesis, or set ABS_SCHEMATHESIS)");
+        return;
+    };
+    let database = Database::sqlite();
+    let coordinator = Coordinator::start(
+        &database,
+        &Settings { extra: vec!["--rate-limit".into(), "0".into()], ..Settings::default() },
+    );
+    for task in ["fixed-altitude", "climb", "descend", "combined"] {
+        upload_bundled(&coordinator, task);
+    }
+    let output = std::process::Command::new(command)
+        .args(["run", &coordinator.url("/api/v1/openapi.json"), "--url", &coordinator.url("")])
+        .args(["--checks", "all", "--exclude-checks", "positive_data_acceptance"])
+        .args(["--max-examples", "25", "--seed", "1", "--workers", "2"])
+        .args(["--phases", "examples,coverage,fuzzing"])
+        // Streams never end and the WebSocket only upgrades: checked by their own tests.
+        .args(["--exclude-path-regex", "events|teleop"])
+        .env("NO_COLOR", "1")
+        .output()
+        .unwrap();
+    let report = String::from_utf8_lossy(&output.stdout);
+    assert!(output.status.success(), "{report}\n{}", String::from_utf8_lossy(&output.stderr));
+    assert!(report.contains("passed"), "{report}");
+    assert_eq!(get(&coordinator.url("/healthz")).status, 200);
+}

@@ -378,10 +378,8 @@ pub(crate) async fn evaluate(
     let wait = Duration::from_secs(request.wait_seconds.unwrap_or(120).min(600));
     let (evaluation, row) = state.engine.evaluate(key, cases, wait).await?;
     match row {
-        Some(row) if row.status == "succeeded" => {
-            Ok((StatusCode::OK, Json(evaluation_value(&row, true)?)).into_response())
-        }
-        Some(row) => Err(Problem::internal(format!("evaluation {} {}", row.id, row.status))),
+        // Ended (succeeded, failed or cancelled: its status and error say which).
+        Some(row) => Ok((StatusCode::OK, Json(evaluation_value(&row, true)?)).into_response()),
         None => Ok((
             StatusCode::ACCEPTED,
             Json(json!({"id": evaluation.to_string(), "status": "pending",

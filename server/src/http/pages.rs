@@ -29,6 +29,7 @@ const ASSETS: &[(&str, &str, &str)] = &[
     ("replay.js", "text/javascript; charset=utf-8", include_str!("../../../web/replay.js")),
     ("teleop.js", "text/javascript; charset=utf-8", include_str!("../../../web/teleop.js")),
     ("camera.js", "text/javascript; charset=utf-8", include_str!("../../../web/camera.js")),
+    ("remove.js", "text/javascript; charset=utf-8", include_str!("../../../web/remove.js")),
     ("style.css", "text/css; charset=utf-8", include_str!("../../../web/style.css")),
     ("icon.svg", "image/svg+xml", include_str!("../../../web/icon.svg")),
 ];
@@ -269,7 +270,9 @@ pub async fn comparison(
     let body = format!(
         "<div id=\"comparison\" data-id=\"{key}\" data-experiments=\"{ids}\">\
          <h1>{name} <span id=\"live\">connecting…</span></h1>\
-         <p>Status: <strong id=\"comparison-status\">{status}</strong></p>\
+         <p>Status: <strong id=\"comparison-status\">{status}</strong> <span id=\"reason\"></span></p>\
+         <p><label>API token <input type=\"password\" id=\"token\" autocomplete=\"off\" placeholder=\"if ABS_API_TOKEN is set\"></label> \
+         <button id=\"delete\">Delete</button></p>\
          <table id=\"members\"><thead><tr><th>experiment</th><th>role</th><th>task</th><th>seed</th>\
          <th>status</th><th>iteration</th><th>t</th></tr></thead><tbody>{rows}</tbody></table>\
          <h2>Table II: primitive tasks</h2><div id=\"table2\"></div>\
@@ -350,16 +353,18 @@ pub async fn experiment(
         })
         .collect::<String>();
     let body = format!(
-        "<div id=\"experiment\" data-id=\"{key}\"><h1>{name} <span id=\"live\">connecting…</span></h1>\
+        "<div id=\"experiment\" data-id=\"{key}\" data-comparison=\"{comparison}\"><h1>{name} <span id=\"live\">connecting…</span></h1>\
          <p>{method} on {task}, seed {seed}. Status: <strong id=\"status\" class=\"{status}\">{status}</strong> \
          <span id=\"reason\">{reason}</span></p>\
          <p><label>API token <input type=\"password\" id=\"token\" autocomplete=\"off\" placeholder=\"if ABS_API_TOKEN is set\"></label> \
-         <button id=\"cancel\"{disabled}>Cancel</button></p>\
+         <button id=\"cancel\"{disabled}>Cancel</button> \
+         <button id=\"delete\"{deletable}>Delete</button></p>\
          <p>{policy}</p><p>Evaluation: <span id=\"evaluation\">{evaluation}</span></p>\
          <div class=\"charts\">{charts}</div>\
          <h2>Iterations</h2><table id=\"iterations\"><thead><tr><th>iteration</th><th>t</th><th>seconds</th>\
          <th>mean DQN return</th></tr></thead><tbody>{rows}</tbody></table></div>",
         name = text("name"),
+        comparison = escape(e["comparison"].as_str().unwrap_or("")),
         method = text("method"),
         task = text("task"),
         seed = e["seed"],
@@ -369,6 +374,14 @@ pub async fn experiment(
             ""
         } else {
             " disabled"
+        },
+        // Deleting is for an ended experiment outside a comparison (the API refuses the rest).
+        deletable = if matches!(e["status"].as_str(), Some("pending" | "running"))
+            || !e["comparison"].is_null()
+        {
+            " disabled"
+        } else {
+            ""
         },
     );
     Ok(shell(&format!("Experiment {key}"), "experiment.js", &body))

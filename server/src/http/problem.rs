@@ -256,9 +256,15 @@ impl Page {
         }
         let after = match &self.page_token {
             None => 0,
-            Some(token) => token.parse::<i64>().ok().filter(|v| *v >= 0).ok_or_else(|| {
-                Problem::bad_request(format!("page_token {token:?} is not valid"))
-            })?,
+            // A token is what `next_page_token` gave: 1 to 19 decimal digits.
+            Some(token) => (1..=19)
+                .contains(&token.len())
+                .then_some(token)
+                .filter(|t| t.bytes().all(|b| b.is_ascii_digit()))
+                .and_then(|t| t.parse::<i64>().ok())
+                .ok_or_else(|| {
+                    Problem::bad_request(format!("page_token {token:?} is not valid"))
+                })?,
         };
         Ok((after, size))
     }

@@ -473,8 +473,8 @@ pub struct EventLog {
 }
 
 impl EventLog {
-    /// Connect to `GET /api/v1/events` of the coordinator at `http` and collect in the
-    /// background.
+    /// Connect to `GET /api/v1/events` of the coordinator at `http`, wait for the answer's
+    /// status line, and collect in the background.
     pub fn connect(http: &str) -> EventLog {
         use std::io::Write;
         let mut stream = std::net::TcpStream::connect(http).unwrap();
@@ -484,7 +484,11 @@ impl EventLog {
         )
         .unwrap();
         let events = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
-        let reader = BufReader::new(stream.try_clone().unwrap());
+        let mut reader = BufReader::new(stream.try_clone().unwrap());
+        // The stream is open (and counted against the cap) once its head has come back.
+        let mut status = String::new();
+        reader.read_line(&mut status).unwrap();
+        assert!(status.starts_with("HTTP/1.1 200"), "the event stream: {status}");
         let kept = events.clone();
         std::thread::spawn(move || {
             for line in reader.lines().map_while(Result::ok) {
