@@ -18,8 +18,10 @@ use super::npy::{self, Array, ElementType};
 use super::{DemonstrationSet, Episode, Error, ReadOptions};
 use crate::task::Task;
 
-/// Largest total of decompressed array bytes accepted (guards against zip bombs).
-pub const MAX_DECOMPRESSED_BYTES: u64 = 512 * 1024 * 1024;
+/// Largest total of decompressed array bytes accepted (guards against zip bombs): 64 MiB of
+/// float64 arrays hold twice the numbers the largest JSON upload (64 MiB of text, at least
+/// 18 bytes a number) can, so no set that could be uploaded any other way is refused.
+pub const MAX_DECOMPRESSED_BYTES: u64 = 64 * 1024 * 1024;
 
 fn npz_error(message: impl Into<String>) -> Error {
     Error::Npz(message.into())
@@ -237,4 +239,27 @@ pub fn write(set: &DemonstrationSet) -> Result<Vec<u8>, Error> {
     }
     let cursor = writer.finish().map_err(|error| npz_error(format!("cannot finish: {error}")))?;
     Ok(cursor.into_inner())
+}
+
+#[cfg(test)]
+mod tests {
+    use std::io::Write;
+
+    use super::*;
+
+    #[test]
+    fn an_archive_that_decompresses_beyond_the_bound_is_refused_without_reading_it_all() {
+        let mut zip = ZipWriter::new(Cursor::new(Vec::new()));
+        let options =
+            SimpleFileOptions::default().compression_method(CompressionMethod::Deflated);
+        zip.start_file("obs.npy", options).unwrap();
+        let zeros = vec![0u8; 1 << 20];
+        for _ in 0..=(MAX_DECOMPRESSED_BYTES >> 20) {
+            zip.write_all(&zeros).unwrap();
+        }
+        let bytes = zip.finish().unwrap().into_inner();
+        assert!(bytes.len() < 1 << 20, "a bomb: {} bytes compressed", bytes.len());
+        let error = read(&bytes, Task::Climb, &ReadOptions::default()).unwrap_err();
+        assert!(error.to_string().contains("decompress to more than"), "{error}");
+    }
 }
