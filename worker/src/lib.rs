@@ -25,6 +25,7 @@ use anyhow::{Context, Result};
 use tokio_util::sync::CancellationToken;
 use tonic::transport::{Channel, Endpoint};
 use tonic::{Code, Request, Status};
+use tracing::Instrument;
 
 pub mod jobs;
 
@@ -345,7 +346,14 @@ impl Slot {
                 }
             };
             if let Some(job) = job {
-                self.run_job(job).await;
+                // Every line the job logs names it, its attempt and this worker.
+                let span = tracing::info_span!(
+                    "job",
+                    job = %job.job_id,
+                    attempt = %job.attempt_id,
+                    worker = %self.info.worker_id
+                );
+                self.run_job(job).instrument(span).await;
             }
         }
         Ok(())

@@ -250,8 +250,7 @@ mod tests {
     #[test]
     fn an_archive_that_decompresses_beyond_the_bound_is_refused_without_reading_it_all() {
         let mut zip = ZipWriter::new(Cursor::new(Vec::new()));
-        let options =
-            SimpleFileOptions::default().compression_method(CompressionMethod::Deflated);
+        let options = SimpleFileOptions::default().compression_method(CompressionMethod::Deflated);
         zip.start_file("obs.npy", options).unwrap();
         let zeros = vec![0u8; 1 << 20];
         for _ in 0..=(MAX_DECOMPRESSED_BYTES >> 20) {

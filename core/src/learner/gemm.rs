@@ -159,20 +159,23 @@ fn block_avx512<const ROWS: usize>(block: Block, a: &[f32], b: &[f32], c: &mut [
     let mut sums = [[_mm512_setzero_ps(); 2]; ROWS];
     // SAFETY: the caller's assertions give c.len() ≥ m·n, b.len() ≥ k·n and bound a's indices;
     // rows row..row+ROWS are below m, columns column..column+columns are within n, and the
-    // masks keep every load and store inside those columns.
+    // masks keep every load and store inside those columns. The second half's pointer is
+    // made with `wrapping_add`: with 16 columns or fewer it may point past the slice (n = 3
+    // for the climb network's actions), where its all-zero mask means nothing is touched, and
+    // `add` would be undefined behaviour there even unread.
     #[allow(unsafe_code)]
     unsafe {
         if accumulate {
             for (r, sum) in sums.iter_mut().enumerate() {
                 let pointer = c.as_ptr().add((row + r) * n + column);
                 sum[0] = _mm512_maskz_loadu_ps(low, pointer);
-                sum[1] = _mm512_maskz_loadu_ps(high, pointer.add(16));
+                sum[1] = _mm512_maskz_loadu_ps(high, pointer.wrapping_add(16));
             }
         }
         for inner in 0..k {
             let pointer = b.as_ptr().add(inner * n + column);
             let b0 = _mm512_maskz_loadu_ps(low, pointer);
-            let b1 = _mm512_maskz_loadu_ps(high, pointer.add(16));
+            let b1 = _mm512_maskz_loadu_ps(high, pointer.wrapping_add(16));
             for (r, sum) in sums.iter_mut().enumerate() {
                 let index = (row + r) * a_row_stride + inner * a_column_stride;
                 let scale = _mm512_set1_ps(*a.get_unchecked(index));
@@ -183,7 +186,7 @@ fn block_avx512<const ROWS: usize>(block: Block, a: &[f32], b: &[f32], c: &mut [
         for (r, sum) in sums.iter().enumerate() {
             let pointer = c.as_mut_ptr().add((row + r) * n + column);
             _mm512_mask_storeu_ps(pointer, low, sum[0]);
-            _mm512_mask_storeu_ps(pointer.add(16), high, sum[1]);
+            _mm512_mask_storeu_ps(pointer.wrapping_add(16), high, sum[1]);
         }
     }
 }
@@ -565,9 +568,14 @@ mod tests {
 
     #[test]
     fn broadcast_gemm_matches_the_naive_product_on_every_tail() {
+        // n = 3, 8, 17 and 33: a half block, a quarter, one past a half and one past a block,
+        // each at the end of its slice (nothing after it to read by mistake).
         for (m, k, n) in [
             (1, 1, 1),
+            (8, 7, 3),
+            (9, 4, 8),
             (3, 5, 17),
+            (16, 3, 17),
             (8, 6, 32),
             (9, 13, 33),
             (32, 30, 70),
