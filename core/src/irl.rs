@@ -530,6 +530,92 @@ mod tests {
         );
     }
 
+    fn climb_set(episodes: Vec<crate::demonstration::Episode>) -> DemonstrationSet {
+        DemonstrationSet { task: Task::Climb, name: "hand".into(), source: "test".into(), episodes }
+    }
+
+    fn constant_episode(steps: usize, in_view: Option<Vec<bool>>) -> crate::demonstration::Episode {
+        crate::demonstration::Episode {
+            states: vec![vec![90.0, 88.2]; steps],
+            actions: vec![0; steps],
+            camera: None,
+            in_view,
+        }
+    }
+
+    fn climb_map() -> (FeatureMap, Vec<f64>) {
+        let map = FeatureMap::new(crate::features::FeatureConfig::default(), 360.0);
+        let mut phi = vec![0.0; map.dimension()];
+        map.write(Task::Climb, &[90.0, 88.2], false, &mut phi);
+        (map, phi)
+    }
+
+    #[test]
+    fn a_truncated_demonstration_is_rescaled_to_the_horizons_mass() {
+        // Ten steps of one state, no loss, horizon H: μ = φ(s)·Σ_{t<H} γ^t, as if the state had
+        // been held for the whole horizon (the closed form, not the code's own fold).
+        let (map, phi) = climb_map();
+        let (gamma, horizon) = (0.99f64, Task::Climb.horizon());
+        assert!(horizon > 10);
+        let mu =
+            expert_feature_expectation(&climb_set(vec![constant_episode(10, None)]), &map, gamma);
+        let mass = (1.0 - gamma.powi(horizon as i32)) / (1.0 - gamma);
+        for (entry, (got, phi)) in mu.mean.iter().zip(&phi).enumerate() {
+            assert!((got - phi * mass).abs() < 1e-9, "entry {entry}: {got} vs {}", phi * mass);
+        }
+        assert!(phi.iter().filter(|v| **v == 1.0).count() >= 1);
+        assert_eq!(mu.trajectories, 1);
+    }
+
+    #[test]
+    fn a_loss_at_step_k_gives_the_lost_bits_the_rest_of_the_horizons_mass() {
+        // In view for steps 0..4, lost at step 4 (what follows is never read): μ = φ(s)·Σ_{t<4} γ^t
+        // plus, on each lost bit of the task's blocks, Σ_{4≤t<H} γ^t = γ⁴(1 − γ^{H−4})/(1 − γ).
+        let (map, phi) = climb_map();
+        let (gamma, horizon) = (0.99f64, Task::Climb.horizon());
+        let flags = (0..10).map(|step| step < 4).collect();
+        let mu = expert_feature_expectation(
+            &climb_set(vec![constant_episode(10, Some(flags))]),
+            &map,
+            gamma,
+        );
+        let seen = (1.0 - gamma.powi(4)) / (1.0 - gamma);
+        let lost = gamma.powi(4) * (1.0 - gamma.powi(horizon as i32 - 4)) / (1.0 - gamma);
+        let lost_entries: Vec<usize> = map.lost_entries(Task::Climb).collect();
+        assert!(!lost_entries.is_empty());
+        for (entry, (got, phi)) in mu.mean.iter().zip(&phi).enumerate() {
+            let want = phi * seen + if lost_entries.contains(&entry) { lost } else { 0.0 };
+            assert!((got - want).abs() < 1e-9, "entry {entry}: {got} vs {want}");
+        }
+        // The whole horizon's mass is accounted for, per block, seen or lost.
+        let total: f64 = mu.mean.iter().sum();
+        let blocks = Block::owned_by(Task::Climb).len() as f64;
+        assert!((total - blocks * (seen + lost)).abs() < 1e-9);
+    }
+
+    #[test]
+    fn the_expert_expectation_is_the_mean_over_episodes_with_its_spread() {
+        // A full-horizon episode and one lost at its first step: the mean of the two sums.
+        let (map, phi) = climb_map();
+        let (gamma, horizon) = (0.9f64, Task::Climb.horizon());
+        let lost_first = constant_episode(3, Some(vec![false, true, true]));
+        let mu = expert_feature_expectation(
+            &climb_set(vec![constant_episode(horizon, None), lost_first]),
+            &map,
+            gamma,
+        );
+        let mass = (1.0 - gamma.powi(horizon as i32)) / (1.0 - gamma);
+        let lost_entries: Vec<usize> = map.lost_entries(Task::Climb).collect();
+        for (entry, (got, phi)) in mu.mean.iter().zip(&phi).enumerate() {
+            let lost = if lost_entries.contains(&entry) { mass } else { 0.0 };
+            let want = (phi * mass + lost) / 2.0;
+            assert!((got - want).abs() < 1e-9, "entry {entry}: {got} vs {want}");
+            // The sample standard deviation of two values a, b is |a − b|/√2.
+            let spread = (phi * mass - lost).abs() / 2f64.sqrt();
+            assert!((mu.std[entry] - spread).abs() < 1e-9, "std {entry}");
+        }
+    }
+
     #[test]
     fn horizon_mass_is_the_geometric_sum() {
         let mass = horizon_mass(0.99, 131);
