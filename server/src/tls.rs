@@ -90,7 +90,12 @@ impl ServerTls {
         tokio::spawn(async move {
             loop {
                 let Ok(permit) = slots.clone().acquire_owned().await else { return };
-                let (stream, peer) = match listener.accept().await {
+                // Until the server is gone (its listener dropped), which frees the port.
+                let accepted = tokio::select! {
+                    accepted = listener.accept() => accepted,
+                    () = send.closed() => return,
+                };
+                let (stream, peer) = match accepted {
                     Ok(accepted) => accepted,
                     Err(error) => {
                         // Out of file descriptors and the like: wait rather than spin.
@@ -99,9 +104,6 @@ impl ServerTls {
                         continue;
                     }
                 };
-                if send.is_closed() {
-                    return;
-                }
                 let acceptor = acceptor.clone();
                 let send = send.clone();
                 tokio::spawn(async move {
