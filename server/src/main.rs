@@ -239,9 +239,12 @@ enum MethodArg {
 
 #[derive(Debug, Args)]
 struct EvaluateArgs {
-    /// A policy file written by `abs train` or `abs reproduce`.
+    /// Who flies: a learned `policy` (--policy) or the synthetic `demonstrator`.
+    #[arg(long, value_enum, default_value_t = AgentArg::Policy)]
+    agent: AgentArg,
+    /// A policy file written by `abs train` or `abs reproduce` (with --agent policy).
     #[arg(long)]
-    policy: PathBuf,
+    policy: Option<PathBuf>,
     /// The task (must be the policy's).
     #[arg(long)]
     task: Task,
@@ -254,6 +257,12 @@ struct EvaluateArgs {
     /// Print one JSON object instead of text.
     #[arg(long)]
     json: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum AgentArg {
+    Policy,
+    Demonstrator,
 }
 
 #[derive(Debug, Args)]
@@ -523,7 +532,18 @@ fn main() -> ExitCode {
             )
         }
         Command::Evaluate(args) => commands::evaluate(
-            &args.policy,
+            match (args.agent, &args.policy) {
+                (AgentArg::Demonstrator, None) => commands::Agent::Demonstrator,
+                (AgentArg::Policy, Some(path)) => commands::Agent::Policy(path),
+                (AgentArg::Demonstrator, Some(_)) => {
+                    eprintln!("error: --policy goes with --agent policy, not demonstrator");
+                    return ExitCode::from(2);
+                }
+                (AgentArg::Policy, None) => {
+                    eprintln!("error: --agent policy needs --policy FILE");
+                    return ExitCode::from(2);
+                }
+            },
             args.task,
             args.sequence.as_deref(),
             args.seed,

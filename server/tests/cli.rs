@@ -6,6 +6,7 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+use abs_core::Task;
 use serde_json::Value;
 
 fn abs(arguments: &[&str]) -> Output {
@@ -369,4 +370,45 @@ fn a_tiny_reproduction_writes_tables_policies_and_plots() {
     }
     let svg = std::fs::read_to_string(directory.join("out/plots/fig5-combined.svg")).unwrap();
     assert!(svg.starts_with("<svg") && svg.contains("<circle"), "{svg}");
+}
+
+#[test]
+fn evaluate_flies_the_demonstrator_on_any_case_with_the_same_json_as_a_policy() {
+    use abs_core::evaluation::{TestCase, demonstrator_agent, evaluation_seed, run_case};
+    let printed: Value = serde_json::from_str(&stdout_of(&abs(&[
+        "evaluate",
+        "--agent",
+        "demonstrator",
+        "--task",
+        "combined",
+        "--sequence",
+        "2,1,4,3",
+        "--seed",
+        "11",
+        "--json",
+    ])))
+    .unwrap();
+    // The same case flown here through the library the service's evaluations use.
+    let world = abs_core::sim::WorldConfig::default();
+    let case = TestCase { seed: evaluation_seed(11), sequence: Some([2, 1, 4, 3]) };
+    let mut pilot = demonstrator_agent(Task::Combined, &world, &case);
+    let expected = run_case(Task::Combined, world, &case, &mut pilot).unwrap();
+    assert_eq!(printed["steps"], expected.steps);
+    assert_eq!(printed["distance_error"]["mean"], expected.distance_error.mean);
+    assert_eq!(printed["radius_error"]["std"], expected.radius_error.std);
+    assert_eq!(printed["in_view_rate"], expected.in_view_rate);
+    let keys: Vec<&String> = printed.as_object().unwrap().keys().collect();
+    assert_eq!(keys, ["distance_error", "in_view_rate", "radius_error", "steps"]);
+    let error = stderr_of_failure(&abs(&["evaluate", "--task", "climb"]));
+    assert!(error.contains("--agent policy needs --policy"), "{error}");
+    let error = stderr_of_failure(&abs(&[
+        "evaluate",
+        "--agent",
+        "demonstrator",
+        "--policy",
+        "p",
+        "--task",
+        "climb",
+    ]));
+    assert!(error.contains("not demonstrator"), "{error}");
 }

@@ -197,6 +197,29 @@ fn comparison_end_to_end(database: &Database) {
     );
     assert_eq!(evaluated["results"][0]["trajectory"].as_array().unwrap().len() as u64, steps);
     assert_eq!(evaluated["results"][0]["case"]["sequence"], json!([1, 2, 3, 4]));
+    // The demonstrator on the same case, through the same endpoint: what the library gives.
+    let flown = post_json(
+        &coordinator.url(&format!("/api/v1/experiments/{}/evaluations", experiments[1])),
+        &json!({"agent": "demonstrator", "cases": [{"sequence": [1, 2, 3, 4], "seed": 7}]}),
+    );
+    assert_eq!(flown.status, 200, "{}", String::from_utf8_lossy(&flown.body));
+    let flown = flown.json();
+    assert_eq!(flown["agent"], "demonstrator");
+    let case = abs_core::evaluation::TestCase {
+        seed: abs_core::evaluation::evaluation_seed(7),
+        sequence: Some([1, 2, 3, 4]),
+    };
+    let world = abs_core::sim::WorldConfig::default();
+    let mut pilot = abs_core::evaluation::demonstrator_agent(Task::Combined, &world, &case);
+    let expected =
+        abs_core::evaluation::run_case(Task::Combined, world, &case, &mut pilot).unwrap();
+    assert_eq!(flown["results"][0]["distance_error"]["mean"], expected.distance_error.mean);
+    assert_eq!(flown["results"][0]["in_view_rate"], expected.in_view_rate);
+    let refused = post_json(
+        &coordinator.url(&format!("/api/v1/experiments/{}/evaluations", experiments[1])),
+        &json!({"agent": "pilot", "cases": [{"seed": 7}]}),
+    );
+    assert!(refused.problem(422).contains("agent: policy or demonstrator"));
 
     // Both workers took part.
     let mut workers_used = std::collections::BTreeSet::new();

@@ -313,21 +313,37 @@ fn load_config(path: &Path) -> Result<abs_core::experiment::ExperimentConfig> {
 }
 
 /// `abs evaluate`: fly one test case with a saved policy and print its metrics.
+/// Who flies an evaluation case.
+pub enum Agent<'a> {
+    /// A learned policy, from its file.
+    Policy(&'a Path),
+    /// The synthetic demonstrator, seeded from the case (as in every evaluation).
+    Demonstrator,
+}
+
+/// `abs evaluate`: one test case flown by a policy or by the demonstrator; the same metrics
+/// either way.
 pub fn evaluate(
-    policy_path: &Path,
+    agent: Agent<'_>,
     task: Task,
     sequence: Option<&str>,
     seed: u64,
     as_json: bool,
 ) -> Result<()> {
-    use abs_core::evaluation::{TestCase, evaluation_seed, run_case};
-    let bytes = std::fs::read(policy_path)
-        .with_context(|| format!("cannot read {}", policy_path.display()))?;
-    let policy = abs_core::policy::Policy::from_safetensors(&bytes)
-        .with_context(|| format!("{} is not a valid policy file", policy_path.display()))?;
-    if policy.task != task {
-        bail!("the policy flies {}, but --task is {task}", policy.task);
-    }
+    use abs_core::evaluation::{TestCase, demonstrator_agent, evaluation_seed, run_case};
+    let policy = match agent {
+        Agent::Policy(path) => {
+            let bytes =
+                std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+            let policy = abs_core::policy::Policy::from_safetensors(&bytes)
+                .with_context(|| format!("{} is not a valid policy file", path.display()))?;
+            if policy.task != task {
+                bail!("the policy flies {}, but --task is {task}", policy.task);
+            }
+            Some(policy)
+        }
+        Agent::Demonstrator => None,
+    };
     let sequence = match sequence {
         Some(text) => {
             let numbers = text
@@ -347,8 +363,17 @@ pub fn evaluate(
         None => None,
     };
     let case = TestCase { seed: evaluation_seed(seed), sequence };
-    let mut actor = abs_core::policy::Actor::new(policy);
-    let result = run_case(task, WorldConfig::default(), &case, &mut |reading| actor.act(reading))?;
+    let world = WorldConfig::default();
+    let result = match policy {
+        Some(policy) => {
+            let mut actor = abs_core::policy::Actor::new(policy);
+            run_case(task, world, &case, &mut |reading| actor.act(reading))?
+        }
+        None => {
+            let mut pilot = demonstrator_agent(task, &world, &case);
+            run_case(task, world, &case, &mut pilot)?
+        }
+    };
     let value = json!({
         "distance_error": result.distance_error,
         "radius_error": result.radius_error,

@@ -240,8 +240,10 @@ impl Engine {
                     &iteration, warm, reference,
                 ))
             }
-            JobSpec::Evaluate { task, world, cases, .. } => {
+            JobSpec::Evaluate { task, world, cases, demonstrator, .. } => {
+                // An empty policy: the worker flies the demonstrator.
                 let policy = match job.experiment_id {
+                    Some(_) if demonstrator => Vec::new(),
                     Some(experiment) => q::policy(&mut tx, experiment)
                         .await?
                         .map(|(_, data)| data)

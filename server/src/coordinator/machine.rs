@@ -216,6 +216,7 @@ impl Engine {
                 task: *task,
                 world: Box::default(),
                 cases: cases.clone(),
+                demonstrator: true,
             };
             let job = self.queue(&mut tx, &mut pending, None, Some(group), &spec, None).await?;
             q::set_evaluation_job(&mut tx, evaluation, job).await?;
@@ -299,6 +300,7 @@ impl Engine {
                 task,
                 world: Box::new(config.world),
                 cases,
+                demonstrator: false,
             };
             let job = self.queue(tx, pending, Some(id), None, &spec, None).await?;
             q::set_evaluation_job(tx, evaluation.id, job).await?;
@@ -547,6 +549,7 @@ impl Engine {
         &self,
         experiment: i64,
         cases: Vec<TestCase>,
+        demonstrator: bool,
         wait: Duration,
     ) -> Result<(i64, Option<store::EvaluationRow>), Refusal> {
         let mut events = self.subscribe();
@@ -555,7 +558,7 @@ impl Engine {
             let row = q::lock_experiment(&mut tx, experiment)
                 .await?
                 .ok_or_else(|| Refusal::NotFound(format!("no experiment {experiment}")))?;
-            if !q::has_policy(&mut tx, experiment).await? {
+            if !demonstrator && !q::has_policy(&mut tx, experiment).await? {
                 return Err(Refusal::Conflict(format!(
                     "experiment {experiment} has no policy yet (status {})",
                     row.status
@@ -575,12 +578,18 @@ impl Engine {
                 Some(experiment),
                 None,
                 task.name(),
-                "policy",
+                if demonstrator { "demonstrator" } else { "policy" },
                 "request",
                 &cases_json,
             )
             .await?;
-            let spec = JobSpec::Evaluate { evaluation, task, world: Box::new(config.world), cases };
+            let spec = JobSpec::Evaluate {
+                evaluation,
+                task,
+                world: Box::new(config.world),
+                cases,
+                demonstrator,
+            };
             let mut pending = Pending::default();
             let job =
                 self.queue(&mut tx, &mut pending, Some(experiment), None, &spec, None).await?;

@@ -128,6 +128,10 @@ pub enum JobSpec {
         world: Box<WorldConfig>,
         /// The cases.
         cases: Vec<TestCase>,
+        /// Flown by the demonstrator rather than the experiment's policy (always so for a
+        /// comparison's evaluations, which have no experiment).
+        #[serde(default)]
+        demonstrator: bool,
     },
     /// Behavioural cloning.
     CloneBehaviour {

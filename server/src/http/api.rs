@@ -335,6 +335,10 @@ pub(crate) async fn cancel(
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct EvaluateBody {
+    /// `policy` (the experiment's selected policy, the default) or `demonstrator` (the
+    /// synthetic demonstrator on the experiment's task and world).
+    #[serde(default)]
+    agent: Option<String>,
     cases: Vec<CaseBody>,
     #[serde(default)]
     wait_seconds: Option<u64>,
@@ -375,8 +379,18 @@ pub(crate) async fn evaluate(
         // Test cases live in the evaluation half of the seed space.
         cases.push(TestCase { seed: abs_core::evaluation::evaluation_seed(case.seed), sequence });
     }
+    let demonstrator = match request.agent.as_deref() {
+        None | Some("policy") => false,
+        Some("demonstrator") => true,
+        Some(other) => {
+            return Err(Problem::unprocessable(format!(
+                "agent: policy or demonstrator, got {:?}",
+                other.chars().take(64).collect::<String>()
+            )));
+        }
+    };
     let wait = Duration::from_secs(request.wait_seconds.unwrap_or(120).min(600));
-    let (evaluation, row) = state.engine.evaluate(key, cases, wait).await?;
+    let (evaluation, row) = state.engine.evaluate(key, cases, demonstrator, wait).await?;
     match row {
         // Ended (succeeded, failed or cancelled: its status and error say which).
         Some(row) => Ok((StatusCode::OK, Json(evaluation_value(&row, true)?)).into_response()),

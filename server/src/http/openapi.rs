@@ -170,6 +170,7 @@ fn evaluation_schema() -> Value {
                 },
             },
             "wait_seconds": {"type": "integer", "minimum": 0, "maximum": 600},
+            "agent": {"type": "string", "enum": ["policy", "demonstrator"], "description": "Who flies: the selected policy (default) or the demonstrator"},
         },
     })
 }
