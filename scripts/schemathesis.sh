@@ -19,5 +19,5 @@ for _ in $(seq 100); do
     sleep 0.2
 done
 NO_COLOR=1 "$venv/bin/schemathesis" run "http://$http/api/v1/openapi.json" --url "http://$http" \
-    --checks all --exclude-checks positive_data_acceptance --max-time "$seconds" --workers 2 \
+    --checks all --exclude-checks positive_data_acceptance --max-time "$seconds" --workers 1 \
     --exclude-path-regex 'events|teleop'

@@ -440,7 +440,8 @@ fn the_rest_api_holds_to_its_openapi_document_under_schemathesis() {
     let output = std::process::Command::new(command)
         .args(["run", &coordinator.url("/api/v1/openapi.json"), "--url", &coordinator.url("")])
         .args(["--checks", "all", "--exclude-checks", "positive_data_acceptance"])
-        .args(["--max-examples", "25", "--seed", "1", "--workers", "2"])
+        // One worker: with two, the generator once failed inside hypothesis (an AST cache race).
+        .args(["--max-examples", "25", "--seed", "1", "--workers", "1"])
         .args(["--phases", "examples,coverage,fuzzing"])
         // Streams never end and the WebSocket only upgrades: checked by their own tests.
         .args(["--exclude-path-regex", "events|teleop"])

@@ -1542,3 +1542,56 @@ fn concurrent_uploads_wait_their_turn_and_all_succeed() {
     assert_eq!(statuses, vec![201; 8]);
     assert_eq!(get(&uploads).json()["items"].as_array().unwrap().len(), 8);
 }
+
+#[test]
+fn seeds_above_2_53_are_strings_in_responses_and_may_be_sent_as_strings() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let coordinator = Coordinator::start(&database, &Settings::default());
+    let climb = upload_bundled(&coordinator, "climb");
+    let experiments = coordinator.url("/api/v1/experiments");
+    let big = u64::MAX.to_string();
+    let launched = post_json(
+        &experiments,
+        &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "seed": big, "config": tiny()}),
+    );
+    assert_eq!(launched.status, 201, "{}", String::from_utf8_lossy(&launched.body));
+    let id = launched.json()["id"].as_str().unwrap().to_owned();
+    let shown = get(&format!("{experiments}/{id}")).json();
+    assert_eq!(shown["seed"], json!(big), "a seed above 2^53 - 1 is a string");
+    // Test cases live in the upper half of the seed space: every one is a string.
+    let cases = shown["evaluation"]["cases"].as_array().unwrap();
+    assert!(!cases.is_empty());
+    for case in cases {
+        let seed = case["seed"].as_str().unwrap_or_else(|| panic!("{case}"));
+        assert!(seed.parse::<u64>().unwrap() > (1u64 << 53) - 1);
+    }
+    // The same seed sent as a number, and a small one, as numbers.
+    let as_number: Value = serde_json::from_str(&format!(
+        r#"{{"method": "irl", "task": "climb", "demonstrations": ["{climb}"], "seed": {big}, "config": {}}}"#,
+        tiny()
+    ))
+    .unwrap();
+    let again = post_json(&experiments, &as_number).json();
+    assert_eq!(
+        get(&format!("{experiments}/{}", again["id"].as_str().unwrap())).json()["seed"],
+        json!(big)
+    );
+    let small = post_json(
+        &experiments,
+        &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "seed": "7", "config": tiny()}),
+    )
+    .json();
+    assert_eq!(
+        get(&format!("{experiments}/{}", small["id"].as_str().unwrap())).json()["seed"],
+        json!(7)
+    );
+    // A seed that is no whole number is refused by name.
+    for bad in [json!("seven"), json!(-1), json!(1.5)] {
+        let answer = post_json(
+            &experiments,
+            &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "seed": bad}),
+        );
+        assert!(answer.problem(422).contains("seed"), "{bad}");
+    }
+}

@@ -39,6 +39,32 @@ fn group_status(statuses: &[&str]) -> &'static str {
     }
 }
 
+/// The largest integer every JSON client reads exactly (JavaScript's
+/// `Number.MAX_SAFE_INTEGER`, 2⁵³ − 1).
+const MAX_SAFE_INTEGER: u64 = (1 << 53) - 1;
+
+/// A seed as responses show it: a number up to 2⁵³ − 1, a decimal string above (test-case
+/// seeds, in the upper half of the seed space, are always strings).
+pub fn seed_json(seed: u64) -> Value {
+    if seed <= MAX_SAFE_INTEGER { json!(seed) } else { json!(seed.to_string()) }
+}
+
+/// Every `seed` in `value`, at any depth, above 2⁵³ − 1 made a string.
+pub fn strings_for_big_seeds(value: &mut Value) {
+    match value {
+        Value::Object(map) => {
+            for (key, entry) in map.iter_mut() {
+                match entry.as_u64() {
+                    Some(seed) if key == "seed" => *entry = seed_json(seed),
+                    _ => strings_for_big_seeds(entry),
+                }
+            }
+        }
+        Value::Array(items) => items.iter_mut().for_each(strings_for_big_seeds),
+        _ => {}
+    }
+}
+
 fn case_results(row: &store::EvaluationRow) -> ViewResult<Option<Vec<CaseResult>>> {
     row.results.as_deref().map(serde_json::from_str).transpose().map_err(internal)
 }
@@ -73,6 +99,7 @@ pub fn evaluation_value(row: &store::EvaluationRow, trajectories: bool) -> ViewR
             .collect::<Vec<_>>()
             .into();
     }
+    strings_for_big_seeds(&mut value);
     Ok(value)
 }
 
@@ -93,7 +120,8 @@ async fn experiment_value(
     let demonstrations = q::experiment_demonstrations(tx, row.id).await?;
     let mut value = json!({
         "id": row.id.to_string(), "name": row.name, "method": row.method, "task": row.task,
-        "seed": row.seed, "status": row.status, "reason": row.reason,
+        // Stored as the signed 64 bits of the seed.
+        "seed": seed_json(row.seed as u64), "status": row.status, "reason": row.reason,
         "comparison": row.comparison_id.map(|c| c.to_string()), "role": row.role,
         "demonstrations": demonstrations.iter().map(i64::to_string).collect::<Vec<_>>(),
         "progress": {"iteration": (done - 1).max(0), "iterations": if row.method == "bc" { 0 } else { planned }, "t": t, "eta_seconds": eta},
@@ -438,5 +466,25 @@ impl Engine {
             .demonstration_data(id)
             .await?
             .ok_or_else(|| Refusal::NotFound(format!("no demonstration set {id}")))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn seeds_beyond_what_a_javascript_number_holds_become_strings_at_any_depth() {
+        let limit = (1u64 << 53) - 1;
+        let mut value = json!({
+            "seed": limit, "cases": [{"seed": limit + 1}, {"seed": 3}],
+            "nested": {"results": [{"case": {"seed": u64::MAX}}]}, "other": u64::MAX,
+        });
+        strings_for_big_seeds(&mut value);
+        assert_eq!(value["seed"], json!(limit));
+        assert_eq!(value["cases"][0]["seed"], json!((limit + 1).to_string()));
+        assert_eq!(value["cases"][1]["seed"], json!(3));
+        assert_eq!(value["nested"]["results"][0]["case"]["seed"], json!(u64::MAX.to_string()));
+        assert_eq!(value["other"], json!(u64::MAX), "only seeds");
     }
 }

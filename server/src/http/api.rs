@@ -26,7 +26,7 @@ use serde_json::{Value, json};
 
 use super::AppState;
 use super::problem::{
-    ApiQuery, ApiResult, Page, Problem, bounded_name, content_type, heavy_turn, id_of, page,
+    ApiQuery, ApiResult, Page, Problem, Seed, bounded_name, content_type, heavy_turn, id_of, page,
     parse_json, read_body,
 };
 use crate::coordinator::store::{DeleteOutcome, parse_id};
@@ -208,7 +208,7 @@ pub struct EvaluationSpec {
     /// Number of cases (5).
     cases: Option<usize>,
     /// Seed the cases derive from (1).
-    seed: Option<u64>,
+    seed: Option<Seed>,
 }
 
 impl EvaluationSpec {
@@ -219,7 +219,7 @@ impl EvaluationSpec {
                 "evaluation.cases must be 1 to 100, got {count}"
             )));
         }
-        Ok(test_cases(task, self.seed.unwrap_or(1), count))
+        Ok(test_cases(task, self.seed.map_or(1, |s| s.0), count))
     }
 }
 
@@ -231,7 +231,7 @@ struct LaunchBody {
     task: Task,
     demonstrations: Vec<String>,
     #[serde(default)]
-    seed: Option<u64>,
+    seed: Option<Seed>,
     #[serde(default)]
     config: ExperimentConfig,
     #[serde(default)]
@@ -263,7 +263,7 @@ pub(crate) async fn launch(
         bounded_name("name", name)?;
     }
     let _turn = heavy_turn(&state.heavy).await?;
-    let seed = request.seed.unwrap_or(1);
+    let seed = request.seed.map_or(1, |s| s.0);
     let launch = Launch {
         name: request.name.unwrap_or_else(|| {
             format!("{}-{}-seed{seed}", request.method.name(), request.task.name())
@@ -347,7 +347,7 @@ struct EvaluateBody {
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct CaseBody {
-    seed: u64,
+    seed: Seed,
     #[serde(default)]
     sequence: Option<Vec<u8>>,
 }
@@ -377,7 +377,7 @@ pub(crate) async fn evaluate(
             })?),
         };
         // Test cases live in the evaluation half of the seed space.
-        cases.push(TestCase { seed: abs_core::evaluation::evaluation_seed(case.seed), sequence });
+        cases.push(TestCase { seed: abs_core::evaluation::evaluation_seed(case.seed.0), sequence });
     }
     let demonstrator = match request.agent.as_deref() {
         None | Some("policy") => false,
@@ -430,10 +430,12 @@ pub(crate) async fn experiment_jobs(
 }
 
 fn sse_event(event: &Event) -> SseEvent {
+    let mut data = event.data.clone();
+    crate::coordinator::views::strings_for_big_seeds(&mut data);
     SseEvent::default()
         .id(event.id.to_string())
         .event(event.kind.clone())
-        .data(json!({"experiment": event.experiment_id.map(|e| e.to_string()), "kind": event.kind, "data": event.data}).to_string())
+        .data(json!({"experiment": event.experiment_id.map(|e| e.to_string()), "kind": event.kind, "data": data}).to_string())
 }
 
 #[utoipa::path(get, path = "/api/v1/experiments/{id}/events", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "Server-Sent Events: the experiment's progress, replayed from the start (or after Last-Event-ID), then live"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
@@ -535,7 +537,7 @@ struct ComparisonBody {
     /// Demonstration ids per task.
     demonstrations: BTreeMap<String, Vec<String>>,
     #[serde(default)]
-    seeds: Option<Vec<u64>>,
+    seeds: Option<Vec<Seed>>,
     #[serde(default)]
     fusions: Option<Vec<Fusion>>,
     #[serde(default)]
@@ -586,7 +588,8 @@ pub(crate) async fn launch_comparison(
             "demonstrations: ABS needs fixed-altitude, climb and descend demonstrations",
         ));
     }
-    let seeds = request.seeds.clone().unwrap_or_else(|| vec![1]);
+    let seeds: Vec<u64> =
+        request.seeds.as_ref().map_or_else(|| vec![1], |s| s.iter().map(|s| s.0).collect());
     if seeds.is_empty() || seeds.len() > 32 {
         return Err(Problem::unprocessable("seeds: give 1 to 32 seeds"));
     }

@@ -109,6 +109,14 @@ fn id_list() -> Value {
     json!({"type": "array", "minItems": 1, "items": {"type": "string", "pattern": "^[0-9]{1,18}$"}})
 }
 
+/// A seed: a number, or a decimal string (as responses send seeds above 2⁵³ − 1).
+fn seed() -> Value {
+    json!({"oneOf": [
+        {"type": "integer", "minimum": 0, "maximum": 18446744073709551615u64},
+        {"type": "string", "pattern": "^[0-9]{1,20}$"},
+    ]})
+}
+
 fn tasks() -> Value {
     json!({"type": "string", "enum": ["fixed-altitude", "climb", "descend", "combined"]})
 }
@@ -123,7 +131,7 @@ fn launch_schema() -> Value {
             "method": {"type": "string", "enum": ["abs", "irl", "bc"]},
             "task": tasks(),
             "demonstrations": id_list(),
-            "seed": {"type": "integer", "minimum": 0},
+            "seed": seed(),
             "config": {"type": "object", "description": "Unset fields take the paper's defaults for the task (ranges: core/src/bounds.rs)"},
             "evaluation": {"type": "object", "properties": {"cases": {"type": "integer", "minimum": 1, "maximum": 100}}},
         },
@@ -142,7 +150,7 @@ fn comparison_schema() -> Value {
                 "description": "Demonstration set ids by task: combined for composite IRL, the primitive tasks for ABS",
                 "additionalProperties": id_list(),
             },
-            "seeds": {"type": "array", "minItems": 1, "items": {"type": "integer", "minimum": 0}},
+            "seeds": {"type": "array", "minItems": 1, "maxItems": 32, "items": seed()},
             "fusions": {"type": "array", "items": {"type": "string", "enum": ["mean", "block"]}},
             "bc": {"type": "boolean"},
             "primitive_irl": {"type": "boolean"},
@@ -164,7 +172,7 @@ fn evaluation_schema() -> Value {
                 "items": {
                     "type": "object", "required": ["seed"], "additionalProperties": false,
                     "properties": {
-                        "seed": {"type": "integer", "minimum": 0},
+                        "seed": seed(),
                         "sequence": {"type": "array", "minItems": 4, "maxItems": 4, "items": {"type": "integer", "minimum": 1, "maximum": 4}},
                     },
                 },

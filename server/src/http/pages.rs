@@ -38,6 +38,11 @@ const ASSETS: &[(&str, &str, &str)] = &[
 const LINKS: &str = "<link rel=\"stylesheet\" href=\"/assets/style.css\">\
      <link rel=\"icon\" href=\"/assets/icon.svg\" type=\"image/svg+xml\">";
 
+/// A JSON number or string as plain text (a big seed is a string: no quotes on the page).
+fn plain(value: &Value) -> String {
+    escape(&value.as_str().map_or_else(|| value.to_string(), str::to_owned))
+}
+
 /// Escape text for HTML.
 pub fn escape(text: &str) -> String {
     text.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
@@ -261,7 +266,7 @@ pub async fn comparison(
             id = text("id"),
             role = text("role"),
             task = text("task"),
-            seed = e["seed"],
+            seed = plain(&e["seed"]),
             status = text("status"),
             i = progress["iteration"],
             n = progress["iterations"],
@@ -367,7 +372,7 @@ pub async fn experiment(
         comparison = escape(e["comparison"].as_str().unwrap_or("")),
         method = text("method"),
         task = text("task"),
-        seed = e["seed"],
+        seed = plain(&e["seed"]),
         status = text("status"),
         reason = text("reason"),
         disabled = if matches!(e["status"].as_str(), Some("pending" | "running")) {
