@@ -194,3 +194,59 @@ impl LearningEnv {
         self.lost
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::features::FeatureConfig;
+
+    /// Fly constant actions on a few worlds and check every transition's flags and reward
+    /// against its definition: in view, `w · φ(s′)` and truncated exactly at the horizon; lost,
+    /// terminal (never truncated) with the lost bits' weight times the rest of the horizon's
+    /// mass, `(1 − γʳ)/(1 − γ)` for the r steps left (at least one).
+    #[test]
+    fn transitions_are_terminal_when_lost_truncated_at_the_horizon_and_rewarded_by_definition() {
+        let gamma = 0.99;
+        let (mut terminal, mut truncated) = (0, 0);
+        for task in [Task::FixedAltitude, Task::Combined] {
+            let map = FeatureMap::new(FeatureConfig::default(), 360.0);
+            let mut env = LearningEnv::new(task, WorldConfig::default(), map, gamma);
+            let weights: Vec<f64> =
+                (0..map.dimension()).map(|i| crate::math::sin(i as f64 * 0.37)).collect();
+            env.set_weights(&weights);
+            let lost_weight: f64 = map.lost_entries(task).map(|entry| weights[entry]).sum();
+            let horizon = task.horizon();
+            for action in 0..task.action_count() {
+                for seed in 0..2 {
+                    env.reset(seed, ScenarioChoice::Random).unwrap();
+                    for step in 1..=horizon {
+                        let transition = env.step(action);
+                        if env.lost() {
+                            let left = (horizon - step).max(1) as f64;
+                            let mass = (1.0 - gamma.powf(left)) / (1.0 - gamma);
+                            assert!(transition.terminal && !transition.truncated, "{task} {step}");
+                            // The stored scale is single precision (a replay memory's size).
+                            assert!(
+                                (transition.reward - lost_weight * mass).abs()
+                                    <= 1e-6 * (lost_weight * mass).abs(),
+                                "{task} lost at {step}: {} vs {}",
+                                transition.reward,
+                                lost_weight * mass
+                            );
+                            terminal += 1;
+                            break;
+                        }
+                        let expected: f64 =
+                            weights.iter().zip(env.features()).map(|(w, p)| w * p).sum();
+                        assert!((transition.reward - expected).abs() < 1e-9, "{task} {step}");
+                        assert!(!transition.terminal);
+                        assert_eq!(transition.truncated, step == horizon, "{task} {step}");
+                        truncated += usize::from(transition.truncated);
+                    }
+                }
+            }
+        }
+        // Both endings were seen, so both branches were checked.
+        assert!(terminal > 0 && truncated > 0, "terminal {terminal}, truncated {truncated}");
+    }
+}

@@ -135,3 +135,56 @@ pub fn policy_feature_expectation(
     }
     Ok(FeatureExpectation::from_sums(&sums, map.dimension()))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::Task;
+    use crate::features::{Block, FeatureConfig, FeatureMap};
+    use crate::sim::WorldConfig;
+
+    /// One rollout per constant action: each block's entries of μ add up to the horizon's mass
+    /// `(1 − γᴴ)/(1 − γ)` (every step sets one entry a block: a bin, or the lost bit), and a
+    /// rollout lost at step k puts `γᵏ(1 − γ^(H−k))/(1 − γ)` on each lost bit, nothing before.
+    #[test]
+    fn a_rollouts_mass_is_the_horizons_and_a_loss_at_k_puts_the_rest_on_the_lost_bits() {
+        let (task, gamma) = (Task::FixedAltitude, 0.95f64);
+        let map = FeatureMap::new(FeatureConfig::default(), 360.0);
+        let mut env = LearningEnv::new(task, WorldConfig::default(), map, gamma);
+        let horizon = task.horizon();
+        let mass = |from: usize, to: usize| {
+            (gamma.powi(from as i32) - gamma.powi(to as i32)) / (1.0 - gamma)
+        };
+        let mut losses = 0;
+        for action in 0..task.action_count() {
+            let seed = |_: usize| 17;
+            let mut policy = |_: &[f32]| action;
+            let mu = policy_feature_expectation(
+                &mut env,
+                &mut policy,
+                1,
+                gamma,
+                &seed,
+                &Cancel::never(),
+            )
+            .unwrap();
+            for &block in Block::owned_by(task) {
+                let total: f64 = mu.mean[map.block_range(block)].iter().sum();
+                assert!((total - mass(0, horizon)).abs() < 1e-9, "{block:?}: {total}");
+            }
+            // When does this action lose the UGVs? The same world, flown again.
+            env.reset(17, ScenarioChoice::Random).unwrap();
+            let lost_at = (1..horizon).find(|_| {
+                env.step(action);
+                env.lost()
+            });
+            let lost_bits: Vec<f64> = map.lost_entries(task).map(|entry| mu.mean[entry]).collect();
+            for bit in lost_bits {
+                let want = lost_at.map_or(0.0, |k| mass(k, horizon));
+                assert!((bit - want).abs() < 1e-9, "action {action}: {bit} vs {want}");
+            }
+            losses += usize::from(lost_at.is_some());
+        }
+        assert!(losses > 0, "some constant action loses the UGVs, so the loss branch is checked");
+    }
+}

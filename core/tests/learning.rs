@@ -11,7 +11,9 @@ use abs_core::experiment::{self, ExperimentConfig, Method};
 use abs_core::learner::{Dqn, DqnConfig, Experience, RewardFeatures};
 use abs_core::random::Rng;
 
-/// A corridor of `LENGTH` cells: the right end pays 1, the left end 0.1, both end the episode.
+/// A corridor of `LENGTH` cells: the right end pays 1, the left end 0.8, both end the episode.
+/// With a discount of 0.8 the best way out depends on the cell (left from the first two, right
+/// from the rest), so no constant policy passes.
 const LENGTH: usize = 7;
 
 fn one_hot(position: usize) -> Vec<f32> {
@@ -26,7 +28,7 @@ fn dqn_finds_the_optimal_policy_of_a_chain() {
         learning_rate: 1e-3,
         warm_up: 64,
         target_sync: 100,
-        discount: 0.9,
+        discount: 0.8,
         epsilon_decay: 0.99,
         replay_capacity: 5_000,
         ..DqnConfig::default()
@@ -41,7 +43,7 @@ fn dqn_finds_the_optimal_policy_of_a_chain() {
             let action = dqn.act(&state, epsilon, &mut rng);
             position = if action == 0 { position - 1 } else { position + 1 };
             let (reward, terminal) = match position {
-                0 => (0.1, true),
+                0 => (0.8, true),
                 p if p == LENGTH - 1 => (1.0, true),
                 _ => (0.0, false),
             };
@@ -60,10 +62,18 @@ fn dqn_finds_the_optimal_policy_of_a_chain() {
         }
         epsilon = (epsilon * 0.99).max(0.05);
     }
-    // From every inner cell, right is optimal: 0.9^(steps) · 1 beats 0.1 even next to the left end.
-    for position in 1..LENGTH - 1 {
-        assert_eq!(dqn.greedy(&one_hot(position)), 1, "cell {position} should go right");
-    }
+    // Q(p, left) = 0.8 · 0.8^(p−1), Q(p, right) = 0.8^(LENGTH−2−p): left from cells 1 and 2
+    // (0.8 vs 0.41, 0.64 vs 0.51), right from 3, 4 and 5 (0.51 vs 0.64, 0.41 vs 0.8, 0.33 vs 1).
+    let best: Vec<usize> = (1..LENGTH - 1)
+        .map(|p| {
+            let left = 0.8 * 0.8f64.powi(p as i32 - 1);
+            let right = 0.8f64.powi((LENGTH - 2 - p) as i32);
+            usize::from(right > left)
+        })
+        .collect();
+    assert_eq!(best, [0, 0, 1, 1, 1], "the corridor's optimal policy is not constant");
+    let greedy: Vec<usize> = (1..LENGTH - 1).map(|p| dqn.greedy(&one_hot(p))).collect();
+    assert_eq!(greedy, best, "greedy action per inner cell");
 }
 
 fn bundled(task: Task) -> DemonstrationSet {
