@@ -147,7 +147,10 @@ fn rest_and_grpc_over_tls_run_an_experiment_and_refuse_what_cannot_be_trusted() 
     ]));
     let status = bare.child.wait().unwrap();
     assert!(!status.success());
-    assert!(bare.log_text().contains("--tls-ca"), "{}", bare.log_text());
+    // Its stderr is collected by a thread of its own: wait for the line.
+    wait_for(Duration::from_secs(5), "the worker's reason", || {
+        bare.log_text().contains("--tls-ca").then_some(())
+    });
 
     // A worker trusting another CA never gets a job.
     let other = Certificates::new("tls-other");
@@ -160,11 +163,20 @@ fn rest_and_grpc_over_tls_run_an_experiment_and_refuse_what_cannot_be_trusted() 
         "--tls-ca",
         &other.path("ca.pem"),
     ]));
+    // Nor does one speaking plain gRPC to the TLS port.
+    let mut plain = Process::spawn(std::process::Command::new(ABS).args([
+        "worker",
+        "--coordinator",
+        &format!("http://{}", coordinator.grpc),
+        "--id",
+        "plain",
+    ]));
     std::thread::sleep(Duration::from_secs(3));
     let (_, body) = https(ca, &coordinator.http, "GET", &format!("/api/v1/experiments/{id}"), None);
     let experiment: Value = serde_json::from_slice(&body).unwrap();
     assert_eq!(experiment["status"], "pending", "no job was leased: {experiment}");
     stranger.kill9();
+    plain.kill9();
 
     // A worker trusting the CA runs the experiment to the end.
     let _worker = Process::spawn(std::process::Command::new(ABS).args([
@@ -236,6 +248,33 @@ fn abs_up_over_tls_runs_its_local_workers_on_a_self_signed_certificate() {
         matches!(experiment["status"].as_str(), Some("succeeded" | "failed")).then_some(experiment)
     });
     assert_eq!(finished["status"], "succeeded", "{finished}\n{}", process.log_text());
+}
+
+#[test]
+fn abs_up_stops_at_once_saying_why_when_its_workers_cannot_trust_the_certificate() {
+    let _serial = serial();
+    let dir = tempdir::Dir::new("tls-up-untrusted");
+    // Self-signed, but for another name: the local workers reach localhost.
+    let certified = rcgen::generate_simple_self_signed(vec!["abs.example.org".to_owned()]).unwrap();
+    let (cert, key) = (dir.0.join("cert.pem"), dir.0.join("key.pem"));
+    std::fs::write(&cert, certified.cert.pem()).unwrap();
+    std::fs::write(&key, certified.signing_key.serialize_pem()).unwrap();
+    let started = std::time::Instant::now();
+    let output = std::process::Command::new(ABS)
+        .args(["up", "--http", "127.0.0.1:0", "--grpc", "127.0.0.1:0", "--workers", "1"])
+        .args(["--data-dir", &dir.0.join("data").display().to_string()])
+        .args(["--tls-cert", &cert.display().to_string(), "--tls-key", &key.display().to_string()])
+        .env_remove("ABS_API_TOKEN")
+        .env_remove("ABS_WORKER_TOKEN")
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    assert!(started.elapsed() < Duration::from_secs(30), "{:?}", started.elapsed());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("the local workers cannot reach") && stderr.contains("localhost"),
+        "{stderr}"
+    );
 }
 
 #[test]
