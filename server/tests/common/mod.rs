@@ -435,12 +435,18 @@ pub fn all_experiments(coordinator: &Coordinator) -> Vec<Value> {
 /// The no-stuck-state invariant: every experiment that is not terminal has a queued or leased
 /// job (a retry waiting on its due time is a queued job), and every pending evaluation of an
 /// experiment has an evaluation job queued or leased.
+///
+/// The experiment is read before and after its jobs, so that work finishing between the reads
+/// is not taken for a stuck state: a job's end and its experiment's next state commit together,
+/// and a terminal status stays terminal.
 pub fn assert_no_stuck_states(coordinator: &Coordinator) {
     for summary in all_experiments(coordinator) {
         let id = summary["id"].as_str().unwrap().to_owned();
-        let experiment = get(&coordinator.url(&format!("/api/v1/experiments/{id}"))).json();
-        let status = experiment["status"].as_str().unwrap_or("");
+        let url = coordinator.url(&format!("/api/v1/experiments/{id}"));
+        let before = get(&url).json();
         let all = jobs(coordinator, &id);
+        let after = get(&url).json();
+        let status = after["status"].as_str().unwrap_or("");
         let active = |kind: Option<&str>| {
             all.iter()
                 .filter(|j| j["state"] == "queued" || j["state"] == "leased")
@@ -453,12 +459,22 @@ pub fn assert_no_stuck_states(coordinator: &Coordinator) {
                 "experiment {id} is {status} with no job queued or leased: {all:#?}"
             );
         }
-        let mut pending = usize::from(
-            experiment["evaluation"]["status"] == "pending" && experiment["policy"].is_object(),
-        );
-        pending += experiment["evaluations"]
-            .as_array()
-            .map_or(0, |e| e.iter().filter(|e| e["status"] == "pending").count());
+        // Evaluations pending both before and after the jobs were read.
+        let pending_ids = |experiment: &Value| -> Vec<String> {
+            let mut ids: Vec<String> = experiment["evaluations"]
+                .as_array()
+                .into_iter()
+                .flatten()
+                .filter(|e| e["status"] == "pending")
+                .filter_map(|e| e["id"].as_str().map(str::to_owned))
+                .collect();
+            if experiment["evaluation"]["status"] == "pending" && experiment["policy"].is_object() {
+                ids.push(format!("final-{}", experiment["evaluation"]["id"]));
+            }
+            ids
+        };
+        let later = pending_ids(&after);
+        let pending = pending_ids(&before).iter().filter(|id| later.contains(id)).count();
         assert!(
             active(Some("evaluate")) >= pending,
             "experiment {id} ({status}) has {pending} pending evaluation(s) and no job for them: {all:#?}"
