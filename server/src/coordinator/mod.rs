@@ -302,7 +302,13 @@ impl Engine {
         }
         tx.commit().await?;
         for event in &pending.events {
-            let field = |name: &str| event.data.get(name).map(ToString::to_string);
+            // Strings as their text (not JSON-quoted), numbers as written.
+            let field = |name: &str| {
+                event
+                    .data
+                    .get(name)
+                    .map(|v| v.as_str().map_or_else(|| v.to_string(), str::to_owned))
+            };
             tracing::info!(
                 experiment = event.experiment_id,
                 event = %event.kind,
