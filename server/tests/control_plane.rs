@@ -202,19 +202,24 @@ fn abs_up(directory: &std::path::Path) -> Up {
     Up { child, base: dashboard.trim_end_matches('/').to_owned(), log }
 }
 
-fn stop_with_a_job_in_hand(signal: &str) {
-    let directory = tempdir::Dir::new("up-stop");
-    let data = directory.0.join("data");
-    let mut up = abs_up(&data);
+/// IRL on `abs up`'s bundled climb set, with iterations long enough to be caught in hand.
+fn launch_slow_climb(up: &Up, iterations: u64, episodes: u64) -> String {
     let listed = get(&format!("{}/api/v1/demonstrations", up.base)).json();
     let climb = listed["items"][1]["id"].as_str().unwrap().to_owned();
     let launched = post_json(
         &format!("{}/api/v1/experiments", up.base),
         &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "seed": 3,
-                "config": {"irl_iterations": 3, "dqn_episodes": 400, "monte_carlo_episodes": 2, "hidden": [64, 64]},
+                "config": {"irl_iterations": iterations, "dqn_episodes": episodes, "monte_carlo_episodes": 2, "hidden": [64, 64]},
                 "evaluation": {"cases": 1}}),
     );
-    let id = launched.json()["id"].as_str().unwrap().to_owned();
+    launched.json()["id"].as_str().unwrap().to_owned()
+}
+
+fn stop_with_a_job_in_hand(signal: &str) {
+    let directory = tempdir::Dir::new("up-stop");
+    let data = directory.0.join("data");
+    let mut up = abs_up(&data);
+    let id = launch_slow_climb(&up, 3, 400);
     let jobs_url = format!("{}/api/v1/experiments/{id}/jobs", up.base);
     wait_for(Duration::from_secs(120), "a training job in hand", || {
         get(&jobs_url).json()["items"]
@@ -652,15 +657,7 @@ fn abs_up_killed_with_a_job_in_hand_gives_it_back_when_started_again() {
     let directory = tempdir::Dir::new("up-kill");
     let data = directory.0.join("data");
     let mut up = abs_up(&data);
-    let listed = get(&format!("{}/api/v1/demonstrations", up.base)).json();
-    let climb = listed["items"][1]["id"].as_str().unwrap().to_owned();
-    let launched = post_json(
-        &format!("{}/api/v1/experiments", up.base),
-        &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "seed": 3,
-                "config": {"irl_iterations": 2, "dqn_episodes": 2000, "monte_carlo_episodes": 2, "hidden": [64, 64]},
-                "evaluation": {"cases": 1}}),
-    );
-    let id = launched.json()["id"].as_str().unwrap().to_owned();
+    let id = launch_slow_climb(&up, 2, 2000);
     let held = wait_for(Duration::from_secs(120), "a training job in hand", || {
         get(&format!("{}/api/v1/experiments/{id}/jobs", up.base)).json()["items"]
             .as_array()
