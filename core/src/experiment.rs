@@ -183,6 +183,31 @@ pub struct IterationRecord {
     pub dqn: TrainingCurve,
     /// Wall seconds of the iteration.
     pub seconds: f64,
+    /// What computed it.
+    #[serde(flatten)]
+    pub compute: Compute,
+}
+
+/// The learner backend and compute kernel a result came from: the same seed gives the same
+/// bytes only on the same kernel.
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct Compute {
+    /// The learner backend (`native`).
+    #[serde(default)]
+    pub backend: String,
+    /// The kernel (`avx512`, `portable`).
+    #[serde(default)]
+    pub kernel: String,
+}
+
+impl Compute {
+    /// This thread's: the native backend on the kernel in force.
+    pub fn here() -> Compute {
+        Compute {
+            backend: crate::learner::kernel::BACKEND.to_owned(),
+            kernel: crate::learner::kernel::current().name().to_owned(),
+        }
+    }
 }
 
 /// A progress report, sent after every iteration.
@@ -591,6 +616,7 @@ impl Apprenticeship {
         mu: &FeatureExpectation,
         curve: TrainingCurve,
         seconds: f64,
+        compute: Compute,
     ) -> &IterationRecord {
         match self.projection.as_mut() {
             None => self.projection = Some(Projection::start(self.expert.clone(), &mu.mean)),
@@ -605,6 +631,7 @@ impl Apprenticeship {
             mu_std: mu.std.clone(),
             dqn: curve,
             seconds,
+            compute,
         });
         self.recorded += 1;
         &self.iterations[self.iterations.len() - 1]
@@ -680,6 +707,8 @@ pub fn policy_of(
         provenance: serde_json::json!({
             "method": method.name(), "task": task.name(), "seed": seed, "iteration": iteration,
             "fusion": (method == Method::Abs).then(|| config.fusion.name()),
+            "backend": crate::learner::kernel::BACKEND,
+            "kernel": crate::learner::kernel::current().name(),
         }),
     }
 }
@@ -751,7 +780,8 @@ pub fn run(
         let mus: Vec<&[f64]> = outputs.iter().map(|(_, output)| &output.mu.mean[..]).collect();
         let Some(best) = state.best_candidate(&mus) else { break };
         let (job, output) = outputs.swap_remove(best);
-        state.record(&job, &output.mu, output.curve, iteration_start.elapsed().as_secs_f64());
+        let seconds = iteration_start.elapsed().as_secs_f64();
+        state.record(&job, &output.mu, output.curve, seconds, Compute::here());
         networks.push(output.dqn.network().clone());
         learner = Some(output.dqn);
         progress(&Progress {
@@ -834,9 +864,9 @@ pub fn behavioural_cloning(
             for (slot, &sample) in chunk.iter().enumerate() {
                 let values = &logits[slot * actions..(slot + 1) * actions];
                 let top = values.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                let total: f32 = values.iter().map(|v| (v - top).exp()).sum();
+                let total: f32 = values.iter().map(|v| crate::math::exp_f32(v - top)).sum();
                 for action in 0..actions {
-                    let probability = (values[action] - top).exp() / total;
+                    let probability = crate::math::exp_f32(values[action] - top) / total;
                     let target = if action == labels[sample] { 1.0 } else { 0.0 };
                     gradient[slot * actions + action] = (probability - target) / rows as f32;
                 }
@@ -854,7 +884,11 @@ pub fn behavioural_cloning(
         task,
         network,
         normalisation,
-        provenance: serde_json::json!({"method": "bc", "task": task.name(), "seed": seed, "epochs": config.bc_epochs}),
+        provenance: serde_json::json!({
+            "method": "bc", "task": task.name(), "seed": seed, "epochs": config.bc_epochs,
+            "backend": crate::learner::kernel::BACKEND,
+            "kernel": crate::learner::kernel::current().name(),
+        }),
     })
 }
 

@@ -47,6 +47,25 @@ pub enum Error {
     Content(String),
 }
 
+/// The same safetensors file with its header's keys in sorted order, so that the bytes do not
+/// depend on a hash map's order: the header is the same JSON object, written again by
+/// `serde_json` (whose maps are sorted), as compact as before and so of the same length.
+fn sorted_header(mut bytes: Vec<u8>) -> Vec<u8> {
+    let Some(length) = bytes.get(..8).map(|b| u64::from_le_bytes(b.try_into().unwrap_or([0; 8])))
+    else {
+        return bytes;
+    };
+    let end = 8 + length as usize;
+    let Some(header) = bytes.get(8..end) else { return bytes };
+    let Ok(value) = serde_json::from_slice::<serde_json::Value>(header) else { return bytes };
+    let text = value.to_string();
+    let trimmed = header.iter().rposition(|b| *b != b' ').map_or(0, |p| p + 1);
+    if text.len() == trimmed {
+        bytes[8..8 + trimmed].copy_from_slice(text.as_bytes());
+    }
+    bytes
+}
+
 fn f32_bytes(values: &[f32]) -> Vec<u8> {
     values.iter().flat_map(|v| v.to_le_bytes()).collect()
 }
@@ -108,8 +127,9 @@ impl Policy {
             ("activation".to_owned(), "relu".to_owned()),
             ("provenance".to_owned(), self.provenance.to_string()),
         ]);
-        safetensors::serialize(views, Some(metadata))
-            .map_err(|error| Error::Format(error.to_string()))
+        let bytes = safetensors::serialize(views, Some(metadata))
+            .map_err(|error| Error::Format(error.to_string()))?;
+        Ok(sorted_header(bytes))
     }
 
     /// Read a policy written by [`Policy::to_safetensors`] (or by anyone following its names).

@@ -7,7 +7,7 @@
 use abs_core::Task;
 use abs_core::cancel::{Cancel, Cancelled};
 use abs_core::demonstration::{self, DemonstrationSet, Format, ReadOptions};
-use abs_core::experiment::{self, ExperimentConfig, Method};
+use abs_core::experiment::{self, Compute, ExperimentConfig, Method};
 use abs_core::learner::{Dqn, DqnConfig, Experience, RewardFeatures};
 use abs_core::random::Rng;
 
@@ -104,6 +104,52 @@ fn the_loop_closes_in_on_a_demonstrator_whose_reward_it_never_sees() {
     for record in &outcome.iterations[1..] {
         assert_eq!(record.dqn.returns.len(), 20);
         assert!((abs_core::irl::norm(&record.w) - 1.0).abs() < 1e-9);
+    }
+}
+
+/// Each kernel repeats itself bit for bit, and both learn: the kernels sum in different orders,
+/// so their learners part after the first update, but π⁽⁰⁾ (random, no arithmetic of theirs)
+/// is the same, and each loop closes in to within half the random policy's t. Their final t
+/// agree within a quarter of the random policy's.
+#[test]
+fn each_kernel_repeats_itself_bit_for_bit_and_both_learn() {
+    use abs_core::learner::{Kernel, kernel};
+    let set = bundled(Task::Climb);
+    let config = ExperimentConfig {
+        irl_iterations: Some(4),
+        dqn_episodes: Some(15),
+        monte_carlo_episodes: Some(4),
+        ..ExperimentConfig::default()
+    };
+    let run = |kernel: Kernel| {
+        kernel::with(kernel, || {
+            experiment::run(Method::Irl, Task::Climb, &[&set], &config, 3, &mut |_| {}).unwrap()
+        })
+    };
+    let without_seconds = |outcome: &experiment::Outcome| -> Vec<experiment::IterationRecord> {
+        let mut records = outcome.iterations.clone();
+        records.iter_mut().for_each(|record| record.seconds = 0.0);
+        records
+    };
+    let mut finals = Vec::new();
+    for kernel in Kernel::ALL.into_iter().filter(|k| k.available()) {
+        let (first, second) = (run(kernel), run(kernel));
+        assert_eq!(without_seconds(&first), without_seconds(&second), "{kernel}: records");
+        let bits = |outcome: &experiment::Outcome| -> Vec<u32> {
+            outcome.policy.network.parameters().iter().map(|p| p.to_bits()).collect()
+        };
+        assert!(bits(&first) == bits(&second), "{kernel}: the policy's parameters differ");
+        let file = |outcome: &experiment::Outcome| outcome.policy.to_safetensors().unwrap();
+        assert!(file(&first) == file(&second), "{kernel}: the policy files' bytes differ");
+        assert!(first.iterations.iter().all(|r| r.compute.kernel == kernel.name()));
+        assert_eq!(first.policy.provenance["kernel"], kernel.name());
+        let t: Vec<f64> = first.iterations.iter().map(|record| record.t).collect();
+        assert!(t[4] < 0.5 * t[0], "{kernel} learns: {t:?}");
+        finals.push((kernel, t[0], t[4]));
+    }
+    if let [(_, start_a, end_a), (_, start_b, end_b)] = finals[..] {
+        assert_eq!(start_a.to_bits(), start_b.to_bits(), "π⁽⁰⁾ is the same on both");
+        assert!((end_a - end_b).abs() <= 0.25 * start_a, "final t {end_a} and {end_b}");
     }
 }
 
@@ -237,6 +283,7 @@ fn selection_takes_the_closest_policy_in_view_in_l1_or_as_asked_in_l2() {
         mu,
         dqn: Default::default(),
         seconds: 0.0,
+        compute: Default::default(),
     })
     .collect();
     let selected = |selection: Selection| {
@@ -275,7 +322,7 @@ fn iterations_resume_from_saved_learner_state_and_records_bit_for_bit() {
     for _ in 0..2 {
         let job = state.job(0).unwrap();
         let output = run_iteration(&job, learner.take(), &Cancel::never()).unwrap();
-        state.record(&job, &output.mu, output.curve, 0.0);
+        state.record(&job, &output.mu, output.curve, 0.0, Compute::here());
         learner = Some(output.dqn);
     }
     let learner = learner.unwrap();
@@ -434,7 +481,7 @@ fn a_cancelled_iteration_stops_at_its_next_episode() {
     let mut state = Apprenticeship::new(Method::Irl, Task::Climb, &[&set], &config, 4).unwrap();
     let first = state.job(0).unwrap();
     let output = run_iteration(&first, None, &Cancel::never()).unwrap();
-    state.record(&first, &output.mu, output.curve, 0.0);
+    state.record(&first, &output.mu, output.curve, 0.0, Compute::here());
     let job = state.job(0).unwrap();
     assert_eq!(job.index, 1);
 

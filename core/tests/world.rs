@@ -282,12 +282,16 @@ fn the_demonstrator_keeps_every_ugv_in_view_with_plausible_errors() {
     }
 }
 
-/// The learner's own buffers are sized once: with AVX-512 an update allocates nothing at all.
-/// Without it, matrixmultiply stands in for the kernels and allocates a packing buffer per
-/// product (two forward passes and a backward pass of three layers: 3 + 3 + 3 + 2). Acting
-/// allocates nothing on any processor.
+/// The learner's own buffers are sized once: on either kernel an update and acting allocate
+/// nothing at all.
 #[test]
-fn a_dqn_update_allocates_nothing_beyond_the_fallbacks_packing() {
+fn a_dqn_update_allocates_nothing() {
+    for kernel in abs_core::learner::Kernel::ALL.into_iter().filter(|k| k.available()) {
+        abs_core::learner::kernel::with(kernel, dqn_update_allocates_nothing);
+    }
+}
+
+fn dqn_update_allocates_nothing() {
     use abs_core::learner::{Dqn, DqnConfig, Experience, RewardFeatures};
     let mut rng = abs_core::random::Rng::new(1);
     let config = DqnConfig { warm_up: 0, replay_capacity: 1000, ..DqnConfig::default() };
@@ -316,15 +320,7 @@ fn a_dqn_update_allocates_nothing_beyond_the_fallbacks_packing() {
             dqn.update(&mut rng);
         }
     });
-    #[cfg(target_arch = "x86_64")]
-    let kernels = std::arch::is_x86_feature_detected!("avx512f");
-    #[cfg(not(target_arch = "x86_64"))]
-    let kernels = false;
-    if kernels {
-        assert_eq!(updates, 0, "allocations in 10 updates");
-    } else {
-        assert!(updates <= 10 * 11, "{updates} allocations in 10 updates");
-    }
+    assert_eq!(updates, 0, "allocations in 10 updates");
     let acting = count(&mut || {
         for _ in 0..10 {
             dqn.greedy(&[0.3; 6]);

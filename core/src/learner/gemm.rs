@@ -1,13 +1,15 @@
 //! The learner's numeric kernels, and the one place in `core` that calls unsafe code: a
-//! broadcast-FMA GEMM that multiplies by a row-major operand without packing it (AVX-512, with
-//! `matrixmultiply`'s single-precision GEMM behind a safe, checked front where AVX-512 is
-//! missing), and the Adam update, compiled for AVX-512 (and AVX2) as well as the baseline and
-//! picked at run time.
+//! broadcast GEMM that multiplies by a row-major operand without packing it, the masked
+//! transposition of the backward pass, and the Adam update, each in two versions behind a safe,
+//! checked front: AVX-512 (fused multiply-add, register blocks, Adam's square root and
+//! division from refined estimates, see `adam_avx512`) and portable (plain loops that sum in
+//! the reference order and never fuse, so they give the same bytes on every processor). The
+//! [`kernel`](super::kernel) in force picks one.
 //!
 //! All matrices are row-major slices; an operand read transposed is the stored matrix read
-//! with its strides swapped. The baseline and AVX2 Adam updates
-//! compute identical results; the AVX-512 one replaces the square root and division by
-//! refined estimates (see `adam_avx512`).
+//! with its strides swapped.
+
+use super::kernel::{self, Kernel};
 
 /// `c (m × n) ← [c +] A · B` where B is k × n row-major (contiguous along n) and A's element
 /// (row, column) sits at `a[row · a_row_stride + column · a_column_stride]`. The broadcast-FMA
@@ -40,10 +42,11 @@ pub fn broadcast_gemm(
     let shape = Shape { m, k, n, a_row_stride, a_column_stride, accumulate };
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx512f") {
+        if kernel::current() == Kernel::Avx512 {
             #[allow(unsafe_code)]
-            // SAFETY: the processor supports AVX-512F, checked just above; the assertions above
-            // bound every index the kernel touches.
+            // SAFETY: the AVX-512 kernel is only ever in force where the processor supports
+            // AVX-512F (`Kernel::parse` and `kernel::with` check); the assertions above bound
+            // every index the kernel touches.
             unsafe {
                 broadcast_gemm_avx512(&shape, a, b, c)
             };
@@ -64,47 +67,30 @@ struct Shape {
     accumulate: bool,
 }
 
-/// Without AVX-512: `matrixmultiply` for batches, which packs both operands and picks its own
-/// kernels (AVX2 and FMA where present); a plain loop for fewer than 8 rows (acting), which
-/// needs no packing buffer and so allocates nothing.
+/// The portable GEMM: every element of C is its start (0, or C's value) plus its k products
+/// added one after another in order, each rounded on its own, as the reference defines it.
+/// Rows go four at a time so that each row of B, loaded once, serves four rows of C; the
+/// compiler vectorises along B's row for the baseline instruction set, which changes neither
+/// the order nor the rounding.
 fn broadcast_gemm_portable(shape: &Shape, a: &[f32], b: &[f32], c: &mut [f32]) {
+    const ROWS: usize = 4;
     let Shape { m, k, n, a_row_stride, a_column_stride, accumulate } = *shape;
-    if m < 8 {
-        for row in 0..m {
-            let out = &mut c[row * n..(row + 1) * n];
-            if !accumulate {
-                out.fill(0.0);
-            }
-            for inner in 0..k {
-                let scale = a[row * a_row_stride + inner * a_column_stride];
-                for (value, factor) in out.iter_mut().zip(&b[inner * n..(inner + 1) * n]) {
+    let c = &mut c[..m * n];
+    if !accumulate {
+        c.fill(0.0);
+    }
+    for (block, rows) in c.chunks_mut(ROWS * n).enumerate() {
+        let first = block * ROWS;
+        let count = rows.len() / n;
+        for inner in 0..k {
+            let b_row = &b[inner * n..(inner + 1) * n];
+            for (r, out) in rows.chunks_exact_mut(n).enumerate().take(count) {
+                let scale = a[(first + r) * a_row_stride + inner * a_column_stride];
+                for (value, factor) in out.iter_mut().zip(b_row) {
                     *value += scale * factor;
                 }
             }
         }
-        return;
-    }
-    #[allow(unsafe_code)]
-    // SAFETY: the caller's assertions bound every element the strides address inside its slice
-    // (A's largest offset (m−1)·row stride + (k−1)·column stride, B's k·n, C's m·n), and `c` is
-    // borrowed mutably, so it aliases neither `a` nor `b`. With beta = 0, C is only written.
-    unsafe {
-        matrixmultiply::sgemm(
-            m,
-            k,
-            n,
-            1.0,
-            a.as_ptr(),
-            a_row_stride as isize,
-            a_column_stride as isize,
-            b.as_ptr(),
-            n as isize,
-            1,
-            if accumulate { 1.0 } else { 0.0 },
-            c.as_mut_ptr(),
-            n as isize,
-            1,
-        );
     }
 }
 
@@ -218,10 +204,11 @@ pub fn mask_transposed(
     let (mut full_rows, mut full_columns) = (0, 0);
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx512f") {
+        if kernel::current() == Kernel::Avx512 {
             (full_rows, full_columns) = (batch / 16 * 16, width / 16 * 16);
             #[allow(unsafe_code)]
-            // SAFETY: the processor supports AVX-512F, checked just above; the assertion above
+            // SAFETY: the AVX-512 kernel is in force only where the processor supports
+            // AVX-512F (`Kernel::parse` and `kernel::with` check); the assertion above
             // gives every buffer batch × width values, and only whole tiles inside that are
             // touched.
             unsafe {
@@ -477,18 +464,6 @@ fn adam_avx512(
     );
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn adam_avx2(
-    parameters: &mut [f32],
-    gradient: &[f32],
-    first: &mut [f32],
-    second: &mut [f32],
-    step: AdamStep,
-) {
-    adam_body(parameters, gradient, first, second, step);
-}
-
 /// One Adam step over flat buffers of equal length.
 pub fn adam(
     parameters: &mut [f32],
@@ -499,19 +474,12 @@ pub fn adam(
 ) {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx512f") {
+        if kernel::current() == Kernel::Avx512 {
             #[allow(unsafe_code)]
-            // SAFETY: the processor supports AVX-512F, checked just above.
+            // SAFETY: the AVX-512 kernel is in force only where the processor supports
+            // AVX-512F (`Kernel::parse` and `kernel::with` check).
             unsafe {
                 adam_avx512(parameters, gradient, first, second, step)
-            };
-            return;
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            #[allow(unsafe_code)]
-            // SAFETY: the processor supports AVX2, checked just above.
-            unsafe {
-                adam_avx2(parameters, gradient, first, second, step)
             };
             return;
         }
@@ -523,14 +491,21 @@ pub fn adam(
 mod tests {
     use super::*;
 
-    fn naive(m: usize, k: usize, n: usize, a: &[f32], b: &[f32]) -> Vec<f32> {
-        let mut c = vec![0.0; m * n];
+    /// The reference order: C's start, then the k products added one after another.
+    fn reference(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], start: f32) -> Vec<f32> {
+        let mut c = vec![start; m * n];
         for i in 0..m {
             for j in 0..n {
-                c[i * n + j] = (0..k).map(|p| a[i * k + p] * b[p * n + j]).sum();
+                for p in 0..k {
+                    c[i * n + j] += a[i * k + p] * b[p * n + j];
+                }
             }
         }
         c
+    }
+
+    fn available() -> impl Iterator<Item = Kernel> {
+        Kernel::ALL.into_iter().filter(|kernel| kernel.available())
     }
 
     #[test]
@@ -546,28 +521,36 @@ mod tests {
         };
         let mut exact = (vec![0.5f32; n], vec![0.01f32; n], vec![0.0001f32; n]);
         adam_body(&mut exact.0, &gradient, &mut exact.1, &mut exact.2, step);
-        let mut fast = (vec![0.5f32; n], vec![0.01f32; n], vec![0.0001f32; n]);
-        adam(&mut fast.0, &gradient, &mut fast.1, &mut fast.2, step);
-        for i in 0..n {
-            let moved = (exact.0[i] - 0.5).abs();
-            // Within a millionth of the step, or one rounding of the parameter itself.
-            let tolerance = 1e-6 * moved + f32::EPSILON * exact.0[i].abs();
-            assert!(
-                (fast.0[i] - exact.0[i]).abs() <= tolerance,
-                "{i}: {} vs {}",
-                fast.0[i],
-                exact.0[i]
-            );
-            assert!((fast.1[i] - exact.1[i]).abs() <= 1e-6 * exact.1[i].abs(), "{i}");
+        for kernel in available() {
+            let mut fast = (vec![0.5f32; n], vec![0.01f32; n], vec![0.0001f32; n]);
+            kernel::with(kernel, || adam(&mut fast.0, &gradient, &mut fast.1, &mut fast.2, step));
+            for i in 0..n {
+                if kernel == Kernel::Portable {
+                    assert_eq!(fast.0[i].to_bits(), exact.0[i].to_bits(), "{i}");
+                    continue;
+                }
+                let moved = (exact.0[i] - 0.5).abs();
+                // Within a millionth of the step, or one rounding of the parameter itself.
+                let tolerance = 1e-6 * moved + f32::EPSILON * exact.0[i].abs();
+                assert!(
+                    (fast.0[i] - exact.0[i]).abs() <= tolerance,
+                    "{kernel} {i}: {} vs {}",
+                    fast.0[i],
+                    exact.0[i]
+                );
+                assert!((fast.1[i] - exact.1[i]).abs() <= 1e-6 * exact.1[i].abs(), "{i}");
+            }
+            // v = 0 (a parameter that never had a gradient) stays put.
+            let mut zero = (vec![1.0f32; 32], vec![0.0f32; 32], vec![0.0f32; 32]);
+            kernel::with(kernel, || {
+                adam(&mut zero.0, &[0.0; 32], &mut zero.1, &mut zero.2, step);
+            });
+            assert!(zero.0.iter().all(|p| *p == 1.0), "{kernel}");
         }
-        // v = 0 (a parameter that never had a gradient) stays put.
-        let mut zero = (vec![1.0f32; 32], vec![0.0f32; 32], vec![0.0f32; 32]);
-        adam(&mut zero.0, &[0.0; 32], &mut zero.1, &mut zero.2, step);
-        assert!(zero.0.iter().all(|p| *p == 1.0));
     }
 
     #[test]
-    fn broadcast_gemm_matches_the_naive_product_on_every_tail() {
+    fn broadcast_gemm_matches_the_reference_on_every_tail() {
         // n = 3, 8, 17 and 33: a half block, a quarter, one past a half and one past a block,
         // each at the end of its slice (nothing after it to read by mistake).
         for (m, k, n) in [
@@ -581,6 +564,7 @@ mod tests {
             (32, 30, 70),
             (17, 1, 48),
             (1, 40, 300),
+            (6, 0, 5),
         ] {
             let a: Vec<f32> = (0..m * k).map(|i| ((i as f32) * 0.37).sin()).collect();
             let b: Vec<f32> = (0..k * n).map(|i| ((i as f32) * 0.11).cos()).collect();
@@ -589,36 +573,32 @@ mod tests {
                 let (stored, row_stride, column_stride) =
                     if transposed { (transpose(&a, m, k), 1, m) } else { (a.clone(), k, 1) };
                 for accumulate in [false, true] {
-                    let mut c = vec![0.5; m * n];
-                    broadcast_gemm(
-                        m,
-                        k,
-                        n,
-                        &stored,
-                        row_stride,
-                        column_stride,
-                        &b,
-                        &mut c,
-                        accumulate,
-                    );
-                    // The fallback, whichever kernel the processor picks above.
-                    let mut portable = vec![0.5; m * n];
-                    let shape = Shape {
-                        m,
-                        k,
-                        n,
-                        a_row_stride: row_stride,
-                        a_column_stride: column_stride,
-                        accumulate,
-                    };
-                    broadcast_gemm_portable(&shape, &stored, &b, &mut portable);
-                    let expected = naive(m, k, n, &a, &b);
-                    for ((got, fallback), want) in c.iter().zip(&portable).zip(&expected) {
-                        let want = want + if accumulate { 0.5 } else { 0.0 };
-                        assert!(
-                            (got - want).abs() < 1e-4 && (fallback - want).abs() < 1e-4,
-                            "{m}×{k}×{n} {transposed} {accumulate}: {got}, {fallback} vs {want}"
-                        );
+                    let start = if accumulate { 0.5 } else { 0.0 };
+                    let expected = reference(m, k, n, &a, &b, start);
+                    for kernel in available() {
+                        let mut c = vec![0.5; m * n];
+                        kernel::with(kernel, || {
+                            broadcast_gemm(
+                                m,
+                                k,
+                                n,
+                                &stored,
+                                row_stride,
+                                column_stride,
+                                &b,
+                                &mut c,
+                                accumulate,
+                            );
+                        });
+                        for (index, (got, want)) in c.iter().zip(&expected).enumerate() {
+                            let case = format!("{kernel} {m}×{k}×{n} {transposed} {accumulate}");
+                            if kernel == Kernel::Portable {
+                                // The reference's order exactly: the same bits.
+                                assert_eq!(got.to_bits(), want.to_bits(), "{case} at {index}");
+                            } else {
+                                assert!((got - want).abs() < 1e-4, "{case}: {got} vs {want}");
+                            }
+                        }
                     }
                 }
             }
@@ -641,10 +621,21 @@ mod tests {
             let size = batch * width;
             let transposed: Vec<f32> = (0..size).map(|i| (i as f32 * 0.37).sin()).collect();
             let active: Vec<f32> = (0..size).map(|i| (i as f32 * 0.91).cos()).collect();
-            for write_back in [false, true] {
+            for (write_back, kernel) in
+                [false, true].into_iter().flat_map(|w| available().map(move |k| (w, k)))
+            {
                 let mut got_transposed = transposed.clone();
                 let mut out = vec![f32::NAN; size];
-                mask_transposed(batch, width, &mut got_transposed, &active, &mut out, write_back);
+                kernel::with(kernel, || {
+                    mask_transposed(
+                        batch,
+                        width,
+                        &mut got_transposed,
+                        &active,
+                        &mut out,
+                        write_back,
+                    );
+                });
                 for row in 0..batch {
                     for column in 0..width {
                         let want = if active[row * width + column] > 0.0 {
