@@ -1,5 +1,6 @@
 // An experiment's page: iterations appended as they are recorded (SSE), the charts redrawn by
-// the server on each one, the status kept current, and the cancel and delete buttons.
+// the server on each one, the status and kernel (and a job waiting for a worker on it) kept
+// current, and the cancel and delete buttons.
 
 import { deleteButton } from "./remove.js";
 
@@ -30,6 +31,8 @@ async function refreshPolicy() {
   const experiment = await response.json();
   setStatus(experiment.status);
   document.querySelector("#reason").textContent = experiment.reason ?? "";
+  if (experiment.kernel) document.querySelector("#kernel").textContent = experiment.kernel;
+  document.querySelector("#waiting").textContent = experiment.waiting ?? "";
   if (experiment.policy) {
     const link = document.querySelector("#policy");
     link.href = experiment.policy.url;
@@ -70,6 +73,11 @@ for (const kind of ["running", "failed", "cancelled"]) {
 for (const kind of ["selected", "evaluated", "succeeded", "failed"]) {
   source.addEventListener(kind, (event) => { refreshPolicy(); refreshCharts(event.lastEventId); });
 }
+// A job waiting for a worker on the experiment's kernel sends no event: look again now and then
+// while the experiment is under way.
+setInterval(() => {
+  if (["pending", "running"].includes(status.textContent)) refreshPolicy();
+}, 5000);
 source.addEventListener("open", () => { live.textContent = "live"; live.className = "on"; });
 source.addEventListener("error", () => { live.textContent = "reconnecting…"; live.className = "off"; });
 

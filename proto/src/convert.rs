@@ -3,7 +3,7 @@
 
 use abs_core::Task;
 use abs_core::evaluation::{CaseResult, TestCase, TrajectoryPoint};
-use abs_core::experiment::{IterationJob, ResolvedConfig};
+use abs_core::experiment::{Compute, IterationJob, ResolvedConfig};
 use abs_core::irl::FeatureExpectation;
 use abs_core::metrics::MeanStd;
 use abs_core::training::TrainingCurve;
@@ -72,6 +72,16 @@ fn expected_dimension(config: &ResolvedConfig) -> usize {
     abs_core::features::FeatureMap::new(config.features, config.world.camera.height).dimension()
 }
 
+/// The longest backend or kernel name a worker may report.
+pub const MAX_COMPUTE_NAME: usize = 32;
+
+/// Whether a backend or kernel name is one a record may hold: 1 to [`MAX_COMPUTE_NAME`] ASCII
+/// letters, digits, `-` or `_`.
+pub fn is_compute_name(name: &str) -> bool {
+    (1..=MAX_COMPUTE_NAME).contains(&name.len())
+        && name.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_')
+}
+
 /// What a worker sends back for an iteration.
 pub struct IterationResult {
     /// μ of the iteration's policy.
@@ -86,6 +96,8 @@ pub struct IterationResult {
     pub learner_state: Vec<u8>,
     /// Seconds the worker spent.
     pub seconds: f64,
+    /// The backend and kernel that computed it.
+    pub compute: Compute,
 }
 
 /// The message of an iteration's result.
@@ -101,6 +113,8 @@ pub fn train_iteration_result(result: IterationResult) -> v1::TrainIterationResu
         policy: result.policy,
         learner_state: result.learner_state,
         seconds: result.seconds,
+        backend: result.compute.backend,
+        kernel: result.compute.kernel,
     }
 }
 
@@ -118,6 +132,14 @@ pub fn iteration_result(
     }
     if message.mu.iter().chain(&message.mu_std).any(|v| !v.is_finite()) {
         return Err(Invalid("mu holds a value that is not finite".into()));
+    }
+    for (field, value) in [("backend", &message.backend), ("kernel", &message.kernel)] {
+        if !is_compute_name(value) {
+            return Err(Invalid(format!(
+                "{field} {value:?} is not a name of 1 to {MAX_COMPUTE_NAME} letters, digits, \
+                 '-' or '_'"
+            )));
+        }
     }
     let episodes = message.returns.len();
     if message.losses.len() != episodes || message.epsilons.len() != episodes {
@@ -138,6 +160,7 @@ pub fn iteration_result(
         policy: message.policy,
         learner_state: message.learner_state,
         seconds: message.seconds,
+        compute: Compute { backend: message.backend, kernel: message.kernel },
     })
 }
 

@@ -125,12 +125,21 @@ impl Worker for WorkerService {
                 "capabilities.learner is over {MAX_NAME_BYTES} bytes"
             )));
         }
+        if !capabilities.kernel.is_empty() && !abs_proto::convert::is_compute_name(&capabilities.kernel)
+        {
+            return Err(Status::invalid_argument(format!(
+                "capabilities.kernel {:?} is not a name of 1 to {} letters, digits, '-' or '_'",
+                capabilities.kernel,
+                abs_proto::convert::MAX_COMPUTE_NAME
+            )));
+        }
         let described = serde_json::json!({
-            "job_kinds": kinds, "learner": capabilities.learner,
+            "job_kinds": kinds, "learner": capabilities.learner, "kernel": capabilities.kernel,
         });
         let claim = ClaimRequest {
             worker: &worker,
             kinds: &kinds,
+            kernel: &capabilities.kernel,
             held_states: &request.held_learner_states,
             capabilities: &described,
         };

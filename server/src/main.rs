@@ -506,6 +506,10 @@ fn init_logs(format: LogFormat) {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     init_logs(cli.log_format);
+    if let Err(message) = abs_core::learner::kernel::configured() {
+        eprintln!("error: {message}");
+        return ExitCode::from(2);
+    }
     let result = match cli.command {
         Command::Demo(DemoCommand::Generate(args)) => {
             commands::demo_generate(args.task, args.episodes, args.seed, &args.out, args.threads)

@@ -674,3 +674,55 @@ fn abs_up_killed_with_a_job_in_hand_gives_it_back_when_started_again() {
     assert_eq!(job["attempts"][0]["outcome"], "released", "{job:#}");
     assert_eq!(job["failures"], 0);
 }
+
+/// An experiment's training runs on one kernel: the first training lease pins the kernel of the
+/// worker that took it; a worker on another kernel gets none of its later training jobs while
+/// the experiment (API and page) says it waits for one; a worker on the pinned kernel finishes
+/// it, and every iteration records the kernel.
+#[test]
+fn an_experiments_training_stays_on_the_kernel_it_started_on() {
+    use abs_core::learner::Kernel;
+    let _serial = serial();
+    let Some(other) = [Kernel::Avx512].into_iter().find(|kernel| kernel.available()) else {
+        eprintln!("only the portable kernel runs here: nothing to pin against");
+        return;
+    };
+    let database = Database::sqlite();
+    let coordinator = Coordinator::start(&database, &Settings::default());
+    let climb = upload_bundled(&coordinator, "climb");
+    let mut first = coordinator.worker_with("portable-1", &[("ABS_KERNEL", "portable")]);
+    let id = launch(&coordinator, &climb, 4, steady(5));
+    wait_for(Duration::from_secs(120), "two recorded iterations", || {
+        (recorded(&coordinator, &id) >= 2).then_some(())
+    });
+    first.signal("TERM");
+    let _ = first.child.wait();
+    let experiment_url = coordinator.url(&format!("/api/v1/experiments/{id}"));
+    assert_eq!(get(&experiment_url).json()["kernel"], "portable");
+    let _other = coordinator.worker_with("other", &[("ABS_KERNEL", other.name())]);
+    let waiting = wait_for(Duration::from_secs(30), "the experiment to say it waits", || {
+        get(&experiment_url).json()["waiting"].as_str().map(str::to_owned)
+    });
+    assert!(waiting.contains("portable kernel"), "{waiting}");
+    let page = String::from_utf8(get(&coordinator.url(&format!("/experiments/{id}"))).body).unwrap();
+    assert!(page.contains("waits for a worker on the portable kernel"), "{page}");
+    // Long enough for the other worker to have claimed many times over.
+    std::thread::sleep(Duration::from_secs(3));
+    let before = recorded(&coordinator, &id);
+    let _second = coordinator.worker_with("portable-2", &[("ABS_KERNEL", "portable")]);
+    let finished = wait_finished(&coordinator, &id, Duration::from_secs(180));
+    assert_eq!(finished["status"], "succeeded", "{finished:#}");
+    assert!(finished["waiting"].is_null());
+    let iterations = finished["iterations"].as_array().unwrap();
+    assert!(iterations.len() > before);
+    for iteration in iterations {
+        assert_eq!(iteration["kernel"], "portable", "{iteration:#}");
+        assert_eq!(iteration["backend"], "native");
+    }
+    for job in jobs(&coordinator, &id).iter().filter(|job| job["kind"] == "train_iteration") {
+        for attempt in job["attempts"].as_array().unwrap() {
+            assert_ne!(attempt["worker"], "other", "a training attempt on {other}: {job:#}");
+        }
+    }
+    assert_no_stuck_states(&coordinator);
+}

@@ -47,13 +47,14 @@ pub fn train(
         _ => None,
     };
     let output = experiment::run_iteration(&job, warm, cancel)?;
+    let compute = experiment::Compute::here();
     let policy = Policy {
         task: job.task,
         network: output.dqn.network().clone(),
         normalisation: abs_core::environment::Normalisation::for_task(job.task, &job.config.world),
         provenance: serde_json::json!({
             "task": job.task.name(), "seed": job.seed, "iteration": job.index,
-            "candidate": job.candidate,
+            "candidate": job.candidate, "backend": compute.backend, "kernel": compute.kernel,
         }),
     };
     Ok(convert::train_iteration_result(IterationResult {
@@ -63,6 +64,7 @@ pub fn train(
         policy: policy.to_safetensors()?,
         learner_state: output.dqn.to_bytes(),
         seconds: started.elapsed().as_secs_f64(),
+        compute,
     }))
 }
 

@@ -533,6 +533,8 @@ async fn simulated_worker(
                     policy: payload.policy.clone(),
                     learner_state: payload.state.clone(),
                     seconds: 0.001,
+                    backend: "bench".into(),
+                    kernel: "bench".into(),
                 })
             }
             _ => bail!("the benchmark queues training jobs only"),

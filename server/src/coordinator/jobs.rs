@@ -37,6 +37,8 @@ pub struct ClaimRequest<'a> {
     pub worker: &'a v1::WorkerInfo,
     /// The job kinds it runs (empty: all).
     pub kinds: &'a [String],
+    /// The compute kernel its learner runs on (empty: none reported).
+    pub kernel: &'a str,
     /// Attempts whose learner states it holds.
     pub held_states: &'a [String],
     /// Its capabilities as reported, for the workers page.
@@ -138,14 +140,16 @@ impl Engine {
         let worker = &request.worker.worker_id;
         // A plain read first: an idle worker's poll writes nothing.
         self.counters.claim_polls.fetch_add(1, Ordering::Relaxed);
-        if !self.store.any_claimable(worker, request.kinds).await? {
+        if !self.store.any_claimable(worker, request.kernel, request.kinds).await? {
             return Ok(None);
         }
         let mut skipped = Vec::new();
         for _ in 0..CLAIM_TRIES {
             let started = std::time::Instant::now();
             let mut tx = self.store.write().await?;
-            let Some(job) = q::claim_candidate(&mut tx, worker, request.kinds, &skipped).await?
+            let Some(job) =
+                q::claim_candidate(&mut tx, worker, request.kernel, request.kinds, &skipped)
+                    .await?
             else {
                 tx.commit().await?;
                 return Ok(None);
@@ -164,6 +168,13 @@ impl Engine {
                 skipped.push(job.id);
                 continue;
             };
+            if let Some(experiment) = job.experiment_id
+                && job.kind == "train_iteration"
+                && !request.kernel.is_empty()
+                && q::pin_kernel(&mut tx, experiment, request.kernel).await?
+            {
+                tracing::info!(experiment, kernel = request.kernel, "training pinned to a kernel");
+            }
             let mut pending = Pending::default();
             if let Some(experiment) = job.experiment_id
                 && q::mark_running(&mut tx, experiment).await?

@@ -10,7 +10,7 @@ use std::time::Duration;
 use abs_core::Task;
 use abs_core::demonstration::{self, DemonstrationSet, Format, ReadOptions};
 use abs_core::evaluation::TestCase;
-use abs_core::experiment::{self, Apprenticeship, Checkpoint, IterationRecord, Method};
+use abs_core::experiment::{self, Apprenticeship, Checkpoint, Compute, IterationRecord, Method};
 use abs_core::features::FeatureMap;
 use abs_proto::convert;
 use abs_proto::v1;
@@ -48,6 +48,7 @@ fn record_of(row: &IterationRow) -> Result<IterationRecord> {
         mu_std: serde_json::from_str(&row.mu_std)?,
         dqn: serde_json::from_str(&row.dqn)?,
         seconds: row.seconds,
+        compute: Compute { backend: row.backend.clone(), kernel: row.kernel.clone() },
     })
 }
 
@@ -396,7 +397,8 @@ impl Engine {
         let mus: Vec<&[f64]> = results.iter().map(|(_, _, r)| &r.mu.mean[..]).collect();
         let best = state.best_candidate(&mus).ok_or_else(|| anyhow!("no candidates"))?;
         let (job_row, job, result) = results.swap_remove(best);
-        let record = state.record(&job, &result.mu, result.curve, result.seconds).clone();
+        let record =
+            state.record(&job, &result.mu, result.curve, result.seconds, result.compute).clone();
         let iteration = IterationRow {
             index: record.index as i64,
             t: record.t,
@@ -405,6 +407,8 @@ impl Engine {
             mu_std: json_list(&record.mu_std),
             dqn: serde_json::to_string(&record.dqn)?,
             seconds: record.seconds,
+            backend: record.compute.backend.clone(),
+            kernel: record.compute.kernel.clone(),
         };
         let policy = (job.index > 0).then_some(result.policy.as_slice());
         if !q::insert_iteration(tx, row.id, &iteration, policy, job_row.id).await? {

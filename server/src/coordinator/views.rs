@@ -103,6 +103,13 @@ pub fn evaluation_value(row: &store::EvaluationRow, trajectories: bool) -> ViewR
     Ok(value)
 }
 
+/// Workers heard from within this long are listed as online.
+const WORKERS_SEEN_MS: i64 = 120_000;
+
+/// A worker claims or heartbeats at least every 5 s while it runs (its presence is written at
+/// most that often): one not heard from within three of those is taken to be gone.
+const WORKER_ALIVE_MS: i64 = 15_000;
+
 async fn experiment_value(
     tx: &mut Tx,
     row: &store::ExperimentRow,
@@ -126,7 +133,19 @@ async fn experiment_value(
         "demonstrations": demonstrations.iter().map(i64::to_string).collect::<Vec<_>>(),
         "progress": {"iteration": (done - 1).max(0), "iterations": if row.method == "bc" { 0 } else { planned }, "t": t, "eta_seconds": eta},
         "created_at": row.created_at, "updated_at": row.updated_at,
+        "kernel": row.kernel,
     });
+    if let Some(kernel) = &row.kernel
+        && matches!(row.status.as_str(), "pending" | "running")
+        && q::waits_for_kernel(tx, row.id, kernel, now_ms() - WORKER_ALIVE_MS).await?
+    {
+        value["waiting"] = json!(format!(
+            "a training job waits for a worker on the {kernel} kernel: this experiment's \
+             iterations all run on the kernel its first one ran on, and no worker on it has \
+             been heard from in the last {} s",
+            WORKER_ALIVE_MS / 1000
+        ));
+    }
     let policy = q::policy(tx, row.id).await?;
     value["policy"] = match &policy {
         Some((iteration, _)) => {
@@ -160,6 +179,8 @@ async fn experiment_value(
                     "mu_std": serde_json::from_str::<Value>(&it.mu_std).map_err(internal)?,
                     "dqn": serde_json::from_str::<Value>(&it.dqn).map_err(internal)?,
                     "seconds": it.seconds,
+                    "backend": (!it.backend.is_empty()).then_some(&it.backend),
+                    "kernel": (!it.kernel.is_empty()).then_some(&it.kernel),
                 }))
             })
             .collect::<ViewResult<Vec<Value>>>()?
@@ -406,7 +427,7 @@ impl Engine {
     /// Workers heard from in the last two minutes.
     pub async fn workers_view(&self) -> ViewResult<Value> {
         let mut tx = self.store.read().await?;
-        let rows = q::workers(&mut tx, now_ms() - 120_000).await?;
+        let rows = q::workers(&mut tx, now_ms() - WORKERS_SEEN_MS).await?;
         tx.commit().await?;
         Ok(json!({"items": rows}))
     }

@@ -361,6 +361,7 @@ pub async fn experiment(
         "<div id=\"experiment\" data-id=\"{key}\" data-comparison=\"{comparison}\"><h1>{name} <span id=\"live\">connecting…</span></h1>\
          <p>{method} on {task}, seed {seed}. Status: <strong id=\"status\" class=\"{status}\">{status}</strong> \
          <span id=\"reason\">{reason}</span></p>\
+         <p>Kernel: <span id=\"kernel\">{kernel}</span> <strong id=\"waiting\" role=\"status\">{waiting}</strong></p>\
          <p><label>API token <input type=\"password\" id=\"token\" autocomplete=\"off\" placeholder=\"if ABS_API_TOKEN is set\"></label> \
          <button id=\"cancel\"{disabled}>Cancel</button> \
          <button id=\"delete\"{deletable}>Delete</button></p>\
@@ -375,6 +376,11 @@ pub async fn experiment(
         seed = plain(&e["seed"]),
         status = text("status"),
         reason = text("reason"),
+        kernel = match e["kernel"].as_str() {
+            Some(kernel) => escape(kernel),
+            None => "not chosen yet (the first training job's worker picks it)".to_owned(),
+        },
+        waiting = text("waiting"),
         disabled = if matches!(e["status"].as_str(), Some("pending" | "running")) {
             ""
         } else {

@@ -64,10 +64,12 @@ fn row_lock(backend: Backend) -> &'static str {
 const SQLITE_MIGRATIONS: &[(i64, &str, &str)] = &[
     (1, "initial", include_str!("../../../../migrations/sqlite/0001_initial.sql")),
     (2, "control_plane", include_str!("../../../../migrations/sqlite/0002_control_plane.sql")),
+    (3, "kernel", include_str!("../../../../migrations/sqlite/0003_kernel.sql")),
 ];
 const POSTGRES_MIGRATIONS: &[(i64, &str, &str)] = &[
     (1, "initial", include_str!("../../../../migrations/postgres/0001_initial.sql")),
     (2, "control_plane", include_str!("../../../../migrations/postgres/0002_control_plane.sql")),
+    (3, "kernel", include_str!("../../../../migrations/postgres/0003_kernel.sql")),
 ];
 
 /// The store: a connection pool and its backend.
@@ -453,6 +455,8 @@ pub struct ExperimentRow {
     pub checkpoint: Option<String>,
     /// The attempt whose learner state the next iteration warm-starts from.
     pub learner_attempt: Option<String>,
+    /// The kernel its training runs on, once a training job is leased.
+    pub kernel: Option<String>,
     /// Created, Unix ms.
     pub created_at: i64,
     /// Last changed, Unix ms.
@@ -461,7 +465,7 @@ pub struct ExperimentRow {
 
 const EXPERIMENT_COLUMNS: &str = "id, name, method, task, seed, config, status, reason, \
     comparison_id, role, expert, selected, mixture, cancel_requested, checkpoint, learner_attempt, \
-    created_at, updated_at";
+    kernel, created_at, updated_at";
 
 impl ExperimentRow {
     fn from_row(row: &AnyRow) -> Result<ExperimentRow> {
@@ -481,6 +485,7 @@ impl ExperimentRow {
             mixture: row.try_get("mixture")?,
             checkpoint: row.try_get("checkpoint")?,
             learner_attempt: row.try_get("learner_attempt")?,
+            kernel: row.try_get("kernel")?,
             created_at: row.try_get("created_at")?,
             updated_at: row.try_get("updated_at")?,
         })
@@ -524,6 +529,10 @@ pub struct IterationRow {
     pub dqn: String,
     /// Seconds.
     pub seconds: f64,
+    /// The learner backend that computed it (empty for iterations stored before it was kept).
+    pub backend: String,
+    /// The kernel that computed it (likewise).
+    pub kernel: String,
 }
 
 /// A stored job.
@@ -700,9 +709,14 @@ impl Store {
 
     /// Whether any job is ready for `worker`: one plain read, so an idle claimer's poll
     /// writes nothing.
-    pub async fn any_claimable(&self, worker: &str, kinds: &[String]) -> Result<bool> {
+    pub async fn any_claimable(
+        &self,
+        worker: &str,
+        kernel: &str,
+        kinds: &[String],
+    ) -> Result<bool> {
         let sql = q::claimable(self.backend, kinds.len(), 0);
-        let mut query = sqlx::query(&sql).bind(worker);
+        let mut query = sqlx::query(&sql).bind(worker).bind(kernel);
         for kind in kinds {
             query = query.bind(kind);
         }

@@ -311,7 +311,8 @@ pub async fn insert_iteration(
 ) -> Result<bool> {
     Ok(sqlx::query(
         "INSERT INTO iterations (experiment_id, idx, t, w, mu, mu_std, dqn, seconds, policy, \
-         job_id, created_at) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11) \
+         job_id, created_at, backend, kernel) \
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13) \
          ON CONFLICT (experiment_id, idx) DO NOTHING",
     )
     .bind(experiment)
@@ -325,6 +326,8 @@ pub async fn insert_iteration(
     .bind(policy.map(<[u8]>::to_vec))
     .bind(job)
     .bind(now_ms())
+    .bind(&row.backend)
+    .bind(&row.kernel)
     .execute(tx.connection())
     .await?
     .rows_affected()
@@ -334,8 +337,8 @@ pub async fn insert_iteration(
 /// An experiment's iterations, in order.
 pub async fn iterations(tx: &mut Tx, experiment: i64) -> Result<Vec<IterationRow>> {
     let rows = sqlx::query(
-        "SELECT idx, t, w, mu, mu_std, dqn, seconds FROM iterations WHERE experiment_id = $1 \
-         ORDER BY idx",
+        "SELECT idx, t, w, mu, mu_std, dqn, seconds, backend, kernel FROM iterations \
+         WHERE experiment_id = $1 ORDER BY idx",
     )
     .bind(experiment)
     .fetch_all(tx.connection())
@@ -350,6 +353,8 @@ pub async fn iterations(tx: &mut Tx, experiment: i64) -> Result<Vec<IterationRow
                 mu_std: row.try_get("mu_std")?,
                 dqn: row.try_get("dqn")?,
                 seconds: row.try_get("seconds")?,
+                backend: row.try_get::<Option<String>, _>("backend")?.unwrap_or_default(),
+                kernel: row.try_get::<Option<String>, _>("kernel")?.unwrap_or_default(),
             })
         })
         .collect()
@@ -503,13 +508,18 @@ pub async fn experiment_jobs(tx: &mut Tx, experiment: i64) -> Result<Vec<JobRow>
     rows.iter().map(JobRow::from_row).collect()
 }
 
+/// The query for the next job `$1` (a worker id) on kernel `$2` may take, with `kinds` kinds
+/// and `excluded` ids bound after them. A training job of an experiment pinned to a kernel is
+/// only for workers on that kernel.
 pub(super) fn claimable(backend: Backend, kinds: usize, excluded: usize) -> String {
     let now = now_sql(backend);
     let mut sql = format!(
         "SELECT {JOB_COLUMNS} FROM jobs WHERE state = 'queued' AND available_at <= {now} \
-         AND (preferred_worker IS NULL OR preferred_worker = $1 OR preferred_until <= {now})"
+         AND (preferred_worker IS NULL OR preferred_worker = $1 OR preferred_until <= {now}) \
+         AND (kind <> 'train_iteration' OR experiment_id IS NULL OR COALESCE((SELECT e.kernel \
+         FROM experiments e WHERE e.id = jobs.experiment_id), $2) = $2)"
     );
-    let mut next = 2;
+    let mut next = 3;
     if kinds > 0 {
         let list: Vec<String> = (0..kinds).map(|i| format!("${}", next + i)).collect();
         sql.push_str(&format!(" AND kind IN ({})", list.join(", ")));
@@ -530,14 +540,15 @@ pub(super) fn claimable(backend: Backend, kinds: usize, excluded: usize) -> Stri
 pub async fn claim_candidate(
     tx: &mut Tx,
     worker: &str,
+    kernel: &str,
     kinds: &[String],
     excluded: &[i64],
 ) -> Result<Option<JobRow>> {
     let mut sql = claimable(tx.backend(), kinds.len(), excluded.len());
     if tx.backend() == Backend::Postgres {
-        sql.push_str(" FOR NO KEY UPDATE SKIP LOCKED");
+        sql.push_str(" FOR NO KEY UPDATE OF jobs SKIP LOCKED");
     }
-    let mut query = sqlx::query(&sql).bind(worker);
+    let mut query = sqlx::query(&sql).bind(worker).bind(kernel);
     for kind in kinds {
         query = query.bind(kind);
     }
@@ -546,6 +557,50 @@ pub async fn claim_candidate(
     }
     let row = query.fetch_optional(tx.connection()).await?;
     row.as_ref().map(JobRow::from_row).transpose()
+}
+
+/// Whether a training job of `experiment` is queued while no worker heard from since `since`
+/// reports `kernel`.
+pub async fn waits_for_kernel(
+    tx: &mut Tx,
+    experiment: i64,
+    kernel: &str,
+    since: i64,
+) -> Result<bool> {
+    let queued = sqlx::query(
+        "SELECT id FROM jobs WHERE experiment_id = $1 AND kind = 'train_iteration' \
+         AND state = 'queued' LIMIT 1",
+    )
+    .bind(experiment)
+    .fetch_optional(tx.connection())
+    .await?;
+    if queued.is_none() {
+        return Ok(false);
+    }
+    let workers = sqlx::query("SELECT capabilities FROM workers WHERE last_seen >= $1")
+        .bind(since)
+        .fetch_all(tx.connection())
+        .await?;
+    for row in &workers {
+        let capabilities: String = row.try_get(0)?;
+        let value: serde_json::Value = serde_json::from_str(&capabilities).unwrap_or_default();
+        if value["kernel"].as_str() == Some(kernel) {
+            return Ok(false);
+        }
+    }
+    Ok(true)
+}
+
+/// Pin a locked experiment's training to `kernel` if nothing pinned it yet; returns whether
+/// this call pinned it.
+pub async fn pin_kernel(tx: &mut Tx, experiment: i64, kernel: &str) -> Result<bool> {
+    Ok(sqlx::query("UPDATE experiments SET kernel = $1 WHERE id = $2 AND kernel IS NULL")
+        .bind(kernel)
+        .bind(experiment)
+        .execute(tx.connection())
+        .await?
+        .rows_affected()
+        == 1)
 }
 
 /// Lease a queued job to a worker under a new attempt (numbered after the job's last); returns
