@@ -125,7 +125,8 @@ impl Worker for WorkerService {
                 "capabilities.learner is over {MAX_NAME_BYTES} bytes"
             )));
         }
-        if !capabilities.kernel.is_empty() && !abs_proto::convert::is_compute_name(&capabilities.kernel)
+        if !capabilities.kernel.is_empty()
+            && !abs_proto::convert::is_compute_name(&capabilities.kernel)
         {
             return Err(Status::invalid_argument(format!(
                 "capabilities.kernel {:?} is not a name of 1 to {} letters, digits, '-' or '_'",

@@ -70,25 +70,79 @@ struct Shape {
 /// The portable GEMM: every element of C is its start (0, or C's value) plus its k products
 /// added one after another in order, each rounded on its own, as the reference defines it.
 /// Rows go four at a time so that each row of B, loaded once, serves four rows of C; the
-/// compiler vectorises along B's row for the baseline instruction set, which changes neither
-/// the order nor the rounding.
+/// compiler vectorises along B's row, which changes neither the order nor the rounding. Where
+/// AVX2 is present the same loop is compiled for it (wider vectors, still no fused
+/// multiply-add: Rust never contracts a product and a sum), so its results are the baseline
+/// build's, bit for bit.
 fn broadcast_gemm_portable(shape: &Shape, a: &[f32], b: &[f32], c: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            #[allow(unsafe_code)]
+            // SAFETY: the processor supports AVX2, checked just above; the body is safe code.
+            unsafe {
+                broadcast_gemm_portable_avx2(shape, a, b, c)
+            };
+            return;
+        }
+    }
+    portable_body(shape, a, b, c);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn broadcast_gemm_portable_avx2(shape: &Shape, a: &[f32], b: &[f32], c: &mut [f32]) {
+    portable_body(shape, a, b, c);
+}
+
+/// Tiles of 4 rows × 16 columns of C are summed in locals, which the compiler keeps in vector
+/// registers across the k products; the last rows and columns go through the same sums one
+/// row at a time. Each element sees the same additions in the same order either way.
+#[inline(always)]
+fn portable_body(shape: &Shape, a: &[f32], b: &[f32], c: &mut [f32]) {
     const ROWS: usize = 4;
+    const COLUMNS: usize = 16;
     let Shape { m, k, n, a_row_stride, a_column_stride, accumulate } = *shape;
     let c = &mut c[..m * n];
     if !accumulate {
         c.fill(0.0);
     }
-    for (block, rows) in c.chunks_mut(ROWS * n).enumerate() {
-        let first = block * ROWS;
-        let count = rows.len() / n;
-        for inner in 0..k {
-            let b_row = &b[inner * n..(inner + 1) * n];
-            for (r, out) in rows.chunks_exact_mut(n).enumerate().take(count) {
-                let scale = a[(first + r) * a_row_stride + inner * a_column_stride];
-                for (value, factor) in out.iter_mut().zip(b_row) {
-                    *value += scale * factor;
+    let a_at = |row: usize, inner: usize| a[row * a_row_stride + inner * a_column_stride];
+    let full_rows = m / ROWS * ROWS;
+    let full_columns = n / COLUMNS * COLUMNS;
+    for first in (0..full_rows).step_by(ROWS) {
+        for column in (0..full_columns).step_by(COLUMNS) {
+            let mut sums = [[0.0f32; COLUMNS]; ROWS];
+            for (r, sum) in sums.iter_mut().enumerate() {
+                let start = (first + r) * n + column;
+                sum.copy_from_slice(&c[start..start + COLUMNS]);
+            }
+            for inner in 0..k {
+                let start = inner * n + column;
+                let b_tile: &[f32; COLUMNS] =
+                    b[start..start + COLUMNS].try_into().unwrap_or(&[0.0; COLUMNS]);
+                for (r, sum) in sums.iter_mut().enumerate() {
+                    let scale = a_at(first + r, inner);
+                    for (value, factor) in sum.iter_mut().zip(b_tile) {
+                        *value += scale * factor;
+                    }
                 }
+            }
+            for (r, sum) in sums.iter().enumerate() {
+                let start = (first + r) * n + column;
+                c[start..start + COLUMNS].copy_from_slice(sum);
+            }
+        }
+    }
+    // The columns past the last whole tile of the tiled rows, then the last rows, whole.
+    let edges =
+        (0..full_rows).map(|row| (row, full_columns)).chain((full_rows..m).map(|row| (row, 0)));
+    for (row, from) in edges {
+        let out = &mut c[row * n + from..(row + 1) * n];
+        for inner in 0..k {
+            let scale = a_at(row, inner);
+            for (value, factor) in out.iter_mut().zip(&b[inner * n + from..(inner + 1) * n]) {
+                *value += scale * factor;
             }
         }
     }
@@ -464,6 +518,20 @@ fn adam_avx512(
     );
 }
 
+/// The exact update compiled for AVX2: the same operations (square root and division are
+/// exact in IEEE 754, nothing is fused), so the same results as the baseline build, faster.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn adam_avx2(
+    parameters: &mut [f32],
+    gradient: &[f32],
+    first: &mut [f32],
+    second: &mut [f32],
+    step: AdamStep,
+) {
+    adam_body(parameters, gradient, first, second, step);
+}
+
 /// One Adam step over flat buffers of equal length.
 pub fn adam(
     parameters: &mut [f32],
@@ -480,6 +548,14 @@ pub fn adam(
             // AVX-512F (`Kernel::parse` and `kernel::with` check).
             unsafe {
                 adam_avx512(parameters, gradient, first, second, step)
+            };
+            return;
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            #[allow(unsafe_code)]
+            // SAFETY: the processor supports AVX2, checked just above.
+            unsafe {
+                adam_avx2(parameters, gradient, first, second, step)
             };
             return;
         }
@@ -575,6 +651,21 @@ mod tests {
                 for accumulate in [false, true] {
                     let start = if accumulate { 0.5 } else { 0.0 };
                     let expected = reference(m, k, n, &a, &b, start);
+                    // The portable loop as the baseline build compiles it (the kernel above may
+                    // run its AVX2 build): the reference's bits too.
+                    let mut baseline = vec![0.5; m * n];
+                    let shape = Shape {
+                        m,
+                        k,
+                        n,
+                        a_row_stride: row_stride,
+                        a_column_stride: column_stride,
+                        accumulate,
+                    };
+                    portable_body(&shape, &stored, &b, &mut baseline);
+                    let bits =
+                        |values: &[f32]| values.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+                    assert!(bits(&baseline) == bits(&expected), "baseline {m}×{k}×{n}");
                     for kernel in available() {
                         let mut c = vec![0.5; m * n];
                         kernel::with(kernel, || {

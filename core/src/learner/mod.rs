@@ -6,6 +6,6 @@ pub mod gemm;
 pub mod kernel;
 pub mod mlp;
 
-pub use kernel::Kernel;
 pub use dqn::{Dqn, DqnConfig, Experience, ReplayMemory, RewardFeatures};
+pub use kernel::Kernel;
 pub use mlp::{Mlp, Optimiser, OptimiserKind, Workspace};
