@@ -65,7 +65,8 @@ pub fn test_cases(task: Task, seed: u64, count: usize) -> Vec<TestCase> {
         .collect()
 }
 
-/// One step of a trajectory, for the paper's Fig. 5 (ideal vs actual circle).
+/// One step of a trajectory, for the paper's Fig. 5 (ideal vs actual circle): the whole group
+/// as it truly is, seen or not (what the errors measure).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct TrajectoryPoint {
     /// UAV centre, px.
@@ -89,10 +90,10 @@ impl From<&CameraReading> for TrajectoryPoint {
         TrajectoryPoint {
             cx: reading.cx,
             cy: reading.cy,
-            ugv_x: reading.ugv_x,
-            ugv_y: reading.ugv_y,
+            ugv_x: reading.truth.ugv_x,
+            ugv_y: reading.truth.ugv_y,
             ra_i: reading.ra_i,
-            ra_a: reading.ra_a,
+            ra_a: reading.truth.ra_a,
             in_view: reading.all_in_view,
         }
     }

@@ -1,7 +1,9 @@
 //! Per-step evaluation metrics (SPEC §9) and their summary statistics.
 //!
 //! Distance error `‖(cx, cy) − (UGVx, UGVy)‖` in px, radius error `(ra_i − ra_a)²` in px², and
-//! whether every UGV is in view. These are for evaluation only: learners never see them.
+//! whether every UGV is in view, all of the whole group as it truly is (the reading's
+//! [`GroupTruth`](crate::sim::GroupTruth)), seen or not. These are for evaluation only: learners
+//! never see them.
 
 use crate::math;
 use serde::{Deserialize, Serialize};
@@ -30,11 +32,12 @@ pub struct StepMetrics {
 }
 
 impl StepMetrics {
-    /// The metrics of a camera reading.
+    /// The metrics of a camera reading, from its ground truth.
     pub fn of(reading: &CameraReading) -> StepMetrics {
+        let truth = &reading.truth;
         StepMetrics {
-            distance_error: distance_error(reading.cx, reading.cy, reading.ugv_x, reading.ugv_y),
-            radius_error: radius_error(reading.ra_i, reading.ra_a),
+            distance_error: distance_error(reading.cx, reading.cy, truth.ugv_x, truth.ugv_y),
+            radius_error: radius_error(reading.ra_i, truth.ra_a),
             all_in_view: reading.all_in_view,
         }
     }

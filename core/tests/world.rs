@@ -138,7 +138,7 @@ fn a_step_allocates_nothing_beyond_rapiers_own_bookkeeping() {
 
 /// The group's image radius at the start and end of each scenario segment, with the UAV
 /// flying forward with the group at a constant altitude, so the image shows the UGVs' motion
-/// alone.
+/// alone (the whole group's radius, seen or not).
 fn radius_by_segment(task: Task, seed: u64, choice: ScenarioChoice) -> Vec<(f64, f64)> {
     // Action 2 is hold-forward for climb and descend; action 0 is forward for fixed-altitude.
     let hold = if task == Task::FixedAltitude { 0 } else { 2 };
@@ -147,11 +147,11 @@ fn radius_by_segment(task: Task, seed: u64, choice: ScenarioChoice) -> Vec<(f64,
     let segments: Vec<usize> = world.scenario().segments().iter().map(|s| s.steps).collect();
     let mut result = Vec::new();
     for steps in segments {
-        let start = world.reading().ra_a;
+        let start = world.reading().truth.ra_a;
         for _ in 0..steps {
             world.step(hold);
         }
-        result.push((start, world.reading().ra_a));
+        result.push((start, world.reading().truth.ra_a));
     }
     result
 }

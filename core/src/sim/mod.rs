@@ -6,4 +6,4 @@ pub mod world;
 
 pub use camera::{Attitude, Camera, CameraConfig};
 pub use scenario::{Pattern, Scenario, ScenarioChoice, ScenarioConfig};
-pub use world::{CameraReading, GroundTruth, World, WorldConfig};
+pub use world::{CameraReading, GroundTruth, GroupTruth, World, WorldConfig};

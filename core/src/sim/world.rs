@@ -153,25 +153,51 @@ impl Default for ViewConfig {
     }
 }
 
-/// What the camera shows after a step: the Table I state and whether every UGV is in view.
+/// What the camera shows after a step: the Table I state and whether every UGV is in view,
+/// and beside it the ground truth the evaluation measures.
+///
+/// The state holds only what the image shows (SPEC §4): `ugv_x, ugv_y` is the image of the
+/// centre of mass of the UGVs whose image points are inside the image, and `ra_a` the distance
+/// from it to the furthest of them. With a calibrated camera of known attitude over flat
+/// ground each such image point gives its UGV's ground position, so that centre is read off
+/// the image. A UGV outside the image gives nothing. With none inside, the reading holds the
+/// last frame's `ugv_x, ugv_y, ra_a`, and `ugvs_seen` is 0.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct CameraReading {
     /// The UAV's centre (nadir point) in the image, px.
     pub cx: f64,
     /// Row of the UAV's centre, px.
     pub cy: f64,
-    /// The UGVs' centre of mass in the image, px.
+    /// The centre of mass of the UGVs in view, in the image, px.
     pub ugv_x: f64,
-    /// Row of the UGVs' centre of mass, px.
+    /// Row of that centre of mass, px.
     pub ugv_y: f64,
     /// Ideal radius of the group in the image, px.
     pub ra_i: f64,
-    /// Actual radius: distance from the centre of mass to the furthest UGV, px.
+    /// Actual radius: distance from that centre of mass to the furthest UGV in view, px.
     pub ra_a: f64,
-    /// Each UGV's image position (meaningless for a UGV behind the camera).
+    /// How many UGVs are inside the image (0: `ugv_x, ugv_y, ra_a` are the last frame's).
+    pub ugvs_seen: u8,
+    /// Each UGV's image position (NaN for a UGV behind the camera; outside the image for one
+    /// out of view). Ground truth: an agent reads the state, not this.
     pub ugv_pixels: [[f64; 2]; 3],
     /// Whether all three UGVs are inside the image.
     pub all_in_view: bool,
+    /// The ground truth of the whole group, whatever the camera shows: the image of all three
+    /// UGVs' centre of mass and the distance from it to the furthest. The evaluation's errors
+    /// use it, as the paper's do; agents never read it.
+    pub truth: GroupTruth,
+}
+
+/// Where the whole group is in the image plane, seen or not.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct GroupTruth {
+    /// The image of all three UGVs' centre of mass, px.
+    pub ugv_x: f64,
+    /// Its row, px.
+    pub ugv_y: f64,
+    /// Distance from it to the furthest UGV's image point, px.
+    pub ra_a: f64,
 }
 
 impl CameraReading {
@@ -422,6 +448,10 @@ impl World {
         body.set_rotation(Rotation::IDENTITY, true);
         body.set_linvel(vector([speed, 0.0, 0.0]), true);
         body.reset_forces(true);
+        // Nothing seen before this episode: were no UGV in view at the start, the agent would
+        // read the image centre and no radius.
+        let centre = [self.camera.width() / 2.0, self.camera.height() / 2.0];
+        (self.reading.ugv_x, self.reading.ugv_y, self.reading.ra_a) = (centre[0], centre[1], 0.0);
         self.reading = self.observe();
         Ok(self.reading)
     }
@@ -594,6 +624,7 @@ impl World {
             ..CameraReading::default()
         };
         let mut centroid = [0.0; 3];
+        let (mut seen, mut seen_sum) = (0u8, [0.0; 3]);
         for (index, handle) in self.ugvs.into_iter().enumerate() {
             let ground = array(self.physics.bodies[handle].translation());
             for axis in 0..3 {
@@ -602,7 +633,14 @@ impl World {
             match camera.project(position, self.attitude, ground) {
                 Some(pixel) => {
                     reading.ugv_pixels[index] = pixel;
-                    reading.all_in_view &= camera.contains(pixel);
+                    if camera.contains(pixel) {
+                        seen += 1;
+                        for axis in 0..3 {
+                            seen_sum[axis] += ground[axis];
+                        }
+                    } else {
+                        reading.all_in_view = false;
+                    }
                 }
                 None => {
                     reading.ugv_pixels[index] = [f64::NAN; 2];
@@ -610,15 +648,103 @@ impl World {
                 }
             }
         }
+        let furthest = |centre: [f64; 2], pixels: &mut dyn Iterator<Item = [f64; 2]>| {
+            pixels
+                .map(|pixel| math::hypot(pixel[0] - centre[0], pixel[1] - centre[1]))
+                .fold(0.0, f64::max)
+        };
         let centre = camera.project(position, self.attitude, centroid).unwrap_or(nadir);
-        reading.ugv_x = centre[0];
-        reading.ugv_y = centre[1];
-        reading.ra_a = reading
-            .ugv_pixels
-            .iter()
-            .filter(|pixel| pixel[0].is_finite())
-            .map(|pixel| math::hypot(pixel[0] - centre[0], pixel[1] - centre[1]))
-            .fold(0.0, f64::max);
+        reading.truth = GroupTruth {
+            ugv_x: centre[0],
+            ugv_y: centre[1],
+            ra_a: furthest(
+                centre,
+                &mut reading.ugv_pixels.into_iter().filter(|p| p[0].is_finite()),
+            ),
+        };
+        reading.ugvs_seen = seen;
+        if seen == 3 {
+            // The same centre as the truth's, computed once.
+            (reading.ugv_x, reading.ugv_y, reading.ra_a) =
+                (centre[0], centre[1], reading.truth.ra_a);
+        } else if seen > 0 {
+            let mean = seen_sum.map(|sum| sum / f64::from(seen));
+            let centre = camera.project(position, self.attitude, mean).unwrap_or(nadir);
+            let visible = reading.ugv_pixels.into_iter().filter(|pixel| camera.contains(*pixel));
+            reading.ra_a = furthest(centre, &mut visible.collect::<Vec<_>>().into_iter());
+            (reading.ugv_x, reading.ugv_y) = (centre[0], centre[1]);
+        } else {
+            // Nothing in view: the last frame's, which the agent last saw.
+            let last = &self.reading;
+            (reading.ugv_x, reading.ugv_y, reading.ra_a) = (last.ugv_x, last.ugv_y, last.ra_a);
+        }
         reading
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn place_ugv(world: &mut World, index: usize, at: [f64; 2]) {
+        let handle = world.ugvs[index];
+        world.physics.bodies[handle].set_translation(vector([at[0], at[1], 0.0]), true);
+        world.reading = world.observe();
+    }
+
+    fn agent_view(reading: &CameraReading) -> [u64; 6] {
+        reading.state().map(f64::to_bits)
+    }
+
+    #[test]
+    fn an_agent_reads_only_the_ugvs_inside_the_image() {
+        let mut world = World::new(Task::FixedAltitude, WorldConfig::default());
+        world.reset(7);
+        let start = world.reading;
+        assert_eq!(start.ugvs_seen, 3);
+        assert!(start.all_in_view);
+        // All in view: what the agent reads is the truth.
+        assert_eq!(
+            [start.ugv_x, start.ugv_y, start.ra_a],
+            [start.truth.ugv_x, start.truth.ugv_y, start.truth.ra_a]
+        );
+
+        // UGV 0 driven far off: the agent reads the other two only.
+        place_ugv(&mut world, 0, [400.0, 0.0]);
+        let lost = world.reading;
+        assert_eq!(lost.ugvs_seen, 2);
+        assert!(!lost.all_in_view);
+        assert_ne!([lost.ugv_x, lost.ugv_y], [lost.truth.ugv_x, lost.truth.ugv_y], "{lost:?}");
+        // Moving the hidden UGV changes nothing the agent reads, only the truth.
+        place_ugv(&mut world, 0, [-300.0, 250.0]);
+        let moved = world.reading;
+        assert_eq!(agent_view(&moved), agent_view(&lost));
+        assert_ne!(moved.truth, lost.truth);
+        // What it reads is where the two it sees are: their centre lies between them.
+        let seen: Vec<[f64; 2]> = moved.ugv_pixels[1..].to_vec();
+        for axis in 0..2 {
+            let (low, high) = (seen[0][axis].min(seen[1][axis]), seen[0][axis].max(seen[1][axis]));
+            let value = [moved.ugv_x, moved.ugv_y][axis];
+            assert!((low - 1e-9..=high + 1e-9).contains(&value), "{value} not in {low}..{high}");
+        }
+        let furthest = seen
+            .iter()
+            .map(|p| math::hypot(p[0] - moved.ugv_x, p[1] - moved.ugv_y))
+            .fold(0.0, f64::max);
+        assert_eq!(moved.ra_a, furthest);
+
+        // None in view: the last frame's values, flagged; moving them again changes nothing.
+        place_ugv(&mut world, 1, [0.0, 500.0]);
+        let one = world.reading;
+        place_ugv(&mut world, 2, [0.0, -500.0]);
+        let none = world.reading;
+        assert_eq!(none.ugvs_seen, 0);
+        assert_eq!(
+            [none.ugv_x, none.ugv_y, none.ra_a].map(f64::to_bits),
+            [one.ugv_x, one.ugv_y, one.ra_a].map(f64::to_bits)
+        );
+        place_ugv(&mut world, 1, [600.0, 600.0]);
+        assert_eq!(agent_view(&world.reading), agent_view(&none));
+        assert_ne!(world.reading.truth, none.truth);
     }
 }
