@@ -14,8 +14,13 @@ use crate::task::Task;
 
 /// Significance level of the comparisons with the demonstrator.
 pub const ALPHA: f64 = 0.05;
-/// Test cases per task.
+/// Test cases per task (the paper's tables).
 pub const CASES: usize = 5;
+/// Further test cases per task on which every final policy is flown for the tail.
+pub const TAIL_CASES: usize = 50;
+/// What the tail's test cases derive from, beside the protocol's seed (the tables' use
+/// `0xCA5E`): other cases of the test half of the seed space.
+pub const TAIL_SALT: u64 = 0x7A11;
 
 /// The protocol's size.
 #[derive(Debug, Clone, Copy)]
@@ -183,9 +188,236 @@ pub fn row(
     }
 }
 
+/// The spread of one error over many cases: each case's mean, then their median, 90th
+/// percentile (nearest rank) and worst.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Spread {
+    /// Median of the per-case means.
+    pub median: f64,
+    /// 90th percentile of the per-case means (nearest rank).
+    pub p90: f64,
+    /// The largest per-case mean.
+    pub worst: f64,
+}
+
+impl Spread {
+    /// The spread of `values` (NaN throughout for none).
+    pub fn of(values: &[f64]) -> Spread {
+        let mut sorted: Vec<f64> = values.to_vec();
+        sorted.sort_by(f64::total_cmp);
+        let rank = |fraction: f64| -> f64 {
+            if sorted.is_empty() {
+                return f64::NAN;
+            }
+            let index = ((fraction * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len());
+            sorted[index - 1]
+        };
+        Spread { median: median(&sorted), p90: rank(0.9), worst: rank(1.0) }
+    }
+}
+
+fn median(sorted: &[f64]) -> f64 {
+    match sorted.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => sorted[n / 2],
+        n => (sorted[n / 2 - 1] + sorted[n / 2]) / 2.0,
+    }
+}
+
+/// One agent's tail on a task: how its per-case errors spread over [`TAIL_CASES`] cases.
+#[derive(Debug, Clone, Serialize)]
+pub struct TailRow {
+    /// The task.
+    pub task: Task,
+    /// demonstrator, irl, abs or bc.
+    pub agent: &'static str,
+    /// The fusion (ABS rows).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fusion: Option<&'static str>,
+    /// The run behind the row (none for the demonstrator).
+    pub run: Option<String>,
+    /// Cases flown.
+    pub cases: usize,
+    /// Distance error, px.
+    pub distance_error: Spread,
+    /// Radius error, px².
+    pub radius_error: Spread,
+    /// Share of all steps with every UGV in view.
+    pub in_view_rate: f64,
+    /// The worst case's in-view rate.
+    pub worst_in_view_rate: f64,
+}
+
+/// The tail row of `results`.
+pub fn tail_row(
+    task: Task,
+    agent: &'static str,
+    fusion: Option<&'static str>,
+    run: Option<String>,
+    results: &[CaseResult],
+) -> TailRow {
+    let distance: Vec<f64> = results.iter().map(|r| r.distance_error.mean).collect();
+    let radius: Vec<f64> = results.iter().map(|r| r.radius_error.mean).collect();
+    let steps: usize = results.iter().map(|r| r.steps).sum();
+    let in_view: f64 = results.iter().map(|r| r.in_view_rate * r.steps as f64).sum();
+    TailRow {
+        task,
+        agent,
+        fusion,
+        run,
+        cases: results.len(),
+        distance_error: Spread::of(&distance),
+        radius_error: Spread::of(&radius),
+        in_view_rate: if steps == 0 { f64::NAN } else { in_view / steps as f64 },
+        worst_in_view_rate: results.iter().map(|r| r.in_view_rate).fold(f64::NAN, f64::min),
+    }
+}
+
+/// One seed's figures for an agent, against the demonstrator on the same cases.
+#[derive(Debug, Clone, Serialize)]
+pub struct SeedFigures {
+    /// The protocol's seed.
+    pub seed: u64,
+    /// Mean distance error over the cases' steps, px.
+    pub distance_error: f64,
+    /// Mean radius error, px².
+    pub radius_error: f64,
+    /// The distance error over the demonstrator's on the same cases.
+    pub distance_ratio: f64,
+    /// The radius error over the demonstrator's.
+    pub radius_ratio: f64,
+    /// Share of steps with every UGV in view.
+    pub in_view_rate: f64,
+}
+
+/// An agent's results over seeds: mean ± sd of its per-seed means, and each seed's figures.
+#[derive(Debug, Clone, Serialize)]
+pub struct AcrossSeeds {
+    /// The task.
+    pub task: Task,
+    /// demonstrator, irl, abs or bc.
+    pub agent: &'static str,
+    /// The fusion (ABS rows).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fusion: Option<&'static str>,
+    /// Mean ± sd over seeds of the per-seed mean distance error (sd 0 for one seed).
+    pub distance_error: MeanStd,
+    /// Likewise for the radius error.
+    pub radius_error: MeanStd,
+    /// Likewise for the in-view rate.
+    pub in_view_rate: MeanStd,
+    /// Mean over seeds of the distance ratio to the demonstrator.
+    pub distance_ratio: MeanStd,
+    /// Likewise for the radius ratio.
+    pub radius_ratio: MeanStd,
+    /// Each seed's figures, in the order of the seeds.
+    pub per_seed: Vec<SeedFigures>,
+}
+
+fn mean_sd(values: &[f64]) -> MeanStd {
+    let n = values.len();
+    let mean = values.iter().sum::<f64>() / n.max(1) as f64;
+    let std = if n < 2 {
+        0.0
+    } else {
+        (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1) as f64).sqrt()
+    };
+    MeanStd { mean, std }
+}
+
+/// The across-seed table from each seed's rows (Tables II and III together), in the order of
+/// the first seed's rows; an agent missing from a seed is left out of that seed.
+pub fn across_seeds(seeds: &[(u64, Vec<Row>)]) -> Vec<AcrossSeeds> {
+    let Some((_, first)) = seeds.first() else { return Vec::new() };
+    first
+        .iter()
+        .map(|template| {
+            let key = |row: &Row| (row.task, row.agent, row.fusion);
+            let per_seed: Vec<SeedFigures> = seeds
+                .iter()
+                .filter_map(|(seed, rows)| {
+                    let row = rows.iter().find(|row| key(row) == key(template))?;
+                    let demo = rows
+                        .iter()
+                        .find(|r| r.task == template.task && r.agent == "demonstrator")?;
+                    Some(SeedFigures {
+                        seed: *seed,
+                        distance_error: row.distance_error.mean,
+                        radius_error: row.radius_error.mean,
+                        distance_ratio: row.distance_error.mean / demo.distance_error.mean,
+                        radius_ratio: row.radius_error.mean / demo.radius_error.mean,
+                        in_view_rate: row.in_view_rate,
+                    })
+                })
+                .collect();
+            let of = |pick: fn(&SeedFigures) -> f64| {
+                mean_sd(&per_seed.iter().map(pick).collect::<Vec<_>>())
+            };
+            AcrossSeeds {
+                task: template.task,
+                agent: template.agent,
+                fusion: template.fusion,
+                distance_error: of(|s| s.distance_error),
+                radius_error: of(|s| s.radius_error),
+                in_view_rate: of(|s| s.in_view_rate),
+                distance_ratio: of(|s| s.distance_ratio),
+                radius_ratio: of(|s| s.radius_ratio),
+                per_seed,
+            }
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn spreads_take_the_median_the_nearest_rank_90th_percentile_and_the_worst() {
+        let values: Vec<f64> = (1..=10).rev().map(f64::from).collect();
+        assert_eq!(Spread::of(&values), Spread { median: 5.5, p90: 9.0, worst: 10.0 });
+        assert_eq!(Spread::of(&[3.0]), Spread { median: 3.0, p90: 3.0, worst: 3.0 });
+        let fifty: Vec<f64> = (1..=50).map(f64::from).collect();
+        assert_eq!(Spread::of(&fifty), Spread { median: 25.5, p90: 45.0, worst: 50.0 });
+        assert!(Spread::of(&[]).median.is_nan());
+    }
+
+    fn table_row(task: Task, agent: &'static str, distance: f64, radius: f64, view: f64) -> Row {
+        Row {
+            task,
+            agent,
+            fusion: None,
+            run: (agent != "demonstrator").then(|| agent.to_owned()),
+            distance_error: MeanStd { mean: distance, std: 1.0 },
+            radius_error: MeanStd { mean: radius, std: 1.0 },
+            in_view_rate: view,
+            significant_distance: false,
+            significant_radius: false,
+            p_distance: 1.0,
+            p_radius: 1.0,
+        }
+    }
+
+    #[test]
+    fn across_seeds_averages_per_seed_means_and_ratios_to_that_seeds_demonstrator() {
+        let seed = |demo: f64, irl: f64| {
+            vec![
+                table_row(Task::Climb, "demonstrator", demo, 2.0 * demo, 1.0),
+                table_row(Task::Climb, "irl", irl, irl, 0.5),
+            ]
+        };
+        let across = across_seeds(&[(1, seed(10.0, 5.0)), (2, seed(20.0, 30.0))]);
+        assert_eq!(across.len(), 2);
+        let irl = &across[1];
+        assert_eq!(irl.agent, "irl");
+        assert_eq!(irl.distance_error, MeanStd { mean: 17.5, std: 12.5f64.hypot(12.5) });
+        assert_eq!(irl.per_seed[0].distance_ratio, 0.5);
+        assert_eq!(irl.per_seed[1].distance_ratio, 1.5);
+        assert_eq!(irl.distance_ratio.mean, 1.0);
+        assert_eq!(irl.per_seed[1].radius_ratio, 0.75);
+        assert_eq!(irl.in_view_rate.mean, 0.5);
+        assert_eq!(across[0].distance_ratio, MeanStd { mean: 1.0, std: 0.0 });
+    }
 
     #[test]
     fn every_run_has_its_own_seed_and_the_longest_come_first() {

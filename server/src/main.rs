@@ -274,8 +274,12 @@ struct ReproduceArgs {
     #[arg(long, default_value = "reproduce")]
     out: PathBuf,
     /// Seed of the protocol.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, conflicts_with = "seeds")]
     seed: u64,
+    /// Run the protocol for each of these seeds (comma-separated), in parallel, and report each
+    /// seed's tables and the across-seed table.
+    #[arg(long, value_delimiter = ',', num_args = 1..)]
+    seeds: Option<Vec<u64>>,
     /// Runs at once (default: all of them, sharing the cores, which balances the three long
     /// combined runs over any number of cores).
     #[arg(long)]
@@ -566,7 +570,8 @@ fn main() -> ExitCode {
             protocol.dqn_episodes = args.dqn_episodes.unwrap_or(protocol.dqn_episodes);
             protocol.monte_carlo_episodes =
                 args.monte_carlo_episodes.unwrap_or(protocol.monte_carlo_episodes);
-            reproduce::reproduce(protocol, &args.out, args.threads)
+            let seeds = args.seeds.clone().unwrap_or_else(|| vec![args.seed]);
+            reproduce::reproduce(protocol, &seeds, &args.out, args.threads)
         }
         Command::Up(args) => {
             let workers = args
