@@ -1,5 +1,6 @@
 // A comparison's page: its experiments' progress from /api/v1/events, and Tables II and III
-// fetched again from the API whenever one of them finishes; the delete button.
+// and the table across seeds fetched again from the API whenever one of them finishes; the
+// delete button.
 
 import { deleteButton } from "./remove.js";
 
@@ -53,6 +54,47 @@ function renderTable(target, rows) {
   target.append(table);
 }
 
+// Mean ± sd over seeds of each seed's mean error, and per seed the ratios to the demonstrator
+// (distance / radius) and the in-view rate.
+function renderAcross(target, rows) {
+  target.replaceChildren();
+  const seeds = rows.length ? rows[0].per_seed.map((s) => s.seed) : [];
+  if (seeds.length < 2) {
+    const p = document.createElement("p");
+    p.textContent = seeds.length ? "One seed: see the tables above." : "Waiting for evaluations…";
+    target.append(p);
+    return;
+  }
+  const table = document.createElement("table");
+  const head = ["task", "agent", "distance error (px)", "radius error (px²)", "all in view", ...seeds.map((s) => `seed ${s}`)];
+  const headRow = document.createElement("tr");
+  for (const name of head) {
+    const th = document.createElement("th");
+    th.textContent = name;
+    headRow.append(th);
+  }
+  const thead = document.createElement("thead");
+  thead.append(headRow);
+  table.append(thead);
+  const body = document.createElement("tbody");
+  for (const row of rows) {
+    const tr = document.createElement("tr");
+    const values = [row.task, label(row), fmt(row.distance_error), fmt(row.radius_error), `${(row.in_view_rate.mean * 100).toFixed(1)}%`];
+    for (const seed of seeds) {
+      const figures = row.per_seed.find((s) => s.seed === seed);
+      values.push(figures ? `${figures.distance_ratio.toFixed(2)}× / ${figures.radius_ratio.toFixed(2)}×, ${(figures.in_view_rate * 100).toFixed(1)}%` : "–");
+    }
+    for (const value of values) {
+      const td = document.createElement("td");
+      td.textContent = value;
+      tr.append(td);
+    }
+    body.append(tr);
+  }
+  table.append(body);
+  target.append(table);
+}
+
 async function refreshTables() {
   const response = await fetch(`/api/v1/comparisons/${id}`);
   if (!response.ok) return;
@@ -60,6 +102,7 @@ async function refreshTables() {
   document.querySelector("#comparison-status").textContent = comparison.status;
   renderTable(document.querySelector("#table2"), comparison.table2);
   renderTable(document.querySelector("#table3"), comparison.table3);
+  renderAcross(document.querySelector("#across"), comparison.across_seeds ?? []);
   for (const img of document.querySelectorAll("img.chart")) {
     img.src = `${img.dataset.src}?v=${Date.now()}`;
   }

@@ -370,6 +370,125 @@ fn a_tiny_reproduction_writes_tables_policies_and_plots() {
     }
     let svg = std::fs::read_to_string(directory.join("out/plots/fig5-combined.svg")).unwrap();
     assert!(svg.starts_with("<svg") && svg.contains("<circle"), "{svg}");
+    // The tail: every agent of every task on 50 further cases.
+    let tail = results["tail"].as_array().unwrap();
+    assert_eq!(tail.len(), table2.len() + table3.len());
+    for row in tail {
+        assert_eq!(row["cases"], 50, "{row}");
+        for key in ["distance_error", "radius_error"] {
+            let (median, p90, worst) = (
+                row[key]["median"].as_f64().unwrap(),
+                row[key]["p90"].as_f64().unwrap(),
+                row[key]["worst"].as_f64().unwrap(),
+            );
+            assert!(0.0 <= median && median <= p90 && p90 <= worst, "{row}");
+        }
+        let rate = row["in_view_rate"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&rate) && row["worst_in_view_rate"].as_f64().unwrap() <= rate);
+    }
+    assert_eq!(results["seeds"], serde_json::json!([1]));
+    assert_eq!(results["across_seeds"].as_array().unwrap().len(), tail.len());
+    let report = std::fs::read_to_string(directory.join("out/report.md")).unwrap();
+    assert!(report.contains("The tail: 50 further test cases per task"), "{report}");
+}
+
+#[test]
+fn a_reproduction_over_seeds_reports_each_seed_and_the_table_across_them() {
+    let directory = scratch("reproduce-seeds");
+    let out = path(&directory, "out");
+    let tiny = [
+        "--primitive-iterations",
+        "1",
+        "--combined-iterations",
+        "1",
+        "--dqn-episodes",
+        "2",
+        "--monte-carlo-episodes",
+        "1",
+    ];
+    let mut arguments = vec!["reproduce", "--out", &out, "--seeds", "3,7"];
+    arguments.extend(tiny);
+    let stdout = stdout_of(&abs(&arguments));
+    assert!(
+        stdout.contains("Seed 3") && stdout.contains("Seed 7") && stdout.contains("Across seeds")
+    );
+    let results: Value =
+        serde_json::from_slice(&std::fs::read(directory.join("out/results.json")).unwrap())
+            .unwrap();
+    assert_eq!(results["seeds"], serde_json::json!([3, 7]));
+    let across = results["across_seeds"].as_array().unwrap();
+    for seed in ["3", "7"] {
+        let by_seed = &results["by_seed"][seed];
+        assert_eq!(by_seed["table3"].as_array().unwrap().len(), 5, "{seed}");
+        assert_eq!(by_seed["tail"].as_array().unwrap().len(), across.len());
+        for file in [
+            "report.md",
+            "results.json",
+            "policies/abs-block.safetensors",
+            "plots/fig5-combined.svg",
+        ] {
+            assert!(
+                directory.join("out").join(format!("seed-{seed}")).join(file).is_file(),
+                "{seed}: {file}"
+            );
+        }
+    }
+    // Each across-seed row: the mean and sd of the per-seed means, and per seed the ratio to
+    // that seed's demonstrator.
+    for row in across {
+        let per_seed = row["per_seed"].as_array().unwrap();
+        assert_eq!(per_seed.len(), 2, "{row}");
+        let values: Vec<f64> =
+            per_seed.iter().map(|s| s["distance_error"].as_f64().unwrap()).collect();
+        let mean = (values[0] + values[1]) / 2.0;
+        assert!((row["distance_error"]["mean"].as_f64().unwrap() - mean).abs() < 1e-9, "{row}");
+        let sd = (values[0] - values[1]).abs() / 2f64.sqrt();
+        assert!((row["distance_error"]["std"].as_f64().unwrap() - sd).abs() < 1e-9, "{row}");
+        for figures in per_seed {
+            let seed = figures["seed"].to_string();
+            let tables = &results["by_seed"][&seed];
+            let demo = tables["table2"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .chain(tables["table3"].as_array().unwrap())
+                .find(|r| r["task"] == row["task"] && r["agent"] == "demonstrator")
+                .unwrap();
+            let expected = figures["distance_error"].as_f64().unwrap()
+                / demo["distance_error"]["mean"].as_f64().unwrap();
+            assert!((figures["distance_ratio"].as_f64().unwrap() - expected).abs() < 1e-9);
+        }
+        if row["agent"] == "demonstrator" {
+            assert_eq!(row["distance_ratio"]["mean"], 1.0);
+        }
+    }
+    let report = std::fs::read_to_string(directory.join("out/report.md")).unwrap();
+    assert!(report.contains("## Across seeds") && report.contains("## Seed 7"), "{report}");
+    // Seeds differ, so do their test cases and results.
+    assert_ne!(results["by_seed"]["3"]["table2"], results["by_seed"]["7"]["table2"]);
+    let twice = stderr_of_failure(&abs(&["reproduce", "--out", &out, "--seeds", "3,3"]));
+    assert!(twice.contains("listed twice"), "{twice}");
+}
+
+#[test]
+fn a_kernel_the_processor_cannot_run_or_nobody_knows_stops_a_command_at_once() {
+    let output = Command::new(env!("CARGO_BIN_EXE_abs"))
+        .args(["demo", "stats", "nothing.json"])
+        .env("ABS_KERNEL", "sse9")
+        .output()
+        .unwrap();
+    assert_eq!(output.status.code(), Some(2));
+    let error = String::from_utf8_lossy(&output.stderr);
+    assert!(error.contains("ABS_KERNEL=\"sse9\" names no kernel"), "{error}");
+    let data = format!("{}/../data/climb.json", env!("CARGO_MANIFEST_DIR"));
+    for kernel in ["portable", "auto", " Portable "] {
+        let output = Command::new(env!("CARGO_BIN_EXE_abs"))
+            .args(["demo", "stats", &data])
+            .env("ABS_KERNEL", kernel)
+            .output()
+            .unwrap();
+        assert!(output.status.success(), "{kernel}: {}", String::from_utf8_lossy(&output.stderr));
+    }
 }
 
 #[test]
@@ -411,4 +530,82 @@ fn evaluate_flies_the_demonstrator_on_any_case_with_the_same_json_as_a_policy() 
         "climb",
     ]));
     assert!(error.contains("not demonstrator"), "{error}");
+}
+
+/// The Python of the virtual environment with `imitation` that `.ci/run` makes, or
+/// `ABS_IMITATION_PYTHON`.
+fn imitation_python() -> Option<PathBuf> {
+    if let Ok(path) = std::env::var("ABS_IMITATION_PYTHON") {
+        return Some(path.into());
+    }
+    let home = std::env::var("HOME").ok()?;
+    let path = Path::new(&home).join(".cache/abs-imitation/bin/python");
+    let ready = Command::new(&path)
+        .args(["-c", "import imitation.data.serialize"])
+        .output()
+        .is_ok_and(|output| output.status.success());
+    ready.then_some(path)
+}
+
+fn read_set(file: &str, task: Task) -> abs_core::demonstration::DemonstrationSet {
+    use abs_core::demonstration::{Format, ReadOptions, read};
+    let format = if file.ends_with(".npz") { Format::Npz } else { Format::Json };
+    let options = ReadOptions { task: Some(task), ..ReadOptions::default() };
+    read(format, &std::fs::read(file).unwrap(), &options).unwrap()
+}
+
+/// An exported `.npz` is what imitation's own `serialize.load` reads as the same episodes
+/// (each with its final observation, its actions, an info per step, not terminal), and a set
+/// written in imitation's flat layout by imitation's `Trajectory`s and NumPy reads here as
+/// the same episodes.
+#[test]
+fn npz_files_cross_to_imitation_and_back_as_the_same_episodes() {
+    let Some(python) = imitation_python() else {
+        assert!(std::env::var("CI").is_err(), "CI must install imitation (see .ci/run)");
+        eprintln!("skipped: no imitation (see .ci/run, or set ABS_IMITATION_PYTHON)");
+        return;
+    };
+    let script = format!("{}/../scripts/imitation_check.py", env!("CARGO_MANIFEST_DIR"));
+    let directory = scratch("imitation");
+    let (json, npz) = (path(&directory, "climb.json"), path(&directory, "climb.npz"));
+    for file in [&json, &npz] {
+        let arguments = ["demo", "generate", "--task", "climb", "--episodes", "3", "--seed", "5"];
+        stdout_of(&abs(&[&arguments[..], &["--out", file]].concat()));
+    }
+    let reference = read_set(&json, Task::Climb);
+    let loaded = Command::new(&python).args([&script, "load", &npz]).output().unwrap();
+    let loaded: Value = serde_json::from_str(&stdout_of(&loaded)).unwrap();
+    let loaded = loaded.as_array().unwrap();
+    assert_eq!(loaded.len(), reference.episodes.len());
+    for (trajectory, episode) in loaded.iter().zip(&reference.episodes) {
+        let obs: Vec<Vec<f64>> = serde_json::from_value(trajectory["obs"].clone()).unwrap();
+        let acts: Vec<i64> = serde_json::from_value(trajectory["acts"].clone()).unwrap();
+        assert_eq!(obs.len(), episode.actions.len() + 1, "with the final observation");
+        assert_eq!(obs, episode.states);
+        assert_eq!(acts, episode.actions);
+        assert_eq!(trajectory["infos"], episode.actions.len());
+        assert_eq!(trajectory["info_types"], serde_json::json!(["dict"]));
+        assert_eq!(trajectory["terminal"], false);
+    }
+
+    let legacy = path(&directory, "legacy.npz");
+    let episodes: Vec<Value> = reference
+        .episodes
+        .iter()
+        .map(|e| serde_json::json!({"obs": e.states, "acts": e.actions}))
+        .collect();
+    let mut writer = Command::new(&python)
+        .args([&script, "write", &legacy])
+        .stdin(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    use std::io::Write as _;
+    writer.stdin.take().unwrap().write_all(Value::from(episodes).to_string().as_bytes()).unwrap();
+    assert!(writer.wait().unwrap().success());
+    let back = read_set(&legacy, Task::Climb);
+    assert_eq!(back.episodes.len(), reference.episodes.len());
+    for (read_back, episode) in back.episodes.iter().zip(&reference.episodes) {
+        assert_eq!(read_back.states, episode.states);
+        assert_eq!(read_back.actions, episode.actions);
+    }
 }

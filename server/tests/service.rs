@@ -1595,3 +1595,58 @@ fn seeds_above_2_53_are_strings_in_responses_and_may_be_sent_as_strings() {
         assert!(answer.problem(422).contains("seed"), "{bad}");
     }
 }
+
+/// A comparison over two seeds reports each seed's figures and the table across them: per
+/// seed, what that seed's experiment's final evaluation measured and its ratio to the
+/// demonstrator on the same cases; across, their mean and sd. The page has the table's place.
+#[test]
+fn a_comparison_over_seeds_reports_the_table_across_them() {
+    let database = Database::sqlite();
+    let coordinator = Coordinator::start(&database, &Settings::default());
+    let _worker = coordinator.worker("seeds");
+    let mut demonstrations = serde_json::Map::new();
+    for task in ["combined", "fixed-altitude", "climb", "descend"] {
+        demonstrations.insert(task.into(), json!([upload_bundled(&coordinator, task)]));
+    }
+    let launched = post_json(
+        &coordinator.url("/api/v1/comparisons"),
+        &json!({"name": "seeds", "demonstrations": demonstrations, "seeds": [5, 6],
+                "fusions": ["block"], "config": tiny(), "evaluation": {"cases": 1}}),
+    );
+    assert_eq!(launched.status, 201, "{}", String::from_utf8_lossy(&launched.body));
+    let id = launched.json()["id"].as_str().unwrap().to_owned();
+    let url = coordinator.url(&format!("/api/v1/comparisons/{id}"));
+    let comparison = wait_for(Duration::from_secs(300), "the comparison", || {
+        let comparison = get(&url).json();
+        assert_ne!(comparison["status"], "failed", "{comparison:#}");
+        (comparison["status"] == "succeeded"
+            && !comparison["table3"].as_array().unwrap().is_empty())
+        .then_some(comparison)
+    });
+    let across = comparison["across_seeds"].as_array().unwrap();
+    let demonstrator = across.iter().find(|r| r["agent"] == "demonstrator").unwrap();
+    let block = across.iter().find(|r| r["fusion"] == "block").unwrap();
+    assert_eq!(demonstrator["distance_ratio"]["mean"], 1.0);
+    let per_seed = block["per_seed"].as_array().unwrap();
+    assert_eq!(per_seed.iter().map(|s| s["seed"].as_u64().unwrap()).collect::<Vec<_>>(), [5, 6]);
+    let demo_distance = demonstrator["per_seed"][0]["distance_error"].as_f64().unwrap();
+    for figures in per_seed {
+        let experiment = comparison["experiments"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|e| e["role"] == "abs-block" && e["seed"] == figures["seed"])
+            .unwrap();
+        let measured = experiment["evaluation"]["summary"]["distance_error"]["mean"].as_f64();
+        assert_eq!(figures["distance_error"].as_f64(), measured, "{figures}");
+        let ratio = figures["distance_error"].as_f64().unwrap() / demo_distance;
+        assert!((figures["distance_ratio"].as_f64().unwrap() - ratio).abs() < 1e-12);
+    }
+    let values: Vec<f64> = per_seed.iter().map(|s| s["distance_error"].as_f64().unwrap()).collect();
+    let mean = (values[0] + values[1]) / 2.0;
+    assert!((block["distance_error"]["mean"].as_f64().unwrap() - mean).abs() < 1e-9);
+    let page =
+        String::from_utf8(get(&coordinator.url(&format!("/comparisons/{id}"))).body).unwrap();
+    assert!(page.contains("<h2>Across seeds</h2><div id=\"across\">"), "{page}");
+    assert_no_stuck_states(&coordinator);
+}

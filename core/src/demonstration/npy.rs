@@ -222,9 +222,43 @@ pub fn write_bool(shape: &[usize], values: &[bool]) -> Vec<u8> {
     write("|b1", shape, &data)
 }
 
+/// Encode a one-dimensional object array of `count` empty dictionaries, as NumPy saves one:
+/// the header's `|O` dtype, then the array pickled (protocol 3, the opcodes `numpy.save`
+/// writes, without memo entries). It is what `imitation`'s layout holds as `infos`, and only
+/// ever written here: [`read`] refuses object arrays, so nothing is unpickled.
+pub fn write_empty_dicts(count: usize) -> Vec<u8> {
+    let count_i32 = i32::try_from(count).unwrap_or(i32::MAX);
+    let mut pickle: Vec<u8> = vec![0x80, 3];
+    // numpy.core.multiarray._reconstruct(numpy.ndarray, (0,), b"b")
+    pickle.extend_from_slice(b"cnumpy.core.multiarray\n_reconstruct\ncnumpy\nndarray\n");
+    pickle.extend_from_slice(b"K\x00\x85C\x01b\x87R");
+    // .__setstate__((1, (count,), dtype("O8"), False, [{}, ...]))
+    pickle.extend_from_slice(b"(K\x01J");
+    pickle.extend_from_slice(&count_i32.to_le_bytes());
+    pickle.extend_from_slice(b"\x85cnumpy\ndtype\nX\x02\x00\x00\x00O8\x89\x88\x87R");
+    pickle.extend_from_slice(b"(K\x03X\x01\x00\x00\x00|NNNJ\xff\xff\xff\xffJ\xff\xff\xff\xffK?tb");
+    pickle.extend_from_slice(b"\x89](");
+    pickle.extend(std::iter::repeat_n(b'}', count));
+    pickle.extend_from_slice(b"etb.");
+    write("|O", &[count], &pickle)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn object_arrays_are_written_but_never_read() {
+        let bytes = write_empty_dicts(300);
+        let header_end = bytes.iter().position(|b| *b == b'\n').unwrap();
+        let header = std::str::from_utf8(&bytes[10..header_end]).unwrap();
+        assert!(header.contains("'descr': '|O'") && header.contains("(300,)"), "{header}");
+        let pickle = &bytes[header_end + 1..];
+        assert_eq!(&pickle[..2], &[0x80, 3]);
+        assert_eq!(pickle.iter().filter(|b| **b == b'}').count(), 300);
+        assert!(pickle.ends_with(b"etb."));
+        assert!(read(&bytes).is_err(), "an object array is not read");
+    }
 
     #[test]
     fn written_arrays_read_back() {

@@ -5,9 +5,12 @@
 //! `imitation` does) or as a per-step `terminal` flag array. `obs` holds one row per step, or
 //! one more per episode (each episode's final observation, as `imitation` saves them).
 //! Optional: `in_view` (one flag per `obs` row) and `camera` (`obs` rows × 6, Table I).
-//! The writer emits `imitation`'s layout: final observations, `indices` without the leading 0,
-//! and a per-episode `terminal` array (false: episodes end at the horizon, not in a terminal
-//! state).
+//! The writer emits `imitation`'s layout, which `imitation.data.serialize.load` reads as the
+//! same episodes: final observations, `acts`, `infos` (an empty dictionary per step, the one
+//! array it pickles), `indices` without the leading 0, and a per-episode `terminal` array
+//! (false: episodes end at the horizon, not in a terminal state). imitation needs each
+//! episode's final observation: a set without them is written with one row per step, which
+//! this reader takes but imitation's does not. The reader ignores `infos` and never unpickles.
 
 use std::io::{Cursor, Read, Write};
 
@@ -220,6 +223,7 @@ pub fn write(set: &DemonstrationSet) -> Result<Vec<u8>, Error> {
     let mut arrays = vec![
         ("obs", npy::write_f64(&[row_count, set.task.state_width()], &obs)),
         ("acts", npy::write_i64(&[acts.len()], &acts)),
+        ("infos", npy::write_empty_dicts(acts.len())),
         ("indices", npy::write_i64(&[indices.len()], &indices)),
         ("terminal", npy::write_bool(&[set.episodes.len()], &vec![false; set.episodes.len()])),
     ];

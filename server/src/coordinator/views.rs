@@ -371,22 +371,32 @@ impl Engine {
 
     /// A comparison's results, for its tables and charts.
     pub async fn comparison_results(&self, id: i64) -> ViewResult<ComparisonResults> {
+        Ok(self.comparison_results_by_seed(id).await?.0)
+    }
+
+    /// A comparison's results pooled over its seeds, and each seed's alone (the demonstrator's,
+    /// flown on the cases every seed shares, in each).
+    async fn comparison_results_by_seed(
+        &self,
+        id: i64,
+    ) -> ViewResult<(ComparisonResults, BTreeMap<u64, ComparisonResults>)> {
         let mut tx = self.store.read().await?;
         q::comparison(&mut tx, id)
             .await?
             .ok_or_else(|| Refusal::NotFound(format!("no comparison {id}")))?;
         let rows = q::experiments(&mut tx, 0, 10_000, Some(id)).await?;
         let mut results: ComparisonResults = BTreeMap::new();
+        let mut by_seed: BTreeMap<u64, ComparisonResults> = BTreeMap::new();
         for row in &rows {
             let task: Task = row.task.parse().map_err(|_| internal("stored task"))?;
+            let seeds = by_seed.entry(row.seed as u64).or_default();
             for evaluation in q::evaluations_of(&mut tx, Some(row.id), None).await? {
                 if evaluation.purpose == "final"
                     && let Some(cases) = case_results(&evaluation)?
                 {
-                    results
-                        .entry((task, row.role.clone().unwrap_or_else(|| row.method.clone())))
-                        .or_default()
-                        .extend(cases);
+                    let key = (task, row.role.clone().unwrap_or_else(|| row.method.clone()));
+                    seeds.entry(key.clone()).or_default().extend(cases.iter().cloned());
+                    results.entry(key).or_default().extend(cases);
                 }
             }
         }
@@ -395,11 +405,14 @@ impl Engine {
                 && let Some(cases) = case_results(&evaluation)?
             {
                 let task: Task = evaluation.task.parse().map_err(|_| internal("stored task"))?;
+                for seeds in by_seed.values_mut() {
+                    seeds.entry((task, "demonstrator".into())).or_default().extend(cases.clone());
+                }
                 results.entry((task, "demonstrator".into())).or_default().extend(cases);
             }
         }
         tx.commit().await?;
-        Ok(results)
+        Ok((results, by_seed))
     }
 
     /// A comparison with its Tables II and III.
@@ -414,13 +427,26 @@ impl Engine {
             experiments.push(experiment_value(&mut tx, row, false).await?);
         }
         tx.commit().await?;
-        let results = self.comparison_results(id).await?;
+        let (results, by_seed) = self.comparison_results_by_seed(id).await?;
         let (table2, table3) = tables(&results);
+        // Each seed's rows, then the table across them (mean ± sd of the per-seed means, and
+        // per seed the ratios to the demonstrator and the in-view rate), as `abs reproduce
+        // --seeds` reports it.
+        let per_seed: Vec<(u64, Vec<Row>)> = by_seed
+            .iter()
+            .map(|(seed, results)| {
+                let (table2, table3) = tables(results);
+                (*seed, table2.into_iter().chain(table3).collect())
+            })
+            .collect();
+        let mut across = json!(protocol::across_seeds(&per_seed));
+        strings_for_big_seeds(&mut across);
         let statuses: Vec<&str> = rows.iter().map(|r| r.status.as_str()).collect();
         let status = group_status(&statuses);
         Ok(json!({
             "id": id.to_string(), "name": name, "status": status, "created_at": created_at,
             "experiments": experiments, "table2": table2, "table3": table3, "alpha": protocol::ALPHA,
+            "across_seeds": across,
         }))
     }
 

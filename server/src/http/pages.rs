@@ -282,6 +282,7 @@ pub async fn comparison(
          <th>status</th><th>iteration</th><th>t</th></tr></thead><tbody>{rows}</tbody></table>\
          <h2>Table II: primitive tasks</h2><div id=\"table2\"></div>\
          <h2>Table III: the combined task</h2><div id=\"table3\"></div>\
+         <h2>Across seeds</h2><div id=\"across\"></div>\
          <p>* differs from the demonstrator (Welch's t-test, p &lt; {alpha}).</p>\
          <div class=\"charts\"><img class=\"chart\" id=\"chart-distance\" alt=\"distance error bars\" \
          src=\"/comparisons/{key}/charts/distance.svg\" data-src=\"/comparisons/{key}/charts/distance.svg\">\
