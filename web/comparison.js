@@ -24,6 +24,16 @@ function label(row) {
   return row.agent;
 }
 
+function appendRow(body, values) {
+  const tr = document.createElement("tr");
+  for (const value of values) {
+    const td = document.createElement("td");
+    td.textContent = value;
+    tr.append(td);
+  }
+  body.append(tr);
+}
+
 function renderTable(target, rows) {
   target.replaceChildren();
   if (!rows.length) {
@@ -36,19 +46,12 @@ function renderTable(target, rows) {
   table.innerHTML = "<thead><tr><th>task</th><th>agent</th><th>distance error (px)</th><th>radius error (px²)</th><th>all in view</th></tr></thead>";
   const body = document.createElement("tbody");
   for (const row of rows) {
-    const tr = document.createElement("tr");
-    const values = [
+    appendRow(body, [
       row.task, label(row),
       fmt(row.distance_error) + (row.significant_distance ? " *" : ""),
       fmt(row.radius_error) + (row.significant_radius ? " *" : ""),
       `${(row.in_view_rate * 100).toFixed(1)}%`,
-    ];
-    for (const value of values) {
-      const td = document.createElement("td");
-      td.textContent = value;
-      tr.append(td);
-    }
-    body.append(tr);
+    ]);
   }
   table.append(body);
   target.append(table);
@@ -78,18 +81,12 @@ function renderAcross(target, rows) {
   table.append(thead);
   const body = document.createElement("tbody");
   for (const row of rows) {
-    const tr = document.createElement("tr");
     const values = [row.task, label(row), fmt(row.distance_error), fmt(row.radius_error), `${(row.in_view_rate.mean * 100).toFixed(1)}%`];
     for (const seed of seeds) {
       const figures = row.per_seed.find((s) => s.seed === seed);
       values.push(figures ? `${figures.distance_ratio.toFixed(2)}× / ${figures.radius_ratio.toFixed(2)}×, ${(figures.in_view_rate * 100).toFixed(1)}%` : "–");
     }
-    for (const value of values) {
-      const td = document.createElement("td");
-      td.textContent = value;
-      tr.append(td);
-    }
-    body.append(tr);
+    appendRow(body, values);
   }
   table.append(body);
   target.append(table);

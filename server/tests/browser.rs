@@ -225,7 +225,7 @@ fn a_comparison_launched_from_the_form_shows_progress_and_its_tables() {
         0
     );
 
-    browser.type_into("input[name=seeds]", "4");
+    browser.type_into("input[name=seeds]", "4, 5");
     browser.type_into("input[name=irl_iterations]", "3");
     browser.type_into("input[name=dqn_episodes]", "3");
     browser.type_into("input[name=hidden]", "16, 16");
@@ -241,11 +241,7 @@ fn a_comparison_launched_from_the_form_shows_progress_and_its_tables() {
     });
     browser.script("window.absMark = 'still here';");
     let statuses = browser.script("return Array.from(document.querySelectorAll('#members [data-field=status]')).map(e => e.textContent);");
-    assert_eq!(
-        statuses,
-        json!(["pending", "pending", "pending", "pending"]),
-        "nothing runs before a worker comes"
-    );
+    assert_eq!(statuses, json!(vec!["pending"; 8]), "nothing runs before a worker comes");
     let _worker = coordinator.worker("form-worker");
     let rows = wait_for(Duration::from_secs(180), "Table III on the page", || {
         let rows = browser.script("return Array.from(document.querySelectorAll('#table3 tbody tr')).map(r => r.cells[1].textContent);");
@@ -259,7 +255,18 @@ fn a_comparison_launched_from_the_form_shows_progress_and_its_tables() {
         (browser.text("#comparison-status").as_deref() == Some("succeeded")).then_some(())
     });
     let statuses = browser.script("return Array.from(document.querySelectorAll('#members [data-field=status]')).map(e => e.textContent);");
-    assert_eq!(statuses, json!(["succeeded", "succeeded", "succeeded", "succeeded"]));
+    assert_eq!(statuses, json!(vec!["succeeded"; 8]));
+    // The table across the two seeds: every agent of Table III, a column per seed.
+    let across = wait_for(Duration::from_secs(20), "the table across seeds", || {
+        let rows = browser.script("return Array.from(document.querySelectorAll('#across tbody tr')).map(r => Array.from(r.cells).map(c => c.textContent));");
+        (rows.as_array().unwrap().len() == 5).then_some(rows)
+    });
+    let heads = browser.script(
+        "return Array.from(document.querySelectorAll('#across thead th')).map(c => c.textContent);",
+    );
+    assert_eq!(heads.as_array().unwrap()[5..], [json!("seed 4"), json!("seed 5")], "{heads}");
+    let demonstrator = across.as_array().unwrap().iter().find(|r| r[1] == "demonstrator").unwrap();
+    assert!(demonstrator[5].as_str().unwrap().starts_with("1.00× / 1.00×"), "{demonstrator}");
     assert_eq!(browser.script("return window.absMark;"), json!("still here"), "no reload");
     assert_eq!(browser.current_url(), url);
     // Error bars and the trajectories side by side, drawn by the server.

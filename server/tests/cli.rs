@@ -309,23 +309,23 @@ fn train_then_evaluate_a_policy() {
     assert!(error.contains("unknown field `iterations`"), "{error}");
 }
 
+/// The protocol at its smallest: one iteration of two DQN episodes, one rollout.
+const TINY_PROTOCOL: [&str; 8] = [
+    "--primitive-iterations",
+    "1",
+    "--combined-iterations",
+    "1",
+    "--dqn-episodes",
+    "2",
+    "--monte-carlo-episodes",
+    "1",
+];
+
 #[test]
 fn a_tiny_reproduction_writes_tables_policies_and_plots() {
     let directory = scratch("reproduce");
     let out = path(&directory, "out");
-    let stdout = stdout_of(&abs(&[
-        "reproduce",
-        "--out",
-        &out,
-        "--primitive-iterations",
-        "1",
-        "--combined-iterations",
-        "1",
-        "--dqn-episodes",
-        "2",
-        "--monte-carlo-episodes",
-        "1",
-    ]));
+    let stdout = stdout_of(&abs(&[&["reproduce", "--out", &out], &TINY_PROTOCOL[..]].concat()));
     assert!(stdout.contains("Table II") && stdout.contains("Table III"), "{stdout}");
     let results: Value =
         serde_json::from_slice(&std::fs::read(directory.join("out/results.json")).unwrap())
@@ -396,18 +396,8 @@ fn a_tiny_reproduction_writes_tables_policies_and_plots() {
 fn a_reproduction_over_seeds_reports_each_seed_and_the_table_across_them() {
     let directory = scratch("reproduce-seeds");
     let out = path(&directory, "out");
-    let tiny = [
-        "--primitive-iterations",
-        "1",
-        "--combined-iterations",
-        "1",
-        "--dqn-episodes",
-        "2",
-        "--monte-carlo-episodes",
-        "1",
-    ];
     let mut arguments = vec!["reproduce", "--out", &out, "--seeds", "3,7"];
-    arguments.extend(tiny);
+    arguments.extend(TINY_PROTOCOL);
     let stdout = stdout_of(&abs(&arguments));
     assert!(
         stdout.contains("Seed 3") && stdout.contains("Seed 7") && stdout.contains("Across seeds")

@@ -264,7 +264,7 @@ pub fn reproduce(
         writeln!(stdout, "{}", tables_text(&report.table2, &report.table3))?;
     }
     if seeds.len() > 1 {
-        writeln!(stdout, "{}", across_text(&across))?;
+        writeln!(stdout, "Across seeds\n\n{}", across_markdown(&across))?;
     }
     writeln!(
         stdout,
@@ -605,39 +605,6 @@ fn across_markdown(across: &[AcrossSeeds]) -> String {
             ));
         }
         text.push('\n');
-    }
-    text
-}
-
-fn across_text(across: &[AcrossSeeds]) -> String {
-    let mut text = String::from(
-        "Across seeds: mean ± sd of the per-seed means; per seed distance / radius ratio to the demonstrator, in view\n",
-    );
-    for row in across {
-        let seeds: Vec<String> = row
-            .per_seed
-            .iter()
-            .map(|s| {
-                format!(
-                    "{}: {:.2}×/{:.2}× {:.1}%",
-                    s.seed,
-                    s.distance_ratio,
-                    s.radius_ratio,
-                    s.in_view_rate * 100.0
-                )
-            })
-            .collect();
-        text.push_str(&format!(
-            "{:<16} {:<22} {:>7.1} ± {:<6.1} {:>7.1} ± {:<6.1} {:>6.1}%  {}\n",
-            row.task.name(),
-            agent_label_of(row.task, row.agent, row.fusion),
-            row.distance_error.mean,
-            row.distance_error.std,
-            row.radius_error.mean,
-            row.radius_error.std,
-            row.in_view_rate.mean * 100.0,
-            seeds.join("; ")
-        ));
     }
     text
 }
