@@ -670,8 +670,9 @@ impl World {
         } else if seen > 0 {
             let mean = seen_sum.map(|sum| sum / f64::from(seen));
             let centre = camera.project(position, self.attitude, mean).unwrap_or(nadir);
-            let visible = reading.ugv_pixels.into_iter().filter(|pixel| camera.contains(*pixel));
-            reading.ra_a = furthest(centre, &mut visible.collect::<Vec<_>>().into_iter());
+            let mut visible =
+                reading.ugv_pixels.into_iter().filter(|pixel| camera.contains(*pixel));
+            reading.ra_a = furthest(centre, &mut visible);
             (reading.ugv_x, reading.ugv_y) = (centre[0], centre[1]);
         } else {
             // Nothing in view: the last frame's, which the agent last saw.
