@@ -387,6 +387,13 @@ fn a_tiny_reproduction_writes_tables_policies_and_plots() {
         assert!((0.0..=1.0).contains(&rate) && row["worst_in_view_rate"].as_f64().unwrap() <= rate);
     }
     assert_eq!(results["seeds"], serde_json::json!([1]));
+    // Every iteration names what computed it.
+    for run in results["runs"].as_array().unwrap().iter().filter(|r| r["method"] != "bc") {
+        for iteration in run["iterations"].as_array().unwrap() {
+            assert_eq!(iteration["backend"], "native", "{run}");
+            assert!(["avx512", "portable"].contains(&iteration["kernel"].as_str().unwrap()));
+        }
+    }
     assert_eq!(results["across_seeds"].as_array().unwrap().len(), tail.len());
     let report = std::fs::read_to_string(directory.join("out/report.md")).unwrap();
     assert!(report.contains("The tail: 50 further test cases per task"), "{report}");

@@ -285,7 +285,7 @@ fn runs_json(runs: &[&Finished]) -> Vec<serde_json::Value> {
                 "seed": run.spec.seed,
                 "seconds": run.outcome.seconds,
                 "selected_iteration": run.outcome.selected,
-                "iterations": run.outcome.iterations.iter().map(|i| json!({"index": i.index, "t": i.t, "seconds": i.seconds})).collect::<Vec<_>>(),
+                "iterations": run.outcome.iterations.iter().map(|i| json!({"index": i.index, "t": i.t, "seconds": i.seconds, "backend": i.compute.backend, "kernel": i.compute.kernel})).collect::<Vec<_>>(),
             })
         })
         .collect()
