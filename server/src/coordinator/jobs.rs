@@ -161,6 +161,17 @@ impl Engine {
                 skipped.push(job.id);
                 continue;
             }
+            // Pinned under the experiment's lock: the candidate was read before it, and another
+            // claim may have pinned the experiment to another kernel in between.
+            if let Some(experiment) = job.experiment_id
+                && job.kind == "train_iteration"
+            {
+                let pinned = q::pin_kernel(&mut tx, experiment, request.kernel).await?;
+                if pinned.as_deref().is_some_and(|kernel| kernel != request.kernel) {
+                    skipped.push(job.id);
+                    continue;
+                }
+            }
             let attempt = uuid::Uuid::new_v4().to_string();
             let lease_ms = self.settings.lease.as_millis() as i64;
             let Some(lease_until) = q::lease(&mut tx, job.id, &attempt, worker, lease_ms).await?
@@ -168,13 +179,6 @@ impl Engine {
                 skipped.push(job.id);
                 continue;
             };
-            if let Some(experiment) = job.experiment_id
-                && job.kind == "train_iteration"
-                && !request.kernel.is_empty()
-                && q::pin_kernel(&mut tx, experiment, request.kernel).await?
-            {
-                tracing::info!(experiment, kernel = request.kernel, "training pinned to a kernel");
-            }
             let mut pending = Pending::default();
             if let Some(experiment) = job.experiment_id
                 && q::mark_running(&mut tx, experiment).await?

@@ -591,16 +591,27 @@ pub async fn waits_for_kernel(
     Ok(true)
 }
 
-/// Pin a locked experiment's training to `kernel` if nothing pinned it yet; returns whether
-/// this call pinned it.
-pub async fn pin_kernel(tx: &mut Tx, experiment: i64, kernel: &str) -> Result<bool> {
-    Ok(sqlx::query("UPDATE experiments SET kernel = $1 WHERE id = $2 AND kernel IS NULL")
+/// Pin a locked experiment's training to `kernel` unless something pinned it already (an empty
+/// `kernel` pins nothing); returns the kernel it is pinned to now.
+pub async fn pin_kernel(tx: &mut Tx, experiment: i64, kernel: &str) -> Result<Option<String>> {
+    let row = if kernel.is_empty() {
+        sqlx::query("SELECT kernel FROM experiments WHERE id = $1")
+            .bind(experiment)
+            .fetch_optional(tx.connection())
+            .await?
+    } else {
+        sqlx::query(
+            "UPDATE experiments SET kernel = COALESCE(kernel, $1) WHERE id = $2 RETURNING kernel",
+        )
         .bind(kernel)
         .bind(experiment)
-        .execute(tx.connection())
+        .fetch_optional(tx.connection())
         .await?
-        .rows_affected()
-        == 1)
+    };
+    Ok(match &row {
+        Some(row) => row.try_get(0)?,
+        None => None,
+    })
 }
 
 /// Lease a queued job to a worker under a new attempt (numbered after the job's last); returns
