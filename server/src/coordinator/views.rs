@@ -195,6 +195,21 @@ async fn experiment_value(
     Ok(value)
 }
 
+/// Every seed's results of a role in one list, and the demonstrator's under "demonstrator".
+fn pooled(
+    by_seed: BTreeMap<u64, ComparisonResults>,
+    demonstrator: BTreeMap<Task, Vec<CaseResult>>,
+) -> ComparisonResults {
+    let mut results: ComparisonResults = BTreeMap::new();
+    for (key, cases) in by_seed.into_values().flatten() {
+        results.entry(key).or_default().extend(cases);
+    }
+    for (task, cases) in demonstrator {
+        results.insert((task, "demonstrator".into()), cases);
+    }
+    results
+}
+
 /// Tables II and III from a comparison's results.
 fn tables(results: &ComparisonResults) -> (Vec<Row>, Vec<Row>) {
     let mut table2 = Vec::new();
@@ -369,23 +384,23 @@ impl Engine {
         Ok(json!({"items": items}))
     }
 
-    /// A comparison's results, for its tables and charts.
+    /// A comparison's results pooled over its seeds, for its tables and charts.
     pub async fn comparison_results(&self, id: i64) -> ViewResult<ComparisonResults> {
-        Ok(self.comparison_results_by_seed(id).await?.0)
+        let (by_seed, demonstrator) = self.comparison_results_by_seed(id).await?;
+        Ok(pooled(by_seed, demonstrator))
     }
 
-    /// A comparison's results pooled over its seeds, and each seed's alone (the demonstrator's,
-    /// flown on the cases every seed shares, in each).
+    /// A comparison's results: each seed's runs by (task, role), and the demonstrator's on the
+    /// cases every seed shares, by task.
     async fn comparison_results_by_seed(
         &self,
         id: i64,
-    ) -> ViewResult<(ComparisonResults, BTreeMap<u64, ComparisonResults>)> {
+    ) -> ViewResult<(BTreeMap<u64, ComparisonResults>, BTreeMap<Task, Vec<CaseResult>>)> {
         let mut tx = self.store.read().await?;
         q::comparison(&mut tx, id)
             .await?
             .ok_or_else(|| Refusal::NotFound(format!("no comparison {id}")))?;
         let rows = q::experiments(&mut tx, 0, 10_000, Some(id)).await?;
-        let mut results: ComparisonResults = BTreeMap::new();
         let mut by_seed: BTreeMap<u64, ComparisonResults> = BTreeMap::new();
         for row in &rows {
             let task: Task = row.task.parse().map_err(|_| internal("stored task"))?;
@@ -395,24 +410,21 @@ impl Engine {
                     && let Some(cases) = case_results(&evaluation)?
                 {
                     let key = (task, row.role.clone().unwrap_or_else(|| row.method.clone()));
-                    seeds.entry(key.clone()).or_default().extend(cases.iter().cloned());
-                    results.entry(key).or_default().extend(cases);
+                    seeds.entry(key).or_default().extend(cases);
                 }
             }
         }
+        let mut demonstrator: BTreeMap<Task, Vec<CaseResult>> = BTreeMap::new();
         for evaluation in q::evaluations_of(&mut tx, None, Some(id)).await? {
             if evaluation.agent == "demonstrator"
                 && let Some(cases) = case_results(&evaluation)?
             {
                 let task: Task = evaluation.task.parse().map_err(|_| internal("stored task"))?;
-                for seeds in by_seed.values_mut() {
-                    seeds.entry((task, "demonstrator".into())).or_default().extend(cases.clone());
-                }
-                results.entry((task, "demonstrator".into())).or_default().extend(cases);
+                demonstrator.entry(task).or_default().extend(cases);
             }
         }
         tx.commit().await?;
-        Ok((results, by_seed))
+        Ok((by_seed, demonstrator))
     }
 
     /// A comparison with its Tables II and III.
@@ -427,18 +439,22 @@ impl Engine {
             experiments.push(experiment_value(&mut tx, row, false).await?);
         }
         tx.commit().await?;
-        let (results, by_seed) = self.comparison_results_by_seed(id).await?;
-        let (table2, table3) = tables(&results);
-        // Each seed's rows, then the table across them (mean ± sd of the per-seed means, and
-        // per seed the ratios to the demonstrator and the in-view rate), as `abs reproduce
-        // --seeds` reports it.
+        let (mut by_seed, demonstrator) = self.comparison_results_by_seed(id).await?;
+        // Each seed's rows (against the demonstrator on the same cases), then the table across
+        // them (mean ± sd of the per-seed means, and per seed the ratios to the demonstrator
+        // and the in-view rate), as `abs reproduce --seeds` reports it.
         let per_seed: Vec<(u64, Vec<Row>)> = by_seed
-            .iter()
+            .iter_mut()
             .map(|(seed, results)| {
+                for (task, cases) in &demonstrator {
+                    results.insert((*task, "demonstrator".into()), cases.clone());
+                }
                 let (table2, table3) = tables(results);
+                results.retain(|(_, role), _| role != "demonstrator");
                 (*seed, table2.into_iter().chain(table3).collect())
             })
             .collect();
+        let (table2, table3) = tables(&pooled(by_seed, demonstrator));
         let mut across = json!(protocol::across_seeds(&per_seed));
         strings_for_big_seeds(&mut across);
         let statuses: Vec<&str> = rows.iter().map(|r| r.status.as_str()).collect();
