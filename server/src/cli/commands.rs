@@ -312,7 +312,6 @@ fn load_config(path: &Path) -> Result<abs_core::experiment::ExperimentConfig> {
     }
 }
 
-/// `abs evaluate`: fly one test case with a saved policy and print its metrics.
 /// Who flies an evaluation case.
 pub enum Agent<'a> {
     /// A learned policy, from its file.
