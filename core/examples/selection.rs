@@ -8,7 +8,7 @@
 //! `SEED` is the protocol's seed (`abs reproduce --seed`), `RUN` one of `abs`, `abs-block` and
 //! `irl-<task>`, with the seed reproduce derives for it. The run is trained as reproduce trains
 //! it (100 DQN episodes per iteration, 10 rollouts per μ); then every iteration's policy gets
-//! 50 further Monte-Carlo rollouts and flies 8 validation cases drawn from the training half of
+//! 50 further Monte-Carlo rollouts and flies 16 validation cases drawn from the training half of
 //! the seed space beside the demonstrator. It prints, per iteration, the L1 and L2 distances of
 //! both μ estimates to μ_E with their lost mass, and the validation errors as ratios to the
 //! demonstrator's; then which iteration each selection rule deploys.
@@ -31,7 +31,7 @@ use abs_core::random::derive_seed;
 use abs_core::task::Task;
 use abs_core::training::{EpisodeSeeds, policy_feature_expectation};
 
-const VALIDATION_CASES: u64 = 8;
+const VALIDATION_CASES: u64 = 16;
 const EXTRA_ROLLOUTS: usize = 50;
 
 fn main() -> Result<(), Box<dyn Error>> {
@@ -98,6 +98,7 @@ fn main() -> Result<(), Box<dyn Error>> {
          validation: distance radius in-view"
     )?;
     let mut extra = Vec::new();
+    let mut flown = Vec::new();
     for (index, record) in outcome.iterations.iter().enumerate().skip(1) {
         let network = &outcome.networks[index];
         let mut workspace = Workspace::new(network, 1);
@@ -116,7 +117,12 @@ fn main() -> Result<(), Box<dyn Error>> {
             .iter()
             .map(|case| evaluation::run_case(task, world, case, &mut |r| actor.act(r)))
             .collect::<Result<Vec<_>, _>>()?;
-        let flown = evaluation::summarise(&flights);
+        let summary = evaluation::summarise(&flights);
+        let ratios = (
+            summary.distance_error.mean / demonstrator.distance_error.mean,
+            summary.radius_error.mean / demonstrator.radius_error.mean,
+            100.0 * summary.in_view_rate,
+        );
         writeln!(
             out,
             "{index:3} {:7.3} | {:7.2} {:6.2} {:6.2} | {:7.2} {:6.2} {:6.2} | {:5.2}× {:6.2}× {:6.1}%",
@@ -127,20 +133,58 @@ fn main() -> Result<(), Box<dyn Error>> {
             Norm::L1.distance(expert, &mu),
             Norm::L2.distance(expert, &mu),
             lost_mass(&mu),
-            flown.distance_error.mean / demonstrator.distance_error.mean,
-            flown.radius_error.mean / demonstrator.radius_error.mean,
-            100.0 * flown.in_view_rate,
+            ratios.0,
+            ratios.1,
+            ratios.2,
         )?;
         extra.push(mu);
+        flown.push(ratios);
     }
     let recorded: Vec<Vec<f64>> =
         outcome.iterations.iter().skip(1).map(|record| record.mu.clone()).collect();
-    for (name, candidates) in [("10 rollouts", &recorded), ("+50 rollouts", &extra)] {
-        for norm in [Norm::L1, Norm::L2] {
-            let chosen = experiment::closest_in_view(task, resolved, norm, expert, candidates);
-            let chosen = chosen.map_or(0, |index| index + 1);
-            writeln!(out, "in view, closest in {norm:?}, {name}: iteration {chosen}")?;
+    let rollouts = resolved.monte_carlo_episodes as f64;
+    let pooled: Vec<Vec<f64>> = recorded
+        .iter()
+        .zip(&extra)
+        .map(|(few, more)| {
+            let total = rollouts + EXTRA_ROLLOUTS as f64;
+            few.iter()
+                .zip(more)
+                .map(|(a, b)| (a * rollouts + b * EXTRA_ROLLOUTS as f64) / total)
+                .collect()
+        })
+        .collect();
+    let closest = |candidates: &[Vec<f64>]| {
+        experiment::closest_in_view(task, resolved, Norm::L1, expert, candidates)
+    };
+    let mut rules: Vec<(String, Option<usize>)> =
+        vec![("closest".into(), closest(&recorded)), ("closest-60".into(), closest(&pooled))];
+    for k in [3usize, 5, 10] {
+        // The k closest in-view candidates by the loop's estimates, ranked again on pooled ones.
+        let mut shortlist = Vec::new();
+        let mut left: Vec<usize> = (0..recorded.len()).collect();
+        while shortlist.len() < k && !left.is_empty() {
+            let subset: Vec<Vec<f64>> = left.iter().map(|i| recorded[*i].clone()).collect();
+            let Some(pick) = closest(&subset) else { break };
+            shortlist.push(left.remove(pick));
         }
+        let subset: Vec<Vec<f64>> = shortlist.iter().map(|i| pooled[*i].clone()).collect();
+        rules.push((format!("refine-{k}"), closest(&subset).map(|pick| shortlist[pick])));
+    }
+    let lambda = abs_core::irl::mixture(expert, &recorded);
+    let largest = lambda.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).map(|(i, _)| i);
+    rules.push(("mixture".into(), largest));
+    let best = flown.iter().enumerate().min_by(|a, b| a.1.0.total_cmp(&b.1.0)).map(|(i, _)| i);
+    rules.push(("best-on-validation".into(), best));
+    for (name, chosen) in rules {
+        let Some(chosen) = chosen else { continue };
+        let (distance, radius, in_view) = flown[chosen];
+        writeln!(
+            out,
+            "rule {name:18} iteration {:3}  distance {distance:5.2}×  radius {radius:6.2}×  \
+             in view {in_view:5.1}%",
+            chosen + 1
+        )?;
     }
     Ok(())
 }

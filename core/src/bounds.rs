@@ -127,6 +127,17 @@ pub fn check(config: &ResolvedConfig) -> Result<(), OutOfRange> {
     count("features.radius_bins", features.radius_bins, 1, 64)?;
     real("features.distance_range", features.distance_range, 0.0, 10.0, true)?;
     real("features.radius_range", features.radius_range, 0.0, 10.0, true)?;
+    if config.backend == crate::learner::Backend::Native
+        && let Some(device) = config.device
+        && device != crate::learner::Device::Cpu
+    {
+        return Err(OutOfRange {
+            field: "device".into(),
+            problem: format!(
+                "the native backend runs on the CPU, not {device}: set backend to tch"
+            ),
+        });
+    }
     check_world(&config.world)
 }
 

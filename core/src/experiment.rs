@@ -14,7 +14,7 @@ use crate::features::{FeatureConfig, FeatureMap};
 use crate::irl::{self, FeatureExpectation, Fusion, Norm, Projection, Selection};
 use crate::learner::dqn::argmax;
 use crate::learner::mlp::{Optimiser, Workspace};
-use crate::learner::{Dqn, DqnConfig, Mlp};
+use crate::learner::{Backend, Device, Dqn, DqnConfig, Learner, Mlp};
 use crate::policy::Policy;
 use crate::random::{Rng, derive_seed};
 use crate::sim::WorldConfig;
@@ -76,6 +76,11 @@ pub struct ExperimentConfig {
     pub features: Option<FeatureConfig>,
     /// The world.
     pub world: Option<WorldConfig>,
+    /// The learner backend (`native`, the default, or `tch`).
+    pub backend: Option<Backend>,
+    /// The device the tch backend trains on (`cpu`, `cuda`: any CUDA device, or `cuda:N`);
+    /// unset, the worker's own.
+    pub device: Option<Device>,
 }
 
 /// Every setting of an experiment, resolved.
@@ -107,6 +112,20 @@ pub struct ResolvedConfig {
     pub features: FeatureConfig,
     /// The world.
     pub world: WorldConfig,
+    /// The learner backend.
+    #[serde(default)]
+    pub backend: Backend,
+    /// The device asked of the tch backend, if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub device: Option<Device>,
+}
+
+impl ResolvedConfig {
+    /// The learner this process runs the experiment's training on, or why it cannot.
+    pub fn learner(&self) -> Result<Learner, Error> {
+        Learner::resolve(self.backend, self.device)
+            .map_err(|message| Error::Config(format!("backend: {message}")))
+    }
 }
 
 impl ExperimentConfig {
@@ -135,6 +154,8 @@ impl ExperimentConfig {
             dqn,
             features: self.features.unwrap_or_default(),
             world: self.world.unwrap_or_default(),
+            backend: self.backend.unwrap_or_default(),
+            device: self.device,
         }
     }
 }
@@ -189,24 +210,22 @@ pub struct IterationRecord {
 }
 
 /// The learner backend and compute kernel a result came from: the same seed gives the same
-/// bytes only on the same kernel.
+/// bytes only on the same backend and kernel.
 #[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub struct Compute {
-    /// The learner backend (`native`).
+    /// The learner backend (`native`, `tch`).
     #[serde(default)]
     pub backend: String,
-    /// The kernel (`avx512`, `portable`).
+    /// The kernel (`avx512`, `portable` for native; the device's kind, `cpu` or `cuda`, for
+    /// tch).
     #[serde(default)]
     pub kernel: String,
 }
 
 impl Compute {
-    /// This thread's: the native backend on the kernel in force.
-    pub fn here() -> Compute {
-        Compute {
-            backend: crate::learner::kernel::BACKEND.to_owned(),
-            kernel: crate::learner::kernel::current().name().to_owned(),
-        }
+    /// What `learner` computes on, on this thread.
+    pub fn of(learner: Learner) -> Compute {
+        Compute { backend: learner.backend().name().to_owned(), kernel: learner.kernel() }
     }
 }
 
@@ -308,6 +327,17 @@ fn validate(config: &ResolvedConfig) -> Result<(), Error> {
     crate::bounds::check(config).map_err(|error| Error::Config(error.to_string()))
 }
 
+/// Behavioural cloning trains on the native learner only.
+fn check_method_backend(method: Method, config: &ResolvedConfig) -> Result<(), Error> {
+    if method == Method::Bc && config.backend != Backend::Native {
+        return Err(Error::Config(format!(
+            "backend: behavioural cloning runs on the native backend, not {}",
+            config.backend
+        )));
+    }
+    Ok(())
+}
+
 /// Check an experiment before it starts — settings in range, demonstrations that fit the
 /// method and task — and compute the μ_E it aims at (for bc, that of its demonstrations).
 pub fn prepare(
@@ -317,6 +347,7 @@ pub fn prepare(
     config: &ResolvedConfig,
 ) -> Result<Vec<f64>, Error> {
     validate(config)?;
+    check_method_backend(method, config)?;
     let map = FeatureMap::new(config.features, config.world.camera.height);
     expert_target(method, task, sets, &map, config.fusion, config.dqn.discount)
 }
@@ -368,6 +399,7 @@ pub fn fresh_learner(task: Task, config: &ResolvedConfig, seed: u64, index: usiz
 pub fn run_iteration(
     job: &IterationJob,
     warm: Option<Dqn>,
+    learner: Learner,
     cancel: &Cancel,
 ) -> Result<IterationOutput, Cancelled> {
     let config = &job.config;
@@ -376,7 +408,8 @@ pub fn run_iteration(
     let mut env = LearningEnv::new(job.task, config.world, map, discount);
     let seeds = EpisodeSeeds::new(job.seed);
     let index = job.index;
-    let mut dqn = warm.unwrap_or_else(|| fresh_learner(job.task, config, job.seed, index));
+    let mut dqn =
+        warm.unwrap_or_else(|| fresh_learner(job.task, config, job.seed, index)).on(learner);
     if index == 0 {
         let actions = job.task.action_count();
         let mut random_rng = Rng::new(derive_seed(job.seed, 0x2A4D));
@@ -741,6 +774,7 @@ pub fn run(
 ) -> Result<Outcome, Error> {
     let config = config.resolve(task);
     validate(&config)?;
+    check_method_backend(method, &config)?;
     let started = Instant::now();
     if method == Method::Bc {
         check_task(method, task, sets)?;
@@ -758,6 +792,7 @@ pub fn run(
             config,
         });
     }
+    let on = config.learner()?;
     let mut state = Apprenticeship::new(method, task, sets, &config, seed)?;
     let mut learner: Option<Dqn> = None;
     let mut networks = Vec::new();
@@ -774,15 +809,15 @@ pub fn run(
             } else {
                 learner.clone()
             };
-            let output = uncancelled(run_iteration(&job, warm, &Cancel::never()));
+            let output = uncancelled(run_iteration(&job, warm, on, &Cancel::never()));
             outputs.push((job.clone(), output));
         }
         let mus: Vec<&[f64]> = outputs.iter().map(|(_, output)| &output.mu.mean[..]).collect();
         let Some(best) = state.best_candidate(&mus) else { break };
         let (job, output) = outputs.swap_remove(best);
         let seconds = iteration_start.elapsed().as_secs_f64();
-        state.record(&job, &output.mu, output.curve, seconds, Compute::here());
-        networks.push(output.dqn.network().clone());
+        state.record(&job, &output.mu, output.curve, seconds, Compute::of(on));
+        networks.push(output.dqn.network());
         learner = Some(output.dqn);
         progress(&Progress {
             iteration: index,
@@ -792,7 +827,9 @@ pub fn run(
         });
     }
     let (selected, mixture) = state.select();
-    let policy = state.policy(networks[selected].clone(), selected);
+    let mut policy = state.policy(networks[selected].clone(), selected);
+    policy.provenance["backend"] = on.backend().name().into();
+    policy.provenance["kernel"] = on.kernel().into();
     Ok(Outcome {
         method,
         task,

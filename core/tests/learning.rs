@@ -8,7 +8,7 @@ use abs_core::Task;
 use abs_core::cancel::{Cancel, Cancelled};
 use abs_core::demonstration::{self, DemonstrationSet, Format, ReadOptions};
 use abs_core::experiment::{self, Compute, ExperimentConfig, Method};
-use abs_core::learner::{Dqn, DqnConfig, Experience, RewardFeatures};
+use abs_core::learner::{Dqn, DqnConfig, Experience, Learner, RewardFeatures};
 use abs_core::random::Rng;
 
 /// A corridor of `LENGTH` cells: the right end pays 1, the left end 0.8, both end the episode.
@@ -321,8 +321,9 @@ fn iterations_resume_from_saved_learner_state_and_records_bit_for_bit() {
     let mut learner = None;
     for _ in 0..2 {
         let job = state.job(0).unwrap();
-        let output = run_iteration(&job, learner.take(), &Cancel::never()).unwrap();
-        state.record(&job, &output.mu, output.curve, 0.0, Compute::here());
+        let output =
+            run_iteration(&job, learner.take(), Learner::Native, &Cancel::never()).unwrap();
+        state.record(&job, &output.mu, output.curve, 0.0, Compute::of(Learner::Native));
         learner = Some(output.dqn);
     }
     let learner = learner.unwrap();
@@ -359,8 +360,8 @@ fn iterations_resume_from_saved_learner_state_and_records_bit_for_bit() {
     assert_eq!(restored_loop.margin(), state.margin());
     let trial = &state.iterations()[1].mu;
     assert_eq!(restored_loop.margin_with(trial), state.margin_with(trial));
-    let original = run_iteration(&job, Some(learner), &Cancel::never()).unwrap();
-    let resumed = run_iteration(&job, Some(restored), &Cancel::never()).unwrap();
+    let original = run_iteration(&job, Some(learner), Learner::Native, &Cancel::never()).unwrap();
+    let resumed = run_iteration(&job, Some(restored), Learner::Native, &Cancel::never()).unwrap();
     assert_eq!(original.mu.mean, resumed.mu.mean);
     assert_eq!(original.curve, resumed.curve);
     assert!(original.dqn.to_bytes() == resumed.dqn.to_bytes(), "the learners end the same");
@@ -480,14 +481,14 @@ fn a_cancelled_iteration_stops_at_its_next_episode() {
     let set = bundled(Task::Climb);
     let mut state = Apprenticeship::new(Method::Irl, Task::Climb, &[&set], &config, 4).unwrap();
     let first = state.job(0).unwrap();
-    let output = run_iteration(&first, None, &Cancel::never()).unwrap();
-    state.record(&first, &output.mu, output.curve, 0.0, Compute::here());
+    let output = run_iteration(&first, None, Learner::Native, &Cancel::never()).unwrap();
+    state.record(&first, &output.mu, output.curve, 0.0, Compute::of(Learner::Native));
     let job = state.job(0).unwrap();
     assert_eq!(job.index, 1);
 
     let cancel = Cancel::new();
     cancel.cancel();
-    assert_eq!(run_iteration(&job, None, &cancel).err(), Some(Cancelled));
+    assert_eq!(run_iteration(&job, None, Learner::Native, &cancel).err(), Some(Cancelled));
 
     let cancel = Cancel::new();
     let stopper = {
@@ -497,6 +498,6 @@ fn a_cancelled_iteration_stops_at_its_next_episode() {
             cancel.cancel();
         })
     };
-    assert_eq!(run_iteration(&job, None, &cancel).err(), Some(Cancelled));
+    assert_eq!(run_iteration(&job, None, Learner::Native, &cancel).err(), Some(Cancelled));
     stopper.join().unwrap();
 }

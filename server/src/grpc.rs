@@ -10,6 +10,7 @@ use tonic::{Request, Response, Status};
 use tracing::Instrument;
 
 use crate::coordinator::jobs::ClaimRequest;
+use crate::coordinator::store::q::Offer;
 use crate::coordinator::{Engine, WorkerRefusal};
 use crate::metrics::CallTimer;
 
@@ -57,6 +58,53 @@ impl WorkerService {
 
 /// The span a worker call's log lines carry (the job's and the attempt's ids, as sent; both
 /// bounded by the message limit, and cut here to ids' length).
+/// The most learner backends a claim may list.
+const MAX_BACKENDS: usize = 4;
+
+/// A claim's backends, checked: at most [`MAX_BACKENDS`], each named, with a kernel name and a
+/// concrete device (`cpu` or `cuda:N`), and no name twice.
+fn offered_backends(backends: &[v1::LearnerBackend]) -> Result<Vec<v1::LearnerBackend>, Status> {
+    if backends.len() > MAX_BACKENDS {
+        return Err(Status::invalid_argument(format!(
+            "capabilities.backends: at most {MAX_BACKENDS}, got {}",
+            backends.len()
+        )));
+    }
+    let mut checked: Vec<v1::LearnerBackend> = Vec::new();
+    for (index, backend) in backends.iter().enumerate() {
+        let field = format!("capabilities.backends[{index}]");
+        for (part, value) in [("name", &backend.name), ("kernel", &backend.kernel)] {
+            if !abs_proto::convert::is_compute_name(value) {
+                return Err(Status::invalid_argument(format!(
+                    "{field}.{part} {value:?} is not a name of 1 to {} letters, digits, '-' or '_'",
+                    abs_proto::convert::MAX_COMPUTE_NAME
+                )));
+            }
+        }
+        let device = abs_core::learner::Device::parse(&backend.device)
+            .ok()
+            .filter(|device| *device != abs_core::learner::Device::Cuda(None))
+            .ok_or_else(|| {
+                Status::invalid_argument(format!(
+                    "{field}.device {:?} is not a device: use cpu or cuda:N",
+                    backend.device.chars().take(40).collect::<String>()
+                ))
+            })?;
+        if checked.iter().any(|seen| seen.name == backend.name) {
+            return Err(Status::invalid_argument(format!(
+                "{field}.name {:?} is listed twice",
+                backend.name
+            )));
+        }
+        checked.push(v1::LearnerBackend {
+            name: backend.name.clone(),
+            kernel: backend.kernel.clone(),
+            device: device.name(),
+        });
+    }
+    Ok(checked)
+}
+
 fn call_span(method: &'static str, job: &str, attempt: &str) -> tracing::Span {
     let cut = |id: &str| id.chars().take(64).collect::<String>();
     tracing::info_span!("grpc", method, job = %cut(job), attempt = %cut(attempt))
@@ -134,13 +182,23 @@ impl Worker for WorkerService {
                 abs_proto::convert::MAX_COMPUTE_NAME
             )));
         }
+        let backends = offered_backends(&capabilities.backends)?;
+        let tch = backends.iter().find(|backend| backend.name == "tch");
+        let offer = Offer {
+            kernel: &capabilities.kernel,
+            tch_kernel: tch.map_or("", |backend| &backend.kernel),
+            tch_device: tch.map_or("", |backend| &backend.device),
+        };
         let described = serde_json::json!({
             "job_kinds": kinds, "learner": capabilities.learner, "kernel": capabilities.kernel,
+            "backends": backends.iter().map(|backend| serde_json::json!({
+                "name": backend.name, "kernel": backend.kernel, "device": backend.device,
+            })).collect::<Vec<_>>(),
         });
         let claim = ClaimRequest {
             worker: &worker,
             kinds: &kinds,
-            kernel: &capabilities.kernel,
+            offer,
             held_states: &request.held_learner_states,
             capabilities: &described,
         };

@@ -706,7 +706,7 @@ fn an_experiments_training_stays_on_the_kernel_it_started_on() {
     assert!(waiting.contains("portable kernel"), "{waiting}");
     let page =
         String::from_utf8(get(&coordinator.url(&format!("/experiments/{id}"))).body).unwrap();
-    assert!(page.contains("waits for a worker on the portable kernel"), "{page}");
+    assert!(page.contains("waits for a worker with the portable kernel"), "{page}");
     // Long enough for the other worker to have claimed many times over.
     std::thread::sleep(Duration::from_secs(3));
     let before = recorded(&coordinator, &id);

@@ -42,15 +42,16 @@ pub fn train(
     let job = convert::iteration_job(message).map_err(|e| anyhow!("train_iteration: {e}"))?;
     // Checked again here, before anything is allocated: a job is only as sound as its sender.
     abs_core::bounds::check(&job.config)?;
+    let learner = job.config.learner()?;
     let warm = match warm {
         Some(bytes) if !bytes.is_empty() => Some(Dqn::from_bytes(job.config.dqn.clone(), bytes)?),
         _ => None,
     };
-    let output = experiment::run_iteration(&job, warm, cancel)?;
-    let compute = experiment::Compute::here();
+    let output = experiment::run_iteration(&job, warm, learner, cancel)?;
+    let compute = experiment::Compute::of(learner);
     let policy = Policy {
         task: job.task,
-        network: output.dqn.network().clone(),
+        network: output.dqn.network(),
         normalisation: abs_core::environment::Normalisation::for_task(job.task, &job.config.world),
         provenance: serde_json::json!({
             "task": job.task.name(), "seed": job.seed, "iteration": job.index,

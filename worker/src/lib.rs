@@ -253,7 +253,14 @@ pub async fn run(options: Options) -> Result<()> {
         version: env!("CARGO_PKG_VERSION").to_owned(),
         slots: slots as u32,
     };
-    tracing::info!(worker = %id, coordinators = ?options.coordinators, slots, "worker pulling");
+    let backends = learner_backends()?;
+    tracing::info!(
+        worker = %id,
+        coordinators = ?options.coordinators,
+        slots,
+        backends = ?backends.iter().map(|b| format!("{} on {}", b.name, b.device)).collect::<Vec<_>>(),
+        "worker pulling"
+    );
     // Two states a slot, and no more than a claim may name (the coordinator takes 64).
     let cache = Arc::new(StateCache::new((slots * 2).min(64)));
     let mut handles = Vec::new();
@@ -261,6 +268,7 @@ pub async fn run(options: Options) -> Result<()> {
         let slot = Slot {
             coordinators: coordinators.clone(),
             info: info.clone(),
+            backends: backends.clone(),
             shutdown: options.shutdown.clone(),
             cache: cache.clone(),
         };
@@ -284,9 +292,24 @@ enum Stop {
     Shutdown,
 }
 
+/// The learner backends besides the native one this build has, on this process's device
+/// (`ABS_TCH_DEVICE`); a device that variable names but the machine lacks stops the worker.
+fn learner_backends() -> Result<Vec<v1::LearnerBackend>> {
+    if !abs_core::learner::Backend::Tch.compiled() {
+        return Ok(Vec::new());
+    }
+    let device = abs_core::learner::backend::tch_device().map_err(|e| anyhow::anyhow!(e))?;
+    Ok(vec![v1::LearnerBackend {
+        name: abs_core::learner::Backend::Tch.name().into(),
+        kernel: device.kind().into(),
+        device: device.name(),
+    }])
+}
+
 struct Slot {
     coordinators: Arc<Coordinators>,
     info: v1::WorkerInfo,
+    backends: Vec<v1::LearnerBackend>,
     shutdown: CancellationToken,
     cache: Arc<StateCache>,
 }
@@ -305,6 +328,7 @@ impl Slot {
                     ],
                     learner: abs_core::learner::kernel::BACKEND.into(),
                     kernel: abs_core::learner::kernel::current().name().into(),
+                    backends: self.backends.clone(),
                 }),
                 wait_ms: CLAIM_WAIT.as_millis() as u32,
                 held_learner_states: self.cache.held(),

@@ -12,6 +12,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::backend::Learner;
 use super::mlp::{Mlp, Optimiser, OptimiserKind, Workspace};
 use crate::random::Rng;
 
@@ -226,21 +227,12 @@ impl ReplayMemory {
     }
 }
 
-/// The learner: networks, optimiser, replay memory and the scratch space for an update.
+/// The native learner's networks, optimiser and scratch space.
 #[derive(Debug, Clone)]
-pub struct Dqn {
-    config: DqnConfig,
+struct Native {
     online: Mlp,
     target: Mlp,
     optimiser: Optimiser,
-    memory: ReplayMemory,
-    updates: u64,
-    batch_states: Vec<f32>,
-    batch_next_states: Vec<f32>,
-    batch_actions: Vec<usize>,
-    batch_rewards: Vec<f32>,
-    batch_terminal: Vec<bool>,
-    targets: Vec<f32>,
     chosen: Vec<usize>,
     output_gradient: Vec<f32>,
     online_workspace: Workspace,
@@ -248,35 +240,187 @@ pub struct Dqn {
     act_workspace: Workspace,
 }
 
+impl Native {
+    fn new(config: &DqnConfig, online: Mlp, target: Mlp) -> Native {
+        let batch = config.batch_size.max(1);
+        Native {
+            optimiser: Optimiser::new(config.optimiser, config.learning_rate as f32, &online),
+            chosen: vec![0; batch],
+            output_gradient: vec![0.0; batch * online.outputs()],
+            online_workspace: Workspace::new(&online, batch),
+            target_workspace: Workspace::new(&online, batch),
+            act_workspace: Workspace::new(&online, 1),
+            target,
+            online,
+        }
+    }
+
+    fn greedy(&mut self, state: &[f32]) -> usize {
+        argmax(self.online.forward(state, 1, &mut self.act_workspace))
+    }
+
+    fn bootstrap(&mut self, next_states: &[f32], batch: usize, double: bool, out: &mut [f32]) {
+        let actions = self.online.outputs();
+        if double {
+            // Double DQN: the online network picks the action, the target network values it.
+            let online_next = self.online.forward(next_states, batch, &mut self.online_workspace);
+            for (chosen, values) in self.chosen.iter_mut().zip(online_next.chunks_exact(actions)) {
+                *chosen = argmax(values);
+            }
+        }
+        let next_q = self.target.forward(next_states, batch, &mut self.target_workspace);
+        for (row, values) in next_q.chunks_exact(actions).enumerate().take(batch) {
+            out[row] = if double {
+                values[self.chosen[row]]
+            } else {
+                values.iter().copied().fold(f32::NEG_INFINITY, f32::max)
+            };
+        }
+    }
+
+    fn step(
+        &mut self,
+        states: &[f32],
+        batch: usize,
+        chosen: &[usize],
+        targets: &[f32],
+        delta: f32,
+    ) -> f32 {
+        let actions = self.online.outputs();
+        let q = self.online.forward(states, batch, &mut self.online_workspace);
+        let mut loss = 0.0f32;
+        self.output_gradient.fill(0.0);
+        for row in 0..batch {
+            let action = chosen[row];
+            let error = q[row * actions + action] - targets[row];
+            let magnitude = error.abs();
+            loss += if magnitude <= delta {
+                0.5 * error * error
+            } else {
+                delta * (magnitude - 0.5 * delta)
+            };
+            self.output_gradient[row * actions + action] =
+                error.clamp(-delta, delta) / batch as f32;
+        }
+        self.online.backward_and_step(
+            states,
+            batch,
+            &self.output_gradient,
+            &mut self.online_workspace,
+            &mut self.optimiser,
+        );
+        loss / batch as f32
+    }
+}
+
+/// Where the networks live: the native learner, or libtorch.
+#[derive(Debug, Clone)]
+enum Networks {
+    Native(Box<Native>),
+    #[cfg(feature = "tch")]
+    Torch(Box<super::torch::TorchNetworks>),
+}
+
+/// The learner: networks, optimiser, replay memory and the scratch space for an update, on the
+/// native backend or (with `--features tch`) on libtorch ([`Dqn::on`]).
+#[derive(Debug, Clone)]
+pub struct Dqn {
+    config: DqnConfig,
+    networks: Networks,
+    sizes: Vec<usize>,
+    memory: ReplayMemory,
+    updates: u64,
+    batch_states: Vec<f32>,
+    batch_next_states: Vec<f32>,
+    batch_actions: Vec<usize>,
+    batch_rewards: Vec<f32>,
+    batch_terminal: Vec<bool>,
+    bootstrap: Vec<f32>,
+    targets: Vec<f32>,
+}
+
 impl Dqn {
-    /// A learner with a fresh network of `sizes` (inputs, hidden..., actions).
+    /// A native learner with a fresh network of `sizes` (inputs, hidden..., actions).
     pub fn new(config: DqnConfig, sizes: &[usize], rng: &mut Rng) -> Dqn {
         Dqn::from_network(config, Mlp::new(sizes, rng))
     }
 
-    /// A learner starting from `network` (warm start).
+    /// A native learner starting from `network` (warm start).
     pub fn from_network(config: DqnConfig, network: Mlp) -> Dqn {
+        let native = Native::new(&config, network.clone(), network);
+        Dqn::with_native(config, native)
+    }
+
+    fn with_native(config: DqnConfig, native: Native) -> Dqn {
         let batch = config.batch_size.max(1);
-        let inputs = network.inputs();
-        let outputs = network.outputs();
+        let inputs = native.online.inputs();
         Dqn {
-            optimiser: Optimiser::new(config.optimiser, config.learning_rate as f32, &network),
             memory: ReplayMemory::new(inputs, config.replay_capacity),
-            target: network.clone(),
-            online_workspace: Workspace::new(&network, batch),
-            target_workspace: Workspace::new(&network, batch),
-            act_workspace: Workspace::new(&network, 1),
-            online: network,
+            sizes: native.online.sizes().to_vec(),
+            networks: Networks::Native(Box::new(native)),
             updates: 0,
             batch_states: vec![0.0; batch * inputs],
             batch_next_states: vec![0.0; batch * inputs],
             batch_actions: vec![0; batch],
             batch_rewards: vec![0.0; batch],
             batch_terminal: vec![false; batch],
+            bootstrap: vec![0.0; batch],
             targets: vec![0.0; batch],
-            chosen: vec![0; batch],
-            output_gradient: vec![0.0; batch * outputs],
             config,
+        }
+    }
+
+    /// The same learner — networks, optimiser moments, replay memory, update count — moved to
+    /// `learner`'s backend and device (unchanged if it is there already).
+    pub fn on(self, learner: Learner) -> Dqn {
+        if self.learner_kind() == learner {
+            return self;
+        }
+        let (online, target, (first, second, steps)) = self.parts();
+        let mut dqn = self;
+        dqn.networks = match learner {
+            Learner::Native => {
+                let mut native = Native::new(&dqn.config, online, target);
+                native.optimiser.restore(first, second, steps);
+                Networks::Native(Box::new(native))
+            }
+            #[cfg(feature = "tch")]
+            Learner::Tch(device) => Networks::Torch(Box::new(super::torch::TorchNetworks::new(
+                device,
+                &online,
+                &target,
+                (&first, &second, steps),
+                dqn.config.optimiser,
+                dqn.config.learning_rate,
+            ))),
+            #[cfg(not(feature = "tch"))]
+            Learner::Tch(_) => unreachable!("a tch learner resolves only in a build with tch"),
+        };
+        dqn
+    }
+
+    /// The backend and device the learner computes on.
+    pub fn learner_kind(&self) -> Learner {
+        match &self.networks {
+            Networks::Native(_) => Learner::Native,
+            #[cfg(feature = "tch")]
+            Networks::Torch(torch) => Learner::Tch(torch.device()),
+        }
+    }
+
+    /// Online and target networks and the optimiser's moments, in the native layout.
+    fn parts(&self) -> (Mlp, Mlp, (Vec<f32>, Vec<f32>, u64)) {
+        match &self.networks {
+            Networks::Native(native) => {
+                let (first, second, steps) = native.optimiser.moments();
+                (
+                    native.online.clone(),
+                    native.target.clone(),
+                    (first.to_vec(), second.to_vec(), steps),
+                )
+            }
+            #[cfg(feature = "tch")]
+            Networks::Torch(torch) => (torch.online(), torch.target(), torch.moments()),
         }
     }
 
@@ -285,9 +429,13 @@ impl Dqn {
         &self.config
     }
 
-    /// The online network.
-    pub fn network(&self) -> &Mlp {
-        &self.online
+    /// The online network (a copy, in the native layout, whatever the backend).
+    pub fn network(&self) -> Mlp {
+        match &self.networks {
+            Networks::Native(native) => native.online.clone(),
+            #[cfg(feature = "tch")]
+            Networks::Torch(torch) => torch.online(),
+        }
     }
 
     /// The replay memory.
@@ -302,13 +450,29 @@ impl Dqn {
 
     /// The greedy action for `state`.
     pub fn greedy(&mut self, state: &[f32]) -> usize {
-        let q = self.online.forward(state, 1, &mut self.act_workspace);
-        argmax(q)
+        match &mut self.networks {
+            Networks::Native(native) => native.greedy(state),
+            #[cfg(feature = "tch")]
+            Networks::Torch(torch) => torch.greedy(state),
+        }
+    }
+
+    /// The online network's action values for `rows` states (rows × actions).
+    pub fn q_values(&mut self, states: &[f32], rows: usize) -> Vec<f32> {
+        match &mut self.networks {
+            Networks::Native(native) => {
+                let mut workspace = Workspace::new(&native.online, rows);
+                native.online.forward(states, rows, &mut workspace).to_vec()
+            }
+            #[cfg(feature = "tch")]
+            Networks::Torch(torch) => torch.q_values(states, rows),
+        }
     }
 
     /// ε-greedy action for `state`.
     pub fn act(&mut self, state: &[f32], epsilon: f64, rng: &mut Rng) -> usize {
-        if rng.chance(epsilon) { rng.below(self.online.outputs()) } else { self.greedy(state) }
+        let actions = self.sizes[self.sizes.len() - 1];
+        if rng.chance(epsilon) { rng.below(actions) } else { self.greedy(state) }
     }
 
     /// Store a transition and, past the warm-up, take the configured gradient steps; returns
@@ -341,7 +505,6 @@ impl Dqn {
     pub fn update(&mut self, rng: &mut Rng) -> f32 {
         let batch = self.config.batch_size;
         let width = self.memory.width;
-        let actions = self.online.outputs();
         for row in 0..batch {
             let index = rng.below(self.memory.len.max(1));
             let source = index * width..(index + 1) * width;
@@ -352,60 +515,81 @@ impl Dqn {
             self.batch_rewards[row] = self.memory.rewards[index];
             self.batch_terminal[row] = self.memory.terminal[index];
         }
+        self.step_on_batch()
+    }
+
+    /// One gradient step on the batch in the batch buffers.
+    fn step_on_batch(&mut self) -> f32 {
+        let batch = self.config.batch_size;
         let discount = self.config.discount as f32;
-        if self.config.double {
-            // Double DQN: the online network picks the action, the target network values it.
-            let online_next =
-                self.online.forward(&self.batch_next_states, batch, &mut self.online_workspace);
-            for (chosen, values) in self.chosen.iter_mut().zip(online_next.chunks_exact(actions)) {
-                *chosen = argmax(values);
+        let double = self.config.double;
+        match &mut self.networks {
+            Networks::Native(native) => {
+                native.bootstrap(&self.batch_next_states, batch, double, &mut self.bootstrap);
+            }
+            #[cfg(feature = "tch")]
+            Networks::Torch(torch) => {
+                torch.bootstrap(&self.batch_next_states, batch, double, &mut self.bootstrap);
             }
         }
-        let next_q =
-            self.target.forward(&self.batch_next_states, batch, &mut self.target_workspace);
-        if self.config.double {
-            for row in 0..batch {
-                let bootstrap = next_q[row * actions + self.chosen[row]];
-                self.targets[row] = self.batch_rewards[row]
-                    + if self.batch_terminal[row] { 0.0 } else { discount * bootstrap };
-            }
-        } else {
-            for (row, values) in next_q.chunks_exact(actions).enumerate() {
-                let bootstrap = values.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                self.targets[row] = self.batch_rewards[row]
-                    + if self.batch_terminal[row] { 0.0 } else { discount * bootstrap };
-            }
-        }
-        let q = self.online.forward(&self.batch_states, batch, &mut self.online_workspace);
-        let delta = self.config.huber_delta as f32;
-        let mut loss = 0.0f32;
-        self.output_gradient.fill(0.0);
         for row in 0..batch {
-            let action = self.batch_actions[row];
-            let error = q[row * actions + action] - self.targets[row];
-            let magnitude = error.abs();
-            loss += if magnitude <= delta {
-                0.5 * error * error
-            } else {
-                delta * (magnitude - 0.5 * delta)
-            };
-            self.output_gradient[row * actions + action] =
-                error.clamp(-delta, delta) / batch as f32;
+            self.targets[row] = self.batch_rewards[row]
+                + if self.batch_terminal[row] { 0.0 } else { discount * self.bootstrap[row] };
         }
-        self.online.backward_and_step(
-            &self.batch_states,
-            batch,
-            &self.output_gradient,
-            &mut self.online_workspace,
-            &mut self.optimiser,
-        );
+        let delta = self.config.huber_delta;
+        let loss = match &mut self.networks {
+            Networks::Native(native) => native.step(
+                &self.batch_states,
+                batch,
+                &self.batch_actions,
+                &self.targets,
+                delta as f32,
+            ),
+            #[cfg(feature = "tch")]
+            Networks::Torch(torch) => {
+                torch.step(&self.batch_states, batch, &self.batch_actions, &self.targets, delta)
+            }
+        };
         self.updates += 1;
         if self.config.target_sync > 0
             && self.updates.is_multiple_of(self.config.target_sync as u64)
         {
-            self.target.copy_from(&self.online);
+            match &mut self.networks {
+                Networks::Native(native) => native.target.copy_from(&native.online),
+                #[cfg(feature = "tch")]
+                Networks::Torch(torch) => torch.sync_target(),
+            }
         }
-        loss / batch as f32
+        loss
+    }
+
+    /// One gradient step on a given batch (states, actions, rewards, next states, terminal
+    /// flags; `batch_size` rows), as [`Dqn::update`] takes on a sampled one. For checking one
+    /// backend against another on the same batches.
+    pub fn update_on(
+        &mut self,
+        states: &[f32],
+        actions: &[usize],
+        rewards: &[f32],
+        next_states: &[f32],
+        terminal: &[bool],
+    ) -> f32 {
+        let batch = self.config.batch_size;
+        let width = self.memory.width;
+        assert!(
+            states.len() == batch * width
+                && next_states.len() == batch * width
+                && actions.len() == batch
+                && rewards.len() == batch
+                && terminal.len() == batch,
+            "a batch of {batch} rows of width {width}"
+        );
+        self.batch_states.copy_from_slice(states);
+        self.batch_next_states.copy_from_slice(next_states);
+        self.batch_actions.copy_from_slice(actions);
+        self.batch_rewards.copy_from_slice(rewards);
+        self.batch_terminal.copy_from_slice(terminal);
+        self.step_on_batch()
     }
 }
 
@@ -451,13 +635,13 @@ impl Dqn {
         let active: Vec<u8> =
             features.iter().flat_map(|f| f.active).flat_map(|i| i.to_le_bytes()).collect();
         let scales: Vec<f32> = features.iter().map(|f| f.scale).collect();
-        let parameters = self.online.parameters().len();
-        let (first, second, steps) = self.optimiser.moments();
+        let (online, target, (first, second, steps)) = self.parts();
+        let parameters = online.parameters().len();
         let buffers: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)> = vec![
-            ("online", Dtype::F32, vec![parameters], f32_le(self.online.parameters())),
-            ("target", Dtype::F32, vec![parameters], f32_le(self.target.parameters())),
-            ("optimiser.first_moment", Dtype::F32, vec![parameters], f32_le(first)),
-            ("optimiser.second_moment", Dtype::F32, vec![parameters], f32_le(second)),
+            ("online", Dtype::F32, vec![parameters], f32_le(online.parameters())),
+            ("target", Dtype::F32, vec![parameters], f32_le(target.parameters())),
+            ("optimiser.first_moment", Dtype::F32, vec![parameters], f32_le(&first)),
+            ("optimiser.second_moment", Dtype::F32, vec![parameters], f32_le(&second)),
             (
                 "replay.states",
                 Dtype::F32,
@@ -486,7 +670,7 @@ impl Dqn {
         let header = serde_json::json!({
             "format": "abs-dqn-state",
             "format_version": DQN_STATE_VERSION,
-            "layer_sizes": self.online.sizes(),
+            "layer_sizes": online.sizes(),
             "config": self.config,
             "optimiser_steps": steps,
             "replay_next": memory.next,
@@ -497,8 +681,9 @@ impl Dqn {
         safetensors::serialize(views, Some(metadata)).unwrap_or_default()
     }
 
-    /// A learner restored from [`Dqn::to_bytes`]; `config` must be the one it was saved with
-    /// (the state's own copy is checked against it).
+    /// A native learner restored from [`Dqn::to_bytes`] (move it with [`Dqn::on`]); `config`
+    /// must be the one it was saved with (the state's own copy is checked against it). The
+    /// state is the same whichever backend wrote it.
     pub fn from_bytes(config: DqnConfig, bytes: &[u8]) -> Result<Dqn, StateError> {
         use safetensors::tensor::{Dtype, SafeTensors};
         let error = |message: String| StateError(message);
@@ -554,15 +739,16 @@ impl Dqn {
         };
         let online = network("online")?;
         let target = network("target")?;
-        let mut dqn = Dqn::from_network(config, online);
-        dqn.target = target;
-        let parameters = dqn.online.parameters().len();
+        let parameters = online.parameters().len();
+        let outputs = online.outputs();
         let first = floats("optimiser.first_moment")?;
         let second = floats("optimiser.second_moment")?;
         if first.len() != parameters || second.len() != parameters {
             return Err(error("optimiser moments do not fit the network".into()));
         }
-        dqn.optimiser.restore(first, second, number("optimiser_steps")?);
+        let mut native = Native::new(&config, online, target);
+        native.optimiser.restore(first, second, number("optimiser_steps")?);
+        let mut dqn = Dqn::with_native(config, native);
         dqn.updates = number("updates")?;
         let states = floats("replay.states")?;
         let next_states = floats("replay.next_states")?;
@@ -606,7 +792,7 @@ impl Dqn {
         {
             return Err(error("replay memory does not fit the configuration".into()));
         }
-        if actions.iter().any(|a| *a as usize >= dqn.online.outputs()) {
+        if actions.iter().any(|a| *a as usize >= outputs) {
             return Err(error("replay memory holds an action outside the network".into()));
         }
         memory.states[..held * width].copy_from_slice(&states);

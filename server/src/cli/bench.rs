@@ -345,7 +345,7 @@ impl Payload {
         }
         let policy = abs_core::policy::Policy {
             task,
-            network: dqn.network().clone(),
+            network: dqn.network(),
             normalisation: abs_core::environment::Normalisation::for_task(task, &config.world),
             provenance: serde_json::json!({"benchmark": true}),
         };

@@ -37,8 +37,8 @@ pub struct ClaimRequest<'a> {
     pub worker: &'a v1::WorkerInfo,
     /// The job kinds it runs (empty: all).
     pub kinds: &'a [String],
-    /// The compute kernel its learner runs on (empty: none reported).
-    pub kernel: &'a str,
+    /// What it can train on: its native kernel, and tch's kernel and device if it has tch.
+    pub offer: q::Offer<'a>,
     /// Attempts whose learner states it holds.
     pub held_states: &'a [String],
     /// Its capabilities as reported, for the workers page.
@@ -140,7 +140,7 @@ impl Engine {
         let worker = &request.worker.worker_id;
         // A plain read first: an idle worker's poll writes nothing.
         self.counters.claim_polls.fetch_add(1, Ordering::Relaxed);
-        if !self.store.any_claimable(worker, request.kernel, request.kinds).await? {
+        if !self.store.any_claimable(worker, request.offer, request.kinds).await? {
             return Ok(None);
         }
         let mut skipped = Vec::new();
@@ -148,8 +148,7 @@ impl Engine {
             let started = std::time::Instant::now();
             let mut tx = self.store.write().await?;
             let Some(job) =
-                q::claim_candidate(&mut tx, worker, request.kernel, request.kinds, &skipped)
-                    .await?
+                q::claim_candidate(&mut tx, worker, request.offer, request.kinds, &skipped).await?
             else {
                 tx.commit().await?;
                 return Ok(None);
@@ -166,8 +165,9 @@ impl Engine {
             if let Some(experiment) = job.experiment_id
                 && job.kind == "train_iteration"
             {
-                let pinned = q::pin_kernel(&mut tx, experiment, request.kernel).await?;
-                if pinned.as_deref().is_some_and(|kernel| kernel != request.kernel) {
+                let (backend, pinned) = q::pin_kernel(&mut tx, experiment, request.offer).await?;
+                let mine = request.offer.kernel_for(backend.as_deref());
+                if pinned.as_deref().is_some_and(|kernel| kernel != mine) {
                     skipped.push(job.id);
                     continue;
                 }

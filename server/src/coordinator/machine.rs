@@ -118,6 +118,7 @@ impl Engine {
     ) -> Result<i64, Refusal> {
         let config_json =
             serde_json::to_string(&config).map_err(|e| Refusal::Internal(e.into()))?;
+        let device = config.device.map(|device| device.name());
         let id = q::insert_experiment(
             tx,
             &NewExperiment {
@@ -129,6 +130,8 @@ impl Engine {
                 expert: &json_list(&expert),
                 comparison,
                 demonstrations: &launch.demonstrations,
+                backend: config.backend.name(),
+                device: device.as_deref(),
             },
         )
         .await?;

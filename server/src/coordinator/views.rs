@@ -135,14 +135,31 @@ async fn experiment_value(
         "created_at": row.created_at, "updated_at": row.updated_at,
         "kernel": row.kernel,
     });
-    if let Some(kernel) = &row.kernel
+    let backend = row.backend.as_deref().unwrap_or("native");
+    value["backend"] = json!(backend);
+    value["device"] = json!(row.device);
+    let wanted =
+        q::Wanted { backend, device: row.device.as_deref(), kernel: row.kernel.as_deref() };
+    let asks = wanted.kernel.is_some() || backend != "native";
+    if asks
         && matches!(row.status.as_str(), "pending" | "running")
-        && q::waits_for_kernel(tx, row.id, kernel, now_ms() - WORKER_ALIVE_MS).await?
+        && q::waits_for_worker(tx, row.id, wanted, now_ms() - WORKER_ALIVE_MS).await?
     {
+        let mut needs = Vec::new();
+        if backend != "native" {
+            needs.push(format!("the {backend} backend"));
+        }
+        if let Some(device) = &row.device {
+            needs.push(format!("device {device}"));
+        }
+        if let Some(kernel) = &row.kernel {
+            needs.push(format!("the {kernel} kernel"));
+        }
         value["waiting"] = json!(format!(
-            "a training job waits for a worker on the {kernel} kernel: this experiment's \
-             iterations all run on the kernel its first one ran on, and no worker on it has \
+            "a training job waits for a worker with {}: this experiment trains only there (its \
+             iterations all run on the kernel its first one ran on), and no such worker has \
              been heard from in the last {} s",
+            needs.join(", "),
             WORKER_ALIVE_MS / 1000
         ));
     }

@@ -65,11 +65,13 @@ const SQLITE_MIGRATIONS: &[(i64, &str, &str)] = &[
     (1, "initial", include_str!("../../../../migrations/sqlite/0001_initial.sql")),
     (2, "control_plane", include_str!("../../../../migrations/sqlite/0002_control_plane.sql")),
     (3, "kernel", include_str!("../../../../migrations/sqlite/0003_kernel.sql")),
+    (4, "backend", include_str!("../../../../migrations/sqlite/0004_backend.sql")),
 ];
 const POSTGRES_MIGRATIONS: &[(i64, &str, &str)] = &[
     (1, "initial", include_str!("../../../../migrations/postgres/0001_initial.sql")),
     (2, "control_plane", include_str!("../../../../migrations/postgres/0002_control_plane.sql")),
     (3, "kernel", include_str!("../../../../migrations/postgres/0003_kernel.sql")),
+    (4, "backend", include_str!("../../../../migrations/postgres/0004_backend.sql")),
 ];
 
 /// The store: a connection pool and its backend.
@@ -457,6 +459,11 @@ pub struct ExperimentRow {
     pub learner_attempt: Option<String>,
     /// The kernel its training runs on, once a training job is leased.
     pub kernel: Option<String>,
+    /// The learner backend it asks for (`native` or `tch`; none for experiments stored before
+    /// backends could be asked for, which train natively).
+    pub backend: Option<String>,
+    /// The device it asks of the tch backend, if any.
+    pub device: Option<String>,
     /// Created, Unix ms.
     pub created_at: i64,
     /// Last changed, Unix ms.
@@ -465,7 +472,7 @@ pub struct ExperimentRow {
 
 const EXPERIMENT_COLUMNS: &str = "id, name, method, task, seed, config, status, reason, \
     comparison_id, role, expert, selected, mixture, cancel_requested, checkpoint, learner_attempt, \
-    kernel, created_at, updated_at";
+    kernel, backend, device, created_at, updated_at";
 
 impl ExperimentRow {
     fn from_row(row: &AnyRow) -> Result<ExperimentRow> {
@@ -486,6 +493,8 @@ impl ExperimentRow {
             checkpoint: row.try_get("checkpoint")?,
             learner_attempt: row.try_get("learner_attempt")?,
             kernel: row.try_get("kernel")?,
+            backend: row.try_get("backend")?,
+            device: row.try_get("device")?,
             created_at: row.try_get("created_at")?,
             updated_at: row.try_get("updated_at")?,
         })
@@ -510,6 +519,10 @@ pub struct NewExperiment<'a> {
     pub comparison: Option<(i64, &'a str)>,
     /// Demonstration ids.
     pub demonstrations: &'a [i64],
+    /// The learner backend it asks for.
+    pub backend: &'a str,
+    /// The device it asks of the tch backend, if any.
+    pub device: Option<&'a str>,
 }
 
 /// A stored iteration.
@@ -712,11 +725,15 @@ impl Store {
     pub async fn any_claimable(
         &self,
         worker: &str,
-        kernel: &str,
+        offer: q::Offer<'_>,
         kinds: &[String],
     ) -> Result<bool> {
         let sql = q::claimable(self.backend, kinds.len(), 0);
-        let mut query = sqlx::query(&sql).bind(worker).bind(kernel);
+        let mut query = sqlx::query(&sql)
+            .bind(worker)
+            .bind(offer.kernel)
+            .bind(offer.tch_kernel)
+            .bind(offer.tch_device);
         for kind in kinds {
             query = query.bind(kind);
         }

@@ -29,8 +29,8 @@ pub async fn insert_experiment(tx: &mut Tx, new: &NewExperiment<'_>) -> Result<i
     let now = now_ms();
     let row = sqlx::query(
         "INSERT INTO experiments (name, method, task, seed, config, status, comparison_id, \
-         role, expert, cancel_requested, created_at, updated_at) \
-         VALUES ($1, $2, $3, $4, $5, 'pending', $6, $7, $8, 0, $9, $9) RETURNING id",
+         role, expert, cancel_requested, created_at, updated_at, backend, device) \
+         VALUES ($1, $2, $3, $4, $5, 'pending', $6, $7, $8, 0, $9, $9, $10, $11) RETURNING id",
     )
     .bind(new.name)
     .bind(new.method)
@@ -41,6 +41,8 @@ pub async fn insert_experiment(tx: &mut Tx, new: &NewExperiment<'_>) -> Result<i
     .bind(new.comparison.map(|c| c.1.to_owned()))
     .bind(new.expert)
     .bind(now)
+    .bind(new.backend)
+    .bind(new.device)
     .fetch_one(tx.connection())
     .await?;
     let id: i64 = row.try_get(0)?;
@@ -508,18 +510,44 @@ pub async fn experiment_jobs(tx: &mut Tx, experiment: i64) -> Result<Vec<JobRow>
     rows.iter().map(JobRow::from_row).collect()
 }
 
-/// The query for the next job `$1` (a worker id) on kernel `$2` may take, with `kinds` kinds
-/// and `excluded` ids bound after them. A training job of an experiment pinned to a kernel is
-/// only for workers on that kernel.
+/// What a claiming worker can train on: its native kernel, and the tch backend's kernel and
+/// device where it has one (empty where not).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Offer<'a> {
+    /// The native learner's kernel (empty: none reported).
+    pub kernel: &'a str,
+    /// The tch backend's kernel (`cpu`, `cuda`; empty: no tch).
+    pub tch_kernel: &'a str,
+    /// The tch backend's device (`cpu`, `cuda:N`).
+    pub tch_device: &'a str,
+}
+
+impl Offer<'_> {
+    /// The kernel this worker trains `backend`'s experiments on (empty: it cannot).
+    pub fn kernel_for(&self, backend: Option<&str>) -> &str {
+        match backend {
+            Some("tch") => self.tch_kernel,
+            _ => self.kernel,
+        }
+    }
+}
+
+/// The query for the next job `$1` (a worker id) may take, given its [`Offer`] (`$2` native
+/// kernel, `$3` tch kernel, `$4` tch device), with `kinds` kinds and `excluded` ids bound after
+/// them. A training job of an experiment is only for workers with its backend, on a device
+/// that fits its request, and on the kernel it is pinned to, if any.
 pub(super) fn claimable(backend: Backend, kinds: usize, excluded: usize) -> String {
     let now = now_sql(backend);
     let mut sql = format!(
         "SELECT {JOB_COLUMNS} FROM jobs WHERE state = 'queued' AND available_at <= {now} \
          AND (preferred_worker IS NULL OR preferred_worker = $1 OR preferred_until <= {now}) \
-         AND (kind <> 'train_iteration' OR experiment_id IS NULL OR COALESCE((SELECT e.kernel \
-         FROM experiments e WHERE e.id = jobs.experiment_id), $2) = $2)"
+         AND (kind <> 'train_iteration' OR experiment_id IS NULL OR COALESCE((SELECT CASE \
+         WHEN e.backend = 'tch' THEN ($3 <> '' AND COALESCE(e.kernel, $3) = $3 \
+         AND (e.device IS NULL OR e.device = $4 OR e.device = $3)) \
+         ELSE COALESCE(e.kernel, $2) = $2 END \
+         FROM experiments e WHERE e.id = jobs.experiment_id), TRUE))"
     );
-    let mut next = 3;
+    let mut next = 5;
     if kinds > 0 {
         let list: Vec<String> = (0..kinds).map(|i| format!("${}", next + i)).collect();
         sql.push_str(&format!(" AND kind IN ({})", list.join(", ")));
@@ -540,7 +568,7 @@ pub(super) fn claimable(backend: Backend, kinds: usize, excluded: usize) -> Stri
 pub async fn claim_candidate(
     tx: &mut Tx,
     worker: &str,
-    kernel: &str,
+    offer: Offer<'_>,
     kinds: &[String],
     excluded: &[i64],
 ) -> Result<Option<JobRow>> {
@@ -548,7 +576,11 @@ pub async fn claim_candidate(
     if tx.backend() == Backend::Postgres {
         sql.push_str(" FOR NO KEY UPDATE OF jobs SKIP LOCKED");
     }
-    let mut query = sqlx::query(&sql).bind(worker).bind(kernel);
+    let mut query = sqlx::query(&sql)
+        .bind(worker)
+        .bind(offer.kernel)
+        .bind(offer.tch_kernel)
+        .bind(offer.tch_device);
     for kind in kinds {
         query = query.bind(kind);
     }
@@ -559,12 +591,43 @@ pub async fn claim_candidate(
     row.as_ref().map(JobRow::from_row).transpose()
 }
 
+/// What an experiment's training waits for.
+#[derive(Debug, Clone, Copy)]
+pub struct Wanted<'a> {
+    /// Its backend (`native`, `tch`).
+    pub backend: &'a str,
+    /// The device it asks for, if any.
+    pub device: Option<&'a str>,
+    /// The kernel it is pinned to, if any.
+    pub kernel: Option<&'a str>,
+}
+
+impl Wanted<'_> {
+    /// Whether a worker's capabilities (as stored by a claim) fit.
+    fn fits(&self, capabilities: &serde_json::Value) -> bool {
+        if self.backend != "tch" {
+            return match self.kernel {
+                Some(kernel) => capabilities["kernel"].as_str() == Some(kernel),
+                None => true,
+            };
+        }
+        let Some(backends) = capabilities["backends"].as_array() else { return false };
+        backends.iter().any(|offered| {
+            let kernel = offered["kernel"].as_str().unwrap_or("");
+            let device = offered["device"].as_str().unwrap_or("");
+            offered["name"].as_str() == Some("tch")
+                && self.kernel.is_none_or(|wanted| wanted == kernel)
+                && self.device.is_none_or(|wanted| wanted == kernel || wanted == device)
+        })
+    }
+}
+
 /// Whether a training job of `experiment` is queued while no worker heard from since `since`
-/// reports `kernel`.
-pub async fn waits_for_kernel(
+/// fits what it wants.
+pub async fn waits_for_worker(
     tx: &mut Tx,
     experiment: i64,
-    kernel: &str,
+    wanted: Wanted<'_>,
     since: i64,
 ) -> Result<bool> {
     let queued = sqlx::query(
@@ -584,33 +647,34 @@ pub async fn waits_for_kernel(
     for row in &workers {
         let capabilities: String = row.try_get(0)?;
         let value: serde_json::Value = serde_json::from_str(&capabilities).unwrap_or_default();
-        if value["kernel"].as_str() == Some(kernel) {
+        if wanted.fits(&value) {
             return Ok(false);
         }
     }
     Ok(true)
 }
 
-/// Pin a locked experiment's training to `kernel` unless something pinned it already (an empty
-/// `kernel` pins nothing); returns the kernel it is pinned to now.
-pub async fn pin_kernel(tx: &mut Tx, experiment: i64, kernel: &str) -> Result<Option<String>> {
-    let row = if kernel.is_empty() {
-        sqlx::query("SELECT kernel FROM experiments WHERE id = $1")
-            .bind(experiment)
-            .fetch_optional(tx.connection())
-            .await?
-    } else {
-        sqlx::query(
-            "UPDATE experiments SET kernel = COALESCE(kernel, $1) WHERE id = $2 RETURNING kernel",
-        )
-        .bind(kernel)
-        .bind(experiment)
-        .fetch_optional(tx.connection())
-        .await?
-    };
+/// Pin a locked experiment's training to the kernel `offer` trains its backend on, unless
+/// something pinned it already (an empty kernel pins nothing); returns the experiment's
+/// backend and the kernel it is pinned to now.
+pub async fn pin_kernel(
+    tx: &mut Tx,
+    experiment: i64,
+    offer: Offer<'_>,
+) -> Result<(Option<String>, Option<String>)> {
+    let row = sqlx::query(
+        "UPDATE experiments SET kernel = COALESCE(kernel, \
+         NULLIF(CASE WHEN backend = 'tch' THEN $1 ELSE $2 END, '')) \
+         WHERE id = $3 RETURNING backend, kernel",
+    )
+    .bind(offer.tch_kernel)
+    .bind(offer.kernel)
+    .bind(experiment)
+    .fetch_optional(tx.connection())
+    .await?;
     Ok(match &row {
-        Some(row) => row.try_get(0)?,
-        None => None,
+        Some(row) => (row.try_get(0)?, row.try_get(1)?),
+        None => (None, None),
     })
 }
 
