@@ -363,6 +363,13 @@ enum BenchCommand {
         /// Measurements per network; the median is reported.
         #[arg(long, default_value_t = 3)]
         repeats: usize,
+        /// The learner backend: native, or tch in a build with `--features tch`.
+        #[arg(long, default_value = "native", value_parser = ["native", "tch"])]
+        backend: String,
+        /// The tch device: cpu, cuda or cuda:N (default: `ABS_TCH_DEVICE`, else cuda:0 where
+        /// CUDA is available, else cpu).
+        #[arg(long)]
+        device: Option<String>,
     },
 }
 
@@ -626,8 +633,13 @@ fn main() -> ExitCode {
             })
         }
         Command::Bench(BenchCommand::Sim { steps, repeats }) => commands::bench_sim(steps, repeats),
-        Command::Bench(BenchCommand::Learner { updates, repeats }) => {
-            commands::bench_learner(updates, repeats)
+        Command::Bench(BenchCommand::Learner { updates, repeats, backend, device }) => {
+            let backend = if backend == "tch" {
+                abs_core::learner::Backend::Tch
+            } else {
+                abs_core::learner::Backend::Native
+            };
+            commands::bench_learner(updates, repeats, backend, device.as_deref())
         }
     };
     match result {

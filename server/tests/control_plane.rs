@@ -727,3 +727,94 @@ fn an_experiments_training_stays_on_the_kernel_it_started_on() {
     }
     assert_no_stuck_states(&coordinator);
 }
+
+/// An experiment asks for a learner backend in its config, and a device for it; the coordinator
+/// checks the request at launch and leases its training only to workers that offer that backend
+/// on a device that fits. In a build without tch no worker offers it: the experiment says it
+/// waits for one, no training attempt is made, and cancel ends it.
+#[test]
+fn an_experiment_asking_for_a_backend_no_worker_has_waits_and_says_so() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let coordinator = Coordinator::start(&database, &Settings::default());
+    let climb = upload_bundled(&coordinator, "climb");
+    for (config, expected) in [
+        (json!({"backend": "tch", "device": "tpu"}), "not a device"),
+        (json!({"backend": "torch"}), "backend"),
+        (json!({"device": "cuda:0"}), "the native backend runs on the CPU"),
+    ] {
+        let launched = post_json(
+            &coordinator.url("/api/v1/experiments"),
+            &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "config": config}),
+        );
+        let body = String::from_utf8_lossy(&launched.body).into_owned();
+        assert!(matches!(launched.status, 400 | 422), "{config}: {body}");
+        assert!(body.contains(expected), "{config}: {body}");
+    }
+    let (backend_wanted, device) =
+        if cfg!(feature = "tch") { ("tch", "cuda:7") } else { ("tch", "cpu") };
+    let mut config = steady(2);
+    config["backend"] = json!(backend_wanted);
+    config["device"] = json!(device);
+    let id = launch(&coordinator, &climb, 6, config);
+    let _worker = coordinator.worker_with("plain", &[]);
+    let url = coordinator.url(&format!("/api/v1/experiments/{id}"));
+    let waiting = wait_for(Duration::from_secs(30), "the experiment to say it waits", || {
+        get(&url).json()["waiting"].as_str().map(str::to_owned)
+    });
+    assert!(waiting.contains(&format!("the tch backend, device {device}")), "{waiting}");
+    let value = get(&url).json();
+    assert_eq!(value["backend"], "tch");
+    assert_eq!(value["device"], device);
+    let page =
+        String::from_utf8(get(&coordinator.url(&format!("/experiments/{id}"))).body).unwrap();
+    assert!(page.contains(&format!("<span id=\"backend\">tch on {device}</span>")), "{page}");
+    // Long enough for the worker to have claimed many times over; π⁽⁰⁾ is a training job too.
+    std::thread::sleep(Duration::from_secs(3));
+    for job in jobs(&coordinator, &id).iter().filter(|job| job["kind"] == "train_iteration") {
+        assert!(job["attempts"].as_array().unwrap().is_empty(), "{job:#}");
+    }
+    let cancelled =
+        post_json(&coordinator.url(&format!("/api/v1/experiments/{id}/cancel")), &json!({}));
+    assert!(cancelled.status < 300, "{}", String::from_utf8_lossy(&cancelled.body));
+    let finished = wait_finished(&coordinator, &id, Duration::from_secs(30));
+    assert_eq!(finished["status"], "cancelled", "{finished:#}");
+    assert_no_stuck_states(&coordinator);
+}
+
+/// A small experiment on the tch backend through coordinator and worker: the worker offers tch
+/// on its device, trains every iteration there (each records backend tch and kernel cpu), and
+/// the policy it trained is flown by the native actor in the final evaluation.
+#[cfg(feature = "tch")]
+#[test]
+fn a_small_experiment_trains_on_the_tch_backend_through_a_worker() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let coordinator = Coordinator::start(&database, &Settings::default());
+    let climb = upload_bundled(&coordinator, "climb");
+    let _worker = coordinator.worker_with("torch", &[("ABS_TCH_DEVICE", "cpu")]);
+    let mut config = steady(3);
+    config["backend"] = json!("tch");
+    config["device"] = json!("cpu");
+    let id = launch(&coordinator, &climb, 4, config);
+    let finished = wait_finished(&coordinator, &id, Duration::from_secs(180));
+    assert_eq!(finished["status"], "succeeded", "{finished:#}");
+    assert_eq!(finished["backend"], "tch");
+    assert_eq!(finished["kernel"], "cpu");
+    let iterations = finished["iterations"].as_array().unwrap();
+    assert_eq!(iterations.len(), 4, "{finished:#}");
+    for iteration in iterations {
+        assert_eq!(iteration["backend"], "tch", "{iteration:#}");
+        assert_eq!(iteration["kernel"], "cpu", "{iteration:#}");
+    }
+    let t: Vec<f64> = iterations.iter().map(|i| i["t"].as_f64().unwrap()).collect();
+    assert!(t[3] < t[0], "the loop closes in on tch: {t:?}");
+    let evaluation = &finished["evaluation"];
+    assert!(evaluation["summary"].is_object() || evaluation["agents"].is_object(), "{finished:#}");
+    let workers = get(&coordinator.url("/api/v1/workers")).json();
+    let listed = workers["items"].as_array().unwrap().iter().find(|w| w["id"] == "torch").cloned();
+    let capabilities = &listed.unwrap()["capabilities"];
+    assert_eq!(capabilities["backends"][0]["name"], "tch", "{workers:#}");
+    assert_eq!(capabilities["backends"][0]["device"], "cpu", "{workers:#}");
+    assert_no_stuck_states(&coordinator);
+}

@@ -218,6 +218,18 @@ pub fn cuda_devices() -> usize {
     }
 }
 
+/// libtorch's intra-op threads (0 without tch).
+pub fn tch_threads() -> usize {
+    #[cfg(feature = "tch")]
+    {
+        usize::try_from(tch::get_num_threads()).unwrap_or(0)
+    }
+    #[cfg(not(feature = "tch"))]
+    {
+        0
+    }
+}
+
 fn check_present(device: Device) -> Result<(), String> {
     match device {
         Device::Cpu => Ok(()),

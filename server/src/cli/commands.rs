@@ -9,7 +9,7 @@ use abs_core::demonstration::{self, DemonstrationSet, Format, ReadOptions, Stati
 use abs_core::demonstrator::{GenerateOptions, generate};
 use abs_core::random::Rng;
 use abs_core::sim::{World, WorldConfig};
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result, anyhow, bail};
 use serde_json::json;
 
 /// `abs demo generate`.
@@ -157,16 +157,28 @@ fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
 }
 
 /// `abs bench learner`: DQN updates per second (batch 32, Adam, Huber, target network) for
-/// the networks of SPEC §8, on this thread, with a replay memory of random transitions.
-pub fn bench_learner(updates: usize, repeats: usize) -> Result<()> {
-    use abs_core::learner::{Dqn, DqnConfig, Experience, RewardFeatures};
+/// the networks of SPEC §8, with a replay memory of random transitions, on `backend` (the
+/// native learner on this thread, or tch on `device`).
+pub fn bench_learner(
+    updates: usize,
+    repeats: usize,
+    backend: abs_core::learner::Backend,
+    device: Option<&str>,
+) -> Result<()> {
+    use abs_core::learner::{Device, Dqn, DqnConfig, Experience, Learner, RewardFeatures};
     if updates == 0 || repeats == 0 {
         bail!("--updates and --repeats must be at least 1");
     }
+    let device = device.map(Device::parse).transpose().map_err(|e| anyhow!("--device: {e}"))?;
+    let learner = Learner::resolve(backend, device).map_err(|e| anyhow!("--backend: {e}"))?;
+    let threads = match learner {
+        Learner::Native => 1,
+        Learner::Tch(_) => abs_core::learner::backend::tch_threads(),
+    };
     for sizes in [[4usize, 100, 50, 8], [2, 100, 50, 3], [6, 300, 300, 24]] {
         let mut rng = Rng::new(7);
         let config = DqnConfig { warm_up: 0, ..DqnConfig::default() };
-        let mut dqn = Dqn::new(config, &sizes, &mut rng);
+        let mut dqn = Dqn::new(config, &sizes, &mut rng).on(learner);
         let mut state = vec![0.0f32; sizes[0]];
         let mut next = vec![0.0f32; sizes[0]];
         for _ in 0..10_000 {
@@ -208,7 +220,10 @@ pub fn bench_learner(updates: usize, repeats: usize) -> Result<()> {
             "max_per_second": rates[rates.len() - 1].round() as u64,
             "act_us": (act_microseconds * 100.0).round() / 100.0,
             "batch": 32,
-            "threads": 1,
+            "threads": threads,
+            "backend": learner.backend().name(),
+            "kernel": learner.kernel(),
+            "device": learner.device().name(),
         }))?;
     }
     Ok(())

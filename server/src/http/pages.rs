@@ -362,7 +362,7 @@ pub async fn experiment(
         "<div id=\"experiment\" data-id=\"{key}\" data-comparison=\"{comparison}\"><h1>{name} <span id=\"live\">connecting…</span></h1>\
          <p>{method} on {task}, seed {seed}. Status: <strong id=\"status\" class=\"{status}\">{status}</strong> \
          <span id=\"reason\">{reason}</span></p>\
-         <p>Kernel: <span id=\"kernel\">{kernel}</span> <strong id=\"waiting\" role=\"status\">{waiting}</strong></p>\
+         <p>Backend: <span id=\"backend\">{backend}</span>. Kernel: <span id=\"kernel\">{kernel}</span> <strong id=\"waiting\" role=\"status\">{waiting}</strong></p>\
          <p><label>API token <input type=\"password\" id=\"token\" autocomplete=\"off\" placeholder=\"if ABS_API_TOKEN is set\"></label> \
          <button id=\"cancel\"{disabled}>Cancel</button> \
          <button id=\"delete\"{deletable}>Delete</button></p>\
@@ -380,6 +380,11 @@ pub async fn experiment(
         kernel = match e["kernel"].as_str() {
             Some(kernel) => escape(kernel),
             None => "not chosen yet (the first training job's worker picks it)".to_owned(),
+        },
+        backend = match (e["backend"].as_str().unwrap_or("native"), e["device"].as_str()) {
+            (backend, Some(device)) => format!("{} on {}", escape(backend), escape(device)),
+            ("native", None) => "native".to_owned(),
+            (backend, None) => format!("{} on the worker's device", escape(backend)),
         },
         waiting = text("waiting"),
         disabled = if matches!(e["status"].as_str(), Some("pending" | "running")) {
