@@ -113,7 +113,6 @@ fn forward(parameters: &[Tensor], input: &Tensor) -> Tensor {
 impl TorchNetworks {
     /// Networks on `device` holding `online` and `target`, with the optimiser's moments and
     /// step count (flat, in the native layout).
-    #[allow(clippy::too_many_arguments)]
     pub fn new(
         device: Device,
         online: &Mlp,
