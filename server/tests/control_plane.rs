@@ -818,3 +818,19 @@ fn a_small_experiment_trains_on_the_tch_backend_through_a_worker() {
     assert_eq!(capabilities["backends"][0]["device"], "cpu", "{workers:#}");
     assert_no_stuck_states(&coordinator);
 }
+
+/// A worker told to train tch on a device its machine lacks stops at start and says why,
+/// rather than offering a backend it cannot run.
+#[cfg(feature = "tch")]
+#[test]
+fn a_worker_whose_tch_backend_device_is_missing_stops_at_start() {
+    let missing = format!("cuda:{}", abs_core::learner::backend::cuda_devices());
+    let output = Command::new(ABS)
+        .args(["worker", "--coordinator", "http://127.0.0.1:9", "--id", "nowhere"])
+        .env("ABS_TCH_DEVICE", &missing)
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    let error = String::from_utf8_lossy(&output.stderr);
+    assert!(error.contains(&format!("ABS_TCH_DEVICE: {missing} is not available here")), "{error}");
+}

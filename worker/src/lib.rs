@@ -238,6 +238,7 @@ impl StateCache {
 
 /// Run the worker until shutdown.
 pub async fn run(options: Options) -> Result<()> {
+    let backends = learner_backends()?;
     let coordinators = Arc::new(Coordinators::connect(
         &options.coordinators,
         options.token.clone(),
@@ -253,7 +254,6 @@ pub async fn run(options: Options) -> Result<()> {
         version: env!("CARGO_PKG_VERSION").to_owned(),
         slots: slots as u32,
     };
-    let backends = learner_backends()?;
     tracing::info!(
         worker = %id,
         coordinators = ?options.coordinators,
