@@ -122,6 +122,20 @@ fn learner_states_and_policies_pass_between_backends() {
     let mut native = native;
     assert!(gap(&native.q_values(&probe.states, 8), &torch.q_values(&probe.states, 8)) < 1e-5);
     assert_eq!(native.network(), network);
+    // The other way round: a policy file trained natively loads onto tch and gives its values.
+    let policy = abs_core::policy::Policy {
+        task: Task::FixedAltitude,
+        network: native.network(),
+        normalisation: abs_core::environment::Normalisation::for_task(
+            Task::FixedAltitude,
+            &abs_core::sim::WorldConfig::default(),
+        ),
+        provenance: serde_json::json!({"backend": "native"}),
+    };
+    let file = policy.to_safetensors().unwrap();
+    let loaded = abs_core::policy::Policy::from_safetensors(&file).unwrap();
+    let mut on_tch = Dqn::from_network(config, loaded.network).on(TCH_CPU);
+    assert!(gap(&on_tch.q_values(&probe.states, 8), &native.q_values(&probe.states, 8)) < 1e-5);
 }
 
 fn bundled(task: Task) -> DemonstrationSet {
