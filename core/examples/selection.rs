@@ -111,8 +111,16 @@ fn main() -> Result<(), Box<dyn Error>> {
             &Cancel::never(),
         )?
         .mean;
-        let mut actor =
-            Actor::new(experiment::policy_of(method, task, resolved, seed, network.clone(), index));
+        let compute = experiment::Compute::of(abs_core::learner::Learner::Native);
+        let mut actor = Actor::new(experiment::policy_of(
+            method,
+            task,
+            resolved,
+            seed,
+            network.clone(),
+            index,
+            &compute,
+        ));
         let flights = cases
             .iter()
             .map(|case| evaluation::run_case(task, world, case, &mut |r| actor.act(r)))

@@ -703,8 +703,8 @@ impl Apprenticeship {
     }
 
     /// The policy of a learned network, with its provenance.
-    pub fn policy(&self, network: Mlp, iteration: usize) -> Policy {
-        policy_of(self.method, self.task, &self.config, self.seed, network, iteration)
+    pub fn policy(&self, network: Mlp, iteration: usize, compute: &Compute) -> Policy {
+        policy_of(self.method, self.task, &self.config, self.seed, network, iteration, compute)
     }
 }
 
@@ -732,6 +732,7 @@ pub fn policy_of(
     seed: u64,
     network: Mlp,
     iteration: usize,
+    compute: &Compute,
 ) -> Policy {
     Policy {
         task,
@@ -740,8 +741,7 @@ pub fn policy_of(
         provenance: serde_json::json!({
             "method": method.name(), "task": task.name(), "seed": seed, "iteration": iteration,
             "fusion": (method == Method::Abs).then(|| config.fusion.name()),
-            "backend": crate::learner::kernel::BACKEND,
-            "kernel": crate::learner::kernel::current().name(),
+            "backend": compute.backend, "kernel": compute.kernel,
         }),
     }
 }
@@ -827,9 +827,7 @@ pub fn run(
         });
     }
     let (selected, mixture) = state.select();
-    let mut policy = state.policy(networks[selected].clone(), selected);
-    policy.provenance["backend"] = on.backend().name().into();
-    policy.provenance["kernel"] = on.kernel().into();
+    let policy = state.policy(networks[selected].clone(), selected, &Compute::of(on));
     Ok(Outcome {
         method,
         task,

@@ -738,14 +738,15 @@ fn an_experiment_asking_for_a_backend_no_worker_has_waits_and_says_so() {
     let database = Database::sqlite();
     let coordinator = Coordinator::start(&database, &Settings::default());
     let climb = upload_bundled(&coordinator, "climb");
-    for (config, expected) in [
-        (json!({"backend": "tch", "device": "tpu"}), "not a device"),
-        (json!({"backend": "torch"}), "backend"),
-        (json!({"device": "cuda:0"}), "the native backend runs on the CPU"),
+    for (method, config, expected) in [
+        ("irl", json!({"backend": "tch", "device": "tpu"}), "not a device"),
+        ("irl", json!({"backend": "torch"}), "backend"),
+        ("irl", json!({"device": "cuda:0"}), "the native backend runs on the CPU"),
+        ("bc", json!({"backend": "tch"}), "behavioural cloning runs on the native backend"),
     ] {
         let launched = post_json(
             &coordinator.url("/api/v1/experiments"),
-            &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "config": config}),
+            &json!({"method": method, "task": "climb", "demonstrations": [climb], "config": config}),
         );
         let body = String::from_utf8_lossy(&launched.body).into_owned();
         assert!(matches!(launched.status, 400 | 422), "{config}: {body}");
