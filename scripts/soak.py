@@ -76,7 +76,7 @@ class Process:
 
 def coordinator(name, url, http, grpc, lease):
     process = Process(name, [BINARY, "serve", "--database-url", url, "--http", http, "--grpc", grpc,
-                             "--lease-seconds", str(lease), "--sweep-seconds", "1"])
+                             "--lease-seconds", str(lease), "--sweep-seconds", "0.5"])
     process.start()
     return process
 
@@ -100,7 +100,9 @@ def main():
     parser.add_argument("--experiments", type=int, default=4, help="experiments running at once")
     parser.add_argument("--iterations", type=int, default=5)
     parser.add_argument("--episodes", type=int, default=150, help="DQN episodes per iteration")
-    parser.add_argument("--lease-seconds", type=float, default=4.0)
+    # The shortest lease the coordinator allows with a 0.5 s sweep is 4.5 s (its start-up check:
+    # a healthy lease outlives an outage the sweep does not notice).
+    parser.add_argument("--lease-seconds", type=float, default=5.0)
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--binary", default=os.path.join(ROOT, "target", "release", "abs"))
     parser.add_argument("--keep", action="store_true", help="keep the database and logs")

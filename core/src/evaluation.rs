@@ -126,23 +126,88 @@ pub fn run_case(
 ) -> Result<CaseResult, scenario::Error> {
     let mut world = World::new(task, world_config);
     let mut reading = world.reset_with(case.seed, case.choice(task)?)?;
-    let mut accumulator = MetricsAccumulator::default();
     let mut trajectory = Vec::with_capacity(task.horizon());
     while !world.finished() {
         let action = agent(&reading).min(task.action_count() - 1);
         reading = world.step(action);
-        accumulator.push(&StepMetrics::of(&reading));
         trajectory.push(TrajectoryPoint::from(&reading));
     }
-    let zero = MeanStd { mean: 0.0, std: 0.0 };
-    Ok(CaseResult {
-        case: *case,
-        distance_error: accumulator.distance.summary().unwrap_or(zero),
-        radius_error: accumulator.radius.summary().unwrap_or(zero),
-        in_view_rate: accumulator.in_view_rate().unwrap_or(0.0),
-        steps: trajectory.len(),
-        trajectory,
-    })
+    Ok(CaseResult::of(*case, trajectory))
+}
+
+impl StepMetrics {
+    /// The metrics of one trajectory point (the same as of the reading it was taken from).
+    pub fn of_point(point: &TrajectoryPoint) -> StepMetrics {
+        StepMetrics {
+            distance_error: crate::metrics::distance_error(
+                point.cx,
+                point.cy,
+                point.ugv_x,
+                point.ugv_y,
+            ),
+            radius_error: crate::metrics::radius_error(point.ra_i, point.ra_a),
+            all_in_view: point.in_view,
+        }
+    }
+}
+
+impl CaseResult {
+    /// A case's result from its flight: every figure computed from the trajectory.
+    pub fn of(case: TestCase, trajectory: Vec<TrajectoryPoint>) -> CaseResult {
+        let mut accumulator = MetricsAccumulator::default();
+        for point in &trajectory {
+            accumulator.push(&StepMetrics::of_point(point));
+        }
+        let zero = MeanStd { mean: 0.0, std: 0.0 };
+        CaseResult {
+            case,
+            distance_error: accumulator.distance.summary().unwrap_or(zero),
+            radius_error: accumulator.radius.summary().unwrap_or(zero),
+            in_view_rate: accumulator.in_view_rate().unwrap_or(0.0),
+            steps: trajectory.len(),
+            trajectory,
+        }
+    }
+
+    /// Check a result someone else computed (a worker) for `expected` on `task`: the case is
+    /// the one asked for, the flight is 1 to the horizon's steps of finite numbers, and every
+    /// figure is the one its trajectory gives (within 1e-9, relative). The error says what is
+    /// wrong.
+    pub fn check(&self, task: Task, expected: &TestCase) -> Result<(), String> {
+        if self.case != *expected {
+            return Err(format!("the result is for case {:?}, not {expected:?}", self.case));
+        }
+        let horizon = task.horizon();
+        if self.steps != self.trajectory.len() || !(1..=horizon).contains(&self.steps) {
+            return Err(format!(
+                "{} steps and a trajectory of {} points: both must be 1 to {task}'s horizon of \
+                 {horizon}",
+                self.steps,
+                self.trajectory.len()
+            ));
+        }
+        if let Some(index) = self.trajectory.iter().position(|p| {
+            ![p.cx, p.cy, p.ugv_x, p.ugv_y, p.ra_i, p.ra_a].iter().all(|v| v.is_finite())
+        }) {
+            return Err(format!("trajectory point {index} holds a number that is not finite"));
+        }
+        let recomputed = CaseResult::of(self.case, self.trajectory.clone());
+        let close = |given: f64, wanted: f64| {
+            given.is_finite() && (given - wanted).abs() <= 1e-9 * (1.0 + wanted.abs())
+        };
+        for (name, given, wanted) in [
+            ("distance_error.mean", self.distance_error.mean, recomputed.distance_error.mean),
+            ("distance_error.std", self.distance_error.std, recomputed.distance_error.std),
+            ("radius_error.mean", self.radius_error.mean, recomputed.radius_error.mean),
+            ("radius_error.std", self.radius_error.std, recomputed.radius_error.std),
+            ("in_view_rate", self.in_view_rate, recomputed.in_view_rate),
+        ] {
+            if !close(given, wanted) {
+                return Err(format!("{name} is {given}, but its trajectory gives {wanted}"));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// The demonstrator as an agent, seeded per case from the case seed.

@@ -316,7 +316,8 @@ pub fn expert_target(
     }
 }
 
-fn network_sizes(task: Task, hidden: &[usize]) -> Vec<usize> {
+/// A task's network: its state width, the hidden layers, its action count.
+pub fn network_sizes(task: Task, hidden: &[usize]) -> Vec<usize> {
     let mut sizes = vec![task.state_width()];
     sizes.extend_from_slice(hidden);
     sizes.push(task.action_count());

@@ -19,5 +19,6 @@ pub mod random;
 pub mod sim;
 pub mod task;
 pub mod training;
+pub mod verify;
 
 pub use task::Task;

@@ -130,8 +130,10 @@ pub fn iteration_result(
             message.mu_std.len()
         )));
     }
-    if message.mu.iter().chain(&message.mu_std).any(|v| !v.is_finite()) {
-        return Err(Invalid("mu holds a value that is not finite".into()));
+    for (name, values) in [("mu", &message.mu), ("mu_std", &message.mu_std)] {
+        if let Some(index) = values.iter().position(|v| !v.is_finite()) {
+            return Err(Invalid(format!("{name}[{index}] is {}: not finite", values[index])));
+        }
     }
     for (field, value) in [("backend", &message.backend), ("kernel", &message.kernel)] {
         if !is_compute_name(value) {

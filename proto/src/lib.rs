@@ -8,3 +8,11 @@ pub mod v1 {
 }
 
 pub mod convert;
+
+/// How often a worker heartbeats the attempt in hand under a lease of `lease`: every second, or
+/// every sixth of the lease when that is shorter. The coordinator checks its lease and sweep
+/// settings against this period, so a healthy lease outlives an outage its sweep does not
+/// notice.
+pub fn heartbeat_period(lease: std::time::Duration) -> std::time::Duration {
+    (lease / 6).min(std::time::Duration::from_secs(1))
+}

@@ -114,6 +114,7 @@ fn status(refusal: WorkerRefusal) -> Status {
     match refusal {
         WorkerRefusal::NoJob(_) => Status::not_found(refusal.to_string()),
         WorkerRefusal::Stale { .. } => Status::failed_precondition(refusal.to_string()),
+        WorkerRefusal::NotYours { .. } => Status::permission_denied(refusal.to_string()),
         WorkerRefusal::Invalid(_) => Status::invalid_argument(refusal.to_string()),
         WorkerRefusal::Internal(error) => {
             // The details go to the log only; the worker retries (or fails over) either way.
@@ -220,7 +221,7 @@ impl Worker for WorkerService {
         let request = request.into_inner();
         let (until, cancel) = self
             .engine
-            .heartbeat(&request.job_id, &request.attempt_id)
+            .heartbeat(&request.job_id, &request.attempt_id, &request.lease_key)
             .instrument(call_span("Heartbeat", &request.job_id, &request.attempt_id))
             .await
             .map_err(status)?;
@@ -241,7 +242,7 @@ impl Worker for WorkerService {
             request.result.ok_or_else(|| Status::invalid_argument("result is required"))?;
         let duplicate = self
             .engine
-            .complete(&request.job_id, &request.attempt_id, result)
+            .complete(&request.job_id, &request.attempt_id, &request.lease_key, result)
             .instrument(call_span("Complete", &request.job_id, &request.attempt_id))
             .await
             .map_err(status)?;
@@ -264,7 +265,14 @@ impl Worker for WorkerService {
             error.truncate(end);
         }
         self.engine
-            .fail(&request.job_id, &request.attempt_id, &error, request.retryable, request.released)
+            .fail(
+                &request.job_id,
+                &request.attempt_id,
+                Some(&request.lease_key),
+                &error,
+                request.retryable,
+                request.released,
+            )
             .instrument(call_span("Fail", &request.job_id, &request.attempt_id))
             .await
             .map_err(status)?;

@@ -452,6 +452,23 @@ fn coordinator_options(
         anyhow::bail!("--rate-limit must be 0 to 100000 a minute, got {client_rate}");
     }
     let token = |name: &str| std::env::var(name).ok().filter(|t| !t.is_empty());
+    let settings = coordinator::Settings {
+        lease: args
+            .lease_seconds
+            .or(file.lease_seconds)
+            .map_or(Ok(defaults.lease), |s| seconds(s, "lease-seconds"))?,
+        sweep: args
+            .sweep_seconds
+            .or(file.sweep_seconds)
+            .map_or(Ok(defaults.sweep), |s| seconds(s, "sweep-seconds"))?,
+        max_attempts,
+        backoff: args
+            .retry_seconds
+            .or(file.retry_seconds)
+            .map_or(Ok(defaults.backoff), |s| seconds(s, "retry-seconds"))?,
+        retention,
+    };
+    settings.check().map_err(anyhow::Error::msg)?;
     Ok(service::CoordinatorOptions {
         tls,
         client_rate,
@@ -461,22 +478,7 @@ fn coordinator_options(
         api_token: token("ABS_API_TOKEN"),
         worker_token: token("ABS_WORKER_TOKEN"),
         allow_insecure: args.allow_insecure || file.allow_insecure.unwrap_or(false),
-        settings: coordinator::Settings {
-            lease: args
-                .lease_seconds
-                .or(file.lease_seconds)
-                .map_or(Ok(defaults.lease), |s| seconds(s, "lease-seconds"))?,
-            sweep: args
-                .sweep_seconds
-                .or(file.sweep_seconds)
-                .map_or(Ok(defaults.sweep), |s| seconds(s, "sweep-seconds"))?,
-            max_attempts,
-            backoff: args
-                .retry_seconds
-                .or(file.retry_seconds)
-                .map_or(Ok(defaults.backoff), |s| seconds(s, "retry-seconds"))?,
-            retention,
-        },
+        settings,
         body_limit: args.max_body_bytes.or(file.max_body_bytes).unwrap_or(http::DEFAULT_BODY_LIMIT),
         teleop_sessions,
         event_streams,
@@ -505,7 +507,12 @@ const DEFAULT_LOG: &str = "warn,abs=info,abs_server=info,abs_worker=info,abs_cor
 fn init_logs(format: LogFormat) {
     let filter = tracing_subscriber::EnvFilter::try_from_env("ABS_LOG")
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(DEFAULT_LOG));
-    let logs = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    // A log line that cannot be written is dropped: with `log_internal_errors` on, the logger
+    // reports the failure with `eprintln!`, which panics when stderr is a closed pipe.
+    let logs = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .log_internal_errors(false);
     match format {
         LogFormat::Text => {
             logs.with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr())).init();
@@ -518,7 +525,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     init_logs(cli.log_format);
     if let Err(message) = abs_core::learner::kernel::configured() {
-        eprintln!("error: {message}");
+        service::say(format_args!("error: {message}"));
         return ExitCode::from(2);
     }
     let result = match cli.command {
@@ -551,11 +558,13 @@ fn main() -> ExitCode {
                 (AgentArg::Demonstrator, None) => commands::Agent::Demonstrator,
                 (AgentArg::Policy, Some(path)) => commands::Agent::Policy(path),
                 (AgentArg::Demonstrator, Some(_)) => {
-                    eprintln!("error: --policy goes with --agent policy, not demonstrator");
+                    service::say(format_args!(
+                        "error: --policy goes with --agent policy, not demonstrator"
+                    ));
                     return ExitCode::from(2);
                 }
                 (AgentArg::Policy, None) => {
-                    eprintln!("error: --agent policy needs --policy FILE");
+                    service::say(format_args!("error: --agent policy needs --policy FILE"));
                     return ExitCode::from(2);
                 }
             },
@@ -645,7 +654,7 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(error) => {
-            eprintln!("error: {error:#}");
+            service::say(format_args!("error: {error:#}"));
             ExitCode::FAILURE
         }
     }

@@ -15,6 +15,11 @@ use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
 
 use crate::coordinator::store::{Backend, Store, sqlite};
+
+/// `eprintln!` that never panics: see [`say`].
+macro_rules! say {
+    ($($arg:tt)*) => { say(format_args!($($arg)*)) };
+}
 use crate::coordinator::{Engine, Settings};
 use crate::http::{self, AppState};
 use crate::{bundled, grpc, tls};
@@ -88,7 +93,18 @@ fn check_exposure(
     Ok(())
 }
 
+/// Write one line to stderr, ignoring failure: a log line never decides whether a command
+/// carries on or stops (stderr may be a closed pipe, as under `abs serve 2>&1 | head` or a
+/// supervisor that restarted; `eprintln!` would panic there).
+pub fn say(line: std::fmt::Arguments<'_>) {
+    use std::io::Write;
+    let mut stderr = std::io::stderr().lock();
+    let _ = stderr.write_fmt(line);
+    let _ = stderr.write_all(b"\n");
+}
+
 /// Cancel `token` on the first SIGTERM or SIGINT; exit the process at once on the second.
+/// Nothing the task writes can end it: it keeps counting signals whatever stderr is.
 pub fn on_signals(token: CancellationToken) {
     tokio::spawn(async move {
         use tokio::signal::unix::{SignalKind, signal};
@@ -103,10 +119,10 @@ pub fn on_signals(token: CancellationToken) {
                 _ = interrupt.recv() => {}
             }
             if count == 0 {
-                eprintln!("abs: stopping (a second signal exits at once)");
+                say!("abs: stopping (a second signal exits at once)");
                 token.cancel();
             } else {
-                eprintln!("abs: exiting at once");
+                say!("abs: exiting at once");
                 std::process::exit(130);
             }
         }
@@ -141,7 +157,7 @@ impl Coordinator {
         let engine = Engine::new(store, options.settings);
         let failed = engine.recover().await.context("recovering unfinished experiments")?;
         if failed > 0 {
-            eprintln!("abs: {failed} experiment(s) could not be recovered and were failed");
+            say!("abs: {failed} experiment(s) could not be recovered and were failed");
         }
         tokio::spawn(engine.clone().run_sweeper());
         tokio::spawn(engine.clone().run_listener());
@@ -256,7 +272,7 @@ impl Coordinator {
         match tokio::time::timeout(DRAIN, servers).await {
             Ok(result) => result,
             Err(_) => {
-                eprintln!("abs: calls still in flight after {DRAIN:?}; stopping anyway");
+                say!("abs: calls still in flight after {DRAIN:?}; stopping anyway");
                 Ok(())
             }
         }
@@ -281,17 +297,17 @@ pub async fn serve(options: CoordinatorOptions) -> Result<()> {
     let shutdown = CancellationToken::new();
     on_signals(shutdown.clone());
     let coordinator = Coordinator::start(&options).await?;
-    eprintln!(
+    say!(
         "abs: coordinator on {} (REST {scheme}://{}, gRPC {scheme}://{})",
         options.database_url,
         coordinator.http,
         coordinator.grpc,
         scheme = coordinator.scheme()
     );
-    eprintln!("abs: listening http={} grpc={}", coordinator.http, coordinator.grpc);
+    say!("abs: listening http={} grpc={}", coordinator.http, coordinator.grpc);
     shutdown.cancelled().await;
     coordinator.stop().await?;
-    eprintln!("abs: coordinator stopped");
+    say!("abs: coordinator stopped");
     Ok(())
 }
 
@@ -332,12 +348,12 @@ pub async fn up(mut options: UpOptions) -> Result<()> {
         let ids: Vec<String> = (0..workers.max(64)).map(local_worker_id).collect();
         let released = coordinator.engine.release_jobs_of(&ids).await?;
         if released > 0 {
-            eprintln!("abs: {released} job(s) of the last run's local workers queued again");
+            say!("abs: {released} job(s) of the last run's local workers queued again");
         }
     }
     let loaded = load_bundled(&coordinator.engine).await?;
     if loaded > 0 {
-        eprintln!("abs: loaded the {loaded} bundled demonstration sets");
+        say!("abs: loaded the {loaded} bundled demonstration sets");
     }
     // Over TLS the local workers check the certificate like any other worker: once here, so
     // that one they cannot trust stops `abs up` with the reason rather than idling them.
@@ -377,16 +393,18 @@ pub async fn up(mut options: UpOptions) -> Result<()> {
         };
         handles.push(tokio::spawn(abs_worker::run(worker)));
     }
-    eprintln!(
+    say!(
         "abs: {workers} local worker(s); database {}; gRPC {}",
-        options.coordinator.database_url, coordinator.grpc
+        options.coordinator.database_url,
+        coordinator.grpc
     );
-    eprintln!("abs: listening http={} grpc={}", coordinator.http, coordinator.grpc);
+    say!("abs: listening http={} grpc={}", coordinator.http, coordinator.grpc);
     {
+        // Printed for whoever reads stdout; a closed stdout is no reason to stop serving.
         use std::io::Write;
         let mut out = std::io::stdout().lock();
-        writeln!(out, "Dashboard: {}://{}/", coordinator.scheme(), coordinator.http)?;
-        out.flush()?;
+        let _ = writeln!(out, "Dashboard: {}://{}/", coordinator.scheme(), coordinator.http);
+        let _ = out.flush();
     }
     shutdown.cancelled().await;
     stop_workers.cancel();
@@ -399,11 +417,11 @@ pub async fn up(mut options: UpOptions) -> Result<()> {
     match tokio::time::timeout(WORKERS_STOP, stopped).await {
         Ok(result) => result?,
         Err(_) => {
-            eprintln!("abs: local workers still busy after {WORKERS_STOP:?}; stopping anyway")
+            say!("abs: local workers still busy after {WORKERS_STOP:?}; stopping anyway")
         }
     }
     coordinator.stop().await?;
-    eprintln!("abs: stopped");
+    say!("abs: stopped");
     Ok(())
 }
 

@@ -55,7 +55,7 @@ fn assert_attempts_increase(coordinator: &Coordinator, id: &str) {
 fn two_coordinators_share_the_work_and_lose_nothing_when_one_is_killed() {
     let _serial = serial();
     let Some(database) = Database::postgres() else { return };
-    let settings = Settings { lease_seconds: 3.0, sweep_seconds: 0.5, ..Settings::default() };
+    let settings = Settings::default();
     let mut first = Coordinator::start(&database, &settings);
     let second = Coordinator::start(&database, &settings);
     let events = EventLog::connect(&second.http);
@@ -176,7 +176,7 @@ struct Up {
 fn abs_up(directory: &std::path::Path) -> Up {
     let mut child = Command::new(ABS)
         .args(["up", "--workers", "1", "--http", "127.0.0.1:0", "--grpc", "127.0.0.1:0"])
-        .args(["--lease-seconds", "3", "--sweep-seconds", "0.5"])
+        .args(["--lease-seconds", "3", "--sweep-seconds", "0.2"])
         .arg("--data-dir")
         .arg(directory)
         .env_remove("ABS_API_TOKEN")
@@ -465,6 +465,7 @@ impl Hand {
         let request = abs_proto::v1::CompleteRequest {
             job_id: job.job_id.clone(),
             attempt_id: job.attempt_id.clone(),
+            lease_key: job.lease_key.clone(),
             result: Some(result),
         };
         let mut client = self.client.clone();
@@ -475,6 +476,7 @@ impl Hand {
         let request = abs_proto::v1::FailRequest {
             job_id: job.job_id.clone(),
             attempt_id: job.attempt_id.clone(),
+            lease_key: job.lease_key.clone(),
             error: "the test fails it for good".into(),
             retryable: false,
             released: false,
@@ -632,7 +634,7 @@ fn the_worker_holding_the_learner_state_gets_the_next_iteration_without_it() {
 fn an_idle_worker_polls_without_writing() {
     let _serial = serial();
     let database = Database::sqlite();
-    let settings = Settings { sweep_seconds: 600.0, ..Settings::default() };
+    let settings = Settings { lease_seconds: 2000.0, sweep_seconds: 600.0, ..Settings::default() };
     let coordinator = Coordinator::start(&database, &settings);
     let _worker = coordinator.worker("idle");
     wait_for(Duration::from_secs(30), "the worker's first polls", || {

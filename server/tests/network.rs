@@ -118,7 +118,7 @@ fn a_worker_cut_off_mid_job_loses_it_to_another_host_and_its_late_result_is_refu
             "--lease-seconds",
             "3",
             "--sweep-seconds",
-            "0.5",
+            "0.2",
             "--retry-seconds",
             "0.2",
         ],

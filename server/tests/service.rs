@@ -311,7 +311,7 @@ fn held_training_job(coordinator: &Coordinator, experiment: &str, worker: &str) 
 fn a_worker_killed_mid_job_loses_only_that_attempt() {
     let _serial = serial();
     let database = Database::sqlite();
-    let settings = Settings { lease_seconds: 2.0, sweep_seconds: 0.5, ..Settings::default() };
+    let settings = Settings::default();
     let coordinator = Coordinator::start(&database, &settings);
     let climb = upload_bundled(&coordinator, "climb");
     let mut doomed = coordinator.worker("doomed");
@@ -354,7 +354,7 @@ fn a_worker_killed_mid_job_loses_only_that_attempt() {
 fn a_paused_worker_that_wakes_late_cannot_overwrite_the_result() {
     let _serial = serial();
     let database = Database::sqlite();
-    let settings = Settings { lease_seconds: 2.0, sweep_seconds: 0.5, ..Settings::default() };
+    let settings = Settings::default();
     let coordinator = Coordinator::start(&database, &settings);
     let climb = upload_bundled(&coordinator, "climb");
     let sleeper = coordinator.worker("sleeper");
@@ -408,7 +408,7 @@ fn a_paused_worker_that_wakes_late_cannot_overwrite_the_result() {
 fn a_healthy_job_longer_than_several_leases_is_never_taken_away() {
     let _serial = serial();
     let database = Database::sqlite();
-    let settings = Settings { lease_seconds: 0.5, sweep_seconds: 0.1, ..Settings::default() };
+    let settings = Settings { lease_seconds: 2.5, sweep_seconds: 0.1, ..Settings::default() };
     let coordinator = Coordinator::start(&database, &settings);
     let climb = upload_bundled(&coordinator, "climb");
     let _worker = coordinator.worker("steady");
@@ -428,7 +428,7 @@ fn a_healthy_job_longer_than_several_leases_is_never_taken_away() {
         .iter()
         .map(|i| i["seconds"].as_f64().unwrap())
         .fold(0.0, f64::max);
-    assert!(longest > 4.0 * 0.5, "the training job ran {longest} s, several leases");
+    assert!(longest > 3.0 * 2.5, "the training job ran {longest} s, several leases");
     for job in jobs(&coordinator, id) {
         assert_eq!(job["attempts"].as_array().unwrap().len(), 1, "job re-leased: {job:#}");
     }
@@ -449,7 +449,7 @@ fn a_coordinator_killed_mid_experiment_resumes_every_experiment_on_postgres() {
 }
 
 fn restart(database: &Database) {
-    let mut settings = Settings { lease_seconds: 2.0, sweep_seconds: 0.5, ..Settings::default() };
+    let mut settings = Settings::default();
     let mut coordinator = Coordinator::start(database, &settings);
     let climb = upload_bundled(&coordinator, "climb");
     let descend = upload_bundled(&coordinator, "descend");
@@ -781,7 +781,7 @@ fn attempt_ids_fence_late_results_and_completes_are_idempotent_on_postgres() {
 fn fencing(database: &Database) {
     use abs_proto::v1;
     use abs_proto::v1::worker_client::WorkerClient;
-    let settings = Settings { lease_seconds: 1.0, sweep_seconds: 0.2, ..Settings::default() };
+    let settings = Settings::default();
     let coordinator = Coordinator::start(database, &settings);
     let climb = upload_bundled(&coordinator, "climb");
     let launched = post_json(
@@ -815,6 +815,7 @@ fn fencing(database: &Database) {
         let complete = |job: &v1::Job, result: &v1::complete_request::Result| v1::CompleteRequest {
             job_id: job.job_id.clone(),
             attempt_id: job.attempt_id.clone(),
+            lease_key: job.lease_key.clone(),
             result: Some(result.clone()),
         };
         let first = client.complete(complete(&job, &result)).await.unwrap().into_inner();
@@ -843,7 +844,7 @@ fn fencing(database: &Database) {
         let refused = client.complete(complete(&stale, &stale_result)).await.unwrap_err();
         assert_eq!(refused.code(), tonic::Code::FailedPrecondition, "{refused:?}");
         let heartbeat = client
-            .heartbeat(v1::HeartbeatRequest { job_id: stale.job_id.clone(), attempt_id: stale.attempt_id.clone(), progress: None })
+            .heartbeat(v1::HeartbeatRequest { job_id: stale.job_id.clone(), attempt_id: stale.attempt_id.clone(), progress: None, lease_key: stale.lease_key.clone() })
             .await
             .unwrap_err();
         assert_eq!(heartbeat.code(), tonic::Code::FailedPrecondition);
@@ -960,7 +961,7 @@ fn a_worker_stopped_with_sigterm_gives_its_job_back_and_exits_within_seconds() {
 fn a_cancel_reaches_the_running_job_through_its_heartbeat() {
     let _serial = serial();
     let database = Database::sqlite();
-    let settings = Settings { lease_seconds: 1.5, sweep_seconds: 0.2, ..Settings::default() };
+    let settings = Settings::default();
     let coordinator = Coordinator::start(&database, &settings);
     let climb = upload_bundled(&coordinator, "climb");
     let worker = coordinator.worker("busy");
@@ -1470,15 +1471,27 @@ fn worker_messages_out_of_bounds_are_refused_or_cut() {
             .complete(v1::CompleteRequest {
                 job_id: job.job_id.clone(),
                 attempt_id: job.attempt_id.clone(),
+                lease_key: job.lease_key.clone(),
                 result: Some(result),
             })
             .await
             .unwrap_err();
         assert_eq!(refused.code(), tonic::Code::InvalidArgument, "{refused:?}");
+        // The refused result was that attempt's failure: the job is queued again, and the next
+        // attempt's failure text is cut.
+        let again = client
+            .claim(claim("bounded".into(), Vec::new()))
+            .await
+            .unwrap()
+            .into_inner()
+            .job
+            .unwrap();
+        assert_eq!(again.job_id, job.job_id);
         client
             .fail(v1::FailRequest {
-                job_id: job.job_id.clone(),
-                attempt_id: job.attempt_id.clone(),
+                job_id: again.job_id.clone(),
+                attempt_id: again.attempt_id.clone(),
+                lease_key: again.lease_key.clone(),
                 error: "e".repeat(1 << 20),
                 retryable: true,
                 released: false,

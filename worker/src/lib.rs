@@ -36,10 +36,6 @@ const MAX_MESSAGE_BYTES: usize = 192 * 1024 * 1024;
 /// How long a claim asks the coordinator to wait for a job.
 const CLAIM_WAIT: Duration = Duration::from_secs(2);
 
-/// Longest interval between heartbeats (shorter when a third of the lease is shorter): the
-/// heartbeat is how a cancel reaches the job.
-const HEARTBEAT_EVERY: Duration = Duration::from_secs(1);
-
 /// How long a stopping worker keeps trying to report a result it already has.
 const REPORT_GRACE: Duration = Duration::from_secs(3);
 
@@ -281,6 +277,18 @@ pub async fn run(options: Options) -> Result<()> {
     Ok(())
 }
 
+/// The attempt in hand: its job, its id and the key that shows it is this worker's.
+struct Lease {
+    job: String,
+    attempt: String,
+    key: String,
+}
+
+/// Whether a heartbeat's answer says the attempt is no longer this worker's to run.
+fn fenced(status: &Status) -> bool {
+    matches!(status.code(), Code::FailedPrecondition | Code::NotFound | Code::PermissionDenied)
+}
+
 /// Why a job in hand is being stopped.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Stop {
@@ -347,7 +355,8 @@ impl Slot {
                     if let Ok(Ok(response)) = tokio::time::timeout(CLAIM_WAIT * 2, &mut claim).await
                         && let Some(job) = response.job
                     {
-                        self.report_failure(&job.job_id, &job.attempt_id, "the worker is stopping", false, true).await;
+                        let lease = Lease { job: job.job_id, attempt: job.attempt_id, key: job.lease_key };
+                        self.report_failure(&lease, "the worker is stopping", false, true).await;
                     }
                     break;
                 }
@@ -384,16 +393,51 @@ impl Slot {
         Ok(())
     }
 
-    /// Run one job: the work on a blocking thread, heartbeats alongside, then the report.
+    /// One heartbeat of the attempt in hand.
+    async fn beat(&self, lease: &Lease) -> Result<v1::HeartbeatResponse, Status> {
+        let message = v1::HeartbeatRequest {
+            job_id: lease.job.clone(),
+            attempt_id: lease.attempt.clone(),
+            progress: None,
+            lease_key: lease.key.clone(),
+        };
+        self.coordinators
+            .call(&message, Duration::from_secs(5), |mut client, request| async move {
+                client.heartbeat(request).await
+            })
+            .await
+    }
+
+    /// Run one job: acknowledge the lease, the work on a blocking thread with heartbeats
+    /// alongside, then the report (still heartbeating until it is accepted).
     async fn run_job(&self, job: v1::Job) {
+        let lease = Lease {
+            job: job.job_id.clone(),
+            attempt: job.attempt_id.clone(),
+            key: job.lease_key.clone(),
+        };
         let job_id = job.job_id.clone();
         let attempt = job.attempt_id.clone();
         let period =
-            Duration::from_millis(u64::from(job.lease_ms.max(300)) / 3).min(HEARTBEAT_EVERY);
+            abs_proto::heartbeat_period(Duration::from_millis(u64::from(job.lease_ms.max(300))));
         let started = Instant::now();
         tracing::debug!(job = %job_id, %attempt, "started");
+        // The first heartbeat acknowledges the lease before any work: a lease nobody
+        // acknowledges (its reply was lost) goes back to the queue without counting as a
+        // failure, and one a job crashes the worker on counts.
+        match self.beat(&lease).await {
+            Err(status) if fenced(&status) => {
+                tracing::warn!(job = %job_id, %attempt, reason = %status.message(), "attempt no longer current; dropping it");
+                return;
+            }
+            Ok(response) if response.cancel_requested => {
+                self.report_failure(&lease, "cancelled", false, false).await;
+                return;
+            }
+            _ => {}
+        }
         let Some(payload) = job.payload else {
-            self.report_failure(&job_id, &attempt, "the job has no payload", false, false).await;
+            self.report_failure(&lease, "the job has no payload", false, false).await;
             return;
         };
         // A warm start the coordinator did not send comes from this worker's own states.
@@ -407,8 +451,7 @@ impl Slot {
                         // Dropped from the cache since the claim: give the job back, and the
                         // next claim says this worker no longer holds the state.
                         self.report_failure(
-                            &job_id,
-                            &attempt,
+                            &lease,
                             "the learner state is no longer held here",
                             false,
                             true,
@@ -446,22 +489,14 @@ impl Slot {
                     cancel.cancel();
                 }
                 _ = ticker.tick(), if stop.is_none() => {
-                    let message = v1::HeartbeatRequest {
-                        job_id: job_id.clone(),
-                        attempt_id: attempt.clone(),
-                        progress: None,
-                    };
-                    let answer = self.coordinators.call(&message, Duration::from_secs(5), |mut client, request| async move {
-                        client.heartbeat(request).await
-                    }).await;
-                    match answer {
+                    match self.beat(&lease).await {
                         Ok(response) if response.cancel_requested => {
                             tracing::info!(job = %job_id, "cancelled by the coordinator; stopping");
                             stop = Some(Stop::Cancelled);
                             cancel.cancel();
                         }
                         Ok(_) => {}
-                        Err(status) if matches!(status.code(), Code::FailedPrecondition | Code::NotFound) => {
+                        Err(status) if fenced(&status) => {
                             tracing::warn!(job = %job_id, %attempt, reason = %status.message(), "attempt no longer current; stopping it");
                             stop = Some(Stop::Fenced);
                             cancel.cancel();
@@ -474,48 +509,57 @@ impl Slot {
         let result = match (outcome, stop) {
             (_, Some(Stop::Fenced)) => return,
             (_, Some(Stop::Cancelled)) => {
-                self.report_failure(&job_id, &attempt, "cancelled", false, false).await;
+                self.report_failure(&lease, "cancelled", false, false).await;
                 return;
             }
             (Ok(Ok(result)), _) => result,
             (Ok(Err(_)), Some(Stop::Shutdown)) | (Err(_), Some(Stop::Shutdown)) => {
-                self.report_failure(&job_id, &attempt, "the worker is stopping", false, true).await;
+                self.report_failure(&lease, "the worker is stopping", false, true).await;
                 return;
             }
             (Ok(Err(error)), None) => {
-                self.report_failure(&job_id, &attempt, &format!("{error:#}"), false, false).await;
+                self.report_failure(&lease, &format!("{error:#}"), false, false).await;
                 return;
             }
             (Err(panic), None) => {
-                self.report_failure(
-                    &job_id,
-                    &attempt,
-                    &format!("the job panicked: {panic}"),
-                    true,
-                    false,
-                )
-                .await;
+                self.report_failure(&lease, &format!("the job panicked: {panic}"), true, false)
+                    .await;
                 return;
             }
         };
         if let v1::complete_request::Result::TrainIteration(message) = &result {
             self.cache.insert(attempt.clone(), Arc::new(message.learner_state.clone()));
         }
-        self.report_result(&job_id, &attempt, result, started).await;
+        // Heartbeats go on while the result travels and is checked (a slow upload or a
+        // coordinator that takes its time must not cost the finished job its lease); their
+        // answers no longer matter, the report's does.
+        let report = self.report_result(&lease, result, started);
+        tokio::pin!(report);
+        loop {
+            tokio::select! {
+                () = &mut report => break,
+                _ = ticker.tick() => {
+                    if let Err(status) = self.beat(&lease).await {
+                        tracing::debug!(job = %job_id, %status, "heartbeat while reporting failed");
+                    }
+                }
+            }
+        }
     }
 
     /// Report a result: retried while the coordinators cannot be reached, for a short grace
     /// only once the worker is stopping (the lease then runs out and the job runs again).
     async fn report_result(
         &self,
-        job_id: &str,
-        attempt: &str,
+        lease: &Lease,
         result: v1::complete_request::Result,
         started: Instant,
     ) {
+        let job_id = &lease.job;
         let message = v1::CompleteRequest {
-            job_id: job_id.to_owned(),
-            attempt_id: attempt.to_owned(),
+            job_id: lease.job.clone(),
+            attempt_id: lease.attempt.clone(),
+            lease_key: lease.key.clone(),
             result: Some(result),
         };
         let stopped = async {
@@ -561,17 +605,11 @@ impl Slot {
         }
     }
 
-    async fn report_failure(
-        &self,
-        job: &str,
-        attempt: &str,
-        error: &str,
-        retryable: bool,
-        released: bool,
-    ) {
+    async fn report_failure(&self, lease: &Lease, error: &str, retryable: bool, released: bool) {
         let message = v1::FailRequest {
-            job_id: job.to_owned(),
-            attempt_id: attempt.to_owned(),
+            job_id: lease.job.clone(),
+            attempt_id: lease.attempt.clone(),
+            lease_key: lease.key.clone(),
             error: error.to_owned(),
             retryable,
             released,

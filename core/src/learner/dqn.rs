@@ -681,6 +681,46 @@ impl Dqn {
         safetensors::serialize(views, Some(metadata)).unwrap_or_default()
     }
 
+    /// Check a learner state someone else wrote (a worker) without keeping it: it reads as a
+    /// state saved with `config`, its networks have `sizes` (inputs, hidden..., actions), and
+    /// every number it holds — weights, optimiser moments, replay states and rewards — is
+    /// finite.
+    pub fn check_state(
+        config: &DqnConfig,
+        sizes: &[usize],
+        bytes: &[u8],
+    ) -> Result<(), StateError> {
+        let dqn = Dqn::from_bytes(config.clone(), bytes)?;
+        if dqn.sizes != sizes {
+            return Err(StateError(format!(
+                "layer sizes {:?}, but the job's network is {sizes:?}",
+                dqn.sizes
+            )));
+        }
+        let (online, target, (first, second, _)) = dqn.parts();
+        let memory = &dqn.memory;
+        let held = memory.len;
+        let width = memory.width;
+        let finite = |values: &[f32]| values.iter().all(|v| v.is_finite());
+        for (name, values) in [
+            ("the online network", online.parameters()),
+            ("the target network", target.parameters()),
+            ("the optimiser's first moment", &first[..]),
+            ("the optimiser's second moment", &second[..]),
+            ("the replay states", &memory.states[..held * width]),
+            ("the replay next states", &memory.next_states[..held * width]),
+            ("the replay rewards", &memory.rewards[..held]),
+        ] {
+            if !finite(values) {
+                return Err(StateError(format!("{name} hold a number that is not finite")));
+            }
+        }
+        if memory.features[..held].iter().any(|f| !f.scale.is_finite()) {
+            return Err(StateError("a replay reward scale is not finite".into()));
+        }
+        Ok(())
+    }
+
     /// A native learner restored from [`Dqn::to_bytes`] (move it with [`Dqn::on`]); `config`
     /// must be the one it was saved with (the state's own copy is checked against it). The
     /// state is the same whichever backend wrote it.

@@ -542,6 +542,7 @@ async fn simulated_worker(
         let request = v1::CompleteRequest {
             job_id: job.job_id.clone(),
             attempt_id: job.attempt_id.clone(),
+            lease_key: job.lease_key.clone(),
             result: Some(result),
         };
         client.complete(request).await?;

@@ -13,6 +13,7 @@ use std::time::Duration;
 
 use abs_core::evaluation::{self, CaseResult};
 use abs_core::features::FeatureMap;
+use abs_core::verify;
 use abs_proto::convert;
 use abs_proto::v1;
 use anyhow::{Result, anyhow};
@@ -30,6 +31,13 @@ const CLAIM_POLL: Duration = Duration::from_secs(1);
 
 /// Claims that find their experiment locked try this many other jobs before waiting.
 const CLAIM_TRIES: usize = 4;
+
+/// The SHA-256 of a lease key, as stored: the key itself is known only to the worker that
+/// claimed the attempt.
+fn key_hash(key: &str) -> String {
+    use sha2::{Digest, Sha256};
+    Sha256::digest(key.as_bytes()).iter().map(|b| format!("{b:02x}")).collect()
+}
 
 /// What a worker says when it asks for work.
 pub struct ClaimRequest<'a> {
@@ -173,8 +181,11 @@ impl Engine {
                 }
             }
             let attempt = uuid::Uuid::new_v4().to_string();
+            // The attempt's secret: only this claim's reply carries it.
+            let key = format!("{}{}", uuid::Uuid::new_v4().simple(), uuid::Uuid::new_v4().simple());
             let lease_ms = self.settings.lease.as_millis() as i64;
-            let Some(lease_until) = q::lease(&mut tx, job.id, &attempt, worker, lease_ms).await?
+            let Some(lease_until) =
+                q::lease(&mut tx, job.id, &attempt, worker, lease_ms, &key_hash(&key)).await?
             else {
                 skipped.push(job.id);
                 continue;
@@ -185,6 +196,12 @@ impl Engine {
             {
                 self.emit(&mut tx, &mut pending, Some(experiment), "running", json!({})).await?;
             }
+            // The payload (megabytes of learner state, a policy, demonstrations) is read before
+            // the commit, so the reply is ready the moment the lease exists: a claim whose
+            // handler is dropped (the worker's deadline) before its commit leases nothing. One
+            // dropped after it, or a reply lost on the way, leaves a lease no worker
+            // acknowledges, which runs out without counting as a failure.
+            let payload = self.payload(&mut tx, &job, request.held_states).await;
             self.commit(tx, pending).await?;
             self.counters.claims.fetch_add(1, Ordering::Relaxed);
             tracing::info!(
@@ -199,22 +216,22 @@ impl Engine {
             self.counters
                 .claim_micros
                 .fetch_add(started.elapsed().as_micros() as u64, Ordering::Relaxed);
-            // The payload (megabytes of learner state, a policy, demonstrations) is read after
-            // the commit: those rows never change once written.
-            return match self.payload(&job, request.held_states).await {
+            return match payload {
                 Ok(payload) => Ok(Some(Claimed {
                     job: v1::Job {
                         job_id: job.id.to_string(),
                         attempt_id: attempt,
                         lease_deadline_ms: lease_until,
                         lease_ms: lease_ms as u32,
+                        lease_key: key,
                         payload: Some(payload),
                     },
                 })),
                 Err(error) => {
                     let message = format!("the coordinator could not build the job: {error:#}");
                     tracing::error!(job = job.id, %message);
-                    let _ = self.fail(&job.id.to_string(), &attempt, &message, true, false).await;
+                    let _ =
+                        self.fail(&job.id.to_string(), &attempt, None, &message, true, false).await;
                     Ok(None)
                 }
             };
@@ -222,15 +239,20 @@ impl Engine {
         Ok(None)
     }
 
-    async fn payload(&self, job: &JobRow, held: &[String]) -> Result<v1::job::Payload> {
+    /// A leased job's message, read in the claim's transaction.
+    async fn payload(
+        &self,
+        tx: &mut Tx,
+        job: &JobRow,
+        held: &[String],
+    ) -> Result<v1::job::Payload> {
         let spec: JobSpec = serde_json::from_str(&job.spec)?;
-        let mut tx = self.store.read().await?;
         let payload = match spec {
             JobSpec::TrainIteration { job: iteration } => {
                 let experiment =
                     job.experiment_id.ok_or_else(|| anyhow!("training job without experiment"))?;
                 let (warm, reference) = if iteration.index > 0 && iteration.config.warm_start {
-                    let row = q::experiment(&mut tx, experiment)
+                    let row = q::experiment(tx, experiment)
                         .await?
                         .ok_or_else(|| anyhow!("experiment {experiment} is gone"))?;
                     match row.learner_attempt {
@@ -239,7 +261,7 @@ impl Engine {
                             (Vec::new(), attempt)
                         }
                         attempt => {
-                            let bytes = q::learner_state(&mut tx, experiment, attempt.as_deref())
+                            let bytes = q::learner_state(tx, experiment, attempt.as_deref())
                                 .await?
                                 .ok_or_else(|| {
                                     anyhow!("experiment {experiment} lost its learner state")
@@ -259,7 +281,7 @@ impl Engine {
                 // An empty policy: the worker flies the demonstrator.
                 let policy = match job.experiment_id {
                     Some(_) if demonstrator => Vec::new(),
-                    Some(experiment) => q::policy(&mut tx, experiment)
+                    Some(experiment) => q::policy(tx, experiment)
                         .await?
                         .map(|(_, data)| data)
                         .ok_or_else(|| anyhow!("experiment {experiment} has no policy"))?,
@@ -276,9 +298,9 @@ impl Engine {
                 let experiment =
                     job.experiment_id.ok_or_else(|| anyhow!("cloning job without experiment"))?;
                 let mut demonstrations = Vec::new();
-                for id in q::experiment_demonstrations(&mut tx, experiment).await? {
+                for id in q::experiment_demonstrations(tx, experiment).await? {
                     demonstrations.push(
-                        q::demonstration_data(&mut tx, id)
+                        q::demonstration_data(tx, id)
                             .await?
                             .ok_or_else(|| anyhow!("demonstration set {id} is gone"))?,
                     );
@@ -291,12 +313,17 @@ impl Engine {
                 })
             }
         };
-        tx.commit().await?;
         Ok(payload)
     }
 
     fn parse_job_id(job: &str) -> Result<i64, WorkerRefusal> {
         store::parse_id(job).ok_or_else(|| WorkerRefusal::NoJob(job.to_owned()))
+    }
+
+    fn not_yours(&self, job: &str, attempt: &str) -> WorkerRefusal {
+        self.counters.stale.fetch_add(1, Ordering::Relaxed);
+        tracing::warn!(job, attempt, "a call for an attempt without its lease key was refused");
+        WorkerRefusal::NotYours { job: job.to_owned(), attempt: attempt.to_owned() }
     }
 
     fn stale(&self, job: &str, attempt: &str) -> WorkerRefusal {
@@ -306,11 +333,21 @@ impl Engine {
 
     /// A heartbeat: extends the lease (when a third of it has passed, so frequent heartbeats
     /// mostly read) and says whether the job was cancelled. Returns the lease's end.
-    pub async fn heartbeat(&self, job: &str, attempt: &str) -> Result<(i64, bool), WorkerRefusal> {
+    pub async fn heartbeat(
+        &self,
+        job: &str,
+        attempt: &str,
+        key: &str,
+    ) -> Result<(i64, bool), WorkerRefusal> {
         let id = Self::parse_job_id(job)?;
         let lease = self.settings.lease.as_millis() as i64;
         let mut tx = self.store.write().await?;
-        let found = q::heartbeat(&mut tx, id, attempt, lease, lease * 2 / 3).await?;
+        let found =
+            q::heartbeat(&mut tx, id, attempt, &key_hash(key), lease, lease * 2 / 3).await?;
+        if found.as_ref().is_some_and(|beat| !beat.owned) {
+            tx.commit().await?;
+            return Err(self.not_yours(job, attempt));
+        }
         let Some(beat) = found else {
             let exists = q::job(&mut tx, id).await?.is_some();
             tx.commit().await?;
@@ -332,8 +369,10 @@ impl Engine {
         &self,
         job: &str,
         attempt: &str,
+        key: &str,
         result: v1::complete_request::Result,
     ) -> Result<bool, WorkerRefusal> {
+        let key = key_hash(key);
         let id = Self::parse_job_id(job)?;
         let started = std::time::Instant::now();
         // An unlocked look first, so a stale or repeated completion is answered without
@@ -345,6 +384,9 @@ impl Engine {
         if seen.current_attempt.as_deref() != Some(attempt) {
             return Err(self.stale(job, attempt));
         }
+        if !seen.key_matches(&key) {
+            return Err(self.not_yours(job, attempt));
+        }
         match seen.state.as_str() {
             "succeeded" => return Ok(true),
             "leased" | "cancelled" => {}
@@ -353,14 +395,33 @@ impl Engine {
         // Check the result and store the learner state with no lock held (a cancelled job's
         // result is not wanted).
         let checked = if seen.state == "leased" {
-            Some(self.check_result(&seen, attempt, result).await?)
+            match self.check_result(&seen, attempt, result).await {
+                Ok(checked) => Some(checked),
+                Err(WorkerRefusal::Invalid(reason)) => {
+                    // A result that does not fit its job is this attempt's failure, with the
+                    // reason (retried like any failure, up to the job's allowance); nothing of
+                    // it is stored.
+                    let error = format!("the coordinator refused the result: {reason}");
+                    tracing::warn!(job = id, %attempt, %error, "result refused");
+                    match self.fail(job, attempt, None, &error, true, false).await {
+                        Ok(()) | Err(WorkerRefusal::Stale { .. } | WorkerRefusal::NoJob(_)) => {}
+                        Err(other) => return Err(other),
+                    }
+                    return Err(WorkerRefusal::Invalid(reason));
+                }
+                Err(other) => return Err(other),
+            }
         } else {
             None
         };
         let mut tx = self.store.write().await?;
         let (experiment, row) = lock_job(&mut tx, id, seen.experiment_id).await?;
-        let row = row.ok_or_else(|| WorkerRefusal::NoJob(job.to_owned()))?;
-        if row.current_attempt.as_deref() != Some(attempt) {
+        let Some(row) = row else {
+            drop(tx);
+            self.forget_state(attempt).await;
+            return Err(WorkerRefusal::NoJob(job.to_owned()));
+        };
+        if row.current_attempt.as_deref() != Some(attempt) || !row.key_matches(&key) {
             drop(tx);
             self.forget_state(attempt).await;
             return Err(self.stale(job, attempt));
@@ -425,24 +486,28 @@ impl Engine {
                 // its learner state, which has its own table).
                 let stored = (job.config.candidates > 1).then(|| message.encode_to_vec());
                 let map = FeatureMap::new(job.config.features, job.config.world.camera.height);
-                let index = job.index;
                 let dimension = map.dimension();
-                // One entry per DQN episode at most: the curve is stored with the iteration.
-                if message.returns.len() > job.config.dqn_episodes {
-                    return Err(WorkerRefusal::Invalid(format!(
-                        "a training curve of {} episodes for {} DQN episodes",
-                        message.returns.len(),
-                        job.config.dqn_episodes
-                    )));
-                }
-                let checked = tokio::task::spawn_blocking(move || {
-                    let checked = convert::iteration_result(message, dimension)
-                        .map_err(|e| WorkerRefusal::Invalid(e.0))?;
-                    if index > 0 {
-                        abs_core::policy::Policy::from_safetensors(&checked.policy)
-                            .map_err(|e| WorkerRefusal::Invalid(format!("policy: {e}")))?;
+                // Every number is checked before anything is stored: off the async runtime
+                // (a learner state is megabytes).
+                let (checked, state) = tokio::task::spawn_blocking(move || {
+                    let invalid = WorkerRefusal::Invalid;
+                    let checked =
+                        convert::iteration_result(message, dimension).map_err(|e| invalid(e.0))?;
+                    verify::iteration(
+                        &job,
+                        &checked.mu,
+                        &checked.curve,
+                        checked.epsilon,
+                        checked.seconds,
+                    )
+                    .map_err(invalid)?;
+                    if job.index > 0 {
+                        verify::policy(&checked.policy, job.task, &job.config).map_err(invalid)?;
                     }
-                    Ok::<_, WorkerRefusal>(checked)
+                    if !state.is_empty() {
+                        verify::learner_state(&state, job.task, &job.config).map_err(invalid)?;
+                    }
+                    Ok::<_, WorkerRefusal>((checked, state))
                 })
                 .await
                 .map_err(|e| anyhow!("checking a result: {e}"))??;
@@ -454,34 +519,29 @@ impl Engine {
                 Ok(Checked::Train { result: Box::new(checked), stored })
             }
             (JobSpec::Evaluate { evaluation, task, cases, .. }, R::Evaluate(message)) => {
-                let results = message
-                    .cases
-                    .iter()
-                    .map(convert::result_of_case)
-                    .collect::<Result<Vec<CaseResult>, _>>()
-                    .map_err(|e| WorkerRefusal::Invalid(e.0))?;
-                if results.len() != cases.len() {
-                    return Err(WorkerRefusal::Invalid(format!(
-                        "{} case results for {} cases",
-                        results.len(),
-                        cases.len()
-                    )));
-                }
-                // A flight is at most the task's horizon: the trajectories are stored.
-                if let Some(long) = results.iter().find(|r| r.trajectory.len() > task.horizon() + 1)
-                {
-                    return Err(WorkerRefusal::Invalid(format!(
-                        "a trajectory of {} steps for {}'s horizon of {}",
-                        long.trajectory.len(),
-                        task.name(),
-                        task.horizon()
-                    )));
-                }
+                let results = tokio::task::spawn_blocking(move || {
+                    let results = message
+                        .cases
+                        .iter()
+                        .map(convert::result_of_case)
+                        .collect::<Result<Vec<CaseResult>, _>>()
+                        .map_err(|e| WorkerRefusal::Invalid(e.0))?;
+                    verify::evaluation(task, &cases, &results).map_err(WorkerRefusal::Invalid)?;
+                    Ok::<_, WorkerRefusal>(results)
+                })
+                .await
+                .map_err(|e| anyhow!("checking a result: {e}"))??;
                 Ok(Checked::Evaluate { evaluation, task, results })
             }
-            (JobSpec::CloneBehaviour { .. }, R::CloneBehaviour(message)) => {
-                abs_core::policy::Policy::from_safetensors(&message.policy)
-                    .map_err(|e| WorkerRefusal::Invalid(format!("policy: {e}")))?;
+            (JobSpec::CloneBehaviour { task, config, .. }, R::CloneBehaviour(message)) => {
+                let message = tokio::task::spawn_blocking(move || {
+                    verify::policy(&message.policy, task, &config)
+                        .and_then(|_| verify::cloning(message.accuracy, message.seconds))
+                        .map_err(WorkerRefusal::Invalid)?;
+                    Ok::<_, WorkerRefusal>(message)
+                })
+                .await
+                .map_err(|e| anyhow!("checking a result: {e}"))??;
                 Ok(Checked::Clone { policy: message.policy, accuracy: message.accuracy })
             }
             (spec, _) => Err(WorkerRefusal::Invalid(format!(
@@ -557,10 +617,13 @@ impl Engine {
 
     /// A worker gave up on an attempt, or (`released`) gives it back unfinished because it is
     /// shutting down: the job is queued again at once and the attempt counts as no failure.
+    /// `key` is the lease key the worker showed; `None` for the coordinator's own calls (an
+    /// attempt it refused, or gives back for workers it knows are gone).
     pub async fn fail(
         &self,
         job: &str,
         attempt: &str,
+        key: Option<&str>,
         error: &str,
         retryable: bool,
         released: bool,
@@ -572,6 +635,11 @@ impl Engine {
         let row = row.ok_or_else(|| WorkerRefusal::NoJob(job.to_owned()))?;
         if row.current_attempt.as_deref() != Some(attempt) {
             return Err(self.stale(job, attempt));
+        }
+        if let Some(key) = key
+            && !row.key_matches(&key_hash(key))
+        {
+            return Err(self.not_yours(job, attempt));
         }
         match row.state.as_str() {
             "cancelled" => {
@@ -667,7 +735,7 @@ impl Engine {
         for (job, _) in held {
             let Some(row) = self.store.job(job).await? else { continue };
             if let Some(attempt) = &row.current_attempt
-                && self.fail(&job.to_string(), attempt, "released", false, true).await.is_ok()
+                && self.fail(&job.to_string(), attempt, None, "released", false, true).await.is_ok()
             {
                 released += 1;
             }
@@ -680,7 +748,7 @@ impl Engine {
     /// each in its own transaction with its experiment locked and its state checked again.
     /// Returns how many leases ran out.
     pub async fn sweep(&self) -> Result<usize> {
-        let gap = (self.settings.sweep * 2 + Duration::from_secs(1)).as_millis() as i64;
+        let gap = super::outage_gap(self.settings.sweep).as_millis() as i64;
         let mut tx = self.store.write().await?;
         let pushed = q::tick(&mut tx, gap).await?;
         tx.commit().await?;
@@ -703,6 +771,16 @@ impl Engine {
             }
             let Some(attempt) = row.current_attempt.clone() else { continue };
             let mut pending = Pending::default();
+            if !row.acknowledged {
+                // No worker ever heard of this lease (the claim's reply was lost): the job goes
+                // back to the queue at once, and the attempt counts as no failure.
+                q::requeue(&mut tx, job, &attempt, 0, None, false).await?;
+                q::end_attempt(&mut tx, &attempt, "unacknowledged").await?;
+                pending.job_ready(&row.kind);
+                self.commit(tx, pending).await?;
+                count += 1;
+                continue;
+            }
             q::end_attempt(&mut tx, &attempt, "expired").await?;
             let error =
                 format!("the lease of worker {} ran out", row.worker_id.as_deref().unwrap_or("?"));

@@ -64,6 +64,35 @@ pub enum Retention {
     Selected,
 }
 
+/// How long nobody may reach the database before the sweep takes it for an outage and pushes
+/// every lease back: two sweeps and a margin (a missed tick is no outage).
+pub fn outage_gap(sweep: Duration) -> Duration {
+    sweep * 2 + Duration::from_millis(500)
+}
+
+impl Settings {
+    /// Refuse lease and sweep settings under which an outage could cost a healthy worker its
+    /// lease. A heartbeat renews a lease when less than ⅔ of it is left and comes every
+    /// heartbeat period h, so a healthy lease always has ⅔ × lease − h left; an outage shorter
+    /// than the sweep's outage gap G pushes no lease back, and after it the next heartbeat
+    /// lands within h. The rule: ⅔ × lease − 2h > G (= 2 × sweep + 0.5 s).
+    pub fn check(&self) -> Result<(), String> {
+        let lease = self.lease.as_secs_f64();
+        let gap = outage_gap(self.sweep).as_secs_f64();
+        let beat = abs_proto::heartbeat_period(self.lease).as_secs_f64();
+        if 2.0 / 3.0 * lease - 2.0 * beat <= gap {
+            return Err(format!(
+                "--lease-seconds {lease} with --sweep-seconds {sweep} could expire a healthy \
+                 lease: a lease must keep ⅔ of itself minus two heartbeats ({beat:.2} s each) \
+                 above the outage gap, 2 × sweep + 0.5 s = {gap:.2} s (so, for a lease of 6 s or \
+                 more, lease > 3 × sweep + 3.75 s; below, lease > 6 × sweep + 1.5 s)",
+                sweep = self.sweep.as_secs_f64(),
+            ));
+        }
+        Ok(())
+    }
+}
+
 impl Default for Settings {
     fn default() -> Self {
         Settings {
@@ -205,6 +234,17 @@ pub enum WorkerRefusal {
     /// The attempt is not the job's current one.
     #[error("attempt {attempt} is not the current attempt of job {job}")]
     Stale {
+        /// Job.
+        job: String,
+        /// Attempt.
+        attempt: String,
+    },
+    /// The attempt is the job's current one, but the call did not show its lease key: another
+    /// worker claimed it.
+    #[error(
+        "attempt {attempt} of job {job} belongs to the worker that claimed it (its lease key does not match)"
+    )]
+    NotYours {
         /// Job.
         job: String,
         /// Attempt.
@@ -478,5 +518,31 @@ pub fn events_of_row(row: store::EventRow) -> Event {
         experiment_id: row.experiment_id,
         kind: row.kind,
         data: serde_json::from_str(&row.data).unwrap_or(serde_json::Value::Null),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn settings(lease: f64, sweep: f64) -> Settings {
+        Settings {
+            lease: Duration::from_secs_f64(lease),
+            sweep: Duration::from_secs_f64(sweep),
+            ..Settings::default()
+        }
+    }
+
+    /// The lease and sweep settings that could expire a healthy lease in an outage the sweep
+    /// does not notice are refused, the rule named; the defaults pass.
+    #[test]
+    fn lease_settings_that_an_outage_could_break_are_refused_with_the_rule() {
+        Settings::default().check().unwrap();
+        settings(3.0, 0.2).check().unwrap();
+        settings(6.0, 0.5).check().unwrap();
+        for (lease, sweep) in [(4.0, 1.0), (10.0, 5.0), (1.0, 0.1), (30.0, 9.0)] {
+            let refused = settings(lease, sweep).check().unwrap_err();
+            assert!(refused.contains("outage gap"), "{lease} s / {sweep} s: {refused}");
+        }
     }
 }

@@ -65,19 +65,37 @@ pub fn strings_for_big_seeds(value: &mut Value) {
     }
 }
 
-fn case_results(row: &store::EvaluationRow) -> ViewResult<Option<Vec<CaseResult>>> {
-    row.results.as_deref().map(serde_json::from_str).transpose().map_err(internal)
+/// An evaluation's stored results, or what is wrong with them: a row that does not read (one
+/// stored by an older version that did not check what workers sent, say) is named and left
+/// out, never an error that takes the whole view down.
+pub fn case_results(row: &store::EvaluationRow) -> Result<Option<Vec<CaseResult>>, String> {
+    if let Some(problem) = &row.problem {
+        return Err(format!("evaluation {}: {problem}", row.id));
+    }
+    row.results.as_deref().map(serde_json::from_str).transpose().map_err(|error| {
+        format!(
+            "evaluation {}: its stored results do not read ({error}); they are left out",
+            row.id
+        )
+    })
 }
 
-/// An evaluation as the API shows it; `trajectories` adds every case's flight.
+/// An evaluation as the API shows it; `trajectories` adds every case's flight. Results that do
+/// not read are left out and named under `problem`.
 pub fn evaluation_value(row: &store::EvaluationRow, trajectories: bool) -> ViewResult<Value> {
-    let results = case_results(row)?;
     let mut value = json!({
         "id": row.id.to_string(), "status": row.status, "agent": row.agent, "task": row.task,
         "experiment": row.experiment_id.map(|e| e.to_string()),
         "comparison": row.comparison_id.map(|c| c.to_string()), "purpose": row.purpose,
-        "cases": serde_json::from_str::<Value>(&row.cases).map_err(internal)?,
+        "cases": serde_json::from_str::<Value>(&row.cases).unwrap_or(Value::Null),
     });
+    let results = match case_results(row) {
+        Ok(results) => results,
+        Err(problem) => {
+            value["problem"] = json!(problem);
+            None
+        }
+    };
     if let Some(results) = results {
         let summary = abs_core::evaluation::summarise(&results);
         value["summary"] = json!({
@@ -403,7 +421,7 @@ impl Engine {
 
     /// A comparison's results pooled over its seeds, for its tables and charts.
     pub async fn comparison_results(&self, id: i64) -> ViewResult<ComparisonResults> {
-        let (by_seed, demonstrator) = self.comparison_results_by_seed(id).await?;
+        let (by_seed, demonstrator, _) = self.comparison_results_by_seed(id).await?;
         Ok(pooled(by_seed, demonstrator))
     }
 
@@ -412,7 +430,9 @@ impl Engine {
     async fn comparison_results_by_seed(
         &self,
         id: i64,
-    ) -> ViewResult<(BTreeMap<u64, ComparisonResults>, BTreeMap<Task, Vec<CaseResult>>)> {
+    ) -> ViewResult<(BTreeMap<u64, ComparisonResults>, BTreeMap<Task, Vec<CaseResult>>, Vec<String>)>
+    {
+        let mut problems = Vec::new();
         let mut tx = self.store.read().await?;
         q::comparison(&mut tx, id)
             .await?
@@ -423,25 +443,36 @@ impl Engine {
             let task: Task = row.task.parse().map_err(|_| internal("stored task"))?;
             let seeds = by_seed.entry(row.seed as u64).or_default();
             for evaluation in q::evaluations_of(&mut tx, Some(row.id), None).await? {
-                if evaluation.purpose == "final"
-                    && let Some(cases) = case_results(&evaluation)?
-                {
-                    let key = (task, row.role.clone().unwrap_or_else(|| row.method.clone()));
-                    seeds.entry(key).or_default().extend(cases);
+                if evaluation.purpose != "final" {
+                    continue;
+                }
+                match case_results(&evaluation) {
+                    Ok(Some(cases)) => {
+                        let key = (task, row.role.clone().unwrap_or_else(|| row.method.clone()));
+                        seeds.entry(key).or_default().extend(cases);
+                    }
+                    Ok(None) => {}
+                    Err(problem) => problems.push(problem),
                 }
             }
         }
         let mut demonstrator: BTreeMap<Task, Vec<CaseResult>> = BTreeMap::new();
         for evaluation in q::evaluations_of(&mut tx, None, Some(id)).await? {
-            if evaluation.agent == "demonstrator"
-                && let Some(cases) = case_results(&evaluation)?
-            {
-                let task: Task = evaluation.task.parse().map_err(|_| internal("stored task"))?;
-                demonstrator.entry(task).or_default().extend(cases);
+            if evaluation.agent != "demonstrator" {
+                continue;
+            }
+            match case_results(&evaluation) {
+                Ok(Some(cases)) => {
+                    let task: Task =
+                        evaluation.task.parse().map_err(|_| internal("stored task"))?;
+                    demonstrator.entry(task).or_default().extend(cases);
+                }
+                Ok(None) => {}
+                Err(problem) => problems.push(problem),
             }
         }
         tx.commit().await?;
-        Ok((by_seed, demonstrator))
+        Ok((by_seed, demonstrator, problems))
     }
 
     /// A comparison with its Tables II and III.
@@ -456,7 +487,7 @@ impl Engine {
             experiments.push(experiment_value(&mut tx, row, false).await?);
         }
         tx.commit().await?;
-        let (mut by_seed, demonstrator) = self.comparison_results_by_seed(id).await?;
+        let (mut by_seed, demonstrator, problems) = self.comparison_results_by_seed(id).await?;
         // Each seed's rows (against the demonstrator on the same cases), then the table across
         // them (mean ± sd of the per-seed means, and per seed the ratios to the demonstrator
         // and the in-view rate), as `abs reproduce --seeds` reports it.
@@ -479,7 +510,7 @@ impl Engine {
         Ok(json!({
             "id": id.to_string(), "name": name, "status": status, "created_at": created_at,
             "experiments": experiments, "table2": table2, "table3": table3, "alpha": protocol::ALPHA,
-            "across_seeds": across,
+            "across_seeds": across, "problems": problems,
         }))
     }
 

@@ -347,7 +347,11 @@ pub async fn experiment(
             summary["radius_error"]["std"].as_f64().unwrap_or(0.0),
             summary["in_view_rate"].as_f64().unwrap_or(0.0) * 100.0,
         ),
-        None => "not evaluated yet".to_owned(),
+        None => match e["evaluation"]["problem"].as_str() {
+            // A stored row that does not read is named, never a failed page.
+            Some(problem) => format!("<span class=\"problem\">{}</span>", escape(problem)),
+            None => "not evaluated yet".to_owned(),
+        },
     };
     let charts = ["t", "returns", "seconds", "trajectory"]
         .iter()

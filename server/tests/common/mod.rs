@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
+/// The `abs` binary Cargo built for these tests.
 pub const ABS: &str = env!("CARGO_BIN_EXE_abs");
 
 /// Serialises the tests that start processes: on a two-core machine, lease timings are only
@@ -191,8 +192,10 @@ pub struct Settings {
 impl Default for Settings {
     fn default() -> Self {
         Settings {
+            // The shortest lease the coordinator's rule allows with this sweep (`Settings::check`):
+            // 3 s > 6 × 0.2 s + 1.5 s.
             lease_seconds: 3.0,
-            sweep_seconds: 0.5,
+            sweep_seconds: 0.2,
             extra: Vec::new(),
             env: Vec::new(),
             http: "127.0.0.1:0".into(),

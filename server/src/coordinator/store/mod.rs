@@ -20,7 +20,11 @@ use sqlx::{Any, AnyPool, Executor, Row, Transaction};
 
 pub mod postgres;
 pub mod q;
+mod repair;
 pub mod sqlite;
+
+/// The migration after which the rows older versions stored without checking are repaired.
+const REPAIR_VERSION: i64 = 5;
 
 /// Which database is behind the pool.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -66,12 +70,14 @@ const SQLITE_MIGRATIONS: &[(i64, &str, &str)] = &[
     (2, "control_plane", include_str!("../../../../migrations/sqlite/0002_control_plane.sql")),
     (3, "kernel", include_str!("../../../../migrations/sqlite/0003_kernel.sql")),
     (4, "backend", include_str!("../../../../migrations/sqlite/0004_backend.sql")),
+    (5, "hardening", include_str!("../../../../migrations/sqlite/0005_hardening.sql")),
 ];
 const POSTGRES_MIGRATIONS: &[(i64, &str, &str)] = &[
     (1, "initial", include_str!("../../../../migrations/postgres/0001_initial.sql")),
     (2, "control_plane", include_str!("../../../../migrations/postgres/0002_control_plane.sql")),
     (3, "kernel", include_str!("../../../../migrations/postgres/0003_kernel.sql")),
     (4, "backend", include_str!("../../../../migrations/postgres/0004_backend.sql")),
+    (5, "hardening", include_str!("../../../../migrations/postgres/0005_hardening.sql")),
 ];
 
 /// The store: a connection pool and its backend.
@@ -220,6 +226,11 @@ impl Store {
                 .execute(tx.connection())
                 .await
                 .with_context(|| format!("migration {version} ({name})"))?;
+            if *version == REPAIR_VERSION {
+                repair::stored_results(&mut tx)
+                    .await
+                    .with_context(|| format!("the repair of migration {version} ({name})"))?;
+            }
             sqlx::query(
                 "INSERT INTO abs_schema_migrations (version, name, applied_at) VALUES ($1, $2, $3)",
             )
@@ -581,10 +592,22 @@ pub struct JobRow {
     pub worker_id: Option<String>,
     /// The last error.
     pub error: Option<String>,
+    /// The SHA-256 of the current attempt's lease key (none for leases granted before keys).
+    pub lease_key: Option<String>,
+    /// Whether the current attempt's worker has acknowledged its lease.
+    pub acknowledged: bool,
+}
+
+impl JobRow {
+    /// Whether `key_hash` is the current attempt's (any is, for leases granted before keys).
+    pub fn key_matches(&self, key_hash: &str) -> bool {
+        self.lease_key.as_deref().is_none_or(|stored| stored == key_hash)
+    }
 }
 
 const JOB_COLUMNS: &str = "id, experiment_id, comparison_id, kind, iteration, candidate, spec, \
-    state, attempts, failures, max_attempts, lease_expires_at, current_attempt, worker_id, error";
+    state, attempts, failures, max_attempts, lease_expires_at, current_attempt, worker_id, error, \
+    lease_key, acknowledged";
 
 impl JobRow {
     fn from_row(row: &AnyRow) -> Result<JobRow> {
@@ -604,6 +627,8 @@ impl JobRow {
             current_attempt: row.try_get("current_attempt")?,
             worker_id: row.try_get("worker_id")?,
             error: row.try_get("error")?,
+            lease_key: row.try_get("lease_key")?,
+            acknowledged: row.try_get::<i64, _>("acknowledged")? != 0,
         })
     }
 }
@@ -652,10 +677,12 @@ pub struct EvaluationRow {
     pub results: Option<String>,
     /// Its job.
     pub job_id: Option<i64>,
+    /// Why its stored results were set aside, if they were.
+    pub problem: Option<String>,
 }
 
-const EVALUATION_COLUMNS: &str =
-    "id, experiment_id, comparison_id, task, agent, purpose, cases, status, results, job_id";
+const EVALUATION_COLUMNS: &str = "id, experiment_id, comparison_id, task, agent, purpose, cases, \
+    status, results, job_id, problem";
 
 impl EvaluationRow {
     fn from_row(row: &AnyRow) -> Result<EvaluationRow> {
@@ -670,6 +697,7 @@ impl EvaluationRow {
             status: row.try_get("status")?,
             results: row.try_get("results")?,
             job_id: row.try_get("job_id")?,
+            problem: row.try_get("problem")?,
         })
     }
 }

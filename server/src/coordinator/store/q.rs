@@ -678,21 +678,24 @@ pub async fn pin_kernel(
     })
 }
 
-/// Lease a queued job to a worker under a new attempt (numbered after the job's last); returns
-/// the lease's end (the database's clock), or `None` if the job was not queued.
+/// Lease a queued job to a worker under a new attempt (numbered after the job's last), not yet
+/// acknowledged, bound to the hash of its lease key; returns the lease's end (the database's
+/// clock), or `None` if the job was not queued.
 pub async fn lease(
     tx: &mut Tx,
     job: i64,
     attempt: &str,
     worker: &str,
     lease_ms: i64,
+    key_hash: &str,
 ) -> Result<Option<i64>> {
     let now = now_ms();
     let sql = format!(
         "UPDATE jobs SET state = 'leased', attempts = attempts + 1, current_attempt = $1, \
-         worker_id = $2, lease_expires_at = {} + $3, preferred_worker = NULL, updated_at = $4 \
+         worker_id = $2, lease_expires_at = {now_db} + $3, preferred_worker = NULL, \
+         updated_at = $4, acknowledged = 0, lease_key = $6, lease_renewed_at = {now_db} \
          WHERE id = $5 AND state = 'queued' RETURNING attempts, lease_expires_at",
-        now_sql(tx.backend())
+        now_db = now_sql(tx.backend())
     );
     let Some(row) = sqlx::query(&sql)
         .bind(attempt)
@@ -700,6 +703,7 @@ pub async fn lease(
         .bind(lease_ms)
         .bind(now)
         .bind(job)
+        .bind(key_hash)
         .fetch_optional(tx.connection())
         .await?
     else {
@@ -730,50 +734,67 @@ pub struct Heartbeat {
     pub cancelled: bool,
     /// The worker holding it.
     pub worker: Option<String>,
+    /// Whether the key shown is the attempt's (nothing changed when it is not).
+    pub owned: bool,
 }
 
-/// Extend the lease of `attempt` on `job` to `lease_ms` from now when less than `renew_below`
-/// of it is left (so frequent heartbeats mostly read); `None` when the attempt is not the
-/// job's current one. One statement, no lock held before it.
+/// The condition that a job's lease key is `key` (leases granted before keys existed have
+/// none and take any).
+pub const KEY_MATCHES: &str = "(lease_key IS NULL OR lease_key = $KEY)";
+
+/// Extend the lease of `attempt` on `job`, shown with the hash of its key, to `lease_ms` from
+/// now when less than `renew_below` of it is left (so frequent heartbeats mostly read), or when
+/// this is the heartbeat that acknowledges it; `None` when the attempt is not the job's current
+/// one. One statement, no lock held before it.
 pub async fn heartbeat(
     tx: &mut Tx,
     job: i64,
     attempt: &str,
+    key_hash: &str,
     lease_ms: i64,
     renew_below: i64,
 ) -> Result<Option<Heartbeat>> {
     let now = now_sql(tx.backend());
     let sql = format!(
-        "UPDATE jobs SET lease_expires_at = {now} + $1 WHERE id = $2 AND current_attempt = $3 \
-         AND state = 'leased' AND lease_expires_at < {now} + $4"
+        "UPDATE jobs SET lease_expires_at = {now} + $1, lease_renewed_at = {now}, \
+         acknowledged = 1 WHERE id = $2 AND current_attempt = $3 AND state = 'leased' \
+         AND {} AND (lease_expires_at < {now} + $4 OR acknowledged = 0)",
+        KEY_MATCHES.replace("$KEY", "$5")
     );
     sqlx::query(&sql)
         .bind(lease_ms)
         .bind(job)
         .bind(attempt)
         .bind(renew_below)
+        .bind(key_hash)
         .execute(tx.connection())
         .await?;
-    let row = sqlx::query(
-        "SELECT j.state, j.lease_expires_at, COALESCE(e.cancel_requested, 0), j.worker_id FROM jobs j \
+    let sql = format!(
+        "SELECT j.state, j.lease_expires_at, COALESCE(e.cancel_requested, 0), j.worker_id, \
+         CASE WHEN {} THEN 1 ELSE 0 END FROM jobs j \
          LEFT JOIN experiments e ON e.id = j.experiment_id \
          WHERE j.id = $1 AND j.current_attempt = $2",
-    )
-    .bind(job)
-    .bind(attempt)
-    .fetch_optional(tx.connection())
-    .await?;
+        KEY_MATCHES.replace("lease_key", "j.lease_key").replace("$KEY", "$3")
+    );
+    let row = sqlx::query(&sql)
+        .bind(job)
+        .bind(attempt)
+        .bind(key_hash)
+        .fetch_optional(tx.connection())
+        .await?;
     let Some(row) = row else { return Ok(None) };
     let state: String = row.try_get(0)?;
     let cancel_requested: i64 = row.try_get(2)?;
     let worker: Option<String> = row.try_get(3)?;
+    let owned = row.try_get::<i64, _>(4)? == 1;
     match state.as_str() {
         "leased" => Ok(Some(Heartbeat {
             lease_until: row.try_get::<Option<i64>, _>(1)?.unwrap_or(0),
             cancelled: cancel_requested != 0,
             worker,
+            owned,
         })),
-        "cancelled" => Ok(Some(Heartbeat { lease_until: 0, cancelled: true, worker })),
+        "cancelled" => Ok(Some(Heartbeat { lease_until: 0, cancelled: true, worker, owned })),
         _ => Ok(None),
     }
 }
@@ -832,7 +853,8 @@ pub async fn requeue(
 ) -> Result<bool> {
     let sql = format!(
         "UPDATE jobs SET state = 'queued', current_attempt = NULL, worker_id = NULL, \
-         lease_expires_at = NULL, available_at = {} + $1, error = COALESCE($2, error), \
+         lease_expires_at = NULL, lease_key = NULL, available_at = {} + $1, \
+         error = COALESCE($2, error), \
          failures = failures + $3, updated_at = $4 \
          WHERE id = $5 AND current_attempt = $6 AND state = 'leased'",
         now_sql(tx.backend())
@@ -940,10 +962,18 @@ pub async fn tick(tx: &mut Tx, gap_ms: i64) -> Result<i64> {
     let silent = current - last;
     let pushed = if last > 0 && silent > gap_ms { silent } else { 0 };
     if pushed > 0 {
+        // Each lease by the part of the silence after it was granted or last extended: all of
+        // it for one from before, and only the moments since for one a replica granted or
+        // extended after the outage, before this first tick (whose worker could be heard).
         sqlx::query(
-            "UPDATE jobs SET lease_expires_at = lease_expires_at + $1 WHERE state = 'leased'",
+            "UPDATE jobs SET lease_expires_at = lease_expires_at + CASE \
+             WHEN lease_renewed_at IS NULL OR lease_renewed_at <= $1 THEN $2 \
+             WHEN lease_renewed_at >= $3 THEN 0 ELSE $3 - lease_renewed_at END \
+             WHERE state = 'leased'",
         )
+        .bind(last)
         .bind(pushed)
+        .bind(current)
         .execute(tx.connection())
         .await?;
     }
@@ -1254,10 +1284,11 @@ pub async fn counts(tx: &mut Tx) -> Result<Vec<(String, String, i64)>> {
     Ok(out)
 }
 
-/// A job's attempts: id, number, worker, outcome, start and end.
+/// A job's attempts: number, worker, outcome, start and end. Never the attempt's id, which
+/// fences the worker's calls (its logs have it).
 pub async fn job_attempts(tx: &mut Tx, job: i64) -> Result<Vec<serde_json::Value>> {
     let rows = sqlx::query(
-        "SELECT id, number, worker_id, outcome, started_at, ended_at FROM attempts \
+        "SELECT number, worker_id, outcome, started_at, ended_at FROM attempts \
          WHERE job_id = $1 ORDER BY number, started_at, id",
     )
     .bind(job)
@@ -1266,12 +1297,11 @@ pub async fn job_attempts(tx: &mut Tx, job: i64) -> Result<Vec<serde_json::Value
     rows.iter()
         .map(|row| {
             Ok(serde_json::json!({
-                "id": row.try_get::<String, _>(0)?,
-                "number": row.try_get::<i64, _>(1)?,
-                "worker": row.try_get::<String, _>(2)?,
-                "outcome": row.try_get::<Option<String>, _>(3)?,
-                "started_at": row.try_get::<i64, _>(4)?,
-                "ended_at": row.try_get::<Option<i64>, _>(5)?,
+                "number": row.try_get::<i64, _>(0)?,
+                "worker": row.try_get::<String, _>(1)?,
+                "outcome": row.try_get::<Option<String>, _>(2)?,
+                "started_at": row.try_get::<i64, _>(3)?,
+                "ended_at": row.try_get::<Option<i64>, _>(4)?,
             }))
         })
         .collect()
@@ -1320,4 +1350,90 @@ pub async fn comparisons(tx: &mut Tx, after: i64, limit: i64) -> Result<Vec<(i64
     .fetch_all(tx.connection())
     .await?;
     rows.iter().map(|row| Ok((row.try_get(0)?, row.try_get(1)?, row.try_get(2)?))).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::coordinator::store::Store;
+
+    async fn scratch() -> (Store, std::path::PathBuf) {
+        let directory = std::env::temp_dir().join(format!(
+            "abs-store-{}-{}",
+            std::process::id(),
+            uuid::Uuid::new_v4().simple()
+        ));
+        std::fs::create_dir_all(&directory).unwrap();
+        let store = Store::connect(&format!("sqlite://{}", directory.join("abs.db").display()))
+            .await
+            .unwrap();
+        store.migrate().await.unwrap();
+        (store, directory)
+    }
+
+    async fn leased_job(tx: &mut Tx, attempt: &str) -> i64 {
+        let id = insert_job(
+            tx,
+            &NewJob {
+                experiment_id: None,
+                comparison_id: None,
+                kind: "evaluate",
+                iteration: None,
+                candidate: None,
+                spec: "{}",
+                max_attempts: 5,
+                preferred: None,
+            },
+        )
+        .await
+        .unwrap();
+        lease(tx, id, attempt, "w", 60_000, "key").await.unwrap().unwrap();
+        id
+    }
+
+    async fn expiry(tx: &mut Tx, job: i64) -> i64 {
+        sqlx::query("SELECT lease_expires_at FROM jobs WHERE id = $1")
+            .bind(job)
+            .fetch_one(tx.connection())
+            .await
+            .unwrap()
+            .get::<i64, _>(0)
+    }
+
+    /// After a silence, a lease from before it is pushed back by all of it, and one granted
+    /// after the outage (before the first tick) only by the moments since it was granted.
+    #[tokio::test]
+    async fn after_an_outage_a_lease_is_pushed_only_by_the_silence_it_lived_through() {
+        let (store, directory) = scratch().await;
+        let mut tx = store.write().await.unwrap();
+        let before = leased_job(&mut tx, "before").await;
+        let after = leased_job(&mut tx, "after").await;
+        let now: i64 = sqlx::query(&format!("SELECT {}", now_sql(tx.backend())))
+            .fetch_one(tx.connection())
+            .await
+            .unwrap()
+            .get(0);
+        for (job, renewed) in [(before, now - 20_000), (after, now - 500)] {
+            sqlx::query("UPDATE jobs SET lease_renewed_at = $1 WHERE id = $2")
+                .bind(renewed)
+                .bind(job)
+                .execute(tx.connection())
+                .await
+                .unwrap();
+        }
+        sqlx::query("UPDATE control_clock SET last_tick = $1")
+            .bind(now - 10_000)
+            .execute(tx.connection())
+            .await
+            .unwrap();
+        let (old_before, old_after) = (expiry(&mut tx, before).await, expiry(&mut tx, after).await);
+        let pushed = tick(&mut tx, 1_000).await.unwrap();
+        assert!((10_000..11_000).contains(&pushed), "a silence of about 10 s, got {pushed} ms");
+        let moved_before = expiry(&mut tx, before).await - old_before;
+        let moved_after = expiry(&mut tx, after).await - old_after;
+        assert_eq!(moved_before, pushed, "a lease from before the outage lived through it all");
+        assert!((400..1_500).contains(&moved_after), "pushed by {moved_after} ms, not the outage");
+        tx.commit().await.unwrap();
+        let _ = std::fs::remove_dir_all(directory);
+    }
 }
