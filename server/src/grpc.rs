@@ -105,6 +105,19 @@ fn offered_backends(backends: &[v1::LearnerBackend]) -> Result<Vec<v1::LearnerBa
     Ok(checked)
 }
 
+/// Run `work` in a task of its own and wait for it: a caller whose deadline passes (tonic then
+/// drops the handler) leaves the work to finish, so no transaction is ever dropped half begun
+/// or half done (a SQLite connection dropped inside `BEGIN` is left unusable), and a claim that
+/// committed its lease ends like one whose reply was lost.
+async fn detached<T: Send + 'static>(
+    work: impl Future<Output = Result<T, Status>> + Send + 'static,
+) -> Result<T, Status> {
+    tokio::spawn(work).await.unwrap_or_else(|error| {
+        tracing::error!("a worker call's task failed: {error}");
+        Err(Status::internal("the coordinator failed; its log says why"))
+    })
+}
+
 fn call_span(method: &'static str, job: &str, attempt: &str) -> tracing::Span {
     let cut = |id: &str| id.chars().take(64).collect::<String>();
     tracing::info_span!("grpc", method, job = %cut(job), attempt = %cut(attempt))
@@ -196,19 +209,28 @@ impl Worker for WorkerService {
                 "name": backend.name, "kernel": backend.kernel, "device": backend.device,
             })).collect::<Vec<_>>(),
         });
-        let claim = ClaimRequest {
-            worker: &worker,
-            kinds: &kinds,
-            offer,
-            held_states: &request.held_learner_states,
-            capabilities: &described,
-        };
-        let claimed = self
-            .engine
-            .claim(&claim, wait)
-            .instrument(tracing::info_span!("grpc", method = "Claim", worker = %worker.worker_id))
-            .await
-            .map_err(|error| status(WorkerRefusal::Internal(error)))?;
+        let engine = self.engine.clone();
+        let (kernel, tch_kernel, tch_device) = (
+            offer.kernel.to_owned(),
+            offer.tch_kernel.to_owned(),
+            offer.tch_device.to_owned(),
+        );
+        let held = request.held_learner_states;
+        let span = tracing::info_span!("grpc", method = "Claim", worker = %worker.worker_id);
+        let claimed = detached(
+            async move {
+                let claim = ClaimRequest {
+                    worker: &worker,
+                    kinds: &kinds,
+                    offer: Offer { kernel: &kernel, tch_kernel: &tch_kernel, tch_device: &tch_device },
+                    held_states: &held,
+                    capabilities: &described,
+                };
+                engine.claim(&claim, wait).await.map_err(|error| status(WorkerRefusal::Internal(error)))
+            }
+            .instrument(span),
+        )
+        .await?;
         Ok(Response::new(v1::ClaimResponse { job: claimed.map(|c| c.job) }))
     }
 
@@ -219,12 +241,18 @@ impl Worker for WorkerService {
         let _timer = CallTimer::start(&self.engine.latencies.grpc, "Heartbeat");
         self.authorise(&request)?;
         let request = request.into_inner();
-        let (until, cancel) = self
-            .engine
-            .heartbeat(&request.job_id, &request.attempt_id, &request.lease_key)
-            .instrument(call_span("Heartbeat", &request.job_id, &request.attempt_id))
-            .await
-            .map_err(status)?;
+        let engine = self.engine.clone();
+        let span = call_span("Heartbeat", &request.job_id, &request.attempt_id);
+        let (until, cancel) = detached(
+            async move {
+                engine
+                    .heartbeat(&request.job_id, &request.attempt_id, &request.lease_key)
+                    .await
+                    .map_err(status)
+            }
+            .instrument(span),
+        )
+        .await?;
         Ok(Response::new(v1::HeartbeatResponse {
             lease_deadline_ms: until,
             cancel_requested: cancel,
@@ -240,12 +268,18 @@ impl Worker for WorkerService {
         let request = request.into_inner();
         let result =
             request.result.ok_or_else(|| Status::invalid_argument("result is required"))?;
-        let duplicate = self
-            .engine
-            .complete(&request.job_id, &request.attempt_id, &request.lease_key, result)
-            .instrument(call_span("Complete", &request.job_id, &request.attempt_id))
-            .await
-            .map_err(status)?;
+        let engine = self.engine.clone();
+        let span = call_span("Complete", &request.job_id, &request.attempt_id);
+        let duplicate = detached(
+            async move {
+                engine
+                    .complete(&request.job_id, &request.attempt_id, &request.lease_key, result)
+                    .await
+                    .map_err(status)
+            }
+            .instrument(span),
+        )
+        .await?;
         Ok(Response::new(v1::CompleteResponse { duplicate }))
     }
 
@@ -264,18 +298,25 @@ impl Worker for WorkerService {
             }
             error.truncate(end);
         }
-        self.engine
-            .fail(
-                &request.job_id,
-                &request.attempt_id,
-                Some(&request.lease_key),
-                &error,
-                request.retryable,
-                request.released,
-            )
-            .instrument(call_span("Fail", &request.job_id, &request.attempt_id))
-            .await
-            .map_err(status)?;
+        let engine = self.engine.clone();
+        let span = call_span("Fail", &request.job_id, &request.attempt_id);
+        detached(
+            async move {
+                engine
+                    .fail(
+                        &request.job_id,
+                        &request.attempt_id,
+                        Some(&request.lease_key),
+                        &error,
+                        request.retryable,
+                        request.released,
+                    )
+                    .await
+                    .map_err(status)
+            }
+            .instrument(span),
+        )
+        .await?;
         Ok(Response::new(v1::FailResponse {}))
     }
 }

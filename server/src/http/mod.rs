@@ -187,9 +187,19 @@ async fn guard(State(state): State<AppState>, request: Request, next: Next) -> R
         .to_owned();
     let client = client_of(&request);
     let span = tracing::info_span!("request", request = %id, %method, %route);
-    let mut response = problem::REQUEST_ID
-        .scope(id.clone(), check(state.clone(), request, next).instrument(span.clone()))
-        .await;
+    // The request is answered in a task of its own: a client that goes away (hyper then drops
+    // this future) leaves its request to finish, so no transaction is ever dropped half begun
+    // or half done (a SQLite connection dropped inside `BEGIN` is left unusable for everyone).
+    let answer = tokio::spawn(
+        problem::REQUEST_ID
+            .scope(id.clone(), check(state.clone(), request, next).instrument(span.clone())),
+    );
+    let mut response = match answer.await {
+        Ok(response) => response,
+        Err(error) => problem::REQUEST_ID
+            .scope(id.clone(), async move { Problem::internal(error).into_response() })
+            .await,
+    };
     if let Ok(value) = HeaderValue::from_str(&id) {
         response.headers_mut().insert("x-request-id", value);
     }
