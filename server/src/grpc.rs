@@ -34,26 +34,40 @@ pub const MAX_MESSAGE_BYTES: usize = 192 * 1024 * 1024;
 /// The service.
 pub struct WorkerService {
     engine: Arc<Engine>,
-    token: Option<String>,
 }
 
-/// The tonic server for the service.
-pub fn server(engine: Arc<Engine>, token: Option<String>) -> WorkerServer<WorkerService> {
-    WorkerServer::new(WorkerService { engine, token })
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(MAX_MESSAGE_BYTES)
+/// The check of the worker token, run on a call's headers before its message is read.
+#[derive(Clone)]
+pub struct TokenCheck {
+    token: Option<Arc<str>>,
 }
 
-impl WorkerService {
-    fn authorise<T>(&self, request: &Request<T>) -> Result<(), Status> {
-        let Some(token) = &self.token else { return Ok(()) };
+impl tonic::service::Interceptor for TokenCheck {
+    fn call(&mut self, request: Request<()>) -> Result<Request<()>, Status> {
+        let Some(token) = &self.token else { return Ok(request) };
         let given = request.metadata().get("authorization").and_then(|value| value.to_str().ok());
         if crate::auth::bearer_matches(given, token) {
-            Ok(())
+            Ok(request)
         } else {
             Err(Status::unauthenticated("a valid worker token (ABS_WORKER_TOKEN) is required"))
         }
     }
+}
+
+/// The tonic server for the service: the worker token (when one is set) is checked on every
+/// call's headers before its body is read, so a caller without it never makes the coordinator
+/// decode a byte of its message.
+pub fn server(
+    engine: Arc<Engine>,
+    token: Option<String>,
+) -> tonic::service::interceptor::InterceptedService<WorkerServer<WorkerService>, TokenCheck> {
+    let service = WorkerServer::new(WorkerService { engine })
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    tonic::service::interceptor::InterceptedService::new(
+        service,
+        TokenCheck { token: token.map(Arc::from) },
+    )
 }
 
 /// The span a worker call's log lines carry (the job's and the attempt's ids, as sent; both
@@ -145,7 +159,6 @@ impl Worker for WorkerService {
         request: Request<v1::ClaimRequest>,
     ) -> Result<Response<v1::ClaimResponse>, Status> {
         let _timer = CallTimer::start(&self.engine.latencies.grpc, "Claim");
-        self.authorise(&request)?;
         let request = request.into_inner();
         let worker = request
             .worker
@@ -210,11 +223,8 @@ impl Worker for WorkerService {
             })).collect::<Vec<_>>(),
         });
         let engine = self.engine.clone();
-        let (kernel, tch_kernel, tch_device) = (
-            offer.kernel.to_owned(),
-            offer.tch_kernel.to_owned(),
-            offer.tch_device.to_owned(),
-        );
+        let (kernel, tch_kernel, tch_device) =
+            (offer.kernel.to_owned(), offer.tch_kernel.to_owned(), offer.tch_device.to_owned());
         let held = request.held_learner_states;
         let span = tracing::info_span!("grpc", method = "Claim", worker = %worker.worker_id);
         let claimed = detached(
@@ -222,11 +232,18 @@ impl Worker for WorkerService {
                 let claim = ClaimRequest {
                     worker: &worker,
                     kinds: &kinds,
-                    offer: Offer { kernel: &kernel, tch_kernel: &tch_kernel, tch_device: &tch_device },
+                    offer: Offer {
+                        kernel: &kernel,
+                        tch_kernel: &tch_kernel,
+                        tch_device: &tch_device,
+                    },
                     held_states: &held,
                     capabilities: &described,
                 };
-                engine.claim(&claim, wait).await.map_err(|error| status(WorkerRefusal::Internal(error)))
+                engine
+                    .claim(&claim, wait)
+                    .await
+                    .map_err(|error| status(WorkerRefusal::Internal(error)))
             }
             .instrument(span),
         )
@@ -239,7 +256,6 @@ impl Worker for WorkerService {
         request: Request<v1::HeartbeatRequest>,
     ) -> Result<Response<v1::HeartbeatResponse>, Status> {
         let _timer = CallTimer::start(&self.engine.latencies.grpc, "Heartbeat");
-        self.authorise(&request)?;
         let request = request.into_inner();
         let engine = self.engine.clone();
         let span = call_span("Heartbeat", &request.job_id, &request.attempt_id);
@@ -264,7 +280,6 @@ impl Worker for WorkerService {
         request: Request<v1::CompleteRequest>,
     ) -> Result<Response<v1::CompleteResponse>, Status> {
         let _timer = CallTimer::start(&self.engine.latencies.grpc, "Complete");
-        self.authorise(&request)?;
         let request = request.into_inner();
         let result =
             request.result.ok_or_else(|| Status::invalid_argument("result is required"))?;
@@ -288,7 +303,6 @@ impl Worker for WorkerService {
         request: Request<v1::FailRequest>,
     ) -> Result<Response<v1::FailResponse>, Status> {
         let _timer = CallTimer::start(&self.engine.latencies.grpc, "Fail");
-        self.authorise(&request)?;
         let request = request.into_inner();
         let mut error = request.error;
         if error.len() > MAX_ERROR_BYTES {

@@ -87,19 +87,35 @@ struct ServeArgs {
     /// First retry delay in seconds, doubled per attempt [default: 1].
     #[arg(long, env = "ABS_RETRY_SECONDS")]
     retry_seconds: Option<f64>,
-    /// Largest request body in bytes [default: 67108864].
+    /// Largest upload body in bytes, and largest demonstration set stored (as its canonical
+    /// JSON); other JSON requests take 1 MiB at most [default: 67108864].
     #[arg(long, env = "ABS_MAX_BODY_BYTES")]
     max_body_bytes: Option<usize>,
+    /// Most memory one request's demonstration sets may take once read (an upload's set, or a
+    /// launch's or comparison's sets together), counted as 8 bytes a number and 48 a row
+    /// (1 MiB to 64 GiB) [default: 134217728].
+    #[arg(long, env = "ABS_MAX_REQUEST_MEMORY")]
+    max_request_memory: Option<usize>,
     /// The URLs clients reach the REST API at, comma-separated (e.g. https://abs.example.org),
     /// besides loopback and the bound address: requests naming any other host get 421.
     #[arg(long, env = "ABS_PUBLIC_URL", value_delimiter = ',')]
     public_url: Vec<String>,
+    /// Origins (scheme://host:port, comma-separated) whose pages may change state and open the
+    /// teleop socket besides this coordinator's own, e.g. a development server's; none by
+    /// default.
+    #[arg(long, env = "ABS_ALLOW_ORIGIN", value_delimiter = ',')]
+    allow_origin: Vec<String>,
     /// Teleoperation sessions at once (1–1,000) [default: 8].
     #[arg(long, env = "ABS_TELEOP_SESSIONS")]
     teleop_sessions: Option<usize>,
-    /// Server-Sent Event streams open at once (1–100,000) [default: 256].
+    /// Server-Sent Event streams open at once without the API token (1–100,000), and as many
+    /// again for clients that show it [default: 256].
     #[arg(long, env = "ABS_MAX_EVENT_STREAMS")]
     max_event_streams: Option<usize>,
+    /// Event streams one client address may hold open at once without the API token
+    /// (1–100,000) [default: 16].
+    #[arg(long, env = "ABS_MAX_EVENT_STREAMS_PER_CLIENT")]
+    max_event_streams_per_client: Option<usize>,
     /// What an experiment keeps of its iterations' policies once it ends: `all`, or `selected`
     /// (only the deployed one; the iteration records stay) [default: all].
     #[arg(long, env = "ABS_RETENTION")]
@@ -386,9 +402,12 @@ struct ServeFile {
     max_attempts: Option<i64>,
     retry_seconds: Option<f64>,
     max_body_bytes: Option<usize>,
+    max_request_memory: Option<usize>,
     public_url: Option<Vec<String>>,
+    allow_origin: Option<Vec<String>>,
     teleop_sessions: Option<usize>,
     max_event_streams: Option<usize>,
+    max_event_streams_per_client: Option<usize>,
     retention: Option<String>,
     tls_cert: Option<PathBuf>,
     tls_key: Option<PathBuf>,
@@ -437,6 +456,15 @@ fn coordinator_options(
     if !(1..=100_000).contains(&event_streams) {
         anyhow::bail!("--max-event-streams must be 1 to 100000, got {event_streams}");
     }
+    let event_streams_per_client = args
+        .max_event_streams_per_client
+        .or(file.max_event_streams_per_client)
+        .unwrap_or(http::streams::DEFAULT_PER_CLIENT);
+    if !(1..=100_000).contains(&event_streams_per_client) {
+        anyhow::bail!(
+            "--max-event-streams-per-client must be 1 to 100000, got {event_streams_per_client}"
+        );
+    }
     let retention = match args.retention.or(file.retention).as_deref() {
         None | Some("all") => coordinator::Retention::All,
         Some("selected") => coordinator::Retention::Selected,
@@ -452,6 +480,11 @@ fn coordinator_options(
         anyhow::bail!("--rate-limit must be 0 to 100000 a minute, got {client_rate}");
     }
     let token = |name: &str| std::env::var(name).ok().filter(|t| !t.is_empty());
+    let body_limit =
+        args.max_body_bytes.or(file.max_body_bytes).unwrap_or(http::DEFAULT_BODY_LIMIT);
+    if body_limit < 1024 {
+        anyhow::bail!("--max-body-bytes must be at least 1024, got {body_limit}");
+    }
     let settings = coordinator::Settings {
         lease: args
             .lease_seconds
@@ -467,7 +500,18 @@ fn coordinator_options(
             .or(file.retry_seconds)
             .map_or(Ok(defaults.backoff), |s| seconds(s, "retry-seconds"))?,
         retention,
+        request_memory: args
+            .max_request_memory
+            .or(file.max_request_memory)
+            .unwrap_or(coordinator::DEFAULT_REQUEST_MEMORY),
+        stored_set_bytes: body_limit,
     };
+    if !((1 << 20)..=(64 << 30)).contains(&settings.request_memory) {
+        anyhow::bail!(
+            "--max-request-memory must be 1 MiB to 64 GiB, got {} bytes",
+            settings.request_memory
+        );
+    }
     settings.check().map_err(anyhow::Error::msg)?;
     Ok(service::CoordinatorOptions {
         tls,
@@ -479,13 +523,19 @@ fn coordinator_options(
         worker_token: token("ABS_WORKER_TOKEN"),
         allow_insecure: args.allow_insecure || file.allow_insecure.unwrap_or(false),
         settings,
-        body_limit: args.max_body_bytes.or(file.max_body_bytes).unwrap_or(http::DEFAULT_BODY_LIMIT),
+        body_limit,
         teleop_sessions,
         event_streams,
+        event_streams_per_client,
         public_urls: if args.public_url.is_empty() {
             file.public_url.unwrap_or_default()
         } else {
             args.public_url
+        },
+        allowed_origins: if args.allow_origin.is_empty() {
+            file.allow_origin.unwrap_or_default()
+        } else {
+            args.allow_origin
         },
     })
 }

@@ -46,10 +46,14 @@ pub struct CoordinatorOptions {
     /// The URLs clients reach the coordinator at besides loopback and the bound address
     /// (their hosts are the names it answers to).
     pub public_urls: Vec<String>,
+    /// Origins besides its own whose pages may make mutations and open the teleop socket.
+    pub allowed_origins: Vec<String>,
     /// Teleoperation sessions at once.
     pub teleop_sessions: usize,
-    /// Event streams open at once.
+    /// Anonymous event streams open at once (and as many for clients with the API token).
     pub event_streams: usize,
+    /// Anonymous event streams one client address may hold at once.
+    pub event_streams_per_client: usize,
     /// Serve both listeners over TLS with this certificate and key.
     pub tls: Option<tls::TlsFiles>,
     /// Uploads and launches one client may make per minute (0: no limit).
@@ -135,8 +139,13 @@ impl Coordinator {
     pub async fn start(options: &CoordinatorOptions) -> Result<Coordinator> {
         check_exposure(options.http, &options.api_token, "REST", options.allow_insecure)?;
         check_exposure(options.grpc, &options.worker_token, "gRPC", options.allow_insecure)?;
-        let hosts = http::AllowedHosts::new(options.http.ip(), &options.public_urls)
-            .map_err(anyhow::Error::msg)?;
+        let hosts = http::AllowedHosts::new(
+            options.http.ip(),
+            if options.tls.is_some() { "https" } else { "http" },
+            &options.public_urls,
+            &options.allowed_origins,
+        )
+        .map_err(anyhow::Error::msg)?;
         let tls = options.tls.as_ref().map(tls::ServerTls::load).transpose()?;
         let backend = Backend::of_url(&options.database_url)?;
         let lock = match backend {
@@ -170,11 +179,16 @@ impl Coordinator {
             body_limit: options.body_limit,
             hosts: Arc::new(hosts),
             teleop_sessions: Arc::new(tokio::sync::Semaphore::new(options.teleop_sessions)),
-            event_streams: Arc::new(tokio::sync::Semaphore::new(options.event_streams)),
+            event_streams: Arc::new(http::streams::StreamSlots::new(
+                options.event_streams,
+                options.event_streams_per_client,
+            )),
             client_rate: Arc::new(http::rate::ClientRate::new(options.client_rate)),
             heavy: Arc::new(tokio::sync::Semaphore::new(
                 std::thread::available_parallelism().map_or(2, |n| n.get().max(2)),
             )),
+            // Two largest uploads at once, or many smaller ones.
+            bodies: http::problem::BodyBudget::new(options.body_limit.saturating_mul(2)),
         };
         let router = http::router(state);
         let http_server = match &tls {

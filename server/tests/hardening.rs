@@ -134,7 +134,9 @@ impl Hand {
     fn request<T>(&self, message: T) -> tonic::Request<T> {
         let mut request = tonic::Request::new(message);
         if let Some(token) = &self.token {
-            request.metadata_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());
+            request
+                .metadata_mut()
+                .insert("authorization", format!("Bearer {token}").parse().unwrap());
         }
         request
     }
@@ -392,7 +394,8 @@ fn an_odd_stored_row_is_named_by_every_view_and_the_repair_sets_it_aside() {
     let view = get(&coordinator.url(&format!("/api/v1/experiments/{experiment}"))).json();
     let problem = view["evaluation"]["problem"].as_str().unwrap_or("");
     assert!(problem.contains("evaluation") && problem.contains("do not read"), "{view:#}");
-    let page = String::from_utf8(get(&coordinator.url(&format!("/experiments/{experiment}"))).body).unwrap();
+    let page = String::from_utf8(get(&coordinator.url(&format!("/experiments/{experiment}"))).body)
+        .unwrap();
     assert!(page.contains("do not read"), "the page names the record");
     // The database as an older version left it: migration 5 not yet applied.
     coordinator.process.signal("TERM");
@@ -430,10 +433,8 @@ fn an_odd_stored_row_is_named_by_every_view_and_the_repair_sets_it_aside() {
 fn an_attempt_belongs_to_the_worker_that_claimed_it() {
     let _serial = serial();
     let database = Database::sqlite();
-    let settings = Settings {
-        env: vec![("ABS_WORKER_TOKEN".into(), "shared".into())],
-        ..Settings::default()
-    };
+    let settings =
+        Settings { env: vec![("ABS_WORKER_TOKEN".into(), "shared".into())], ..Settings::default() };
     let coordinator = Coordinator::start(&database, &settings);
     let climb = upload_bundled(&coordinator, "climb");
     let launched = post_json(
@@ -449,7 +450,10 @@ fn an_attempt_belongs_to_the_worker_that_claimed_it() {
         thief.token = Some("shared".into());
         let job = victim.claim(&["train_iteration"]).await;
         let listed = jobs(&coordinator, &experiment);
-        assert!(!serde_json::to_string(&listed).unwrap().contains(&job.attempt_id), "attempt ids are not shown: {listed:#?}");
+        assert!(
+            !serde_json::to_string(&listed).unwrap().contains(&job.attempt_id),
+            "attempt ids are not shown: {listed:#?}"
+        );
         // The thief has the attempt's id (from a log, say) but not its key.
         for key in [String::new(), "guess".to_owned()] {
             let request = thief.request(v1::FailRequest {
@@ -488,7 +492,8 @@ fn an_attempt_belongs_to_the_worker_that_claimed_it() {
         let result = run_payload(job.payload.clone().unwrap());
         victim.complete(&job, result).await.unwrap();
     });
-    let experiment_view = get(&coordinator.url(&format!("/api/v1/experiments/{experiment}"))).json();
+    let experiment_view =
+        get(&coordinator.url(&format!("/api/v1/experiments/{experiment}"))).json();
     assert_eq!(experiment_view["status"], "running", "{experiment_view:#}");
     assert_eq!(experiment_view["iterations"].as_array().unwrap().len(), 1);
 }
@@ -501,7 +506,8 @@ fn an_attempt_belongs_to_the_worker_that_claimed_it() {
 fn a_lease_whose_reply_was_lost_is_requeued_without_counting_a_failure() {
     let _serial = serial();
     let database = Database::sqlite();
-    let settings = Settings { extra: vec!["--max-attempts".into(), "1".into()], ..Settings::default() };
+    let settings =
+        Settings { extra: vec!["--max-attempts".into(), "1".into()], ..Settings::default() };
     let coordinator = Coordinator::start(&database, &settings);
     let climb = upload_bundled(&coordinator, "climb");
     let launched = post_json(
@@ -522,7 +528,10 @@ fn a_lease_whose_reply_was_lost_is_requeued_without_counting_a_failure() {
         // A reply that arrives but is never acknowledged (as if it had been lost).
         let request = hand.request(hand.claim_request(&["train_iteration"]));
         let answer = hand.client.claim(request).await;
-        answer.unwrap_or_else(|e| panic!("{e:?}\n{}", coordinator.process.log_text())).into_inner().job
+        answer
+            .unwrap_or_else(|e| panic!("{e:?}\n{}", coordinator.process.log_text()))
+            .into_inner()
+            .job
     });
     if let Some(job) = &lost {
         wait_for(Duration::from_secs(30), "the unacknowledged lease to run out", || {
@@ -552,13 +561,364 @@ fn a_lease_whose_reply_was_lost_is_requeued_without_counting_a_failure() {
 fn lease_settings_that_could_expire_a_healthy_lease_are_refused_at_start() {
     let database = Database::sqlite();
     for (lease, sweep) in [("4", "1"), ("10", "5")] {
-        let output = Command::new(ABS)
-            .args(["serve", "--database-url", &database.url(), "--http", "127.0.0.1:0"])
-            .args(["--grpc", "127.0.0.1:0", "--lease-seconds", lease, "--sweep-seconds", sweep])
-            .output()
-            .unwrap();
-        let stderr = String::from_utf8_lossy(&output.stderr);
-        assert!(!output.status.success(), "{lease} s / {sweep} s started");
+        let mut process = Process::spawn(
+            Command::new(ABS)
+                .args(["serve", "--database-url", &database.url(), "--http", "127.0.0.1:0"])
+                .args([
+                    "--grpc",
+                    "127.0.0.1:0",
+                    "--lease-seconds",
+                    lease,
+                    "--sweep-seconds",
+                    sweep,
+                ]),
+        );
+        let exit =
+            wait_for(Duration::from_secs(20), "the coordinator to refuse its settings", || {
+                process.child.try_wait().unwrap()
+            });
+        assert!(!exit.success(), "{lease} s / {sweep} s started");
+        std::thread::sleep(Duration::from_millis(200));
+        let stderr = process.log_text();
         assert!(stderr.contains("outage gap") && stderr.contains("--lease-seconds"), "{stderr}");
+        process.kill9();
     }
+}
+
+/// A figure of a process's memory from /proc, in MiB: `VmHWM` (its peak so far) or `VmRSS`.
+fn memory_mib(pid: u32, field: &str) -> f64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    let line = status.lines().find(|line| line.starts_with(field)).unwrap();
+    let kib: f64 = line.split_whitespace().nth(1).unwrap().parse().unwrap();
+    kib / 1024.0
+}
+
+/// Run `bomb` against the coordinator and return how much its peak memory grew (MiB).
+fn peak_growth(coordinator: &Coordinator, bomb: impl FnOnce()) -> f64 {
+    let pid = coordinator.process.pid();
+    let before = memory_mib(pid, "VmHWM");
+    bomb();
+    memory_mib(pid, "VmHWM") - before
+}
+
+/// An NPZ of `steps` climb steps of 1-byte zeros: a few kilobytes compressed.
+fn npz_bomb(steps: usize) -> Vec<u8> {
+    use std::io::Write;
+    let array = |descr: &str, shape: &[usize], size: usize| {
+        abs_core::demonstration::npy::write(
+            descr,
+            shape,
+            &vec![0u8; shape.iter().product::<usize>() * size],
+        )
+    };
+    let mut writer = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
+    let deflate = zip::write::SimpleFileOptions::default()
+        .compression_method(zip::CompressionMethod::Deflated);
+    for (name, bytes) in [
+        ("obs", array("|i1", &[steps, 2], 1)),
+        ("acts", array("|i1", &[steps], 1)),
+        ("indices", array("<i8", &[1], 8)),
+    ] {
+        writer.start_file(format!("{name}.npy"), deflate).unwrap();
+        writer.write_all(&bytes).unwrap();
+    }
+    writer.finish().unwrap().into_inner()
+}
+
+/// Requests of a few bytes that named gigabytes of work (repeated sets, an NPZ of millions of
+/// 1-byte steps, a hundred fusions, repeated seeds) are refused with a 422 naming what is
+/// wrong, store nothing, and leave the coordinator's peak memory within a few tens of MiB.
+#[test]
+fn small_requests_that_would_cost_gigabytes_are_refused_with_memory_bounded() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let coordinator = Coordinator::start(&database, &Settings::default());
+    let climb = upload_bundled(&coordinator, "climb");
+    let fixed = upload_bundled(&coordinator, "fixed-altitude");
+    let descend = upload_bundled(&coordinator, "descend");
+    let combined = upload_bundled(&coordinator, "combined");
+    let launches = coordinator.url("/api/v1/experiments");
+    let growth = peak_growth(&coordinator, || {
+        let thrice = post_json(
+            &launches,
+            &json!({"method": "irl", "task": "climb", "demonstrations": [climb, climb, climb], "config": tiny()}),
+        );
+        assert!(thrice.problem(422).contains("demonstrations[1]: set"), "repeated ids");
+        let many = post_json(
+            &launches,
+            &json!({"method": "irl", "task": "climb", "demonstrations": vec![climb.clone(); 200], "config": tiny()}),
+        );
+        assert!(many.problem(422).contains("demonstrations"), "200 ids");
+        let bomb = npz_bomb(5_000_000);
+        assert!(bomb.len() < 100_000, "{} bytes", bomb.len());
+        let upload = post(
+            &coordinator.url("/api/v1/demonstrations?task=climb&name=bomb"),
+            "application/octet-stream",
+            &bomb,
+        );
+        assert!(upload.problem(422).contains("bytes of memory to read"), "the NPZ bomb");
+        let comparisons = coordinator.url("/api/v1/comparisons");
+        let sets = json!({"fixed-altitude": [fixed], "climb": [climb], "descend": [descend], "combined": [combined]});
+        let fusions = post_json(
+            &comparisons,
+            &json!({"demonstrations": sets, "fusions": vec!["mean"; 100], "seeds": [1, 2], "config": tiny()}),
+        );
+        assert!(fusions.problem(422).contains("fusions[1]"), "a hundred fusions");
+        let seeds = post_json(
+            &comparisons,
+            &json!({"demonstrations": sets, "seeds": [3, 3], "config": tiny()}),
+        );
+        assert!(seeds.problem(422).contains("seeds[1]"), "repeated seeds");
+    });
+    assert!(growth < 48.0, "the coordinator's peak memory grew by {growth:.0} MiB");
+    assert!(all_experiments(&coordinator).is_empty(), "nothing was launched");
+    let sets = get(&coordinator.url("/api/v1/demonstrations")).json();
+    assert_eq!(sets["items"].as_array().unwrap().len(), 4, "nothing was stored");
+}
+
+/// Upload bodies wait for room among the bodies held at once before they are buffered: a dozen
+/// large uploads at once keep the coordinator's peak memory near twice the body limit, not a
+/// dozen times it, and every one is answered.
+#[test]
+fn uploads_wait_for_room_before_their_bodies_are_buffered() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let settings = Settings {
+        extra: vec![
+            "--max-body-bytes".into(),
+            (8 << 20).to_string(),
+            "--rate-limit".into(),
+            "0".into(),
+        ],
+        ..Settings::default()
+    };
+    let coordinator = Coordinator::start(&database, &settings);
+    let url = coordinator.url("/api/v1/demonstrations");
+    // 7 MiB of CSV without ?task=: refused as soon as its turn comes, once buffered.
+    let body = vec![b'0'; 7 << 20];
+    let growth = peak_growth(&coordinator, || {
+        let statuses: Vec<u16> = std::thread::scope(|scope| {
+            let handles: Vec<_> =
+                (0..12).map(|_| scope.spawn(|| post(&url, "text/csv", &body).status)).collect();
+            handles.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        assert!(statuses.iter().all(|s| *s == 422), "{statuses:?}");
+    });
+    assert!(growth < 40.0, "peak memory grew by {growth:.0} MiB for 12 bodies of 7 MiB");
+}
+
+/// A gRPC call without the worker token is refused before its message is read: a 150 MiB
+/// Complete, four at once, barely moves the coordinator's memory.
+#[test]
+fn an_unauthenticated_grpc_message_is_refused_before_it_is_read() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let settings =
+        Settings { env: vec![("ABS_WORKER_TOKEN".into(), "secret".into())], ..Settings::default() };
+    let coordinator = Coordinator::start(&database, &settings);
+    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().unwrap();
+    let growth = peak_growth(&coordinator, || {
+        runtime.block_on(async {
+            let hand = Hand::connect(&coordinator, "anonymous").await;
+            let huge = v1::CompleteRequest {
+                job_id: "1".into(),
+                attempt_id: "a".into(),
+                lease_key: String::new(),
+                result: Some(v1::complete_request::Result::CloneBehaviour(
+                    v1::CloneBehaviourResult {
+                        policy: vec![7u8; 150 << 20],
+                        accuracy: 0.5,
+                        seconds: 1.0,
+                    },
+                )),
+            };
+            let calls: Vec<_> = (0..4)
+                .map(|_| {
+                    let mut client = hand.client.clone();
+                    let huge = huge.clone();
+                    tokio::spawn(async move { client.complete(huge).await })
+                })
+                .collect();
+            for call in calls {
+                let refused = call.await.unwrap().unwrap_err();
+                assert_eq!(refused.code(), tonic::Code::Unauthenticated, "{refused:?}");
+            }
+        });
+    });
+    assert!(growth < 40.0, "peak memory grew by {growth:.0} MiB for four 150 MiB messages");
+}
+
+/// A comparison is counted by the rate limit once per run it starts, and an evaluation of a
+/// cancelled experiment is refused.
+#[test]
+fn comparisons_count_per_run_and_a_cancelled_experiment_takes_no_evaluation() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let settings =
+        Settings { extra: vec!["--rate-limit".into(), "15".into()], ..Settings::default() };
+    let coordinator = Coordinator::start(&database, &settings);
+    let sets: Vec<String> = ["fixed-altitude", "climb", "descend", "combined"]
+        .iter()
+        .map(|t| upload_bundled(&coordinator, t))
+        .collect();
+    let demonstrations = json!({"fixed-altitude": [sets[0]], "climb": [sets[1]], "descend": [sets[2]], "combined": [sets[3]]});
+    // Two seeds of composite IRL and ABS with both fusions, and the demonstrator: 7 runs.
+    let comparison = json!({"demonstrations": demonstrations, "seeds": [1, 2], "config": tiny()});
+    let first = post_json(&coordinator.url("/api/v1/comparisons"), &comparison);
+    assert_eq!(first.status, 201, "{}", String::from_utf8_lossy(&first.body));
+    let second = post_json(&coordinator.url("/api/v1/comparisons"), &comparison);
+    assert!(second.problem(429).contains("starts 7 runs"), "15 a minute: 4 uploads + 7 + 7 > 15");
+    assert_eq!(
+        get(&coordinator.url("/api/v1/comparisons")).json()["items"].as_array().unwrap().len(),
+        1
+    );
+    let experiment = first.json()["experiments"][0].as_str().unwrap().to_owned();
+    let cancelled = post_json(
+        &coordinator.url(&format!("/api/v1/experiments/{experiment}/cancel")),
+        &json!({}),
+    );
+    assert_eq!(cancelled.json()["status"], "cancelled");
+    let evaluation = post_json(
+        &coordinator.url(&format!("/api/v1/experiments/{experiment}/evaluations")),
+        &json!({"agent": "demonstrator", "cases": [{"seed": 1, "sequence": [1, 2, 3, 4]}], "wait_seconds": 0}),
+    );
+    assert!(evaluation.problem(409).contains("cancelled"), "an evaluation after cancel");
+}
+
+/// An event stream from an address of our choosing (Linux answers all of 127.0.0.0/8).
+fn stream_from(http: &str, source: [u8; 4], token: Option<&str>) -> (u16, std::net::TcpStream) {
+    use std::io::Write;
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    let mut stream = runtime.block_on(async {
+        let socket = tokio::net::TcpSocket::new_v4().unwrap();
+        socket.bind(std::net::SocketAddr::from((source, 0))).unwrap();
+        let stream = socket.connect(http.parse().unwrap()).await.unwrap();
+        let stream = stream.into_std().unwrap();
+        stream.set_nonblocking(false).unwrap();
+        stream
+    });
+    let authorization = token.map(|t| format!("Authorization: Bearer {t}\r\n")).unwrap_or_default();
+    write!(stream, "GET /api/v1/events HTTP/1.1\r\nHost: {http}\r\n{authorization}Accept: text/event-stream\r\n\r\n").unwrap();
+    let mut reader = BufReader::new(stream.try_clone().unwrap());
+    let mut status = String::new();
+    reader.read_line(&mut status).unwrap();
+    (status.split_whitespace().nth(1).unwrap().parse().unwrap(), stream)
+}
+
+/// One client address cannot take every event stream, and a client with the API token is not
+/// held back by anonymous ones.
+#[test]
+fn event_streams_are_capped_per_client_and_the_token_has_its_own() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let settings = Settings {
+        extra: vec![
+            "--max-event-streams".into(),
+            "4".into(),
+            "--max-event-streams-per-client".into(),
+            "2".into(),
+        ],
+        env: vec![("ABS_API_TOKEN".into(), "api".into())],
+        ..Settings::default()
+    };
+    let coordinator = Coordinator::start(&database, &settings);
+    let http = coordinator.http.clone();
+    let mut held = Vec::new();
+    for _ in 0..2 {
+        let (status, stream) = stream_from(&http, [127, 0, 0, 1], None);
+        assert_eq!(status, 200);
+        held.push(stream);
+    }
+    assert_eq!(stream_from(&http, [127, 0, 0, 1], None).0, 503, "one client's share is 2");
+    for _ in 0..2 {
+        let (status, stream) = stream_from(&http, [127, 0, 0, 2], None);
+        assert_eq!(status, 200, "another client is not held back by the first");
+        held.push(stream);
+    }
+    assert_eq!(stream_from(&http, [127, 0, 0, 3], None).0, 503, "every anonymous slot taken");
+    let (status, _trusted) = stream_from(&http, [127, 0, 0, 3], Some("api"));
+    assert_eq!(status, 200, "the token's own slots");
+}
+
+/// Same origin is scheme, host and port; Host and Origin are parsed strictly; every error is a
+/// problem document; a download's file name cannot break its header.
+#[test]
+fn origins_hosts_errors_and_file_names_are_strict() {
+    use std::io::{Read, Write};
+    let _serial = serial();
+    let database = Database::sqlite();
+    let coordinator = Coordinator::start(&database, &Settings::default());
+    let tasks = coordinator.url("/api/v1/demonstrations");
+    let set = std::fs::read(format!("{}/../data/climb.json", env!("CARGO_MANIFEST_DIR"))).unwrap();
+    // A page served on another local port (a dev server, a notebook) is another origin.
+    let other_port =
+        post_with(&tasks, "application/json", &set, &[("origin", "http://localhost:3000")]);
+    assert!(other_port.problem(403).contains("localhost:3000"));
+    let other_scheme = post_with(
+        &tasks,
+        "application/json",
+        &set,
+        &[("origin", &format!("https://{}", coordinator.http))],
+    );
+    other_scheme.problem(403);
+    let own = post_with(
+        &tasks,
+        "application/json",
+        &set,
+        &[("origin", &format!("http://{}", coordinator.http))],
+    );
+    assert_eq!(own.status, 201, "{}", String::from_utf8_lossy(&own.body));
+    let bad_host = answer_of(
+        agent().get(&coordinator.url("/api/v1/tasks")).header("host", "[::1]evil.com").call(),
+    );
+    bad_host.problem(421);
+    // HTTP/1.0 without a Host.
+    let mut stream = std::net::TcpStream::connect(&coordinator.http).unwrap();
+    stream.write_all(b"GET /api/v1/tasks HTTP/1.0\r\n\r\n").unwrap();
+    let mut answer = String::new();
+    stream.read_to_string(&mut answer).unwrap();
+    assert!(
+        answer.starts_with("HTTP/1.0 400") && answer.contains("application/problem+json"),
+        "{answer}"
+    );
+    for (path, status) in [
+        ("/nonexistent", 404),
+        ("/?before=abc", 400),
+        ("/api/v1/nope", 404),
+        ("/experiments/1/charts/x.svg", 404),
+    ] {
+        let answer = get(&coordinator.url(path));
+        answer.problem(status);
+    }
+    // With --allow-origin, that page may.
+    drop(coordinator);
+    let settings = Settings {
+        extra: vec!["--allow-origin".into(), "http://localhost:3000".into()],
+        ..Settings::default()
+    };
+    let coordinator = Coordinator::start(&Database::sqlite(), &settings);
+    let allowed = post_with(
+        &coordinator.url("/api/v1/demonstrations"),
+        "application/json",
+        &set,
+        &[("origin", "http://localhost:3000")],
+    );
+    assert_eq!(allowed.status, 201, "{}", String::from_utf8_lossy(&allowed.body));
+    // A name with CR, LF and quotes downloads under an encoded file name.
+    let climb = allowed.json()["id"].as_str().unwrap().to_owned();
+    let launched = post_json(
+        &coordinator.url("/api/v1/experiments"),
+        &json!({"name": "evil\"\r\nSet-Cookie: x=1; a=\"b", "method": "bc", "task": "climb", "demonstrations": [climb], "config": tiny(), "evaluation": {"cases": 1}}),
+    );
+    let experiment = launched.json()["id"].as_str().unwrap().to_owned();
+    let _worker = coordinator.worker("bc");
+    wait_finished(&coordinator, &experiment, Duration::from_secs(120));
+    let response = agent()
+        .get(&coordinator.url(&format!("/api/v1/experiments/{experiment}/policy")))
+        .call()
+        .unwrap();
+    assert_eq!(response.status(), 200);
+    let disposition = response.headers()["content-disposition"].to_str().unwrap().to_owned();
+    assert!(disposition.contains("filename*=UTF-8''evil%22%0D%0ASet-Cookie"), "{disposition}");
+    assert!(!response.headers().contains_key("set-cookie"));
 }

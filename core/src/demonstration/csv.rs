@@ -7,7 +7,7 @@
 
 use std::collections::HashSet;
 
-use super::{DemonstrationSet, Episode, Error, ReadOptions};
+use super::{DemonstrationSet, EPISODE_OVERHEAD, Episode, Error, ReadOptions, parsed_bytes};
 use crate::task::{StateVariable, Task};
 
 fn csv_error(line: u64, message: impl Into<String>) -> Error {
@@ -100,6 +100,10 @@ pub fn read(bytes: &[u8], task: Task, options: &ReadOptions) -> Result<Demonstra
 
     let width = task.state_width();
     let action_column = 2 + width;
+    // What each row and episode will cost once read, charged before it is kept.
+    let row_cost = parsed_bytes(1, width, camera_positions.is_some() || in_view_column.is_some());
+    let limit = options.max_parsed_bytes.unwrap_or(usize::MAX);
+    let mut cost = 0usize;
     let mut episodes: Vec<Episode> = Vec::new();
     let mut seen_episodes = HashSet::new();
     let mut current_id: Option<i64> = None;
@@ -118,6 +122,13 @@ pub fn read(bytes: &[u8], task: Task, options: &ReadOptions) -> Result<Demonstra
         }
         let episode_id = parse_index(&record[0], "episode", line)?;
         let step = parse_index(&record[1], "step", line)?;
+        cost = cost.saturating_add(row_cost);
+        if current_id != Some(episode_id) {
+            cost = cost.saturating_add(EPISODE_OVERHEAD);
+        }
+        if cost > limit {
+            return Err(Error::TooLarge { at: format!("CSV line {line}: "), limit });
+        }
         if current_id != Some(episode_id) {
             if !seen_episodes.insert(episode_id) {
                 return Err(csv_error(

@@ -101,6 +101,27 @@ pub struct ReadOptions {
     pub name: Option<String>,
     /// The set's source, for formats that do not carry one.
     pub source: Option<String>,
+    /// The most memory reading the set may take: its rows as [`parsed_bytes`] counts them (and,
+    /// for NPZ, the decoded arrays the rows are cut from). Every reader refuses a set beyond
+    /// it before allocating what would not fit (NPZ's arrays from their headers, before
+    /// decoding them). `None`: no limit (files on the command line).
+    pub max_parsed_bytes: Option<usize>,
+}
+
+/// What one state or camera row costs in memory beyond its numbers: the row's own vector and
+/// its allocation.
+pub const ROW_OVERHEAD: usize = 48;
+
+/// What one episode costs in memory beyond its rows: its vectors and their allocations.
+pub const EPISODE_OVERHEAD: usize = 256;
+
+/// The memory a set of `rows` state rows of `width` numbers takes once read, with an action
+/// per row and, when `camera`, a camera row and an in-view flag per row: every number as 8
+/// bytes, every row its [`ROW_OVERHEAD`].
+pub fn parsed_bytes(rows: usize, width: usize, camera: bool) -> usize {
+    let state = 8 * width + ROW_OVERHEAD + 8;
+    let extra = if camera { 8 * StateVariable::ALL.len() + ROW_OVERHEAD + 1 } else { 0 };
+    rows.saturating_mul(state + extra)
 }
 
 /// Parse and validate a demonstration set from bytes.
@@ -271,9 +292,32 @@ pub enum Error {
     /// Malformed NPZ.
     #[error("NPZ: {0}")]
     Npz(String),
+    /// A set that would take more memory once read than the reader may use.
+    #[error(
+        "{at}the set takes more than {limit} bytes of memory to read (every number 8 bytes, every row {ROW_OVERHEAD} more), the most a request may use; split it"
+    )]
+    TooLarge {
+        /// Where reading stopped (`at episode 3, step 12: `, `CSV line 9: `), or empty.
+        at: String,
+        /// The limit, in bytes.
+        limit: usize,
+    },
 }
 
 impl DemonstrationSet {
+    /// The memory this set takes, counted as [`parsed_bytes`] counts it.
+    pub fn parsed_bytes(&self) -> usize {
+        let width = self.task.state_width();
+        self.episodes
+            .iter()
+            .map(|episode| {
+                let rows = episode.states.len().max(episode.actions.len());
+                parsed_bytes(rows, width, episode.camera.is_some() || episode.in_view.is_some())
+                    .saturating_add(EPISODE_OVERHEAD)
+            })
+            .fold(0, usize::saturating_add)
+    }
+
     /// A set of `episodes` for a format that records neither name nor source: both come from
     /// the read options.
     pub(crate) fn from_episodes(task: Task, options: &ReadOptions, episodes: Vec<Episode>) -> Self {

@@ -44,51 +44,79 @@ const MAGIC: &[u8] = b"\x93NUMPY";
 
 /// Decode one `.npy` file. The error text says what is wrong, without the array's name.
 pub fn read(bytes: &[u8]) -> Result<Array, String> {
+    read_within(bytes, usize::MAX, 0).map_err(|error| match error {
+        Decoded::Invalid(message) => message,
+        Decoded::TooLarge { count } => format!("{count} numbers are too many"),
+    })
+}
+
+/// Why an array was not decoded.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Decoded {
+    /// It is not a valid array; the text says why, without the array's name.
+    Invalid(String),
+    /// It would take more memory than the budget allows.
+    TooLarge {
+        /// The numbers it holds.
+        count: usize,
+    },
+}
+
+/// Decode one `.npy` file whose values (each widened to 8 bytes, so an array of 1-byte
+/// elements costs eight times its size once decoded), plus `row_cost` bytes for each entry of
+/// its first dimension, fit in `budget` bytes: a larger array is refused from its header,
+/// before anything is allocated for it.
+pub fn read_within(bytes: &[u8], budget: usize, row_cost: usize) -> Result<Array, Decoded> {
+    let invalid = |message: &str| Decoded::Invalid(message.to_owned());
     if bytes.len() < 10 || &bytes[..6] != MAGIC {
-        return Err("not a .npy array (bad magic)".to_owned());
+        return Err(invalid("not a .npy array (bad magic)"));
     }
     let major = bytes[6];
     let (header_length, header_start) = match major {
         1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10usize),
         2 | 3 => {
             if bytes.len() < 12 {
-                return Err("truncated .npy header".to_owned());
+                return Err(invalid("truncated .npy header"));
             }
             (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12)
         }
-        other => return Err(format!("unsupported .npy version {other}")),
+        other => return Err(Decoded::Invalid(format!("unsupported .npy version {other}"))),
     };
     let header_end = header_start
         .checked_add(header_length)
         .filter(|end| *end <= bytes.len())
-        .ok_or_else(|| "truncated .npy header".to_owned())?;
+        .ok_or_else(|| invalid("truncated .npy header"))?;
     let header = std::str::from_utf8(&bytes[header_start..header_end])
-        .map_err(|_| "the .npy header is not text".to_owned())?;
-    let descr = dictionary_value(header, "descr")
-        .and_then(quoted)
-        .ok_or_else(|| format!("the .npy header has no dtype: {}", header.trim()))?;
+        .map_err(|_| invalid("the .npy header is not text"))?;
+    let descr = dictionary_value(header, "descr").and_then(quoted).ok_or_else(|| {
+        Decoded::Invalid(format!("the .npy header has no dtype: {}", header.trim()))
+    })?;
     let fortran = match dictionary_value(header, "fortran_order").map(str::trim_start) {
         Some(value) if value.starts_with("True") => true,
         Some(value) if value.starts_with("False") => false,
-        _ => return Err("the .npy header has no fortran_order".to_owned()),
+        _ => return Err(invalid("the .npy header has no fortran_order")),
     };
-    let shape = dictionary_value(header, "shape")
-        .and_then(parse_shape)
-        .ok_or_else(|| format!("the .npy header has no valid shape: {}", header.trim()))?;
-    let (little_endian, element) = parse_descr(descr)?;
+    let shape = dictionary_value(header, "shape").and_then(parse_shape).ok_or_else(|| {
+        Decoded::Invalid(format!("the .npy header has no valid shape: {}", header.trim()))
+    })?;
+    let (little_endian, element) = parse_descr(descr).map_err(Decoded::Invalid)?;
 
     let count = shape
         .iter()
         .try_fold(1usize, |count, dimension| count.checked_mul(*dimension))
-        .ok_or_else(|| "the .npy shape is too large".to_owned())?;
+        .ok_or_else(|| invalid("the .npy shape is too large"))?;
     let size = element.size();
     let data = &bytes[header_end..];
-    let needed = count.checked_mul(size).ok_or_else(|| "the .npy shape is too large".to_owned())?;
+    let needed = count.checked_mul(size).ok_or_else(|| invalid("the .npy shape is too large"))?;
     if data.len() != needed {
-        return Err(format!(
+        return Err(Decoded::Invalid(format!(
             "shape {shape:?} of {descr} needs {needed} bytes of data, found {}",
             data.len()
-        ));
+        )));
+    }
+    let rows = shape.first().copied().unwrap_or(1);
+    if count.saturating_mul(8).saturating_add(rows.saturating_mul(row_cost)) > budget {
+        return Err(Decoded::TooLarge { count });
     }
     let mut values = Vec::with_capacity(count);
     for chunk in data.chunks_exact(size) {
@@ -104,7 +132,7 @@ pub fn read(bytes: &[u8]) -> Result<Array, String> {
         }
         values = c_order;
     } else if fortran && shape.len() > 2 {
-        return Err("Fortran-ordered arrays of more than 2 dimensions are not supported".to_owned());
+        return Err(invalid("Fortran-ordered arrays of more than 2 dimensions are not supported"));
     }
     Ok(Array { element, shape, values })
 }

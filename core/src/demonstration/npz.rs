@@ -18,7 +18,7 @@ use zip::write::SimpleFileOptions;
 use zip::{CompressionMethod, ZipArchive, ZipWriter};
 
 use super::npy::{self, Array, ElementType};
-use super::{DemonstrationSet, Episode, Error, ReadOptions};
+use super::{DemonstrationSet, EPISODE_OVERHEAD, Episode, Error, ReadOptions, parsed_bytes};
 use crate::task::Task;
 
 /// Largest total of decompressed array bytes accepted (guards against zip bombs): 64 MiB of
@@ -33,10 +33,15 @@ fn npz_error(message: impl Into<String>) -> Error {
 struct Archive {
     zip: ZipArchive<Cursor<Vec<u8>>>,
     budget: u64,
+    /// Memory the decoded arrays may still take (8 bytes a number).
+    memory: usize,
+    limit: usize,
 }
 
 impl Archive {
-    fn array(&mut self, name: &str) -> Result<Option<Array>, Error> {
+    /// Decode an array whose values, with `row_cost` bytes more for each of its rows (what its
+    /// rows will cost as episodes), fit in the memory left.
+    fn array(&mut self, name: &str, row_cost: usize) -> Result<Option<Array>, Error> {
         let entry = format!("{name}.npy");
         let mut file = match self.zip.by_name(&entry) {
             Ok(file) => file,
@@ -55,7 +60,15 @@ impl Archive {
             )));
         }
         self.budget -= read as u64;
-        npy::read(&bytes).map(Some).map_err(|message| npz_error(format!("{entry}: {message}")))
+        let array =
+            npy::read_within(&bytes, self.memory, row_cost).map_err(|error| match error {
+                npy::Decoded::TooLarge { .. } => {
+                    Error::TooLarge { at: format!("NPZ {entry}: "), limit: self.limit }
+                }
+                npy::Decoded::Invalid(message) => npz_error(format!("{entry}: {message}")),
+            })?;
+        self.memory -= array.values.len() * 8;
+        Ok(Some(array))
     }
 }
 
@@ -83,15 +96,19 @@ fn integers(name: &str, array: &Array) -> Result<Vec<i64>, Error> {
 pub fn read(bytes: &[u8], task: Task, options: &ReadOptions) -> Result<DemonstrationSet, Error> {
     let zip = ZipArchive::new(Cursor::new(bytes.to_vec()))
         .map_err(|error| npz_error(format!("not a valid zip archive: {error}")))?;
-    let mut archive = Archive { zip, budget: MAX_DECOMPRESSED_BYTES };
-    let obs = archive.array("obs")?.ok_or_else(|| npz_error("missing the obs array"))?;
-    let acts = archive.array("acts")?.ok_or_else(|| npz_error("missing the acts array"))?;
-    let indices = archive.array("indices")?;
-    let terminal = archive.array("terminal")?;
-    let in_view = archive.array("in_view")?;
-    let camera = archive.array("camera")?;
-
+    let limit = options.max_parsed_bytes.unwrap_or(usize::MAX);
+    let mut archive = Archive { zip, budget: MAX_DECOMPRESSED_BYTES, memory: limit, limit };
     let width = task.state_width();
+    // Each obs row becomes a state row (and acts an action each); a camera row, a camera row.
+    let obs = archive
+        .array("obs", parsed_bytes(1, width, false))?
+        .ok_or_else(|| npz_error("missing the obs array"))?;
+    let acts = archive.array("acts", 8)?.ok_or_else(|| npz_error("missing the acts array"))?;
+    let indices = archive.array("indices", 8)?;
+    let terminal = archive.array("terminal", 8)?;
+    let in_view = archive.array("in_view", 1)?;
+    let camera = archive.array("camera", 8 * 6 + super::ROW_OVERHEAD)?;
+
     if obs.shape.len() != 2 || obs.shape[1] != width {
         return Err(npz_error(format!(
             "obs has shape {:?}, but {task} states need shape (rows, {width})",
@@ -170,6 +187,12 @@ pub fn read(bytes: &[u8], task: Task, options: &ReadOptions) -> Result<Demonstra
         check_rows("camera", array.shape[0])?;
     }
 
+    // The episodes' rows come on top of the decoded arrays.
+    let rows_cost = parsed_bytes(rows, width, camera.is_some() || in_view.is_some())
+        .saturating_add(episode_count.saturating_mul(EPISODE_OVERHEAD));
+    if rows_cost > archive.memory {
+        return Err(Error::TooLarge { at: "NPZ: ".into(), limit });
+    }
     let mut episodes = Vec::with_capacity(episode_count);
     for (index, &start) in starts.iter().enumerate() {
         let end = starts.get(index + 1).copied().unwrap_or(steps);

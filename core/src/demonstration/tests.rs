@@ -28,7 +28,7 @@ fn make_small_set(task: Task) -> DemonstrationSet {
 }
 
 fn options(task: Task) -> ReadOptions {
-    ReadOptions { task: Some(task), name: None, source: None }
+    ReadOptions { task: Some(task), ..ReadOptions::default() }
 }
 
 fn read_json(text: &str) -> Result<DemonstrationSet, Error> {
@@ -390,6 +390,62 @@ fn rebuild_npz(bytes: &[u8], drop: &[&str], add: &[(&str, Vec<u8>)]) -> Vec<u8> 
         writer.write_all(content).unwrap();
     }
     writer.finish().unwrap().into_inner()
+}
+
+/// A set that takes more memory once read than allowed is refused by every reader, naming where
+/// it stopped; one within the limit reads as before.
+#[test]
+fn a_set_beyond_the_memory_limit_is_refused_by_every_reader() {
+    for task in [Task::Climb, Task::Combined] {
+        let set = small_set(task);
+        let needed = set.parsed_bytes();
+        for format in [Format::Json, Format::Csv, Format::Npz] {
+            let bytes = write(format, &set).unwrap();
+            // The NPZ reader holds its decoded arrays beside the rows it makes of them.
+            let room = if format == Format::Npz { 3 * needed } else { needed };
+            let within = ReadOptions { max_parsed_bytes: Some(room), ..options(task) };
+            read(format, &bytes, &within).unwrap_or_else(|e| panic!("{format:?}: {e}"));
+            let below = ReadOptions { max_parsed_bytes: Some(needed / 2), ..options(task) };
+            let refused = read(format, &bytes, &below).unwrap_err();
+            assert!(matches!(refused, Error::TooLarge { .. }), "{format:?}: {refused}");
+            assert!(refused.to_string().contains(&format!("more than {}", needed / 2)));
+        }
+    }
+    let refused = read(
+        Format::Json,
+        &write(Format::Json, &small_set(Task::Climb)).unwrap(),
+        &ReadOptions { max_parsed_bytes: Some(400), ..ReadOptions::default() },
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(refused.starts_with("episode 0 ("), "the JSON reader says where: {refused}");
+}
+
+/// An NPZ of millions of 1-byte zeros (a few kilobytes compressed, within the decompressed cap)
+/// is refused from its arrays' headers, before its values are widened to 8 bytes each.
+#[test]
+fn a_small_npz_of_many_one_byte_steps_is_refused_before_it_is_decoded() {
+    use std::io::Write;
+    let steps = 5_000_000usize;
+    let array = |descr: &str, shape: &[usize], size: usize| {
+        npy::write(descr, shape, &vec![0u8; shape.iter().product::<usize>() * size])
+    };
+    let mut writer = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
+    let deflate = zip::write::SimpleFileOptions::default()
+        .compression_method(zip::CompressionMethod::Deflated);
+    for (name, bytes) in [
+        ("obs", array("|i1", &[steps, 2], 1)),
+        ("acts", array("|i1", &[steps], 1)),
+        ("indices", array("<i8", &[1], 8)),
+    ] {
+        writer.start_file(format!("{name}.npy"), deflate).unwrap();
+        writer.write_all(&bytes).unwrap();
+    }
+    let bomb = writer.finish().unwrap().into_inner();
+    assert!(bomb.len() < 100_000, "{} bytes compressed", bomb.len());
+    let limited = ReadOptions { max_parsed_bytes: Some(128 << 20), ..options(Task::Climb) };
+    let refused = read(Format::Npz, &bomb, &limited).unwrap_err().to_string();
+    assert!(refused.starts_with("NPZ obs.npy: the set takes more than"), "{refused}");
 }
 
 fn any_task() -> impl Strategy<Value = Task> {

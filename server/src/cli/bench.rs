@@ -39,8 +39,10 @@ impl BenchCoordinator {
             settings: Settings::default(),
             body_limit: DEFAULT_BODY_LIMIT,
             public_urls: Vec::new(),
+            allowed_origins: Vec::new(),
             teleop_sessions: crate::http::DEFAULT_TELEOP_SESSIONS,
             event_streams: crate::http::DEFAULT_EVENT_STREAMS,
+            event_streams_per_client: crate::http::streams::DEFAULT_PER_CLIENT,
             tls: None,
             client_rate: 0,
         };

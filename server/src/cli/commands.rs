@@ -122,7 +122,7 @@ pub fn bench_sim(steps: usize, repeats: usize) -> Result<()> {
 fn read_file(path: &Path, task: Option<Task>) -> Result<DemonstrationSet> {
     let format = Format::from_path(path)?;
     let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
-    let options = ReadOptions { task, name: None, source: None };
+    let options = ReadOptions { task, ..ReadOptions::default() };
     demonstration::read(format, &bytes, &options)
         .with_context(|| format!("{} is not a valid demonstration file", path.display()))
 }

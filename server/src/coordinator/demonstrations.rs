@@ -19,6 +19,14 @@ impl Engine {
     ) -> Result<(Value, String, bool), Refusal> {
         let data = demonstration::write(Format::Json, set)
             .map_err(|e| Refusal::Unprocessable(e.to_string()))?;
+        let most = self.settings.stored_set_bytes;
+        if data.len() > most {
+            return Err(Refusal::Unprocessable(format!(
+                "the set is {} bytes as the JSON document it would be stored as, more than the \
+                 {most} a set may be (--max-body-bytes, what a JSON upload may send); split it",
+                data.len()
+            )));
+        }
         let sha = Sha256::digest(&data).iter().map(|b| format!("{b:02x}")).collect::<String>();
         let statistics = serde_json::to_value(set.statistics())
             .map_err(|e| Refusal::Internal(anyhow!("{e}")))?;

@@ -52,8 +52,63 @@ fn record_of(row: &IterationRow) -> Result<IterationRecord> {
     })
 }
 
+/// Most demonstration sets one launch may name.
+pub const MAX_LAUNCH_SETS: usize = 32;
+
+/// A launch's list of sets: 1 to [`MAX_LAUNCH_SETS`] ids, none twice.
+pub fn check_set_list(ids: &[i64], field: &str) -> Result<(), Refusal> {
+    if ids.len() > MAX_LAUNCH_SETS {
+        return Err(Refusal::Unprocessable(format!(
+            "{field}: at most {MAX_LAUNCH_SETS} sets, got {}",
+            ids.len()
+        )));
+    }
+    for (index, id) in ids.iter().enumerate() {
+        if let Some(first) = ids[..index].iter().position(|other| other == id) {
+            return Err(Refusal::Unprocessable(format!(
+                "{field}[{index}]: set {id} is listed twice (also at {first})"
+            )));
+        }
+    }
+    Ok(())
+}
+
 impl Engine {
+    /// Check that the sets `ids` exist and, read, would take at most the memory a request may
+    /// use (from their stored sizes, before any is read).
+    pub(super) async fn check_sets(&self, ids: &[i64]) -> Result<(), Refusal> {
+        let mut memory = 0usize;
+        for id in ids {
+            let row = self
+                .store
+                .demonstration(*id)
+                .await?
+                .ok_or_else(|| Refusal::NotFound(format!("no demonstration set {id}")))?;
+            let task: Task = row.task.parse().map_err(|_| anyhow!("stored task {}", row.task))?;
+            let steps = usize::try_from(row.steps).unwrap_or(usize::MAX);
+            let episodes = usize::try_from(row.episodes).unwrap_or(usize::MAX);
+            // Each episode's final observation may be a row more; the camera rows may be kept.
+            memory = memory.saturating_add(
+                demonstration::parsed_bytes(
+                    steps.saturating_add(episodes),
+                    task.state_width(),
+                    true,
+                )
+                .saturating_add(episodes.saturating_mul(demonstration::EPISODE_OVERHEAD)),
+            );
+        }
+        let most = self.settings.request_memory;
+        if memory > most {
+            return Err(Refusal::Unprocessable(format!(
+                "demonstrations: the sets named take about {memory} bytes of memory to read, more \
+                 than the {most} a request may use (--max-request-memory)"
+            )));
+        }
+        Ok(())
+    }
+
     async fn load_sets(&self, ids: &[i64]) -> Result<Vec<DemonstrationSet>, Refusal> {
+        self.check_sets(ids).await?;
         let mut tx = self.store.read().await?;
         let mut blobs = Vec::new();
         for id in ids {
@@ -72,6 +127,7 @@ impl Engine {
         &self,
         launch: &Launch,
     ) -> Result<(experiment::ResolvedConfig, Vec<f64>), Refusal> {
+        check_set_list(&launch.demonstrations, "demonstrations")?;
         let sets = self.load_sets(&launch.demonstrations).await?;
         let launch = launch.clone();
         tokio::task::spawn_blocking(move || {
@@ -171,6 +227,13 @@ impl Engine {
         launches: &[(String, Launch)],
         demonstrator_cases: &[(Task, Vec<TestCase>)],
     ) -> Result<(i64, Vec<i64>), Refusal> {
+        // Every set the comparison names, read one launch at a time: together within the
+        // memory a request may use.
+        let mut named: Vec<i64> =
+            launches.iter().flat_map(|(_, l)| l.demonstrations.clone()).collect();
+        named.sort_unstable();
+        named.dedup();
+        self.check_sets(&named).await?;
         // Runs that differ only in their seed aim at the same μ_E: prepared once.
         let mut prepared = Vec::new();
         let mut done: HashMap<String, (experiment::ResolvedConfig, Vec<f64>)> = HashMap::new();
@@ -550,21 +613,26 @@ impl Engine {
         Ok(())
     }
 
-    /// Evaluate an experiment's policy on `cases`; waits up to `wait` for the result and
-    /// returns the evaluation id (and its row once finished).
-    pub async fn evaluate(
+    /// Queue an evaluation of an experiment's policy (or of the demonstrator) on `cases`;
+    /// returns its id. A cancelled experiment's jobs are stopped, so its evaluations are
+    /// refused.
+    pub async fn queue_evaluation(
         &self,
         experiment: i64,
         cases: Vec<TestCase>,
         demonstrator: bool,
-        wait: Duration,
-    ) -> Result<(i64, Option<store::EvaluationRow>), Refusal> {
-        let mut events = self.subscribe();
+    ) -> Result<i64, Refusal> {
         let evaluation = {
             let mut tx = self.store.write().await?;
             let row = q::lock_experiment(&mut tx, experiment)
                 .await?
                 .ok_or_else(|| Refusal::NotFound(format!("no experiment {experiment}")))?;
+            if row.status == "cancelled" {
+                return Err(Refusal::Conflict(format!(
+                    "experiment {experiment} is cancelled: its jobs are stopped, and an \
+                     evaluation would be too"
+                )));
+            }
             if !demonstrator && !q::has_policy(&mut tx, experiment).await? {
                 return Err(Refusal::Conflict(format!(
                     "experiment {experiment} has no policy yet (status {})",
@@ -604,23 +672,33 @@ impl Engine {
             self.commit(tx, pending).await?;
             evaluation
         };
+        Ok(evaluation)
+    }
+
+    /// Wait up to `wait` for an evaluation to end; its row once it has.
+    pub async fn wait_evaluation(
+        &self,
+        evaluation: i64,
+        wait: Duration,
+    ) -> Result<Option<store::EvaluationRow>, Refusal> {
+        let mut events = self.subscribe();
         let deadline = tokio::time::Instant::now() + wait;
         let closed = self.closed();
         tokio::pin!(closed);
         loop {
             let row = self.evaluation(evaluation).await?;
             if row.as_ref().is_some_and(|r| r.status != "pending") {
-                return Ok((evaluation, row));
+                return Ok(row);
             }
             let now = tokio::time::Instant::now();
             if now >= deadline {
-                return Ok((evaluation, None));
+                return Ok(None);
             }
             // Woken by any event (this evaluation's, most likely), or looking again soon; a
             // coordinator shutting down answers at once (the evaluation goes on).
             tokio::select! {
                 _ = tokio::time::timeout((deadline - now).min(Duration::from_millis(500)), events.recv()) => {}
-                () = &mut closed => return Ok((evaluation, None)),
+                () = &mut closed => return Ok(None),
             }
         }
     }

@@ -50,7 +50,17 @@ pub struct Settings {
     pub backoff: Duration,
     /// What an experiment keeps of its iterations' policies once it ends.
     pub retention: Retention,
+    /// The most memory one request's demonstration sets may take once read (an upload's set,
+    /// a launch's or a comparison's sets together), as `demonstration::parsed_bytes` counts it.
+    pub request_memory: usize,
+    /// The largest demonstration set stored, as the canonical JSON it is kept as (so every set
+    /// stored could have been uploaded as JSON).
+    pub stored_set_bytes: usize,
 }
+
+/// The memory one request's demonstration sets may take by default: twice what the largest
+/// JSON upload (64 MiB, about 2,400 combined episodes) takes once read.
+pub const DEFAULT_REQUEST_MEMORY: usize = 128 * 1024 * 1024;
 
 /// What an experiment keeps of its iterations' policies once it ends (the iteration records —
 /// w, t, μ, the training curve — always stay).
@@ -101,6 +111,8 @@ impl Default for Settings {
             max_attempts: 5,
             backoff: Duration::from_secs(1),
             retention: Retention::All,
+            request_memory: DEFAULT_REQUEST_MEMORY,
+            stored_set_bytes: 64 * 1024 * 1024,
         }
     }
 }
@@ -298,6 +310,11 @@ impl Engine {
     /// The store.
     pub fn store(&self) -> &Store {
         &self.store
+    }
+
+    /// The settings.
+    pub fn settings(&self) -> &Settings {
+        &self.settings
     }
 
     /// This replica's id (in notifications and request ids).

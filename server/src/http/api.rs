@@ -26,8 +26,8 @@ use serde_json::{Value, json};
 
 use super::AppState;
 use super::problem::{
-    ApiQuery, ApiResult, Page, Problem, Seed, bounded_name, content_type, heavy_turn, id_of, page,
-    parse_json, read_body,
+    ApiQuery, ApiResult, JSON_BODY_LIMIT, Page, Problem, Seed, bounded_name, content_type,
+    heavy_turn, id_of, page, parse_json, read_body,
 };
 use crate::coordinator::store::{DeleteOutcome, parse_id};
 use crate::coordinator::views::evaluation_value;
@@ -66,6 +66,7 @@ pub fn parse_upload(
     task: Option<&str>,
     name: Option<&str>,
     source: Option<&str>,
+    memory: usize,
 ) -> ApiResult<DemonstrationSet> {
     let format = match content_type {
         "application/json" => Format::Json,
@@ -98,6 +99,7 @@ pub fn parse_upload(
         task,
         name: Some(name.unwrap_or("upload").to_owned()),
         source: Some(source.unwrap_or("upload").to_owned()),
+        max_parsed_bytes: Some(memory),
     };
     let mut set = demonstration::read(format, bytes, &options)
         .map_err(|e| Problem::unprocessable(e.to_string()))?;
@@ -127,10 +129,14 @@ pub(crate) async fn upload(
     headers: HeaderMap,
     raw: Body,
 ) -> ApiResult<Response> {
-    let bytes = read_body(raw, state.body_limit).await?;
+    // The body waits for room among the bodies held at once before it is buffered, then for
+    // a turn among the uploads parsed at once.
+    let bytes = read_body(raw, state.body_limit, &state.bodies).await?;
     let _turn = heavy_turn(&state.heavy).await?;
-    // Reading and checking a large set takes a while: off the async runtime.
+    // Reading and checking a large set takes a while: off the async runtime, within the
+    // memory a request may use.
     let content = content_type(&headers);
+    let memory = state.engine.settings().request_memory;
     let set = tokio::task::spawn_blocking(move || {
         parse_upload(
             &content,
@@ -138,6 +144,7 @@ pub(crate) async fn upload(
             query.task.as_deref(),
             query.name.as_deref(),
             query.source.as_deref(),
+            memory,
         )
     })
     .await
@@ -238,6 +245,18 @@ struct LaunchBody {
     evaluation: EvaluationSpec,
 }
 
+/// A list a client sent, refused with a 422 naming the entry when one repeats an earlier one.
+fn no_repeats<T: PartialEq + std::fmt::Debug>(field: &str, items: &[T]) -> ApiResult<()> {
+    for (index, item) in items.iter().enumerate() {
+        if let Some(first) = items[..index].iter().position(|other| other == item) {
+            return Err(Problem::unprocessable(format!(
+                "{field}[{index}]: {item:?} is given twice (also at {first})"
+            )));
+        }
+    }
+    Ok(())
+}
+
 fn demonstration_ids(ids: &[String], field: &str) -> ApiResult<Vec<i64>> {
     ids.iter()
         .enumerate()
@@ -257,7 +276,7 @@ pub(crate) async fn launch(
     headers: HeaderMap,
     raw: Body,
 ) -> ApiResult<Response> {
-    let bytes = read_body(raw, state.body_limit).await?;
+    let bytes = read_body(raw, JSON_BODY_LIMIT, &state.bodies).await?;
     let request: LaunchBody = parse_json(&headers, &bytes)?;
     if let Some(name) = &request.name {
         bounded_name("name", name)?;
@@ -360,7 +379,7 @@ pub(crate) async fn evaluate(
     raw: Body,
 ) -> ApiResult<Response> {
     let key = id_of(&id, "experiment")?;
-    let bytes = read_body(raw, state.body_limit).await?;
+    let bytes = read_body(raw, JSON_BODY_LIMIT, &state.bodies).await?;
     let request: EvaluateBody = parse_json(&headers, &bytes)?;
     if request.cases.is_empty() || request.cases.len() > 100 {
         return Err(Problem::unprocessable("cases: give 1 to 100 cases"));
@@ -390,7 +409,13 @@ pub(crate) async fn evaluate(
         }
     };
     let wait = Duration::from_secs(request.wait_seconds.unwrap_or(120).min(600));
-    let (evaluation, row) = state.engine.evaluate(key, cases, demonstrator, wait).await?;
+    // Queued in a turn among the uploads and launches handled at once; the wait for the
+    // result holds none.
+    let evaluation = {
+        let _turn = heavy_turn(&state.heavy).await?;
+        state.engine.queue_evaluation(key, cases, demonstrator).await?
+    };
+    let row = state.engine.wait_evaluation(evaluation, wait).await?;
     match row {
         // Ended (succeeded, failed or cancelled: its status and error say which).
         Some(row) => Ok((StatusCode::OK, Json(evaluation_value(&row, true)?)).into_response()),
@@ -413,11 +438,46 @@ pub(crate) async fn policy(
     Ok((
         [
             (header::CONTENT_TYPE, "application/octet-stream".to_owned()),
-            (header::CONTENT_DISPOSITION, format!("attachment; filename=\"{name}.safetensors\"")),
+            (header::CONTENT_DISPOSITION, attachment(&format!("{name}.safetensors"))),
         ],
         data,
     )
         .into_response())
+}
+
+/// A `Content-Disposition` naming a download (RFC 6266): an ASCII `filename` with every other
+/// character as `_`, and the name itself, percent-encoded, as `filename*` — so no name (quotes,
+/// CR or LF, `;`) can break the header or add parameters to it.
+pub fn attachment(name: &str) -> String {
+    let plain: String = name
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() || "._-+".contains(c) { c } else { '_' })
+        .collect();
+    let mut encoded = String::new();
+    for byte in name.bytes() {
+        if byte.is_ascii_alphanumeric() || b"._-+".contains(&byte) {
+            encoded.push(char::from(byte));
+        } else {
+            encoded.push_str(&format!("%{byte:02X}"));
+        }
+    }
+    format!("attachment; filename=\"{plain}\"; filename*=UTF-8''{encoded}")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_download_name_never_breaks_its_header() {
+        let header = attachment("run \"x\"; evil=1\r\nSet-Cookie: a=b é.safetensors");
+        assert!(axum::http::HeaderValue::from_str(&header).is_ok(), "{header}");
+        assert_eq!(
+            header,
+            "attachment; filename=\"run__x___evil_1__Set-Cookie__a_b__.safetensors\"; \
+             filename*=UTF-8''run%20%22x%22%3B%20evil%3D1%0D%0ASet-Cookie%3A%20a%3Db%20%C3%A9.safetensors"
+        );
+    }
 }
 
 #[utoipa::path(get, path = "/api/v1/experiments/{id}/jobs", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "An experiment's jobs and their attempts"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
@@ -443,19 +503,50 @@ pub(crate) async fn events(
     State(state): State<AppState>,
     Path(id): Path<String>,
     headers: HeaderMap,
+    extensions: axum::http::Extensions,
 ) -> ApiResult<Sse<impl Stream<Item = Result<SseEvent, Infallible>>>> {
     let key = id_of(&id, "experiment")?;
-    event_stream(&state, Some(key), last_event_id(&headers).unwrap_or(0)).await
+    let slot = stream_slot(&state, &headers, &extensions)?;
+    event_stream(&state, slot, Some(key), last_event_id(&headers).unwrap_or(0)).await
+}
+
+/// A slot for an event stream: anonymous ones are capped in all and per client address;
+/// a client showing the API token (when one is set) takes one of its own.
+fn stream_slot(
+    state: &AppState,
+    headers: &HeaderMap,
+    extensions: &axum::http::Extensions,
+) -> ApiResult<super::streams::Slot> {
+    let client =
+        extensions.get::<axum::extract::ConnectInfo<super::ClientAddr>>().map(|info| info.0.0.ip());
+    let authenticated = state.token.as_ref().is_some_and(|token| {
+        let given = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok());
+        crate::auth::bearer_matches(given, token)
+    });
+    state.event_streams.take(client, authenticated).map_err(|full| {
+        let detail = match full {
+            super::streams::Full::Client => {
+                "this client has as many event streams open as one client may \
+                 (--max-event-streams-per-client); close one, or show the API token"
+            }
+            super::streams::Full::All => {
+                "every event stream is in use (--max-event-streams); try again later"
+            }
+        };
+        Problem::new(StatusCode::SERVICE_UNAVAILABLE, "too many streams", detail)
+    })
 }
 
 #[utoipa::path(get, path = "/api/v1/events", responses((status = 200, description = "Server-Sent Events of every experiment: live, or replayed after Last-Event-ID")))]
 pub(crate) async fn all_events(
     State(state): State<AppState>,
     headers: HeaderMap,
+    extensions: axum::http::Extensions,
 ) -> ApiResult<Sse<impl Stream<Item = Result<SseEvent, Infallible>>>> {
     // Without Last-Event-ID the stream starts now; with it, it replays what was missed.
     let after = last_event_id(&headers);
-    event_stream(&state, None, after.unwrap_or(i64::MAX)).await
+    let slot = stream_slot(&state, &headers, &extensions)?;
+    event_stream(&state, slot, None, after.unwrap_or(i64::MAX)).await
 }
 
 fn last_event_id(headers: &HeaderMap) -> Option<i64> {
@@ -469,16 +560,10 @@ const REPLAY_LIMIT: i64 = 10_000;
 /// every other's, as the engine's fan-out hears them.
 async fn event_stream(
     state: &AppState,
+    permit: super::streams::Slot,
     experiment: Option<i64>,
     after: i64,
 ) -> ApiResult<Sse<impl Stream<Item = Result<SseEvent, Infallible>> + use<>>> {
-    let Ok(permit) = state.event_streams.clone().try_acquire_owned() else {
-        return Err(Problem::new(
-            StatusCode::SERVICE_UNAVAILABLE,
-            "too many streams",
-            "every event stream is in use (--max-event-streams); try again later",
-        ));
-    };
     // Subscribe first, then read the stored events, so nothing falls between the two; a live
     // event that the backlog already held is dropped by its id. Ids are not in commit order
     // across experiments, so the live side is filtered by what the backlog held, not by id.
@@ -556,9 +641,10 @@ struct ComparisonBody {
 pub(crate) async fn launch_comparison(
     State(state): State<AppState>,
     headers: HeaderMap,
+    extensions: axum::http::Extensions,
     raw: Body,
 ) -> ApiResult<Response> {
-    let bytes = read_body(raw, state.body_limit).await?;
+    let bytes = read_body(raw, JSON_BODY_LIMIT, &state.bodies).await?;
     let request: ComparisonBody = parse_json(&headers, &bytes)?;
     if let Some(name) = &request.name {
         bounded_name("name", name)?;
@@ -593,10 +679,12 @@ pub(crate) async fn launch_comparison(
     if seeds.is_empty() || seeds.len() > 32 {
         return Err(Problem::unprocessable("seeds: give 1 to 32 seeds"));
     }
+    no_repeats("seeds", &seeds)?;
     let fusions = request.fusions.clone().unwrap_or_else(|| vec![Fusion::Mean, Fusion::Block]);
     if fusions.is_empty() {
         return Err(Problem::unprocessable("fusions: give at least one fusion"));
     }
+    no_repeats("fusions", &fusions)?;
     let name = request.name.clone().unwrap_or_else(|| "comparison".into());
     let combined_cases = request.evaluation.cases(Task::Combined)?;
     let mut launches = Vec::new();
@@ -678,6 +766,17 @@ pub(crate) async fn launch_comparison(
                 }
             }
         }
+    }
+    // The rate limit counts a comparison once per run it starts (the guard took one).
+    let runs = u32::try_from(launches.len() + demonstrator.len()).unwrap_or(u32::MAX);
+    if let Some(client) =
+        extensions.get::<axum::extract::ConnectInfo<super::ClientAddr>>().map(|info| info.0.0.ip())
+        && let Err(wait) = state.client_rate.take_many(client, runs.saturating_sub(1))
+    {
+        return Ok(super::too_many_requests(
+            wait,
+            &format!("this comparison starts {runs} runs, each counted by the rate limit"),
+        ));
     }
     let (group, ids) =
         state.engine.launch_comparison(&name, &raw, &launches, &demonstrator).await.map_err(

@@ -23,6 +23,7 @@ pub mod openapi;
 pub mod pages;
 pub mod problem;
 pub mod rate;
+pub mod streams;
 pub mod teleop;
 
 use problem::Problem;
@@ -43,10 +44,12 @@ pub struct AppState {
     pub hosts: Arc<AllowedHosts>,
     /// Teleoperation sessions still free (`--teleop-sessions`).
     pub teleop_sessions: Arc<tokio::sync::Semaphore>,
-    /// Event streams still free (`--max-event-streams`).
-    pub event_streams: Arc<tokio::sync::Semaphore>,
+    /// Event streams' slots (`--max-event-streams`, `--max-event-streams-per-client`).
+    pub event_streams: Arc<streams::StreamSlots>,
     /// Uploads, launches and evaluation requests handled at once (one per core); more wait.
     pub heavy: Arc<tokio::sync::Semaphore>,
+    /// The request bodies held in memory at once.
+    pub bodies: problem::BodyBudget,
     /// Uploads, launches and evaluation requests each client may make a minute.
     pub client_rate: Arc<rate::ClientRate>,
 }
@@ -55,52 +58,139 @@ pub struct AppState {
 /// (unless that is every address), and the hosts of its public URLs (`--public-url`). A
 /// request naming another host is refused (421), which defeats DNS rebinding; a mutation or
 /// WebSocket from a page of another origin is refused (403), which defeats cross-site forms.
+/// An origin is a scheme, a host and a port: a page is this coordinator's own when its origin
+/// is the one the request itself addressed (this coordinator's scheme and the request's
+/// `Host`), a public URL's, or one given by `--allow-origin`.
 #[derive(Debug, Clone)]
 pub struct AllowedHosts {
     names: Vec<String>,
+    scheme: &'static str,
+    origins: Vec<Origin>,
+}
+
+/// A web origin: scheme, host (lower case; an IPv6 address without brackets) and port.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Origin {
+    scheme: String,
+    host: String,
+    port: u16,
+}
+
+impl Origin {
+    /// Parse `scheme://host[:port]` (a trailing `/` allowed, nothing else after the
+    /// authority); the port defaults to the scheme's.
+    pub fn parse(text: &str) -> Option<Origin> {
+        let (scheme, rest) = text.trim().split_once("://")?;
+        let scheme = scheme.to_ascii_lowercase();
+        let default = match scheme.as_str() {
+            "http" => 80,
+            "https" => 443,
+            _ => return None,
+        };
+        let (host, port) = parse_authority(rest.strip_suffix('/').unwrap_or(rest))?;
+        Some(Origin { scheme, host, port: port.unwrap_or(default) })
+    }
+
+    /// The origin of a URL (`scheme://authority/anything`).
+    fn of_url(url: &str) -> Option<Origin> {
+        let (scheme, rest) = url.trim().split_once("://")?;
+        let authority = rest.split(['/', '?', '#']).next().unwrap_or("");
+        Origin::parse(&format!("{scheme}://{authority}"))
+    }
+}
+
+/// Parse an authority strictly: a DNS name (letters, digits, `-` and `.`), an IPv4 address,
+/// or an IPv6 address in brackets, then optionally `:` and a port. Anything else (user
+/// information, a path, `[::1]evil.com`, an empty name) is `None`. The host comes back in
+/// lower case, an IPv6 address without its brackets.
+pub fn parse_authority(authority: &str) -> Option<(String, Option<u16>)> {
+    let (host, port) = if let Some(rest) = authority.strip_prefix('[') {
+        let (inside, after) = rest.split_once(']')?;
+        let address: std::net::Ipv6Addr = inside.parse().ok()?;
+        let port = match after {
+            "" => None,
+            _ => Some(after.strip_prefix(':')?),
+        };
+        (address.to_string(), port)
+    } else {
+        let (host, port) = match authority.rsplit_once(':') {
+            Some((host, port)) => (host, Some(port)),
+            None => (authority, None),
+        };
+        let valid = !host.is_empty()
+            && host.len() <= 253
+            && host.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'.');
+        if !valid {
+            return None;
+        }
+        (host.to_ascii_lowercase(), port)
+    };
+    let port = match port {
+        None => None,
+        Some(digits)
+            if !digits.is_empty()
+                && digits.len() <= 5
+                && digits.bytes().all(|b| b.is_ascii_digit()) =>
+        {
+            Some(digits.parse().ok()?)
+        }
+        Some(_) => return None,
+    };
+    Some((host, port))
 }
 
 impl AllowedHosts {
-    /// The names for a coordinator bound to `bound` and reached at `public_urls`.
-    pub fn new(bound: std::net::IpAddr, public_urls: &[String]) -> Result<AllowedHosts, String> {
+    /// The names for a coordinator bound to `bound`, serving `scheme` (`http` or `https`),
+    /// reached at `public_urls`, and taking mutations from pages of `extra_origins` too.
+    pub fn new(
+        bound: std::net::IpAddr,
+        scheme: &'static str,
+        public_urls: &[String],
+        extra_origins: &[String],
+    ) -> Result<AllowedHosts, String> {
         let mut names: Vec<String> = vec!["localhost".into(), "127.0.0.1".into(), "::1".into()];
         if !bound.is_unspecified() {
             names.push(bound.to_string());
         }
+        let mut origins = Vec::new();
         for url in public_urls {
-            let host = url
-                .split_once("://")
-                .map(|(_, rest)| rest)
-                .and_then(|rest| host_of(rest.split('/').next().unwrap_or("")))
-                .filter(|host| !host.is_empty())
-                .ok_or_else(|| {
-                    format!("--public-url {url:?}: give a URL such as https://abs.example.org")
-                })?;
-            names.push(host);
+            let origin = Origin::of_url(url).ok_or_else(|| {
+                format!("--public-url {url:?}: give a URL such as https://abs.example.org")
+            })?;
+            names.push(origin.host.clone());
+            origins.push(origin);
         }
-        Ok(AllowedHosts { names })
+        for text in extra_origins {
+            let origin = Origin::parse(text).ok_or_else(|| {
+                format!(
+                    "--allow-origin {text:?}: give an origin such as http://localhost:3000 \
+                     (scheme, host and port, nothing after)"
+                )
+            })?;
+            origins.push(origin);
+        }
+        Ok(AllowedHosts { names, scheme, origins })
     }
 
-    /// Whether `host` (a Host header or an origin's authority, with or without a port) is one of
-    /// them.
+    /// Whether `authority` (a `Host` header, with or without a port) names one of them; one
+    /// that does not parse as an authority names none.
     pub fn allows(&self, authority: &str) -> bool {
-        host_of(authority)
-            .is_some_and(|host| self.names.iter().any(|name| name.eq_ignore_ascii_case(&host)))
+        parse_authority(authority.trim())
+            .is_some_and(|(host, _)| self.names.iter().any(|name| name.eq_ignore_ascii_case(&host)))
+    }
+
+    /// Whether a page of `origin` is this coordinator's own, for a request that addressed
+    /// `host` (its `Host`, already allowed).
+    pub fn same_origin(&self, origin: &str, host: &str) -> bool {
+        let Some(origin) = Origin::parse(origin) else { return false };
+        let own = Origin::parse(&format!("{}://{}", self.scheme, host.trim()));
+        own.as_ref() == Some(&origin) || self.origins.contains(&origin)
     }
 
     /// The names, for messages.
     pub fn names(&self) -> &[String] {
         &self.names
     }
-}
-
-/// The host of an authority (`name`, `name:port`, `[v6]`, `[v6]:port`).
-fn host_of(authority: &str) -> Option<String> {
-    let authority = authority.trim();
-    if let Some(rest) = authority.strip_prefix('[') {
-        return rest.split_once(']').map(|(host, _)| host.to_owned());
-    }
-    Some(authority.rsplit_once(':').map_or(authority, |(host, _)| host).to_owned())
 }
 
 /// Most of an unauthenticated request's body read before it is answered.
@@ -186,6 +276,7 @@ async fn guard(State(state): State<AppState>, request: Request, next: Next) -> R
         .map_or("unmatched", |path| path.as_str())
         .to_owned();
     let client = client_of(&request);
+    let request_path = request.uri().path().to_owned();
     let span = tracing::info_span!("request", request = %id, %method, %route);
     // The request is answered in a task of its own: a client that goes away (hyper then drops
     // this future) leaves its request to finish, so no transaction is ever dropped half begun
@@ -196,10 +287,41 @@ async fn guard(State(state): State<AppState>, request: Request, next: Next) -> R
     );
     let mut response = match answer.await {
         Ok(response) => response,
-        Err(error) => problem::REQUEST_ID
-            .scope(id.clone(), async move { Problem::internal(error).into_response() })
-            .await,
+        Err(error) => {
+            problem::REQUEST_ID
+                .scope(id.clone(), async move { Problem::internal(error).into_response() })
+                .await
+        }
     };
+    // Every error is a problem document, whatever answered it (the router's own 404, an
+    // extractor's rejection): its text becomes the detail.
+    if (response.status().is_client_error() || response.status().is_server_error())
+        && response
+            .headers()
+            .get(header::CONTENT_TYPE)
+            .is_none_or(|t| t != "application/problem+json")
+    {
+        let status = response.status();
+        let text = axum::body::to_bytes(std::mem::take(response.body_mut()), 16 * 1024)
+            .await
+            .map(|bytes| String::from_utf8_lossy(&bytes).trim().to_owned())
+            .unwrap_or_default();
+        let detail = if !text.is_empty() {
+            text
+        } else if status == StatusCode::NOT_FOUND {
+            format!("nothing is served at {}", request_path.chars().take(200).collect::<String>())
+        } else {
+            status.canonical_reason().unwrap_or("error").to_owned()
+        };
+        let title = match status {
+            StatusCode::NOT_FOUND => "not found",
+            StatusCode::BAD_REQUEST => "bad request",
+            other => other.canonical_reason().unwrap_or("error"),
+        };
+        response = problem::REQUEST_ID
+            .scope(id.clone(), async move { Problem::new(status, title, detail).into_response() })
+            .await;
+    }
     if let Ok(value) = HeaderValue::from_str(&id) {
         response.headers_mut().insert("x-request-id", value);
     }
@@ -260,15 +382,17 @@ fn rate_limited(method: &HttpMethod, path: &str) -> bool {
 /// Refuse hosts this coordinator does not answer to, mutations and WebSockets from other
 /// origins, and mutations without the token when one is set.
 async fn check(state: AppState, request: Request, next: Next) -> Response {
-    let host = request
-        .headers()
-        .get(header::HOST)
-        .and_then(|v| v.to_str().ok())
-        .map(str::to_owned)
-        .or_else(|| request.uri().authority().map(|a| a.to_string()));
-    if let Some(host) = host
-        && !state.hosts.allows(&host)
-    {
+    let host = match request.headers().get(header::HOST) {
+        Some(value) => value.to_str().ok().map(str::to_owned),
+        None => request.uri().authority().map(|a| a.to_string()),
+    };
+    let Some(host) = host else {
+        return Problem::bad_request(
+            "the request names no host (a Host header, or an absolute URI): every request must",
+        )
+        .into_response();
+    };
+    if !state.hosts.allows(&host) {
         return Problem::new(
             StatusCode::MISDIRECTED_REQUEST,
             "misdirected request",
@@ -291,10 +415,7 @@ async fn check(state: AppState, request: Request, next: Next) -> Response {
         && let Some(origin) = request.headers().get(header::ORIGIN)
     {
         let origin = origin.to_str().unwrap_or("");
-        let own = origin
-            .split_once("://")
-            .is_some_and(|(_, authority)| state.hosts.allows(authority.trim_end_matches('/')));
-        if !own {
+        if !state.hosts.same_origin(origin, &host) {
             return Problem::new(
                 StatusCode::FORBIDDEN,
                 "forbidden",
@@ -334,20 +455,86 @@ async fn check(state: AppState, request: Request, next: Next) -> Response {
         && let Some(client) = client_of(&request)
         && let Err(wait) = state.client_rate.take(client)
     {
-        let seconds = wait.as_secs().max(1);
-        let mut response = Problem::new(
-            StatusCode::TOO_MANY_REQUESTS,
-            "too many requests",
-            format!(
-                "this client has made its uploads, launches and evaluation requests for the \
-                 minute; try again in {seconds} s"
-            ),
-        )
-        .into_response();
-        if let Ok(value) = HeaderValue::from_str(&seconds.to_string()) {
-            response.headers_mut().insert(header::RETRY_AFTER, value);
-        }
-        return response;
+        return too_many_requests(Some(wait), "").into_response();
     }
     next.run(request).await
+}
+
+/// The 429 of a client over its rate: `Retry-After` when waiting helps (`None`: the request
+/// asks for more than a minute's allowance), and `why` when the request was counted more than
+/// once.
+pub(crate) fn too_many_requests(wait: Option<std::time::Duration>, why: &str) -> Response {
+    let why = if why.is_empty() { String::new() } else { format!(" ({why})") };
+    let Some(wait) = wait else {
+        return Problem::new(
+            StatusCode::TOO_MANY_REQUESTS,
+            "too many requests",
+            format!("this request asks for more than a minute's allowance of this client{why}"),
+        )
+        .into_response();
+    };
+    let seconds = wait.as_secs().max(1);
+    let mut response = Problem::new(
+        StatusCode::TOO_MANY_REQUESTS,
+        "too many requests",
+        format!(
+            "this client has made its uploads, launches and evaluation requests for the minute{why}; \
+             try again in {seconds} s"
+        ),
+    )
+    .into_response();
+    if let Ok(value) = HeaderValue::from_str(&seconds.to_string()) {
+        response.headers_mut().insert(header::RETRY_AFTER, value);
+    }
+    response
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn authorities_are_parsed_strictly() {
+        assert_eq!(parse_authority("LocalHost:8080"), Some(("localhost".into(), Some(8080))));
+        assert_eq!(parse_authority("[::1]:9"), Some(("::1".into(), Some(9))));
+        assert_eq!(parse_authority("10.0.0.1"), Some(("10.0.0.1".into(), None)));
+        for bad in [
+            "[::1]evil.com",
+            "[::1]:80x",
+            "user@host",
+            "host:",
+            "host:99999",
+            "",
+            ":80",
+            "a b",
+            "host/path",
+            "[evil.com]",
+        ] {
+            assert_eq!(parse_authority(bad), None, "{bad:?}");
+        }
+    }
+
+    #[test]
+    fn an_origin_is_its_scheme_host_and_port() {
+        let hosts = AllowedHosts::new(
+            [127, 0, 0, 1].into(),
+            "http",
+            &["https://abs.example.org/dashboard".into()],
+            &["http://localhost:3000".into()],
+        )
+        .unwrap();
+        assert!(hosts.same_origin("http://127.0.0.1:8080", "127.0.0.1:8080"));
+        assert!(hosts.same_origin("http://LOCALHOST", "localhost:80"));
+        assert!(!hosts.same_origin("http://localhost:3001", "127.0.0.1:8080"), "another port");
+        assert!(!hosts.same_origin("https://127.0.0.1:8080", "127.0.0.1:8080"), "another scheme");
+        assert!(hosts.same_origin("https://abs.example.org", "abs.example.org"), "a public URL");
+        assert!(hosts.same_origin("http://localhost:3000", "127.0.0.1:8080"), "--allow-origin");
+        assert!(!hosts.same_origin("null", "127.0.0.1:8080"));
+        assert!(!hosts.same_origin("http://[::1]evil.com", "[::1]:8080"));
+        assert!(!hosts.allows("[::1]evil.com"));
+        assert!(
+            AllowedHosts::new([127, 0, 0, 1].into(), "http", &[], &["localhost:3000".into()])
+                .is_err()
+        );
+    }
 }

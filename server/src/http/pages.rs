@@ -2,7 +2,7 @@
 //! answers, with their assets from `web/` compiled in. The overview at `/` lists experiments
 //! (newest first) and workers, and its script keeps the rows live from `GET /api/v1/events`.
 
-use axum::extract::{Path, Query, State};
+use axum::extract::{Path, State};
 use axum::http::{StatusCode, header};
 use axum::response::{Html, IntoResponse, Response};
 
@@ -76,7 +76,7 @@ pub const OVERVIEW_ROWS: i64 = 200;
 /// `GET /`: experiments with status and progress, and the workers online.
 pub async fn overview(
     State(state): State<AppState>,
-    Query(page): Query<OverviewPage>,
+    super::problem::ApiQuery(page): super::problem::ApiQuery<OverviewPage>,
 ) -> Result<Response, Problem> {
     let before = page.before.unwrap_or(i64::MAX);
     let experiments = state.engine.latest_experiments(before, OVERVIEW_ROWS).await?;

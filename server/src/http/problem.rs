@@ -173,9 +173,90 @@ impl From<anyhow::Error> for Problem {
 
 pub(crate) type ApiResult<T> = Result<T, Problem>;
 
-/// Read a request body of at most `limit` bytes. A larger body is read to its end (up to
-/// four times the limit) and discarded, so the client hears the 413 instead of a reset.
-pub(crate) async fn read_body(body: Body, limit: usize) -> ApiResult<Bytes> {
+/// The largest body of a JSON request other than an upload (a launch, a comparison, an
+/// evaluation request): far above what any of them needs.
+pub const JSON_BODY_LIMIT: usize = 1024 * 1024;
+
+/// How long a request body may take to arrive.
+pub const BODY_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(60);
+
+/// Bodies held in memory at once, counted in KiB. A body is charged before it is read: its
+/// declared length (or, for one sent in chunks without a length, the most it may be) at once,
+/// so two bodies can never each hold part of the budget and wait for the rest. One that finds
+/// too little room waits (a while, then 503): the coordinator never holds more body bytes
+/// than this, however many clients send at once.
+#[derive(Debug, Clone)]
+pub struct BodyBudget {
+    kib: std::sync::Arc<tokio::sync::Semaphore>,
+}
+
+impl BodyBudget {
+    /// A budget of `bytes`.
+    pub fn new(bytes: usize) -> BodyBudget {
+        let kib = (bytes / 1024).clamp(1, tokio::sync::Semaphore::MAX_PERMITS);
+        BodyBudget { kib: std::sync::Arc::new(tokio::sync::Semaphore::new(kib)) }
+    }
+}
+
+/// A body read into memory, its share of the [`BodyBudget`] held until it is dropped.
+pub(crate) struct HeldBody {
+    pub bytes: Bytes,
+    _charge: Option<tokio::sync::OwnedSemaphorePermit>,
+}
+
+impl std::ops::Deref for HeldBody {
+    type Target = [u8];
+    fn deref(&self) -> &[u8] {
+        &self.bytes
+    }
+}
+
+/// Read a request body of at most `limit` bytes, within [`BODY_TIMEOUT`], once `budget` has
+/// room for it. A larger body is read to its end (up to four times the limit) and discarded,
+/// so the client hears the 413 instead of a reset.
+pub(crate) async fn read_body(
+    body: Body,
+    limit: usize,
+    budget: &BodyBudget,
+) -> ApiResult<HeldBody> {
+    use axum::body::HttpBody;
+    let declared = body.size_hint().exact().and_then(|n| usize::try_from(n).ok());
+    if declared.is_some_and(|length| length > limit) {
+        return Err(too_large(limit));
+    }
+    let room = declared.unwrap_or(limit).div_ceil(1024);
+    let charge = if room == 0 {
+        None
+    } else {
+        let kib = u32::try_from(room).unwrap_or(u32::MAX);
+        let waited = tokio::time::timeout(HEAVY_WAIT, budget.kib.clone().acquire_many_owned(kib));
+        Some(waited.await.ok().and_then(Result::ok).ok_or_else(|| {
+            Problem::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "busy",
+                "the coordinator holds as many request bodies as it may; try again",
+            )
+        })?)
+    };
+    match tokio::time::timeout(BODY_TIMEOUT, read_all(body, limit)).await {
+        Ok(read) => read.map(|bytes| HeldBody { bytes, _charge: charge }),
+        Err(_) => Err(Problem::new(
+            StatusCode::REQUEST_TIMEOUT,
+            "request timeout",
+            format!("the request body did not arrive within {} s", BODY_TIMEOUT.as_secs()),
+        )),
+    }
+}
+
+fn too_large(limit: usize) -> Problem {
+    Problem::new(
+        StatusCode::PAYLOAD_TOO_LARGE,
+        "payload too large",
+        format!("the request body is over the size limit of {limit} bytes"),
+    )
+}
+
+async fn read_all(body: Body, limit: usize) -> ApiResult<Bytes> {
     use futures_util::StreamExt;
     let mut stream = body.into_data_stream();
     let mut kept: Vec<u8> = Vec::new();
@@ -190,11 +271,7 @@ pub(crate) async fn read_body(body: Body, limit: usize) -> ApiResult<Bytes> {
         }
     }
     if total > limit {
-        return Err(Problem::new(
-            StatusCode::PAYLOAD_TOO_LARGE,
-            "payload too large",
-            format!("the request body is over the size limit of {limit} bytes"),
-        ));
+        return Err(too_large(limit));
     }
     Ok(Bytes::from(kept))
 }

@@ -30,7 +30,23 @@ impl ClientRate {
         self.take_at(client, Instant::now())
     }
 
+    /// Take `count` more from `client`'s allowance (a request that starts that much more
+    /// work: a comparison, per experiment), all or none: `Ok`, or how long until that many
+    /// are free (`None` when the allowance can never hold that many).
+    pub fn take_many(&self, client: IpAddr, count: u32) -> Result<(), Option<Duration>> {
+        self.take_many_at(client, count, Instant::now())
+    }
+
     fn take_at(&self, client: IpAddr, now: Instant) -> Result<(), Duration> {
+        self.take_many_at(client, 1, now).map_err(|wait| wait.unwrap_or(Duration::MAX))
+    }
+
+    fn take_many_at(
+        &self,
+        client: IpAddr,
+        count: u32,
+        now: Instant,
+    ) -> Result<(), Option<Duration>> {
         if self.per_minute == 0 {
             return Ok(());
         }
@@ -49,16 +65,20 @@ impl ClientRate {
                 buckets.retain(|_, (tokens, _)| *tokens < median);
             }
         }
+        let wanted = f64::from(count);
+        if wanted > capacity {
+            return Err(None);
+        }
         let (tokens, at) = buckets.entry(client).or_insert((capacity, now));
         let refilled =
             (*tokens + now.saturating_duration_since(*at).as_secs_f64() * per_second).min(capacity);
         *at = now;
-        if refilled >= 1.0 {
-            *tokens = refilled - 1.0;
+        if refilled >= wanted {
+            *tokens = refilled - wanted;
             Ok(())
         } else {
             *tokens = refilled;
-            Err(Duration::from_secs_f64((1.0 - refilled) / per_second))
+            Err(Some(Duration::from_secs_f64((wanted - refilled) / per_second)))
         }
     }
 }
@@ -82,6 +102,18 @@ mod tests {
         // One second refills one request.
         assert!(rate.take_at(alice, start + Duration::from_secs(1)).is_ok());
         assert!(rate.take_at(alice, start + Duration::from_secs(1)).is_err());
+    }
+
+    #[test]
+    fn a_request_that_starts_many_runs_takes_one_each() {
+        let rate = ClientRate::new(60);
+        let client: IpAddr = [10, 0, 0, 3].into();
+        let start = Instant::now();
+        assert!(rate.take_many_at(client, 50, start).is_ok());
+        let wait = rate.take_many_at(client, 20, start).expect_err("10 left, 20 asked");
+        assert!((wait.unwrap().as_secs_f64() - 10.0).abs() < 1e-6, "{wait:?}");
+        assert!(rate.take_many_at(client, 10, start).is_ok(), "all or none: 10 still there");
+        assert_eq!(rate.take_many_at(client, 61, start), Err(None), "more than a minute holds");
     }
 
     #[test]
