@@ -922,3 +922,70 @@ fn origins_hosts_errors_and_file_names_are_strict() {
     assert!(disposition.contains("filename*=UTF-8''evil%22%0D%0ASet-Cookie"), "{disposition}");
     assert!(!response.headers().contains_key("set-cookie"));
 }
+
+/// Run SQL on the local Postgres server (from the `test` database).
+fn psql(sql: &str) {
+    let status = Command::new("psql")
+        .args(["-h", "127.0.0.1", "-p", "5432", "-d", "test", "-v", "ON_ERROR_STOP=1", "-q"])
+        .args(["-c", sql])
+        .stdout(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(status.success(), "psql: {sql}");
+}
+
+/// The `created` events a stream client heard, by experiment.
+fn created(log: &EventLog) -> Vec<String> {
+    log.snapshot()
+        .iter()
+        .filter(|event| event["kind"] == "created")
+        .filter_map(|event| event["experiment"].as_str().map(str::to_owned))
+        .collect()
+}
+
+/// A replica whose LISTEN connection is cut (and cannot come back for a while) while another
+/// replica commits still streams every event, once: its catch-up walks the events table in
+/// commit order, so the events it published itself in the meantime (with higher ids) do not
+/// hide the other replica's.
+#[test]
+fn a_replica_whose_listener_was_cut_still_streams_every_event_once() {
+    let _serial = serial();
+    let Some(database) = Database::postgres() else { return };
+    let name = database.url().rsplit('/').next().unwrap().to_owned();
+    let first = Coordinator::start(&database, &Settings::default());
+    let second = Coordinator::start(&database, &Settings::default());
+    let climb = upload_bundled(&first, "climb");
+    let log = EventLog::connect(&second.http);
+    let launch = |coordinator: &Coordinator, label: &str| {
+        let answer = post_json(
+            &coordinator.url("/api/v1/experiments"),
+            &json!({"name": label, "method": "irl", "task": "climb", "demonstrations": [climb], "config": tiny()}),
+        );
+        assert_eq!(answer.status, 201, "{}", String::from_utf8_lossy(&answer.body));
+        answer.json()["id"].as_str().unwrap().to_owned()
+    };
+    // The second replica hears the first (its listener is up).
+    let warm = launch(&first, "warm");
+    wait_for(Duration::from_secs(20), "the second replica to hear the first", || {
+        created(&log).contains(&warm).then_some(())
+    });
+    // Cut every LISTEN connection, and keep new connections out while both replicas commit.
+    psql(&format!("ALTER DATABASE {name} WITH ALLOW_CONNECTIONS false"));
+    psql(&format!(
+        "SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = '{name}' AND query ILIKE 'LISTEN%'"
+    ));
+    std::thread::sleep(Duration::from_millis(500));
+    let elsewhere = launch(&first, "elsewhere");
+    let here = launch(&second, "here");
+    psql(&format!("ALTER DATABASE {name} WITH ALLOW_CONNECTIONS true"));
+    wait_for(Duration::from_secs(30), "every created event on the second replica's stream", || {
+        let heard = created(&log);
+        (heard.contains(&elsewhere) && heard.contains(&here)).then_some(())
+    });
+    // Every catch-up after this reads the same table: nothing arrives twice.
+    std::thread::sleep(Duration::from_secs(3));
+    let heard = created(&log);
+    for experiment in [&warm, &elsewhere, &here] {
+        assert_eq!(heard.iter().filter(|e| e == &experiment).count(), 1, "{experiment}: {heard:?}");
+    }
+}

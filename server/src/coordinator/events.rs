@@ -78,7 +78,6 @@ pub const MAX_NOTICE_BYTES: usize = 7_000;
 struct Seen {
     order: VecDeque<i64>,
     set: HashSet<i64>,
-    newest: i64,
 }
 
 const SEEN_CAPACITY: usize = 16_384;
@@ -89,7 +88,6 @@ impl Seen {
             return false;
         }
         self.order.push_back(id);
-        self.newest = self.newest.max(id);
         if self.order.len() > SEEN_CAPACITY
             && let Some(oldest) = self.order.pop_front()
         {
@@ -105,6 +103,9 @@ pub struct Fanout {
     pub origin: String,
     sender: broadcast::Sender<Event>,
     seen: Mutex<Seen>,
+    /// Postgres: the position (transaction, id) up to which every stored event is settled and
+    /// has been published here; `None` until the listener's first catch-up.
+    settled: Mutex<Option<(i64, i64)>>,
     ready: [Notify; JOB_KINDS.len()],
     closing: watch::Sender<bool>,
 }
@@ -123,6 +124,7 @@ impl Fanout {
             origin: uuid::Uuid::new_v4().simple().to_string(),
             sender,
             seen: Mutex::new(Seen::default()),
+            settled: Mutex::new(None),
             ready: std::array::from_fn(|_| Notify::new()),
             closing: watch::Sender::new(false),
         }
@@ -143,9 +145,17 @@ impl Fanout {
         }
     }
 
-    /// The newest event id published here.
-    pub fn newest(&self) -> i64 {
-        self.seen.lock().unwrap_or_else(|poisoned| poisoned.into_inner()).newest
+    /// The position up to which every event is settled and published here (Postgres).
+    pub fn settled(&self) -> Option<(i64, i64)> {
+        *self.settled.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
+
+    /// Move the settled position on (never back).
+    pub fn settle(&self, position: (i64, i64)) {
+        let mut settled = self.settled.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        if settled.is_none_or(|current| position > current) {
+            *settled = Some(position);
+        }
     }
 
     /// Wake one waiting claimer per job made ready, of the job's kind only.
@@ -218,7 +228,6 @@ mod tests {
         fanout.publish([event(1), event(3)]);
         let ids: Vec<i64> = std::iter::from_fn(|| receiver.try_recv().ok()).map(|e| e.id).collect();
         assert_eq!(ids, vec![2, 1, 3]);
-        assert_eq!(fanout.newest(), 3);
     }
 
     /// A job made ready wakes one claimer of its kind, and none of the others.

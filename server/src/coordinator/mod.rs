@@ -506,24 +506,40 @@ impl Engine {
         Ok(rows.into_iter().map(events_of_row).collect())
     }
 
-    /// Publish what was stored after the newest event this replica has published.
+    /// Publish every event stored since the last catch-up that this replica has not (Postgres;
+    /// duplicates of what notifications brought are dropped by id). Event ids are not in
+    /// commit order across transactions, so the catch-up walks (transaction, id) order instead,
+    /// and only up to the oldest transaction still running: below it no event can still
+    /// appear, so an event another replica committed late is never skipped.
     async fn catch_up(&self) {
-        let after = self.fanout.newest();
+        const BATCH: i64 = 1000;
         let read = async {
             let mut tx = self.store.read().await?;
-            let rows = if after == 0 {
-                // Nothing published yet: start from now, not from the beginning of time.
-                let newest = q::last_event_id(&mut tx).await?;
-                q::events(&mut tx, None, newest.saturating_sub(1), 1).await?
-            } else {
-                q::events(&mut tx, None, after, 1000).await?
+            let horizon = q::running_horizon(&mut tx).await?;
+            let Some(mut position) = self.fanout.settled() else {
+                // The first catch-up starts from now, not from the beginning of time.
+                tx.commit().await?;
+                self.fanout.settle((horizon, 0));
+                return anyhow::Ok(());
             };
+            loop {
+                let rows = q::events_settled(&mut tx, position, horizon, BATCH).await?;
+                let full = rows.len() as i64 == BATCH;
+                if let Some((transaction, last)) = rows.last() {
+                    position = (*transaction, last.id);
+                }
+                self.fanout.publish(rows.into_iter().map(|(_, row)| events_of_row(row)));
+                if !full {
+                    break;
+                }
+            }
             tx.commit().await?;
-            anyhow::Ok(rows)
+            // Everything below the horizon has been read.
+            self.fanout.settle(position.max((horizon, 0)));
+            anyhow::Ok(())
         };
-        match read.await {
-            Ok(rows) => self.fanout.publish(rows.into_iter().map(events_of_row)),
-            Err(error) => tracing::debug!(error = %format!("{error:#}"), "event catch-up failed"),
+        if let Err(error) = read.await {
+            tracing::debug!(error = %format!("{error:#}"), "event catch-up failed");
         }
     }
 }

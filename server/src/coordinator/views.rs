@@ -541,6 +541,21 @@ impl Engine {
         Ok(rows.into_iter().map(events_of_row).collect())
     }
 
+    /// Stored events of every transaction from `floor` on, at most `limit` (Postgres: what a
+    /// client of the global stream whose cursor says `floor` may have missed).
+    pub async fn stored_events_from(&self, floor: i64, limit: i64) -> ViewResult<Vec<Event>> {
+        let mut tx = self.store.read().await?;
+        let rows = q::events_from_transaction(&mut tx, floor, limit).await?;
+        tx.commit().await?;
+        Ok(rows.into_iter().map(events_of_row).collect())
+    }
+
+    /// The transaction below which every event is settled and published here (Postgres, once
+    /// the listener has caught up; a global stream's cursor carries it).
+    pub fn settled_floor(&self) -> Option<i64> {
+        self.fanout.settled().map(|(transaction, _)| transaction)
+    }
+
     /// Experiments by status and jobs by state, and workers heard from in the last 30 s.
     pub async fn counts_view(&self) -> ViewResult<(Vec<(String, String, i64)>, usize)> {
         let mut tx = self.store.read().await?;

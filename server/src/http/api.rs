@@ -489,11 +489,18 @@ pub(crate) async fn experiment_jobs(
     Ok(Json(state.engine.jobs_view(key).await?))
 }
 
-fn sse_event(event: &Event) -> SseEvent {
+/// An event as sent; `floor`, on the global stream on Postgres, goes into its id as a cursor
+/// (`<id>.<floor>`): every event of a transaction below the floor had been sent before it, so a
+/// client that reconnects with it misses none (and may see one again).
+fn sse_event(event: &Event, floor: Option<i64>) -> SseEvent {
     let mut data = event.data.clone();
     crate::coordinator::views::strings_for_big_seeds(&mut data);
+    let id = match floor {
+        Some(floor) => format!("{}.{floor}", event.id),
+        None => event.id.to_string(),
+    };
     SseEvent::default()
-        .id(event.id.to_string())
+        .id(id)
         .event(event.kind.clone())
         .data(json!({"experiment": event.experiment_id.map(|e| e.to_string()), "kind": event.kind, "data": data}).to_string())
 }
@@ -507,7 +514,12 @@ pub(crate) async fn events(
 ) -> ApiResult<Sse<impl Stream<Item = Result<SseEvent, Infallible>>>> {
     let key = id_of(&id, "experiment")?;
     let slot = stream_slot(&state, &headers, &extensions)?;
-    event_stream(&state, slot, Some(key), last_event_id(&headers).unwrap_or(0)).await
+    // An experiment's events follow commit order: its stream replays after a plain id.
+    let after = match last_event_id(&headers) {
+        Some(Replay::After(id) | Replay::Cursor { id, .. }) => id,
+        None => 0,
+    };
+    event_stream(&state, slot, Some(key), Replay::After(after)).await
 }
 
 /// A slot for an event stream: anonymous ones are capped in all and per client address;
@@ -544,13 +556,29 @@ pub(crate) async fn all_events(
     extensions: axum::http::Extensions,
 ) -> ApiResult<Sse<impl Stream<Item = Result<SseEvent, Infallible>>>> {
     // Without Last-Event-ID the stream starts now; with it, it replays what was missed.
-    let after = last_event_id(&headers);
+    let replay = last_event_id(&headers).unwrap_or(Replay::After(i64::MAX));
     let slot = stream_slot(&state, &headers, &extensions)?;
-    event_stream(&state, slot, None, after.unwrap_or(i64::MAX)).await
+    event_stream(&state, slot, None, replay).await
 }
 
-fn last_event_id(headers: &HeaderMap) -> Option<i64> {
-    headers.get("last-event-id").and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<i64>().ok())
+/// Where a stream's replay starts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Replay {
+    /// After this event id (`i64::MAX`: nothing, live events only).
+    After(i64),
+    /// A global stream's cursor (`<id>.<floor>`): every event of a transaction from the floor
+    /// on.
+    Cursor { id: i64, floor: i64 },
+}
+
+fn last_event_id(headers: &HeaderMap) -> Option<Replay> {
+    let text = headers.get("last-event-id").and_then(|v| v.to_str().ok())?;
+    match text.split_once('.') {
+        Some((id, floor)) => {
+            Some(Replay::Cursor { id: id.parse().ok()?, floor: floor.parse().ok()? })
+        }
+        None => text.parse().ok().map(Replay::After),
+    }
 }
 
 /// Most events replayed to one client of the global stream.
@@ -562,17 +590,21 @@ async fn event_stream(
     state: &AppState,
     permit: super::streams::Slot,
     experiment: Option<i64>,
-    after: i64,
+    replay: Replay,
 ) -> ApiResult<Sse<impl Stream<Item = Result<SseEvent, Infallible>> + use<>>> {
     // Subscribe first, then read the stored events, so nothing falls between the two; a live
     // event that the backlog already held is dropped by its id. Ids are not in commit order
     // across experiments, so the live side is filtered by what the backlog held, not by id.
     let live = state.engine.subscribe();
-    let backlog: Vec<Event> = if after == i64::MAX {
-        Vec::new()
-    } else {
-        state.engine.stored_events(experiment, after, REPLAY_LIMIT).await?
+    let backlog: Vec<Event> = match replay {
+        Replay::After(i64::MAX) => Vec::new(),
+        Replay::After(after) => state.engine.stored_events(experiment, after, REPLAY_LIMIT).await?,
+        Replay::Cursor { floor, .. } => {
+            state.engine.stored_events_from(floor, REPLAY_LIMIT).await?
+        }
     };
+    // The global stream's ids carry the settled floor where there is one (Postgres).
+    let engine = state.engine.clone();
     let replayed: std::collections::HashSet<i64> = backlog.iter().map(|e| e.id).collect();
     // The stream ends when the coordinator shuts down, so a graceful shutdown does not wait
     // on open event streams.
@@ -580,34 +612,39 @@ async fn event_stream(
     let stream = futures_util::stream::unfold(
         // The stream's slot (`permit`) is held for as long as the stream lives.
         (std::collections::VecDeque::from(backlog), live, replayed, closed, permit),
-        move |(mut backlog, mut live, replayed, mut closed, permit)| async move {
-            if let Some(event) = backlog.pop_front() {
-                return Some((Ok(sse_event(&event)), (backlog, live, replayed, closed, permit)));
-            }
-            loop {
-                let received = tokio::select! {
-                    received = live.recv() => received,
-                    () = &mut closed => return None,
-                };
-                match received {
-                    Ok(event)
-                        if experiment.is_none_or(|e| event.experiment_id == Some(e))
-                            && !replayed.contains(&event.id) =>
-                    {
-                        return Some((
-                            Ok(sse_event(&event)),
-                            (backlog, live, replayed, closed, permit),
-                        ));
+        move |(mut backlog, mut live, replayed, mut closed, permit)| {
+            let engine = engine.clone();
+            let floor = move || if experiment.is_none() { engine.settled_floor() } else { None };
+            async move {
+                if let Some(event) = backlog.pop_front() {
+                    let sent = sse_event(&event, floor());
+                    return Some((Ok(sent), (backlog, live, replayed, closed, permit)));
+                }
+                loop {
+                    let received = tokio::select! {
+                        received = live.recv() => received,
+                        () = &mut closed => return None,
+                    };
+                    match received {
+                        Ok(event)
+                            if experiment.is_none_or(|e| event.experiment_id == Some(e))
+                                && !replayed.contains(&event.id) =>
+                        {
+                            return Some((
+                                Ok(sse_event(&event, floor())),
+                                (backlog, live, replayed, closed, permit),
+                            ));
+                        }
+                        Ok(_) => {}
+                        Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => {
+                            // Fell behind: the client reconnects from its last id and replays.
+                            return Some((
+                                Ok(SseEvent::default().event("lagged").data("{}")),
+                                (backlog, live, replayed, closed, permit),
+                            ));
+                        }
+                        Err(tokio::sync::broadcast::error::RecvError::Closed) => return None,
                     }
-                    Ok(_) => {}
-                    Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => {
-                        // Fell behind: the client reconnects from its last id and replays.
-                        return Some((
-                            Ok(SseEvent::default().event("lagged").data("{}")),
-                            (backlog, live, replayed, closed, permit),
-                        ));
-                    }
-                    Err(tokio::sync::broadcast::error::RecvError::Closed) => return None,
                 }
             }
         },

@@ -1263,10 +1263,48 @@ pub async fn events_by_id(tx: &mut Tx, ids: &[i64]) -> Result<Vec<EventRow>> {
     Ok(out)
 }
 
-/// The newest event's id (0 when there is none).
-pub async fn last_event_id(tx: &mut Tx) -> Result<i64> {
-    let row = sqlx::query("SELECT MAX(id) FROM events").fetch_one(tx.connection()).await?;
-    Ok(row.try_get::<Option<i64>, _>(0)?.unwrap_or(0))
+/// The oldest transaction still running (Postgres's `pg_snapshot_xmin`): every event of an
+/// older transaction is committed or never will be.
+pub async fn running_horizon(tx: &mut Tx) -> Result<i64> {
+    let row = sqlx::query("SELECT pg_snapshot_xmin(pg_current_snapshot())::text::bigint")
+        .fetch_one(tx.connection())
+        .await?;
+    Ok(row.try_get(0)?)
+}
+
+/// Events after the position `(transaction, id)` whose transactions are older than `horizon`
+/// (so no event can still appear before any of them), in (transaction, id) order (Postgres).
+pub async fn events_settled(
+    tx: &mut Tx,
+    after: (i64, i64),
+    horizon: i64,
+    limit: i64,
+) -> Result<Vec<(i64, EventRow)>> {
+    let rows = sqlx::query(
+        "SELECT id, experiment_id, kind, data, tx FROM events \
+         WHERE (tx, id) > ($1, $2) AND tx < $3 ORDER BY tx, id LIMIT $4",
+    )
+    .bind(after.0)
+    .bind(after.1)
+    .bind(horizon)
+    .bind(limit)
+    .fetch_all(tx.connection())
+    .await?;
+    let events = event_rows(&rows)?;
+    rows.iter().zip(events).map(|(row, event)| Ok((row.try_get(4)?, event))).collect()
+}
+
+/// Events of transactions from `from` on, in (transaction, id) order: what a client of the
+/// global stream may have missed since its cursor (Postgres).
+pub async fn events_from_transaction(tx: &mut Tx, from: i64, limit: i64) -> Result<Vec<EventRow>> {
+    let rows = sqlx::query(
+        "SELECT id, experiment_id, kind, data FROM events WHERE tx >= $1 ORDER BY tx, id LIMIT $2",
+    )
+    .bind(from)
+    .bind(limit)
+    .fetch_all(tx.connection())
+    .await?;
+    event_rows(&rows)
 }
 
 /// Counts of experiments by status and jobs by state, for /metrics.
