@@ -120,6 +120,11 @@ struct ServeArgs {
     /// (only the deployed one; the iteration records stay) [default: all].
     #[arg(long, env = "ABS_RETENTION")]
     retention: Option<String>,
+    /// Days that workers not heard from, and the events and attempts of deleted runs (and of
+    /// no experiment), are kept before they are pruned; 0 keeps them for ever (0–36500)
+    /// [default: 7].
+    #[arg(long, env = "ABS_PRUNE_AFTER_DAYS")]
+    prune_after_days: Option<u32>,
     /// Serve REST and gRPC over TLS with this PEM certificate chain (needs --tls-key).
     #[arg(long, env = "ABS_TLS_CERT", requires = "tls_key")]
     tls_cert: Option<PathBuf>,
@@ -409,6 +414,7 @@ struct ServeFile {
     max_event_streams: Option<usize>,
     max_event_streams_per_client: Option<usize>,
     retention: Option<String>,
+    prune_after_days: Option<u32>,
     tls_cert: Option<PathBuf>,
     tls_key: Option<PathBuf>,
     rate_limit: Option<u32>,
@@ -505,6 +511,14 @@ fn coordinator_options(
             .or(file.max_request_memory)
             .unwrap_or(coordinator::DEFAULT_REQUEST_MEMORY),
         stored_set_bytes: body_limit,
+        prune_after: match args.prune_after_days.or(file.prune_after_days) {
+            None => Some(coordinator::DEFAULT_PRUNE_AFTER),
+            Some(0) => None,
+            Some(days) if days <= 36_500 => {
+                Some(std::time::Duration::from_secs(u64::from(days) * 24 * 3600))
+            }
+            Some(days) => anyhow::bail!("--prune-after-days must be 0 to 36500, got {days}"),
+        },
     };
     if !((1 << 20)..=(64 << 30)).contains(&settings.request_memory) {
         anyhow::bail!(

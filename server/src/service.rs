@@ -164,11 +164,16 @@ impl Coordinator {
         let store = Store::connect(&options.database_url).await?;
         store.migrate().await.context("migrating the database")?;
         let engine = Engine::new(store, options.settings);
-        let failed = engine.recover().await.context("recovering unfinished experiments")?;
+        let (failed, again) =
+            engine.recover().await.context("recovering unfinished experiments")?;
         if failed > 0 {
             say!("abs: {failed} experiment(s) could not be recovered and were failed");
         }
+        if !again.is_empty() {
+            tokio::spawn(engine.clone().recover_later(again));
+        }
         tokio::spawn(engine.clone().run_sweeper());
+        tokio::spawn(engine.clone().run_pruner());
         tokio::spawn(engine.clone().run_listener());
 
         let stop = CancellationToken::new();

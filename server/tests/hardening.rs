@@ -989,3 +989,84 @@ fn a_replica_whose_listener_was_cut_still_streams_every_event_once() {
         assert_eq!(heard.iter().filter(|e| e == &experiment).count(), 1, "{experiment}: {heard:?}");
     }
 }
+
+/// A replica that restarts while the database is briefly in the way (here a row lock another
+/// session holds past its lock timeout) leaves the experiment it could not move on as it is
+/// and tries again; it never fails an experiment others run fine.
+#[test]
+fn recovery_meeting_a_passing_database_error_fails_nothing_and_tries_again() {
+    let _serial = serial();
+    let Some(database) = Database::postgres() else { return };
+    let name = database.url().rsplit('/').next().unwrap().to_owned();
+    let mut coordinator = Coordinator::start(&database, &Settings::default());
+    let climb = upload_bundled(&coordinator, "climb");
+    let launched = post_json(
+        &coordinator.url("/api/v1/experiments"),
+        &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "config": tiny(), "evaluation": {"cases": 1}}),
+    );
+    let experiment = launched.json()["id"].as_str().unwrap().to_owned();
+    coordinator.process.signal("TERM");
+    coordinator.process.child.wait().unwrap();
+    // Another session holds the experiment's row for a few seconds.
+    let mut holder = Command::new("psql")
+        .args(["-h", "127.0.0.1", "-p", "5432", "-d", &name, "-q"])
+        .args(["-c", &format!("BEGIN; SELECT id FROM experiments WHERE id = {experiment} FOR UPDATE; SELECT pg_sleep(6); COMMIT;")])
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(800));
+    // The restarted replica waits at most a second for a lock (the same database, named with
+    // that option; forgotten rather than dropped, which would drop the database).
+    let impatient =
+        Database::Postgres(format!("{}?options=-c%20lock_timeout%3D1000", database.url()));
+    coordinator = Coordinator::start(&impatient, &Settings::default());
+    std::mem::forget(impatient);
+    holder.wait().unwrap();
+    let worker = coordinator.worker("after-the-blip");
+    let finished = wait_finished(&coordinator, &experiment, Duration::from_secs(120));
+    assert_eq!(finished["status"], "succeeded", "{finished:#}\n{}", coordinator.process.log_text());
+    assert!(coordinator.process.log_text().contains("passing database error"), "the blip was met");
+    drop(worker);
+}
+
+/// A worker heartbeats until its result is accepted: a coordinator slow to take a finished
+/// job's result (here it waits on a table lock another session holds for several leases) does
+/// not cost the job its lease, and the result is taken.
+#[test]
+fn a_finished_job_keeps_its_lease_while_its_result_is_reported() {
+    let _serial = serial();
+    let Some(database) = Database::postgres() else { return };
+    let name = database.url().rsplit('/').next().unwrap().to_owned();
+    let coordinator = Coordinator::start(&database, &Settings::default());
+    let climb = upload_bundled(&coordinator, "climb");
+    let launched = post_json(
+        &coordinator.url("/api/v1/experiments"),
+        &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "seed": 2,
+                "config": {"irl_iterations": 1, "dqn_episodes": 120, "monte_carlo_episodes": 2, "hidden": [64, 64]},
+                "evaluation": {"cases": 1}}),
+    );
+    let experiment = launched.json()["id"].as_str().unwrap().to_owned();
+    let worker = coordinator.worker("patient");
+    let job = wait_for(Duration::from_secs(60), "the training job of iteration 1", || {
+        jobs(&coordinator, &experiment).into_iter().find(|job| {
+            job["state"] == "leased" && job["iteration"].as_u64() == Some(1)
+        })
+    });
+    // The learner states' table is locked against writes for four leases while the job runs:
+    // its completion, which stores the job's learner state first, waits for it (as one whose
+    // upload is slow would), and the sweep goes on judging the lease.
+    let mut holder = Command::new("psql")
+        .args(["-h", "127.0.0.1", "-p", "5432", "-d", &name, "-q"])
+        .args(["-c", "BEGIN; LOCK TABLE learner_states IN EXCLUSIVE MODE; SELECT pg_sleep(12); COMMIT;"])
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    holder.wait().unwrap();
+    let finished = wait_finished(&coordinator, &experiment, Duration::from_secs(120));
+    assert_eq!(finished["status"], "succeeded", "{finished:#}");
+    let stored = job_of(&coordinator, &experiment, job["id"].as_str().unwrap());
+    let outcomes: Vec<&str> =
+        stored["attempts"].as_array().unwrap().iter().map(|a| a["outcome"].as_str().unwrap_or("")).collect();
+    assert_eq!(outcomes, ["succeeded"], "one attempt, kept through the wait: {stored:#}");
+    drop(worker);
+}

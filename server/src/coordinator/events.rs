@@ -192,23 +192,38 @@ impl Fanout {
         }
     }
 
-    /// The notification payload announcing `pending`: the events when they fit, else their ids.
-    pub fn notice(&self, pending: &Pending) -> Option<String> {
+    /// The notification payloads announcing `pending`: the events when they fit in one, else
+    /// their ids, in as many payloads as they take (each within [`MAX_NOTICE_BYTES`]; the first
+    /// carries the jobs made ready). None when there is nothing to announce.
+    pub fn notices(&self, pending: &Pending) -> Vec<String> {
         if pending.events.is_empty() && pending.ready.iter().all(|count| *count == 0) {
-            return None;
+            return Vec::new();
         }
-        let mut notice = Notice {
+        let whole = Notice {
             origin: self.origin.clone(),
             events: pending.events.clone(),
             ids: Vec::new(),
             ready: pending.ready,
         };
-        let text = serde_json::to_string(&notice).ok()?;
-        if text.len() <= MAX_NOTICE_BYTES {
-            return Some(text);
+        match serde_json::to_string(&whole) {
+            Ok(text) if text.len() <= MAX_NOTICE_BYTES => return vec![text],
+            _ => {}
         }
-        notice.ids = notice.events.drain(..).map(|event| event.id).collect();
-        serde_json::to_string(&notice).ok()
+        // An id takes at most 20 digits and a comma; the rest of a notice well under 200 bytes.
+        let per_notice = (MAX_NOTICE_BYTES - 200) / 21;
+        let ids: Vec<i64> = pending.events.iter().map(|event| event.id).collect();
+        ids.chunks(per_notice)
+            .enumerate()
+            .filter_map(|(index, chunk)| {
+                serde_json::to_string(&Notice {
+                    origin: self.origin.clone(),
+                    events: Vec::new(),
+                    ids: chunk.to_vec(),
+                    ready: if index == 0 { pending.ready } else { [0; JOB_KINDS.len()] },
+                })
+                .ok()
+            })
+            .collect()
     }
 }
 
@@ -259,15 +274,36 @@ mod tests {
         let mut pending = Pending::default();
         pending.events.push(event(5));
         pending.job_ready("evaluate");
-        let small: Notice = serde_json::from_str(&fanout.notice(&pending).unwrap()).unwrap();
+        let small: Notice = serde_json::from_str(&fanout.notices(&pending)[0]).unwrap();
         assert_eq!(small.events, vec![event(5)]);
         assert_eq!(small.ready, [0, 1, 0]);
         pending.events[0].data = serde_json::json!({"text": "x".repeat(MAX_NOTICE_BYTES)});
-        let text = fanout.notice(&pending).unwrap();
-        assert!(text.len() <= MAX_NOTICE_BYTES);
-        let large: Notice = serde_json::from_str(&text).unwrap();
+        let texts = fanout.notices(&pending);
+        assert_eq!(texts.len(), 1);
+        assert!(texts[0].len() <= MAX_NOTICE_BYTES);
+        let large: Notice = serde_json::from_str(&texts[0]).unwrap();
         assert!(large.events.is_empty());
         assert_eq!(large.ids, vec![5]);
-        assert!(fanout.notice(&Pending::default()).is_none());
+        assert!(fanout.notices(&Pending::default()).is_empty());
+    }
+
+    /// A transition with thousands of events (a comparison of a thousand experiments) names
+    /// them in as many notices as they take, each within the size Postgres accepts.
+    #[test]
+    fn thousands_of_events_are_named_in_notices_that_each_fit() {
+        let fanout = Fanout::new();
+        let mut pending = Pending::default();
+        pending.events = (0..5_000).map(|id| event(i64::MAX - id)).collect();
+        pending.job_ready("train_iteration");
+        let texts = fanout.notices(&pending);
+        assert!(texts.len() > 1);
+        let mut named = Vec::new();
+        for (index, text) in texts.iter().enumerate() {
+            assert!(text.len() <= MAX_NOTICE_BYTES, "{} bytes", text.len());
+            let notice: Notice = serde_json::from_str(text).unwrap();
+            assert_eq!(notice.ready, if index == 0 { [1, 0, 0] } else { [0, 0, 0] });
+            named.extend(notice.ids);
+        }
+        assert_eq!(named, pending.events.iter().map(|e| e.id).collect::<Vec<_>>());
     }
 }

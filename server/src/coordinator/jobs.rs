@@ -443,14 +443,30 @@ impl Engine {
         }
         let Some(checked) = checked else { return Err(self.stale(job, attempt)) };
         let mut pending = Pending::default();
-        let fresh = self.apply_result(&mut tx, &mut pending, &row, attempt, checked).await?;
-        let took = q::end_attempt(&mut tx, attempt, "succeeded").await?;
-        if let Some(experiment) = &experiment {
-            self.advance(&mut tx, &mut pending, experiment, fresh).await?;
+        let accepted = async {
+            let fresh = self.apply_result(&mut tx, &mut pending, &row, attempt, checked).await?;
+            let took = q::end_attempt(&mut tx, attempt, "succeeded").await?;
+            if let Some(experiment) = &experiment {
+                self.advance(&mut tx, &mut pending, experiment, fresh).await?;
+            }
+            Ok::<_, WorkerRefusal>(took)
         }
+        .await;
+        let took = match accepted {
+            Ok(took) => took,
+            Err(error) => {
+                // Nothing of the result was kept: neither is its learner state.
+                drop(tx);
+                self.forget_state(attempt).await;
+                return Err(error);
+            }
+        };
         // Counted before the events go out, so a listener that sees them sees the count too.
         self.counters.completions.fetch_add(1, Ordering::Relaxed);
-        self.commit(tx, pending).await?;
+        if let Err(error) = self.commit(tx, pending).await {
+            self.forget_state(attempt).await;
+            return Err(error.into());
+        }
         if let Some(took) = took {
             self.latencies.jobs.observe(
                 format!("kind=\"{}\"", crate::metrics::label(&row.kind)),
@@ -762,45 +778,85 @@ impl Engine {
         let expired = q::expired_leases(&mut tx).await?;
         tx.commit().await?;
         let mut count = 0;
+        // One job that cannot be expired (its row or spec unreadable, say) is logged and
+        // passed over: the others' leases still run out.
         for (job, experiment) in expired {
-            let mut tx = self.store.write().await?;
-            let (locked, row) = lock_job(&mut tx, job, experiment).await?;
-            let Some(row) = row else { continue };
-            if !q::lease_expired(&mut tx, job).await? {
-                continue;
+            match self.expire(job, experiment).await {
+                Ok(true) => count += 1,
+                Ok(false) => {}
+                Err(error) => {
+                    tracing::error!(job, error = %format!("{error:#}"), "cannot expire a lease");
+                }
             }
-            let Some(attempt) = row.current_attempt.clone() else { continue };
-            let mut pending = Pending::default();
-            if !row.acknowledged {
-                // No worker ever heard of this lease (the claim's reply was lost): the job goes
-                // back to the queue at once, and the attempt counts as no failure.
-                q::requeue(&mut tx, job, &attempt, 0, None, false).await?;
-                q::end_attempt(&mut tx, &attempt, "unacknowledged").await?;
-                pending.job_ready(&row.kind);
-                self.commit(tx, pending).await?;
-                count += 1;
-                continue;
-            }
-            q::end_attempt(&mut tx, &attempt, "expired").await?;
-            let error =
-                format!("the lease of worker {} ran out", row.worker_id.as_deref().unwrap_or("?"));
-            self.retry_or_fail(
-                &mut tx,
-                &mut pending,
-                &row,
-                locked.as_ref(),
-                &attempt,
-                &error,
-                true,
-            )
-            .await?;
-            self.commit(tx, pending).await?;
-            count += 1;
         }
         if count > 0 {
             self.counters.expired.fetch_add(count as u64, Ordering::Relaxed);
         }
         Ok(count)
+    }
+
+    /// End a job's lease that ran out, in its own transaction; `false` when it no longer had.
+    async fn expire(&self, job: i64, experiment: Option<i64>) -> Result<bool> {
+        let mut tx = self.store.write().await?;
+        let (locked, row) = lock_job(&mut tx, job, experiment).await?;
+        let Some(row) = row else { return Ok(false) };
+        if !q::lease_expired(&mut tx, job).await? {
+            return Ok(false);
+        }
+        let Some(attempt) = row.current_attempt.clone() else { return Ok(false) };
+        let mut pending = Pending::default();
+        if !row.acknowledged {
+            // No worker ever heard of this lease (the claim's reply was lost): the job goes back
+            // to the queue at once, and the attempt counts as no failure.
+            q::requeue(&mut tx, job, &attempt, 0, None, false).await?;
+            q::end_attempt(&mut tx, &attempt, "unacknowledged").await?;
+            pending.job_ready(&row.kind);
+            self.commit(tx, pending).await?;
+            return Ok(true);
+        }
+        q::end_attempt(&mut tx, &attempt, "expired").await?;
+        let error =
+            format!("the lease of worker {} ran out", row.worker_id.as_deref().unwrap_or("?"));
+        self.retry_or_fail(&mut tx, &mut pending, &row, locked.as_ref(), &attempt, &error, true)
+            .await?;
+        self.commit(tx, pending).await?;
+        Ok(true)
+    }
+
+    /// Prune the history nobody needs (see [`q::prune`]), a batch a transaction, until none is
+    /// left; returns how many rows went.
+    pub async fn prune(&self) -> Result<u64> {
+        let Some(after) = self.settings.prune_after else { return Ok(0) };
+        let before = store::now_ms() - after.as_millis() as i64;
+        let mut removed = 0;
+        loop {
+            let mut tx = self.store.write().await?;
+            let batch = q::prune(&mut tx, before, 1_000).await?;
+            tx.commit().await?;
+            removed += batch;
+            if batch == 0 {
+                return Ok(removed);
+            }
+        }
+    }
+
+    /// Prune a minute after the start and every ten minutes, until the coordinator closes.
+    pub async fn run_pruner(self: std::sync::Arc<Engine>) {
+        let closed = self.closed();
+        tokio::pin!(closed);
+        let mut wait = Duration::from_secs(60);
+        loop {
+            tokio::select! {
+                () = tokio::time::sleep(wait) => {}
+                () = &mut closed => return,
+            }
+            wait = Duration::from_secs(600);
+            match self.prune().await {
+                Ok(0) => {}
+                Ok(removed) => tracing::info!(removed, "pruned the history nobody needs"),
+                Err(error) => tracing::warn!(error = %format!("{error:#}"), "pruning failed"),
+            }
+        }
     }
 
     /// Sweep every sweep interval until the coordinator closes. Every replica runs one: each

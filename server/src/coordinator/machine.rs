@@ -711,28 +711,60 @@ impl Engine {
         Ok(row)
     }
 
-    /// After a start: advance every unfinished experiment that has nothing queued, each in a
-    /// transaction of its own. One that cannot be moved on is failed with the reason, and the
-    /// rest still start. Returns how many were failed.
-    pub async fn recover(&self) -> Result<usize> {
+    /// After a start: advance every unfinished experiment, each in a transaction of its own.
+    /// One that cannot be moved on for good (its stored state does not read, say) is failed
+    /// with the reason, and the rest still start; one that meets a passing database error (a
+    /// lost connection, a lock or statement timeout, a serialisation failure) is left as it is
+    /// (other replicas may be running it) and returned, to be tried again. Returns how many
+    /// were failed and the ones to try again.
+    pub async fn recover(&self) -> Result<(usize, Vec<i64>)> {
         let mut tx = self.store.read().await?;
         let unfinished = q::unfinished_experiments(&mut tx).await?;
         tx.commit().await?;
+        self.recover_these(&unfinished).await
+    }
+
+    /// [`Engine::recover`] for the experiments `ids`.
+    pub async fn recover_these(&self, ids: &[i64]) -> Result<(usize, Vec<i64>)> {
         let mut failed = 0;
-        for id in unfinished {
-            if let Err(error) = self.advance_one(id).await {
-                let reason = format!("could not be recovered after a restart: {error:#}");
-                tracing::error!(experiment = id, %reason, "recovery failed");
-                let mut tx = self.store.write().await?;
-                let mut pending = Pending::default();
-                if q::lock_experiment(&mut tx, id).await?.is_some() {
-                    self.fail_experiment(&mut tx, &mut pending, id, &reason).await?;
+        let mut again = Vec::new();
+        for &id in ids {
+            let Err(error) = self.advance_one(id).await else { continue };
+            if store::passing(&error) {
+                tracing::warn!(experiment = id, error = %format!("{error:#}"), "recovery met a passing database error; trying again later");
+                again.push(id);
+                continue;
+            }
+            let reason = format!("could not be recovered after a restart: {error:#}");
+            tracing::error!(experiment = id, %reason, "recovery failed");
+            let mut tx = self.store.write().await?;
+            let mut pending = Pending::default();
+            if q::lock_experiment(&mut tx, id).await?.is_some() {
+                self.fail_experiment(&mut tx, &mut pending, id, &reason).await?;
+            }
+            self.commit(tx, pending).await?;
+            failed += 1;
+        }
+        Ok((failed, again))
+    }
+
+    /// Try the experiments a recovery left again, every couple of seconds, until each is moved
+    /// on (or failed for good) or the coordinator closes.
+    pub async fn recover_later(self: std::sync::Arc<Self>, mut ids: Vec<i64>) {
+        let closed = self.closed();
+        tokio::pin!(closed);
+        while !ids.is_empty() {
+            tokio::select! {
+                () = tokio::time::sleep(Duration::from_secs(2)) => {}
+                () = &mut closed => return,
+            }
+            match self.recover_these(&ids).await {
+                Ok((_, again)) => ids = again,
+                Err(error) => {
+                    tracing::warn!(error = %format!("{error:#}"), "recovery failed; trying again");
                 }
-                self.commit(tx, pending).await?;
-                failed += 1;
             }
         }
-        Ok(failed)
     }
 
     /// Advance one experiment in its own transaction.

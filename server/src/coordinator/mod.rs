@@ -56,7 +56,13 @@ pub struct Settings {
     /// The largest demonstration set stored, as the canonical JSON it is kept as (so every set
     /// stored could have been uploaded as JSON).
     pub stored_set_bytes: usize,
+    /// How long offline workers, and the events and attempts of what was deleted, are kept
+    /// (`None`: for ever).
+    pub prune_after: Option<Duration>,
 }
+
+/// How long history nobody needs is kept by default: a week.
+pub const DEFAULT_PRUNE_AFTER: Duration = Duration::from_secs(7 * 24 * 3600);
 
 /// The memory one request's demonstration sets may take by default: twice what the largest
 /// JSON upload (64 MiB, about 2,400 combined episodes) takes once read.
@@ -113,6 +119,7 @@ impl Default for Settings {
             retention: Retention::All,
             request_memory: DEFAULT_REQUEST_MEMORY,
             stored_set_bytes: 64 * 1024 * 1024,
+            prune_after: Some(DEFAULT_PRUNE_AFTER),
         }
     }
 }
@@ -354,7 +361,7 @@ impl Engine {
     /// the claimers of the jobs it made ready wake, and (Postgres) the notification sent inside
     /// the transaction reaches every other replica at the commit.
     async fn commit(&self, mut tx: Tx, pending: Pending) -> Result<()> {
-        if let Some(notice) = self.fanout.notice(&pending) {
+        for notice in self.fanout.notices(&pending) {
             q::notify(&mut tx, store::postgres::CHANNEL, &notice).await?;
         }
         tx.commit().await?;

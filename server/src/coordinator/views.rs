@@ -556,13 +556,13 @@ impl Engine {
         self.fanout.settled().map(|(transaction, _)| transaction)
     }
 
-    /// Experiments by status and jobs by state, and workers heard from in the last 30 s.
+    /// Experiments by status and the jobs queued and leased, and workers heard from in the
+    /// last 30 s (from indexes: the cost does not grow with the history).
     pub async fn counts_view(&self) -> ViewResult<(Vec<(String, String, i64)>, usize)> {
         let mut tx = self.store.read().await?;
-        let counts = q::counts(&mut tx).await?;
-        let online = q::workers(&mut tx, now_ms() - 30_000).await?.len();
+        let (counts, online) = q::counts(&mut tx, now_ms() - 30_000).await?;
         tx.commit().await?;
-        Ok((counts, online))
+        Ok((counts, usize::try_from(online).unwrap_or(0)))
     }
 
     /// A page of demonstration sets after id `after`, and the last id on it.

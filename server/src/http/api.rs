@@ -471,7 +471,7 @@ mod tests {
     #[test]
     fn a_download_name_never_breaks_its_header() {
         let header = attachment("run \"x\"; evil=1\r\nSet-Cookie: a=b é.safetensors");
-        assert!(axum::http::HeaderValue::from_str(&header).is_ok(), "{header}");
+        assert!(HeaderValue::from_str(&header).is_ok(), "{header}");
         assert_eq!(
             header,
             "attachment; filename=\"run__x___evil_1__Set-Cookie__a_b__.safetensors\"; \
@@ -942,7 +942,7 @@ pub(crate) async fn metrics(State(state): State<AppState>) -> ApiResult<Response
     for (_, key, value) in counts.iter().filter(|c| c.0 == "experiments") {
         text.push_str(&format!("abs_experiments{{status=\"{key}\"}} {value}\n"));
     }
-    text.push_str("# HELP abs_jobs Jobs by state.\n# TYPE abs_jobs gauge\n");
+    text.push_str("# HELP abs_jobs Jobs queued and leased (the work in hand; finished jobs are history).\n# TYPE abs_jobs gauge\n");
     for (_, key, value) in counts.iter().filter(|c| c.0 == "jobs") {
         text.push_str(&format!("abs_jobs{{state=\"{key}\"}} {value}\n"));
     }

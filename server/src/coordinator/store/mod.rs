@@ -80,6 +80,20 @@ const POSTGRES_MIGRATIONS: &[(i64, &str, &str)] = &[
     (5, "hardening", include_str!("../../../../migrations/postgres/0005_hardening.sql")),
 ];
 
+/// The server-side limits every Postgres connection of the store sets (unless its URL's
+/// `options` sets them): a statement (the largest learner state is written well within it), a
+/// wait for a row lock, a transaction left idle, and the TCP keep-alives and user timeout by
+/// which the server drops a connection whose coordinator vanished.
+pub const POSTGRES_TIMEOUTS: &[(&str, &str)] = &[
+    ("statement_timeout", "'60s'"),
+    ("lock_timeout", "'30s'"),
+    ("idle_in_transaction_session_timeout", "'60s'"),
+    ("tcp_keepalives_idle", "10"),
+    ("tcp_keepalives_interval", "5"),
+    ("tcp_keepalives_count", "3"),
+    ("tcp_user_timeout", "30000"),
+];
+
 /// The store: a connection pool and its backend.
 #[derive(Debug, Clone)]
 pub struct Store {
@@ -150,13 +164,35 @@ impl Store {
                     .await
                     .with_context(|| format!("cannot open the SQLite database {url}"))?
             }
-            Backend::Postgres => AnyPoolOptions::new()
-                .max_connections(24)
-                .min_connections(2)
-                .acquire_timeout(Duration::from_secs(10))
-                .connect(url)
-                .await
-                .with_context(|| format!("cannot connect to {url}"))?,
+            Backend::Postgres => {
+                // The server cancels what runs too long on any connection: a statement, a wait
+                // for a lock, a transaction left idle (a coordinator that hung mid-transaction
+                // must not hold its locks forever); and it drops a connection whose client
+                // vanished. Settings the URL's `options` gives are left to it.
+                let given = url.to_owned();
+                let settings: Vec<String> = POSTGRES_TIMEOUTS
+                    .iter()
+                    .filter(|(name, _)| !given.contains(name))
+                    .map(|(name, value)| format!("SET {name} = {value};"))
+                    .collect();
+                let settings = settings.join(" ");
+                AnyPoolOptions::new()
+                    .max_connections(24)
+                    .min_connections(2)
+                    .acquire_timeout(Duration::from_secs(10))
+                    .after_connect(move |connection, _| {
+                        let settings = settings.clone();
+                        Box::pin(async move {
+                            if !settings.is_empty() {
+                                connection.execute(settings.as_str()).await?;
+                            }
+                            Ok(())
+                        })
+                    })
+                    .connect(url)
+                    .await
+                    .with_context(|| format!("cannot connect to {url}"))?
+            }
         };
         Ok(Store { pool, backend, url: url.to_owned(), writes: Default::default() })
     }
@@ -313,6 +349,30 @@ pub struct NewDemonstration<'a> {
     pub statistics: &'a serde_json::Value,
     /// The canonical JSON document.
     pub data: &'a [u8],
+}
+
+/// Whether an error is a passing database trouble — the database unreachable or restarting,
+/// a connection lost or not to be had, a statement, lock or transaction timeout, a
+/// serialisation failure or deadlock — rather than something wrong with what is stored.
+pub fn passing(error: &anyhow::Error) -> bool {
+    error.chain().any(|cause| match cause.downcast_ref::<sqlx::Error>() {
+        Some(
+            sqlx::Error::Io(_)
+            | sqlx::Error::Tls(_)
+            | sqlx::Error::Protocol(_)
+            | sqlx::Error::PoolTimedOut
+            | sqlx::Error::PoolClosed
+            | sqlx::Error::WorkerCrashed,
+        ) => true,
+        Some(sqlx::Error::Database(database)) => database.code().is_some_and(|code| {
+            // Connection exceptions, insufficient resources, operator intervention (admin
+            // shutdown, statement cancelled on timeout), lock not available, serialisation
+            // failure, deadlock; SQLite's busy and locked.
+            ["08", "53", "57", "55P03", "40001", "40P01"].iter().any(|p| code.starts_with(p))
+                || matches!(code.as_ref(), "5" | "6" | "261" | "262" | "517")
+        }),
+        _ => false,
+    })
 }
 
 /// Parse an id from the API.

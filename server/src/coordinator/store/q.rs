@@ -1307,19 +1307,63 @@ pub async fn events_from_transaction(tx: &mut Tx, from: i64, limit: i64) -> Resu
     event_rows(&rows)
 }
 
-/// Counts of experiments by status and jobs by state, for /metrics.
-pub async fn counts(tx: &mut Tx) -> Result<Vec<(String, String, i64)>> {
+/// The queries behind /metrics' gauges, each answered from an index, never by reading the
+/// attempts or the finished jobs (whose tables grow with the history): experiments by status,
+/// the jobs queued and leased, and the workers heard from since `$1`.
+pub const METRICS_QUERIES: [&str; 3] = [
+    "SELECT status, COUNT(*) FROM experiments GROUP BY status",
+    "SELECT 'queued', COUNT(*) FROM jobs WHERE state = 'queued' \
+     UNION ALL SELECT 'leased', COUNT(*) FROM jobs WHERE state = 'leased'",
+    "SELECT COUNT(*) FROM workers WHERE last_seen >= $1",
+];
+
+/// Counts of experiments by status and of jobs queued and leased, and the workers heard from
+/// since `since`, for /metrics.
+pub async fn counts(tx: &mut Tx, since: i64) -> Result<(Vec<(String, String, i64)>, i64)> {
     let mut out = Vec::new();
-    for (table, column) in [("experiments", "status"), ("jobs", "state")] {
-        let rows =
-            sqlx::query(&format!("SELECT {column}, COUNT(*) FROM {table} GROUP BY {column}"))
-                .fetch_all(tx.connection())
-                .await?;
-        for row in rows {
+    for (table, sql) in [("experiments", METRICS_QUERIES[0]), ("jobs", METRICS_QUERIES[1])] {
+        for row in sqlx::query(sql).fetch_all(tx.connection()).await? {
             out.push((table.to_owned(), row.try_get(0)?, row.try_get(1)?));
         }
     }
-    Ok(out)
+    let online =
+        sqlx::query(METRICS_QUERIES[2]).bind(since).fetch_one(tx.connection()).await?.try_get(0)?;
+    Ok((out, online))
+}
+
+/// Remove what the history no longer needs: workers not heard from since `before` (holding no
+/// job), events of experiments that are gone or of none (a comparison's) older than `before`,
+/// and learner states nothing can use any more (their experiment is gone or ended, or they are
+/// neither its warm start nor their job's current attempt). Attempts go with their jobs (a
+/// foreign key holds them to it), and jobs with their experiment or comparison.
+/// At most `batch` rows of each a call; returns how many went.
+pub async fn prune(tx: &mut Tx, before: i64, batch: i64) -> Result<u64> {
+    let mut removed = 0;
+    for sql in [
+        "DELETE FROM workers WHERE id IN (SELECT id FROM workers w WHERE w.last_seen < $1 \
+         AND NOT EXISTS (SELECT 1 FROM jobs j WHERE j.worker_id = w.id AND j.state = 'leased') \
+         LIMIT $2)",
+        "DELETE FROM events WHERE id IN (SELECT id FROM events v WHERE v.created_at < $1 \
+         AND (v.experiment_id IS NULL OR NOT EXISTS \
+         (SELECT 1 FROM experiments e WHERE e.id = v.experiment_id)) LIMIT $2)",
+    ] {
+        removed += sqlx::query(sql)
+            .bind(before)
+            .bind(batch)
+            .execute(tx.connection())
+            .await?
+            .rows_affected();
+    }
+    for sql in [
+        "DELETE FROM learner_states WHERE attempt_id IN (SELECT attempt_id FROM learner_states s \
+         WHERE NOT EXISTS (SELECT 1 FROM experiments e WHERE e.id = s.experiment_id \
+         AND e.status IN ('pending', 'running') AND (e.learner_attempt = s.attempt_id \
+         OR EXISTS (SELECT 1 FROM jobs j WHERE j.id = s.job_id \
+         AND j.current_attempt = s.attempt_id))) LIMIT $1)",
+    ] {
+        removed += sqlx::query(sql).bind(batch).execute(tx.connection()).await?.rows_affected();
+    }
+    Ok(removed)
 }
 
 /// A job's attempts: number, worker, outcome, start and end. Never the attempt's id, which
@@ -1436,6 +1480,106 @@ mod tests {
             .await
             .unwrap()
             .get::<i64, _>(0)
+    }
+
+    async fn execute(tx: &mut Tx, sql: &str) {
+        sqlx::query(sql).execute(tx.connection()).await.unwrap_or_else(|e| panic!("{sql}: {e}"));
+    }
+
+    async fn count(tx: &mut Tx, sql: &str) -> i64 {
+        sqlx::query(sql).fetch_one(tx.connection()).await.unwrap().get::<i64, _>(0)
+    }
+
+    /// /metrics reads its gauges from indexes: with 100,000 attempts and as many finished jobs
+    /// stored, none of its queries reads the attempts, or the jobs beyond those in hand.
+    #[tokio::test]
+    async fn metrics_read_indexes_not_the_history() {
+        let (store, directory) = scratch().await;
+        let mut tx = store.write().await.unwrap();
+        execute(
+            &mut tx,
+            "WITH RECURSIVE n(i) AS (SELECT 1 UNION ALL SELECT i + 1 FROM n WHERE i < 100000) \
+             INSERT INTO jobs (kind, spec, state, max_attempts, available_at, created_at, \
+             updated_at) SELECT 'evaluate', '{}', 'succeeded', 5, 0, 0, 0 FROM n",
+        )
+        .await;
+        execute(
+            &mut tx,
+            "INSERT INTO attempts (id, job_id, worker_id, started_at, ended_at, outcome, number) \
+             SELECT 'a' || id, id, 'w' || (id % 100), 0, 1, 'succeeded', 1 FROM jobs",
+        )
+        .await;
+        assert_eq!(count(&mut tx, "SELECT COUNT(*) FROM attempts").await, 100_000);
+        for sql in METRICS_QUERIES {
+            let plan: Vec<String> = sqlx::query(&format!("EXPLAIN QUERY PLAN {sql}"))
+                .bind(0i64)
+                .fetch_all(tx.connection())
+                .await
+                .unwrap()
+                .iter()
+                .map(|row| row.get::<String, _>("detail"))
+                .collect();
+            let plan = plan.join("; ");
+            assert!(!plan.contains("attempts"), "{sql}: {plan}");
+            if sql.contains("FROM jobs") || sql.contains("FROM workers") {
+                assert!(plan.contains("USING") && !plan.starts_with("SCAN jobs"), "{sql}: {plan}");
+                assert!(plan.contains("SEARCH"), "{sql} reads only what it counts: {plan}");
+            }
+        }
+        let (_, online) = counts(&mut tx, 0).await.unwrap();
+        assert_eq!(online, 0);
+        tx.commit().await.unwrap();
+        let _ = std::fs::remove_dir_all(directory);
+    }
+
+    /// Pruning removes offline workers holding no job, old events of deleted experiments or of
+    /// none, and learner states nothing can use, and nothing else.
+    #[tokio::test]
+    async fn pruning_removes_only_what_nothing_needs() {
+        let (store, directory) = scratch().await;
+        let mut tx = store.write().await.unwrap();
+        for sql in [
+            "INSERT INTO experiments (id, name, method, task, seed, config, status, expert, \
+             cancel_requested, created_at, updated_at, learner_attempt) VALUES \
+             (1, 'live', 'irl', 'climb', 1, '{}', 'running', '[]', 0, 0, 0, 'warm'), \
+             (2, 'done', 'irl', 'climb', 1, '{}', 'succeeded', '[]', 0, 0, 0, NULL)",
+            "INSERT INTO jobs (id, experiment_id, kind, spec, state, max_attempts, available_at, \
+             created_at, updated_at, worker_id, current_attempt) VALUES \
+             (10, 1, 'train_iteration', '{}', 'leased', 5, 0, 0, 0, 'old-busy', 'busy')",
+            "INSERT INTO workers (id, host, version, slots, last_seen) VALUES \
+             ('old-idle', 'h', '0', 1, 10), ('old-busy', 'h', '0', 1, 10), ('recent', 'h', '0', 1, 5000)",
+            "INSERT INTO events (experiment_id, kind, data, created_at) VALUES \
+             (99, 'created', '{}', 10), (NULL, 'evaluated', '{}', 10), (NULL, 'evaluated', '{}', 5000), \
+             (1, 'created', '{}', 10)",
+            "INSERT INTO attempts (id, job_id, worker_id, started_at, number) VALUES \
+             ('busy', 10, 'old-busy', 0, 1)",
+            "INSERT INTO learner_states (attempt_id, job_id, experiment_id, bytes, data, created_at) \
+             VALUES ('warm', 9, 1, 1, x'00', 0), ('busy', 10, 1, 1, x'00', 0), \
+             ('stale', 8, 1, 1, x'00', 0), ('ended', 7, 2, 1, x'00', 0), ('lost', 6, 42, 1, x'00', 0)",
+        ] {
+            execute(&mut tx, sql).await;
+        }
+        let removed = prune(&mut tx, 1000, 1000).await.unwrap();
+        assert_eq!(removed, 1 + 2 + 3);
+        assert_eq!(prune(&mut tx, 1000, 1000).await.unwrap(), 0, "nothing left to prune");
+        let names = |rows: Vec<sqlx::any::AnyRow>| -> Vec<String> {
+            rows.iter().map(|row| row.get::<String, _>(0)).collect()
+        };
+        let workers = names(
+            sqlx::query("SELECT id FROM workers ORDER BY id").fetch_all(tx.connection()).await.unwrap(),
+        );
+        assert_eq!(workers, ["old-busy", "recent"]);
+        let states = names(
+            sqlx::query("SELECT attempt_id FROM learner_states ORDER BY attempt_id")
+                .fetch_all(tx.connection())
+                .await
+                .unwrap(),
+        );
+        assert_eq!(states, ["busy", "warm"]);
+        assert_eq!(count(&mut tx, "SELECT COUNT(*) FROM events").await, 2);
+        assert_eq!(count(&mut tx, "SELECT COUNT(*) FROM attempts").await, 1);
+        tx.commit().await.unwrap();
+        let _ = std::fs::remove_dir_all(directory);
     }
 
     /// After a silence, a lease from before it is pushed back by all of it, and one granted
