@@ -554,6 +554,18 @@ fn coordinator_options(
     })
 }
 
+/// Run `command` until it ends or the first SIGTERM or SIGINT, which drops it (and with it
+/// whatever it started: the processes a benchmark starts end when their handles go) and ends
+/// the command with an error.
+async fn stoppable(command: impl Future<Output = anyhow::Result<()>>) -> anyhow::Result<()> {
+    let stop = tokio_util::sync::CancellationToken::new();
+    service::on_signals(stop.clone());
+    tokio::select! {
+        result = command => result,
+        () = stop.cancelled() => Err(anyhow::anyhow!("interrupted")),
+    }
+}
+
 /// Run an async command on a multi-threaded runtime.
 fn runtime<F, Fut>(command: F) -> anyhow::Result<()>
 where
@@ -690,19 +702,21 @@ fn main() -> ExitCode {
             .await
         }),
         Command::Bench(BenchCommand::Service { experiments, workers, iterations, episodes }) => {
-            runtime(move || bench::bench_service(experiments, workers, iterations, episodes))
+            runtime(move || {
+                stoppable(bench::bench_service(experiments, workers, iterations, episodes))
+            })
         }
         Command::Bench(BenchCommand::Dashboard { experiments, repeats }) => {
-            runtime(move || bench::bench_dashboard(experiments, repeats))
+            runtime(move || stoppable(bench::bench_dashboard(experiments, repeats)))
         }
         Command::Bench(BenchCommand::ControlPlane { workers, seconds, postgres, states }) => {
             runtime(move || {
-                bench::bench_control_plane(bench::ControlPlaneBench {
+                stoppable(bench::bench_control_plane(bench::ControlPlaneBench {
                     workers,
                     seconds,
                     postgres,
                     states,
-                })
+                }))
             })
         }
         Command::Bench(BenchCommand::Sim { steps, repeats }) => commands::bench_sim(steps, repeats),

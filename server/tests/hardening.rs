@@ -1048,16 +1048,19 @@ fn a_finished_job_keeps_its_lease_while_its_result_is_reported() {
     let experiment = launched.json()["id"].as_str().unwrap().to_owned();
     let worker = coordinator.worker("patient");
     let job = wait_for(Duration::from_secs(60), "the training job of iteration 1", || {
-        jobs(&coordinator, &experiment).into_iter().find(|job| {
-            job["state"] == "leased" && job["iteration"].as_u64() == Some(1)
-        })
+        jobs(&coordinator, &experiment)
+            .into_iter()
+            .find(|job| job["state"] == "leased" && job["iteration"].as_u64() == Some(1))
     });
     // The learner states' table is locked against writes for four leases while the job runs:
     // its completion, which stores the job's learner state first, waits for it (as one whose
     // upload is slow would), and the sweep goes on judging the lease.
     let mut holder = Command::new("psql")
         .args(["-h", "127.0.0.1", "-p", "5432", "-d", &name, "-q"])
-        .args(["-c", "BEGIN; LOCK TABLE learner_states IN EXCLUSIVE MODE; SELECT pg_sleep(12); COMMIT;"])
+        .args([
+            "-c",
+            "BEGIN; LOCK TABLE learner_states IN EXCLUSIVE MODE; SELECT pg_sleep(12); COMMIT;",
+        ])
         .stdout(Stdio::null())
         .spawn()
         .unwrap();
@@ -1065,8 +1068,160 @@ fn a_finished_job_keeps_its_lease_while_its_result_is_reported() {
     let finished = wait_finished(&coordinator, &experiment, Duration::from_secs(120));
     assert_eq!(finished["status"], "succeeded", "{finished:#}");
     let stored = job_of(&coordinator, &experiment, job["id"].as_str().unwrap());
-    let outcomes: Vec<&str> =
-        stored["attempts"].as_array().unwrap().iter().map(|a| a["outcome"].as_str().unwrap_or("")).collect();
+    let outcomes: Vec<&str> = stored["attempts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| a["outcome"].as_str().unwrap_or(""))
+        .collect();
     assert_eq!(outcomes, ["succeeded"], "one attempt, kept through the wait: {stored:#}");
     drop(worker);
+}
+
+/// The JSON lines a command printed, each parsed.
+fn json_lines(output: &std::process::Output) -> Vec<Value> {
+    assert!(
+        output.status.success(),
+        "the command failed: {}\n{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+    String::from_utf8_lossy(&output.stdout)
+        .lines()
+        .map(|line| serde_json::from_str(line).unwrap_or_else(|e| panic!("{line}: {e}")))
+        .collect()
+}
+
+/// Every `abs bench` subcommand runs in a seconds-long mode with tiny sizes and measures
+/// something, so none can stop working unnoticed (the control-plane benchmark on Postgres too
+/// where there is one).
+#[test]
+fn every_benchmark_runs_in_a_seconds_long_mode() {
+    let _serial = serial();
+    let postgres = Database::postgres();
+    let server = postgres.as_ref().map(|_| "postgres://root@127.0.0.1:5432/test".to_owned());
+    let mut control_plane =
+        vec!["bench", "control-plane", "--seconds", "1", "--workers", "2", "--states", "small"];
+    if let Some(server) = &server {
+        control_plane.extend(["--postgres", server.as_str()]);
+    }
+    let runs: Vec<(Vec<&str>, usize)> = vec![
+        (vec!["bench", "sim", "--steps", "200", "--repeats", "1"], 4),
+        (vec!["bench", "learner", "--updates", "40", "--repeats", "1"], 3),
+        (
+            vec![
+                "bench",
+                "service",
+                "--experiments",
+                "1",
+                "--workers",
+                "2",
+                "--iterations",
+                "1",
+                "--episodes",
+                "2",
+            ],
+            3,
+        ),
+        (vec!["bench", "dashboard", "--experiments", "3", "--repeats", "1"], 2),
+        (control_plane, if server.is_some() { 4 } else { 2 }),
+    ];
+    for (arguments, expected) in runs {
+        let started = Instant::now();
+        let output =
+            Command::new(ABS).args(&arguments).env_remove("ABS_BENCH_POSTGRES").output().unwrap();
+        let lines = json_lines(&output);
+        assert_eq!(lines.len(), expected, "{arguments:?}: {lines:#?}");
+        for line in &lines {
+            let measured = ["per_second", "ratio", "median_ms", "mean_ms", "bytes"]
+                .iter()
+                .any(|field| line[field].as_f64().is_some_and(|v| v > 0.0));
+            assert!(measured, "{arguments:?} measured nothing: {line}");
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(120),
+            "{arguments:?} took {:?}",
+            started.elapsed()
+        );
+    }
+}
+
+/// The `abs` processes a process started, by pid (from /proc).
+fn children_of(parent: u32) -> Vec<u32> {
+    std::fs::read_dir("/proc")
+        .unwrap()
+        .filter_map(Result::ok)
+        .filter_map(|entry| entry.file_name().into_string().ok()?.parse::<u32>().ok())
+        .filter(|pid| {
+            let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+            let fields: Vec<&str> =
+                stat.rsplit_once(')').map_or("", |(_, rest)| rest).split_whitespace().collect();
+            fields.get(1).and_then(|p| p.parse::<u32>().ok()) == Some(parent)
+        })
+        .collect()
+}
+
+fn alive(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|stat| {
+        !stat.rsplit_once(')').is_some_and(|(_, rest)| rest.trim_start().starts_with('Z'))
+    })
+}
+
+/// A benchmark that fails, or is stopped with SIGTERM, leaves none of the coordinators it
+/// started running.
+#[test]
+fn a_failed_or_stopped_benchmark_leaves_no_process_behind() {
+    let _serial = serial();
+    // Stopped: SIGTERM while its coordinators serve.
+    let mut bench = Process::spawn(Command::new(ABS).args([
+        "bench",
+        "control-plane",
+        "--seconds",
+        "60",
+        "--workers",
+        "1",
+        "--states",
+        "small",
+    ]));
+    let children = wait_for(Duration::from_secs(60), "the benchmark's coordinator", || {
+        let children = children_of(bench.pid());
+        (!children.is_empty()).then_some(children)
+    });
+    std::thread::sleep(Duration::from_secs(1));
+    bench.signal("TERM");
+    let exit = wait_for(Duration::from_secs(20), "the benchmark to stop", || {
+        bench.child.try_wait().unwrap()
+    });
+    assert!(!exit.success(), "a stopped benchmark says so");
+    for child in &children {
+        assert!(!alive(*child), "coordinator {child} outlived its benchmark");
+    }
+    // Failed: with no worker nothing completes, and the benchmark fails saying so.
+    let mut bench = Process::spawn(Command::new(ABS).args([
+        "bench",
+        "control-plane",
+        "--seconds",
+        "1",
+        "--workers",
+        "0",
+        "--states",
+        "small",
+    ]));
+    let mut seen = Vec::new();
+    let exit = wait_for(Duration::from_secs(60), "the benchmark to fail", || {
+        for child in children_of(bench.pid()) {
+            if !seen.contains(&child) {
+                seen.push(child);
+            }
+        }
+        bench.child.try_wait().unwrap()
+    });
+    assert!(!exit.success());
+    assert!(bench.log_text().contains("no job was completed"), "{}", bench.log_text());
+    assert!(!seen.is_empty(), "the benchmark started a coordinator");
+    std::thread::sleep(Duration::from_millis(300));
+    for child in &seen {
+        assert!(!alive(*child), "coordinator {child} outlived its failed benchmark");
+    }
+    bench.kill9();
 }

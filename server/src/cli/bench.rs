@@ -294,20 +294,34 @@ pub struct ControlPlaneBench {
 /// The payload a simulated worker reports: a real policy and learner state of the sizes asked
 /// for, a μ of the right dimension.
 struct Payload {
+    task: abs_core::Task,
+    /// The launch's config, which the policy and learner state fit (the coordinator checks
+    /// every result against its job).
+    launch: abs_core::experiment::ExperimentConfig,
     policy: Vec<u8>,
     state: Vec<u8>,
     dimension: usize,
 }
 
+/// The IRL iterations of the benchmark's experiments: the most the bounds allow, so that one
+/// experiment is a long chain of warm-started iterations.
+const BENCH_ITERATIONS: usize = 1_000;
+
 impl Payload {
     /// A learner of `task` whose replay memory holds `transitions` real transitions (the
     /// world flown with random actions, rewarded and featured as training would), at most
-    /// `capacity`.
+    /// `capacity`, for experiments of one DQN episode and one rollout an iteration.
     fn new(task: abs_core::Task, capacity: usize, transitions: usize) -> Payload {
         use abs_core::experiment::ExperimentConfig;
-        use abs_core::learner::Experience;
-        let mut config = ExperimentConfig::default().resolve(task);
-        config.dqn.replay_capacity = capacity;
+        use abs_core::learner::{DqnConfig, Experience};
+        let launch = ExperimentConfig {
+            irl_iterations: Some(BENCH_ITERATIONS),
+            dqn_episodes: Some(1),
+            monte_carlo_episodes: Some(1),
+            dqn: Some(DqnConfig { replay_capacity: capacity, ..DqnConfig::default() }),
+            ..ExperimentConfig::default()
+        };
+        let config = launch.resolve(task);
         let mut dqn = abs_core::experiment::fresh_learner(task, &config, 1, 1);
         let map = abs_core::features::FeatureMap::new(config.features, config.world.camera.height);
         let mut env =
@@ -352,6 +366,8 @@ impl Payload {
             provenance: serde_json::json!({"benchmark": true}),
         };
         Payload {
+            task,
+            launch,
             policy: policy.to_safetensors().unwrap_or_default(),
             state: dqn.to_bytes(),
             dimension: map.dimension(),
@@ -456,8 +472,15 @@ impl Replica {
     fn pid(&self) -> String {
         self.child.id().to_string()
     }
+}
 
-    fn stop(mut self) {
+/// A coordinator the benchmark started ends with it, on every path out (an error, a signal's
+/// stop): stopped gracefully when the value goes, killed if it does not exit in time.
+impl Drop for Replica {
+    fn drop(&mut self) {
+        if self.child.try_wait().ok().flatten().is_some() {
+            return;
+        }
         let _ = std::process::Command::new("kill").args(["-TERM", &self.pid()]).status();
         let deadline = std::time::Instant::now() + Duration::from_secs(10);
         while std::time::Instant::now() < deadline {
@@ -524,13 +547,15 @@ async fn simulated_worker(
         let Some(job) = client.claim(request).await?.into_inner().job else { continue };
         let result = match job.payload {
             Some(v1::job::Payload::TrainIteration(message)) => {
+                // What a worker sends: π⁽⁰⁾ trains nothing; later iterations one episode.
+                let episodes = usize::from(message.iteration > 0);
                 v1::complete_request::Result::TrainIteration(v1::TrainIterationResult {
                     mu: vec![0.0; payload.dimension],
                     mu_std: vec![0.0; payload.dimension],
                     rollouts: 1,
-                    returns: vec![0.0],
-                    losses: vec![0.0],
-                    epsilons: vec![message.epsilon],
+                    returns: vec![0.0; episodes],
+                    losses: vec![0.0; episodes],
+                    epsilons: vec![message.epsilon; episodes],
                     epsilon: message.epsilon,
                     policy: payload.policy.clone(),
                     learner_state: payload.state.clone(),
@@ -568,8 +593,8 @@ async fn control_plane_run(
     let http = coordinators[0].http.clone();
     let set = crate::bundled::all()?
         .into_iter()
-        .find(|set| set.task == abs_core::Task::Climb)
-        .context("the bundled climb set")?;
+        .find(|set| set.task == payload.task)
+        .context("the bundled set of the payload's task")?;
     let document = abs_core::demonstration::write(abs_core::demonstration::Format::Json, &set)?;
     let (status, body) =
         http_post(&http, "/api/v1/demonstrations", "application/json", &document).await?;
@@ -580,10 +605,9 @@ async fn control_plane_run(
     let demonstrations = uploaded["id"].as_str().context("the set's id")?.to_owned();
     for index in 0..workers {
         let launch = serde_json::json!({
-            "name": format!("bench-{index}"), "method": "irl", "task": "climb",
+            "name": format!("bench-{index}"), "method": "irl", "task": payload.task.name(),
             "demonstrations": [demonstrations], "seed": index + 1,
-            "config": {"irl_iterations": 100000, "dqn_episodes": 1, "monte_carlo_episodes": 1},
-            "evaluation": {"cases": 1},
+            "config": payload.launch, "evaluation": {"cases": 1},
         });
         let address = &coordinators[index % replicas].http;
         let (status, body) = http_post(
@@ -627,14 +651,21 @@ async fn control_plane_run(
     let database = database_cpu_seconds() - database0;
     let own = cpu_seconds("self") - own0;
     stop.cancel();
+    let mut failures = Vec::new();
     for handle in handles {
         if let Ok(Err(error)) = handle.await {
-            tracing::debug!(error = %format!("{error:#}"), "a simulated worker stopped");
+            failures.push(format!("{error:#}"));
         }
     }
-    for replica in coordinators {
-        replica.stop();
+    // A run that completed nothing measured nothing: say why rather than print zeros.
+    if jobs == 0 {
+        bail!(
+            "no job was completed in {elapsed:.1} s; the simulated workers said: {}",
+            if failures.is_empty() { "nothing".to_owned() } else { failures.join("; ") }
+        );
     }
+    // Each coordinator is stopped as it goes (and on any earlier way out).
+    drop(coordinators);
     let per_job = |cpu: f64| if jobs > 0 { cpu * 1000.0 / jobs as f64 } else { 0.0 };
     Ok(serde_json::json!({
         "per_second": jobs as f64 / elapsed,

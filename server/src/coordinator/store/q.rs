@@ -1354,13 +1354,13 @@ pub async fn prune(tx: &mut Tx, before: i64, batch: i64) -> Result<u64> {
             .await?
             .rows_affected();
     }
-    for sql in [
-        "DELETE FROM learner_states WHERE attempt_id IN (SELECT attempt_id FROM learner_states s \
+    for sql in
+        ["DELETE FROM learner_states WHERE attempt_id IN (SELECT attempt_id FROM learner_states s \
          WHERE NOT EXISTS (SELECT 1 FROM experiments e WHERE e.id = s.experiment_id \
          AND e.status IN ('pending', 'running') AND (e.learner_attempt = s.attempt_id \
          OR EXISTS (SELECT 1 FROM jobs j WHERE j.id = s.job_id \
-         AND j.current_attempt = s.attempt_id))) LIMIT $1)",
-    ] {
+         AND j.current_attempt = s.attempt_id))) LIMIT $1)"]
+    {
         removed += sqlx::query(sql).bind(batch).execute(tx.connection()).await?.rows_affected();
     }
     Ok(removed)
@@ -1566,7 +1566,10 @@ mod tests {
             rows.iter().map(|row| row.get::<String, _>(0)).collect()
         };
         let workers = names(
-            sqlx::query("SELECT id FROM workers ORDER BY id").fetch_all(tx.connection()).await.unwrap(),
+            sqlx::query("SELECT id FROM workers ORDER BY id")
+                .fetch_all(tx.connection())
+                .await
+                .unwrap(),
         );
         assert_eq!(workers, ["old-busy", "recent"]);
         let states = names(
