@@ -2,6 +2,8 @@
 //! client's small requests, a lost reply, a closed log pipe. Each test here failed before the
 //! fix it checks.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 mod common;
 
 use std::io::{BufRead, BufReader};

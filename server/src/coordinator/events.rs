@@ -292,8 +292,10 @@ mod tests {
     #[test]
     fn thousands_of_events_are_named_in_notices_that_each_fit() {
         let fanout = Fanout::new();
-        let mut pending = Pending::default();
-        pending.events = (0..5_000).map(|id| event(i64::MAX - id)).collect();
+        let mut pending = Pending {
+            events: (0..5_000).map(|id| event(i64::MAX - id)).collect(),
+            ..Pending::default()
+        };
         pending.job_ready("train_iteration");
         let texts = fanout.notices(&pending);
         assert!(texts.len() > 1);

@@ -12,6 +12,9 @@ use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 /// Anonymous streams from one client address at once by default.
 pub const DEFAULT_PER_CLIENT: usize = 16;
 
+/// Anonymous streams held, by client address.
+type Held = Arc<Mutex<HashMap<IpAddr, usize>>>;
+
 /// Why a stream was refused.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Full {
@@ -27,14 +30,14 @@ pub struct StreamSlots {
     anonymous: Arc<Semaphore>,
     authenticated: Arc<Semaphore>,
     per_client: usize,
-    clients: Arc<Mutex<HashMap<IpAddr, usize>>>,
+    clients: Held,
 }
 
 /// A stream's slot, given back when it is dropped (the stream ends).
 #[derive(Debug)]
 pub struct Slot {
     _permit: OwnedSemaphorePermit,
-    client: Option<(IpAddr, Arc<Mutex<HashMap<IpAddr, usize>>>)>,
+    client: Option<(IpAddr, Held)>,
 }
 
 impl Drop for Slot {
