@@ -600,7 +600,9 @@ fn peak_growth(coordinator: &Coordinator, bomb: impl FnOnce()) -> f64 {
     let pid = coordinator.process.pid();
     let before = memory_mib(pid, "VmHWM");
     bomb();
-    memory_mib(pid, "VmHWM") - before
+    let after = memory_mib(pid, "VmHWM");
+    eprintln!("peak RSS {before:.1} MiB before, {after:.1} MiB after");
+    after - before
 }
 
 /// An NPZ of `steps` climb steps of 1-byte zeros: a few kilobytes compressed.
@@ -898,7 +900,8 @@ fn origins_hosts_errors_and_file_names_are_strict() {
         extra: vec!["--allow-origin".into(), "http://localhost:3000".into()],
         ..Settings::default()
     };
-    let coordinator = Coordinator::start(&Database::sqlite(), &settings);
+    let second = Database::sqlite();
+    let coordinator = Coordinator::start(&second, &settings);
     let allowed = post_with(
         &coordinator.url("/api/v1/demonstrations"),
         "application/json",
@@ -911,6 +914,13 @@ fn origins_hosts_errors_and_file_names_are_strict() {
     let launched = post_json(
         &coordinator.url("/api/v1/experiments"),
         &json!({"name": "evil\"\r\nSet-Cookie: x=1; a=\"b", "method": "bc", "task": "climb", "demonstrations": [climb], "config": tiny(), "evaluation": {"cases": 1}}),
+    );
+    assert_eq!(
+        launched.status,
+        201,
+        "{}\n{}",
+        String::from_utf8_lossy(&launched.body),
+        coordinator.process.log_text()
     );
     let experiment = launched.json()["id"].as_str().unwrap().to_owned();
     let _worker = coordinator.worker("bc");

@@ -354,7 +354,8 @@ fn every_request_is_logged_once_as_json_with_its_id_and_metrics_have_histograms(
         "abs_grpc_call_duration_seconds_count{method=\"Complete\"}",
         "abs_job_attempt_duration_seconds_count{kind=\"train_iteration\"}",
         "abs_attempts_retried_total 0",
-        "abs_jobs{state=\"succeeded\"}",
+        "abs_jobs{state=\"queued\"} 0",
+        "abs_jobs{state=\"leased\"} 0",
         "abs_workers_online 1",
     ] {
         assert!(metrics.contains(wanted), "{wanted} missing from\n{metrics}");

@@ -348,6 +348,22 @@ async fn guard(State(state): State<AppState>, request: Request, next: Next) -> R
     response
 }
 
+/// Read and drop the body of a request refused before its handler, when it is small: an
+/// ordinary client, still sending, then hears the answer rather than a reset. One announcing
+/// more than [`UNAUTHORIZED_DRAIN`], or taking its time, is answered at once, and the
+/// connection closes after the answer.
+async fn drain(request: Request) {
+    let declared = request
+        .headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<usize>().ok());
+    if declared.is_some_and(|length| length <= UNAUTHORIZED_DRAIN) {
+        let body = axum::body::to_bytes(request.into_body(), UNAUTHORIZED_DRAIN);
+        let _ = tokio::time::timeout(std::time::Duration::from_secs(2), body).await;
+    }
+}
+
 /// The client's address, as the connection gives it (over TCP or TLS).
 #[derive(Debug, Clone, Copy)]
 pub struct ClientAddr(pub std::net::SocketAddr);
@@ -414,31 +430,23 @@ async fn check(state: AppState, request: Request, next: Next) -> Response {
     if (mutating || websocket)
         && let Some(origin) = request.headers().get(header::ORIGIN)
     {
-        let origin = origin.to_str().unwrap_or("");
-        if !state.hosts.same_origin(origin, &host) {
-            return Problem::new(
+        let origin = origin.to_str().unwrap_or("").to_owned();
+        if !state.hosts.same_origin(&origin, &host) {
+            drain(request).await;
+            let mut response = Problem::new(
                 StatusCode::FORBIDDEN,
                 "forbidden",
                 format!("requests that change state must come from this coordinator's own pages, not from {origin:?}"),
             )
             .into_response();
+            response.headers_mut().insert(header::CONNECTION, HeaderValue::from_static("close"));
+            return response;
         }
     }
     if mutating && let Some(token) = &state.token {
         let given = request.headers().get(header::AUTHORIZATION).and_then(|v| v.to_str().ok());
         if !crate::auth::bearer_matches(given, token) {
-            // Answered without reading more than a small body (so an ordinary client, still
-            // sending, hears the answer rather than a reset): one announcing more, or taking
-            // its time, is answered at once, and the connection closes after it.
-            let declared = request
-                .headers()
-                .get(header::CONTENT_LENGTH)
-                .and_then(|v| v.to_str().ok())
-                .and_then(|v| v.parse::<usize>().ok());
-            if declared.is_some_and(|length| length <= UNAUTHORIZED_DRAIN) {
-                let drain = axum::body::to_bytes(request.into_body(), UNAUTHORIZED_DRAIN);
-                let _ = tokio::time::timeout(std::time::Duration::from_secs(2), drain).await;
-            }
+            drain(request).await;
             let mut response = Problem::new(
                 StatusCode::UNAUTHORIZED,
                 "unauthorized",

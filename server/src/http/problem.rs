@@ -222,6 +222,9 @@ pub(crate) async fn read_body(
     use axum::body::HttpBody;
     let declared = body.size_hint().exact().and_then(|n| usize::try_from(n).ok());
     if declared.is_some_and(|length| length > limit) {
+        // Read (up to four times the limit) and dropped as it comes, holding nothing, so the
+        // client hears the 413 rather than a reset.
+        let _ = tokio::time::timeout(BODY_TIMEOUT, read_all(body, 0)).await;
         return Err(too_large(limit));
     }
     let room = declared.unwrap_or(limit).div_ceil(1024);
@@ -261,12 +264,15 @@ async fn read_all(body: Body, limit: usize) -> ApiResult<Bytes> {
     let mut stream = body.into_data_stream();
     let mut kept: Vec<u8> = Vec::new();
     let mut total = 0usize;
+    // Past the limit nothing more is kept, and reading stops at four times it (at 64 MiB for a
+    // body refused from its declared length).
+    let drain = limit.saturating_mul(4).max(64 << 20);
     while let Some(chunk) = stream.next().await {
         let chunk = chunk.map_err(|e| Problem::bad_request(format!("reading the body: {e}")))?;
         total += chunk.len();
         if total <= limit {
             kept.extend_from_slice(&chunk);
-        } else if total > limit.saturating_mul(4) {
+        } else if total > drain {
             break;
         }
     }

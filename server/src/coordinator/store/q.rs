@@ -5,6 +5,8 @@
 use anyhow::Result;
 use sqlx::Row;
 
+#[cfg(test)]
+use super::Store;
 use super::{
     Backend, EVALUATION_COLUMNS, EXPERIMENT_COLUMNS, EvaluationRow, EventRow, ExperimentRow,
     IterationRow, JOB_COLUMNS, JobRow, NewExperiment, NewJob, Tx, WorkerRow, now_ms, now_sql,
@@ -1437,7 +1439,6 @@ pub async fn comparisons(tx: &mut Tx, after: i64, limit: i64) -> Result<Vec<(i64
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::coordinator::store::Store;
 
     async fn scratch() -> (Store, std::path::PathBuf) {
         let directory = std::env::temp_dir().join(format!(
