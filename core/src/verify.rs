@@ -278,6 +278,20 @@ mod tests {
         let other_state = fresh_learner(Task::Climb, &small, 1, 1).to_bytes();
         assert!(learner_state(&other_state, Task::Climb, &job.config).is_err());
         assert!(learner_state(b"not a state", Task::Climb, &job.config).is_err());
+        // A replay memory holding a state that is not finite.
+        let mut poisoned = output.dqn.clone();
+        poisoned.observe_only(&crate::learner::Experience {
+            state: &[f32::NAN, 1.0],
+            action: 0,
+            reward: 0.0,
+            features: crate::learner::RewardFeatures::UNKNOWN,
+            next_state: &[1.0, 1.0],
+            terminal: false,
+        });
+        let refused = learner_state(&poisoned.to_bytes(), Task::Climb, &job.config).unwrap_err();
+        assert!(refused.contains("replay.states") && refused.contains("not finite"), "{refused}");
+        // What the check passes, the learner reads.
+        crate::learner::Dqn::from_bytes(job.config.dqn.clone(), &output.dqn.to_bytes()).unwrap();
     }
 
     #[test]

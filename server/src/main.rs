@@ -375,6 +375,10 @@ enum BenchCommand {
         /// combined learner with its full default replay memory, ≈ 8 MB).
         #[arg(long, value_delimiter = ',', default_value = "small,default")]
         states: Vec<String>,
+        /// The `abs` binary to run the coordinators from [default: this one], to measure
+        /// another build beside this one.
+        #[arg(long)]
+        coordinator_binary: Option<PathBuf>,
     },
     /// DQN updates per second (batch 32) on one thread, one line per network.
     Learner {
@@ -709,16 +713,21 @@ fn main() -> ExitCode {
         Command::Bench(BenchCommand::Dashboard { experiments, repeats }) => {
             runtime(move || stoppable(bench::bench_dashboard(experiments, repeats)))
         }
-        Command::Bench(BenchCommand::ControlPlane { workers, seconds, postgres, states }) => {
-            runtime(move || {
-                stoppable(bench::bench_control_plane(bench::ControlPlaneBench {
-                    workers,
-                    seconds,
-                    postgres,
-                    states,
-                }))
-            })
-        }
+        Command::Bench(BenchCommand::ControlPlane {
+            workers,
+            seconds,
+            postgres,
+            states,
+            coordinator_binary,
+        }) => runtime(move || {
+            stoppable(bench::bench_control_plane(bench::ControlPlaneBench {
+                workers,
+                seconds,
+                postgres,
+                states,
+                coordinator: coordinator_binary,
+            }))
+        }),
         Command::Bench(BenchCommand::Sim { steps, repeats }) => commands::bench_sim(steps, repeats),
         Command::Bench(BenchCommand::Learner { updates, repeats, backend, device }) => {
             let backend = if backend == "tch" {

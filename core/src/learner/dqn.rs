@@ -681,42 +681,109 @@ impl Dqn {
         safetensors::serialize(views, Some(metadata)).unwrap_or_default()
     }
 
-    /// Check a learner state someone else wrote (a worker) without keeping it: it reads as a
-    /// state saved with `config`, its networks have `sizes` (inputs, hidden..., actions), and
-    /// every number it holds — weights, optimiser moments, replay states and rewards — is
-    /// finite.
+    /// Check a learner state someone else wrote (a worker) without building it (no copy of its
+    /// megabytes is made): it reads as a state saved with `config`, its networks have `sizes`
+    /// (inputs, hidden..., actions), every tensor has the shape those give, its replay memory
+    /// fits the configuration, its actions the network, and every number it holds — weights,
+    /// optimiser moments, replay states, rewards and reward scales — is finite.
     pub fn check_state(
         config: &DqnConfig,
         sizes: &[usize],
         bytes: &[u8],
     ) -> Result<(), StateError> {
-        let dqn = Dqn::from_bytes(config.clone(), bytes)?;
-        if dqn.sizes != sizes {
-            return Err(StateError(format!(
-                "layer sizes {:?}, but the job's network is {sizes:?}",
-                dqn.sizes
+        use safetensors::tensor::{Dtype, SafeTensors};
+        let error = |message: String| StateError(message);
+        let tensors = SafeTensors::deserialize(bytes).map_err(|e| error(e.to_string()))?;
+        let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| error(e.to_string()))?;
+        let metadata = header.metadata().clone().unwrap_or_default();
+        let header: serde_json::Value = metadata
+            .get("state")
+            .and_then(|text| serde_json::from_str(text).ok())
+            .ok_or_else(|| error("no state in the metadata".into()))?;
+        if header["format"] != "abs-dqn-state" {
+            return Err(error("not an abs-dqn-state file".into()));
+        }
+        let version = header["format_version"].as_u64();
+        if !matches!(version, Some(1 | 2)) {
+            return Err(error(format!(
+                "format_version {} is not 1 or 2",
+                header["format_version"]
             )));
         }
-        let (online, target, (first, second, _)) = dqn.parts();
-        let memory = &dqn.memory;
-        let held = memory.len;
-        let width = memory.width;
-        let finite = |values: &[f32]| values.iter().all(|v| v.is_finite());
-        for (name, values) in [
-            ("the online network", online.parameters()),
-            ("the target network", target.parameters()),
-            ("the optimiser's first moment", &first[..]),
-            ("the optimiser's second moment", &second[..]),
-            ("the replay states", &memory.states[..held * width]),
-            ("the replay next states", &memory.next_states[..held * width]),
-            ("the replay rewards", &memory.rewards[..held]),
-        ] {
-            if !finite(values) {
-                return Err(StateError(format!("{name} hold a number that is not finite")));
-            }
+        let saved: DqnConfig = serde_json::from_value(header["config"].clone())
+            .map_err(|e| error(format!("config: {e}")))?;
+        if saved != *config {
+            return Err(error("saved with another DQN configuration".into()));
         }
-        if memory.features[..held].iter().any(|f| !f.scale.is_finite()) {
-            return Err(StateError("a replay reward scale is not finite".into()));
+        let saved_sizes: Vec<usize> = serde_json::from_value(header["layer_sizes"].clone())
+            .map_err(|e| error(format!("layer_sizes: {e}")))?;
+        if saved_sizes != sizes || sizes.len() < 2 {
+            return Err(error(format!(
+                "layer sizes {saved_sizes:?}, but the job's network is {sizes:?}"
+            )));
+        }
+        let parameters: usize = sizes.windows(2).map(|pair| pair[0] * pair[1] + pair[1]).sum();
+        let (width, outputs) = (sizes[0], sizes[sizes.len() - 1]);
+        let raw = |name: &str, dtype: Dtype, elements: usize| -> Result<&[u8], StateError> {
+            let view = tensors.tensor(name).map_err(|_| error(format!("no tensor {name}")))?;
+            let size = match dtype {
+                Dtype::U8 => 1,
+                Dtype::U16 => 2,
+                _ => 4,
+            };
+            if view.dtype() != dtype || view.data().len() != elements * size {
+                return Err(error(format!(
+                    "tensor {name} is {:?} of {} bytes, expected {dtype:?} of {elements} values",
+                    view.dtype(),
+                    view.data().len()
+                )));
+            }
+            Ok(view.data())
+        };
+        let finite = |name: &str, elements: usize| -> Result<(), StateError> {
+            let data = raw(name, Dtype::F32, elements)?;
+            if data
+                .chunks_exact(4)
+                .all(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]).is_finite())
+            {
+                Ok(())
+            } else {
+                Err(error(format!("{name} holds a number that is not finite")))
+            }
+        };
+        for name in ["online", "target", "optimiser.first_moment", "optimiser.second_moment"] {
+            finite(name, parameters)?;
+        }
+        let held = tensors
+            .tensor("replay.rewards")
+            .map_err(|_| error("no tensor replay.rewards".into()))?
+            .data()
+            .len()
+            / 4;
+        let capacity = config.replay_capacity.max(1);
+        let next = header["replay_next"].as_u64().unwrap_or(u64::MAX) as usize;
+        if held > capacity || next >= capacity || (held < capacity && next != held % capacity) {
+            return Err(error("replay memory does not fit the configuration".into()));
+        }
+        finite("replay.states", held * width)?;
+        finite("replay.next_states", held * width)?;
+        finite("replay.rewards", held)?;
+        let actions = raw("replay.actions", Dtype::U32, held)?;
+        if actions
+            .chunks_exact(4)
+            .any(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize >= outputs)
+        {
+            return Err(error("replay memory holds an action outside the network".into()));
+        }
+        raw("replay.terminal", Dtype::U8, held)?;
+        if version == Some(2) {
+            raw("replay.reward_features", Dtype::U16, held * MAX_ACTIVE)?;
+            finite("replay.reward_scales", held)?;
+        }
+        for key in ["optimiser_steps", "updates"] {
+            if header[key].as_u64().is_none() {
+                return Err(error(format!("{key} is not a number")));
+            }
         }
         Ok(())
     }

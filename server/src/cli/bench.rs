@@ -289,6 +289,9 @@ pub struct ControlPlaneBench {
     pub postgres: Option<String>,
     /// Learner-state sizes: `small`, `default`.
     pub states: Vec<String>,
+    /// The `abs` binary the coordinators run (`None`: this one), to measure another build
+    /// beside this one.
+    pub coordinator: Option<PathBuf>,
 }
 
 /// The payload a simulated worker reports: a real policy and learner state of the sizes asked
@@ -429,9 +432,9 @@ struct Replica {
 }
 
 impl Replica {
-    fn start(database_url: &str) -> Result<Replica> {
+    fn start(database_url: &str, binary: &std::path::Path) -> Result<Replica> {
         use std::io::BufRead;
-        let mut child = std::process::Command::new(std::env::current_exe()?)
+        let mut child = std::process::Command::new(binary)
             .args(["serve", "--database-url", database_url, "--http", "127.0.0.1:0"])
             .args(["--grpc", "127.0.0.1:0", "--lease-seconds", "60"])
             .env_remove("ABS_API_TOKEN")
@@ -582,6 +585,7 @@ async fn simulated_worker(
 /// One configuration: coordinators on `database_url`, `workers` simulated workers spread over
 /// them, as many experiments as workers (each a long chain of warm-started iterations).
 async fn control_plane_run(
+    binary: &std::path::Path,
     database_url: &str,
     replicas: usize,
     workers: usize,
@@ -589,7 +593,7 @@ async fn control_plane_run(
     seconds: f64,
 ) -> Result<serde_json::Value> {
     let coordinators =
-        (0..replicas).map(|_| Replica::start(database_url)).collect::<Result<Vec<_>>>()?;
+        (0..replicas).map(|_| Replica::start(database_url, binary)).collect::<Result<Vec<_>>>()?;
     let http = coordinators[0].http.clone();
     let set = crate::bundled::all()?
         .into_iter()
@@ -721,9 +725,19 @@ pub async fn bench_control_plane(bench: ControlPlaneBench) -> Result<()> {
                         crate::coordinator::store::postgres::create_database(server, &tag).await?
                     }
                 };
-                let result =
-                    control_plane_run(&url, *replicas, workers, payload.clone(), bench.seconds)
-                        .await;
+                let binary = match &bench.coordinator {
+                    Some(path) => path.clone(),
+                    None => std::env::current_exe()?,
+                };
+                let result = control_plane_run(
+                    &binary,
+                    &url,
+                    *replicas,
+                    workers,
+                    payload.clone(),
+                    bench.seconds,
+                )
+                .await;
                 match *backend {
                     "sqlite" => {
                         let _ = std::fs::remove_dir_all(&directory);
