@@ -680,30 +680,47 @@ fn small_requests_that_would_cost_gigabytes_are_refused_with_memory_bounded() {
     assert_eq!(sets["items"].as_array().unwrap().len(), 4, "nothing was stored");
 }
 
+/// Send a body of `size` bytes slowly (a MiB every 50 ms) and return the answer's status.
+fn slow_upload(http: &str, size: usize) -> u16 {
+    use std::io::{Read, Write};
+    let mut stream = std::net::TcpStream::connect(http).unwrap();
+    write!(
+        stream,
+        "POST /api/v1/demonstrations HTTP/1.1\r\nHost: {http}\r\nContent-Type: text/csv\r\n\
+         Content-Length: {size}\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let chunk = vec![b'0'; 1 << 20];
+    let mut sent = 0;
+    while sent < size {
+        let part = (size - sent).min(chunk.len());
+        stream.write_all(&chunk[..part]).unwrap();
+        sent += part;
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let mut answer = String::new();
+    let _ = stream.read_to_string(&mut answer);
+    answer.split_whitespace().nth(1).and_then(|s| s.parse().ok()).unwrap_or(0)
+}
+
 /// Upload bodies wait for room among the bodies held at once before they are buffered: a dozen
-/// large uploads at once keep the coordinator's peak memory near twice the body limit, not a
-/// dozen times it, and every one is answered.
+/// large uploads sent slowly at once keep the coordinator's peak memory near twice the body
+/// limit, not a dozen bodies, and every one is answered.
 #[test]
 fn uploads_wait_for_room_before_their_bodies_are_buffered() {
     let _serial = serial();
     let database = Database::sqlite();
     let settings = Settings {
-        extra: vec![
-            "--max-body-bytes".into(),
-            (8 << 20).to_string(),
-            "--rate-limit".into(),
-            "0".into(),
-        ],
+        extra: vec!["--max-body-bytes".into(), (8 << 20).to_string(), "--rate-limit".into(), "0".into()],
         ..Settings::default()
     };
     let coordinator = Coordinator::start(&database, &settings);
-    let url = coordinator.url("/api/v1/demonstrations");
+    let http = coordinator.http.clone();
     // 7 MiB of CSV without ?task=: refused as soon as its turn comes, once buffered.
-    let body = vec![b'0'; 7 << 20];
     let growth = peak_growth(&coordinator, || {
         let statuses: Vec<u16> = std::thread::scope(|scope| {
             let handles: Vec<_> =
-                (0..12).map(|_| scope.spawn(|| post(&url, "text/csv", &body).status)).collect();
+                (0..12).map(|_| scope.spawn(|| slow_upload(&http, 7 << 20))).collect();
             handles.into_iter().map(|h| h.join().unwrap()).collect()
         });
         assert!(statuses.iter().all(|s| *s == 422), "{statuses:?}");
