@@ -711,7 +711,12 @@ fn uploads_wait_for_room_before_their_bodies_are_buffered() {
     let _serial = serial();
     let database = Database::sqlite();
     let settings = Settings {
-        extra: vec!["--max-body-bytes".into(), (8 << 20).to_string(), "--rate-limit".into(), "0".into()],
+        extra: vec![
+            "--max-body-bytes".into(),
+            (8 << 20).to_string(),
+            "--rate-limit".into(),
+            "0".into(),
+        ],
         ..Settings::default()
     };
     let coordinator = Coordinator::start(&database, &settings);
