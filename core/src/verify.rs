@@ -291,7 +291,7 @@ mod tests {
         let refused = learner_state(&poisoned.to_bytes(), Task::Climb, &job.config).unwrap_err();
         assert!(refused.contains("replay.states") && refused.contains("not finite"), "{refused}");
         // What the check passes, the learner reads.
-        crate::learner::Dqn::from_bytes(job.config.dqn.clone(), &output.dqn.to_bytes()).unwrap();
+        Dqn::from_bytes(job.config.dqn.clone(), &output.dqn.to_bytes()).unwrap();
     }
 
     #[test]
