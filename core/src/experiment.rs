@@ -266,6 +266,10 @@ pub struct Outcome {
     pub networks: Vec<Mlp>,
     /// Wall seconds.
     pub seconds: f64,
+    /// Of them, training (the DQN's episodes, or behavioural cloning's epochs).
+    pub training_seconds: f64,
+    /// Of them, the Monte-Carlo rollouts of μ.
+    pub rollout_seconds: f64,
 }
 
 fn check_task(method: Method, task: Task, sets: &[&DemonstrationSet]) -> Result<(), Error> {
@@ -385,6 +389,10 @@ pub struct IterationOutput {
     pub epsilon: f64,
     /// The learner after training; its online network is the iteration's policy.
     pub dqn: Dqn,
+    /// Wall seconds spent training the DQN.
+    pub training_seconds: f64,
+    /// Wall seconds spent on the Monte-Carlo rollouts of μ.
+    pub rollout_seconds: f64,
 }
 
 /// The learner an experiment starts from at iteration `index` without a warm start.
@@ -414,6 +422,7 @@ pub fn run_iteration(
     if index == 0 {
         let actions = job.task.action_count();
         let mut random_rng = Rng::new(derive_seed(job.seed, 0x2A4D));
+        let rollouts = Instant::now();
         let mu = policy_feature_expectation(
             &mut env,
             &mut |_| random_rng.below(actions),
@@ -427,12 +436,15 @@ pub fn run_iteration(
             curve: TrainingCurve::default(),
             epsilon: job.epsilon,
             dqn,
+            training_seconds: 0.0,
+            rollout_seconds: rollouts.elapsed().as_secs_f64(),
         });
     }
     env.set_weights(&job.weights);
     let candidate = job.candidate;
     let mut epsilon = job.epsilon;
     let mut rng = Rng::new(derive_seed(job.seed, ((index as u64) << 16) | candidate as u64));
+    let training = Instant::now();
     let curve = train_dqn(
         &mut dqn,
         &mut env,
@@ -442,6 +454,8 @@ pub fn run_iteration(
         &mut rng,
         cancel,
     )?;
+    let training_seconds = training.elapsed().as_secs_f64();
+    let rollouts = Instant::now();
     let mu = policy_feature_expectation(
         &mut env,
         &mut |state| dqn.greedy(state),
@@ -450,7 +464,8 @@ pub fn run_iteration(
         &|rollout| seeds.rollout(index, rollout),
         cancel,
     )?;
-    Ok(IterationOutput { mu, curve, epsilon, dqn })
+    let rollout_seconds = rollouts.elapsed().as_secs_f64();
+    Ok(IterationOutput { mu, curve, epsilon, dqn, training_seconds, rollout_seconds })
 }
 
 /// The apprenticeship-learning loop of SPEC §7 as a state machine: it hands out iteration jobs
@@ -780,7 +795,10 @@ pub fn run(
     if method == Method::Bc {
         check_task(method, task, sets)?;
         let policy = uncancelled(behavioural_cloning(task, sets, &config, seed, &Cancel::never()));
+        let seconds = started.elapsed().as_secs_f64();
         return Ok(Outcome {
+            training_seconds: seconds,
+            rollout_seconds: 0.0,
             method,
             task,
             networks: vec![policy.network.clone()],
@@ -789,11 +807,12 @@ pub fn run(
             iterations: Vec::new(),
             selected: 0,
             mixture: None,
-            seconds: started.elapsed().as_secs_f64(),
+            seconds,
             config,
         });
     }
     let on = config.learner()?;
+    let (mut training_seconds, mut rollout_seconds) = (0.0, 0.0);
     let mut state = Apprenticeship::new(method, task, sets, &config, seed)?;
     let mut learner: Option<Dqn> = None;
     let mut networks = Vec::new();
@@ -811,6 +830,8 @@ pub fn run(
                 learner.clone()
             };
             let output = uncancelled(run_iteration(&job, warm, on, &Cancel::never()));
+            training_seconds += output.training_seconds;
+            rollout_seconds += output.rollout_seconds;
             outputs.push((job.clone(), output));
         }
         let mus: Vec<&[f64]> = outputs.iter().map(|(_, output)| &output.mu.mean[..]).collect();
@@ -839,6 +860,8 @@ pub fn run(
         policy,
         networks,
         seconds: started.elapsed().as_secs_f64(),
+        training_seconds,
+        rollout_seconds,
         config,
     })
 }

@@ -107,10 +107,10 @@ fn the_loop_closes_in_on_a_demonstrator_whose_reward_it_never_sees() {
     }
 }
 
-/// Each kernel repeats itself bit for bit, and both learn: the kernels sum in different orders,
+/// Each kernel repeats itself bit for bit, and all learn: the kernels sum in different orders,
 /// so their learners part after the first update, but π⁽⁰⁾ (random, no arithmetic of theirs)
 /// is the same, and each loop closes in to within half the random policy's t. Their final t
-/// agree within a quarter of the random policy's.
+/// agree, two by two, within a quarter of the random policy's.
 #[test]
 fn each_kernel_repeats_itself_bit_for_bit_and_both_learn() {
     use abs_core::learner::{Kernel, kernel};
@@ -147,9 +147,14 @@ fn each_kernel_repeats_itself_bit_for_bit_and_both_learn() {
         assert!(t[4] < 0.5 * t[0], "{kernel} learns: {t:?}");
         finals.push((kernel, t[0], t[4]));
     }
-    if let [(_, start_a, end_a), (_, start_b, end_b)] = finals[..] {
-        assert_eq!(start_a.to_bits(), start_b.to_bits(), "π⁽⁰⁾ is the same on both");
-        assert!((end_a - end_b).abs() <= 0.25 * start_a, "final t {end_a} and {end_b}");
+    for (index, (a, start_a, end_a)) in finals.iter().enumerate() {
+        for (b, start_b, end_b) in &finals[index + 1..] {
+            assert_eq!(start_a.to_bits(), start_b.to_bits(), "π⁽⁰⁾ is the same on {a} and {b}");
+            assert!(
+                (end_a - end_b).abs() <= 0.25 * start_a,
+                "final t {end_a} ({a}) and {end_b} ({b})"
+            );
+        }
     }
 }
 

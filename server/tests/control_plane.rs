@@ -685,7 +685,8 @@ fn abs_up_killed_with_a_job_in_hand_gives_it_back_when_started_again() {
 fn an_experiments_training_stays_on_the_kernel_it_started_on() {
     use abs_core::learner::Kernel;
     let _serial = serial();
-    let Some(other) = [Kernel::Avx512].into_iter().find(|kernel| kernel.available()) else {
+    let Some(other) = [Kernel::Avx512, Kernel::Avx2].into_iter().find(|kernel| kernel.available())
+    else {
         eprintln!("only the portable kernel runs here: nothing to pin against");
         return;
     };

@@ -1,15 +1,17 @@
 //! The learner's numeric kernels, and the one place in `core` that calls unsafe code: a
 //! broadcast GEMM that multiplies by a row-major operand without packing it, the masked
-//! transposition of the backward pass, and the Adam update, each in two versions behind a safe,
-//! checked front: AVX-512 (fused multiply-add, register blocks, Adam's square root and
-//! division from refined estimates, see `adam_avx512`) and portable (plain loops that sum in
-//! the reference order and never fuse, so they give the same bytes on every processor). The
-//! [`kernel`](super::kernel) in force picks one.
+//! transposition of the backward pass, and the Adam update, each in three versions behind a
+//! safe, checked front: AVX-512 (fused multiply-add, 8 × 32 register blocks, 16 × 16
+//! transposes, Adam's square root and division from refined estimates, see `adam_avx512`),
+//! AVX2 with FMA (the same design at 256 bits: 6 × 16 blocks, 8 × 8 transposes, see
+//! `adam_avx2_fma`) and portable (plain loops that sum in the reference order and never fuse,
+//! so they give the same bytes on every processor). The [`kernel`](super::kernel) in force
+//! picks one.
 //!
 //! All matrices are row-major slices; an operand read transposed is the stored matrix read
 //! with its strides swapped.
 
-use super::kernel::{self, Kernel};
+use super::kernel::Kernel;
 
 /// `c (m × n) ← [c +] A · B` where B is k × n row-major (contiguous along n) and A's element
 /// (row, column) sits at `a[row · a_row_stride + column · a_column_stride]`. The broadcast-FMA
@@ -42,15 +44,28 @@ pub fn broadcast_gemm(
     let shape = Shape { m, k, n, a_row_stride, a_column_stride, accumulate };
     #[cfg(target_arch = "x86_64")]
     {
-        if kernel::current() == Kernel::Avx512 {
-            #[allow(unsafe_code)]
-            // SAFETY: the AVX-512 kernel is only ever in force where the processor supports
-            // AVX-512F (`Kernel::parse` and `kernel::with` check); the assertions above bound
-            // every index the kernel touches.
-            unsafe {
-                broadcast_gemm_avx512(&shape, a, b, c)
-            };
-            return;
+        match super::kernel::current() {
+            Kernel::Avx512 => {
+                #[allow(unsafe_code)]
+                // SAFETY: the AVX-512 kernel is only ever in force where the processor
+                // supports AVX-512F (`Kernel::parse` and `kernel::with` check); the assertions
+                // above bound every index the kernel touches.
+                unsafe {
+                    broadcast_gemm_avx512(&shape, a, b, c)
+                };
+                return;
+            }
+            Kernel::Avx2 => {
+                #[allow(unsafe_code)]
+                // SAFETY: the AVX2 kernel is only ever in force where the processor supports
+                // AVX2 and FMA (`Kernel::parse` and `kernel::with` check); the assertions
+                // above bound every index the kernel touches.
+                unsafe {
+                    broadcast_gemm_avx2(&shape, a, b, c)
+                };
+                return;
+            }
+            Kernel::Portable => {}
         }
     }
     broadcast_gemm_portable(&shape, a, b, c);
@@ -175,7 +190,138 @@ fn broadcast_gemm_avx512(shape: &Shape, a: &[f32], b: &[f32], c: &mut [f32]) {
     }
 }
 
+/// The AVX2 GEMM: blocks of up to 6 rows × 16 columns of C in 12 vector registers (with two
+/// for B's row and one for the broadcast A element, 15 of the 16), each k product one fused
+/// multiply-add. Where whole blocks would leave a thin remainder the shapes change so every
+/// block keeps most registers busy: rows left over by 1 or 2 go with the last 6 as blocks of 4
+/// (the batch of 32 is 6 × 4 + 4 + 4, not 6 × 5 + 2), and columns left over by 8 go with the
+/// last 16 as a block of 4 rows × 24 columns (the 24 actions of the combined task).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn broadcast_gemm_avx2(shape: &Shape, a: &[f32], b: &[f32], c: &mut [f32]) {
+    let Shape { m, n, .. } = *shape;
+    // Row blocks: 6 at a time, the last 7 or 8 as 4 + 3 or 4 + 4.
+    let tail = if m > 6 && matches!(m % 6, 1 | 2) { 6 + m % 6 } else { 0 };
+    let wide_start = if n >= 24 && n % 16 == 8 { n - 24 } else { n };
+    let mut row = 0;
+    while row < m {
+        let height = if tail > 0 && m - row <= tail {
+            if m - row == tail { 4 } else { m - row }
+        } else {
+            (m - row).min(6)
+        };
+        let mut column = 0;
+        while column < wide_start {
+            let columns = (wide_start - column).min(16);
+            let block = Block { row, column, columns, shape: *shape };
+            match height {
+                6 => block_avx2::<6, 2>(block, a, b, c),
+                5 => block_avx2::<5, 2>(block, a, b, c),
+                4 => block_avx2::<4, 2>(block, a, b, c),
+                3 => block_avx2::<3, 2>(block, a, b, c),
+                2 => block_avx2::<2, 2>(block, a, b, c),
+                _ => block_avx2::<1, 2>(block, a, b, c),
+            }
+            column += 16;
+        }
+        row += height;
+    }
+    if wide_start < n {
+        // The last 24 columns, 4 rows at a time.
+        let mut row = 0;
+        while row < m {
+            let height = (m - row).min(4);
+            let block = Block { row, column: wide_start, columns: 24, shape: *shape };
+            match height {
+                4 => block_avx2::<4, 3>(block, a, b, c),
+                3 => block_avx2::<3, 3>(block, a, b, c),
+                2 => block_avx2::<2, 3>(block, a, b, c),
+                _ => block_avx2::<1, 3>(block, a, b, c),
+            }
+            row += height;
+        }
+    }
+}
+
+/// The lane mask of the first `count` of 8 values, for AVX2's masked loads and stores (a lane
+/// whose mask is clear is neither read nor written, and cannot fault).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+fn lanes_avx2(count: usize) -> std::arch::x86_64::__m256i {
+    use std::arch::x86_64::*;
+    let count = count.min(8) as i32;
+    _mm256_cmpgt_epi32(_mm256_set1_epi32(count), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7))
+}
+
+/// One block of `ROWS` rows × `VECTORS` × 8 columns (its last `columns` may be fewer).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn block_avx2<const ROWS: usize, const VECTORS: usize>(
+    block: Block,
+    a: &[f32],
+    b: &[f32],
+    c: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    let Block { row, column, columns, shape } = block;
+    let Shape { k, n, a_row_stride, a_column_stride, accumulate, .. } = shape;
+    let whole = columns == 8 * VECTORS;
+    let masks: [__m256i; VECTORS] =
+        std::array::from_fn(|v| lanes_avx2(columns.saturating_sub(8 * v)));
+    let mut sums = [[_mm256_setzero_ps(); VECTORS]; ROWS];
+    // SAFETY: the caller's assertions give c.len() ≥ m·n, b.len() ≥ k·n and bound a's indices;
+    // rows row..row+ROWS are below m, columns column..column+columns are within n, and a block
+    // of fewer columns than its width loads and stores through masks that keep every access
+    // inside those columns. Pointers past the first vector are made with `wrapping_add`: they
+    // may point past the slice, where an all-clear mask means nothing is touched.
+    #[allow(unsafe_code)]
+    unsafe {
+        if accumulate {
+            for (r, sum) in sums.iter_mut().enumerate() {
+                let pointer = c.as_ptr().add((row + r) * n + column);
+                for (v, value) in sum.iter_mut().enumerate() {
+                    *value = if whole {
+                        _mm256_loadu_ps(pointer.add(8 * v))
+                    } else {
+                        _mm256_maskload_ps(pointer.wrapping_add(8 * v), masks[v])
+                    };
+                }
+            }
+        }
+        for inner in 0..k {
+            let pointer = b.as_ptr().add(inner * n + column);
+            let row_of_b: [__m256; VECTORS] = std::array::from_fn(|v| {
+                if whole {
+                    _mm256_loadu_ps(pointer.add(8 * v))
+                } else {
+                    _mm256_maskload_ps(pointer.wrapping_add(8 * v), masks[v])
+                }
+            });
+            for (r, sum) in sums.iter_mut().enumerate() {
+                let index = (row + r) * a_row_stride + inner * a_column_stride;
+                let scale = _mm256_broadcast_ss(&*a.as_ptr().add(index));
+                for (value, factor) in sum.iter_mut().zip(&row_of_b) {
+                    *value = _mm256_fmadd_ps(scale, *factor, *value);
+                }
+            }
+        }
+        for (r, sum) in sums.iter().enumerate() {
+            let pointer = c.as_mut_ptr().add((row + r) * n + column);
+            for (v, value) in sum.iter().enumerate() {
+                if whole {
+                    _mm256_storeu_ps(pointer.add(8 * v), *value);
+                } else {
+                    _mm256_maskstore_ps(pointer.wrapping_add(8 * v), masks[v], *value);
+                }
+            }
+        }
+    }
+}
+
 /// One register block of [`broadcast_gemm`]: where it sits and the operands' shapes.
+#[cfg(target_arch = "x86_64")]
 #[derive(Clone, Copy)]
 struct Block {
     row: usize,
@@ -255,19 +401,39 @@ pub fn mask_transposed(
         out.len()
     );
     let tiles = Tiles { batch, width, write_back };
-    let (mut full_rows, mut full_columns) = (0, 0);
+    // The whole tiles the vector kernels move through registers (none for the portable one).
+    #[cfg(target_arch = "x86_64")]
+    let (full_rows, full_columns) = match super::kernel::current() {
+        Kernel::Avx512 => (batch / 16 * 16, width / 16 * 16),
+        Kernel::Avx2 => (batch / 8 * 8, width / 8 * 8),
+        Kernel::Portable => (0, 0),
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let (full_rows, full_columns) = (0, 0);
     #[cfg(target_arch = "x86_64")]
     {
-        if kernel::current() == Kernel::Avx512 {
-            (full_rows, full_columns) = (batch / 16 * 16, width / 16 * 16);
-            #[allow(unsafe_code)]
-            // SAFETY: the AVX-512 kernel is in force only where the processor supports
-            // AVX-512F (`Kernel::parse` and `kernel::with` check); the assertion above
-            // gives every buffer batch × width values, and only whole tiles inside that are
-            // touched.
-            unsafe {
-                mask_transposed_avx512(&tiles, full_rows, full_columns, transposed, active, out)
-            };
+        match super::kernel::current() {
+            Kernel::Avx512 => {
+                #[allow(unsafe_code)]
+                // SAFETY: the AVX-512 kernel is in force only where the processor supports
+                // AVX-512F (`Kernel::parse` and `kernel::with` check); the assertion above
+                // gives every buffer batch × width values, and only whole tiles inside that
+                // are touched.
+                unsafe {
+                    mask_transposed_avx512(&tiles, full_rows, full_columns, transposed, active, out)
+                };
+            }
+            Kernel::Avx2 => {
+                #[allow(unsafe_code)]
+                // SAFETY: the AVX2 kernel is in force only where the processor supports AVX2
+                // and FMA (`Kernel::parse` and `kernel::with` check); the assertion above gives
+                // every buffer batch × width values, and only whole tiles inside that are
+                // touched.
+                unsafe {
+                    mask_transposed_avx2(&tiles, full_rows, full_columns, transposed, active, out)
+                };
+            }
+            Kernel::Portable => {}
         }
     }
     // What the tiles left: the last rows, whole, and the last columns of the tiled rows.
@@ -346,6 +512,78 @@ fn mask_transposed_avx512(
             }
         }
     }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn mask_transposed_avx2(
+    tiles: &Tiles,
+    full_rows: usize,
+    full_columns: usize,
+    transposed: &mut [f32],
+    active: &[f32],
+    out: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    let Tiles { batch, width, write_back } = *tiles;
+    let zero = _mm256_setzero_ps();
+    for row in (0..full_rows).step_by(8) {
+        for column in (0..full_columns).step_by(8) {
+            // SAFETY: row + 8 ≤ batch and column + 8 ≤ width, so every 8-value load and store
+            // below stays inside its batch × width buffer.
+            #[allow(unsafe_code)]
+            unsafe {
+                let mut tile = [zero; 8];
+                for (i, vector) in tile.iter_mut().enumerate() {
+                    *vector = _mm256_loadu_ps(transposed.as_ptr().add((column + i) * batch + row));
+                }
+                let mut tile = transpose_8x8(tile);
+                for (j, vector) in tile.iter_mut().enumerate() {
+                    let at = (row + j) * width + column;
+                    let on =
+                        _mm256_cmp_ps::<_CMP_GT_OQ>(_mm256_loadu_ps(active.as_ptr().add(at)), zero);
+                    *vector = _mm256_and_ps(on, *vector);
+                    _mm256_storeu_ps(out.as_mut_ptr().add(at), *vector);
+                }
+                if write_back {
+                    for (i, vector) in transpose_8x8(tile).iter().enumerate() {
+                        let at = (column + i) * batch + row;
+                        _mm256_storeu_ps(transposed.as_mut_ptr().add(at), *vector);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The transpose of 8 rows of 8 values, in registers: unpacks and shuffles within 128-bit
+/// lanes, then the lanes exchanged (24 shuffles in all).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+fn transpose_8x8(rows: [std::arch::x86_64::__m256; 8]) -> [std::arch::x86_64::__m256; 8] {
+    use std::arch::x86_64::*;
+    let mut pairs = [_mm256_setzero_ps(); 8];
+    for i in 0..4 {
+        pairs[2 * i] = _mm256_unpacklo_ps(rows[2 * i], rows[2 * i + 1]);
+        pairs[2 * i + 1] = _mm256_unpackhi_ps(rows[2 * i], rows[2 * i + 1]);
+    }
+    // quads[4g + c], lane L: column 4L + c of rows 4g..4g + 4.
+    let mut quads = [_mm256_setzero_ps(); 8];
+    for g in 0..2 {
+        let (low, high) = (pairs[4 * g], pairs[4 * g + 1]);
+        let (next_low, next_high) = (pairs[4 * g + 2], pairs[4 * g + 3]);
+        quads[4 * g] = _mm256_shuffle_ps::<0x44>(low, next_low);
+        quads[4 * g + 1] = _mm256_shuffle_ps::<0xEE>(low, next_low);
+        quads[4 * g + 2] = _mm256_shuffle_ps::<0x44>(high, next_high);
+        quads[4 * g + 3] = _mm256_shuffle_ps::<0xEE>(high, next_high);
+    }
+    let mut columns = [_mm256_setzero_ps(); 8];
+    for c in 0..4 {
+        columns[c] = _mm256_permute2f128_ps::<0x20>(quads[c], quads[4 + c]);
+        columns[4 + c] = _mm256_permute2f128_ps::<0x31>(quads[c], quads[4 + c]);
+    }
+    columns
 }
 
 /// The transpose of 16 rows of 16 values, in registers: unpacks within 128-bit lanes, then
@@ -518,6 +756,78 @@ fn adam_avx512(
     );
 }
 
+/// AVX2 Adam with FMA: the moments and the denominator by fused multiply-adds; the square
+/// root and the division exact (on these cores the refined `rsqrt`/`rcp` estimates that
+/// AVX-512's update uses were slower: the update is bound by memory, not by the divider).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn adam_avx2_fma(
+    parameters: &mut [f32],
+    gradient: &[f32],
+    first: &mut [f32],
+    second: &mut [f32],
+    step: AdamStep,
+) {
+    use std::arch::x86_64::*;
+    let n = parameters.len().min(gradient.len()).min(first.len()).min(second.len());
+    let vectors = n / 8;
+    let beta1 = _mm256_set1_ps(step.beta1);
+    let one_minus_beta1 = _mm256_set1_ps(1.0 - step.beta1);
+    let beta2 = _mm256_set1_ps(step.beta2);
+    let one_minus_beta2 = _mm256_set1_ps(1.0 - step.beta2);
+    let inverse_correction2 = _mm256_set1_ps(1.0 / step.correction2_sqrt);
+    let epsilon = _mm256_set1_ps(step.epsilon);
+    let step_size = _mm256_set1_ps(step.step_size);
+    let flush_below = _mm256_set1_ps(FLUSH_BELOW);
+    let gradient_flush_below = _mm256_set1_ps(GRADIENT_FLUSH_BELOW);
+    let magnitude = _mm256_castsi256_ps(_mm256_set1_epi32(0x7FFF_FFFF));
+    let keep_above = |x: __m256, threshold: __m256| {
+        _mm256_and_ps(_mm256_cmp_ps::<_CMP_GE_OQ>(_mm256_and_ps(x, magnitude), threshold), x)
+    };
+    for index in 0..vectors {
+        let offset = index * 8;
+        // SAFETY: offset + 8 ≤ n, which every slice's length bounds, so each unaligned load and
+        // store stays inside its slice.
+        #[allow(unsafe_code)]
+        unsafe {
+            let g =
+                keep_above(_mm256_loadu_ps(gradient.as_ptr().add(offset)), gradient_flush_below);
+            let m = keep_above(
+                _mm256_fmadd_ps(
+                    beta1,
+                    _mm256_loadu_ps(first.as_ptr().add(offset)),
+                    _mm256_mul_ps(one_minus_beta1, g),
+                ),
+                flush_below,
+            );
+            let v = keep_above(
+                _mm256_fmadd_ps(
+                    beta2,
+                    _mm256_loadu_ps(second.as_ptr().add(offset)),
+                    _mm256_mul_ps(one_minus_beta2, _mm256_mul_ps(g, g)),
+                ),
+                flush_below,
+            );
+            _mm256_storeu_ps(first.as_mut_ptr().add(offset), m);
+            _mm256_storeu_ps(second.as_mut_ptr().add(offset), v);
+            let denominator = _mm256_fmadd_ps(_mm256_sqrt_ps(v), inverse_correction2, epsilon);
+            let p = _mm256_loadu_ps(parameters.as_ptr().add(offset));
+            _mm256_storeu_ps(
+                parameters.as_mut_ptr().add(offset),
+                _mm256_sub_ps(p, _mm256_div_ps(_mm256_mul_ps(step_size, m), denominator)),
+            );
+        }
+    }
+    let tail = vectors * 8;
+    adam_body(
+        &mut parameters[tail..n],
+        &gradient[tail..n],
+        &mut first[tail..n],
+        &mut second[tail..n],
+        step,
+    );
+}
+
 /// The exact update compiled for AVX2: the same operations (square root and division are
 /// exact in IEEE 754, nothing is fused), so the same results as the baseline build, faster.
 #[cfg(target_arch = "x86_64")]
@@ -542,15 +852,28 @@ pub fn adam(
 ) {
     #[cfg(target_arch = "x86_64")]
     {
-        if kernel::current() == Kernel::Avx512 {
-            #[allow(unsafe_code)]
-            // SAFETY: the AVX-512 kernel is in force only where the processor supports
-            // AVX-512F (`Kernel::parse` and `kernel::with` check).
-            unsafe {
-                adam_avx512(parameters, gradient, first, second, step)
-            };
-            return;
+        match super::kernel::current() {
+            Kernel::Avx512 => {
+                #[allow(unsafe_code)]
+                // SAFETY: the AVX-512 kernel is in force only where the processor supports
+                // AVX-512F (`Kernel::parse` and `kernel::with` check).
+                unsafe {
+                    adam_avx512(parameters, gradient, first, second, step)
+                };
+                return;
+            }
+            Kernel::Avx2 => {
+                #[allow(unsafe_code)]
+                // SAFETY: the AVX2 kernel is in force only where the processor supports AVX2
+                // and FMA (`Kernel::parse` and `kernel::with` check).
+                unsafe {
+                    adam_avx2_fma(parameters, gradient, first, second, step)
+                };
+                return;
+            }
+            Kernel::Portable => {}
         }
+        // The portable kernel's exact update, built for AVX2 where the processor has it.
         if std::arch::is_x86_feature_detected!("avx2") {
             #[allow(unsafe_code)]
             // SAFETY: the processor supports AVX2, checked just above.
@@ -563,8 +886,122 @@ pub fn adam(
     adam_body(parameters, gradient, first, second, step);
 }
 
+/// This core's single-thread fp32 peak for `kernel`'s arithmetic, in floating-point
+/// operations per second, measured by a loop of register-only multiply-adds timed for about
+/// `seconds`: independent chains of fused multiply-adds of the kernel's width (16 lanes for
+/// AVX-512, 8 for AVX2), or, for the portable kernel (which never fuses), of separate
+/// multiplies and adds at the width its loops are built for (8 lanes where AVX2 is present).
+/// What a benchmark's figures are a fraction of, on the machine that made them.
+pub fn peak_flops(kernel: Kernel, seconds: f64) -> f64 {
+    assert!(kernel.available(), "this processor cannot run the {kernel} kernel");
+    let deadline = std::time::Duration::from_secs_f64(seconds.max(0.01));
+    let started = std::time::Instant::now();
+    let mut flops = 0.0f64;
+    let mut sink = 0.0f32;
+    while started.elapsed() < deadline {
+        let (done, value) = peak_round(kernel);
+        flops += done;
+        sink += value;
+    }
+    std::hint::black_box(sink);
+    flops / started.elapsed().as_secs_f64()
+}
+
+/// One round of [`peak_flops`]'s loop: the operations done and a value that depends on them.
+fn peak_round(kernel: Kernel) -> (f64, f32) {
+    const ROUNDS: usize = 100_000;
+    #[cfg(target_arch = "x86_64")]
+    {
+        match kernel {
+            #[allow(unsafe_code)]
+            // SAFETY: `peak_flops` checked that the processor runs this kernel.
+            Kernel::Avx512 => return unsafe { peak_avx512(ROUNDS) },
+            #[allow(unsafe_code)]
+            // SAFETY: as above.
+            Kernel::Avx2 => return unsafe { peak_avx2_fma(ROUNDS) },
+            Kernel::Portable if std::arch::is_x86_feature_detected!("avx2") => {
+                #[allow(unsafe_code)]
+                // SAFETY: the processor supports AVX2, checked just above.
+                return unsafe { peak_avx2_separate(ROUNDS) };
+            }
+            Kernel::Portable => {}
+        }
+    }
+    let _ = kernel;
+    // Scalar multiplies and adds in 8 independent chains.
+    let mut sums = [1.0f32; 8];
+    let (factor, term) = (std::hint::black_box(0.999_999f32), std::hint::black_box(1e-7f32));
+    for _ in 0..ROUNDS {
+        for sum in &mut sums {
+            *sum = *sum * factor + term;
+        }
+    }
+    ((ROUNDS * 8 * 2) as f64, sums.iter().sum())
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn peak_avx512(rounds: usize) -> (f64, f32) {
+    use std::arch::x86_64::*;
+    let factor = _mm512_set1_ps(std::hint::black_box(0.999_999));
+    let term = _mm512_set1_ps(std::hint::black_box(1e-7));
+    let mut sums = [_mm512_set1_ps(1.0); 12];
+    for _ in 0..rounds {
+        for sum in &mut sums {
+            *sum = _mm512_fmadd_ps(*sum, factor, term);
+        }
+    }
+    let total = sums.iter().fold(_mm512_setzero_ps(), |a, b| _mm512_add_ps(a, *b));
+    ((rounds * 12 * 16 * 2) as f64, _mm512_reduce_add_ps(total))
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn peak_avx2_fma(rounds: usize) -> (f64, f32) {
+    use std::arch::x86_64::*;
+    let factor = _mm256_set1_ps(std::hint::black_box(0.999_999));
+    let term = _mm256_set1_ps(std::hint::black_box(1e-7));
+    let mut sums = [_mm256_set1_ps(1.0); 12];
+    for _ in 0..rounds {
+        for sum in &mut sums {
+            *sum = _mm256_fmadd_ps(*sum, factor, term);
+        }
+    }
+    let total = sums.iter().fold(_mm256_setzero_ps(), |a, b| _mm256_add_ps(a, *b));
+    let mut lanes = [0.0f32; 8];
+    // SAFETY: `lanes` holds the 8 values stored.
+    #[allow(unsafe_code)]
+    unsafe {
+        _mm256_storeu_ps(lanes.as_mut_ptr(), total)
+    };
+    ((rounds * 12 * 8 * 2) as f64, lanes.iter().sum())
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn peak_avx2_separate(rounds: usize) -> (f64, f32) {
+    use std::arch::x86_64::*;
+    let factor = _mm256_set1_ps(std::hint::black_box(0.999_999));
+    let term = _mm256_set1_ps(std::hint::black_box(1e-7));
+    let mut sums = [_mm256_set1_ps(1.0); 12];
+    for _ in 0..rounds {
+        for sum in &mut sums {
+            *sum = _mm256_add_ps(_mm256_mul_ps(*sum, factor), term);
+        }
+    }
+    let total = sums.iter().fold(_mm256_setzero_ps(), |a, b| _mm256_add_ps(a, *b));
+    let mut lanes = [0.0f32; 8];
+    // SAFETY: `lanes` holds the 8 values stored.
+    #[allow(unsafe_code)]
+    unsafe {
+        _mm256_storeu_ps(lanes.as_mut_ptr(), total)
+    };
+    ((rounds * 12 * 8 * 2) as f64, lanes.iter().sum())
+}
+
 #[cfg(test)]
 mod tests {
+    use super::super::kernel;
     use super::*;
 
     /// The reference order: C's start, then the k products added one after another.
@@ -582,6 +1019,15 @@ mod tests {
 
     fn available() -> impl Iterator<Item = Kernel> {
         Kernel::ALL.into_iter().filter(|kernel| kernel.available())
+    }
+
+    /// The peak is measured for every kernel this processor runs.
+    #[test]
+    fn the_peak_is_measured_for_every_kernel() {
+        for kernel in available() {
+            let peak = peak_flops(kernel, 0.02);
+            assert!(peak > 1e8, "{kernel}: {peak} flop/s");
+        }
     }
 
     #[test]
@@ -688,6 +1134,38 @@ mod tests {
                                 assert_eq!(got.to_bits(), want.to_bits(), "{case} at {index}");
                             } else {
                                 assert!((got - want).abs() < 1e-4, "{case}: {got} vs {want}");
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// The three products of every network the learner trains, at the batch (32) and when
+    /// acting (1): forward (batch × in · W), ∂W (inᵀ · δ) and δ's transpose (W · δᵀ), on every
+    /// kernel against the reference.
+    #[test]
+    fn broadcast_gemm_matches_the_reference_on_every_network_shape() {
+        for sizes in [[4usize, 100, 50, 8], [2, 100, 50, 3], [6, 300, 300, 24]] {
+            for (inputs, outputs) in sizes.windows(2).map(|pair| (pair[0], pair[1])) {
+                for batch in [32, 1] {
+                    for (m, k, n) in [
+                        (batch, inputs, outputs),
+                        (inputs, batch, outputs),
+                        (inputs, outputs, batch),
+                    ] {
+                        let a: Vec<f32> = (0..m * k).map(|i| ((i as f32) * 0.13).sin()).collect();
+                        let b: Vec<f32> = (0..k * n).map(|i| ((i as f32) * 0.29).cos()).collect();
+                        let expected = reference(m, k, n, &a, &b, 0.25);
+                        for kernel in available() {
+                            let mut c = vec![0.25; m * n];
+                            kernel::with(kernel, || {
+                                broadcast_gemm(m, k, n, &a, k, 1, &b, &mut c, true);
+                            });
+                            for (got, want) in c.iter().zip(&expected) {
+                                let close = (got - want).abs() <= 1e-4 * (1.0 + want.abs());
+                                assert!(close, "{kernel} {m}×{k}×{n}: {got} vs {want}");
                             }
                         }
                     }

@@ -1,11 +1,12 @@
 //! Which compute kernel the learner's arithmetic runs on. The kernels sum in different orders
-//! (AVX-512 fuses multiply and add; the portable kernel does neither), so a learner's bytes
-//! depend on the kernel: the same seed on the same kernel gives the same bytes on every
-//! machine, and nothing is promised across kernels beyond learning alike.
+//! (AVX-512 and AVX2 fuse multiply and add, each in its own register blocks; the portable
+//! kernel does neither), so a learner's bytes depend on the kernel: the same seed on the same
+//! kernel gives the same bytes on every machine, and nothing is promised across kernels beyond
+//! learning alike.
 //!
-//! The process's kernel comes from `ABS_KERNEL` (`portable`, `avx512` or `auto`, the default:
-//! AVX-512 where the processor has it), read once; a thread may run a closure on another
-//! kernel with [`with`].
+//! The process's kernel comes from `ABS_KERNEL` (`portable`, `avx2`, `avx512` or `auto`, the
+//! default: AVX-512 where the processor has it, else AVX2 with FMA, else portable), read once;
+//! a thread may run a closure on another kernel with [`with`].
 
 use std::cell::Cell;
 use std::sync::OnceLock;
@@ -22,6 +23,9 @@ pub enum Kernel {
     /// AVX-512F: 8 × 32 register blocks with fused multiply-add, and Adam's square root and
     /// division from refined estimates.
     Avx512,
+    /// AVX2 with FMA: 6 × 16 register blocks with fused multiply-add, 8 × 8 register
+    /// transposes, and Adam with fused multiply-add and an exact square root and division.
+    Avx2,
 }
 
 /// The learner backend these kernels belong to (`tch` is another).
@@ -29,13 +33,14 @@ pub const BACKEND: &str = "native";
 
 impl Kernel {
     /// Every kernel, by name.
-    pub const ALL: [Kernel; 2] = [Kernel::Portable, Kernel::Avx512];
+    pub const ALL: [Kernel; 3] = [Kernel::Portable, Kernel::Avx2, Kernel::Avx512];
 
     /// Its name, as `ABS_KERNEL`, records and workers spell it.
     pub fn name(self) -> &'static str {
         match self {
             Kernel::Portable => "portable",
             Kernel::Avx512 => "avx512",
+            Kernel::Avx2 => "avx2",
         }
     }
 
@@ -44,28 +49,47 @@ impl Kernel {
         match self {
             Kernel::Portable => true,
             Kernel::Avx512 => avx512_present(),
+            Kernel::Avx2 => avx2_present(),
         }
+    }
+
+    /// What this kernel needs of the processor, for messages.
+    fn needs(self) -> &'static str {
+        match self {
+            Kernel::Portable => "nothing",
+            Kernel::Avx512 => "AVX-512F",
+            Kernel::Avx2 => "AVX2 and FMA",
+        }
+    }
+
+    /// The fastest kernel this processor runs.
+    pub fn fastest() -> Kernel {
+        [Kernel::Avx512, Kernel::Avx2]
+            .into_iter()
+            .find(|kernel| kernel.available())
+            .unwrap_or(Kernel::Portable)
     }
 
     /// The kernel a value of `ABS_KERNEL` names (`auto`, or nothing, is the fastest one here).
     pub fn parse(value: Option<&str>) -> Result<Kernel, String> {
         let value = value.map(str::trim).unwrap_or("");
         let kernel = match value.to_ascii_lowercase().as_str() {
-            "" | "auto" => {
-                return Ok(if avx512_present() { Kernel::Avx512 } else { Kernel::Portable });
-            }
+            "" | "auto" => return Ok(Kernel::fastest()),
             "portable" => Kernel::Portable,
             "avx512" => Kernel::Avx512,
+            "avx2" => Kernel::Avx2,
             other => {
                 return Err(format!(
-                    "{VARIABLE}={other:?} names no kernel: use portable, avx512 or auto"
+                    "{VARIABLE}={other:?} names no kernel: use portable, avx2, avx512 or auto"
                 ));
             }
         };
         if !kernel.available() {
             return Err(format!(
-                "{VARIABLE}={} but this processor has no AVX-512F: use portable or auto",
-                kernel.name()
+                "{VARIABLE}={} but this processor lacks {}: use portable or auto (here: {})",
+                kernel.name(),
+                kernel.needs(),
+                Kernel::fastest()
             ));
         }
         Ok(kernel)
@@ -75,6 +99,17 @@ impl Kernel {
 impl std::fmt::Display for Kernel {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(self.name())
+    }
+}
+
+fn avx2_present() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
     }
 }
 
@@ -140,11 +175,21 @@ mod tests {
         }
         let auto = Kernel::parse(None).unwrap();
         assert_eq!(Kernel::parse(Some("auto")), Ok(auto));
-        assert_eq!(auto, if avx512_present() { Kernel::Avx512 } else { Kernel::Portable });
+        let expected = if avx512_present() {
+            Kernel::Avx512
+        } else if avx2_present() {
+            Kernel::Avx2
+        } else {
+            Kernel::Portable
+        };
+        assert_eq!(auto, expected, "auto picks avx512, then avx2, then portable");
         let error = Kernel::parse(Some("sse9")).unwrap_err();
-        assert!(error.contains("ABS_KERNEL=\"sse9\"") && error.contains("portable"), "{error}");
+        assert!(error.contains("ABS_KERNEL=\"sse9\"") && error.contains("avx2"), "{error}");
         if !avx512_present() {
-            assert!(Kernel::parse(Some("avx512")).unwrap_err().contains("no AVX-512F"));
+            assert!(Kernel::parse(Some("avx512")).unwrap_err().contains("lacks AVX-512F"));
+        }
+        if !avx2_present() {
+            assert!(Kernel::parse(Some("avx2")).unwrap_err().contains("lacks AVX2 and FMA"));
         }
     }
 
