@@ -13,8 +13,24 @@ function cell(experiment, field) {
   return document.querySelector(`#experiment-${experiment} [data-field="${field}"]`);
 }
 
+// Mean ± sd; "–" where no step was measured (null).
 function fmt(value) {
+  if (value == null) return "–";
   return `${value.mean.toFixed(1)} ± ${value.std.toFixed(1)}`;
+}
+
+// A figure over seeds: mean ± sd (median).
+function fmtSeeds(value) {
+  if (value == null) return "–";
+  return `${value.mean.toFixed(1)} ± ${value.std.toFixed(1)} (${value.median.toFixed(1)})`;
+}
+
+function ratio(value) {
+  return value == null ? "–" : `${value.toFixed(2)}×`;
+}
+
+function lostRate(row) {
+  return row.steps ? row.lost_steps / row.steps : 0;
 }
 
 function label(row) {
@@ -43,22 +59,22 @@ function renderTable(target, rows) {
     return;
   }
   const table = document.createElement("table");
-  table.innerHTML = "<thead><tr><th>task</th><th>agent</th><th>distance error (px)</th><th>radius error (px²)</th><th>all in view</th></tr></thead>";
+  table.innerHTML = "<thead><tr><th>task</th><th>agent</th><th>distance error (px)</th><th>radius error (px²)</th><th>lost steps</th></tr></thead>";
   const body = document.createElement("tbody");
   for (const row of rows) {
     appendRow(body, [
       row.task, label(row),
       fmt(row.distance_error) + (row.significant_distance ? " *" : ""),
       fmt(row.radius_error) + (row.significant_radius ? " *" : ""),
-      `${(row.in_view_rate * 100).toFixed(1)}%`,
+      `${(lostRate(row) * 100).toFixed(2)}% (${row.lost_steps})` + (row.significant_lost ? " *" : ""),
     ]);
   }
   table.append(body);
   target.append(table);
 }
 
-// Mean ± sd over seeds of each seed's mean error, and per seed the ratios to the demonstrator
-// (distance / radius) and the in-view rate.
+// Mean ± sd (median) over seeds of each seed's mean error, and per seed the ratios to the
+// demonstrator (distance / radius) and the share of lost steps, † where it is over 1%.
 function renderAcross(target, rows) {
   target.replaceChildren();
   const seeds = rows.length ? rows[0].per_seed.map((s) => s.seed) : [];
@@ -69,7 +85,7 @@ function renderAcross(target, rows) {
     return;
   }
   const table = document.createElement("table");
-  const head = ["task", "agent", "distance error (px)", "radius error (px²)", "all in view", ...seeds.map((s) => `seed ${s}`)];
+  const head = ["task", "agent", "distance error (px)", "radius error (px²)", "all in view", "lost on > 1%", ...seeds.map((s) => `seed ${s}`)];
   const headRow = document.createElement("tr");
   for (const name of head) {
     const th = document.createElement("th");
@@ -81,10 +97,11 @@ function renderAcross(target, rows) {
   table.append(thead);
   const body = document.createElement("tbody");
   for (const row of rows) {
-    const values = [row.task, label(row), fmt(row.distance_error), fmt(row.radius_error), `${(row.in_view_rate.mean * 100).toFixed(1)}%`];
+    const inView = row.in_view_rate == null ? "–" : `${(row.in_view_rate.mean * 100).toFixed(1)}%`;
+    const values = [row.task, label(row), fmtSeeds(row.distance_error), fmtSeeds(row.radius_error), inView, `${row.marked_seeds.length} of ${row.per_seed.length}`];
     for (const seed of seeds) {
       const figures = row.per_seed.find((s) => s.seed === seed);
-      values.push(figures ? `${figures.distance_ratio.toFixed(2)}× / ${figures.radius_ratio.toFixed(2)}×, ${(figures.in_view_rate * 100).toFixed(1)}%` : "–");
+      values.push(figures ? `${ratio(figures.distance_ratio)} / ${ratio(figures.radius_ratio)}, ${(figures.lost_rate * 100).toFixed(2)}%${figures.marked ? " †" : ""}` : "–");
     }
     appendRow(body, values);
   }

@@ -41,10 +41,13 @@ async function refreshPolicy() {
   }
   const summary = experiment.evaluation?.summary;
   if (summary) {
+    // Errors over the in-view steps (null where no step had every UGV in view).
+    const fmt = (value, unit) => value == null ? "–" : `${value.mean.toFixed(1)} ± ${value.std.toFixed(1)} ${unit}`;
     document.querySelector("#evaluation").textContent =
-      `distance error ${summary.distance_error.mean.toFixed(1)} ± ${summary.distance_error.std.toFixed(1)} px, ` +
-      `radius error ${summary.radius_error.mean.toFixed(1)} ± ${summary.radius_error.std.toFixed(1)} px², ` +
-      `all UGVs in view ${(summary.in_view_rate * 100).toFixed(1)}% of steps`;
+      `distance error ${fmt(summary.distance_error, "px")}, ` +
+      `radius error ${fmt(summary.radius_error, "px²")} (over the steps with every UGV in view); ` +
+      `all UGVs in view ${(summary.in_view_rate * 100).toFixed(1)}% of steps, ` +
+      `${summary.lost_steps} of ${summary.steps} steps lost`;
   }
 }
 

@@ -19,12 +19,13 @@ use std::io::Write;
 use abs_core::cancel::Cancel;
 use abs_core::demonstration::{self, DemonstrationSet, Format, ReadOptions};
 use abs_core::environment::LearningEnv;
-use abs_core::evaluation::{self, TestCase, training_seed};
+use abs_core::evaluation::{self, ErrorSteps, TestCase, training_seed};
 use abs_core::experiment::{self, Method};
 use abs_core::features::FeatureMap;
 use abs_core::irl::Norm;
 use abs_core::learner::dqn::argmax;
 use abs_core::learner::mlp::Workspace;
+use abs_core::metrics::MeanStd;
 use abs_core::policy::Actor;
 use abs_core::protocol::{Protocol, plan};
 use abs_core::random::derive_seed;
@@ -33,6 +34,14 @@ use abs_core::training::{EpisodeSeeds, policy_feature_expectation};
 
 const VALIDATION_CASES: u64 = 16;
 const EXTRA_ROLLOUTS: usize = 50;
+
+/// One error over another (NaN where either has no counted step).
+fn ratio(of: Option<MeanStd>, to: Option<MeanStd>) -> f64 {
+    match (of, to) {
+        (Some(of), Some(to)) => of.mean / to.mean,
+        _ => f64::NAN,
+    }
+}
 
 fn main() -> Result<(), Box<dyn Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -86,7 +95,7 @@ fn main() -> Result<(), Box<dyn Error>> {
             evaluation::run_case(task, world, case, &mut agent)
         })
         .collect::<Result<Vec<_>, _>>()?;
-    let demonstrator = evaluation::summarise(&demonstrator);
+    let demonstrator = evaluation::summarise(&demonstrator, ErrorSteps::InView);
     let mut env = LearningEnv::new(task, world, map, discount);
     let extra_seeds = EpisodeSeeds::new(seed ^ 0x5E1E_C700);
 
@@ -125,10 +134,10 @@ fn main() -> Result<(), Box<dyn Error>> {
             .iter()
             .map(|case| evaluation::run_case(task, world, case, &mut |r| actor.act(r)))
             .collect::<Result<Vec<_>, _>>()?;
-        let summary = evaluation::summarise(&flights);
+        let summary = evaluation::summarise(&flights, ErrorSteps::InView);
         let ratios = (
-            summary.distance_error.mean / demonstrator.distance_error.mean,
-            summary.radius_error.mean / demonstrator.radius_error.mean,
+            ratio(summary.distance_error, demonstrator.distance_error),
+            ratio(summary.radius_error, demonstrator.radius_error),
             100.0 * summary.in_view_rate,
         );
         writeln!(

@@ -7,6 +7,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::demonstrator::{Demonstrator, DemonstratorConfig};
+pub use crate::metrics::ErrorSteps;
 use crate::metrics::{MeanStd, MetricsAccumulator, StepMetrics};
 use crate::random::derive_seed;
 use crate::sim::scenario::{self, Pattern, ScenarioChoice};
@@ -100,18 +101,28 @@ impl From<&CameraReading> for TrajectoryPoint {
 }
 
 /// The metrics of one agent on one case.
+///
+/// The errors are summarised over the steps `errors` names: by default the steps with every
+/// UGV inside the image, the steps with a UGV outside it counted apart in `lost_steps` (see
+/// [`ErrorSteps`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CaseResult {
     /// The case.
     pub case: TestCase,
-    /// Distance error over the case's steps, px.
-    pub distance_error: MeanStd,
-    /// Radius error over the case's steps, px².
-    pub radius_error: MeanStd,
+    /// Distance error over the counted steps, px; `None` when no step counts (every step lost).
+    pub distance_error: Option<MeanStd>,
+    /// Radius error over the counted steps, px²; `None` when no step counts.
+    pub radius_error: Option<MeanStd>,
     /// Fraction of steps with all UGVs in view.
     pub in_view_rate: f64,
+    /// Steps with a UGV outside the image (or behind the image plane).
+    #[serde(default)]
+    pub lost_steps: usize,
     /// Steps flown.
     pub steps: usize,
+    /// Which steps the errors are over.
+    #[serde(default)]
+    pub errors: ErrorSteps,
     /// Every frame after each action.
     pub trajectory: Vec<TrajectoryPoint>,
 }
@@ -152,21 +163,38 @@ impl StepMetrics {
 }
 
 impl CaseResult {
-    /// A case's result from its flight: every figure computed from the trajectory.
+    /// A case's result from its flight, errors over its in-view steps: every figure computed
+    /// from the trajectory.
     pub fn of(case: TestCase, trajectory: Vec<TrajectoryPoint>) -> CaseResult {
+        CaseResult::over(case, trajectory, ErrorSteps::InView)
+    }
+
+    /// A case's result from its flight, errors over the steps `errors` names.
+    pub fn over(
+        case: TestCase,
+        trajectory: Vec<TrajectoryPoint>,
+        errors: ErrorSteps,
+    ) -> CaseResult {
         let mut accumulator = MetricsAccumulator::default();
         for point in &trajectory {
-            accumulator.push(&StepMetrics::of_point(point));
+            accumulator.push(&StepMetrics::of_point(point), errors);
         }
-        let zero = MeanStd { mean: 0.0, std: 0.0 };
+        let (lost, _) = accumulator.lost_of();
         CaseResult {
             case,
-            distance_error: accumulator.distance.summary().unwrap_or(zero),
-            radius_error: accumulator.radius.summary().unwrap_or(zero),
+            distance_error: accumulator.distance.summary(),
+            radius_error: accumulator.radius.summary(),
             in_view_rate: accumulator.in_view_rate().unwrap_or(0.0),
+            lost_steps: lost as usize,
             steps: trajectory.len(),
+            errors,
             trajectory,
         }
+    }
+
+    /// The same flight with its errors over the steps `errors` names.
+    pub fn measured_over(self, errors: ErrorSteps) -> CaseResult {
+        CaseResult::over(self.case, self.trajectory, errors)
     }
 
     /// Check a result someone else computed (a worker) for `expected` on `task`: the case is
@@ -191,20 +219,49 @@ impl CaseResult {
         }) {
             return Err(format!("trajectory point {index} holds a number that is not finite"));
         }
-        let recomputed = CaseResult::of(self.case, self.trajectory.clone());
+        let recomputed = CaseResult::over(self.case, self.trajectory.clone(), self.errors);
+        if self.lost_steps != recomputed.lost_steps {
+            return Err(format!(
+                "lost_steps is {}, but its trajectory has {} steps with a UGV out of view",
+                self.lost_steps, recomputed.lost_steps
+            ));
+        }
         let close = |given: f64, wanted: f64| {
             given.is_finite() && (given - wanted).abs() <= 1e-9 * (1.0 + wanted.abs())
         };
-        for (name, given, wanted) in [
-            ("distance_error.mean", self.distance_error.mean, recomputed.distance_error.mean),
-            ("distance_error.std", self.distance_error.std, recomputed.distance_error.std),
-            ("radius_error.mean", self.radius_error.mean, recomputed.radius_error.mean),
-            ("radius_error.std", self.radius_error.std, recomputed.radius_error.std),
-            ("in_view_rate", self.in_view_rate, recomputed.in_view_rate),
-        ] {
-            if !close(given, wanted) {
-                return Err(format!("{name} is {given}, but its trajectory gives {wanted}"));
+        let summaries = [
+            ("distance_error", self.distance_error, recomputed.distance_error),
+            ("radius_error", self.radius_error, recomputed.radius_error),
+        ];
+        for (name, given, wanted) in summaries {
+            match (given, wanted) {
+                (Some(given), Some(wanted)) => {
+                    for (part, given, wanted) in
+                        [("mean", given.mean, wanted.mean), ("std", given.std, wanted.std)]
+                    {
+                        if !close(given, wanted) {
+                            return Err(format!(
+                                "{name}.{part} is {given}, but its trajectory gives {wanted}"
+                            ));
+                        }
+                    }
+                }
+                (None, None) => {}
+                (Some(_), None) => {
+                    return Err(format!(
+                        "{name} is given, but the trajectory has no step its errors count"
+                    ));
+                }
+                (None, Some(_)) => {
+                    return Err(format!("{name} is missing, but the trajectory gives one"));
+                }
             }
+        }
+        if !close(self.in_view_rate, recomputed.in_view_rate) {
+            return Err(format!(
+                "in_view_rate is {}, but its trajectory gives {}",
+                self.in_view_rate, recomputed.in_view_rate
+            ));
         }
         Ok(())
     }
@@ -228,44 +285,45 @@ pub fn demonstrator_agent(
 /// Summary of an agent over all its cases, with the per-step samples pooled.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AgentSummary {
-    /// Distance error over all steps of all cases, px.
-    pub distance_error: MeanStd,
-    /// Radius error over all steps of all cases, px².
-    pub radius_error: MeanStd,
+    /// Distance error over the counted steps of all cases, px (`None`: no step counts).
+    pub distance_error: Option<MeanStd>,
+    /// Radius error over the counted steps of all cases, px².
+    pub radius_error: Option<MeanStd>,
     /// Fraction of steps with all UGVs in view.
     pub in_view_rate: f64,
+    /// Steps with a UGV out of view, over all cases.
+    pub lost_steps: usize,
+    /// Steps flown over all cases.
+    pub steps: usize,
+    /// Which steps the errors are over.
+    pub errors: ErrorSteps,
 }
 
-/// Pool per-step samples over cases.
-pub fn summarise(cases: &[CaseResult]) -> AgentSummary {
+/// Pool per-step samples over cases, the errors over the steps `errors` names.
+pub fn summarise(cases: &[CaseResult], errors: ErrorSteps) -> AgentSummary {
     let mut accumulator = MetricsAccumulator::default();
     for case in cases {
         for point in &case.trajectory {
-            accumulator.push(&StepMetrics {
-                distance_error: crate::metrics::distance_error(
-                    point.cx,
-                    point.cy,
-                    point.ugv_x,
-                    point.ugv_y,
-                ),
-                radius_error: crate::metrics::radius_error(point.ra_i, point.ra_a),
-                all_in_view: point.in_view,
-            });
+            accumulator.push(&StepMetrics::of_point(point), errors);
         }
     }
-    let zero = MeanStd { mean: 0.0, std: 0.0 };
+    let (lost, steps) = accumulator.lost_of();
     AgentSummary {
-        distance_error: accumulator.distance.summary().unwrap_or(zero),
-        radius_error: accumulator.radius.summary().unwrap_or(zero),
+        distance_error: accumulator.distance.summary(),
+        radius_error: accumulator.radius.summary(),
         in_view_rate: accumulator.in_view_rate().unwrap_or(0.0),
+        lost_steps: lost as usize,
+        steps: steps as usize,
+        errors,
     }
 }
 
-/// Per-step samples of one metric over cases.
-pub fn samples(cases: &[CaseResult], radius: bool) -> Vec<f64> {
+/// Per-step samples of one metric over cases, from the steps `errors` names.
+pub fn samples(cases: &[CaseResult], radius: bool, errors: ErrorSteps) -> Vec<f64> {
     cases
         .iter()
         .flat_map(|case| case.trajectory.iter())
+        .filter(|p| errors.counts(p.in_view))
         .map(|p| {
             if radius {
                 crate::metrics::radius_error(p.ra_i, p.ra_a)
@@ -274,6 +332,39 @@ pub fn samples(cases: &[CaseResult], radius: bool) -> Vec<f64> {
             }
         })
         .collect()
+}
+
+/// The two-sided p-value of the pooled two-proportion z-test that `a` of `n` and `b` of `m`
+/// share one rate (1 where either has no trials, or where the pooled rate is 0 or 1).
+pub fn two_proportion_p_value(a: u64, n: u64, b: u64, m: u64) -> f64 {
+    if n == 0 || m == 0 {
+        return 1.0;
+    }
+    let (n, m) = (n as f64, m as f64);
+    let pooled = (a + b) as f64 / (n + m);
+    let variance = pooled * (1.0 - pooled) * (1.0 / n + 1.0 / m);
+    if variance <= 0.0 {
+        return 1.0;
+    }
+    let z = (a as f64 / n - b as f64 / m) / variance.sqrt();
+    erfc(z.abs() / std::f64::consts::SQRT_2).min(1.0)
+}
+
+/// The complementary error function (the Chebyshev fit of Numerical Recipes, §6.2: relative
+/// error under 1.2e-7 everywhere).
+pub fn erfc(x: f64) -> f64 {
+    let z = x.abs();
+    let t = 1.0 / (1.0 + 0.5 * z);
+    let polynomial = -1.265_512_23
+        + t * (1.000_023_68
+            + t * (0.374_091_96
+                + t * (0.096_784_18
+                    + t * (-0.186_288_06
+                        + t * (0.278_868_07
+                            + t * (-1.135_203_98
+                                + t * (1.488_515_87 + t * (-0.822_152_23 + t * 0.170_872_77))))))));
+    let tail = t * crate::math::exp(-z * z + polynomial);
+    if x >= 0.0 { tail } else { 2.0 - tail }
 }
 
 /// Welch's unequal-variance t-test: the two-sided p-value for equal means.

@@ -4,6 +4,13 @@
 //! whether every UGV is in view, all of the whole group as it truly is (the reading's
 //! [`GroupTruth`](crate::sim::GroupTruth)), seen or not. These are for evaluation only: learners
 //! never see them.
+//!
+//! The errors are the paper's tracking metrics, so by default ([`ErrorSteps::InView`]) they are
+//! summarised over the steps with every UGV inside the image, and a step with a UGV outside it
+//! (a lost step) is counted apart, as its own outcome. Once the group leaves the image its true
+//! image runs off towards the horizon: a ground point nearly level with the camera projects
+//! thousands of pixels out, so over every step ([`ErrorSteps::AllSteps`], the definition before)
+//! one lost flight's errors, unbounded, swamp every mean they enter.
 
 use crate::math;
 use serde::{Deserialize, Serialize};
@@ -40,6 +47,57 @@ impl StepMetrics {
             radius_error: radius_error(reading.ra_i, truth.ra_a),
             all_in_view: reading.all_in_view,
         }
+    }
+}
+
+/// Which steps the errors are summarised over.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ErrorSteps {
+    /// The steps with every UGV inside the image (the default); lost steps are counted apart.
+    #[default]
+    InView,
+    /// Every step, wherever the group's true image falls (unbounded once it leaves the image).
+    AllSteps,
+}
+
+impl ErrorSteps {
+    /// Both rules.
+    pub const ALL: [ErrorSteps; 2] = [ErrorSteps::InView, ErrorSteps::AllSteps];
+
+    /// The rule's name: `in-view` or `all-steps`.
+    pub fn name(self) -> &'static str {
+        match self {
+            ErrorSteps::InView => "in-view",
+            ErrorSteps::AllSteps => "all-steps",
+        }
+    }
+
+    /// The rule of a name, or an error that lists the names.
+    pub fn parse(name: &str) -> Result<ErrorSteps, String> {
+        ErrorSteps::ALL
+            .into_iter()
+            .find(|rule| rule.name() == name)
+            .ok_or_else(|| format!("unknown error steps {name:?}: expected in-view or all-steps"))
+    }
+
+    /// Whether a step's errors count under this rule.
+    pub fn counts(self, all_in_view: bool) -> bool {
+        all_in_view || self == ErrorSteps::AllSteps
+    }
+}
+
+impl std::str::FromStr for ErrorSteps {
+    type Err = String;
+
+    fn from_str(name: &str) -> Result<ErrorSteps, String> {
+        ErrorSteps::parse(name)
+    }
+}
+
+impl std::fmt::Display for ErrorSteps {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
     }
 }
 
@@ -96,10 +154,12 @@ pub struct MetricsAccumulator {
 }
 
 impl MetricsAccumulator {
-    /// Add one step.
-    pub fn push(&mut self, step: &StepMetrics) {
-        self.distance.push(step.distance_error);
-        self.radius.push(step.radius_error);
+    /// Add one step: its in-view flag, and its errors where `over` counts them.
+    pub fn push(&mut self, step: &StepMetrics, over: ErrorSteps) {
+        if over.counts(step.all_in_view) {
+            self.distance.push(step.distance_error);
+            self.radius.push(step.radius_error);
+        }
         self.push_in_view(step.all_in_view);
     }
 
@@ -107,6 +167,11 @@ impl MetricsAccumulator {
     pub fn push_in_view(&mut self, all_in_view: bool) {
         self.view_steps += 1;
         self.in_view_steps += u64::from(all_in_view);
+    }
+
+    /// Steps with an in-view flag, and of them those with a UGV out of view.
+    pub fn lost_of(&self) -> (u64, u64) {
+        (self.view_steps - self.in_view_steps, self.view_steps)
     }
 
     /// Fraction of steps with all UGVs in view, or `None` with no flags seen.
@@ -146,5 +211,32 @@ mod tests {
             accumulator.push_in_view(flag);
         }
         assert_eq!(accumulator.in_view_rate(), Some(0.75));
+        assert_eq!(accumulator.lost_of(), (1, 4));
+    }
+
+    #[test]
+    fn errors_count_only_in_view_steps_unless_asked_for_every_step() {
+        let step = |distance: f64, all_in_view: bool| StepMetrics {
+            distance_error: distance,
+            radius_error: distance * distance,
+            all_in_view,
+        };
+        let steps = [step(2.0, true), step(4.0, true), step(1e9, false)];
+        let mut in_view = MetricsAccumulator::default();
+        let mut every = MetricsAccumulator::default();
+        for s in &steps {
+            in_view.push(s, ErrorSteps::InView);
+            every.push(s, ErrorSteps::AllSteps);
+        }
+        assert_eq!(in_view.distance.summary().unwrap().mean, 3.0);
+        assert_eq!(in_view.radius.summary().unwrap().mean, 10.0);
+        assert_eq!(every.distance.count(), 3);
+        assert_eq!(in_view.lost_of(), (1, 3));
+        assert_eq!(every.lost_of(), (1, 3));
+        for rule in ErrorSteps::ALL {
+            assert_eq!(ErrorSteps::parse(rule.name()), Ok(rule));
+        }
+        assert!(ErrorSteps::parse("every").unwrap_err().contains("in-view or all-steps"));
+        assert_eq!(ErrorSteps::default(), ErrorSteps::InView);
     }
 }

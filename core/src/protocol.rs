@@ -5,7 +5,7 @@
 
 use serde::Serialize;
 
-use crate::evaluation::{self, CaseResult};
+use crate::evaluation::{self, CaseResult, ErrorSteps};
 use crate::experiment::{ExperimentConfig, Method};
 use crate::irl::Fusion;
 use crate::metrics::MeanStd;
@@ -123,6 +123,10 @@ pub fn plan(protocol: &Protocol) -> Vec<RunSpec> {
 }
 
 /// One row of Table II or III.
+///
+/// The errors are over the steps `errors` names (by default those with every UGV in view,
+/// README "Evaluation"); the lost steps, with a UGV out of view, are their own outcome, with
+/// their own test against the demonstrator.
 #[derive(Debug, Clone, Serialize)]
 pub struct Row {
     /// The task.
@@ -134,44 +138,100 @@ pub struct Row {
     pub fusion: Option<&'static str>,
     /// The run behind the row (none for the demonstrator).
     pub run: Option<String>,
-    /// Distance error over the cases' steps.
-    pub distance_error: MeanStd,
-    /// Radius error over the cases' steps.
-    pub radius_error: MeanStd,
+    /// Distance error over the cases' counted steps (`None`: every step lost).
+    pub distance_error: Option<MeanStd>,
+    /// Radius error over the cases' counted steps.
+    pub radius_error: Option<MeanStd>,
     /// Share of steps with every UGV in view.
     pub in_view_rate: f64,
+    /// Steps with a UGV out of view.
+    pub lost_steps: usize,
+    /// Steps flown.
+    pub steps: usize,
+    /// Which steps the errors are over.
+    pub errors: ErrorSteps,
     /// Whether the distance error differs from the demonstrator's at [`ALPHA`].
     pub significant_distance: bool,
     /// Whether the radius error differs from the demonstrator's at [`ALPHA`].
     pub significant_radius: bool,
-    /// Welch's p-value of the distance error against the demonstrator's.
+    /// Whether the share of lost steps differs from the demonstrator's at [`ALPHA`].
+    pub significant_lost: bool,
+    /// Welch's p-value of the distance error against the demonstrator's (per-step errors of
+    /// the counted steps).
     pub p_distance: f64,
     /// Welch's p-value of the radius error against the demonstrator's.
     pub p_radius: f64,
+    /// The two-proportion z-test's p-value of the lost-step share against the demonstrator's.
+    pub p_lost: f64,
+}
+
+impl Row {
+    /// The share of steps with a UGV out of view.
+    pub fn lost_rate(&self) -> f64 {
+        if self.steps == 0 { 0.0 } else { self.lost_steps as f64 / self.steps as f64 }
+    }
+}
+
+/// The demonstrator's flights on a task's cases, as the rows compare with them.
+#[derive(Debug, Clone)]
+pub struct Baseline {
+    /// Its per-step distance errors (of the steps `errors` counts).
+    pub distance: Vec<f64>,
+    /// Its per-step radius errors.
+    pub radius: Vec<f64>,
+    /// Its steps with a UGV out of view.
+    pub lost_steps: u64,
+    /// Its steps.
+    pub steps: u64,
+    /// Which steps the errors are over.
+    pub errors: ErrorSteps,
+}
+
+impl Baseline {
+    /// The baseline of the demonstrator's `results`.
+    pub fn of(results: &[CaseResult], errors: ErrorSteps) -> Baseline {
+        let summary = evaluation::summarise(results, errors);
+        Baseline {
+            distance: evaluation::samples(results, false, errors),
+            radius: evaluation::samples(results, true, errors),
+            lost_steps: summary.lost_steps as u64,
+            steps: summary.steps as u64,
+            errors,
+        }
+    }
 }
 
 /// A table row for `results` flown by `agent`, with its significance against the
-/// demonstrator's samples.
+/// demonstrator's flights on the same cases (no test for the demonstrator's own row).
 pub fn row(
     task: Task,
     agent: &'static str,
     fusion: Option<&'static str>,
     run: Option<String>,
     results: &[CaseResult],
-    demo_distance: &[f64],
-    demo_radius: &[f64],
+    baseline: &Baseline,
 ) -> Row {
-    let summary = evaluation::summarise(results);
-    let is_demonstrator = run.is_none();
-    let p_distance = if is_demonstrator {
-        1.0
+    let errors = baseline.errors;
+    let summary = evaluation::summarise(results, errors);
+    let (p_distance, p_radius, p_lost) = if run.is_none() {
+        (1.0, 1.0, 1.0)
     } else {
-        evaluation::welch_p_value(&evaluation::samples(results, false), demo_distance)
-    };
-    let p_radius = if is_demonstrator {
-        1.0
-    } else {
-        evaluation::welch_p_value(&evaluation::samples(results, true), demo_radius)
+        (
+            evaluation::welch_p_value(
+                &evaluation::samples(results, false, errors),
+                &baseline.distance,
+            ),
+            evaluation::welch_p_value(
+                &evaluation::samples(results, true, errors),
+                &baseline.radius,
+            ),
+            evaluation::two_proportion_p_value(
+                summary.lost_steps as u64,
+                summary.steps as u64,
+                baseline.lost_steps,
+                baseline.steps,
+            ),
+        )
     };
     Row {
         task,
@@ -181,10 +241,15 @@ pub fn row(
         distance_error: summary.distance_error,
         radius_error: summary.radius_error,
         in_view_rate: summary.in_view_rate,
+        lost_steps: summary.lost_steps,
+        steps: summary.steps,
+        errors,
         significant_distance: p_distance < ALPHA,
         significant_radius: p_radius < ALPHA,
+        significant_lost: p_lost < ALPHA,
         p_distance,
         p_radius,
+        p_lost,
     }
 }
 
@@ -238,17 +303,23 @@ pub struct TailRow {
     pub run: Option<String>,
     /// Cases flown.
     pub cases: usize,
-    /// Distance error, px.
+    /// Distance error, px: the spread of the per-case means over the cases with a counted step.
     pub distance_error: Spread,
     /// Radius error, px².
     pub radius_error: Spread,
+    /// Cases with no counted step (every step lost), left out of the spreads.
+    pub lost_cases: usize,
     /// Share of all steps with every UGV in view.
     pub in_view_rate: f64,
     /// The worst case's in-view rate.
     pub worst_in_view_rate: f64,
+    /// Steps with a UGV out of view, over all cases.
+    pub lost_steps: usize,
+    /// Which steps the errors are over.
+    pub errors: ErrorSteps,
 }
 
-/// The tail row of `results`.
+/// The tail row of `results` (each measured over the steps its `errors` names).
 pub fn tail_row(
     task: Task,
     agent: &'static str,
@@ -256,8 +327,8 @@ pub fn tail_row(
     run: Option<String>,
     results: &[CaseResult],
 ) -> TailRow {
-    let distance: Vec<f64> = results.iter().map(|r| r.distance_error.mean).collect();
-    let radius: Vec<f64> = results.iter().map(|r| r.radius_error.mean).collect();
+    let distance: Vec<f64> = results.iter().filter_map(|r| Some(r.distance_error?.mean)).collect();
+    let radius: Vec<f64> = results.iter().filter_map(|r| Some(r.radius_error?.mean)).collect();
     let steps: usize = results.iter().map(|r| r.steps).sum();
     let in_view: f64 = results.iter().map(|r| r.in_view_rate * r.steps as f64).sum();
     TailRow {
@@ -268,29 +339,67 @@ pub fn tail_row(
         cases: results.len(),
         distance_error: Spread::of(&distance),
         radius_error: Spread::of(&radius),
+        lost_cases: results.iter().filter(|r| r.distance_error.is_none()).count(),
         in_view_rate: if steps == 0 { f64::NAN } else { in_view / steps as f64 },
         worst_in_view_rate: results.iter().map(|r| r.in_view_rate).fold(f64::NAN, f64::min),
+        lost_steps: results.iter().map(|r| r.lost_steps).sum(),
+        errors: results.first().map_or(ErrorSteps::default(), |r| r.errors),
     }
 }
+
+/// A seed's agent is marked in the across-seed table where it lost the UGVs on more than this
+/// share of its steps.
+pub const LOST_MARK: f64 = 0.01;
 
 /// One seed's figures for an agent, against the demonstrator on the same cases.
 #[derive(Debug, Clone, Serialize)]
 pub struct SeedFigures {
     /// The protocol's seed.
     pub seed: u64,
-    /// Mean distance error over the cases' steps, px.
-    pub distance_error: f64,
+    /// Mean distance error over the cases' counted steps, px (`None`: every step lost).
+    pub distance_error: Option<f64>,
     /// Mean radius error, px².
-    pub radius_error: f64,
+    pub radius_error: Option<f64>,
     /// The distance error over the demonstrator's on the same cases.
-    pub distance_ratio: f64,
+    pub distance_ratio: Option<f64>,
     /// The radius error over the demonstrator's.
-    pub radius_ratio: f64,
+    pub radius_ratio: Option<f64>,
     /// Share of steps with every UGV in view.
     pub in_view_rate: f64,
+    /// Share of steps with a UGV out of view.
+    pub lost_rate: f64,
+    /// Whether `lost_rate` is over [`LOST_MARK`].
+    pub marked: bool,
 }
 
-/// An agent's results over seeds: mean ± sd of its per-seed means, and each seed's figures.
+/// One figure over seeds: mean ± sd and median of the seeds that have it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct OverSeeds {
+    /// Mean over the seeds that have the figure.
+    pub mean: f64,
+    /// Their sample standard deviation (0 for one seed).
+    pub std: f64,
+    /// Their median.
+    pub median: f64,
+    /// How many seeds have it.
+    pub seeds: usize,
+}
+
+impl OverSeeds {
+    /// The figure over `values` (`None` for none).
+    pub fn of(values: &[f64]) -> Option<OverSeeds> {
+        if values.is_empty() {
+            return None;
+        }
+        let MeanStd { mean, std } = mean_sd(values);
+        let mut sorted = values.to_vec();
+        sorted.sort_by(f64::total_cmp);
+        Some(OverSeeds { mean, std, median: median(&sorted), seeds: values.len() })
+    }
+}
+
+/// An agent's results over seeds: mean ± sd and median of its per-seed figures, and each
+/// seed's figures, the seeds that lost the UGVs on more than [`LOST_MARK`] of their steps named.
 #[derive(Debug, Clone, Serialize)]
 pub struct AcrossSeeds {
     /// The task.
@@ -300,16 +409,18 @@ pub struct AcrossSeeds {
     /// The fusion (ABS rows).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub fusion: Option<&'static str>,
-    /// Mean ± sd over seeds of the per-seed mean distance error (sd 0 for one seed).
-    pub distance_error: MeanStd,
+    /// The per-seed mean distance error over seeds (`None`: no seed has one).
+    pub distance_error: Option<OverSeeds>,
     /// Likewise for the radius error.
-    pub radius_error: MeanStd,
+    pub radius_error: Option<OverSeeds>,
     /// Likewise for the in-view rate.
-    pub in_view_rate: MeanStd,
-    /// Mean over seeds of the distance ratio to the demonstrator.
-    pub distance_ratio: MeanStd,
+    pub in_view_rate: Option<OverSeeds>,
+    /// Likewise for the distance ratio to the demonstrator.
+    pub distance_ratio: Option<OverSeeds>,
     /// Likewise for the radius ratio.
-    pub radius_ratio: MeanStd,
+    pub radius_ratio: Option<OverSeeds>,
+    /// The seeds on which the agent lost the UGVs on more than [`LOST_MARK`] of its steps.
+    pub marked_seeds: Vec<u64>,
     /// Each seed's figures, in the order of the seeds.
     pub per_seed: Vec<SeedFigures>,
 }
@@ -340,18 +451,23 @@ pub fn across_seeds(seeds: &[(u64, Vec<Row>)]) -> Vec<AcrossSeeds> {
                     let demo = rows
                         .iter()
                         .find(|r| r.task == template.task && r.agent == "demonstrator")?;
+                    let ratio = |of: Option<MeanStd>, to: Option<MeanStd>| {
+                        Some(of?.mean / to?.mean).filter(|r| r.is_finite())
+                    };
                     Some(SeedFigures {
                         seed: *seed,
-                        distance_error: row.distance_error.mean,
-                        radius_error: row.radius_error.mean,
-                        distance_ratio: row.distance_error.mean / demo.distance_error.mean,
-                        radius_ratio: row.radius_error.mean / demo.radius_error.mean,
+                        distance_error: row.distance_error.map(|e| e.mean),
+                        radius_error: row.radius_error.map(|e| e.mean),
+                        distance_ratio: ratio(row.distance_error, demo.distance_error),
+                        radius_ratio: ratio(row.radius_error, demo.radius_error),
                         in_view_rate: row.in_view_rate,
+                        lost_rate: row.lost_rate(),
+                        marked: row.lost_rate() > LOST_MARK,
                     })
                 })
                 .collect();
-            let of = |pick: fn(&SeedFigures) -> f64| {
-                mean_sd(&per_seed.iter().map(pick).collect::<Vec<_>>())
+            let of = |pick: fn(&SeedFigures) -> Option<f64>| {
+                OverSeeds::of(&per_seed.iter().filter_map(pick).collect::<Vec<_>>())
             };
             AcrossSeeds {
                 task: template.task,
@@ -359,9 +475,10 @@ pub fn across_seeds(seeds: &[(u64, Vec<Row>)]) -> Vec<AcrossSeeds> {
                 fusion: template.fusion,
                 distance_error: of(|s| s.distance_error),
                 radius_error: of(|s| s.radius_error),
-                in_view_rate: of(|s| s.in_view_rate),
+                in_view_rate: of(|s| Some(s.in_view_rate)),
                 distance_ratio: of(|s| s.distance_ratio),
                 radius_ratio: of(|s| s.radius_ratio),
+                marked_seeds: per_seed.iter().filter(|s| s.marked).map(|s| s.seed).collect(),
                 per_seed,
             }
         })
@@ -388,13 +505,18 @@ mod tests {
             agent,
             fusion: None,
             run: (agent != "demonstrator").then(|| agent.to_owned()),
-            distance_error: MeanStd { mean: distance, std: 1.0 },
-            radius_error: MeanStd { mean: radius, std: 1.0 },
+            distance_error: Some(MeanStd { mean: distance, std: 1.0 }),
+            radius_error: Some(MeanStd { mean: radius, std: 1.0 }),
             in_view_rate: view,
+            lost_steps: ((1.0 - view) * 1000.0).round() as usize,
+            steps: 1000,
+            errors: ErrorSteps::InView,
             significant_distance: false,
             significant_radius: false,
+            significant_lost: false,
             p_distance: 1.0,
             p_radius: 1.0,
+            p_lost: 1.0,
         }
     }
 
@@ -410,13 +532,45 @@ mod tests {
         assert_eq!(across.len(), 2);
         let irl = &across[1];
         assert_eq!(irl.agent, "irl");
-        assert_eq!(irl.distance_error, MeanStd { mean: 17.5, std: 12.5f64.hypot(12.5) });
-        assert_eq!(irl.per_seed[0].distance_ratio, 0.5);
-        assert_eq!(irl.per_seed[1].distance_ratio, 1.5);
-        assert_eq!(irl.distance_ratio.mean, 1.0);
-        assert_eq!(irl.per_seed[1].radius_ratio, 0.75);
-        assert_eq!(irl.in_view_rate.mean, 0.5);
-        assert_eq!(across[0].distance_ratio, MeanStd { mean: 1.0, std: 0.0 });
+        let distance = irl.distance_error.unwrap();
+        assert_eq!((distance.mean, distance.std), (17.5, 12.5f64.hypot(12.5)));
+        assert_eq!((distance.median, distance.seeds), (17.5, 2));
+        assert_eq!(irl.per_seed[0].distance_ratio, Some(0.5));
+        assert_eq!(irl.per_seed[1].distance_ratio, Some(1.5));
+        assert_eq!(irl.distance_ratio.unwrap().mean, 1.0);
+        assert_eq!(irl.per_seed[1].radius_ratio, Some(0.75));
+        assert_eq!(irl.in_view_rate.unwrap().mean, 0.5);
+        // Half its steps lost on both seeds: both marked; the demonstrator on neither.
+        assert_eq!(irl.marked_seeds, [1, 2]);
+        assert!(across[0].marked_seeds.is_empty());
+        let demo_ratio = across[0].distance_ratio.unwrap();
+        assert_eq!((demo_ratio.mean, demo_ratio.std, demo_ratio.median), (1.0, 0.0, 1.0));
+    }
+
+    #[test]
+    fn across_seeds_marks_a_seed_over_one_percent_lost_and_takes_medians() {
+        let seed = |irl: f64, view: f64| {
+            vec![
+                table_row(Task::Combined, "demonstrator", 10.0, 10.0, 1.0),
+                table_row(Task::Combined, "irl", irl, irl, view),
+            ]
+        };
+        let across =
+            across_seeds(&[(1, seed(10.0, 1.0)), (2, seed(12.0, 0.995)), (3, seed(500.0, 0.98))]);
+        let irl = &across[1];
+        assert_eq!(irl.marked_seeds, [3]);
+        assert!(irl.per_seed[2].marked && !irl.per_seed[1].marked);
+        assert_eq!(irl.distance_error.unwrap().median, 12.0);
+        assert_eq!(irl.distance_ratio.unwrap().median, 1.2);
+        // A seed that lost every step has no error, and the others still give figures.
+        let mut lost = seed(0.0, 0.0);
+        lost[1].distance_error = None;
+        lost[1].radius_error = None;
+        let across = across_seeds(&[(1, seed(10.0, 1.0)), (2, lost)]);
+        let irl = &across[1];
+        assert_eq!(irl.per_seed[1].distance_ratio, None);
+        assert_eq!(irl.distance_error.unwrap().seeds, 1);
+        assert_eq!(irl.marked_seeds, [2]);
     }
 
     #[test]

@@ -305,9 +305,15 @@ mod tests {
             edit(&mut bad);
             evaluation(Task::Climb, &[case], &[bad]).unwrap_err()
         };
-        assert!(refused(&|r| r.distance_error.mean = f64::NAN).contains("distance_error.mean"));
-        assert!(refused(&|r| r.radius_error.mean = f64::INFINITY).contains("radius_error.mean"));
-        assert!(refused(&|r| r.radius_error.std += 1.0).contains("radius_error.std"));
+        let distance = |r: &mut CaseResult| r.distance_error.as_mut().unwrap().mean = f64::NAN;
+        assert!(refused(&distance).contains("distance_error.mean"));
+        let radius = |r: &mut CaseResult| r.radius_error.as_mut().unwrap().mean = f64::INFINITY;
+        assert!(refused(&radius).contains("radius_error.mean"));
+        assert!(
+            refused(&|r| r.radius_error.as_mut().unwrap().std += 1.0).contains("radius_error.std")
+        );
+        assert!(refused(&|r| r.lost_steps += 1).contains("lost_steps"));
+        assert!(refused(&|r| r.distance_error = None).contains("distance_error is missing"));
         assert!(refused(&|r| r.in_view_rate = 1.5).contains("in_view_rate"));
         assert!(refused(&|r| r.steps = 4_000_000_000).contains("steps"));
         assert!(refused(&|r| r.case.seed ^= 1).contains("not"));

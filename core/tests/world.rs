@@ -8,7 +8,7 @@ use std::alloc::{GlobalAlloc, Layout, System};
 
 use abs_core::Task;
 use abs_core::demonstrator::{DemonstratorConfig, GenerateOptions, fly_episode, generate};
-use abs_core::metrics::{MetricsAccumulator, StepMetrics};
+use abs_core::metrics::{ErrorSteps, MetricsAccumulator, StepMetrics};
 use abs_core::sim::scenario::parse_sequence;
 use abs_core::sim::{ScenarioChoice, World, WorldConfig};
 
@@ -269,7 +269,7 @@ fn the_demonstrator_keeps_every_ugv_in_view_with_plausible_errors() {
             )
             .unwrap();
             for frame in &episode.frames[1..] {
-                total.push(&StepMetrics::of(frame));
+                total.push(&StepMetrics::of(frame), ErrorSteps::InView);
             }
             assert!(episode.actions.iter().all(|a| *a < task.action_count()));
         }

@@ -2,7 +2,7 @@
 //! workspace builds or takes apart a protocol message field by field.
 
 use abs_core::Task;
-use abs_core::evaluation::{CaseResult, TestCase, TrajectoryPoint};
+use abs_core::evaluation::{CaseResult, ErrorSteps, TestCase, TrajectoryPoint};
 use abs_core::experiment::{Compute, IterationJob, ResolvedConfig};
 use abs_core::irl::FeatureExpectation;
 use abs_core::metrics::MeanStd;
@@ -197,12 +197,13 @@ pub fn case(message: &v1::TestCase) -> Result<TestCase, Invalid> {
 pub fn case_result(result: &CaseResult) -> v1::CaseResult {
     v1::CaseResult {
         case: Some(test_case(&result.case)),
-        distance_mean: result.distance_error.mean,
-        distance_std: result.distance_error.std,
-        radius_mean: result.radius_error.mean,
-        radius_std: result.radius_error.std,
+        distance_mean: result.distance_error.map_or(0.0, |e| e.mean),
+        distance_std: result.distance_error.map_or(0.0, |e| e.std),
+        radius_mean: result.radius_error.map_or(0.0, |e| e.mean),
+        radius_std: result.radius_error.map_or(0.0, |e| e.std),
         in_view_rate: result.in_view_rate,
         steps: result.steps as u32,
+        lost_steps: result.lost_steps as u32,
         trajectory: result
             .trajectory
             .iter()
@@ -225,10 +226,15 @@ pub fn result_of_case(message: &v1::CaseResult) -> Result<CaseResult, Invalid> {
         case(message.case.as_ref().ok_or_else(|| Invalid("a case result has no case".into()))?)?;
     Ok(CaseResult {
         case,
-        distance_error: MeanStd { mean: message.distance_mean, std: message.distance_std },
-        radius_error: MeanStd { mean: message.radius_mean, std: message.radius_std },
+        // The errors are over the in-view steps: none when every step was lost.
+        distance_error: (message.lost_steps < message.steps)
+            .then_some(MeanStd { mean: message.distance_mean, std: message.distance_std }),
+        radius_error: (message.lost_steps < message.steps)
+            .then_some(MeanStd { mean: message.radius_mean, std: message.radius_std }),
         in_view_rate: message.in_view_rate,
+        lost_steps: message.lost_steps as usize,
         steps: message.steps as usize,
+        errors: ErrorSteps::InView,
         trajectory: message
             .trajectory
             .iter()

@@ -275,6 +275,11 @@ struct EvaluateArgs {
     /// The test case's seed (in the evaluation seed space, never a training seed).
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Which steps the errors are over: `in-view` (every UGV inside the image; the steps with
+    /// a UGV out of view are counted as lost) or `all-steps` (every step, unbounded once the
+    /// group leaves the image).
+    #[arg(long, default_value = "in-view")]
+    errors: abs_core::metrics::ErrorSteps,
     /// Print one JSON object instead of text.
     #[arg(long)]
     json: bool,
@@ -317,6 +322,10 @@ struct ReproduceArgs {
     /// Override the Monte-Carlo rollouts per feature-expectation estimate.
     #[arg(long)]
     monte_carlo_episodes: Option<usize>,
+    /// Which steps the tables' errors are over: `in-view` (every UGV inside the image; the
+    /// steps with a UGV out of view are their own column) or `all-steps` (every step).
+    #[arg(long, default_value = "in-view")]
+    errors: abs_core::metrics::ErrorSteps,
 }
 
 #[derive(Debug, Subcommand)]
@@ -651,6 +660,7 @@ fn main() -> ExitCode {
             args.task,
             args.sequence.as_deref(),
             args.seed,
+            args.errors,
             args.json,
         ),
         Command::Reproduce(args) => {
@@ -667,7 +677,7 @@ fn main() -> ExitCode {
             protocol.monte_carlo_episodes =
                 args.monte_carlo_episodes.unwrap_or(protocol.monte_carlo_episodes);
             let seeds = args.seeds.clone().unwrap_or_else(|| vec![args.seed]);
-            reproduce::reproduce(protocol, &seeds, &args.out, args.threads)
+            reproduce::reproduce(protocol, &seeds, &args.out, args.threads, args.errors)
         }
         Command::Up(args) => {
             let workers = args

@@ -264,9 +264,14 @@ fn a_comparison_launched_from_the_form_shows_progress_and_its_tables() {
     let heads = browser.script(
         "return Array.from(document.querySelectorAll('#across thead th')).map(c => c.textContent);",
     );
-    assert_eq!(heads.as_array().unwrap()[5..], [json!("seed 4"), json!("seed 5")], "{heads}");
+    assert_eq!(
+        heads.as_array().unwrap()[5..],
+        [json!("lost on > 1%"), json!("seed 4"), json!("seed 5")],
+        "{heads}"
+    );
     let demonstrator = across.as_array().unwrap().iter().find(|r| r[1] == "demonstrator").unwrap();
-    assert!(demonstrator[5].as_str().unwrap().starts_with("1.00× / 1.00×"), "{demonstrator}");
+    assert!(demonstrator[5].as_str().unwrap().ends_with(" of 2"), "{demonstrator}");
+    assert!(demonstrator[6].as_str().unwrap().starts_with("1.00× / 1.00×"), "{demonstrator}");
     assert_eq!(browser.script("return window.absMark;"), json!("still here"), "no reload");
     assert_eq!(browser.current_url(), url);
     // Error bars and the trajectories side by side, drawn by the server.

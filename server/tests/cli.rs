@@ -348,14 +348,26 @@ fn a_tiny_reproduction_writes_tables_policies_and_plots() {
     assert_eq!(fusions.len(), 2);
     assert!(fusions.contains(&"mean") && fusions.contains(&"block"));
     for row in table2.iter().chain(table3) {
+        // Errors over the in-view steps (by default), none only where every step was lost.
+        assert_eq!(row["errors"], "in-view", "{row}");
+        let (lost, steps) = (row["lost_steps"].as_u64().unwrap(), row["steps"].as_u64().unwrap());
+        assert!(steps > 0 && lost <= steps, "{row}");
         for key in ["distance_error", "radius_error"] {
-            assert!(row[key]["mean"].is_number() && row[key]["std"].is_number(), "{row}");
+            if row[key].is_null() {
+                assert_eq!(lost, steps, "{row}");
+            } else {
+                assert!(row[key]["mean"].is_number() && row[key]["std"].is_number(), "{row}");
+            }
         }
+        let p_lost = row["p_lost"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&p_lost), "{row}");
+        assert_eq!(row["significant_lost"], p_lost < 0.05, "{row}");
         assert!(
             row["in_view_rate"].is_number() && row["significant_distance"].is_boolean(),
             "{row}"
         );
     }
+    assert_eq!(results["protocol"]["errors"], "in-view");
     for file in [
         "report.md",
         "policies/abs.safetensors",
@@ -391,19 +403,23 @@ fn a_tiny_reproduction_writes_tables_policies_and_plots() {
     for run in results["runs"].as_array().unwrap().iter().filter(|r| r["method"] != "bc") {
         for iteration in run["iterations"].as_array().unwrap() {
             assert_eq!(iteration["backend"], "native", "{run}");
-            assert!(["avx512", "portable"].contains(&iteration["kernel"].as_str().unwrap()));
+            assert!(
+                ["avx512", "avx2", "portable"].contains(&iteration["kernel"].as_str().unwrap())
+            );
         }
     }
     assert_eq!(results["across_seeds"].as_array().unwrap().len(), tail.len());
     let report = std::fs::read_to_string(directory.join("out/report.md")).unwrap();
     assert!(report.contains("The tail: 50 further test cases per task"), "{report}");
+    assert!(report.contains("| lost steps |") && report.contains("with every UGV in view"));
 }
 
 #[test]
 fn a_reproduction_over_seeds_reports_each_seed_and_the_table_across_them() {
     let directory = scratch("reproduce-seeds");
     let out = path(&directory, "out");
-    let mut arguments = vec!["reproduce", "--out", &out, "--seeds", "3,7"];
+    // The old definition on request: errors over every step.
+    let mut arguments = vec!["reproduce", "--out", &out, "--seeds", "3,7", "--errors", "all-steps"];
     arguments.extend(TINY_PROTOCOL);
     let stdout = stdout_of(&abs(&arguments));
     assert!(
@@ -413,10 +429,16 @@ fn a_reproduction_over_seeds_reports_each_seed_and_the_table_across_them() {
         serde_json::from_slice(&std::fs::read(directory.join("out/results.json")).unwrap())
             .unwrap();
     assert_eq!(results["seeds"], serde_json::json!([3, 7]));
+    assert_eq!(results["protocol"]["errors"], "all-steps");
     let across = results["across_seeds"].as_array().unwrap();
     for seed in ["3", "7"] {
         let by_seed = &results["by_seed"][seed];
         assert_eq!(by_seed["table3"].as_array().unwrap().len(), 5, "{seed}");
+        for row in by_seed["table3"].as_array().unwrap() {
+            // Every step counts, so every row has its errors.
+            assert_eq!(row["errors"], "all-steps", "{row}");
+            assert!(row["distance_error"]["mean"].is_number(), "{row}");
+        }
         assert_eq!(by_seed["tail"].as_array().unwrap().len(), across.len());
         for file in [
             "report.md",
@@ -457,10 +479,19 @@ fn a_reproduction_over_seeds_reports_each_seed_and_the_table_across_them() {
         }
         if row["agent"] == "demonstrator" {
             assert_eq!(row["distance_ratio"]["mean"], 1.0);
+            assert_eq!(row["distance_ratio"]["median"], 1.0);
+        }
+        // The seeds that lost the UGVs on more than 1% of their steps are named.
+        for figures in per_seed {
+            let marked = figures["lost_rate"].as_f64().unwrap() > 0.01;
+            assert_eq!(figures["marked"], marked, "{figures}");
+            let named = row["marked_seeds"].as_array().unwrap().contains(&figures["seed"]);
+            assert_eq!(named, marked, "{row}");
         }
     }
     let report = std::fs::read_to_string(directory.join("out/report.md")).unwrap();
     assert!(report.contains("## Across seeds") && report.contains("## Seed 7"), "{report}");
+    assert!(report.contains("over every step of the test cases, lost ones included"), "{report}");
     // Seeds differ, so do their test cases and results.
     assert_ne!(results["by_seed"]["3"]["table2"], results["by_seed"]["7"]["table2"]);
     let twice = stderr_of_failure(&abs(&["reproduce", "--out", &out, "--seeds", "3,3"]));
@@ -486,6 +517,24 @@ fn a_kernel_the_processor_cannot_run_or_nobody_knows_stops_a_command_at_once() {
             .unwrap();
         assert!(output.status.success(), "{kernel}: {}", String::from_utf8_lossy(&output.stderr));
     }
+    // Every kernel this processor runs, runs; one it lacks stops the command with the reason,
+    // never with an illegal instruction.
+    for kernel in abs_core::learner::Kernel::ALL {
+        let output = Command::new(env!("CARGO_BIN_EXE_abs"))
+            .args(["bench", "learner", "--updates", "20", "--repeats", "1"])
+            .env("ABS_KERNEL", kernel.name())
+            .output()
+            .unwrap();
+        let error = String::from_utf8_lossy(&output.stderr);
+        if kernel.available() {
+            assert!(output.status.success(), "{kernel}: {error}");
+            let printed = String::from_utf8_lossy(&output.stdout);
+            assert!(printed.contains(&format!("\"kernel\":\"{}\"", kernel.name())), "{printed}");
+        } else {
+            assert_eq!(output.status.code(), Some(2), "{kernel}: {error}");
+            assert!(error.contains("lacks"), "{kernel}: {error}");
+        }
+    }
 }
 
 #[test]
@@ -510,11 +559,46 @@ fn evaluate_flies_the_demonstrator_on_any_case_with_the_same_json_as_a_policy() 
     let mut pilot = demonstrator_agent(Task::Combined, &world, &case);
     let expected = run_case(Task::Combined, world, &case, &mut pilot).unwrap();
     assert_eq!(printed["steps"], expected.steps);
-    assert_eq!(printed["distance_error"]["mean"], expected.distance_error.mean);
-    assert_eq!(printed["radius_error"]["std"], expected.radius_error.std);
+    assert_eq!(printed["distance_error"]["mean"], expected.distance_error.unwrap().mean);
+    assert_eq!(printed["radius_error"]["std"], expected.radius_error.unwrap().std);
     assert_eq!(printed["in_view_rate"], expected.in_view_rate);
+    assert_eq!(printed["lost_steps"], expected.lost_steps);
+    assert_eq!(printed["errors"], "in-view");
     let keys: Vec<&String> = printed.as_object().unwrap().keys().collect();
-    assert_eq!(keys, ["distance_error", "in_view_rate", "radius_error", "steps"]);
+    assert_eq!(
+        keys,
+        ["distance_error", "errors", "in_view_rate", "lost_steps", "radius_error", "steps"]
+    );
+    // --errors all-steps: the same flight, its errors over every step.
+    let all: Value = serde_json::from_str(&stdout_of(&abs(&[
+        "evaluate",
+        "--agent",
+        "demonstrator",
+        "--task",
+        "combined",
+        "--sequence",
+        "2,1,4,3",
+        "--seed",
+        "11",
+        "--errors",
+        "all-steps",
+        "--json",
+    ])))
+    .unwrap();
+    let expected_all = expected.measured_over(abs_core::evaluation::ErrorSteps::AllSteps);
+    assert_eq!(all["errors"], "all-steps");
+    assert_eq!(all["distance_error"]["mean"], expected_all.distance_error.unwrap().mean);
+    assert_eq!(all["lost_steps"], printed["lost_steps"]);
+    let error = stderr_of_failure(&abs(&[
+        "evaluate",
+        "--agent",
+        "demonstrator",
+        "--task",
+        "climb",
+        "--errors",
+        "visible",
+    ]));
+    assert!(error.contains("expected in-view or all-steps"), "{error}");
     let error = stderr_of_failure(&abs(&["evaluate", "--task", "climb"]));
     assert!(error.contains("--agent policy needs --policy"), "{error}");
     let error = stderr_of_failure(&abs(&[

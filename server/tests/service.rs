@@ -154,6 +154,8 @@ fn comparison_end_to_end(database: &Database) {
         assert!(row["in_view_rate"].as_f64().unwrap() >= 0.0);
         assert!(row["distance_error"]["mean"].as_f64().unwrap().is_finite());
         assert!(row["significant_distance"].is_boolean());
+        assert!(row["lost_steps"].as_u64().unwrap() <= row["steps"].as_u64().unwrap());
+        assert!(row["significant_lost"].is_boolean() && row["p_lost"].is_number(), "{row}");
     }
 
     // The selected policy downloads as safetensors for the combined task.
@@ -213,7 +215,10 @@ fn comparison_end_to_end(database: &Database) {
     let mut pilot = abs_core::evaluation::demonstrator_agent(Task::Combined, &world, &case);
     let expected =
         abs_core::evaluation::run_case(Task::Combined, world, &case, &mut pilot).unwrap();
-    assert_eq!(flown["results"][0]["distance_error"]["mean"], expected.distance_error.mean);
+    assert_eq!(
+        flown["results"][0]["distance_error"]["mean"],
+        expected.distance_error.unwrap().mean
+    );
     assert_eq!(flown["results"][0]["in_view_rate"], expected.in_view_rate);
     let refused = post_json(
         &coordinator.url(&format!("/api/v1/experiments/{}/evaluations", experiments[1])),

@@ -391,7 +391,9 @@ impl DemonstrationSet {
     /// Summary statistics (SPEC §9 metrics over every step that has an action).
     ///
     /// Errors come from the camera rows where the file has them, else from the task's own
-    /// layout where it carries the needed variables; a metric neither provides is `None`.
+    /// layout where it carries the needed variables; a metric neither provides is `None`. Where
+    /// the file flags the steps in view, the errors are over the in-view steps only (as the
+    /// evaluation's are, [`crate::metrics::ErrorSteps`]).
     pub fn statistics(&self) -> Statistics {
         let layout = self.task.state_layout();
         let position = |variable: StateVariable| layout.iter().position(|v| *v == variable);
@@ -427,14 +429,19 @@ impl DemonstrationSet {
                         _ => None,
                     },
                 };
-                if let Some(distance) = distance {
-                    accumulator.distance.push(distance);
+                let in_view = episode.in_view.as_ref().and_then(|flags| flags.get(step)).copied();
+                // As in the evaluation, a step flagged with a UGV out of view is lost, not an
+                // error sample.
+                if in_view != Some(false) {
+                    if let Some(distance) = distance {
+                        accumulator.distance.push(distance);
+                    }
+                    if let Some(radius) = radius {
+                        accumulator.radius.push(radius);
+                    }
                 }
-                if let Some(radius) = radius {
-                    accumulator.radius.push(radius);
-                }
-                if let Some(flag) = episode.in_view.as_ref().and_then(|flags| flags.get(step)) {
-                    accumulator.push_in_view(*flag);
+                if let Some(flag) = in_view {
+                    accumulator.push_in_view(flag);
                 }
             }
         }
@@ -458,7 +465,7 @@ pub struct Statistics {
     pub episodes: usize,
     /// Number of steps (actions).
     pub steps: usize,
-    /// Distance error over steps, px (`None` where the file cannot give it).
+    /// Distance error over the (in-view) steps, px (`None` where the file cannot give it).
     pub distance_error: Option<MeanStd>,
     /// Radius error over steps, px².
     pub radius_error: Option<MeanStd>,

@@ -363,6 +363,22 @@ fn statistics_use_camera_rows_when_present_and_the_layout_otherwise() {
     assert_eq!(statistics.in_view_rate, None);
 }
 
+#[test]
+fn statistics_leave_the_steps_flagged_out_of_view_out_of_the_errors() {
+    let set = small_set(Task::Climb);
+    let mut lost = set.clone();
+    // The first step of every episode lost, its radius far off: counted as lost, not as error.
+    for episode in &mut lost.episodes {
+        episode.in_view.as_mut().unwrap()[0] = false;
+        episode.camera.as_mut().unwrap()[0][5] = 1e9;
+    }
+    let statistics = lost.statistics();
+    assert_eq!(statistics.in_view_rate, Some(12.0 / 15.0));
+    let radius = statistics.radius_error.unwrap();
+    assert!(radius.mean < 1e6, "{radius:?}");
+    assert_ne!(Some(radius), set.statistics().radius_error);
+}
+
 /// NPZ bytes written without validation, to feed bad values to the reader.
 fn npz_bytes_unvalidated(set: &DemonstrationSet) -> Vec<u8> {
     npz::write(set).unwrap()

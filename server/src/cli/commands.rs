@@ -175,6 +175,15 @@ pub fn bench_learner(
         Learner::Native => 1,
         Learner::Tch(_) => abs_core::learner::backend::tch_threads(),
     };
+    // The native kernel's ceiling on this core, measured now: every figure below is a
+    // fraction of it.
+    let peak = match learner {
+        Learner::Native => Some(abs_core::learner::gemm::peak_flops(
+            abs_core::learner::kernel::current(),
+            (updates as f64 / 3000.0).clamp(0.05, 0.5),
+        )),
+        Learner::Tch(_) => None,
+    };
     for sizes in [[4usize, 100, 50, 8], [2, 100, 50, 3], [6, 300, 300, 24]] {
         let mut rng = Rng::new(7);
         let config = DqnConfig { warm_up: 0, ..DqnConfig::default() };
@@ -213,9 +222,22 @@ pub fn bench_learner(
         }
         let act_microseconds = acting.elapsed().as_secs_f64() * 1e6 / updates as f64;
         let name = sizes.map(|s| s.to_string()).join("-");
+        // One update's products, each multiply-add two operations: the online network forward
+        // on the batch, the target network forward on the next states, ∂W of every layer, and
+        // δ through every layer but the first (Adam and the element-wise work not counted).
+        let products: Vec<usize> = sizes.windows(2).map(|pair| pair[0] * pair[1]).collect();
+        let batch = 32;
+        let flops =
+            2 * batch * (3 * products.iter().sum::<usize>() + products[1..].iter().sum::<usize>());
+        let per_second = rates[rates.len() / 2];
+        let achieved = flops as f64 * per_second;
         print_json_line(&json!({
             "name": format!("learner/update/{name}"),
-            "per_second": rates[rates.len() / 2].round() as u64,
+            "per_second": per_second.round() as u64,
+            "flops_per_update": flops,
+            "gflops": (achieved / 1e7).round() / 100.0,
+            "peak_gflops": peak.map(|p| (p / 1e7).round() / 100.0),
+            "peak_fraction": peak.map(|p| (achieved / p * 1000.0).round() / 1000.0),
             "min_per_second": rates[0].round() as u64,
             "max_per_second": rates[rates.len() - 1].round() as u64,
             "act_us": (act_microseconds * 100.0).round() / 100.0,
@@ -336,12 +358,13 @@ pub enum Agent<'a> {
 }
 
 /// `abs evaluate`: one test case flown by a policy or by the demonstrator; the same metrics
-/// either way.
+/// either way, the errors over the steps `errors` names.
 pub fn evaluate(
     agent: Agent<'_>,
     task: Task,
     sequence: Option<&str>,
     seed: u64,
+    errors: abs_core::metrics::ErrorSteps,
     as_json: bool,
 ) -> Result<()> {
     use abs_core::evaluation::{TestCase, demonstrator_agent, evaluation_seed, run_case};
@@ -388,26 +411,30 @@ pub fn evaluate(
             run_case(task, world, &case, &mut pilot)?
         }
     };
+    let result = result.measured_over(errors);
     let value = json!({
         "distance_error": result.distance_error,
         "radius_error": result.radius_error,
         "in_view_rate": result.in_view_rate,
+        "lost_steps": result.lost_steps,
         "steps": result.steps,
+        "errors": result.errors,
     });
     if as_json {
         return print_json_line(&value);
     }
     let mut out = std::io::stdout().lock();
-    writeln!(
-        out,
-        "distance error {:.2} ± {:.2} px",
-        result.distance_error.mean, result.distance_error.std
-    )?;
-    writeln!(
-        out,
-        "radius error   {:.2} ± {:.2} px²",
-        result.radius_error.mean, result.radius_error.std
-    )?;
+    let over = match errors {
+        abs_core::metrics::ErrorSteps::InView => "over the in-view steps",
+        abs_core::metrics::ErrorSteps::AllSteps => "over every step",
+    };
+    let show = |summary: Option<abs_core::metrics::MeanStd>, unit: &str| match summary {
+        Some(s) => format!("{:.2} ± {:.2} {unit} ({over})", s.mean, s.std),
+        None => "none: no step with every UGV in view".to_owned(),
+    };
+    writeln!(out, "distance error {}", show(result.distance_error, "px"))?;
+    writeln!(out, "radius error   {}", show(result.radius_error, "px²"))?;
     writeln!(out, "all in view    {:.2}% of {} steps", result.in_view_rate * 100.0, result.steps)?;
+    writeln!(out, "lost           {} steps with a UGV out of view", result.lost_steps)?;
     Ok(())
 }

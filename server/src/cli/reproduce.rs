@@ -12,15 +12,15 @@ use std::time::Instant;
 
 use abs_core::Task;
 use abs_core::demonstration::DemonstrationSet;
-use abs_core::evaluation::{self, CaseResult, TestCase};
+use abs_core::evaluation::{self, CaseResult, ErrorSteps, TestCase};
 use abs_core::experiment::{self, Method, Outcome, Progress};
 use abs_core::irl::Fusion;
 use abs_core::metrics::MeanStd;
 use abs_core::policy::Actor;
 pub use abs_core::protocol::Protocol;
 use abs_core::protocol::{
-    ALPHA, AcrossSeeds, CASES, Row, RunSpec, TAIL_CASES, TAIL_SALT, TailRow, across_seeds, plan,
-    row, tail_row,
+    ALPHA, AcrossSeeds, Baseline, CASES, LOST_MARK, Row, RunSpec, TAIL_CASES, TAIL_SALT, TailRow,
+    across_seeds, plan, row, tail_row,
 };
 use abs_core::random::derive_seed;
 use abs_core::sim::WorldConfig;
@@ -35,11 +35,27 @@ struct Finished {
     seed: u64,
     spec: RunSpec,
     outcome: Outcome,
+    /// CPU seconds its thread used (its wall time less this is time it waited for a core).
+    cpu_seconds: f64,
+    /// When it ended, seconds after the protocol started.
+    ended: f64,
+}
+
+/// CPU seconds this thread has used, from /proc (0 where that cannot be read).
+fn thread_cpu_seconds() -> f64 {
+    let stat = std::fs::read_to_string("/proc/thread-self/stat").unwrap_or_default();
+    let fields: Vec<&str> =
+        stat.rsplit_once(')').map_or("", |(_, rest)| rest).split_whitespace().collect();
+    let ticks = |index: usize| fields.get(index).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    // utime and stime are fields 14 and 15; `fields` starts at field 3. Ticks of 1/100 s.
+    (ticks(11) + ticks(12)) / 100.0
 }
 
 /// One seed's evaluated results.
 struct SeedReport {
     seed: u64,
+    /// Which steps its errors are over.
+    errors: ErrorSteps,
     table2: Vec<Row>,
     table3: Vec<Row>,
     tail: Vec<TailRow>,
@@ -74,12 +90,13 @@ impl ProgressBoard {
 
 /// Run the protocol for each of `seeds` (`protocol.seed` is ignored) and write the reports into
 /// `out`: with one seed, the seed's report there; with several, each seed's in `seed-<S>/` and
-/// the across-seed report beside them.
+/// the across-seed report beside them. The errors are over the steps `errors` names.
 pub fn reproduce(
     protocol: Protocol,
     seeds: &[u64],
     out: &Path,
     threads: Option<usize>,
+    errors: ErrorSteps,
 ) -> Result<()> {
     let started = Instant::now();
     anyhow::ensure!(!seeds.is_empty(), "no seeds to run");
@@ -136,6 +153,7 @@ pub fn reproduce(
                     } else {
                         format!("seed {seed} {}", spec.name)
                     };
+                    let cpu = thread_cpu_seconds();
                     let result = experiment::run(
                         spec.method,
                         spec.task,
@@ -144,10 +162,12 @@ pub fn reproduce(
                         spec.seed,
                         &mut |p| board.report(&name, p),
                     );
+                    let cpu_seconds = thread_cpu_seconds() - cpu;
+                    let ended = started.elapsed().as_secs_f64();
                     match result {
                         Ok(outcome) => {
                             if let Ok(mut done) = finished.lock() {
-                                done.push(Finished { seed, spec, outcome });
+                                done.push(Finished { seed, spec, outcome, cpu_seconds, ended });
                             }
                         }
                         Err(error) => {
@@ -178,7 +198,7 @@ pub fn reproduce(
             .iter()
             .map(|seed| {
                 let runs: Vec<&Finished> = finished.iter().filter(|r| r.seed == *seed).collect();
-                scope.spawn(move || evaluate_seed(*seed, &runs, world))
+                scope.spawn(move || evaluate_seed(*seed, &runs, world, errors))
             })
             .collect();
         handles
@@ -190,6 +210,7 @@ pub fn reproduce(
     });
     let reports = reports.into_iter().collect::<Result<Vec<_>>>()?;
     let wall_seconds = started.elapsed().as_secs_f64();
+    let timing = Timing { training: training_seconds, evaluation: wall_seconds - training_seconds };
     let across = across_seeds(
         &reports
             .iter()
@@ -206,8 +227,13 @@ pub fn reproduce(
             "test_cases_per_task": CASES,
             "tail_cases_per_task": TAIL_CASES,
             "alpha": ALPHA,
-            "samples": "per-step errors pooled over the test cases; Welch's t-test against the demonstrator on the same cases",
-            "tail": "each error's per-case means over the tail cases: median, 90th percentile (nearest rank) and worst",
+            "errors": errors,
+            "samples": match errors {
+                ErrorSteps::InView => "per-step errors of the steps with every UGV in view, pooled over the test cases; Welch's t-test against the demonstrator on the same cases; the share of lost steps by a two-proportion z-test",
+                ErrorSteps::AllSteps => "per-step errors of every step, pooled over the test cases; Welch's t-test against the demonstrator on the same cases; the share of lost steps by a two-proportion z-test",
+            },
+            "tail": "each error's per-case means over the tail cases (cases with no counted step apart): median, 90th percentile (nearest rank) and worst",
+            "lost_mark": LOST_MARK,
         })
     };
     let mut by_seed = serde_json::Map::new();
@@ -240,6 +266,7 @@ pub fn reproduce(
     let mut results = json!({
         "wall_seconds": wall_seconds,
         "training_seconds": training_seconds,
+        "evaluation_seconds": timing.evaluation,
         "threads": threads,
         "cores": cores,
         "seeds": seeds,
@@ -254,17 +281,18 @@ pub fn reproduce(
         }
     }
     std::fs::write(out.join("results.json"), serde_json::to_vec_pretty(&results)?)?;
-    let report = markdown(&protocol, seeds, wall_seconds, &reports, &finished, &across);
+    let report =
+        markdown(&protocol, seeds, wall_seconds, &reports, &finished, &across, timing, errors);
     std::fs::write(out.join("report.md"), &report)?;
     let mut stdout = std::io::stdout().lock();
     for report in &reports {
         if seeds.len() > 1 {
             writeln!(stdout, "Seed {}", report.seed)?;
         }
-        writeln!(stdout, "{}", tables_text(&report.table2, &report.table3))?;
+        writeln!(stdout, "{}", tables_text(&report.table2, &report.table3, errors))?;
     }
     if seeds.len() > 1 {
-        writeln!(stdout, "Across seeds\n\n{}", across_markdown(&across))?;
+        writeln!(stdout, "Across seeds\n\n{}", across_markdown(&across, errors))?;
     }
     writeln!(
         stdout,
@@ -284,6 +312,10 @@ fn runs_json(runs: &[&Finished]) -> Vec<serde_json::Value> {
                 "fusion": run.spec.fusion.filter(|_| run.spec.method == Method::Abs),
                 "seed": run.spec.seed,
                 "seconds": run.outcome.seconds,
+                "cpu_seconds": run.cpu_seconds,
+                "training_seconds": run.outcome.training_seconds,
+                "rollout_seconds": run.outcome.rollout_seconds,
+                "ended_at_seconds": run.ended,
                 "selected_iteration": run.outcome.selected,
                 "iterations": run.outcome.iterations.iter().map(|i| json!({"index": i.index, "t": i.t, "seconds": i.seconds, "backend": i.compute.backend, "kernel": i.compute.kernel})).collect::<Vec<_>>(),
             })
@@ -293,9 +325,15 @@ fn runs_json(runs: &[&Finished]) -> Vec<serde_json::Value> {
 
 /// Fly one seed's agents: the demonstrator and every final policy, on the tables' cases and on
 /// the tail's.
-fn evaluate_seed(seed: u64, runs: &[&Finished], world: WorldConfig) -> Result<SeedReport> {
+fn evaluate_seed(
+    seed: u64,
+    runs: &[&Finished],
+    world: WorldConfig,
+    errors: ErrorSteps,
+) -> Result<SeedReport> {
     let mut report = SeedReport {
         seed,
+        errors,
         table2: Vec::new(),
         table3: Vec::new(),
         tail: Vec::new(),
@@ -305,26 +343,14 @@ fn evaluate_seed(seed: u64, runs: &[&Finished], world: WorldConfig) -> Result<Se
         let cases = evaluation::test_cases(task, derive_seed(seed, 0xCA5E), CASES);
         let tail_cases = evaluation::test_cases(task, derive_seed(seed, TAIL_SALT), TAIL_CASES);
         let fly_demonstrator = |cases: &[TestCase]| -> Result<Vec<CaseResult>> {
-            cases
-                .iter()
-                .map(|case| {
-                    let mut agent = evaluation::demonstrator_agent(task, &world, case);
-                    Ok(evaluation::run_case(task, world, case, &mut agent)?)
-                })
-                .collect()
+            fly_cases(cases, &|_, case| {
+                let mut agent = evaluation::demonstrator_agent(task, &world, case);
+                Ok(evaluation::run_case(task, world, case, &mut agent)?.measured_over(errors))
+            })
         };
         let demonstrator = fly_demonstrator(&cases)?;
-        let demo_distance = evaluation::samples(&demonstrator, false);
-        let demo_radius = evaluation::samples(&demonstrator, true);
-        let mut rows = vec![row(
-            task,
-            "demonstrator",
-            None,
-            None,
-            &demonstrator,
-            &demo_distance,
-            &demo_radius,
-        )];
+        let baseline = Baseline::of(&demonstrator, errors);
+        let mut rows = vec![row(task, "demonstrator", None, None, &demonstrator, &baseline)];
         report.tail.push(tail_row(
             task,
             "demonstrator",
@@ -334,21 +360,13 @@ fn evaluate_seed(seed: u64, runs: &[&Finished], world: WorldConfig) -> Result<Se
         ));
         report.trajectories.push((task, "demonstrator".into(), demonstrator[0].clone()));
         for run in runs.iter().filter(|run| run.spec.task == task) {
-            let results = evaluate(&run.outcome, task, world, &cases)?;
+            let results = evaluate(&run.outcome, task, world, &cases, errors)?;
             let agent = run.spec.method.name();
             let fusion =
                 run.spec.fusion.filter(|_| run.spec.method == Method::Abs).map(Fusion::name);
             let name = Some(run.spec.name.clone());
-            rows.push(row(
-                task,
-                agent,
-                fusion,
-                name.clone(),
-                &results,
-                &demo_distance,
-                &demo_radius,
-            ));
-            let tail = evaluate(&run.outcome, task, world, &tail_cases)?;
+            rows.push(row(task, agent, fusion, name.clone(), &results, &baseline));
+            let tail = evaluate(&run.outcome, task, world, &tail_cases, errors)?;
             report.tail.push(tail_row(task, agent, fusion, name, &tail));
             report.trajectories.push((task, run.spec.name.clone(), results[0].clone()));
         }
@@ -361,14 +379,49 @@ fn evaluate_seed(seed: u64, runs: &[&Finished], world: WorldConfig) -> Result<Se
     Ok(report)
 }
 
+/// Fly `cases` with `fly` on every core, each case on its own (cases are independent worlds,
+/// so the results are the same, in order, however many cores share them).
+fn fly_cases(
+    cases: &[TestCase],
+    fly: &(dyn Fn(usize, &TestCase) -> Result<CaseResult> + Sync),
+) -> Result<Vec<CaseResult>> {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get()).min(cases.len().max(1));
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let slots: Vec<Mutex<Option<Result<CaseResult>>>> =
+        cases.iter().map(|_| Mutex::new(None)).collect();
+    std::thread::scope(|scope| {
+        for _ in 0..cores {
+            scope.spawn(|| {
+                loop {
+                    let index = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    let Some(case) = cases.get(index) else { break };
+                    let result = fly(index, case);
+                    if let Ok(mut slot) = slots[index].lock() {
+                        *slot = Some(result);
+                    }
+                }
+            });
+        }
+    });
+    slots
+        .into_iter()
+        .map(|slot| {
+            slot.into_inner()
+                .ok()
+                .flatten()
+                .unwrap_or_else(|| Err(anyhow::anyhow!("a case was not flown")))
+        })
+        .collect()
+}
+
 fn evaluate(
     outcome: &Outcome,
     task: Task,
     world: WorldConfig,
     cases: &[TestCase],
+    errors: ErrorSteps,
 ) -> Result<Vec<CaseResult>> {
-    let mut results = Vec::with_capacity(cases.len());
-    for (index, case) in cases.iter().enumerate() {
+    fly_cases(cases, &|index, case| {
         // A mixture draws one of its policies per case; otherwise the selected policy flies.
         let policy = match &outcome.mixture {
             Some(weights) => {
@@ -390,9 +443,9 @@ fn evaluate(
             None => outcome.policy.clone(),
         };
         let mut actor = Actor::new(policy);
-        results.push(evaluation::run_case(task, world, case, &mut |reading| actor.act(reading))?);
-    }
-    Ok(results)
+        Ok(evaluation::run_case(task, world, case, &mut |reading| actor.act(reading))?
+            .measured_over(errors))
+    })
 }
 
 fn agent_label(row: &Row) -> String {
@@ -409,44 +462,64 @@ fn agent_label_of(task: Task, agent: &str, fusion: Option<&str>) -> String {
     }
 }
 
-fn cell(value: MeanStd, significant: bool) -> String {
+/// A mean ± sd cell, bold where it differs from the demonstrator; "—" where no step counted.
+fn cell(value: Option<MeanStd>, significant: bool) -> String {
+    let Some(value) = value else { return "—".into() };
     let text = format!("{:.1} ± {:.1}", value.mean, value.std);
     if significant { format!("**{text}**") } else { text }
 }
 
-/// A row's cells as both outputs print them: agent, distance, radius, in-view rate.
+/// The lost steps' cell: their share and count, bold where the share differs from the
+/// demonstrator's.
+fn lost_cell(row: &Row) -> String {
+    let text = format!("{:.2}% ({})", row.lost_rate() * 100.0, row.lost_steps);
+    if row.significant_lost { format!("**{text}**") } else { text }
+}
+
+/// A row's cells as both outputs print them: agent, distance, radius, lost steps.
 fn row_cells(row: &Row) -> [String; 4] {
     [
         agent_label(row),
         cell(row.distance_error, row.significant_distance),
         cell(row.radius_error, row.significant_radius),
-        format!("{:.1}%", row.in_view_rate * 100.0),
+        lost_cell(row),
     ]
 }
 
-fn tables_text(table2: &[Row], table3: &[Row]) -> String {
-    let mut text = String::from(
-        "Table II: primitive tasks (** = differs from the demonstrator, Welch p < 0.05)\n",
+/// What the errors are over, in a sentence.
+fn errors_line(errors: ErrorSteps) -> &'static str {
+    match errors {
+        ErrorSteps::InView => {
+            "errors over the steps with every UGV in view; lost: the steps with a UGV out of view (share and count)"
+        }
+        ErrorSteps::AllSteps => {
+            "errors over every step, lost ones included (--errors all-steps); lost: the steps with a UGV out of view (share and count)"
+        }
+    }
+}
+
+fn tables_text(table2: &[Row], table3: &[Row], errors: ErrorSteps) -> String {
+    let mut text = format!(
+        "{}\nTable II: primitive tasks (** = differs from the demonstrator, p < 0.05)\n",
+        errors_line(errors)
     );
     text.push_str(&format!(
-        "{:<16} {:<16} {:>22} {:>22} {:>9}\n",
-        "task", "agent", "distance (px)", "radius (px²)", "in view"
+        "{:<16} {:<16} {:>22} {:>22} {:>14}\n",
+        "task", "agent", "distance (px)", "radius (px²)", "lost"
     ));
     for row in table2 {
-        let [agent, distance, radius, in_view] = row_cells(row);
+        let [agent, distance, radius, lost] = row_cells(row);
         let task = row.task.name();
-        text.push_str(&format!(
-            "{task:<16} {agent:<16} {distance:>22} {radius:>22} {in_view:>9}\n"
-        ));
+        text.push_str(&format!("{task:<16} {agent:<16} {distance:>22} {radius:>22} {lost:>14}\n"));
     }
     text.push_str("\nTable III: combined task\n");
     text.push_str(&format!(
-        "{:<22} {:>22} {:>22} {:>9}\n",
-        "agent", "distance (px)", "radius (px²)", "in view"
+        "{:<22} {:>22} {:>22} {:>14}\n",
+        "agent", "distance (px)", "radius (px²)", "lost"
     ));
     for row in table3 {
-        let [agent, distance, radius, in_view] = row_cells(row);
-        text.push_str(&format!("{agent:<22} {distance:>22} {radius:>22} {in_view:>9}\n"));
+        let [agent, distance, radius, lost] = row_cells(row);
+        text.push_str(&format!("{agent:<22} {distance:>22} {radius:>22} {lost:>14}\n"));
     }
     text
 }
@@ -465,6 +538,52 @@ fn protocol_line(protocol: &Protocol, seeds: &[u64]) -> String {
     )
 }
 
+/// The protocol's two phases, in wall seconds.
+#[derive(Debug, Clone, Copy)]
+struct Timing {
+    /// Every run, all at once (until the last one ends).
+    training: f64,
+    /// The evaluation of every final policy and of the demonstrator.
+    evaluation: f64,
+}
+
+/// Where each run's wall time went: training and rollouts (its own clock), and the time its
+/// thread waited for a core (wall less CPU, the runs sharing the cores), with when it ended.
+fn time_markdown(finished: &[Finished], timing: Timing, cores: usize) -> String {
+    let mut text = format!(
+        "Where the time went ({cores} cores): every run at once for {:.0} s, then the evaluation \
+         of every policy and the demonstrator for {:.0} s. Per run: its wall time, of it the DQN's \
+         training (behavioural cloning's epochs) and the Monte-Carlo rollouts of μ (both by the \
+         run's own clock, so they include time waiting for a core), its thread's CPU time, and \
+         the time it waited for a core (wall − CPU).\n\n\
+         | run | ended at (s) | wall (s) | training (s) | rollouts (s) | CPU (s) | waiting (s) |\n\
+         |---|---|---|---|---|---|---|\n",
+        timing.training, timing.evaluation
+    );
+    let mut runs: Vec<&Finished> = finished.iter().collect();
+    runs.sort_by(|a, b| a.ended.total_cmp(&b.ended));
+    for run in runs {
+        let outcome = &run.outcome;
+        text.push_str(&format!(
+            "| {}{} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} | {:.0} |\n",
+            if finished.iter().any(|other| other.seed != run.seed) {
+                format!("seed {} ", run.seed)
+            } else {
+                String::new()
+            },
+            run.spec.name,
+            run.ended,
+            outcome.seconds,
+            outcome.training_seconds,
+            outcome.rollout_seconds,
+            run.cpu_seconds,
+            (outcome.seconds - run.cpu_seconds).max(0.0),
+        ));
+    }
+    text
+}
+
+#[allow(clippy::too_many_arguments)]
 fn markdown(
     protocol: &Protocol,
     seeds: &[u64],
@@ -472,6 +591,8 @@ fn markdown(
     reports: &[SeedReport],
     finished: &[Finished],
     across: &[AcrossSeeds],
+    timing: Timing,
+    errors: ErrorSteps,
 ) -> String {
     let mut text = String::from("# ABS reproduction report\n\n");
     text.push_str(&format!(
@@ -479,18 +600,22 @@ fn markdown(
         protocol_line(protocol, seeds),
         wall_seconds
     ));
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let timing_text = time_markdown(finished, timing, cores);
     if let [report] = reports {
         let runs: Vec<&Finished> = finished.iter().collect();
         text.push_str(&seed_tables(report, &runs, "##", ""));
+        text.push_str(&format!("\n## Time\n\n{timing_text}"));
         return text;
     }
     text.push_str("## Across seeds\n\n");
-    text.push_str(&across_markdown(across));
+    text.push_str(&across_markdown(across, errors));
     for report in reports {
         let runs: Vec<&Finished> = finished.iter().filter(|r| r.seed == report.seed).collect();
         text.push_str(&format!("\n## Seed {}\n\n", report.seed));
         text.push_str(&seed_tables(report, &runs, "###", &format!("seed-{}/", report.seed)));
     }
+    text.push_str(&format!("\n## Time\n\n{timing_text}"));
     text
 }
 
@@ -508,51 +633,65 @@ fn seed_markdown(
     )
 }
 
-fn ratio(value: f64, of: f64) -> String {
-    format!("{:.2}×", value / of)
+/// `value / of` as "1.23×"; "—" where either is missing or the ratio is not finite.
+fn ratio(value: Option<f64>, of: Option<f64>) -> String {
+    match (value, of) {
+        (Some(value), Some(of)) if (value / of).is_finite() => format!("{:.2}×", value / of),
+        _ => "—".into(),
+    }
 }
 
 /// Tables II and III, the tail and the runs of one seed; plots linked under `prefix`.
 fn seed_tables(report: &SeedReport, runs: &[&Finished], level: &str, prefix: &str) -> String {
-    let mut text = String::from(
-        "μ ± σ over every step of the test cases; **bold**: differs from the demonstrator on the same cases (Welch's t-test on per-step errors, α = 0.05).\n\n",
+    let over = match report.errors {
+        ErrorSteps::InView => "over the steps of the test cases with every UGV in view",
+        ErrorSteps::AllSteps => "over every step of the test cases, lost ones included",
+    };
+    let mut text = format!(
+        "μ ± σ {over}; lost: the share (and count) of steps with a UGV out of view. **Bold**: differs from the demonstrator on the same cases at α = 0.05 (errors: Welch's t-test on per-step errors; lost: two-proportion z-test). —: no step to measure.\n\n",
     );
-    text.push_str(&format!("{level} Table II: primitive tasks\n\n| task | agent | distance error (px) | radius error (px²) | all in view |\n|---|---|---|---|---|\n"));
+    text.push_str(&format!("{level} Table II: primitive tasks\n\n| task | agent | distance error (px) | radius error (px²) | lost steps |\n|---|---|---|---|---|\n"));
     for row in &report.table2 {
-        let [agent, distance, radius, in_view] = row_cells(row);
+        let [agent, distance, radius, lost] = row_cells(row);
         text.push_str(&format!(
-            "| {} | {agent} | {distance} | {radius} | {in_view} |\n",
+            "| {} | {agent} | {distance} | {radius} | {lost} |\n",
             row.task.name()
         ));
     }
-    text.push_str(&format!("\n{level} Table III: combined task\n\n| agent | distance error (px) | radius error (px²) | all in view | distance / demonstrator | radius / demonstrator |\n|---|---|---|---|---|---|\n"));
+    text.push_str(&format!("\n{level} Table III: combined task\n\n| agent | distance error (px) | radius error (px²) | lost steps | distance / demonstrator | radius / demonstrator |\n|---|---|---|---|---|---|\n"));
     let demo = report.table3.iter().find(|row| row.agent == "demonstrator");
     for row in &report.table3 {
         let (distance_ratio, radius_ratio) = match demo {
             Some(demo) => (
-                ratio(row.distance_error.mean, demo.distance_error.mean),
-                ratio(row.radius_error.mean, demo.radius_error.mean),
+                ratio(row.distance_error.map(|e| e.mean), demo.distance_error.map(|e| e.mean)),
+                ratio(row.radius_error.map(|e| e.mean), demo.radius_error.map(|e| e.mean)),
             ),
             None => ("—".into(), "—".into()),
         };
-        let [agent, distance, radius, in_view] = row_cells(row);
+        let [agent, distance, radius, lost] = row_cells(row);
         text.push_str(&format!(
-            "| {agent} | {distance} | {radius} | {in_view} | {distance_ratio} | {radius_ratio} |\n"
+            "| {agent} | {distance} | {radius} | {lost} | {distance_ratio} | {radius_ratio} |\n"
         ));
     }
-    text.push_str(&format!("\n{level} The tail: {TAIL_CASES} further test cases per task\n\nEach case's mean error, then the median, 90th percentile and worst over the cases; all in view over every step (worst case's in brackets).\n\n| task | agent | distance error (px): median / p90 / worst | radius error (px²): median / p90 / worst | all in view |\n|---|---|---|---|---|\n"));
+    text.push_str(&format!("\n{level} The tail: {TAIL_CASES} further test cases per task\n\nEach case's mean error, then the median, 90th percentile and worst over the cases (a case with no step to measure is left out and counted under lost cases); all in view over every step (worst case's in brackets); lost steps over all cases.\n\n| task | agent | distance error (px): median / p90 / worst | radius error (px²): median / p90 / worst | all in view | lost steps | lost cases |\n|---|---|---|---|---|---|---|\n"));
     for row in &report.tail {
         let label = agent_label_of(row.task, row.agent, row.fusion);
         let spread = |s: abs_core::protocol::Spread| {
-            format!("{:.1} / {:.1} / {:.1}", s.median, s.p90, s.worst)
+            if s.median.is_nan() {
+                "—".to_string()
+            } else {
+                format!("{:.1} / {:.1} / {:.1}", s.median, s.p90, s.worst)
+            }
         };
         text.push_str(&format!(
-            "| {} | {label} | {} | {} | {:.1}% ({:.1}%) |\n",
+            "| {} | {label} | {} | {} | {:.1}% ({:.1}%) | {} | {} |\n",
             row.task.name(),
             spread(row.distance_error),
             spread(row.radius_error),
             row.in_view_rate * 100.0,
-            row.worst_in_view_rate * 100.0
+            row.worst_in_view_rate * 100.0,
+            row.lost_steps,
+            row.lost_cases
         ));
     }
     text.push_str(&format!("\n{level} Runs\n\n| run | iterations | final t | selected iteration | seconds |\n|---|---|---|---|---|\n"));
@@ -571,37 +710,49 @@ fn seed_tables(report: &SeedReport, runs: &[&Finished], level: &str, prefix: &st
     text
 }
 
-/// The across-seed table: mean ± sd over seeds of each agent's per-seed means, and per seed
-/// its ratios to the demonstrator (distance / radius) and its in-view rate.
-fn across_markdown(across: &[AcrossSeeds]) -> String {
+/// The across-seed table: mean ± sd and median over seeds of each agent's per-seed means, and
+/// per seed its ratios to the demonstrator (distance / radius) and its lost-step share, a seed
+/// that lost the UGVs on more than [`LOST_MARK`] of its steps marked †.
+fn across_markdown(across: &[AcrossSeeds], errors: ErrorSteps) -> String {
     let seeds: Vec<u64> =
         across.first().map_or(Vec::new(), |a| a.per_seed.iter().map(|s| s.seed).collect());
-    let mut text = String::from(
-        "Mean ± sd over the seeds of each seed's mean error (over every step of its 5 test cases per task); per seed, the ratios to the demonstrator's errors on the same cases (distance / radius) and the share of steps with every UGV in view.\n\n| task | agent | distance error (px) | radius error (px²) | all in view |",
+    let over = match errors {
+        ErrorSteps::InView => "its steps with every UGV in view",
+        ErrorSteps::AllSteps => "every step",
+    };
+    let mut text = format!(
+        "Mean ± sd (median in brackets) over the seeds of each seed's mean error (over {over}, on its {CASES} test cases per task); per seed, the ratios to the demonstrator's errors on the same cases (distance / radius) and the share of steps with a UGV out of view; † marks a seed that lost the UGVs on more than {}% of its steps. —: no step to measure.\n\n| task | agent | distance error (px) | radius error (px²) | all in view | lost on > {}% |",
+        LOST_MARK * 100.0,
+        LOST_MARK * 100.0
     );
     for seed in &seeds {
         text.push_str(&format!(" seed {seed} |"));
     }
-    text.push_str("\n|---|---|---|---|---|");
+    text.push_str("\n|---|---|---|---|---|---|");
     text.push_str(&"---|".repeat(seeds.len()));
     text.push('\n');
+    let over_seeds = |figure: Option<abs_core::protocol::OverSeeds>| match figure {
+        Some(f) => format!("{:.1} ± {:.1} ({:.1})", f.mean, f.std, f.median),
+        None => "—".into(),
+    };
     for row in across {
         text.push_str(&format!(
-            "| {} | {} | {:.1} ± {:.1} | {:.1} ± {:.1} | {:.1}% |",
+            "| {} | {} | {} | {} | {} | {} of {} |",
             row.task.name(),
             agent_label_of(row.task, row.agent, row.fusion),
-            row.distance_error.mean,
-            row.distance_error.std,
-            row.radius_error.mean,
-            row.radius_error.std,
-            row.in_view_rate.mean * 100.0
+            over_seeds(row.distance_error),
+            over_seeds(row.radius_error),
+            row.in_view_rate.map_or("—".into(), |f| format!("{:.1}%", f.mean * 100.0)),
+            row.marked_seeds.len(),
+            row.per_seed.len()
         ));
         for figures in &row.per_seed {
             text.push_str(&format!(
-                " {:.2}× / {:.2}×, {:.1}% |",
-                figures.distance_ratio,
-                figures.radius_ratio,
-                figures.in_view_rate * 100.0
+                " {} / {}, {:.2}%{} |",
+                ratio(figures.distance_ratio, Some(1.0)),
+                ratio(figures.radius_ratio, Some(1.0)),
+                figures.lost_rate * 100.0,
+                if figures.marked { " †" } else { "" }
             ));
         }
         text.push('\n');
@@ -670,11 +821,12 @@ fn write_plots(
                                 row.task == *task
                                     && agent_label(row).replace("composite IRL", "IRL") == *label
                             })
-                            .map(|row| {
-                                let value =
-                                    if radius { row.radius_error } else { row.distance_error };
-                                (value.mean, value.std)
-                            })
+                            .and_then(
+                                |row| {
+                                    if radius { row.radius_error } else { row.distance_error }
+                                },
+                            )
+                            .map(|value| (value.mean, value.std))
                             .unwrap_or((f64::NAN, 0.0))
                     })
                     .collect();
@@ -684,7 +836,13 @@ fn write_plots(
         std::fs::write(
             out.join("plots").join(file),
             svg::error_bars(
-                &format!("{title}, μ ± σ over the test cases"),
+                &format!(
+                    "{title}, μ ± σ over the test cases{}",
+                    match report.errors {
+                        ErrorSteps::InView => "' in-view steps",
+                        ErrorSteps::AllSteps => "' steps",
+                    }
+                ),
                 unit,
                 &categories,
                 &series,

@@ -587,7 +587,7 @@ impl Engine {
                 Ok(stored.is_none().then_some(Fresh { job: row.id, result: *result }))
             }
             Checked::Evaluate { evaluation, task, results } => {
-                let summary = evaluation::summarise(&results);
+                let summary = evaluation::summarise(&results, evaluation::ErrorSteps::InView);
                 if !q::finish_job(tx, row.id, attempt, "succeeded", None, None).await? {
                     return Err(self.stale(&row.id.to_string(), attempt));
                 }
@@ -605,7 +605,8 @@ impl Engine {
                     "evaluated",
                     json!({"evaluation": evaluation, "task": task.name(), "comparison": row.comparison_id,
                            "distance_error": summary.distance_error, "radius_error": summary.radius_error,
-                           "in_view_rate": summary.in_view_rate}),
+                           "in_view_rate": summary.in_view_rate, "lost_steps": summary.lost_steps,
+                           "steps": summary.steps}),
                 )
                 .await?;
                 Ok(None)

@@ -6,8 +6,8 @@
 use std::collections::BTreeMap;
 
 use abs_core::Task;
-use abs_core::evaluation::CaseResult;
-use abs_core::protocol::{self, Row};
+use abs_core::evaluation::{AgentSummary, CaseResult, ErrorSteps};
+use abs_core::protocol::{self, Baseline, Row};
 use anyhow::anyhow;
 use serde_json::{Value, json};
 
@@ -72,11 +72,26 @@ pub fn case_results(row: &store::EvaluationRow) -> Result<Option<Vec<CaseResult>
     if let Some(problem) = &row.problem {
         return Err(format!("evaluation {}: {problem}", row.id));
     }
-    row.results.as_deref().map(serde_json::from_str).transpose().map_err(|error| {
-        format!(
-            "evaluation {}: its stored results do not read ({error}); they are left out",
-            row.id
-        )
+    let results: Option<Vec<CaseResult>> =
+        row.results.as_deref().map(serde_json::from_str).transpose().map_err(|error| {
+            format!(
+                "evaluation {}: its stored results do not read ({error}); they are left out",
+                row.id
+            )
+        })?;
+    // Every figure from the stored flights, by today's definition (errors over the in-view
+    // steps), whatever the version that stored them computed.
+    Ok(results
+        .map(|results| results.into_iter().map(|r| CaseResult::of(r.case, r.trajectory)).collect()))
+}
+
+/// An agent's summary as the API shows it: errors over the in-view steps (`null` with none),
+/// the lost steps beside them.
+pub fn summary_value(summary: &AgentSummary) -> Value {
+    json!({
+        "distance_error": summary.distance_error, "radius_error": summary.radius_error,
+        "in_view_rate": summary.in_view_rate, "lost_steps": summary.lost_steps,
+        "steps": summary.steps, "errors": summary.errors,
     })
 }
 
@@ -97,17 +112,14 @@ pub fn evaluation_value(row: &store::EvaluationRow, trajectories: bool) -> ViewR
         }
     };
     if let Some(results) = results {
-        let summary = abs_core::evaluation::summarise(&results);
-        value["summary"] = json!({
-            "distance_error": summary.distance_error, "radius_error": summary.radius_error,
-            "in_view_rate": summary.in_view_rate,
-        });
+        let summary = abs_core::evaluation::summarise(&results, ErrorSteps::InView);
+        value["summary"] = summary_value(&summary);
         value["results"] = results
             .iter()
             .map(|r| {
                 let mut case = json!({
                     "case": r.case, "distance_error": r.distance_error, "radius_error": r.radius_error,
-                    "in_view_rate": r.in_view_rate, "steps": r.steps,
+                    "in_view_rate": r.in_view_rate, "lost_steps": r.lost_steps, "steps": r.steps,
                 });
                 if trajectories {
                     case["trajectory"] = json!(r.trajectory);
@@ -251,18 +263,9 @@ fn tables(results: &ComparisonResults) -> (Vec<Row>, Vec<Row>) {
     let mut table3 = Vec::new();
     for task in Task::ALL {
         let Some(demo) = results.get(&(task, "demonstrator".to_owned())) else { continue };
-        let demo_distance = abs_core::evaluation::samples(demo, false);
-        let demo_radius = abs_core::evaluation::samples(demo, true);
+        let baseline = Baseline::of(demo, ErrorSteps::InView);
         let table = if task == Task::Combined { &mut table3 } else { &mut table2 };
-        table.push(protocol::row(
-            task,
-            "demonstrator",
-            None,
-            None,
-            demo,
-            &demo_distance,
-            &demo_radius,
-        ));
+        table.push(protocol::row(task, "demonstrator", None, None, demo, &baseline));
         for ((row_task, role), cases) in results {
             if *row_task != task || role == "demonstrator" {
                 continue;
@@ -273,15 +276,7 @@ fn tables(results: &ComparisonResults) -> (Vec<Row>, Vec<Row>) {
                 "bc" => ("bc", None),
                 _ => ("irl", None),
             };
-            table.push(protocol::row(
-                task,
-                agent,
-                fusion,
-                Some(role.clone()),
-                cases,
-                &demo_distance,
-                &demo_radius,
-            ));
+            table.push(protocol::row(task, agent, fusion, Some(role.clone()), cases, &baseline));
         }
     }
     (table2, table3)
@@ -612,5 +607,55 @@ mod tests {
         assert_eq!(value["cases"][1]["seed"], json!(3));
         assert_eq!(value["nested"]["results"][0]["case"]["seed"], json!(u64::MAX.to_string()));
         assert_eq!(value["other"], json!(u64::MAX), "only seeds");
+    }
+
+    /// Results stored by a version that measured every step (no `lost_steps`, errors blown up
+    /// by a lost step) read with today's figures: errors over the in-view steps, the lost step
+    /// counted.
+    #[test]
+    fn stored_results_of_an_older_definition_are_shown_by_todays() {
+        use abs_core::evaluation::{TestCase, TrajectoryPoint};
+        let point = |ugv_x: f64, in_view: bool| TrajectoryPoint {
+            cx: 320.0,
+            cy: 240.0,
+            ugv_x,
+            ugv_y: 240.0,
+            ra_i: 80.0,
+            ra_a: 80.0,
+            in_view,
+        };
+        let trajectory = vec![point(330.0, true), point(350.0, true), point(3.0e9, false)];
+        let case = TestCase { seed: 7, sequence: None };
+        let old = json!([{
+            "case": case,
+            "distance_error": {"mean": 1.0e9, "std": 1.7e9},
+            "radius_error": {"mean": 0.0, "std": 0.0},
+            "in_view_rate": 2.0 / 3.0,
+            "steps": 3,
+            "trajectory": trajectory,
+        }]);
+        let row = store::EvaluationRow {
+            id: 1,
+            experiment_id: Some(1),
+            comparison_id: None,
+            task: "fixed-altitude".into(),
+            agent: "policy".into(),
+            purpose: "final".into(),
+            cases: json!([case]).to_string(),
+            status: "succeeded".into(),
+            results: Some(old.to_string()),
+            job_id: None,
+            problem: None,
+        };
+        let results = case_results(&row).unwrap().unwrap();
+        assert_eq!(results[0].lost_steps, 1);
+        assert_eq!(results[0].errors, ErrorSteps::InView);
+        let distance = results[0].distance_error.unwrap();
+        assert!((distance.mean - 20.0).abs() < 1e-9, "{distance:?}");
+        let shown = evaluation_value(&row, false).unwrap();
+        assert_eq!(shown["summary"]["lost_steps"], 1);
+        assert_eq!(shown["summary"]["steps"], 3);
+        assert_eq!(shown["summary"]["distance_error"]["mean"], 20.0);
+        assert_eq!(shown["results"][0]["lost_steps"], 1);
     }
 }

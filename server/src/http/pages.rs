@@ -340,12 +340,13 @@ pub async fn experiment(
     };
     let evaluation = match e["evaluation"]["summary"].as_object() {
         Some(summary) => format!(
-            "distance error {:.1} ± {:.1} px, radius error {:.1} ± {:.1} px², all UGVs in view {:.1}% of steps",
-            summary["distance_error"]["mean"].as_f64().unwrap_or(0.0),
-            summary["distance_error"]["std"].as_f64().unwrap_or(0.0),
-            summary["radius_error"]["mean"].as_f64().unwrap_or(0.0),
-            summary["radius_error"]["std"].as_f64().unwrap_or(0.0),
+            "distance error {}, radius error {} (over the steps with every UGV in view); all UGVs \
+             in view {:.1}% of steps, {} of {} steps lost",
+            summary_cell(&summary["distance_error"], "px"),
+            summary_cell(&summary["radius_error"], "px²"),
             summary["in_view_rate"].as_f64().unwrap_or(0.0) * 100.0,
+            summary["lost_steps"],
+            summary["steps"],
         ),
         None => match e["evaluation"]["problem"].as_str() {
             // A stored row that does not read is named, never a failed page.
@@ -654,13 +655,16 @@ pub async fn comparison_chart(
                         .iter()
                         .map(|task| match results.get(&(*task, role.clone())) {
                             Some(cases) => {
-                                let summary = abs_core::evaluation::summarise(cases);
+                                let summary = abs_core::evaluation::summarise(
+                                    cases,
+                                    abs_core::evaluation::ErrorSteps::InView,
+                                );
                                 let value = if radius {
                                     summary.radius_error
                                 } else {
                                     summary.distance_error
                                 };
-                                (value.mean, value.std)
+                                value.map_or((f64::NAN, 0.0), |v| (v.mean, v.std))
                             }
                             None => (f64::NAN, 0.0),
                         })
@@ -672,7 +676,7 @@ pub async fn comparison_chart(
             let (title, unit) =
                 if radius { ("Radius error", "px²") } else { ("Distance error", "px") };
             svg::error_bars(
-                &format!("{title}, μ ± σ over the test cases"),
+                &format!("{title}, μ ± σ over the test cases' in-view steps"),
                 unit,
                 &categories,
                 &series,
