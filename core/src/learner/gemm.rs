@@ -203,16 +203,18 @@ fn broadcast_gemm_avx2(shape: &Shape, a: &[f32], b: &[f32], c: &mut [f32]) {
     // Row blocks: 6 at a time, the last 7 or 8 as 4 + 3 or 4 + 4.
     let tail = if m > 6 && matches!(m % 6, 1 | 2) { 6 + m % 6 } else { 0 };
     let wide_start = if n >= 24 && n % 16 == 8 { n - 24 } else { n };
-    let mut row = 0;
-    while row < m {
-        let height = if tail > 0 && m - row <= tail {
-            if m - row == tail { 4 } else { m - row }
-        } else {
-            (m - row).min(6)
-        };
-        let mut column = 0;
-        while column < wide_start {
-            let columns = (wide_start - column).min(16);
+    // Column strips outer, so each strip of B is read from memory once and stays in L1 while
+    // every row block uses it (each element of C sums over k in the same order either way).
+    let mut column = 0;
+    while column < wide_start {
+        let columns = (wide_start - column).min(16);
+        let mut row = 0;
+        while row < m {
+            let height = if tail > 0 && m - row <= tail {
+                if m - row == tail { 4 } else { m - row }
+            } else {
+                (m - row).min(6)
+            };
             let block = Block { row, column, columns, shape: *shape };
             match height {
                 6 => block_avx2::<6, 2>(block, a, b, c),
@@ -222,9 +224,9 @@ fn broadcast_gemm_avx2(shape: &Shape, a: &[f32], b: &[f32], c: &mut [f32]) {
                 2 => block_avx2::<2, 2>(block, a, b, c),
                 _ => block_avx2::<1, 2>(block, a, b, c),
             }
-            column += 16;
+            row += height;
         }
-        row += height;
+        column += 16;
     }
     if wide_start < n {
         // The last 24 columns, 4 rows at a time.
