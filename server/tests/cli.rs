@@ -530,6 +530,19 @@ fn a_kernel_the_processor_cannot_run_or_nobody_knows_stops_a_command_at_once() {
             assert!(output.status.success(), "{kernel}: {error}");
             let printed = String::from_utf8_lossy(&output.stdout);
             assert!(printed.contains(&format!("\"kernel\":\"{}\"", kernel.name())), "{printed}");
+            // Each network's roofline: the FLOPs of one update, the rate they make, and the
+            // share of the FMA peak measured in the same run.
+            for line in printed.lines() {
+                let line: Value = serde_json::from_str(line).unwrap();
+                let flops = line["flops_per_update"].as_f64().unwrap();
+                let gflops = line["gflops"].as_f64().unwrap();
+                let peak = line["peak_gflops"].as_f64().unwrap();
+                assert!(flops > 1e5 && peak > 0.0, "{line}");
+                let rate = line["per_second"].as_f64().unwrap() * flops / 1e9;
+                assert!((gflops - rate).abs() <= 0.01 * rate + 0.01, "{line}");
+                let fraction = line["peak_fraction"].as_f64().unwrap();
+                assert!((fraction - gflops / peak).abs() < 0.01, "{line}");
+            }
         } else {
             assert_eq!(output.status.code(), Some(2), "{kernel}: {error}");
             assert!(error.contains("lacks"), "{kernel}: {error}");
