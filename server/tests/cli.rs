@@ -538,10 +538,15 @@ fn a_kernel_the_processor_cannot_run_or_nobody_knows_stops_a_command_at_once() {
                 let gflops = line["gflops"].as_f64().unwrap();
                 let peak = line["peak_gflops"].as_f64().unwrap();
                 assert!(flops > 1e5 && peak > 0.0, "{line}");
-                let rate = line["per_second"].as_f64().unwrap() * flops / 1e9;
-                assert!((gflops - rate).abs() <= 0.01 * rate + 0.01, "{line}");
+                // per_second is rounded to a whole update, gflops to 0.01.
+                let per_second = line["per_second"].as_f64().unwrap();
+                let (low, high) =
+                    ((per_second - 0.5) * flops / 1e9, (per_second + 0.5) * flops / 1e9);
+                assert!(low - 0.006 <= gflops && gflops <= high + 0.006, "{line}");
                 let fraction = line["peak_fraction"].as_f64().unwrap();
-                assert!((fraction - gflops / peak).abs() < 0.01, "{line}");
+                // peak_fraction is rounded to 0.001, gflops and peak_gflops to 0.01.
+                let tolerance = 0.001 + 0.006 * (1.0 + fraction) / peak;
+                assert!((fraction - gflops / peak).abs() <= tolerance, "{line}");
             }
         } else {
             assert_eq!(output.status.code(), Some(2), "{kernel}: {error}");
@@ -553,19 +558,23 @@ fn a_kernel_the_processor_cannot_run_or_nobody_knows_stops_a_command_at_once() {
 #[test]
 fn evaluate_flies_the_demonstrator_on_any_case_with_the_same_json_as_a_policy() {
     use abs_core::evaluation::{TestCase, demonstrator_agent, evaluation_seed, run_case};
-    let printed: Value = serde_json::from_str(&stdout_of(&abs(&[
-        "evaluate",
-        "--agent",
-        "demonstrator",
-        "--task",
-        "combined",
-        "--sequence",
-        "2,1,4,3",
-        "--seed",
-        "11",
-        "--json",
-    ])))
-    .unwrap();
+    let flown = |extra: &[&str]| -> Value {
+        let mut arguments = vec![
+            "evaluate",
+            "--agent",
+            "demonstrator",
+            "--task",
+            "combined",
+            "--sequence",
+            "2,1,4,3",
+            "--seed",
+            "11",
+            "--json",
+        ];
+        arguments.extend(extra);
+        serde_json::from_str(&stdout_of(&abs(&arguments))).unwrap()
+    };
+    let printed = flown(&[]);
     // The same case flown here through the library the service's evaluations use.
     let world = abs_core::sim::WorldConfig::default();
     let case = TestCase { seed: evaluation_seed(11), sequence: Some([2, 1, 4, 3]) };
@@ -583,21 +592,7 @@ fn evaluate_flies_the_demonstrator_on_any_case_with_the_same_json_as_a_policy() 
         ["distance_error", "errors", "in_view_rate", "lost_steps", "radius_error", "steps"]
     );
     // --errors all-steps: the same flight, its errors over every step.
-    let all: Value = serde_json::from_str(&stdout_of(&abs(&[
-        "evaluate",
-        "--agent",
-        "demonstrator",
-        "--task",
-        "combined",
-        "--sequence",
-        "2,1,4,3",
-        "--seed",
-        "11",
-        "--errors",
-        "all-steps",
-        "--json",
-    ])))
-    .unwrap();
+    let all = flown(&["--errors", "all-steps"]);
     let expected_all = expected.measured_over(abs_core::evaluation::ErrorSteps::AllSteps);
     assert_eq!(all["errors"], "all-steps");
     assert_eq!(all["distance_error"]["mean"], expected_all.distance_error.unwrap().mean);

@@ -920,11 +920,14 @@ fn peak_round(kernel: Kernel) -> (f64, f32) {
             Kernel::Avx512 => return unsafe { peak_avx512(ROUNDS) },
             #[allow(unsafe_code)]
             // SAFETY: as above.
-            Kernel::Avx2 => return unsafe { peak_avx2_fma(ROUNDS) },
-            Kernel::Portable if std::arch::is_x86_feature_detected!("avx2") => {
+            Kernel::Avx2 => return unsafe { peak_avx2::<true>(ROUNDS) },
+            Kernel::Portable
+                if std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma") =>
+            {
                 #[allow(unsafe_code)]
-                // SAFETY: the processor supports AVX2, checked just above.
-                return unsafe { peak_avx2_separate(ROUNDS) };
+                // SAFETY: the processor supports AVX2 and FMA, checked just above.
+                return unsafe { peak_avx2::<false>(ROUNDS) };
             }
             Kernel::Portable => {}
         }
@@ -957,38 +960,23 @@ fn peak_avx512(rounds: usize) -> (f64, f32) {
     ((rounds * 12 * 16 * 2) as f64, _mm512_reduce_add_ps(total))
 }
 
+/// The AVX2 peak loop, 12 independent chains of 8 lanes: each step one fused multiply-add
+/// (`FUSED`, the avx2 kernel's) or a multiply and then an add (the portable kernel's, which
+/// fuses nothing; without fast-math the compiler never contracts the two).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn peak_avx2_fma(rounds: usize) -> (f64, f32) {
+fn peak_avx2<const FUSED: bool>(rounds: usize) -> (f64, f32) {
     use std::arch::x86_64::*;
     let factor = _mm256_set1_ps(std::hint::black_box(0.999_999));
     let term = _mm256_set1_ps(std::hint::black_box(1e-7));
     let mut sums = [_mm256_set1_ps(1.0); 12];
     for _ in 0..rounds {
         for sum in &mut sums {
-            *sum = _mm256_fmadd_ps(*sum, factor, term);
-        }
-    }
-    let total = sums.iter().fold(_mm256_setzero_ps(), |a, b| _mm256_add_ps(a, *b));
-    let mut lanes = [0.0f32; 8];
-    // SAFETY: `lanes` holds the 8 values stored.
-    #[allow(unsafe_code)]
-    unsafe {
-        _mm256_storeu_ps(lanes.as_mut_ptr(), total)
-    };
-    ((rounds * 12 * 8 * 2) as f64, lanes.iter().sum())
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn peak_avx2_separate(rounds: usize) -> (f64, f32) {
-    use std::arch::x86_64::*;
-    let factor = _mm256_set1_ps(std::hint::black_box(0.999_999));
-    let term = _mm256_set1_ps(std::hint::black_box(1e-7));
-    let mut sums = [_mm256_set1_ps(1.0); 12];
-    for _ in 0..rounds {
-        for sum in &mut sums {
-            *sum = _mm256_add_ps(_mm256_mul_ps(*sum, factor), term);
+            *sum = if FUSED {
+                _mm256_fmadd_ps(*sum, factor, term)
+            } else {
+                _mm256_add_ps(_mm256_mul_ps(*sum, factor), term)
+            };
         }
     }
     let total = sums.iter().fold(_mm256_setzero_ps(), |a, b| _mm256_add_ps(a, *b));
