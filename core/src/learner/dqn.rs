@@ -614,6 +614,39 @@ pub const DQN_STATE_VERSION: u32 = 2;
 #[error("learner state: {0}")]
 pub struct StateError(String);
 
+/// A saved learner state's tensors and its `state` header, once it reads as an
+/// abs-dqn-state of a known version saved with `config`.
+fn read_state<'a>(
+    config: &DqnConfig,
+    bytes: &'a [u8],
+) -> Result<(safetensors::SafeTensors<'a>, serde_json::Value), StateError> {
+    use safetensors::SafeTensors;
+    let error = |message: String| StateError(message);
+    let tensors = SafeTensors::deserialize(bytes).map_err(|e| error(e.to_string()))?;
+    let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| error(e.to_string()))?;
+    let metadata = header.metadata().clone().unwrap_or_default();
+    let header: serde_json::Value = metadata
+        .get("state")
+        .and_then(|text| serde_json::from_str(text).ok())
+        .ok_or_else(|| error("no state in the metadata".into()))?;
+    if header["format"] != "abs-dqn-state" {
+        return Err(error("not an abs-dqn-state file".into()));
+    }
+    let version = header["format_version"].as_u64();
+    if !matches!(version, Some(1 | 2)) {
+        return Err(error(format!(
+            "format_version {} is not 1 or {DQN_STATE_VERSION}",
+            header["format_version"]
+        )));
+    }
+    let saved: DqnConfig = serde_json::from_value(header["config"].clone())
+        .map_err(|e| error(format!("config: {e}")))?;
+    if saved != *config {
+        return Err(error("saved with another DQN configuration".into()));
+    }
+    Ok((tensors, header))
+}
+
 fn f32_le(values: &[f32]) -> Vec<u8> {
     values.iter().flat_map(|v| v.to_le_bytes()).collect()
 }
@@ -691,30 +724,10 @@ impl Dqn {
         sizes: &[usize],
         bytes: &[u8],
     ) -> Result<(), StateError> {
-        use safetensors::tensor::{Dtype, SafeTensors};
+        use safetensors::tensor::Dtype;
         let error = |message: String| StateError(message);
-        let tensors = SafeTensors::deserialize(bytes).map_err(|e| error(e.to_string()))?;
-        let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| error(e.to_string()))?;
-        let metadata = header.metadata().clone().unwrap_or_default();
-        let header: serde_json::Value = metadata
-            .get("state")
-            .and_then(|text| serde_json::from_str(text).ok())
-            .ok_or_else(|| error("no state in the metadata".into()))?;
-        if header["format"] != "abs-dqn-state" {
-            return Err(error("not an abs-dqn-state file".into()));
-        }
+        let (tensors, header) = read_state(config, bytes)?;
         let version = header["format_version"].as_u64();
-        if !matches!(version, Some(1 | 2)) {
-            return Err(error(format!(
-                "format_version {} is not 1 or 2",
-                header["format_version"]
-            )));
-        }
-        let saved: DqnConfig = serde_json::from_value(header["config"].clone())
-            .map_err(|e| error(format!("config: {e}")))?;
-        if saved != *config {
-            return Err(error("saved with another DQN configuration".into()));
-        }
         let saved_sizes: Vec<usize> = serde_json::from_value(header["layer_sizes"].clone())
             .map_err(|e| error(format!("layer_sizes: {e}")))?;
         if saved_sizes != sizes || sizes.len() < 2 {
@@ -792,33 +805,13 @@ impl Dqn {
     /// must be the one it was saved with (the state's own copy is checked against it). The
     /// state is the same whichever backend wrote it.
     pub fn from_bytes(config: DqnConfig, bytes: &[u8]) -> Result<Dqn, StateError> {
-        use safetensors::tensor::{Dtype, SafeTensors};
+        use safetensors::tensor::Dtype;
         let error = |message: String| StateError(message);
-        let tensors = SafeTensors::deserialize(bytes).map_err(|e| error(e.to_string()))?;
-        let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| error(e.to_string()))?;
-        let metadata = header.metadata().clone().unwrap_or_default();
-        let header: serde_json::Value = metadata
-            .get("state")
-            .and_then(|text| serde_json::from_str(text).ok())
-            .ok_or_else(|| error("no state in the metadata".into()))?;
-        if header["format"] != "abs-dqn-state" {
-            return Err(error("not an abs-dqn-state file".into()));
-        }
+        let (tensors, header) = read_state(&config, bytes)?;
         let version = header["format_version"].as_u64();
-        if !matches!(version, Some(1 | 2)) {
-            return Err(error(format!(
-                "format_version {} is not 1 or {DQN_STATE_VERSION}",
-                header["format_version"]
-            )));
-        }
         let number = |key: &str| -> Result<u64, StateError> {
             header[key].as_u64().ok_or_else(|| error(format!("{key} is not a number")))
         };
-        let saved: DqnConfig = serde_json::from_value(header["config"].clone())
-            .map_err(|e| error(format!("config: {e}")))?;
-        if saved != config {
-            return Err(error("saved with another DQN configuration".into()));
-        }
         let sizes: Vec<usize> = serde_json::from_value(header["layer_sizes"].clone())
             .map_err(|e| error(format!("layer_sizes: {e}")))?;
         let raw = |name: &str, dtype: Dtype| -> Result<&[u8], StateError> {
