@@ -11,7 +11,7 @@ use crate::cancel::{Cancel, Cancelled};
 use crate::demonstration::DemonstrationSet;
 use crate::environment::{LearningEnv, Normalisation};
 use crate::features::{FeatureConfig, FeatureMap};
-use crate::irl::{self, FeatureExpectation, Fusion, Norm, Projection, Selection};
+use crate::irl::{self, FeatureExpectation, Fusion, Norm, Projection, ProjectionStep, Selection};
 use crate::learner::dqn::argmax;
 use crate::learner::mlp::{Optimiser, Workspace};
 use crate::learner::{Backend, Device, Dqn, DqnConfig, Learner, Mlp};
@@ -63,11 +63,15 @@ pub struct ExperimentConfig {
     pub candidates: Option<usize>,
     /// Policy selection (closest).
     pub selection: Option<Selection>,
+    /// The projection's step (`line`, Abbeel & Ng's; or `segment`).
+    pub projection: Option<ProjectionStep>,
     /// Monte-Carlo rollouts per feature-expectation estimate (10) [choice].
     pub monte_carlo_episodes: Option<usize>,
     /// Keep the DQN's weights, replay memory and ε across iterations (on; Algorithm 1
     /// initialises the DQN once).
     pub warm_start: Option<bool>,
+    /// Which earlier learner a warm start continues from (`last`, Algorithm 1's; or `in-view`).
+    pub warm_start_from: Option<WarmStartFrom>,
     /// Behavioural-cloning epochs (100).
     pub bc_epochs: Option<usize>,
     /// The remaining DQN settings (SPEC §8).
@@ -100,10 +104,17 @@ pub struct ResolvedConfig {
     pub candidates: usize,
     /// Policy selection.
     pub selection: Selection,
+    /// The projection's step (a config stored before it existed ran on the line).
+    #[serde(default)]
+    pub projection: ProjectionStep,
     /// Monte-Carlo rollouts.
     pub monte_carlo_episodes: usize,
     /// Warm start across iterations.
     pub warm_start: bool,
+    /// Which learner a warm start continues from (a config stored before the choice existed
+    /// continued from the last).
+    #[serde(default)]
+    pub warm_start_from: WarmStartFrom,
     /// Behavioural-cloning epochs.
     pub bc_epochs: usize,
     /// DQN settings (its `hidden` and `episodes` mirror the fields above).
@@ -148,14 +159,45 @@ impl ExperimentConfig {
             hidden,
             candidates: self.candidates.unwrap_or(1).max(1),
             selection: self.selection.unwrap_or_default(),
+            projection: self.projection.unwrap_or_default(),
             monte_carlo_episodes: self.monte_carlo_episodes.unwrap_or(10).max(1),
             warm_start: self.warm_start.unwrap_or(true),
+            warm_start_from: self.warm_start_from.unwrap_or_default(),
             bc_epochs: self.bc_epochs.unwrap_or(100),
             dqn,
             features: self.features.unwrap_or_default(),
             world: self.world.unwrap_or_default(),
             backend: self.backend.unwrap_or_default(),
             device: self.device,
+        }
+    }
+}
+
+/// Which earlier iteration's learner the next iteration warm-starts from.
+///
+/// A DQN step can collapse: from a learner whose policy tracked well, 100 episodes under the
+/// next w give a policy that loses the UGVs in most rollouts, and every later iteration that
+/// continues from it loses them too (README "The tail"). Continuing from the last learner whose
+/// policy kept the UGVs in view lets the loop try again from a learner that could. On the
+/// validation flights of README "The tail" it did not make ABS hold on more seeds (the retries
+/// under the same w collapsed again), so the last learner stays the default.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum WarmStartFrom {
+    /// The last iteration's learner, whatever its policy did (Algorithm 1; the default).
+    #[default]
+    Last,
+    /// The latest learner whose policy's rollouts lost UGVs no more than the demonstrations
+    /// did (the in-view test of [`closest_in_view`]); the latest learner until one has.
+    InView,
+}
+
+impl WarmStartFrom {
+    /// The choice's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            WarmStartFrom::Last => "last",
+            WarmStartFrom::InView => "in-view",
         }
     }
 }
@@ -484,6 +526,9 @@ pub struct Apprenticeship {
     /// the restored loop does not hold).
     recorded: usize,
     epsilon: f64,
+    /// The iteration whose learner the next one warm-starts from, and whether its policy
+    /// passed the in-view test.
+    learner: Option<(usize, bool)>,
 }
 
 /// What the loop needs to hand out its next job without its records: the projection's state, ε
@@ -497,6 +542,11 @@ pub struct Checkpoint {
     pub epsilon: f64,
     /// Iterations recorded.
     pub recorded: usize,
+    /// The iteration whose learner the next one warm-starts from, and whether its policy passed
+    /// the in-view test (none, in a checkpoint stored before the choice existed: the last
+    /// recorded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub learner: Option<(usize, bool)>,
 }
 
 impl Apprenticeship {
@@ -526,14 +576,16 @@ impl Apprenticeship {
     ) -> Apprenticeship {
         let mut projection: Option<Projection> = None;
         let mut epsilon = config.dqn.epsilon_start;
+        let mut learner = None;
         for record in &iterations {
             match projection.as_mut() {
                 None => projection = Some(Projection::start(expert.clone(), &record.mu)),
-                Some(projection) => projection.update(&record.mu),
+                Some(projection) => projection.update(&record.mu, config.projection),
             }
             epsilon = next_epsilon(&config, &record.dqn, epsilon);
+            learner = next_learner(task, &config, &expert, learner, record.index, &record.mu);
         }
-        let checkpoint = Checkpoint { projection, epsilon, recorded: iterations.len() };
+        let checkpoint = Checkpoint { projection, epsilon, recorded: iterations.len(), learner };
         let mut restored = Apprenticeship::restore(method, task, config, seed, expert, checkpoint);
         restored.iterations = iterations;
         restored
@@ -545,6 +597,7 @@ impl Apprenticeship {
             projection: self.projection.clone(),
             epsilon: self.epsilon,
             recorded: self.recorded,
+            learner: self.learner,
         }
     }
 
@@ -569,6 +622,7 @@ impl Apprenticeship {
             iterations: Vec::new(),
             recorded: checkpoint.recorded,
             epsilon: checkpoint.epsilon,
+            learner: checkpoint.learner,
         }
     }
 
@@ -629,9 +683,16 @@ impl Apprenticeship {
         })
     }
 
-    /// Whether the next iteration warm-starts from the last one's learner.
+    /// Whether the next iteration warm-starts from an earlier iteration's learner.
     pub fn warm_starts(&self) -> bool {
         self.config.warm_start
+    }
+
+    /// The iteration whose learner the next one warm-starts from (with a warm start): the last
+    /// recorded, or with [`WarmStartFrom::InView`] the latest whose policy passed the in-view
+    /// test once one has. `None` before any iteration.
+    pub fn learner_iteration(&self) -> Option<usize> {
+        self.learner.map(|(index, _)| index)
     }
 
     /// t if an iteration with policy μ `mu` were recorded now (candidates are ranked by it).
@@ -640,7 +701,7 @@ impl Apprenticeship {
             None => Projection::start(self.expert.clone(), mu).margin,
             Some(projection) => {
                 let mut trial = projection.clone();
-                trial.update(mu);
+                trial.update(mu, self.config.projection);
                 trial.margin
             }
         }
@@ -669,9 +730,11 @@ impl Apprenticeship {
     ) -> &IterationRecord {
         match self.projection.as_mut() {
             None => self.projection = Some(Projection::start(self.expert.clone(), &mu.mean)),
-            Some(projection) => projection.update(&mu.mean),
+            Some(projection) => projection.update(&mu.mean, self.config.projection),
         }
         self.epsilon = next_epsilon(&self.config, &curve, job.epsilon);
+        self.learner =
+            next_learner(self.task, &self.config, &self.expert, self.learner, job.index, &mu.mean);
         self.iterations.push(IterationRecord {
             index: job.index,
             t: self.margin(),
@@ -736,8 +799,13 @@ pub fn closest_in_view(
 ) -> Option<usize> {
     let map = FeatureMap::new(config.features, config.world.camera.height);
     let lost: Vec<usize> = map.lost_entries(task).collect();
-    let tolerance = 0.01 * irl::horizon_mass(config.dqn.discount, task.horizon());
-    irl::closest_in_view(norm, expert, candidates, &lost, tolerance)
+    irl::closest_in_view(norm, expert, candidates, &lost, lost_tolerance(task, config))
+}
+
+/// How much more mass than μ_E's a policy's lost entries may carry and still count as keeping
+/// the UGVs in view: 1% of one block's horizon mass.
+fn lost_tolerance(task: Task, config: &ResolvedConfig) -> f64 {
+    0.01 * irl::horizon_mass(config.dqn.discount, task.horizon())
 }
 
 /// The policy of an apprenticeship run's network, with its provenance.
@@ -759,6 +827,26 @@ pub fn policy_of(
             "fusion": (method == Method::Abs).then(|| config.fusion.name()),
             "backend": compute.backend, "kernel": compute.kernel,
         }),
+    }
+}
+
+/// The learner after recording iteration `index` with policy μ `mu`: that iteration's, unless
+/// [`WarmStartFrom::InView`] keeps an earlier one whose policy passed the in-view test and this
+/// one's did not.
+fn next_learner(
+    task: Task,
+    config: &ResolvedConfig,
+    expert: &[f64],
+    current: Option<(usize, bool)>,
+    index: usize,
+    mu: &[f64],
+) -> Option<(usize, bool)> {
+    let map = FeatureMap::new(config.features, config.world.camera.height);
+    let lost = |mu: &[f64]| map.lost_entries(task).filter_map(|entry| mu.get(entry)).sum::<f64>();
+    let passes = index > 0 && lost(mu) <= lost(expert) + lost_tolerance(task, config);
+    match (config.warm_start_from, current) {
+        (WarmStartFrom::InView, Some((kept, true))) if !passes => Some((kept, true)),
+        _ => Some((index, passes)),
     }
 }
 
@@ -821,10 +909,13 @@ pub fn run(
         let mut outputs = Vec::new();
         for candidate in 0..state.candidates(index) {
             let Some(job) = state.job(candidate) else { break };
-            // Candidates start from the same learner; the last one may take it over.
+            // Candidates start from the same learner; the last one may take it over unless the
+            // loop may come back to it.
             let warm = if !state.warm_starts() {
                 None
-            } else if candidate + 1 == state.candidates(index) {
+            } else if candidate + 1 == state.candidates(index)
+                && config.warm_start_from == WarmStartFrom::Last
+            {
                 learner.take()
             } else {
                 learner.clone()
@@ -840,7 +931,9 @@ pub fn run(
         let seconds = iteration_start.elapsed().as_secs_f64();
         state.record(&job, &output.mu, output.curve, seconds, Compute::of(on));
         networks.push(output.dqn.network());
-        learner = Some(output.dqn);
+        if state.learner_iteration() == Some(index) {
+            learner = Some(output.dqn);
+        }
         progress(&Progress {
             iteration: index,
             iterations: config.irl_iterations,

@@ -239,6 +239,39 @@ fn difference(a: &[f64], b: &[f64]) -> Vec<f64> {
     a.iter().zip(b).map(|(x, y)| x - y).collect()
 }
 
+/// How the projection method moves μ̄ towards a new policy's μ⁽ⁱ⁾ (SPEC §7).
+///
+/// Abbeel & Ng project μ_E onto the line through μ̄⁽ⁱ⁻¹⁾ and μ⁽ⁱ⁾. Their analysis assumes an
+/// exact RL step, whose policy is at least as good as the expert under w⁽ⁱ⁾; then the
+/// projection falls between the two points. A DQN's step is not exact: when it returns a
+/// policy worse than μ̄ under w (xᵀy < 0) the line's projection lies behind μ̄, outside the
+/// hull of the policies found — a feature expectation no mixture of them has, with negative
+/// mass on bins, the lost bits included. Its w then rewards losing the UGVs, every later DQN
+/// learns to lose them, and t stalls for the rest of the run. The segment avoids that; on the
+/// validation flights of README "The tail" it did not make ABS hold on more seeds, so the line
+/// stays the default.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum ProjectionStep {
+    /// Abbeel & Ng's step: onto the whole line (the default, SPEC §7).
+    #[default]
+    Line,
+    /// Onto the segment between μ̄⁽ⁱ⁻¹⁾ and μ⁽ⁱ⁾ (the line's ratio clamped to [0, 1]): μ̄ stays
+    /// the feature expectation of a mixture of the policies found, and a step that does not
+    /// help leaves μ̄, w and t as they were.
+    Segment,
+}
+
+impl ProjectionStep {
+    /// The step's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            ProjectionStep::Line => "line",
+            ProjectionStep::Segment => "segment",
+        }
+    }
+}
+
 /// The projection method's state (SPEC §7, Abbeel & Ng 2004).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Projection {
@@ -260,13 +293,16 @@ impl Projection {
         Projection { projected: initial.to_vec(), weights, margin, expert }
     }
 
-    /// Step 4's update with the new policy's μ⁽ⁱ⁾.
-    pub fn update(&mut self, policy: &[f64]) {
+    /// Step 4's update with the new policy's μ⁽ⁱ⁾, by `step`.
+    pub fn update(&mut self, policy: &[f64], step: ProjectionStep) {
         let x = difference(policy, &self.projected);
         let y = difference(&self.expert, &self.projected);
         let xx: f64 = x.iter().map(|v| v * v).sum();
         if xx > 0.0 {
-            let ratio = x.iter().zip(&y).map(|(a, b)| a * b).sum::<f64>() / xx;
+            let mut ratio = x.iter().zip(&y).map(|(a, b)| a * b).sum::<f64>() / xx;
+            if step == ProjectionStep::Segment {
+                ratio = ratio.clamp(0.0, 1.0);
+            }
             for (p, v) in self.projected.iter_mut().zip(&x) {
                 *p += ratio * v;
             }
@@ -432,17 +468,45 @@ mod tests {
         assert_eq!(projection.weights, [1.0, 1.0]);
         assert!((projection.margin - 2f64.sqrt()).abs() < 1e-12);
         // μ⁽¹⁾ = (2, 0): x = (2, 0), y = (1, 1), xᵀy/xᵀx = 2/4, μ̄⁽¹⁾ = (1, 0).
-        projection.update(&[2.0, 0.0]);
+        projection.update(&[2.0, 0.0], ProjectionStep::Line);
         assert_eq!(projection.projected, [1.0, 0.0]);
         assert_eq!(projection.weights, [0.0, 1.0]);
         assert!((projection.margin - 1.0).abs() < 1e-12);
         // μ⁽²⁾ = (0, 2): x = (−1, 2), y = (0, 1), ratio 2/5, μ̄⁽²⁾ = (0.6, 0.8), t = √0.2.
-        projection.update(&[0.0, 2.0]);
+        projection.update(&[0.0, 2.0], ProjectionStep::Line);
         assert!((projection.projected[0] - 0.6).abs() < 1e-12);
         assert!((projection.projected[1] - 0.8).abs() < 1e-12);
         assert!((projection.margin - 0.2f64.sqrt()).abs() < 1e-12);
         let unit = projection.unit_weights();
         assert!((norm(&unit) - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_segment_step_keeps_the_projection_among_the_policies_found() {
+        // Both steps agree where the line's projection falls on the segment (ratio 1/2).
+        let mut line = Projection::start(vec![1.0, 1.0], &[0.0, 0.0]);
+        let mut segment = line.clone();
+        line.update(&[2.0, 0.0], ProjectionStep::Line);
+        segment.update(&[2.0, 0.0], ProjectionStep::Segment);
+        assert_eq!(line, segment);
+        // μ = (0, −1) is worse than μ̄ = (1, 0) under w = (0, 1): xᵀy = −1 < 0. The line puts μ̄
+        // behind the old one, at (1.5, 0.5) — a negative share of the new policy —, the segment
+        // leaves μ̄, w and t as they were.
+        line.update(&[0.0, -1.0], ProjectionStep::Line);
+        assert!((line.projected[0] - 1.5).abs() < 1e-12 && (line.projected[1] - 0.5).abs() < 1e-12);
+        let before = segment.clone();
+        segment.update(&[0.0, -1.0], ProjectionStep::Segment);
+        assert_eq!(segment, before);
+        // A ratio above one (μ_E beyond the new point along the line) stops at the new point:
+        // from μ̄ = (0, 0) towards μ = (0.5, 0.5) with μ_E = (1, 1), ratio 2.
+        let mut line = Projection::start(vec![1.0, 1.0], &[0.0, 0.0]);
+        let mut segment = line.clone();
+        line.update(&[0.5, 0.5], ProjectionStep::Line);
+        segment.update(&[0.5, 0.5], ProjectionStep::Segment);
+        assert_eq!(line.projected, [1.0, 1.0]);
+        assert_eq!(segment.projected, [0.5, 0.5]);
+        assert!((segment.margin - 0.5f64.sqrt()).abs() < 1e-12);
+        assert_eq!(ProjectionStep::default(), ProjectionStep::Line);
     }
 
     #[test]

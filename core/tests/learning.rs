@@ -8,6 +8,7 @@ use abs_core::Task;
 use abs_core::cancel::{Cancel, Cancelled};
 use abs_core::demonstration::{self, DemonstrationSet, Format, ReadOptions};
 use abs_core::experiment::{self, Compute, ExperimentConfig, Method};
+use abs_core::irl::ProjectionStep;
 use abs_core::learner::{Dqn, DqnConfig, Experience, Learner, RewardFeatures};
 use abs_core::random::Rng;
 
@@ -305,6 +306,110 @@ fn selection_takes_the_closest_policy_in_view_in_l1_or_as_asked_in_l2() {
     assert!(largest >= 1 && (mixture.iter().sum::<f64>() - 1.0).abs() < 1e-9);
     let parsed: ExperimentConfig = serde_json::from_str(r#"{"selection": "euclidean"}"#).unwrap();
     assert_eq!(parsed.resolve(task).selection, Selection::Euclidean);
+}
+
+/// With `warm_start_from = "in-view"` an iteration whose policy lost the UGVs
+/// where the demonstrations did not, after one that kept them in view, is recorded but its
+/// learner is not continued from: the next iteration warm-starts from the latest learner whose
+/// policy kept them in view; until one has, from the latest. With `last`, always from the last.
+/// A loop restored from its checkpoint, or rebuilt from its records, continues the same way.
+#[test]
+fn a_learner_whose_policy_lost_the_ugvs_is_not_continued_from_after_one_that_kept_them() {
+    use abs_core::experiment::{Apprenticeship, IterationJob, WarmStartFrom};
+    use abs_core::features::FeatureMap;
+    use abs_core::irl::FeatureExpectation;
+    let task = Task::Combined;
+    let base = ExperimentConfig::default().resolve(task);
+    let map = FeatureMap::new(base.features, base.world.camera.height);
+    let mu = |lost_mass: f64| {
+        let mut mu = vec![0.0; map.dimension()];
+        mu[3] = 10.0 - lost_mass;
+        for entry in map.lost_entries(task) {
+            mu[entry] = lost_mass;
+        }
+        mu
+    };
+    let expert = mu(0.0);
+    // π⁽⁰⁾ and iteration 1 lose, 2 keeps the UGVs in view, 3 and 4 lose, 5 keeps them, 6 loses.
+    let lost = [5.0, 5.0, 0.0, 5.0, 5.0, 0.0, 5.0];
+    let expected_in_view = [0, 1, 2, 2, 2, 5, 5];
+    for (from, expected) in
+        [(WarmStartFrom::InView, expected_in_view), (WarmStartFrom::Last, [0, 1, 2, 3, 4, 5, 6])]
+    {
+        let config = experiment::ResolvedConfig { warm_start_from: from, ..base.clone() };
+        let mut state = Apprenticeship::resume(
+            Method::Irl,
+            task,
+            config.clone(),
+            1,
+            expert.clone(),
+            Vec::new(),
+        );
+        assert_eq!(state.learner_iteration(), None);
+        let mut records = Vec::new();
+        for (index, (lost_mass, learner)) in lost.iter().zip(expected).enumerate() {
+            let job = IterationJob {
+                task,
+                config: config.clone(),
+                seed: 1,
+                index,
+                candidate: 0,
+                weights: Vec::new(),
+                epsilon: config.dqn.epsilon_start,
+            };
+            let mean = mu(*lost_mass);
+            let estimate =
+                FeatureExpectation { std: vec![0.0; mean.len()], mean, trajectories: 10 };
+            records.push(
+                state.record(&job, &estimate, Default::default(), 0.0, Compute::default()).clone(),
+            );
+            assert_eq!(state.learner_iteration(), Some(learner), "{from:?} after {index}");
+            // Restored from its checkpoint, or rebuilt from its records, the loop agrees.
+            let checkpoint = state.checkpoint();
+            let restored = Apprenticeship::restore(
+                Method::Irl,
+                task,
+                config.clone(),
+                1,
+                expert.clone(),
+                serde_json::from_value(serde_json::to_value(&checkpoint).unwrap()).unwrap(),
+            );
+            assert_eq!(restored.learner_iteration(), Some(learner));
+            let rebuilt = Apprenticeship::resume(
+                Method::Irl,
+                task,
+                config.clone(),
+                1,
+                expert.clone(),
+                records.clone(),
+            );
+            assert_eq!(rebuilt.checkpoint().learner, checkpoint.learner);
+            state = restored;
+        }
+    }
+}
+
+/// The loop's options: the line and the last learner unless a config says otherwise, and a
+/// resolved config stored before the options existed reads back as what it ran with.
+#[test]
+fn the_loop_options_default_to_abbeel_and_ngs_and_old_configs_read_back_as_they_ran() {
+    use abs_core::experiment::WarmStartFrom;
+    let task = Task::Combined;
+    let resolved = ExperimentConfig::default().resolve(task);
+    assert_eq!(resolved.projection, ProjectionStep::Line);
+    assert_eq!(resolved.warm_start_from, WarmStartFrom::Last);
+    let parsed: ExperimentConfig =
+        serde_json::from_str(r#"{"projection": "segment", "warm_start_from": "in-view"}"#).unwrap();
+    assert_eq!(parsed.resolve(task).projection, ProjectionStep::Segment);
+    assert_eq!(parsed.resolve(task).warm_start_from, WarmStartFrom::InView);
+    let mut stored = serde_json::to_value(parsed.resolve(task)).unwrap();
+    stored.as_object_mut().unwrap().remove("projection");
+    stored.as_object_mut().unwrap().remove("warm_start_from");
+    let old: experiment::ResolvedConfig = serde_json::from_value(stored).unwrap();
+    assert_eq!(old.projection, ProjectionStep::Line);
+    assert_eq!(old.warm_start_from, WarmStartFrom::Last);
+    let error = serde_json::from_str::<ExperimentConfig>(r#"{"projection": "plane"}"#).unwrap_err();
+    assert!(error.to_string().contains("unknown variant `plane`"), "{error}");
 }
 
 /// A learner saved to bytes and restored trains on exactly as the original does, and a loop

@@ -461,7 +461,17 @@ impl Hand {
     }
 
     fn complete(&mut self, job: &abs_proto::v1::Job) {
-        let result = run_payload(job.payload.clone().unwrap());
+        self.complete_with(job, |_| {});
+    }
+
+    /// Run the job here and report its result after `edit` has changed it.
+    fn complete_with(
+        &mut self,
+        job: &abs_proto::v1::Job,
+        edit: impl FnOnce(&mut abs_proto::v1::complete_request::Result),
+    ) {
+        let mut result = run_payload(job.payload.clone().unwrap());
+        edit(&mut result);
         let request = abs_proto::v1::CompleteRequest {
             job_id: job.job_id.clone(),
             attempt_id: job.attempt_id.clone(),
@@ -495,6 +505,80 @@ impl Hand {
             self.complete(&job);
         }
     }
+}
+
+/// The training payload of a job.
+fn training_payload(job: &abs_proto::v1::Job) -> &abs_proto::v1::TrainIteration {
+    match &job.payload {
+        Some(abs_proto::v1::job::Payload::TrainIteration(message)) => message,
+        other => panic!("not a training job: {other:?}"),
+    }
+}
+
+/// An iteration's μ made to keep the UGVs in view in every rollout (`lost` false: the radius
+/// block's lost bit emptied into its centre bin) or to lose them at once (`lost` true: all of
+/// the block's mass on the lost bit), as a worker could report either.
+fn rollouts_that(lost: bool) -> impl FnOnce(&mut abs_proto::v1::complete_request::Result) {
+    move |result| {
+        let abs_proto::v1::complete_request::Result::TrainIteration(message) = result else {
+            panic!("not a training result");
+        };
+        let map = abs_core::features::FeatureMap::new(Default::default(), 360.0);
+        let range = map.block_range(abs_core::features::Block::Radius);
+        let (bins, bit) = (range.start..range.end - 1, range.end - 1);
+        let mass: f64 = message.mu[range.clone()].iter().sum();
+        for entry in range {
+            message.mu[entry] = 0.0;
+            message.mu_std[entry] = 0.0;
+        }
+        message.mu[if lost { bit } else { bins.start + bins.len() / 2 }] = mass;
+    }
+}
+
+/// An iteration whose policy lost the UGVs, after one that kept them in view, is recorded, and
+/// with `warm_start_from = "in-view"` the next iteration warm-starts from the
+/// learner that kept them — the coordinator sends that learner's state, kept for it — while
+/// with `"last"` it continues from the last; both experiments then finish.
+#[test]
+fn the_next_iteration_continues_from_the_learner_that_kept_the_ugvs_in_view() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let coordinator = Coordinator::start(&database, &Settings::default());
+    let climb = upload_bundled(&coordinator, "climb");
+    for (from, back) in [("in-view", true), ("last", false)] {
+        let mut config = tiny();
+        config["irl_iterations"] = json!(4);
+        config["warm_start_from"] = json!(from);
+        let id = launch(&coordinator, &climb, 3, config);
+        let mut hand = Hand::connect(&coordinator);
+        let first = hand.claim();
+        assert_eq!(training_payload(&first).iteration, 0);
+        hand.complete(&first);
+        let kept = hand.claim();
+        assert_eq!(training_payload(&kept).iteration, 1);
+        hand.complete_with(&kept, rollouts_that(false));
+        let losing = hand.claim();
+        assert_eq!(training_payload(&losing).iteration, 2);
+        assert_eq!(training_payload(&losing).warm_start_attempt, kept.attempt_id);
+        hand.complete_with(&losing, rollouts_that(true));
+        let next = hand.claim();
+        let payload = training_payload(&next);
+        assert_eq!(payload.iteration, 3);
+        let expected = if back { &kept.attempt_id } else { &losing.attempt_id };
+        assert_eq!(&payload.warm_start_attempt, expected, "{from}");
+        // The state itself travels (this hand holds none): iteration 1's learner again.
+        assert!(!payload.warm_start.is_empty());
+        assert_eq!(payload.warm_start == training_payload(&losing).warm_start, back, "{from}");
+        hand.complete(&next);
+        let evaluation = hand.train_until_evaluation();
+        hand.complete(&evaluation);
+        let finished = wait_finished(&coordinator, &id, Duration::from_secs(60));
+        assert_eq!(finished["status"], "succeeded", "{finished:#}");
+        let iterations = finished["iterations"].as_array().unwrap();
+        assert_eq!(iterations.len(), 5, "every iteration is recorded: {finished:#}");
+        assert_eq!(finished["config"]["warm_start_from"], from);
+    }
+    assert_no_stuck_states(&coordinator);
 }
 
 fn tiny() -> Value {

@@ -430,7 +430,8 @@ impl Engine {
     }
 
     /// Record the next iteration from its finished candidates (the one that lowers t most);
-    /// returns the worker that trained it, which holds its learner state.
+    /// returns the worker that trained it, which holds its learner state, when the next
+    /// iteration warm-starts from that learner.
     async fn record_iteration(
         &self,
         tx: &mut Tx,
@@ -481,7 +482,11 @@ impl Engine {
             return Err(anyhow!("iteration {} of experiment {} recorded twice", job.index, row.id));
         }
         let checkpoint = serde_json::to_string(&state.checkpoint())?;
-        q::set_progress(tx, row.id, &checkpoint, job_row.current_attempt.as_deref()).await?;
+        // The next iteration warm-starts from this one's learner, or from the one it already
+        // would have when the loop keeps an earlier learner (`warm_start_from = "in-view"`).
+        let adopted = state.learner_iteration() == Some(job.index);
+        let learner = if adopted { &job_row.current_attempt } else { &row.learner_attempt };
+        q::set_progress(tx, row.id, &checkpoint, learner.as_deref()).await?;
         q::clear_results(tx, row.id, job.index as i64).await?;
         let returns = &record.dqn.returns;
         self.emit(
@@ -496,7 +501,7 @@ impl Engine {
             }),
         )
         .await?;
-        Ok(job_row.worker_id.clone())
+        Ok(if adopted { job_row.worker_id.clone() } else { None })
     }
 
     /// Drop what the retention setting does not keep of an experiment whose policy is chosen

@@ -1,0 +1,142 @@
+#!/usr/bin/env python3
+"""What each selection rule deploys in the tail study, and how it flies on validation cases.
+
+    cargo run --release -p abs-core --example tail -- 1 2 3 4 5 > tail.jsonl
+    python3 scripts/tail.py tail.jsonl
+
+Reads the example's JSON lines (standard library only) and prints, per seed and run, the fused
+and composite targets' block distances, then each rule's pick with its validation figures as
+ratios to the demonstrator's on the same cases: pooled distance and radius errors, in-view
+share, and the tail (p90 and worst per-case distance error). The bounds are the README's:
+distance <= 1.25x, radius <= 2.5x, in view >= 99%; the tail goal p90 <= 1.5x, worst <= 3x.
+"""
+
+import json
+import math
+import sys
+from collections import defaultdict
+
+
+def l1(a, b):
+    return sum(abs(x - y) for x, y in zip(a, b))
+
+
+def mean(vectors):
+    n = len(vectors)
+    return [sum(column) / n for column in zip(*vectors)]
+
+
+def quantile(values, q):
+    values = sorted(values)
+    if not values:
+        return math.nan
+    position = q * (len(values) - 1)
+    low = math.floor(position)
+    high = min(low + 1, len(values) - 1)
+    return values[low] + (values[high] - values[low]) * (position - low)
+
+
+def cvar(values, share):
+    worst = sorted(values, reverse=True)
+    count = max(1, math.ceil(share * len(worst)))
+    return sum(worst[:count]) / count
+
+
+def figures(flight, demonstrator):
+    """Ratios of a flight's validation figures to the demonstrator's on the same cases."""
+    distances = [case[0] if case[0] is not None else math.inf for case in flight["cases"]]
+    reference = [case[0] for case in demonstrator["cases"] if case[0] is not None]
+    ratio = lambda of, to: (of / to) if of is not None and to else math.inf
+    return {
+        "distance": ratio(flight["distance"], demonstrator["distance"]),
+        "radius": ratio(flight["radius"], demonstrator["radius"]),
+        "in_view": 100.0 * flight["in_view"],
+        "p90": quantile(distances, 0.9) / quantile(reference, 0.9),
+        "worst": max(distances) / max(reference),
+    }
+
+
+def meets(f):
+    return f["distance"] <= 1.25 and f["radius"] <= 2.5 and f["in_view"] >= 99.0
+
+
+def meets_tail(f):
+    return meets(f) and f["p90"] <= 1.5 and f["worst"] <= 3.0
+
+
+def rules(run):
+    """Each rule's pick (1-based iteration, or an ensemble's label) for one run."""
+    expert = run["expert"]
+    lost = run["lost_entries"]
+    tolerance = run["tolerance"]
+    iterations = run["iterations"]
+    lost_mass = lambda mu: sum(mu[i] for i in lost)
+    allowed = lost_mass(expert) + tolerance
+
+    def closest_by(score, gate=lambda it: it["mu"]):
+        kept = [it for it in iterations if lost_mass(gate(it)) <= allowed] or iterations
+        return min(kept, key=score)["index"]
+
+    strata_mean = lambda it: mean(it["strata"])
+    per_kind = lambda it: [mean(it["strata"][k : k + 4]) for k in range(0, len(it["strata"]), 4)]
+    picks = {
+        "closest": closest_by(lambda it: l1(expert, it["mu"])),
+        "cvar20": closest_by(lambda it: cvar([l1(expert, r) for r in it["rollouts"]], 0.2)),
+        "cvar50": closest_by(lambda it: cvar([l1(expert, r) for r in it["rollouts"]], 0.5)),
+        "strata-closest": closest_by(lambda it: l1(expert, strata_mean(it)), strata_mean),
+        "strata-max": closest_by(
+            lambda it: max(l1(expert, mu) for mu in per_kind(it)), strata_mean
+        ),
+        "strata-cvar20": closest_by(
+            lambda it: cvar([l1(expert, r) for r in it["strata"]], 0.2), strata_mean
+        ),
+        "pooled-closest": closest_by(
+            lambda it: l1(expert, mean(it["rollouts"] + it["strata"])),
+            lambda it: mean(it["rollouts"] + it["strata"]),
+        ),
+        "pooled-max": closest_by(
+            lambda it: max(
+                [l1(expert, it["mu"])] + [l1(expert, mu) for mu in per_kind(it)]
+            ),
+            lambda it: mean(it["rollouts"] + it["strata"]),
+        ),
+    }
+    return picks
+
+
+def main(path):
+    records = [json.loads(line) for line in open(path) if line.strip()]
+    demonstrators = {r["seed"]: r["demonstrator"] for r in records if "demonstrator" in r}
+    table = defaultdict(dict)
+    for record in records:
+        if "targets" in record:
+            blocks = ", ".join(f"{b['block']} L1 {b['l1']:.2f}" for b in record["targets"])
+            print(f"seed {record['seed']}: fused vs composite mu_E: {blocks}")
+    for run in (r for r in records if "run" in r):
+        seed, demonstrator = run["seed"], demonstrators[run["seed"]]
+        by_index = {it["index"]: it for it in run["iterations"]}
+        picks = rules(run)
+        assert picks["closest"] == run["selected"], (seed, run["run"], picks, run["selected"])
+        print(f"\nseed {seed} {run['run']} ({run['train_seconds']:.0f} s to train)")
+        rows = [(name, f"iteration {i:2}", figures(by_index[i], demonstrator)) for name, i in picks.items()]
+        for ensemble in run["ensembles"]:
+            rows.append((f"ensemble-{ensemble['k']}", f"of {ensemble['members']}", figures(ensemble, demonstrator)))
+        best = min(run["iterations"], key=lambda it: figures(it, demonstrator)["distance"])
+        rows.append(("best-on-validation", f"iteration {best['index']:2}", figures(best, demonstrator)))
+        for name, pick, f in rows:
+            mark = "tail" if meets_tail(f) else ("bounds" if meets(f) else "")
+            print(
+                f"  {name:18} {pick:22} distance {f['distance']:5.2f}x radius {f['radius']:5.2f}x "
+                f"in view {f['in_view']:5.1f}% p90 {f['p90']:5.2f}x worst {f['worst']:5.2f}x {mark}"
+            )
+            table[(run["run"], name)][seed] = f
+    print("\nrule                           seeds within bounds / tail goal, median distance ratio")
+    for (run, name), seeds in sorted(table.items()):
+        within = sum(meets(f) for f in seeds.values())
+        tail = sum(meets_tail(f) for f in seeds.values())
+        ratios = sorted(f["distance"] for f in seeds.values())
+        print(f"  {run:10} {name:18} {within}/{len(seeds)}  {tail}/{len(seeds)}  {quantile(ratios, 0.5):5.2f}x")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1] if len(sys.argv) > 1 else "tail.jsonl")
