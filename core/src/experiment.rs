@@ -179,8 +179,8 @@ impl ExperimentConfig {
 /// next w give a policy that loses the UGVs in most rollouts, and every later iteration that
 /// continues from it loses them too (README "The tail"). Continuing from the last learner whose
 /// policy kept the UGVs in view lets the loop try again from a learner that could. On the
-/// validation flights of README "The tail" it did not make ABS hold on more seeds (the retries
-/// under the same w collapsed again), so the last learner stays the default.
+/// validation flights of README "The tail", with the segment step, the retries under the same w
+/// collapsed again and seed 3 fell outside the bounds, so the last learner stays the default.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
 pub enum WarmStartFrom {

@@ -247,9 +247,10 @@ fn difference(a: &[f64], b: &[f64]) -> Vec<f64> {
 /// policy worse than μ̄ under w (xᵀy < 0) the line's projection lies behind μ̄, outside the
 /// hull of the policies found — a feature expectation no mixture of them has, with negative
 /// mass on bins, the lost bits included. Its w then rewards losing the UGVs, every later DQN
-/// learns to lose them, and t stalls for the rest of the run. The segment avoids that; on the
-/// validation flights of README "The tail" it did not make ABS hold on more seeds, so the line
-/// stays the default.
+/// learns to lose them, and t stalls for the rest of the run. The segment avoids that. On the
+/// validation flights of README "The tail" (seeds 1 and 5) it made ABS's seed 5 hold, but left
+/// seed 1's worst case at 3.6× the demonstrator's and put the same loop aimed at the composite
+/// μ_E outside the radius bound on seed 5, so the line stays the default.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum ProjectionStep {
