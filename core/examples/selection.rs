@@ -88,13 +88,7 @@ fn main() -> Result<(), Box<dyn Error>> {
             sequence: None,
         })
         .collect();
-    let demonstrator = cases
-        .iter()
-        .map(|case| {
-            let mut agent = evaluation::demonstrator_agent(task, &world, case);
-            evaluation::run_case(task, world, case, &mut agent)
-        })
-        .collect::<Result<Vec<_>, _>>()?;
+    let demonstrator = evaluation::demonstrator_flights(task, world, &cases)?;
     let demonstrator = evaluation::summarise(&demonstrator, ErrorSteps::InView);
     let mut env = LearningEnv::new(task, world, map, discount);
     let extra_seeds = EpisodeSeeds::new(seed ^ 0x5E1E_C700);

@@ -23,12 +23,13 @@
 use std::error::Error;
 use std::io::Write;
 
+use abs_core::cancel::Cancel;
 use abs_core::demonstration::{self, DemonstrationSet, Format, ReadOptions};
 use abs_core::environment::LearningEnv;
 use abs_core::evaluation::{self, CaseResult, ErrorSteps, TestCase, training_seed};
 use abs_core::experiment::{self, Method};
 use abs_core::features::{Block, FeatureMap};
-use abs_core::irl::{self, Fusion, Norm, TrajectoryFeatures};
+use abs_core::irl::{self, Fusion, Norm};
 use abs_core::learner::dqn::argmax;
 use abs_core::learner::mlp::{Mlp, Workspace};
 use abs_core::policy::Actor;
@@ -36,7 +37,7 @@ use abs_core::protocol::{Protocol, plan};
 use abs_core::random::{Rng, derive_seed};
 use abs_core::sim::{Pattern, ScenarioChoice};
 use abs_core::task::Task;
-use abs_core::training::EpisodeSeeds;
+use abs_core::training::{EpisodeSeeds, policy_feature_sums};
 use serde_json::json;
 
 /// The spread's sign over the four periods of every valid combined sequence (the group starts
@@ -59,44 +60,25 @@ fn sequence(kind: usize, rng: &mut Rng) -> [Pattern; 4] {
     })
 }
 
-/// Per-rollout discounted φ sums of a policy, as `policy_feature_expectation` computes them.
-fn rollout_sums(
-    env: &mut LearningEnv,
-    policy: &mut dyn FnMut(&[f32]) -> usize,
-    worlds: &[(u64, ScenarioChoice)],
-    discount: f64,
-) -> Vec<Vec<f64>> {
-    let task = env.task();
-    let map = *env.feature_map();
-    let horizon = task.horizon();
-    let mut accumulator = TrajectoryFeatures::new(map.dimension(), discount);
-    let mut sums = Vec::new();
-    for (seed, choice) in worlds {
-        accumulator.clear();
-        if env.reset(*seed, *choice).is_err() {
-            continue;
-        }
-        accumulator.push_features(env.features());
-        for step in 1..horizon {
-            let action = policy(env.state());
-            env.step(action);
-            if env.lost() {
-                accumulator.push_lost(&map, task, horizon - step);
-                break;
-            }
-            accumulator.push_features(env.features());
-        }
-        sums.push(accumulator.sum().to_vec());
-    }
-    sums
-}
-
-fn case_json(case: &CaseResult) -> serde_json::Value {
-    json!([
-        case.distance_error.map(|e| e.mean),
-        case.radius_error.map(|e| e.mean),
-        case.in_view_rate,
-    ])
+/// `fields` with the flights' per-case errors and in-view rates (`cases`: distance, radius,
+/// in view) and their pooled figures over the in-view steps.
+fn flights_json(flights: &[CaseResult], mut fields: serde_json::Value) -> serde_json::Value {
+    let pooled = evaluation::summarise(flights, ErrorSteps::InView);
+    let cases: Vec<serde_json::Value> = flights
+        .iter()
+        .map(|case| {
+            json!([
+                case.distance_error.map(|e| e.mean),
+                case.radius_error.map(|e| e.mean),
+                case.in_view_rate,
+            ])
+        })
+        .collect();
+    fields["cases"] = json!(cases);
+    fields["distance"] = json!(pooled.distance_error.map(|e| e.mean));
+    fields["radius"] = json!(pooled.radius_error.map(|e| e.mean));
+    fields["in_view"] = json!(pooled.in_view_rate);
+    fields
 }
 
 fn fly(
@@ -204,26 +186,11 @@ fn main() -> Result<(), Box<dyn Error>> {
                 stratified.push((world_seed, ScenarioChoice::Sequence(patterns)));
             }
         }
-        let demonstrator = cases
-            .iter()
-            .map(|case| {
-                let mut agent = evaluation::demonstrator_agent(task, &world, case);
-                evaluation::run_case(task, world, case, &mut agent)
-            })
-            .collect::<Result<Vec<_>, _>>()?;
-        let pooled = evaluation::summarise(&demonstrator, ErrorSteps::InView);
+        let demonstrator = evaluation::demonstrator_flights(task, world, &cases)?;
         writeln!(
             out,
             "{}",
-            json!({
-                "seed": protocol_seed,
-                "demonstrator": {
-                    "cases": demonstrator.iter().map(case_json).collect::<Vec<_>>(),
-                    "distance": pooled.distance_error.map(|e| e.mean),
-                    "radius": pooled.radius_error.map(|e| e.mean),
-                    "in_view": pooled.in_view_rate,
-                },
-            })
+            json!({"seed": protocol_seed, "demonstrator": flights_json(&demonstrator, json!({}))})
         )?;
 
         for (name, method, sets, target) in [
@@ -246,11 +213,6 @@ fn main() -> Result<(), Box<dyn Error>> {
             let train_seconds = started.elapsed().as_secs_f64();
             let mut env = LearningEnv::new(task, world, map, discount);
             let seeds = EpisodeSeeds::new(seed);
-            let recorded_worlds = |index: usize| -> Vec<(u64, ScenarioChoice)> {
-                (0..resolved.monte_carlo_episodes)
-                    .map(|rollout| (seeds.rollout(index, rollout), ScenarioChoice::Random))
-                    .collect()
-            };
             let mut iterations = Vec::new();
             let compute = experiment::Compute::of(abs_core::learner::Learner::Native);
             let actor_of = |network: &Mlp, index: usize| {
@@ -268,23 +230,35 @@ fn main() -> Result<(), Box<dyn Error>> {
                 let network = &outcome.networks[index];
                 let mut workspace = Workspace::new(network, 1);
                 let mut greedy = |state: &[f32]| argmax(network.forward(state, 1, &mut workspace));
-                let own = rollout_sums(&mut env, &mut greedy, &recorded_worlds(index), discount);
-                let strata = rollout_sums(&mut env, &mut greedy, &stratified, discount);
+                let own = policy_feature_sums(
+                    &mut env,
+                    &mut greedy,
+                    resolved.monte_carlo_episodes,
+                    discount,
+                    &|rollout| (seeds.rollout(index, rollout), ScenarioChoice::Random),
+                    &Cancel::never(),
+                )?;
+                let strata = policy_feature_sums(
+                    &mut env,
+                    &mut greedy,
+                    stratified.len(),
+                    discount,
+                    &|rollout| stratified[rollout],
+                    &Cancel::never(),
+                )?;
                 let mut actor = actor_of(network, index);
                 let flights = fly(task, world, &cases, &mut |reading| actor.act(reading))?;
-                let summary = evaluation::summarise(&flights, ErrorSteps::InView);
-                iterations.push(json!({
-                    "index": index,
-                    "t": record.t,
-                    "w": record.w,
-                    "mu": record.mu,
-                    "rollouts": own,
-                    "strata": strata,
-                    "cases": flights.iter().map(case_json).collect::<Vec<_>>(),
-                    "distance": summary.distance_error.map(|e| e.mean),
-                    "radius": summary.radius_error.map(|e| e.mean),
-                    "in_view": summary.in_view_rate,
-                }));
+                iterations.push(flights_json(
+                    &flights,
+                    json!({
+                        "index": index,
+                        "t": record.t,
+                        "w": record.w,
+                        "mu": record.mu,
+                        "rollouts": own,
+                        "strata": strata,
+                    }),
+                ));
             }
             // Ensembles of the k closest in-view policies by the loop's own μ.
             let learned: Vec<Vec<f64>> =
@@ -316,15 +290,7 @@ fn main() -> Result<(), Box<dyn Error>> {
                     }
                     argmax(&total)
                 })?;
-                let summary = evaluation::summarise(&flights, ErrorSteps::InView);
-                ensembles.push(json!({
-                    "k": k,
-                    "members": shortlist,
-                    "cases": flights.iter().map(case_json).collect::<Vec<_>>(),
-                    "distance": summary.distance_error.map(|e| e.mean),
-                    "radius": summary.radius_error.map(|e| e.mean),
-                    "in_view": summary.in_view_rate,
-                }));
+                ensembles.push(flights_json(&flights, json!({"k": k, "members": shortlist})));
             }
             writeln!(
                 out,

@@ -282,6 +282,21 @@ pub fn demonstrator_agent(
     move |reading| pilot.act(reading)
 }
 
+/// The demonstrator flown on every one of `cases`, each with its own seeded pilot.
+pub fn demonstrator_flights(
+    task: Task,
+    world_config: WorldConfig,
+    cases: &[TestCase],
+) -> Result<Vec<CaseResult>, scenario::Error> {
+    cases
+        .iter()
+        .map(|case| {
+            let mut agent = demonstrator_agent(task, &world_config, case);
+            run_case(task, world_config, case, &mut agent)
+        })
+        .collect()
+}
+
 /// Summary of an agent over all its cases, with the per-step samples pooled.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AgentSummary {

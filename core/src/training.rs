@@ -110,6 +110,22 @@ pub fn policy_feature_expectation(
     seed_of_rollout: &dyn Fn(usize) -> u64,
     cancel: &Cancel,
 ) -> Result<FeatureExpectation, Cancelled> {
+    let world_of_rollout = |rollout| (seed_of_rollout(rollout), ScenarioChoice::Random);
+    let sums = policy_feature_sums(env, policy, rollouts, discount, &world_of_rollout, cancel)?;
+    Ok(FeatureExpectation::from_sums(&sums, env.feature_map().dimension()))
+}
+
+/// Each rollout's discounted φ sum, as [`policy_feature_expectation`] averages them, with the
+/// world of each rollout (its seed and scenario) from `world_of_rollout`; a scenario that cannot
+/// be built is passed over. `cancel` is checked before every rollout.
+pub fn policy_feature_sums(
+    env: &mut LearningEnv,
+    policy: &mut dyn FnMut(&[f32]) -> usize,
+    rollouts: usize,
+    discount: f64,
+    world_of_rollout: &dyn Fn(usize) -> (u64, ScenarioChoice),
+    cancel: &Cancel,
+) -> Result<Vec<Vec<f64>>, Cancelled> {
     let task = env.task();
     let map = *env.feature_map();
     let horizon = task.horizon();
@@ -118,7 +134,8 @@ pub fn policy_feature_expectation(
     for rollout in 0..rollouts {
         cancel.check()?;
         accumulator.clear();
-        if env.reset(seed_of_rollout(rollout), ScenarioChoice::Random).is_err() {
+        let (seed, choice) = world_of_rollout(rollout);
+        if env.reset(seed, choice).is_err() {
             continue;
         }
         accumulator.push_features(env.features());
@@ -133,7 +150,7 @@ pub fn policy_feature_expectation(
         }
         sums.push(accumulator.sum().to_vec());
     }
-    Ok(FeatureExpectation::from_sums(&sums, map.dimension()))
+    Ok(sums)
 }
 
 #[cfg(test)]

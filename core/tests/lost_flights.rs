@@ -39,13 +39,7 @@ fn a_policy_that_leaves_the_image_reports_finite_bounded_figures_and_counts_its_
     let away = Task::combined_action_index(LateralMove::LeftFast, VerticalMove::Descend);
     let fly = |case| evaluation::run_case(task, world, case, &mut |_| away).unwrap();
     let lost: Vec<CaseResult> = cases.iter().map(fly).collect();
-    let demonstrator: Vec<CaseResult> = cases
-        .iter()
-        .map(|case| {
-            let mut agent = evaluation::demonstrator_agent(task, &world, case);
-            evaluation::run_case(task, world, case, &mut agent).unwrap()
-        })
-        .collect();
+    let demonstrator = evaluation::demonstrator_flights(task, world, &cases).unwrap();
 
     let diagonal = world.camera.width.hypot(world.camera.height);
     for result in &lost {
