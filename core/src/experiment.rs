@@ -192,16 +192,6 @@ pub enum WarmStartFrom {
     InView,
 }
 
-impl WarmStartFrom {
-    /// The choice's name.
-    pub fn name(self) -> &'static str {
-        match self {
-            WarmStartFrom::Last => "last",
-            WarmStartFrom::InView => "in-view",
-        }
-    }
-}
-
 /// What is wrong with an experiment before it starts.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum Error {
@@ -842,8 +832,10 @@ fn next_learner(
     mu: &[f64],
 ) -> Option<(usize, bool)> {
     let map = FeatureMap::new(config.features, config.world.camera.height);
-    let lost = |mu: &[f64]| map.lost_entries(task).filter_map(|entry| mu.get(entry)).sum::<f64>();
-    let passes = index > 0 && lost(mu) <= lost(expert) + lost_tolerance(task, config);
+    let lost: Vec<usize> = map.lost_entries(task).collect();
+    let passes = index > 0
+        && irl::lost_mass(mu, &lost)
+            <= irl::lost_mass(expert, &lost) + lost_tolerance(task, config);
     match (config.warm_start_from, current) {
         (WarmStartFrom::InView, Some((kept, true))) if !passes => Some((kept, true)),
         _ => Some((index, passes)),

@@ -263,16 +263,6 @@ pub enum ProjectionStep {
     Segment,
 }
 
-impl ProjectionStep {
-    /// The step's name.
-    pub fn name(self) -> &'static str {
-        match self {
-            ProjectionStep::Line => "line",
-            ProjectionStep::Segment => "segment",
-        }
-    }
-}
-
 /// The projection method's state (SPEC §7, Abbeel & Ng 2004).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Projection {
@@ -383,6 +373,12 @@ pub fn closest_by(norm: Norm, expert: &[f64], candidates: &[Vec<f64>]) -> Option
         .map(|(index, _)| index)
 }
 
+/// The mass of μ on its `lost` entries: how much of the horizon its rollouts spent with a UGV
+/// lost.
+pub fn lost_mass(mu: &[f64], lost: &[usize]) -> f64 {
+    lost.iter().filter_map(|i| mu.get(*i)).sum()
+}
+
 /// Index of the μ closest to `expert` in `norm` among the candidates that lost UGVs no more than
 /// the expert did: whose mass on the `lost` entries of φ exceeds the expert's by at most
 /// `tolerance`; the closest of all when none qualifies. Closeness alone can prefer a policy
@@ -397,10 +393,9 @@ pub fn closest_in_view(
     lost: &[usize],
     tolerance: f64,
 ) -> Option<usize> {
-    let lost_mass = |mu: &[f64]| lost.iter().filter_map(|i| mu.get(*i)).sum::<f64>();
-    let allowed = lost_mass(expert) + tolerance;
+    let allowed = lost_mass(expert, lost) + tolerance;
     let kept: Vec<usize> =
-        (0..candidates.len()).filter(|i| lost_mass(&candidates[*i]) <= allowed).collect();
+        (0..candidates.len()).filter(|i| lost_mass(&candidates[*i], lost) <= allowed).collect();
     if kept.is_empty() {
         return closest_by(norm, expert, candidates);
     }
