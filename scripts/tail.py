@@ -101,6 +101,12 @@ def rules(run):
             lambda it: mean(it["rollouts"] + it["strata"]),
         ),
     }
+    if all(it.get("mu_by_kind") for it in iterations):
+        # The loop's own stratified rollouts (`selection = "worst-kind"`).
+        picks["worst-kind"] = closest_by(
+            lambda it: max(l1(expert, mu) for mu in it["mu_by_kind"]),
+            lambda it: mean(it["mu_by_kind"]),
+        )
     return picks
 
 
@@ -116,7 +122,8 @@ def main(path):
         seed, demonstrator = run["seed"], demonstrators[run["seed"]]
         by_index = {it["index"]: it for it in run["iterations"]}
         picks = rules(run)
-        assert picks["closest"] == run["selected"], (seed, run["run"], picks, run["selected"])
+        rule = run["config"].get("selection", "closest")
+        assert picks[rule] == run["selected"], (seed, run["run"], rule, picks, run["selected"])
         print(f"\nseed {seed} {run['run']} ({run['train_seconds']:.0f} s to train)")
         rows = [(name, f"iteration {i:2}", figures(by_index[i], demonstrator)) for name, i in picks.items()]
         for ensemble in run["ensembles"]:

@@ -35,30 +35,14 @@ use abs_core::learner::mlp::{Mlp, Workspace};
 use abs_core::policy::Actor;
 use abs_core::protocol::{Protocol, plan};
 use abs_core::random::{Rng, derive_seed};
-use abs_core::sim::{Pattern, ScenarioChoice};
+use abs_core::sim::{ScenarioChoice, sequence_kinds, sequence_of_kind};
 use abs_core::task::Task;
 use abs_core::training::{EpisodeSeeds, policy_feature_sums};
 use serde_json::json;
 
-/// The spread's sign over the four periods of every valid combined sequence (the group starts
-/// at the middle half-spacing and may move one step either side).
-const KINDS: [[i8; 4]; 4] = [[1, -1, 1, -1], [1, -1, -1, 1], [-1, 1, 1, -1], [-1, 1, -1, 1]];
 const VALIDATION_PER_KIND: u64 = 8;
 const STRATIFIED_PER_KIND: usize = 4;
 const ENSEMBLES: [usize; 2] = [3, 5];
-
-/// A sequence of `kind` with turn directions drawn from `rng`.
-fn sequence(kind: usize, rng: &mut Rng) -> [Pattern; 4] {
-    KINDS[kind].map(|spread| {
-        let left = rng.below(2) == 0;
-        match (spread > 0, left) {
-            (true, true) => Pattern::SeparationLeft,
-            (true, false) => Pattern::SeparationRight,
-            (false, true) => Pattern::CohesionLeft,
-            (false, false) => Pattern::CohesionRight,
-        }
-    })
-}
 
 /// `fields` with the flights' per-case errors and in-view rates (`cases`: distance, radius,
 /// in view) and their pooled figures over the in-view steps.
@@ -162,10 +146,11 @@ fn main() -> Result<(), Box<dyn Error>> {
 
         // Validation cases and stratified rollout worlds, all in the training half.
         let mut rng = Rng::new(derive_seed(seed, 0x7A11_57D7));
+        let kinds = sequence_kinds(&world.scenario);
         let mut cases = Vec::new();
-        for kind in 0..KINDS.len() {
+        for (kind, signs) in kinds.iter().enumerate() {
             for index in 0..VALIDATION_PER_KIND {
-                let patterns = sequence(kind, &mut rng);
+                let patterns = sequence_of_kind(*signs, &mut rng);
                 cases.push(TestCase {
                     seed: training_seed(derive_seed(
                         seed ^ 0x7A11_DA7E,
@@ -176,9 +161,9 @@ fn main() -> Result<(), Box<dyn Error>> {
             }
         }
         let mut stratified = Vec::new();
-        for kind in 0..KINDS.len() {
+        for (kind, signs) in kinds.iter().enumerate() {
             for index in 0..STRATIFIED_PER_KIND {
-                let patterns = sequence(kind, &mut rng);
+                let patterns = sequence_of_kind(*signs, &mut rng);
                 let world_seed = training_seed(derive_seed(
                     seed ^ 0x57A7_0110,
                     ((kind as u64) << 8) | index as u64,
@@ -255,6 +240,7 @@ fn main() -> Result<(), Box<dyn Error>> {
                         "t": record.t,
                         "w": record.w,
                         "mu": record.mu,
+                        "mu_by_kind": record.mu_by_kind,
                         "rollouts": own,
                         "strata": strata,
                     }),

@@ -19,7 +19,10 @@ use crate::policy::Policy;
 use crate::random::{Rng, derive_seed};
 use crate::sim::WorldConfig;
 use crate::task::Task;
-use crate::training::{EpisodeSeeds, TrainingCurve, policy_feature_expectation, train_dqn};
+use crate::training::{
+    EpisodeSeeds, TrainingCurve, feature_expectations_by_kind, policy_feature_expectation,
+    train_dqn,
+};
 
 /// How an experiment learns.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -232,6 +235,11 @@ pub struct IterationRecord {
     pub mu: Vec<f64>,
     /// Per-entry spread of the μ estimate.
     pub mu_std: Vec<f64>,
+    /// With `selection = "worst-kind"` on the combined task: μ of the policy on each kind of
+    /// combined sequence ([`crate::sim::sequence_kinds`]), from rollouts stratified over them
+    /// ([`STRATIFIED_ROLLOUTS_PER_KIND`] of each kind); empty otherwise and for π⁽⁰⁾.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub mu_by_kind: Vec<Vec<f64>>,
     /// The DQN's training curve.
     pub dqn: TrainingCurve,
     /// Wall seconds of the iteration.
@@ -415,6 +423,9 @@ pub struct IterationJob {
 pub struct IterationOutput {
     /// μ of the trained policy, by Monte Carlo.
     pub mu: FeatureExpectation,
+    /// μ of the trained policy on each kind of combined sequence, when the job's selection
+    /// asks for it ([`IterationRecord::mu_by_kind`]).
+    pub mu_by_kind: Vec<Vec<f64>>,
     /// The DQN's training curve.
     pub curve: TrainingCurve,
     /// ε after the iteration.
@@ -465,6 +476,7 @@ pub fn run_iteration(
         )?;
         return Ok(IterationOutput {
             mu,
+            mu_by_kind: Vec::new(),
             curve: TrainingCurve::default(),
             epsilon: job.epsilon,
             dqn,
@@ -496,8 +508,31 @@ pub fn run_iteration(
         &|rollout| seeds.rollout(index, rollout),
         cancel,
     )?;
+    let mu_by_kind = if stratifies(job.task, config) {
+        feature_expectations_by_kind(
+            &mut env,
+            &mut |state| dqn.greedy(state),
+            &config.world.scenario,
+            STRATIFIED_ROLLOUTS_PER_KIND,
+            discount,
+            &seeds,
+            cancel,
+        )?
+    } else {
+        Vec::new()
+    };
     let rollout_seconds = rollouts.elapsed().as_secs_f64();
-    Ok(IterationOutput { mu, curve, epsilon, dqn, training_seconds, rollout_seconds })
+    Ok(IterationOutput { mu, mu_by_kind, curve, epsilon, dqn, training_seconds, rollout_seconds })
+}
+
+/// Rollouts of each kind of combined sequence an iteration's policy flies for
+/// `selection = "worst-kind"` (four kinds under the default bounds: 16 rollouts).
+pub const STRATIFIED_ROLLOUTS_PER_KIND: usize = 4;
+
+/// Whether an iteration (after π⁽⁰⁾) of `task` under `config` flies the stratified rollouts:
+/// on the combined task with `selection = "worst-kind"`.
+pub fn stratifies(task: Task, config: &ResolvedConfig) -> bool {
+    task == Task::Combined && config.selection == Selection::WorstKind
 }
 
 /// The apprenticeship-learning loop of SPEC §7 as a state machine: it hands out iteration jobs
@@ -714,6 +749,7 @@ impl Apprenticeship {
         &mut self,
         job: &IterationJob,
         mu: &FeatureExpectation,
+        mu_by_kind: Vec<Vec<f64>>,
         curve: TrainingCurve,
         seconds: f64,
         compute: Compute,
@@ -731,6 +767,7 @@ impl Apprenticeship {
             w: job.weights.clone(),
             mu: mu.mean.clone(),
             mu_std: mu.std.clone(),
+            mu_by_kind,
             dqn: curve,
             seconds,
             compute,
@@ -755,6 +792,19 @@ impl Apprenticeship {
                 let norm =
                     if self.config.selection == Selection::Closest { Norm::L1 } else { Norm::L2 };
                 let chosen = closest_in_view(self.task, &self.config, norm, &self.expert, &learned);
+                (chosen.map_or(0, |i| i + 1), None)
+            }
+            Selection::WorstKind => {
+                let by_kind: Vec<&[Vec<f64>]> =
+                    self.iterations.iter().skip(1).map(|record| &record.mu_by_kind[..]).collect();
+                let map = FeatureMap::new(self.config.features, self.config.world.camera.height);
+                let lost: Vec<usize> = map.lost_entries(self.task).collect();
+                let tolerance = lost_tolerance(self.task, &self.config);
+                // Without kinds (a primitive task): the closest, as `closest` picks.
+                let chosen = irl::worst_kind_in_view(&self.expert, &by_kind, &lost, tolerance)
+                    .or_else(|| {
+                        closest_in_view(self.task, &self.config, Norm::L1, &self.expert, &learned)
+                    });
                 (chosen.map_or(0, |i| i + 1), None)
             }
             Selection::Mixture => {
@@ -921,7 +971,7 @@ pub fn run(
         let Some(best) = state.best_candidate(&mus) else { break };
         let (job, output) = outputs.swap_remove(best);
         let seconds = iteration_start.elapsed().as_secs_f64();
-        state.record(&job, &output.mu, output.curve, seconds, Compute::of(on));
+        state.record(&job, &output.mu, output.mu_by_kind, output.curve, seconds, Compute::of(on));
         networks.push(output.dqn.network());
         if state.learner_iteration() == Some(index) {
             learner = Some(output.dqn);

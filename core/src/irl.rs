@@ -320,13 +320,23 @@ impl Projection {
 pub enum Selection {
     /// The policy whose μ is closest to μ_E in L1 (total variation between the occupancy
     /// measures), among those whose Monte-Carlo rollouts lost UGVs no more than the
-    /// demonstrations did (see [`closest_in_view`]).
-    #[default]
+    /// demonstrations did (see [`closest_in_view`]). SPEC §7's rule, the default before
+    /// `worst-kind`.
     Closest,
     /// The same with L2, the loop's own norm (see [`Norm`] for why it is not the default).
     Euclidean,
     /// Abbeel & Ng's mixture: λ on the simplex minimising ‖μ_E − Σ λᵢ μ⁽ⁱ⁾‖.
     Mixture,
+    /// On the combined task, the policy whose worst kind of sequence is closest to μ_E: every
+    /// iteration's policy also flies rollouts stratified over the kinds of combined sequence
+    /// (the spread's up-and-down pattern), and the pick minimises the largest L1 distance
+    /// between a kind's μ and μ_E, among the policies whose stratified rollouts kept the UGVs
+    /// in view (see [`worst_kind_in_view`]). A policy that fails on one kind of sequence cannot
+    /// hide it in an average over random draws. On a primitive task, which has one kind of
+    /// scenario, it is `closest`.
+    #[default]
+    #[serde(rename = "worst-kind")]
+    WorstKind,
 }
 
 /// How the distance between two feature expectations is measured when a policy is selected.
@@ -401,6 +411,41 @@ pub fn closest_in_view(
     }
     let subset: Vec<Vec<f64>> = kept.iter().map(|i| candidates[*i].clone()).collect();
     closest_by(norm, expert, &subset).map(|index| kept[index])
+}
+
+/// Index of the candidate whose worst kind is closest to `expert`: each candidate gives one μ
+/// per kind of scenario, its score is the largest L1 distance from `expert` to one of them, and
+/// the pick has the lowest score among the candidates whose kinds' mean μ lost UGVs no more
+/// than the expert did (the in-view test of [`closest_in_view`], with `lost` and `tolerance`);
+/// the lowest of all when none qualifies (the first on ties). `None` without candidates, or
+/// when one has no kinds.
+pub fn worst_kind_in_view(
+    expert: &[f64],
+    candidates: &[&[Vec<f64>]],
+    lost: &[usize],
+    tolerance: f64,
+) -> Option<usize> {
+    if candidates.iter().any(|kinds| kinds.is_empty()) {
+        return None;
+    }
+    let allowed = lost_mass(expert, lost) + tolerance;
+    let score = |kinds: &[Vec<f64>]| {
+        kinds.iter().map(|mu| Norm::L1.distance(expert, mu)).fold(f64::NEG_INFINITY, f64::max)
+    };
+    let in_view = |kinds: &[Vec<f64>]| {
+        let mass: f64 = kinds.iter().map(|mu| lost_mass(mu, lost)).sum();
+        mass / kinds.len() as f64 <= allowed
+    };
+    let best = |keep: &dyn Fn(&[Vec<f64>]) -> bool| {
+        candidates
+            .iter()
+            .enumerate()
+            .filter(|(_, kinds)| keep(kinds))
+            .map(|(index, kinds)| (index, score(kinds)))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .map(|(index, _)| index)
+    };
+    best(&in_view).or_else(|| best(&|_| true))
 }
 
 /// Mixture weights λ on the simplex minimising ‖μ_E − Σ λᵢ μᵢ‖² (Frank–Wolfe with exact line
@@ -534,6 +579,30 @@ mod tests {
             let every_one_loses = [losing.clone(), vec![0.0, 0.0, 5.0, 4.0]];
             assert_eq!(closest_in_view(norm, &expert, &every_one_loses, &[3], 0.5), Some(0));
         }
+    }
+
+    #[test]
+    fn worst_kind_passes_over_a_policy_that_fails_one_kind_of_sequence_its_mean_hides() {
+        // Entries: three bins and a lost bit; two kinds of scenario. The expert spreads over
+        // bins 0 and 1. `uneven` sits on bin 0 in one kind and on bin 1 in the other: its
+        // kinds' mean is μ_E itself, though neither kind is near it; `steady` is a little off
+        // on both kinds.
+        let expert = [2.0, 2.0, 0.0, 0.0];
+        let uneven = vec![vec![4.0, 0.0, 0.0, 0.0], vec![0.0, 4.0, 0.0, 0.0]];
+        let steady = vec![vec![2.0, 1.0, 1.0, 0.0], vec![2.0, 1.0, 1.0, 0.0]];
+        let mean = |kinds: &[Vec<f64>]| FeatureExpectation::from_sums(kinds, 4).mean;
+        assert_eq!(closest_by(Norm::L1, &expert, &[mean(&uneven), mean(&steady)]), Some(0));
+        assert_eq!(worst_kind_in_view(&expert, &[&uneven, &steady], &[3], 0.1), Some(1));
+        // A candidate that loses on one kind (0.25 on the kinds' mean) is passed over while one
+        // in view is at hand, or kept when its loss is within the tolerance.
+        let losing = vec![vec![2.0, 2.0, 0.0, 0.0], vec![2.0, 1.5, 0.0, 0.5]];
+        assert_eq!(worst_kind_in_view(&expert, &[&losing, &steady], &[3], 0.1), Some(1));
+        assert_eq!(worst_kind_in_view(&expert, &[&losing, &steady], &[3], 0.3), Some(0));
+        // When every candidate loses, the best of all; without kinds, no pick.
+        let far = vec![vec![0.0, 0.0, 3.0, 1.0], vec![0.0, 0.0, 3.0, 1.0]];
+        assert_eq!(worst_kind_in_view(&expert, &[&far, &losing], &[3], 0.1), Some(1));
+        assert_eq!(worst_kind_in_view(&expert, &[&steady, &[]], &[3], 0.1), None);
+        assert_eq!(worst_kind_in_view(&expert, &[], &[3], 0.1), None);
     }
 
     #[test]

@@ -8,8 +8,8 @@ use crate::environment::LearningEnv;
 use crate::evaluation::training_stream;
 use crate::irl::{FeatureExpectation, TrajectoryFeatures};
 use crate::learner::{Dqn, Experience};
-use crate::random::Rng;
-use crate::sim::ScenarioChoice;
+use crate::random::{Rng, derive_seed};
+use crate::sim::{ScenarioChoice, ScenarioConfig, sequence_kinds, sequence_of_kind};
 
 /// The DQN's training curve over one iteration's episodes.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
@@ -43,6 +43,16 @@ impl EpisodeSeeds {
     /// The world seed of Monte-Carlo rollout `rollout` of iteration `iteration`.
     pub fn rollout(&self, iteration: usize, rollout: usize) -> u64 {
         training_stream(self.base ^ 0x0004_0110_u64, ((iteration as u64) << 32) | rollout as u64)
+    }
+
+    /// The world of stratified rollout `rollout` of the combined-sequence kind `kind` (the same
+    /// worlds for every iteration, so the iterations' policies are compared on one set): its
+    /// seed and a sequence of that kind, the turns drawn from the seed.
+    pub fn stratified(&self, kind: [i8; 4], index: usize, rollout: usize) -> (u64, ScenarioChoice) {
+        let seed =
+            training_stream(self.base ^ 0x57A7_0110, ((index as u64) << 32) | rollout as u64);
+        let mut rng = Rng::new(derive_seed(seed, 0x5E0));
+        (seed, ScenarioChoice::Sequence(sequence_of_kind(kind, &mut rng)))
     }
 }
 
@@ -113,6 +123,31 @@ pub fn policy_feature_expectation(
     let world_of_rollout = |rollout| (seed_of_rollout(rollout), ScenarioChoice::Random);
     let sums = policy_feature_sums(env, policy, rollouts, discount, &world_of_rollout, cancel)?;
     Ok(FeatureExpectation::from_sums(&sums, env.feature_map().dimension()))
+}
+
+/// Rollouts of a combined-task policy stratified over the kinds of sequence
+/// ([`sequence_kinds`]): `per_kind` rollouts of each kind, in the worlds of
+/// [`EpisodeSeeds::stratified`], and each kind's μ (the mean of its rollouts' discounted φ
+/// sums), in the kinds' order. `cancel` is checked before every rollout.
+pub fn feature_expectations_by_kind(
+    env: &mut LearningEnv,
+    policy: &mut dyn FnMut(&[f32]) -> usize,
+    scenarios: &ScenarioConfig,
+    per_kind: usize,
+    discount: f64,
+    seeds: &EpisodeSeeds,
+    cancel: &Cancel,
+) -> Result<Vec<Vec<f64>>, Cancelled> {
+    let dimension = env.feature_map().dimension();
+    sequence_kinds(scenarios)
+        .into_iter()
+        .enumerate()
+        .map(|(index, kind)| {
+            let world = |rollout| seeds.stratified(kind, index, rollout);
+            let sums = policy_feature_sums(env, policy, per_kind, discount, &world, cancel)?;
+            Ok(FeatureExpectation::from_sums(&sums, dimension).mean)
+        })
+        .collect()
 }
 
 /// Each rollout's discounted φ sum, as [`policy_feature_expectation`] averages them, with the

@@ -6,11 +6,12 @@
 
 use crate::environment::Normalisation;
 use crate::evaluation::{CaseResult, TestCase};
-use crate::experiment::{IterationJob, ResolvedConfig, network_sizes};
+use crate::experiment::{IterationJob, ResolvedConfig, network_sizes, stratifies};
 use crate::features::{Block, FeatureMap};
 use crate::irl::{self, FeatureExpectation};
 use crate::learner::Dqn;
 use crate::policy::Policy;
+use crate::sim::sequence_kinds;
 use crate::task::Task;
 use crate::training::TrainingCurve;
 
@@ -33,6 +34,7 @@ fn seconds(value: f64) -> Result<(), String> {
 pub fn iteration(
     job: &IterationJob,
     mu: &FeatureExpectation,
+    mu_by_kind: &[Vec<f64>],
     curve: &TrainingCurve,
     epsilon: f64,
     took: f64,
@@ -68,6 +70,35 @@ pub fn iteration(
                 mu.mean[index],
                 block.name(),
                 job.task
+            ));
+        }
+    }
+    let kinds = if job.index > 0 && stratifies(job.task, config) {
+        sequence_kinds(&config.world.scenario).len()
+    } else {
+        0
+    };
+    if mu_by_kind.len() != kinds {
+        return Err(format!(
+            "mu_by_kind holds {} kinds of sequence, but iteration {} of this job has {kinds}",
+            mu_by_kind.len(),
+            job.index
+        ));
+    }
+    for (kind, values) in mu_by_kind.iter().enumerate() {
+        if values.len() != dimension {
+            return Err(format!(
+                "mu_by_kind[{kind}] has {} entries, the feature map {dimension}",
+                values.len()
+            ));
+        }
+        if let Some(index) =
+            values.iter().position(|v| !(v.is_finite() && (0.0..=most).contains(v)))
+        {
+            return Err(format!(
+                "mu_by_kind[{kind}][{index}] is {}: every entry is 0 to the horizon's \
+                 discounted mass {mass}",
+                values[index]
             ));
         }
     }
@@ -195,11 +226,11 @@ mod tests {
         let job = climb_job(1);
         let output = run_iteration(&job, None, Learner::Native, &Cancel::never()).unwrap();
         let good = || (output.mu.clone(), output.curve.clone());
-        iteration(&job, &output.mu, &output.curve, output.epsilon, 1.5).unwrap();
+        iteration(&job, &output.mu, &[], &output.curve, output.epsilon, 1.5).unwrap();
         let zero = run_iteration(&climb_job(0), None, Learner::Native, &Cancel::never()).unwrap();
-        iteration(&climb_job(0), &zero.mu, &zero.curve, zero.epsilon, 0.1).unwrap();
+        iteration(&climb_job(0), &zero.mu, &[], &zero.curve, zero.epsilon, 0.1).unwrap();
         let refused = |mu: FeatureExpectation, curve: TrainingCurve, epsilon: f64, took: f64| {
-            iteration(&job, &mu, &curve, epsilon, took).unwrap_err()
+            iteration(&job, &mu, &[], &curve, epsilon, took).unwrap_err()
         };
         let (mut mu, curve) = good();
         mu.mean[3] = f64::NAN;
@@ -235,6 +266,50 @@ mod tests {
         let (mut mu, curve) = good();
         mu.mean[0] = 1.0;
         assert!(refused(mu, curve, 0.5, 1.0).contains("distance block"));
+    }
+
+    /// With `worst-kind` a combined iteration after π⁽⁰⁾ reports μ on each kind of sequence, and
+    /// nothing else does; a kind missing, one too many, or a bad entry is refused by name.
+    #[test]
+    fn the_stratified_feature_expectations_are_the_jobs_kinds_each_in_bounds() {
+        let mut job = climb_job(1);
+        job.task = Task::Combined;
+        job.config = ExperimentConfig::default().resolve(Task::Combined);
+        job.config.selection = irl::Selection::WorstKind;
+        job.config.dqn_episodes = 1;
+        job.config.monte_carlo_episodes = 1;
+        job.config.dqn.warm_up = 10;
+        job.config.hidden = vec![8];
+        job.config.dqn.hidden = vec![8];
+        let dimension =
+            FeatureMap::new(job.config.features, job.config.world.camera.height).dimension();
+        job.weights = vec![0.0; dimension];
+        job.weights[0] = 1.0;
+        let output = run_iteration(&job, None, Learner::Native, &Cancel::never()).unwrap();
+        assert_eq!(output.mu_by_kind.len(), 4);
+        let check = |mu_by_kind: &[Vec<f64>]| {
+            iteration(&job, &output.mu, mu_by_kind, &output.curve, output.epsilon, 1.0)
+        };
+        check(&output.mu_by_kind).unwrap();
+        assert!(check(&output.mu_by_kind[..3]).unwrap_err().contains("holds 3 kinds"));
+        let mut more = output.mu_by_kind.clone();
+        more.push(output.mu.mean.clone());
+        assert!(check(&more).unwrap_err().contains("holds 5 kinds"));
+        let mut bad = output.mu_by_kind.clone();
+        bad[2][7] = f64::NAN;
+        assert!(check(&bad).unwrap_err().contains("mu_by_kind[2][7]"));
+        bad[2][7] = -1.0;
+        assert!(check(&bad).unwrap_err().contains("mu_by_kind[2][7]"));
+        let mut short = output.mu_by_kind.clone();
+        short[1].pop();
+        assert!(check(&short).unwrap_err().contains("mu_by_kind[1] has"));
+        // π⁽⁰⁾ and `closest`'s iterations report none.
+        let mut closest = job.clone();
+        closest.config.selection = irl::Selection::Closest;
+        let plain = run_iteration(&closest, None, Learner::Native, &Cancel::never()).unwrap();
+        assert!(plain.mu_by_kind.is_empty());
+        let with_kinds = iteration(&closest, &plain.mu, &output.mu_by_kind, &plain.curve, 0.5, 1.0);
+        assert!(with_kinds.unwrap_err().contains("has 0"));
     }
 
     #[test]

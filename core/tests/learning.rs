@@ -287,6 +287,7 @@ fn selection_takes_the_closest_policy_in_view_in_l1_or_as_asked_in_l2() {
         w: Vec::new(),
         mu_std: vec![0.0; mu.len()],
         mu,
+        mu_by_kind: Vec::new(),
         dqn: Default::default(),
         seconds: 0.0,
         compute: Default::default(),
@@ -300,12 +301,85 @@ fn selection_takes_the_closest_policy_in_view_in_l1_or_as_asked_in_l2() {
     };
     assert_eq!(selected(Selection::Closest), (2, None));
     assert_eq!(selected(Selection::Euclidean), (1, None));
+    // Records without μ by kind of sequence (as stored before `worst-kind`): the closest.
+    assert_eq!(selected(Selection::WorstKind), (2, None));
     let (largest, mixture) = selected(Selection::Mixture);
     let mixture = mixture.unwrap();
     assert_eq!((mixture.len(), mixture[0]), (4, 0.0), "π⁽⁰⁾ has no weight: {mixture:?}");
     assert!(largest >= 1 && (mixture.iter().sum::<f64>() - 1.0).abs() < 1e-9);
     let parsed: ExperimentConfig = serde_json::from_str(r#"{"selection": "euclidean"}"#).unwrap();
     assert_eq!(parsed.resolve(task).selection, Selection::Euclidean);
+}
+
+/// `worst-kind`, the default on combined: every iteration's policy also flies rollouts
+/// stratified over the kinds of combined sequence, and the deployed one is the policy whose
+/// worst kind is closest to μ_E among those in view. The stratified rollouts change nothing
+/// the loop computes: the run trains exactly as under `closest` (the same t, w, μ and training
+/// curves); only the pick may differ. A primitive task has no kinds and flies none.
+#[test]
+fn worst_kind_picks_by_the_stratified_rollouts_and_trains_exactly_as_closest_does() {
+    use abs_core::features::FeatureMap;
+    use abs_core::irl::Selection;
+    let task = Task::Combined;
+    let sets = [bundled(Task::FixedAltitude), bundled(Task::Climb), bundled(Task::Descend)];
+    let refs: Vec<&DemonstrationSet> = sets.iter().collect();
+    let config = |selection: Option<Selection>| ExperimentConfig {
+        irl_iterations: Some(3),
+        dqn_episodes: Some(3),
+        monte_carlo_episodes: Some(2),
+        hidden: Some(vec![16]),
+        selection,
+        ..ExperimentConfig::default()
+    };
+    assert_eq!(config(None).resolve(task).selection, Selection::WorstKind);
+    let run = |selection| {
+        experiment::run(Method::Abs, task, &refs, &config(selection), 5, &mut |_| {}).unwrap()
+    };
+    let worst_kind = run(None);
+    let closest = run(Some(Selection::Closest));
+    let kinds = abs_core::sim::sequence_kinds(&Default::default()).len();
+    assert_eq!(kinds, 4);
+    for (stratified, plain) in worst_kind.iterations.iter().zip(&closest.iterations) {
+        assert_eq!((stratified.t, &stratified.w, &stratified.mu), (plain.t, &plain.w, &plain.mu));
+        assert_eq!(stratified.dqn, plain.dqn);
+        assert!(plain.mu_by_kind.is_empty());
+        if stratified.index == 0 {
+            assert!(stratified.mu_by_kind.is_empty(), "π⁽⁰⁾ is never deployed");
+            continue;
+        }
+        assert_eq!(stratified.mu_by_kind.len(), kinds);
+        let mass = abs_core::irl::horizon_mass(0.99, task.horizon());
+        for mu in &stratified.mu_by_kind {
+            // Each kind's μ is a mean of whole rollouts: every block it owns holds the
+            // horizon's mass.
+            let resolved = config(None).resolve(task);
+            let map = FeatureMap::new(resolved.features, resolved.world.camera.height);
+            for block in abs_core::features::Block::owned_by(task) {
+                let total: f64 = mu[map.block_range(*block)].iter().sum();
+                assert!((total - mass).abs() < 1e-6 * mass, "{block:?}: {total} of {mass}");
+            }
+        }
+    }
+    // The pick is the rule's over the records.
+    let resolved = config(None).resolve(task);
+    let map = FeatureMap::new(resolved.features, resolved.world.camera.height);
+    let lost: Vec<usize> = map.lost_entries(task).collect();
+    let by_kind: Vec<&[Vec<f64>]> =
+        worst_kind.iterations[1..].iter().map(|record| &record.mu_by_kind[..]).collect();
+    let tolerance = 0.01 * abs_core::irl::horizon_mass(0.99, task.horizon());
+    let pick = abs_core::irl::worst_kind_in_view(&worst_kind.expert, &by_kind, &lost, tolerance);
+    assert_eq!(Some(worst_kind.selected), pick.map(|index| index + 1));
+    // A primitive task flies no stratified rollouts, and picks as `closest` does.
+    let climb = [bundled(Task::Climb)];
+    let primitive = |selection| {
+        experiment::run(Method::Irl, Task::Climb, &[&climb[0]], &config(selection), 5, &mut |_| {})
+            .unwrap()
+    };
+    let (stratified, plain) = (primitive(None), primitive(Some(Selection::Closest)));
+    assert!(stratified.iterations.iter().all(|record| record.mu_by_kind.is_empty()));
+    assert_eq!(stratified.selected, plain.selected);
+    let parsed: ExperimentConfig = serde_json::from_str(r#"{"selection": "worst-kind"}"#).unwrap();
+    assert_eq!(parsed.selection, Some(Selection::WorstKind));
 }
 
 /// With `warm_start_from = "in-view"` an iteration whose policy lost the UGVs
@@ -361,7 +435,16 @@ fn a_learner_whose_policy_lost_the_ugvs_is_not_continued_from_after_one_that_kep
             let estimate =
                 FeatureExpectation { std: vec![0.0; mean.len()], mean, trajectories: 10 };
             records.push(
-                state.record(&job, &estimate, Default::default(), 0.0, Compute::default()).clone(),
+                state
+                    .record(
+                        &job,
+                        &estimate,
+                        Vec::new(),
+                        Default::default(),
+                        0.0,
+                        Compute::default(),
+                    )
+                    .clone(),
             );
             assert_eq!(state.learner_iteration(), Some(learner), "{from:?} after {index}");
             // Restored from its checkpoint, or rebuilt from its records, the loop agrees.
@@ -433,7 +516,14 @@ fn iterations_resume_from_saved_learner_state_and_records_bit_for_bit() {
         let job = state.job(0).unwrap();
         let output =
             run_iteration(&job, learner.take(), Learner::Native, &Cancel::never()).unwrap();
-        state.record(&job, &output.mu, output.curve, 0.0, Compute::of(Learner::Native));
+        state.record(
+            &job,
+            &output.mu,
+            output.mu_by_kind,
+            output.curve,
+            0.0,
+            Compute::of(Learner::Native),
+        );
         learner = Some(output.dqn);
     }
     let learner = learner.unwrap();
@@ -592,7 +682,14 @@ fn a_cancelled_iteration_stops_at_its_next_episode() {
     let mut state = Apprenticeship::new(Method::Irl, Task::Climb, &[&set], &config, 4).unwrap();
     let first = state.job(0).unwrap();
     let output = run_iteration(&first, None, Learner::Native, &Cancel::never()).unwrap();
-    state.record(&first, &output.mu, output.curve, 0.0, Compute::of(Learner::Native));
+    state.record(
+        &first,
+        &output.mu,
+        output.mu_by_kind,
+        output.curve,
+        0.0,
+        Compute::of(Learner::Native),
+    );
     let job = state.job(0).unwrap();
     assert_eq!(job.index, 1);
 

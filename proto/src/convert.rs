@@ -75,6 +75,10 @@ fn expected_dimension(config: &ResolvedConfig) -> usize {
 /// The longest backend or kernel name a worker may report.
 pub const MAX_COMPUTE_NAME: usize = 32;
 
+/// Most kinds of combined sequence a result may report μ for: the four periods' up-or-down
+/// spread patterns.
+pub const MAX_SEQUENCE_KINDS: usize = 16;
+
 /// Whether a backend or kernel name is one a record may hold: 1 to [`MAX_COMPUTE_NAME`] ASCII
 /// letters, digits, `-` or `_`.
 pub fn is_compute_name(name: &str) -> bool {
@@ -86,6 +90,8 @@ pub fn is_compute_name(name: &str) -> bool {
 pub struct IterationResult {
     /// μ of the iteration's policy.
     pub mu: FeatureExpectation,
+    /// μ of the policy on each kind of combined sequence (with `worst-kind`; else empty).
+    pub mu_by_kind: Vec<Vec<f64>>,
     /// The DQN's curve.
     pub curve: TrainingCurve,
     /// ε after the iteration.
@@ -106,6 +112,7 @@ pub fn train_iteration_result(result: IterationResult) -> v1::TrainIterationResu
         rollouts: result.mu.trajectories as u32,
         mu: result.mu.mean,
         mu_std: result.mu.std,
+        mu_by_kind: result.mu_by_kind.concat(),
         returns: result.curve.returns,
         losses: result.curve.losses,
         epsilons: result.curve.epsilons,
@@ -135,6 +142,24 @@ pub fn iteration_result(
             return Err(Invalid(format!("{name}[{index}] is {}: not finite", values[index])));
         }
     }
+    if dimension == 0
+        || !message.mu_by_kind.len().is_multiple_of(dimension)
+        || message.mu_by_kind.len() > MAX_SEQUENCE_KINDS * dimension
+    {
+        return Err(Invalid(format!(
+            "mu_by_kind has {} entries: a whole number of kinds of {dimension}, at most \
+             {MAX_SEQUENCE_KINDS}",
+            message.mu_by_kind.len()
+        )));
+    }
+    if let Some(index) = message.mu_by_kind.iter().position(|v| !v.is_finite()) {
+        return Err(Invalid(format!(
+            "mu_by_kind[{}][{}] is {}: not finite",
+            index / dimension,
+            index % dimension,
+            message.mu_by_kind[index]
+        )));
+    }
     for (field, value) in [("backend", &message.backend), ("kernel", &message.kernel)] {
         if !is_compute_name(value) {
             return Err(Invalid(format!(
@@ -153,6 +178,7 @@ pub fn iteration_result(
             std: message.mu_std,
             trajectories: message.rollouts as usize,
         },
+        mu_by_kind: message.mu_by_kind.chunks(dimension).map(<[f64]>::to_vec).collect(),
         curve: TrainingCurve {
             returns: message.returns,
             losses: message.losses,

@@ -279,6 +279,18 @@ fn worker_results_out_of_bounds_or_not_fitting_the_job_are_failed_attempts_that_
             "returns[1]"
         );
         refused!(|r: &mut v1::complete_request::Result| training(r).epsilon = 7.0, "epsilon");
+        // μ by kind of sequence: not whole kinds, then kinds a climb job has none of.
+        refused!(
+            |r: &mut v1::complete_request::Result| training(r).mu_by_kind = vec![0.5; 3],
+            "mu_by_kind has 3 entries"
+        );
+        refused!(
+            |r: &mut v1::complete_request::Result| {
+                let message = training(r);
+                message.mu_by_kind = message.mu.clone();
+            },
+            "mu_by_kind holds 1 kinds"
+        );
         let combined =
             abs_core::experiment::ExperimentConfig::default().resolve(abs_core::Task::Combined);
         let other_task = abs_core::experiment::policy_of(

@@ -60,6 +60,7 @@ pub fn train(
     };
     Ok(convert::train_iteration_result(IterationResult {
         mu: output.mu,
+        mu_by_kind: output.mu_by_kind,
         curve: output.curve,
         epsilon: output.epsilon,
         policy: policy.to_safetensors()?,

@@ -5,5 +5,7 @@ pub mod scenario;
 pub mod world;
 
 pub use camera::{Attitude, Camera, CameraConfig};
-pub use scenario::{Pattern, Scenario, ScenarioChoice, ScenarioConfig};
+pub use scenario::{
+    Pattern, Scenario, ScenarioChoice, ScenarioConfig, sequence_kinds, sequence_of_kind,
+};
 pub use world::{CameraReading, GroundTruth, GroupTruth, World, WorldConfig};

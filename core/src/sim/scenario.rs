@@ -165,6 +165,44 @@ pub fn parse_sequence(numbers: &[u8]) -> Result<[Pattern; 4], Error> {
     Ok(sequence)
 }
 
+/// The kinds of combined sequence valid under `config`: the spread's direction in each of the
+/// four periods (+1 separation, −1 cohesion) of every sequence a random draw can give — from
+/// the middle half-spacing, every period's end within the bounds — separation first. Under the
+/// default bounds there are four: + − + −, + − − +, − + + −, − + − +.
+pub fn sequence_kinds(config: &ScenarioConfig) -> Vec<[i8; 4]> {
+    let middle = (config.min_spread + config.max_spread) / 2.0;
+    let step = config.combined_spread_step;
+    let within =
+        |spread: f64| spread >= config.min_spread - 1e-9 && spread <= config.max_spread + 1e-9;
+    let mut kinds = Vec::new();
+    for code in 0..16u8 {
+        // Bit 3 − k clear: period k separates, so the kinds come separation first.
+        let kind: [i8; 4] = std::array::from_fn(|k| if code >> (3 - k) & 1 == 0 { 1 } else { -1 });
+        let mut spread = middle;
+        let valid = kind.iter().all(|sign| {
+            spread += f64::from(*sign) * step;
+            within(spread)
+        });
+        if valid {
+            kinds.push(kind);
+        }
+    }
+    kinds
+}
+
+/// A combined sequence of `kind` (see [`sequence_kinds`]), each period's turn drawn from `rng`.
+pub fn sequence_of_kind(kind: [i8; 4], rng: &mut Rng) -> [Pattern; 4] {
+    kind.map(|spread| {
+        let left = rng.below(2) == 0;
+        match (spread > 0, left) {
+            (true, true) => Pattern::SeparationLeft,
+            (true, false) => Pattern::SeparationRight,
+            (false, true) => Pattern::CohesionLeft,
+            (false, false) => Pattern::CohesionRight,
+        }
+    })
+}
+
 /// A fully drawn manoeuvre: segments, starting half-spacing and (for combined) its patterns.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Scenario {
@@ -429,6 +467,41 @@ mod tests {
                 assert!(spread >= config.min_spread - 1e-9 && spread <= config.max_spread + 1e-9);
             }
         }
+    }
+
+    #[test]
+    fn the_sequence_kinds_are_the_kinds_random_draws_give_and_each_builds() {
+        let kind_of = |patterns: [Pattern; 4]| patterns.map(|p| p.spread_sign() as i8);
+        for (min_spread, max_spread) in [(2.0, 5.0), (1.0, 6.0), (1.5, 7.5)] {
+            let config = ScenarioConfig { min_spread, max_spread, ..ScenarioConfig::default() };
+            let kinds = sequence_kinds(&config);
+            let mut drawn = std::collections::BTreeSet::new();
+            for seed in 0..400 {
+                let mut rng = Rng::new(seed);
+                let scenario =
+                    Scenario::build(Task::Combined, ScenarioChoice::Random, &config, 0.5, &mut rng)
+                        .unwrap();
+                drawn.insert(kind_of(scenario.patterns.unwrap()));
+            }
+            let listed: std::collections::BTreeSet<_> = kinds.iter().copied().collect();
+            assert_eq!(listed, drawn, "bounds [{min_spread}, {max_spread}]");
+            assert_eq!(listed.len(), kinds.len());
+            for (seed, kind) in kinds.iter().enumerate() {
+                let mut rng = Rng::new(seed as u64);
+                let patterns = sequence_of_kind(*kind, &mut rng);
+                assert_eq!(kind_of(patterns), *kind);
+                Scenario::build(
+                    Task::Combined,
+                    ScenarioChoice::Sequence(patterns),
+                    &config,
+                    0.5,
+                    &mut rng,
+                )
+                .unwrap();
+            }
+        }
+        let default = sequence_kinds(&ScenarioConfig::default());
+        assert_eq!(default, [[1, -1, 1, -1], [1, -1, -1, 1], [-1, 1, 1, -1], [-1, 1, -1, 1]]);
     }
 
     #[test]

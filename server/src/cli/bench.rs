@@ -322,6 +322,8 @@ impl Payload {
             dqn_episodes: Some(1),
             monte_carlo_episodes: Some(1),
             dqn: Some(DqnConfig { replay_capacity: capacity, ..DqnConfig::default() }),
+            // No stratified rollouts to report: the μ of the one rollout is all a result holds.
+            selection: Some(abs_core::irl::Selection::Closest),
             ..ExperimentConfig::default()
         };
         let config = launch.resolve(task);
@@ -555,6 +557,7 @@ async fn simulated_worker(
                 v1::complete_request::Result::TrainIteration(v1::TrainIterationResult {
                     mu: vec![0.0; payload.dimension],
                     mu_std: vec![0.0; payload.dimension],
+                    mu_by_kind: Vec::new(),
                     rollouts: 1,
                     returns: vec![0.0; episodes],
                     losses: vec![0.0; episodes],

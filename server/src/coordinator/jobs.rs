@@ -512,6 +512,7 @@ impl Engine {
                     verify::iteration(
                         &job,
                         &checked.mu,
+                        &checked.mu_by_kind,
                         &checked.curve,
                         checked.epsilon,
                         checked.seconds,

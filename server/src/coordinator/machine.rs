@@ -46,6 +46,7 @@ fn record_of(row: &IterationRow) -> Result<IterationRecord> {
         w: serde_json::from_str(&row.w)?,
         mu: serde_json::from_str(&row.mu)?,
         mu_std: serde_json::from_str(&row.mu_std)?,
+        mu_by_kind: serde_json::from_str(&row.mu_by_kind)?,
         dqn: serde_json::from_str(&row.dqn)?,
         seconds: row.seconds,
         compute: Compute { backend: row.backend.clone(), kernel: row.kernel.clone() },
@@ -464,14 +465,23 @@ impl Engine {
         let mus: Vec<&[f64]> = results.iter().map(|(_, _, r)| &r.mu.mean[..]).collect();
         let best = state.best_candidate(&mus).ok_or_else(|| anyhow!("no candidates"))?;
         let (job_row, job, result) = results.swap_remove(best);
-        let record =
-            state.record(&job, &result.mu, result.curve, result.seconds, result.compute).clone();
+        let record = state
+            .record(
+                &job,
+                &result.mu,
+                result.mu_by_kind,
+                result.curve,
+                result.seconds,
+                result.compute,
+            )
+            .clone();
         let iteration = IterationRow {
             index: record.index as i64,
             t: record.t,
             w: json_list(&record.w),
             mu: json_list(&record.mu),
             mu_std: json_list(&record.mu_std),
+            mu_by_kind: serde_json::to_string(&record.mu_by_kind)?,
             dqn: serde_json::to_string(&record.dqn)?,
             seconds: record.seconds,
             backend: record.compute.backend.clone(),

@@ -224,6 +224,7 @@ async fn experiment_value(
                     "w": serde_json::from_str::<Value>(&it.w).map_err(internal)?,
                     "mu": serde_json::from_str::<Value>(&it.mu).map_err(internal)?,
                     "mu_std": serde_json::from_str::<Value>(&it.mu_std).map_err(internal)?,
+                    "mu_by_kind": serde_json::from_str::<Value>(&it.mu_by_kind).map_err(internal)?,
                     "dqn": serde_json::from_str::<Value>(&it.dqn).map_err(internal)?,
                     "seconds": it.seconds,
                     "backend": (!it.backend.is_empty()).then_some(&it.backend),

@@ -71,6 +71,7 @@ const SQLITE_MIGRATIONS: &[(i64, &str, &str)] = &[
     (3, "kernel", include_str!("../../../../migrations/sqlite/0003_kernel.sql")),
     (4, "backend", include_str!("../../../../migrations/sqlite/0004_backend.sql")),
     (5, "hardening", include_str!("../../../../migrations/sqlite/0005_hardening.sql")),
+    (6, "strata", include_str!("../../../../migrations/sqlite/0006_strata.sql")),
 ];
 const POSTGRES_MIGRATIONS: &[(i64, &str, &str)] = &[
     (1, "initial", include_str!("../../../../migrations/postgres/0001_initial.sql")),
@@ -78,6 +79,7 @@ const POSTGRES_MIGRATIONS: &[(i64, &str, &str)] = &[
     (3, "kernel", include_str!("../../../../migrations/postgres/0003_kernel.sql")),
     (4, "backend", include_str!("../../../../migrations/postgres/0004_backend.sql")),
     (5, "hardening", include_str!("../../../../migrations/postgres/0005_hardening.sql")),
+    (6, "strata", include_str!("../../../../migrations/postgres/0006_strata.sql")),
 ];
 
 /// The server-side limits every Postgres connection of the store sets (unless its URL's
@@ -609,6 +611,8 @@ pub struct IterationRow {
     pub mu: String,
     /// μ spread JSON.
     pub mu_std: String,
+    /// μ on each kind of combined sequence, JSON (`[]` when the iteration has none).
+    pub mu_by_kind: String,
     /// The training curve JSON.
     pub dqn: String,
     /// Seconds.

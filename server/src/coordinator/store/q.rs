@@ -315,8 +315,8 @@ pub async fn insert_iteration(
 ) -> Result<bool> {
     Ok(sqlx::query(
         "INSERT INTO iterations (experiment_id, idx, t, w, mu, mu_std, dqn, seconds, policy, \
-         job_id, created_at, backend, kernel) \
-         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13) \
+         job_id, created_at, backend, kernel, mu_by_kind) \
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14) \
          ON CONFLICT (experiment_id, idx) DO NOTHING",
     )
     .bind(experiment)
@@ -332,6 +332,7 @@ pub async fn insert_iteration(
     .bind(now_ms())
     .bind(&row.backend)
     .bind(&row.kernel)
+    .bind(&row.mu_by_kind)
     .execute(tx.connection())
     .await?
     .rows_affected()
@@ -341,7 +342,7 @@ pub async fn insert_iteration(
 /// An experiment's iterations, in order.
 pub async fn iterations(tx: &mut Tx, experiment: i64) -> Result<Vec<IterationRow>> {
     let rows = sqlx::query(
-        "SELECT idx, t, w, mu, mu_std, dqn, seconds, backend, kernel FROM iterations \
+        "SELECT idx, t, w, mu, mu_std, mu_by_kind, dqn, seconds, backend, kernel FROM iterations \
          WHERE experiment_id = $1 ORDER BY idx",
     )
     .bind(experiment)
@@ -355,6 +356,7 @@ pub async fn iterations(tx: &mut Tx, experiment: i64) -> Result<Vec<IterationRow
                 w: row.try_get("w")?,
                 mu: row.try_get("mu")?,
                 mu_std: row.try_get("mu_std")?,
+                mu_by_kind: row.try_get("mu_by_kind")?,
                 dqn: row.try_get("dqn")?,
                 seconds: row.try_get("seconds")?,
                 backend: row.try_get::<Option<String>, _>("backend")?.unwrap_or_default(),
