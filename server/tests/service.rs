@@ -184,6 +184,13 @@ fn comparison_end_to_end(database: &Database) {
     let expected: Vec<f64> = local.iterations.iter().map(|i| i.t).collect();
     assert_eq!(remote, expected, "the service runs the same loop as abs train");
     assert_eq!(irl["selected"], local.selected);
+    // `worst-kind`, the default: μ on each kind of combined sequence, from the worker through
+    // the store to the API, the same as in process.
+    for (stored, record) in irl["iterations"].as_array().unwrap().iter().zip(&local.iterations) {
+        let by_kind: Vec<Vec<f64>> = serde_json::from_value(stored["mu_by_kind"].clone()).unwrap();
+        assert_eq!(by_kind, record.mu_by_kind, "iteration {}", record.index);
+        assert_eq!(by_kind.len(), if record.index == 0 { 0 } else { 4 });
+    }
 
     // An evaluation on given cases answers per-case metrics and trajectories.
     let evaluated = post_json(
