@@ -320,8 +320,8 @@ impl Projection {
 pub enum Selection {
     /// The policy whose μ is closest to μ_E in L1 (total variation between the occupancy
     /// measures), among those whose Monte-Carlo rollouts lost UGVs no more than the
-    /// demonstrations did (see [`closest_in_view`]). SPEC §7's rule, the default before
-    /// `worst-kind`.
+    /// demonstrations did (see [`closest_in_view`]). SPEC §7's rule.
+    #[default]
     Closest,
     /// The same with L2, the loop's own norm (see [`Norm`] for why it is not the default).
     Euclidean,
@@ -333,8 +333,8 @@ pub enum Selection {
     /// between a kind's μ and μ_E, among the policies whose stratified rollouts kept the UGVs
     /// in view (see [`worst_kind_in_view`]). A policy that fails on one kind of sequence cannot
     /// hide it in an average over random draws. On a primitive task, which has one kind of
-    /// scenario, it is `closest`.
-    #[default]
+    /// scenario, it is `closest`. Not the default: on the test cases of README "The tail" it
+    /// did not meet the goal the default must meet.
     #[serde(rename = "worst-kind")]
     WorstKind,
 }

@@ -311,9 +311,9 @@ fn selection_takes_the_closest_policy_in_view_in_l1_or_as_asked_in_l2() {
     assert_eq!(parsed.resolve(task).selection, Selection::Euclidean);
 }
 
-/// `worst-kind`, the default on combined: every iteration's policy also flies rollouts
-/// stratified over the kinds of combined sequence, and the deployed one is the policy whose
-/// worst kind is closest to μ_E among those in view. The stratified rollouts change nothing
+/// `worst-kind` (an option; `closest` stays the default): every iteration's policy also flies
+/// rollouts stratified over the kinds of combined sequence, and the deployed one is the policy
+/// whose worst kind is closest to μ_E among those in view. The stratified rollouts change nothing
 /// the loop computes: the run trains exactly as under `closest` (the same t, w, μ and training
 /// curves); only the pick may differ. A primitive task has no kinds and flies none.
 #[test]
@@ -331,12 +331,12 @@ fn worst_kind_picks_by_the_stratified_rollouts_and_trains_exactly_as_closest_doe
         selection,
         ..ExperimentConfig::default()
     };
-    assert_eq!(config(None).resolve(task).selection, Selection::WorstKind);
+    assert_eq!(config(None).resolve(task).selection, Selection::Closest);
     let run = |selection| {
         experiment::run(Method::Abs, task, &refs, &config(selection), 5, &mut |_| {}).unwrap()
     };
-    let worst_kind = run(None);
-    let closest = run(Some(Selection::Closest));
+    let worst_kind = run(Some(Selection::WorstKind));
+    let closest = run(None);
     let kinds = abs_core::sim::sequence_kinds(&Default::default()).len();
     assert_eq!(kinds, 4);
     for (stratified, plain) in worst_kind.iterations.iter().zip(&closest.iterations) {
@@ -352,7 +352,7 @@ fn worst_kind_picks_by_the_stratified_rollouts_and_trains_exactly_as_closest_doe
         for mu in &stratified.mu_by_kind {
             // Each kind's μ is a mean of whole rollouts: every block it owns holds the
             // horizon's mass.
-            let resolved = config(None).resolve(task);
+            let resolved = config(Some(Selection::WorstKind)).resolve(task);
             let map = FeatureMap::new(resolved.features, resolved.world.camera.height);
             for block in abs_core::features::Block::owned_by(task) {
                 let total: f64 = mu[map.block_range(*block)].iter().sum();
@@ -361,7 +361,7 @@ fn worst_kind_picks_by_the_stratified_rollouts_and_trains_exactly_as_closest_doe
         }
     }
     // The pick is the rule's over the records.
-    let resolved = config(None).resolve(task);
+    let resolved = config(Some(Selection::WorstKind)).resolve(task);
     let map = FeatureMap::new(resolved.features, resolved.world.camera.height);
     let lost: Vec<usize> = map.lost_entries(task).collect();
     let by_kind: Vec<&[Vec<f64>]> =
@@ -375,7 +375,7 @@ fn worst_kind_picks_by_the_stratified_rollouts_and_trains_exactly_as_closest_doe
         experiment::run(Method::Irl, Task::Climb, &[&climb[0]], &config(selection), 5, &mut |_| {})
             .unwrap()
     };
-    let (stratified, plain) = (primitive(None), primitive(Some(Selection::Closest)));
+    let (stratified, plain) = (primitive(Some(Selection::WorstKind)), primitive(None));
     assert!(stratified.iterations.iter().all(|record| record.mu_by_kind.is_empty()));
     assert_eq!(stratified.selected, plain.selected);
     let parsed: ExperimentConfig = serde_json::from_str(r#"{"selection": "worst-kind"}"#).unwrap();

@@ -95,6 +95,9 @@ fn comparison_end_to_end(database: &Database) {
     let episodes = get(&format!("{uploads}/{}/episodes", climb.json()["id"].as_str().unwrap()));
     assert_eq!(episodes.json()["episodes"].as_array().unwrap().len(), 21);
 
+    // The selection that flies stratified rollouts, so that their μs travel the whole way.
+    let mut config = tiny();
+    config["selection"] = json!("worst-kind");
     let launched = post_json(
         &coordinator.url("/api/v1/comparisons"),
         &json!({
@@ -107,7 +110,7 @@ fn comparison_end_to_end(database: &Database) {
             },
             "seeds": [3],
             "bc": true,
-            "config": tiny(),
+            "config": config,
             "evaluation": {"cases": 2},
         }),
     );
@@ -168,7 +171,7 @@ fn comparison_end_to_end(database: &Database) {
     let irl = get(&coordinator.url(&format!("/api/v1/experiments/{}", experiments[0]))).json();
     assert_eq!(irl["role"], "irl");
     assert_iterations_once(&irl);
-    let config: abs_core::experiment::ExperimentConfig = serde_json::from_value(tiny()).unwrap();
+    let config: abs_core::experiment::ExperimentConfig = serde_json::from_value(config).unwrap();
     let set = bundled("combined");
     let local = abs_core::experiment::run(
         abs_core::experiment::Method::Irl,
@@ -184,8 +187,8 @@ fn comparison_end_to_end(database: &Database) {
     let expected: Vec<f64> = local.iterations.iter().map(|i| i.t).collect();
     assert_eq!(remote, expected, "the service runs the same loop as abs train");
     assert_eq!(irl["selected"], local.selected);
-    // `worst-kind`, the default: μ on each kind of combined sequence, from the worker through
-    // the store to the API, the same as in process.
+    // `worst-kind`: μ on each kind of combined sequence, from the worker through the store to
+    // the API, the same as in process.
     for (stored, record) in irl["iterations"].as_array().unwrap().iter().zip(&local.iterations) {
         let by_kind: Vec<Vec<f64>> = serde_json::from_value(stored["mu_by_kind"].clone()).unwrap();
         assert_eq!(by_kind, record.mu_by_kind, "iteration {}", record.index);
