@@ -224,7 +224,7 @@ pub(crate) async fn read_body(
     if declared.is_some_and(|length| length > limit) {
         // Read (up to four times the limit) and dropped as it comes, holding nothing, so the
         // client hears the 413 rather than a reset.
-        let _ = tokio::time::timeout(BODY_TIMEOUT, read_all(body, 0)).await;
+        let _ = tokio::time::timeout(BODY_TIMEOUT, read_all(body, 0, 0)).await;
         return Err(too_large(limit));
     }
     let room = declared.unwrap_or(limit).div_ceil(1024);
@@ -241,7 +241,10 @@ pub(crate) async fn read_body(
             )
         })?)
     };
-    match tokio::time::timeout(BODY_TIMEOUT, read_all(body, limit)).await {
+    // A declared length (already charged to the budget) is taken at once: the body is read
+    // into its final buffer, with no doubling and no copy at the end.
+    let capacity = declared.unwrap_or(0);
+    match tokio::time::timeout(BODY_TIMEOUT, read_all(body, limit, capacity)).await {
         Ok(read) => read.map(|bytes| HeldBody { bytes, _charge: charge }),
         Err(_) => Err(Problem::new(
             StatusCode::REQUEST_TIMEOUT,
@@ -259,10 +262,12 @@ fn too_large(limit: usize) -> Problem {
     )
 }
 
-async fn read_all(body: Body, limit: usize) -> ApiResult<Bytes> {
+/// The body's bytes, at most `limit` of them kept, into a buffer of `capacity` bytes to start
+/// with (at most `limit`).
+async fn read_all(body: Body, limit: usize, capacity: usize) -> ApiResult<Bytes> {
     use futures_util::StreamExt;
     let mut stream = body.into_data_stream();
-    let mut kept: Vec<u8> = Vec::new();
+    let mut kept: Vec<u8> = Vec::with_capacity(capacity.min(limit));
     let mut total = 0usize;
     // Past the limit nothing more is kept, and reading stops at four times it (at 64 MiB for a
     // body refused from its declared length).
