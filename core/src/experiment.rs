@@ -797,9 +797,7 @@ impl Apprenticeship {
             Selection::WorstKind => {
                 let by_kind: Vec<&[Vec<f64>]> =
                     self.iterations.iter().skip(1).map(|record| &record.mu_by_kind[..]).collect();
-                let map = FeatureMap::new(self.config.features, self.config.world.camera.height);
-                let lost: Vec<usize> = map.lost_entries(self.task).collect();
-                let tolerance = lost_tolerance(self.task, &self.config);
+                let (lost, tolerance) = in_view_test(self.task, &self.config);
                 // Without kinds (a primitive task): the closest, as `closest` picks.
                 let chosen = irl::worst_kind_in_view(&self.expert, &by_kind, &lost, tolerance)
                     .or_else(|| {
@@ -837,9 +835,14 @@ pub fn closest_in_view(
     expert: &[f64],
     candidates: &[Vec<f64>],
 ) -> Option<usize> {
+    let (lost, tolerance) = in_view_test(task, config);
+    irl::closest_in_view(norm, expert, candidates, &lost, tolerance)
+}
+
+/// The in-view test's lost entries of φ and its tolerance, for `task` under `config`.
+fn in_view_test(task: Task, config: &ResolvedConfig) -> (Vec<usize>, f64) {
     let map = FeatureMap::new(config.features, config.world.camera.height);
-    let lost: Vec<usize> = map.lost_entries(task).collect();
-    irl::closest_in_view(norm, expert, candidates, &lost, lost_tolerance(task, config))
+    (map.lost_entries(task).collect(), lost_tolerance(task, config))
 }
 
 /// How much more mass than μ_E's a policy's lost entries may carry and still count as keeping
@@ -881,11 +884,9 @@ fn next_learner(
     index: usize,
     mu: &[f64],
 ) -> Option<(usize, bool)> {
-    let map = FeatureMap::new(config.features, config.world.camera.height);
-    let lost: Vec<usize> = map.lost_entries(task).collect();
-    let passes = index > 0
-        && irl::lost_mass(mu, &lost)
-            <= irl::lost_mass(expert, &lost) + lost_tolerance(task, config);
+    let (lost, tolerance) = in_view_test(task, config);
+    let passes =
+        index > 0 && irl::lost_mass(mu, &lost) <= irl::lost_mass(expert, &lost) + tolerance;
     match (config.warm_start_from, current) {
         (WarmStartFrom::InView, Some((kept, true))) if !passes => Some((kept, true)),
         _ => Some((index, passes)),

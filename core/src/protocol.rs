@@ -7,7 +7,7 @@ use serde::Serialize;
 
 use crate::evaluation::{self, CaseResult, ErrorSteps};
 use crate::experiment::{ExperimentConfig, Method};
-use crate::irl::Fusion;
+use crate::irl::{Fusion, Selection};
 use crate::metrics::MeanStd;
 use crate::random::derive_seed;
 use crate::task::Task;
@@ -33,6 +33,9 @@ pub struct Protocol {
     pub dqn_episodes: usize,
     /// Monte-Carlo rollouts per μ estimate.
     pub monte_carlo_episodes: usize,
+    /// How the apprenticeship runs deploy a policy (the default `closest`; `worst-kind` for the
+    /// runs of README "The tail").
+    pub selection: Selection,
     /// The protocol's seed: runs and test cases derive theirs from it.
     pub seed: u64,
 }
@@ -45,6 +48,7 @@ impl Protocol {
             combined_iterations: 50,
             dqn_episodes: 100,
             monte_carlo_episodes: 10,
+            selection: Selection::Closest,
             seed,
         }
     }
@@ -56,6 +60,7 @@ impl Protocol {
             combined_iterations: 12,
             dqn_episodes: 40,
             monte_carlo_episodes: 5,
+            selection: Selection::Closest,
             seed,
         }
     }
@@ -97,6 +102,7 @@ pub fn plan(protocol: &Protocol) -> Vec<RunSpec> {
                 irl_iterations: Some(iterations),
                 dqn_episodes: Some(protocol.dqn_episodes),
                 monte_carlo_episodes: Some(protocol.monte_carlo_episodes),
+                selection: Some(protocol.selection),
                 fusion,
                 ..ExperimentConfig::default()
             };
@@ -585,5 +591,8 @@ mod tests {
         let block = runs.iter().find(|r| r.name == "abs-block").unwrap();
         assert_eq!(block.fusion, Some(Fusion::Block));
         assert_eq!(block.seed, derive_seed(1, 6));
+        assert_eq!(block.config.selection, Some(Selection::Closest));
+        let worst_kind = Protocol { selection: Selection::WorstKind, ..Protocol::full(1) };
+        assert!(plan(&worst_kind).iter().all(|r| r.config.selection == Some(Selection::WorstKind)));
     }
 }

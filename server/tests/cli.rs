@@ -421,6 +421,8 @@ fn a_reproduction_over_seeds_reports_each_seed_and_the_table_across_them() {
     // The old definition on request: errors over every step.
     let mut arguments = vec!["reproduce", "--out", &out, "--seeds", "3,7", "--errors", "all-steps"];
     arguments.extend(TINY_PROTOCOL);
+    // The apprenticeship runs with another selection rule.
+    arguments.extend(["--selection", "worst-kind"]);
     let stdout = stdout_of(&abs(&arguments));
     assert!(
         stdout.contains("Seed 3") && stdout.contains("Seed 7") && stdout.contains("Across seeds")
@@ -430,6 +432,7 @@ fn a_reproduction_over_seeds_reports_each_seed_and_the_table_across_them() {
             .unwrap();
     assert_eq!(results["seeds"], serde_json::json!([3, 7]));
     assert_eq!(results["protocol"]["errors"], "all-steps");
+    assert_eq!(results["protocol"]["selection"], "worst-kind");
     let across = results["across_seeds"].as_array().unwrap();
     for seed in ["3", "7"] {
         let by_seed = &results["by_seed"][seed];
@@ -496,6 +499,8 @@ fn a_reproduction_over_seeds_reports_each_seed_and_the_table_across_them() {
     assert_ne!(results["by_seed"]["3"]["table2"], results["by_seed"]["7"]["table2"]);
     let twice = stderr_of_failure(&abs(&["reproduce", "--out", &out, "--seeds", "3,3"]));
     assert!(twice.contains("listed twice"), "{twice}");
+    let unknown = stderr_of_failure(&abs(&["reproduce", "--out", &out, "--selection", "best"]));
+    assert!(unknown.contains("\"best\" is not one of closest, worst-kind"), "{unknown}");
 }
 
 #[test]

@@ -223,6 +223,7 @@ pub fn reproduce(
             "combined_iterations": protocol.combined_iterations,
             "dqn_episodes": protocol.dqn_episodes,
             "monte_carlo_episodes": protocol.monte_carlo_episodes,
+            "selection": protocol.selection,
             "seed": seed,
             "test_cases_per_task": CASES,
             "tail_cases_per_task": TAIL_CASES,
@@ -527,11 +528,15 @@ fn tables_text(table2: &[Row], table3: &[Row], errors: ErrorSteps) -> String {
 fn protocol_line(protocol: &Protocol, seeds: &[u64]) -> String {
     let seeds = seeds.iter().map(u64::to_string).collect::<Vec<_>>().join(", ");
     format!(
-        "Protocol: {} IRL iterations on each primitive task, {} on combined, {} DQN episodes per iteration, {} Monte-Carlo rollouts per μ; seed{} {seeds}; {} test cases per task for the tables and {} more for the tail (seeds no training used).",
+        "Protocol: {} IRL iterations on each primitive task, {} on combined, {} DQN episodes per iteration, {} Monte-Carlo rollouts per μ, selection {}; seed{} {seeds}; {} test cases per task for the tables and {} more for the tail (seeds no training used).",
         protocol.primitive_iterations,
         protocol.combined_iterations,
         protocol.dqn_episodes,
         protocol.monte_carlo_episodes,
+        serde_json::to_value(protocol.selection)
+            .ok()
+            .and_then(|v| v.as_str().map(str::to_owned))
+            .unwrap_or_default(),
         if seeds.contains(',') { "s" } else { "" },
         CASES,
         TAIL_CASES
