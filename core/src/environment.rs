@@ -174,6 +174,23 @@ impl LearningEnv {
         Transition { reward, features, terminal: false, truncated: self.world.finished() }
     }
 
+    /// The current state in the task's layout, px, before normalisation (what the camera
+    /// reads: the state a demonstration row records).
+    pub fn raw_state(&self) -> &[f64] {
+        &self.raw
+    }
+
+    /// The camera reading behind the current state, ground truth included (for the
+    /// evaluation's errors and for drawing the image; a learner never reads it).
+    pub fn reading(&self) -> &CameraReading {
+        self.world.reading()
+    }
+
+    /// The world.
+    pub fn world(&self) -> &World {
+        &self.world
+    }
+
     /// The current normalised state.
     pub fn state(&self) -> &[f32] {
         &self.state

@@ -5,7 +5,7 @@
 
 use serde::Serialize;
 
-use crate::evaluation::{self, CaseResult, ErrorSteps};
+use crate::evaluation::{self, CaseResult, ErrorSteps, TestCase, test_cases};
 use crate::experiment::{ExperimentConfig, Method};
 use crate::irl::{Fusion, Selection};
 use crate::metrics::MeanStd;
@@ -21,6 +21,19 @@ pub const TAIL_CASES: usize = 50;
 /// What the tail's test cases derive from, beside the protocol's seed (the tables' use
 /// `0xCA5E`): other cases of the test half of the seed space.
 pub const TAIL_SALT: u64 = 0x7A11;
+/// What the tables' test cases derive from, beside the protocol's seed.
+pub const CASES_SALT: u64 = 0xCA5E;
+
+/// The [`CASES`] test cases of `task` on which a protocol run of `seed` flies every agent for
+/// the paper's tables (`abs reproduce`, and `abs_uav.evaluate(..., cases="reproduce")`).
+pub fn table_cases(task: Task, seed: u64) -> Vec<TestCase> {
+    test_cases(task, derive_seed(seed, CASES_SALT), CASES)
+}
+
+/// The [`TAIL_CASES`] further test cases of `task` for the tail of a protocol run of `seed`.
+pub fn tail_cases(task: Task, seed: u64) -> Vec<TestCase> {
+    test_cases(task, derive_seed(seed, TAIL_SALT), TAIL_CASES)
+}
 
 /// The protocol's size.
 #[derive(Debug, Clone, Copy)]

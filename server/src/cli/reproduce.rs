@@ -19,7 +19,7 @@ use abs_core::metrics::MeanStd;
 use abs_core::policy::Actor;
 pub use abs_core::protocol::Protocol;
 use abs_core::protocol::{
-    ALPHA, AcrossSeeds, Baseline, CASES, LOST_MARK, Row, RunSpec, TAIL_CASES, TAIL_SALT, TailRow,
+    ALPHA, AcrossSeeds, Baseline, CASES, LOST_MARK, Row, RunSpec, TAIL_CASES, TailRow,
     across_seeds, plan, row, tail_row,
 };
 use abs_core::random::derive_seed;
@@ -341,8 +341,8 @@ fn evaluate_seed(
         trajectories: Vec::new(),
     };
     for task in Task::ALL {
-        let cases = evaluation::test_cases(task, derive_seed(seed, 0xCA5E), CASES);
-        let tail_cases = evaluation::test_cases(task, derive_seed(seed, TAIL_SALT), TAIL_CASES);
+        let cases = abs_core::protocol::table_cases(task, seed);
+        let tail_cases = abs_core::protocol::tail_cases(task, seed);
         let fly_demonstrator = |cases: &[TestCase]| -> Result<Vec<CaseResult>> {
             fly_cases(cases, &|_, case| {
                 let mut agent = evaluation::demonstrator_agent(task, &world, case);

@@ -1,0 +1,43 @@
+"""ABS (Apprenticeship Bootstrapping) from Python.
+
+- ``gymnasium.make("abs/Combined-v0")`` (and ``abs/FixedAltitude-v0``, ``abs/Climb-v0``,
+  ``abs/Descend-v0``): the UAV world of each task, registered on import (:mod:`abs_uav.envs`);
+- :class:`AbsVectorEnv`: N worlds stepped inside Rust in one call (:mod:`abs_uav.vector`);
+- :func:`evaluate`: any agent scored on ABS's test cases, beside the demonstrator;
+- :func:`load_policy`: an ABS policy file as a callable.
+"""
+
+from . import _native
+from .envs import IDS, AbsEnv, register, task_spec
+from .evaluation import evaluate
+from .policy import Policy, load_policy
+
+register()
+
+
+def demo_world_seed(seed: int, index: int) -> int:
+    """The world seed of episode ``index`` of the set ``abs demo generate --seed SEED`` writes:
+    ``env.reset(seed=demo_world_seed(S, i))`` and that episode's actions fly its states."""
+    return _native.demo_world_seed(int(seed), int(index))
+
+
+def __getattr__(name):
+    if name in ("AbsVectorEnv", "make_vec"):
+        from . import vector
+
+        return getattr(vector, name)
+    raise AttributeError(f"module 'abs_uav' has no attribute {name!r}")
+
+
+__all__ = [
+    "IDS",
+    "AbsEnv",
+    "AbsVectorEnv",
+    "Policy",
+    "demo_world_seed",
+    "evaluate",
+    "load_policy",
+    "make_vec",
+    "register",
+    "task_spec",
+]

@@ -1,0 +1,695 @@
+//! `abs_uav._native`: the ABS world, evaluation and policies for Python. The Python package
+//! `abs_uav` wraps these in Gymnasium's classes (which PyO3 cannot subclass); everything that
+//! steps a world, flies a case or runs a network is here, in Rust.
+//!
+//! Every function checks what Python hands it and raises `ValueError` naming the field; a
+//! panic below is caught at the boundary and raised as `RuntimeError`, never unwound into
+//! the interpreter.
+
+use std::panic::{AssertUnwindSafe, catch_unwind};
+
+use abs_core::Task;
+use abs_core::evaluation::{self, CaseResult, ErrorSteps, TestCase};
+use abs_core::features::FeatureConfig;
+use abs_core::policy::{Actor, Policy};
+use abs_core::sim::scenario::{self, Pattern};
+use abs_core::sim::{World, WorldConfig};
+use pyo3::exceptions::{PyRuntimeError, PyValueError};
+use pyo3::prelude::*;
+use pyo3::types::{PyBytes, PyList};
+use serde_json::{Value, json};
+
+mod gym;
+mod render;
+
+use gym::GymWorld;
+
+/// The most worlds one vector environment steps.
+const MAX_ENVS: usize = 4_096;
+/// The most test cases one evaluation flies.
+const MAX_CASES: usize = 10_000;
+/// The longest JSON text a setting may be (a world's settings are a few hundred bytes).
+const MAX_SETTINGS_BYTES: usize = 64 * 1024;
+/// The largest policy file read (the largest network the bounds allow is a few MiB).
+const MAX_POLICY_BYTES: usize = 64 * 1024 * 1024;
+
+fn value_error(message: impl Into<String>) -> PyErr {
+    PyValueError::new_err(message.into())
+}
+
+/// Run `work`, turning a panic into `RuntimeError` instead of unwinding into Python.
+fn guarded<T>(work: impl FnOnce() -> PyResult<T>) -> PyResult<T> {
+    match catch_unwind(AssertUnwindSafe(work)) {
+        Ok(result) => result,
+        Err(panic) => {
+            let message = panic
+                .downcast_ref::<&str>()
+                .map(|s| (*s).to_owned())
+                .or_else(|| panic.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "unknown panic".to_owned());
+            Err(PyRuntimeError::new_err(format!("abs_uav internal error: {message}")))
+        }
+    }
+}
+
+fn step_error(error: gym::StepError) -> PyErr {
+    match error {
+        gym::StepError::Order(message) => PyRuntimeError::new_err(message),
+        gym::StepError::Action(message) => value_error(message),
+    }
+}
+
+fn parse_task(name: &str) -> PyResult<Task> {
+    name.parse::<Task>().map_err(|error| value_error(format!("task: {error}")))
+}
+
+fn parse_world(text: Option<&str>) -> PyResult<WorldConfig> {
+    let Some(text) = text else { return Ok(WorldConfig::default()) };
+    if text.len() > MAX_SETTINGS_BYTES {
+        return Err(value_error(format!(
+            "world: more than {MAX_SETTINGS_BYTES} bytes of settings"
+        )));
+    }
+    let mut deserializer = serde_json::Deserializer::from_str(text);
+    let world: WorldConfig = serde_path_to_error::deserialize(&mut deserializer)
+        .map_err(|error| value_error(format!("world.{}: {}", error.path(), error.inner())))?;
+    abs_core::bounds::check_world(&world).map_err(|error| value_error(error.to_string()))?;
+    Ok(world)
+}
+
+fn parse_features(text: Option<&str>) -> PyResult<FeatureConfig> {
+    let Some(text) = text else { return Ok(FeatureConfig::default()) };
+    if text.len() > MAX_SETTINGS_BYTES {
+        return Err(value_error(format!(
+            "features: more than {MAX_SETTINGS_BYTES} bytes of settings"
+        )));
+    }
+    let mut deserializer = serde_json::Deserializer::from_str(text);
+    let features: FeatureConfig = serde_path_to_error::deserialize(&mut deserializer)
+        .map_err(|error| value_error(format!("features.{}: {}", error.path(), error.inner())))?;
+    gym::check_features(&features).map_err(value_error)?;
+    Ok(features)
+}
+
+fn sequence_numbers(numbers: &[i64]) -> PyResult<[u8; 4]> {
+    if numbers.len() != 4 {
+        return Err(value_error(format!(
+            "sequence: four pattern numbers (1-4), got {}",
+            numbers.len()
+        )));
+    }
+    let mut out = [0u8; 4];
+    for (slot, number) in out.iter_mut().zip(numbers) {
+        *slot = u8::try_from(*number).ok().filter(|n| (1..=4).contains(n)).ok_or_else(|| {
+            value_error(format!("sequence: pattern numbers are 1-4, got {number}"))
+        })?;
+    }
+    scenario::parse_sequence(&out).map_err(|error| value_error(format!("sequence: {error}")))?;
+    Ok(out)
+}
+
+fn parse_sequence(numbers: Option<Vec<i64>>) -> PyResult<Option<[Pattern; 4]>> {
+    let Some(numbers) = numbers else { return Ok(None) };
+    let numbers = sequence_numbers(&numbers)?;
+    scenario::parse_sequence(&numbers)
+        .map(Some)
+        .map_err(|error| value_error(format!("sequence: {error}")))
+}
+
+fn f64_bytes<'py>(py: Python<'py>, values: &[f64]) -> Bound<'py, PyBytes> {
+    let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+    PyBytes::new(py, &bytes)
+}
+
+/// A task's description: its state layout, action table and horizon.
+#[pyfunction]
+fn task_spec(task: &str) -> PyResult<String> {
+    let task = parse_task(task)?;
+    let map = abs_core::features::FeatureMap::new(FeatureConfig::default(), 360.0);
+    Ok(json!({
+        "name": task.name(),
+        "state": task.state_layout().iter().map(|v| v.name()).collect::<Vec<_>>(),
+        "actions": task.actions().map(|a| a.name()).collect::<Vec<_>>(),
+        "horizon": task.horizon(),
+        "reward_terms": gym::terms(task),
+        "default_feature_dimension": map.dimension(),
+    })
+    .to_string())
+}
+
+/// The world seed of episode `index` of a set `abs demo generate --seed SEED` writes.
+#[pyfunction]
+fn demo_world_seed(seed: u64, index: u64) -> u64 {
+    use abs_core::random::derive_seed;
+    evaluation::training_seed(derive_seed(derive_seed(seed, index), 0))
+}
+
+/// One world as a Gymnasium environment steps it.
+#[pyclass(module = "abs_uav._native")]
+struct Env {
+    world: GymWorld,
+    active: Vec<i64>,
+}
+
+#[pymethods]
+impl Env {
+    #[new]
+    #[pyo3(signature = (task, world=None, features=None, sequence=None))]
+    fn new(
+        task: &str,
+        world: Option<&str>,
+        features: Option<&str>,
+        sequence: Option<Vec<i64>>,
+    ) -> PyResult<Env> {
+        guarded(|| {
+            let task = parse_task(task)?;
+            let world = GymWorld::new(
+                task,
+                parse_world(world)?,
+                parse_features(features)?,
+                parse_sequence(sequence)?,
+            )
+            .map_err(value_error)?;
+            Ok(Env { world, active: Vec::new() })
+        })
+    }
+
+    /// The observation bounds `(low, high)`, px.
+    fn bounds(&self) -> (Vec<f64>, Vec<f64>) {
+        gym::observation_bounds(self.world.task(), self.world.config())
+    }
+
+    /// The length of φ.
+    fn feature_dimension(&self) -> usize {
+        self.world.features().len()
+    }
+
+    /// Start an episode; returns the observation.
+    #[pyo3(signature = (seed, sequence=None))]
+    fn reset(&mut self, seed: u64, sequence: Option<Vec<i64>>) -> PyResult<Vec<f64>> {
+        guarded(|| {
+            let sequence = parse_sequence(sequence)?;
+            self.world.reset(seed, sequence).map_err(value_error)?;
+            Ok(self.world.observation().to_vec())
+        })
+    }
+
+    /// Take an action; returns `(observation, reward, terminated, truncated)`.
+    fn step(&mut self, action: i64) -> PyResult<(Vec<f64>, f64, bool, bool)> {
+        guarded(|| {
+            self.world.step(action).map_err(step_error)?;
+            Ok((
+                self.world.observation().to_vec(),
+                self.world.reward(),
+                self.world.terminated(),
+                self.world.truncated(),
+            ))
+        })
+    }
+
+    /// `(distance_error, radius_error, in_view, lost, step, active φ entries)`.
+    fn info(&mut self) -> (f64, f64, bool, bool, usize, Vec<i64>) {
+        let info = self.world.info();
+        self.world.active_features(&mut self.active);
+        (
+            info.distance_error,
+            info.radius_error,
+            info.in_view,
+            info.lost,
+            info.step,
+            self.active.clone(),
+        )
+    }
+
+    /// φ of the current state.
+    fn features(&self) -> Vec<f64> {
+        self.world.features().to_vec()
+    }
+
+    /// The camera image: `(height, width, RGB bytes)`.
+    fn render<'py>(&self, py: Python<'py>) -> PyResult<(usize, usize, Bound<'py, PyBytes>)> {
+        let camera = self.world.config().camera;
+        let image =
+            render::draw(self.world.reading(), camera.width, camera.height, self.world.info().lost)
+                .map_err(value_error)?;
+        let (width, height, pixels) = image.into_parts();
+        Ok((height, width, PyBytes::new(py, &pixels)))
+    }
+}
+
+/// N worlds stepped in one call, the interpreter's lock released, with Gymnasium 1.x's
+/// next-step autoreset: a world whose episode ended is reset by the following `step`, which
+/// ignores its action and reports reward 0, not terminated, not truncated.
+#[pyclass(module = "abs_uav._native")]
+struct VectorEnv {
+    worlds: Vec<GymWorld>,
+    width: usize,
+    terms: usize,
+    obs: Vec<f64>,
+    rewards: Vec<f64>,
+    terminated: Vec<u8>,
+    truncated: Vec<u8>,
+    distance: Vec<f64>,
+    radius: Vec<f64>,
+    in_view: Vec<u8>,
+    active: Vec<i64>,
+    scratch: Vec<i64>,
+}
+
+type Step<'py> = (
+    Bound<'py, PyBytes>,
+    Bound<'py, PyBytes>,
+    Bound<'py, PyBytes>,
+    Bound<'py, PyBytes>,
+    Bound<'py, PyBytes>,
+    Bound<'py, PyBytes>,
+    Bound<'py, PyBytes>,
+    Bound<'py, PyBytes>,
+);
+
+impl VectorEnv {
+    fn gather(&mut self) {
+        for (index, world) in self.worlds.iter().enumerate() {
+            let observation = world.observation();
+            self.obs[index * self.width..(index + 1) * self.width].copy_from_slice(observation);
+            self.rewards[index] = world.reward();
+            self.terminated[index] = u8::from(world.terminated());
+            self.truncated[index] = u8::from(world.truncated());
+            let info = world.info();
+            self.distance[index] = info.distance_error;
+            self.radius[index] = info.radius_error;
+            self.in_view[index] = u8::from(info.in_view);
+            world.active_features(&mut self.scratch);
+            let slots = &mut self.active[index * self.terms..(index + 1) * self.terms];
+            for (slot, entry) in
+                slots.iter_mut().zip(self.scratch.iter().chain(std::iter::repeat(&-1)))
+            {
+                *slot = *entry;
+            }
+        }
+    }
+
+    fn output<'py>(&self, py: Python<'py>) -> Step<'py> {
+        let active: Vec<u8> = self.active.iter().flat_map(|v| v.to_le_bytes()).collect();
+        (
+            f64_bytes(py, &self.obs),
+            f64_bytes(py, &self.rewards),
+            PyBytes::new(py, &self.terminated),
+            PyBytes::new(py, &self.truncated),
+            f64_bytes(py, &self.distance),
+            f64_bytes(py, &self.radius),
+            PyBytes::new(py, &self.in_view),
+            PyBytes::new(py, &active),
+        )
+    }
+}
+
+#[pymethods]
+impl VectorEnv {
+    #[new]
+    #[pyo3(signature = (task, count, world=None, features=None, sequence=None))]
+    fn new(
+        task: &str,
+        count: usize,
+        world: Option<&str>,
+        features: Option<&str>,
+        sequence: Option<Vec<i64>>,
+    ) -> PyResult<VectorEnv> {
+        guarded(|| {
+            if !(1..=MAX_ENVS).contains(&count) {
+                return Err(value_error(format!("num_envs: must be 1 to {MAX_ENVS}, got {count}")));
+            }
+            let task = parse_task(task)?;
+            let (world, features) = (parse_world(world)?, parse_features(features)?);
+            let sequence = parse_sequence(sequence)?;
+            let worlds = (0..count)
+                .map(|_| GymWorld::new(task, world, features, sequence))
+                .collect::<Result<Vec<_>, _>>()
+                .map_err(value_error)?;
+            let (width, terms) = (task.state_width(), gym::terms(task));
+            Ok(VectorEnv {
+                worlds,
+                width,
+                terms,
+                obs: vec![0.0; count * width],
+                rewards: vec![0.0; count],
+                terminated: vec![0; count],
+                truncated: vec![0; count],
+                distance: vec![0.0; count],
+                radius: vec![0.0; count],
+                in_view: vec![0; count],
+                active: vec![0; count * terms],
+                scratch: Vec::with_capacity(terms),
+            })
+        })
+    }
+
+    /// Reset every world, world `i` on `seeds[i]`.
+    fn reset<'py>(&mut self, py: Python<'py>, seeds: Vec<u64>) -> PyResult<Step<'py>> {
+        guarded(|| {
+            if seeds.len() != self.worlds.len() {
+                return Err(value_error(format!(
+                    "seeds: one per environment ({}), got {}",
+                    self.worlds.len(),
+                    seeds.len()
+                )));
+            }
+            let worlds = &mut self.worlds;
+            py.detach(|| {
+                worlds.iter_mut().zip(&seeds).try_for_each(|(world, seed)| world.reset(*seed, None))
+            })
+            .map_err(value_error)?;
+            self.gather();
+            Ok(self.output(py))
+        })
+    }
+
+    /// Step every world: `actions` the little-endian int64 action of each, `seeds` the seed a
+    /// world that ended at the last step is reset on instead.
+    fn step<'py>(
+        &mut self,
+        py: Python<'py>,
+        actions: &[u8],
+        seeds: Vec<u64>,
+    ) -> PyResult<Step<'py>> {
+        guarded(|| {
+            let count = self.worlds.len();
+            if actions.len() != count * 8 {
+                return Err(value_error(format!(
+                    "actions: one int64 per environment ({count}), got {} bytes",
+                    actions.len()
+                )));
+            }
+            if seeds.len() != count {
+                return Err(value_error(format!(
+                    "seeds: one per environment ({count}), got {}",
+                    seeds.len()
+                )));
+            }
+            let actions: Vec<i64> = actions
+                .chunks_exact(8)
+                .map(|chunk| i64::from_le_bytes(chunk.try_into().unwrap_or([0; 8])))
+                .collect();
+            let task = self.worlds[0].task();
+            if let Some((index, action)) = actions.iter().enumerate().find(|(index, action)| {
+                !self.worlds[*index].done() && !(0..task.action_count() as i64).contains(*action)
+            }) {
+                return Err(value_error(format!(
+                    "actions[{index}]: {action} is outside the {task} table 0..{}",
+                    task.action_count()
+                )));
+            }
+            let worlds = &mut self.worlds;
+            py.detach(|| {
+                worlds.iter_mut().zip(&actions).zip(&seeds).try_for_each(
+                    |((world, action), seed)| {
+                        if world.done() {
+                            world.reset(*seed, None).map_err(|e| value_error(e))
+                        } else {
+                            world.step(*action).map_err(step_error)
+                        }
+                    },
+                )
+            })?;
+            self.gather();
+            Ok(self.output(py))
+        })
+    }
+}
+
+/// A policy file, ready to act on raw task states.
+#[pyclass(module = "abs_uav._native")]
+struct NativePolicy {
+    actor: Actor,
+}
+
+#[pymethods]
+impl NativePolicy {
+    #[new]
+    fn new(bytes: &[u8]) -> PyResult<NativePolicy> {
+        guarded(|| {
+            if bytes.len() > MAX_POLICY_BYTES {
+                return Err(value_error(format!(
+                    "policy: {} bytes, more than the {MAX_POLICY_BYTES} a policy file may be",
+                    bytes.len()
+                )));
+            }
+            let policy = Policy::from_safetensors(bytes)
+                .map_err(|error| value_error(format!("policy: {error}")))?;
+            Ok(NativePolicy { actor: Actor::new(policy) })
+        })
+    }
+
+    /// The task the policy flies.
+    #[getter]
+    fn task(&self) -> &'static str {
+        self.actor.policy().task.name()
+    }
+
+    /// The provenance the file carries, as JSON.
+    #[getter]
+    fn provenance(&self) -> String {
+        self.actor.policy().provenance.to_string()
+    }
+
+    /// Q-values of a raw state in the task's layout.
+    fn q_values(&mut self, state: Vec<f64>) -> PyResult<Vec<f32>> {
+        let task = self.actor.policy().task;
+        check_state(task, &state)?;
+        Ok(self.actor.q_values(&state).to_vec())
+    }
+
+    /// The greedy action for a raw state (the first of equal Q-values, as the learner's).
+    fn act(&mut self, state: Vec<f64>) -> PyResult<usize> {
+        let task = self.actor.policy().task;
+        check_state(task, &state)?;
+        Ok(abs_core::learner::dqn::argmax(self.actor.q_values(&state)))
+    }
+}
+
+fn check_state(task: Task, state: &[f64]) -> PyResult<()> {
+    if state.len() != task.state_width() {
+        return Err(value_error(format!(
+            "observation: {} values in the {task} layout, got {}",
+            task.state_width(),
+            state.len()
+        )));
+    }
+    if let Some(index) = state.iter().position(|x| !x.is_finite()) {
+        return Err(value_error(format!("observation[{index}]: {} is not finite", state[index])));
+    }
+    Ok(())
+}
+
+/// The cases `spec` names: `{"kind": "reproduce" | "tail", "seed": S}` (the protocol's cases
+/// for seed S), `{"kind": "count", "seed": S, "count": N}` (N cases drawn from S, as
+/// `evaluation::test_cases`) or `{"kind": "list", "cases": [{"seed": S, "sequence": [...]}]}`
+/// (each as `abs evaluate --seed S --sequence ...` flies it).
+fn parse_cases(task: Task, spec: &Value) -> PyResult<Vec<TestCase>> {
+    let seed = || {
+        spec["seed"].as_u64().ok_or_else(|| value_error("seed: a non-negative integer below 2^64"))
+    };
+    let cases = match spec["kind"].as_str() {
+        Some("reproduce") => abs_core::protocol::table_cases(task, seed()?),
+        Some("tail") => abs_core::protocol::tail_cases(task, seed()?),
+        Some("count") => {
+            let count = spec["count"].as_u64().unwrap_or(0) as usize;
+            if !(1..=MAX_CASES).contains(&count) {
+                return Err(value_error(format!("cases: a count of 1 to {MAX_CASES}")));
+            }
+            evaluation::test_cases(task, seed()?, count)
+        }
+        Some("list") => {
+            let list = spec["cases"].as_array().map(Vec::as_slice).unwrap_or_default();
+            if !(1..=MAX_CASES).contains(&list.len()) {
+                return Err(value_error(format!("cases: 1 to {MAX_CASES} cases")));
+            }
+            list.iter()
+                .enumerate()
+                .map(|(index, case)| {
+                    let seed = case["seed"].as_u64().ok_or_else(|| {
+                        value_error(format!("cases[{index}].seed: a non-negative integer"))
+                    })?;
+                    let sequence = match &case["sequence"] {
+                        Value::Null => None,
+                        Value::Array(numbers) => {
+                            let numbers =
+                                numbers.iter().map(|n| n.as_i64().unwrap_or(0)).collect::<Vec<_>>();
+                            if task != Task::Combined {
+                                return Err(value_error(format!(
+                                    "cases[{index}].sequence: only the combined task takes one"
+                                )));
+                            }
+                            Some(
+                                sequence_numbers(&numbers).map_err(|error| {
+                                    value_error(format!("cases[{index}].{error}"))
+                                })?,
+                            )
+                        }
+                        _ => {
+                            return Err(value_error(format!(
+                                "cases[{index}].sequence: four pattern numbers"
+                            )));
+                        }
+                    };
+                    Ok(TestCase { seed: evaluation::evaluation_seed(seed), sequence })
+                })
+                .collect::<PyResult<Vec<_>>>()?
+        }
+        _ => return Err(value_error("cases: an unknown kind of case list")),
+    };
+    Ok(cases)
+}
+
+fn case_json(result: &CaseResult) -> Value {
+    json!({
+        "seed": result.case.seed,
+        "sequence": result.case.sequence,
+        "distance_error": result.distance_error,
+        "radius_error": result.radius_error,
+        "in_view_rate": result.in_view_rate,
+        "lost_steps": result.lost_steps,
+        "steps": result.steps,
+        "errors": result.errors,
+    })
+}
+
+fn flights_json(results: &[CaseResult], errors: ErrorSteps) -> Value {
+    json!({
+        "cases": results.iter().map(case_json).collect::<Vec<_>>(),
+        "pooled": evaluation::summarise(results, errors),
+    })
+}
+
+/// Fly `agent` (a `NativePolicy`, or a Python callable from raw state to action) on the cases
+/// `cases` (JSON, see `parse_cases`) and the demonstrator on the same; JSON of both.
+#[pyfunction]
+#[pyo3(signature = (agent, task, cases, errors="in-view", world=None, demonstrator=true))]
+fn evaluate(
+    py: Python<'_>,
+    agent: &Bound<'_, PyAny>,
+    task: &str,
+    cases: &str,
+    errors: &str,
+    world: Option<&str>,
+    demonstrator: bool,
+) -> PyResult<String> {
+    guarded(|| {
+        let task = parse_task(task)?;
+        let errors = ErrorSteps::parse(errors).map_err(|e| value_error(format!("errors: {e}")))?;
+        let world = parse_world(world)?;
+        if cases.len() > 16 * MAX_SETTINGS_BYTES {
+            return Err(value_error("cases: too long a list"));
+        }
+        let spec: Value =
+            serde_json::from_str(cases).map_err(|e| value_error(format!("cases: {e}")))?;
+        let cases = parse_cases(task, &spec)?;
+        let mut results = Vec::with_capacity(cases.len());
+        if let Ok(policy) = agent.cast::<NativePolicy>() {
+            let mut policy = policy.borrow_mut();
+            if policy.actor.policy().task != task {
+                return Err(value_error(format!(
+                    "agent: the policy flies {}, not {task}",
+                    policy.actor.policy().task
+                )));
+            }
+            let actor = &mut policy.actor;
+            for case in &cases {
+                let result = py
+                    .detach(|| evaluation::run_case(task, world, case, &mut |r| actor.act(r)))
+                    .map_err(|e| value_error(format!("cases: {e}")))?;
+                results.push(result.measured_over(errors));
+            }
+        } else {
+            let mut state = vec![0.0; task.state_width()];
+            for case in &cases {
+                let mut failure: Option<PyErr> = None;
+                let mut fly = |reading: &abs_core::sim::CameraReading| -> usize {
+                    if failure.is_some() {
+                        return 0;
+                    }
+                    reading.write_task_state(task, &mut state);
+                    let outcome = PyList::new(py, &state)
+                        .and_then(|list| agent.call1((list,)))
+                        .and_then(|action| action.extract::<i64>());
+                    match outcome {
+                        Ok(action) if (0..task.action_count() as i64).contains(&action) => {
+                            action as usize
+                        }
+                        Ok(action) => {
+                            failure = Some(value_error(format!(
+                                "agent: action {action} is outside the {task} table 0..{}",
+                                task.action_count()
+                            )));
+                            0
+                        }
+                        Err(error) => {
+                            failure = Some(error);
+                            0
+                        }
+                    }
+                };
+                let result = evaluation::run_case(task, world, case, &mut fly)
+                    .map_err(|e| value_error(format!("cases: {e}")))?;
+                if let Some(error) = failure {
+                    return Err(error);
+                }
+                results.push(result.measured_over(errors));
+            }
+        }
+        let mut out = json!({
+            "task": task.name(),
+            "errors": errors,
+            "agent": flights_json(&results, errors),
+        });
+        if demonstrator {
+            let flights = py
+                .detach(|| evaluation::demonstrator_flights(task, world, &cases))
+                .map_err(|e| value_error(format!("cases: {e}")))?;
+            let flights: Vec<CaseResult> =
+                flights.into_iter().map(|f| f.measured_over(errors)).collect();
+            out["demonstrator"] = flights_json(&flights, errors);
+        }
+        Ok(out.to_string())
+    })
+}
+
+/// The Rust world's own steps per second on `task` (random actions, one thread, as `abs
+/// bench sim`), for the vector environment's benchmark to compare against in one run.
+#[pyfunction]
+fn world_steps_per_second(py: Python<'_>, task: &str, steps: usize) -> PyResult<f64> {
+    let task = parse_task(task)?;
+    if !(1..=10_000_000).contains(&steps) {
+        return Err(value_error("steps: 1 to 10^7"));
+    }
+    Ok(py.detach(|| {
+        let mut world = World::new(task, WorldConfig::default());
+        let mut rng = abs_core::random::Rng::new(1);
+        let mut episode = 0;
+        world.reset(episode);
+        let start = std::time::Instant::now();
+        let mut checksum = 0.0;
+        for _ in 0..steps {
+            if world.finished() {
+                episode += 1;
+                world.reset(episode);
+            }
+            checksum += world.step(rng.below(task.action_count())).ra_a;
+        }
+        std::hint::black_box(checksum);
+        steps as f64 / start.elapsed().as_secs_f64()
+    }))
+}
+
+/// The native module.
+#[pymodule]
+fn _native(module: &Bound<'_, PyModule>) -> PyResult<()> {
+    module.add_class::<Env>()?;
+    module.add_class::<VectorEnv>()?;
+    module.add_class::<NativePolicy>()?;
+    module.add_function(wrap_pyfunction!(task_spec, module)?)?;
+    module.add_function(wrap_pyfunction!(demo_world_seed, module)?)?;
+    module.add_function(wrap_pyfunction!(evaluate, module)?)?;
+    module.add_function(wrap_pyfunction!(world_steps_per_second, module)?)?;
+    Ok(())
+}

@@ -1,0 +1,196 @@
+"""The Gymnasium environments: the checker, the spaces, determinism against the Rust world,
+the reward and info as documented, and bad input."""
+
+import math
+
+import gymnasium
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import abs_uav
+from abs_uav.envs import IDS
+
+TASKS = list(IDS)
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_check_env_passes(task):
+    env = gymnasium.make(IDS[task], render_mode="rgb_array")
+    check_env(env.unwrapped, skip_render_check=False)
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_spaces_are_the_tasks_and_every_observation_lies_in_its_box(task):
+    env = gymnasium.make(IDS[task])
+    spec = abs_uav.task_spec(task)
+    assert env.action_space == gymnasium.spaces.Discrete(len(spec["actions"]))
+    assert env.observation_space.shape == (len(spec["state"]),)
+    assert np.all(np.isfinite(env.observation_space.low)) and np.all(np.isfinite(env.observation_space.high))
+    rng = np.random.default_rng(0)
+    ends = {"terminated": 0, "truncated": 0}
+    for episode in range(6):
+        obs, _ = env.reset(seed=episode)
+        assert env.observation_space.contains(obs), obs
+        while True:
+            obs, reward, terminated, truncated, info = env.step(int(rng.integers(env.action_space.n)))
+            assert env.observation_space.contains(obs), (obs, info)
+            if terminated or truncated:
+                ends["terminated" if terminated else "truncated"] += 1
+                break
+    assert sum(ends.values()) == 6
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_the_rust_worlds_demonstrations_replay_to_the_same_states(task, demos):
+    """Reset on each episode's world seed and fly its actions: every state is the file's, bit
+    for bit; the episode truncates at the horizon exactly when the file ends."""
+    _, seed, document = demos[task]
+    env = gymnasium.make(IDS[task]).unwrapped
+    episodes = document["episodes"]
+    assert len(episodes) == 2
+    for index, episode in enumerate(episodes):
+        obs, _ = env.reset(seed=abs_uav.demo_world_seed(seed, index))
+        states, actions = episode["states"], episode["actions"]
+        assert obs.tolist() == states[0]
+        for step, action in enumerate(actions):
+            obs, _, terminated, truncated, _ = env.step(action)
+            assert obs.tolist() == states[step + 1], f"episode {index} step {step}"
+            last = step == len(actions) - 1
+            assert truncated == (last and not terminated)
+
+
+def test_reset_with_a_seed_is_deterministic_and_unseeded_resets_follow_np_random():
+    env = gymnasium.make("abs/Combined-v0").unwrapped
+    first, _ = env.reset(seed=42)
+    again, _ = env.reset(seed=42)
+    assert np.array_equal(first, again)
+    a = [env.reset()[0] for _ in range(3)]
+    env.reset(seed=42)
+    b = [env.reset()[0] for _ in range(3)]
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert not np.array_equal(a[0], a[1])
+
+
+def test_a_fixed_sequence_is_flown_from_make_or_from_reset_options():
+    fixed = gymnasium.make("abs/Combined-v0", sequence=[1, 2, 3, 4]).unwrapped
+    other = gymnasium.make("abs/Combined-v0").unwrapped
+    a, _ = fixed.reset(seed=9)
+    b, _ = other.reset(seed=9, options={"sequence": [1, 2, 3, 4]})
+    assert np.array_equal(a, b)
+    steps = 0
+    while True:
+        x, y = fixed.step(steps % 24), other.step(steps % 24)
+        assert np.array_equal(x[0], y[0]) and x[2:4] == y[2:4]
+        steps += 1
+        if x[2] or x[3]:
+            break
+    assert steps > 1
+    with pytest.raises(ValueError, match="sequence"):
+        gymnasium.make("abs/Climb-v0", sequence=[1, 2, 3, 4])
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_reward_and_info_are_as_documented(task):
+    env = gymnasium.make(IDS[task]).unwrapped
+    spec = abs_uav.task_spec(task)
+    terms = spec["reward_terms"]
+    half_height = 180.0
+    obs, info = env.reset(seed=3)
+    assert info["phi_active"].shape == (terms,)
+    rng = np.random.default_rng(1)
+    lost_seen = False
+    for episode in range(4):
+        env.reset(seed=100 + episode)
+        while True:
+            obs, reward, terminated, truncated, info = env.step(int(rng.integers(env.action_space.n)))
+            phi = env.features()
+            assert phi.shape == (env.feature_dimension,)
+            assert np.flatnonzero(phi).tolist() == info["phi_active"].tolist()
+            if terminated:
+                lost_seen = True
+                assert info["lost"] and not info["in_view"]
+                left = env.horizon - info["step"] + 1
+                assert reward == -terms * left
+                break
+            assert info["in_view"] and not info["lost"]
+            ra_i = obs[spec["state"].index("ra_i")] if "ra_i" in spec["state"] else None
+            cost = 0.0
+            if task in ("fixed-altitude", "combined"):
+                cost += min(1.0, info["distance_error"] / half_height)
+            if task in ("climb", "descend", "combined"):
+                cost += min(1.0, math.sqrt(info["radius_error"]) / ra_i)
+            assert reward == pytest.approx(-cost, abs=1e-12)
+            if truncated:
+                assert info["step"] == env.horizon
+                break
+    if task in ("fixed-altitude", "combined"):
+        assert lost_seen, "random flights lose the group on these tasks"
+
+
+def test_render_draws_the_camera_image():
+    env = gymnasium.make("abs/Combined-v0", render_mode="rgb_array")
+    env.reset(seed=1)
+    image = env.render()
+    assert image.shape == (360, 640, 3) and image.dtype == np.uint8
+    # The cyan cross of the UAV's centre sits at (cx, cy) = the image centre at a reset.
+    assert image[180, 320].tolist() == [80, 230, 230]
+    assert len(np.unique(image.reshape(-1, 3), axis=0)) >= 5
+
+
+@pytest.mark.parametrize(
+    "action, message",
+    [
+        (float("nan"), "not a finite number"),
+        (float("inf"), "not a finite number"),
+        (2.5, "not an integer"),
+        (3, "outside the action table"),
+        (-1, "outside the action table"),
+        (np.array([0, 1]), "shape"),
+        ("up", "an integer"),
+        (None, "an integer"),
+    ],
+)
+def test_bad_actions_raise_value_error_naming_the_action(action, message):
+    env = gymnasium.make("abs/Climb-v0").unwrapped
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=message):
+        env.step(action)
+    # Nothing was stepped: the episode goes on from the reset.
+    assert env.step(1)[4]["step"] == 1
+
+
+def test_bad_settings_and_seeds_raise_value_error_naming_the_field():
+    with pytest.raises(ValueError, match="world.camera.width"):
+        abs_uav.AbsEnv("climb", world={"camera": {"width": float("nan")}})
+    with pytest.raises(ValueError, match="world.camera.width"):
+        abs_uav.AbsEnv("climb", world={"camera": {"width": 1e9}})
+    with pytest.raises(ValueError, match="world.*nosuch"):
+        abs_uav.AbsEnv("climb", world={"nosuch": 1})
+    with pytest.raises(ValueError, match="features.distance_bins"):
+        abs_uav.AbsEnv("combined", features={"distance_bins": 0})
+    with pytest.raises(ValueError, match="task"):
+        abs_uav.AbsEnv("hover")
+    with pytest.raises(ValueError, match="sequence"):
+        abs_uav.AbsEnv("combined", sequence=[1, 2, 3])
+    with pytest.raises(ValueError, match="sequence"):
+        abs_uav.AbsEnv("combined", sequence=[1, 2, 3, 9])
+    env = abs_uav.AbsEnv("combined")
+    with pytest.raises(ValueError, match="seed"):
+        env.reset(seed=2**64)
+    with pytest.raises(ValueError, match="options"):
+        env.reset(seed=1, options={"speed": 2})
+    with pytest.raises(RuntimeError, match="reset"):
+        abs_uav.AbsEnv("climb").step(0)
+
+
+def test_stepping_past_the_end_asks_for_a_reset():
+    env = abs_uav.AbsEnv("climb")
+    env.reset(seed=0)
+    for _ in range(env.horizon):
+        *_, terminated, truncated, _ = env.step(1)
+        if terminated or truncated:
+            break
+    assert terminated or truncated
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(1)

@@ -1,0 +1,93 @@
+"""The evaluation as a function: a policy file flown through Python scores exactly as ``abs
+evaluate`` scores it, the demonstrator too, and any Python agent is scored the same way."""
+
+import json
+
+import gymnasium
+import numpy as np
+import pytest
+
+import abs_uav
+from conftest import run_abs
+
+
+def abs_evaluate(abs_bin, *arguments):
+    return json.loads(run_abs(abs_bin, "evaluate", "--json", *arguments))
+
+
+FIELDS = ["distance_error", "radius_error", "in_view_rate", "lost_steps", "steps", "errors"]
+
+
+@pytest.mark.parametrize("errors", ["in-view", "all-steps"])
+def test_a_policy_file_flown_through_python_is_abs_evaluate_to_the_last_digit(abs_bin, climb_policy, errors):
+    for seed in (1, 2):
+        expected = abs_evaluate(abs_bin, "--policy", str(climb_policy), "--task", "climb", "--seed", str(seed), "--errors", errors)
+        got = abs_uav.evaluate(str(climb_policy), "climb", cases=[seed], errors=errors)
+        case = got["agent"]["cases"][0]
+        assert {field: case[field] for field in FIELDS} == expected
+        demonstrator = abs_evaluate(abs_bin, "--agent", "demonstrator", "--task", "climb", "--seed", str(seed), "--errors", errors)
+        case = got["demonstrator"]["cases"][0]
+        assert {field: case[field] for field in FIELDS} == demonstrator
+
+
+def test_the_policy_as_a_python_callable_flies_as_the_native_path(climb_policy):
+    policy = abs_uav.load_policy(climb_policy)
+    assert policy.task == "climb"
+    native = abs_uav.evaluate(policy, "climb", cases="reproduce", seed=4, demonstrator=False)
+    python = abs_uav.evaluate(lambda obs: policy(obs), "climb", cases="reproduce", seed=4, demonstrator=False)
+    assert native == python
+    assert len(native["agent"]["cases"]) == 5
+    q = policy.q_values(np.array([90.0, 93.0]))
+    assert q.shape == (3,) and policy(np.array([90.0, 93.0])) == int(np.argmax(q))
+
+
+def test_a_combined_case_with_a_sequence_is_abs_evaluates(abs_bin):
+    expected = abs_evaluate(abs_bin, "--agent", "demonstrator", "--task", "combined", "--sequence", "2,1,4,3", "--seed", "8")
+    got = abs_uav.evaluate(lambda obs: 0, "combined", cases=[{"seed": 8, "sequence": [2, 1, 4, 3]}])
+    assert {field: got["demonstrator"]["cases"][0][field] for field in FIELDS} == expected
+    assert got["agent"]["cases"][0]["sequence"] == [2, 1, 4, 3]
+
+
+def test_pooled_figures_pool_the_cases_steps():
+    result = abs_uav.evaluate(lambda obs: 1, "descend", cases=3, seed=2)
+    cases = result["agent"]["cases"]
+    pooled = result["agent"]["pooled"]
+    assert pooled["steps"] == sum(case["steps"] for case in cases) == 3 * 132
+    assert pooled["lost_steps"] == sum(case["lost_steps"] for case in cases)
+
+
+def test_bad_agents_and_cases_raise_value_error():
+    with pytest.raises(ValueError, match="outside the action table"):
+        abs_uav.evaluate(lambda obs: 7, "climb", cases=1)
+    with pytest.raises(ValueError, match="not a finite number"):
+        abs_uav.evaluate(lambda obs: float("nan"), "climb", cases=1)
+    with pytest.raises(ZeroDivisionError):
+        abs_uav.evaluate(lambda obs: 1 // 0, "climb", cases=1)
+    with pytest.raises(ValueError, match="cases"):
+        abs_uav.evaluate(lambda obs: 0, "climb", cases=0)
+    with pytest.raises(ValueError, match="cases"):
+        abs_uav.evaluate(lambda obs: 0, "climb", cases="all")
+    with pytest.raises(ValueError, match=r"cases\[0\].sequence"):
+        abs_uav.evaluate(lambda obs: 0, "climb", cases=[{"seed": 1, "sequence": [1, 2, 3, 4]}])
+    with pytest.raises(ValueError, match="errors"):
+        abs_uav.evaluate(lambda obs: 0, "climb", cases=1, errors="some")
+    with pytest.raises(ValueError, match="agent"):
+        abs_uav.evaluate(42, "climb", cases=1)
+    with pytest.raises(ValueError, match="policy"):
+        abs_uav.Policy(b"not a policy")
+
+
+def test_a_policy_of_another_task_is_refused(climb_policy):
+    with pytest.raises(ValueError, match="flies climb"):
+        abs_uav.evaluate(str(climb_policy), "descend", cases=1)
+
+
+def test_stable_baselines3_dqn_trains_on_climb_and_goes_through_evaluate():
+    sb3 = pytest.importorskip("stable_baselines3")
+    env = gymnasium.make("abs/Climb-v0")
+    model = sb3.DQN("MlpPolicy", env, learning_starts=200, buffer_size=5_000, seed=0, verbose=0)
+    model.learn(total_timesteps=2_000)
+    result = abs_uav.evaluate(model, "climb", cases="reproduce", seed=1)
+    pooled = result["agent"]["pooled"]
+    assert pooled["steps"] == 5 * 120
+    assert result["demonstrator"]["pooled"]["steps"] == 5 * 120
