@@ -1,7 +1,8 @@
 """N ABS worlds as one Gymnasium 1.x ``VectorEnv``, stepped inside Rust in one call.
 
-The worlds step one after another in the native module with the interpreter's lock
-released; observations, rewards and flags come back as NumPy arrays. Autoreset is Gymnasium
+The worlds step in the native module with the interpreter's lock released, split over
+``threads`` threads (default: every core; a thread gets at least 8 worlds, so small N step on
+one) -- each world's episode is its own, so the split changes no result; observations, rewards and flags come back as NumPy arrays. Autoreset is Gymnasium
 1.x's default, next-step: the ``step`` after a world's episode ends resets that world (its
 action ignored) and reports reward 0, not terminated, not truncated. Seeding is
 ``SyncVectorEnv``'s over :class:`abs_uav.envs.AbsEnv`: ``reset(seed=s)`` seeds world ``i``
@@ -50,6 +51,7 @@ class AbsVectorEnv(gymnasium.vector.VectorEnv):
         world: Optional[dict] = None,
         features: Optional[dict] = None,
         sequence: Optional[Sequence[int]] = None,
+        threads: Optional[int] = None,
     ):
         if _MAJOR < 1:
             raise RuntimeError(
@@ -67,6 +69,7 @@ class AbsVectorEnv(gymnasium.vector.VectorEnv):
             settings_json("world", world),
             settings_json("features", features),
             sequence_list(sequence),
+            None if threads is None else int(threads),
         )
         self.num_envs = int(num_envs)
         self._width = len(spec["state"])

@@ -26,6 +26,11 @@ use gym::GymWorld;
 
 /// The most worlds one vector environment steps.
 const MAX_ENVS: usize = 4_096;
+/// The most threads a vector environment steps its worlds on.
+const MAX_THREADS: usize = 256;
+/// The fewest worlds a thread of a vector environment is given (fewer: one thread steps all,
+/// a thread's start costing about a world step).
+const WORLDS_PER_THREAD: usize = 8;
 /// The most test cases one evaluation flies.
 const MAX_CASES: usize = 10_000;
 /// The longest JSON text a setting may be (a world's settings are a few hundred bytes).
@@ -243,6 +248,7 @@ impl Env {
 #[pyclass(module = "abs_uav._native")]
 struct VectorEnv {
     worlds: Vec<GymWorld>,
+    threads: usize,
     width: usize,
     terms: usize,
     obs: Vec<f64>,
@@ -304,20 +310,66 @@ impl VectorEnv {
     }
 }
 
+/// Run `work` on every world, split over up to `threads` threads in contiguous chunks (each
+/// world's episode is its own: the split changes no result); the first error, by world.
+fn each_world(
+    worlds: &mut [GymWorld],
+    threads: usize,
+    work: &(dyn Fn(usize, &mut GymWorld) -> PyResult<()> + Sync),
+) -> PyResult<()> {
+    let threads = threads.min(worlds.len() / WORLDS_PER_THREAD).max(1);
+    if threads == 1 {
+        return worlds.iter_mut().enumerate().try_for_each(|(index, world)| work(index, world));
+    }
+    let chunk = worlds.len().div_ceil(threads);
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = worlds
+            .chunks_mut(chunk)
+            .enumerate()
+            .map(|(part, slice)| {
+                scope.spawn(move || {
+                    slice
+                        .iter_mut()
+                        .enumerate()
+                        .try_for_each(|(offset, world)| work(part * chunk + offset, world))
+                })
+            })
+            .collect();
+        let mut first = Ok(());
+        for handle in handles {
+            let outcome = handle.join().unwrap_or_else(|_| {
+                Err(PyRuntimeError::new_err("abs_uav internal error: a world panicked"))
+            });
+            if first.is_ok() {
+                first = outcome;
+            }
+        }
+        first
+    })
+}
+
 #[pymethods]
 impl VectorEnv {
     #[new]
-    #[pyo3(signature = (task, count, world=None, features=None, sequence=None))]
+    #[pyo3(signature = (task, count, world=None, features=None, sequence=None, threads=None))]
     fn new(
         task: &str,
         count: usize,
         world: Option<&str>,
         features: Option<&str>,
         sequence: Option<Vec<i64>>,
+        threads: Option<usize>,
     ) -> PyResult<VectorEnv> {
         guarded(|| {
             if !(1..=MAX_ENVS).contains(&count) {
                 return Err(value_error(format!("num_envs: must be 1 to {MAX_ENVS}, got {count}")));
+            }
+            let cores = std::thread::available_parallelism().map_or(1, usize::from);
+            let threads = threads.unwrap_or(cores);
+            if !(1..=MAX_THREADS).contains(&threads) {
+                return Err(value_error(format!(
+                    "threads: must be 1 to {MAX_THREADS}, got {threads}"
+                )));
             }
             let task = parse_task(task)?;
             let (world, features) = (parse_world(world)?, parse_features(features)?);
@@ -329,6 +381,7 @@ impl VectorEnv {
             let (width, terms) = (task.state_width(), gym::terms(task));
             Ok(VectorEnv {
                 worlds,
+                threads,
                 width,
                 terms,
                 obs: vec![0.0; count * width],
@@ -354,11 +407,12 @@ impl VectorEnv {
                     seeds.len()
                 )));
             }
-            let worlds = &mut self.worlds;
+            let (worlds, threads) = (&mut self.worlds, self.threads);
             py.detach(|| {
-                worlds.iter_mut().zip(&seeds).try_for_each(|(world, seed)| world.reset(*seed, None))
-            })
-            .map_err(value_error)?;
+                each_world(worlds, threads, &|index, world| {
+                    world.reset(seeds[index], None).map_err(value_error)
+                })
+            })?;
             self.gather();
             Ok(self.output(py))
         })
@@ -399,17 +453,15 @@ impl VectorEnv {
                     task.action_count()
                 )));
             }
-            let worlds = &mut self.worlds;
+            let (worlds, threads) = (&mut self.worlds, self.threads);
             py.detach(|| {
-                worlds.iter_mut().zip(&actions).zip(&seeds).try_for_each(
-                    |((world, action), seed)| {
-                        if world.done() {
-                            world.reset(*seed, None).map_err(|e| value_error(e))
-                        } else {
-                            world.step(*action).map_err(step_error)
-                        }
-                    },
-                )
+                each_world(worlds, threads, &|index, world| {
+                    if world.done() {
+                        world.reset(seeds[index], None).map_err(value_error)
+                    } else {
+                        world.step(actions[index]).map_err(step_error)
+                    }
+                })
             })?;
             self.gather();
             Ok(self.output(py))

@@ -90,3 +90,21 @@ def test_bad_sizes_raise_value_error():
         abs_uav.AbsVectorEnv("climb", 10**9)
     with pytest.raises(ValueError, match="seed"):
         abs_uav.AbsVectorEnv("climb", 2).reset(seed=[1])
+
+
+@needs_1x
+def test_the_thread_split_changes_no_result():
+    n = 32
+    one = abs_uav.AbsVectorEnv("combined", n, threads=1)
+    four = abs_uav.AbsVectorEnv("combined", n, threads=4)
+    a, _ = one.reset(seed=3)
+    b, _ = four.reset(seed=3)
+    assert np.array_equal(a, b)
+    rng = np.random.default_rng(8)
+    for step in range(150):
+        actions = rng.integers(24, size=n)
+        x, y = one.step(actions), four.step(actions)
+        for left, right in zip(x[:4], y[:4]):
+            assert np.array_equal(left, right), step
+    with pytest.raises(ValueError, match="threads"):
+        abs_uav.AbsVectorEnv("climb", 2, threads=0)

@@ -73,6 +73,22 @@ fn core_never_depends_on_async_runtimes_databases_or_wire_formats() {
     }
 }
 
+#[test]
+fn the_python_package_depends_on_core_and_never_on_the_coordinator_or_the_worker() {
+    let dependencies = transitive_dependencies("abs-python");
+    assert!(dependencies.contains("abs-core"), "the check sees abs-python's: {dependencies:?}");
+    assert!(dependencies.contains("pyo3"), "the check sees abs-python's: {dependencies:?}");
+    for forbidden in ["abs-server", "abs-worker", "tokio", "sqlx", "axum"] {
+        assert!(!dependencies.contains(forbidden), "abs-python depends on {forbidden}");
+    }
+    for package in ["abs-core", "abs-proto", "abs-server", "abs-worker"] {
+        assert!(
+            !transitive_dependencies(package).contains("pyo3"),
+            "{package} depends on pyo3: the Python binding stays in python/"
+        );
+    }
+}
+
 /// Every Rust file under `server/src`, with its path relative to it.
 fn server_sources() -> Vec<(String, String)> {
     fn walk(directory: &std::path::Path, base: &std::path::Path, out: &mut Vec<(String, String)>) {
