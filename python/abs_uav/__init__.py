@@ -4,10 +4,13 @@
   ``abs/Descend-v0``): the UAV world of each task, registered on import (:mod:`abs_uav.envs`);
 - :class:`AbsVectorEnv`: N worlds stepped inside Rust in one call (:mod:`abs_uav.vector`);
 - :func:`evaluate`: any agent scored on ABS's test cases, beside the demonstrator;
-- :func:`load_policy`: an ABS policy file as a callable.
+- :func:`load_policy`: an ABS policy file as a callable;
+- :func:`read_demonstrations`, :func:`load_trajectories`: demonstration files as NumPy episodes
+  and as imitation's ``Trajectory`` objects.
 """
 
 from . import _native
+from .demonstrations import Demonstrations, Episode, load_trajectories, read_demonstrations
 from .envs import IDS, AbsEnv, register, task_spec
 from .evaluation import evaluate
 from .policy import Policy, load_policy
@@ -33,11 +36,15 @@ __all__ = [
     "IDS",
     "AbsEnv",
     "AbsVectorEnv",
+    "Demonstrations",
+    "Episode",
     "Policy",
     "demo_world_seed",
     "evaluate",
     "load_policy",
+    "load_trajectories",
     "make_vec",
+    "read_demonstrations",
     "register",
     "task_spec",
 ]

@@ -733,6 +733,60 @@ fn world_steps_per_second(py: Python<'_>, task: &str, steps: usize) -> PyResult<
     }))
 }
 
+/// The most memory a demonstration set read here may take once parsed (the service's upload
+/// bound is of the same order).
+const MAX_DEMONSTRATION_BYTES: usize = 1 << 30;
+
+/// Read a demonstration file's bytes in `format` (`json`, `csv`, `npz`; CSV and NPZ need
+/// `task`) into `(task, name, source, episodes)`, each episode `(states as little-endian
+/// float64 rows, width, actions as int64, in_view as bytes or None)`.
+#[pyfunction]
+#[pyo3(signature = (bytes, format, task=None))]
+fn read_demonstrations<'py>(
+    py: Python<'py>,
+    bytes: &[u8],
+    format: &str,
+    task: Option<&str>,
+) -> PyResult<Demonstrations<'py>> {
+    use abs_core::demonstration::{Format, ReadOptions, read};
+    guarded(|| {
+        let format = Format::from_extension(format)
+            .map_err(|error| value_error(format!("format: {error}")))?;
+        let task = task.map(parse_task).transpose()?;
+        let options = ReadOptions {
+            task,
+            max_parsed_bytes: Some(MAX_DEMONSTRATION_BYTES),
+            ..ReadOptions::default()
+        };
+        let set = py
+            .detach(|| read(format, bytes, &options))
+            .map_err(|error| value_error(format!("demonstrations: {error}")))?;
+        let width = set.task.state_width();
+        let episodes = set
+            .episodes
+            .iter()
+            .map(|episode| {
+                let states: Vec<f64> = episode.states.iter().flatten().copied().collect();
+                let actions: Vec<u8> =
+                    episode.actions.iter().flat_map(|a| a.to_le_bytes()).collect();
+                let in_view = episode.in_view.as_ref().map(|flags| {
+                    let flags: Vec<u8> = flags.iter().map(|f| u8::from(*f)).collect();
+                    PyBytes::new(py, &flags)
+                });
+                (f64_bytes(py, &states), width, PyBytes::new(py, &actions), in_view)
+            })
+            .collect();
+        Ok((set.task.name(), set.name, set.source, episodes))
+    })
+}
+
+type Demonstrations<'py> = (
+    &'static str,
+    String,
+    String,
+    Vec<(Bound<'py, PyBytes>, usize, Bound<'py, PyBytes>, Option<Bound<'py, PyBytes>>)>,
+);
+
 /// The native module.
 #[pymodule]
 fn _native(module: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -743,5 +797,6 @@ fn _native(module: &Bound<'_, PyModule>) -> PyResult<()> {
     module.add_function(wrap_pyfunction!(demo_world_seed, module)?)?;
     module.add_function(wrap_pyfunction!(evaluate, module)?)?;
     module.add_function(wrap_pyfunction!(world_steps_per_second, module)?)?;
+    module.add_function(wrap_pyfunction!(read_demonstrations, module)?)?;
     Ok(())
 }

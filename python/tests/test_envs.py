@@ -194,3 +194,57 @@ def test_stepping_past_the_end_asks_for_a_reset():
     assert terminated or truncated
     with pytest.raises(RuntimeError, match="reset"):
         env.step(1)
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_demonstration_files_read_as_the_rust_side_wrote_them(task, demos, abs_bin, tmp_path):
+    path, _, document = demos[task]
+    read = abs_uav.read_demonstrations(path)
+    assert read.task == task and len(read.episodes) == len(document["episodes"])
+    for episode, expected in zip(read.episodes, document["episodes"]):
+        assert episode.obs.tolist() == expected["states"]
+        assert episode.acts.tolist() == expected["actions"]
+    # The same set as CSV reads the same (the task named, as the format does not carry it).
+    from conftest import run_abs
+
+    csv = tmp_path / f"{task}.csv"
+    run_abs(abs_bin, "demo", "convert", str(path), str(csv))
+    again = abs_uav.read_demonstrations(csv, task=task)
+    assert [e.acts.tolist() for e in again.episodes] == [e.acts.tolist() for e in read.episodes]
+    with pytest.raises(ValueError, match="task"):
+        abs_uav.read_demonstrations(csv)
+
+
+def test_a_bad_demonstration_file_is_a_value_error(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"task": "climb", "episodes": [{"states": [[1, 2]], "actions": [7]}]}')
+    with pytest.raises(ValueError, match="demonstrations"):
+        abs_uav.read_demonstrations(bad)
+    text = tmp_path / "bad.txt"
+    text.write_text("x")
+    with pytest.raises(ValueError, match="format"):
+        abs_uav.read_demonstrations(text)
+
+
+def test_demonstrations_load_as_imitation_trajectories_that_its_bc_trains_on(demos):
+    types = pytest.importorskip("imitation.data.types")
+    path, _, document = demos["climb"]
+    trajectories = abs_uav.load_trajectories(path)
+    assert all(isinstance(t, types.Trajectory) for t in trajectories)
+    assert [t.obs.tolist() for t in trajectories] == [e["states"] for e in document["episodes"]]
+    assert [t.acts.tolist() for t in trajectories] == [e["actions"] for e in document["episodes"]]
+    assert not any(t.terminal for t in trajectories)
+    from imitation.algorithms import bc
+    from imitation.data import rollout
+
+    env = gymnasium.make("abs/Climb-v0")
+    transitions = rollout.flatten_trajectories(trajectories)
+    trainer = bc.BC(
+        observation_space=env.observation_space,
+        action_space=env.action_space,
+        demonstrations=transitions,
+        rng=np.random.default_rng(0),
+    )
+    trainer.train(n_epochs=1)
+    result = abs_uav.evaluate(lambda obs: int(trainer.policy.predict(obs, deterministic=True)[0]), "climb", cases=1)
+    assert result["agent"]["pooled"]["steps"] == 120

@@ -1,0 +1,87 @@
+"""Demonstration files (JSON, CSV or NPZ, as ``abs demo`` and the service take them) as NumPy
+episodes, and as imitation's ``Trajectory`` objects for BC, GAIL, AIRL and MCE-IRL."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import pathlib
+from typing import List, Optional, Union
+
+import numpy as np
+
+from . import _native
+
+#: The largest demonstration file read, bytes.
+MAX_FILE_BYTES = 1 << 30
+
+
+@dataclasses.dataclass(frozen=True)
+class Episode:
+    """One demonstrated episode: ``obs`` (rows of the task's layout, px: one per action, or one
+    more with the final observation), ``acts`` (action indices), ``in_view`` (per row, when
+    the file records it)."""
+
+    obs: np.ndarray
+    acts: np.ndarray
+    in_view: Optional[np.ndarray]
+
+
+@dataclasses.dataclass(frozen=True)
+class Demonstrations:
+    """A demonstration set: its task, name, source and episodes."""
+
+    task: str
+    name: str
+    source: str
+    episodes: List[Episode]
+
+
+def read_demonstrations(path: Union[str, os.PathLike], task: Optional[str] = None) -> Demonstrations:
+    """The set in ``path`` (its format from the extension; CSV and NPZ need ``task``), checked
+    as every reader of ABS checks it."""
+    path = pathlib.Path(path)
+    size = path.stat().st_size
+    if size > MAX_FILE_BYTES:
+        raise ValueError(f"demonstrations: {path} is {size} bytes, more than the {MAX_FILE_BYTES} read here")
+    format = path.suffix.lstrip(".")
+    name, set_name, source, episodes = _native.read_demonstrations(path.read_bytes(), format, task)
+    out = []
+    for states, width, actions, in_view in episodes:
+        out.append(
+            Episode(
+                obs=np.frombuffer(states, dtype="<f8").reshape(-1, width).copy(),
+                acts=np.frombuffer(actions, dtype="<i8").copy(),
+                in_view=None if in_view is None else np.frombuffer(in_view, dtype=np.uint8).astype(bool),
+            )
+        )
+    return Demonstrations(task=name, name=set_name, source=source, episodes=out)
+
+
+def load_trajectories(path: Union[str, os.PathLike], task: Optional[str] = None) -> list:
+    """The set in ``path`` as imitation's ``Trajectory`` objects (``imitation.data.types``):
+    ``obs`` with each episode's final observation, ``acts``, an empty info per step, and
+    ``terminal`` when the episode ended by losing a UGV (the lost state absorbs). An episode saved
+    without its final observation cannot be one (imitation needs it): a ``ValueError`` says
+    which."""
+    from imitation.data.types import Trajectory
+
+    demonstrations = read_demonstrations(path, task)
+    trajectories = []
+    for index, episode in enumerate(demonstrations.episodes):
+        if len(episode.obs) != len(episode.acts) + 1:
+            raise ValueError(
+                f"episodes[{index}]: {len(episode.obs)} states for {len(episode.acts)} actions; imitation's "
+                "Trajectory needs each episode's final observation (write the set with abs demo generate, "
+                "or convert it to NPZ with its final observations)"
+            )
+        lost = episode.in_view is not None and not bool(episode.in_view[-1])
+        trajectories.append(
+            Trajectory(
+                obs=episode.obs,
+                acts=episode.acts,
+                infos=np.array([{} for _ in episode.acts]),
+                terminal=lost,
+            )
+        )
+    return trajectories
