@@ -68,30 +68,30 @@ fn parse_task(name: &str) -> PyResult<Task> {
     name.parse::<Task>().map_err(|error| value_error(format!("task: {error}")))
 }
 
-fn parse_world(text: Option<&str>) -> PyResult<WorldConfig> {
-    let Some(text) = text else { return Ok(WorldConfig::default()) };
+/// Settings of type `T` from their JSON text, each refusal naming the field under `name`.
+fn parse_settings<T: serde::de::DeserializeOwned + Default>(
+    name: &str,
+    text: Option<&str>,
+) -> PyResult<T> {
+    let Some(text) = text else { return Ok(T::default()) };
     if text.len() > MAX_SETTINGS_BYTES {
         return Err(value_error(format!(
-            "world: more than {MAX_SETTINGS_BYTES} bytes of settings"
+            "{name}: more than {MAX_SETTINGS_BYTES} bytes of settings"
         )));
     }
     let mut deserializer = serde_json::Deserializer::from_str(text);
-    let world: WorldConfig = serde_path_to_error::deserialize(&mut deserializer)
-        .map_err(|error| value_error(format!("world.{}: {}", error.path(), error.inner())))?;
+    serde_path_to_error::deserialize(&mut deserializer)
+        .map_err(|error| value_error(format!("{name}.{}: {}", error.path(), error.inner())))
+}
+
+fn parse_world(text: Option<&str>) -> PyResult<WorldConfig> {
+    let world: WorldConfig = parse_settings("world", text)?;
     abs_core::bounds::check_world(&world).map_err(|error| value_error(error.to_string()))?;
     Ok(world)
 }
 
 fn parse_features(text: Option<&str>) -> PyResult<FeatureConfig> {
-    let Some(text) = text else { return Ok(FeatureConfig::default()) };
-    if text.len() > MAX_SETTINGS_BYTES {
-        return Err(value_error(format!(
-            "features: more than {MAX_SETTINGS_BYTES} bytes of settings"
-        )));
-    }
-    let mut deserializer = serde_json::Deserializer::from_str(text);
-    let features: FeatureConfig = serde_path_to_error::deserialize(&mut deserializer)
-        .map_err(|error| value_error(format!("features.{}: {}", error.path(), error.inner())))?;
+    let features: FeatureConfig = parse_settings("features", text)?;
     gym::check_features(&features).map_err(value_error)?;
     Ok(features)
 }
@@ -594,16 +594,10 @@ fn parse_cases(task: Task, spec: &Value) -> PyResult<Vec<TestCase>> {
 }
 
 fn case_json(result: &CaseResult) -> Value {
-    json!({
-        "seed": result.case.seed,
-        "sequence": result.case.sequence,
-        "distance_error": result.distance_error,
-        "radius_error": result.radius_error,
-        "in_view_rate": result.in_view_rate,
-        "lost_steps": result.lost_steps,
-        "steps": result.steps,
-        "errors": result.errors,
-    })
+    let mut value = serde_json::to_value(result.figures()).unwrap_or_default();
+    value["seed"] = json!(result.case.seed);
+    value["sequence"] = json!(result.case.sequence);
+    value
 }
 
 fn flights_json(results: &[CaseResult], errors: ErrorSteps) -> Value {
@@ -720,15 +714,7 @@ fn world_steps_per_second(py: Python<'_>, task: &str, steps: usize) -> PyResult<
         let mut episode = 0;
         world.reset(episode);
         let start = std::time::Instant::now();
-        let mut checksum = 0.0;
-        for _ in 0..steps {
-            if world.finished() {
-                episode += 1;
-                world.reset(episode);
-            }
-            checksum += world.step(rng.below(task.action_count())).ra_a;
-        }
-        std::hint::black_box(checksum);
+        std::hint::black_box(world.fly_random(&mut rng, &mut episode, steps));
         steps as f64 / start.elapsed().as_secs_f64()
     }))
 }

@@ -485,6 +485,21 @@ impl World {
         self.reading
     }
 
+    /// Fly `steps` random actions of `rng`, resetting on the next of `episode_seed` at every
+    /// horizon (the loop `abs bench sim` times); returns a sum of the readings, so that an
+    /// optimiser cannot drop the work.
+    pub fn fly_random(&mut self, rng: &mut Rng, episode_seed: &mut u64, steps: usize) -> f64 {
+        let mut checksum = 0.0;
+        for _ in 0..steps {
+            if self.finished() {
+                *episode_seed += 1;
+                self.reset(*episode_seed);
+            }
+            checksum += self.step(rng.below(self.task.action_count())).ra_a;
+        }
+        checksum
+    }
+
     /// The ground truth of the current state.
     pub fn ground_truth(&self) -> GroundTruth {
         let uav = &self.physics.bodies[self.uav];

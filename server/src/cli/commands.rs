@@ -89,15 +89,7 @@ pub fn bench_sim(steps: usize, repeats: usize) -> Result<()> {
         let mut episode_seed = 0u64;
         let mut run = |count: usize| -> f64 {
             let start = Instant::now();
-            let mut checksum = 0.0;
-            for _ in 0..count {
-                if world.finished() {
-                    episode_seed += 1;
-                    world.reset(episode_seed);
-                }
-                checksum += world.step(rng.below(task.action_count())).ra_a;
-            }
-            std::hint::black_box(checksum);
+            std::hint::black_box(world.fly_random(&mut rng, &mut episode_seed, count));
             start.elapsed().as_secs_f64()
         };
         run(steps / 10 + 1); // warm up
@@ -412,14 +404,7 @@ pub fn evaluate(
         }
     };
     let result = result.measured_over(errors);
-    let value = json!({
-        "distance_error": result.distance_error,
-        "radius_error": result.radius_error,
-        "in_view_rate": result.in_view_rate,
-        "lost_steps": result.lost_steps,
-        "steps": result.steps,
-        "errors": result.errors,
-    });
+    let value = serde_json::to_value(result.figures())?;
     if as_json {
         return print_json_line(&value);
     }
