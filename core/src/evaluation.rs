@@ -127,23 +127,6 @@ pub struct CaseResult {
     pub trajectory: Vec<TrajectoryPoint>,
 }
 
-/// A case's figures without its trajectory: what `abs evaluate --json` prints.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct CaseFigures {
-    /// Distance error over the counted steps, px.
-    pub distance_error: Option<MeanStd>,
-    /// Radius error over the counted steps, px².
-    pub radius_error: Option<MeanStd>,
-    /// Fraction of steps with all UGVs in view.
-    pub in_view_rate: f64,
-    /// Steps with a UGV outside the image.
-    pub lost_steps: usize,
-    /// Steps flown.
-    pub steps: usize,
-    /// Which steps the errors are over.
-    pub errors: ErrorSteps,
-}
-
 /// Fly one case with `agent` (which sees camera readings only) for the full horizon. A lost
 /// UGV does not end an evaluation: the agent flies on and the in-view rate counts the loss.
 pub fn run_case(
@@ -180,9 +163,10 @@ impl StepMetrics {
 }
 
 impl CaseResult {
-    /// The figures, without the trajectory.
-    pub fn figures(&self) -> CaseFigures {
-        CaseFigures {
+    /// The case's figures without its trajectory (what `abs evaluate --json` prints), in
+    /// the shape [`summarise`] gives over many cases.
+    pub fn figures(&self) -> AgentSummary {
+        AgentSummary {
             distance_error: self.distance_error,
             radius_error: self.radius_error,
             in_view_rate: self.in_view_rate,
