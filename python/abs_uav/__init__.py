@@ -6,10 +6,12 @@
 - :func:`evaluate`: any agent scored on ABS's test cases, beside the demonstrator;
 - :func:`load_policy`: an ABS policy file as a callable;
 - :func:`read_demonstrations`, :func:`load_trajectories`: demonstration files as NumPy episodes
-  and as imitation's ``Trajectory`` objects.
+  and as imitation's ``Trajectory`` objects;
+- :class:`Client`: the experiment service (``abs up``) from Python.
 """
 
 from . import _native
+from .client import Client, ServiceError
 from .demonstrations import Demonstrations, Episode, load_trajectories, read_demonstrations
 from .envs import IDS, AbsEnv, register, task_spec
 from .evaluation import evaluate
@@ -36,6 +38,7 @@ __all__ = [
     "IDS",
     "AbsEnv",
     "AbsVectorEnv",
+    "Client",
     "Demonstrations",
     "Episode",
     "Policy",
@@ -46,5 +49,6 @@ __all__ = [
     "make_vec",
     "read_demonstrations",
     "register",
+    "ServiceError",
     "task_spec",
 ]

@@ -68,9 +68,14 @@ fn the_python_package_passes_its_tests_under_gymnasium_1_and_0_29() {
     let interpreters = [
         (
             "Gymnasium 1.x",
-            interpreter("ABS_PYTHON_GYMNASIUM1", "abs-libtorch", 1, ", maturin, stable_baselines3"),
+            interpreter(
+                "ABS_PYTHON_GYMNASIUM1",
+                "abs-libtorch",
+                1,
+                ", maturin, stable_baselines3, pandas",
+            ),
         ),
-        ("Gymnasium 0.29", interpreter("ABS_PYTHON_GYMNASIUM0", "abs-imitation", 0, "")),
+        ("Gymnasium 0.29", interpreter("ABS_PYTHON_GYMNASIUM0", "abs-imitation", 0, ", pandas")),
     ];
     if interpreters.iter().any(|(_, python)| python.is_none()) {
         assert!(
@@ -78,7 +83,7 @@ fn the_python_package_passes_its_tests_under_gymnasium_1_and_0_29() {
             "CI must install both Python environments (see .ci/run)"
         );
         eprintln!(
-            "skipped: no Python environments with gymnasium and pytest (and maturin, stable-baselines3) (see .ci/run, or set ABS_PYTHON_GYMNASIUM1 and ABS_PYTHON_GYMNASIUM0)"
+            "skipped: no Python environments with gymnasium and pytest (and maturin, stable-baselines3, pandas) (see .ci/run, or set ABS_PYTHON_GYMNASIUM1 and ABS_PYTHON_GYMNASIUM0)"
         );
         return;
     }

@@ -1,0 +1,263 @@
+"""A client for the ABS experiment service (``abs up`` / ``abs serve``): upload demonstrations,
+launch experiments and comparisons, follow their progress, fetch results as pandas DataFrames
+and policies as callables.
+
+Hand-written over the standard library (``urllib``), not generated: the API is small, its
+errors are RFC 9457 problem documents that this client raises as :class:`ServiceError` with
+the document's ``detail``, and every route it calls is listed in :data:`ROUTES`, which a test
+checks against the service's own OpenAPI document (``GET /api/v1/openapi.json``). pandas (for
+the DataFrames) and tqdm (for the progress bar) are used when installed.
+
+The token is the service's ``ABS_API_TOKEN`` (sent on every call, as the CLI's workers send
+theirs); ``ca`` a PEM file to trust for an ``https://`` service with a certificate of its own
+(as ``abs up --tls-ca``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import ssl
+import urllib.error
+import urllib.parse
+import urllib.request
+from typing import Any, Dict, Iterator, List, Optional, Union
+
+from .policy import Policy
+
+#: Every (method, path) this client calls, as the OpenAPI document names them.
+ROUTES = [
+    ("get", "/api/v1/tasks"),
+    ("post", "/api/v1/demonstrations"),
+    ("get", "/api/v1/demonstrations"),
+    ("post", "/api/v1/experiments"),
+    ("get", "/api/v1/experiments"),
+    ("get", "/api/v1/experiments/{id}"),
+    ("get", "/api/v1/experiments/{id}/events"),
+    ("post", "/api/v1/experiments/{id}/cancel"),
+    ("post", "/api/v1/experiments/{id}/evaluations"),
+    ("get", "/api/v1/experiments/{id}/policy"),
+    ("post", "/api/v1/comparisons"),
+    ("get", "/api/v1/comparisons/{id}"),
+]
+
+_FINISHED = {"succeeded", "failed", "cancelled"}
+_CONTENT_TYPES = {".json": "application/json", ".csv": "text/csv", ".npz": "application/octet-stream"}
+
+
+class ServiceError(Exception):
+    """A refusal of the service: ``status`` and its problem document's ``detail``."""
+
+    def __init__(self, status: int, detail: str, problem: Optional[dict] = None):
+        super().__init__(f"{status}: {detail}")
+        self.status = status
+        self.detail = detail
+        self.problem = problem or {}
+
+
+class Client:
+    """The service at ``url`` (e.g. ``http://127.0.0.1:8080``, the address ``abs up`` prints)."""
+
+    def __init__(
+        self,
+        url: str = "http://127.0.0.1:8080",
+        token: Optional[str] = None,
+        ca: Optional[Union[str, os.PathLike]] = None,
+        timeout: float = 30.0,
+    ):
+        parsed = urllib.parse.urlparse(url)
+        if parsed.scheme not in ("http", "https") or not parsed.netloc:
+            raise ValueError(f"url: an http:// or https:// address, got {url!r}")
+        self.url = url.rstrip("/")
+        self.token = token if token is not None else os.environ.get("ABS_API_TOKEN")
+        self.timeout = timeout
+        self._context = ssl.create_default_context(cafile=os.fspath(ca)) if ca else None
+
+    # The transport.
+
+    def _request(self, method: str, path: str, body: Optional[bytes] = None, content_type: Optional[str] = None,
+                 query: Optional[dict] = None, timeout: Optional[float] = None, accept: str = "application/json"):
+        url = self.url + path
+        if query:
+            url += "?" + urllib.parse.urlencode({k: v for k, v in query.items() if v is not None})
+        request = urllib.request.Request(url, data=body, method=method.upper())
+        request.add_header("Accept", accept)
+        if content_type:
+            request.add_header("Content-Type", content_type)
+        if self.token:
+            request.add_header("Authorization", f"Bearer {self.token}")
+        try:
+            return urllib.request.urlopen(request, timeout=timeout or self.timeout, context=self._context)
+        except urllib.error.HTTPError as error:
+            text = error.read().decode("utf-8", "replace")
+            try:
+                problem = json.loads(text)
+                detail = problem.get("detail") or problem.get("title") or text
+            except ValueError:
+                problem, detail = None, text
+            raise ServiceError(error.code, detail, problem) from None
+
+    def _json(self, method: str, path: str, payload: Any = None, **kwargs) -> Any:
+        body = None if payload is None else json.dumps(payload, allow_nan=False).encode()
+        with self._request(method, path, body, "application/json" if body is not None else None, **kwargs) as response:
+            text = response.read()
+        return json.loads(text) if text else None
+
+    # Demonstrations and tasks.
+
+    def tasks(self) -> dict:
+        return self._json("get", "/api/v1/tasks")
+
+    def upload_demonstrations(self, path: Union[str, os.PathLike], task: Optional[str] = None,
+                              name: Optional[str] = None) -> dict:
+        """Upload a JSON, CSV or NPZ file (CSV and NPZ with ``task``); the stored set's view."""
+        path = pathlib.Path(path)
+        content_type = _CONTENT_TYPES.get(path.suffix.lower())
+        if content_type is None:
+            raise ValueError(f"path: a .json, .csv or .npz file, got {path.name!r}")
+        query = {"task": task, "name": name or path.stem}
+        with self._request("post", "/api/v1/demonstrations", path.read_bytes(), content_type, query=query) as response:
+            return json.loads(response.read())
+
+    def demonstrations(self) -> List[dict]:
+        return self._json("get", "/api/v1/demonstrations")["items"]
+
+    # Experiments and comparisons.
+
+    def launch_experiment(self, method: str, task: str, demonstrations: List[str], seed: int = 1,
+                          config: Optional[dict] = None, evaluation: Optional[dict] = None,
+                          name: Optional[str] = None) -> dict:
+        """``POST /experiments``: ``method`` ``abs`` | ``irl`` | ``bc``; unset config fields take the
+        paper's defaults for the task."""
+        body: Dict[str, Any] = {"method": method, "task": task, "demonstrations": [str(d) for d in demonstrations],
+                                "seed": seed}
+        for key, value in (("config", config), ("evaluation", evaluation), ("name", name)):
+            if value is not None:
+                body[key] = value
+        return self._json("post", "/api/v1/experiments", body)
+
+    def launch_comparison(self, **body) -> dict:
+        """``POST /comparisons`` with the request's fields (``name``, ``seeds``, ``demonstrations``
+        by task, ``bc``, ``primitive_irl``, ``config``, ...)."""
+        return self._json("post", "/api/v1/comparisons", body)
+
+    def experiment(self, id: str) -> dict:
+        return self._json("get", f"/api/v1/experiments/{_id(id)}")
+
+    def experiments(self) -> List[dict]:
+        return self._json("get", "/api/v1/experiments")["items"]
+
+    def comparison(self, id: str) -> dict:
+        return self._json("get", f"/api/v1/comparisons/{_id(id)}")
+
+    def cancel(self, id: str) -> dict:
+        return self._json("post", f"/api/v1/experiments/{_id(id)}/cancel")
+
+    def evaluate(self, id: str, cases: int = 5, seed: int = 1, agent: Optional[str] = None) -> dict:
+        """``POST /experiments/{id}/evaluations``: the selected policy (or ``agent="demonstrator"``)
+        on ``cases`` test cases drawn from ``seed``."""
+        body: Dict[str, Any] = {"cases": cases, "seed": seed}
+        if agent is not None:
+            body["agent"] = agent
+        return self._json("post", f"/api/v1/experiments/{_id(id)}/evaluations", body)
+
+    def events(self, id: str, timeout: Optional[float] = None) -> Iterator[dict]:
+        """The experiment's events (``GET /experiments/{id}/events``, Server-Sent Events): each
+        ``{"id", "kind", "experiment", "data"}``, replayed from the start and then live; ends
+        when the experiment has finished."""
+        with self._request("get", f"/api/v1/experiments/{_id(id)}/events", accept="text/event-stream",
+                           timeout=timeout or max(self.timeout, 300.0)) as response:
+            fields: Dict[str, str] = {}
+            for raw in response:
+                line = raw.decode("utf-8").rstrip("\r\n")
+                if line.startswith(":"):
+                    continue
+                if line:
+                    key, _, value = line.partition(":")
+                    value = value[1:] if value.startswith(" ") else value
+                    fields[key] = fields[key] + "\n" + value if key in fields else value
+                    continue
+                if "data" not in fields:
+                    fields = {}
+                    continue
+                event = json.loads(fields["data"])
+                event["id"] = fields.get("id")
+                fields = {}
+                yield event
+                if event.get("kind") in _FINISHED:
+                    return
+
+    def follow(self, id: str, progress: bool = True) -> dict:
+        """Follow an experiment to its end (a tqdm bar over its iterations when tqdm is installed
+        and ``progress``); returns its final view."""
+        bar = None
+        if progress:
+            try:
+                from tqdm.auto import tqdm
+
+                planned = self.experiment(id)["progress"]["iterations"]
+                bar = tqdm(total=planned, desc=f"experiment {id}", unit="iteration")
+            except ImportError:
+                bar = None
+        try:
+            for event in self.events(id):
+                if bar is not None and event.get("kind") == "iteration":
+                    data = event.get("data") or {}
+                    index = data.get("index") or data.get("iteration")
+                    if isinstance(index, int) and index > bar.n:
+                        bar.update(index - bar.n)
+                    if "t" in data:
+                        bar.set_postfix(t=data["t"])
+        finally:
+            if bar is not None:
+                bar.close()
+        return self.experiment(id)
+
+    # Results.
+
+    def iterations(self, id: str):
+        """The experiment's iterations as a pandas DataFrame: ``index``, ``t``, ``seconds``,
+        ``backend``, ``kernel``, and ``w``, ``mu``, ``mu_std``, ``mu_by_kind``, ``dqn`` as objects."""
+        import pandas
+
+        return pandas.DataFrame(self.experiment(id).get("iterations") or [])
+
+    def evaluation(self, id: str):
+        """The final evaluation's per-case figures as a pandas DataFrame (one row per case: its
+        world ``seed`` and ``sequence``, the errors' means and spreads, ``in_view_rate``,
+        ``lost_steps``, ``steps``)."""
+        import pandas
+
+        evaluation = self.experiment(id).get("evaluation") or {}
+        return _cases_frame(pandas, evaluation.get("results") or [])
+
+    def policy(self, id: str) -> Policy:
+        """The experiment's selected policy, as a callable (:class:`abs_uav.Policy`)."""
+        with self._request("get", f"/api/v1/experiments/{_id(id)}/policy", accept="application/octet-stream") as response:
+            return Policy(response.read())
+
+
+def _cases_frame(pandas, results: list):
+    rows = []
+    for result in results:
+        case = result.get("case") or {}
+        row = {"seed": case.get("seed"), "sequence": case.get("sequence")}
+        for name in ("distance_error", "radius_error"):
+            figure = result.get(name) or {}
+            row[f"{name}_mean"] = figure.get("mean")
+            row[f"{name}_std"] = figure.get("std")
+        for name in ("in_view_rate", "lost_steps", "steps"):
+            row[name] = result.get(name)
+        rows.append(row)
+    return pandas.DataFrame(rows)
+
+
+def _id(id: Any) -> str:
+    text = str(id)
+    if not text.isdigit():
+        raise ValueError(f"id: a run's decimal id, got {id!r}")
+    return text
+
+
+__all__ = ["Client", "ROUTES", "ServiceError"]

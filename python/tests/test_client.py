@@ -1,0 +1,103 @@
+"""The service client against a real ``abs up`` (a coordinator on SQLite and a local worker over
+gRPC), with an API token set: every route it calls is in the service's OpenAPI document, and a
+tiny experiment goes from an upload to a policy scored by ``evaluate``."""
+
+import os
+import subprocess
+import time
+
+import pytest
+
+import abs_uav
+from abs_uav.client import ROUTES, Client, ServiceError
+
+TOKEN = "a-test-token"
+
+
+@pytest.fixture(scope="module")
+def service(abs_bin, tmp_path_factory):
+    directory = tmp_path_factory.mktemp("service")
+    log = directory / "stdout.log"
+    environment = {k: v for k, v in os.environ.items() if k not in ("ABS_API_TOKEN", "ABS_WORKER_TOKEN")}
+    environment["ABS_API_TOKEN"] = TOKEN
+    with open(log, "w") as out:
+        process = subprocess.Popen(
+            [abs_bin, "up", "--workers", "1", "--http", "127.0.0.1:0", "--grpc", "127.0.0.1:0",
+             "--data-dir", str(directory / "data")],
+            stdout=out, stderr=subprocess.DEVNULL, env=environment,
+        )
+    try:
+        url = None
+        deadline = time.monotonic() + 120
+        while url is None and time.monotonic() < deadline and process.poll() is None:
+            for line in log.read_text().splitlines():
+                if line.startswith("Dashboard: "):
+                    url = line.split(" ", 1)[1].strip().rstrip("/")
+            time.sleep(0.1)
+        assert url, f"abs up printed no dashboard: {log.read_text()}"
+        yield url
+    finally:
+        process.terminate()
+        process.wait(timeout=60)
+
+
+def test_every_route_the_client_calls_is_in_the_openapi_document(service):
+    import json
+    import urllib.request
+
+    with urllib.request.urlopen(service + "/api/v1/openapi.json") as response:
+        document = json.loads(response.read())
+    for method, path in ROUTES:
+        assert path in document["paths"], path
+        assert method in document["paths"][path], (method, path)
+
+
+def test_an_experiment_from_upload_to_a_policy_scored_by_evaluate(service, demos):
+    client = Client(service, token=TOKEN)
+    path, _, _ = demos["climb"]
+    uploaded = client.upload_demonstrations(path, name="climb-from-python")
+    assert uploaded["task"] == "climb"
+    assert any(d["id"] == uploaded["id"] for d in client.demonstrations())
+    launched = client.launch_experiment(
+        "irl", "climb", [uploaded["id"]], seed=3,
+        config={"irl_iterations": 1, "dqn_episodes": 3, "monte_carlo_episodes": 2, "hidden": [16]},
+        evaluation={"cases": 1},
+    )
+    final = client.follow(launched["id"], progress=True)
+    assert final["status"] == "succeeded", final
+    iterations = client.iterations(launched["id"])
+    assert list(iterations["index"]) == list(range(len(iterations))) and len(iterations) >= 2
+    assert {"t", "w", "mu", "seconds", "kernel"} <= set(iterations.columns)
+    cases = client.evaluation(launched["id"])
+    assert len(cases) == 1 and cases["steps"].iloc[0] == 120
+    policy = client.policy(launched["id"])
+    assert policy.task == "climb"
+    result = abs_uav.evaluate(policy, "climb", cases=1)
+    assert result["agent"]["pooled"]["steps"] == 120
+    kinds = [event["kind"] for event in client.events(launched["id"])]
+    assert kinds[0] == "created" and kinds[-1] == "succeeded" and "iteration" in kinds
+
+
+def test_without_the_token_a_launch_is_refused_and_nothing_is_stored(service):
+    before = len(Client(service, token=TOKEN).experiments())
+    anonymous = Client(service, token="")
+    with pytest.raises(ServiceError) as refused:
+        anonymous.launch_experiment("bc", "climb", ["2"])
+    assert refused.value.status == 401
+    assert len(Client(service, token=TOKEN).experiments()) == before
+
+
+def test_bad_calls_raise_clear_errors(service):
+    client = Client(service, token=TOKEN)
+    with pytest.raises(ServiceError) as missing:
+        client.experiment("999999")
+    assert missing.value.status == 404 and missing.value.detail
+    with pytest.raises(ServiceError) as bad:
+        client.launch_experiment("irl", "climb", ["2"], config={"dqn_episodes": -1})
+    assert bad.value.status in (400, 422) and "dqn_episodes" in bad.value.detail
+    with pytest.raises(ValueError, match="id"):
+        client.experiment("../tasks")
+    with pytest.raises(ValueError, match="url"):
+        Client("ftp://example")
+    with pytest.raises(ValueError, match="path"):
+        client.upload_demonstrations("demos.txt")
