@@ -10,7 +10,7 @@
 - :class:`Client`: the experiment service (``abs up``) from Python.
 """
 
-from . import _native
+from . import _native, datasets
 from .client import Client, ServiceError
 from .demonstrations import Demonstrations, Episode, load_trajectories, read_demonstrations
 from .envs import IDS, AbsEnv, register, task_spec

@@ -248,3 +248,33 @@ def test_demonstrations_load_as_imitation_trajectories_that_its_bc_trains_on(dem
     trainer.train(n_epochs=1)
     result = abs_uav.evaluate(lambda obs: int(trainer.policy.predict(obs, deterministic=True)[0]), "climb", cases=1)
     assert result["agent"]["pooled"]["steps"] == 120
+
+
+def test_a_set_saved_in_imitations_current_format_loads_without_the_npz_deprecation(demos, tmp_path):
+    serialize = pytest.importorskip("imitation.data.serialize")
+    import warnings
+
+    path, _, document = demos["combined"]
+    out = tmp_path / "imitation"
+    abs_uav.datasets.save_imitation(path, out)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)
+        loaded = serialize.load(out)
+    assert [t.obs.tolist() for t in loaded] == [e["states"] for e in document["episodes"]]
+    assert [t.acts.tolist() for t in loaded] == [e["actions"] for e in document["episodes"]]
+
+
+def test_a_set_as_a_minari_dataset_recovers_the_registered_environment(demos, tmp_path, monkeypatch):
+    minari = pytest.importorskip("minari")
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    path, seed, document = demos["climb"]
+    dataset = abs_uav.datasets.to_minari(path, "abs/climb-demo-v0")
+    dataset = minari.load_dataset("abs/climb-demo-v0")
+    episodes = list(dataset.iterate_episodes())
+    assert [e.observations.tolist() for e in episodes] == [e["states"] for e in document["episodes"]]
+    assert [e.actions.tolist() for e in episodes] == [e["actions"] for e in document["episodes"]]
+    assert all(e.truncations[-1] and not e.terminations.any() for e in episodes)
+    env = dataset.recover_environment()
+    assert env.spec.id == "abs/Climb-v0"
+    obs, _ = env.reset(seed=abs_uav.demo_world_seed(seed, 0))
+    assert obs.tolist() == document["episodes"][0]["states"][0]

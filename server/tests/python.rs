@@ -1,6 +1,7 @@
 //! The Python package `abs_uav` (`python/`): its pytest suite against a wheel built from this
 //! checkout, under Gymnasium 1.x with Stable-Baselines3 and under Gymnasium 0.29 (imitation
-//! 1.0.1's pin), with this build's `abs` binary for the files the Rust side writes.
+//! 1.0.1's pin, with imitation itself), with this build's `abs` binary for the files the Rust
+//! side writes.
 //!
 //! The interpreters are the virtual environments `.ci/run` makes (`~/.cache/abs-libtorch`,
 //! which holds torch for Stable-Baselines3, and `~/.cache/abs-imitation`), or
@@ -75,7 +76,10 @@ fn the_python_package_passes_its_tests_under_gymnasium_1_and_0_29() {
                 ", maturin, stable_baselines3, pandas",
             ),
         ),
-        ("Gymnasium 0.29", interpreter("ABS_PYTHON_GYMNASIUM0", "abs-imitation", 0, ", pandas")),
+        (
+            "Gymnasium 0.29",
+            interpreter("ABS_PYTHON_GYMNASIUM0", "abs-imitation", 0, ", pandas, imitation"),
+        ),
     ];
     if interpreters.iter().any(|(_, python)| python.is_none()) {
         assert!(
@@ -83,7 +87,7 @@ fn the_python_package_passes_its_tests_under_gymnasium_1_and_0_29() {
             "CI must install both Python environments (see .ci/run)"
         );
         eprintln!(
-            "skipped: no Python environments with gymnasium and pytest (and maturin, stable-baselines3, pandas) (see .ci/run, or set ABS_PYTHON_GYMNASIUM1 and ABS_PYTHON_GYMNASIUM0)"
+            "skipped: no Python environments with gymnasium and pytest (and maturin, stable-baselines3, pandas, minari; imitation) (see .ci/run, or set ABS_PYTHON_GYMNASIUM1 and ABS_PYTHON_GYMNASIUM0)"
         );
         return;
     }
