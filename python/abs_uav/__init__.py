@@ -12,7 +12,7 @@
 
 from . import _native, datasets
 from .client import Client, ServiceError
-from .demonstrations import Demonstrations, Episode, load_trajectories, read_demonstrations
+from .demonstrations import Demonstrations, Episode, episode_features, load_trajectories, read_demonstrations
 from .envs import IDS, AbsEnv, register, task_spec
 from .evaluation import evaluate
 from .policy import Policy, load_policy
@@ -43,6 +43,7 @@ __all__ = [
     "Episode",
     "Policy",
     "demo_world_seed",
+    "episode_features",
     "evaluate",
     "load_policy",
     "load_trajectories",

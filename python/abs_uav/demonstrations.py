@@ -11,6 +11,7 @@ from typing import List, Optional, Union
 import numpy as np
 
 from . import _native
+from .envs import settings_json
 
 #: The largest demonstration file read, bytes.
 MAX_FILE_BYTES = 1 << 30
@@ -58,15 +59,42 @@ def read_demonstrations(path: Union[str, os.PathLike], task: Optional[str] = Non
     return Demonstrations(task=name, name=set_name, source=source, episodes=out)
 
 
-def load_trajectories(path: Union[str, os.PathLike], task: Optional[str] = None) -> list:
+def episode_features(episode: Episode, task: str, features: Optional[dict] = None) -> np.ndarray:
+    """phi of every state row of ``episode`` (one row of phi per state), the lost state from the
+    first row with a UGV out of view on, as the environments and the learner compute it; the
+    default world's image height, and ``features`` the bins (the experiment config's
+    ``features``)."""
+    if episode.in_view is None:
+        lost = np.zeros(len(episode.obs), dtype=np.uint8)
+    else:
+        lost = np.logical_or.accumulate(~episode.in_view).astype(np.uint8)
+    states = np.ascontiguousarray(episode.obs, dtype="<f8")
+    data = _native.features_of(task, states.tobytes(), lost.tobytes(), settings_json("features", features))
+    return np.frombuffer(data, dtype="<f8").reshape(len(episode.obs), -1).copy()
+
+
+def load_trajectories(
+    path: Union[str, os.PathLike],
+    task: Optional[str] = None,
+    weights=None,
+    features: Optional[dict] = None,
+) -> list:
     """The set in ``path`` as imitation's ``Trajectory`` objects (``imitation.data.types``):
     ``obs`` with each episode's final observation, ``acts``, an empty info per step, and
-    ``terminal`` when the episode ended by losing a UGV (the lost state absorbs). An episode saved
-    without its final observation cannot be one (imitation needs it): a ``ValueError`` says
-    which."""
-    from imitation.data.types import Trajectory
+    ``terminal`` when the episode ended by losing a UGV (the lost state absorbs). With
+    ``weights`` (a reward vector w over phi, e.g. an ABS experiment's), ``TrajectoryWithRew``
+    objects whose ``rews[t]`` is ``w . phi(obs[t + 1])``: the per-step reward ABS's learner is
+    given for that step (its lost state's mass over the rest of the horizon aside). An episode
+    saved without its final observation cannot be one (imitation needs it): a ``ValueError``
+    says which."""
+    from imitation.data.types import Trajectory, TrajectoryWithRew
 
+    features_settings = features
     demonstrations = read_demonstrations(path, task)
+    if weights is not None:
+        weights = np.asarray(weights, dtype=np.float64)
+        if weights.ndim != 1 or not np.all(np.isfinite(weights)):
+            raise ValueError("weights: one finite value per entry of phi")
     trajectories = []
     for index, episode in enumerate(demonstrations.episodes):
         if len(episode.obs) != len(episode.acts) + 1:
@@ -76,12 +104,12 @@ def load_trajectories(path: Union[str, os.PathLike], task: Optional[str] = None)
                 "or convert it to NPZ with its final observations)"
             )
         lost = episode.in_view is not None and not bool(episode.in_view[-1])
-        trajectories.append(
-            Trajectory(
-                obs=episode.obs,
-                acts=episode.acts,
-                infos=np.array([{} for _ in episode.acts]),
-                terminal=lost,
-            )
-        )
+        common = dict(obs=episode.obs, acts=episode.acts, infos=np.array([{} for _ in episode.acts]), terminal=lost)
+        if weights is None:
+            trajectories.append(Trajectory(**common))
+            continue
+        phi = episode_features(episode, demonstrations.task, features_settings)
+        if phi.shape[1] != len(weights):
+            raise ValueError(f"weights: {len(weights)} values, but phi has {phi.shape[1]} entries")
+        trajectories.append(TrajectoryWithRew(**common, rews=phi[1:] @ weights))
     return trajectories

@@ -773,6 +773,56 @@ type Demonstrations<'py> = (
     Vec<(Bound<'py, PyBytes>, usize, Bound<'py, PyBytes>, Option<Bound<'py, PyBytes>>)>,
 );
 
+/// φ of every row of `states` (little-endian float64 rows of `task`'s layout; `lost[i]` puts
+/// row i in the absorbing lost state), as little-endian float64 rows of φ's dimension.
+#[pyfunction]
+#[pyo3(signature = (task, states, lost, features=None))]
+fn features_of<'py>(
+    py: Python<'py>,
+    task: &str,
+    states: &[u8],
+    lost: &[u8],
+    features: Option<&str>,
+) -> PyResult<Bound<'py, PyBytes>> {
+    guarded(|| {
+        let task = parse_task(task)?;
+        let map = abs_core::features::FeatureMap::new(
+            parse_features(features)?,
+            WorldConfig::default().camera.height,
+        );
+        let width = task.state_width();
+        if !states.len().is_multiple_of(8 * width) || states.len() / (8 * width) != lost.len() {
+            return Err(value_error(format!(
+                "states: {} bytes for {} rows of {width} float64 values",
+                states.len(),
+                lost.len()
+            )));
+        }
+        let rows = lost.len();
+        if rows.saturating_mul(map.dimension()) > MAX_DEMONSTRATION_BYTES / 8 {
+            return Err(value_error("states: too many rows"));
+        }
+        let values: Vec<f64> = states
+            .chunks_exact(8)
+            .map(|chunk| f64::from_le_bytes(chunk.try_into().unwrap_or([0; 8])))
+            .collect();
+        if let Some(index) = values.iter().position(|x| !x.is_finite()) {
+            return Err(value_error(format!(
+                "states[{}][{}]: not a finite number",
+                index / width,
+                index % width
+            )));
+        }
+        let mut out = vec![0.0; rows * map.dimension()];
+        for ((row, flag), phi) in
+            values.chunks_exact(width).zip(lost).zip(out.chunks_exact_mut(map.dimension()))
+        {
+            map.write(task, row, *flag != 0, phi);
+        }
+        Ok(f64_bytes(py, &out))
+    })
+}
+
 /// The native module.
 #[pymodule]
 fn _native(module: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -784,5 +834,6 @@ fn _native(module: &Bound<'_, PyModule>) -> PyResult<()> {
     module.add_function(wrap_pyfunction!(evaluate, module)?)?;
     module.add_function(wrap_pyfunction!(world_steps_per_second, module)?)?;
     module.add_function(wrap_pyfunction!(read_demonstrations, module)?)?;
+    module.add_function(wrap_pyfunction!(features_of, module)?)?;
     Ok(())
 }

@@ -278,3 +278,33 @@ def test_a_set_as_a_minari_dataset_recovers_the_registered_environment(demos, tm
     assert env.spec.id == "abs/Climb-v0"
     obs, _ = env.reset(seed=abs_uav.demo_world_seed(seed, 0))
     assert obs.tolist() == document["episodes"][0]["states"][0]
+
+
+def test_trajectories_with_rewards_carry_the_learners_w_phi_of_each_next_state(demos):
+    types = pytest.importorskip("imitation.data.types")
+    path, seed, document = demos["combined"]
+    env = gymnasium.make("abs/Combined-v0").unwrapped
+    weights = np.sin(np.arange(env.feature_dimension) * 0.37)
+    trajectories = abs_uav.load_trajectories(path, weights=weights)
+    assert all(isinstance(t, types.TrajectoryWithRew) for t in trajectories)
+    for index, trajectory in enumerate(trajectories):
+        env.reset(seed=abs_uav.demo_world_seed(seed, index))
+        for step, action in enumerate(trajectory.acts):
+            env.step(int(action))
+            assert trajectory.rews[step] == env.features() @ weights, (index, step)
+    with pytest.raises(ValueError, match="weights"):
+        abs_uav.load_trajectories(path, weights=weights[:-1])
+    with pytest.raises(ValueError, match="weights"):
+        abs_uav.load_trajectories(path, weights=np.full(env.feature_dimension, np.nan))
+
+
+def test_episode_features_are_the_environments_phi(demos):
+    path, seed, _ = demos["fixed-altitude"]
+    read = abs_uav.read_demonstrations(path)
+    env = gymnasium.make("abs/FixedAltitude-v0").unwrapped
+    phi = abs_uav.episode_features(read.episodes[0], "fixed-altitude")
+    env.reset(seed=abs_uav.demo_world_seed(seed, 0))
+    assert np.array_equal(phi[0], env.features())
+    for step, action in enumerate(read.episodes[0].acts[:50]):
+        env.step(int(action))
+        assert np.array_equal(phi[step + 1], env.features()), step
