@@ -13,7 +13,7 @@
 from . import _native, datasets
 from .client import Client, ServiceError
 from .demonstrations import Demonstrations, Episode, episode_features, load_trajectories, read_demonstrations
-from .envs import IDS, AbsEnv, register, task_spec
+from .envs import IDS, AbsEnv, register, seed_value, task_spec
 from .evaluation import evaluate
 from .policy import Policy, load_policy
 
@@ -23,7 +23,9 @@ register()
 def demo_world_seed(seed: int, index: int) -> int:
     """The world seed of episode ``index`` of the set ``abs demo generate --seed SEED`` writes:
     ``env.reset(seed=demo_world_seed(S, i))`` and that episode's actions fly its states."""
-    return _native.demo_world_seed(int(seed), int(index))
+    if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < 2**64:
+        raise ValueError(f"index: an episode's index, 0 to 2**64 - 1, got {index!r}")
+    return _native.demo_world_seed(seed_value(seed), index)
 
 
 def __getattr__(name):

@@ -308,3 +308,11 @@ def test_episode_features_are_the_environments_phi(demos):
     for step, action in enumerate(read.episodes[0].acts[:50]):
         env.step(int(action))
         assert np.array_equal(phi[step + 1], env.features()), step
+
+
+def test_demo_world_seed_refuses_what_is_no_seed():
+    with pytest.raises(ValueError, match="seed"):
+        abs_uav.demo_world_seed(-1, 0)
+    with pytest.raises(ValueError, match="index"):
+        abs_uav.demo_world_seed(1, -1)
+    assert abs_uav.demo_world_seed(5, 0) < 2**63
