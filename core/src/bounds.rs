@@ -33,6 +33,7 @@
 //! | every other number of `world` | finite, magnitude at most 10⁶ |
 
 use crate::experiment::ResolvedConfig;
+use crate::features::FeatureConfig;
 use crate::sim::WorldConfig;
 
 /// Most weights a network may have (counted for the widest task).
@@ -122,11 +123,7 @@ pub fn check(config: &ResolvedConfig) -> Result<(), OutOfRange> {
     count("dqn.warm_up", dqn.warm_up, 0, dqn.replay_capacity)?;
     real("dqn.huber_delta", dqn.huber_delta, 0.0, 1_000.0, true)?;
     count("dqn.updates_per_step", dqn.updates_per_step, 1, 16)?;
-    let features = &config.features;
-    count("features.distance_bins", features.distance_bins, 1, 64)?;
-    count("features.radius_bins", features.radius_bins, 1, 64)?;
-    real("features.distance_range", features.distance_range, 0.0, 10.0, true)?;
-    real("features.radius_range", features.radius_range, 0.0, 10.0, true)?;
+    check_features(&config.features)?;
     if config.backend == crate::learner::Backend::Native
         && let Some(device) = config.device
         && device != crate::learner::Device::Cpu
@@ -139,6 +136,14 @@ pub fn check(config: &ResolvedConfig) -> Result<(), OutOfRange> {
         });
     }
     check_world(&config.world)
+}
+
+/// Check the bins of φ.
+pub fn check_features(features: &FeatureConfig) -> Result<(), OutOfRange> {
+    count("features.distance_bins", features.distance_bins, 1, 64)?;
+    count("features.radius_bins", features.radius_bins, 1, 64)?;
+    real("features.distance_range", features.distance_range, 0.0, 10.0, true)?;
+    real("features.radius_range", features.radius_range, 0.0, 10.0, true)
 }
 
 /// Check every numeric setting of a world.

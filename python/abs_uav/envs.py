@@ -176,11 +176,11 @@ class AbsEnv(gymnasium.Env):
 
     def step(self, action):
         index = action_index(action, self.action_space.n)
-        observation, reward, terminated, truncated = self._native.step(index)
-        return np.array(observation, dtype=np.float64), float(reward), terminated, truncated, self._info()
+        observation, reward, terminated, truncated, info = self._native.step(index)
+        return np.array(observation, dtype=np.float64), float(reward), terminated, truncated, self._info(info)
 
-    def _info(self) -> dict:
-        distance, radius, in_view, lost, step, active = self._native.info()
+    def _info(self, info=None) -> dict:
+        distance, radius, in_view, lost, step, active = info or self._native.info()
         return {
             "distance_error": distance,
             "radius_error": radius,

@@ -72,11 +72,13 @@ class AbsVectorEnv(gymnasium.vector.VectorEnv):
             None if threads is None else int(threads),
         )
         self.num_envs = int(num_envs)
+        #: The threads the worlds are stepped on (``threads``, or every core, at least 8 worlds
+        #: a thread).
+        self.threads: int = self._native.threads
         self._width = len(spec["state"])
         self._terms = spec["reward_terms"]
         self._actions = len(spec["actions"])
-        single = _native.Env(task, settings_json("world", world), None, None)
-        self.single_observation_space = observation_space(single)
+        self.single_observation_space = observation_space(self._native)
         self.single_action_space = spaces.Discrete(self._actions)
         self.observation_space = gymnasium.vector.utils.batch_space(self.single_observation_space, self.num_envs)
         self.action_space = gymnasium.vector.utils.batch_space(self.single_action_space, self.num_envs)

@@ -2,7 +2,9 @@
 single environment, and against the Rust world's own rate (``abs bench sim``'s loop, run in the
 same process), at several N, in one run.
 
-    python python/benchmarks/vector_env.py [--task combined] [--steps 2000] [--sizes 1,8,64]
+    python python/benchmarks/vector_env.py [--task combined] [--steps 20000] [--sizes 1,8,64] [--threads T]
+
+``--threads`` gives the native environment's thread count (default: every core).
 
 Prints one JSON line per N and the ratios.
 """
@@ -27,12 +29,12 @@ def _rate(env, n, steps, rng):
     return steps * n / (time.perf_counter() - start)
 
 
-def run(sizes=(1, 8, 64), steps=2000, task="combined"):
+def run(sizes=(1, 8, 64), steps=2000, task="combined", threads=None):
     rows = []
     rng = np.random.default_rng(0)
     world = _native.world_steps_per_second(task, max(steps, 1000))
     for n in sizes:
-        native = abs_uav.AbsVectorEnv(task, n)
+        native = abs_uav.AbsVectorEnv(task, n, threads=threads)
         sync = gymnasium.vector.SyncVectorEnv([lambda: abs_uav.AbsEnv(task) for _ in range(n)])
         per_env = max(steps // n, 16)
         native_rate = _rate(native, n, per_env, rng)
@@ -41,6 +43,7 @@ def run(sizes=(1, 8, 64), steps=2000, task="combined"):
             {
                 "name": f"python/vector/{task}",
                 "n": n,
+                "threads": native.threads,
                 "steps": per_env * n,
                 "native_steps_per_s": round(native_rate),
                 "sync_steps_per_s": round(sync_rate),
@@ -57,9 +60,10 @@ def main():
     parser.add_argument("--task", default="combined")
     parser.add_argument("--steps", type=int, default=20_000, help="env steps per N")
     parser.add_argument("--sizes", default="1,8,64")
+    parser.add_argument("--threads", type=int, default=None, help="the native environment's threads")
     arguments = parser.parse_args()
     sizes = tuple(int(size) for size in arguments.sizes.split(","))
-    for row in run(sizes, arguments.steps, arguments.task):
+    for row in run(sizes, arguments.steps, arguments.task, arguments.threads):
         print(json.dumps(row))
 
 

@@ -36,11 +36,8 @@ impl std::fmt::Display for StepError {
 #[derive(Debug)]
 pub struct GymWorld {
     env: LearningEnv,
-    task: Task,
-    config: WorldConfig,
     sequence: Option<[Pattern; 4]>,
     started: bool,
-    done: bool,
     reward: f64,
     terminated: bool,
     truncated: bool,
@@ -63,7 +60,8 @@ pub struct Info {
 
 impl GymWorld {
     /// A world for `task`; `sequence`, for combined, fixes the four patterns of every episode
-    /// that does not name its own.
+    /// that does not name its own. The settings are taken as checked (`abs_core::bounds`, as
+    /// the module's parsers do).
     pub fn new(
         task: Task,
         config: WorldConfig,
@@ -73,16 +71,11 @@ impl GymWorld {
         if sequence.is_some() && task != Task::Combined {
             return Err(format!("sequence: only the combined task takes one, not {task}"));
         }
-        abs_core::bounds::check_world(&config).map_err(|error| error.to_string())?;
-        check_features(&features)?;
         let map = FeatureMap::new(features, config.camera.height);
         Ok(GymWorld {
             env: LearningEnv::new(task, config, map, DISCOUNT),
-            task,
-            config,
             sequence,
             started: false,
-            done: false,
             reward: 0.0,
             terminated: false,
             truncated: false,
@@ -91,19 +84,19 @@ impl GymWorld {
 
     /// The task.
     pub fn task(&self) -> Task {
-        self.task
+        self.env.task()
     }
 
     /// The world's settings.
     pub fn config(&self) -> &WorldConfig {
-        &self.config
+        self.env.world().config()
     }
 
     /// Start an episode on world seed `seed` (its top bit cleared: the training half of the
     /// seed space, so no reset ever lands on a test case), with `sequence` or the default one.
     pub fn reset(&mut self, seed: u64, sequence: Option<[Pattern; 4]>) -> Result<(), String> {
-        if sequence.is_some() && self.task != Task::Combined {
-            return Err(format!("sequence: only the combined task takes one, not {}", self.task));
+        if sequence.is_some() && self.task() != Task::Combined {
+            return Err(format!("sequence: only the combined task takes one, not {}", self.task()));
         }
         let choice = match sequence.or(self.sequence) {
             Some(patterns) => ScenarioChoice::Sequence(patterns),
@@ -112,7 +105,6 @@ impl GymWorld {
         let seed = abs_core::evaluation::training_seed(seed);
         self.env.reset(seed, choice).map_err(|error| format!("sequence: {error}"))?;
         self.started = true;
-        self.done = false;
         self.reward = 0.0;
         self.terminated = false;
         self.truncated = false;
@@ -124,28 +116,27 @@ impl GymWorld {
         if !self.started {
             return Err(StepError::Order("step before reset: call reset() first"));
         }
-        if self.done {
+        if self.done() {
             return Err(StepError::Order("step after the episode ended: call reset() first"));
         }
-        let count = self.task.action_count();
+        let count = self.task().action_count();
         let index =
             usize::try_from(action).ok().filter(|index| *index < count).ok_or_else(|| {
                 StepError::Action(format!(
                     "action: {action} is outside the {} table 0..{count}",
-                    self.task
+                    self.task()
                 ))
             })?;
         let transition = self.env.step(index);
         self.terminated = transition.terminal;
         self.truncated = transition.truncated;
-        self.done = self.terminated || self.truncated;
         self.reward = if self.terminated {
             // The lost state absorbs the rest of the horizon, as the learner's does: the worst
             // in-view step's reward for every step left (this one included).
-            let left = self.task.horizon().saturating_sub(self.env.world().step_index()) + 1;
-            -(terms(self.task) as f64) * left as f64
+            let left = self.task().horizon().saturating_sub(self.env.world().step_index()) + 1;
+            -(terms(self.task()) as f64) * left as f64
         } else {
-            true_reward(self.task, self.env.reading(), self.config.camera.height / 2.0)
+            true_reward(self.task(), self.env.reading(), self.config().camera.height / 2.0)
         };
         Ok(())
     }
@@ -172,7 +163,7 @@ impl GymWorld {
 
     /// The episode has ended (terminated or truncated).
     pub fn done(&self) -> bool {
-        self.done
+        self.terminated || self.truncated
     }
 
     /// The camera reading behind the state.
@@ -257,26 +248,4 @@ pub fn observation_bounds(task: Task, config: &WorldConfig) -> (Vec<f64>, Vec<f6
             StateVariable::RadiusActual => (0.0, width.hypot(height)),
         })
         .unzip()
-}
-
-/// The bins of φ, within the bounds an experiment's config is held to.
-pub fn check_features(features: &FeatureConfig) -> Result<(), String> {
-    let count = |field: &str, value: usize| {
-        if (1..=64).contains(&value) {
-            Ok(())
-        } else {
-            Err(format!("features.{field}: must be 1 to 64, got {value}"))
-        }
-    };
-    let real = |field: &str, value: f64| {
-        if value.is_finite() && value > 0.0 && value <= 10.0 {
-            Ok(())
-        } else {
-            Err(format!("features.{field}: must be above 0 and at most 10, got {value}"))
-        }
-    };
-    count("distance_bins", features.distance_bins)?;
-    count("radius_bins", features.radius_bins)?;
-    real("distance_range", features.distance_range)?;
-    real("radius_range", features.radius_range)
 }

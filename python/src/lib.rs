@@ -31,8 +31,9 @@ const MAX_THREADS: usize = 256;
 /// The fewest worlds a thread of a vector environment is given (fewer: one thread steps all,
 /// a thread's start costing about a world step).
 const WORLDS_PER_THREAD: usize = 8;
-/// The most test cases one evaluation flies.
-const MAX_CASES: usize = 10_000;
+/// The most test cases one evaluation flies (a case keeps its trajectory, up to 293 steps of
+/// 56 bytes, for the agent and the demonstrator: about 33 MiB at most).
+const MAX_CASES: usize = 1_000;
 /// The longest JSON text a setting may be (a world's settings are a few hundred bytes).
 const MAX_SETTINGS_BYTES: usize = 64 * 1024;
 /// The largest policy file read (the largest network the bounds allow is a few MiB).
@@ -92,33 +93,25 @@ fn parse_world(text: Option<&str>) -> PyResult<WorldConfig> {
 
 fn parse_features(text: Option<&str>) -> PyResult<FeatureConfig> {
     let features: FeatureConfig = parse_settings("features", text)?;
-    gym::check_features(&features).map_err(value_error)?;
+    abs_core::bounds::check_features(&features).map_err(|error| value_error(error.to_string()))?;
     Ok(features)
 }
 
-fn sequence_numbers(numbers: &[i64]) -> PyResult<[u8; 4]> {
-    if numbers.len() != 4 {
-        return Err(value_error(format!(
-            "sequence: four pattern numbers (1-4), got {}",
-            numbers.len()
-        )));
-    }
-    let mut out = [0u8; 4];
-    for (slot, number) in out.iter_mut().zip(numbers) {
-        *slot = u8::try_from(*number).ok().filter(|n| (1..=4).contains(n)).ok_or_else(|| {
-            value_error(format!("sequence: pattern numbers are 1-4, got {number}"))
-        })?;
-    }
-    scenario::parse_sequence(&out).map_err(|error| value_error(format!("sequence: {error}")))?;
-    Ok(out)
+/// Four pattern numbers, as `TestCase` keeps them and as core reads them into patterns (one
+/// check, `scenario::parse_sequence`'s).
+fn sequence_numbers(numbers: &[i64]) -> PyResult<([u8; 4], [Pattern; 4])> {
+    let refused = |detail: String| value_error(format!("sequence: {detail}"));
+    let numbers: [i64; 4] = numbers
+        .try_into()
+        .map_err(|_| refused(format!("four pattern numbers (1-4), got {}", numbers.len())))?;
+    // A number outside u8 is no pattern either: 0 is, to core, as unknown as 300.
+    let bytes = numbers.map(|number| u8::try_from(number).unwrap_or(0));
+    let patterns = scenario::parse_sequence(&bytes).map_err(|error| refused(error.to_string()))?;
+    Ok((bytes, patterns))
 }
 
 fn parse_sequence(numbers: Option<Vec<i64>>) -> PyResult<Option<[Pattern; 4]>> {
-    let Some(numbers) = numbers else { return Ok(None) };
-    let numbers = sequence_numbers(&numbers)?;
-    scenario::parse_sequence(&numbers)
-        .map(Some)
-        .map_err(|error| value_error(format!("sequence: {error}")))
+    numbers.map(|numbers| sequence_numbers(&numbers).map(|(_, patterns)| patterns)).transpose()
 }
 
 fn f64_bytes<'py>(py: Python<'py>, values: &[f64]) -> Bound<'py, PyBytes> {
@@ -148,6 +141,9 @@ fn demo_world_seed(seed: u64, index: u64) -> u64 {
     use abs_core::random::derive_seed;
     evaluation::training_seed(derive_seed(derive_seed(seed, index), 0))
 }
+
+/// What `info` carries: `(distance_error, radius_error, in_view, lost, step, active φ entries)`.
+type StepInfo = (f64, f64, bool, bool, usize, Vec<i64>);
 
 /// One world as a Gymnasium environment steps it.
 #[pyclass(module = "abs_uav._native")]
@@ -199,8 +195,9 @@ impl Env {
         })
     }
 
-    /// Take an action; returns `(observation, reward, terminated, truncated)`.
-    fn step(&mut self, action: i64) -> PyResult<(Vec<f64>, f64, bool, bool)> {
+    /// Take an action; returns `(observation, reward, terminated, truncated, info)`, `info` as
+    /// `info()` gives it.
+    fn step(&mut self, action: i64) -> PyResult<(Vec<f64>, f64, bool, bool, StepInfo)> {
         guarded(|| {
             self.world.step(action).map_err(step_error)?;
             Ok((
@@ -208,12 +205,13 @@ impl Env {
                 self.world.reward(),
                 self.world.terminated(),
                 self.world.truncated(),
+                self.info(),
             ))
         })
     }
 
     /// `(distance_error, radius_error, in_view, lost, step, active φ entries)`.
-    fn info(&mut self) -> (f64, f64, bool, bool, usize, Vec<i64>) {
+    fn info(&mut self) -> StepInfo {
         let info = self.world.info();
         self.world.active_features(&mut self.active);
         (
@@ -310,15 +308,14 @@ impl VectorEnv {
     }
 }
 
-/// Run `work` on every world, split over up to `threads` threads in contiguous chunks (each
-/// world's episode is its own: the split changes no result); the first error, by world.
+/// Run `work` on every world, split over `threads` threads in contiguous chunks (each world's
+/// episode is its own: the split changes no result); the first error, by world.
 fn each_world(
     worlds: &mut [GymWorld],
     threads: usize,
     work: &(dyn Fn(usize, &mut GymWorld) -> PyResult<()> + Sync),
 ) -> PyResult<()> {
-    let threads = threads.min(worlds.len() / WORLDS_PER_THREAD).max(1);
-    if threads == 1 {
+    if threads <= 1 {
         return worlds.iter_mut().enumerate().try_for_each(|(index, world)| work(index, world));
     }
     let chunk = worlds.len().div_ceil(threads);
@@ -379,6 +376,8 @@ impl VectorEnv {
                 .collect::<Result<Vec<_>, _>>()
                 .map_err(value_error)?;
             let (width, terms) = (task.state_width(), gym::terms(task));
+            // A thread gets at least WORLDS_PER_THREAD worlds: a smaller N steps on fewer.
+            let threads = threads.min(count / WORLDS_PER_THREAD).max(1);
             Ok(VectorEnv {
                 worlds,
                 threads,
@@ -395,6 +394,18 @@ impl VectorEnv {
                 scratch: Vec::with_capacity(terms),
             })
         })
+    }
+
+    /// The threads the worlds are stepped on.
+    #[getter]
+    fn threads(&self) -> usize {
+        self.threads
+    }
+
+    /// The observation bounds `(low, high)` of one world, px.
+    fn bounds(&self) -> (Vec<f64>, Vec<f64>) {
+        let world = &self.worlds[0];
+        gym::observation_bounds(world.task(), world.config())
     }
 
     /// Reset every world, world `i` on `seeds[i]`.
@@ -573,9 +584,9 @@ fn parse_cases(task: Task, spec: &Value) -> PyResult<Vec<TestCase>> {
                                 )));
                             }
                             Some(
-                                sequence_numbers(&numbers).map_err(|error| {
-                                    value_error(format!("cases[{index}].{error}"))
-                                })?,
+                                sequence_numbers(&numbers).map(|(bytes, _)| bytes).map_err(
+                                    |error| value_error(format!("cases[{index}].{error}")),
+                                )?,
                             )
                         }
                         _ => {
@@ -823,6 +834,13 @@ fn features_of<'py>(
     })
 }
 
+/// Panic inside the boundary's guard: how the tests check that a panic here reaches Python as
+/// `RuntimeError` and leaves the interpreter running.
+#[pyfunction]
+fn _panic_at_the_boundary(message: &str) -> PyResult<()> {
+    guarded(|| panic!("{message}"))
+}
+
 /// The native module.
 #[pymodule]
 fn _native(module: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -835,5 +853,6 @@ fn _native(module: &Bound<'_, PyModule>) -> PyResult<()> {
     module.add_function(wrap_pyfunction!(world_steps_per_second, module)?)?;
     module.add_function(wrap_pyfunction!(read_demonstrations, module)?)?;
     module.add_function(wrap_pyfunction!(features_of, module)?)?;
+    module.add_function(wrap_pyfunction!(_panic_at_the_boundary, module)?)?;
     Ok(())
 }

@@ -316,3 +316,10 @@ def test_demo_world_seed_refuses_what_is_no_seed():
     with pytest.raises(ValueError, match="index"):
         abs_uav.demo_world_seed(1, -1)
     assert abs_uav.demo_world_seed(5, 0) < 2**63
+
+
+def test_a_panic_in_the_native_module_is_a_runtime_error_and_the_interpreter_goes_on():
+    with pytest.raises(RuntimeError, match="internal error: boom"):
+        abs_uav._native._panic_at_the_boundary("boom")
+    env = abs_uav.AbsEnv("climb")
+    assert env.reset(seed=1)[0].shape == (2,)

@@ -66,6 +66,8 @@ def test_bad_agents_and_cases_raise_value_error():
     with pytest.raises(ValueError, match="cases"):
         abs_uav.evaluate(lambda obs: 0, "climb", cases=0)
     with pytest.raises(ValueError, match="cases"):
+        abs_uav.evaluate(lambda obs: 0, "climb", cases=10**6)
+    with pytest.raises(ValueError, match="cases"):
         abs_uav.evaluate(lambda obs: 0, "climb", cases="all")
     with pytest.raises(ValueError, match=r"cases\[0\].sequence"):
         abs_uav.evaluate(lambda obs: 0, "climb", cases=[{"seed": 1, "sequence": [1, 2, 3, 4]}])

@@ -97,6 +97,7 @@ def test_the_thread_split_changes_no_result():
     n = 32
     one = abs_uav.AbsVectorEnv("combined", n, threads=1)
     four = abs_uav.AbsVectorEnv("combined", n, threads=4)
+    assert (one.threads, four.threads) == (1, 4), "the split is exercised"
     a, _ = one.reset(seed=3)
     b, _ = four.reset(seed=3)
     assert np.array_equal(a, b)
