@@ -212,6 +212,29 @@ impl LearningEnv {
     }
 }
 
+
+/// The bounds of every observation of `task` in world `config`, px: where the camera can put
+/// each Table I variable. The UAV's centre moves off the image centre only by the tilt (each
+/// axis at most `max_tilt_degrees`); the UGVs' centre and radius are of UGVs inside the image.
+pub fn observation_bounds(task: Task, config: &WorldConfig) -> (Vec<f64>, Vec<f64>) {
+    let camera = crate::sim::Camera::new(config.camera);
+    let (width, height) = (config.camera.width, config.camera.height);
+    let tilt = (2.0 * config.uav.max_tilt_degrees.abs()).min(89.0).to_radians();
+    let margin = camera.focal_pixels() * tilt.tan();
+    let ideal = config.view.ideal_radius_fraction * height / 2.0;
+    task.state_layout()
+        .iter()
+        .map(|variable| match variable {
+            StateVariable::Cx => (width / 2.0 - margin, width / 2.0 + margin),
+            StateVariable::Cy => (height / 2.0 - margin, height / 2.0 + margin),
+            StateVariable::UgvX => (0.0, width),
+            StateVariable::UgvY => (0.0, height),
+            StateVariable::RadiusIdeal => (0.0, ideal.max(height)),
+            StateVariable::RadiusActual => (0.0, width.hypot(height)),
+        })
+        .unzip()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

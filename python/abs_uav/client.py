@@ -31,6 +31,7 @@ ROUTES = [
     ("get", "/api/v1/tasks"),
     ("post", "/api/v1/demonstrations"),
     ("get", "/api/v1/demonstrations"),
+    ("get", "/api/v1/demonstrations/{id}/episodes"),
     ("post", "/api/v1/experiments"),
     ("get", "/api/v1/experiments"),
     ("get", "/api/v1/experiments/{id}"),
@@ -122,6 +123,49 @@ class Client:
 
     def demonstrations(self) -> List[dict]:
         return self._json("get", "/api/v1/demonstrations")["items"]
+
+    def download_demonstrations(self, id: str, out: Union[str, os.PathLike], format: str = "json",
+                                dataset_id: Optional[str] = None) -> pathlib.Path:
+        """``GET /demonstrations/{id}/episodes?format=``: ``json``, ``csv`` or ``npz`` written to the
+        file ``out``; ``imitation`` (imitation's Hugging Face ``datasets`` directory) or ``minari`` (a
+        Minari dataset, ``dataset_id`` or ``abs/<task>-v0``) unpacked from the service's tar archive
+        into the directory ``out`` -- for Minari, a data directory to use as
+        ``MINARI_DATASETS_PATH``. Returns what ``serialize.load`` (imitation) or the file path
+        (the others) takes: for ``imitation`` the dataset's directory, for ``minari`` ``out``."""
+        import tarfile
+
+        if format not in ("json", "csv", "npz", "imitation", "minari"):
+            raise ValueError(f"format: json, csv, npz, imitation or minari, got {format!r}")
+        out = pathlib.Path(out)
+        query = {"format": format, "dataset_id": dataset_id}
+        with self._request("get", f"/api/v1/demonstrations/{_id(id)}/episodes", query=query, accept="*/*") as response:
+            data = response.read()
+        if format in ("json", "csv", "npz"):
+            out.write_bytes(data)
+            return out
+        out.mkdir(parents=True, exist_ok=True)
+        import io
+
+        with tarfile.open(fileobj=io.BytesIO(data), mode="r:") as archive:
+            members = archive.getmembers()
+            for member in members:
+                target = (out / member.name).resolve()
+                if not member.isfile() or out.resolve() not in target.parents:
+                    raise ServiceError(200, f"the archive holds an unexpected entry {member.name!r}")
+                if format == "minari" and target.exists() and member.name.endswith("namespace_metadata.json"):
+                    continue
+                if target.exists():
+                    raise FileExistsError(f"{target} exists already")
+            for member in members:
+                target = out / member.name
+                if target.exists():
+                    continue
+                target.parent.mkdir(parents=True, exist_ok=True)
+                source = archive.extractfile(member)
+                target.write_bytes(source.read() if source else b"")
+        if format == "imitation":
+            return out / members[0].name.split("/", 1)[0]
+        return out
 
     # Experiments and comparisons.
 

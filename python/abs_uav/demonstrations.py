@@ -78,6 +78,7 @@ def load_trajectories(
     task: Optional[str] = None,
     weights=None,
     features: Optional[dict] = None,
+    generated_seed: Optional[int] = None,
 ) -> list:
     """The set in ``path`` as imitation's ``Trajectory`` objects (``imitation.data.types``):
     ``obs`` with each episode's final observation, ``acts``, an empty info per step, and
@@ -86,7 +87,13 @@ def load_trajectories(
     objects whose ``rews[t]`` is ``w . phi(obs[t + 1])``: the per-step reward ABS's learner is
     given for that step (its lost state's mass over the rest of the horizon aside). An episode
     saved without its final observation cannot be one (imitation needs it): a ``ValueError``
-    says which."""
+    says which.
+
+    With ``generated_seed`` (the ``--seed`` of ``abs demo generate`` that made the set, 2018 for
+    the bundled ``data/`` sets), ``TrajectoryWithRew`` objects whose ``rews`` are the
+    environment's *true* reward (:mod:`abs_uav.envs`): each episode is flown again in its world
+    (``demo_world_seed(generated_seed, i)``) and every state checked against the file's; a set
+    that this seed did not make raises ``ValueError`` at the first state that differs."""
     from imitation.data.types import Trajectory, TrajectoryWithRew
 
     features_settings = features
@@ -95,6 +102,15 @@ def load_trajectories(
         weights = np.asarray(weights, dtype=np.float64)
         if weights.ndim != 1 or not np.all(np.isfinite(weights)):
             raise ValueError("weights: one finite value per entry of phi")
+    if weights is not None and generated_seed is not None:
+        raise ValueError("weights, generated_seed: one reward at a time")
+    env = None
+    if generated_seed is not None:
+        import gymnasium
+
+        from .envs import IDS
+
+        env = gymnasium.make(IDS[demonstrations.task], features=features_settings).unwrapped
     trajectories = []
     for index, episode in enumerate(demonstrations.episodes):
         if len(episode.obs) != len(episode.acts) + 1:
@@ -105,6 +121,9 @@ def load_trajectories(
             )
         lost = episode.in_view is not None and not bool(episode.in_view[-1])
         common = dict(obs=episode.obs, acts=episode.acts, infos=np.array([{} for _ in episode.acts]), terminal=lost)
+        if env is not None:
+            trajectories.append(TrajectoryWithRew(**common, rews=_true_rewards(env, episode, generated_seed, index)))
+            continue
         if weights is None:
             trajectories.append(Trajectory(**common))
             continue
@@ -113,3 +132,21 @@ def load_trajectories(
             raise ValueError(f"weights: {len(weights)} values, but phi has {phi.shape[1]} entries")
         trajectories.append(TrajectoryWithRew(**common, rews=phi[1:] @ weights))
     return trajectories
+
+
+def _true_rewards(env, episode: Episode, generated_seed: int, index: int) -> np.ndarray:
+    from . import demo_world_seed
+
+    obs, _ = env.reset(seed=demo_world_seed(generated_seed, index))
+    rewards = np.empty(len(episode.acts), dtype=np.float64)
+    for step, action in enumerate(episode.acts):
+        if not np.array_equal(obs, episode.obs[step]):
+            raise ValueError(
+                f"episodes[{index}], step {step}: the file's state is not the one world "
+                f"demo_world_seed({generated_seed}, {index}) gives; was the set made by abs demo generate "
+                f"--seed {generated_seed}?"
+            )
+        obs, rewards[step], _, _, _ = env.step(int(action))
+    if not np.array_equal(obs, episode.obs[-1]):
+        raise ValueError(f"episodes[{index}]: the final state differs from the replayed world's")
+    return rewards

@@ -177,7 +177,7 @@ impl Env {
 
     /// The observation bounds `(low, high)`, px.
     fn bounds(&self) -> (Vec<f64>, Vec<f64>) {
-        gym::observation_bounds(self.world.task(), self.world.config())
+        abs_core::environment::observation_bounds(self.world.task(), self.world.config())
     }
 
     /// The length of φ.
@@ -405,7 +405,7 @@ impl VectorEnv {
     /// The observation bounds `(low, high)` of one world, px.
     fn bounds(&self) -> (Vec<f64>, Vec<f64>) {
         let world = &self.worlds[0];
-        gym::observation_bounds(world.task(), world.config())
+        abs_core::environment::observation_bounds(world.task(), world.config())
     }
 
     /// Reset every world, world `i` on `seeds[i]`.

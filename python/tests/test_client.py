@@ -101,3 +101,43 @@ def test_bad_calls_raise_clear_errors(service):
         Client("ftp://example")
     with pytest.raises(ValueError, match="path"):
         client.upload_demonstrations("demos.txt")
+
+
+def test_a_stored_set_downloads_in_imitations_format_and_as_a_minari_dataset(service, demos, tmp_path, monkeypatch):
+    client = Client(service, token=TOKEN)
+    path, seed, document = demos["climb"]
+    uploaded = client.upload_demonstrations(path, name="climb-for-export")
+    states = [e["states"] for e in document["episodes"]]
+    json_copy = client.download_demonstrations(uploaded["id"], tmp_path / "set.json")
+    assert [e.obs.tolist() for e in abs_uav.read_demonstrations(json_copy).episodes] == states
+    csv_copy = client.download_demonstrations(uploaded["id"], tmp_path / "set.csv", format="csv")
+    assert len(abs_uav.read_demonstrations(csv_copy, "climb").episodes) == len(states)
+    if _has("imitation"):
+        from imitation.data import serialize
+
+        directory = client.download_demonstrations(uploaded["id"], tmp_path / "imitation", format="imitation")
+        assert [t.obs.tolist() for t in serialize.load(directory)] == states
+    if _has("minari"):
+        import minari
+
+        root = tmp_path / "minari"
+        monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+        client.download_demonstrations(uploaded["id"], root, format="minari", dataset_id="abs/served-v2")
+        dataset = minari.load_dataset("abs/served-v2")
+        assert [e.observations.tolist() for e in dataset.iterate_episodes()] == states
+        assert dataset.recover_environment().spec.id == "abs/Climb-v0"
+        with pytest.raises(FileExistsError):
+            client.download_demonstrations(uploaded["id"], root, format="minari", dataset_id="abs/served-v2")
+    with pytest.raises(ServiceError) as refused:
+        client._json("get", f"/api/v1/demonstrations/{uploaded['id']}/episodes", query={"format": "hdf5"})
+    assert refused.value.status == 400 and "format" in refused.value.detail
+    with pytest.raises(ServiceError) as refused:
+        client._json("get", f"/api/v1/demonstrations/{uploaded['id']}/episodes",
+                     query={"format": "minari", "dataset_id": "../../etc-v0"})
+    assert refused.value.status == 400 and "dataset id" in refused.value.detail
+
+
+def _has(module):
+    import importlib.util
+
+    return importlib.util.find_spec(module) is not None

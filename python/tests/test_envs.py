@@ -323,3 +323,20 @@ def test_a_panic_in_the_native_module_is_a_runtime_error_and_the_interpreter_goe
         abs_uav._native._panic_at_the_boundary("boom")
     env = abs_uav.AbsEnv("climb")
     assert env.reset(seed=1)[0].shape == (2,)
+
+
+def test_a_generated_set_carries_the_true_reward_when_its_seed_is_given(demos):
+    types = pytest.importorskip("imitation.data.types")
+    path, seed, document = demos["combined"]
+    trajectories = abs_uav.load_trajectories(path, generated_seed=seed)
+    assert all(isinstance(t, types.TrajectoryWithRew) for t in trajectories)
+    env = gymnasium.make("abs/Combined-v0")
+    for index, trajectory in enumerate(trajectories):
+        env.reset(seed=abs_uav.demo_world_seed(seed, index))
+        rewards = [env.step(int(action))[1] for action in trajectory.acts]
+        assert trajectory.rews.tolist() == rewards
+        assert (trajectory.rews <= 0).all() and (trajectory.rews >= -2 * len(trajectory.acts)).all()
+    with pytest.raises(ValueError, match=r"episodes\[0\], step 0: .*--seed 8"):
+        abs_uav.load_trajectories(path, generated_seed=seed + 1)
+    with pytest.raises(ValueError, match="one reward at a time"):
+        abs_uav.load_trajectories(path, weights=[1.0], generated_seed=seed)

@@ -10,6 +10,7 @@ mod auth;
 mod bundled;
 mod cli;
 mod coordinator;
+mod datasets;
 mod grpc;
 mod http;
 mod metrics;
@@ -221,11 +222,19 @@ struct StatsArgs {
 struct ConvertArgs {
     /// The input file (.json, .csv or .npz).
     input: PathBuf,
-    /// The output file (.json, .csv or .npz).
+    /// The output: a file (.json, .csv or .npz), or with `--to imitation` the dataset's
+    /// directory, with `--to minari` Minari's data directory (`MINARI_DATASETS_PATH`).
     output: PathBuf,
     /// The task, for inputs that do not record it.
     #[arg(long)]
     task: Option<Task>,
+    /// The output format: json, csv, npz (default: from the output's extension), imitation
+    /// (imitation's Hugging Face datasets directory) or minari (a Minari 0.5 dataset).
+    #[arg(long)]
+    to: Option<String>,
+    /// The Minari dataset id (with `--to minari`; default `abs/<task>-v0`).
+    #[arg(long)]
+    dataset_id: Option<String>,
 }
 
 #[derive(Debug, Args)]
@@ -635,7 +644,13 @@ fn main() -> ExitCode {
             commands::demo_stats(&args.file, args.task, args.json)
         }
         Command::Demo(DemoCommand::Convert(args)) => {
-            commands::demo_convert(&args.input, &args.output, args.task)
+            commands::demo_convert(
+                &args.input,
+                &args.output,
+                args.task,
+                args.to.as_deref(),
+                args.dataset_id.as_deref(),
+            )
         }
         Command::Train(args) => {
             let method = match args.method {

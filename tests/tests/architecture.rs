@@ -180,12 +180,13 @@ fn the_coordinators_rooms_point_one_way() {
         ("svg", &[][..]),
         ("bundled", &[][..]),
         ("metrics", &[][..]),
+        ("datasets", &[][..]),
         ("tls", &["http"][..]),
         ("coordinator", &["metrics"][..]),
         ("grpc", &["coordinator", "auth", "metrics"][..]),
-        ("http", &["coordinator", "auth", "svg", "metrics"][..]),
+        ("http", &["coordinator", "auth", "svg", "metrics", "datasets"][..]),
         ("service", &["coordinator", "http", "grpc", "bundled", "tls"][..]),
-        ("cli", &["coordinator", "http", "service", "svg", "bundled"][..]),
+        ("cli", &["coordinator", "http", "service", "svg", "bundled", "datasets"][..]),
     ]);
     for (path, source) in server_sources() {
         let room = room_of(&path);

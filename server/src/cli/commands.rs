@@ -67,12 +67,56 @@ pub fn demo_stats(file: &Path, task: Option<Task>, as_json: bool) -> Result<()> 
     Ok(())
 }
 
-/// `abs demo convert`.
-pub fn demo_convert(input: &Path, output: &Path, task: Option<Task>) -> Result<()> {
+/// `abs demo convert`: a file format from `to` or the output's extension, or one of the
+/// dataset directories of [`crate::datasets`].
+pub fn demo_convert(
+    input: &Path,
+    output: &Path,
+    task: Option<Task>,
+    to: Option<&str>,
+    dataset_id: Option<&str>,
+) -> Result<()> {
+    use crate::datasets;
+    let target = match to {
+        Some("imitation") => None,
+        Some("minari") => None,
+        Some(name) => Some(Format::from_extension(name).map_err(|_| {
+            anyhow!("--to: json, csv, npz, imitation or minari, got {name:?}")
+        })?),
+        None => Some(Format::from_path(output).with_context(|| {
+            format!(
+                "{}: no file format from its extension; name a .json, .csv or .npz file, or \
+                 give --to imitation or --to minari for a dataset directory",
+                output.display()
+            )
+        })?),
+    };
+    if dataset_id.is_some() && to != Some("minari") {
+        bail!("--dataset-id is for --to minari");
+    }
     let set = read_file(input, task)?;
-    let bytes = demonstration::write(Format::from_path(output)?, &set)?;
-    write_atomically(output, &bytes)?;
-    eprintln!("wrote {} episodes of {} to {}", set.episodes.len(), set.task, output.display());
+    let written = match target {
+        Some(format) => {
+            let bytes = demonstration::write(format, &set)?;
+            write_atomically(output, &bytes)?;
+            output.display().to_string()
+        }
+        None => {
+            let dataset = if to == Some("imitation") {
+                datasets::imitation(&set)?
+            } else {
+                let id = dataset_id.map_or_else(|| datasets::default_dataset_id(set.task), str::to_owned);
+                datasets::minari(&set, &id)?
+            };
+            dataset.write_into(output)?;
+            if dataset.owned.is_empty() {
+                output.display().to_string()
+            } else {
+                format!("{} (dataset {})", output.join(&dataset.owned).display(), dataset.owned)
+            }
+        }
+    };
+    eprintln!("wrote {} episodes of {} to {written}", set.episodes.len(), set.task);
     Ok(())
 }
 

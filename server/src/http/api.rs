@@ -177,14 +177,84 @@ pub(crate) async fn get_demonstration(
     Ok(Json(state.engine.demonstration_view(key).await?))
 }
 
-#[utoipa::path(get, path = "/api/v1/demonstrations/{id}/episodes", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "A demonstration set's episodes (JSON document)"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[derive(Debug, Deserialize)]
+pub(crate) struct EpisodesQuery {
+    format: Option<String>,
+    dataset_id: Option<String>,
+}
+
+#[utoipa::path(get, path = "/api/v1/demonstrations/{id}/episodes", params(("id" = String, Path, description = "The id"), ("format" = Option<String>, Query, description = "json (the default: the JSON document), csv, npz, imitation (imitation's Hugging Face datasets directory, as a tar archive) or minari (a Minari 0.5 dataset laid out as MINARI_DATASETS_PATH holds it, as a tar archive)"), ("dataset_id" = Option<String>, Query, description = "The Minari dataset id (format=minari; default abs/<task>-v0)")), responses((status = 200, description = "A demonstration set's episodes in the format asked for"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
 pub(crate) async fn get_episodes(
     State(state): State<AppState>,
     Path(id): Path<String>,
+    ApiQuery(query): ApiQuery<EpisodesQuery>,
 ) -> ApiResult<Response> {
     let key = id_of(&id, "demonstration set")?;
+    let format = query.format.as_deref().unwrap_or("json");
+    if !matches!(format, "json" | "csv" | "npz" | "imitation" | "minari") {
+        return Err(Problem::bad_request(format!(
+            "format: json, csv, npz, imitation or minari, got {format:?}"
+        )));
+    }
+    if query.dataset_id.is_some() && format != "minari" {
+        return Err(Problem::bad_request("dataset_id: only with format=minari"));
+    }
+    if let Some(dataset_id) = &query.dataset_id {
+        crate::datasets::check_dataset_id(dataset_id)
+            .map_err(|e| Problem::bad_request(e.to_string()))?;
+    }
     let data = state.engine.demonstration_data(key).await?;
-    Ok(([(header::CONTENT_TYPE, "application/json")], data).into_response())
+    if format == "json" {
+        return Ok(([(header::CONTENT_TYPE, "application/json")], data).into_response());
+    }
+    // Conversions parse the stored set: off the async runtime, one of the heavy turns.
+    let _turn = heavy_turn(&state.heavy).await?;
+    let memory = state.engine.settings().request_memory;
+    let format = format.to_owned();
+    let (content_type, extension, bytes) = tokio::task::spawn_blocking(move || {
+        convert_stored(&data, &format, query.dataset_id.as_deref(), key, memory)
+    })
+    .await
+    .map_err(Problem::internal)??;
+    Ok((
+        [
+            (header::CONTENT_TYPE, content_type.to_owned()),
+            (header::CONTENT_DISPOSITION, attachment(&format!("demonstrations-{key}.{extension}"))),
+        ],
+        bytes,
+    )
+        .into_response())
+}
+
+/// A stored set (its JSON document) in another format: `(content type, extension, bytes)`.
+fn convert_stored(
+    data: &[u8],
+    format: &str,
+    dataset_id: Option<&str>,
+    key: i64,
+    memory: usize,
+) -> ApiResult<(&'static str, &'static str, Vec<u8>)> {
+    let options = ReadOptions { max_parsed_bytes: Some(memory), ..ReadOptions::default() };
+    let set = demonstration::read(Format::Json, data, &options).map_err(Problem::internal)?;
+    let refuse = |e: anyhow::Error| Problem::unprocessable(format!("{e:#}"));
+    Ok(match format {
+        "csv" => ("text/csv", "csv", demonstration::write(Format::Csv, &set).map_err(Problem::internal)?),
+        "npz" => (
+            "application/octet-stream",
+            "npz",
+            demonstration::write(Format::Npz, &set).map_err(Problem::internal)?,
+        ),
+        "imitation" => {
+            let dataset = crate::datasets::imitation(&set).map_err(refuse)?;
+            ("application/x-tar", "tar", dataset.tar(&format!("demonstrations-{key}")).map_err(Problem::internal)?)
+        }
+        _ => {
+            let id = dataset_id
+                .map_or_else(|| crate::datasets::default_dataset_id(set.task), str::to_owned);
+            let dataset = crate::datasets::minari(&set, &id).map_err(refuse)?;
+            ("application/x-tar", "tar", dataset.tar("").map_err(Problem::internal)?)
+        }
+    })
 }
 
 #[utoipa::path(delete, path = "/api/v1/demonstrations/{id}", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "Delete a demonstration set (409 while an unfinished experiment uses it)"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
