@@ -212,7 +212,6 @@ impl LearningEnv {
     }
 }
 
-
 /// The bounds of every observation of `task` in world `config`, px: where the camera can put
 /// each Table I variable. The UAV's centre moves off the image centre only by the tilt (each
 /// axis at most `max_tilt_degrees`); the UGVs' centre and radius are of UGVs inside the image.

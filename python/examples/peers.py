@@ -242,6 +242,14 @@ def fmt(value, digits=2):
     return f"{value:,.{digits}f}"
 
 
+def cpu_time():
+    """This process's CPU seconds, its threads and children included."""
+    import resource
+
+    usage = [resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+    return sum(u.ru_utime + u.ru_stime for u in usage)
+
+
 def ratio(row, demonstrator, key):
     if row[key] is None or not demonstrator[key]:
         return "—"
@@ -254,9 +262,9 @@ def main():
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("peers-1"))
     parser.add_argument("--seed", type=int, default=1, help="the protocol seed (test cases)")
     parser.add_argument("--demos", type=pathlib.Path, default=pathlib.Path(__file__).resolve().parents[2] / "data" / "combined.json")
-    parser.add_argument("--dqn-steps", type=int, default=200_000)
-    parser.add_argument("--bc-epochs", type=int, default=50)
-    parser.add_argument("--adversarial-steps", type=int, default=300_000)
+    parser.add_argument("--dqn-steps", type=int, default=300_000)
+    parser.add_argument("--bc-epochs", type=int, default=100)
+    parser.add_argument("--adversarial-steps", type=int, default=1_000_000)
     parser.add_argument("--only", default="dqn,bc,gail,airl", help="comma-separated peers to train")
     arguments = parser.parse_args()
     arguments.out.mkdir(parents=True, exist_ok=True)
@@ -267,14 +275,29 @@ def main():
     demo_steps = sum(len(t.acts) for t in trajectories)
 
     rows = []
+    results = json.loads((arguments.reproduce / "results.json").read_text())
+    protocol = results["protocol"]
+    horizon = abs_uav.task_spec(TASK)["horizon"]
     for run, label in (("abs-block", "ABS, block fusion"), ("abs", "ABS, mean fusion"), ("irl-combined", "composite IRL")):
         path = arguments.reproduce / "policies" / f"{run}.safetensors"
-        row = {"agent": label, "source": f"abs reproduce ({run})", "env_steps": None, "wall_s": None}
+        record = next(r for r in results["runs"] if r["name"] == run)
+        # Iteration 0 is the random policy's; every later one trains the DQN, and every one
+        # estimates mu by Monte-Carlo rollouts. Episodes end early when lost: an upper bound.
+        iterations = len(record["iterations"])
+        steps = ((iterations - 1) * protocol["dqn_episodes"] + iterations * protocol["monte_carlo_episodes"]) * horizon
+        row = {"agent": label, "source": f"abs reproduce ({run})", "env_steps": steps, "wall_s": record["seconds"],
+               "cpu_s": record["cpu_seconds"], "budget": f"{iterations - 1} IRL iterations × {protocol['dqn_episodes']} DQN episodes"}
         row.update(figures(str(path), arguments.seed))
         rows.append(row)
         print(json.dumps(row), file=sys.stderr)
 
     only = set(arguments.only.split(","))
+    budgets = {
+        "dqn": f"{arguments.dqn_steps:,} env steps",
+        "bc": f"{arguments.bc_epochs} epochs over {demo_steps:,} demonstrated steps",
+        "gail": f"{arguments.adversarial_steps:,} env steps (PPO, 8 envs)",
+        "airl": f"{arguments.adversarial_steps:,} env steps (PPO, 8 envs)",
+    }
     trainers = [
         ("dqn", "SB3 DQN, true reward", lambda: train_dqn(arguments.dqn_steps, arguments.seed)),
         ("bc", "imitation BC", lambda: train_bc(trajectories, arguments.bc_epochs, arguments.seed)),
@@ -284,10 +307,11 @@ def main():
     for key, label, train in trainers:
         if key not in only:
             continue
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), cpu_time()
         model, steps = train()
         wall = time.perf_counter() - start
-        row = {"agent": label, "source": key, "env_steps": steps, "wall_s": wall}
+        row = {"agent": label, "source": key, "env_steps": steps, "wall_s": wall, "cpu_s": cpu_time() - cpu,
+               "budget": budgets[key]}
         row.update(figures(sb3_agent(model, space), arguments.seed))
         rows.append(row)
         print(json.dumps(row), file=sys.stderr)
@@ -305,14 +329,17 @@ def main():
     lines = [
         f"Combined task, seed {arguments.seed}: the five table cases, then the fifty tail cases (per-case means).",
         "",
-        "| agent | trained on | env steps | wall | distance px (× demo) | radius px² (× demo) | in view | tail p90 / worst distance px | tail worst radius px² | tail in view |",
+        "| agent | budget | env steps | wall / CPU | distance px (× demo) | radius px² (× demo) | in view | tail p90 / worst distance px | tail worst radius px² | tail in view |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for row in rows + [{"agent": "demonstrator", "source": "—", "env_steps": None, "wall_s": None, "figures": demonstrator}]:
+    demonstrator_row = {"agent": "demonstrator", "budget": "—", "env_steps": None, "wall_s": None, "figures": demonstrator}
+    for row in rows + [demonstrator_row]:
         a = row["figures"]
+        steps = row["env_steps"]
+        steps = "—" if not steps else (f"≤ {steps:,}" if row.get("source", "").startswith("abs") else f"{steps:,}")
+        wall = "—" if row["wall_s"] is None else f"{row['wall_s']:.0f} s / {row['cpu_s']:.0f} s"
         lines.append(
-            f"| {row['agent']} | {row['source']} | "
-            f"{fmt(row['env_steps'], 0) if row['env_steps'] else '—'} | {fmt(row['wall_s'], 0) + ' s' if row['wall_s'] else '—'} | "
+            f"| {row['agent']} | {row['budget']} | {steps} | {wall} | "
             f"{fmt(a['distance_error'])} ({ratio(a, demonstrator, 'distance_error')}) | "
             f"{fmt(a['radius_error'])} ({ratio(a, demonstrator, 'radius_error')}) | "
             f"{fmt(100 * a['in_view_rate'], 1)}% | "

@@ -226,4 +226,3 @@ pub fn true_reward(task: Task, reading: &CameraReading, half_height: f64) -> f64
     }
     -cost
 }
-

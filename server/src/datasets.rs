@@ -20,7 +20,9 @@ use abs_core::demonstration::DemonstrationSet;
 use abs_core::sim::WorldConfig;
 use abs_core::task::Task;
 use anyhow::{Context as _, Result, bail};
-use arrow_array::builder::{BooleanBuilder, Float64Builder, Int64Builder, ListBuilder, StringBuilder};
+use arrow_array::builder::{
+    BooleanBuilder, Float64Builder, Int64Builder, ListBuilder, StringBuilder,
+};
 use arrow_array::{
     ArrayRef, BooleanArray, FixedSizeListArray, Float64Array, Int64Array, RecordBatch,
 };
@@ -71,9 +73,10 @@ pub fn check_dataset_id(id: &str) -> Result<()> {
             && !p.starts_with(['.', '-'])
             && p.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
     };
-    let versioned = parts.last().and_then(|name| name.rsplit_once("-v")).is_some_and(|(stem, v)| {
-        !stem.is_empty() && !v.is_empty() && v.chars().all(|c| c.is_ascii_digit())
-    });
+    let versioned =
+        parts.last().and_then(|name| name.rsplit_once("-v")).is_some_and(|(stem, v)| {
+            !stem.is_empty() && !v.is_empty() && v.chars().all(|c| c.is_ascii_digit())
+        });
     if parts.len() > 2 || !parts.iter().all(|p| part_ok(p)) || !versioned {
         bail!(
             "dataset id: `[namespace/]name-vN` (letters, digits, `_` and `-`; e.g. `abs/climb-v0`), \
@@ -145,7 +148,8 @@ pub fn imitation(set: &DemonstrationSet) -> Result<Dataset> {
         .zip(&columns)
         .map(|(name, column)| Field::new(*name, column.data_type().clone(), true))
         .collect();
-    let metadata = [("huggingface".to_owned(), json!({"info": {"features": features}}).to_string())];
+    let metadata =
+        [("huggingface".to_owned(), json!({"info": {"features": features}}).to_string())];
     let schema = Arc::new(Schema::new(fields).with_metadata(metadata.into_iter().collect()));
     let batch = RecordBatch::try_new(schema.clone(), columns)?;
     let mut data = Vec::new();
@@ -255,8 +259,7 @@ pub fn minari(set: &DemonstrationSet, dataset_id: &str) -> Result<Dataset> {
         files.push((format!("{data}/{index}/part-0.arrow"), part));
         files.push((format!("{data}/{index}/metadata.json"), metadata));
     }
-    let (low, high) =
-        abs_core::environment::observation_bounds(set.task, &WorldConfig::default());
+    let (low, high) = abs_core::environment::observation_bounds(set.task, &WorldConfig::default());
     let observation_space = json!({
         "type": "Box", "dtype": "float64", "shape": [width], "low": low, "high": high,
     });
@@ -309,7 +312,8 @@ impl Dataset {
     /// Files are written into a sibling temporary directory first and moved into place, so a
     /// failure leaves nothing half-written.
     pub fn write_into(&self, root: &Path) -> Result<()> {
-        let target = if self.owned.is_empty() { root.to_path_buf() } else { root.join(&self.owned) };
+        let target =
+            if self.owned.is_empty() { root.to_path_buf() } else { root.join(&self.owned) };
         if target.exists()
             && (!target.is_dir()
                 || std::fs::read_dir(&target)
@@ -319,13 +323,15 @@ impl Dataset {
         {
             bail!("{} exists already and is not an empty directory", target.display());
         }
-        let parent = target.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        let parent =
+            target.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
         std::fs::create_dir_all(parent)
             .with_context(|| format!("cannot create {}", parent.display()))?;
         let name = target.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
         let staging = parent.join(format!(".{name}.{}.tmp", std::process::id()));
         let result = (|| -> Result<()> {
-            let prefix = if self.owned.is_empty() { String::new() } else { format!("{}/", self.owned) };
+            let prefix =
+                if self.owned.is_empty() { String::new() } else { format!("{}/", self.owned) };
             for (path, bytes) in &self.files {
                 let Some(inner) = path.strip_prefix(&prefix) else { continue };
                 let file = staging.join(inner);
@@ -360,7 +366,8 @@ impl Dataset {
                 std::fs::create_dir_all(directory)
                     .with_context(|| format!("cannot create {}", directory.display()))?;
             }
-            std::fs::write(&file, bytes).with_context(|| format!("cannot write {}", file.display()))?;
+            std::fs::write(&file, bytes)
+                .with_context(|| format!("cannot write {}", file.display()))?;
         }
         Ok(())
     }
@@ -417,7 +424,16 @@ mod tests {
         for good in ["abs/climb-v0", "climb-v12", "a_b/c-d-v3"] {
             assert!(check_dataset_id(good).is_ok(), "{good}");
         }
-        for bad in ["", "climb", "abs/climb-vx", "../climb-v0", "a/b/c-v0", "abs/-v0", "/climb-v0", "a b-v0"] {
+        for bad in [
+            "",
+            "climb",
+            "abs/climb-vx",
+            "../climb-v0",
+            "a/b/c-v0",
+            "abs/-v0",
+            "/climb-v0",
+            "a b-v0",
+        ] {
             assert!(check_dataset_id(bad).is_err(), "{bad:?}");
         }
         assert!(check_dataset_id(&format!("{}-v0", "a".repeat(MAX_DATASET_ID))).is_err());
@@ -429,8 +445,8 @@ mod tests {
         let dataset = imitation(&set).expect("writes");
         let names: Vec<&str> = dataset.files.iter().map(|(name, _)| name.as_str()).collect();
         assert_eq!(names, ["data-00000-of-00001.arrow", "dataset_info.json", "state.json"]);
-        let reader =
-            arrow_ipc::reader::StreamReader::try_new(dataset.files[0].1.as_slice(), None).expect("a stream");
+        let reader = arrow_ipc::reader::StreamReader::try_new(dataset.files[0].1.as_slice(), None)
+            .expect("a stream");
         let batches: Vec<RecordBatch> = reader.map(|b| b.expect("a batch")).collect();
         assert_eq!(batches.len(), 1);
         let batch = &batches[0];
@@ -439,22 +455,37 @@ mod tests {
         let second = obs.value(1);
         let rows = second.as_list::<i32>();
         assert_eq!(rows.len(), 3, "two steps and the final observation");
-        assert_eq!(rows.value(2).as_primitive::<Float64Type>().values().to_vec(), set.episodes[1].states[2]);
+        assert_eq!(
+            rows.value(2).as_primitive::<Float64Type>().values().to_vec(),
+            set.episodes[1].states[2]
+        );
         let acts = batch.column(1).as_list::<i32>();
-        assert_eq!(acts.value(0).as_primitive::<Int64Type>().values().to_vec(), set.episodes[0].actions);
+        assert_eq!(
+            acts.value(0).as_primitive::<Int64Type>().values().to_vec(),
+            set.episodes[0].actions
+        );
         let terminal = batch.column(3).as_boolean();
         assert_eq!((terminal.value(0), terminal.value(1)), (false, true));
         let metadata = batch.schema().metadata()["huggingface"].clone();
         let info: Value = serde_json::from_slice(&dataset.files[1].1).expect("json");
-        assert_eq!(serde_json::from_str::<Value>(&metadata).expect("json")["info"]["features"], info["features"]);
+        assert_eq!(
+            serde_json::from_str::<Value>(&metadata).expect("json")["info"]["features"],
+            info["features"]
+        );
     }
 
     #[test]
     fn a_minari_episode_pads_its_steps_to_the_observations_and_ends_as_it_ended() {
         let set = set(Task::Combined, true);
         let dataset = minari(&set, "abs/test-v1").expect("writes");
-        let part = &dataset.files.iter().find(|(n, _)| n == "abs/test-v1/data/1/part-0.arrow").expect("episode 1").1;
-        let reader = arrow_ipc::reader::FileReader::try_new(std::io::Cursor::new(part), None).expect("a file");
+        let part = &dataset
+            .files
+            .iter()
+            .find(|(n, _)| n == "abs/test-v1/data/1/part-0.arrow")
+            .expect("episode 1")
+            .1;
+        let reader = arrow_ipc::reader::FileReader::try_new(std::io::Cursor::new(part), None)
+            .expect("a file");
         let batch = reader.into_iter().next().expect("one batch").expect("reads");
         assert_eq!(batch.num_rows(), 3);
         let terminations = batch.column_by_name("terminations").expect("column").as_boolean();
@@ -462,12 +493,18 @@ mod tests {
         assert_eq!((0..3).map(|i| terminations.value(i)).collect::<Vec<_>>(), [false, true, false]);
         assert!((0..3).all(|i| !truncations.value(i)));
         let metadata: Value = serde_json::from_slice(
-            &dataset.files.iter().find(|(n, _)| n == "abs/test-v1/data/metadata.json").expect("metadata").1,
+            &dataset
+                .files
+                .iter()
+                .find(|(n, _)| n == "abs/test-v1/data/metadata.json")
+                .expect("metadata")
+                .1,
         )
         .expect("json");
         assert_eq!(metadata["total_steps"], json!(5));
         assert_eq!(metadata["total_episodes"], json!(2));
-        let spec: Value = serde_json::from_str(metadata["env_spec"].as_str().expect("a string")).expect("json");
+        let spec: Value =
+            serde_json::from_str(metadata["env_spec"].as_str().expect("a string")).expect("json");
         assert_eq!(spec["id"], json!("abs/Combined-v0"));
         assert_eq!(spec["max_episode_steps"], json!(Task::Combined.horizon()));
         assert!(dataset.files.iter().any(|(n, _)| n == "abs/namespace_metadata.json"));

@@ -643,15 +643,13 @@ fn main() -> ExitCode {
         Command::Demo(DemoCommand::Stats(args)) => {
             commands::demo_stats(&args.file, args.task, args.json)
         }
-        Command::Demo(DemoCommand::Convert(args)) => {
-            commands::demo_convert(
-                &args.input,
-                &args.output,
-                args.task,
-                args.to.as_deref(),
-                args.dataset_id.as_deref(),
-            )
-        }
+        Command::Demo(DemoCommand::Convert(args)) => commands::demo_convert(
+            &args.input,
+            &args.output,
+            args.task,
+            args.to.as_deref(),
+            args.dataset_id.as_deref(),
+        ),
         Command::Train(args) => {
             let method = match args.method {
                 MethodArg::Abs => abs_core::experiment::Method::Abs,

@@ -80,9 +80,10 @@ pub fn demo_convert(
     let target = match to {
         Some("imitation") => None,
         Some("minari") => None,
-        Some(name) => Some(Format::from_extension(name).map_err(|_| {
-            anyhow!("--to: json, csv, npz, imitation or minari, got {name:?}")
-        })?),
+        Some(name) => Some(
+            Format::from_extension(name)
+                .map_err(|_| anyhow!("--to: json, csv, npz, imitation or minari, got {name:?}"))?,
+        ),
         None => Some(Format::from_path(output).with_context(|| {
             format!(
                 "{}: no file format from its extension; name a .json, .csv or .npz file, or \
@@ -105,7 +106,8 @@ pub fn demo_convert(
             let dataset = if to == Some("imitation") {
                 datasets::imitation(&set)?
             } else {
-                let id = dataset_id.map_or_else(|| datasets::default_dataset_id(set.task), str::to_owned);
+                let id = dataset_id
+                    .map_or_else(|| datasets::default_dataset_id(set.task), str::to_owned);
                 datasets::minari(&set, &id)?
             };
             dataset.write_into(output)?;

@@ -238,7 +238,9 @@ fn convert_stored(
     let set = demonstration::read(Format::Json, data, &options).map_err(Problem::internal)?;
     let refuse = |e: anyhow::Error| Problem::unprocessable(format!("{e:#}"));
     Ok(match format {
-        "csv" => ("text/csv", "csv", demonstration::write(Format::Csv, &set).map_err(Problem::internal)?),
+        "csv" => {
+            ("text/csv", "csv", demonstration::write(Format::Csv, &set).map_err(Problem::internal)?)
+        }
         "npz" => (
             "application/octet-stream",
             "npz",
@@ -246,7 +248,11 @@ fn convert_stored(
         ),
         "imitation" => {
             let dataset = crate::datasets::imitation(&set).map_err(refuse)?;
-            ("application/x-tar", "tar", dataset.tar(&format!("demonstrations-{key}")).map_err(Problem::internal)?)
+            (
+                "application/x-tar",
+                "tar",
+                dataset.tar(&format!("demonstrations-{key}")).map_err(Problem::internal)?,
+            )
         }
         _ => {
             let id = dataset_id
