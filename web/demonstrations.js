@@ -34,6 +34,17 @@ function addRow(set) {
   link.textContent = "replay";
   td.append(link);
   tr.append(td);
+  const downloads = document.createElement("td");
+  downloads.className = "downloads";
+  ["json", "csv", "npz", "imitation", "minari"].forEach((format, index) => {
+    if (index) downloads.append(" · ");
+    const a = document.createElement("a");
+    a.href = `/api/v1/demonstrations/${set.id}/episodes?format=${format}`;
+    a.download = "";
+    a.textContent = format;
+    downloads.append(a);
+  });
+  tr.append(downloads);
   table.append(tr);
 }
 

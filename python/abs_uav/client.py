@@ -39,6 +39,7 @@ ROUTES = [
     ("post", "/api/v1/experiments/{id}/cancel"),
     ("post", "/api/v1/experiments/{id}/evaluations"),
     ("get", "/api/v1/experiments/{id}/policy"),
+    ("get", "/api/v1/experiments/{id}/export"),
     ("post", "/api/v1/comparisons"),
     ("get", "/api/v1/comparisons/{id}"),
 ]
@@ -259,6 +260,25 @@ class Client:
         return self.experiment(id)
 
     # Results.
+
+    def export(self, id: str, table: str = "iterations", format: str = "csv", out: Optional[Union[str, os.PathLike]] = None):
+        """``GET /experiments/{id}/export``: the table ``iterations``, ``dqn`` or ``steps`` (README
+        has their columns) as CSV or an Arrow IPC file (``format="arrow"``). Written to ``out``
+        when given (its path is returned), else read into a pandas DataFrame."""
+        import io
+
+        with self._request("get", f"/api/v1/experiments/{_id(id)}/export", query={"table": table, "format": format},
+                           accept="*/*") as response:
+            data = response.read()
+        if out is not None:
+            out = pathlib.Path(out)
+            out.write_bytes(data)
+            return out
+        import pandas
+
+        if format == "arrow":
+            return pandas.read_feather(io.BytesIO(data))
+        return pandas.read_csv(io.BytesIO(data), keep_default_na=True)
 
     def iterations(self, id: str):
         """The experiment's iterations as a pandas DataFrame: ``index``, ``t``, ``seconds``,

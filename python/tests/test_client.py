@@ -52,7 +52,7 @@ def test_every_route_the_client_calls_is_in_the_openapi_document(service):
         assert method in document["paths"][path], (method, path)
 
 
-def test_an_experiment_from_upload_to_a_policy_scored_by_evaluate(service, demos):
+def test_an_experiment_from_upload_to_a_policy_scored_by_evaluate(service, demos, tmp_path):
     client = Client(service, token=TOKEN)
     path, _, _ = demos["climb"]
     uploaded = client.upload_demonstrations(path, name="climb-from-python")
@@ -76,6 +76,51 @@ def test_an_experiment_from_upload_to_a_policy_scored_by_evaluate(service, demos
     assert result["agent"]["pooled"]["steps"] == 120
     kinds = [event["kind"] for event in client.events(launched["id"])]
     assert kinds[0] == "created" and kinds[-1] == "succeeded" and "iteration" in kinds
+    check_exports(client, launched["id"], tmp_path)
+
+
+def check_exports(client, id, tmp_path):
+    """Every export table, as CSV read by pandas and as Arrow read by pyarrow, equals the JSON API."""
+    import numpy as np
+    import pyarrow.feather
+
+    view = client.experiment(id)
+    iterations = view["iterations"]
+    for format in ("csv", "arrow"):
+        frame = client.export(id, "iterations", format)
+        assert list(frame["iteration"]) == [it["index"] for it in iterations]
+        dimension = max(len(it["mu"]) for it in iterations)
+        assert dimension > 0 and f"w_{dimension - 1}" in frame.columns and f"mu_std_{dimension - 1}" in frame.columns
+        for it, (_, row) in zip(iterations, frame.iterrows()):
+            for name in ("w", "mu", "mu_std"):
+                values = [row[f"{name}_{j}"] for j in range(dimension)]
+                # An iteration without a vector (iteration 0 has no w) leaves its columns empty.
+                assert values == it[name] if it[name] else all(np.isnan(v) for v in values), (name, it["index"])
+            assert (it["t"] is None and np.isnan(row["t"])) or row["t"] == it["t"]
+            assert (row["kernel"] if isinstance(row["kernel"], str) else None) == it["kernel"]
+            assert row["seconds"] == it["seconds"]
+            assert bool(row["selected"]) == (it["index"] == view["selected"])
+        dqn = client.export(id, "dqn", format)
+        returns = [r for it in iterations for r in it["dqn"]["returns"]]
+        assert list(dqn["return"]) == returns
+        assert list(dqn["epsilon"]) == [e for it in iterations for e in it["dqn"]["epsilons"]]
+        steps = client.export(id, "steps", format)
+        results = view["evaluation"]["results"]
+        assert len(steps) == sum(r["steps"] for r in results)
+        first = results[0]
+        assert int(steps["seed"].iloc[0]) == int(first["case"]["seed"])
+        counted = steps[(steps["case"] == 0) & steps["in_view"].astype(bool)]
+        assert np.isclose(counted["distance_error"].mean(), first["distance_error"]["mean"], rtol=1e-12)
+        assert np.isclose(counted["radius_error"].mean(), first["radius_error"]["mean"], rtol=1e-12)
+    raw = client.export(id, "steps", "arrow", out=tmp_path / "steps.arrow")
+    table = pyarrow.feather.read_table(raw)
+    assert str(table.schema.field("seed").type) == "uint64" and str(table.schema.field("in_view").type) == "bool"
+    with pytest.raises(ServiceError) as refused:
+        client.export(id, "everything")
+    assert refused.value.status == 400 and "iterations, dqn, steps" in refused.value.detail
+    with pytest.raises(ServiceError) as refused:
+        client.export(id, "dqn", "xlsx")
+    assert refused.value.status == 400 and "csv or arrow" in refused.value.detail
 
 
 def test_without_the_token_a_launch_is_refused_and_nothing_is_stored(service):

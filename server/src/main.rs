@@ -11,6 +11,7 @@ mod bundled;
 mod cli;
 mod coordinator;
 mod datasets;
+mod export;
 mod grpc;
 mod http;
 mod metrics;

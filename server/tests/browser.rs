@@ -438,6 +438,33 @@ fn demonstrations_upload_with_their_errors_shown_and_replay_in_the_camera_view()
     let id = items[1]["id"].as_str().unwrap();
     assert!(browser.text(&format!("#demonstration-{id}")).unwrap().contains("descend"));
     browser.screenshot("demonstrations");
+    // Every row offers the set in each download format: the row the page drew and the one the
+    // upload added alike, each link a real download of that format.
+    for set in [climb.as_str(), id] {
+        let links = browser.script(&format!(
+            "return [...document.querySelectorAll('#demonstration-{set} td.downloads a')]\
+             .map(a => a.getAttribute('href'));"
+        ));
+        let links: Vec<&str> =
+            links.as_array().unwrap().iter().map(|l| l.as_str().unwrap()).collect();
+        assert_eq!(links.len(), 5, "{links:?}");
+        for (link, (format, content_type)) in links.iter().zip([
+            ("json", "application/json"),
+            ("csv", "text/csv"),
+            ("npz", "application/octet-stream"),
+            ("imitation", "application/x-tar"),
+            ("minari", "application/x-tar"),
+        ]) {
+            assert_eq!(*link, format!("/api/v1/demonstrations/{set}/episodes?format={format}"));
+            let answer = get(&coordinator.url(link));
+            assert_eq!(
+                (answer.status, answer.content_type.as_str()),
+                (200, content_type),
+                "{link}"
+            );
+            assert!(!answer.body.is_empty());
+        }
+    }
 
     browser.open(&coordinator.url(&format!("/demonstrations/{climb}/replay")));
     let first = wait_for(Duration::from_secs(20), "the replay", || {

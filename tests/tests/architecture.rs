@@ -181,10 +181,11 @@ fn the_coordinators_rooms_point_one_way() {
         ("bundled", &[][..]),
         ("metrics", &[][..]),
         ("datasets", &[][..]),
+        ("export", &[][..]),
         ("tls", &["http"][..]),
         ("coordinator", &["metrics"][..]),
         ("grpc", &["coordinator", "auth", "metrics"][..]),
-        ("http", &["coordinator", "auth", "svg", "metrics", "datasets"][..]),
+        ("http", &["coordinator", "auth", "svg", "metrics", "datasets", "export"][..]),
         ("service", &["coordinator", "http", "grpc", "bundled", "tls"][..]),
         ("cli", &["coordinator", "http", "service", "svg", "bundled", "datasets"][..]),
     ]);

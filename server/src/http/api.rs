@@ -504,6 +504,55 @@ pub(crate) async fn evaluate(
     }
 }
 
+#[derive(Debug, Deserialize)]
+pub(crate) struct ExportQuery {
+    table: Option<String>,
+    format: Option<String>,
+}
+
+#[utoipa::path(get, path = "/api/v1/experiments/{id}/export", params(("id" = String, Path, description = "The id"), ("table" = Option<String>, Query, description = "iterations (the default: one row per IRL iteration, with w, mu and mu_std as columns), dqn (one row per DQN training episode) or steps (one row per step of the final evaluation's cases)"), ("format" = Option<String>, Query, description = "csv (the default) or arrow (an Arrow IPC file, Feather v2)")), responses((status = 200, description = "The table"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+pub(crate) async fn export_experiment(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    ApiQuery(query): ApiQuery<ExportQuery>,
+) -> ApiResult<Response> {
+    let key = id_of(&id, "experiment")?;
+    let table = query.table.unwrap_or_else(|| "iterations".to_owned());
+    if !crate::export::TABLES.contains(&table.as_str()) {
+        return Err(Problem::bad_request(format!(
+            "table: {}, got {table:?}",
+            crate::export::TABLES.join(", ")
+        )));
+    }
+    let format = query.format.unwrap_or_else(|| "csv".to_owned());
+    let (content_type, extension) = match format.as_str() {
+        "csv" => ("text/csv", "csv"),
+        "arrow" => ("application/vnd.apache.arrow.file", "arrow"),
+        other => return Err(Problem::bad_request(format!("format: csv or arrow, got {other:?}"))),
+    };
+    let view = state.engine.experiment_view(key, true).await?;
+    let _turn = heavy_turn(&state.heavy).await?;
+    let name = table.clone();
+    let bytes = tokio::task::spawn_blocking(move || -> anyhow::Result<Vec<u8>> {
+        let table = crate::export::table(&view, &name)?;
+        if extension == "csv" { Ok(table.csv()) } else { table.arrow() }
+    })
+    .await
+    .map_err(Problem::internal)?
+    .map_err(Problem::internal)?;
+    Ok((
+        [
+            (header::CONTENT_TYPE, content_type.to_owned()),
+            (
+                header::CONTENT_DISPOSITION,
+                attachment(&format!("experiment-{key}-{table}.{extension}")),
+            ),
+        ],
+        bytes,
+    )
+        .into_response())
+}
+
 #[utoipa::path(get, path = "/api/v1/experiments/{id}/policy", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "The selected policy as safetensors"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
 pub(crate) async fn policy(
     State(state): State<AppState>,

@@ -224,6 +224,7 @@ pub fn router(state: AppState) -> Router {
         .route("/experiments/{id}/cancel", post(api::cancel))
         .route("/experiments/{id}/evaluations", post(api::evaluate))
         .route("/experiments/{id}/policy", get(api::policy))
+        .route("/experiments/{id}/export", get(api::export_experiment))
         .route("/experiments/{id}/jobs", get(api::experiment_jobs))
         .route("/comparisons", post(api::launch_comparison).get(api::list_comparisons))
         .route("/comparisons/{id}", get(api::get_comparison).delete(api::delete_comparison))

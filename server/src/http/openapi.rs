@@ -32,6 +32,7 @@ use super::api;
         api::cancel,
         api::evaluate,
         api::policy,
+        api::export_experiment,
         api::experiment_jobs,
         api::delete_experiment,
         api::launch_comparison,
@@ -363,6 +364,18 @@ pub fn complete(mut doc: Value) -> Value {
         responses.remove("200");
         responses.insert("204".into(), json!({"description": "Deleted"}));
         responses.insert("409".into(), problem_response("An unfinished experiment uses it"));
+    });
+    set("/api/v1/experiments/{id}/export", "get", &|op| {
+        op["responses"]["200"] = json!({"description": "The table, as CSV or as an Arrow IPC file",
+            "content": {"text/csv": {"schema": {"type": "string"}},
+                "application/vnd.apache.arrow.file": {"schema": {"type": "string", "format": "binary"}}}});
+    });
+    set("/api/v1/demonstrations/{id}/episodes", "get", &|op| {
+        op["responses"]["200"] = json!({"description": "The set's episodes in the format asked for",
+            "content": {"application/json": {"schema": {"type": "object"}},
+                "text/csv": {"schema": {"type": "string"}},
+                "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+                "application/x-tar": {"schema": {"type": "string", "format": "binary"}}}});
     });
     set("/api/v1/experiments/{id}/policy", "get", &|op| {
         op["responses"]["200"] = json!({"description": "The selected policy as safetensors",

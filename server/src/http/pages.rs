@@ -501,7 +501,19 @@ pub async fn demonstrations(State(state): State<AppState>) -> Result<Response, P
         rows.push_str(&format!(
             "<tr id=\"demonstration-{id}\"><td>{id}</td><td>{name}</td><td>{task}</td><td>{source}</td>\
              <td>{episodes}</td><td>{steps}</td><td>{distance}</td><td>{radius}</td><td>{in_view}</td>\
-             <td><a href=\"/demonstrations/{id}/replay\">replay</a></td></tr>",
+             <td><a href=\"/demonstrations/{id}/replay\">replay</a></td>\
+             <td class=\"downloads\">{downloads}</td></tr>",
+            downloads = ["json", "csv", "npz", "imitation", "minari"]
+                .iter()
+                .map(|format| {
+                    format!(
+                        "<a href=\"/api/v1/demonstrations/{id}/episodes?format={format}\" \
+                         download>{format}</a>",
+                        id = escape(set["id"].as_str().unwrap_or(""))
+                    )
+                })
+                .collect::<Vec<_>>()
+                .join(" · "),
             id = escape(set["id"].as_str().unwrap_or("")),
             name = escape(set["name"].as_str().unwrap_or("")),
             task = escape(set["task"].as_str().unwrap_or("")),
@@ -513,14 +525,14 @@ pub async fn demonstrations(State(state): State<AppState>) -> Result<Response, P
         ));
     }
     if rows.is_empty() {
-        rows.push_str("<tr class=\"empty\"><td colspan=\"10\">No demonstration sets yet: upload one below.</td></tr>");
+        rows.push_str("<tr class=\"empty\"><td colspan=\"11\">No demonstration sets yet: upload one below.</td></tr>");
     }
     let tasks: String =
         Task::ALL.iter().map(|t| format!("<option value=\"{0}\">{0}</option>", t.name())).collect();
     let body = format!(
         "<h1>Demonstrations</h1>\
          <table id=\"demonstrations\"><thead><tr><th>id</th><th>name</th><th>task</th><th>source</th>\
-         <th>episodes</th><th>steps</th><th>distance error</th><th>radius error</th><th>all in view</th><th></th></tr>\
+         <th>episodes</th><th>steps</th><th>distance error</th><th>radius error</th><th>all in view</th><th></th><th>download</th></tr>\
          </thead><tbody>{rows}</tbody></table>\
          <h2>Upload</h2><p>JSON files carry their task; CSV and NPZ need it chosen here. Validation \
          errors name the episode and step at fault; nothing is stored then.</p>\
