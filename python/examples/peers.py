@@ -163,30 +163,18 @@ def train_adversarial(kind, trajectories, steps, seed):
         seed=seed,
         verbose=0,
     )
-    if kind == "gail":
-        reward_net = BasicRewardNet(venv.observation_space, venv.action_space, normalize_input_layer=RunningNorm)
-        trainer = GAIL(
-            demonstrations=trajectories,
-            demo_batch_size=1024,
-            gen_replay_buffer_capacity=4096,
-            n_disc_updates_per_round=4,
-            venv=venv,
-            gen_algo=learner,
-            reward_net=reward_net,
-            allow_variable_horizon=True,
-        )
-    else:
-        reward_net = BasicShapedRewardNet(venv.observation_space, venv.action_space, normalize_input_layer=RunningNorm)
-        trainer = AIRL(
-            demonstrations=trajectories,
-            demo_batch_size=1024,
-            gen_replay_buffer_capacity=4096,
-            n_disc_updates_per_round=4,
-            venv=venv,
-            gen_algo=learner,
-            reward_net=reward_net,
-            allow_variable_horizon=True,
-        )
+    # GAIL's discriminator is a plain reward net; AIRL's a shaped one (reward and potential).
+    algorithm, net = (GAIL, BasicRewardNet) if kind == "gail" else (AIRL, BasicShapedRewardNet)
+    trainer = algorithm(
+        demonstrations=trajectories,
+        demo_batch_size=1024,
+        gen_replay_buffer_capacity=4096,
+        n_disc_updates_per_round=4,
+        venv=venv,
+        gen_algo=learner,
+        reward_net=net(venv.observation_space, venv.action_space, normalize_input_layer=RunningNorm),
+        allow_variable_horizon=True,
+    )
     trainer.train(steps)
     return learner, steps
 
