@@ -10,7 +10,8 @@ function cell(row, name) {
 
 function rowFor(id, data) {
   let row = document.getElementById(`experiment-${id}`);
-  if (row || !data) return row;
+  // A page filtered by a tag lists only tagged experiments: a new one has no tags yet.
+  if (row || !data || table.closest("table").dataset.tag) return row;
   const empty = document.querySelector("#experiments .empty");
   if (empty) empty.remove();
   row = document.createElement("tr");
@@ -18,7 +19,7 @@ function rowFor(id, data) {
   const fields = [
     ["id", id], ["name", data.name ?? ""], ["method", data.method ?? ""],
     ["task", data.task ?? ""], ["status", "pending"],
-    ["iteration", `0 / ${data.iterations ?? 0}`], ["t", "–"], ["eta", "–"],
+    ["iteration", `0 / ${data.iterations ?? 0}`], ["t", "–"], ["eta", "–"], ["tags", ""],
   ];
   for (const [name, value] of fields) {
     const td = document.createElement("td");

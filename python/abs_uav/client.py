@@ -35,6 +35,7 @@ ROUTES = [
     ("post", "/api/v1/experiments"),
     ("get", "/api/v1/experiments"),
     ("get", "/api/v1/experiments/{id}"),
+    ("patch", "/api/v1/experiments/{id}"),
     ("get", "/api/v1/experiments/{id}/events"),
     ("post", "/api/v1/experiments/{id}/cancel"),
     ("post", "/api/v1/experiments/{id}/evaluations"),
@@ -42,6 +43,8 @@ ROUTES = [
     ("get", "/api/v1/experiments/{id}/export"),
     ("post", "/api/v1/comparisons"),
     ("get", "/api/v1/comparisons/{id}"),
+    ("patch", "/api/v1/comparisons/{id}"),
+    ("get", "/api/v1/comparisons"),
 ]
 
 _FINISHED = {"succeeded", "failed", "cancelled"}
@@ -190,8 +193,21 @@ class Client:
     def experiment(self, id: str) -> dict:
         return self._json("get", f"/api/v1/experiments/{_id(id)}")
 
-    def experiments(self) -> List[dict]:
-        return self._json("get", "/api/v1/experiments")["items"]
+    def experiments(self, tag: Optional[str] = None) -> List[dict]:
+        """The experiments (the first page), or only those tagged ``tag``."""
+        return self._json("get", "/api/v1/experiments", query={"tag": tag})["items"]
+
+    def comparisons(self, tag: Optional[str] = None) -> List[dict]:
+        """The comparisons (the first page), or only those tagged ``tag``."""
+        return self._json("get", "/api/v1/comparisons", query={"tag": tag})["items"]
+
+    def label(self, id: str, tags: Optional[List[str]] = None, note: Optional[str] = None,
+              comparison: bool = False) -> dict:
+        """Replace an experiment's (or with ``comparison=True`` a comparison's) tags and/or note;
+        returns ``{"id", "tags", "note"}``."""
+        body = {key: value for key, value in (("tags", tags), ("note", note)) if value is not None}
+        kind = "comparisons" if comparison else "experiments"
+        return self._json("patch", f"/api/v1/{kind}/{_id(id)}", body)
 
     def comparison(self, id: str) -> dict:
         return self._json("get", f"/api/v1/comparisons/{_id(id)}")

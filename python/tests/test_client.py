@@ -77,6 +77,13 @@ def test_an_experiment_from_upload_to_a_policy_scored_by_evaluate(service, demos
     kinds = [event["kind"] for event in client.events(launched["id"])]
     assert kinds[0] == "created" and kinds[-1] == "succeeded" and "iteration" in kinds
     check_exports(client, launched["id"], tmp_path)
+    labelled = client.label(launched["id"], tags=["from-python", "climb"], note="a tiny run")
+    assert labelled["tags"] == ["climb", "from-python"]
+    assert [e["id"] for e in client.experiments(tag="from-python")] == [launched["id"]]
+    assert client.experiment(launched["id"])["note"] == "a tiny run"
+    with pytest.raises(ServiceError) as refused:
+        client.label(launched["id"], tags=["no spaces"])
+    assert refused.value.status == 422 and "tags[0]" in refused.value.detail
 
 
 def check_exports(client, id, tmp_path):

@@ -1383,6 +1383,121 @@ fn deleting_takes_everything_an_experiment_or_comparison_owns_on_postgres() {
     deleting(&database);
 }
 
+/// Tags and notes on experiments and comparisons: set and replaced by `PATCH`, shown in the
+/// views, searched with `?tag=`, bounded, and kept when another run is deleted.
+fn labels(database: &Database) {
+    let coordinator = Coordinator::start(database, &Settings::default());
+    let climb = upload_bundled(&coordinator, "climb");
+    let combined = upload_bundled(&coordinator, "combined");
+    let lateral = upload_bundled(&coordinator, "fixed-altitude");
+    let experiments = coordinator.url("/api/v1/experiments");
+    let launch = || {
+        let launched = post_json(
+            &experiments,
+            &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "config": tiny()}),
+        );
+        launched.json()["id"].as_str().unwrap().to_owned()
+    };
+    let (first, second) = (launch(), launch());
+    let labelled = patch_json(
+        &format!("{experiments}/{first}"),
+        &json!({"tags": ["seed:1", "ablation", "seed:1"], "note": "bins 9 × 9\nagainst 5 × 5"}),
+    );
+    assert_eq!(labelled.status, 200, "{}", String::from_utf8_lossy(&labelled.body));
+    assert_eq!(labelled.json()["tags"], json!(["ablation", "seed:1"]), "sorted, each once");
+    patch_json(&format!("{experiments}/{second}"), &json!({"tags": ["ablation"]}));
+    let tagged = |query: &str| -> Vec<String> {
+        get(&format!("{experiments}?{query}")).json()["items"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| e["id"].as_str().unwrap().to_owned())
+            .collect()
+    };
+    assert_eq!(tagged("tag=ablation"), [first.clone(), second.clone()]);
+    assert_eq!(tagged("tag=seed:1"), vec![first.clone()]);
+    assert_eq!(tagged("tag=ablation&page_size=1"), vec![first.clone()]);
+    assert!(tagged("tag=nothing").is_empty());
+    // A note alone leaves the tags; the view shows both.
+    patch_json(&format!("{experiments}/{first}"), &json!({"note": "kept"}));
+    let view = get(&format!("{experiments}/{first}")).json();
+    assert_eq!(
+        (view["tags"].clone(), view["note"].clone()),
+        (json!(["ablation", "seed:1"]), json!("kept"))
+    );
+    // The overview filters by a tag and links every tag it shows.
+    let page = String::from_utf8(get(&coordinator.url("/?tag=seed:1")).body).unwrap();
+    assert!(page.contains(&format!("id=\"experiment-{first}\"")), "{page}");
+    assert!(!page.contains(&format!("id=\"experiment-{second}\"")));
+    assert!(page.contains("data-tag=\"seed:1\"") && page.contains("href=\"/?tag=ablation\""));
+    let all = String::from_utf8(get(&coordinator.url("/")).body).unwrap();
+    assert!(all.contains(&format!("id=\"experiment-{second}\"")) && !all.contains("data-tag"));
+    assert_eq!(get(&coordinator.url("/?tag=a%20b")).status, 400);
+    // Bounds, each refusal naming what is wrong, and nothing changed by it.
+    let many: Vec<String> = (0..17).map(|i| format!("t{i}")).collect();
+    for (body, says) in [
+        (json!({"tags": many}), "tags: at most 16"),
+        (json!({"tags": ["a b"]}), "tags[0]"),
+        (json!({"tags": ["x".repeat(65)]}), "tags[0]: 1 to 64"),
+        (json!({"note": "a\u{0}b"}), "note: no control"),
+        (json!({"note": "n".repeat(4001)}), "note: at most 4000"),
+        (json!({"color": "red"}), "color"),
+        (json!({}), "give tags, a note or both"),
+    ] {
+        let answer = patch_json(&format!("{experiments}/{first}"), &body);
+        assert!(answer.status == 422 || answer.status == 400, "{body}: {}", answer.status);
+        let detail = answer.json()["detail"].as_str().unwrap_or_default().to_owned();
+        assert!(detail.contains(says), "{body}: {detail}");
+    }
+    assert_eq!(get(&format!("{experiments}/{first}")).json()["note"], "kept");
+    assert_eq!(patch_json(&format!("{experiments}/999999"), &json!({"note": "x"})).status, 404);
+    assert_eq!(get(&format!("{experiments}?tag=a%20b")).status, 400);
+    // Deleting another run keeps these labels; the deleted run's go with it.
+    post(&format!("{experiments}/{second}/cancel"), "application/json", b"");
+    assert_eq!(delete(&format!("{experiments}/{second}")).status, 204);
+    assert_eq!(tagged("tag=ablation"), vec![first.clone()]);
+    // Comparisons carry them too.
+    let comparisons = coordinator.url("/api/v1/comparisons");
+    let group = post_json(
+        &comparisons,
+        &json!({"name": "labelled", "demonstrations": {"combined": [combined], "climb": [climb], "fixed-altitude": [lateral]},
+                "fusions": ["block"], "config": tiny()}),
+    )
+    .json()["id"]
+        .as_str()
+        .unwrap()
+        .to_owned();
+    let answer = patch_json(
+        &format!("{comparisons}/{group}"),
+        &json!({"tags": ["study-a"], "note": "the first study"}),
+    );
+    assert_eq!(answer.status, 200);
+    let listed = get(&format!("{comparisons}?tag=study-a")).json();
+    assert_eq!(listed["items"][0]["id"].as_str(), Some(group.as_str()));
+    assert_eq!(listed["items"][0]["note"], "the first study");
+    assert_eq!(get(&format!("{comparisons}/{group}")).json()["tags"], json!(["study-a"]));
+    assert!(
+        get(&format!("{comparisons}?tag=ablation")).json()["items"].as_array().unwrap().is_empty()
+    );
+    assert_eq!(
+        get(&format!("{experiments}/{first}")).json()["tags"],
+        json!(["ablation", "seed:1"])
+    );
+}
+
+#[test]
+fn tags_and_notes_are_set_searched_bounded_and_kept_on_sqlite() {
+    let _serial = serial();
+    labels(&Database::sqlite());
+}
+
+#[test]
+fn tags_and_notes_are_set_searched_bounded_and_kept_on_postgres() {
+    let _serial = serial();
+    let Some(database) = Database::postgres() else { return };
+    labels(&database);
+}
+
 /// `--retention selected`: once an experiment has chosen its policy, its iterations keep their
 /// records but not their policies; the deployed one stays, and so does everything else.
 #[test]

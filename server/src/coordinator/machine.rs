@@ -564,6 +564,26 @@ impl Engine {
         Ok("cancelled".into())
     }
 
+    /// Replace the tags and/or the note of an experiment or a comparison (what is `None`
+    /// stays), checked by [`check_labels`]; the owner's tags and note after the change.
+    pub async fn label(
+        &self,
+        owner: q::Labelled,
+        id: i64,
+        tags: Option<Vec<String>>,
+        note: Option<String>,
+    ) -> Result<serde_json::Value, Refusal> {
+        let checked = check_labels(tags.clone().unwrap_or_default(), note.as_deref())?;
+        let tags = tags.map(|_| checked);
+        let mut tx = self.store.write().await?;
+        if !q::set_labels(&mut tx, owner, id, tags.as_deref(), note.as_deref()).await? {
+            return Err(Refusal::NotFound(format!("no {} {id}", owner.kind())));
+        }
+        let (tags, note) = q::labels(&mut tx, owner, id).await?.unwrap_or_default();
+        tx.commit().await?;
+        Ok(json!({"id": id.to_string(), "tags": tags, "note": note}))
+    }
+
     /// Delete a finished experiment with everything it owns. One that is pending or running
     /// must be cancelled first, and one that belongs to a comparison goes with its comparison.
     pub async fn delete_experiment(&self, id: i64) -> Result<(), Refusal> {
@@ -791,4 +811,53 @@ impl Engine {
         }
         self.commit(tx, pending).await
     }
+}
+
+/// The most tags an experiment or a comparison carries.
+pub const MAX_TAGS: usize = 16;
+/// The longest tag, in characters.
+pub const MAX_TAG_CHARS: usize = 64;
+/// The longest note, in characters.
+pub const MAX_NOTE_CHARS: usize = 4_000;
+
+/// Check a set of tags and a note: at most [`MAX_TAGS`] tags of 1 to [`MAX_TAG_CHARS`]
+/// ASCII letters, digits and `-_.:/+`, and a note of at most [`MAX_NOTE_CHARS`] characters with no
+/// control character but line breaks and tabs. The tags come back sorted, each once.
+pub fn check_labels(tags: Vec<String>, note: Option<&str>) -> Result<Vec<String>, Refusal> {
+    if tags.len() > MAX_TAGS {
+        return Err(Refusal::Unprocessable(format!(
+            "tags: at most {MAX_TAGS}, got {}",
+            tags.len()
+        )));
+    }
+    for (index, tag) in tags.iter().enumerate() {
+        let length = tag.chars().count();
+        if length == 0 || length > MAX_TAG_CHARS {
+            return Err(Refusal::Unprocessable(format!(
+                "tags[{index}]: 1 to {MAX_TAG_CHARS} characters, got {length}"
+            )));
+        }
+        if !tag.chars().all(|c| c.is_ascii_alphanumeric() || "-_.:/+".contains(c)) {
+            return Err(Refusal::Unprocessable(format!(
+                "tags[{index}]: ASCII letters, digits and -_.:/+ only, got {tag:?}"
+            )));
+        }
+    }
+    if let Some(note) = note {
+        let length = note.chars().count();
+        if length > MAX_NOTE_CHARS {
+            return Err(Refusal::Unprocessable(format!(
+                "note: at most {MAX_NOTE_CHARS} characters, got {length}"
+            )));
+        }
+        if note.chars().any(|c| c.is_control() && !matches!(c, '\n' | '\r' | '\t')) {
+            return Err(Refusal::Unprocessable(
+                "note: no control characters but line breaks and tabs".into(),
+            ));
+        }
+    }
+    let mut tags = tags;
+    tags.sort();
+    tags.dedup();
+    Ok(tags)
 }

@@ -35,6 +35,7 @@ pub mod views;
 
 pub use events::Event;
 use events::{Fanout, Pending};
+pub use machine::check_labels;
 use store::{NewJob, Store, Tx, q};
 
 /// Timing and retry settings.

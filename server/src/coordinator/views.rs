@@ -11,6 +11,7 @@ use abs_core::protocol::{self, Baseline, Row};
 use anyhow::anyhow;
 use serde_json::{Value, json};
 
+use super::store::q::Labelled;
 use super::store::{self, DemonstrationRow, Tx, now_ms, q};
 use super::{Engine, Event, Refusal, events_of_row};
 
@@ -146,6 +147,7 @@ async fn experiment_value(
     full: bool,
 ) -> ViewResult<Value> {
     let config: Value = serde_json::from_str(&row.config).map_err(internal)?;
+    let (tags, note) = q::labels(tx, Labelled::Experiment, row.id).await?.unwrap_or_default();
     let planned = config["irl_iterations"].as_u64().unwrap_or(0);
     let (done, t, spent) = q::iteration_count(tx, row.id).await?;
     // ETA: the iterations still planned at the mean pace so far (the loop may stop earlier,
@@ -163,7 +165,7 @@ async fn experiment_value(
         "demonstrations": demonstrations.iter().map(i64::to_string).collect::<Vec<_>>(),
         "progress": {"iteration": (done - 1).max(0), "iterations": if row.method == "bc" { 0 } else { planned }, "t": t, "eta_seconds": eta},
         "created_at": row.created_at, "updated_at": row.updated_at,
-        "kernel": row.kernel,
+        "kernel": row.kernel, "tags": tags, "note": note,
     });
     let backend = row.backend.as_deref().unwrap_or("native");
     value["backend"] = json!(backend);
@@ -292,8 +294,9 @@ async fn comparison_summaries(
     for (id, name, created_at) in groups {
         let members = q::experiments(tx, 0, 10_000, Some(*id)).await?;
         let statuses: Vec<&str> = members.iter().map(|m| m.status.as_str()).collect();
+        let (tags, note) = q::labels(tx, Labelled::Comparison, *id).await?.unwrap_or_default();
         items.push(json!({"id": id.to_string(), "name": name, "created_at": created_at,
-                          "status": group_status(&statuses),
+                          "status": group_status(&statuses), "tags": tags, "note": note,
                           "experiments": members.iter().map(|m| m.id.to_string()).collect::<Vec<_>>()}));
     }
     Ok(items)
@@ -336,9 +339,13 @@ impl Engine {
         after: i64,
         size: i64,
         comparison: Option<i64>,
+        tag: Option<&str>,
     ) -> ViewResult<(Vec<Value>, Option<i64>)> {
         let mut tx = self.store.read().await?;
-        let rows = q::experiments(&mut tx, after, size, comparison).await?;
+        let rows = match tag {
+            Some(tag) => q::experiments_tagged(&mut tx, after, size, tag, comparison).await?,
+            None => q::experiments(&mut tx, after, size, comparison).await?,
+        };
         let mut items = Vec::with_capacity(rows.len());
         for row in &rows {
             items.push(experiment_value(&mut tx, row, false).await?);
@@ -348,9 +355,14 @@ impl Engine {
     }
 
     /// The newest `limit` experiment summaries older than id `before`, newest first.
-    pub async fn latest_experiments(&self, before: i64, limit: i64) -> ViewResult<Vec<Value>> {
+    pub async fn latest_experiments(
+        &self,
+        before: i64,
+        limit: i64,
+        tag: Option<&str>,
+    ) -> ViewResult<Vec<Value>> {
         let mut tx = self.store.read().await?;
-        let rows = q::latest_experiments(&mut tx, before, limit).await?;
+        let rows = q::latest_experiments(&mut tx, before, limit, tag).await?;
         let mut items = Vec::with_capacity(rows.len());
         for row in &rows {
             items.push(experiment_value(&mut tx, row, false).await?);
@@ -360,9 +372,13 @@ impl Engine {
     }
 
     /// The newest comparisons with their status, newest first.
-    pub async fn latest_comparisons(&self, limit: i64) -> ViewResult<Vec<Value>> {
+    pub async fn latest_comparisons(
+        &self,
+        limit: i64,
+        tag: Option<&str>,
+    ) -> ViewResult<Vec<Value>> {
         let mut tx = self.store.read().await?;
-        let groups = q::latest_comparisons(&mut tx, limit).await?;
+        let groups = q::latest_comparisons(&mut tx, limit, tag).await?;
         let items = comparison_summaries(&mut tx, &groups).await?;
         tx.commit().await?;
         Ok(items)
@@ -373,9 +389,13 @@ impl Engine {
         &self,
         after: i64,
         size: i64,
+        tag: Option<&str>,
     ) -> ViewResult<(Vec<Value>, Option<i64>)> {
         let mut tx = self.store.read().await?;
-        let groups = q::comparisons(&mut tx, after, size).await?;
+        let groups = match tag {
+            Some(tag) => q::comparisons_tagged(&mut tx, after, size, tag).await?,
+            None => q::comparisons(&mut tx, after, size).await?,
+        };
         let items = comparison_summaries(&mut tx, &groups).await?;
         tx.commit().await?;
         Ok((items, groups.last().map(|g| g.0)))
@@ -482,6 +502,7 @@ impl Engine {
         for row in &rows {
             experiments.push(experiment_value(&mut tx, row, false).await?);
         }
+        let (tags, note) = q::labels(&mut tx, Labelled::Comparison, id).await?.unwrap_or_default();
         tx.commit().await?;
         let (mut by_seed, demonstrator, problems) = self.comparison_results_by_seed(id).await?;
         // Each seed's rows (against the demonstrator on the same cases), then the table across
@@ -505,7 +526,7 @@ impl Engine {
         let status = group_status(&statuses);
         Ok(json!({
             "id": id.to_string(), "name": name, "status": status, "created_at": created_at,
-            "experiments": experiments, "table2": table2, "table3": table3, "alpha": protocol::ALPHA,
+            "tags": tags, "note": note, "experiments": experiments, "table2": table2, "table3": table3, "alpha": protocol::ALPHA,
             "across_seeds": across, "problems": problems,
         }))
     }

@@ -384,6 +384,7 @@ pub(crate) struct ListQuery {
     page_size: Option<i64>,
     page_token: Option<String>,
     comparison: Option<String>,
+    tag: Option<String>,
 }
 
 #[utoipa::path(get, path = "/api/v1/experiments", responses((status = 200, description = "Experiments, paginated"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
@@ -394,7 +395,8 @@ pub(crate) async fn list_experiments(
     let (after, size) =
         Page { page_size: query.page_size, page_token: query.page_token }.resolve()?;
     let comparison = query.comparison.as_deref().map(|c| id_of(c, "comparison")).transpose()?;
-    let (items, last) = state.engine.experiments_view(after, size, comparison).await?;
+    let tag = query.tag.as_deref().map(tag_of).transpose()?;
+    let (items, last) = state.engine.experiments_view(after, size, comparison, tag).await?;
     Ok(Json(page(items, last, size)))
 }
 
@@ -967,14 +969,76 @@ pub(crate) async fn delete_experiment(
     Ok(StatusCode::NO_CONTENT.into_response())
 }
 
+#[derive(Debug, Deserialize)]
+pub(crate) struct ComparisonListQuery {
+    page_size: Option<i64>,
+    page_token: Option<String>,
+    tag: Option<String>,
+}
+
 #[utoipa::path(get, path = "/api/v1/comparisons", responses((status = 200, description = "Comparisons, paginated"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
 pub(crate) async fn list_comparisons(
     State(state): State<AppState>,
-    ApiQuery(paging): ApiQuery<Page>,
+    ApiQuery(query): ApiQuery<ComparisonListQuery>,
 ) -> ApiResult<Json<Value>> {
-    let (after, size) = paging.resolve()?;
-    let (items, last) = state.engine.comparisons_view(after, size).await?;
+    let (after, size) =
+        Page { page_size: query.page_size, page_token: query.page_token }.resolve()?;
+    let tag = query.tag.as_deref().map(tag_of).transpose()?;
+    let (items, last) = state.engine.comparisons_view(after, size, tag).await?;
     Ok(Json(page(items, last, size)))
+}
+
+/// A `?tag=` filter, checked as a tag is.
+fn tag_of(tag: &str) -> ApiResult<&str> {
+    crate::coordinator::check_labels(vec![tag.to_owned()], None)
+        .map_err(|e| Problem::bad_request(e.to_string().replacen("tags[0]", "tag", 1)))?;
+    Ok(tag)
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(crate) struct LabelsBody {
+    tags: Option<Vec<String>>,
+    note: Option<String>,
+}
+
+/// `PATCH` of an experiment's or a comparison's tags and note.
+async fn patch_labels(
+    state: &AppState,
+    owner: crate::coordinator::store::q::Labelled,
+    id: &str,
+    headers: &HeaderMap,
+    raw: Body,
+) -> ApiResult<Json<Value>> {
+    let key = id_of(id, owner.kind())?;
+    let bytes = read_body(raw, JSON_BODY_LIMIT, &state.bodies).await?;
+    let body: LabelsBody = parse_json(headers, &bytes)?;
+    if body.tags.is_none() && body.note.is_none() {
+        return Err(Problem::unprocessable("give tags, a note or both"));
+    }
+    Ok(Json(state.engine.label(owner, key, body.tags, body.note).await?))
+}
+
+#[utoipa::path(patch, path = "/api/v1/experiments/{id}", params(("id" = String, Path, description = "The id")), request_body(content = Object, description = "{\"tags\": [..], \"note\": \"..\"}: either or both, each replacing what was there (at most 16 tags of 1-64 letters, digits and -_.:/+; a note of at most 4,000 characters)"), responses((status = 200, description = "The experiment's tags and note"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+pub(crate) async fn label_experiment(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    raw: Body,
+) -> ApiResult<Json<Value>> {
+    patch_labels(&state, crate::coordinator::store::q::Labelled::Experiment, &id, &headers, raw)
+        .await
+}
+
+#[utoipa::path(patch, path = "/api/v1/comparisons/{id}", params(("id" = String, Path, description = "The id")), request_body(content = Object, description = "{\"tags\": [..], \"note\": \"..\"}: either or both, each replacing what was there"), responses((status = 200, description = "The comparison's tags and note"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+pub(crate) async fn label_comparison(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    raw: Body,
+) -> ApiResult<Json<Value>> {
+    patch_labels(&state, crate::coordinator::store::q::Labelled::Comparison, &id, &headers, raw)
+        .await
 }
 
 #[utoipa::path(delete, path = "/api/v1/comparisons/{id}", params(("id" = String, Path, description = "The id")), responses((status = 204, description = "Deleted, with its experiments and everything they own"), (status = 409, description = "An experiment of it is pending or running", content_type = "application/problem+json"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]

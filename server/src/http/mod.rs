@@ -219,7 +219,10 @@ pub fn router(state: AppState) -> Router {
         )
         .route("/demonstrations/{id}/episodes", get(api::get_episodes))
         .route("/experiments", post(api::launch).get(api::list_experiments))
-        .route("/experiments/{id}", get(api::get_experiment).delete(api::delete_experiment))
+        .route(
+            "/experiments/{id}",
+            get(api::get_experiment).delete(api::delete_experiment).patch(api::label_experiment),
+        )
         .route("/experiments/{id}/events", get(api::events))
         .route("/experiments/{id}/cancel", post(api::cancel))
         .route("/experiments/{id}/evaluations", post(api::evaluate))
@@ -227,7 +230,10 @@ pub fn router(state: AppState) -> Router {
         .route("/experiments/{id}/export", get(api::export_experiment))
         .route("/experiments/{id}/jobs", get(api::experiment_jobs))
         .route("/comparisons", post(api::launch_comparison).get(api::list_comparisons))
-        .route("/comparisons/{id}", get(api::get_comparison).delete(api::delete_comparison))
+        .route(
+            "/comparisons/{id}",
+            get(api::get_comparison).delete(api::delete_comparison).patch(api::label_comparison),
+        )
         .route("/workers", get(api::workers))
         .route("/events", get(api::all_events))
         .route("/teleop", get(teleop::teleop))

@@ -27,6 +27,7 @@ use super::api;
         api::launch,
         api::list_experiments,
         api::get_experiment,
+        api::label_experiment,
         api::events,
         api::all_events,
         api::cancel,
@@ -38,6 +39,7 @@ use super::api;
         api::launch_comparison,
         api::list_comparisons,
         api::get_comparison,
+        api::label_comparison,
         api::delete_comparison,
         api::workers,
         api::readyz,
@@ -288,6 +290,14 @@ pub fn complete(mut doc: Value) -> Value {
                         "comparison",
                         "Only the experiments of this comparison",
                         json!({"type": "string"}),
+                    ));
+                }
+                if path != "/api/v1/demonstrations" {
+                    parameters.push(query(
+                        "tag",
+                        "Only those with this tag",
+                        json!({"type": "string", "minLength": 1, "maxLength": 64,
+                               "pattern": "^[A-Za-z0-9_.:/+-]+$"}),
                     ));
                 }
                 operation["parameters"] = Value::Array(parameters);

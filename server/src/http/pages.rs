@@ -68,6 +68,7 @@ pub async fn favicon() -> Response {
 #[derive(Debug, serde::Deserialize)]
 pub struct OverviewPage {
     before: Option<i64>,
+    tag: Option<String>,
 }
 
 /// Rows shown on the overview.
@@ -79,8 +80,23 @@ pub async fn overview(
     super::problem::ApiQuery(page): super::problem::ApiQuery<OverviewPage>,
 ) -> Result<Response, Problem> {
     let before = page.before.unwrap_or(i64::MAX);
-    let experiments = state.engine.latest_experiments(before, OVERVIEW_ROWS).await?;
-    let comparisons = state.engine.latest_comparisons(20).await?;
+    let tag = page.tag.as_deref();
+    if let Some(tag) = tag {
+        crate::coordinator::check_labels(vec![tag.to_owned()], None)
+            .map_err(|e| Problem::bad_request(e.to_string().replacen("tags[0]", "tag", 1)))?;
+    }
+    let experiments = state.engine.latest_experiments(before, OVERVIEW_ROWS, tag).await?;
+    let comparisons = state.engine.latest_comparisons(20, tag).await?;
+    let tag_links = |item: &Value| -> String {
+        item["tags"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter_map(Value::as_str)
+            .map(|t| format!("<a class=\"tag\" href=\"/?tag={0}\">{0}</a>", escape(t)))
+            .collect::<Vec<_>>()
+            .join(" ")
+    };
     let workers = state.engine.workers_view().await?;
     let mut rows = String::new();
     for e in &experiments {
@@ -93,7 +109,9 @@ pub async fn overview(
             "<tr id=\"experiment-{id}\"><td data-field=\"id\"><a href=\"/experiments/{id}\">{id}</a></td>\
              <td data-field=\"name\">{name}</td><td data-field=\"method\">{method}</td>\
              <td data-field=\"task\">{task}</td><td data-field=\"status\" class=\"{status}\">{status}</td>\
-             <td data-field=\"iteration\">{i} / {n}</td><td data-field=\"t\">{t}</td><td data-field=\"eta\">{eta}</td></tr>\n",
+             <td data-field=\"iteration\">{i} / {n}</td><td data-field=\"t\">{t}</td><td data-field=\"eta\">{eta}</td>\
+             <td data-field=\"tags\">{tags}</td></tr>\n",
+            tags = tag_links(e),
             id = text("id"),
             name = text("name"),
             method = text("method"),
@@ -105,21 +123,23 @@ pub async fn overview(
     }
     if rows.is_empty() {
         rows.push_str(
-            "<tr class=\"empty\"><td colspan=\"8\">No experiments yet: launch one with POST \
+            "<tr class=\"empty\"><td colspan=\"9\">No experiments yet: launch one with POST \
              /api/v1/experiments or /api/v1/comparisons.</td></tr>",
         );
     }
     // Older experiments, a page at a time.
     let older = match experiments.last().and_then(|e| e["id"].as_str()) {
         Some(last) if experiments.len() as i64 == OVERVIEW_ROWS => {
-            format!("<p><a href=\"/?before={}\">Older experiments</a></p>", escape(last))
+            let also = tag.map(|t| format!("&amp;tag={}", escape(t))).unwrap_or_default();
+            format!("<p><a href=\"/?before={}{also}\">Older experiments</a></p>", escape(last))
         }
         _ => String::new(),
     };
     let mut comparison_rows = String::new();
     for c in &comparisons {
         comparison_rows.push_str(&format!(
-            "<tr><td><a href=\"/comparisons/{id}\">{id}</a></td><td>{name}</td><td class=\"{status}\">{status}</td><td>{n}</td></tr>",
+            "<tr><td><a href=\"/comparisons/{id}\">{id}</a></td><td>{name}</td><td class=\"{status}\">{status}</td><td>{n}</td><td>{tags}</td></tr>",
+            tags = tag_links(c),
             id = escape(c["id"].as_str().unwrap_or("")),
             name = escape(c["name"].as_str().unwrap_or("")),
             status = escape(c["status"].as_str().unwrap_or("")),
@@ -127,7 +147,7 @@ pub async fn overview(
         ));
     }
     if comparison_rows.is_empty() {
-        comparison_rows.push_str("<tr><td colspan=\"4\">No comparisons yet: <a href=\"/launch\">launch one</a>.</td></tr>");
+        comparison_rows.push_str("<tr><td colspan=\"5\">No comparisons yet: <a href=\"/launch\">launch one</a>.</td></tr>");
     }
     let mut worker_rows = String::new();
     for w in workers["items"].as_array().into_iter().flatten() {
@@ -145,16 +165,26 @@ pub async fn overview(
              URL.</td></tr>",
         );
     }
+    let (filter, filtered) = match tag {
+        Some(t) => (
+            format!(
+                "<p id=\"filter\">Tagged <strong>{0}</strong> · <a href=\"/\">show all</a></p>",
+                escape(t)
+            ),
+            format!(" data-tag=\"{}\"", escape(t)),
+        ),
+        None => (String::new(), String::new()),
+    };
     let page = format!(
         "<!doctype html><html lang=\"en\"><head><meta charset=\"utf-8\">\
          <meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">\
          <title>ABS experiments</title>{LINKS}\
          <script type=\"module\" src=\"/assets/overview.js\"></script></head><body>{NAV}\
          <h1>ABS experiments <span id=\"live\">connecting…</span></h1>\
-         <table id=\"experiments\"><thead><tr><th>id</th><th>name</th><th>method</th><th>task</th>\
-         <th>status</th><th>iteration</th><th>t</th><th>ETA</th></tr></thead><tbody>{rows}</tbody></table>{older}\
+         {filter}<table id=\"experiments\"{filtered}><thead><tr><th>id</th><th>name</th><th>method</th><th>task</th>\
+         <th>status</th><th>iteration</th><th>t</th><th>ETA</th><th>tags</th></tr></thead><tbody>{rows}</tbody></table>{older}\
          <h2>Comparisons</h2><table id=\"comparisons\"><thead><tr><th>id</th><th>name</th><th>status</th>\
-         <th>experiments</th></tr></thead><tbody>{comparison_rows}</tbody></table>\
+         <th>experiments</th><th>tags</th></tr></thead><tbody>{comparison_rows}</tbody></table>\
          <h2>Workers</h2><table id=\"workers\"><thead><tr><th>id</th><th>host</th><th>job</th>\
          <th>jobs done</th></tr></thead><tbody>{worker_rows}</tbody></table>\
          <p>API: <a href=\"/api/v1/openapi.json\">OpenAPI</a> · \

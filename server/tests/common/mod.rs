@@ -346,6 +346,15 @@ pub fn post_json(url: &str, body: &Value) -> Answer {
     post(url, "application/json", body.to_string().as_bytes())
 }
 
+pub fn patch_json(url: &str, body: &Value) -> Answer {
+    answer_of(
+        agent()
+            .patch(url)
+            .header("content-type", "application/json")
+            .send(body.to_string().as_bytes()),
+    )
+}
+
 pub fn delete(url: &str) -> Answer {
     answer_of(agent().delete(url).call())
 }

@@ -72,6 +72,7 @@ const SQLITE_MIGRATIONS: &[(i64, &str, &str)] = &[
     (4, "backend", include_str!("../../../../migrations/sqlite/0004_backend.sql")),
     (5, "hardening", include_str!("../../../../migrations/sqlite/0005_hardening.sql")),
     (6, "strata", include_str!("../../../../migrations/sqlite/0006_strata.sql")),
+    (7, "labels", include_str!("../../../../migrations/sqlite/0007_labels.sql")),
 ];
 const POSTGRES_MIGRATIONS: &[(i64, &str, &str)] = &[
     (1, "initial", include_str!("../../../../migrations/postgres/0001_initial.sql")),
@@ -80,6 +81,7 @@ const POSTGRES_MIGRATIONS: &[(i64, &str, &str)] = &[
     (4, "backend", include_str!("../../../../migrations/postgres/0004_backend.sql")),
     (5, "hardening", include_str!("../../../../migrations/postgres/0005_hardening.sql")),
     (6, "strata", include_str!("../../../../migrations/postgres/0006_strata.sql")),
+    (7, "labels", include_str!("../../../../migrations/postgres/0007_labels.sql")),
 ];
 
 /// The server-side limits every Postgres connection of the store sets (unless its URL's

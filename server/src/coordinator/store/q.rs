@@ -123,19 +123,27 @@ pub async fn experiments(
     rows.iter().map(ExperimentRow::from_row).collect()
 }
 
-/// The newest `limit` experiments older than id `before`, newest first.
+/// The newest `limit` experiments older than id `before`, newest first; with `tag`, only those
+/// tagged so.
 pub async fn latest_experiments(
     tx: &mut Tx,
     before: i64,
     limit: i64,
+    tag: Option<&str>,
 ) -> Result<Vec<ExperimentRow>> {
-    let rows = sqlx::query(&format!(
-        "SELECT {EXPERIMENT_COLUMNS} FROM experiments WHERE id < $1 ORDER BY id DESC LIMIT $2"
-    ))
-    .bind(before)
-    .bind(limit)
-    .fetch_all(tx.connection())
-    .await?;
+    let tagged = if tag.is_some() {
+        " AND id IN (SELECT owner_id FROM tags WHERE kind = 'experiment' AND tag = $3)"
+    } else {
+        ""
+    };
+    let sql = format!(
+        "SELECT {EXPERIMENT_COLUMNS} FROM experiments WHERE id < $1{tagged} ORDER BY id DESC LIMIT $2"
+    );
+    let mut query = sqlx::query(&sql).bind(before).bind(limit);
+    if let Some(tag) = tag {
+        query = query.bind(tag);
+    }
+    let rows = query.fetch_all(tx.connection()).await?;
     rows.iter().map(ExperimentRow::from_row).collect()
 }
 
@@ -381,12 +389,23 @@ pub async fn iteration_count(tx: &mut Tx, experiment: i64) -> Result<(i64, Optio
 }
 
 /// The newest `limit` comparisons (id, name, creation time), newest first.
-pub async fn latest_comparisons(tx: &mut Tx, limit: i64) -> Result<Vec<(i64, String, i64)>> {
-    let rows =
-        sqlx::query("SELECT id, name, created_at FROM comparisons ORDER BY id DESC LIMIT $1")
-            .bind(limit)
-            .fetch_all(tx.connection())
-            .await?;
+pub async fn latest_comparisons(
+    tx: &mut Tx,
+    limit: i64,
+    tag: Option<&str>,
+) -> Result<Vec<(i64, String, i64)>> {
+    let tagged = if tag.is_some() {
+        " WHERE id IN (SELECT owner_id FROM tags WHERE kind = 'comparison' AND tag = $2)"
+    } else {
+        ""
+    };
+    let sql =
+        format!("SELECT id, name, created_at FROM comparisons{tagged} ORDER BY id DESC LIMIT $1");
+    let mut query = sqlx::query(&sql).bind(limit);
+    if let Some(tag) = tag {
+        query = query.bind(tag);
+    }
+    let rows = query.fetch_all(tx.connection()).await?;
     rows.iter().map(|row| Ok((row.try_get(0)?, row.try_get(1)?, row.try_get(2)?))).collect()
 }
 
@@ -1397,6 +1416,7 @@ pub async fn job_attempts(tx: &mut Tx, job: i64) -> Result<Vec<serde_json::Value
 /// policy, evaluations, learner states, events and demonstration links.
 pub async fn delete_experiment(tx: &mut Tx, id: i64) -> Result<()> {
     for sql in [
+        "DELETE FROM tags WHERE kind = 'experiment' AND owner_id = $1",
         "DELETE FROM attempts WHERE job_id IN (SELECT id FROM jobs WHERE experiment_id = $1)",
         "DELETE FROM jobs WHERE experiment_id = $1",
         "DELETE FROM iterations WHERE experiment_id = $1",
@@ -1416,6 +1436,7 @@ pub async fn delete_experiment(tx: &mut Tx, id: i64) -> Result<()> {
 /// comparison; its experiments go first, with [`delete_experiment`].
 pub async fn delete_comparison(tx: &mut Tx, id: i64) -> Result<()> {
     for sql in [
+        "DELETE FROM tags WHERE kind = 'comparison' AND owner_id = $1",
         "DELETE FROM attempts WHERE job_id IN (SELECT id FROM jobs WHERE comparison_id = $1)",
         "DELETE FROM jobs WHERE comparison_id = $1",
         "DELETE FROM evaluations WHERE comparison_id = $1",
@@ -1432,6 +1453,138 @@ pub async fn comparisons(tx: &mut Tx, after: i64, limit: i64) -> Result<Vec<(i64
         "SELECT id, name, created_at FROM comparisons WHERE id > $1 ORDER BY id LIMIT $2",
     )
     .bind(after)
+    .bind(limit)
+    .fetch_all(tx.connection())
+    .await?;
+    rows.iter().map(|row| Ok((row.try_get(0)?, row.try_get(1)?, row.try_get(2)?))).collect()
+}
+
+/// What carries tags and a note.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Labelled {
+    /// An experiment.
+    Experiment,
+    /// A comparison.
+    Comparison,
+}
+
+impl Labelled {
+    /// The `kind` of its tag rows.
+    pub fn kind(self) -> &'static str {
+        match self {
+            Labelled::Experiment => "experiment",
+            Labelled::Comparison => "comparison",
+        }
+    }
+
+    fn table(self) -> &'static str {
+        match self {
+            Labelled::Experiment => "experiments",
+            Labelled::Comparison => "comparisons",
+        }
+    }
+}
+
+/// An owner's tags (in order) and note, or `None` when there is no such owner.
+pub async fn labels(
+    tx: &mut Tx,
+    owner: Labelled,
+    id: i64,
+) -> Result<Option<(Vec<String>, String)>> {
+    let note: Option<String> =
+        sqlx::query_scalar(&format!("SELECT note FROM {} WHERE id = $1", owner.table()))
+            .bind(id)
+            .fetch_optional(tx.connection())
+            .await?;
+    let Some(note) = note else { return Ok(None) };
+    let tags: Vec<String> =
+        sqlx::query_scalar("SELECT tag FROM tags WHERE kind = $1 AND owner_id = $2 ORDER BY tag")
+            .bind(owner.kind())
+            .bind(id)
+            .fetch_all(tx.connection())
+            .await?;
+    Ok(Some((tags, note)))
+}
+
+/// Replace an owner's tags and/or note (what is `None` stays); `false` when there is no
+/// such owner. The owner's row is locked first, so two edits of one owner apply in turn.
+pub async fn set_labels(
+    tx: &mut Tx,
+    owner: Labelled,
+    id: i64,
+    tags: Option<&[String]>,
+    note: Option<&str>,
+) -> Result<bool> {
+    let lock = row_lock(tx.backend());
+    let found = sqlx::query(&format!("SELECT id FROM {} WHERE id = $1{lock}", owner.table()))
+        .bind(id)
+        .fetch_optional(tx.connection())
+        .await?
+        .is_some();
+    if !found {
+        return Ok(false);
+    }
+    if let Some(note) = note {
+        sqlx::query(&format!("UPDATE {} SET note = $1 WHERE id = $2", owner.table()))
+            .bind(note)
+            .bind(id)
+            .execute(tx.connection())
+            .await?;
+    }
+    if let Some(tags) = tags {
+        sqlx::query("DELETE FROM tags WHERE kind = $1 AND owner_id = $2")
+            .bind(owner.kind())
+            .bind(id)
+            .execute(tx.connection())
+            .await?;
+        for tag in tags {
+            sqlx::query("INSERT INTO tags (kind, owner_id, tag) VALUES ($1, $2, $3)")
+                .bind(owner.kind())
+                .bind(id)
+                .bind(tag)
+                .execute(tx.connection())
+                .await?;
+        }
+    }
+    Ok(true)
+}
+
+/// A page of the experiments tagged `tag`, after id `after`; `comparison` limits it to one
+/// group.
+pub async fn experiments_tagged(
+    tx: &mut Tx,
+    after: i64,
+    limit: i64,
+    tag: &str,
+    comparison: Option<i64>,
+) -> Result<Vec<ExperimentRow>> {
+    let group = if comparison.is_some() { " AND comparison_id = $4" } else { "" };
+    let sql = format!(
+        "SELECT {EXPERIMENT_COLUMNS} FROM experiments WHERE id > $1 AND id IN \
+         (SELECT owner_id FROM tags WHERE kind = 'experiment' AND tag = $2){group} \
+         ORDER BY id LIMIT $3"
+    );
+    let mut query = sqlx::query(&sql).bind(after).bind(tag).bind(limit);
+    if let Some(group) = comparison {
+        query = query.bind(group);
+    }
+    let rows = query.fetch_all(tx.connection()).await?;
+    rows.iter().map(ExperimentRow::from_row).collect()
+}
+
+/// A page of the comparisons tagged `tag` after id `after`: id, name, creation time.
+pub async fn comparisons_tagged(
+    tx: &mut Tx,
+    after: i64,
+    limit: i64,
+    tag: &str,
+) -> Result<Vec<(i64, String, i64)>> {
+    let rows = sqlx::query(
+        "SELECT id, name, created_at FROM comparisons WHERE id > $1 AND id IN \
+         (SELECT owner_id FROM tags WHERE kind = 'comparison' AND tag = $2) ORDER BY id LIMIT $3",
+    )
+    .bind(after)
+    .bind(tag)
     .bind(limit)
     .fetch_all(tx.connection())
     .await?;
