@@ -265,10 +265,12 @@ pub fn complete(mut doc: Value) -> Value {
                 ),
             );
             respond("421", problem_response("The Host is not one this coordinator answers to"));
-            if method == "post" || method == "delete" {
+            if matches!(method.as_str(), "post" | "delete" | "patch") {
                 respond("401", problem_response("No valid token (when one is set)"));
                 respond("403", problem_response("From a page of another origin"));
-                respond("429", problem_response("This client's rate limit; see Retry-After"));
+                if method != "patch" {
+                    respond("429", problem_response("This client's rate limit; see Retry-After"));
+                }
                 operation["security"] = json!([{"bearer": []}, {}]);
             }
             if let Some(parameters) = operation.get_mut("parameters").and_then(Value::as_array_mut)
@@ -435,7 +437,7 @@ mod tests {
         assert_eq!(doc["components"]["securitySchemes"]["bearer"]["scheme"], "bearer");
         for (path, item) in doc["paths"].as_object().unwrap() {
             for (method, operation) in item.as_object().unwrap() {
-                if method == "post" || method == "delete" {
+                if matches!(method.as_str(), "post" | "delete" | "patch") {
                     assert!(operation.get("security").is_some(), "{method} {path}");
                 }
                 assert!(operation["responses"].as_object().is_some_and(|r| !r.is_empty()));
@@ -447,7 +449,8 @@ mod tests {
             .iter()
             .map(|p| p["name"].as_str().unwrap())
             .collect();
-        assert_eq!(names, ["page_size", "page_token", "comparison"]);
+        assert_eq!(names, ["page_size", "page_token", "comparison", "tag"]);
+        assert!(doc["paths"]["/api/v1/experiments/{id}"]["patch"].get("security").is_some());
         let launched = &doc["paths"]["/api/v1/experiments"]["post"]["responses"];
         assert!(launched.get("201").is_some() && launched.get("200").is_none());
         for path in ["/healthz", "/api/v1/openapi.json", "/", "/experiments/{id}"] {
