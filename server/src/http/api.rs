@@ -1005,7 +1005,7 @@ pub(crate) struct LabelsBody {
 /// `PATCH` of an experiment's or a comparison's tags and note.
 async fn patch_labels(
     state: &AppState,
-    owner: crate::coordinator::store::q::Labelled,
+    owner: crate::coordinator::Labelled,
     id: &str,
     headers: &HeaderMap,
     raw: Body,
@@ -1026,8 +1026,7 @@ pub(crate) async fn label_experiment(
     headers: HeaderMap,
     raw: Body,
 ) -> ApiResult<Json<Value>> {
-    patch_labels(&state, crate::coordinator::store::q::Labelled::Experiment, &id, &headers, raw)
-        .await
+    patch_labels(&state, crate::coordinator::Labelled::Experiment, &id, &headers, raw).await
 }
 
 #[utoipa::path(patch, path = "/api/v1/comparisons/{id}", params(("id" = String, Path, description = "The id")), request_body(content = Object, description = "{\"tags\": [..], \"note\": \"..\"}: either or both, each replacing what was there"), responses((status = 200, description = "The comparison's tags and note"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
@@ -1037,8 +1036,7 @@ pub(crate) async fn label_comparison(
     headers: HeaderMap,
     raw: Body,
 ) -> ApiResult<Json<Value>> {
-    patch_labels(&state, crate::coordinator::store::q::Labelled::Comparison, &id, &headers, raw)
-        .await
+    patch_labels(&state, crate::coordinator::Labelled::Comparison, &id, &headers, raw).await
 }
 
 #[utoipa::path(delete, path = "/api/v1/comparisons/{id}", params(("id" = String, Path, description = "The id")), responses((status = 204, description = "Deleted, with its experiments and everything they own"), (status = 409, description = "An experiment of it is pending or running", content_type = "application/problem+json"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
