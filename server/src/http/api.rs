@@ -1019,7 +1019,7 @@ async fn patch_labels(
     Ok(Json(state.engine.label(owner, key, body.tags, body.note).await?))
 }
 
-#[utoipa::path(patch, path = "/api/v1/experiments/{id}", params(("id" = String, Path, description = "The id")), request_body(content = Object, description = "{\"tags\": [..], \"note\": \"..\"}: either or both, each replacing what was there (at most 16 tags of 1-64 letters, digits and -_.:/+; a note of at most 4,000 characters)"), responses((status = 200, description = "The experiment's tags and note"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(patch, path = "/api/v1/experiments/{id}", params(("id" = String, Path, description = "The id")), request_body(content = Object, description = "{\"tags\": [..], \"note\": \"..\"}: either or both, each replacing what was there (at most 16 tags of 1-64 ASCII letters, digits and -_.:/+; a note of at most 4,000 characters without control characters but line breaks and tabs; a refusal is a 422 naming the field)"), responses((status = 200, description = "The experiment's tags and note"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
 pub(crate) async fn label_experiment(
     State(state): State<AppState>,
     Path(id): Path<String>,
