@@ -13,7 +13,7 @@
 //! has a UGV out of view ended by losing it: `terminal` (imitation), terminated (Minari);
 //! otherwise it reached the horizon: not terminal, truncated.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 
 use abs_core::demonstration::DemonstrationSet;
@@ -323,6 +323,10 @@ impl Dataset {
         {
             bail!("{} exists already and is not an empty directory", target.display());
         }
+        // The dataset's own files, relative to `target`; the rest (shared) relative to `root`.
+        let prefix = if self.owned.is_empty() { String::new() } else { format!("{}/", self.owned) };
+        let (own, shared): (Vec<_>, Vec<_>) =
+            self.files.iter().partition(|(path, _)| path.starts_with(&prefix));
         let parent =
             target.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
         std::fs::create_dir_all(parent)
@@ -330,17 +334,8 @@ impl Dataset {
         let name = target.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
         let staging = parent.join(format!(".{name}.{}.tmp", std::process::id()));
         let result = (|| -> Result<()> {
-            let prefix =
-                if self.owned.is_empty() { String::new() } else { format!("{}/", self.owned) };
-            for (path, bytes) in &self.files {
-                let Some(inner) = path.strip_prefix(&prefix) else { continue };
-                let file = staging.join(inner);
-                if let Some(directory) = file.parent() {
-                    std::fs::create_dir_all(directory)
-                        .with_context(|| format!("cannot create {}", directory.display()))?;
-                }
-                std::fs::write(&file, bytes)
-                    .with_context(|| format!("cannot write {}", file.display()))?;
+            for (path, bytes) in &own {
+                write_file(&staging.join(&path[prefix.len()..]), bytes)?;
             }
             if target.exists() {
                 std::fs::remove_dir(&target)
@@ -353,21 +348,11 @@ impl Dataset {
             let _ = std::fs::remove_dir_all(&staging);
         }
         result?;
-        let prefix = if self.owned.is_empty() { String::new() } else { format!("{}/", self.owned) };
-        for (path, bytes) in &self.files {
-            if !prefix.is_empty() && path.starts_with(&prefix) {
-                continue;
+        for (path, bytes) in shared {
+            let file = root.join(path);
+            if !file.exists() {
+                write_file(&file, bytes)?;
             }
-            let file: PathBuf = root.join(path);
-            if file.exists() {
-                continue;
-            }
-            if let Some(directory) = file.parent() {
-                std::fs::create_dir_all(directory)
-                    .with_context(|| format!("cannot create {}", directory.display()))?;
-            }
-            std::fs::write(&file, bytes)
-                .with_context(|| format!("cannot write {}", file.display()))?;
         }
         Ok(())
     }
@@ -386,6 +371,15 @@ impl Dataset {
         }
         Ok(builder.into_inner()?)
     }
+}
+
+/// Write `bytes` to `file`, making its directory first.
+fn write_file(file: &Path, bytes: &[u8]) -> Result<()> {
+    if let Some(directory) = file.parent() {
+        std::fs::create_dir_all(directory)
+            .with_context(|| format!("cannot create {}", directory.display()))?;
+    }
+    std::fs::write(file, bytes).with_context(|| format!("cannot write {}", file.display()))
 }
 
 #[cfg(test)]

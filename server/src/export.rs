@@ -258,10 +258,12 @@ pub fn steps(view: &Value) -> Result<Table> {
             case.push(i64::try_from(index).context("case index")?);
             seed.push(case_seed);
             step.push(i64::try_from(k).context("step index")?);
-            let [cx, cy, ugv_x, ugv_y, ra_i, ra_a] =
-                [0, 1, 2, 3, 4, 5].map(|j| values[j].unwrap_or(f64::NAN));
-            distance.push(Some(abs_core::metrics::distance_error(cx, cy, ugv_x, ugv_y)));
-            radius.push(Some(abs_core::metrics::radius_error(ra_i, ra_a)));
+            // A reading the record lacks leaves its errors missing, not NaN.
+            let reading: Option<Vec<f64>> = values.iter().copied().collect();
+            distance.push(
+                reading.as_ref().map(|r| abs_core::metrics::distance_error(r[0], r[1], r[2], r[3])),
+            );
+            radius.push(reading.as_ref().map(|r| abs_core::metrics::radius_error(r[4], r[5])));
             for (column, value) in readings.iter_mut().zip(values) {
                 column.push(value);
             }

@@ -573,8 +573,9 @@ impl Engine {
         tags: Option<Vec<String>>,
         note: Option<String>,
     ) -> Result<serde_json::Value, Refusal> {
-        let checked = check_labels(tags.clone().unwrap_or_default(), note.as_deref())?;
-        let tags = tags.map(|_| checked);
+        let replaces_tags = tags.is_some();
+        let checked = check_labels(tags.unwrap_or_default(), note.as_deref())?;
+        let tags = replaces_tags.then_some(checked);
         let mut tx = self.store.write().await?;
         if !q::set_labels(&mut tx, owner, id, tags.as_deref(), note.as_deref()).await? {
             return Err(Refusal::NotFound(format!("no {} {id}", owner.kind())));
@@ -860,4 +861,12 @@ pub fn check_labels(tags: Vec<String>, note: Option<&str>) -> Result<Vec<String>
     tags.sort();
     tags.dedup();
     Ok(tags)
+}
+
+/// Check one tag as a `?tag=` filter names it: the rules of [`check_labels`], the refusal
+/// naming `tag`.
+pub fn check_tag(tag: &str) -> Result<(), String> {
+    check_labels(vec![tag.to_owned()], None)
+        .map(|_| ())
+        .map_err(|e| e.to_string().replacen("tags[0]", "tag", 1))
 }

@@ -35,7 +35,7 @@ pub mod views;
 
 pub use events::Event;
 use events::{Fanout, Pending};
-pub use machine::check_labels;
+pub use machine::check_tag;
 pub use store::q::Labelled;
 use store::{NewJob, Store, Tx, q};
 

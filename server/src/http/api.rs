@@ -990,8 +990,7 @@ pub(crate) async fn list_comparisons(
 
 /// A `?tag=` filter, checked as a tag is.
 fn tag_of(tag: &str) -> ApiResult<&str> {
-    crate::coordinator::check_labels(vec![tag.to_owned()], None)
-        .map_err(|e| Problem::bad_request(e.to_string().replacen("tags[0]", "tag", 1)))?;
+    crate::coordinator::check_tag(tag).map_err(Problem::bad_request)?;
     Ok(tag)
 }
 

@@ -82,8 +82,7 @@ pub async fn overview(
     let before = page.before.unwrap_or(i64::MAX);
     let tag = page.tag.as_deref();
     if let Some(tag) = tag {
-        crate::coordinator::check_labels(vec![tag.to_owned()], None)
-            .map_err(|e| Problem::bad_request(e.to_string().replacen("tags[0]", "tag", 1)))?;
+        crate::coordinator::check_tag(tag).map_err(Problem::bad_request)?;
     }
     let experiments = state.engine.latest_experiments(before, OVERVIEW_ROWS, tag).await?;
     let comparisons = state.engine.latest_comparisons(20, tag).await?;
