@@ -401,19 +401,39 @@ pub fn welch_p_value(a: &[f64], b: &[f64]) -> f64 {
         let n = x.len() as f64;
         let mean = x.iter().sum::<f64>() / n;
         let variance = x.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0);
-        (n, mean, variance)
+        Moments { n: x.len(), mean, variance }
     };
     if a.len() < 2 || b.len() < 2 {
         return 1.0;
     }
-    let (na, ma, va) = moments(a);
-    let (nb, mb, vb) = moments(b);
-    let (sa, sb) = (va / na, vb / nb);
+    welch_p_value_of(moments(a), moments(b))
+}
+
+/// A sample's size, mean and unbiased variance: what [`welch_p_value_of`] needs of it (a store
+/// can compute them in SQL without handing over the values).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Moments {
+    /// Values.
+    pub n: usize,
+    /// Their mean.
+    pub mean: f64,
+    /// Their variance, over n - 1.
+    pub variance: f64,
+}
+
+/// Welch's t-test from each sample's moments: the two-sided p-value for equal means (1 when
+/// either sample has fewer than two values).
+pub fn welch_p_value_of(a: Moments, b: Moments) -> f64 {
+    if a.n < 2 || b.n < 2 {
+        return 1.0;
+    }
+    let (na, nb) = (a.n as f64, b.n as f64);
+    let (sa, sb) = (a.variance.max(0.0) / na, b.variance.max(0.0) / nb);
     let standard_error = (sa + sb).sqrt();
     if standard_error == 0.0 {
-        return if ma == mb { 1.0 } else { 0.0 };
+        return if a.mean == b.mean { 1.0 } else { 0.0 };
     }
-    let t = (ma - mb) / standard_error;
+    let t = (a.mean - b.mean) / standard_error;
     let freedom = (sa + sb).powi(2) / (sa * sa / (na - 1.0) + sb * sb / (nb - 1.0));
     // Two-sided tail of Student's t: I_{ν/(ν+t²)}(ν/2, 1/2).
     regularized_incomplete_beta(freedom / 2.0, 0.5, freedom / (freedom + t * t))

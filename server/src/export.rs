@@ -140,6 +140,74 @@ pub fn table(view: &Value, name: &str) -> Result<Table> {
     }
 }
 
+/// A sweep's grouped table (from its view, what `GET /sweeps/{id}` returns): one row per grid
+/// point, task and role — `sweep`, `point`, `comparison`, one column per axis (named by its
+/// path: numbers where every value on the axis is one, else the value's JSON text), `task`,
+/// `role`, `runs`, then for `distance`, `radius`, `distance_ratio`, `radius_ratio`, `in_view`
+/// and `p90` the `_n`, `_mean`, `_sd`, `_min` and `_max` over seeds, `worst_max`,
+/// `lost_share`, `best`, `p_vs_best` and `differs_from_best` (empty for the demonstrator).
+pub fn sweep_table(view: &Value) -> Result<Table> {
+    let sweep = id_of(view);
+    let rows = view["rows"].as_array().map(Vec::as_slice).unwrap_or_default();
+    let mut table = Table::default();
+    table.push("sweep", Column::Text(vec![Some(sweep); rows.len()]));
+    table.push(
+        "point",
+        Column::Int(rows.iter().map(|r| r["point"].as_i64().unwrap_or(0)).collect()),
+    );
+    table.push("comparison", Column::Text(rows.iter().map(|r| text(&r["comparison"])).collect()));
+    for axis in view["axes"].as_array().map(Vec::as_slice).unwrap_or_default() {
+        let path = axis["path"].as_str().context("a sweep axis without a path")?;
+        let values: Vec<&Value> = rows.iter().map(|r| &r["values"][path]).collect();
+        let column = if values.iter().all(|v| v.is_number()) {
+            Column::Float(values.iter().map(|v| v.as_f64()).collect())
+        } else {
+            Column::Text(
+                values
+                    .iter()
+                    .map(|v| {
+                        if v.is_null() {
+                            None
+                        } else {
+                            Some(v.as_str().map_or_else(|| v.to_string(), str::to_owned))
+                        }
+                    })
+                    .collect(),
+            )
+        };
+        table.push(path, column);
+    }
+    table.push("task", Column::Text(rows.iter().map(|r| text(&r["task"])).collect()));
+    table.push("role", Column::Text(rows.iter().map(|r| text(&r["role"])).collect()));
+    table.push("runs", Column::Int(rows.iter().map(|r| r["runs"].as_i64().unwrap_or(0)).collect()));
+    for figure in ["distance", "radius", "distance_ratio", "radius_ratio", "in_view", "p90"] {
+        table.push(
+            format!("{figure}_n"),
+            Column::Int(rows.iter().map(|r| r[figure]["n"].as_i64().unwrap_or(0)).collect()),
+        );
+        for part in ["mean", "sd", "min", "max"] {
+            table.push(
+                format!("{figure}_{part}"),
+                Column::Float(rows.iter().map(|r| r[figure][part].as_f64()).collect()),
+            );
+        }
+    }
+    table.push(
+        "worst_max",
+        Column::Float(rows.iter().map(|r| r["worst"]["max"].as_f64()).collect()),
+    );
+    table
+        .push("lost_share", Column::Float(rows.iter().map(|r| r["lost_share"].as_f64()).collect()));
+    let flag = |r: &Value, key: &str| r[key].as_bool().map(|b| b.to_string());
+    table.push("best", Column::Text(rows.iter().map(|r| flag(r, "best")).collect()));
+    table.push("p_vs_best", Column::Float(rows.iter().map(|r| r["p_vs_best"].as_f64()).collect()));
+    table.push(
+        "differs_from_best",
+        Column::Text(rows.iter().map(|r| flag(r, "differs_from_best")).collect()),
+    );
+    Ok(table)
+}
+
 fn id_of(view: &Value) -> String {
     view["id"].as_str().map_or_else(|| view["id"].to_string(), str::to_owned)
 }

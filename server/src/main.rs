@@ -60,6 +60,10 @@ enum Command {
     Serve(ServeArgs),
     /// One worker process: pulls jobs from a coordinator over gRPC.
     Worker(WorkerArgs),
+    /// Launch a sweep on a coordinator from a spec file (the body of POST /api/v1/sweeps).
+    Sweep(SweepArgs),
+    /// Download an experiment's table or a sweep's grouped table (CSV or Arrow IPC).
+    Export(ExportArgs),
 }
 
 #[derive(Debug, Args)]
@@ -268,6 +272,50 @@ enum MethodArg {
     Bc,
 }
 
+/// Where a coordinator's REST API is, and its token.
+#[derive(Debug, Args)]
+struct CoordinatorArgs {
+    /// The coordinator's REST API (plain HTTP).
+    #[arg(long, env = "ABS_COORDINATOR_URL", default_value = "http://127.0.0.1:8080")]
+    coordinator: String,
+    /// The API token, if the coordinator has one (sent as a bearer token).
+    #[arg(long, env = "ABS_API_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+}
+
+#[derive(Debug, Args)]
+struct SweepArgs {
+    /// The sweep: {name, comparison, grid, seeds, random} as JSON.
+    #[arg(long)]
+    spec: PathBuf,
+    /// Wait until none of it is pending or running, then print the grouped table.
+    #[arg(long)]
+    wait: bool,
+    #[command(flatten)]
+    coordinator: CoordinatorArgs,
+}
+
+#[derive(Debug, Args)]
+struct ExportArgs {
+    /// An experiment's id.
+    #[arg(long, conflicts_with = "sweep")]
+    experiment: Option<String>,
+    /// A sweep's id (its grouped table).
+    #[arg(long)]
+    sweep: Option<String>,
+    /// An experiment's table: iterations, dqn or steps.
+    #[arg(long, default_value = "iterations")]
+    table: String,
+    /// csv or arrow.
+    #[arg(long, default_value = "csv")]
+    format: String,
+    /// Where to write it (standard output without).
+    #[arg(long)]
+    output: Option<PathBuf>,
+    #[command(flatten)]
+    coordinator: CoordinatorArgs,
+}
+
 #[derive(Debug, Args)]
 struct EvaluateArgs {
     /// Who flies: a learned `policy` (--policy) or the synthetic `demonstrator`.
@@ -376,6 +424,22 @@ enum BenchCommand {
         #[arg(long, default_value_t = 1000)]
         experiments: usize,
         /// Overview requests; the median is reported.
+        #[arg(long, default_value_t = 5)]
+        repeats: usize,
+    },
+    /// A sweep's page with a grid of points × seeds stored, each experiment with its
+    /// iterations and figures: the page's, the grouped JSON's and the t chart's server time.
+    Sweep {
+        /// Values on each of the two axes.
+        #[arg(long, default_value_t = 3)]
+        grid: usize,
+        /// Seeds.
+        #[arg(long, default_value_t = 10)]
+        seeds: usize,
+        /// Iteration records per experiment.
+        #[arg(long, default_value_t = 50)]
+        iterations: usize,
+        /// Requests of each; the median is reported.
         #[arg(long, default_value_t = 5)]
         repeats: usize,
     },
@@ -630,6 +694,10 @@ fn parse_selection(name: &str) -> Result<abs_core::irl::Selection, String> {
         .map_err(|_| format!("{name:?} is not one of closest, worst-kind, euclidean, mixture"))
 }
 
+fn client(args: &CoordinatorArgs) -> anyhow::Result<cli::client::Client> {
+    cli::client::Client::new(&args.coordinator, args.token.clone())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     init_logs(cli.log_format);
@@ -748,6 +816,9 @@ fn main() -> ExitCode {
         Command::Bench(BenchCommand::Dashboard { experiments, repeats }) => {
             runtime(move || stoppable(bench::bench_dashboard(experiments, repeats)))
         }
+        Command::Bench(BenchCommand::Sweep { grid, seeds, iterations, repeats }) => {
+            runtime(move || stoppable(bench::bench_sweep(grid, seeds, iterations, repeats)))
+        }
         Command::Bench(BenchCommand::ControlPlane {
             workers,
             seconds,
@@ -762,6 +833,19 @@ fn main() -> ExitCode {
                 states,
                 coordinator: coordinator_binary,
             }))
+        }),
+        Command::Sweep(args) => {
+            client(&args.coordinator).and_then(|c| cli::client::sweep(&c, &args.spec, args.wait))
+        }
+        Command::Export(args) => client(&args.coordinator).and_then(|c| {
+            cli::client::export(
+                &c,
+                args.experiment.as_deref(),
+                args.sweep.as_deref(),
+                &args.table,
+                &args.format,
+                args.output.as_deref(),
+            )
         }),
         Command::Bench(BenchCommand::Sim { steps, repeats }) => commands::bench_sim(steps, repeats),
         Command::Bench(BenchCommand::Learner { updates, repeats, backend, device }) => {

@@ -157,6 +157,232 @@ pub fn line_chart(
     document(frame.width, frame.height, &body)
 }
 
+/// One series of a band chart: its mean line, the band around it (x, low, high) and each
+/// member's own line, drawn thin beneath.
+pub struct Band {
+    /// The series' name.
+    pub name: String,
+    /// (x, mean).
+    pub mean: Vec<(f64, f64)>,
+    /// (x, low, high): mean ± sd.
+    pub band: Vec<(f64, f64, f64)>,
+    /// Each member's (x, y) line.
+    pub members: Vec<Vec<(f64, f64)>>,
+}
+
+/// Mean lines with a shaded band and every member's line, one colour per series.
+pub fn band_chart(title: &str, x_label: &str, y_label: &str, series: &[Band]) -> String {
+    let (mut x_low, mut x_high, mut y_low, mut y_high) =
+        (f64::INFINITY, f64::NEG_INFINITY, 0.0f64, f64::NEG_INFINITY);
+    let mut see = |x: f64, y: f64| {
+        if x.is_finite() && y.is_finite() {
+            x_low = x_low.min(x);
+            x_high = x_high.max(x);
+            y_low = y_low.min(y);
+            y_high = y_high.max(y);
+        }
+    };
+    for band in series {
+        for (x, low, high) in &band.band {
+            see(*x, *low);
+            see(*x, *high);
+        }
+        for (x, y) in band.members.iter().flatten().chain(&band.mean) {
+            see(*x, *y);
+        }
+    }
+    if !x_low.is_finite() {
+        (x_low, x_high, y_high) = (0.0, 1.0, 1.0);
+    }
+    let frame = Frame {
+        width: 720.0,
+        height: 400.0,
+        left: 60.0,
+        right: 200.0,
+        top: 30.0,
+        bottom: 40.0,
+        x_range: (x_low, x_high.max(x_low + 1.0)),
+        y_range: (y_low, y_high.max(y_low + 1e-9) * 1.05),
+    };
+    let mut body = String::new();
+    frame.axes(&mut body, title, x_label, y_label);
+    let line = |points: &[(f64, f64)]| -> String {
+        points
+            .iter()
+            .filter(|(x, y)| x.is_finite() && y.is_finite())
+            .map(|(x, y)| format!("{:.1},{:.1}", frame.x(*x), frame.y(*y)))
+            .collect::<Vec<_>>()
+            .join(" ")
+    };
+    for (index, band) in series.iter().enumerate() {
+        let colour = PALETTE[index % PALETTE.len()];
+        let upper: Vec<(f64, f64)> = band.band.iter().map(|(x, _, h)| (*x, *h)).collect();
+        let mut lower: Vec<(f64, f64)> = band.band.iter().map(|(x, l, _)| (*x, *l)).collect();
+        lower.reverse();
+        if !upper.is_empty() {
+            let _ = write!(
+                body,
+                r##"<polygon class="band" fill="{colour}" opacity="0.15" stroke="none" points="{} {}"/>"##,
+                line(&upper),
+                line(&lower)
+            );
+        }
+        for member in &band.members {
+            let _ = write!(
+                body,
+                r##"<polyline class="member" fill="none" stroke="{colour}" stroke-width="0.7" opacity="0.5" points="{}"/>"##,
+                line(member)
+            );
+        }
+        let _ = write!(
+            body,
+            r##"<polyline class="mean" fill="none" stroke="{colour}" stroke-width="2" points="{}"/>"##,
+            line(&band.mean)
+        );
+        let legend_y = frame.top + 16.0 * index as f64 + 10.0;
+        let legend_x = frame.width - frame.right + 12.0;
+        let _ = write!(
+            body,
+            r##"<line x1="{legend_x:.1}" y1="{legend_y:.1}" x2="{:.1}" y2="{legend_y:.1}" stroke="{colour}" stroke-width="3"/><text x="{:.1}" y="{:.1}" font-size="11" font-family="sans-serif">{}</text>"##,
+            legend_x + 18.0,
+            legend_x + 24.0,
+            legend_y + 4.0,
+            escape(&band.name)
+        );
+    }
+    document(frame.width, frame.height, &body)
+}
+
+/// A named series of a panel: (value index, mean, sd) points.
+pub type PanelSeries = (String, Vec<(usize, f64, f64)>);
+
+/// One panel of small multiples: an axis's values along x and, per series, (value index,
+/// mean, sd) points of the chosen figure.
+pub struct Panel {
+    /// The axis (its path).
+    pub axis: String,
+    /// Its values, as labels.
+    pub values: Vec<String>,
+    /// Per series: its name and the (value index, mean, sd) of each grid point.
+    pub series: Vec<PanelSeries>,
+}
+
+/// Small multiples: one panel per axis, the figure of every grid point as a dot with ±sd over
+/// seeds at that point's value of the axis, one colour per series.
+pub fn small_multiples(title: &str, y_label: &str, panels: &[Panel]) -> String {
+    let width_each = 300.0;
+    let width = (width_each * panels.len().max(1) as f64) + 170.0;
+    let height = 320.0;
+    let y_high = panels
+        .iter()
+        .flat_map(|p| p.series.iter().flat_map(|(_, pts)| pts.iter().map(|(_, m, s)| m + s)))
+        .filter(|v| v.is_finite())
+        .fold(1e-9, f64::max);
+    let mut body = String::new();
+    let _ = write!(
+        body,
+        r##"<text x="{:.1}" y="18" font-size="14" text-anchor="middle" font-family="sans-serif">{}</text>"##,
+        width / 2.0,
+        escape(title)
+    );
+    let names: Vec<&String> = {
+        let mut names: Vec<&String> =
+            panels.iter().flat_map(|p| p.series.iter().map(|(n, _)| n)).collect();
+        names.sort();
+        names.dedup();
+        names
+    };
+    for (index, panel) in panels.iter().enumerate() {
+        let frame = Frame {
+            width: width_each,
+            height,
+            left: 55.0,
+            right: 15.0,
+            top: 40.0,
+            bottom: 50.0,
+            x_range: (-0.5, panel.values.len().max(1) as f64 - 0.5),
+            y_range: (0.0, y_high * 1.1),
+        };
+        let mut inner = String::new();
+        let (x0, x1, y0) = (frame.left, frame.width - frame.right, frame.height - frame.bottom);
+        let _ = write!(
+            inner,
+            r##"<text x="{:.1}" y="32" font-size="12" text-anchor="middle" font-family="sans-serif">{}</text><line x1="{x0:.1}" y1="{y0:.1}" x2="{x1:.1}" y2="{y0:.1}" stroke="#333"/><line x1="{x0:.1}" y1="{y0:.1}" x2="{x0:.1}" y2="{:.1}" stroke="#333"/>"##,
+            width_each / 2.0,
+            escape(&panel.axis),
+            frame.top
+        );
+        for tick in 0..=4 {
+            let value = frame.y_range.1 * tick as f64 / 4.0;
+            let _ = write!(
+                inner,
+                r##"<text x="{:.1}" y="{:.1}" font-size="10" text-anchor="end" font-family="sans-serif">{}</text>"##,
+                x0 - 4.0,
+                frame.y(value) + 3.0,
+                format_tick(value)
+            );
+        }
+        for (value_index, label) in panel.values.iter().enumerate() {
+            let _ = write!(
+                inner,
+                r##"<text x="{:.1}" y="{:.1}" font-size="10" text-anchor="middle" font-family="sans-serif">{}</text>"##,
+                frame.x(value_index as f64),
+                y0 + 14.0,
+                escape(&label.chars().take(24).collect::<String>())
+            );
+        }
+        if index == 0 {
+            let _ = write!(
+                inner,
+                r##"<text x="12" y="{:.1}" font-size="11" text-anchor="middle" font-family="sans-serif" transform="rotate(-90 12 {:.1})">{}</text>"##,
+                height / 2.0,
+                height / 2.0,
+                escape(y_label)
+            );
+        }
+        for (name, points) in &panel.series {
+            let colour_index = names.iter().position(|n| *n == name).unwrap_or(0);
+            let colour = PALETTE[colour_index % PALETTE.len()];
+            let spread = names.len().max(1) as f64;
+            let offset = (colour_index as f64 - (spread - 1.0) / 2.0) * 0.08;
+            for (value_index, mean, sd) in points {
+                if !mean.is_finite() {
+                    continue;
+                }
+                let x = frame.x(*value_index as f64 + offset);
+                let sd = if sd.is_finite() { *sd } else { 0.0 };
+                let _ = write!(
+                    inner,
+                    r##"<line x1="{x:.1}" y1="{:.1}" x2="{x:.1}" y2="{:.1}" stroke="{colour}" opacity="0.6"/><circle class="point" cx="{x:.1}" cy="{:.1}" r="3.5" fill="{colour}"/>"##,
+                    frame.y(mean + sd),
+                    frame.y((mean - sd).max(0.0)),
+                    frame.y(*mean)
+                );
+            }
+        }
+        let _ = write!(
+            body,
+            r##"<g transform="translate({:.1},0)">{inner}</g>"##,
+            width_each * index as f64
+        );
+    }
+    for (index, name) in names.iter().enumerate() {
+        let colour = PALETTE[index % PALETTE.len()];
+        let y = 50.0 + 16.0 * index as f64;
+        let x = width - 160.0;
+        let _ = write!(
+            body,
+            r##"<circle cx="{:.1}" cy="{:.1}" r="4" fill="{colour}"/><text x="{:.1}" y="{:.1}" font-size="11" font-family="sans-serif">{}</text>"##,
+            x + 5.0,
+            y - 1.0,
+            x + 14.0,
+            y + 3.0,
+            escape(name)
+        );
+    }
+    document(width, height, &body)
+}
+
 /// Bars with ±σ error bars, one group per category, one bar per series.
 pub fn error_bars(
     title: &str,

@@ -296,6 +296,94 @@ fn a_comparison_launched_from_the_form_shows_progress_and_its_tables() {
 }
 
 #[test]
+fn a_sweep_launched_from_the_form_sorts_compares_and_draws_its_charts() {
+    let _serial = serial();
+    let Some(browser) = Browser::start() else { return };
+    let database = Database::sqlite();
+    let coordinator = Coordinator::start(&database, &Settings::default());
+    for task in ["fixed-altitude", "climb", "descend", "combined"] {
+        upload_bundled(&coordinator, task);
+    }
+    let _workers = [coordinator.worker("sweep-a"), coordinator.worker("sweep-b")];
+    browser.open(&coordinator.url("/sweeps/new"));
+    let spec = browser.script("return document.querySelector('textarea[name=spec]').value;");
+    let mut spec: Value = serde_json::from_str(spec.as_str().unwrap()).unwrap();
+    spec["comparison"]["config"] = json!({"irl_iterations": 1, "dqn_episodes": 2,
+        "monte_carlo_episodes": 2, "hidden": [16, 16]});
+    spec["comparison"]["evaluation"] = json!({"cases": 1});
+    spec["grid"] = json!({"dqn_episodes": [2, 3]});
+    spec["seeds"] = json!([1, 2]);
+    browser.script(&format!(
+        "document.querySelector('textarea[name=spec]').value = {};",
+        serde_json::to_string(&spec.to_string()).unwrap()
+    ));
+    browser.click("#sweep-launch button");
+    let url = wait_for(Duration::from_secs(20), "the sweep page", || {
+        Some(browser.current_url()).filter(|url| url.contains("/sweeps/") && !url.ends_with("/new"))
+    });
+    let id = url.rsplit('/').next().unwrap().to_owned();
+    wait_for(Duration::from_secs(600), "the sweep to finish", || {
+        let view = get(&coordinator.url(&format!("/api/v1/sweeps/{id}"))).json();
+        let done = view["counts"]["succeeded"] == 8
+            && view["rows"].as_array().is_some_and(|rows| rows.len() == 6);
+        done.then_some(())
+    });
+    browser.open(&url);
+    let column = |index: usize| {
+        browser.script(&format!(
+            "return Array.from(document.querySelectorAll('#grouped tbody tr.group')).map(r => r.cells[{index}].dataset.value);"
+        ))
+    };
+    assert_eq!(column(0).as_array().unwrap().len(), 6);
+    // Sort by the distance ratio (the sixth column: point, one axis, task, role, seeds, ratio).
+    browser.click("#grouped thead th:nth-child(6)");
+    let ratios: Vec<f64> = column(5)
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|v| v.as_str().and_then(|s| s.parse().ok()))
+        .collect();
+    assert_eq!(ratios.len(), 4, "every run's row has a ratio (the demonstrator's has none)");
+    assert!(ratios.windows(2).all(|w| w[0] <= w[1]), "ascending: {ratios:?}");
+    browser.click("#grouped thead th:nth-child(6)");
+    let descending: Vec<f64> = column(5)
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|v| v.as_str().and_then(|s| s.parse().ok()))
+        .collect();
+    assert!(descending.windows(2).all(|w| w[0] >= w[1]), "descending: {descending:?}");
+    // Each seed's values a click away.
+    browser.click("#grouped tbody tr.group details summary");
+    let seeds = browser.script(
+        "return document.querySelector('#grouped details[open] table.seeds tbody').rows.length;",
+    );
+    assert!(seeds.as_u64().unwrap() >= 1, "{seeds}");
+    wait_for(Duration::from_secs(20), "the sweep's charts", || {
+        let sizes = browser.script("return Array.from(document.querySelectorAll('img.chart')).map(i => i.complete ? i.naturalWidth : 0);");
+        (sizes.as_array().unwrap().len() == 2
+            && sizes.as_array().unwrap().iter().all(|w| w.as_u64().unwrap_or(0) > 0))
+        .then_some(())
+    });
+    browser.screenshot("sweep");
+    // Two runs compared: pick two of the list and see what differs.
+    browser.script("const b = document.querySelector('#compare select[name=b]'); b.selectedIndex = b.options.length - 1;");
+    browser.click("#compare button");
+    wait_for(Duration::from_secs(20), "the comparison of two runs", || {
+        Some(browser.current_url()).filter(|url| url.contains("/compare?"))
+    });
+    let diff = browser.text("#diff").unwrap();
+    assert!(diff.contains("dqn_episodes") || diff.contains("method"), "{diff}");
+    wait_for(Duration::from_secs(20), "the overlaid curves", || {
+        let sizes = browser.script("return Array.from(document.querySelectorAll('img.chart')).map(i => i.complete ? i.naturalWidth : 0);");
+        (sizes.as_array().unwrap().len() == 2
+            && sizes.as_array().unwrap().iter().all(|w| w.as_u64().unwrap_or(0) > 0))
+        .then_some(())
+    });
+    browser.screenshot("compare");
+}
+
+#[test]
 fn the_experiment_page_follows_its_iterations_and_cancels() {
     let _serial = serial();
     let Some(browser) = Browser::start() else { return };

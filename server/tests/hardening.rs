@@ -1173,6 +1173,21 @@ fn every_benchmark_runs_in_a_seconds_long_mode() {
             3,
         ),
         (vec!["bench", "dashboard", "--experiments", "3", "--repeats", "1"], 2),
+        (
+            vec![
+                "bench",
+                "sweep",
+                "--grid",
+                "2",
+                "--seeds",
+                "2",
+                "--iterations",
+                "3",
+                "--repeats",
+                "1",
+            ],
+            3,
+        ),
         (control_plane, if server.is_some() { 4 } else { 2 }),
     ];
     for (arguments, expected) in runs {

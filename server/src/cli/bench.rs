@@ -278,6 +278,94 @@ pub async fn bench_dashboard(experiments: usize, repeats: usize) -> Result<()> {
     Ok(())
 }
 
+/// `abs bench sweep`: the sweep page's server time over HTTP with a sweep of `grid` × `grid`
+/// points × `seeds` seeds stored (a comparison of composite IRL and block-fused ABS per point:
+/// two experiments a run), every experiment with `iterations` iteration records and every
+/// evaluation its figures (synthetic records written straight to the store: the page's cost,
+/// not the learning, is measured); also the grouped JSON and the t chart.
+pub async fn bench_sweep(
+    grid: usize,
+    seeds: usize,
+    iterations: usize,
+    repeats: usize,
+) -> Result<()> {
+    use std::io::Write;
+    use tokio::io::AsyncWriteExt;
+    let bench = BenchCoordinator::start("sweep").await?;
+    let coordinator = &bench.coordinator;
+    let sets = coordinator.engine.store().list_demonstrations(0, 10).await?;
+    let id_of = |task: &str| -> Result<String> {
+        Ok(sets.iter().find(|row| row.task == task).context("a bundled set")?.id.clone())
+    };
+    let values: Vec<usize> = (0..grid).map(|i| 10 + i).collect();
+    let bins: Vec<usize> = (0..grid).map(|i| 5 + 2 * i).collect();
+    let spec = serde_json::json!({
+        "name": "bench",
+        "comparison": {
+            "demonstrations": {"combined": [id_of("combined")?], "climb": [id_of("climb")?],
+                               "descend": [id_of("descend")?], "fixed-altitude": [id_of("fixed-altitude")?]},
+            "fusions": ["block"], "config": {"irl_iterations": iterations.max(1) - 1},
+        },
+        "grid": {"dqn_episodes": values, "features.distance_bins": bins},
+        "seeds": (1..=seeds).collect::<Vec<_>>(),
+    });
+    let address = coordinator.http.to_string();
+    let (status, body) =
+        http_post(&address, "/api/v1/sweeps", "application/json", spec.to_string().as_bytes())
+            .await?;
+    if status != 201 {
+        bail!("launching the sweep: {status} {body}");
+    }
+    let answer: serde_json::Value = serde_json::from_str(&body)?;
+    let sweep: i64 = answer["id"].as_str().context("a sweep id")?.parse()?;
+    coordinator.engine.cancel_sweep(sweep).await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    let width = abs_core::features::FeatureMap::new(
+        abs_core::features::FeatureConfig::default(),
+        abs_core::sim::WorldConfig::default().camera.height,
+    )
+    .dimension();
+    coordinator
+        .engine
+        .bench_fill_sweep(sweep, iterations as i64, width)
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let experiments = answer["experiments"].as_u64().unwrap_or(0);
+    let mut out = std::io::stdout().lock();
+    for (name, path, expect) in [
+        ("page", format!("/sweeps/{sweep}"), "id=\"grouped\""),
+        ("api", format!("/api/v1/sweeps/{sweep}"), "\"rows\""),
+        ("t-chart", format!("/sweeps/{sweep}/charts/t.svg?role=abs-block"), "<svg"),
+    ] {
+        let mut times = Vec::new();
+        for _ in 0..repeats.max(1) {
+            let mut stream = tokio::net::TcpStream::connect(coordinator.http).await?;
+            let started = std::time::Instant::now();
+            stream
+                .write_all(
+                    format!("GET {path} HTTP/1.1\r\nHost: {address}\r\nConnection: close\r\n\r\n")
+                        .as_bytes(),
+                )
+                .await?;
+            let mut body = Vec::new();
+            tokio::io::AsyncReadExt::read_to_end(&mut stream, &mut body).await?;
+            times.push(started.elapsed().as_secs_f64() * 1000.0);
+            if !String::from_utf8_lossy(&body).contains(expect) {
+                bail!("{path} did not render: {}", String::from_utf8_lossy(&body));
+            }
+        }
+        times.sort_by(f64::total_cmp);
+        writeln!(
+            out,
+            "{}",
+            serde_json::json!({"name": format!("sweep/{name}/{}x{}-points-{seeds}-seeds-{experiments}-experiments-{iterations}-iterations", grid, grid),
+                               "median_ms": times[times.len() / 2], "max_ms": times[times.len() - 1],
+                               "repeats": times.len()})
+        )?;
+    }
+    drop(out);
+    bench.stop(Vec::new()).await
+}
+
 /// What `abs bench control-plane` measures.
 #[derive(Debug, Clone)]
 pub struct ControlPlaneBench {

@@ -22,7 +22,7 @@ use serde_json::json;
 
 use super::events::{JOB_KINDS, Pending, kind_index};
 use super::machine::Fresh;
-use super::store::{self, JobRow, Tx, q};
+use super::store::{self, JobRow, Tx, q, studies};
 use super::{Claimed, Engine, JobSpec, WorkerRefusal};
 
 /// How often a waiting claim looks at the queue even when nothing woke it (jobs whose retry
@@ -599,6 +599,7 @@ impl Engine {
                     Some(&serde_json::to_string(&results).map_err(anyhow::Error::from)?),
                 )
                 .await?;
+                self.record_figures(tx, evaluation, &summary, &results).await?;
                 self.emit(
                     tx,
                     pending,
@@ -631,6 +632,53 @@ impl Engine {
                 Ok(None)
             }
         }
+    }
+
+    /// Store the figures a sweep groups of a finished final or demonstrator evaluation.
+    async fn record_figures(
+        &self,
+        tx: &mut Tx,
+        evaluation: i64,
+        summary: &evaluation::AgentSummary,
+        results: &[CaseResult],
+    ) -> Result<()> {
+        let Some(row) = q::evaluation(tx, evaluation).await? else { return Ok(()) };
+        let (role, seed) = match (row.purpose.as_str(), row.experiment_id) {
+            ("final", Some(experiment)) => {
+                let Some(experiment) = q::experiment(tx, experiment).await? else { return Ok(()) };
+                (experiment.role.unwrap_or(experiment.method), Some(experiment.seed))
+            }
+            ("demonstrator", _) => ("demonstrator".to_owned(), None),
+            _ => return Ok(()),
+        };
+        let comparison = match row.experiment_id {
+            Some(experiment) => q::experiment(tx, experiment).await?.and_then(|e| e.comparison_id),
+            None => row.comparison_id,
+        };
+        let per_case: Vec<f64> =
+            results.iter().filter_map(|r| r.distance_error.map(|d| d.mean)).collect();
+        let spread = abs_core::protocol::Spread::of(&per_case);
+        let finite = |value: f64| value.is_finite().then_some(value);
+        let steps = summary.steps.max(1) as f64;
+        studies::insert_figures(
+            tx,
+            &studies::Figures {
+                evaluation,
+                experiment: row.experiment_id,
+                comparison,
+                task: row.task,
+                role,
+                seed,
+                distance: summary.distance_error.map(|d| d.mean).and_then(finite),
+                radius: summary.radius_error.map(|d| d.mean).and_then(finite),
+                in_view: summary.in_view_rate,
+                lost_share: summary.lost_steps as f64 / steps,
+                p90: finite(spread.p90),
+                worst: finite(spread.worst),
+                cases: results.len() as i64,
+            },
+        )
+        .await
     }
 
     /// A worker gave up on an attempt, or (`released`) gives it back unfinished because it is

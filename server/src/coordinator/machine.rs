@@ -19,8 +19,10 @@ use prost::Message;
 use serde_json::json;
 
 use super::events::Pending;
-use super::store::{self, ExperimentRow, IterationRow, JobRow, NewExperiment, Tx, now_ms, q};
-use super::{Engine, JobSpec, Launch, Refusal, json_list};
+use super::store::{
+    self, ExperimentRow, IterationRow, JobRow, NewExperiment, Tx, now_ms, q, studies,
+};
+use super::{Engine, JobSpec, Launch, Refusal, SweepPoint, json_list};
 
 /// A training result taken by the completion that is advancing the experiment, not stored on
 /// its job: the job, the attempt that produced it, and the result.
@@ -228,17 +230,39 @@ impl Engine {
         launches: &[(String, Launch)],
         demonstrator_cases: &[(Task, Vec<TestCase>)],
     ) -> Result<(i64, Vec<i64>), Refusal> {
-        // Every set the comparison names, read one launch at a time: together within the
-        // memory a request may use.
-        let mut named: Vec<i64> =
-            launches.iter().flat_map(|(_, l)| l.demonstrations.clone()).collect();
+        let mut done = HashMap::new();
+        let prepared = self.prepare_all(launches.iter().map(|(_, l)| l), &mut done).await?;
+        let mut tx = self.store.write().await?;
+        let mut pending = Pending::default();
+        let (group, ids) = self
+            .launch_comparison_in(
+                &mut tx,
+                &mut pending,
+                name,
+                request,
+                launches,
+                prepared,
+                demonstrator_cases,
+            )
+            .await?;
+        self.commit(tx, pending).await?;
+        Ok((group, ids))
+    }
+
+    /// Check and prepare every launch of a group: every set named, read one launch at a time,
+    /// together within the memory a request may use; runs that differ only in their seed aim
+    /// at the same μ_E, prepared once (`done` keeps what was prepared across calls).
+    async fn prepare_all<'a>(
+        &self,
+        launches: impl Iterator<Item = &'a Launch> + Clone,
+        done: &mut HashMap<String, (experiment::ResolvedConfig, Vec<f64>)>,
+    ) -> Result<Vec<(experiment::ResolvedConfig, Vec<f64>)>, Refusal> {
+        let mut named: Vec<i64> = launches.clone().flat_map(|l| l.demonstrations.clone()).collect();
         named.sort_unstable();
         named.dedup();
         self.check_sets(&named).await?;
-        // Runs that differ only in their seed aim at the same μ_E: prepared once.
         let mut prepared = Vec::new();
-        let mut done: HashMap<String, (experiment::ResolvedConfig, Vec<f64>)> = HashMap::new();
-        for (_, launch) in launches {
+        for launch in launches {
             let key = serde_json::to_string(&(
                 launch.method,
                 launch.task,
@@ -256,21 +280,32 @@ impl Engine {
             };
             prepared.push(result);
         }
-        let mut tx = self.store.write().await?;
-        let mut pending = Pending::default();
-        let group = q::insert_comparison(&mut tx, name, &request.to_string()).await?;
+        Ok(prepared)
+    }
+
+    /// Store a comparison, its prepared experiments and the demonstrator's evaluations inside
+    /// the caller's transaction.
+    #[allow(clippy::too_many_arguments)]
+    async fn launch_comparison_in(
+        &self,
+        tx: &mut Tx,
+        pending: &mut Pending,
+        name: &str,
+        request: &serde_json::Value,
+        launches: &[(String, Launch)],
+        prepared: Vec<(experiment::ResolvedConfig, Vec<f64>)>,
+        demonstrator_cases: &[(Task, Vec<TestCase>)],
+    ) -> Result<(i64, Vec<i64>), Refusal> {
+        let group = q::insert_comparison(tx, name, &request.to_string()).await?;
         let mut ids = Vec::new();
         for ((role, launch), prepared) in launches.iter().zip(prepared) {
-            ids.push(
-                self.launch_in(&mut tx, &mut pending, launch, prepared, Some((group, role)))
-                    .await?,
-            );
+            ids.push(self.launch_in(tx, pending, launch, prepared, Some((group, role))).await?);
         }
         for (task, cases) in demonstrator_cases {
             let cases_json =
                 serde_json::to_string(cases).map_err(|e| Refusal::Internal(e.into()))?;
             let evaluation = q::insert_evaluation(
-                &mut tx,
+                tx,
                 None,
                 Some(group),
                 task.name(),
@@ -286,11 +321,57 @@ impl Engine {
                 cases: cases.clone(),
                 demonstrator: true,
             };
-            let job = self.queue(&mut tx, &mut pending, None, Some(group), &spec, None).await?;
-            q::set_evaluation_job(&mut tx, evaluation, job).await?;
+            let job = self.queue(tx, pending, None, Some(group), &spec, None).await?;
+            q::set_evaluation_job(tx, evaluation, job).await?;
+        }
+        Ok((group, ids))
+    }
+
+    /// Launch a sweep: every grid point a comparison (its name, request, runs and the
+    /// demonstrator's cases, each with the point's values), all prepared before the one
+    /// transaction that stores the sweep and all of them.
+    pub async fn launch_sweep(
+        &self,
+        name: &str,
+        request: &serde_json::Value,
+        axes: &serde_json::Value,
+        points: &[SweepPoint],
+    ) -> Result<(i64, Vec<i64>), Refusal> {
+        let mut done = HashMap::new();
+        let mut prepared = Vec::new();
+        for point in points {
+            prepared
+                .push(self.prepare_all(point.launches.iter().map(|(_, l)| l), &mut done).await?);
+        }
+        let mut tx = self.store.write().await?;
+        let mut pending = Pending::default();
+        let sweep = studies::insert_sweep(
+            &mut tx,
+            name,
+            &request.to_string(),
+            &axes.to_string(),
+            points.len() as i64,
+        )
+        .await?;
+        let mut groups = Vec::new();
+        for (index, (point, prepared)) in points.iter().zip(prepared).enumerate() {
+            let (group, _) = self
+                .launch_comparison_in(
+                    &mut tx,
+                    &mut pending,
+                    &point.name,
+                    &point.request,
+                    &point.launches,
+                    prepared,
+                    &point.demonstrator,
+                )
+                .await?;
+            studies::set_point(&mut tx, group, sweep, index as i64, &point.values.to_string())
+                .await?;
+            groups.push(group);
         }
         self.commit(tx, pending).await?;
-        Ok((group, ids))
+        Ok((sweep, groups))
     }
 
     /// The loop of an experiment as far as it is recorded: from its checkpoint when it has one
@@ -351,7 +432,7 @@ impl Engine {
             && evaluation.status == "succeeded"
         {
             q::set_status(tx, id, "succeeded", None).await?;
-            q::drop_learner_states(tx, id).await?;
+            self.settle_learner(tx, id).await?;
             self.emit(tx, pending, Some(id), "succeeded", json!({})).await?;
             return Ok(());
         }
@@ -523,6 +604,17 @@ impl Engine {
         Ok(())
     }
 
+    /// What an ended experiment keeps of its learner states: the one its checkpoint
+    /// warm-starts from (so it can be extended or resumed), or none under `--retention
+    /// selected`.
+    async fn settle_learner(&self, tx: &mut Tx, id: i64) -> Result<()> {
+        if self.settings.retention == super::Retention::Selected {
+            q::drop_learner_states(tx, id).await
+        } else {
+            q::keep_checkpoint_learner(tx, id).await
+        }
+    }
+
     /// End a locked experiment as failed: its jobs cancelled (running ones hear it on their
     /// next heartbeat), its pending evaluations failed, its learner states dropped.
     pub(super) async fn fail_experiment(
@@ -535,7 +627,7 @@ impl Engine {
         q::cancel_jobs(tx, experiment).await?;
         q::end_evaluations(tx, experiment, "failed").await?;
         if q::set_status(tx, experiment, "failed", Some(reason)).await? {
-            q::drop_learner_states(tx, experiment).await?;
+            self.settle_learner(tx, experiment).await?;
             self.retain(tx, experiment).await?;
             self.emit(tx, pending, Some(experiment), "failed", json!({"reason": reason})).await?;
         }
@@ -546,22 +638,153 @@ impl Engine {
     /// after the call.
     pub async fn cancel(&self, id: i64) -> Result<String, Refusal> {
         let mut tx = self.store.write().await?;
-        let row = q::lock_experiment(&mut tx, id)
+        let mut pending = Pending::default();
+        let status = self.cancel_in(&mut tx, &mut pending, id).await?;
+        self.commit(tx, pending).await?;
+        Ok(status)
+    }
+
+    /// Cancel an experiment inside the caller's transaction; its status after.
+    pub(super) async fn cancel_in(
+        &self,
+        tx: &mut Tx,
+        pending: &mut Pending,
+        id: i64,
+    ) -> Result<String, Refusal> {
+        let row = q::lock_experiment(tx, id)
             .await?
             .ok_or_else(|| Refusal::NotFound(format!("no experiment {id}")))?;
         if row.status != "pending" && row.status != "running" {
             return Ok(row.status);
         }
-        let mut pending = Pending::default();
-        q::request_cancel(&mut tx, id).await?;
-        q::cancel_jobs(&mut tx, id).await?;
-        q::end_evaluations(&mut tx, id, "cancelled").await?;
-        q::set_status(&mut tx, id, "cancelled", Some("cancelled on request")).await?;
-        q::drop_learner_states(&mut tx, id).await?;
-        self.retain(&mut tx, id).await?;
-        self.emit(&mut tx, &mut pending, Some(id), "cancelled", json!({})).await?;
-        self.commit(tx, pending).await?;
+        q::request_cancel(tx, id).await?;
+        q::cancel_jobs(tx, id).await?;
+        q::end_evaluations(tx, id, "cancelled").await?;
+        q::set_status(tx, id, "cancelled", Some("cancelled on request")).await?;
+        self.settle_learner(tx, id).await?;
+        self.retain(tx, id).await?;
+        self.emit(tx, pending, Some(id), "cancelled", json!({})).await?;
         Ok("cancelled".into())
+    }
+
+    /// Extend an ended experiment to `irl_iterations` (the new total, more than it had), or
+    /// (`None`) resume a failed or cancelled one from its last recorded iteration: it goes on
+    /// from its checkpoint (projection, ε, the learner it warm-starts from) and selects over
+    /// all its iterations again. Returns the experiment's new provenance entry.
+    pub async fn extend(
+        &self,
+        id: i64,
+        irl_iterations: Option<usize>,
+    ) -> Result<serde_json::Value, Refusal> {
+        let mut tx = self.store.write().await?;
+        let mut pending = Pending::default();
+        let entry = self.extend_in(&mut tx, &mut pending, id, irl_iterations).await?;
+        self.commit(tx, pending).await?;
+        Ok(entry)
+    }
+
+    pub(super) async fn extend_in(
+        &self,
+        tx: &mut Tx,
+        pending: &mut Pending,
+        id: i64,
+        irl_iterations: Option<usize>,
+    ) -> Result<serde_json::Value, Refusal> {
+        let row = q::lock_experiment(tx, id)
+            .await?
+            .ok_or_else(|| Refusal::NotFound(format!("no experiment {id}")))?;
+        let action = if irl_iterations.is_some() { "extend" } else { "resume" };
+        match (row.status.as_str(), action) {
+            ("pending" | "running", _) => {
+                return Err(Refusal::Conflict(format!(
+                    "experiment {id} is {}: it is still going",
+                    row.status
+                )));
+            }
+            ("succeeded", "resume") => {
+                return Err(Refusal::Conflict(format!(
+                    "experiment {id} succeeded: there is nothing to resume (extend it with more \
+                     irl_iterations)"
+                )));
+            }
+            _ => {}
+        }
+        if !q::active_jobs(tx, id).await?.is_empty() {
+            return Err(Refusal::Conflict(format!(
+                "experiment {id} is still evaluating its policy: wait for the evaluation"
+            )));
+        }
+        let mut config: experiment::ResolvedConfig =
+            serde_json::from_str(&row.config).map_err(anyhow::Error::from)?;
+        let from = config.irl_iterations;
+        let (recorded, _, _) = q::iteration_count(tx, id).await?;
+        if let Some(total) = irl_iterations {
+            if row.method == "bc" {
+                return Err(Refusal::Unprocessable(
+                    "irl_iterations: behavioural cloning has no iterations to extend".into(),
+                ));
+            }
+            if total <= from {
+                return Err(Refusal::Unprocessable(format!(
+                    "irl_iterations: the new total must be more than the {from} the experiment \
+                     ran, got {total}"
+                )));
+            }
+            config.irl_iterations = total;
+            abs_core::bounds::check(&config)
+                .map_err(|e| Refusal::Unprocessable(format!("irl_iterations: {e}")))?;
+            let state = self.apprenticeship(tx, &row, false).await?;
+            if state.margin() <= config.epsilon {
+                return Err(Refusal::Conflict(format!(
+                    "experiment {id} converged (t = {} <= epsilon = {}): more iterations would \
+                     stop at once",
+                    state.margin(),
+                    config.epsilon
+                )));
+            }
+        }
+        if row.method != "bc" && recorded > 0 {
+            if studies::iterations_without_policy(tx, id).await? > 0 {
+                return Err(Refusal::Conflict(format!(
+                    "experiment {id} kept only its deployed policy (--retention selected): the \
+                     selection over all its iterations cannot be made again"
+                )));
+            }
+            if config.warm_start && !q::has_checkpoint_learner(tx, id).await? {
+                return Err(Refusal::Conflict(format!(
+                    "experiment {id} did not keep the learner state its next iteration \
+                     warm-starts from (it ended under --retention selected, or before learner \
+                     states were kept)"
+                )));
+            }
+        }
+        let entry = json!({
+            "action": action, "at": now_ms(), "status_before": row.status,
+            "reason_before": row.reason, "selected_before": row.selected,
+            "recorded_iterations": recorded, "from_iterations": from,
+            "to_iterations": config.irl_iterations, "kernel": row.kernel,
+        });
+        let mut history: Vec<serde_json::Value> =
+            serde_json::from_str(&studies::history(tx, id).await?).map_err(anyhow::Error::from)?;
+        history.push(entry.clone());
+        let config_json = serde_json::to_string(&config).map_err(anyhow::Error::from)?;
+        let history_json = serde_json::to_string(&history).map_err(anyhow::Error::from)?;
+        if !studies::reopen(tx, id, &config_json, &history_json).await? {
+            return Err(Refusal::Conflict(format!("experiment {id} changed state meanwhile")));
+        }
+        self.emit(
+            tx,
+            pending,
+            Some(id),
+            if action == "extend" { "extended" } else { "resumed" },
+            entry.clone(),
+        )
+        .await?;
+        let row = q::lock_experiment(tx, id)
+            .await?
+            .ok_or_else(|| Refusal::Internal(anyhow!("experiment {id} vanished")))?;
+        self.advance(tx, pending, &row, None).await?;
+        Ok(entry)
     }
 
     /// Replace the tags and/or the note of an experiment or a comparison (what is `None`
@@ -620,13 +843,25 @@ impl Engine {
         if q::comparison(&mut tx, id).await?.is_none() {
             return Err(Refusal::NotFound(format!("no comparison {id}")));
         }
-        let members = q::experiments(&mut tx, 0, 100_000, Some(id)).await?;
+        if let Some((sweep, point)) = studies::point_of(&mut tx, id).await? {
+            return Err(Refusal::Conflict(format!(
+                "comparison {id} is point {point} of sweep {sweep}: delete the sweep"
+            )));
+        }
+        self.delete_comparison_in(&mut tx, id).await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// Delete a comparison inside the caller's transaction, refused while any of it runs.
+    pub(super) async fn delete_comparison_in(&self, tx: &mut Tx, id: i64) -> Result<(), Refusal> {
+        let members = q::experiments(tx, 0, 100_000, Some(id)).await?;
         let mut running = Vec::new();
         for member in &members {
-            let locked = q::lock_experiment(&mut tx, member.id).await?;
+            let locked = q::lock_experiment(tx, member.id).await?;
             let unfinished =
                 locked.is_some_and(|row| row.status == "pending" || row.status == "running");
-            if unfinished || !q::active_jobs(&mut tx, member.id).await?.is_empty() {
+            if unfinished || !q::active_jobs(tx, member.id).await?.is_empty() {
                 running.push(member.id.to_string());
             }
         }
@@ -636,16 +871,15 @@ impl Engine {
                 running.join(", ")
             )));
         }
-        if q::evaluations_of(&mut tx, None, Some(id)).await?.iter().any(|e| e.status == "pending") {
+        if q::evaluations_of(tx, None, Some(id)).await?.iter().any(|e| e.status == "pending") {
             return Err(Refusal::Conflict(format!(
                 "comparison {id} is still evaluating the demonstrator"
             )));
         }
         for member in &members {
-            q::delete_experiment(&mut tx, member.id).await?;
+            q::delete_experiment(tx, member.id).await?;
         }
-        q::delete_comparison(&mut tx, id).await?;
-        tx.commit().await?;
+        q::delete_comparison(tx, id).await?;
         Ok(())
     }
 

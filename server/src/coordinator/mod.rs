@@ -31,6 +31,7 @@ pub mod events;
 pub mod jobs;
 mod machine;
 pub mod store;
+mod sweeps;
 pub mod views;
 
 pub use events::Event;
@@ -238,6 +239,21 @@ pub struct Launch {
     pub config: ExperimentConfig,
     /// Test cases of its final evaluation.
     pub cases: Vec<TestCase>,
+}
+
+/// One grid point of a sweep, expanded: an ordinary comparison with the point's settings.
+#[derive(Debug, Clone)]
+pub struct SweepPoint {
+    /// The point's value on each axis (a JSON object from path to value).
+    pub values: serde_json::Value,
+    /// The comparison's name.
+    pub name: String,
+    /// The comparison's request, as a client would have sent it.
+    pub request: serde_json::Value,
+    /// Its runs, by role.
+    pub launches: Vec<(String, Launch)>,
+    /// The demonstrator's cases, by task.
+    pub demonstrator: Vec<(Task, Vec<TestCase>)>,
 }
 
 /// What a worker is told when it asks for work.

@@ -12,7 +12,7 @@ use anyhow::anyhow;
 use serde_json::{Value, json};
 
 use super::store::q::Labelled;
-use super::store::{self, DemonstrationRow, Tx, now_ms, q};
+use super::store::{self, DemonstrationRow, Tx, now_ms, q, studies};
 use super::{Engine, Event, Refusal, events_of_row};
 
 type ViewResult<T> = Result<T, Refusal>;
@@ -26,7 +26,7 @@ fn internal(error: impl std::fmt::Display) -> Refusal {
 pub type ComparisonResults = BTreeMap<(Task, String), Vec<CaseResult>>;
 
 /// A group's status from its members'.
-fn group_status(statuses: &[&str]) -> &'static str {
+pub(super) fn group_status(statuses: &[&str]) -> &'static str {
     if statuses.contains(&"failed") {
         "failed"
     } else if statuses.iter().all(|s| *s == "succeeded") {
@@ -141,7 +141,7 @@ const WORKERS_SEEN_MS: i64 = 120_000;
 /// most that often): one not heard from within three of those is taken to be gone.
 const WORKER_ALIVE_MS: i64 = 15_000;
 
-async fn experiment_value(
+pub(super) async fn experiment_value(
     tx: &mut Tx,
     row: &store::ExperimentRow,
     full: bool,
@@ -210,6 +210,8 @@ async fn experiment_value(
     };
     if full {
         value["config"] = config;
+        value["history"] =
+            serde_json::from_str(&studies::history(tx, row.id).await?).map_err(internal)?;
         value["expert"] = serde_json::from_str(&row.expert).map_err(internal)?;
         value["selected"] = json!(row.selected);
         value["mixture"] = row

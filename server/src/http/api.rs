@@ -781,7 +781,7 @@ async fn event_stream(
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
-struct ComparisonBody {
+pub(crate) struct ComparisonBody {
     name: Option<String>,
     /// Demonstration ids per task.
     demonstrations: BTreeMap<String, Vec<String>>,
@@ -801,21 +801,8 @@ struct ComparisonBody {
     evaluation: EvaluationSpec,
 }
 
-#[utoipa::path(post, path = "/api/v1/comparisons", request_body(content = Object, description = "{name, demonstrations: {task: [ids]}, seeds, fusions, bc, primitive_irl, config, primitive_config, evaluation}"), responses((status = 200, description = "Launch ABS vs composite IRL (and baselines) as a group"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
-pub(crate) async fn launch_comparison(
-    State(state): State<AppState>,
-    headers: HeaderMap,
-    extensions: axum::http::Extensions,
-    raw: Body,
-) -> ApiResult<Response> {
-    let bytes = read_body(raw, JSON_BODY_LIMIT, &state.bodies).await?;
-    let request: ComparisonBody = parse_json(&headers, &bytes)?;
-    if let Some(name) = &request.name {
-        bounded_name("name", name)?;
-    }
-    let _turn = heavy_turn(&state.heavy).await?;
-    let raw: Value =
-        serde_json::from_slice(&bytes).map_err(|e| Problem::bad_request(e.to_string()))?;
+/// A comparison request's runs (by role) and the demonstrator's cases (by task), checked.
+pub(crate) fn plan_comparison(request: &ComparisonBody) -> ApiResult<ComparisonPlan> {
     let mut by_task: BTreeMap<Task, Vec<i64>> = BTreeMap::new();
     for (task, ids) in &request.demonstrations {
         let parsed: Task = task
@@ -931,6 +918,28 @@ pub(crate) async fn launch_comparison(
             }
         }
     }
+    Ok((name, launches, demonstrator))
+}
+
+/// A comparison's name, runs by role, and the demonstrator's cases by task.
+pub(crate) type ComparisonPlan = (String, Vec<(String, Launch)>, Vec<(Task, Vec<TestCase>)>);
+
+#[utoipa::path(post, path = "/api/v1/comparisons", request_body(content = Object, description = "{name, demonstrations: {task: [ids]}, seeds, fusions, bc, primitive_irl, config, primitive_config, evaluation}"), responses((status = 200, description = "Launch ABS vs composite IRL (and baselines) as a group"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+pub(crate) async fn launch_comparison(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    extensions: axum::http::Extensions,
+    raw: Body,
+) -> ApiResult<Response> {
+    let bytes = read_body(raw, JSON_BODY_LIMIT, &state.bodies).await?;
+    let request: ComparisonBody = parse_json(&headers, &bytes)?;
+    if let Some(name) = &request.name {
+        bounded_name("name", name)?;
+    }
+    let _turn = heavy_turn(&state.heavy).await?;
+    let raw: Value =
+        serde_json::from_slice(&bytes).map_err(|e| Problem::bad_request(e.to_string()))?;
+    let (name, launches, demonstrator) = plan_comparison(&request)?;
     // The rate limit counts a comparison once per run it starts (the guard took one).
     let runs = u32::try_from(launches.len() + demonstrator.len()).unwrap_or(u32::MAX);
     if let Some(client) =

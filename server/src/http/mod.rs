@@ -24,6 +24,8 @@ pub mod pages;
 pub mod problem;
 pub mod rate;
 pub mod streams;
+pub mod studies;
+pub mod sweeps;
 pub mod teleop;
 
 use problem::Problem;
@@ -234,6 +236,17 @@ pub fn router(state: AppState) -> Router {
             "/comparisons/{id}",
             get(api::get_comparison).delete(api::delete_comparison).patch(api::label_comparison),
         )
+        .route("/sweeps", post(sweeps::launch_sweep).get(sweeps::list_sweeps))
+        .route(
+            "/sweeps/{id}",
+            get(sweeps::get_sweep).patch(sweeps::label_sweep).delete(sweeps::delete_sweep),
+        )
+        .route("/sweeps/{id}/cancel", post(sweeps::cancel_sweep))
+        .route("/sweeps/{id}/rerun", post(sweeps::rerun_sweep))
+        .route("/sweeps/{id}/export", get(sweeps::export_sweep))
+        .route("/experiments/{id}/extend", post(sweeps::extend))
+        .route("/experiments/{id}/resume", post(sweeps::resume))
+        .route("/compare", get(sweeps::compare))
         .route("/workers", get(api::workers))
         .route("/events", get(api::all_events))
         .route("/teleop", get(teleop::teleop))
@@ -246,6 +259,11 @@ pub fn router(state: AppState) -> Router {
         .route("/launch", get(pages::launch))
         .route("/comparisons/{id}", get(pages::comparison))
         .route("/comparisons/{id}/charts/{name}", get(pages::comparison_chart))
+        .route("/sweeps/new", get(studies::new_sweep))
+        .route("/sweeps/{id}", get(studies::sweep))
+        .route("/sweeps/{id}/charts/{name}", get(studies::sweep_chart))
+        .route("/compare", get(studies::compare))
+        .route("/compare/charts/{name}", get(studies::compare_chart))
         .route("/experiments/{id}", get(pages::experiment))
         .route("/experiments/{id}/charts/{name}", get(pages::chart))
         .route("/demonstrations", get(pages::demonstrations))

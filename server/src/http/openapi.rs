@@ -8,7 +8,7 @@ use axum::Json;
 use serde_json::{Value, json};
 use utoipa::OpenApi;
 
-use super::api;
+use super::{api, sweeps};
 
 /// The API's operations, from the handlers.
 #[derive(OpenApi)]
@@ -44,6 +44,17 @@ use super::api;
         api::workers,
         api::readyz,
         api::metrics,
+        sweeps::launch_sweep,
+        sweeps::list_sweeps,
+        sweeps::get_sweep,
+        sweeps::label_sweep,
+        sweeps::cancel_sweep,
+        sweeps::rerun_sweep,
+        sweeps::delete_sweep,
+        sweeps::export_sweep,
+        sweeps::extend,
+        sweeps::resume,
+        sweeps::compare,
     )
 )]
 pub struct ApiDoc;
@@ -164,6 +175,30 @@ fn comparison_schema() -> Value {
     })
 }
 
+fn sweep_schema() -> Value {
+    let mut base = comparison_schema();
+    base["properties"].as_object_mut().expect("properties").remove("seeds");
+    json!({
+        "type": "object",
+        "required": ["comparison", "seeds"],
+        "additionalProperties": false,
+        "properties": {
+            "name": {"type": "string", "maxLength": 200},
+            "comparison": base,
+            "grid": {
+                "type": "object", "maxProperties": sweeps::MAX_AXES,
+                "description": "Dotted paths (under config unless they start with config, primitive_config, fusions, bc or primitive_irl) to the values each takes",
+                "additionalProperties": {"type": "array", "minItems": 1, "maxItems": sweeps::MAX_AXIS_VALUES},
+            },
+            "seeds": {"type": "array", "minItems": 1, "maxItems": sweeps::MAX_SWEEP_SEEDS, "items": seed()},
+            "random": {
+                "type": "object", "required": ["count"], "additionalProperties": false,
+                "properties": {"count": {"type": "integer", "minimum": 1}, "seed": seed()},
+            },
+        },
+    })
+}
+
 fn evaluation_schema() -> Value {
     json!({
         "type": "object",
@@ -232,6 +267,7 @@ pub fn complete(mut doc: Value) -> Value {
     for (path, summary) in [
         ("/", "The overview"),
         ("/launch", "The launch form"),
+        ("/sweeps/new", "The sweep launch form"),
         ("/demonstrations", "Demonstration sets with upload"),
         ("/workers", "Workers"),
         ("/teleop", "Fly the UAV and record demonstrations"),
@@ -241,6 +277,7 @@ pub fn complete(mut doc: Value) -> Value {
     for (path, summary) in [
         ("/experiments/{id}", "An experiment's live page"),
         ("/comparisons/{id}", "A comparison's live page"),
+        ("/sweeps/{id}", "A sweep's grouped table and charts"),
         ("/demonstrations/{id}/replay", "A demonstration's replay"),
     ] {
         let mut page = html_page(summary);
@@ -283,7 +320,13 @@ pub fn complete(mut doc: Value) -> Value {
             }
             let list = matches!(
                 (path.as_str(), method.as_str()),
-                ("/api/v1/demonstrations" | "/api/v1/experiments" | "/api/v1/comparisons", "get")
+                (
+                    "/api/v1/demonstrations"
+                        | "/api/v1/experiments"
+                        | "/api/v1/comparisons"
+                        | "/api/v1/sweeps",
+                    "get"
+                )
             );
             if list {
                 let mut parameters = paging();
@@ -354,6 +397,21 @@ pub fn complete(mut doc: Value) -> Value {
         let responses = op["responses"].as_object_mut().expect("responses");
         responses.remove("200");
         responses.insert("201".into(), json_response("Launched", json!({"type": "object"})));
+    });
+    set("/api/v1/sweeps", "post", &|op| {
+        op["requestBody"] = json_body(sweep_schema());
+    });
+    set("/api/v1/sweeps/{id}", "patch", &|op| {
+        op["requestBody"] = json_body(json!({"type": "object", "additionalProperties": false,
+            "minProperties": 1,
+            "properties": {"tags": {"type": "array", "maxItems": 16, "items": {"type": "string"}},
+                           "note": {"type": "string", "maxLength": 4000}}}));
+    });
+    set("/api/v1/experiments/{id}/extend", "post", &|op| {
+        op["requestBody"] = json_body(json!({"type": "object", "required": ["irl_iterations"],
+            "additionalProperties": false,
+            "properties": {"irl_iterations": {"type": "integer", "minimum": 1,
+                "description": "The new total, more than the experiment ran"}}}));
     });
     set("/api/v1/experiments/{id}/evaluations", "post", &|op| {
         op["requestBody"] = json_body(evaluation_schema());

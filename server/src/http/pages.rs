@@ -30,6 +30,7 @@ const ASSETS: &[(&str, &str, &str)] = &[
     ("teleop.js", "text/javascript; charset=utf-8", include_str!("../../../web/teleop.js")),
     ("camera.js", "text/javascript; charset=utf-8", include_str!("../../../web/camera.js")),
     ("remove.js", "text/javascript; charset=utf-8", include_str!("../../../web/remove.js")),
+    ("sweep.js", "text/javascript; charset=utf-8", include_str!("../../../web/sweep.js")),
     ("style.css", "text/css; charset=utf-8", include_str!("../../../web/style.css")),
     ("icon.svg", "image/svg+xml", include_str!("../../../web/icon.svg")),
 ];
@@ -86,6 +87,7 @@ pub async fn overview(
     }
     let experiments = state.engine.latest_experiments(before, OVERVIEW_ROWS, tag).await?;
     let comparisons = state.engine.latest_comparisons(20, tag).await?;
+    let sweeps = state.engine.latest_sweeps_view(20, tag).await?;
     let tag_links = |item: &Value| -> String {
         item["tags"]
             .as_array()
@@ -148,6 +150,21 @@ pub async fn overview(
     if comparison_rows.is_empty() {
         comparison_rows.push_str("<tr><td colspan=\"5\">No comparisons yet: <a href=\"/launch\">launch one</a>.</td></tr>");
     }
+    let mut sweep_rows = String::new();
+    for w in &sweeps {
+        sweep_rows.push_str(&format!(
+            "<tr><td><a href=\"/sweeps/{id}\">{id}</a></td><td>{name}</td><td class=\"{status}\">{status}</td><td>{points}</td><td>{n}</td><td>{tags}</td></tr>",
+            tags = tag_links(w),
+            id = escape(w["id"].as_str().unwrap_or("")),
+            name = escape(w["name"].as_str().unwrap_or("")),
+            status = escape(w["status"].as_str().unwrap_or("")),
+            points = w["points"],
+            n = w["experiments_total"],
+        ));
+    }
+    if sweep_rows.is_empty() {
+        sweep_rows.push_str("<tr><td colspan=\"6\">No sweeps yet: <a href=\"/sweeps/new\">launch one</a>.</td></tr>");
+    }
     let mut worker_rows = String::new();
     for w in workers["items"].as_array().into_iter().flatten() {
         worker_rows.push_str(&format!(
@@ -184,6 +201,8 @@ pub async fn overview(
          <th>status</th><th>iteration</th><th>t</th><th>ETA</th><th>tags</th></tr></thead><tbody>{rows}</tbody></table>{older}\
          <h2>Comparisons</h2><table id=\"comparisons\"><thead><tr><th>id</th><th>name</th><th>status</th>\
          <th>experiments</th><th>tags</th></tr></thead><tbody>{comparison_rows}</tbody></table>\
+         <h2>Sweeps</h2><table id=\"sweeps\"><thead><tr><th>id</th><th>name</th><th>status</th>\
+         <th>grid points</th><th>experiments</th><th>tags</th></tr></thead><tbody>{sweep_rows}</tbody></table>\
          <h2>Workers</h2><table id=\"workers\"><thead><tr><th>id</th><th>host</th><th>job</th>\
          <th>jobs done</th></tr></thead><tbody>{worker_rows}</tbody></table>\
          <p>API: <a href=\"/api/v1/openapi.json\">OpenAPI</a> · \
@@ -195,9 +214,9 @@ pub async fn overview(
 
 /// The links at the top of every page.
 const NAV: &str = "<nav><a href=\"/\">Overview</a><a href=\"/launch\">Launch a comparison</a>\
-    <a href=\"/demonstrations\">Demonstrations</a><a href=\"/workers\">Workers</a><a href=\"/teleop\">Fly</a></nav>";
+    <a href=\"/sweeps/new\">Launch a sweep</a><a href=\"/demonstrations\">Demonstrations</a><a href=\"/workers\">Workers</a><a href=\"/teleop\">Fly</a></nav>";
 
-fn shell(title: &str, script: &str, body: &str) -> Response {
+pub(super) fn shell(title: &str, script: &str, body: &str) -> Response {
     let script = if script.is_empty() {
         String::new()
     } else {

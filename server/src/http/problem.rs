@@ -126,6 +126,12 @@ impl Problem {
             format!("the coordinator failed to answer (request {id}); its log says why"),
         )
     }
+    /// The same problem with `prefix` before its detail (where in a larger request it arose).
+    pub(crate) fn prefixed(mut self, prefix: &str) -> Problem {
+        self.detail = format!("{prefix}{}", self.detail);
+        self
+    }
+
     pub(crate) fn with(mut self, extra: Value) -> Problem {
         self.extra = Some(extra);
         self

@@ -22,6 +22,7 @@ pub mod postgres;
 pub mod q;
 mod repair;
 pub mod sqlite;
+pub mod studies;
 
 /// The migration after which the rows older versions stored without checking are repaired.
 const REPAIR_VERSION: i64 = 5;
@@ -73,6 +74,7 @@ const SQLITE_MIGRATIONS: &[(i64, &str, &str)] = &[
     (5, "hardening", include_str!("../../../../migrations/sqlite/0005_hardening.sql")),
     (6, "strata", include_str!("../../../../migrations/sqlite/0006_strata.sql")),
     (7, "labels", include_str!("../../../../migrations/sqlite/0007_labels.sql")),
+    (8, "studies", include_str!("../../../../migrations/sqlite/0008_studies.sql")),
 ];
 const POSTGRES_MIGRATIONS: &[(i64, &str, &str)] = &[
     (1, "initial", include_str!("../../../../migrations/postgres/0001_initial.sql")),
@@ -82,6 +84,7 @@ const POSTGRES_MIGRATIONS: &[(i64, &str, &str)] = &[
     (5, "hardening", include_str!("../../../../migrations/postgres/0005_hardening.sql")),
     (6, "strata", include_str!("../../../../migrations/postgres/0006_strata.sql")),
     (7, "labels", include_str!("../../../../migrations/postgres/0007_labels.sql")),
+    (8, "studies", include_str!("../../../../migrations/postgres/0008_studies.sql")),
 ];
 
 /// The server-side limits every Postgres connection of the store sets (unless its URL's

@@ -294,6 +294,32 @@ pub async fn drop_learner_states(tx: &mut Tx, id: i64) -> Result<()> {
     Ok(())
 }
 
+/// Keep only the learner state an ended experiment's checkpoint warm-starts from (the one an
+/// extension or a resume goes on from); drop its others.
+pub async fn keep_checkpoint_learner(tx: &mut Tx, id: i64) -> Result<()> {
+    sqlx::query(
+        "DELETE FROM learner_states WHERE experiment_id = $1 AND attempt_id <> \
+         COALESCE((SELECT learner_attempt FROM experiments WHERE id = $1), '')",
+    )
+    .bind(id)
+    .execute(tx.connection())
+    .await?;
+    Ok(())
+}
+
+/// Whether an experiment still has the learner state its checkpoint warm-starts from.
+pub async fn has_checkpoint_learner(tx: &mut Tx, id: i64) -> Result<bool> {
+    let found: Option<i64> = sqlx::query_scalar(
+        "SELECT 1 FROM experiments e WHERE e.id = $1 AND (e.learner_state IS NOT NULL OR \
+         EXISTS (SELECT 1 FROM learner_states s WHERE s.experiment_id = e.id \
+         AND s.attempt_id = e.learner_attempt))",
+    )
+    .bind(id)
+    .fetch_optional(tx.connection())
+    .await?;
+    Ok(found.is_some())
+}
+
 /// Record the selection.
 pub async fn set_selection(
     tx: &mut Tx,
@@ -310,7 +336,7 @@ pub async fn set_selection(
     .bind(id)
     .execute(tx.connection())
     .await?;
-    drop_learner_states(tx, id).await
+    keep_checkpoint_learner(tx, id).await
 }
 
 /// Insert an iteration; `Ok(false)` if it was already recorded.
@@ -1380,9 +1406,9 @@ pub async fn prune(tx: &mut Tx, before: i64, batch: i64) -> Result<u64> {
     for sql in
         ["DELETE FROM learner_states WHERE attempt_id IN (SELECT attempt_id FROM learner_states s \
          WHERE NOT EXISTS (SELECT 1 FROM experiments e WHERE e.id = s.experiment_id \
-         AND e.status IN ('pending', 'running') AND (e.learner_attempt = s.attempt_id \
-         OR EXISTS (SELECT 1 FROM jobs j WHERE j.id = s.job_id \
-         AND j.current_attempt = s.attempt_id))) LIMIT $1)"]
+         AND (e.learner_attempt = s.attempt_id OR (e.status IN ('pending', 'running') \
+         AND EXISTS (SELECT 1 FROM jobs j WHERE j.id = s.job_id \
+         AND j.current_attempt = s.attempt_id)))) LIMIT $1)"]
     {
         removed += sqlx::query(sql).bind(batch).execute(tx.connection()).await?.rows_affected();
     }
@@ -1421,6 +1447,7 @@ pub async fn delete_experiment(tx: &mut Tx, id: i64) -> Result<()> {
         "DELETE FROM jobs WHERE experiment_id = $1",
         "DELETE FROM iterations WHERE experiment_id = $1",
         "DELETE FROM policies WHERE experiment_id = $1",
+        "DELETE FROM figures WHERE experiment_id = $1",
         "DELETE FROM evaluations WHERE experiment_id = $1",
         "DELETE FROM learner_states WHERE experiment_id = $1",
         "DELETE FROM events WHERE experiment_id = $1",
@@ -1439,6 +1466,7 @@ pub async fn delete_comparison(tx: &mut Tx, id: i64) -> Result<()> {
         "DELETE FROM tags WHERE kind = 'comparison' AND owner_id = $1",
         "DELETE FROM attempts WHERE job_id IN (SELECT id FROM jobs WHERE comparison_id = $1)",
         "DELETE FROM jobs WHERE comparison_id = $1",
+        "DELETE FROM figures WHERE comparison_id = $1 AND experiment_id IS NULL",
         "DELETE FROM evaluations WHERE comparison_id = $1",
         "DELETE FROM comparisons WHERE id = $1",
     ] {
@@ -1466,6 +1494,8 @@ pub enum Labelled {
     Experiment,
     /// A comparison.
     Comparison,
+    /// A sweep.
+    Sweep,
 }
 
 impl Labelled {
@@ -1474,6 +1504,7 @@ impl Labelled {
         match self {
             Labelled::Experiment => "experiment",
             Labelled::Comparison => "comparison",
+            Labelled::Sweep => "sweep",
         }
     }
 
@@ -1481,6 +1512,7 @@ impl Labelled {
         match self {
             Labelled::Experiment => "experiments",
             Labelled::Comparison => "comparisons",
+            Labelled::Sweep => "sweeps",
         }
     }
 }

@@ -1,0 +1,314 @@
+//! Studies end to end, on the real `abs serve` and `abs worker` processes over SQLite and
+//! Postgres: a sweep bomb refused with nothing stored, a 2 × 2 grid over 2 seeds run to the
+//! end with its grouped table equal to one computed from the per-experiment API, its page,
+//! charts and export, extending a finished experiment, resuming a cancelled one, a sweep
+//! re-run that skips what succeeded, and cancel and delete of a whole sweep.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::time::Duration;
+
+use common::*;
+use serde_json::{Value, json};
+
+fn tiny() -> Value {
+    json!({"irl_iterations": 2, "dqn_episodes": 2, "monte_carlo_episodes": 2, "hidden": [16, 16],
+           "candidates": 1})
+}
+
+fn wait_sweep(coordinator: &Coordinator, id: &str, timeout: Duration) -> Value {
+    wait_for(timeout, &format!("sweep {id} to finish"), || {
+        let sweep = get(&coordinator.url(&format!("/api/v1/sweeps/{id}"))).json();
+        let counts = &sweep["counts"];
+        let going =
+            counts["pending"].as_u64().unwrap_or(0) + counts["running"].as_u64().unwrap_or(0);
+        let demonstrators = sweep["rows"]
+            .as_array()
+            .map_or(0, |rows| rows.iter().filter(|r| r["role"] == "demonstrator").count());
+        (going == 0 && demonstrators as u64 == sweep["points"].as_u64().unwrap()).then_some(sweep)
+    })
+}
+
+fn close(a: f64, b: f64) -> bool {
+    (a - b).abs() <= 1e-9 * a.abs().max(b.abs()).max(1.0)
+}
+
+fn studies(database: &Database) {
+    let coordinator = Coordinator::start(database, &Settings::default());
+    let _workers = [coordinator.worker("study-a"), coordinator.worker("study-b")];
+    let climb = upload_bundled(&coordinator, "climb");
+    let combined = upload_bundled(&coordinator, "combined");
+    let lateral = upload_bundled(&coordinator, "fixed-altitude");
+    let sweeps = coordinator.url("/api/v1/sweeps");
+    let base = json!({"demonstrations": {"combined": [combined], "climb": [climb], "fixed-altitude": [lateral]},
+                      "fusions": ["block"], "config": tiny(), "evaluation": {"cases": 2}});
+
+    // A sweep bomb: refused before anything is stored, naming the product and the limit.
+    let values: Vec<u64> = (1..=40).collect();
+    let bomb = post_json(
+        &sweeps,
+        &json!({"comparison": base, "grid": {"dqn_episodes": values, "candidates": [1, 2, 3]},
+                "seeds": [1, 2, 3]}),
+    );
+    let detail = bomb.problem(422);
+    assert!(detail.contains("3 × 40 × 3 seeds = 360 runs") && detail.contains("256"), "{detail}");
+    for (body, says) in [
+        (
+            json!({"comparison": base, "grid": {"features.distance_binz": [5]}, "seeds": [1]}),
+            "grid.features.distance_binz[0]",
+        ),
+        (
+            json!({"comparison": base, "grid": {"dqn_episodes": [2, 0]}, "seeds": [1]}),
+            "dqn_episodes",
+        ),
+        (json!({"comparison": base, "grid": {"seeds": [1]}, "seeds": [1]}), "grid.seeds"),
+        (json!({"comparison": base, "grid": {"fusion": ["mean"]}, "seeds": [1]}), "fusions"),
+        (json!({"comparison": base, "seeds": []}), "seeds"),
+        (json!({"comparison": {"seeds": [1]}, "seeds": [1]}), "comparison.seeds"),
+    ] {
+        let answer = post_json(&sweeps, &body);
+        assert!(answer.status == 422 || answer.status == 400, "{body}: {}", answer.status);
+        let detail = answer.json()["detail"].as_str().unwrap_or_default().to_owned();
+        assert!(detail.contains(says), "{body}: {detail}");
+    }
+    assert!(get(&sweeps).json()["items"].as_array().unwrap().is_empty(), "nothing stored");
+    assert!(all_experiments(&coordinator).is_empty(), "no experiment stored");
+
+    // A 2 × 2 grid over 2 seeds: 4 comparisons of 2 runs each.
+    let launched = post_json(
+        &sweeps,
+        &json!({"name": "grid", "comparison": base,
+                "grid": {"dqn_episodes": [2, 3], "features.distance_bins": [5, 7]}, "seeds": [1, 2]}),
+    );
+    assert_eq!(launched.status, 201, "{}", String::from_utf8_lossy(&launched.body));
+    let launched = launched.json();
+    assert_eq!(
+        (launched["points"].as_u64(), launched["experiments"].as_u64()),
+        (Some(4), Some(16))
+    );
+    let id = launched["id"].as_str().unwrap().to_owned();
+    let labelled = patch_json(&format!("{sweeps}/{id}"), &json!({"tags": ["grid-study"]}));
+    assert_eq!(labelled.status, 200);
+    assert_eq!(get(&format!("{sweeps}?tag=grid-study")).json()["items"][0]["id"], json!(id));
+    let sweep = wait_sweep(&coordinator, &id, Duration::from_secs(900));
+    assert_eq!(sweep["status"], "succeeded", "{sweep}");
+    assert_eq!(sweep["counts"]["succeeded"], 16);
+
+    // The grouped table against the per-experiment API.
+    let rows = sweep["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 4 * 3, "per point: irl, abs-block and the demonstrator");
+    let comparisons = launched["comparisons"].as_array().unwrap();
+    for (point, comparison) in comparisons.iter().enumerate() {
+        let comparison =
+            get(&coordinator.url(&format!("/api/v1/comparisons/{}", comparison.as_str().unwrap())))
+                .json();
+        let demo = comparison["table3"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|r| r["agent"] == "demonstrator")
+            .unwrap()["distance_error"]["mean"]
+            .as_f64()
+            .unwrap();
+        let mut by_role: BTreeMap<String, Vec<(f64, f64)>> = BTreeMap::new();
+        for e in comparison["experiments"].as_array().unwrap() {
+            let full = get(
+                &coordinator.url(&format!("/api/v1/experiments/{}", e["id"].as_str().unwrap()))
+            )
+            .json();
+            let summary = &full["evaluation"]["summary"];
+            by_role.entry(e["role"].as_str().unwrap().to_owned()).or_default().push((
+                summary["distance_error"]["mean"].as_f64().unwrap(),
+                summary["in_view_rate"].as_f64().unwrap(),
+            ));
+            // The point's values are the experiment's resolved settings.
+            let values = &rows.iter().find(|r| r["point"] == point).unwrap()["values"];
+            assert_eq!(full["config"]["dqn_episodes"], values["dqn_episodes"]);
+            assert_eq!(
+                full["config"]["features"]["distance_bins"],
+                values["features.distance_bins"]
+            );
+        }
+        for (role, runs) in by_role {
+            let row = rows.iter().find(|r| r["point"] == point && r["role"] == role).unwrap();
+            let n = runs.len() as f64;
+            let mean = runs.iter().map(|r| r.0).sum::<f64>() / n;
+            let sd = (runs.iter().map(|r| (r.0 - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
+            let ratio = &row["distance_ratio"];
+            assert_eq!(ratio["n"], 2, "{row}");
+            assert!(close(ratio["mean"].as_f64().unwrap(), mean / demo), "{row} vs {mean}/{demo}");
+            assert!(close(ratio["sd"].as_f64().unwrap(), sd / demo), "{row}");
+            let low = runs.iter().map(|r| r.0).fold(f64::INFINITY, f64::min);
+            assert!(close(row["distance"]["min"].as_f64().unwrap(), low));
+            let in_view = runs.iter().map(|r| r.1).sum::<f64>() / n;
+            assert!(close(row["in_view"]["mean"].as_f64().unwrap(), in_view));
+            assert_eq!(row["seeds"].as_array().unwrap().len(), 2);
+            assert!(row["p_vs_best"].as_f64().is_some_and(|p| (0.0..=1.0).contains(&p)));
+        }
+    }
+    // Each role has one best point.
+    for role in ["irl", "abs-block"] {
+        let best = rows.iter().filter(|r| r["role"] == role && r["best"] == true).count();
+        assert_eq!(best, 1, "{role}");
+    }
+
+    // The page, its charts and the export.
+    let page = String::from_utf8(get(&coordinator.url(&format!("/sweeps/{id}"))).body).unwrap();
+    assert!(page.contains("id=\"grouped\"") && page.contains("features.distance_bins"), "{page}");
+    for chart in
+        ["t.svg?role=abs-block", "axes.svg?figure=distance_ratio", "axes.svg?figure=in_view"]
+    {
+        let svg = get(&coordinator.url(&format!("/sweeps/{id}/charts/{chart}")));
+        assert_eq!(svg.status, 200, "{chart}");
+        let text = String::from_utf8(svg.body).unwrap();
+        assert!(
+            text.starts_with("<svg")
+                && (text.contains("class=\"mean\"") || text.contains("class=\"point\"")),
+            "{chart}: {text}"
+        );
+    }
+    assert_eq!(
+        get(&coordinator.url(&format!("/sweeps/{id}/charts/axes.svg?figure=nope"))).status,
+        400
+    );
+    let csv = String::from_utf8(get(&format!("{sweeps}/{id}/export?format=csv")).body).unwrap();
+    assert_eq!(csv.lines().count(), rows.len() + 1);
+    assert!(csv.lines().next().unwrap().contains("dqn_episodes,features.distance_bins,task,role"));
+    assert!(get(&format!("{sweeps}/{id}/export?format=arrow")).body.starts_with(b"ARROW1"));
+
+    // Compare two runs: only what differs, both curves, both evaluations.
+    let experiments = sweep["experiments"].as_array().unwrap();
+    let of = |point: u64, role: &str, seed: u64| {
+        experiments
+            .iter()
+            .find(|e| e["point"] == point && e["role"] == role && e["seed"] == seed)
+            .unwrap()["id"]
+            .as_str()
+            .unwrap()
+            .to_owned()
+    };
+    let (a, b) = (of(0, "abs-block", 1), of(3, "abs-block", 1));
+    let compared = get(&coordinator.url(&format!("/api/v1/compare?a={a}&b={b}"))).json();
+    let paths: Vec<&str> =
+        compared["diff"].as_array().unwrap().iter().map(|d| d["path"].as_str().unwrap()).collect();
+    assert_eq!(paths, ["dqn.episodes", "dqn_episodes", "features.distance_bins"], "{compared}");
+    let page =
+        String::from_utf8(get(&coordinator.url(&format!("/compare?a={a}&b={b}"))).body).unwrap();
+    assert!(page.contains("id=\"diff\"") && page.contains("features.distance_bins"));
+    let svg = String::from_utf8(
+        get(&coordinator.url(&format!("/compare/charts/t.svg?a={a}&b={b}"))).body,
+    )
+    .unwrap();
+    assert_eq!(svg.matches("<polyline").count(), 2, "{svg}");
+
+    // Extend a finished experiment: iterations numbered on from its checkpoint.
+    let experiment = |id: &str| get(&coordinator.url(&format!("/api/v1/experiments/{id}"))).json();
+    let before = experiment(&a);
+    let too_few = post_json(
+        &coordinator.url(&format!("/api/v1/experiments/{a}/extend")),
+        &json!({"irl_iterations": 2}),
+    );
+    assert!(too_few.problem(422).contains("more than the 2"));
+    let extended = post_json(
+        &coordinator.url(&format!("/api/v1/experiments/{a}/extend")),
+        &json!({"irl_iterations": 4}),
+    );
+    assert_eq!(extended.status, 200, "{}", String::from_utf8_lossy(&extended.body));
+    let after = wait_finished(&coordinator, &a, Duration::from_secs(300));
+    assert_eq!(after["status"], "succeeded", "{after}");
+    assert_iterations_once(&after);
+    let iterations = after["iterations"].as_array().unwrap();
+    assert_eq!(iterations.len(), 5);
+    let old = before["iterations"].as_array().unwrap();
+    for (kept, earlier) in iterations.iter().zip(old) {
+        assert_eq!(kept["t"], earlier["t"], "recorded iterations are kept as they were");
+    }
+    // The checkpoint's ε carried: iteration 3 starts where iteration 2 left off, decayed once.
+    let dqn = &after["config"]["dqn"];
+    let last = old[2]["dqn"]["epsilons"].as_array().unwrap().last().unwrap().as_f64().unwrap();
+    let carried =
+        (last * dqn["epsilon_decay"].as_f64().unwrap()).max(dqn["epsilon_floor"].as_f64().unwrap());
+    let first = iterations[3]["dqn"]["epsilons"][0].as_f64().unwrap();
+    assert!(close(first, carried), "{first} vs {carried}");
+    let history = after["history"].as_array().unwrap();
+    assert_eq!(history.len(), 1);
+    assert_eq!(
+        (history[0]["action"].as_str(), history[0]["to_iterations"].as_u64()),
+        (Some("extend"), Some(4))
+    );
+    assert_eq!(history[0]["kernel"], before["kernel"]);
+    assert_eq!(after["config"]["irl_iterations"], 4);
+    assert!(
+        post(&coordinator.url(&format!("/api/v1/experiments/{a}/resume")), "application/json", b"")
+            .problem(409)
+            .contains("succeeded")
+    );
+
+    // A one-point sweep, cancelled, re-run: its runs resume and the next re-run skips them.
+    let mut longer = base.clone();
+    longer["config"]["irl_iterations"] = json!(60);
+    longer["config"]["dqn_episodes"] = json!(10);
+    let small =
+        post_json(&sweeps, &json!({"name": "small", "comparison": longer, "seeds": [5]})).json();
+    let small_id = small["id"].as_str().unwrap().to_owned();
+    wait_for(Duration::from_secs(120), "a recorded iteration", || {
+        let view = get(&format!("{sweeps}/{small_id}")).json();
+        let ids: Vec<String> = view["experiments"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| e["id"].as_str().unwrap().to_owned())
+            .collect();
+        ids.iter()
+            .any(|e| experiment(e)["iterations"].as_array().is_some_and(|i| i.len() >= 2))
+            .then_some(())
+    });
+    assert!(delete(&format!("{sweeps}/{small_id}")).problem(409).contains("cancel it"));
+    let cancelled = post(&format!("{sweeps}/{small_id}/cancel"), "application/json", b"").json();
+    assert_eq!(cancelled["cancelled"].as_array().unwrap().len(), 2, "{cancelled}");
+    let rerun = post(&format!("{sweeps}/{small_id}/rerun"), "application/json", b"").json();
+    assert_eq!(rerun["resumed"].as_array().unwrap().len(), 2, "{rerun}");
+    let done = wait_sweep(&coordinator, &small_id, Duration::from_secs(300));
+    assert_eq!(done["status"], "succeeded", "{done}");
+    for e in done["experiments"].as_array().unwrap() {
+        let view = experiment(e["id"].as_str().unwrap());
+        assert_iterations_once(&view);
+        assert!(view["iterations"].as_array().unwrap().len() >= 3, "{view}");
+        assert_eq!(view["history"][0]["action"], "resume");
+    }
+    let again = post(&format!("{sweeps}/{small_id}/rerun"), "application/json", b"").json();
+    assert_eq!(
+        (again["resumed"].as_array().unwrap().len(), again["skipped_succeeded"].as_u64()),
+        (0, Some(2))
+    );
+
+    // A comparison of a sweep goes with its sweep; deleting the sweep takes it all.
+    let point = small["comparisons"][0].as_str().unwrap();
+    assert!(
+        delete(&coordinator.url(&format!("/api/v1/comparisons/{point}")))
+            .problem(409)
+            .contains("delete the sweep")
+    );
+    assert_eq!(delete(&format!("{sweeps}/{small_id}")).status, 204);
+    assert_eq!(get(&format!("{sweeps}/{small_id}")).status, 404);
+    assert_eq!(get(&coordinator.url(&format!("/api/v1/comparisons/{point}"))).status, 404);
+    assert_eq!(all_experiments(&coordinator).len(), 16, "the other sweep's runs are kept");
+    assert_eq!(get(&format!("{sweeps}/{id}")).json()["tags"], json!(["grid-study"]));
+    assert_no_stuck_states(&coordinator);
+}
+
+#[test]
+fn sweeps_group_extend_resume_and_delete_on_sqlite() {
+    let _serial = serial();
+    studies(&Database::sqlite());
+}
+
+#[test]
+fn sweeps_group_extend_resume_and_delete_on_postgres() {
+    let _serial = serial();
+    let Some(database) = Database::postgres() else { return };
+    studies(&database);
+}
