@@ -343,7 +343,7 @@ fn a_sweep_launched_from_the_form_sorts_compares_and_draws_its_charts() {
         .iter()
         .filter_map(|v| v.as_str().and_then(|s| s.parse().ok()))
         .collect();
-    assert_eq!(ratios.len(), 4, "every run's row has a ratio (the demonstrator's has none)");
+    assert_eq!(ratios.len(), 6, "every row has a ratio (the demonstrator's is 1)");
     assert!(ratios.windows(2).all(|w| w[0] <= w[1]), "ascending: {ratios:?}");
     browser.click("#grouped thead th:nth-child(6)");
     let descending: Vec<f64> = column(5)
