@@ -671,10 +671,13 @@ impl Apprenticeship {
         self.projection.as_ref().map_or(f64::INFINITY, |p| p.margin)
     }
 
-    /// The next iteration's index, or `None` once t ≤ ε or the iteration cap is reached.
+    /// The next iteration's index, or `None` once t ≤ ε or the iteration cap is reached. The
+    /// loop learns at least π⁽¹⁾ whatever t after π⁽⁰⁾ (the random policy has no network to
+    /// deploy), so a large ε stops it after one learned policy, never before.
     pub fn next_index(&self) -> Option<usize> {
         let index = self.recorded;
-        if index > self.config.irl_iterations || self.margin() <= self.config.epsilon {
+        let converged = index >= 2 && self.margin() <= self.config.epsilon;
+        if index > self.config.irl_iterations || converged {
             return None;
         }
         Some(index)

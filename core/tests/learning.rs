@@ -708,3 +708,42 @@ fn a_cancelled_iteration_stops_at_its_next_episode() {
     assert_eq!(run_iteration(&job, None, Learner::Native, &cancel).err(), Some(Cancelled));
     stopper.join().unwrap();
 }
+
+/// An ε above t after π⁽⁰⁾ still learns π⁽¹⁾ (the random policy has no network to deploy) and
+/// then stops; the in-process run deploys that iteration.
+#[test]
+fn a_large_epsilon_stops_the_loop_after_one_learned_policy_never_before() {
+    use abs_core::experiment::{Apprenticeship, run_iteration};
+    let config = ExperimentConfig {
+        irl_iterations: Some(5),
+        dqn_episodes: Some(2),
+        monte_carlo_episodes: Some(2),
+        hidden: Some(vec![16, 16]),
+        epsilon: Some(1000.0),
+        ..ExperimentConfig::default()
+    }
+    .resolve(Task::Climb);
+    let set = bundled(Task::Climb);
+    let mut state = Apprenticeship::new(Method::Irl, Task::Climb, &[&set], &config, 4).unwrap();
+    let mut learner = None;
+    let mut recorded = 0;
+    while let Some(index) = state.next_index() {
+        assert_eq!(index, recorded);
+        let job = state.job(0).unwrap();
+        let output =
+            run_iteration(&job, learner.take(), Learner::Native, &Cancel::never()).unwrap();
+        state.record(
+            &job,
+            &output.mu,
+            output.mu_by_kind,
+            output.curve,
+            0.0,
+            Compute::of(Learner::Native),
+        );
+        learner = Some(output.dqn);
+        recorded += 1;
+    }
+    assert!(state.margin() <= 1000.0);
+    assert_eq!(recorded, 2, "π⁽⁰⁾ and π⁽¹⁾, then t ≤ ε stops the loop");
+    assert_eq!(state.select().0, 1);
+}

@@ -89,6 +89,22 @@ impl Frame {
     }
 }
 
+impl Frame {
+    /// The legend's `index`th entry, right of the plot: a line in `colour` and the name.
+    fn legend_line(&self, out: &mut String, index: usize, colour: &str, name: &str) {
+        let legend_y = self.top + 16.0 * index as f64 + 10.0;
+        let legend_x = self.width - self.right + 12.0;
+        let _ = write!(
+            out,
+            r##"<line x1="{legend_x:.1}" y1="{legend_y:.1}" x2="{:.1}" y2="{legend_y:.1}" stroke="{colour}" stroke-width="3"/><text x="{:.1}" y="{:.1}" font-size="11" font-family="sans-serif">{}</text>"##,
+            legend_x + 18.0,
+            legend_x + 24.0,
+            legend_y + 4.0,
+            escape(name)
+        );
+    }
+}
+
 fn format_tick(value: f64) -> String {
     if value.abs() >= 100.0 || value == value.round() {
         format!("{value:.0}")
@@ -143,16 +159,7 @@ pub fn line_chart(
             r##"<polyline fill="none" stroke="{colour}" stroke-width="1.5" points="{}"/>"##,
             path.join(" ")
         );
-        let legend_y = frame.top + 16.0 * index as f64 + 10.0;
-        let legend_x = frame.width - frame.right + 12.0;
-        let _ = write!(
-            body,
-            r##"<line x1="{legend_x:.1}" y1="{legend_y:.1}" x2="{:.1}" y2="{legend_y:.1}" stroke="{colour}" stroke-width="3"/><text x="{:.1}" y="{:.1}" font-size="11" font-family="sans-serif">{}</text>"##,
-            legend_x + 18.0,
-            legend_x + 24.0,
-            legend_y + 4.0,
-            escape(name)
-        );
+        frame.legend_line(&mut body, index, colour, name);
     }
     document(frame.width, frame.height, &body)
 }
@@ -239,16 +246,7 @@ pub fn band_chart(title: &str, x_label: &str, y_label: &str, series: &[Band]) ->
             r##"<polyline class="mean" fill="none" stroke="{colour}" stroke-width="2" points="{}"/>"##,
             line(&band.mean)
         );
-        let legend_y = frame.top + 16.0 * index as f64 + 10.0;
-        let legend_x = frame.width - frame.right + 12.0;
-        let _ = write!(
-            body,
-            r##"<line x1="{legend_x:.1}" y1="{legend_y:.1}" x2="{:.1}" y2="{legend_y:.1}" stroke="{colour}" stroke-width="3"/><text x="{:.1}" y="{:.1}" font-size="11" font-family="sans-serif">{}</text>"##,
-            legend_x + 18.0,
-            legend_x + 24.0,
-            legend_y + 4.0,
-            escape(&band.name)
-        );
+        frame.legend_line(&mut body, index, colour, &band.name);
     }
     document(frame.width, frame.height, &body)
 }

@@ -285,6 +285,36 @@ fn studies(database: &Database) {
         (0, Some(2))
     );
 
+    // Cancel and resume without end: the history keeps the latest 64 entries.
+    let long = post_json(
+        &coordinator.url("/api/v1/experiments"),
+        &json!({"method": "irl", "task": "climb", "demonstrations": [climb],
+                "config": {"irl_iterations": 200, "dqn_episodes": 10, "hidden": [16, 16]}}),
+    )
+    .json()["id"]
+        .as_str()
+        .unwrap()
+        .to_owned();
+    for _ in 0..66 {
+        let cancel = post(
+            &coordinator.url(&format!("/api/v1/experiments/{long}/cancel")),
+            "application/json",
+            b"",
+        );
+        assert_eq!(cancel.json()["status"], "cancelled");
+        let resumed = post(
+            &coordinator.url(&format!("/api/v1/experiments/{long}/resume")),
+            "application/json",
+            b"",
+        );
+        assert_eq!(resumed.status, 200, "{}", String::from_utf8_lossy(&resumed.body));
+    }
+    post(&coordinator.url(&format!("/api/v1/experiments/{long}/cancel")), "application/json", b"");
+    let history = experiment(&long)["history"].as_array().unwrap().clone();
+    assert_eq!(history.len(), 64);
+    assert!(history.iter().all(|h| h["action"] == "resume" && h["status_before"] == "cancelled"));
+    assert_eq!(delete(&coordinator.url(&format!("/api/v1/experiments/{long}"))).status, 204);
+
     // A comparison of a sweep goes with its sweep; deleting the sweep takes it all.
     let point = small["comparisons"][0].as_str().unwrap();
     assert!(
@@ -298,6 +328,58 @@ fn studies(database: &Database) {
     assert_eq!(all_experiments(&coordinator).len(), 16, "the other sweep's runs are kept");
     assert_eq!(get(&format!("{sweeps}/{id}")).json()["tags"], json!(["grid-study"]));
     assert_no_stuck_states(&coordinator);
+}
+
+/// Extend and resume refuse what they cannot honour, saying why, and change nothing: a
+/// converged experiment (t ≤ ε), one whose learner state and iteration policies went with
+/// `--retention selected`, and a bad total.
+#[test]
+fn extend_refuses_a_converged_run_and_one_whose_learner_was_not_kept() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let coordinator = Coordinator::start(
+        &database,
+        &Settings { extra: vec!["--retention".into(), "selected".into()], ..Settings::default() },
+    );
+    let _worker = coordinator.worker("refusals");
+    let climb = upload_bundled(&coordinator, "climb");
+    let experiments = coordinator.url("/api/v1/experiments");
+    let launch = |config: Value| {
+        let answer = post_json(
+            &experiments,
+            &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "config": config}),
+        );
+        assert_eq!(answer.status, 201, "{}", String::from_utf8_lossy(&answer.body));
+        answer.json()["id"].as_str().unwrap().to_owned()
+    };
+    let mut converging = tiny();
+    converging["epsilon"] = json!(1000.0);
+    let converged = launch(converging);
+    let kept_nothing = launch(tiny());
+    for id in [&converged, &kept_nothing] {
+        assert_eq!(
+            wait_finished(&coordinator, id, Duration::from_secs(300))["status"],
+            "succeeded"
+        );
+    }
+    let extend = |id: &str, body: Value| {
+        post_json(&coordinator.url(&format!("/api/v1/experiments/{id}/extend")), &body)
+    };
+    assert!(extend(&converged, json!({"irl_iterations": 5})).problem(409).contains("converged"));
+    let detail = extend(&kept_nothing, json!({"irl_iterations": 5})).problem(409);
+    assert!(detail.contains("--retention selected"), "{detail}");
+    assert!(
+        extend(&kept_nothing, json!({"irl_iterations": 100000}))
+            .problem(422)
+            .contains("irl_iterations")
+    );
+    assert_eq!(extend(&kept_nothing, json!({"iterations": 5})).status, 422);
+    let after = get(&format!("{experiments}/{kept_nothing}")).json();
+    assert_eq!(
+        (after["status"].as_str(), after["history"].as_array().map(Vec::len)),
+        (Some("succeeded"), Some(0))
+    );
+    assert_eq!(after["config"]["irl_iterations"], 2);
 }
 
 #[test]

@@ -643,17 +643,14 @@ impl Engine {
         results: &[CaseResult],
     ) -> Result<()> {
         let Some(row) = q::evaluation(tx, evaluation).await? else { return Ok(()) };
-        let (role, seed) = match (row.purpose.as_str(), row.experiment_id) {
+        let (role, seed, comparison) = match (row.purpose.as_str(), row.experiment_id) {
             ("final", Some(experiment)) => {
                 let Some(experiment) = q::experiment(tx, experiment).await? else { return Ok(()) };
-                (experiment.role.unwrap_or(experiment.method), Some(experiment.seed))
+                let role = experiment.role.unwrap_or(experiment.method);
+                (role, Some(experiment.seed), experiment.comparison_id)
             }
-            ("demonstrator", _) => ("demonstrator".to_owned(), None),
+            ("demonstrator", _) => ("demonstrator".to_owned(), None, row.comparison_id),
             _ => return Ok(()),
-        };
-        let comparison = match row.experiment_id {
-            Some(experiment) => q::experiment(tx, experiment).await?.and_then(|e| e.comparison_id),
-            None => row.comparison_id,
         };
         let per_case: Vec<f64> =
             results.iter().filter_map(|r| r.distance_error.map(|d| d.mean)).collect();

@@ -55,6 +55,9 @@ fn record_of(row: &IterationRow) -> Result<IterationRecord> {
     })
 }
 
+/// Most entries an experiment's `history` keeps (the oldest go first).
+pub const MAX_HISTORY: usize = 64;
+
 /// Most demonstration sets one launch may name.
 pub const MAX_LAUNCH_SETS: usize = 32;
 
@@ -767,6 +770,9 @@ impl Engine {
         let mut history: Vec<serde_json::Value> =
             serde_json::from_str(&studies::history(tx, id).await?).map_err(anyhow::Error::from)?;
         history.push(entry.clone());
+        // A client may cancel and resume without end: the history keeps the latest entries.
+        let dropped = history.len().saturating_sub(MAX_HISTORY);
+        history.drain(..dropped);
         let config_json = serde_json::to_string(&config).map_err(anyhow::Error::from)?;
         let history_json = serde_json::to_string(&history).map_err(anyhow::Error::from)?;
         if !studies::reopen(tx, id, &config_json, &history_json).await? {

@@ -27,7 +27,7 @@ use serde_json::{Value, json};
 use super::AppState;
 use super::problem::{
     ApiQuery, ApiResult, JSON_BODY_LIMIT, Page, Problem, Seed, bounded_name, content_type,
-    heavy_turn, id_of, page, parse_json, read_body,
+    heavy_turn, id_of, json_only, page, parse_json, read_body,
 };
 use crate::coordinator::store::{DeleteOutcome, parse_id};
 use crate::coordinator::views::evaluation_value;
@@ -415,15 +415,7 @@ pub(crate) async fn cancel(
     Path(id): Path<String>,
     headers: HeaderMap,
 ) -> ApiResult<Json<Value>> {
-    // A JSON endpoint (its body, if any, is ignored): a cross-site form cannot send this type.
-    let given = content_type(&headers);
-    if given != "application/json" {
-        return Err(Problem::new(
-            StatusCode::UNSUPPORTED_MEDIA_TYPE,
-            "unsupported media type",
-            format!("expected application/json, got {given:?}"),
-        ));
-    }
+    json_only(&headers)?;
     let key = id_of(&id, "experiment")?;
     let status = state.engine.cancel(key).await?;
     Ok(Json(json!({"id": id, "status": status})))
@@ -921,6 +913,25 @@ pub(crate) fn plan_comparison(request: &ComparisonBody) -> ApiResult<ComparisonP
     Ok((name, launches, demonstrator))
 }
 
+/// Take `runs` − 1 more of the client's rate limit (the guard took one) for a launch that
+/// starts that many runs; the 429 to answer when the client has not that many left.
+pub(crate) fn charge_runs(
+    state: &AppState,
+    extensions: &axum::http::Extensions,
+    runs: usize,
+    what: &str,
+) -> Option<Response> {
+    let runs = u32::try_from(runs).unwrap_or(u32::MAX);
+    let client = extensions
+        .get::<axum::extract::ConnectInfo<super::ClientAddr>>()
+        .map(|info| info.0.0.ip())?;
+    let wait = state.client_rate.take_many(client, runs.saturating_sub(1)).err()?;
+    Some(super::too_many_requests(
+        wait,
+        &format!("this {what} starts {runs} runs, each counted by the rate limit"),
+    ))
+}
+
 /// A comparison's name, runs by role, and the demonstrator's cases by task.
 pub(crate) type ComparisonPlan = (String, Vec<(String, Launch)>, Vec<(Task, Vec<TestCase>)>);
 
@@ -941,15 +952,9 @@ pub(crate) async fn launch_comparison(
         serde_json::from_slice(&bytes).map_err(|e| Problem::bad_request(e.to_string()))?;
     let (name, launches, demonstrator) = plan_comparison(&request)?;
     // The rate limit counts a comparison once per run it starts (the guard took one).
-    let runs = u32::try_from(launches.len() + demonstrator.len()).unwrap_or(u32::MAX);
-    if let Some(client) =
-        extensions.get::<axum::extract::ConnectInfo<super::ClientAddr>>().map(|info| info.0.0.ip())
-        && let Err(wait) = state.client_rate.take_many(client, runs.saturating_sub(1))
-    {
-        return Ok(super::too_many_requests(
-            wait,
-            &format!("this comparison starts {runs} runs, each counted by the rate limit"),
-        ));
+    let runs = launches.len() + demonstrator.len();
+    if let Some(refused) = charge_runs(&state, &extensions, runs, "comparison") {
+        return Ok(refused);
     }
     let (group, ids) =
         state.engine.launch_comparison(&name, &raw, &launches, &demonstrator).await.map_err(
@@ -1010,8 +1015,8 @@ pub(crate) struct LabelsBody {
     note: Option<String>,
 }
 
-/// `PATCH` of an experiment's or a comparison's tags and note.
-async fn patch_labels(
+/// `PATCH` of an experiment's, a comparison's or a sweep's tags and note.
+pub(crate) async fn patch_labels(
     state: &AppState,
     owner: crate::coordinator::Labelled,
     id: &str,

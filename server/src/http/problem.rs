@@ -327,6 +327,20 @@ pub(crate) fn content_type(headers: &HeaderMap) -> String {
         .unwrap_or_default()
 }
 
+/// An action endpoint that takes no body but must be sent as JSON (its body, if any, is
+/// ignored): a cross-site form cannot send this type.
+pub(crate) fn json_only(headers: &HeaderMap) -> ApiResult<()> {
+    let given = content_type(headers);
+    if given != "application/json" {
+        return Err(Problem::new(
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported media type",
+            format!("expected application/json, got {given:?}"),
+        ));
+    }
+    Ok(())
+}
+
 pub(crate) fn id_of(text: &str, what: &str) -> ApiResult<i64> {
     parse_id(text).ok_or_else(|| Problem::not_found(format!("no {what} {text:?}")))
 }

@@ -14,10 +14,10 @@ use serde::Deserialize;
 use serde_json::{Map, Value, json};
 
 use super::AppState;
-use super::api::{ComparisonBody, attachment, plan_comparison};
+use super::api::{ComparisonBody, attachment, charge_runs, patch_labels, plan_comparison};
 use super::problem::{
-    ApiQuery, ApiResult, JSON_BODY_LIMIT, Page, Problem, Seed, bounded_name, content_type,
-    heavy_turn, id_of, page, parse_json, read_body,
+    ApiQuery, ApiResult, JSON_BODY_LIMIT, Page, Problem, Seed, bounded_name, heavy_turn, id_of,
+    json_only, page, parse_json, read_body,
 };
 use crate::coordinator::{Labelled, Refusal, SweepPoint, check_tag};
 
@@ -304,15 +304,8 @@ pub(crate) async fn launch_sweep(
     let points = plan_sweep(&request, &name)?;
     let _turn = heavy_turn(&state.heavy).await?;
     let runs: usize = points.iter().map(|p| p.launches.len() + p.demonstrator.len()).sum();
-    let runs = u32::try_from(runs).unwrap_or(u32::MAX);
-    if let Some(client) =
-        extensions.get::<axum::extract::ConnectInfo<super::ClientAddr>>().map(|info| info.0.0.ip())
-        && let Err(wait) = state.client_rate.take_many(client, runs.saturating_sub(1))
-    {
-        return Ok(super::too_many_requests(
-            wait,
-            &format!("this sweep starts {runs} runs, each counted by the rate limit"),
-        ));
+    if let Some(refused) = charge_runs(&state, &extensions, runs, "sweep") {
+        return Ok(refused);
     }
     let raw: Value =
         serde_json::from_slice(&bytes).map_err(|e| Problem::bad_request(e.to_string()))?;
@@ -373,19 +366,6 @@ pub(crate) async fn get_sweep(
     Ok(Json(state.engine.sweep_view(key).await?))
 }
 
-/// A JSON-only action endpoint: a cross-site form cannot send this type.
-fn json_only(headers: &HeaderMap) -> ApiResult<()> {
-    let given = content_type(headers);
-    if given != "application/json" {
-        return Err(Problem::new(
-            StatusCode::UNSUPPORTED_MEDIA_TYPE,
-            "unsupported media type",
-            format!("expected application/json, got {given:?}"),
-        ));
-    }
-    Ok(())
-}
-
 #[utoipa::path(post, path = "/api/v1/sweeps/{id}/cancel", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "Every pending or running experiment of the sweep cancelled"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
 pub(crate) async fn cancel_sweep(
     State(state): State<AppState>,
@@ -421,13 +401,6 @@ pub(crate) async fn delete_sweep(
     Ok(StatusCode::NO_CONTENT.into_response())
 }
 
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct LabelsBody {
-    tags: Option<Vec<String>>,
-    note: Option<String>,
-}
-
 #[utoipa::path(patch, path = "/api/v1/sweeps/{id}", params(("id" = String, Path, description = "The id")), request_body(content = Object, description = "{\"tags\": [..], \"note\": \"..\"}: either or both, each replacing what was there"), responses((status = 200, description = "The sweep's tags and note"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
 pub(crate) async fn label_sweep(
     State(state): State<AppState>,
@@ -435,13 +408,7 @@ pub(crate) async fn label_sweep(
     headers: HeaderMap,
     raw: Body,
 ) -> ApiResult<Json<Value>> {
-    let key = id_of(&id, "sweep")?;
-    let bytes = read_body(raw, JSON_BODY_LIMIT, &state.bodies).await?;
-    let body: LabelsBody = parse_json(&headers, &bytes)?;
-    if body.tags.is_none() && body.note.is_none() {
-        return Err(Problem::unprocessable("give tags, a note or both"));
-    }
-    Ok(Json(state.engine.label(Labelled::Sweep, key, body.tags, body.note).await?))
+    patch_labels(&state, Labelled::Sweep, &id, &headers, raw).await
 }
 
 #[derive(Debug, Deserialize)]
