@@ -1,5 +1,5 @@
 """A client for the ABS experiment service (``abs up`` / ``abs serve``): upload demonstrations,
-launch experiments and comparisons, follow their progress, fetch results as pandas DataFrames
+launch experiments, comparisons and sweeps, follow their progress, fetch results as pandas DataFrames
 and policies as callables.
 
 Hand-written over the standard library (``urllib``), not generated: the API is small, its
@@ -45,6 +45,17 @@ ROUTES = [
     ("get", "/api/v1/comparisons/{id}"),
     ("patch", "/api/v1/comparisons/{id}"),
     ("get", "/api/v1/comparisons"),
+    ("post", "/api/v1/sweeps"),
+    ("get", "/api/v1/sweeps"),
+    ("get", "/api/v1/sweeps/{id}"),
+    ("patch", "/api/v1/sweeps/{id}"),
+    ("delete", "/api/v1/sweeps/{id}"),
+    ("post", "/api/v1/sweeps/{id}/cancel"),
+    ("post", "/api/v1/sweeps/{id}/rerun"),
+    ("get", "/api/v1/sweeps/{id}/export"),
+    ("post", "/api/v1/experiments/{id}/extend"),
+    ("post", "/api/v1/experiments/{id}/resume"),
+    ("get", "/api/v1/compare"),
 ]
 
 _FINISHED = {"succeeded", "failed", "cancelled"}
@@ -209,6 +220,76 @@ class Client:
         kind = "comparisons" if comparison else "experiments"
         return self._json("patch", f"/api/v1/{kind}/{_id(id)}", body)
 
+    def extend(self, id: str, irl_iterations: int) -> dict:
+        """``POST /experiments/{id}/extend``: continue a finished experiment from its checkpoint
+        to ``irl_iterations`` in all."""
+        return self._json("post", f"/api/v1/experiments/{_id(id)}/extend", {"irl_iterations": irl_iterations})
+
+    def resume(self, id: str) -> dict:
+        """``POST /experiments/{id}/resume``: restart a failed or cancelled experiment from its last
+        recorded iteration."""
+        return self._json("post", f"/api/v1/experiments/{_id(id)}/resume")
+
+    def compare(self, a: str, b: str) -> dict:
+        """``GET /compare``: two experiments' resolved configs as a diff (only what differs), their
+        curves and their evaluations side by side."""
+        return self._json("get", "/api/v1/compare", query={"a": _id(a), "b": _id(b)})
+
+    # Sweeps.
+
+    def launch_sweep(self, seeds: List[int], grid: Optional[dict] = None, comparison: Optional[dict] = None,
+                     experiment: Optional[dict] = None, name: Optional[str] = None,
+                     random: Optional[dict] = None) -> dict:
+        """``POST /sweeps``: a base ``comparison`` (as :meth:`launch_comparison` takes it, without
+        seeds) or ``experiment`` (as :meth:`launch_experiment`'s body, without its seed), a ``grid``
+        of dotted config paths to lists of values, the ``seeds`` every point runs, and optionally
+        ``random={"count": n, "seed": s}`` to draw n distinct points of the grid."""
+        body: Dict[str, Any] = {"seeds": list(seeds)}
+        for key, value in (("grid", grid), ("comparison", comparison), ("experiment", experiment),
+                           ("name", name), ("random", random)):
+            if value is not None:
+                body[key] = value
+        return self._json("post", "/api/v1/sweeps", body)
+
+    def sweep(self, id: str) -> dict:
+        """The sweep with its grouped table (``rows``: per grid point, task and role, each figure's
+        mean, sd, min, max and the seeds it rests on), its experiments and counts."""
+        return self._json("get", f"/api/v1/sweeps/{_id(id)}")
+
+    def sweeps(self, tag: Optional[str] = None) -> List[dict]:
+        """The sweeps (the first page), or only those tagged ``tag``."""
+        return self._json("get", "/api/v1/sweeps", query={"tag": tag})["items"]
+
+    def label_sweep(self, id: str, tags: Optional[List[str]] = None, note: Optional[str] = None) -> dict:
+        """Replace a sweep's tags and/or note."""
+        body = {key: value for key, value in (("tags", tags), ("note", note)) if value is not None}
+        return self._json("patch", f"/api/v1/sweeps/{_id(id)}", body)
+
+    def cancel_sweep(self, id: str) -> dict:
+        return self._json("post", f"/api/v1/sweeps/{_id(id)}/cancel")
+
+    def rerun_sweep(self, id: str) -> dict:
+        """Resume the sweep's failed and cancelled runs; those that succeeded are skipped."""
+        return self._json("post", f"/api/v1/sweeps/{_id(id)}/rerun")
+
+    def delete_sweep(self, id: str) -> None:
+        """Delete a finished (or cancelled) sweep with all its comparisons and experiments."""
+        self._json("delete", f"/api/v1/sweeps/{_id(id)}")
+
+    def wait_sweep(self, id: str, poll: float = 1.0, timeout: Optional[float] = None) -> dict:
+        """Poll the sweep until none of its runs is pending or running; returns its view."""
+        import time
+
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            view = self.sweep(id)
+            counts = view.get("counts") or {}
+            if not counts.get("pending") and not counts.get("running"):
+                return view
+            if deadline is not None and time.monotonic() > deadline:
+                raise TimeoutError(f"sweep {id} still has runs going after {timeout} s")
+            time.sleep(poll)
+
     def comparison(self, id: str) -> dict:
         return self._json("get", f"/api/v1/comparisons/{_id(id)}")
 
@@ -281,10 +362,17 @@ class Client:
         """``GET /experiments/{id}/export``: the table ``iterations``, ``dqn`` or ``steps`` (README
         has their columns) as CSV or an Arrow IPC file (``format="arrow"``). Written to ``out``
         when given (its path is returned), else read into a pandas DataFrame."""
+        return self._table(f"/api/v1/experiments/{_id(id)}/export", {"table": table, "format": format}, out)
+
+    def export_sweep(self, id: str, format: str = "csv", out: Optional[Union[str, os.PathLike]] = None):
+        """``GET /sweeps/{id}/export``: the grouped table (README has its columns) as CSV or an Arrow
+        IPC file, written to ``out`` when given, else read into a pandas DataFrame."""
+        return self._table(f"/api/v1/sweeps/{_id(id)}/export", {"format": format}, out)
+
+    def _table(self, path: str, query: dict, out: Optional[Union[str, os.PathLike]]):
         import io
 
-        with self._request("get", f"/api/v1/experiments/{_id(id)}/export", query={"table": table, "format": format},
-                           accept="*/*") as response:
+        with self._request("get", path, query=query, accept="*/*") as response:
             data = response.read()
         if out is not None:
             out = pathlib.Path(out)
@@ -292,7 +380,7 @@ class Client:
             return out
         import pandas
 
-        if format == "arrow":
+        if query.get("format") == "arrow":
             return pandas.read_feather(io.BytesIO(data))
         return pandas.read_csv(io.BytesIO(data), keep_default_na=True)
 

@@ -193,3 +193,56 @@ def _has(module):
     import importlib.util
 
     return importlib.util.find_spec(module) is not None
+
+
+def test_a_sweep_over_one_experiment_from_launch_to_its_grouped_export(service, demos):
+    import numpy as np
+
+    client = Client(service, token=TOKEN)
+    path, _, _ = demos["climb"]
+    uploaded = client.upload_demonstrations(path, name="climb-for-a-sweep")
+    tiny = {"irl_iterations": 1, "dqn_episodes": 2, "monte_carlo_episodes": 2, "hidden": [16]}
+    with pytest.raises(ServiceError) as refused:
+        client.launch_sweep([1], experiment={"method": "irl", "task": "climb", "demonstrations": [uploaded["id"]]},
+                            grid={"dqn_episodes": list(range(1, 65)), "candidates": [1, 2, 3, 4, 5]}, name="bomb")
+    assert refused.value.status == 422 and "64 × 5 × 1 seeds = 320 runs" in refused.value.detail, refused.value.detail
+    assert not client.sweeps(tag=None) or all(s["name"] != "bomb" for s in client.sweeps())
+    launched = client.launch_sweep(
+        [1, 2], name="python-sweep", grid={"dqn_episodes": [2, 3]},
+        experiment={"method": "irl", "task": "climb", "demonstrations": [uploaded["id"]], "config": tiny,
+                    "evaluation": {"cases": 1}},
+    )
+    assert (launched["points"], launched["experiments"]) == (2, 4)
+    client.label_sweep(launched["id"], tags=["python-study"])
+    assert [s["id"] for s in client.sweeps(tag="python-study")] == [launched["id"]]
+    view = client.wait_sweep(launched["id"], timeout=300)
+    assert view["counts"]["succeeded"] == 4, view
+    rows = [r for r in view["rows"] if r["role"] == "irl"]
+    assert [r["values"]["dqn_episodes"] for r in rows] == [2, 3]
+    for format in ("csv", "arrow"):
+        frame = client.export_sweep(launched["id"], format)
+        irl = frame[frame["role"] == "irl"].reset_index(drop=True)
+        assert list(irl["dqn_episodes"]) == [2, 3]
+        for row, (_, exported) in zip(rows, irl.iterrows()):
+            assert exported["distance_n"] == row["distance"]["n"] == 2
+            assert np.isclose(exported["distance_mean"], row["distance"]["mean"], rtol=1e-12)
+            assert np.isclose(exported["distance_ratio_mean"], row["distance_ratio"]["mean"], rtol=1e-12)
+    runs = sorted(view["experiments"], key=lambda e: (e["point"], e["seed"]))
+    compared = client.compare(runs[0]["id"], runs[2]["id"])
+    assert "dqn_episodes" in [d["path"] for d in compared["diff"]], compared["diff"]
+    extended = client.extend(runs[0]["id"], 2)
+    assert (extended["action"], extended["from_iterations"], extended["to_iterations"]) == ("extend", 1, 2)
+    deadline = time.monotonic() + 120
+    while (client.experiment(runs[0]["id"])["status"] != "succeeded"
+           or len(client.experiment(runs[0]["id"])["iterations"]) < 3) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    after = client.experiment(runs[0]["id"])
+    assert after["config"]["irl_iterations"] == 2 and len(after["iterations"]) == 3, after["status"]
+    with pytest.raises(ServiceError) as refused:
+        client.resume(runs[1]["id"])
+    assert refused.value.status == 409
+    assert client.rerun_sweep(launched["id"])["skipped_succeeded"] == 4
+    client.delete_sweep(launched["id"])
+    with pytest.raises(ServiceError) as gone:
+        client.sweep(launched["id"])
+    assert gone.value.status == 404

@@ -68,6 +68,23 @@ fn studies(database: &Database) {
         (json!({"comparison": base, "grid": {"fusion": ["mean"]}, "seeds": [1]}), "fusions"),
         (json!({"comparison": base, "seeds": []}), "seeds"),
         (json!({"comparison": {"seeds": [1]}, "seeds": [1]}), "comparison.seeds"),
+        (json!({"comparison": base, "experiment": {}, "seeds": [1]}), "one of them"),
+        (json!({"seeds": [1]}), "one of them"),
+        (
+            json!({"experiment": {"method": "irl", "task": "climb", "demonstrations": [climb],
+                               "seed": 3}, "seeds": [1]}),
+            "experiment.seed",
+        ),
+        (
+            json!({"experiment": {"method": "irl", "task": "climb", "demonstrations": [climb]},
+                "grid": {"task": ["descend"]}, "seeds": [1]}),
+            "grid.task",
+        ),
+        (
+            json!({"experiment": {"method": "irl", "task": "climb", "demonstrations": [climb]},
+                "grid": {"method": ["irl", "dqn"]}, "seeds": [1]}),
+            "grid.method[1]",
+        ),
     ] {
         let answer = post_json(&sweeps, &body);
         assert!(answer.status == 422 || answer.status == 400, "{body}: {}", answer.status);
@@ -314,6 +331,46 @@ fn studies(database: &Database) {
     assert_eq!(history.len(), 64);
     assert!(history.iter().all(|h| h["action"] == "resume" && h["status_before"] == "cancelled"));
     assert_eq!(delete(&coordinator.url(&format!("/api/v1/experiments/{long}"))).status, 204);
+
+    // A sweep over one experiment: one run per point and seed, grouped by its method's role.
+    let launched = post_json(
+        &sweeps,
+        &json!({"name": "methods", "experiment": {"method": "irl", "task": "climb",
+                "demonstrations": [climb], "config": tiny(), "evaluation": {"cases": 2}},
+                "grid": {"method": ["irl", "bc"], "dqn_episodes": [2]}, "seeds": [1, 2]}),
+    );
+    assert_eq!(launched.status, 201, "{}", String::from_utf8_lossy(&launched.body));
+    let launched = launched.json();
+    assert_eq!((launched["points"].as_u64(), launched["experiments"].as_u64()), (Some(2), Some(4)));
+    let methods = launched["id"].as_str().unwrap().to_owned();
+    let sweep = wait_sweep(&coordinator, &methods, Duration::from_secs(300));
+    assert_eq!(sweep["status"], "succeeded", "{sweep}");
+    let rows = sweep["rows"].as_array().unwrap();
+    let roles: Vec<(u64, &str, &str)> = rows
+        .iter()
+        .map(|r| {
+            (r["point"].as_u64().unwrap(), r["task"].as_str().unwrap(), r["role"].as_str().unwrap())
+        })
+        .collect();
+    assert_eq!(
+        roles,
+        [
+            (0, "climb", "demonstrator"),
+            (0, "climb", "irl"),
+            (1, "climb", "bc"),
+            (1, "climb", "demonstrator")
+        ],
+        "{sweep}"
+    );
+    for row in rows.iter().filter(|r| r["role"] != "demonstrator") {
+        assert_eq!(row["distance_ratio"]["n"], 2, "{row}");
+    }
+    for e in sweep["experiments"].as_array().unwrap() {
+        let full = experiment(e["id"].as_str().unwrap());
+        assert_eq!(full["task"], "climb");
+        assert_eq!(full["method"], if e["point"] == 0 { "irl" } else { "bc" }, "{full}");
+    }
+    assert_eq!(delete(&format!("{sweeps}/{methods}")).status, 204);
 
     // A comparison of a sweep goes with its sweep; deleting the sweep takes it all.
     let point = small["comparisons"][0].as_str().unwrap();

@@ -308,7 +308,7 @@ impl EvaluationSpec {
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
-struct LaunchBody {
+pub(crate) struct LaunchBody {
     name: Option<String>,
     method: Method,
     task: Task,
@@ -359,17 +359,7 @@ pub(crate) async fn launch(
     }
     let _turn = heavy_turn(&state.heavy).await?;
     let seed = request.seed.map_or(1, |s| s.0);
-    let launch = Launch {
-        name: request.name.unwrap_or_else(|| {
-            format!("{}-{}-seed{seed}", request.method.name(), request.task.name())
-        }),
-        method: request.method,
-        task: request.task,
-        demonstrations: demonstration_ids(&request.demonstrations, "demonstrations")?,
-        seed,
-        config: request.config,
-        cases: request.evaluation.cases(request.task)?,
-    };
+    let launch = launch_of(&request, seed, request.name.clone())?;
     let id = state.engine.launch(launch).await.map_err(|refusal| match refusal {
         Refusal::NotFound(detail) => Problem::unprocessable(format!("demonstrations: {detail}")),
         other => other.into(),
@@ -377,6 +367,49 @@ pub(crate) async fn launch(
     let body = state.engine.experiment_view(id, true).await?;
     Ok((StatusCode::CREATED, [(header::LOCATION, format!("/api/v1/experiments/{id}"))], Json(body))
         .into_response())
+}
+
+/// The run `request` launches with `seed`, named `name` or after its method, task and seed.
+fn launch_of(request: &LaunchBody, seed: u64, name: Option<String>) -> ApiResult<Launch> {
+    Ok(Launch {
+        name: name.unwrap_or_else(|| {
+            format!("{}-{}-seed{seed}", request.method.name(), request.task.name())
+        }),
+        method: request.method,
+        task: request.task,
+        demonstrations: demonstration_ids(&request.demonstrations, "demonstrations")?,
+        seed,
+        config: request.config.clone(),
+        cases: request.evaluation.cases(request.task)?,
+    })
+}
+
+/// A sweep point of one experiment (`request`, without its seed) over `seeds`, as a
+/// comparison's plan: each seed's run under the role `irl`, `bc` or `abs-<fusion>`, and the
+/// demonstrator's cases of its task. The runs are named after the request's name.
+pub(crate) fn plan_experiment_runs(
+    request: &LaunchBody,
+    seeds: &[u64],
+) -> ApiResult<ComparisonPlan> {
+    if request.seed.is_some() {
+        return Err(Problem::unprocessable(
+            "experiment.seed: a sweep's seeds are given in `seeds`, for every point",
+        ));
+    }
+    let name = request.name.clone().unwrap_or_else(|| "experiment".into());
+    let role = match request.method {
+        Method::Abs => format!("abs-{}", request.config.fusion.unwrap_or_default().name()),
+        other => other.name().to_owned(),
+    };
+    let launches = seeds
+        .iter()
+        .map(|seed| {
+            let launch = launch_of(request, *seed, Some(format!("{name}/{role}-seed{seed}")))?;
+            Ok((role.clone(), launch))
+        })
+        .collect::<ApiResult<Vec<_>>>()?;
+    let demonstrator = vec![(request.task, request.evaluation.cases(request.task)?)];
+    Ok((name, launches, demonstrator))
 }
 
 #[derive(Debug, Deserialize)]

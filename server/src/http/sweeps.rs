@@ -1,5 +1,5 @@
-//! Studies over the API: sweeps (a base comparison, a grid over its settings by dotted path,
-//! and seeds; or a random search over that grid), their grouped table and its export, cancel,
+//! Studies over the API: sweeps (a base comparison or experiment, a grid over its settings by
+//! dotted path, and seeds; or a random search over that grid), their grouped table and its export, cancel,
 //! delete and re-run of a whole sweep, extending and resuming experiments, and the comparison
 //! of any two runs. The expansion is checked whole (its size first, then every axis value
 //! against the base, then every point) before the engine stores anything.
@@ -14,7 +14,10 @@ use serde::Deserialize;
 use serde_json::{Map, Value, json};
 
 use super::AppState;
-use super::api::{ComparisonBody, attachment, charge_runs, patch_labels, plan_comparison};
+use super::api::{
+    ComparisonBody, ComparisonPlan, LaunchBody, attachment, charge_runs, patch_labels,
+    plan_comparison, plan_experiment_runs,
+};
 use super::problem::{
     ApiQuery, ApiResult, JSON_BODY_LIMIT, Page, Problem, Seed, bounded_name, heavy_turn, id_of,
     json_only, page, parse_json, read_body,
@@ -32,10 +35,37 @@ pub const MAX_AXIS_VALUES: usize = 64;
 /// Most seeds of a sweep (a comparison's limit).
 pub const MAX_SWEEP_SEEDS: usize = 32;
 
-/// The comparison fields a grid may set at the top level; any other path is under `config`.
-const TOP_LEVEL: &[&str] = &["config", "primitive_config", "fusions", "bc", "primitive_irl"];
-/// Fields no grid sets: the sweep gives them.
-const NOT_GRIDDED: &[&str] = &["seeds", "demonstrations", "name", "evaluation"];
+/// What a sweep varies: a comparison (the paper's agents) or one experiment.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Base {
+    Comparison,
+    Experiment,
+}
+
+impl Base {
+    fn name(self) -> &'static str {
+        match self {
+            Base::Comparison => "comparison",
+            Base::Experiment => "experiment",
+        }
+    }
+
+    /// The fields a grid may set at the top level; any other path is under `config`.
+    fn top_level(self) -> &'static [&'static str] {
+        match self {
+            Base::Comparison => &["config", "primitive_config", "fusions", "bc", "primitive_irl"],
+            Base::Experiment => &["config", "method"],
+        }
+    }
+
+    /// Fields no grid sets: the sweep gives them, or they fix what the points compare.
+    fn not_gridded(self) -> &'static [&'static str] {
+        match self {
+            Base::Comparison => &["seeds", "demonstrations", "name", "evaluation"],
+            Base::Experiment => &["seed", "demonstrations", "name", "evaluation", "task"],
+        }
+    }
+}
 
 /// The axes of a grid, in the order the request gives them.
 #[derive(Debug, Clone, Default)]
@@ -84,7 +114,11 @@ pub struct RandomSearch {
 pub struct SweepBody {
     name: Option<String>,
     /// The base comparison (as `POST /comparisons` takes it, without seeds).
-    comparison: Value,
+    #[serde(default)]
+    comparison: Option<Value>,
+    /// Or the base experiment (as `POST /experiments` takes it, without its seed).
+    #[serde(default)]
+    experiment: Option<Value>,
     #[serde(default)]
     grid: Grid,
     seeds: Vec<Seed>,
@@ -93,7 +127,7 @@ pub struct SweepBody {
 }
 
 /// Check a grid path and say where it lands in a comparison request.
-fn path_segments(path: &str) -> Result<Vec<String>, String> {
+fn path_segments(path: &str, base: Base) -> Result<Vec<String>, String> {
     let segments: Vec<&str> = path.split('.').collect();
     if path.is_empty()
         || segments.len() > 8
@@ -109,14 +143,17 @@ fn path_segments(path: &str) -> Result<Vec<String>, String> {
         ));
     }
     let first = segments[0];
-    if NOT_GRIDDED.contains(&first) {
-        return Err(format!("grid.{path}: the sweep gives {first} for every point; it is no axis"));
+    if base.not_gridded().contains(&first) {
+        return Err(format!(
+            "grid.{path}: the sweep gives {first} for every point of its base {}; it is no axis",
+            base.name()
+        ));
     }
     let mut out: Vec<String> = segments.iter().map(|s| (*s).to_owned()).collect();
-    if !TOP_LEVEL.contains(&first) {
+    if !base.top_level().contains(&first) {
         out.insert(0, "config".into());
     }
-    if out.len() == 2 && out[0] == "config" && out[1] == "fusion" {
+    if base == Base::Comparison && out.len() == 2 && out[0] == "config" && out[1] == "fusion" {
         return Err(format!(
             "grid.{path}: a comparison sets each ABS run's fusion from `fusions`; grid `fusions` \
              instead (e.g. [[\"mean\"], [\"block\"]])"
@@ -126,7 +163,13 @@ fn path_segments(path: &str) -> Result<Vec<String>, String> {
 }
 
 /// `base` with `value` at `segments`, creating objects on the way.
-fn set_path(base: &mut Value, segments: &[String], value: Value, path: &str) -> Result<(), String> {
+fn set_path(
+    base: &mut Value,
+    segments: &[String],
+    value: Value,
+    path: &str,
+    kind: Base,
+) -> Result<(), String> {
     let mut at = base;
     for (depth, segment) in segments.iter().enumerate() {
         if at.is_null() {
@@ -134,8 +177,9 @@ fn set_path(base: &mut Value, segments: &[String], value: Value, path: &str) -> 
         }
         let Value::Object(map) = at else {
             return Err(format!(
-                "grid.{path}: {} is not an object in the base comparison",
-                segments[..depth].join(".")
+                "grid.{path}: {} is not an object in the base {}",
+                segments[..depth].join("."),
+                kind.name()
             ));
         };
         if depth + 1 == segments.len() {
@@ -215,36 +259,75 @@ pub fn expand(
     Ok(indices.into_iter().map(decode).collect())
 }
 
-/// The sweep's grid points as comparisons: each axis value checked against the base alone
-/// first (so a refusal names the axis and value), then every point planned.
+/// The sweep's grid points as comparisons (of one experiment per seed, for a base
+/// experiment): each axis value checked against the base alone first (so a refusal names the
+/// axis and value), then every point planned.
 pub fn plan_sweep(request: &SweepBody, name: &str) -> ApiResult<Vec<SweepPoint>> {
-    let Value::Object(_) = &request.comparison else {
-        return Err(Problem::unprocessable("comparison: give the base comparison as an object"));
+    let (kind, base) = match (&request.comparison, &request.experiment) {
+        (Some(base @ Value::Object(_)), None) => (Base::Comparison, base),
+        (None, Some(base @ Value::Object(_))) => (Base::Experiment, base),
+        (Some(_), Some(_)) | (None, None) => {
+            return Err(Problem::unprocessable(
+                "give the sweep's base as `comparison` or as `experiment`, one of them",
+            ));
+        }
+        (Some(_), None) | (None, Some(_)) => {
+            return Err(Problem::unprocessable(format!(
+                "{}: give the base as an object",
+                if request.comparison.is_some() { "comparison" } else { "experiment" }
+            )));
+        }
     };
-    if request.comparison.get("seeds").is_some() {
-        return Err(Problem::unprocessable(
-            "comparison.seeds: a sweep's seeds are given in `seeds`, for every point",
-        ));
+    if base.get("seeds").is_some() || base.get("seed").is_some() {
+        return Err(Problem::unprocessable(format!(
+            "{}.seed{}: a sweep's seeds are given in `seeds`, for every point",
+            kind.name(),
+            if kind == Base::Comparison { "s" } else { "" }
+        )));
     }
     if request.seeds.is_empty() || request.seeds.len() > MAX_SWEEP_SEEDS {
         return Err(Problem::unprocessable(format!("seeds: give 1 to {MAX_SWEEP_SEEDS} seeds")));
     }
-    let seeds: Vec<Value> =
-        request.seeds.iter().map(|s| crate::coordinator::views::seed_json(s.0)).collect();
-    let chosen = expand(&request.grid, seeds.len(), request.random.as_ref())
+    let seed_values: Vec<u64> = request.seeds.iter().map(|s| s.0).collect();
+    let chosen = expand(&request.grid, seed_values.len(), request.random.as_ref())
         .map_err(Problem::unprocessable)?;
-    let mut base = request.comparison.clone();
-    base["seeds"] = Value::Array(seeds);
-    let parse = |value: Value, what: &str| -> ApiResult<ComparisonBody> {
-        serde_json::from_value(value).map_err(|e| Problem::unprocessable(format!("{what}: {e}")))
+    let mut base = base.clone();
+    if kind == Base::Comparison {
+        base["seeds"] =
+            seed_values.iter().map(|s| crate::coordinator::views::seed_json(*s)).collect();
+    }
+    let invalid = |e: serde_json::Error, what: &str| Problem::unprocessable(format!("{what}: {e}"));
+    // A body's parse alone (an axis value's check), or its whole plan (a point).
+    let check = |value: Value, what: &str| -> ApiResult<()> {
+        match kind {
+            Base::Comparison => serde_json::from_value::<ComparisonBody>(value).map(drop),
+            Base::Experiment => serde_json::from_value::<LaunchBody>(value).map(drop),
+        }
+        .map_err(|e| invalid(e, what))
+    };
+    let plan = |value: Value, what: &str| -> ApiResult<ComparisonPlan> {
+        let prefixed = |problem: Problem| problem.prefixed(&format!("{what}: "));
+        match kind {
+            Base::Comparison => {
+                let parsed: ComparisonBody =
+                    serde_json::from_value(value).map_err(|e| invalid(e, what))?;
+                plan_comparison(&parsed).map_err(prefixed)
+            }
+            Base::Experiment => {
+                let parsed: LaunchBody =
+                    serde_json::from_value(value).map_err(|e| invalid(e, what))?;
+                plan_experiment_runs(&parsed, &seed_values).map_err(prefixed)
+            }
+        }
     };
     let mut segments = Vec::new();
     for (path, values) in &request.grid.0 {
-        let at = path_segments(path).map_err(Problem::unprocessable)?;
+        let at = path_segments(path, kind).map_err(Problem::unprocessable)?;
         for (index, value) in values.iter().enumerate() {
             let mut single = base.clone();
-            set_path(&mut single, &at, value.clone(), path).map_err(Problem::unprocessable)?;
-            parse(single, &format!("grid.{path}[{index}] = {value}"))?;
+            set_path(&mut single, &at, value.clone(), path, kind)
+                .map_err(Problem::unprocessable)?;
+            check(single, &format!("grid.{path}[{index}] = {value}"))?;
         }
         segments.push(at);
     }
@@ -257,7 +340,7 @@ pub fn plan_sweep(request: &SweepBody, name: &str) -> ApiResult<Vec<SweepPoint>>
         for (axis, index) in choice.iter().enumerate() {
             let (path, axis_values) = &request.grid.0[axis];
             let value = axis_values[*index].clone();
-            set_path(&mut body, &segments[axis], value.clone(), path)
+            set_path(&mut body, &segments[axis], value.clone(), path, kind)
                 .map_err(Problem::unprocessable)?;
             label.push(format!("{path}={value}"));
             values.insert(path.clone(), value);
@@ -266,9 +349,7 @@ pub fn plan_sweep(request: &SweepBody, name: &str) -> ApiResult<Vec<SweepPoint>>
             if label.is_empty() { name.to_owned() } else { format!("{name}/{}", label.join(",")) };
         body["name"] = json!(point_name.chars().take(200).collect::<String>());
         let what = format!("grid point {}", Value::Object(values.clone()));
-        let parsed = parse(body.clone(), &what)?;
-        let (comparison_name, launches, demonstrator) =
-            plan_comparison(&parsed).map_err(|problem| problem.prefixed(&format!("{what}: ")))?;
+        let (comparison_name, launches, demonstrator) = plan(body.clone(), &what)?;
         experiments += launches.len();
         if experiments > MAX_SWEEP_EXPERIMENTS {
             return Err(Problem::unprocessable(format!(
@@ -288,7 +369,7 @@ pub fn plan_sweep(request: &SweepBody, name: &str) -> ApiResult<Vec<SweepPoint>>
     Ok(points)
 }
 
-#[utoipa::path(post, path = "/api/v1/sweeps", request_body(content = Object, description = "{name, comparison: {the base comparison, as POST /comparisons takes it, without seeds}, grid: {dotted config path: [values]} (paths are under config unless they start with config, primitive_config, fusions, bc or primitive_irl), seeds: [..], random: {count, seed} (optional: draw count distinct points of the grid)}. At most 256 runs (points × seeds) and 1024 experiments; a larger sweep is a 422 naming the product and the limit, with nothing stored"), responses((status = 201, description = "The sweep launched: one comparison per grid point"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(post, path = "/api/v1/sweeps", request_body(content = Object, description = "{name, comparison: {the base comparison, as POST /comparisons takes it, without seeds} or experiment: {the base experiment, as POST /experiments takes it, without its seed}, grid: {dotted config path: [values]} (paths are under config unless they start with config, primitive_config, fusions, bc or primitive_irl for a comparison, config or method for an experiment), seeds: [..], random: {count, seed} (optional: draw count distinct points of the grid)}. At most 256 runs (points × seeds) and 1024 experiments; a larger sweep is a 422 naming the product and the limit, with nothing stored"), responses((status = 201, description = "The sweep launched: one comparison per grid point (of one experiment per seed, for a base experiment)"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
 pub(crate) async fn launch_sweep(
     State(state): State<AppState>,
     headers: HeaderMap,
@@ -319,9 +400,10 @@ pub(crate) async fn launch_sweep(
     let (sweep, groups) =
         state.engine.launch_sweep(&name, &raw, &axes, &points).await.map_err(|refusal| {
             match refusal {
-                Refusal::NotFound(detail) => {
-                    Problem::unprocessable(format!("comparison.demonstrations: {detail}"))
-                }
+                Refusal::NotFound(detail) => Problem::unprocessable(format!(
+                    "{}.demonstrations: {detail}",
+                    if request.experiment.is_some() { "experiment" } else { "comparison" }
+                )),
                 other => other.into(),
             }
         })?;
@@ -541,6 +623,8 @@ mod tests {
 
     #[test]
     fn paths_land_under_config_unless_they_name_a_comparison_field() {
+        let path_segments = |path| path_segments(path, Base::Comparison);
+        let at = |path| path_segments(path).unwrap();
         assert_eq!(path_segments("dqn_episodes").unwrap(), ["config", "dqn_episodes"]);
         assert_eq!(
             path_segments("features.distance_bins").unwrap(),
@@ -551,13 +635,19 @@ mod tests {
         assert!(path_segments("fusion").unwrap_err().contains("fusions"));
         assert!(path_segments("a..b").is_err());
         assert!(path_segments("a b").is_err());
+        // A base experiment sets its one fusion in its config, and may vary its method.
+        let experiment = |path| super::path_segments(path, Base::Experiment);
+        assert_eq!(experiment("fusion").unwrap(), ["config", "fusion"]);
+        assert_eq!(experiment("method").unwrap(), ["method"]);
+        assert!(experiment("task").unwrap_err().contains("base experiment"));
+        assert!(experiment("seed").unwrap_err().contains("no axis"));
         let mut base = json!({"config": {"dqn_episodes": 3}});
-        set_path(&mut base, &path_segments("features.distance_bins").unwrap(), json!(5), "f")
+        set_path(&mut base, &at("features.distance_bins"), json!(5), "f", Base::Comparison)
             .unwrap();
         assert_eq!(base, json!({"config": {"dqn_episodes": 3, "features": {"distance_bins": 5}}}));
         let mut base = json!({"config": {"features": 3}});
         let error =
-            set_path(&mut base, &path_segments("features.distance_bins").unwrap(), json!(5), "f")
+            set_path(&mut base, &at("features.distance_bins"), json!(5), "f", Base::Comparison)
                 .unwrap_err();
         assert!(error.contains("config.features is not an object"), "{error}");
     }
