@@ -3,12 +3,19 @@
 
     cargo run --release -p abs-core --example tail -- 1 2 3 4 5 > tail.jsonl
     python3 scripts/tail.py tail.jsonl
+    cargo run --release -p abs-core --example tail -- --confirm 1 2 3 > confirm.jsonl
+    python3 scripts/tail.py confirm.jsonl
 
 Reads the example's JSON lines (standard library only) and prints, per seed and run, the fused
 and composite targets' block distances, then each rule's pick with its validation figures as
 ratios to the demonstrator's on the same cases: pooled distance and radius errors, in-view
 share, and the tail (p90 and worst per-case distance error). The bounds are the README's:
 distance <= 1.25x, radius <= 2.5x, in view >= 99%; the tail goal p90 <= 1.5x, worst <= 3x.
+
+With ``--confirm`` records it prints, per seed and run, each rule's pick on the validation, table
+and tail cases as ratios to the demonstrator's on the same cases (the tail's p90 and worst by
+nearest rank, as ``abs reproduce`` gives them), and how many seeds each meets the bounds and the
+tail goal on.
 """
 
 import json
@@ -110,8 +117,60 @@ def rules(run):
     return picks
 
 
+def confirmed(f, demo):
+    """Ratios of one agent's flights on one set of cases to the demonstrator's (--confirm)."""
+    ratio = lambda of, to: (of / to) if of is not None and to else math.inf
+    return {
+        "distance": ratio(f["distance"], demo["distance"]),
+        "radius": ratio(f["radius"], demo["radius"]),
+        "in_view": 100.0 * f["in_view"],
+        "p90": ratio(f["distance_p90"], demo["distance_p90"]),
+        "worst": ratio(f["distance_worst"], demo["distance_worst"]),
+        "radius_worst": ratio(f["radius_worst"], demo["radius_worst"]),
+    }
+
+
+def holds(table, tail):
+    """The issue's goal for one seed: the bounds on the table cases, the tail's p90 and worst
+    per-case distance error within 1.5x and 3x the demonstrator's."""
+    return meets(table) and tail["p90"] <= 1.5 and tail["worst"] <= 3.0
+
+
+def confirm(records):
+    table = defaultdict(dict)
+    for run in sorted(records, key=lambda r: (r["run"], r["seed"])):
+        agents = run["agents"]
+        print(f"\nseed {run['seed']} {run['run']} ({run['train_seconds']:.0f} s to train, {run['kernel']}): "
+              f"closest it. {run['closest']}, worst-kind it. {run['worst_kind']}, ensemble of {run['ensemble']}")
+        for name in ("closest", "worst-kind", "ensemble-3"):
+            cells = []
+            for cases in ("validation", "table", "tail"):
+                f = confirmed(agents[name][cases], agents["demonstrator"][cases])
+                table[(run["run"], name, cases)][run["seed"]] = f
+                cells.append(f"{cases} {f['distance']:4.2f}x {f['radius']:4.2f}x {f['in_view']:5.1f}%"
+                             f" p90 {f['p90']:4.2f}x worst {f['worst']:4.2f}x")
+            goal = holds(table[(run["run"], name, "table")][run["seed"]],
+                         table[(run["run"], name, "tail")][run["seed"]])
+            print(f"  {name:11} " + " | ".join(cells) + ("  goal" if goal else ""))
+    print("\nrun          rule         cases       seeds within bounds / tail goal, median distance ratio")
+    for (run, name, cases), seeds in sorted(table.items()):
+        within = sum(meets(f) for f in seeds.values())
+        tail = sum(meets_tail(f) for f in seeds.values())
+        ratios = sorted(f["distance"] for f in seeds.values())
+        print(f"  {run:12} {name:12} {cases:10}  {within}/{len(seeds)}  {tail}/{len(seeds)}  {quantile(ratios, 0.5):5.2f}x")
+    for run in sorted({key[0] for key in table}):
+        for name in ("closest", "worst-kind", "ensemble-3"):
+            met = [seed for seed, f in table[(run, name, "table")].items()
+                   if holds(f, table[(run, name, "tail")][seed])]
+            print(f"goal ({run}, {name}): bounds on the table cases and the tail goal on {len(met)} of "
+                  f"{len(table[(run, name, 'table')])} seeds")
+
+
 def main(path):
     records = [json.loads(line) for line in open(path) if line.strip()]
+    if any(r.get("confirm") for r in records):
+        confirm([r for r in records if r.get("confirm")])
+        return
     demonstrators = {r["seed"]: r["demonstrator"] for r in records if "demonstrator" in r}
     table = defaultdict(dict)
     for record in records:
@@ -123,6 +182,8 @@ def main(path):
         by_index = {it["index"]: it for it in run["iterations"]}
         picks = rules(run)
         rule = run["config"].get("selection", "closest")
+        # An ensemble reports its closest member as the selected iteration.
+        rule = "closest" if rule == "ensemble" else rule
         assert picks[rule] == run["selected"], (seed, run["run"], rule, picks, run["selected"])
         print(f"\nseed {seed} {run['run']} ({run['train_seconds']:.0f} s to train)")
         rows = [(name, f"iteration {i:2}", figures(by_index[i], demonstrator)) for name, i in picks.items()]

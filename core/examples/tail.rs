@@ -19,6 +19,17 @@
 //!
 //! It writes one JSON object per run and seed to stdout; `scripts/tail.py` turns them into the
 //! rules' figures.
+//!
+//! ```text
+//! cargo run --release -p abs-core --example tail -- --confirm SEED [SEED ...] > confirm.jsonl
+//! ```
+//!
+//! reports the rules chosen on validation on the test cases, changing nothing: for each
+//! protocol seed it trains `abs-block` and `irl-combined` as `abs reproduce` trains them (with
+//! the loop's stratified rollouts recorded, which leaves training as it is) and flies the
+//! demonstrator, the policy `closest` deploys, the one `worst-kind` deploys and the ensemble of
+//! the 3 closest on the run's 32 validation cases, the protocol's 5 table cases and its 50
+//! tail cases.
 
 use std::error::Error;
 use std::io::Write;
@@ -29,11 +40,11 @@ use abs_core::environment::LearningEnv;
 use abs_core::evaluation::{self, CaseResult, ErrorSteps, TestCase, training_seed};
 use abs_core::experiment::{self, Method};
 use abs_core::features::{Block, FeatureMap};
-use abs_core::irl::{self, Fusion, Norm};
+use abs_core::irl::{self, Fusion, Norm, Selection};
 use abs_core::learner::dqn::argmax;
 use abs_core::learner::mlp::{Mlp, Workspace};
-use abs_core::policy::Actor;
-use abs_core::protocol::{Protocol, plan};
+use abs_core::policy::{Actor, Policy};
+use abs_core::protocol::{self, Protocol, plan};
 use abs_core::random::{Rng, derive_seed};
 use abs_core::sim::{ScenarioChoice, sequence_kinds, sequence_of_kind};
 use abs_core::task::Task;
@@ -65,6 +76,21 @@ fn flights_json(flights: &[CaseResult], mut fields: serde_json::Value) -> serde_
     fields
 }
 
+/// `config` with the settings `TAIL_CONFIG` (JSON) overrides, e.g. to study a rule.
+fn with_overrides(
+    config: &experiment::ExperimentConfig,
+) -> Result<experiment::ExperimentConfig, Box<dyn Error>> {
+    let Ok(overrides) = std::env::var("TAIL_CONFIG") else {
+        return Ok(config.clone());
+    };
+    let mut value = serde_json::to_value(config)?;
+    let overrides: serde_json::Value = serde_json::from_str(&overrides)?;
+    for (key, field) in overrides.as_object().ok_or("TAIL_CONFIG: not an object")? {
+        value[key] = field.clone();
+    }
+    Ok(serde_json::from_value(value)?)
+}
+
 fn fly(
     task: Task,
     world: abs_core::sim::WorldConfig,
@@ -80,10 +106,12 @@ fn fly(
 fn main() -> Result<(), Box<dyn Error>> {
     let seeds: Vec<u64> = std::env::args()
         .skip(1)
+        .filter(|arg| arg != "--confirm")
         .map(|arg| arg.parse().map_err(|_| format!("SEED: {arg:?} is not a number")))
         .collect::<Result<_, _>>()?;
+    let confirm = std::env::args().nth(1).is_some_and(|arg| arg == "--confirm");
     if seeds.is_empty() {
-        return Err("usage: tail SEED [SEED ...]".into());
+        return Err("usage: tail [--confirm] SEED [SEED ...]".into());
     }
     let load = |task: Task| -> Result<DemonstrationSet, Box<dyn Error>> {
         let path = format!("{}/../data/{}.json", env!("CARGO_MANIFEST_DIR"), task.name());
@@ -97,24 +125,19 @@ fn main() -> Result<(), Box<dyn Error>> {
     let combined_set = load(Task::Combined)?;
     let task = Task::Combined;
     let mut out = std::io::stdout().lock();
+    if confirm {
+        for protocol_seed in seeds {
+            confirm_on_test_cases(protocol_seed, &sub_sets, &combined_set, &mut out)?;
+        }
+        return Ok(());
+    }
     for protocol_seed in seeds {
         let spec = plan(&Protocol::full(protocol_seed))
             .into_iter()
             .find(|spec| spec.name == "abs-block")
             .ok_or("no abs-block run in the protocol")?;
         let seed = spec.seed;
-        // `TAIL_CONFIG` (JSON) overrides settings of the protocol's run, e.g. to study a rule.
-        let config: experiment::ExperimentConfig = match std::env::var("TAIL_CONFIG") {
-            Ok(overrides) => {
-                let mut value = serde_json::to_value(&spec.config)?;
-                let overrides: serde_json::Value = serde_json::from_str(&overrides)?;
-                for (key, field) in overrides.as_object().ok_or("TAIL_CONFIG: not an object")? {
-                    value[key] = field.clone();
-                }
-                serde_json::from_value(value)?
-            }
-            Err(_) => spec.config.clone(),
-        };
+        let config = with_overrides(&spec.config)?;
         let resolved = config.resolve(task);
         let world = resolved.world;
         let discount = resolved.dqn.discount;
@@ -147,19 +170,7 @@ fn main() -> Result<(), Box<dyn Error>> {
         // Validation cases and stratified rollout worlds, all in the training half.
         let mut rng = Rng::new(derive_seed(seed, 0x7A11_57D7));
         let kinds = sequence_kinds(&world.scenario);
-        let mut cases = Vec::new();
-        for (kind, signs) in kinds.iter().enumerate() {
-            for index in 0..VALIDATION_PER_KIND {
-                let patterns = sequence_of_kind(*signs, &mut rng);
-                cases.push(TestCase {
-                    seed: training_seed(derive_seed(
-                        seed ^ 0x7A11_DA7E,
-                        (kind as u64) << 8 | index,
-                    )),
-                    sequence: Some(patterns.map(|pattern| pattern as u8)),
-                });
-            }
-        }
+        let cases = evaluation::validation_cases(&kinds, seed, VALIDATION_PER_KIND, &mut rng);
         let mut stratified = Vec::new();
         for (kind, signs) in kinds.iter().enumerate() {
             for index in 0..STRATIFIED_PER_KIND {
@@ -200,8 +211,8 @@ fn main() -> Result<(), Box<dyn Error>> {
             let seeds = EpisodeSeeds::new(seed);
             let mut iterations = Vec::new();
             let compute = experiment::Compute::of(abs_core::learner::Learner::Native);
-            let actor_of = |network: &Mlp, index: usize| {
-                Actor::new(experiment::policy_of(
+            let policy_of = |network: &Mlp, index: usize| {
+                experiment::policy_of(
                     method,
                     task,
                     &resolved,
@@ -209,7 +220,7 @@ fn main() -> Result<(), Box<dyn Error>> {
                     network.clone(),
                     index,
                     &compute,
-                ))
+                )
             };
             for (index, record) in outcome.iterations.iter().enumerate().skip(1) {
                 let network = &outcome.networks[index];
@@ -231,7 +242,7 @@ fn main() -> Result<(), Box<dyn Error>> {
                     &|rollout| stratified[rollout],
                     &Cancel::never(),
                 )?;
-                let mut actor = actor_of(network, index);
+                let mut actor = Actor::new(policy_of(network, index));
                 let flights = fly(task, world, &cases, &mut |reading| actor.act(reading))?;
                 iterations.push(flights_json(
                     &flights,
@@ -251,31 +262,21 @@ fn main() -> Result<(), Box<dyn Error>> {
                 outcome.iterations.iter().skip(1).map(|record| record.mu.clone()).collect();
             let mut ensembles = Vec::new();
             for k in ENSEMBLES {
-                let mut shortlist = Vec::new();
-                let mut left: Vec<usize> = (0..learned.len()).collect();
-                while shortlist.len() < k && !left.is_empty() {
-                    let subset: Vec<Vec<f64>> = left.iter().map(|i| learned[*i].clone()).collect();
-                    let Some(pick) =
-                        experiment::closest_in_view(task, &resolved, Norm::L1, target, &subset)
-                    else {
-                        break;
-                    };
-                    shortlist.push(left.remove(pick) + 1);
-                }
-                let mut actors: Vec<Actor> =
-                    shortlist.iter().map(|i| actor_of(&outcome.networks[*i], *i)).collect();
-                let mut raw = [0.0; 6];
-                let mut total = vec![0.0f32; task.action_count()];
-                let flights = fly(task, world, &cases, &mut |reading| {
-                    reading.write_task_state(task, &mut raw);
-                    total.fill(0.0);
-                    for actor in &mut actors {
-                        for (sum, q) in total.iter_mut().zip(actor.q_values(&raw)) {
-                            *sum += q;
-                        }
-                    }
-                    argmax(&total)
-                })?;
+                let shortlist: Vec<usize> = experiment::closest_in_view_ranked(
+                    task,
+                    &resolved,
+                    Norm::L1,
+                    target,
+                    &learned,
+                    k,
+                )
+                .into_iter()
+                .map(|i| i + 1)
+                .collect();
+                let mut ensemble = Actor::new(Policy::ensemble(
+                    shortlist.iter().map(|i| policy_of(&outcome.networks[*i], *i)).collect(),
+                )?);
+                let flights = fly(task, world, &cases, &mut |reading| ensemble.act(reading))?;
                 ensembles.push(flights_json(&flights, json!({"k": k, "members": shortlist})));
             }
             writeln!(
@@ -296,6 +297,121 @@ fn main() -> Result<(), Box<dyn Error>> {
                 })
             )?;
         }
+    }
+    Ok(())
+}
+
+/// `--confirm`: the rules' picks and the ensemble of the 3 closest, on the validation, table and
+/// tail cases, for the protocol's `abs-block` and `irl-combined` runs of `protocol_seed`.
+fn confirm_on_test_cases(
+    protocol_seed: u64,
+    sub_sets: &[DemonstrationSet],
+    combined_set: &DemonstrationSet,
+    out: &mut impl Write,
+) -> Result<(), Box<dyn Error>> {
+    let task = Task::Combined;
+    let table_cases = protocol::table_cases(task, protocol_seed);
+    let tail_cases = protocol::tail_cases(task, protocol_seed);
+    let specs = plan(&Protocol::full(protocol_seed));
+    for name in ["abs-block", "irl-combined"] {
+        let spec = specs.iter().find(|spec| spec.name == name).ok_or("no such run")?;
+        let sets: Vec<&DemonstrationSet> = match spec.method {
+            Method::Abs => sub_sets.iter().collect(),
+            _ => vec![combined_set],
+        };
+        // `worst-kind` records each iteration's stratified μs and trains as `closest` does.
+        let config = experiment::ExperimentConfig {
+            selection: Some(Selection::WorstKind),
+            ..with_overrides(&spec.config)?
+        };
+        let resolved = config.resolve(task);
+        let world = resolved.world;
+        let started = std::time::Instant::now();
+        let outcome = experiment::run(spec.method, task, &sets, &config, spec.seed, &mut |p| {
+            eprint!(
+                "\rseed {protocol_seed} {name}: iteration {}/{}  t = {:.3}   ",
+                p.iteration, p.iterations, p.t
+            );
+        })?;
+        eprintln!();
+        let train_seconds = started.elapsed().as_secs_f64();
+        let target = &outcome.expert;
+        let learned: Vec<Vec<f64>> =
+            outcome.iterations.iter().skip(1).map(|record| record.mu.clone()).collect();
+        let ranked: Vec<usize> =
+            experiment::closest_in_view_ranked(task, &resolved, Norm::L1, target, &learned, 3)
+                .into_iter()
+                .map(|i| i + 1)
+                .collect();
+        let compute = experiment::Compute::of(abs_core::learner::Learner::Native);
+        let policy_of = |index: usize| {
+            experiment::policy_of(
+                spec.method,
+                task,
+                &resolved,
+                spec.seed,
+                outcome.networks[index].clone(),
+                index,
+                &compute,
+            )
+        };
+        let closest = ranked.first().copied().unwrap_or(0);
+        let mut rng = Rng::new(derive_seed(spec.seed, 0x7A11_57D7));
+        let kinds = sequence_kinds(&world.scenario);
+        let validation =
+            evaluation::validation_cases(&kinds, spec.seed, VALIDATION_PER_KIND, &mut rng);
+        let mut agents = serde_json::Map::new();
+        for agent in ["demonstrator", "closest", "worst-kind", "ensemble-3"] {
+            let mut figures = serde_json::Map::new();
+            for (cases_name, cases) in
+                [("validation", &validation), ("table", &table_cases), ("tail", &tail_cases)]
+            {
+                let flights = match agent {
+                    "demonstrator" => evaluation::demonstrator_flights(task, world, cases)?,
+                    "closest" | "worst-kind" => {
+                        let index = if agent == "closest" { closest } else { outcome.selected };
+                        let mut actor = Actor::new(policy_of(index));
+                        fly(task, world, cases, &mut |reading| actor.act(reading))?
+                    }
+                    _ => {
+                        let mut ensemble = Actor::new(Policy::ensemble(
+                            ranked.iter().map(|i| policy_of(*i)).collect(),
+                        )?);
+                        fly(task, world, cases, &mut |reading| ensemble.act(reading))?
+                    }
+                };
+                let tail = protocol::tail_row(task, "agent", None, None, &flights);
+                figures.insert(
+                    cases_name.into(),
+                    flights_json(
+                        &flights,
+                        json!({
+                            "distance_p90": tail.distance_error.p90,
+                            "distance_worst": tail.distance_error.worst,
+                            "radius_p90": tail.radius_error.p90,
+                            "radius_worst": tail.radius_error.worst,
+                            "lost_cases": tail.lost_cases,
+                        }),
+                    ),
+                );
+            }
+            agents.insert(agent.into(), figures.into());
+        }
+        writeln!(
+            out,
+            "{}",
+            json!({
+                "confirm": true,
+                "seed": protocol_seed,
+                "run": name,
+                "train_seconds": train_seconds,
+                "closest": closest,
+                "worst_kind": outcome.selected,
+                "ensemble": ranked,
+                "kernel": abs_core::learner::kernel::current().name(),
+                "agents": agents,
+            })
+        )?;
     }
     Ok(())
 }

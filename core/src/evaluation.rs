@@ -66,6 +66,29 @@ pub fn test_cases(task: Task, seed: u64, count: usize) -> Vec<TestCase> {
         .collect()
 }
 
+/// Validation cases for the combined task: `per_kind` of each of `kinds` (see
+/// [`sequence_kinds`](crate::sim::sequence_kinds)), each period's turn drawn from `rng`, with
+/// world seeds from `seed` in the training half of the seed space (never a test case). README
+/// "The tail" decides on these.
+pub fn validation_cases(
+    kinds: &[[i8; 4]],
+    seed: u64,
+    per_kind: u64,
+    rng: &mut crate::random::Rng,
+) -> Vec<TestCase> {
+    let mut cases = Vec::new();
+    for (kind, signs) in kinds.iter().enumerate() {
+        for index in 0..per_kind {
+            let patterns = crate::sim::sequence_of_kind(*signs, rng);
+            cases.push(TestCase {
+                seed: training_seed(derive_seed(seed ^ 0x7A11_DA7E, (kind as u64) << 8 | index)),
+                sequence: Some(patterns.map(|pattern| pattern as u8)),
+            });
+        }
+    }
+    cases
+}
+
 /// One step of a trajectory, for the paper's Fig. 5 (ideal vs actual circle): the whole group
 /// as it truly is, seen or not (what the errors measure).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

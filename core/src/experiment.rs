@@ -64,7 +64,7 @@ pub struct ExperimentConfig {
     pub hidden: Option<Vec<usize>>,
     /// DQN trainings per iteration, the one that lowers t most kept (1).
     pub candidates: Option<usize>,
-    /// Policy selection (closest).
+    /// Policy selection (`ensemble` on combined, `closest` on the primitive tasks).
     pub selection: Option<Selection>,
     /// The projection's step (`line`, Abbeel & Ng's; or `segment`).
     pub projection: Option<ProjectionStep>,
@@ -161,7 +161,7 @@ impl ExperimentConfig {
             fusion: self.fusion.unwrap_or_default(),
             hidden,
             candidates: self.candidates.unwrap_or(1).max(1),
-            selection: self.selection.unwrap_or_default(),
+            selection: self.selection.unwrap_or(Selection::default_for(task)),
             projection: self.projection.unwrap_or_default(),
             monte_carlo_episodes: self.monte_carlo_episodes.unwrap_or(10).max(1),
             warm_start: self.warm_start.unwrap_or(true),
@@ -300,6 +300,9 @@ pub struct Outcome {
     pub selected: usize,
     /// The mixture's weights over `iterations`, with `Selection::Mixture`.
     pub mixture: Option<Vec<f64>>,
+    /// With `Selection::Ensemble`, the iterations whose networks the deployed policy sums,
+    /// `selected` first; else empty.
+    pub members: Vec<usize>,
     /// The deployed policy.
     pub policy: Policy,
     /// Every iteration's policy network (for mixtures and inspection).
@@ -781,7 +784,7 @@ impl Apprenticeship {
 
     /// The deployed iteration (closest μ, or the mixture's largest weight) and, with
     /// `Selection::Mixture`, the mixture's weights over all iterations. π⁽⁰⁾ is random and never
-    /// deployed.
+    /// deployed. An ensemble's iteration is its closest member (see [`Apprenticeship::members`]).
     pub fn select(&self) -> (usize, Option<Vec<f64>>) {
         debug_assert_eq!(
             self.iterations.len(),
@@ -791,9 +794,9 @@ impl Apprenticeship {
         let learned: Vec<Vec<f64>> =
             self.iterations.iter().skip(1).map(|record| record.mu.clone()).collect();
         match self.config.selection {
-            Selection::Closest | Selection::Euclidean => {
+            Selection::Closest | Selection::Euclidean | Selection::Ensemble => {
                 let norm =
-                    if self.config.selection == Selection::Closest { Norm::L1 } else { Norm::L2 };
+                    if self.config.selection == Selection::Euclidean { Norm::L2 } else { Norm::L1 };
                 let chosen = closest_in_view(self.task, &self.config, norm, &self.expert, &learned);
                 (chosen.map_or(0, |i| i + 1), None)
             }
@@ -822,6 +825,27 @@ impl Apprenticeship {
         }
     }
 
+    /// With `Selection::Ensemble`, the iterations whose networks the deployed policy sums:
+    /// the [`irl::ENSEMBLE_MEMBERS`] that [`closest_in_view_ranked`] ranks first, the selected
+    /// one first (π⁽⁰⁾ alone when no iteration after it was recorded). Empty under the other
+    /// rules.
+    pub fn members(&self) -> Vec<usize> {
+        if self.config.selection != Selection::Ensemble {
+            return Vec::new();
+        }
+        let learned: Vec<Vec<f64>> =
+            self.iterations.iter().skip(1).map(|record| record.mu.clone()).collect();
+        let ranked = closest_in_view_ranked(
+            self.task,
+            &self.config,
+            Norm::L1,
+            &self.expert,
+            &learned,
+            irl::ENSEMBLE_MEMBERS,
+        );
+        if ranked.is_empty() { vec![0] } else { ranked.into_iter().map(|i| i + 1).collect() }
+    }
+
     /// The policy of a learned network, with its provenance.
     pub fn policy(&self, network: Mlp, iteration: usize, compute: &Compute) -> Policy {
         policy_of(self.method, self.task, &self.config, self.seed, network, iteration, compute)
@@ -842,6 +866,30 @@ pub fn closest_in_view(
     irl::closest_in_view(norm, expert, candidates, &lost, tolerance)
 }
 
+/// Indices of the `k` candidates that [`closest_in_view`] ranks first, best first: the closest
+/// in-view μ, then the closest in-view μ of the rest, and so on; where fewer than `k` pass the
+/// in-view test, the closest of the others follow (as [`closest_in_view`] falls back to them).
+/// The members of a `selection = "ensemble"` policy.
+pub fn closest_in_view_ranked(
+    task: Task,
+    config: &ResolvedConfig,
+    norm: Norm,
+    expert: &[f64],
+    candidates: &[Vec<f64>],
+    k: usize,
+) -> Vec<usize> {
+    let mut ranked = Vec::new();
+    let mut left: Vec<usize> = (0..candidates.len()).collect();
+    while ranked.len() < k && !left.is_empty() {
+        let subset: Vec<Vec<f64>> = left.iter().map(|i| candidates[*i].clone()).collect();
+        let Some(pick) = closest_in_view(task, config, norm, expert, &subset) else {
+            break;
+        };
+        ranked.push(left.remove(pick));
+    }
+    ranked
+}
+
 /// The in-view test's lost entries of φ and its tolerance, for `task` under `config`.
 fn in_view_test(task: Task, config: &ResolvedConfig) -> (Vec<usize>, f64) {
     let map = FeatureMap::new(config.features, config.world.camera.height);
@@ -852,6 +900,19 @@ fn in_view_test(task: Task, config: &ResolvedConfig) -> (Vec<usize>, f64) {
 /// the UGVs in view: 1% of one block's horizon mass.
 fn lost_tolerance(task: Task, config: &ResolvedConfig) -> f64 {
     0.01 * irl::horizon_mass(config.dqn.discount, task.horizon())
+}
+
+/// The ensemble of iteration `policies` (the closest first), its provenance the first's with
+/// every member's iteration under `members`.
+pub fn ensemble_of(policies: impl IntoIterator<Item = Policy>) -> Result<Policy, Error> {
+    let policies: Vec<Policy> = policies.into_iter().collect();
+    let iterations: Vec<serde_json::Value> =
+        policies.iter().map(|p| p.provenance["iteration"].clone()).collect();
+    let mut ensemble =
+        Policy::ensemble(policies).map_err(|e| Error::Config(format!("ensemble: {e}")))?;
+    ensemble.provenance["members"] = serde_json::json!(iterations);
+    ensemble.provenance["selection"] = serde_json::json!("ensemble");
+    Ok(ensemble)
 }
 
 /// The policy of an apprenticeship run's network, with its provenance.
@@ -867,6 +928,7 @@ pub fn policy_of(
     Policy {
         task,
         network,
+        members: Vec::new(),
         normalisation: Normalisation::for_task(task, &config.world),
         provenance: serde_json::json!({
             "method": method.name(), "task": task.name(), "seed": seed, "iteration": iteration,
@@ -941,6 +1003,7 @@ pub fn run(
             iterations: Vec::new(),
             selected: 0,
             mixture: None,
+            members: Vec::new(),
             seconds,
             config,
         });
@@ -988,7 +1051,13 @@ pub fn run(
         });
     }
     let (selected, mixture) = state.select();
-    let policy = state.policy(networks[selected].clone(), selected, &Compute::of(on));
+    let members = state.members();
+    let compute = Compute::of(on);
+    let policy = if members.len() > 1 {
+        ensemble_of(members.iter().map(|i| state.policy(networks[*i].clone(), *i, &compute)))?
+    } else {
+        state.policy(networks[selected].clone(), selected, &compute)
+    };
     Ok(Outcome {
         method,
         task,
@@ -996,6 +1065,7 @@ pub fn run(
         iterations: state.iterations.clone(),
         selected,
         mixture,
+        members,
         policy,
         networks,
         seconds: started.elapsed().as_secs_f64(),
@@ -1042,6 +1112,7 @@ pub fn behavioural_cloning(
         return Ok(Policy {
             task,
             network,
+            members: Vec::new(),
             normalisation,
             provenance: serde_json::json!({"method": "bc"}),
         });
@@ -1081,6 +1152,7 @@ pub fn behavioural_cloning(
     Ok(Policy {
         task,
         network,
+        members: Vec::new(),
         normalisation,
         provenance: serde_json::json!({
             "method": "bc", "task": task.name(), "seed": seed, "epochs": config.bc_epochs,

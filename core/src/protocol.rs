@@ -46,9 +46,9 @@ pub struct Protocol {
     pub dqn_episodes: usize,
     /// Monte-Carlo rollouts per μ estimate.
     pub monte_carlo_episodes: usize,
-    /// How the apprenticeship runs deploy a policy (the default `closest`; `worst-kind` for the
-    /// runs of README "The tail").
-    pub selection: Selection,
+    /// How the apprenticeship runs deploy a policy: `None`, each run's default (`ensemble` on
+    /// combined, `closest` on the primitive tasks); or one rule for all (`--selection`).
+    pub selection: Option<Selection>,
     /// The protocol's seed: runs and test cases derive theirs from it.
     pub seed: u64,
 }
@@ -61,7 +61,7 @@ impl Protocol {
             combined_iterations: 50,
             dqn_episodes: 100,
             monte_carlo_episodes: 10,
-            selection: Selection::Closest,
+            selection: None,
             seed,
         }
     }
@@ -73,7 +73,7 @@ impl Protocol {
             combined_iterations: 12,
             dqn_episodes: 40,
             monte_carlo_episodes: 5,
-            selection: Selection::Closest,
+            selection: None,
             seed,
         }
     }
@@ -115,7 +115,7 @@ pub fn plan(protocol: &Protocol) -> Vec<RunSpec> {
                 irl_iterations: Some(iterations),
                 dqn_episodes: Some(protocol.dqn_episodes),
                 monte_carlo_episodes: Some(protocol.monte_carlo_episodes),
-                selection: Some(protocol.selection),
+                selection: protocol.selection,
                 fusion,
                 ..ExperimentConfig::default()
             };
@@ -604,8 +604,9 @@ mod tests {
         let block = runs.iter().find(|r| r.name == "abs-block").unwrap();
         assert_eq!(block.fusion, Some(Fusion::Block));
         assert_eq!(block.seed, derive_seed(1, 6));
-        assert_eq!(block.config.selection, Some(Selection::Closest));
-        let worst_kind = Protocol { selection: Selection::WorstKind, ..Protocol::full(1) };
+        assert_eq!(block.config.selection, None);
+        assert_eq!(block.config.resolve(Task::Combined).selection, Selection::Ensemble);
+        let worst_kind = Protocol { selection: Some(Selection::WorstKind), ..Protocol::full(1) };
         assert!(plan(&worst_kind).iter().all(|r| r.config.selection == Some(Selection::WorstKind)));
     }
 }

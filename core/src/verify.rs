@@ -146,11 +146,18 @@ pub fn iteration(
 
 /// A policy file fits `task` and `config`: it reads, flies `task`, has the network `config`
 /// asks for (the task's state width, the hidden layers, its action count) with finite weights,
-/// and the task's normalisation in `config`'s world.
+/// and the task's normalisation in `config`'s world. An iteration's policy is one network: an
+/// ensemble is built by the coordinator from checked ones, never taken from a worker.
 pub fn policy(bytes: &[u8], task: Task, config: &ResolvedConfig) -> Result<Policy, String> {
     let policy = Policy::from_safetensors(bytes).map_err(|e| format!("policy: {e}"))?;
     if policy.task != task {
         return Err(format!("policy: it flies {}, the job {task}", policy.task));
+    }
+    if !policy.members.is_empty() {
+        return Err(format!(
+            "policy: an ensemble of {} networks, where an iteration's policy is one",
+            policy.members.len() + 1
+        ));
     }
     let sizes = network_sizes(task, &config.hidden);
     if policy.network.sizes() != sizes {
@@ -331,6 +338,10 @@ mod tests {
         };
         let bytes = policy_of(Task::Climb, &job.config, &output.dqn).to_safetensors().unwrap();
         policy(&bytes, Task::Climb, &job.config).unwrap();
+        let one = policy_of(Task::Climb, &job.config, &output.dqn);
+        let pair = Policy::ensemble(vec![one.clone(), one]).unwrap().to_safetensors().unwrap();
+        let error = policy(&pair, Task::Climb, &job.config).unwrap_err();
+        assert!(error.contains("an ensemble of 2 networks"), "{error}");
         // Another task's policy, other layer sizes, NaN weights.
         let combined = ExperimentConfig::default().resolve(Task::Combined);
         let other =

@@ -293,13 +293,17 @@ fn selection_takes_the_closest_policy_in_view_in_l1_or_as_asked_in_l2() {
         compute: Default::default(),
     })
     .collect();
-    let selected = |selection: Selection| {
+    let state_of = |selection: Selection| {
         let config = experiment::ResolvedConfig { selection, ..config.clone() };
-        let state =
-            Apprenticeship::resume(Method::Abs, task, config, 1, expert.clone(), records.clone());
-        state.select()
+        Apprenticeship::resume(Method::Abs, task, config, 1, expert.clone(), records.clone())
     };
+    let selected = |selection: Selection| state_of(selection).select();
     assert_eq!(selected(Selection::Closest), (2, None));
+    assert!(state_of(Selection::Closest).members().is_empty());
+    // The ensemble: the closest in view first, then the next closest in view, and (fewer than
+    // three being in view) the policy that loses the UGVs last.
+    assert_eq!(selected(Selection::Ensemble), (2, None));
+    assert_eq!(state_of(Selection::Ensemble).members(), [2, 1, 3]);
     assert_eq!(selected(Selection::Euclidean), (1, None));
     // Records without μ by kind of sequence (as stored before `worst-kind`): the closest.
     assert_eq!(selected(Selection::WorstKind), (2, None));
@@ -311,7 +315,7 @@ fn selection_takes_the_closest_policy_in_view_in_l1_or_as_asked_in_l2() {
     assert_eq!(parsed.resolve(task).selection, Selection::Euclidean);
 }
 
-/// `worst-kind` (an option; `closest` stays the default): every iteration's policy also flies
+/// `worst-kind` (an option): every iteration's policy also flies
 /// rollouts stratified over the kinds of combined sequence, and the deployed one is the policy
 /// whose worst kind is closest to μ_E among those in view. The stratified rollouts change nothing
 /// the loop computes: the run trains exactly as under `closest` (the same t, w, μ and training
@@ -331,12 +335,11 @@ fn worst_kind_picks_by_the_stratified_rollouts_and_trains_exactly_as_closest_doe
         selection,
         ..ExperimentConfig::default()
     };
-    assert_eq!(config(None).resolve(task).selection, Selection::Closest);
     let run = |selection| {
         experiment::run(Method::Abs, task, &refs, &config(selection), 5, &mut |_| {}).unwrap()
     };
     let worst_kind = run(Some(Selection::WorstKind));
-    let closest = run(None);
+    let closest = run(Some(Selection::Closest));
     let kinds = abs_core::sim::sequence_kinds(&Default::default()).len();
     assert_eq!(kinds, 4);
     for (stratified, plain) in worst_kind.iterations.iter().zip(&closest.iterations) {
@@ -375,11 +378,89 @@ fn worst_kind_picks_by_the_stratified_rollouts_and_trains_exactly_as_closest_doe
         experiment::run(Method::Irl, Task::Climb, &[&climb[0]], &config(selection), 5, &mut |_| {})
             .unwrap()
     };
-    let (stratified, plain) = (primitive(Some(Selection::WorstKind)), primitive(None));
+    let (stratified, plain) =
+        (primitive(Some(Selection::WorstKind)), primitive(Some(Selection::Closest)));
     assert!(stratified.iterations.iter().all(|record| record.mu_by_kind.is_empty()));
     assert_eq!(stratified.selected, plain.selected);
     let parsed: ExperimentConfig = serde_json::from_str(r#"{"selection": "worst-kind"}"#).unwrap();
     assert_eq!(parsed.selection, Some(Selection::WorstKind));
+}
+
+/// `ensemble`, the combined task's default (`closest` stays the primitive tasks'): the run
+/// trains exactly as under `closest`, reports the closest member as its selected iteration,
+/// and deploys one policy that sums the Q-values of the three iterations `closest` ranks first;
+/// saved and read back it acts the same.
+#[test]
+fn the_ensemble_default_sums_the_three_closest_and_trains_exactly_as_closest_does() {
+    use abs_core::irl::{Norm, Selection};
+    use abs_core::policy::{Actor, Policy};
+    let task = Task::Combined;
+    let sets = [bundled(Task::FixedAltitude), bundled(Task::Climb), bundled(Task::Descend)];
+    let refs: Vec<&DemonstrationSet> = sets.iter().collect();
+    let config = |selection: Option<Selection>| ExperimentConfig {
+        irl_iterations: Some(5),
+        dqn_episodes: Some(4),
+        monte_carlo_episodes: Some(2),
+        hidden: Some(vec![16]),
+        selection,
+        ..ExperimentConfig::default()
+    };
+    assert_eq!(config(None).resolve(task).selection, Selection::Ensemble);
+    assert_eq!(config(None).resolve(Task::Climb).selection, Selection::Closest);
+    let run = |selection| {
+        experiment::run(Method::Abs, task, &refs, &config(selection), 5, &mut |_| {}).unwrap()
+    };
+    let (ensemble, closest) = (run(None), run(Some(Selection::Closest)));
+    for (a, b) in ensemble.iterations.iter().zip(&closest.iterations) {
+        assert_eq!((a.t, &a.w, &a.mu, &a.dqn), (b.t, &b.w, &b.mu, &b.dqn));
+    }
+    assert_eq!(ensemble.selected, closest.selected);
+    assert!(closest.members.is_empty() && closest.policy.members.is_empty());
+    let resolved = config(None).resolve(task);
+    let learned: Vec<Vec<f64>> = ensemble.iterations[1..].iter().map(|r| r.mu.clone()).collect();
+    let ranked: Vec<usize> = experiment::closest_in_view_ranked(
+        task,
+        &resolved,
+        Norm::L1,
+        &ensemble.expert,
+        &learned,
+        3,
+    )
+    .into_iter()
+    .map(|i| i + 1)
+    .collect();
+    assert!(ranked.len() > 1, "too few in-view iterations to test an ensemble: {ranked:?}");
+    assert_eq!(ensemble.members, ranked);
+    assert_eq!(ensemble.members[0], ensemble.selected);
+    assert_eq!(ensemble.policy.members.len(), ranked.len() - 1);
+    assert_eq!(ensemble.policy.provenance["members"], serde_json::json!(ranked));
+    let bytes = ensemble.policy.to_safetensors().unwrap();
+    let mut deployed = Actor::new(Policy::from_safetensors(&bytes).unwrap());
+    let mut members: Vec<Actor> = ranked
+        .iter()
+        .map(|i| {
+            Actor::new(experiment::policy_of(
+                Method::Abs,
+                task,
+                &resolved,
+                5,
+                ensemble.networks[*i].clone(),
+                *i,
+                &Compute::of(Learner::Native),
+            ))
+        })
+        .collect();
+    for state in
+        [[320.0, 180.0, 320.0, 180.0, 90.0, 90.0], [100.0, 300.0, 320.0, 180.0, 90.0, 40.0]]
+    {
+        let mut sum = vec![0.0f32; task.action_count()];
+        for member in &mut members {
+            for (total, q) in sum.iter_mut().zip(member.q_values(&state)) {
+                *total += q;
+            }
+        }
+        assert_eq!(deployed.q_values(&state), &sum[..]);
+    }
 }
 
 /// With `warm_start_from = "in-view"` an iteration whose policy lost the UGVs

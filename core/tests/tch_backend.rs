@@ -126,6 +126,7 @@ fn learner_states_and_policies_pass_between_backends() {
     let policy = abs_core::policy::Policy {
         task: Task::FixedAltitude,
         network: native.network(),
+        members: Vec::new(),
         normalisation: abs_core::environment::Normalisation::for_task(
             Task::FixedAltitude,
             &abs_core::sim::WorldConfig::default(),

@@ -116,6 +116,9 @@ class Client:
 
     def _json(self, method: str, path: str, payload: Any = None, **kwargs) -> Any:
         body = None if payload is None else json.dumps(payload, allow_nan=False).encode()
+        if body is None and method == "post":
+            # An action without a body (cancel, resume, re-run) still says it speaks JSON.
+            body = b""
         with self._request(method, path, body, "application/json" if body is not None else None, **kwargs) as response:
             text = response.read()
         return json.loads(text) if text else None

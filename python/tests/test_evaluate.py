@@ -93,3 +93,23 @@ def test_stable_baselines3_dqn_trains_on_climb_and_goes_through_evaluate():
     pooled = result["agent"]["pooled"]
     assert pooled["steps"] == 5 * 120
     assert result["demonstrator"]["pooled"]["steps"] == 5 * 120
+
+
+def test_an_ensemble_policy_of_the_combined_default_flies_as_abs_evaluate(abs_bin, demos, tmp_path):
+    """``abs train`` on combined deploys the default ``ensemble``: one file of three networks
+    whose summed Q-values act, read and flown through Python exactly as ``abs evaluate`` does."""
+    config = tmp_path / "config.json"
+    config.write_text(json.dumps({"irl_iterations": 3, "dqn_episodes": 3, "monte_carlo_episodes": 2, "hidden": [16]}))
+    path, _, _ = demos["combined"]
+    run_abs(abs_bin, "train", "--method", "irl", "--task", "combined", "--demos", str(path),
+            "--config", str(config), "--seed", "2", "--out", str(tmp_path))
+    file = tmp_path / "policy.safetensors"
+    policy = abs_uav.load_policy(file)
+    assert policy.task == "combined"
+    assert policy.provenance["selection"] == "ensemble" and len(policy.provenance["members"]) == 3
+    q = policy.q_values(np.array([320.0, 180.0, 300.0, 170.0, 90.0, 80.0]))
+    assert q.shape == (24,) and policy(np.array([320.0, 180.0, 300.0, 170.0, 90.0, 80.0])) == int(np.argmax(q))
+    expected = abs_evaluate(abs_bin, "--policy", str(file), "--task", "combined", "--sequence", "1,2,3,4", "--seed", "5")
+    got = abs_uav.evaluate(policy, "combined", cases=[{"seed": 5, "sequence": [1, 2, 3, 4]}], demonstrator=False)
+    case = got["agent"]["cases"][0]
+    assert {field: case[field] for field in FIELDS} == expected

@@ -380,8 +380,9 @@ struct ReproduceArgs {
     /// Override the Monte-Carlo rollouts per feature-expectation estimate.
     #[arg(long)]
     monte_carlo_episodes: Option<usize>,
-    /// How the apprenticeship runs deploy a policy: `closest` (the default) or `worst-kind`
-    /// (also `euclidean`, `mixture`).
+    /// How the apprenticeship runs deploy a policy: unset, each run's default (`ensemble` on
+    /// combined, `closest` on the primitive tasks); or `closest`, `ensemble`, `worst-kind`,
+    /// `euclidean`, `mixture` for all of them.
     #[arg(long, value_parser = parse_selection)]
     selection: Option<abs_core::irl::Selection>,
     /// Which steps the tables' errors are over: `in-view` (every UGV inside the image; the
@@ -690,8 +691,9 @@ fn init_logs(format: LogFormat) {
 
 /// A selection rule as configs name it (`closest`, `worst-kind`, ...).
 fn parse_selection(name: &str) -> Result<abs_core::irl::Selection, String> {
-    serde_json::from_value(serde_json::Value::String(name.to_owned()))
-        .map_err(|_| format!("{name:?} is not one of closest, worst-kind, euclidean, mixture"))
+    serde_json::from_value(serde_json::Value::String(name.to_owned())).map_err(|_| {
+        format!("{name:?} is not one of closest, ensemble, worst-kind, euclidean, mixture")
+    })
 }
 
 fn client(args: &CoordinatorArgs) -> anyhow::Result<cli::client::Client> {
@@ -768,7 +770,7 @@ fn main() -> ExitCode {
             protocol.dqn_episodes = args.dqn_episodes.unwrap_or(protocol.dqn_episodes);
             protocol.monte_carlo_episodes =
                 args.monte_carlo_episodes.unwrap_or(protocol.monte_carlo_episodes);
-            protocol.selection = args.selection.unwrap_or(protocol.selection);
+            protocol.selection = args.selection.or(protocol.selection);
             let seeds = args.seeds.clone().unwrap_or_else(|| vec![args.seed]);
             reproduce::reproduce(protocol, &seeds, &args.out, args.threads, args.errors)
         }

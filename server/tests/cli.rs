@@ -500,7 +500,7 @@ fn a_reproduction_over_seeds_reports_each_seed_and_the_table_across_them() {
     let twice = stderr_of_failure(&abs(&["reproduce", "--out", &out, "--seeds", "3,3"]));
     assert!(twice.contains("listed twice"), "{twice}");
     let unknown = stderr_of_failure(&abs(&["reproduce", "--out", &out, "--selection", "best"]));
-    assert!(unknown.contains("\"best\" is not one of closest, worst-kind"), "{unknown}");
+    assert!(unknown.contains("\"best\" is not one of closest, ensemble, worst-kind"), "{unknown}");
 }
 
 #[test]
@@ -539,6 +539,13 @@ fn a_kernel_the_processor_cannot_run_or_nobody_knows_stops_a_command_at_once() {
             // share of the FMA peak measured in the same run.
             for line in printed.lines() {
                 let line: Value = serde_json::from_str(line).unwrap();
+                if line["name"] == "policy/act/6-300-300-24" {
+                    // A deployed policy's step, alone and as the ensemble of three.
+                    let one = line["one_network_us"].as_f64().unwrap();
+                    let three = line["ensemble_of_3_us"].as_f64().unwrap();
+                    assert!(one > 0.0 && three > 0.0, "{line}");
+                    continue;
+                }
                 let flops = line["flops_per_update"].as_f64().unwrap();
                 let gflops = line["gflops"].as_f64().unwrap();
                 let peak = line["peak_gflops"].as_f64().unwrap();

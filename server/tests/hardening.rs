@@ -1156,7 +1156,7 @@ fn every_benchmark_runs_in_a_seconds_long_mode() {
     }
     let runs: Vec<(Vec<&str>, usize)> = vec![
         (vec!["bench", "sim", "--steps", "200", "--repeats", "1"], 4),
-        (vec!["bench", "learner", "--updates", "40", "--repeats", "1"], 3),
+        (vec!["bench", "learner", "--updates", "40", "--repeats", "1"], 4),
         (
             vec![
                 "bench",
@@ -1197,9 +1197,10 @@ fn every_benchmark_runs_in_a_seconds_long_mode() {
         let lines = json_lines(&output);
         assert_eq!(lines.len(), expected, "{arguments:?}: {lines:#?}");
         for line in &lines {
-            let measured = ["per_second", "ratio", "median_ms", "mean_ms", "bytes"]
-                .iter()
-                .any(|field| line[field].as_f64().is_some_and(|v| v > 0.0));
+            let measured =
+                ["per_second", "ratio", "median_ms", "mean_ms", "bytes", "ensemble_of_3_us"]
+                    .iter()
+                    .any(|field| line[field].as_f64().is_some_and(|v| v > 0.0));
             assert!(measured, "{arguments:?} measured nothing: {line}");
         }
         assert!(

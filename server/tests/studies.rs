@@ -166,6 +166,53 @@ fn studies(database: &Database) {
             assert!(row["p_vs_best"].as_f64().is_some_and(|p| (0.0..=1.0).contains(&p)));
         }
     }
+    // The default selection on the combined task deploys the ensemble of the three closest,
+    // the same as the loop in process: its members in the view, their summed Q-values served.
+    let point_zero = comparisons[0].as_str().unwrap();
+    let comparison = get(&coordinator.url(&format!("/api/v1/comparisons/{point_zero}"))).json();
+    let irl = comparison["experiments"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|e| e["role"] == "irl" && e["seed"] == 1)
+        .unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_owned();
+    let view = get(&coordinator.url(&format!("/api/v1/experiments/{irl}"))).json();
+    let mut config = tiny();
+    config["dqn_episodes"] = json!(2);
+    config["features"] = json!({"distance_bins": 5});
+    let config: abs_core::experiment::ExperimentConfig = serde_json::from_value(config).unwrap();
+    let set = abs_core::demonstration::read(
+        abs_core::demonstration::Format::Json,
+        &std::fs::read(format!("{}/../data/combined.json", env!("CARGO_MANIFEST_DIR"))).unwrap(),
+        &Default::default(),
+    )
+    .unwrap();
+    let local = abs_core::experiment::run(
+        abs_core::experiment::Method::Irl,
+        abs_core::Task::Combined,
+        &[&set],
+        &config,
+        1,
+        &mut |_| {},
+    )
+    .unwrap();
+    assert_eq!(view["config"]["selection"], "ensemble");
+    assert_eq!(view["selected"], local.selected);
+    assert_eq!(view["policy"]["members"], json!(local.members), "{}", view["policy"]);
+    assert_eq!(local.members.len(), 2, "two learned iterations: both in the ensemble");
+    let served = get(&coordinator.url(&format!("/api/v1/experiments/{irl}/policy"))).body;
+    let served = abs_core::policy::Policy::from_safetensors(&served).unwrap();
+    assert_eq!(served.members.len(), 1);
+    let (mut remote, mut here) =
+        (abs_core::policy::Actor::new(served), abs_core::policy::Actor::new(local.policy.clone()));
+    for state in [[320.0, 180.0, 320.0, 180.0, 90.0, 90.0], [60.0, 300.0, 320.0, 180.0, 90.0, 30.0]]
+    {
+        assert_eq!(remote.q_values(&state), here.q_values(&state));
+    }
+
     // Each role has one best point.
     for role in ["irl", "abs-block"] {
         let best = rows.iter().filter(|r| r["role"] == role && r["best"] == true).count();

@@ -52,6 +52,7 @@ pub fn train(
     let policy = Policy {
         task: job.task,
         network: output.dqn.network(),
+        members: Vec::new(),
         normalisation: abs_core::environment::Normalisation::for_task(job.task, &job.config.world),
         provenance: serde_json::json!({
             "task": job.task.name(), "seed": job.seed, "iteration": job.index,

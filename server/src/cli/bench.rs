@@ -455,6 +455,7 @@ impl Payload {
         let policy = abs_core::policy::Policy {
             task,
             network: dqn.network(),
+            members: Vec::new(),
             normalisation: abs_core::environment::Normalisation::for_task(task, &config.world),
             provenance: serde_json::json!({"benchmark": true}),
         };

@@ -286,6 +286,42 @@ pub fn bench_learner(
             "device": learner.device().name(),
         }))?;
     }
+    // A deployed policy's greedy step on the combined task's network, alone and as the
+    // three-network ensemble `selection = "ensemble"` deploys (Q-values summed).
+    let task = Task::Combined;
+    let mut rng = Rng::new(11);
+    let policy = |rng: &mut Rng| abs_core::policy::Policy {
+        task,
+        network: abs_core::learner::Mlp::new(&[6, 300, 300, 24], rng),
+        members: Vec::new(),
+        normalisation: abs_core::environment::Normalisation::for_task(task, &Default::default()),
+        provenance: serde_json::Value::Null,
+    };
+    let single = policy(&mut rng);
+    let ensemble = abs_core::policy::Policy::ensemble(vec![
+        single.clone(),
+        policy(&mut rng),
+        policy(&mut rng),
+    ])?;
+    let state = [320.0, 180.0, 300.0, 170.0, 90.0, 80.0];
+    let time = |policy: abs_core::policy::Policy| -> f64 {
+        let mut actor = abs_core::policy::Actor::new(policy);
+        let mut best = f64::INFINITY;
+        for _ in 0..repeats {
+            let start = Instant::now();
+            for _ in 0..updates {
+                std::hint::black_box(actor.q_values(std::hint::black_box(&state)));
+            }
+            best = best.min(start.elapsed().as_secs_f64() * 1e6 / updates as f64);
+        }
+        (best * 100.0).round() / 100.0
+    };
+    print_json_line(&json!({
+        "name": "policy/act/6-300-300-24",
+        "one_network_us": time(single),
+        "ensemble_of_3_us": time(ensemble),
+        "kernel": abs_core::learner::kernel::current().name(),
+    }))?;
     Ok(())
 }
 
@@ -351,6 +387,7 @@ pub fn train(
         "expert_mu": outcome.expert,
         "selected_iteration": outcome.selected,
         "mixture": outcome.mixture,
+        "members": outcome.members,
         "seconds": outcome.seconds,
         "iterations": outcome.iterations,
     });

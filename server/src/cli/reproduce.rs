@@ -223,7 +223,7 @@ pub fn reproduce(
             "combined_iterations": protocol.combined_iterations,
             "dqn_episodes": protocol.dqn_episodes,
             "monte_carlo_episodes": protocol.monte_carlo_episodes,
-            "selection": protocol.selection,
+            "selection": selection_name(protocol.selection),
             "seed": seed,
             "test_cases_per_task": CASES,
             "tail_cases_per_task": TAIL_CASES,
@@ -525,6 +525,17 @@ fn tables_text(table2: &[Row], table3: &[Row], errors: ErrorSteps) -> String {
     text
 }
 
+/// The protocol's selection as the report names it: one rule, or each run's default.
+fn selection_name(selection: Option<abs_core::irl::Selection>) -> String {
+    match selection {
+        Some(rule) => serde_json::to_value(rule)
+            .ok()
+            .and_then(|v| v.as_str().map(str::to_owned))
+            .unwrap_or_default(),
+        None => "default (ensemble on combined, closest on the primitive tasks)".to_owned(),
+    }
+}
+
 fn protocol_line(protocol: &Protocol, seeds: &[u64]) -> String {
     let seeds = seeds.iter().map(u64::to_string).collect::<Vec<_>>().join(", ");
     format!(
@@ -533,10 +544,7 @@ fn protocol_line(protocol: &Protocol, seeds: &[u64]) -> String {
         protocol.combined_iterations,
         protocol.dqn_episodes,
         protocol.monte_carlo_episodes,
-        serde_json::to_value(protocol.selection)
-            .ok()
-            .and_then(|v| v.as_str().map(str::to_owned))
-            .unwrap_or_default(),
+        selection_name(protocol.selection),
         if seeds.contains(',') { "s" } else { "" },
         CASES,
         TAIL_CASES

@@ -492,10 +492,24 @@ impl Engine {
                 // Selection needs every iteration's μ: the one time the rows are read back.
                 let full = self.apprenticeship(tx, row, true).await?;
                 let (selected, mixture) = full.select();
-                let policy =
-                    q::iteration_policy(tx, id, selected as i64).await?.ok_or_else(|| {
-                        anyhow!("iteration {selected} of experiment {id} has no policy")
-                    })?;
+                let members = full.members();
+                let mut policies = Vec::new();
+                for index in if members.len() > 1 { members.clone() } else { vec![selected] } {
+                    policies.push(q::iteration_policy(tx, id, index as i64).await?.ok_or_else(
+                        || anyhow!("iteration {index} of experiment {id} has no policy"),
+                    )?);
+                }
+                // One iteration's policy is deployed as stored; an ensemble's are summed into
+                // one file (each was checked against the job when its worker sent it).
+                let policy = if policies.len() == 1 {
+                    policies.remove(0)
+                } else {
+                    let read = policies
+                        .iter()
+                        .map(|bytes| abs_core::policy::Policy::from_safetensors(bytes))
+                        .collect::<Result<Vec<_>, _>>()?;
+                    experiment::ensemble_of(read)?.to_safetensors()?
+                };
                 q::insert_policy(tx, id, selected as i64, &policy).await?;
                 let mixture = mixture.map(|m| json_list(&m));
                 q::set_selection(tx, id, selected as i64, mixture.as_deref()).await?;
@@ -505,7 +519,7 @@ impl Engine {
                     pending,
                     Some(id),
                     "selected",
-                    json!({"iteration": selected, "t": full.margin()}),
+                    json!({"iteration": selected, "members": members, "t": full.margin()}),
                 )
                 .await?;
                 Box::pin(self.advance(tx, pending, row, None)).await?;

@@ -197,8 +197,12 @@ pub(super) async fn experiment_value(
     }
     let policy = q::policy(tx, row.id).await?;
     value["policy"] = match &policy {
-        Some((iteration, _)) => {
-            json!({"iteration": iteration, "url": format!("/api/v1/experiments/{}/policy", row.id)})
+        Some((iteration, bytes)) => {
+            // An ensemble (`selection = "ensemble"`) names the iterations it sums.
+            let members = abs_core::policy::provenance_of(bytes)
+                .map_or(Value::Null, |provenance| provenance["members"].clone());
+            json!({"iteration": iteration, "members": members,
+                   "url": format!("/api/v1/experiments/{}/policy", row.id)})
         }
         None => Value::Null,
     };
