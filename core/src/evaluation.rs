@@ -36,7 +36,76 @@ pub struct TestCase {
     pub sequence: Option<[u8; 4]>,
 }
 
+/// Why a test case given by a client was refused: the field (`sequence`, `sequence[2]`) and
+/// the problem. Every front end (REST, CLI, Python, the worker protocol) refuses a case with
+/// this one message, prefixed with where the case came in (`cases[3].`).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{field}: {problem}")]
+pub struct CaseError {
+    /// The field within the case.
+    pub field: String,
+    /// What is wrong with it.
+    pub problem: String,
+}
+
+impl CaseError {
+    fn sequence(problem: impl Into<String>) -> CaseError {
+        CaseError { field: "sequence".into(), problem: problem.into() }
+    }
+}
+
 impl TestCase {
+    /// A case as a client gives it: `seed` as it is, and for the combined task four pattern
+    /// numbers, each 1 to 4 (refused naming `sequence[j]`). The seed is not moved into the
+    /// evaluation half of the seed space here: callers that take a client's seed do that
+    /// ([`evaluation_seed`]).
+    pub fn new(seed: u64, sequence: Option<&[i64]>) -> Result<TestCase, CaseError> {
+        let sequence = match sequence {
+            None => None,
+            Some(numbers) => {
+                if numbers.len() != 4 {
+                    return Err(CaseError::sequence(format!(
+                        "give 4 pattern numbers, got {}",
+                        numbers.len()
+                    )));
+                }
+                let mut patterns = [0u8; 4];
+                for (index, (slot, number)) in patterns.iter_mut().zip(numbers).enumerate() {
+                    *slot = u8::try_from(*number)
+                        .ok()
+                        .filter(|n| Pattern::from_number(*n).is_some())
+                        .ok_or_else(|| CaseError {
+                            field: format!("sequence[{index}]"),
+                            problem: format!(
+                                "pattern {number} is not one of 1 (separation-left), 2 \
+                                 (cohesion-right), 3 (separation-right), 4 (cohesion-left)"
+                            ),
+                        })?;
+                }
+                Some(patterns)
+            }
+        };
+        Ok(TestCase { seed, sequence })
+    }
+
+    /// Check the case for `task` in `world`: a sequence only for the combined task, whose
+    /// patterns are 1 to 4 and keep the group's spread within the world's bounds.
+    pub fn check(&self, task: Task, world: &WorldConfig) -> Result<(), CaseError> {
+        let Some(numbers) = self.sequence else { return Ok(()) };
+        if task != Task::Combined {
+            return Err(CaseError::sequence(format!(
+                "a pattern sequence applies to the combined task only, not to {task}"
+            )));
+        }
+        let wide: Vec<i64> = numbers.iter().map(|n| i64::from(*n)).collect();
+        TestCase::new(self.seed, Some(&wide))?;
+        let patterns = scenario::parse_sequence(&numbers)
+            .map_err(|e| CaseError::sequence(e.to_string()))?;
+        scenario::sequence_start(&patterns, &world.scenario)
+            .map_err(|e| CaseError::sequence(e.to_string()))?;
+        Ok(())
+    }
+
     /// The scenario choice for this case.
     pub fn choice(&self, task: Task) -> Result<ScenarioChoice, scenario::Error> {
         match (self.sequence, task) {

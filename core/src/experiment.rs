@@ -386,6 +386,29 @@ fn check_method_backend(method: Method, config: &ResolvedConfig) -> Result<(), E
     Ok(())
 }
 
+/// Check an experiment's settings alone, before any demonstration is read: every number in
+/// range, and a backend the method trains on.
+pub fn check_config(method: Method, config: &ResolvedConfig) -> Result<(), Error> {
+    validate(config)?;
+    check_method_backend(method, config)
+}
+
+/// What the μ_E of [`prepare`] depends on besides the sets themselves, as a key: two
+/// experiments with equal keys over the same sets aim at the same μ_E, whatever else their
+/// settings say (a sweep over `dqn_episodes` prepares its target once).
+pub fn target_key(method: Method, task: Task, config: &ResolvedConfig) -> String {
+    let fusion = if method == Method::Abs { Some(config.fusion) } else { None };
+    serde_json::json!([
+        method,
+        task,
+        config.features,
+        config.world.camera.height,
+        fusion,
+        config.dqn.discount,
+    ])
+    .to_string()
+}
+
 /// Check an experiment before it starts — settings in range, demonstrations that fit the
 /// method and task — and compute the μ_E it aims at (for bc, that of its demonstrations).
 pub fn prepare(
@@ -394,8 +417,7 @@ pub fn prepare(
     sets: &[&DemonstrationSet],
     config: &ResolvedConfig,
 ) -> Result<Vec<f64>, Error> {
-    validate(config)?;
-    check_method_backend(method, config)?;
+    check_config(method, config)?;
     let map = FeatureMap::new(config.features, config.world.camera.height);
     expert_target(method, task, sets, &map, config.fusion, config.dqn.discount)
 }

@@ -204,19 +204,12 @@ pub fn test_case(case: &TestCase) -> v1::TestCase {
 }
 
 /// The test case a message describes.
+/// The test case a message describes (an empty sequence is none), checked as every front end
+/// checks a case (`TestCase::new`).
 pub fn case(message: &v1::TestCase) -> Result<TestCase, Invalid> {
-    let sequence = match message.sequence.as_slice() {
-        [] => None,
-        [a, b, c, d] => {
-            let patterns = [*a, *b, *c, *d];
-            if patterns.iter().any(|p| !(1..=4).contains(p)) {
-                return Err(Invalid(format!("sequence {patterns:?}: patterns are 1 to 4")));
-            }
-            Some(patterns.map(|p| p as u8))
-        }
-        other => return Err(Invalid(format!("sequence has {} patterns, not 4", other.len()))),
-    };
-    Ok(TestCase { seed: message.seed, sequence })
+    let numbers: Vec<i64> = message.sequence.iter().map(|p| i64::from(*p)).collect();
+    let sequence = (!numbers.is_empty()).then_some(numbers.as_slice());
+    TestCase::new(message.seed, sequence).map_err(|e| Invalid(e.to_string()))
 }
 
 /// A case result's message.

@@ -97,21 +97,16 @@ fn parse_features(text: Option<&str>) -> PyResult<FeatureConfig> {
     Ok(features)
 }
 
-/// Four pattern numbers, as `TestCase` keeps them and as core reads them into patterns (one
-/// check, `scenario::parse_sequence`'s).
-fn sequence_numbers(numbers: &[i64]) -> PyResult<([u8; 4], [Pattern; 4])> {
-    let refused = |detail: String| value_error(format!("sequence: {detail}"));
-    let numbers: [i64; 4] = numbers
-        .try_into()
-        .map_err(|_| refused(format!("four pattern numbers (1-4), got {}", numbers.len())))?;
-    // A number outside u8 is no pattern either: 0 is, to core, as unknown as 300.
-    let bytes = numbers.map(|number| u8::try_from(number).unwrap_or(0));
-    let patterns = scenario::parse_sequence(&bytes).map_err(|error| refused(error.to_string()))?;
-    Ok((bytes, patterns))
-}
-
+/// Four pattern numbers, checked as every front end checks a case's (`TestCase::new`), as
+/// patterns.
 fn parse_sequence(numbers: Option<Vec<i64>>) -> PyResult<Option<[Pattern; 4]>> {
-    numbers.map(|numbers| sequence_numbers(&numbers).map(|(_, patterns)| patterns)).transpose()
+    numbers
+        .map(|numbers| {
+            let case = TestCase::new(0, Some(&numbers)).map_err(|e| value_error(e.to_string()))?;
+            scenario::parse_sequence(&case.sequence.unwrap_or_default())
+                .map_err(|e| value_error(format!("sequence: {e}")))
+        })
+        .transpose()
 }
 
 fn f64_bytes<'py>(py: Python<'py>, values: &[f64]) -> Bound<'py, PyBytes> {
@@ -122,24 +117,26 @@ fn f64_bytes<'py>(py: Python<'py>, values: &[f64]) -> Bound<'py, PyBytes> {
 /// A task's description: its state layout, action table and horizon.
 #[pyfunction]
 fn task_spec(task: &str) -> PyResult<String> {
-    let task = parse_task(task)?;
-    let map = abs_core::features::FeatureMap::new(FeatureConfig::default(), 360.0);
-    Ok(json!({
-        "name": task.name(),
-        "state": task.state_layout().iter().map(|v| v.name()).collect::<Vec<_>>(),
-        "actions": task.actions().map(|a| a.name()).collect::<Vec<_>>(),
-        "horizon": task.horizon(),
-        "reward_terms": gym::terms(task),
-        "default_feature_dimension": map.dimension(),
+    guarded(|| {
+        let task = parse_task(task)?;
+        let map = abs_core::features::FeatureMap::new(FeatureConfig::default(), 360.0);
+        Ok(json!({
+            "name": task.name(),
+            "state": task.state_layout().iter().map(|v| v.name()).collect::<Vec<_>>(),
+            "actions": task.actions().map(|a| a.name()).collect::<Vec<_>>(),
+            "horizon": task.horizon(),
+            "reward_terms": gym::terms(task),
+            "default_feature_dimension": map.dimension(),
+        })
+        .to_string())
     })
-    .to_string())
 }
 
 /// The world seed of episode `index` of a set `abs demo generate --seed SEED` writes.
 #[pyfunction]
-fn demo_world_seed(seed: u64, index: u64) -> u64 {
+fn demo_world_seed(seed: u64, index: u64) -> PyResult<u64> {
     use abs_core::random::derive_seed;
-    evaluation::training_seed(derive_seed(derive_seed(seed, index), 0))
+    guarded(|| Ok(evaluation::training_seed(derive_seed(derive_seed(seed, index), 0))))
 }
 
 /// What `info` carries: `(distance_error, radius_error, in_view, lost, step, active φ entries)`.
@@ -176,13 +173,15 @@ impl Env {
     }
 
     /// The observation bounds `(low, high)`, px.
-    fn bounds(&self) -> (Vec<f64>, Vec<f64>) {
-        abs_core::environment::observation_bounds(self.world.task(), self.world.config())
+    fn bounds(&self) -> PyResult<(Vec<f64>, Vec<f64>)> {
+        guarded(|| {
+            Ok(abs_core::environment::observation_bounds(self.world.task(), self.world.config()))
+        })
     }
 
     /// The length of φ.
-    fn feature_dimension(&self) -> usize {
-        self.world.features().len()
+    fn feature_dimension(&self) -> PyResult<usize> {
+        guarded(|| Ok(self.world.features().len()))
     }
 
     /// Start an episode; returns the observation.
@@ -205,13 +204,38 @@ impl Env {
                 self.world.reward(),
                 self.world.terminated(),
                 self.world.truncated(),
-                self.info(),
+                self.step_info(),
             ))
         })
     }
 
     /// `(distance_error, radius_error, in_view, lost, step, active φ entries)`.
-    fn info(&mut self) -> StepInfo {
+    fn info(&mut self) -> PyResult<StepInfo> {
+        guarded(|| Ok(self.step_info()))
+    }
+
+    /// φ of the current state.
+    fn features(&self) -> PyResult<Vec<f64>> {
+        guarded(|| Ok(self.world.features().to_vec()))
+    }
+
+    /// The camera image: `(height, width, RGB bytes)`, drawn with the interpreter's lock
+    /// released (the camera's size is bounded by the world's settings).
+    fn render<'py>(&self, py: Python<'py>) -> PyResult<(usize, usize, Bound<'py, PyBytes>)> {
+        guarded(|| {
+            let camera = self.world.config().camera;
+            let (reading, lost) = (*self.world.reading(), self.world.info().lost);
+            let image = py
+                .detach(|| render::draw(&reading, camera.width, camera.height, lost))
+                .map_err(value_error)?;
+            let (width, height, pixels) = image.into_parts();
+            Ok((height, width, PyBytes::new(py, &pixels)))
+        })
+    }
+}
+
+impl Env {
+    fn step_info(&mut self) -> StepInfo {
         let info = self.world.info();
         self.world.active_features(&mut self.active);
         (
@@ -222,21 +246,6 @@ impl Env {
             info.step,
             self.active.clone(),
         )
-    }
-
-    /// φ of the current state.
-    fn features(&self) -> Vec<f64> {
-        self.world.features().to_vec()
-    }
-
-    /// The camera image: `(height, width, RGB bytes)`.
-    fn render<'py>(&self, py: Python<'py>) -> PyResult<(usize, usize, Bound<'py, PyBytes>)> {
-        let camera = self.world.config().camera;
-        let image =
-            render::draw(self.world.reading(), camera.width, camera.height, self.world.info().lost)
-                .map_err(value_error)?;
-        let (width, height, pixels) = image.into_parts();
-        Ok((height, width, PyBytes::new(py, &pixels)))
     }
 }
 
@@ -350,6 +359,7 @@ impl VectorEnv {
     #[new]
     #[pyo3(signature = (task, count, world=None, features=None, sequence=None, threads=None))]
     fn new(
+        py: Python<'_>,
         task: &str,
         count: usize,
         world: Option<&str>,
@@ -371,9 +381,13 @@ impl VectorEnv {
             let task = parse_task(task)?;
             let (world, features) = (parse_world(world)?, parse_features(features)?);
             let sequence = parse_sequence(sequence)?;
-            let worlds = (0..count)
-                .map(|_| GymWorld::new(task, world, features, sequence))
-                .collect::<Result<Vec<_>, _>>()
+            // Building thousands of worlds takes a while: without the interpreter's lock.
+            let worlds = py
+                .detach(|| {
+                    (0..count)
+                        .map(|_| GymWorld::new(task, world, features, sequence))
+                        .collect::<Result<Vec<_>, _>>()
+                })
                 .map_err(value_error)?;
             let (width, terms) = (task.state_width(), gym::terms(task));
             // A thread gets at least WORLDS_PER_THREAD worlds: a smaller N steps on fewer.
@@ -398,14 +412,16 @@ impl VectorEnv {
 
     /// The threads the worlds are stepped on.
     #[getter]
-    fn threads(&self) -> usize {
-        self.threads
+    fn threads(&self) -> PyResult<usize> {
+        guarded(|| Ok(self.threads))
     }
 
     /// The observation bounds `(low, high)` of one world, px.
-    fn bounds(&self) -> (Vec<f64>, Vec<f64>) {
-        let world = &self.worlds[0];
-        abs_core::environment::observation_bounds(world.task(), world.config())
+    fn bounds(&self) -> PyResult<(Vec<f64>, Vec<f64>)> {
+        guarded(|| {
+            let world = &self.worlds[0];
+            Ok(abs_core::environment::observation_bounds(world.task(), world.config()))
+        })
     }
 
     /// Reset every world, world `i` on `seeds[i]`.
@@ -505,28 +521,32 @@ impl NativePolicy {
 
     /// The task the policy flies.
     #[getter]
-    fn task(&self) -> &'static str {
-        self.actor.policy().task.name()
+    fn task(&self) -> PyResult<&'static str> {
+        guarded(|| Ok(self.actor.policy().task.name()))
     }
 
     /// The provenance the file carries, as JSON.
     #[getter]
-    fn provenance(&self) -> String {
-        self.actor.policy().provenance.to_string()
+    fn provenance(&self) -> PyResult<String> {
+        guarded(|| Ok(self.actor.policy().provenance.to_string()))
     }
 
     /// Q-values of a raw state in the task's layout.
     fn q_values(&mut self, state: Vec<f64>) -> PyResult<Vec<f32>> {
-        let task = self.actor.policy().task;
-        check_state(task, &state)?;
-        Ok(self.actor.q_values(&state).to_vec())
+        guarded(|| {
+            let task = self.actor.policy().task;
+            check_state(task, &state)?;
+            Ok(self.actor.q_values(&state).to_vec())
+        })
     }
 
     /// The greedy action for a raw state (the first of equal Q-values, as the learner's).
     fn act(&mut self, state: Vec<f64>) -> PyResult<usize> {
-        let task = self.actor.policy().task;
-        check_state(task, &state)?;
-        Ok(abs_core::learner::dqn::argmax(self.actor.q_values(&state)))
+        guarded(|| {
+            let task = self.actor.policy().task;
+            check_state(task, &state)?;
+            Ok(abs_core::learner::dqn::argmax(self.actor.q_values(&state)))
+        })
     }
 }
 
@@ -548,7 +568,7 @@ fn check_state(task: Task, state: &[f64]) -> PyResult<()> {
 /// for seed S), `{"kind": "count", "seed": S, "count": N}` (N cases drawn from S, as
 /// `evaluation::test_cases`) or `{"kind": "list", "cases": [{"seed": S, "sequence": [...]}]}`
 /// (each as `abs evaluate --seed S --sequence ...` flies it).
-fn parse_cases(task: Task, spec: &Value) -> PyResult<Vec<TestCase>> {
+fn parse_cases(task: Task, world: &WorldConfig, spec: &Value) -> PyResult<Vec<TestCase>> {
     let seed = || {
         spec["seed"].as_u64().ok_or_else(|| value_error("seed: a non-negative integer below 2^64"))
     };
@@ -573,29 +593,32 @@ fn parse_cases(task: Task, spec: &Value) -> PyResult<Vec<TestCase>> {
                     let seed = case["seed"].as_u64().ok_or_else(|| {
                         value_error(format!("cases[{index}].seed: a non-negative integer"))
                     })?;
-                    let sequence = match &case["sequence"] {
+                    let numbers = match &case["sequence"] {
                         Value::Null => None,
-                        Value::Array(numbers) => {
-                            let numbers =
-                                numbers.iter().map(|n| n.as_i64().unwrap_or(0)).collect::<Vec<_>>();
-                            if task != Task::Combined {
-                                return Err(value_error(format!(
-                                    "cases[{index}].sequence: only the combined task takes one"
-                                )));
-                            }
-                            Some(
-                                sequence_numbers(&numbers).map(|(bytes, _)| bytes).map_err(
-                                    |error| value_error(format!("cases[{index}].{error}")),
-                                )?,
-                            )
-                        }
+                        Value::Array(numbers) => Some(
+                            numbers
+                                .iter()
+                                .enumerate()
+                                .map(|(j, n)| {
+                                    n.as_i64().ok_or_else(|| {
+                                        value_error(format!(
+                                            "cases[{index}].sequence[{j}]: {n} is no pattern \
+                                             number (1-4)"
+                                        ))
+                                    })
+                                })
+                                .collect::<PyResult<Vec<i64>>>()?,
+                        ),
                         _ => {
                             return Err(value_error(format!(
                                 "cases[{index}].sequence: four pattern numbers"
                             )));
                         }
                     };
-                    Ok(TestCase { seed: evaluation::evaluation_seed(seed), sequence })
+                    // One check of a case for every front end: core's.
+                    TestCase::new(evaluation::evaluation_seed(seed), numbers.as_deref())
+                        .and_then(|case| case.check(task, world).map(|()| case))
+                        .map_err(|error| value_error(format!("cases[{index}].{error}")))
                 })
                 .collect::<PyResult<Vec<_>>>()?
         }
@@ -640,7 +663,7 @@ fn evaluate(
         }
         let spec: Value =
             serde_json::from_str(cases).map_err(|e| value_error(format!("cases: {e}")))?;
-        let cases = parse_cases(task, &spec)?;
+        let cases = parse_cases(task, &world, &spec)?;
         let mut results = Vec::with_capacity(cases.len());
         if let Ok(policy) = agent.cast::<NativePolicy>() {
             let mut policy = policy.borrow_mut();
@@ -715,24 +738,28 @@ fn evaluate(
 /// bench sim`), for the vector environment's benchmark to compare against in one run.
 #[pyfunction]
 fn world_steps_per_second(py: Python<'_>, task: &str, steps: usize) -> PyResult<f64> {
-    let task = parse_task(task)?;
-    if !(1..=10_000_000).contains(&steps) {
-        return Err(value_error("steps: 1 to 10^7"));
-    }
-    Ok(py.detach(|| {
-        let mut world = World::new(task, WorldConfig::default());
-        let mut rng = abs_core::random::Rng::new(1);
-        let mut episode = 0;
-        world.reset(episode);
-        let start = std::time::Instant::now();
-        std::hint::black_box(world.fly_random(&mut rng, &mut episode, steps));
-        steps as f64 / start.elapsed().as_secs_f64()
-    }))
+    guarded(|| {
+        let task = parse_task(task)?;
+        if !(1..=10_000_000).contains(&steps) {
+            return Err(value_error("steps: 1 to 10^7"));
+        }
+        Ok(py.detach(|| {
+            let mut world = World::new(task, WorldConfig::default());
+            let mut rng = abs_core::random::Rng::new(1);
+            let mut episode = 0;
+            world.reset(episode);
+            let start = std::time::Instant::now();
+            std::hint::black_box(world.fly_random(&mut rng, &mut episode, steps));
+            steps as f64 / start.elapsed().as_secs_f64()
+        }))
+    })
 }
 
 /// The most memory a demonstration set read here may take once parsed (the service's upload
 /// bound is of the same order).
 const MAX_DEMONSTRATION_BYTES: usize = 1 << 30;
+/// The most bytes of φ one `features_of` call gives (about 8 M rows of the default map).
+const MAX_FEATURES_BYTES: usize = 256 << 20;
 
 /// Read a demonstration file's bytes in `format` (`json`, `csv`, `npz`; CSV and NPZ need
 /// `task`) into `(task, name, source, episodes)`, each episode `(states as little-endian
@@ -810,27 +837,42 @@ fn features_of<'py>(
             )));
         }
         let rows = lost.len();
-        if rows.saturating_mul(map.dimension()) > MAX_DEMONSTRATION_BYTES / 8 {
-            return Err(value_error("states: too many rows"));
-        }
-        let values: Vec<f64> = states
-            .chunks_exact(8)
-            .map(|chunk| f64::from_le_bytes(chunk.try_into().unwrap_or([0; 8])))
-            .collect();
-        if let Some(index) = values.iter().position(|x| !x.is_finite()) {
+        let out_bytes = rows.saturating_mul(map.dimension()).saturating_mul(8);
+        if out_bytes > MAX_FEATURES_BYTES {
             return Err(value_error(format!(
-                "states[{}][{}]: not a finite number",
-                index / width,
-                index % width
+                "states: φ of {rows} rows would be {out_bytes} bytes, more than the \
+                 {MAX_FEATURES_BYTES} one call gives; ask for fewer rows at a time"
             )));
         }
-        let mut out = vec![0.0; rows * map.dimension()];
-        for ((row, flag), phi) in
-            values.chunks_exact(width).zip(lost).zip(out.chunks_exact_mut(map.dimension()))
-        {
-            map.write(task, row, *flag != 0, phi);
-        }
-        Ok(f64_bytes(py, &out))
+        // φ row by row, with the interpreter's lock released; each row read straight from the
+        // bytes given (no copy of the states).
+        let out = py.detach(|| -> PyResult<Vec<f64>> {
+            let mut out = vec![0.0; rows * map.dimension()];
+            let mut row = vec![0.0; width];
+            for (index, ((bytes, flag), phi)) in states
+                .chunks_exact(8 * width)
+                .zip(lost)
+                .zip(out.chunks_exact_mut(map.dimension()))
+                .enumerate()
+            {
+                for (j, (value, chunk)) in row.iter_mut().zip(bytes.chunks_exact(8)).enumerate() {
+                    *value = f64::from_le_bytes(chunk.try_into().unwrap_or([0; 8]));
+                    if !value.is_finite() {
+                        return Err(value_error(format!(
+                            "states[{index}][{j}]: not a finite number"
+                        )));
+                    }
+                }
+                map.write(task, &row, *flag != 0, phi);
+            }
+            Ok(out)
+        })?;
+        PyBytes::new_with(py, out.len() * 8, |bytes| {
+            for (slot, value) in bytes.chunks_exact_mut(8).zip(&out) {
+                slot.copy_from_slice(&value.to_le_bytes());
+            }
+            Ok(())
+        })
     })
 }
 

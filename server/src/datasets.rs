@@ -4,8 +4,10 @@
 //! `recover_environment()` is the task's registered `abs_uav` environment).
 //!
 //! Both are directories. A [`Dataset`] holds their files in memory; `abs demo convert` writes
-//! them under a directory ([`Dataset::write_into`]) and the REST download sends them as one tar
-//! archive ([`Dataset::tar`]).
+//! them under a directory ([`Dataset::write_into`]). The REST download sends them as one tar
+//! archive written as the client reads it ([`TarFiles`]): Minari's files, one pair per
+//! episode, are made one episode at a time ([`minari_into`]), so a set of many short episodes
+//! is never held as an archive.
 //!
 //! Both formats need each episode's final observation (as many states as actions plus one), and
 //! neither records a reward the files do not have: imitation's trajectories are `Trajectory`s
@@ -212,11 +214,25 @@ fn pretty(value: &Value) -> Result<Vec<u8>> {
 /// `<id>/data/<i>/part-0.arrow` and `<id>/data/<i>/metadata.json`, with the namespace's
 /// `namespace_metadata.json`.
 pub fn minari(set: &DemonstrationSet, dataset_id: &str) -> Result<Dataset> {
+    let mut files = Vec::new();
+    minari_into(set, dataset_id, &mut files)?;
+    Ok(Dataset { files, owned: dataset_id.to_owned() })
+}
+
+/// Check that `set` can be written as the Minari dataset `dataset_id` (the id, every
+/// episode's final observation), before any file is made.
+pub fn check_minari(set: &DemonstrationSet, dataset_id: &str) -> Result<()> {
+    check_dataset_id(dataset_id)?;
+    endings(set).map(drop)
+}
+
+/// [`minari`], each file handed to `out` as soon as it is made, so a set of many episodes is
+/// never held as files all at once.
+pub fn minari_into(set: &DemonstrationSet, dataset_id: &str, out: &mut dyn Files) -> Result<()> {
     check_dataset_id(dataset_id)?;
     let lost = endings(set)?;
     let width = set.task.state_layout().len();
     let row_type = Arc::new(Field::new("item", DataType::Float64, true));
-    let mut files = Vec::new();
     let data = format!("{dataset_id}/data");
     let mut total_steps = 0usize;
     let mut bytes = 0usize;
@@ -256,8 +272,8 @@ pub fn minari(set: &DemonstrationSet, dataset_id: &str) -> Result<Dataset> {
         let metadata = serde_json::to_vec(&json!({"id": index, "total_steps": steps}))?;
         bytes += part.len() + metadata.len();
         total_steps += steps;
-        files.push((format!("{data}/{index}/part-0.arrow"), part));
-        files.push((format!("{data}/{index}/metadata.json"), metadata));
+        out.file(&format!("{data}/{index}/part-0.arrow"), &part)?;
+        out.file(&format!("{data}/{index}/metadata.json"), &metadata)?;
     }
     let (low, high) = abs_core::environment::observation_bounds(set.task, &WorldConfig::default());
     let observation_space = json!({
@@ -298,11 +314,58 @@ pub fn minari(set: &DemonstrationSet, dataset_id: &str) -> Result<Dataset> {
         "minari_version": MINARI_VERSION,
         "dataset_size": (bytes as f64 / 1e5).round() / 10.0,
     });
-    files.push((format!("{data}/metadata.json"), serde_json::to_vec(&metadata)?));
+    out.file(&format!("{data}/metadata.json"), &serde_json::to_vec(&metadata)?)?;
     if let Some((namespace, _)) = dataset_id.rsplit_once('/') {
-        files.push((format!("{namespace}/namespace_metadata.json"), b"{}".to_vec()));
+        out.file(&format!("{namespace}/namespace_metadata.json"), b"{}")?;
     }
-    Ok(Dataset { files, owned: dataset_id.to_owned() })
+    Ok(())
+}
+
+/// Where a dataset's files go, one at a time and in order: kept in memory (a `Vec`, as
+/// [`Dataset`] holds them) or written into a tar archive as they come ([`TarFiles`]).
+pub trait Files {
+    /// Take the file at `path` (relative, `/` between components).
+    fn file(&mut self, path: &str, bytes: &[u8]) -> Result<()>;
+}
+
+impl Files for Vec<(String, Vec<u8>)> {
+    fn file(&mut self, path: &str, bytes: &[u8]) -> Result<()> {
+        self.push((path.to_owned(), bytes.to_vec()));
+        Ok(())
+    }
+}
+
+/// Files written into a POSIX tar archive on `W` as they come, each path under `top/` when
+/// `top` is not empty; [`TarFiles::finish`] ends the archive.
+pub struct TarFiles<W: std::io::Write> {
+    builder: tar::Builder<W>,
+    top: String,
+}
+
+impl<W: std::io::Write> TarFiles<W> {
+    /// An archive on `writer`.
+    pub fn new(writer: W, top: &str) -> TarFiles<W> {
+        let mut builder = tar::Builder::new(writer);
+        builder.mode(tar::HeaderMode::Deterministic);
+        TarFiles { builder, top: top.to_owned() }
+    }
+
+    /// End the archive and give back the writer.
+    pub fn finish(self) -> Result<W> {
+        Ok(self.builder.into_inner()?)
+    }
+}
+
+impl<W: std::io::Write> Files for TarFiles<W> {
+    fn file(&mut self, path: &str, bytes: &[u8]) -> Result<()> {
+        let name = if self.top.is_empty() { path.to_owned() } else { format!("{}/{path}", self.top) };
+        let mut header = tar::Header::new_ustar();
+        header.set_size(bytes.len() as u64);
+        header.set_mode(0o644);
+        header.set_entry_type(tar::EntryType::Regular);
+        self.builder.append_data(&mut header, &name, bytes)?;
+        Ok(())
+    }
 }
 
 impl Dataset {
@@ -357,19 +420,21 @@ impl Dataset {
         Ok(())
     }
 
-    /// The files as one POSIX tar archive, each path under `top/` when `top` is not empty.
+    /// The files as one POSIX tar archive, each path under `top/` when `top` is not empty (as
+    /// [`TarFiles`] writes them while they are made).
+    #[cfg(test)]
     pub fn tar(&self, top: &str) -> Result<Vec<u8>> {
-        let mut builder = tar::Builder::new(Vec::new());
-        builder.mode(tar::HeaderMode::Deterministic);
+        let mut archive = TarFiles::new(Vec::new(), top);
+        self.write_to(&mut archive)?;
+        archive.finish()
+    }
+
+    /// Hand every file to `out`, in order.
+    pub fn write_to(&self, out: &mut dyn Files) -> Result<()> {
         for (path, bytes) in &self.files {
-            let name = if top.is_empty() { path.clone() } else { format!("{top}/{path}") };
-            let mut header = tar::Header::new_ustar();
-            header.set_size(bytes.len() as u64);
-            header.set_mode(0o644);
-            header.set_entry_type(tar::EntryType::Regular);
-            builder.append_data(&mut header, &name, bytes.as_slice())?;
+            out.file(path, bytes)?;
         }
-        Ok(builder.into_inner()?)
+        Ok(())
     }
 }
 
@@ -533,6 +598,10 @@ mod tests {
             .collect();
         assert!(leftovers.is_empty());
         let archive = other.tar("").expect("packs");
+        // Written as it is made, the archive is the same, byte for byte.
+        let mut streamed = TarFiles::new(Vec::new(), "");
+        minari_into(&set(Task::Climb, false), "abs/climb-v1", &mut streamed).expect("streams");
+        assert_eq!(streamed.finish().expect("ends"), archive);
         let mut names: Vec<String> = tar::Archive::new(archive.as_slice())
             .entries()
             .expect("entries")

@@ -9,7 +9,7 @@ use abs_proto::v1::worker_server::{Worker, WorkerServer};
 use tonic::{Request, Response, Status};
 use tracing::Instrument;
 
-use crate::coordinator::jobs::ClaimRequest;
+use crate::coordinator::jobs::{ClaimRequest, Ending};
 use crate::coordinator::store::q::Offer;
 use crate::coordinator::{Engine, WorkerRefusal};
 use crate::metrics::CallTimer;
@@ -322,8 +322,11 @@ impl Worker for WorkerService {
                         &request.attempt_id,
                         Some(&request.lease_key),
                         &error,
-                        request.retryable,
-                        request.released,
+                        if request.released {
+                            Ending::Released
+                        } else {
+                            Ending::Failed { retryable: request.retryable }
+                        },
                     )
                     .await
                     .map_err(status)

@@ -112,8 +112,12 @@ struct Hand {
 
 impl Hand {
     async fn connect(coordinator: &Coordinator, id: &str) -> Hand {
+        Hand::connect_to(&coordinator.grpc, id).await
+    }
+
+    async fn connect_to(grpc: &str, id: &str) -> Hand {
         let channel =
-            tonic::transport::Endpoint::from_shared(format!("http://{}", coordinator.grpc))
+            tonic::transport::Endpoint::from_shared(format!("http://{grpc}"))
                 .unwrap()
                 .connect()
                 .await
@@ -1289,4 +1293,347 @@ fn a_failed_or_stopped_benchmark_leaves_no_process_behind() {
         assert!(!alive(*child), "coordinator {child} outlived its failed benchmark");
     }
     bench.kill9();
+}
+
+/// The sweeps' bombs, each under 1 MiB: a set named 150,000 times in a 256-point sweep, a
+/// 900 KB base name, repeated seeds on an experiment base, two axes on one field (and one
+/// inside another), an axis value far out of bounds. Each is refused with a 422 naming what is
+/// wrong, before any point is planned (the coordinator's peak memory barely moves), and
+/// nothing is stored.
+#[test]
+fn sweep_bombs_are_refused_by_name_before_any_point_is_planned() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let settings =
+        Settings { extra: vec!["--rate-limit".into(), "0".into()], ..Settings::default() };
+    let coordinator = Coordinator::start(&database, &settings);
+    let climb = upload_bundled(&coordinator, "climb");
+    let sweeps = coordinator.url("/api/v1/sweeps");
+    let experiment = |extra: Value| {
+        let mut base = json!({"method": "irl", "task": "climb", "demonstrations": [climb], "config": tiny()});
+        for (key, value) in extra.as_object().unwrap() {
+            base[key] = value.clone();
+        }
+        base
+    };
+    let growth = peak_growth(&coordinator, || {
+        // 150,000 names of one set in the base of a 256-point sweep: 0.8 MB of body.
+        let repeated = json!({"experiment": experiment(json!({"demonstrations": vec![climb.clone(); 150_000]})),
+                              "grid": {"dqn_episodes": (1..=256).collect::<Vec<_>>()}, "seeds": [1]});
+        let body = serde_json::to_vec(&repeated).unwrap();
+        assert!(body.len() < 1 << 20, "{} bytes", body.len());
+        let answer = post(&sweeps, "application/json", &body);
+        let detail = answer.problem(422);
+        assert!(detail.contains("experiment: demonstrations: at most 32 sets"), "{detail}");
+        // The same on a comparison base, per task.
+        let comparison = json!({"comparison": {"demonstrations": {"climb": vec![climb.clone(); 100_000]}},
+                                "grid": {"dqn_episodes": [1, 2]}, "seeds": [1]});
+        let detail = post_json(&sweeps, &comparison).problem(422);
+        assert!(detail.contains("demonstrations.climb: at most 32 sets"), "{detail}");
+        // A 900 KB name inside the base.
+        let named = json!({"experiment": experiment(json!({"name": "n".repeat(900_000)})), "seeds": [1]});
+        let detail = post_json(&sweeps, &named).problem(422);
+        assert!(detail.contains("experiment.name: at most 200 characters"), "{detail}");
+        let named = json!({"comparison": {"name": "n".repeat(900_000), "demonstrations": {}}, "seeds": [1]});
+        assert!(post_json(&sweeps, &named).problem(422).contains("comparison.name"));
+        // Seeds given twice on either base.
+        let twice = json!({"experiment": experiment(json!({})), "seeds": [1, 1]});
+        assert!(post_json(&sweeps, &twice).problem(422).contains("seeds[1]"), "repeated seeds");
+        // Two axes on one field, one inside another.
+        let aliased = json!({"experiment": experiment(json!({})), "seeds": [1],
+                             "grid": {"dqn_episodes": [1, 2], "config.dqn_episodes": [3, 4]}});
+        let detail = post_json(&sweeps, &aliased).problem(422);
+        assert!(
+            detail.contains("grid.config.dqn_episodes") && detail.contains("grid.dqn_episodes"),
+            "{detail}"
+        );
+        let nested = json!({"experiment": experiment(json!({})), "seeds": [1],
+                            "grid": {"config": [{"dqn_episodes": 1}], "config.dqn_episodes": [3, 4]}});
+        let detail = post_json(&sweeps, &nested).problem(422);
+        assert!(detail.contains("config holds config.dqn_episodes"), "{detail}");
+        // An axis value out of bounds is named with its axis, before any point is built.
+        let hidden = json!({"experiment": experiment(json!({})), "seeds": [1],
+                            "grid": {"hidden": [[16], vec![8; 10_000]], "dqn_episodes": (1..=128).collect::<Vec<_>>()}});
+        let detail = post_json(&sweeps, &hidden).problem(422);
+        assert!(detail.contains("grid.hidden[1]") && detail.contains("config.hidden"), "{detail}");
+    });
+    assert!(growth < 64.0, "the coordinator's peak memory grew by {growth:.0} MiB");
+    let stored = get(&coordinator.url("/api/v1/sweeps")).json();
+    assert_eq!(stored["items"], json!([]), "nothing was stored");
+    assert!(all_experiments(&coordinator).is_empty(), "nothing was launched");
+    // What is stored of a sweep that launches: the request as checked, normalised.
+    let launched = post_json(
+        &sweeps,
+        &json!({"name": "small", "experiment": experiment(json!({})), "grid": {"dqn_episodes": [2, 3]}, "seeds": [4, 5]}),
+    );
+    assert_eq!(launched.status, 201, "{}", String::from_utf8_lossy(&launched.body));
+    let id = launched.json()["id"].as_str().unwrap().to_owned();
+    let view = get(&coordinator.url(&format!("/api/v1/sweeps/{id}"))).json();
+    assert_eq!(view["request"]["grid"], json!({"dqn_episodes": [2, 3]}), "{view:#}");
+    assert_eq!(view["request"]["seeds"], json!([4, 5]), "{view:#}");
+    assert_eq!(view["request"]["experiment"]["task"], "climb", "{view:#}");
+}
+
+/// A test case is checked at the door, whatever state its experiment is in: a pattern that is
+/// none, a sequence of the wrong length, one whose spread leaves the bounds, a sequence for a
+/// task that takes none — each a 422 naming `cases[i].sequence[j]` (or `.sequence`).
+#[test]
+fn evaluation_cases_are_checked_at_the_door() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let coordinator = Coordinator::start(&database, &Settings::default());
+    let combined = upload_bundled(&coordinator, "combined");
+    let climb = upload_bundled(&coordinator, "climb");
+    let launch = |task: &str, set: &str| {
+        let answer = post_json(
+            &coordinator.url("/api/v1/experiments"),
+            &json!({"method": "irl", "task": task, "demonstrations": [set], "config": tiny()}),
+        );
+        assert_eq!(answer.status, 201, "{}", String::from_utf8_lossy(&answer.body));
+        answer.json()["id"].as_str().unwrap().to_owned()
+    };
+    // No worker: the experiments have no policy, which must not hide what is wrong with a case.
+    let composite = launch("combined", &combined);
+    let primitive = launch("climb", &climb);
+    let evaluate = |experiment: &str, sequence: Value| {
+        post_json(
+            &coordinator.url(&format!("/api/v1/experiments/{experiment}/evaluations")),
+            &json!({"agent": "demonstrator", "cases": [{"seed": 1}, {"seed": 2, "sequence": sequence}], "wait_seconds": 0}),
+        )
+    };
+    let detail = evaluate(&composite, json!([9, 9, 9, 9])).problem(422);
+    assert!(detail.contains("cases[1].sequence[0]: pattern 9 is not one of 1"), "{detail}");
+    let detail = evaluate(&composite, json!([1, 2, 300, 4])).problem(422);
+    assert!(detail.contains("cases[1].sequence[2]: pattern 300"), "{detail}");
+    let detail = evaluate(&composite, json!([1, 2, 3])).problem(422);
+    assert!(detail.contains("cases[1].sequence: give 4 pattern numbers, got 3"), "{detail}");
+    let detail = evaluate(&composite, json!([1, 3, 1, 3])).problem(422);
+    assert!(detail.contains("cases[1].sequence: sequence") && detail.contains("half-spacing"), "{detail}");
+    let detail = evaluate(&primitive, json!([1, 2, 3, 4])).problem(422);
+    assert!(detail.contains("cases[1].sequence: a pattern sequence applies to the combined task only"), "{detail}");
+    // A good case of the demonstrator is queued.
+    let queued = evaluate(&composite, json!([1, 2, 3, 4]));
+    assert!(queued.status == 202 || queued.status == 200, "{}", String::from_utf8_lossy(&queued.body));
+}
+
+/// A demonstration set of many one-step episodes (within the memory a set may take) is
+/// exported as a Minari dataset (an archive many times the set's size, a pair of files an
+/// episode) with the coordinator's memory bounded: the archive is written as it is read.
+#[test]
+fn an_export_of_many_short_episodes_is_streamed_with_memory_bounded() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let settings =
+        Settings { extra: vec!["--rate-limit".into(), "0".into()], ..Settings::default() };
+    let coordinator = Coordinator::start(&database, &settings);
+    let episodes = 100_000usize;
+    let npz = one_step_npz(episodes);
+    let upload = post(
+        &coordinator.url("/api/v1/demonstrations?task=climb&name=short"),
+        "application/octet-stream",
+        &npz,
+    );
+    assert_eq!(upload.status, 201, "{}", String::from_utf8_lossy(&upload.body));
+    let id = upload.json()["id"].as_str().unwrap().to_owned();
+    let url = coordinator.url(&format!("/api/v1/demonstrations/{id}/episodes?format=minari"));
+    let mut entries = 0usize;
+    let mut bytes = 0u64;
+    let growth = peak_growth(&coordinator, || {
+        let response = agent().get(&url).call().unwrap();
+        assert_eq!(response.headers()["content-type"], "application/x-tar");
+        let reader = response.into_body().into_with_config().limit(u64::MAX).reader();
+        let counting = CountingReader { inner: reader, count: &mut bytes };
+        let mut archive = tar::Archive::new(counting);
+        for entry in archive.entries().unwrap() {
+            let entry = entry.unwrap();
+            entries += 1;
+            if entries == 1 {
+                assert!(entry.path().unwrap().to_string_lossy().contains("/data/0/"), "first");
+            }
+        }
+    });
+    assert_eq!(entries, 2 * episodes + 2, "a part and a metadata file an episode, two more");
+    assert!(bytes > 300 << 20, "the archive is {bytes} bytes");
+    // Before, the archive was built whole (and copied) in memory: growth of twice its size.
+    assert!(growth < 128.0, "peak memory grew by {growth:.0} MiB for a {bytes}-byte archive");
+    // imitation's dataset of the same set, and the JSON document, are served too.
+    for format in ["imitation", "json", "csv"] {
+        let answer =
+            get(&coordinator.url(&format!("/api/v1/demonstrations/{id}/episodes?format={format}")));
+        assert_eq!(answer.status, 200, "{format}");
+        assert!(answer.body.len() > 1 << 20, "{format}: {} bytes", answer.body.len());
+    }
+}
+
+/// Counts the bytes read through it.
+struct CountingReader<'a, R> {
+    inner: R,
+    count: &'a mut u64,
+}
+
+impl<R: std::io::Read> std::io::Read for CountingReader<'_, R> {
+    fn read(&mut self, buffer: &mut [u8]) -> std::io::Result<usize> {
+        let read = self.inner.read(buffer)?;
+        *self.count += read as u64;
+        Ok(read)
+    }
+}
+
+/// An NPZ of `episodes` one-step climb episodes, each with its final observation.
+fn one_step_npz(episodes: usize) -> Vec<u8> {
+    use std::io::Write;
+    let width = abs_core::Task::Climb.state_width();
+    let row: Vec<f64> = (0..width).map(|j| 100.0 + j as f64).collect();
+    let obs: Vec<u8> = (0..2 * episodes).flat_map(|_| row.iter().flat_map(|v| v.to_le_bytes())).collect();
+    let acts: Vec<u8> = (0..episodes).flat_map(|_| 0i64.to_le_bytes()).collect();
+    let indices: Vec<u8> = (1..episodes as i64).flat_map(|i| i.to_le_bytes()).collect();
+    let mut writer = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
+    let deflate = zip::write::SimpleFileOptions::default()
+        .compression_method(zip::CompressionMethod::Deflated);
+    for (name, descr, shape, data) in [
+        ("obs", "<f8", vec![2 * episodes, width], obs),
+        ("acts", "<i8", vec![episodes], acts),
+        ("indices", "<i8", vec![episodes - 1], indices),
+    ] {
+        writer.start_file(format!("{name}.npy"), deflate).unwrap();
+        writer.write_all(&abs_core::demonstration::npy::write(descr, &shape, &data)).unwrap();
+    }
+    writer.finish().unwrap().into_inner()
+}
+
+/// A broken worker beside an honest one: it claims everything and answers each job at once with
+/// a result the coordinator refuses. Its refusals count against it as well as the job: the job
+/// goes to the other worker first, the broken one is quarantined (shown on the workers view and
+/// in `/metrics`), and no experiment fails for what one worker did.
+#[test]
+fn a_broken_worker_beside_an_honest_one_fails_no_experiment() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let settings =
+        Settings { extra: vec!["--rate-limit".into(), "0".into()], ..Settings::default() };
+    let coordinator = Coordinator::start(&database, &settings);
+    let climb = upload_bundled(&coordinator, "climb");
+    let _honest = coordinator.worker("honest");
+    let experiments: Vec<String> = (1..=4)
+        .map(|seed| {
+            let launched = post_json(
+                &coordinator.url("/api/v1/experiments"),
+                &json!({"method": "bc", "task": "climb", "demonstrations": [climb], "seed": seed,
+                        "config": tiny(), "evaluation": {"cases": 1}}),
+            );
+            assert_eq!(launched.status, 201, "{}", String::from_utf8_lossy(&launched.body));
+            launched.json()["id"].as_str().unwrap().to_owned()
+        })
+        .collect();
+    let done = std::sync::atomic::AtomicBool::new(false);
+    let refused = std::sync::atomic::AtomicUsize::new(0);
+    let grpc = coordinator.grpc.clone();
+    std::thread::scope(|scope| {
+        scope.spawn(|| {
+            let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+            runtime.block_on(async {
+                let mut hole = Hand::connect_to(&grpc, "black-hole").await;
+                let kinds = ["train_iteration", "evaluate", "clone_behaviour"];
+                while !done.load(std::sync::atomic::Ordering::Relaxed) {
+                    let mut request = hole.request(hole.claim_request(&kinds));
+                    request.get_mut().wait_ms = 200;
+                    let Some(job) = hole.client.claim(request).await.unwrap().into_inner().job
+                    else {
+                        continue;
+                    };
+                    let garbage = v1::complete_request::Result::CloneBehaviour(
+                        v1::CloneBehaviourResult { policy: b"garbage".to_vec(), accuracy: 0.5, seconds: 0.0 },
+                    );
+                    if hole.complete(&job, garbage).await.is_err() {
+                        refused.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    }
+                }
+            });
+        });
+        for id in &experiments {
+            let finished = wait_finished(&coordinator, id, Duration::from_secs(120));
+            assert_eq!(finished["status"], "succeeded", "{finished:#}");
+        }
+        // While it is quarantined, the workers view and /metrics say so.
+        let workers = get(&coordinator.url("/api/v1/workers")).json();
+        let hole = workers["items"].as_array().unwrap().iter().find(|w| w["id"] == "black-hole").cloned();
+        let metrics = String::from_utf8(get(&coordinator.url("/metrics")).body).unwrap();
+        done.store(true, std::sync::atomic::Ordering::Relaxed);
+        let hole = hole.expect("the black hole is listed");
+        assert!(refused.load(std::sync::atomic::Ordering::Relaxed) >= 3, "it was refused");
+        assert!(metrics.contains("abs_worker_quarantines_total "), "{metrics}");
+        let quarantines: u64 = metrics
+            .lines()
+            .find_map(|l| l.strip_prefix("abs_worker_quarantines_total "))
+            .unwrap()
+            .parse()
+            .unwrap();
+        assert!(quarantines >= 1, "{metrics}");
+        assert!(hole["quarantines"].as_i64().unwrap() >= 1, "{hole:#}");
+        let page = String::from_utf8(get(&coordinator.url("/workers")).body).unwrap();
+        assert!(page.contains("standing"), "the workers page shows each worker's standing");
+    });
+    assert_no_stuck_states(&coordinator);
+}
+
+/// Everything that starts runs is counted by the rate limit: a sweep by every run it starts,
+/// extend and resume as a launch, a sweep's re-run by every experiment it resumes; and an
+/// experiment is resumed or extended at most 64 times (its jobs, attempts and events bounded by
+/// that many runs of its size).
+#[test]
+fn sweeps_and_resumes_are_counted_and_an_experiment_reopens_a_bounded_number_of_times() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let settings =
+        Settings { extra: vec!["--rate-limit".into(), "12".into()], ..Settings::default() };
+    let coordinator = Coordinator::start(&database, &settings);
+    let climb = upload_bundled(&coordinator, "climb");
+    // 1 upload; a sweep of 2 points × 2 seeds: 4 runs and a demonstrator per point = 6.
+    let sweep = json!({"experiment": {"method": "irl", "task": "climb", "demonstrations": [climb], "config": tiny()},
+                       "grid": {"dqn_episodes": [2, 3]}, "seeds": [1, 2]});
+    let first = post_json(&coordinator.url("/api/v1/sweeps"), &sweep);
+    assert_eq!(first.status, 201, "{}", String::from_utf8_lossy(&first.body));
+    let second = post_json(&coordinator.url("/api/v1/sweeps"), &sweep);
+    assert!(second.problem(429).contains("starts 6 runs"), "1 + 6 + 6 > 12");
+    assert_eq!(get(&coordinator.url("/api/v1/sweeps")).json()["items"].as_array().unwrap().len(), 1);
+    let id = first.json()["id"].as_str().unwrap().to_owned();
+    // Cancelled, its 4 experiments would be resumed by a re-run: 4 more than the 5 left.
+    let cancelled = post_json(&coordinator.url(&format!("/api/v1/sweeps/{id}/cancel")), &json!({}));
+    assert_eq!(cancelled.status, 200);
+    let rerun = post_json(&coordinator.url(&format!("/api/v1/sweeps/{id}/rerun")), &json!({}));
+    assert_eq!(rerun.status, 200, "{}", String::from_utf8_lossy(&rerun.body));
+    assert_eq!(rerun.json()["resumed"].as_array().unwrap().len(), 4);
+    // 1 + 6 + 1 (refused) + 4: another re-run of the 4 is more than is left.
+    let again = post_json(&coordinator.url(&format!("/api/v1/sweeps/{id}/cancel")), &json!({}));
+    assert_eq!(again.status, 200);
+    let rerun = post_json(&coordinator.url(&format!("/api/v1/sweeps/{id}/rerun")), &json!({}));
+    rerun.problem(429);
+
+    // Without a rate limit, an experiment that is cancelled and resumed again and again is
+    // refused at the 65th reopening.
+    drop(coordinator);
+    let database = Database::sqlite();
+    let settings =
+        Settings { extra: vec!["--rate-limit".into(), "0".into()], ..Settings::default() };
+    let coordinator = Coordinator::start(&database, &settings);
+    let climb = upload_bundled(&coordinator, "climb");
+    let launched = post_json(
+        &coordinator.url("/api/v1/experiments"),
+        &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "config": tiny()}),
+    );
+    let experiment = launched.json()["id"].as_str().unwrap().to_owned();
+    let cancel = coordinator.url(&format!("/api/v1/experiments/{experiment}/cancel"));
+    let resume = coordinator.url(&format!("/api/v1/experiments/{experiment}/resume"));
+    for round in 0..64 {
+        assert_eq!(post_json(&cancel, &json!({})).status, 200);
+        let answer = post_json(&resume, &json!({}));
+        assert_eq!(answer.status, 200, "round {round}: {}", String::from_utf8_lossy(&answer.body));
+    }
+    assert_eq!(post_json(&cancel, &json!({})).status, 200);
+    let detail = post_json(&resume, &json!({})).problem(409);
+    assert!(detail.contains("resumed or extended 64 times"), "{detail}");
+    let view = get(&coordinator.url(&format!("/api/v1/experiments/{experiment}"))).json();
+    assert_eq!(view["history"].as_array().unwrap().len(), 64);
+    let jobs = jobs(&coordinator, &experiment);
+    assert!(jobs.len() <= 2 * 65, "{} jobs", jobs.len());
 }

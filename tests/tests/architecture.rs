@@ -240,3 +240,43 @@ fn the_store_knows_nothing_of_the_engine_above_it() {
         }
     }
 }
+
+/// Every entry point of the Python module (each `#[pyfunction]` and every method of a
+/// `#[pymethods]` block) runs inside `guarded`, so a panic reaches Python as the documented
+/// `RuntimeError`, never as PyO3's `PanicException`.
+#[test]
+fn every_python_entry_point_is_guarded() {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../python/src/lib.rs");
+    let source = std::fs::read_to_string(path).unwrap();
+    let lines: Vec<&str> = source.lines().collect();
+    let mut entries = Vec::new();
+    let mut in_methods = false;
+    let mut pending_function = false;
+    for (index, line) in lines.iter().enumerate() {
+        if line.starts_with("#[pymethods]") {
+            in_methods = true;
+        } else if in_methods && *line == "}" {
+            in_methods = false;
+        } else if line.starts_with("#[pyfunction]") {
+            pending_function = true;
+        }
+        let method = in_methods && line.starts_with("    fn ");
+        let function = pending_function && line.starts_with("fn ");
+        if method || function {
+            pending_function = false;
+            // The body: up to the line that closes it at the function's own indentation.
+            let indent = line.len() - line.trim_start().len();
+            let close = format!("{}}}", " ".repeat(indent));
+            let end = (index..lines.len()).find(|&j| lines[j] == close).unwrap();
+            let name = line.trim_start().trim_start_matches("fn ").split(['(', '<']).next().unwrap();
+            entries.push((name.to_owned(), lines[index..=end].join("\n")));
+        }
+    }
+    assert!(entries.len() > 20, "found {} entry points", entries.len());
+    let unguarded: Vec<&str> = entries
+        .iter()
+        .filter(|(_, body)| !body.contains("guarded("))
+        .map(|(name, _)| name.as_str())
+        .collect();
+    assert!(unguarded.is_empty(), "entry points outside guarded(): {unguarded:?}");
+}

@@ -153,6 +153,32 @@ pub enum Error {
     NotCombined(Task),
 }
 
+/// The starting half-spacing of a combined sequence: the one closest to the middle of the
+/// bounds that keeps every period's end within them; refused for a sequence that sweeps more
+/// than the bounds allow (four separations, say).
+pub fn sequence_start(patterns: &[Pattern; 4], config: &ScenarioConfig) -> Result<f64, Error> {
+    let step = config.combined_spread_step;
+    let middle = (config.min_spread + config.max_spread) / 2.0;
+    let mut offset = 0.0f64;
+    let (mut lowest, mut highest) = (0.0f64, 0.0f64);
+    for pattern in patterns {
+        offset += pattern.spread_sign() * step;
+        lowest = lowest.min(offset);
+        highest = highest.max(offset);
+    }
+    let low_start = config.min_spread - lowest;
+    let high_start = config.max_spread - highest;
+    if low_start > high_start + 1e-9 {
+        return Err(Error::SpreadOutOfBounds {
+            sequence: patterns.map(|pattern| pattern as u8),
+            min: config.min_spread,
+            max: config.max_spread,
+            span: highest - lowest,
+        });
+    }
+    Ok(middle.clamp(low_start, high_start))
+}
+
 /// Parse pattern numbers (e.g. `[1, 2, 3, 4]`) into a sequence.
 pub fn parse_sequence(numbers: &[u8]) -> Result<[Pattern; 4], Error> {
     if numbers.len() != 4 {
@@ -302,26 +328,7 @@ impl Scenario {
                         patterns
                     }
                 };
-                // Choose the starting spread closest to the middle that keeps every period in
-                // bounds; refuse a sequence that sweeps more than the bounds allow.
-                let mut offset = 0.0f64;
-                let (mut lowest, mut highest) = (0.0f64, 0.0f64);
-                for pattern in patterns {
-                    offset += pattern.spread_sign() * step;
-                    lowest = lowest.min(offset);
-                    highest = highest.max(offset);
-                }
-                let low_start = config.min_spread - lowest;
-                let high_start = config.max_spread - highest;
-                if low_start > high_start + 1e-9 {
-                    return Err(Error::SpreadOutOfBounds {
-                        sequence: patterns.map(|pattern| pattern as u8),
-                        min: config.min_spread,
-                        max: config.max_spread,
-                        span: highest - lowest,
-                    });
-                }
-                scenario.initial_spread = middle.clamp(low_start, high_start);
+                scenario.initial_spread = sequence_start(&patterns, config)?;
                 scenario.patterns = Some(patterns);
                 let period = horizon / 4;
                 for (index, pattern) in patterns.into_iter().enumerate() {

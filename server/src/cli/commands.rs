@@ -456,26 +456,22 @@ pub fn evaluate(
         }
         Agent::Demonstrator => None,
     };
-    let sequence = match sequence {
-        Some(text) => {
-            let numbers = text
-                .split(',')
+    let numbers = match sequence {
+        Some(text) => Some(
+            text.split(',')
                 .map(|part| {
-                    part.trim().parse::<u8>().map_err(|_| {
+                    part.trim().parse::<i64>().map_err(|_| {
                         anyhow::anyhow!("--sequence {text:?}: pattern numbers 1-4, comma-separated")
                     })
                 })
-                .collect::<Result<Vec<u8>>>()?;
-            abs_core::sim::scenario::parse_sequence(&numbers)?;
-            if task != Task::Combined {
-                bail!("--sequence applies to the combined task only");
-            }
-            Some([numbers[0], numbers[1], numbers[2], numbers[3]])
-        }
+                .collect::<Result<Vec<i64>>>()?,
+        ),
         None => None,
     };
-    let case = TestCase { seed: evaluation_seed(seed), sequence };
     let world = WorldConfig::default();
+    let case = TestCase::new(evaluation_seed(seed), numbers.as_deref())
+        .and_then(|case| case.check(task, &world).map(|()| case))
+        .map_err(|e| anyhow::anyhow!("--{e}"))?;
     let result = match policy {
         Some(policy) => {
             let mut actor = abs_core::policy::Actor::new(policy);

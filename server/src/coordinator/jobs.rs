@@ -74,6 +74,39 @@ fn evaluation_of(row: &JobRow) -> Option<i64> {
     }
 }
 
+/// How an attempt ended without a result.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Ending {
+    /// Given back unfinished by a worker shutting down: queued again, no failure.
+    Released,
+    /// The worker reported a failure (`retryable`: worth trying again).
+    Failed {
+        /// Whether another attempt may succeed.
+        retryable: bool,
+    },
+    /// The coordinator refused the worker's result.
+    Refused,
+    /// The coordinator could not build the job's message (no fault of the worker).
+    Unbuilt,
+}
+
+impl Ending {
+    /// Whether the ending counts against the worker that held the attempt.
+    fn blames_worker(self) -> bool {
+        matches!(self, Ending::Failed { .. } | Ending::Refused)
+    }
+
+    fn retryable(self) -> bool {
+        match self {
+            Ending::Failed { retryable } => retryable,
+            Ending::Released | Ending::Refused | Ending::Unbuilt => true,
+        }
+    }
+}
+
+/// A quarantine's first length and its longest (each doubles the one before).
+pub const QUARANTINE: (Duration, Duration) = (Duration::from_secs(30), Duration::from_secs(1800));
+
 impl Engine {
     /// Lease the next job to a worker, waiting up to `wait` for one. Waiting costs no write:
     /// the claim sleeps until a job of one of its kinds is queued on any replica (or a poll
@@ -230,8 +263,9 @@ impl Engine {
                 Err(error) => {
                     let message = format!("the coordinator could not build the job: {error:#}");
                     tracing::error!(job = job.id, %message);
-                    let _ =
-                        self.fail(&job.id.to_string(), &attempt, None, &message, true, false).await;
+                    let _ = self
+                        .fail(&job.id.to_string(), &attempt, None, &message, Ending::Unbuilt)
+                        .await;
                     Ok(None)
                 }
             };
@@ -403,7 +437,7 @@ impl Engine {
                     // it is stored.
                     let error = format!("the coordinator refused the result: {reason}");
                     tracing::warn!(job = id, %attempt, %error, "result refused");
-                    match self.fail(job, attempt, None, &error, true, false).await {
+                    match self.fail(job, attempt, None, &error, Ending::Refused).await {
                         Ok(()) | Err(WorkerRefusal::Stale { .. } | WorkerRefusal::NoJob(_)) => {}
                         Err(other) => return Err(other),
                     }
@@ -446,6 +480,9 @@ impl Engine {
         let accepted = async {
             let fresh = self.apply_result(&mut tx, &mut pending, &row, attempt, checked).await?;
             let took = q::end_attempt(&mut tx, attempt, "succeeded").await?;
+            if let Some(worker) = &row.worker_id {
+                q::clear_strikes(&mut tx, worker).await?;
+            }
             if let Some(experiment) = &experiment {
                 self.advance(&mut tx, &mut pending, experiment, fresh).await?;
             }
@@ -688,8 +725,7 @@ impl Engine {
         attempt: &str,
         key: Option<&str>,
         error: &str,
-        retryable: bool,
-        released: bool,
+        ending: Ending,
     ) -> Result<(), WorkerRefusal> {
         let id = Self::parse_job_id(job)?;
         let seen = self.store.job(id).await?.ok_or_else(|| WorkerRefusal::NoJob(job.to_owned()))?;
@@ -714,13 +750,37 @@ impl Engine {
             _ => return Err(self.stale(job, attempt)),
         }
         let mut pending = Pending::default();
-        if released {
+        if ending == Ending::Released {
             q::requeue(&mut tx, id, attempt, 0, None, false).await?;
             q::end_attempt(&mut tx, attempt, "released").await?;
             pending.job_ready(&row.kind);
             self.counters.releases.fetch_add(1, Ordering::Relaxed);
         } else {
             q::end_attempt(&mut tx, attempt, "failed").await?;
+            // A failure or a refused result counts against the worker as well as the job: the
+            // job goes to another worker first, and a worker that keeps failing is quarantined.
+            if ending.blames_worker()
+                && let Some(worker) = &row.worker_id
+            {
+                q::set_failed_by(&mut tx, id, worker).await?;
+                let (base, most) = QUARANTINE;
+                if let Some(length) = q::strike_worker(
+                    &mut tx,
+                    worker,
+                    base.as_millis() as i64,
+                    most.as_millis() as i64,
+                )
+                .await?
+                {
+                    self.counters.quarantines.fetch_add(1, Ordering::Relaxed);
+                    tracing::warn!(
+                        worker = %worker,
+                        seconds = length / 1000,
+                        "worker quarantined: {} attempts in a row failed or were refused",
+                        q::QUARANTINE_STRIKES
+                    );
+                }
+            }
             self.retry_or_fail(
                 &mut tx,
                 &mut pending,
@@ -728,7 +788,7 @@ impl Engine {
                 experiment.as_ref(),
                 attempt,
                 error,
-                retryable,
+                ending.retryable(),
             )
             .await?;
             self.counters.failures.fetch_add(1, Ordering::Relaxed);
@@ -751,7 +811,15 @@ impl Engine {
         retryable: bool,
     ) -> Result<()> {
         let failures = row.failures + 1;
-        if retryable && failures < row.max_attempts {
+        // A job fails only on failures from more than one worker, or when no other worker is
+        // there to try it: one broken worker cannot fail it alone, up to twice its allowance.
+        let one_worker_only = failures < 2 * row.max_attempts
+            && q::failing_workers(tx, row.id).await? <= 1
+            && match &row.worker_id {
+                Some(worker) => q::another_worker_online(tx, worker).await?,
+                None => false,
+            };
+        if (retryable && failures < row.max_attempts) || one_worker_only {
             let factor = 1i64 << (failures - 1).clamp(0, 4);
             let delay = self.settings.backoff.as_millis() as i64 * factor;
             q::requeue(tx, row.id, attempt, delay, Some(error), true).await?;
@@ -798,7 +866,7 @@ impl Engine {
         for (job, _) in held {
             let Some(row) = self.store.job(job).await? else { continue };
             if let Some(attempt) = &row.current_attempt
-                && self.fail(&job.to_string(), attempt, None, "released", false, true).await.is_ok()
+                && self.fail(&job.to_string(), attempt, None, "released", Ending::Released).await.is_ok()
             {
                 released += 1;
             }

@@ -55,7 +55,7 @@ fn record_of(row: &IterationRow) -> Result<IterationRecord> {
     })
 }
 
-/// Most entries an experiment's `history` keeps (the oldest go first).
+/// Most times an experiment may be resumed or extended (each is an entry of its `history`).
 pub const MAX_HISTORY: usize = 64;
 
 /// Most demonstration sets one launch may name.
@@ -77,6 +77,19 @@ pub fn check_set_list(ids: &[i64], field: &str) -> Result<(), Refusal> {
         }
     }
     Ok(())
+}
+
+/// A launch's settings resolved for its task and checked on their own (no set read).
+fn resolved(launch: &Launch) -> Result<experiment::ResolvedConfig, Refusal> {
+    launch.check("demonstrations")?;
+    let config = launch.config.resolve(launch.task);
+    if config.irl_iterations == 0 && launch.method != Method::Bc {
+        return Err(Refusal::Unprocessable("config.irl_iterations must be at least 1".into()));
+    }
+    if config.dqn_episodes == 0 && launch.method != Method::Bc {
+        return Err(Refusal::Unprocessable("config.dqn_episodes must be at least 1".into()));
+    }
+    Ok(config)
 }
 
 impl Engine {
@@ -133,28 +146,23 @@ impl Engine {
         &self,
         launch: &Launch,
     ) -> Result<(experiment::ResolvedConfig, Vec<f64>), Refusal> {
-        check_set_list(&launch.demonstrations, "demonstrations")?;
+        let config = resolved(launch)?;
+        let expert = self.target(launch, &config).await?;
+        Ok((config, expert))
+    }
+
+    /// The μ_E `launch` aims at under `config`, from its sets.
+    async fn target(
+        &self,
+        launch: &Launch,
+        config: &experiment::ResolvedConfig,
+    ) -> Result<Vec<f64>, Refusal> {
         let sets = self.load_sets(&launch.demonstrations).await?;
-        let launch = launch.clone();
+        let (method, task, config) = (launch.method, launch.task, config.clone());
         tokio::task::spawn_blocking(move || {
-            let config = launch.config.resolve(launch.task);
-            if launch.demonstrations.is_empty() {
-                return Err(Refusal::Unprocessable("demonstrations: give at least one set".into()));
-            }
-            if config.irl_iterations == 0 && launch.method != Method::Bc {
-                return Err(Refusal::Unprocessable(
-                    "config.irl_iterations must be at least 1".into(),
-                ));
-            }
-            if config.dqn_episodes == 0 && launch.method != Method::Bc {
-                return Err(Refusal::Unprocessable(
-                    "config.dqn_episodes must be at least 1".into(),
-                ));
-            }
             let references: Vec<&DemonstrationSet> = sets.iter().collect();
-            let expert = experiment::prepare(launch.method, launch.task, &references, &config)
-                .map_err(|e| Refusal::Unprocessable(e.to_string()))?;
-            Ok((config, expert))
+            experiment::prepare(method, task, &references, &config)
+                .map_err(|e| Refusal::Unprocessable(e.to_string()))
         })
         .await
         .map_err(|e| Refusal::Internal(anyhow!("preparing the launch: {e}")))?
@@ -253,12 +261,14 @@ impl Engine {
     }
 
     /// Check and prepare every launch of a group: every set named, read one launch at a time,
-    /// together within the memory a request may use; runs that differ only in their seed aim
-    /// at the same μ_E, prepared once (`done` keeps what was prepared across calls).
+    /// together within the memory a request may use; runs whose μ_E depends on the same
+    /// inputs (sets, method, task, features, discount, fusion: `experiment::target_key`)
+    /// aim at the same μ_E, computed once (`done` keeps the targets across calls), whatever
+    /// else their settings say.
     async fn prepare_all<'a>(
         &self,
         launches: impl Iterator<Item = &'a Launch> + Clone,
-        done: &mut HashMap<String, (experiment::ResolvedConfig, Vec<f64>)>,
+        done: &mut HashMap<String, Vec<f64>>,
     ) -> Result<Vec<(experiment::ResolvedConfig, Vec<f64>)>, Refusal> {
         let mut named: Vec<i64> = launches.clone().flat_map(|l| l.demonstrations.clone()).collect();
         named.sort_unstable();
@@ -266,22 +276,21 @@ impl Engine {
         self.check_sets(&named).await?;
         let mut prepared = Vec::new();
         for launch in launches {
+            let config = resolved(launch)?;
             let key = serde_json::to_string(&(
-                launch.method,
-                launch.task,
                 &launch.demonstrations,
-                &launch.config,
+                experiment::target_key(launch.method, launch.task, &config),
             ))
             .map_err(|e| Refusal::Internal(e.into()))?;
-            let result = match done.get(&key) {
-                Some(result) => result.clone(),
+            let expert = match done.get(&key) {
+                Some(expert) => expert.clone(),
                 None => {
-                    let result = self.prepare(launch).await?;
-                    done.insert(key, result.clone());
-                    result
+                    let expert = self.target(launch, &config).await?;
+                    done.insert(key, expert.clone());
+                    expert
                 }
             };
-            prepared.push(result);
+            prepared.push((config, expert));
         }
         Ok(prepared)
     }
@@ -783,10 +792,17 @@ impl Engine {
         });
         let mut history: Vec<serde_json::Value> =
             serde_json::from_str(&studies::history(tx, id).await?).map_err(anyhow::Error::from)?;
+        // A client could cancel and resume without end, each time adding jobs, attempts and
+        // events: an experiment is reopened at most MAX_HISTORY times, so its history (and
+        // all it owns) is bounded by that many runs of its size.
+        if history.len() >= MAX_HISTORY {
+            return Err(Refusal::Conflict(format!(
+                "experiment {id} was resumed or extended {} times, the most one may be; \
+                 launch a new experiment instead",
+                history.len()
+            )));
+        }
         history.push(entry.clone());
-        // A client may cancel and resume without end: the history keeps the latest entries.
-        let dropped = history.len().saturating_sub(MAX_HISTORY);
-        history.drain(..dropped);
         let config_json = serde_json::to_string(&config).map_err(anyhow::Error::from)?;
         let history_json = serde_json::to_string(&history).map_err(anyhow::Error::from)?;
         if !studies::reopen(tx, id, &config_json, &history_json).await? {
@@ -917,6 +933,15 @@ impl Engine {
             let row = q::lock_experiment(&mut tx, experiment)
                 .await?
                 .ok_or_else(|| Refusal::NotFound(format!("no experiment {experiment}")))?;
+            // The cases first, against the experiment's task and world: a case no worker could
+            // fly is refused for what it is, whatever state the experiment is in.
+            let task: Task = row.task.parse().map_err(|_| anyhow!("stored task"))?;
+            let config: experiment::ResolvedConfig =
+                serde_json::from_str(&row.config).map_err(|e| Refusal::Internal(e.into()))?;
+            for (index, case) in cases.iter().enumerate() {
+                case.check(task, &config.world)
+                    .map_err(|e| Refusal::Unprocessable(format!("cases[{index}].{e}")))?;
+            }
             if row.status == "cancelled" {
                 return Err(Refusal::Conflict(format!(
                     "experiment {experiment} is cancelled: its jobs are stopped, and an \
@@ -929,13 +954,6 @@ impl Engine {
                     row.status
                 )));
             }
-            let task: Task = row.task.parse().map_err(|_| anyhow!("stored task"))?;
-            for (index, case) in cases.iter().enumerate() {
-                case.choice(task)
-                    .map_err(|e| Refusal::Unprocessable(format!("cases[{index}]: {e}")))?;
-            }
-            let config: experiment::ResolvedConfig =
-                serde_json::from_str(&row.config).map_err(|e| Refusal::Internal(e.into()))?;
             let cases_json =
                 serde_json::to_string(&cases).map_err(|e| Refusal::Internal(e.into()))?;
             let evaluation = q::insert_evaluation(

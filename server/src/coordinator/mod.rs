@@ -36,7 +36,7 @@ pub mod views;
 
 pub use events::Event;
 use events::{Fanout, Pending};
-pub use machine::check_tag;
+pub use machine::{check_set_list, check_tag};
 pub use store::q::Labelled;
 use store::{NewJob, Store, Tx, q};
 
@@ -158,6 +158,8 @@ pub struct Counters {
     pub states_sent: AtomicU64,
     /// Learner states a worker already held (only their attempt was sent).
     pub states_reused: AtomicU64,
+    /// Workers quarantined.
+    pub quarantines: AtomicU64,
 }
 
 /// What a job does, as stored.
@@ -239,6 +241,21 @@ pub struct Launch {
     pub config: ExperimentConfig,
     /// Test cases of its final evaluation.
     pub cases: Vec<TestCase>,
+}
+
+impl Launch {
+    /// Check what a launch says on its own, before any set is read or anything planned from
+    /// it: its list of sets (1 to [`machine::MAX_LAUNCH_SETS`], none twice; `field` names it
+    /// in a refusal), every setting in range and a backend its method trains on.
+    pub fn check(&self, field: &str) -> Result<(), Refusal> {
+        if self.demonstrations.is_empty() {
+            return Err(Refusal::Unprocessable(format!("{field}: give at least one set")));
+        }
+        check_set_list(&self.demonstrations, field)?;
+        let config = self.config.resolve(self.task);
+        experiment::check_config(self.method, &config)
+            .map_err(|e| Refusal::Unprocessable(e.to_string()))
+    }
 }
 
 /// One grid point of a sweep, expanded: an ordinary comparison with the point's settings.

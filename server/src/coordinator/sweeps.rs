@@ -16,6 +16,9 @@ use super::store::{Tx, q};
 use super::views::{experiment_value, group_status};
 use super::{Engine, Refusal};
 
+/// Most experiments a sweep's re-run resumes in one transaction.
+pub const RERUN_BATCH: usize = 16;
+
 type ViewResult<T> = Result<T, Refusal>;
 
 /// Every run's t per iteration, by (grid point, role): (experiment, [(iteration, t)]) a run.
@@ -113,26 +116,56 @@ impl Engine {
 
     /// Run a sweep again: every failed or cancelled experiment resumes from its last recorded
     /// iteration; those that succeeded, and those still going, are left as they are.
+    /// Resumes them [`RERUN_BATCH`] at a time, each batch in a transaction of its own, so a
+    /// sweep of a thousand experiments never holds the database's write lock for all of them.
     pub async fn rerun_sweep(&self, id: i64) -> Result<Value, Refusal> {
-        let mut tx = self.store.write().await?;
-        studies::lock_sweep(&mut tx, id)
+        let mut tx = self.store.read().await?;
+        studies::sweep(&mut tx, id)
             .await?
             .ok_or_else(|| Refusal::NotFound(format!("no sweep {id}")))?;
-        let mut pending = Pending::default();
-        let (mut resumed, mut succeeded, mut going) = (Vec::new(), 0, 0);
-        for (_, experiment, _, _, status) in studies::sweep_experiments(&mut tx, id).await? {
+        let experiments = studies::sweep_experiments(&mut tx, id).await?;
+        tx.commit().await?;
+        let (mut ended, mut succeeded, mut going) = (Vec::new(), 0, 0);
+        for (_, experiment, _, _, status) in experiments {
             match status.as_str() {
-                "failed" | "cancelled" => {
-                    self.extend_in(&mut tx, &mut pending, experiment, None).await?;
-                    resumed.push(experiment.to_string());
-                }
+                "failed" | "cancelled" => ended.push(experiment),
                 "succeeded" => succeeded += 1,
                 _ => going += 1,
             }
         }
-        self.commit(tx, pending).await?;
+        let mut resumed = Vec::new();
+        for batch in ended.chunks(RERUN_BATCH) {
+            let mut tx = self.store.write().await?;
+            studies::lock_sweep(&mut tx, id)
+                .await?
+                .ok_or_else(|| Refusal::NotFound(format!("no sweep {id}")))?;
+            let mut pending = Pending::default();
+            for experiment in batch {
+                // Another request may have resumed it meanwhile: then it is going.
+                match self.extend_in(&mut tx, &mut pending, *experiment, None).await {
+                    Ok(_) => resumed.push(experiment.to_string()),
+                    Err(Refusal::Conflict(_)) => going += 1,
+                    Err(other) => return Err(other),
+                }
+            }
+            self.commit(tx, pending).await?;
+        }
         Ok(json!({"id": id.to_string(), "resumed": resumed, "skipped_succeeded": succeeded,
                   "still_going": going}))
+    }
+
+    /// How many of a sweep's experiments a re-run would resume (those failed or cancelled).
+    pub async fn sweep_rerunnable(&self, id: i64) -> Result<usize, Refusal> {
+        let mut tx = self.store.read().await?;
+        studies::sweep(&mut tx, id)
+            .await?
+            .ok_or_else(|| Refusal::NotFound(format!("no sweep {id}")))?;
+        let experiments = studies::sweep_experiments(&mut tx, id).await?;
+        tx.commit().await?;
+        Ok(experiments
+            .iter()
+            .filter(|(_, _, _, _, status)| status == "failed" || status == "cancelled")
+            .count())
     }
 
     /// For `abs bench sweep` only: fill a sweep with synthetic iterations and figures.
@@ -228,17 +261,22 @@ impl Engine {
                 best.insert(key, (group.point, m));
             }
         }
+        // The figures by group, so each group finds its own in one look-up (a scan of every
+        // figure per group would be groups × figures).
+        let mut by_group: BTreeMap<(i64, &str, &str), Vec<&studies::Figures>> = BTreeMap::new();
+        for (point, f) in &figures {
+            by_group.entry((*point, f.task.as_str(), f.role.as_str())).or_default().push(f);
+        }
         let mut rows = Vec::new();
         for group in &groups {
             let (distance_scale, radius_scale) = scales(group);
             let (comparison, point_values) =
                 values.get(&group.point).cloned().unwrap_or((0, Value::Null));
-            let seeds: Vec<Value> = figures
+            let seeds: Vec<Value> = by_group
+                .get(&(group.point, group.task.as_str(), group.role.as_str()))
+                .map_or(&[][..], Vec::as_slice)
                 .iter()
-                .filter(|(point, f)| {
-                    *point == group.point && f.task == group.task && f.role == group.role
-                })
-                .map(|(_, f)| {
+                .map(|f| {
                     json!({
                         "seed": f.seed, "experiment": f.experiment.map(|e| e.to_string()),
                         "distance": f.distance, "radius": f.radius,

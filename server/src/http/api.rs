@@ -203,64 +203,133 @@ pub(crate) async fn get_episodes(
         crate::datasets::check_dataset_id(dataset_id)
             .map_err(|e| Problem::bad_request(e.to_string()))?;
     }
+    // Every format is made in a heavy turn (the stored set read, parsed and converted), held
+    // until its response is sent in full.
+    let turn = heavy_turn(&state.heavy).await?;
     let data = state.engine.demonstration_data(key).await?;
+    let disposition = |extension: &str| attachment(&format!("demonstrations-{key}.{extension}"));
     if format == "json" {
-        return Ok(([(header::CONTENT_TYPE, "application/json")], data).into_response());
+        return Ok((
+            [(header::CONTENT_TYPE, "application/json".to_owned())],
+            super::download::held(data, turn),
+        )
+            .into_response());
     }
-    // Conversions parse the stored set: off the async runtime, one of the heavy turns.
-    let _turn = heavy_turn(&state.heavy).await?;
     let memory = state.engine.settings().request_memory;
     let format = format.to_owned();
-    let (content_type, extension, bytes) = tokio::task::spawn_blocking(move || {
-        convert_stored(&data, &format, query.dataset_id.as_deref(), key, memory)
-    })
-    .await
-    .map_err(Problem::internal)??;
+    if format == "csv" || format == "npz" {
+        let (content_type, extension, bytes) =
+            tokio::task::spawn_blocking(move || convert_stored(&data, &format, memory))
+                .await
+                .map_err(Problem::internal)??;
+        return Ok((
+            [
+                (header::CONTENT_TYPE, content_type.to_owned()),
+                (header::CONTENT_DISPOSITION, disposition(extension)),
+            ],
+            super::download::held(bytes, turn),
+        )
+            .into_response());
+    }
+    // The archives are written as the client reads them: once the set is read and checked
+    // (a refusal is still a problem document), entry by entry into a bounded channel.
+    let (writer, body) = super::download::channel(turn);
+    let (ready, checked) = tokio::sync::oneshot::channel::<ApiResult<()>>();
+    tokio::task::spawn_blocking(move || {
+        stream_archive(&data, &format, query.dataset_id.as_deref(), key, memory, ready, writer)
+    });
+    match checked.await {
+        Ok(Ok(())) => {}
+        Ok(Err(problem)) => return Err(problem),
+        Err(_) => return Err(Problem::internal(anyhow::anyhow!("the export stopped"))),
+    }
     Ok((
         [
-            (header::CONTENT_TYPE, content_type.to_owned()),
-            (header::CONTENT_DISPOSITION, attachment(&format!("demonstrations-{key}.{extension}"))),
+            (header::CONTENT_TYPE, "application/x-tar".to_owned()),
+            (header::CONTENT_DISPOSITION, disposition("tar")),
         ],
-        bytes,
+        body,
     )
         .into_response())
 }
 
-/// A stored set (its JSON document) in another format: `(content type, extension, bytes)`.
+/// Read a stored set (its JSON document) within `memory`.
+fn read_stored(data: &[u8], memory: usize) -> ApiResult<DemonstrationSet> {
+    let options = ReadOptions { max_parsed_bytes: Some(memory), ..ReadOptions::default() };
+    demonstration::read(Format::Json, data, &options).map_err(Problem::internal)
+}
+
+/// A stored set in CSV or NPZ: `(content type, extension, bytes)`.
 fn convert_stored(
+    data: &[u8],
+    format: &str,
+    memory: usize,
+) -> ApiResult<(&'static str, &'static str, Vec<u8>)> {
+    let set = read_stored(data, memory)?;
+    Ok(if format == "csv" {
+        ("text/csv", "csv", demonstration::write(Format::Csv, &set).map_err(Problem::internal)?)
+    } else {
+        (
+            "application/octet-stream",
+            "npz",
+            demonstration::write(Format::Npz, &set).map_err(Problem::internal)?,
+        )
+    })
+}
+
+/// A stored set as imitation's dataset or a Minari dataset, written as a tar archive into
+/// `writer` as the client reads it; `ready` hears first whether the set can be written at all.
+fn stream_archive(
     data: &[u8],
     format: &str,
     dataset_id: Option<&str>,
     key: i64,
     memory: usize,
-) -> ApiResult<(&'static str, &'static str, Vec<u8>)> {
-    let options = ReadOptions { max_parsed_bytes: Some(memory), ..ReadOptions::default() };
-    let set = demonstration::read(Format::Json, data, &options).map_err(Problem::internal)?;
+    ready: tokio::sync::oneshot::Sender<ApiResult<()>>,
+    writer: super::download::ChannelWriter,
+) {
     let refuse = |e: anyhow::Error| Problem::unprocessable(format!("{e:#}"));
-    Ok(match format {
-        "csv" => {
-            ("text/csv", "csv", demonstration::write(Format::Csv, &set).map_err(Problem::internal)?)
+    let set = match read_stored(data, memory) {
+        Ok(set) => set,
+        Err(problem) => {
+            let _ = ready.send(Err(problem));
+            return;
         }
-        "npz" => (
-            "application/octet-stream",
-            "npz",
-            demonstration::write(Format::Npz, &set).map_err(Problem::internal)?,
-        ),
-        "imitation" => {
-            let dataset = crate::datasets::imitation(&set).map_err(refuse)?;
-            (
-                "application/x-tar",
-                "tar",
-                dataset.tar(&format!("demonstrations-{key}")).map_err(Problem::internal)?,
-            )
+    };
+    let id = dataset_id.map_or_else(|| crate::datasets::default_dataset_id(set.task), str::to_owned);
+    // imitation's dataset is one Arrow stream of the whole set (its size that of the set);
+    // Minari's is a pair of files per episode, made one episode at a time.
+    let imitation = if format == "imitation" {
+        match crate::datasets::imitation(&set) {
+            Ok(dataset) => Some(dataset),
+            Err(error) => {
+                let _ = ready.send(Err(refuse(error)));
+                return;
+            }
         }
-        _ => {
-            let id = dataset_id
-                .map_or_else(|| crate::datasets::default_dataset_id(set.task), str::to_owned);
-            let dataset = crate::datasets::minari(&set, &id).map_err(refuse)?;
-            ("application/x-tar", "tar", dataset.tar("").map_err(Problem::internal)?)
+    } else {
+        if let Err(error) = crate::datasets::check_minari(&set, &id) {
+            let _ = ready.send(Err(refuse(error)));
+            return;
         }
-    })
+        None
+    };
+    if ready.send(Ok(())).is_err() {
+        return;
+    }
+    let top = if imitation.is_some() { format!("demonstrations-{key}") } else { String::new() };
+    let mut archive = crate::datasets::TarFiles::new(writer, &top);
+    let written = match &imitation {
+        Some(dataset) => dataset.write_to(&mut archive),
+        None => crate::datasets::minari_into(&set, &id, &mut archive),
+    };
+    // A failure (the client gone or stalled) leaves the body unfinished: a cut connection.
+    let finished = written
+        .and_then(|()| archive.finish())
+        .and_then(|writer| writer.finish().map_err(anyhow::Error::from));
+    if let Err(error) = finished {
+        tracing::debug!(error = format!("{error:#}"), "a download stopped");
+    }
 }
 
 #[utoipa::path(delete, path = "/api/v1/demonstrations/{id}", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "Delete a demonstration set (409 while an unfinished experiment uses it)"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
@@ -322,7 +391,7 @@ pub(crate) struct LaunchBody {
 }
 
 /// A list a client sent, refused with a 422 naming the entry when one repeats an earlier one.
-fn no_repeats<T: PartialEq + std::fmt::Debug>(field: &str, items: &[T]) -> ApiResult<()> {
+pub(crate) fn no_repeats<T: PartialEq + std::fmt::Debug>(field: &str, items: &[T]) -> ApiResult<()> {
     for (index, item) in items.iter().enumerate() {
         if let Some(first) = items[..index].iter().position(|other| other == item) {
             return Err(Problem::unprocessable(format!(
@@ -369,9 +438,10 @@ pub(crate) async fn launch(
         .into_response())
 }
 
-/// The run `request` launches with `seed`, named `name` or after its method, task and seed.
+/// The run `request` launches with `seed`, named `name` or after its method, task and seed,
+/// checked on its own (its list of sets, every setting) before anything reads a set.
 fn launch_of(request: &LaunchBody, seed: u64, name: Option<String>) -> ApiResult<Launch> {
-    Ok(Launch {
+    let launch = Launch {
         name: name.unwrap_or_else(|| {
             format!("{}-{}-seed{seed}", request.method.name(), request.task.name())
         }),
@@ -381,7 +451,9 @@ fn launch_of(request: &LaunchBody, seed: u64, name: Option<String>) -> ApiResult
         seed,
         config: request.config.clone(),
         cases: request.evaluation.cases(request.task)?,
-    })
+    };
+    launch.check("demonstrations")?;
+    Ok(launch)
 }
 
 /// A sweep point of one experiment (`request`, without its seed) over `seeds`, as a
@@ -471,7 +543,7 @@ struct EvaluateBody {
 struct CaseBody {
     seed: Seed,
     #[serde(default)]
-    sequence: Option<Vec<u8>>,
+    sequence: Option<Vec<i64>>,
 }
 
 #[utoipa::path(post, path = "/api/v1/experiments/{id}/evaluations", request_body(content = Object, description = "{cases: [{seed, sequence}], wait_seconds}"), params(("id" = String, Path, description = "The id")), responses((status = 200, description = "Evaluate the selected policy on given cases"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
@@ -489,17 +561,12 @@ pub(crate) async fn evaluate(
     }
     let mut cases = Vec::new();
     for (index, case) in request.cases.iter().enumerate() {
-        let sequence = match &case.sequence {
-            None => None,
-            Some(s) => Some(<[u8; 4]>::try_from(s.as_slice()).map_err(|_| {
-                Problem::unprocessable(format!(
-                    "cases[{index}].sequence: give 4 patterns, got {}",
-                    s.len()
-                ))
-            })?),
-        };
         // Test cases live in the evaluation half of the seed space.
-        cases.push(TestCase { seed: abs_core::evaluation::evaluation_seed(case.seed.0), sequence });
+        let seed = abs_core::evaluation::evaluation_seed(case.seed.0);
+        cases.push(
+            TestCase::new(seed, case.sequence.as_deref())
+                .map_err(|e| Problem::unprocessable(format!("cases[{index}].{e}")))?,
+        );
     }
     let demonstrator = match request.agent.as_deref() {
         None | Some("policy") => false,
@@ -557,8 +624,8 @@ pub(crate) async fn export_experiment(
         "arrow" => ("application/vnd.apache.arrow.file", "arrow"),
         other => return Err(Problem::bad_request(format!("format: csv or arrow, got {other:?}"))),
     };
+    let turn = heavy_turn(&state.heavy).await?;
     let view = state.engine.experiment_view(key, true).await?;
-    let _turn = heavy_turn(&state.heavy).await?;
     let name = table.clone();
     let bytes = tokio::task::spawn_blocking(move || -> anyhow::Result<Vec<u8>> {
         let table = crate::export::table(&view, &name)?;
@@ -575,7 +642,7 @@ pub(crate) async fn export_experiment(
                 attachment(&format!("experiment-{key}-{table}.{extension}")),
             ),
         ],
-        bytes,
+        super::download::held(bytes, turn),
     )
         .into_response())
 }
@@ -833,7 +900,10 @@ pub(crate) fn plan_comparison(request: &ComparisonBody) -> ApiResult<ComparisonP
         let parsed: Task = task
             .parse()
             .map_err(|e| Problem::unprocessable(format!("demonstrations.{task}: {e}")))?;
-        by_task.insert(parsed, demonstration_ids(ids, &format!("demonstrations.{task}"))?);
+        let field = format!("demonstrations.{task}");
+        let ids = demonstration_ids(ids, &field)?;
+        crate::coordinator::check_set_list(&ids, &field)?;
+        by_task.insert(parsed, ids);
     }
     let combined = by_task.get(&Task::Combined).cloned().unwrap_or_default();
     if combined.is_empty() {
@@ -943,6 +1013,13 @@ pub(crate) fn plan_comparison(request: &ComparisonBody) -> ApiResult<ComparisonP
             }
         }
     }
+    for (_, launch) in &launches {
+        let field = match launch.method {
+            Method::Abs => "demonstrations (fixed-altitude, climb and descend together)".to_owned(),
+            _ => format!("demonstrations.{}", launch.task.name()),
+        };
+        launch.check(&field)?;
+    }
     Ok((name, launches, demonstrator))
 }
 
@@ -959,6 +1036,26 @@ pub(crate) fn charge_runs(
         .get::<axum::extract::ConnectInfo<super::ClientAddr>>()
         .map(|info| info.0.0.ip())?;
     let wait = state.client_rate.take_many(client, runs.saturating_sub(1)).err()?;
+    Some(super::too_many_requests(
+        wait,
+        &format!("this {what} starts {runs} runs, each counted by the rate limit"),
+    ))
+}
+
+/// Take `extra` more of the client's rate limit for a launch found to start `runs` runs, more
+/// than it was charged for; the 429 to answer when the client has not that many left.
+pub(crate) fn charge_more(
+    state: &AppState,
+    extensions: &axum::http::Extensions,
+    extra: usize,
+    runs: usize,
+    what: &str,
+) -> Option<Response> {
+    let extra = u32::try_from(extra).unwrap_or(u32::MAX);
+    let client = extensions
+        .get::<axum::extract::ConnectInfo<super::ClientAddr>>()
+        .map(|info| info.0.0.ip())?;
+    let wait = state.client_rate.take_many(client, extra).err()?;
     Some(super::too_many_requests(
         wait,
         &format!("this {what} starts {runs} runs, each counted by the rate limit"),
@@ -1162,6 +1259,11 @@ pub(crate) async fn metrics(State(state): State<AppState>) -> ApiResult<Response
         ),
         ("abs_stale_attempts_total", "Calls refused for a stale attempt.", load(&counters.stale)),
         (
+            "abs_worker_quarantines_total",
+            "Workers quarantined after attempts failed or refused in a row.",
+            load(&counters.quarantines),
+        ),
+        (
             "abs_completion_seconds_total",
             "Seconds spent storing job results.",
             load(&counters.completion_micros) / 1_000_000,
@@ -1180,6 +1282,8 @@ pub(crate) async fn metrics(State(state): State<AppState>) -> ApiResult<Response
         text.push_str(&format!("abs_jobs{{state=\"{key}\"}} {value}\n"));
     }
     text.push_str(&format!("# HELP abs_workers_online Workers heard from in the last 30 s.\n# TYPE abs_workers_online gauge\nabs_workers_online {online}\n"));
+    let quarantined = counts.iter().find(|c| c.0 == "workers" && c.1 == "quarantined").map_or(0, |c| c.2);
+    text.push_str(&format!("# HELP abs_workers_quarantined Workers given no job for now: their attempts failed or their results were refused too often in a row.\n# TYPE abs_workers_quarantined gauge\nabs_workers_quarantined {quarantined}\n"));
     state.engine.latencies.render(&mut text);
     Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], Body::from(text)).into_response())
 }

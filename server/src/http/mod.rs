@@ -19,6 +19,7 @@ use crate::coordinator::Engine;
 use crate::metrics;
 
 pub mod api;
+pub mod download;
 pub mod openapi;
 pub mod pages;
 pub mod problem;
@@ -409,14 +410,21 @@ fn client_of(request: &Request) -> Option<std::net::IpAddr> {
 }
 
 /// Whether a request is one of the expensive ones each client's rate limit counts: an upload,
-/// a launch, a comparison or an evaluation request.
+/// a launch, a comparison, a sweep, an evaluation request, and what starts runs again (extend,
+/// resume, a sweep's re-run). Those that start more than one run are charged the rest in their
+/// handlers.
 fn rate_limited(method: &HttpMethod, path: &str) -> bool {
     method == HttpMethod::POST
         && path.strip_prefix("/api/v1/").is_some_and(|rest| {
             rest == "demonstrations"
                 || rest == "experiments"
                 || rest == "comparisons"
-                || (rest.starts_with("experiments/") && rest.ends_with("/evaluations"))
+                || rest == "sweeps"
+                || (rest.starts_with("experiments/")
+                    && (rest.ends_with("/evaluations")
+                        || rest.ends_with("/extend")
+                        || rest.ends_with("/resume")))
+                || (rest.starts_with("sweeps/") && rest.ends_with("/rerun"))
         })
 }
 
@@ -525,6 +533,26 @@ pub(crate) fn too_many_requests(wait: Option<std::time::Duration>, why: &str) ->
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_request_that_starts_runs_is_rate_limited_and_reads_are_not() {
+        for path in [
+            "/api/v1/demonstrations",
+            "/api/v1/experiments",
+            "/api/v1/comparisons",
+            "/api/v1/sweeps",
+            "/api/v1/experiments/7/evaluations",
+            "/api/v1/experiments/7/extend",
+            "/api/v1/experiments/7/resume",
+            "/api/v1/sweeps/3/rerun",
+        ] {
+            assert!(rate_limited(&HttpMethod::POST, path), "{path}");
+            assert!(!rate_limited(&HttpMethod::GET, path), "GET {path}");
+        }
+        for path in ["/api/v1/experiments/7/cancel", "/api/v1/sweeps/3/cancel", "/api/v1/tasks"] {
+            assert!(!rate_limited(&HttpMethod::POST, path), "{path}");
+        }
+    }
 
     #[test]
     fn authorities_are_parsed_strictly() {

@@ -628,8 +628,20 @@ pub async fn workers(State(state): State<AppState>) -> Result<Response, Problem>
         let busy = w["busy_seconds"].as_f64().unwrap_or(0.0);
         let per_job =
             if done > 0 { format!("{:.2} s", busy / done as f64) } else { "–".to_owned() };
+        // A quarantined worker gets no job until its quarantine ends (its attempts failed or
+        // its results were refused too often in a row).
+        let standing = match w["quarantined_until"].as_i64() {
+            Some(until) => format!(
+                "<span class=\"status failed\">quarantined</span> for {:.0} s more",
+                ((until - now) as f64 / 1000.0).max(0.0)
+            ),
+            None => match w["strikes"].as_i64().unwrap_or(0) {
+                0 => "ok".to_owned(),
+                strikes => format!("{strikes} failed in a row"),
+            },
+        };
         rows.push_str(&format!(
-            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.1} s ago</td><td>{done}</td><td>{per_job}</td></tr>",
+            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.1} s ago</td><td>{done}</td><td>{per_job}</td><td>{standing}</td></tr>",
             escape(w["id"].as_str().unwrap_or("")),
             escape(w["host"].as_str().unwrap_or("")),
             escape(w["version"].as_str().unwrap_or("")),
@@ -639,13 +651,13 @@ pub async fn workers(State(state): State<AppState>) -> Result<Response, Problem>
     }
     if rows.is_empty() {
         rows.push_str(
-            "<tr><td colspan=\"7\">No workers heard from in the last two minutes.</td></tr>",
+            "<tr><td colspan=\"8\">No workers heard from in the last two minutes.</td></tr>",
         );
     }
     let body = format!(
         "<h1>Workers</h1><table id=\"worker-list\"><thead><tr><th>id</th><th>host</th><th>version</th>\
-         <th>current job</th><th>last heard</th><th>jobs done</th><th>time per job</th></tr></thead>\
-         <tbody>{rows}</tbody></table>"
+         <th>current job</th><th>last heard</th><th>jobs done</th><th>time per job</th>\
+         <th>standing</th></tr></thead><tbody>{rows}</tbody></table>"
     );
     Ok(shell("Workers", "", &body))
 }

@@ -15,8 +15,8 @@ use serde_json::{Map, Value, json};
 
 use super::AppState;
 use super::api::{
-    ComparisonBody, ComparisonPlan, LaunchBody, attachment, charge_runs, patch_labels,
-    plan_comparison, plan_experiment_runs,
+    ComparisonBody, ComparisonPlan, LaunchBody, attachment, charge_more, charge_runs, no_repeats,
+    patch_labels, plan_comparison, plan_experiment_runs,
 };
 use super::problem::{
     ApiQuery, ApiResult, JSON_BODY_LIMIT, Page, Problem, Seed, bounded_name, heavy_turn, id_of,
@@ -259,114 +259,204 @@ pub fn expand(
     Ok(indices.into_iter().map(decode).collect())
 }
 
-/// The sweep's grid points as comparisons (of one experiment per seed, for a base
-/// experiment): each axis value checked against the base alone first (so a refusal names the
-/// axis and value), then every point planned.
-pub fn plan_sweep(request: &SweepBody, name: &str) -> ApiResult<Vec<SweepPoint>> {
-    let (kind, base) = match (&request.comparison, &request.experiment) {
-        (Some(base @ Value::Object(_)), None) => (Base::Comparison, base),
-        (None, Some(base @ Value::Object(_))) => (Base::Experiment, base),
-        (Some(_), Some(_)) | (None, None) => {
-            return Err(Problem::unprocessable(
-                "give the sweep's base as `comparison` or as `experiment`, one of them",
-            ));
-        }
-        (Some(_), None) | (None, Some(_)) => {
+/// A sweep checked as far as it can be without building its points: its base planned once
+/// (every bound a launch has, on the base alone), every axis's path resolved (no two axes on
+/// one field) and every axis value planned on the base, and how many points it has. Building
+/// the points ([`SweepPlanner::points`]) then costs what the launch is charged for.
+pub struct SweepPlanner {
+    kind: Base,
+    base: Value,
+    name: String,
+    seeds: Vec<u64>,
+    axes: Vec<(String, Vec<String>, Vec<Value>)>,
+    chosen: Vec<Vec<usize>>,
+    runs_per_point: usize,
+}
+
+impl SweepPlanner {
+    /// Check `request` (named `name`) against every bound before any point is built.
+    pub fn new(request: SweepBody, name: &str) -> ApiResult<SweepPlanner> {
+        let SweepBody { comparison, experiment, grid, seeds, random, .. } = request;
+        let (kind, base) = match (comparison, experiment) {
+            (Some(base @ Value::Object(_)), None) => (Base::Comparison, base),
+            (None, Some(base @ Value::Object(_))) => (Base::Experiment, base),
+            (Some(_), Some(_)) | (None, None) => {
+                return Err(Problem::unprocessable(
+                    "give the sweep's base as `comparison` or as `experiment`, one of them",
+                ));
+            }
+            (Some(_), None) => {
+                return Err(Problem::unprocessable("comparison: give the base as an object"));
+            }
+            (None, Some(_)) => {
+                return Err(Problem::unprocessable("experiment: give the base as an object"));
+            }
+        };
+        if base.get("seeds").is_some() || base.get("seed").is_some() {
             return Err(Problem::unprocessable(format!(
-                "{}: give the base as an object",
-                if request.comparison.is_some() { "comparison" } else { "experiment" }
+                "{}.seed{}: a sweep's seeds are given in `seeds`, for every point",
+                kind.name(),
+                if kind == Base::Comparison { "s" } else { "" }
             )));
         }
-    };
-    if base.get("seeds").is_some() || base.get("seed").is_some() {
-        return Err(Problem::unprocessable(format!(
-            "{}.seed{}: a sweep's seeds are given in `seeds`, for every point",
-            kind.name(),
-            if kind == Base::Comparison { "s" } else { "" }
-        )));
-    }
-    if request.seeds.is_empty() || request.seeds.len() > MAX_SWEEP_SEEDS {
-        return Err(Problem::unprocessable(format!("seeds: give 1 to {MAX_SWEEP_SEEDS} seeds")));
-    }
-    let seed_values: Vec<u64> = request.seeds.iter().map(|s| s.0).collect();
-    let chosen = expand(&request.grid, seed_values.len(), request.random.as_ref())
-        .map_err(Problem::unprocessable)?;
-    let mut base = base.clone();
-    if kind == Base::Comparison {
-        base["seeds"] =
-            seed_values.iter().map(|s| crate::coordinator::views::seed_json(*s)).collect();
-    }
-    let invalid = |e: serde_json::Error, what: &str| Problem::unprocessable(format!("{what}: {e}"));
-    // A body's parse alone (an axis value's check), or its whole plan (a point).
-    let check = |value: Value, what: &str| -> ApiResult<()> {
-        match kind {
-            Base::Comparison => serde_json::from_value::<ComparisonBody>(value).map(drop),
-            Base::Experiment => serde_json::from_value::<LaunchBody>(value).map(drop),
+        if seeds.is_empty() || seeds.len() > MAX_SWEEP_SEEDS {
+            return Err(Problem::unprocessable(format!("seeds: give 1 to {MAX_SWEEP_SEEDS} seeds")));
         }
-        .map_err(|e| invalid(e, what))
-    };
-    let plan = |value: Value, what: &str| -> ApiResult<ComparisonPlan> {
+        let seeds: Vec<u64> = seeds.iter().map(|s| s.0).collect();
+        no_repeats("seeds", &seeds)?;
+        if let Some(Value::String(base_name)) = base.get("name") {
+            bounded_name(&format!("{}.name", kind.name()), base_name)?;
+        }
+        let chosen = expand(&grid, seeds.len(), random.as_ref()).map_err(Problem::unprocessable)?;
+        let mut planner = SweepPlanner {
+            kind,
+            base,
+            name: name.to_owned(),
+            seeds,
+            axes: Vec::new(),
+            chosen,
+            runs_per_point: 0,
+        };
+        // The base alone, with every seed: the bounds of a launch (sets per task, none twice,
+        // every setting in range, names) hold before anything is copied per value or point.
+        let (_, launches, demonstrator) =
+            planner.plan(planner.base.clone(), &planner.seeds, planner.kind.name())?;
+        planner.runs_per_point = launches.len() + demonstrator.len();
+        for (path, values) in grid.0 {
+            let at = path_segments(&path, kind).map_err(Problem::unprocessable)?;
+            // Two axes on one field (`dqn_episodes` and `config.dqn_episodes`), or one inside
+            // the other's (`config` and `config.dqn_episodes`): the later would silently win,
+            // and points would be labelled with values never applied.
+            if let Some((other, other_at, _)) = planner.axes.iter().find(|(_, other_at, _)| {
+                let common = other_at.len().min(at.len());
+                other_at[..common] == at[..common]
+            }) {
+                let why = if *other_at == at {
+                    format!("both set {}", at.join("."))
+                } else if other_at.len() < at.len() {
+                    format!("{} holds {}", other_at.join("."), at.join("."))
+                } else {
+                    format!("{} holds {}", at.join("."), other_at.join("."))
+                };
+                return Err(Problem::unprocessable(format!(
+                    "grid.{path}: the same field as grid.{other} ({why}); give each field one axis"
+                )));
+            }
+            planner.axes.push((path, at, values));
+        }
+        // Each axis value on the base alone (with one seed), so a refusal names the axis and
+        // the value.
+        let first = [planner.seeds[0]];
+        for (path, at, values) in &planner.axes {
+            for (index, value) in values.iter().enumerate() {
+                let mut single = planner.base.clone();
+                set_path(&mut single, at, value.clone(), path, kind)
+                    .map_err(Problem::unprocessable)?;
+                let shown: String = value.to_string().chars().take(80).collect();
+                planner.plan(single, &first, &format!("grid.{path}[{index}] = {shown}"))?;
+            }
+        }
+        Ok(planner)
+    }
+
+    /// The runs the sweep starts if every point starts as many as the base (an axis over
+    /// `fusions`, `bc` or `primitive_irl` changes that; [`SweepPlanner::points`] counts them).
+    pub fn estimated_runs(&self) -> usize {
+        self.chosen.len().saturating_mul(self.runs_per_point)
+    }
+
+    /// The request as stored with the sweep: what was checked, normalised (its base with the
+    /// typed fields only, the axes in order, the seeds).
+    pub fn request(&self, random: Option<&RandomSearch>) -> Value {
+        let mut grid = Map::new();
+        for (path, _, values) in &self.axes {
+            grid.insert(path.clone(), Value::Array(values.clone()));
+        }
+        let mut stored = json!({
+            "name": self.name,
+            "grid": grid,
+            "seeds": self.seeds.iter().map(|s| crate::coordinator::views::seed_json(*s)).collect::<Vec<_>>(),
+        });
+        stored[self.kind.name()] = self.base.clone();
+        if let Some(random) = random {
+            stored["random"] = json!({"count": random.count, "seed": random.seed.map(|s| s.0)});
+        }
+        stored
+    }
+
+    /// The axes as stored with the sweep: `[{path, values}]` in the request's order.
+    pub fn axes(&self) -> Value {
+        self.axes
+            .iter()
+            .map(|(path, _, values)| json!({"path": path, "values": values}))
+            .collect::<Vec<_>>()
+            .into()
+    }
+
+    /// A body's plan with `seeds`: a comparison's runs, or one experiment per seed.
+    fn plan(&self, mut body: Value, seeds: &[u64], what: &str) -> ApiResult<ComparisonPlan> {
+        let invalid = |e: serde_json::Error| Problem::unprocessable(format!("{what}: {e}"));
         let prefixed = |problem: Problem| problem.prefixed(&format!("{what}: "));
-        match kind {
+        match self.kind {
             Base::Comparison => {
-                let parsed: ComparisonBody =
-                    serde_json::from_value(value).map_err(|e| invalid(e, what))?;
+                body["seeds"] = seeds.iter().map(|s| crate::coordinator::views::seed_json(*s)).collect();
+                let parsed: ComparisonBody = serde_json::from_value(body).map_err(invalid)?;
                 plan_comparison(&parsed).map_err(prefixed)
             }
             Base::Experiment => {
-                let parsed: LaunchBody =
-                    serde_json::from_value(value).map_err(|e| invalid(e, what))?;
-                plan_experiment_runs(&parsed, &seed_values).map_err(prefixed)
+                let parsed: LaunchBody = serde_json::from_value(body).map_err(invalid)?;
+                plan_experiment_runs(&parsed, seeds).map_err(prefixed)
             }
         }
-    };
-    let mut segments = Vec::new();
-    for (path, values) in &request.grid.0 {
-        let at = path_segments(path, kind).map_err(Problem::unprocessable)?;
-        for (index, value) in values.iter().enumerate() {
-            let mut single = base.clone();
-            set_path(&mut single, &at, value.clone(), path, kind)
-                .map_err(Problem::unprocessable)?;
-            check(single, &format!("grid.{path}[{index}] = {value}"))?;
-        }
-        segments.push(at);
     }
-    let mut points = Vec::new();
-    let mut experiments = 0usize;
-    for choice in chosen {
-        let mut body = base.clone();
-        let mut values = Map::new();
-        let mut label = Vec::new();
-        for (axis, index) in choice.iter().enumerate() {
-            let (path, axis_values) = &request.grid.0[axis];
-            let value = axis_values[*index].clone();
-            set_path(&mut body, &segments[axis], value.clone(), path, kind)
-                .map_err(Problem::unprocessable)?;
-            label.push(format!("{path}={value}"));
-            values.insert(path.clone(), value);
+
+    /// Every grid point as a comparison (of one experiment per seed, for a base experiment).
+    pub fn points(&self) -> ApiResult<Vec<SweepPoint>> {
+        let mut points = Vec::with_capacity(self.chosen.len());
+        let mut experiments = 0usize;
+        for choice in &self.chosen {
+            let mut body = self.base.clone();
+            let mut values = Map::new();
+            let mut label = Vec::new();
+            for (axis, index) in choice.iter().enumerate() {
+                let (path, at, axis_values) = &self.axes[axis];
+                let value = axis_values[*index].clone();
+                set_path(&mut body, at, value.clone(), path, self.kind)
+                    .map_err(Problem::unprocessable)?;
+                label.push(format!("{path}={value}"));
+                values.insert(path.clone(), value);
+            }
+            let point_name = if label.is_empty() {
+                self.name.clone()
+            } else {
+                format!("{}/{}", self.name, label.join(","))
+            };
+            body["name"] = json!(point_name.chars().take(200).collect::<String>());
+            let what = format!("grid point {}", Value::Object(values.clone()));
+            let (comparison_name, launches, demonstrator) =
+                self.plan(body.clone(), &self.seeds, &what)?;
+            experiments += launches.len();
+            if experiments > MAX_SWEEP_EXPERIMENTS {
+                return Err(Problem::unprocessable(format!(
+                    "the sweep would launch more than the {MAX_SWEEP_EXPERIMENTS} experiments a \
+                     sweep may (each run of the base comparison starts {} of them)",
+                    launches.len() / self.seeds.len().max(1)
+                )));
+            }
+            if self.kind == Base::Comparison {
+                body["seeds"] =
+                    self.seeds.iter().map(|s| crate::coordinator::views::seed_json(*s)).collect();
+            }
+            points.push(SweepPoint {
+                values: Value::Object(values),
+                name: comparison_name,
+                request: body,
+                launches,
+                demonstrator,
+            });
         }
-        let point_name =
-            if label.is_empty() { name.to_owned() } else { format!("{name}/{}", label.join(",")) };
-        body["name"] = json!(point_name.chars().take(200).collect::<String>());
-        let what = format!("grid point {}", Value::Object(values.clone()));
-        let (comparison_name, launches, demonstrator) = plan(body.clone(), &what)?;
-        experiments += launches.len();
-        if experiments > MAX_SWEEP_EXPERIMENTS {
-            return Err(Problem::unprocessable(format!(
-                "the sweep would launch more than the {MAX_SWEEP_EXPERIMENTS} experiments a \
-                 sweep may (each run of the base comparison starts {} of them)",
-                launches.len() / request.seeds.len().max(1)
-            )));
-        }
-        points.push(SweepPoint {
-            values: Value::Object(values),
-            name: comparison_name,
-            request: body,
-            launches,
-            demonstrator,
-        });
+        Ok(points)
     }
-    Ok(points)
 }
 
 #[utoipa::path(post, path = "/api/v1/sweeps", request_body(content = Object, description = "{name, comparison: {the base comparison, as POST /comparisons takes it, without seeds} or experiment: {the base experiment, as POST /experiments takes it, without its seed}, grid: {dotted config path: [values]} (paths are under config unless they start with config, primitive_config, fusions, bc or primitive_irl for a comparison, config or method for an experiment), seeds: [..], random: {count, seed} (optional: draw count distinct points of the grid)}. At most 256 runs (points × seeds) and 1024 experiments; a larger sweep is a 422 naming the product and the limit, with nothing stored"), responses((status = 201, description = "The sweep launched: one comparison per grid point (of one experiment per seed, for a base experiment)"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
@@ -378,31 +468,47 @@ pub(crate) async fn launch_sweep(
 ) -> ApiResult<Response> {
     let bytes = read_body(raw, JSON_BODY_LIMIT, &state.bodies).await?;
     let request: SweepBody = parse_json(&headers, &bytes)?;
+    drop(bytes);
     if let Some(name) = &request.name {
         bounded_name("name", name)?;
     }
     let name = request.name.clone().unwrap_or_else(|| "sweep".into());
-    let points = plan_sweep(&request, &name)?;
+    let random = request.random.clone();
+    let experiment_base = request.experiment.is_some();
+    // Planning runs on the blocking pool inside a heavy turn: first the checks on the base
+    // alone (cheap), then the charge for the runs it starts, then the points.
     let _turn = heavy_turn(&state.heavy).await?;
-    let runs: usize = points.iter().map(|p| p.launches.len() + p.demonstrator.len()).sum();
-    if let Some(refused) = charge_runs(&state, &extensions, runs, "sweep") {
+    let planner = {
+        let name = name.clone();
+        tokio::task::spawn_blocking(move || SweepPlanner::new(request, &name))
+            .await
+            .map_err(Problem::internal)??
+    };
+    let estimate = planner.estimated_runs();
+    if let Some(refused) = charge_runs(&state, &extensions, estimate, "sweep") {
         return Ok(refused);
     }
-    let raw: Value =
-        serde_json::from_slice(&bytes).map_err(|e| Problem::bad_request(e.to_string()))?;
-    let axes: Value = request
-        .grid
-        .0
-        .iter()
-        .map(|(path, values)| json!({"path": path, "values": values}))
-        .collect::<Vec<_>>()
-        .into();
+    let (planner, points) = tokio::task::spawn_blocking(move || {
+        let points = planner.points();
+        (planner, points)
+    })
+    .await
+    .map_err(Problem::internal)?;
+    let points = points?;
+    let runs: usize = points.iter().map(|p| p.launches.len() + p.demonstrator.len()).sum();
+    if runs > estimate
+        && let Some(refused) = charge_more(&state, &extensions, runs - estimate, runs, "sweep")
+    {
+        return Ok(refused);
+    }
+    let raw = planner.request(random.as_ref());
+    let axes = planner.axes();
     let (sweep, groups) =
         state.engine.launch_sweep(&name, &raw, &axes, &points).await.map_err(|refusal| {
             match refusal {
                 Refusal::NotFound(detail) => Problem::unprocessable(format!(
                     "{}.demonstrations: {detail}",
-                    if request.experiment.is_some() { "experiment" } else { "comparison" }
+                    if experiment_base { "experiment" } else { "comparison" }
                 )),
                 other => other.into(),
             }
@@ -467,10 +573,17 @@ pub(crate) async fn rerun_sweep(
     State(state): State<AppState>,
     Path(id): Path<String>,
     headers: HeaderMap,
-) -> ApiResult<Json<Value>> {
+    extensions: axum::http::Extensions,
+) -> ApiResult<Response> {
     json_only(&headers)?;
     let key = id_of(&id, "sweep")?;
-    Ok(Json(state.engine.rerun_sweep(key).await?))
+    let _turn = heavy_turn(&state.heavy).await?;
+    // Every experiment it resumes is a run started again, counted as a launch is.
+    let runs = state.engine.sweep_rerunnable(key).await?;
+    if let Some(refused) = charge_runs(&state, &extensions, runs, "re-run") {
+        return Ok(refused);
+    }
+    Ok(Json(state.engine.rerun_sweep(key).await?).into_response())
 }
 
 #[utoipa::path(delete, path = "/api/v1/sweeps/{id}", params(("id" = String, Path, description = "The id")), responses((status = 204, description = "Deleted, with its comparisons and everything they own"), (status = 409, description = "An experiment of it is pending or running (cancel the sweep first)", content_type = "application/problem+json"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
@@ -511,6 +624,7 @@ pub(crate) async fn export_sweep(
         "arrow" => ("application/vnd.apache.arrow.file", "arrow"),
         other => return Err(Problem::bad_request(format!("format: csv or arrow, got {other:?}"))),
     };
+    let turn = heavy_turn(&state.heavy).await?;
     let view = state.engine.sweep_view(key).await?;
     let bytes = tokio::task::spawn_blocking(move || -> anyhow::Result<Vec<u8>> {
         let table = crate::export::sweep_table(&view)?;
@@ -524,7 +638,7 @@ pub(crate) async fn export_sweep(
             (header::CONTENT_TYPE, content_type.to_owned()),
             (header::CONTENT_DISPOSITION, attachment(&format!("sweep-{key}.{extension}"))),
         ],
-        bytes,
+        super::download::held(bytes, turn),
     )
         .into_response())
 }
@@ -545,6 +659,7 @@ pub(crate) async fn extend(
     let key = id_of(&id, "experiment")?;
     let bytes = read_body(raw, JSON_BODY_LIMIT, &state.bodies).await?;
     let body: ExtendBody = parse_json(&headers, &bytes)?;
+    let _turn = heavy_turn(&state.heavy).await?;
     Ok(Json(state.engine.extend(key, Some(body.irl_iterations)).await?))
 }
 
@@ -556,6 +671,7 @@ pub(crate) async fn resume(
 ) -> ApiResult<Json<Value>> {
     json_only(&headers)?;
     let key = id_of(&id, "experiment")?;
+    let _turn = heavy_turn(&state.heavy).await?;
     Ok(Json(state.engine.extend(key, None).await?))
 }
 

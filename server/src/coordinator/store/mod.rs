@@ -75,6 +75,7 @@ const SQLITE_MIGRATIONS: &[(i64, &str, &str)] = &[
     (6, "strata", include_str!("../../../../migrations/sqlite/0006_strata.sql")),
     (7, "labels", include_str!("../../../../migrations/sqlite/0007_labels.sql")),
     (8, "studies", include_str!("../../../../migrations/sqlite/0008_studies.sql")),
+    (9, "quarantine", include_str!("../../../../migrations/sqlite/0009_quarantine.sql")),
 ];
 const POSTGRES_MIGRATIONS: &[(i64, &str, &str)] = &[
     (1, "initial", include_str!("../../../../migrations/postgres/0001_initial.sql")),
@@ -85,6 +86,7 @@ const POSTGRES_MIGRATIONS: &[(i64, &str, &str)] = &[
     (6, "strata", include_str!("../../../../migrations/postgres/0006_strata.sql")),
     (7, "labels", include_str!("../../../../migrations/postgres/0007_labels.sql")),
     (8, "studies", include_str!("../../../../migrations/postgres/0008_studies.sql")),
+    (9, "quarantine", include_str!("../../../../migrations/postgres/0009_quarantine.sql")),
 ];
 
 /// The server-side limits every Postgres connection of the store sets (unless its URL's
@@ -794,6 +796,12 @@ pub struct WorkerRow {
     pub jobs_done: i64,
     /// Seconds spent on finished jobs.
     pub busy_seconds: f64,
+    /// Attempts failed or refused in a row since its last success or quarantine.
+    pub strikes: i64,
+    /// Quarantines since its last success (each twice as long as the one before).
+    pub quarantines: i64,
+    /// Quarantined until then (Unix ms, the database's clock); `None` when it is not.
+    pub quarantined_until: Option<i64>,
 }
 
 /// A stored event.
@@ -826,15 +834,7 @@ impl Store {
         kinds: &[String],
     ) -> Result<bool> {
         let sql = q::claimable(self.backend, kinds.len(), 0);
-        let mut query = sqlx::query(&sql)
-            .bind(worker)
-            .bind(offer.kernel)
-            .bind(offer.tch_kernel)
-            .bind(offer.tch_device);
-        for kind in kinds {
-            query = query.bind(kind);
-        }
-        Ok(query.fetch_optional(&self.pool).await?.is_some())
+        Ok(q::bind_claim(&sql, worker, offer, kinds, &[]).fetch_optional(&self.pool).await?.is_some())
     }
 
     /// Store the learner state a training attempt produced, in a statement of its own before

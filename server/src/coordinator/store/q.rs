@@ -594,9 +594,13 @@ pub(super) fn claimable(backend: Backend, kinds: usize, excluded: usize) -> Stri
          WHEN e.backend = 'tch' THEN ($3 <> '' AND COALESCE(e.kernel, $3) = $3 \
          AND (e.device IS NULL OR e.device = $4 OR e.device = $3)) \
          ELSE COALESCE(e.kernel, $2) = $2 END \
-         FROM experiments e WHERE e.id = jobs.experiment_id), TRUE))"
+         FROM experiments e WHERE e.id = jobs.experiment_id), TRUE)) \
+         AND NOT EXISTS (SELECT 1 FROM workers q WHERE q.id = $1 AND q.quarantined_until > {now}) \
+         AND (jobs.failed_by IS NULL OR jobs.failed_by <> $1 OR jobs.available_at <= {now} - {AWAY_MS} \
+         OR NOT EXISTS (SELECT 1 FROM workers o WHERE o.id <> $1 AND o.last_seen >= $5 - {ONLINE_MS} \
+         AND COALESCE(o.quarantined_until, 0) <= {now}))"
     );
-    let mut next = 5;
+    let mut next = 6;
     if kinds > 0 {
         let list: Vec<String> = (0..kinds).map(|i| format!("${}", next + i)).collect();
         sql.push_str(&format!(" AND kind IN ({})", list.join(", ")));
@@ -612,6 +616,36 @@ pub(super) fn claimable(backend: Backend, kinds: usize, excluded: usize) -> Stri
     sql
 }
 
+/// How long a worker counts as online after it was last heard from (ms).
+pub const ONLINE_MS: i64 = 30_000;
+/// How long a job waits for another worker than the one that failed it last before that one
+/// may take it again (ms).
+pub const AWAY_MS: i64 = 60_000;
+
+/// A claim query of [`claimable`] with its parameters bound, in their placeholders' order:
+/// the one place they are bound (the claim and the idle poll's look both use it).
+pub(super) fn bind_claim<'q>(
+    sql: &'q str,
+    worker: &'q str,
+    offer: Offer<'q>,
+    kinds: &'q [String],
+    excluded: &'q [i64],
+) -> sqlx::query::Query<'q, sqlx::Any, sqlx::any::AnyArguments<'q>> {
+    let mut query = sqlx::query(sql)
+        .bind(worker)
+        .bind(offer.kernel)
+        .bind(offer.tch_kernel)
+        .bind(offer.tch_device)
+        .bind(now_ms());
+    for kind in kinds {
+        query = query.bind(kind);
+    }
+    for id in excluded {
+        query = query.bind(*id);
+    }
+    query
+}
+
 /// The next job ready for `worker`, locked; jobs other claimers hold are skipped (Postgres's
 /// `SKIP LOCKED`), as are the `excluded` ids. The worker's own warm starts come first.
 pub async fn claim_candidate(
@@ -625,18 +659,7 @@ pub async fn claim_candidate(
     if tx.backend() == Backend::Postgres {
         sql.push_str(" FOR NO KEY UPDATE OF jobs SKIP LOCKED");
     }
-    let mut query = sqlx::query(&sql)
-        .bind(worker)
-        .bind(offer.kernel)
-        .bind(offer.tch_kernel)
-        .bind(offer.tch_device);
-    for kind in kinds {
-        query = query.bind(kind);
-    }
-    for id in excluded {
-        query = query.bind(*id);
-    }
-    let row = query.fetch_optional(tx.connection()).await?;
+    let row = bind_claim(&sql, worker, offer, kinds, excluded).fetch_optional(tx.connection()).await?;
     row.as_ref().map(JobRow::from_row).transpose()
 }
 
@@ -1190,13 +1213,16 @@ pub async fn seen_worker(tx: &mut Tx, id: &str) -> Result<()> {
 /// Workers heard from since `since`, with the jobs they hold and what they finished (from the
 /// jobs and attempts tables, so nothing but a heartbeat writes a worker's row).
 pub async fn workers(tx: &mut Tx, since: i64) -> Result<Vec<WorkerRow>> {
-    let rows = sqlx::query(
+    let now = now_sql(tx.backend());
+    let rows = sqlx::query(&format!(
         "SELECT w.id, w.host, w.version, w.slots, w.capabilities, w.last_seen, \
          (SELECT COUNT(*) FROM attempts a WHERE a.worker_id = w.id AND a.outcome = 'succeeded'), \
          (SELECT CAST(SUM(a.ended_at - a.started_at) AS BIGINT) FROM attempts a \
-          WHERE a.worker_id = w.id AND a.outcome = 'succeeded') \
+          WHERE a.worker_id = w.id AND a.outcome = 'succeeded'), \
+         w.strikes, w.quarantines, \
+         CASE WHEN w.quarantined_until > {now} THEN w.quarantined_until END \
          FROM workers w WHERE w.last_seen >= $1 ORDER BY w.id",
-    )
+    ))
     .bind(since)
     .fetch_all(tx.connection())
     .await?;
@@ -1222,10 +1248,114 @@ pub async fn workers(tx: &mut Tx, since: i64) -> Result<Vec<WorkerRow>> {
             last_heartbeat: row.try_get(5)?,
             jobs_done: row.try_get(6)?,
             busy_seconds: row.try_get::<Option<i64>, _>(7)?.unwrap_or(0) as f64 / 1000.0,
+            strikes: row.try_get(8)?,
+            quarantines: row.try_get(9)?,
+            quarantined_until: row.try_get(10)?,
             id,
         });
     }
     Ok(workers)
+}
+
+/// Attempts in a row, failed or refused, after which a worker is quarantined.
+pub const QUARANTINE_STRIKES: i64 = 3;
+
+/// Count a failed or refused attempt against `worker` (a strike). At
+/// [`QUARANTINE_STRIKES`] in a row, when another worker is online to take its jobs, it is
+/// quarantined for `base_ms` × 2^(its quarantines since its last success), at most `most_ms`,
+/// and its strikes start again: returns the quarantine's length then. A worker alone is never
+/// quarantined (nobody else would run its jobs; they fail at their allowance instead).
+pub async fn strike_worker(
+    tx: &mut Tx,
+    worker: &str,
+    base_ms: i64,
+    most_ms: i64,
+) -> Result<Option<i64>> {
+    let Some(row) = sqlx::query("SELECT strikes, quarantines FROM workers WHERE id = $1")
+        .bind(worker)
+        .fetch_optional(tx.connection())
+        .await?
+    else {
+        return Ok(None);
+    };
+    let (strikes, quarantines): (i64, i64) = (row.try_get(0)?, row.try_get(1)?);
+    if strikes + 1 < QUARANTINE_STRIKES || !another_worker_online(tx, worker).await? {
+        sqlx::query("UPDATE workers SET strikes = strikes + 1 WHERE id = $1")
+            .bind(worker)
+            .execute(tx.connection())
+            .await?;
+        return Ok(None);
+    }
+    let length = base_ms.saturating_mul(1i64 << quarantines.clamp(0, 20)).min(most_ms);
+    sqlx::query(&format!(
+        "UPDATE workers SET strikes = 0, quarantines = quarantines + 1, \
+         quarantined_until = {} + $1 WHERE id = $2",
+        now_sql(tx.backend())
+    ))
+    .bind(length)
+    .bind(worker)
+    .execute(tx.connection())
+    .await?;
+    Ok(Some(length))
+}
+
+/// A success: `worker`'s strikes and quarantines start again (a write only when it had any).
+pub async fn clear_strikes(tx: &mut Tx, worker: &str) -> Result<()> {
+    sqlx::query(
+        "UPDATE workers SET strikes = 0, quarantines = 0 \
+         WHERE id = $1 AND (strikes > 0 OR quarantines > 0)",
+    )
+    .bind(worker)
+    .execute(tx.connection())
+    .await?;
+    Ok(())
+}
+
+/// Remember that `worker` failed `job` last, so it goes to another worker first.
+pub async fn set_failed_by(tx: &mut Tx, job: i64, worker: &str) -> Result<()> {
+    sqlx::query("UPDATE jobs SET failed_by = $1 WHERE id = $2")
+        .bind(worker)
+        .bind(job)
+        .execute(tx.connection())
+        .await?;
+    Ok(())
+}
+
+/// How many workers' attempts at `job` failed.
+pub async fn failing_workers(tx: &mut Tx, job: i64) -> Result<i64> {
+    let row = sqlx::query(
+        "SELECT COUNT(DISTINCT worker_id) FROM attempts WHERE job_id = $1 AND outcome = 'failed'",
+    )
+    .bind(job)
+    .fetch_one(tx.connection())
+    .await?;
+    Ok(row.try_get(0)?)
+}
+
+/// Whether a worker other than `worker` is online (heard from within [`ONLINE_MS`]) and not
+/// quarantined.
+pub async fn another_worker_online(tx: &mut Tx, worker: &str) -> Result<bool> {
+    let row = sqlx::query(&format!(
+        "SELECT 1 FROM workers WHERE id <> $1 AND last_seen >= $2 \
+         AND COALESCE(quarantined_until, 0) <= {} LIMIT 1",
+        now_sql(tx.backend())
+    ))
+    .bind(worker)
+    .bind(now_ms() - ONLINE_MS)
+    .fetch_optional(tx.connection())
+    .await?;
+    Ok(row.is_some())
+}
+
+/// Workers quarantined now.
+pub async fn quarantined_workers(tx: &mut Tx) -> Result<i64> {
+    let row = sqlx::query(&format!(
+        "SELECT COUNT(*) FROM workers WHERE quarantined_until > {}",
+        now_sql(tx.backend())
+    ))
+    .fetch_one(tx.connection())
+    .await?;
+    Ok(row.try_get(0)?)
 }
 
 /// Append an event; returns its id.
@@ -1377,6 +1507,8 @@ pub async fn counts(tx: &mut Tx, since: i64) -> Result<(Vec<(String, String, i64
     }
     let online =
         sqlx::query(METRICS_QUERIES[2]).bind(since).fetch_one(tx.connection()).await?.try_get(0)?;
+    // The workers table holds one row per worker (the offline are pruned): read whole.
+    out.push(("workers".to_owned(), "quarantined".to_owned(), quarantined_workers(tx).await?));
     Ok((out, online))
 }
 
