@@ -99,8 +99,8 @@ impl TestCase {
         }
         let wide: Vec<i64> = numbers.iter().map(|n| i64::from(*n)).collect();
         TestCase::new(self.seed, Some(&wide))?;
-        let patterns = scenario::parse_sequence(&numbers)
-            .map_err(|e| CaseError::sequence(e.to_string()))?;
+        let patterns =
+            scenario::parse_sequence(&numbers).map_err(|e| CaseError::sequence(e.to_string()))?;
         scenario::sequence_start(&patterns, &world.scenario)
             .map_err(|e| CaseError::sequence(e.to_string()))?;
         Ok(())
@@ -644,6 +644,25 @@ mod tests {
         assert!(cases.iter().all(|c| c.seed >> 63 == 1 && c.sequence.is_some()));
         assert_eq!(cases, test_cases(Task::Combined, 1, 5));
         assert!(test_cases(Task::Climb, 1, 5).iter().all(|c| c.sequence.is_none()));
+    }
+
+    #[test]
+    fn a_case_is_refused_naming_the_part_that_is_wrong() {
+        let world = WorldConfig::default();
+        let refused = |sequence: &[i64]| TestCase::new(1, Some(sequence)).unwrap_err();
+        assert_eq!(refused(&[1, 2, 9, 4]).field, "sequence[2]");
+        assert_eq!(refused(&[1, 2, -1, 300]).field, "sequence[2]");
+        assert_eq!(refused(&[1, 2, 3]).field, "sequence");
+        assert!(refused(&[1, 2, 3]).problem.contains("got 3"));
+        // Every generated case passes; a sequence whose spread leaves the bounds does not.
+        for case in test_cases(Task::Combined, 7, 20) {
+            case.check(Task::Combined, &world).unwrap();
+        }
+        let widening = TestCase::new(1, Some(&[1, 3, 1, 3])).unwrap();
+        assert_eq!(widening.check(Task::Combined, &world).unwrap_err().field, "sequence");
+        let given = TestCase::new(1, Some(&[1, 2, 3, 4])).unwrap();
+        assert!(given.check(Task::Climb, &world).unwrap_err().problem.contains("combined"));
+        assert!(TestCase::new(1, None).unwrap().check(Task::Climb, &world).is_ok());
     }
 
     #[test]

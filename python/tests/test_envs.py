@@ -340,3 +340,68 @@ def test_a_generated_set_carries_the_true_reward_when_its_seed_is_given(demos):
         abs_uav.load_trajectories(path, generated_seed=seed + 1)
     with pytest.raises(ValueError, match="one reward at a time"):
         abs_uav.load_trajectories(path, weights=[1.0], generated_seed=seed)
+
+
+def _longest_stall_while(call, seconds=0.6):
+    """Run ``call`` over and over on another thread for about ``seconds``, the main thread
+    counting meanwhile: the longest the main thread went without a turn, and the shortest one
+    call took. A call that held the interpreter's lock would stall the main thread for at least
+    its whole length."""
+    import threading
+    import time
+
+    durations = []
+    stop = threading.Event()
+
+    def worker():
+        while not stop.is_set():
+            start = time.perf_counter()
+            call()
+            durations.append(time.perf_counter() - start)
+
+    thread = threading.Thread(target=worker)
+    thread.start()
+    end = time.perf_counter() + seconds
+    last = time.perf_counter()
+    longest = 0.0
+    while time.perf_counter() < end or not durations:
+        now = time.perf_counter()
+        longest = max(longest, now - last)
+        last = now
+    stop.set()
+    thread.join()
+    return longest, min(durations)
+
+
+def test_long_native_calls_release_the_interpreter():
+    # phi of 600,000 combined rows, and a vector environment of 2,048 worlds: each call long
+    # enough that holding the lock through it would show.
+    width = len(abs_uav.task_spec("combined")["state"])
+    rows = 600_000
+    states = np.tile(np.array([320.0, 180.0, 320.0, 180.0, 90.0, 90.0])[:width], rows).astype("<f8").tobytes()
+    lost = bytes(rows)
+    stall, call = _longest_stall_while(lambda: abs_uav._native.features_of("combined", states, lost, None))
+    assert call > 0.02, f"the call took {call:.3f} s: too short to tell"
+    assert stall < call / 2, f"the main thread stalled {stall:.3f} s during a {call:.3f} s call"
+    stall, call = _longest_stall_while(lambda: abs_uav._native.VectorEnv("combined", 2048, None, None, None, 1))
+    assert call > 0.02, f"the call took {call:.3f} s: too short to tell"
+    assert stall < call / 2, f"the main thread stalled {stall:.3f} s during a {call:.3f} s call"
+
+
+def test_features_of_bounds_its_output_and_names_a_bad_row():
+    dimension = abs_uav.task_spec("climb")["default_feature_dimension"]
+    rows = (256 << 20) // (8 * dimension) + 1
+    with pytest.raises(ValueError, match="fewer rows"):
+        abs_uav._native.features_of("climb", bytes(16 * rows), bytes(rows), None)
+    bad = np.array([[100.0, 50.0], [np.nan, 50.0]], dtype="<f8").tobytes()
+    with pytest.raises(ValueError, match=r"states\[1\]\[0\]: not a finite number"):
+        abs_uav._native.features_of("climb", bad, bytes(2), None)
+
+
+def test_every_native_entry_point_turns_bad_input_into_a_value_error():
+    with pytest.raises(ValueError):
+        abs_uav._native.features_of("nope", b"", b"", None)
+    with pytest.raises(ValueError):
+        abs_uav._native.VectorEnv("climb", 0, None, None, None, None)
+    with pytest.raises(ValueError):
+        abs_uav._native.NativePolicy(b"not a policy")

@@ -358,7 +358,8 @@ impl<W: std::io::Write> TarFiles<W> {
 
 impl<W: std::io::Write> Files for TarFiles<W> {
     fn file(&mut self, path: &str, bytes: &[u8]) -> Result<()> {
-        let name = if self.top.is_empty() { path.to_owned() } else { format!("{}/{path}", self.top) };
+        let name =
+            if self.top.is_empty() { path.to_owned() } else { format!("{}/{path}", self.top) };
         let mut header = tar::Header::new_ustar();
         header.set_size(bytes.len() as u64);
         header.set_mode(0o644);
@@ -567,6 +568,21 @@ mod tests {
         assert_eq!(spec["id"], json!("abs/Combined-v0"));
         assert_eq!(spec["max_episode_steps"], json!(Task::Combined.horizon()));
         assert!(dataset.files.iter().any(|(n, _)| n == "abs/namespace_metadata.json"));
+    }
+
+    #[test]
+    fn a_streamed_minari_archive_is_the_archive_built_whole_byte_for_byte() {
+        let set = set(Task::Combined, true);
+        let whole = minari(&set, "abs/test-v1").expect("writes").tar("").expect("tars");
+        let mut streamed = TarFiles::new(Vec::new(), "");
+        minari_into(&set, "abs/test-v1", &mut streamed).expect("writes");
+        assert_eq!(streamed.finish().expect("ends"), whole);
+        let names: Vec<String> = tar::Archive::new(whole.as_slice())
+            .entries()
+            .expect("reads")
+            .map(|e| e.expect("entry").path().expect("path").to_string_lossy().into_owned())
+            .collect();
+        assert!(names.contains(&"abs/test-v1/data/1/part-0.arrow".to_owned()), "{names:?}");
     }
 
     #[test]

@@ -631,6 +631,24 @@ fn evaluate_flies_the_demonstrator_on_any_case_with_the_same_json_as_a_policy() 
         "climb",
     ]));
     assert!(error.contains("not demonstrator"), "{error}");
+    // A case is checked by the same rule as the service's: the part that is wrong is named.
+    let case = |task: &str, sequence: &str| {
+        stderr_of_failure(&abs(&[
+            "evaluate",
+            "--agent",
+            "demonstrator",
+            "--task",
+            task,
+            "--sequence",
+            sequence,
+        ]))
+    };
+    let error = case("combined", "1,2,9,4");
+    assert!(error.contains("--sequence[2]: pattern 9 is not one of 1"), "{error}");
+    let error = case("combined", "1,3,1,3");
+    assert!(error.contains("--sequence: sequence") && error.contains("half-spacing"), "{error}");
+    let error = case("climb", "1,2,3,4");
+    assert!(error.contains("combined task only"), "{error}");
 }
 
 /// The Python of the virtual environment with `imitation` that `.ci/run` makes, or

@@ -116,12 +116,11 @@ impl Hand {
     }
 
     async fn connect_to(grpc: &str, id: &str) -> Hand {
-        let channel =
-            tonic::transport::Endpoint::from_shared(format!("http://{grpc}"))
-                .unwrap()
-                .connect()
-                .await
-                .unwrap();
+        let channel = tonic::transport::Endpoint::from_shared(format!("http://{grpc}"))
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
         Hand {
             client: WorkerClient::new(channel)
                 .max_decoding_message_size(1 << 28)
@@ -619,6 +618,11 @@ fn peak_growth(coordinator: &Coordinator, bomb: impl FnOnce()) -> f64 {
     let after = memory_mib(pid, "VmHWM");
     eprintln!("peak RSS {before:.1} MiB before, {after:.1} MiB after");
     after - before
+}
+
+/// Start `pid`'s peak resident set (`VmHWM`) again from its current size.
+fn reset_peak(pid: u32) {
+    std::fs::write(format!("/proc/{pid}/clear_refs"), "5").unwrap();
 }
 
 /// An NPZ of `steps` climb steps of 1-byte zeros: a few kilobytes compressed.
@@ -1310,16 +1314,19 @@ fn sweep_bombs_are_refused_by_name_before_any_point_is_planned() {
     let climb = upload_bundled(&coordinator, "climb");
     let sweeps = coordinator.url("/api/v1/sweeps");
     let experiment = |extra: Value| {
-        let mut base = json!({"method": "irl", "task": "climb", "demonstrations": [climb], "config": tiny()});
+        let mut base =
+            json!({"method": "irl", "task": "climb", "demonstrations": [climb], "config": tiny()});
         for (key, value) in extra.as_object().unwrap() {
             base[key] = value.clone();
         }
         base
     };
+    reset_peak(coordinator.process.pid());
     let growth = peak_growth(&coordinator, || {
         // 150,000 names of one set in the base of a 256-point sweep: 0.8 MB of body.
         let repeated = json!({"experiment": experiment(json!({"demonstrations": vec![climb.clone(); 150_000]})),
-                              "grid": {"dqn_episodes": (1..=256).collect::<Vec<_>>()}, "seeds": [1]});
+                              "grid": {"dqn_episodes": (1..=64).collect::<Vec<_>>(), "hidden": [[8], [16], [32], [64]]},
+                              "seeds": [1]});
         let body = serde_json::to_vec(&repeated).unwrap();
         assert!(body.len() < 1 << 20, "{} bytes", body.len());
         let answer = post(&sweeps, "application/json", &body);
@@ -1331,7 +1338,8 @@ fn sweep_bombs_are_refused_by_name_before_any_point_is_planned() {
         let detail = post_json(&sweeps, &comparison).problem(422);
         assert!(detail.contains("demonstrations.climb: at most 32 sets"), "{detail}");
         // A 900 KB name inside the base.
-        let named = json!({"experiment": experiment(json!({"name": "n".repeat(900_000)})), "seeds": [1]});
+        let named =
+            json!({"experiment": experiment(json!({"name": "n".repeat(900_000)})), "seeds": [1]});
         let detail = post_json(&sweeps, &named).problem(422);
         assert!(detail.contains("experiment.name: at most 200 characters"), "{detail}");
         let named = json!({"comparison": {"name": "n".repeat(900_000), "demonstrations": {}}, "seeds": [1]});
@@ -1353,7 +1361,7 @@ fn sweep_bombs_are_refused_by_name_before_any_point_is_planned() {
         assert!(detail.contains("config holds config.dqn_episodes"), "{detail}");
         // An axis value out of bounds is named with its axis, before any point is built.
         let hidden = json!({"experiment": experiment(json!({})), "seeds": [1],
-                            "grid": {"hidden": [[16], vec![8; 10_000]], "dqn_episodes": (1..=128).collect::<Vec<_>>()}});
+                            "grid": {"hidden": [[16], vec![8; 10_000]], "dqn_episodes": (1..=64).collect::<Vec<_>>()}});
         let detail = post_json(&sweeps, &hidden).problem(422);
         assert!(detail.contains("grid.hidden[1]") && detail.contains("config.hidden"), "{detail}");
     });
@@ -1408,12 +1416,22 @@ fn evaluation_cases_are_checked_at_the_door() {
     let detail = evaluate(&composite, json!([1, 2, 3])).problem(422);
     assert!(detail.contains("cases[1].sequence: give 4 pattern numbers, got 3"), "{detail}");
     let detail = evaluate(&composite, json!([1, 3, 1, 3])).problem(422);
-    assert!(detail.contains("cases[1].sequence: sequence") && detail.contains("half-spacing"), "{detail}");
+    assert!(
+        detail.contains("cases[1].sequence: sequence") && detail.contains("half-spacing"),
+        "{detail}"
+    );
     let detail = evaluate(&primitive, json!([1, 2, 3, 4])).problem(422);
-    assert!(detail.contains("cases[1].sequence: a pattern sequence applies to the combined task only"), "{detail}");
+    assert!(
+        detail.contains("cases[1].sequence: a pattern sequence applies to the combined task only"),
+        "{detail}"
+    );
     // A good case of the demonstrator is queued.
     let queued = evaluate(&composite, json!([1, 2, 3, 4]));
-    assert!(queued.status == 202 || queued.status == 200, "{}", String::from_utf8_lossy(&queued.body));
+    assert!(
+        queued.status == 202 || queued.status == 200,
+        "{}",
+        String::from_utf8_lossy(&queued.body)
+    );
 }
 
 /// A demonstration set of many one-step episodes (within the memory a set may take) is
@@ -1438,6 +1456,8 @@ fn an_export_of_many_short_episodes_is_streamed_with_memory_bounded() {
     let url = coordinator.url(&format!("/api/v1/demonstrations/{id}/episodes?format=minari"));
     let mut entries = 0usize;
     let mut bytes = 0u64;
+    // The upload's own peak is forgotten first, so the export's growth cannot hide under it.
+    reset_peak(coordinator.process.pid());
     let growth = peak_growth(&coordinator, || {
         let response = agent().get(&url).call().unwrap();
         assert_eq!(response.headers()["content-type"], "application/x-tar");
@@ -1484,7 +1504,8 @@ fn one_step_npz(episodes: usize) -> Vec<u8> {
     use std::io::Write;
     let width = abs_core::Task::Climb.state_width();
     let row: Vec<f64> = (0..width).map(|j| 100.0 + j as f64).collect();
-    let obs: Vec<u8> = (0..2 * episodes).flat_map(|_| row.iter().flat_map(|v| v.to_le_bytes())).collect();
+    let obs: Vec<u8> =
+        (0..2 * episodes).flat_map(|_| row.iter().flat_map(|v| v.to_le_bytes())).collect();
     let acts: Vec<u8> = (0..episodes).flat_map(|_| 0i64.to_le_bytes()).collect();
     let indices: Vec<u8> = (1..episodes as i64).flat_map(|i| i.to_le_bytes()).collect();
     let mut writer = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
@@ -1530,7 +1551,8 @@ fn a_broken_worker_beside_an_honest_one_fails_no_experiment() {
     let grpc = coordinator.grpc.clone();
     std::thread::scope(|scope| {
         scope.spawn(|| {
-            let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+            let runtime =
+                tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
             runtime.block_on(async {
                 let mut hole = Hand::connect_to(&grpc, "black-hole").await;
                 let kinds = ["train_iteration", "evaluate", "clone_behaviour"];
@@ -1541,9 +1563,12 @@ fn a_broken_worker_beside_an_honest_one_fails_no_experiment() {
                     else {
                         continue;
                     };
-                    let garbage = v1::complete_request::Result::CloneBehaviour(
-                        v1::CloneBehaviourResult { policy: b"garbage".to_vec(), accuracy: 0.5, seconds: 0.0 },
-                    );
+                    let garbage =
+                        v1::complete_request::Result::CloneBehaviour(v1::CloneBehaviourResult {
+                            policy: b"garbage".to_vec(),
+                            accuracy: 0.5,
+                            seconds: 0.0,
+                        });
                     if hole.complete(&job, garbage).await.is_err() {
                         refused.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                     }
@@ -1556,7 +1581,8 @@ fn a_broken_worker_beside_an_honest_one_fails_no_experiment() {
         }
         // While it is quarantined, the workers view and /metrics say so.
         let workers = get(&coordinator.url("/api/v1/workers")).json();
-        let hole = workers["items"].as_array().unwrap().iter().find(|w| w["id"] == "black-hole").cloned();
+        let hole =
+            workers["items"].as_array().unwrap().iter().find(|w| w["id"] == "black-hole").cloned();
         let metrics = String::from_utf8(get(&coordinator.url("/metrics")).body).unwrap();
         done.store(true, std::sync::atomic::Ordering::Relaxed);
         let hole = hole.expect("the black hole is listed");
@@ -1595,7 +1621,10 @@ fn sweeps_and_resumes_are_counted_and_an_experiment_reopens_a_bounded_number_of_
     assert_eq!(first.status, 201, "{}", String::from_utf8_lossy(&first.body));
     let second = post_json(&coordinator.url("/api/v1/sweeps"), &sweep);
     assert!(second.problem(429).contains("starts 6 runs"), "1 + 6 + 6 > 12");
-    assert_eq!(get(&coordinator.url("/api/v1/sweeps")).json()["items"].as_array().unwrap().len(), 1);
+    assert_eq!(
+        get(&coordinator.url("/api/v1/sweeps")).json()["items"].as_array().unwrap().len(),
+        1
+    );
     let id = first.json()["id"].as_str().unwrap().to_owned();
     // Cancelled, its 4 experiments would be resumed by a re-run: 4 more than the 5 left.
     let cancelled = post_json(&coordinator.url(&format!("/api/v1/sweeps/{id}/cancel")), &json!({}));

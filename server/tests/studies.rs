@@ -242,6 +242,28 @@ fn studies(database: &Database) {
     assert_eq!(csv.lines().count(), rows.len() + 1);
     assert!(csv.lines().next().unwrap().contains("dqn_episodes,features.distance_bins,task,role"));
     assert!(get(&format!("{sweeps}/{id}/export?format=arrow")).body.starts_with(b"ARROW1"));
+    // `abs export` writes the same bytes to its file; a refusal leaves no file behind, and an
+    // id that would change the request is refused before anything is sent.
+    let dir = tempdir::Dir::new("export");
+    let file = dir.0.join("grouped.csv");
+    let abs_export = |args: &[&str]| {
+        std::process::Command::new(ABS)
+            .arg("export")
+            .args(args)
+            .args(["--coordinator", &format!("http://{}", coordinator.http)])
+            .output()
+            .unwrap()
+    };
+    let file_arg = file.to_str().unwrap();
+    let written = abs_export(&["--sweep", &id, "--format", "csv", "--output", file_arg]);
+    assert!(written.status.success(), "{}", String::from_utf8_lossy(&written.stderr));
+    assert_eq!(std::fs::read_to_string(&file).unwrap(), csv);
+    let missing = dir.0.join("missing.csv");
+    let refused = abs_export(&["--sweep", "999999", "--output", missing.to_str().unwrap()]);
+    assert!(!refused.status.success() && String::from_utf8_lossy(&refused.stderr).contains("404"));
+    assert!(std::fs::read_dir(&dir.0).unwrap().count() == 1, "only the first file is there");
+    let injected = abs_export(&["--sweep", &format!("{id}?format=arrow"), "--format", "csv"]);
+    assert!(String::from_utf8_lossy(&injected.stderr).contains("--sweep"), "refused by name");
 
     // Compare two runs: only what differs, both curves, both evaluations.
     let experiments = sweep["experiments"].as_array().unwrap();

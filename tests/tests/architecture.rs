@@ -268,7 +268,8 @@ fn every_python_entry_point_is_guarded() {
             let indent = line.len() - line.trim_start().len();
             let close = format!("{}}}", " ".repeat(indent));
             let end = (index..lines.len()).find(|&j| lines[j] == close).unwrap();
-            let name = line.trim_start().trim_start_matches("fn ").split(['(', '<']).next().unwrap();
+            let name =
+                line.trim_start().trim_start_matches("fn ").split(['(', '<']).next().unwrap();
             entries.push((name.to_owned(), lines[index..=end].join("\n")));
         }
     }

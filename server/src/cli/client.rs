@@ -62,11 +62,32 @@ impl Client {
 
     /// `GET path`.
     pub fn get(&self, path: &str) -> Result<Vec<u8>> {
+        self.answer(&format!("GET {path}"), self.get_request(path).call())
+    }
+
+    fn get_request(&self, path: &str) -> ureq::RequestBuilder<ureq::typestate::WithoutBody> {
         let mut request = self.agent.get(format!("{}{path}", self.base));
         if let Some(token) = &self.token {
             request = request.header("Authorization", format!("Bearer {token}"));
         }
-        self.answer(&format!("GET {path}"), request.call())
+        request
+    }
+
+    /// `GET path`, its body copied into `out` as it arrives (an answer of any size in bounded
+    /// memory); a refusal is read whole (a problem document is small) and named. The bytes
+    /// copied.
+    pub fn get_into(&self, path: &str, out: &mut dyn std::io::Write) -> Result<u64> {
+        let what = format!("GET {path}");
+        let mut response = self
+            .get_request(path)
+            .call()
+            .with_context(|| format!("{what}: cannot reach the coordinator at {}", self.base))?;
+        if response.status().as_u16() >= 400 {
+            self.answer(&what, Ok(response))?;
+            bail!("{what}: refused");
+        }
+        let mut reader = response.body_mut().with_config().limit(u64::MAX).reader();
+        std::io::copy(&mut reader, out).with_context(|| format!("{what}: reading the answer"))
     }
 
     /// `POST path` with a JSON body.
@@ -132,7 +153,10 @@ pub fn sweep(client: &Client, spec: &Path, wait: bool) -> Result<()> {
 }
 
 /// `abs export`: an experiment's `table` or a sweep's grouped table as `format` (csv or
-/// arrow), written to `output` (standard output without one).
+/// arrow), written to `output` (standard output without one) as it arrives, so an export of
+/// any size takes little memory. A file is written beside its name first and renamed into
+/// place only once the whole answer is in: a refusal or a cut connection leaves no partial
+/// file under the name asked for (and whatever was there before untouched).
 pub fn export(
     client: &Client,
     experiment: Option<&str>,
@@ -142,18 +166,52 @@ pub fn export(
     output: Option<&Path>,
 ) -> Result<()> {
     let path = match (experiment, sweep) {
-        (Some(id), None) => {
-            format!("/api/v1/experiments/{id}/export?table={table}&format={format}")
-        }
-        (None, Some(id)) => format!("/api/v1/sweeps/{id}/export?format={format}"),
+        (Some(id), None) => format!(
+            "/api/v1/experiments/{}/export?table={}&format={}",
+            word("--experiment", id)?,
+            word("--table", table)?,
+            word("--format", format)?
+        ),
+        (None, Some(id)) => format!(
+            "/api/v1/sweeps/{}/export?format={}",
+            word("--sweep", id)?,
+            word("--format", format)?
+        ),
         _ => bail!("give --experiment ID or --sweep ID"),
     };
-    let bytes = client.get(&path)?;
-    match output {
-        Some(file) => {
-            std::fs::write(file, &bytes).with_context(|| format!("writing {}", file.display()))?
-        }
-        None => std::io::stdout().lock().write_all(&bytes)?,
+    let Some(file) = output else {
+        let mut out = std::io::stdout().lock();
+        client.get_into(&path, &mut out)?;
+        return Ok(out.flush()?);
+    };
+    let mut part = file.as_os_str().to_owned();
+    part.push(".part");
+    let part = std::path::PathBuf::from(part);
+    let written = (|| -> Result<()> {
+        let mut out = std::io::BufWriter::new(
+            std::fs::File::create(&part).with_context(|| format!("writing {}", part.display()))?,
+        );
+        client.get_into(&path, &mut out)?;
+        out.into_inner()
+            .map_err(|error| error.into_error())
+            .and_then(|file| file.sync_all())
+            .with_context(|| format!("writing {}", part.display()))?;
+        std::fs::rename(&part, file).with_context(|| format!("writing {}", file.display()))
+    })();
+    if written.is_err() {
+        let _ = std::fs::remove_file(&part);
     }
-    Ok(())
+    written
+}
+
+/// `value` of `flag` as it goes into a URL: ids, table and format names are letters, digits and
+/// `-_.`; anything else (a `?` or `&` that would change the request) is refused, naming the flag.
+fn word<'a>(flag: &str, value: &'a str) -> Result<&'a str> {
+    if value.is_empty()
+        || value.len() > 64
+        || !value.bytes().all(|b| b.is_ascii_alphanumeric() || b"-_.".contains(&b))
+    {
+        bail!("{flag} {value:?}: give 1 to 64 letters, digits, '-', '_' or '.'");
+    }
+    Ok(value)
 }

@@ -866,7 +866,10 @@ impl Engine {
         for (job, _) in held {
             let Some(row) = self.store.job(job).await? else { continue };
             if let Some(attempt) = &row.current_attempt
-                && self.fail(&job.to_string(), attempt, None, "released", Ending::Released).await.is_ok()
+                && self
+                    .fail(&job.to_string(), attempt, None, "released", Ending::Released)
+                    .await
+                    .is_ok()
             {
                 released += 1;
             }

@@ -296,7 +296,8 @@ fn stream_archive(
             return;
         }
     };
-    let id = dataset_id.map_or_else(|| crate::datasets::default_dataset_id(set.task), str::to_owned);
+    let id =
+        dataset_id.map_or_else(|| crate::datasets::default_dataset_id(set.task), str::to_owned);
     // imitation's dataset is one Arrow stream of the whole set (its size that of the set);
     // Minari's is a pair of files per episode, made one episode at a time.
     let imitation = if format == "imitation" {
@@ -391,7 +392,10 @@ pub(crate) struct LaunchBody {
 }
 
 /// A list a client sent, refused with a 422 naming the entry when one repeats an earlier one.
-pub(crate) fn no_repeats<T: PartialEq + std::fmt::Debug>(field: &str, items: &[T]) -> ApiResult<()> {
+pub(crate) fn no_repeats<T: PartialEq + std::fmt::Debug>(
+    field: &str,
+    items: &[T],
+) -> ApiResult<()> {
     for (index, item) in items.iter().enumerate() {
         if let Some(first) = items[..index].iter().position(|other| other == item) {
             return Err(Problem::unprocessable(format!(
@@ -1282,7 +1286,8 @@ pub(crate) async fn metrics(State(state): State<AppState>) -> ApiResult<Response
         text.push_str(&format!("abs_jobs{{state=\"{key}\"}} {value}\n"));
     }
     text.push_str(&format!("# HELP abs_workers_online Workers heard from in the last 30 s.\n# TYPE abs_workers_online gauge\nabs_workers_online {online}\n"));
-    let quarantined = counts.iter().find(|c| c.0 == "workers" && c.1 == "quarantined").map_or(0, |c| c.2);
+    let quarantined =
+        counts.iter().find(|c| c.0 == "workers" && c.1 == "quarantined").map_or(0, |c| c.2);
     text.push_str(&format!("# HELP abs_workers_quarantined Workers given no job for now: their attempts failed or their results were refused too often in a row.\n# TYPE abs_workers_quarantined gauge\nabs_workers_quarantined {quarantined}\n"));
     state.engine.latencies.render(&mut text);
     Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], Body::from(text)).into_response())

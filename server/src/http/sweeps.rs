@@ -300,7 +300,9 @@ impl SweepPlanner {
             )));
         }
         if seeds.is_empty() || seeds.len() > MAX_SWEEP_SEEDS {
-            return Err(Problem::unprocessable(format!("seeds: give 1 to {MAX_SWEEP_SEEDS} seeds")));
+            return Err(Problem::unprocessable(format!(
+                "seeds: give 1 to {MAX_SWEEP_SEEDS} seeds"
+            )));
         }
         let seeds: Vec<u64> = seeds.iter().map(|s| s.0).collect();
         no_repeats("seeds", &seeds)?;
@@ -399,7 +401,8 @@ impl SweepPlanner {
         let prefixed = |problem: Problem| problem.prefixed(&format!("{what}: "));
         match self.kind {
             Base::Comparison => {
-                body["seeds"] = seeds.iter().map(|s| crate::coordinator::views::seed_json(*s)).collect();
+                body["seeds"] =
+                    seeds.iter().map(|s| crate::coordinator::views::seed_json(*s)).collect();
                 let parsed: ComparisonBody = serde_json::from_value(body).map_err(invalid)?;
                 plan_comparison(&parsed).map_err(prefixed)
             }

@@ -834,7 +834,10 @@ impl Store {
         kinds: &[String],
     ) -> Result<bool> {
         let sql = q::claimable(self.backend, kinds.len(), 0);
-        Ok(q::bind_claim(&sql, worker, offer, kinds, &[]).fetch_optional(&self.pool).await?.is_some())
+        Ok(q::bind_claim(&sql, worker, offer, kinds, &[])
+            .fetch_optional(&self.pool)
+            .await?
+            .is_some())
     }
 
     /// Store the learner state a training attempt produced, in a statement of its own before

@@ -659,7 +659,8 @@ pub async fn claim_candidate(
     if tx.backend() == Backend::Postgres {
         sql.push_str(" FOR NO KEY UPDATE OF jobs SKIP LOCKED");
     }
-    let row = bind_claim(&sql, worker, offer, kinds, excluded).fetch_optional(tx.connection()).await?;
+    let row =
+        bind_claim(&sql, worker, offer, kinds, excluded).fetch_optional(tx.connection()).await?;
     row.as_ref().map(JobRow::from_row).transpose()
 }
 
