@@ -844,15 +844,16 @@ fn features_of<'py>(
                  {MAX_FEATURES_BYTES} one call gives; ask for fewer rows at a time"
             )));
         }
-        // φ row by row, with the interpreter's lock released; each row read straight from the
-        // bytes given (no copy of the states).
-        let out = py.detach(|| -> PyResult<Vec<f64>> {
-            let mut out = vec![0.0; rows * map.dimension()];
+        // φ row by row, with the interpreter's lock released, each row read straight from the
+        // bytes given and written straight into the `bytes` object returned (no copy of either).
+        let dimension = map.dimension();
+        bytes_filled_detached(py, rows * dimension * 8, |out| {
             let mut row = vec![0.0; width];
-            for (index, ((bytes, flag), phi)) in states
+            let mut phi = vec![0.0; dimension];
+            for (index, ((bytes, flag), slot)) in states
                 .chunks_exact(8 * width)
                 .zip(lost)
-                .zip(out.chunks_exact_mut(map.dimension()))
+                .zip(out.chunks_exact_mut(8 * dimension))
                 .enumerate()
             {
                 for (j, (value, chunk)) in row.iter_mut().zip(bytes.chunks_exact(8)).enumerate() {
@@ -863,17 +864,56 @@ fn features_of<'py>(
                         )));
                     }
                 }
-                map.write(task, &row, *flag != 0, phi);
-            }
-            Ok(out)
-        })?;
-        PyBytes::new_with(py, out.len() * 8, |bytes| {
-            for (slot, value) in bytes.chunks_exact_mut(8).zip(&out) {
-                slot.copy_from_slice(&value.to_le_bytes());
+                map.write(task, &row, *flag != 0, &mut phi);
+                for (cell, value) in slot.chunks_exact_mut(8).zip(&phi) {
+                    cell.copy_from_slice(&value.to_le_bytes());
+                }
             }
             Ok(())
         })
     })
+}
+
+/// A new `bytes` object of `len` bytes, filled by `fill` with the interpreter's lock released:
+/// the object is made uninitialised under the lock (as CPython allows for an object nobody else
+/// holds yet), then written without it, so no Python thread waits while a large result is
+/// made or copied.
+#[allow(unsafe_code)]
+fn bytes_filled_detached<'py>(
+    py: Python<'py>,
+    len: usize,
+    fill: impl FnOnce(&mut [u8]) -> PyResult<()> + Send,
+) -> PyResult<Bound<'py, PyBytes>> {
+    /// The object's buffer, handed to the detached closure whole.
+    struct Buffer(*mut u8, usize);
+    // SAFETY: the buffer belongs to a `bytes` object no other thread can reach (it is not
+    // returned until the closure ends), and lives as long as the object held below.
+    unsafe impl Send for Buffer {}
+    impl Buffer {
+        fn into_slice<'a>(self) -> &'a mut [u8] {
+            // SAFETY: `self.0` points at `self.1` writable bytes (see `Send` above).
+            unsafe { std::slice::from_raw_parts_mut(self.0, self.1) }
+        }
+    }
+    let size = pyo3::ffi::Py_ssize_t::try_from(len)
+        .map_err(|_| value_error(format!("{len} bytes: too large for one object")))?;
+    // SAFETY: a NULL source makes an uninitialised object of `size` bytes, returned as a new
+    // reference (or NULL with the error set), which `from_owned_ptr_or_err` takes over.
+    let object = unsafe {
+        Bound::from_owned_ptr_or_err(
+            py,
+            pyo3::ffi::PyBytes_FromStringAndSize(std::ptr::null(), size),
+        )?
+    };
+    let bytes = object.cast_into::<PyBytes>().map_err(PyErr::from)?;
+    // SAFETY: the object is a `bytes` of `size` bytes; its buffer does not move while it lives.
+    let start = unsafe { pyo3::ffi::PyBytes_AsString(bytes.as_ptr()) }.cast::<u8>();
+    if start.is_null() {
+        return Err(PyErr::fetch(py));
+    }
+    let buffer = Buffer(start, len);
+    py.detach(move || fill(buffer.into_slice()))?;
+    Ok(bytes)
 }
 
 /// Panic inside the boundary's guard: how the tests check that a panic here reaches Python as

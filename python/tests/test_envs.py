@@ -344,46 +344,61 @@ def test_a_generated_set_carries_the_true_reward_when_its_seed_is_given(demos):
 
 def _longest_stall_while(call, seconds=0.6):
     """Run ``call`` over and over on another thread for about ``seconds``, the main thread
-    counting meanwhile: the longest the main thread went without a turn, and the shortest one
-    call took. A call that held the interpreter's lock would stall the main thread for at least
-    its whole length."""
+    counting meanwhile: the longest the main thread went without a turn while a call was under
+    way, and the shortest one call took. A call that held the interpreter's lock would stall the
+    main thread for its whole length. (What a call returns is freed after its end is taken.)"""
     import threading
     import time
 
-    durations = []
+    windows = []
+    failures = []
     stop = threading.Event()
 
     def worker():
-        while not stop.is_set():
-            start = time.perf_counter()
-            call()
-            durations.append(time.perf_counter() - start)
+        try:
+            while not stop.is_set():
+                start = time.perf_counter()
+                result = call()
+                windows.append((start, time.perf_counter()))
+                del result
+        except BaseException as error:  # handed to the main thread
+            failures.append(error)
 
     thread = threading.Thread(target=worker)
     thread.start()
     end = time.perf_counter() + seconds
     last = time.perf_counter()
-    longest = 0.0
-    while time.perf_counter() < end or not durations:
+    gaps = []
+    while thread.is_alive() and (time.perf_counter() < end or not windows):
         now = time.perf_counter()
-        longest = max(longest, now - last)
+        if now - last > 0.001:
+            gaps.append((last, now))
         last = now
     stop.set()
     thread.join()
-    return longest, min(durations)
+    if failures:
+        raise failures[0]
+    stall = max(
+        (min(b, d) - max(a, c) for a, b in gaps for c, d in windows if min(b, d) > max(a, c)),
+        default=0.0,
+    )
+    return stall, min(d - c for c, d in windows)
 
 
 def test_long_native_calls_release_the_interpreter():
-    # phi of 600,000 combined rows, and a vector environment of 2,048 worlds: each call long
+    # The measure itself: a builtin that keeps the lock stalls the main thread throughout.
+    stall, call = _longest_stall_while(lambda: sum(range(2_000_000)), seconds=0.3)
+    assert stall > call / 2, f"a call holding the lock stalled the main thread only {stall:.3f} s"
+    # phi of 300,000 combined rows, and a vector environment of 4,096 worlds: each call long
     # enough that holding the lock through it would show.
     width = len(abs_uav.task_spec("combined")["state"])
-    rows = 600_000
+    rows = 300_000
     states = np.tile(np.array([320.0, 180.0, 320.0, 180.0, 90.0, 90.0])[:width], rows).astype("<f8").tobytes()
     lost = bytes(rows)
     stall, call = _longest_stall_while(lambda: abs_uav._native.features_of("combined", states, lost, None))
     assert call > 0.02, f"the call took {call:.3f} s: too short to tell"
     assert stall < call / 2, f"the main thread stalled {stall:.3f} s during a {call:.3f} s call"
-    stall, call = _longest_stall_while(lambda: abs_uav._native.VectorEnv("combined", 2048, None, None, None, 1))
+    stall, call = _longest_stall_while(lambda: abs_uav._native.VectorEnv("combined", 4096, None, None, None, 1))
     assert call > 0.02, f"the call took {call:.3f} s: too short to tell"
     assert stall < call / 2, f"the main thread stalled {stall:.3f} s during a {call:.3f} s call"
 
