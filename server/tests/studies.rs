@@ -371,7 +371,7 @@ fn studies(database: &Database) {
         (0, Some(2))
     );
 
-    // Cancel and resume without end: the history keeps the latest 64 entries.
+    // Cancel and resume without end: an experiment reopens 64 times at most.
     let long = post_json(
         &coordinator.url("/api/v1/experiments"),
         &json!({"method": "irl", "task": "climb", "demonstrations": [climb],
@@ -381,7 +381,7 @@ fn studies(database: &Database) {
         .as_str()
         .unwrap()
         .to_owned();
-    for _ in 0..66 {
+    for _ in 0..64 {
         let cancel = post(
             &coordinator.url(&format!("/api/v1/experiments/{long}/cancel")),
             "application/json",
@@ -396,6 +396,12 @@ fn studies(database: &Database) {
         assert_eq!(resumed.status, 200, "{}", String::from_utf8_lossy(&resumed.body));
     }
     post(&coordinator.url(&format!("/api/v1/experiments/{long}/cancel")), "application/json", b"");
+    let refused = post(
+        &coordinator.url(&format!("/api/v1/experiments/{long}/resume")),
+        "application/json",
+        b"",
+    );
+    assert!(refused.problem(409).contains("resumed or extended 64 times"));
     let history = experiment(&long)["history"].as_array().unwrap().clone();
     assert_eq!(history.len(), 64);
     assert!(history.iter().all(|h| h["action"] == "resume" && h["status_before"] == "cancelled"));
