@@ -1632,6 +1632,7 @@ fn sweeps_and_resumes_are_counted_and_an_experiment_reopens_a_bounded_number_of_
     let rerun = post_json(&coordinator.url(&format!("/api/v1/sweeps/{id}/rerun")), &json!({}));
     assert_eq!(rerun.status, 200, "{}", String::from_utf8_lossy(&rerun.body));
     assert_eq!(rerun.json()["resumed"].as_array().unwrap().len(), 4);
+    assert_eq!(rerun.json()["not_resumed"], json!([]));
     // 1 + 6 + 1 (refused) + 4: another re-run of the 4 is more than is left.
     let again = post_json(&coordinator.url(&format!("/api/v1/sweeps/{id}/cancel")), &json!({}));
     assert_eq!(again.status, 200);
@@ -1646,11 +1647,23 @@ fn sweeps_and_resumes_are_counted_and_an_experiment_reopens_a_bounded_number_of_
         Settings { extra: vec!["--rate-limit".into(), "0".into()], ..Settings::default() };
     let coordinator = Coordinator::start(&database, &settings);
     let climb = upload_bundled(&coordinator, "climb");
+    // The experiment is a sweep's only run, so the sweep's re-run meets the same bound.
     let launched = post_json(
-        &coordinator.url("/api/v1/experiments"),
-        &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "config": tiny()}),
+        &coordinator.url("/api/v1/sweeps"),
+        &json!({"experiment": {"method": "irl", "task": "climb", "demonstrations": [climb], "config": tiny()},
+                "grid": {"dqn_episodes": [2]}, "seeds": [1]}),
     );
-    let experiment = launched.json()["id"].as_str().unwrap().to_owned();
+    assert_eq!(launched.status, 201, "{}", String::from_utf8_lossy(&launched.body));
+    let sweep = launched.json()["id"].as_str().unwrap().to_owned();
+    let view = get(&coordinator.url(&format!("/api/v1/sweeps/{sweep}"))).json();
+    let runs: Vec<&Value> = view["experiments"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|e| e["role"] != "demonstrator")
+        .collect();
+    assert_eq!(runs.len(), 1, "{view:#}");
+    let experiment = runs[0]["id"].as_str().unwrap().to_owned();
     let cancel = coordinator.url(&format!("/api/v1/experiments/{experiment}/cancel"));
     let resume = coordinator.url(&format!("/api/v1/experiments/{experiment}/resume"));
     for round in 0..64 {
@@ -1661,6 +1674,15 @@ fn sweeps_and_resumes_are_counted_and_an_experiment_reopens_a_bounded_number_of_
     assert_eq!(post_json(&cancel, &json!({})).status, 200);
     let detail = post_json(&resume, &json!({})).problem(409);
     assert!(detail.contains("resumed or extended 64 times"), "{detail}");
+    let rerun = post_json(&coordinator.url(&format!("/api/v1/sweeps/{sweep}/rerun")), &json!({}));
+    assert_eq!(rerun.status, 200, "{}", String::from_utf8_lossy(&rerun.body));
+    assert_eq!(rerun.json()["resumed"], json!([]), "{:#}", rerun.json());
+    let not_resumed = rerun.json()["not_resumed"].clone();
+    assert_eq!(not_resumed[0]["id"], experiment.as_str(), "{not_resumed:#}");
+    assert!(
+        not_resumed[0]["reason"].as_str().unwrap().contains("resumed or extended 64 times"),
+        "{not_resumed:#}"
+    );
     let view = get(&coordinator.url(&format!("/api/v1/experiments/{experiment}"))).json();
     assert_eq!(view["history"].as_array().unwrap().len(), 64);
     let jobs = jobs(&coordinator, &experiment);

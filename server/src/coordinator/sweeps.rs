@@ -115,25 +115,22 @@ impl Engine {
     }
 
     /// Run a sweep again: every failed or cancelled experiment resumes from its last recorded
-    /// iteration; those that succeeded, and those still going, are left as they are.
+    /// iteration; those that succeeded, and those still going, are left as they are, and one
+    /// that cannot be reopened (resumed meanwhile by another request, or reopened as often as
+    /// an experiment may be) is named under `not_resumed` with the reason.
     /// Resumes them [`RERUN_BATCH`] at a time, each batch in a transaction of its own, so a
     /// sweep of a thousand experiments never holds the database's write lock for all of them.
     pub async fn rerun_sweep(&self, id: i64) -> Result<Value, Refusal> {
-        let mut tx = self.store.read().await?;
-        studies::sweep(&mut tx, id)
-            .await?
-            .ok_or_else(|| Refusal::NotFound(format!("no sweep {id}")))?;
-        let experiments = studies::sweep_experiments(&mut tx, id).await?;
-        tx.commit().await?;
+        let experiments = self.sweep_statuses(id).await?;
         let (mut ended, mut succeeded, mut going) = (Vec::new(), 0, 0);
-        for (_, experiment, _, _, status) in experiments {
+        for (experiment, status) in experiments {
             match status.as_str() {
                 "failed" | "cancelled" => ended.push(experiment),
                 "succeeded" => succeeded += 1,
                 _ => going += 1,
             }
         }
-        let mut resumed = Vec::new();
+        let (mut resumed, mut not_resumed) = (Vec::new(), Vec::new());
         for batch in ended.chunks(RERUN_BATCH) {
             let mut tx = self.store.write().await?;
             studies::lock_sweep(&mut tx, id)
@@ -141,21 +138,31 @@ impl Engine {
                 .ok_or_else(|| Refusal::NotFound(format!("no sweep {id}")))?;
             let mut pending = Pending::default();
             for experiment in batch {
-                // Another request may have resumed it meanwhile: then it is going.
                 match self.extend_in(&mut tx, &mut pending, *experiment, None).await {
                     Ok(_) => resumed.push(experiment.to_string()),
-                    Err(Refusal::Conflict(_)) => going += 1,
+                    Err(Refusal::Conflict(reason)) => {
+                        not_resumed.push(json!({"id": experiment.to_string(), "reason": reason}))
+                    }
                     Err(other) => return Err(other),
                 }
             }
             self.commit(tx, pending).await?;
         }
         Ok(json!({"id": id.to_string(), "resumed": resumed, "skipped_succeeded": succeeded,
-                  "still_going": going}))
+                  "still_going": going, "not_resumed": not_resumed}))
     }
 
     /// How many of a sweep's experiments a re-run would resume (those failed or cancelled).
     pub async fn sweep_rerunnable(&self, id: i64) -> Result<usize, Refusal> {
+        let experiments = self.sweep_statuses(id).await?;
+        Ok(experiments
+            .iter()
+            .filter(|(_, status)| status == "failed" || status == "cancelled")
+            .count())
+    }
+
+    /// Every experiment of sweep `id` with its status (NotFound when there is no such sweep).
+    async fn sweep_statuses(&self, id: i64) -> Result<Vec<(i64, String)>, Refusal> {
         let mut tx = self.store.read().await?;
         studies::sweep(&mut tx, id)
             .await?
@@ -163,9 +170,9 @@ impl Engine {
         let experiments = studies::sweep_experiments(&mut tx, id).await?;
         tx.commit().await?;
         Ok(experiments
-            .iter()
-            .filter(|(_, _, _, _, status)| status == "failed" || status == "cancelled")
-            .count())
+            .into_iter()
+            .map(|(_, experiment, _, _, status)| (experiment, status))
+            .collect())
     }
 
     /// For `abs bench sweep` only: fill a sweep with synthetic iterations and figures.
