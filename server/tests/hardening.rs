@@ -1299,6 +1299,13 @@ fn a_failed_or_stopped_benchmark_leaves_no_process_behind() {
     bench.kill9();
 }
 
+/// A coordinator on `database` with no rate limit, so a test may launch as often as it needs.
+fn unlimited(database: &Database) -> Coordinator {
+    let settings =
+        Settings { extra: vec!["--rate-limit".into(), "0".into()], ..Settings::default() };
+    Coordinator::start(database, &settings)
+}
+
 /// The sweeps' bombs, each under 1 MiB: a set named 150,000 times in a 256-point sweep, a
 /// 900 KB base name, repeated seeds on an experiment base, two axes on one field (and one
 /// inside another), an axis value far out of bounds. Each is refused with a 422 naming what is
@@ -1308,9 +1315,7 @@ fn a_failed_or_stopped_benchmark_leaves_no_process_behind() {
 fn sweep_bombs_are_refused_by_name_before_any_point_is_planned() {
     let _serial = serial();
     let database = Database::sqlite();
-    let settings =
-        Settings { extra: vec!["--rate-limit".into(), "0".into()], ..Settings::default() };
-    let coordinator = Coordinator::start(&database, &settings);
+    let coordinator = unlimited(&database);
     let climb = upload_bundled(&coordinator, "climb");
     let sweeps = coordinator.url("/api/v1/sweeps");
     let experiment = |extra: Value| {
@@ -1441,9 +1446,7 @@ fn evaluation_cases_are_checked_at_the_door() {
 fn an_export_of_many_short_episodes_is_streamed_with_memory_bounded() {
     let _serial = serial();
     let database = Database::sqlite();
-    let settings =
-        Settings { extra: vec!["--rate-limit".into(), "0".into()], ..Settings::default() };
-    let coordinator = Coordinator::start(&database, &settings);
+    let coordinator = unlimited(&database);
     let episodes = 100_000usize;
     let npz = one_step_npz(episodes);
     let upload = post(
@@ -1530,9 +1533,7 @@ fn one_step_npz(episodes: usize) -> Vec<u8> {
 fn a_broken_worker_beside_an_honest_one_fails_no_experiment() {
     let _serial = serial();
     let database = Database::sqlite();
-    let settings =
-        Settings { extra: vec!["--rate-limit".into(), "0".into()], ..Settings::default() };
-    let coordinator = Coordinator::start(&database, &settings);
+    let coordinator = unlimited(&database);
     let climb = upload_bundled(&coordinator, "climb");
     let _honest = coordinator.worker("honest");
     let experiments: Vec<String> = (1..=4)
@@ -1643,9 +1644,7 @@ fn sweeps_and_resumes_are_counted_and_an_experiment_reopens_a_bounded_number_of_
     // refused at the 65th reopening.
     drop(coordinator);
     let database = Database::sqlite();
-    let settings =
-        Settings { extra: vec!["--rate-limit".into(), "0".into()], ..Settings::default() };
-    let coordinator = Coordinator::start(&database, &settings);
+    let coordinator = unlimited(&database);
     let climb = upload_bundled(&coordinator, "climb");
     // The experiment is a sweep's only run, so the sweep's re-run meets the same bound.
     let launched = post_json(
