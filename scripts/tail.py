@@ -136,12 +136,27 @@ def holds(table, tail):
     return meets(table) and tail["p90"] <= 1.5 and tail["worst"] <= 3.0
 
 
+def convergence_line(run):
+    """The loop's convergence figures of one run (the Convergence the example writes)."""
+    c = run.get("convergence")
+    if not c:
+        return "  convergence: not recorded"
+    ratio = c["distance_ratio"] if c["distance_ratio"] is not None else math.nan
+    goal = c["in_view_share"] >= 0.8 and c["lost_rewarded"] == 0 and ratio <= 1.5
+    return (f"  convergence: in view {c['in_view']}/{c['iterations']} ({100 * c['in_view_share']:.0f}%), "
+            f"collapses {c['collapses']}, lost rewarded {c['lost_rewarded']}, losing paid {c['losing_paid']}, "
+            f"t best {c['t_best']:.2f} final {c['t_final']:.2f}, "
+            f"distance best {c['distance_best']:.2f} final {c['distance_final']:.2f} ({ratio:.2f}x)"
+            + ("  goal" if goal else ""))
+
+
 def confirm(records):
     table = defaultdict(dict)
     for run in sorted(records, key=lambda r: (r["run"], r["seed"])):
         agents = run["agents"]
         print(f"\nseed {run['seed']} {run['run']} ({run['train_seconds']:.0f} s to train, {run['kernel']}): "
               f"closest it. {run['closest']}, worst-kind it. {run['worst_kind']}, ensemble of {run['ensemble']}")
+        print(convergence_line(run))
         for name in ("closest", "worst-kind", "ensemble-3"):
             cells = []
             for cases in ("validation", "table", "tail"):
@@ -186,6 +201,7 @@ def main(path):
         rule = "closest" if rule == "ensemble" else rule
         assert picks[rule] == run["selected"], (seed, run["run"], rule, picks, run["selected"])
         print(f"\nseed {seed} {run['run']} ({run['train_seconds']:.0f} s to train)")
+        print(convergence_line(run))
         rows = [(name, f"iteration {i:2}", figures(by_index[i], demonstrator)) for name, i in picks.items()]
         for ensemble in run["ensembles"]:
             rows.append((f"ensemble-{ensemble['k']}", f"of {ensemble['members']}", figures(ensemble, demonstrator)))

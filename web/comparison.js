@@ -146,6 +146,10 @@ function apply(event) {
     case "iteration":
       cell(experiment, "iteration").textContent = `${data.index} / ${data.iterations}`;
       cell(experiment, "t").textContent = Number(data.t).toFixed(3);
+      if (data.convergence?.iterations) {
+        cell(experiment, "in-view").textContent = `${data.convergence.in_view} / ${data.convergence.iterations}`;
+        cell(experiment, "collapses").textContent = `${data.convergence.collapses}`;
+      }
       break;
   }
 }

@@ -57,12 +57,26 @@ function addIteration(data) {
   if (empty) empty.remove();
   const tr = document.createElement("tr");
   tr.id = `iteration-${data.index}`;
-  for (const value of [data.index, Number(data.t).toFixed(4), Number(data.seconds).toFixed(2), Number(data.mean_return).toFixed(3)]) {
+  const inView = data.in_view == null ? "–" : (data.in_view ? "yes" : "lost");
+  const distance = data.distance == null ? "–" : Number(data.distance).toFixed(4);
+  for (const value of [data.index, Number(data.t).toFixed(4), distance, inView, Number(data.seconds).toFixed(2), Number(data.mean_return).toFixed(3)]) {
     const td = document.createElement("td");
     td.textContent = value;
     tr.append(td);
   }
   rows.append(tr);
+  if (data.convergence) document.querySelector("#convergence").textContent = convergenceText(data.convergence);
+}
+
+// The convergence figures in words, as the server first writes them.
+function convergenceText(c) {
+  if (!c || !c.iterations) return "no iteration learned yet";
+  const num = (v) => v == null ? "–" : Number(v).toFixed(3);
+  const ratio = c.distance_ratio == null ? "–" : Number(c.distance_ratio).toFixed(2);
+  return `${c.in_view} of ${c.iterations} iterations kept the UGVs in view (${Math.round(c.in_view_share * 100)}%); ` +
+    `${c.collapses} collapse(s) (an iteration that lost them after one that kept them); ` +
+    `the learner was paid a positive reward for the lost state on ${c.lost_rewarded} and more than for the worst state in view on ${c.losing_paid}; ` +
+    `t best ${num(c.t_best)}, final ${num(c.t_final)}; distance to μ_E best ${num(c.distance_best)}, final ${num(c.distance_final)} (${ratio}× the best)`;
 }
 
 const source = new EventSource(`/api/v1/experiments/${id}/events`);

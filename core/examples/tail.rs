@@ -76,6 +76,24 @@ fn flights_json(flights: &[CaseResult], mut fields: serde_json::Value) -> serde_
     fields
 }
 
+/// Each learned iteration's convergence figures in a run's outcome.
+fn convergence_by_iteration(outcome: &experiment::Outcome) -> serde_json::Value {
+    let figures: Vec<_> = outcome
+        .iterations
+        .iter()
+        .skip(1)
+        .map(|record| {
+            experiment::iteration_convergence(
+                outcome.task,
+                &outcome.config,
+                &outcome.expert,
+                record,
+            )
+        })
+        .collect();
+    json!(figures)
+}
+
 /// `config` with the settings `TAIL_CONFIG` (JSON) overrides, e.g. to study a rule.
 fn with_overrides(
     config: &experiment::ExperimentConfig,
@@ -294,6 +312,8 @@ fn main() -> Result<(), Box<dyn Error>> {
                     "tolerance": 0.01 * irl::horizon_mass(discount, task.horizon()),
                     "iterations": iterations,
                     "ensembles": ensembles,
+                    "convergence": outcome.convergence.to_json(),
+                    "convergence_by_iteration": convergence_by_iteration(&outcome),
                 })
             )?;
         }
@@ -410,6 +430,8 @@ fn confirm_on_test_cases(
                 "ensemble": ranked,
                 "kernel": abs_core::learner::kernel::current().name(),
                 "agents": agents,
+                "convergence": outcome.convergence.to_json(),
+                    "convergence_by_iteration": convergence_by_iteration(&outcome),
             })
         )?;
     }

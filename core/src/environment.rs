@@ -10,7 +10,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::features::FeatureMap;
+use crate::features::{Block, FeatureMap};
 use crate::irl::horizon_mass;
 use crate::learner::RewardFeatures;
 use crate::sim::{CameraReading, ScenarioChoice, World, WorldConfig};
@@ -51,6 +51,72 @@ impl Normalisation {
         {
             *o = (*x as f32 - offset) / scale;
         }
+    }
+}
+
+/// What the learner is paid for the absorbing lost state, per step of the horizon left
+/// (SPEC §7 leaves it open) [choice].
+///
+/// The loop's w = μ_E − μ̄ weighs every block's entries so that they sum to zero: μ_E and every
+/// policy's μ put one horizon's mass on each block. Where neither the demonstrations nor μ̄
+/// lose the UGVs, the lost bit's weight is then about zero while the bins a learner over-visits
+/// weigh less than zero, so under `Linear` leaving the view for good pays better than flying on
+/// through those bins, and the DQN learns to lose the UGVs. `Worst` pays for the lost state no
+/// more than for the worst state in view, so no w can make losing pay. Lowering only the lost
+/// bits' weights keeps Abbeel & Ng's argument: for w′ ≤ w on the lost bits and demonstrations
+/// that keep the UGVs in view, w·μ ≥ w′·μ for every policy and w′·μ_E = w·μ_E, so a policy at
+/// least as good as the demonstrations under w′ is at least as good under w.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum LostReward {
+    /// Each block's lost bit weighs min(its w, the block's lowest bin weight): the lost state
+    /// is paid as the worst state in view, or less (the default).
+    #[default]
+    Worst,
+    /// The lost bits' weights in w, like every other entry (`w · φ`; the loop before the
+    /// choice existed).
+    Linear,
+}
+
+impl LostReward {
+    /// The name (`worst`, `linear`).
+    pub fn name(self) -> &'static str {
+        match self {
+            LostReward::Worst => "worst",
+            LostReward::Linear => "linear",
+        }
+    }
+
+    /// The weights the learner is rewarded by for the loop's `weights` on `task` (its blocks'
+    /// lost bits lowered under `Worst`; `weights` itself under `Linear`, or when empty).
+    pub fn learner_weights(self, weights: &[f64], map: &FeatureMap, task: Task) -> Vec<f64> {
+        let mut learner = weights.to_vec();
+        if self == LostReward::Linear || weights.len() != map.dimension() {
+            return learner;
+        }
+        for &block in Block::owned_by(task) {
+            let range = map.block_range(block);
+            let lost = range.end - 1;
+            let worst_bin =
+                weights[range.start..lost].iter().copied().fold(f64::INFINITY, f64::min);
+            learner[lost] = learner[lost].min(worst_bin);
+        }
+        learner
+    }
+
+    /// The lost state's reward per step under the learner's `weights` on `task`, and the
+    /// lowest reward a state in view can have (each owned block's lowest bin): losing pays
+    /// when the first is above the second.
+    pub fn lost_and_worst_in_view(weights: &[f64], map: &FeatureMap, task: Task) -> (f64, f64) {
+        if weights.len() != map.dimension() {
+            return (0.0, 0.0);
+        }
+        Block::owned_by(task).iter().fold((0.0, 0.0), |(lost, worst), &block| {
+            let range = map.block_range(block);
+            let end = range.end - 1;
+            let bin = weights[range.start..end].iter().copied().fold(f64::INFINITY, f64::min);
+            (lost + weights[end], worst + bin)
+        })
     }
 }
 
@@ -150,6 +216,23 @@ impl LearningEnv {
     /// The reward weights w.
     pub fn weights(&self) -> &[f64] {
         &self.weights
+    }
+
+    /// The values a return from any state can take under the current weights: each step's
+    /// reward lies between the sums over the task's blocks of their lowest and highest weights
+    /// (a bin, or the lost bit), so a return over what is left of the horizon lies between
+    /// those times the horizon's discounted mass, and 0.
+    pub fn value_range(&self) -> (f64, f64) {
+        let (mut low, mut high) = (0.0, 0.0);
+        if self.weights.len() == self.map.dimension() {
+            for &block in Block::owned_by(self.task) {
+                let entries = &self.weights[self.map.block_range(block)];
+                low += entries.iter().copied().fold(f64::INFINITY, f64::min);
+                high += entries.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            }
+        }
+        let mass = horizon_mass(self.discount, self.task.horizon());
+        (low.min(0.0) * mass, high.max(0.0) * mass)
     }
 
     /// Take `action`.
@@ -287,5 +370,64 @@ mod tests {
         }
         // Both endings were seen, so both branches were checked.
         assert!(terminal > 0 && truncated > 0, "terminal {terminal}, truncated {truncated}");
+    }
+
+    /// Under `worst` each owned block's lost weight is lowered to its lowest bin's (never
+    /// raised), nothing else changes, and so no w pays more for the lost state than for the
+    /// worst state in view, nor a positive reward; for every occupancy μ the learner's w′ · μ
+    /// is at most w · μ, equal where μ has no lost mass (Abbeel & Ng's step still holds).
+    /// `linear` leaves w as it is, and a w whose lost weights are high pays for losing there.
+    #[test]
+    fn the_worst_lost_reward_never_pays_for_losing_and_only_lowers_the_lost_bits() {
+        let map = FeatureMap::new(FeatureConfig::default(), 360.0);
+        let mut rng = crate::random::Rng::new(7);
+        let mut paid_under_linear = 0;
+        for task in [Task::FixedAltitude, Task::Climb, Task::Combined] {
+            let lost: Vec<usize> = map.lost_entries(task).collect();
+            for trial in 0..50 {
+                let mut w: Vec<f64> =
+                    (0..map.dimension()).map(|_| rng.uniform() * 2.0 - 1.0).collect();
+                if trial % 2 == 0 {
+                    for entry in &lost {
+                        w[*entry] = 1.5; // above every bin: losing pays under `linear`
+                    }
+                }
+                assert_eq!(LostReward::Linear.learner_weights(&w, &map, task), w);
+                let (lost_linear, worst_linear) =
+                    LostReward::lost_and_worst_in_view(&w, &map, task);
+                paid_under_linear += usize::from(lost_linear > worst_linear);
+                let lowered = LostReward::Worst.learner_weights(&w, &map, task);
+                for (entry, (old, new)) in w.iter().zip(&lowered).enumerate() {
+                    if lost.contains(&entry) {
+                        assert!(new <= old, "{task} entry {entry}: {new} > {old}");
+                    } else {
+                        assert_eq!(new, old, "{task} entry {entry}");
+                    }
+                }
+                for &block in Block::owned_by(task) {
+                    let range = map.block_range(block);
+                    let end = range.end - 1;
+                    let lowest = w[range.start..end].iter().copied().fold(f64::INFINITY, f64::min);
+                    assert_eq!(lowered[end], w[end].min(lowest), "{task} {block:?}");
+                }
+                let (lost_reward, worst) = LostReward::lost_and_worst_in_view(&lowered, &map, task);
+                assert!(lost_reward <= worst, "{task}: lost {lost_reward} > worst {worst}");
+                // An occupancy measure: non-negative, with or without lost mass.
+                let mu: Vec<f64> = (0..map.dimension()).map(|_| rng.uniform()).collect();
+                let mut in_view = mu.clone();
+                for entry in &lost {
+                    in_view[*entry] = 0.0;
+                }
+                let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
+                assert!(dot(&lowered, &mu) <= dot(&w, &mu) + 1e-12, "{task}");
+                assert!((dot(&lowered, &in_view) - dot(&w, &in_view)).abs() < 1e-12, "{task}");
+            }
+        }
+        assert!(
+            paid_under_linear >= 75,
+            "the high lost weights paid under linear: {paid_under_linear}"
+        );
+        // Weights of another length (none yet, for π⁽⁰⁾) pass through.
+        assert!(LostReward::Worst.learner_weights(&[], &map, Task::Combined).is_empty());
     }
 }

@@ -8,8 +8,9 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 
 use crate::cancel::{Cancel, Cancelled};
+use crate::convergence::{IterationConvergence, Summary};
 use crate::demonstration::DemonstrationSet;
-use crate::environment::{LearningEnv, Normalisation};
+use crate::environment::{LearningEnv, LostReward, Normalisation};
 use crate::features::{FeatureConfig, FeatureMap};
 use crate::irl::{self, FeatureExpectation, Fusion, Norm, Projection, ProjectionStep, Selection};
 use crate::learner::dqn::argmax;
@@ -68,6 +69,9 @@ pub struct ExperimentConfig {
     pub selection: Option<Selection>,
     /// The projection's step (`line`, Abbeel & Ng's; or `segment`).
     pub projection: Option<ProjectionStep>,
+    /// What the learner is paid for the lost state (`worst`: no more than for the worst state
+    /// in view; or `linear`, w · φ as for every state).
+    pub lost_reward: Option<LostReward>,
     /// Monte-Carlo rollouts per feature-expectation estimate (10) [choice].
     pub monte_carlo_episodes: Option<usize>,
     /// Keep the DQN's weights, replay memory and ε across iterations (on; Algorithm 1
@@ -110,6 +114,10 @@ pub struct ResolvedConfig {
     /// The projection's step (a config stored before it existed ran on the line).
     #[serde(default)]
     pub projection: ProjectionStep,
+    /// What the learner is paid for the lost state (a config stored before it existed ran on
+    /// `linear`).
+    #[serde(default = "linear_lost_reward")]
+    pub lost_reward: LostReward,
     /// Monte-Carlo rollouts.
     pub monte_carlo_episodes: usize,
     /// Warm start across iterations.
@@ -132,6 +140,10 @@ pub struct ResolvedConfig {
     /// The device asked of the tch backend, if any.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub device: Option<Device>,
+}
+
+fn linear_lost_reward() -> LostReward {
+    LostReward::Linear
 }
 
 impl ResolvedConfig {
@@ -163,6 +175,7 @@ impl ExperimentConfig {
             candidates: self.candidates.unwrap_or(1).max(1),
             selection: self.selection.unwrap_or(Selection::default_for(task)),
             projection: self.projection.unwrap_or_default(),
+            lost_reward: self.lost_reward.unwrap_or_default(),
             monte_carlo_episodes: self.monte_carlo_episodes.unwrap_or(10).max(1),
             warm_start: self.warm_start.unwrap_or(true),
             warm_start_from: self.warm_start_from.unwrap_or_default(),
@@ -313,6 +326,8 @@ pub struct Outcome {
     pub training_seconds: f64,
     /// Of them, the Monte-Carlo rollouts of μ.
     pub rollout_seconds: f64,
+    /// How the loop converged (nothing learned for bc).
+    pub convergence: Summary,
 }
 
 fn check_task(method: Method, task: Task, sets: &[&DemonstrationSet]) -> Result<(), Error> {
@@ -509,7 +524,8 @@ pub fn run_iteration(
             rollout_seconds: rollouts.elapsed().as_secs_f64(),
         });
     }
-    env.set_weights(&job.weights);
+    let weights = config.lost_reward.learner_weights(&job.weights, env.feature_map(), job.task);
+    env.set_weights(&weights);
     let candidate = job.candidate;
     let mut epsilon = job.epsilon;
     let mut rng = Rng::new(derive_seed(job.seed, ((index as u64) << 16) | candidate as u64));
@@ -579,6 +595,9 @@ pub struct Apprenticeship {
     /// The iteration whose learner the next one warm-starts from, and whether its policy
     /// passed the in-view test.
     learner: Option<(usize, bool)>,
+    /// The convergence figures so far (none when restored from a checkpoint stored before
+    /// they existed).
+    convergence: Option<Summary>,
 }
 
 /// What the loop needs to hand out its next job without its records: the projection's state, ε
@@ -597,6 +616,10 @@ pub struct Checkpoint {
     /// recorded).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub learner: Option<(usize, bool)>,
+    /// The convergence figures of the iterations recorded (none in a checkpoint stored before
+    /// they existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub convergence: Option<Summary>,
 }
 
 impl Apprenticeship {
@@ -627,7 +650,11 @@ impl Apprenticeship {
         let mut projection: Option<Projection> = None;
         let mut epsilon = config.dqn.epsilon_start;
         let mut learner = None;
+        let mut convergence = Summary::default();
         for record in &iterations {
+            if record.index > 0 {
+                convergence.push(&iteration_convergence(task, &config, &expert, record));
+            }
             match projection.as_mut() {
                 None => projection = Some(Projection::start(expert.clone(), &record.mu)),
                 Some(projection) => projection.update(&record.mu, config.projection),
@@ -635,7 +662,13 @@ impl Apprenticeship {
             epsilon = next_epsilon(&config, &record.dqn, epsilon);
             learner = next_learner(task, &config, &expert, learner, record.index, &record.mu);
         }
-        let checkpoint = Checkpoint { projection, epsilon, recorded: iterations.len(), learner };
+        let checkpoint = Checkpoint {
+            projection,
+            epsilon,
+            recorded: iterations.len(),
+            learner,
+            convergence: Some(convergence),
+        };
         let mut restored = Apprenticeship::restore(method, task, config, seed, expert, checkpoint);
         restored.iterations = iterations;
         restored
@@ -648,6 +681,7 @@ impl Apprenticeship {
             epsilon: self.epsilon,
             recorded: self.recorded,
             learner: self.learner,
+            convergence: self.convergence,
         }
     }
 
@@ -673,6 +707,7 @@ impl Apprenticeship {
             recorded: checkpoint.recorded,
             epsilon: checkpoint.epsilon,
             learner: checkpoint.learner,
+            convergence: checkpoint.convergence,
         }
     }
 
@@ -689,6 +724,26 @@ impl Apprenticeship {
     /// The resolved settings.
     pub fn config(&self) -> &ResolvedConfig {
         &self.config
+    }
+
+    /// How the loop has converged so far (none for a loop restored from a checkpoint stored
+    /// before the figures existed).
+    pub fn convergence(&self) -> Option<Summary> {
+        self.convergence
+    }
+
+    /// The convergence figures of a learned iteration's `record` of this loop.
+    pub fn figures_of(&self, record: &IterationRecord) -> IterationConvergence {
+        iteration_convergence(self.task, &self.config, &self.expert, record)
+    }
+
+    /// Each learned iteration's convergence figures, from the records this loop holds.
+    pub fn convergence_by_iteration(&self) -> Vec<IterationConvergence> {
+        self.iterations
+            .iter()
+            .filter(|record| record.index > 0)
+            .map(|record| iteration_convergence(self.task, &self.config, &self.expert, record))
+            .collect()
     }
 
     /// Current t (infinite before π⁽⁰⁾).
@@ -789,7 +844,7 @@ impl Apprenticeship {
         self.epsilon = next_epsilon(&self.config, &curve, job.epsilon);
         self.learner =
             next_learner(self.task, &self.config, &self.expert, self.learner, job.index, &mu.mean);
-        self.iterations.push(IterationRecord {
+        let record = IterationRecord {
             index: job.index,
             t: self.margin(),
             w: job.weights.clone(),
@@ -799,7 +854,13 @@ impl Apprenticeship {
             dqn: curve,
             seconds,
             compute,
-        });
+        };
+        if job.index > 0
+            && let Some(summary) = self.convergence.as_mut()
+        {
+            summary.push(&iteration_convergence(self.task, &self.config, &self.expert, &record));
+        }
+        self.iterations.push(record);
         self.recorded += 1;
         &self.iterations[self.iterations.len() - 1]
     }
@@ -912,6 +973,41 @@ pub fn closest_in_view_ranked(
     ranked
 }
 
+/// The in-view test of selection and of the loop's convergence figures: whether a policy with
+/// feature expectation `mu` lost UGVs no more than the demonstrations (`expert`) did, within
+/// [`closest_in_view`]'s tolerance.
+pub fn keeps_in_view(task: Task, config: &ResolvedConfig, expert: &[f64], mu: &[f64]) -> bool {
+    let (lost, tolerance) = in_view_test(task, config);
+    irl::lost_mass(mu, &lost) <= irl::lost_mass(expert, &lost) + tolerance
+}
+
+/// The convergence figures of a learned iteration's `record` in a run on `task` under `config`
+/// aiming at `expert`: selection's in-view test, t, the policy's L2 distance to μ_E, and the
+/// lost state's reward under the weights the learner trained for.
+pub fn iteration_convergence(
+    task: Task,
+    config: &ResolvedConfig,
+    expert: &[f64],
+    record: &IterationRecord,
+) -> IterationConvergence {
+    let map = FeatureMap::new(config.features, config.world.camera.height);
+    let weights = config.lost_reward.learner_weights(&record.w, &map, task);
+    let (lost_reward, worst_in_view_reward) =
+        LostReward::lost_and_worst_in_view(&weights, &map, task);
+    IterationConvergence {
+        index: record.index,
+        in_view: keeps_in_view(task, config, expert, &record.mu),
+        t: record.t,
+        distance: if record.mu.len() == expert.len() {
+            Norm::L2.distance(expert, &record.mu)
+        } else {
+            f64::NAN
+        },
+        lost_reward,
+        worst_in_view_reward,
+    }
+}
+
 /// The in-view test's lost entries of φ and its tolerance, for `task` under `config`.
 fn in_view_test(task: Task, config: &ResolvedConfig) -> (Vec<usize>, f64) {
     let map = FeatureMap::new(config.features, config.world.camera.height);
@@ -971,9 +1067,7 @@ fn next_learner(
     index: usize,
     mu: &[f64],
 ) -> Option<(usize, bool)> {
-    let (lost, tolerance) = in_view_test(task, config);
-    let passes =
-        index > 0 && irl::lost_mass(mu, &lost) <= irl::lost_mass(expert, &lost) + tolerance;
+    let passes = index > 0 && keeps_in_view(task, config, expert, mu);
     match (config.warm_start_from, current) {
         (WarmStartFrom::InView, Some((kept, true))) if !passes => Some((kept, true)),
         _ => Some((index, passes)),
@@ -1028,6 +1122,7 @@ pub fn run(
             members: Vec::new(),
             seconds,
             config,
+            convergence: Summary::default(),
         });
     }
     let on = config.learner()?;
@@ -1093,6 +1188,7 @@ pub fn run(
         seconds: started.elapsed().as_secs_f64(),
         training_seconds,
         rollout_seconds,
+        convergence: state.convergence().unwrap_or_default(),
         config,
     })
 }

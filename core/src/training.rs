@@ -72,6 +72,8 @@ pub fn train_dqn(
 ) -> Result<TrainingCurve, Cancelled> {
     let config = dqn.config().clone();
     dqn.relabel(env.weights());
+    let (low, high) = env.value_range();
+    dqn.set_value_range(Some((low as f32, high as f32)));
     let mut curve = TrainingCurve::default();
     for episode in 0..episodes {
         cancel.check()?;

@@ -557,21 +557,30 @@ fn a_learner_whose_policy_lost_the_ugvs_is_not_continued_from_after_one_that_kep
 /// resolved config stored before the options existed reads back as what it ran with.
 #[test]
 fn the_loop_options_default_to_abbeel_and_ngs_and_old_configs_read_back_as_they_ran() {
+    use abs_core::environment::LostReward;
     use abs_core::experiment::WarmStartFrom;
     let task = Task::Combined;
     let resolved = ExperimentConfig::default().resolve(task);
     assert_eq!(resolved.projection, ProjectionStep::Line);
     assert_eq!(resolved.warm_start_from, WarmStartFrom::Last);
-    let parsed: ExperimentConfig =
-        serde_json::from_str(r#"{"projection": "segment", "warm_start_from": "in-view"}"#).unwrap();
+    assert_eq!(resolved.lost_reward, LostReward::Worst);
+    let parsed: ExperimentConfig = serde_json::from_str(
+        r#"{"projection": "segment", "warm_start_from": "in-view", "lost_reward": "linear"}"#,
+    )
+    .unwrap();
     assert_eq!(parsed.resolve(task).projection, ProjectionStep::Segment);
     assert_eq!(parsed.resolve(task).warm_start_from, WarmStartFrom::InView);
-    let mut stored = serde_json::to_value(parsed.resolve(task)).unwrap();
-    stored.as_object_mut().unwrap().remove("projection");
-    stored.as_object_mut().unwrap().remove("warm_start_from");
+    assert_eq!(parsed.resolve(task).lost_reward, LostReward::Linear);
+    let mut stored = serde_json::to_value(ExperimentConfig::default().resolve(task)).unwrap();
+    assert_eq!(stored["lost_reward"], "worst");
+    for option in ["projection", "warm_start_from", "lost_reward"] {
+        stored.as_object_mut().unwrap().remove(option);
+    }
     let old: experiment::ResolvedConfig = serde_json::from_value(stored).unwrap();
     assert_eq!(old.projection, ProjectionStep::Line);
     assert_eq!(old.warm_start_from, WarmStartFrom::Last);
+    // Stored before the choice existed, a run was paid w · φ for the lost state.
+    assert_eq!(old.lost_reward, LostReward::Linear);
     let error = serde_json::from_str::<ExperimentConfig>(r#"{"projection": "plane"}"#).unwrap_err();
     assert!(error.to_string().contains("unknown variant `plane`"), "{error}");
 }

@@ -51,6 +51,13 @@ pub struct DqnConfig {
     pub updates_per_step: usize,
     /// [choice] Double DQN targets (off: the paper's plain DQN).
     pub double: bool,
+    /// [choice] Clamp every bootstrapped target to the values a return can take under the
+    /// iteration's reward (off: the paper's plain DQN). The reward of a step lies between the
+    /// sums over φ's blocks of their lowest and highest weights, so every return of the
+    /// horizon lies within those times the horizon's discounted mass (and 0): a target outside
+    /// is an estimate's error, and clamping it keeps such errors from compounding through the
+    /// bootstrap.
+    pub clip_targets: bool,
 }
 
 impl Default for DqnConfig {
@@ -71,6 +78,7 @@ impl Default for DqnConfig {
             huber_delta: 1.0,
             updates_per_step: 1,
             double: false,
+            clip_targets: false,
         }
     }
 }
@@ -337,6 +345,9 @@ pub struct Dqn {
     batch_terminal: Vec<bool>,
     bootstrap: Vec<f32>,
     targets: Vec<f32>,
+    /// With `clip_targets`, the range targets are clamped to (set for each iteration's reward
+    /// by [`Dqn::set_value_range`]; not part of the saved state).
+    value_range: Option<(f32, f32)>,
 }
 
 impl Dqn {
@@ -366,8 +377,15 @@ impl Dqn {
             batch_terminal: vec![false; batch],
             bootstrap: vec![0.0; batch],
             targets: vec![0.0; batch],
+            value_range: None,
             config,
         }
+    }
+
+    /// The range every target is clamped to when the settings ask for `clip_targets` (none:
+    /// no clamping).
+    pub fn set_value_range(&mut self, range: Option<(f32, f32)>) {
+        self.value_range = range.filter(|(low, high)| low <= high);
     }
 
     /// The same learner — networks, optimiser moments, replay memory, update count — moved to
@@ -535,6 +553,13 @@ impl Dqn {
         for row in 0..batch {
             self.targets[row] = self.batch_rewards[row]
                 + if self.batch_terminal[row] { 0.0 } else { discount * self.bootstrap[row] };
+        }
+        if self.config.clip_targets
+            && let Some((low, high)) = self.value_range
+        {
+            for target in &mut self.targets[..batch] {
+                *target = target.clamp(low, high);
+            }
         }
         let delta = self.config.huber_delta;
         let loss = match &mut self.networks {

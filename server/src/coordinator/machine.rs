@@ -606,6 +606,7 @@ impl Engine {
         q::set_progress(tx, row.id, &checkpoint, learner.as_deref()).await?;
         q::clear_results(tx, row.id, job.index as i64).await?;
         let returns = &record.dqn.returns;
+        let figures = (record.index > 0).then(|| state.figures_of(&record));
         self.emit(
             tx,
             pending,
@@ -614,6 +615,8 @@ impl Engine {
             json!({
                 "index": record.index, "t": record.t, "seconds": record.seconds,
                 "iterations": state.config().irl_iterations, "recorded_at": now_ms(),
+                "in_view": figures.map(|f| f.in_view), "distance": figures.map(|f| f.distance),
+                "convergence": state.convergence().map(|summary| summary.to_json()),
                 "mean_return": if returns.is_empty() { 0.0 } else { returns.iter().sum::<f64>() / returns.len() as f64 },
             }),
         )

@@ -5,7 +5,9 @@
 
 use std::collections::BTreeMap;
 
+use abs_core::convergence::Summary;
 use abs_core::evaluation::{Moments, welch_p_value_of};
+use abs_core::experiment::Checkpoint;
 use anyhow::anyhow;
 use serde_json::{Value, json};
 
@@ -59,6 +61,23 @@ fn moments(aggregate: &Aggregate, scale: f64) -> Option<Moments> {
         n: aggregate.n as usize,
         mean: mean / scale,
         variance: variance / (scale * scale),
+    })
+}
+
+/// A group's convergence over its runs: the mean share of iterations in view and the lowest,
+/// the collapses in all, and how many runs ever paid the learner for losing the UGVs (null
+/// for a group with no run's figures, such as the demonstrator's).
+fn over_runs(summaries: &[Summary]) -> Value {
+    if summaries.is_empty() {
+        return Value::Null;
+    }
+    let shares: Vec<f64> = summaries.iter().map(Summary::in_view_share).collect();
+    json!({
+        "runs": summaries.len(),
+        "in_view_share": shares.iter().sum::<f64>() / shares.len() as f64,
+        "in_view_share_lowest": shares.iter().copied().fold(f64::INFINITY, f64::min),
+        "collapses": summaries.iter().map(|s| s.collapses).sum::<usize>(),
+        "runs_lost_rewarded": summaries.iter().filter(|s| s.lost_rewarded > 0).count(),
     })
 }
 
@@ -238,7 +257,25 @@ impl Engine {
         let groups = studies::grouped(&mut tx, id).await?;
         let figures = studies::sweep_figures(&mut tx, id).await?;
         let experiments = studies::sweep_experiments(&mut tx, id).await?;
+        let checkpoints = studies::sweep_checkpoints(&mut tx, id).await?;
         tx.commit().await?;
+        // Each run's convergence figures (from its checkpoint), by experiment and by group.
+        let mut convergence: BTreeMap<i64, Summary> = BTreeMap::new();
+        let mut group_convergence: BTreeMap<(i64, String, String), Vec<Summary>> = BTreeMap::new();
+        for (point, task, role, experiment, checkpoint) in &checkpoints {
+            let Some(summary) = checkpoint
+                .as_deref()
+                .and_then(|c| serde_json::from_str::<Checkpoint>(c).ok())
+                .and_then(|c| c.convergence)
+            else {
+                continue;
+            };
+            convergence.insert(*experiment, summary);
+            group_convergence
+                .entry((*point, task.clone(), role.clone()))
+                .or_default()
+                .push(summary);
+        }
         let values: BTreeMap<i64, (i64, Value)> = points
             .iter()
             .map(|(point, comparison, values)| {
@@ -291,6 +328,8 @@ impl Engine {
                         "radius_ratio": f.radius.zip(radius_scale).map(|(v, s)| v / s),
                         "in_view": f.in_view, "lost_share": f.lost_share, "p90": f.p90,
                         "worst": f.worst, "cases": f.cases,
+                        "convergence": f.experiment.and_then(|e| convergence.get(&e))
+                            .map_or(Value::Null, Summary::to_json),
                     })
                 })
                 .collect();
@@ -306,6 +345,11 @@ impl Engine {
                 "p90": over_seeds(&group.p90, 1.0),
                 "worst": over_seeds(&group.worst, 1.0),
                 "seeds": seeds,
+                "convergence": over_runs(
+                    group_convergence
+                        .get(&(group.point, group.task.clone(), group.role.clone()))
+                        .map_or(&[][..], Vec::as_slice),
+                ),
             });
             if group.role != "demonstrator"
                 && let Some(scale) = distance_scale

@@ -7,6 +7,7 @@ use std::collections::BTreeMap;
 
 use abs_core::Task;
 use abs_core::evaluation::{AgentSummary, CaseResult, ErrorSteps};
+use abs_core::experiment::{self, Checkpoint, IterationRecord, ResolvedConfig};
 use abs_core::protocol::{self, Baseline, Row};
 use anyhow::anyhow;
 use serde_json::{Value, json};
@@ -166,6 +167,7 @@ pub(super) async fn experiment_value(
         "progress": {"iteration": (done - 1).max(0), "iterations": if row.method == "bc" { 0 } else { planned }, "t": t, "eta_seconds": eta},
         "created_at": row.created_at, "updated_at": row.updated_at,
         "kernel": row.kernel, "tags": tags, "note": note,
+        "convergence": convergence_json(row),
     });
     let backend = row.backend.as_deref().unwrap_or("native");
     value["backend"] = json!(backend);
@@ -224,10 +226,34 @@ pub(super) async fn experiment_value(
             .map_or(Ok(Value::Null), serde_json::from_str)
             .map_err(internal)?;
         let iterations = q::iterations(tx, row.id).await?;
+        // Each learned iteration's convergence figures, where the stored config reads.
+        let task: Option<Task> = row.task.parse().ok();
+        let resolved: Option<ResolvedConfig> = serde_json::from_value(value["config"].clone()).ok();
+        let expert: Vec<f64> = serde_json::from_value(value["expert"].clone()).unwrap_or_default();
         value["iterations"] = iterations
             .iter()
             .map(|it| -> ViewResult<Value> {
+                let figures = match (task, &resolved) {
+                    (Some(task), Some(config)) if it.index > 0 => {
+                        let record = IterationRecord {
+                            index: it.index as usize,
+                            t: it.t,
+                            w: serde_json::from_str(&it.w).map_err(internal)?,
+                            mu: serde_json::from_str(&it.mu).map_err(internal)?,
+                            mu_std: Vec::new(),
+                            mu_by_kind: Vec::new(),
+                            dqn: Default::default(),
+                            seconds: it.seconds,
+                            compute: Default::default(),
+                        };
+                        Some(experiment::iteration_convergence(task, config, &expert, &record))
+                    }
+                    _ => None,
+                };
                 Ok(json!({
+                    "in_view": figures.map(|f| f.in_view),
+                    "distance": figures.map(|f| f.distance),
+                    "lost_reward": figures.map(|f| f.lost_reward),
                     "index": it.index, "t": it.t,
                     "w": serde_json::from_str::<Value>(&it.w).map_err(internal)?,
                     "mu": serde_json::from_str::<Value>(&it.mu).map_err(internal)?,
@@ -249,6 +275,16 @@ pub(super) async fn experiment_value(
             .into();
     }
     Ok(value)
+}
+
+/// The convergence figures an experiment's checkpoint keeps (null before its first iteration,
+/// for bc, and for a checkpoint stored before the figures existed).
+pub(super) fn convergence_json(row: &store::ExperimentRow) -> Value {
+    row.checkpoint
+        .as_deref()
+        .and_then(|checkpoint| serde_json::from_str::<Checkpoint>(checkpoint).ok())
+        .and_then(|checkpoint| checkpoint.convergence)
+        .map_or(Value::Null, |summary| summary.to_json())
 }
 
 /// Every seed's results of a role in one list, and the demonstrator's under "demonstrator".

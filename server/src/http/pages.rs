@@ -310,7 +310,10 @@ pub async fn comparison(
         rows.push_str(&format!(
             "<tr id=\"experiment-{id}\"><td><a href=\"/experiments/{id}\">{id}</a></td>\
              <td>{role}</td><td>{task}</td><td>{seed}</td><td data-field=\"status\" class=\"{status}\">{status}</td>\
-             <td data-field=\"iteration\">{i} / {n}</td><td data-field=\"t\">{t}</td></tr>",
+             <td data-field=\"iteration\">{i} / {n}</td><td data-field=\"t\">{t}</td>\
+             <td data-field=\"in-view\">{in_view}</td><td data-field=\"collapses\">{collapses}</td></tr>",
+            in_view = in_view_count(&e["convergence"]),
+            collapses = e["convergence"]["collapses"].as_u64().map_or("–".to_owned(), |c| c.to_string()),
             id = text("id"),
             role = text("role"),
             task = text("task"),
@@ -327,7 +330,7 @@ pub async fn comparison(
          <p><label>API token <input type=\"password\" id=\"token\" autocomplete=\"off\" placeholder=\"if ABS_API_TOKEN is set\"></label> \
          <button id=\"delete\">Delete</button></p>\
          <table id=\"members\"><thead><tr><th>experiment</th><th>role</th><th>task</th><th>seed</th>\
-         <th>status</th><th>iteration</th><th>t</th></tr></thead><tbody>{rows}</tbody></table>\
+         <th>status</th><th>iteration</th><th>t</th><th>iterations in view</th><th>collapses</th></tr></thead><tbody>{rows}</tbody></table>\
          <h2>Table II: primitive tasks</h2><div id=\"table2\"></div>\
          <h2>Table III: the combined task</h2><div id=\"table3\"></div>\
          <h2>Across seeds</h2><div id=\"across\"></div>\
@@ -369,14 +372,17 @@ pub async fn experiment(
             returns.iter().sum::<f64>() / returns.len() as f64
         };
         rows.push_str(&format!(
-            "<tr id=\"iteration-{i}\"><td>{i}</td><td>{t:.4}</td><td>{s:.2}</td><td>{mean:.3}</td></tr>",
+            "<tr id=\"iteration-{i}\"><td>{i}</td><td>{t:.4}</td><td>{distance}</td><td>{in_view}</td>\
+             <td>{s:.2}</td><td>{mean:.3}</td></tr>",
             i = it["index"],
             t = it["t"].as_f64().unwrap_or(f64::NAN),
+            distance = it["distance"].as_f64().map_or("–".to_owned(), |d| format!("{d:.4}")),
+            in_view = in_view_cell(&it["in_view"]),
             s = it["seconds"].as_f64().unwrap_or(0.0),
         ));
     }
     if rows.is_empty() {
-        rows.push_str("<tr class=\"empty\"><td colspan=\"4\">No iteration recorded yet.</td></tr>");
+        rows.push_str("<tr class=\"empty\"><td colspan=\"6\">No iteration recorded yet.</td></tr>");
     }
     let policy = match e["policy"]["url"].as_str() {
         Some(url) => format!(
@@ -421,8 +427,11 @@ pub async fn experiment(
          <button id=\"delete\"{deletable}>Delete</button></p>\
          <p>{policy}</p><p>Evaluation: <span id=\"evaluation\">{evaluation}</span></p>\
          <div class=\"charts\">{charts}</div>\
-         <h2>Iterations</h2><table id=\"iterations\"><thead><tr><th>iteration</th><th>t</th><th>seconds</th>\
+         <h2>Convergence</h2><p id=\"convergence\">{convergence}</p>\
+         <h2>Iterations</h2><table id=\"iterations\"><thead><tr><th>iteration</th><th>t</th>\
+         <th>distance to μ_E</th><th>UGVs in view</th><th>seconds</th>\
          <th>mean DQN return</th></tr></thead><tbody>{rows}</tbody></table></div>",
+        convergence = convergence_text(&e["convergence"]),
         name = text("name"),
         comparison = escape(e["comparison"].as_str().unwrap_or("")),
         method = text("method"),
@@ -455,6 +464,50 @@ pub async fn experiment(
         },
     );
     Ok(shell(&format!("Experiment {key}"), "experiment.js", &body))
+}
+
+/// "in view of learned" for an experiment's convergence figures ("–" before any).
+fn in_view_count(convergence: &Value) -> String {
+    match (convergence["in_view"].as_u64(), convergence["iterations"].as_u64()) {
+        (Some(in_view), Some(iterations)) if iterations > 0 => format!("{in_view} / {iterations}"),
+        _ => "–".to_owned(),
+    }
+}
+
+/// An iteration's in-view cell: whether its policy kept the UGVs in view (selection's test).
+fn in_view_cell(in_view: &Value) -> &'static str {
+    match in_view.as_bool() {
+        Some(true) => "yes",
+        Some(false) => "lost",
+        None => "–",
+    }
+}
+
+/// An experiment's convergence figures in words (the page's JavaScript writes the same).
+pub fn convergence_text(convergence: &Value) -> String {
+    let Some(iterations) = convergence["iterations"].as_u64().filter(|n| *n > 0) else {
+        return "no iteration learned yet".to_owned();
+    };
+    let number =
+        |key: &str| convergence[key].as_f64().map_or("–".to_owned(), |v| format!("{v:.3}"));
+    format!(
+        "{in_view} of {iterations} iterations kept the UGVs in view ({share:.0}%); {collapses} \
+         collapse(s) (an iteration that lost them after one that kept them); the learner was paid \
+         a positive reward for the lost state on {rewarded} and more than for the worst state in \
+         view on {paid}; t best {t_best}, final {t_final}; distance to μ_E best {d_best}, final \
+         {d_final} ({ratio}× the best)",
+        in_view = convergence["in_view"],
+        share = (convergence["in_view_share"].as_f64().unwrap_or(0.0) * 100.0).round(),
+        collapses = convergence["collapses"],
+        rewarded = convergence["lost_rewarded"],
+        paid = convergence["losing_paid"],
+        t_best = number("t_best"),
+        t_final = number("t_final"),
+        d_best = number("distance_best"),
+        d_final = number("distance_final"),
+        ratio =
+            convergence["distance_ratio"].as_f64().map_or("–".to_owned(), |r| format!("{r:.2}")),
+    )
 }
 
 /// `GET /experiments/{id}/charts/{name}.svg`: t per iteration, DQN return per episode,

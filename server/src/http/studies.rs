@@ -43,6 +43,11 @@ fn spread_cell(value: &Value, digits: usize) -> (String, String) {
     (format!("{mean:.digits$}{sd}{range}"), format!("{mean}"))
 }
 
+/// A count, or "–" where there is none.
+fn count(value: &Value) -> String {
+    value.as_u64().map_or("–".to_owned(), |n| n.to_string())
+}
+
 fn plain(value: &Value) -> String {
     escape(&value.as_str().map_or_else(|| value.to_string(), str::to_owned))
 }
@@ -107,6 +112,8 @@ pub async fn sweep(
          <th data-sort=\"number\">distance ratio</th><th data-sort=\"number\">radius ratio</th>\
          <th data-sort=\"number\">in view</th><th data-sort=\"number\">p90 distance</th>\
          <th data-sort=\"number\">worst distance</th><th data-sort=\"number\">p vs best</th>\
+         <th data-sort=\"number\" title=\"mean over the runs of the share of iterations whose policy kept the UGVs in view (the lowest run's)\">iterations in view</th>\
+         <th data-sort=\"number\" title=\"iterations that lost the UGVs after one that kept them, over all runs\">collapses</th>\
          <th>each seed</th>",
     );
     let mut body_rows = String::new();
@@ -135,16 +142,38 @@ pub async fn sweep(
                 Some(e) => format!("<a href=\"/experiments/{0}\">{0}</a>", escape(e)),
                 None => "demonstrator".to_owned(),
             };
+            let convergence = &seed["convergence"];
+            let iterations_in_view =
+                match (convergence["in_view"].as_u64(), convergence["iterations"].as_u64()) {
+                    (Some(kept), Some(all)) if all > 0 => format!("{kept} / {all}"),
+                    _ => "–".to_owned(),
+                };
             seeds.push_str(&format!(
-                "<tr><td>{}</td><td>{link}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+                "<tr><td>{}</td><td>{link}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td>\
+                 <td>{iterations_in_view}</td><td>{}</td></tr>",
                 plain(&seed["seed"]),
                 number(&seed["distance_ratio"], 3),
                 number(&seed["radius_ratio"], 3),
                 number(&seed["in_view"], 3),
                 number(&seed["p90"], 1),
                 number(&seed["worst"], 1),
+                count(&convergence["collapses"]),
             ));
         }
+        let convergence = &row["convergence"];
+        let share = convergence["in_view_share"].as_f64();
+        let (share_text, share_key) = match share {
+            Some(mean) => (
+                format!(
+                    "{:.0}% ({:.0}%)",
+                    mean * 100.0,
+                    convergence["in_view_share_lowest"].as_f64().unwrap_or(mean) * 100.0
+                ),
+                mean.to_string(),
+            ),
+            None => ("–".to_owned(), String::new()),
+        };
+        let collapses = count(&convergence["collapses"]);
         let task = plain(&row["task"]);
         let role_text = plain(&row["role"]);
         body_rows.push_str(&format!(
@@ -153,9 +182,10 @@ pub async fn sweep(
              <td data-value=\"{distance_key}\">{distance}</td><td data-value=\"{radius_key}\">{radius}</td>\
              <td data-value=\"{in_view_key}\">{in_view}</td><td data-value=\"{p90_key}\">{p90}</td>\
              <td data-value=\"{worst}\">{worst}</td><td data-value=\"{p}\">{p_text}{mark}</td>\
+             <td data-value=\"{share_key}\">{share_text}</td><td data-value=\"{collapses}\">{collapses}</td>\
              <td><details><summary>{count} seed(s)</summary><table class=\"seeds\"><thead><tr><th>seed</th>\
              <th>run</th><th>distance ratio</th><th>radius ratio</th><th>in view</th><th>p90</th>\
-             <th>worst</th></tr></thead><tbody>{seeds}</tbody></table></details></td></tr>",
+             <th>worst</th><th>iterations in view</th><th>collapses</th></tr></thead><tbody>{seeds}</tbody></table></details></td></tr>",
             n = row["distance"]["n"].as_i64().unwrap_or(0),
             runs = row["runs"],
             worst = number(&row["worst"]["max"], 1),

@@ -346,6 +346,33 @@ pub async fn grouped(tx: &mut Tx, sweep: i64) -> Result<Vec<Group>> {
         .collect()
 }
 
+/// Every experiment of a sweep with its grid point, task and role, and the loop's checkpoint
+/// (JSON, where stored): where its convergence figures are kept.
+pub async fn sweep_checkpoints(
+    tx: &mut Tx,
+    sweep: i64,
+) -> Result<Vec<(i64, String, String, i64, Option<String>)>> {
+    let rows = sqlx::query(
+        "SELECT c.point, e.task, COALESCE(e.role, e.method), e.id, e.checkpoint FROM experiments e \
+         JOIN comparisons c ON c.id = e.comparison_id WHERE c.sweep_id = $1 \
+         ORDER BY c.point, e.task, e.role, e.seed, e.id",
+    )
+    .bind(sweep)
+    .fetch_all(tx.connection())
+    .await?;
+    rows.iter()
+        .map(|row| {
+            Ok((
+                row.try_get(0)?,
+                row.try_get(1)?,
+                row.try_get(2)?,
+                row.try_get(3)?,
+                row.try_get(4)?,
+            ))
+        })
+        .collect()
+}
+
 /// A sweep's figure rows with their grid point (each seed's values, a click from the grouped
 /// table), by point, task, role and seed.
 pub async fn sweep_figures(tx: &mut Tx, sweep: i64) -> Result<Vec<(i64, Figures)>> {
