@@ -430,4 +430,45 @@ mod tests {
         // Weights of another length (none yet, for π⁽⁰⁾) pass through.
         assert!(LostReward::Worst.learner_weights(&[], &map, Task::Combined).is_empty());
     }
+
+    /// Every discounted return from any step of an episode to its end (the lost state's reward
+    /// over the horizon left included) lies within `value_range`, whatever the weights: the
+    /// range targets may be clamped to holds every true value.
+    #[test]
+    fn every_return_lies_within_the_value_range() {
+        let gamma = 0.99;
+        let map = FeatureMap::new(FeatureConfig::default(), 360.0);
+        let mut rng = crate::random::Rng::new(11);
+        let mut lost_episodes = 0;
+        for task in [Task::FixedAltitude, Task::Combined] {
+            let mut env = LearningEnv::new(task, WorldConfig::default(), map, gamma);
+            for trial in 0..6 {
+                let weights: Vec<f64> =
+                    (0..map.dimension()).map(|_| rng.uniform() * 2.0 - 1.0).collect();
+                env.set_weights(&weights);
+                let (low, high) = env.value_range();
+                assert!(low <= 0.0 && high >= 0.0, "{task}: {low} {high}");
+                env.reset(trial, ScenarioChoice::Random).unwrap();
+                let action = rng.below(task.action_count());
+                let mut rewards = Vec::new();
+                loop {
+                    let transition = env.step(action);
+                    rewards.push(transition.reward);
+                    if transition.terminal || transition.truncated {
+                        lost_episodes += usize::from(transition.terminal);
+                        break;
+                    }
+                }
+                let mut value = 0.0;
+                for reward in rewards.iter().rev() {
+                    value = reward + gamma * value;
+                    assert!(
+                        (low - 1e-9..=high + 1e-9).contains(&value),
+                        "{task}: a return of {value} outside [{low}, {high}]"
+                    );
+                }
+            }
+        }
+        assert!(lost_episodes > 0, "some constant action lost the UGVs");
+    }
 }

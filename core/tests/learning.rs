@@ -23,6 +23,30 @@ fn one_hot(position: usize) -> Vec<f32> {
     state
 }
 
+/// With `clip_targets`, a target outside the value range is clamped to it: trained on a batch
+/// whose rewards are 10, the action's value settles at the range's top, 1, where without the
+/// clamp it climbs towards 10.
+#[test]
+fn clipped_targets_hold_a_value_within_its_range() {
+    let config = DqnConfig { batch_size: 4, learning_rate: 1e-2, target_sync: 10, ..DqnConfig::default() };
+    let states: Vec<f32> = (0..4).flat_map(|_| one_hot(2)).collect();
+    let value_after = |clip: bool| {
+        let mut dqn = Dqn::new(
+            DqnConfig { clip_targets: clip, ..config.clone() },
+            &[LENGTH, 16, 2],
+            &mut Rng::new(3),
+        );
+        dqn.set_value_range(Some((-1.0, 1.0)));
+        for _ in 0..400 {
+            dqn.update_on(&states, &[0; 4], &[10.0; 4], &states, &[true; 4]);
+        }
+        dqn.q_values(&one_hot(2), 1)
+    };
+    let (clipped, plain) = (value_after(true), value_after(false));
+    assert!((clipped[0] - 1.0).abs() < 0.1, "clamped: {clipped:?}");
+    assert!(plain[0] > 5.0, "unclamped: {plain:?}");
+}
+
 #[test]
 fn dqn_finds_the_optimal_policy_of_a_chain() {
     let config = DqnConfig {

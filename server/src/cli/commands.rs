@@ -390,6 +390,8 @@ pub fn train(
         "members": outcome.members,
         "seconds": outcome.seconds,
         "iterations": outcome.iterations,
+        "convergence": (outcome.method != abs_core::experiment::Method::Bc)
+            .then(|| outcome.convergence.to_json()),
     });
     std::fs::write(out.join("experiment.json"), serde_json::to_vec_pretty(&record)?)?;
     let series = vec![(
@@ -408,6 +410,22 @@ pub fn train(
         outcome.selected,
         out.display()
     );
+    if outcome.method != abs_core::experiment::Method::Bc {
+        let c = &outcome.convergence;
+        let figure = |value: Option<f64>| value.map_or("–".to_owned(), |v| format!("{v:.3}"));
+        eprintln!(
+            "convergence: {} of {} iterations kept the UGVs in view, {} collapse(s), the lost \
+             state rewarded on {}; t best {} final {}; distance to μ_E best {} final {}",
+            c.in_view,
+            c.iterations,
+            c.collapses,
+            c.lost_rewarded,
+            figure(c.t_best),
+            figure(c.t_final),
+            figure(c.distance_best),
+            figure(c.distance_final),
+        );
+    }
     Ok(())
 }
 

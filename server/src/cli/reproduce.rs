@@ -318,7 +318,12 @@ fn runs_json(runs: &[&Finished]) -> Vec<serde_json::Value> {
                 "rollout_seconds": run.outcome.rollout_seconds,
                 "ended_at_seconds": run.ended,
                 "selected_iteration": run.outcome.selected,
-                "iterations": run.outcome.iterations.iter().map(|i| json!({"index": i.index, "t": i.t, "seconds": i.seconds, "backend": i.compute.backend, "kernel": i.compute.kernel})).collect::<Vec<_>>(),
+                "iterations": run.outcome.iterations.iter().map(|i| {
+                    let figures = (i.index > 0).then(|| experiment::iteration_convergence(run.outcome.task, &run.outcome.config, &run.outcome.expert, i));
+                    json!({"index": i.index, "t": i.t, "seconds": i.seconds, "backend": i.compute.backend, "kernel": i.compute.kernel,
+                           "in_view": figures.map(|f| f.in_view), "distance": figures.map(|f| f.distance)})
+                }).collect::<Vec<_>>(),
+                "convergence": (run.spec.method != Method::Bc).then(|| run.outcome.convergence.to_json()),
             })
         })
         .collect()
@@ -623,6 +628,7 @@ fn markdown(
     }
     text.push_str("## Across seeds\n\n");
     text.push_str(&across_markdown(across, errors));
+    text.push_str(&convergence_markdown(finished));
     for report in reports {
         let runs: Vec<&Finished> = finished.iter().filter(|r| r.seed == report.seed).collect();
         text.push_str(&format!("\n## Seed {}\n\n", report.seed));
@@ -707,14 +713,29 @@ fn seed_tables(report: &SeedReport, runs: &[&Finished], level: &str, prefix: &st
             row.lost_cases
         ));
     }
-    text.push_str(&format!("\n{level} Runs\n\n| run | iterations | final t | selected iteration | seconds |\n|---|---|---|---|---|\n"));
+    text.push_str(&format!("\n{level} Runs\n\nConvergence: the iterations whose policy kept the UGVs in view (selection's test), the collapses (an iteration that lost them after one that kept them), the iterations whose learner was paid a positive reward for the lost state, t's best and final values, and each policy's own distance to μ_E, best and final (the final over the best in brackets).\n\n| run | iterations | in view | collapses | lost rewarded | t best / final | distance to μ_E best / final | selected iteration | seconds |\n|---|---|---|---|---|---|---|---|---|\n"));
     for run in runs {
-        let last = run.outcome.iterations.last();
+        let c = &run.outcome.convergence;
+        let figure = |value: Option<f64>| value.map_or("—".into(), |v| format!("{v:.3}"));
+        let learned = run.spec.method != Method::Bc;
         text.push_str(&format!(
-            "| {} | {} | {} | {} | {:.0} |\n",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {:.0} |\n",
             run.spec.name,
             run.outcome.iterations.len().saturating_sub(1),
-            last.map_or("—".into(), |i| format!("{:.3}", i.t)),
+            if learned { format!("{} ({:.0}%)", c.in_view, c.in_view_share() * 100.0) } else { "—".into() },
+            if learned { c.collapses.to_string() } else { "—".into() },
+            if learned { c.lost_rewarded.to_string() } else { "—".into() },
+            if learned { format!("{} / {}", figure(c.t_best), figure(c.t_final)) } else { "—".into() },
+            if learned {
+                format!(
+                    "{} / {} ({})",
+                    figure(c.distance_best),
+                    figure(c.distance_final),
+                    c.distance_ratio().map_or("—".into(), |r| format!("{r:.2}×"))
+                )
+            } else {
+                "—".into()
+            },
             run.outcome.selected,
             run.outcome.seconds
         ));
@@ -767,6 +788,55 @@ fn across_markdown(across: &[AcrossSeeds], errors: ErrorSteps) -> String {
                 figures.lost_rate * 100.0,
                 if figures.marked { " †" } else { "" }
             ));
+        }
+        text.push('\n');
+    }
+    text
+}
+
+/// The loop's convergence across seeds: for each apprenticeship run, per seed the iterations
+/// whose policy kept the UGVs in view and the collapses, and over the seeds the lowest share in
+/// view, the collapses in all and the seeds whose learner was ever paid for losing the UGVs.
+fn convergence_markdown(finished: &[Finished]) -> String {
+    let mut seeds: Vec<u64> = finished.iter().map(|run| run.seed).collect();
+    seeds.sort_unstable();
+    seeds.dedup();
+    let mut names: Vec<&str> = Vec::new();
+    for run in finished.iter().filter(|run| run.spec.method != Method::Bc) {
+        if !names.contains(&run.spec.name.as_str()) {
+            names.push(&run.spec.name);
+        }
+    }
+    let mut text = String::from(
+        "\nConvergence across seeds: per seed, the iterations whose policy kept the UGVs in view and (after the slash) the collapses; over the seeds, the lowest share in view, the collapses in all, and the seeds on which the learner was ever paid a positive reward for the lost state.\n\n| run | lowest share in view | collapses | seeds paid for losing |",
+    );
+    for seed in &seeds {
+        text.push_str(&format!(" seed {seed} |"));
+    }
+    text.push_str("\n|---|---|---|---|");
+    text.push_str(&"---|".repeat(seeds.len()));
+    text.push('\n');
+    for name in names {
+        let runs: Vec<&Finished> = finished.iter().filter(|run| run.spec.name == name).collect();
+        let lowest = runs
+            .iter()
+            .map(|run| run.outcome.convergence.in_view_share())
+            .fold(f64::INFINITY, f64::min);
+        let collapses: usize = runs.iter().map(|run| run.outcome.convergence.collapses).sum();
+        let paid = runs.iter().filter(|run| run.outcome.convergence.lost_rewarded > 0).count();
+        text.push_str(&format!(
+            "| {name} | {:.0}% | {collapses} | {paid} of {} |",
+            lowest * 100.0,
+            runs.len()
+        ));
+        for seed in &seeds {
+            match runs.iter().find(|run| run.seed == *seed) {
+                Some(run) => {
+                    let c = &run.outcome.convergence;
+                    text.push_str(&format!(" {} of {} / {} |", c.in_view, c.iterations, c.collapses));
+                }
+                None => text.push_str(" — |"),
+            }
         }
         text.push('\n');
     }
