@@ -220,6 +220,33 @@ def main(path):
         tail = sum(meets_tail(f) for f in seeds.values())
         ratios = sorted(f["distance"] for f in seeds.values())
         print(f"  {run:10} {name:18} {within}/{len(seeds)}  {tail}/{len(seeds)}  {quantile(ratios, 0.5):5.2f}x")
+    convergence_table(records, table)
+
+
+def convergence_table(records, table):
+    """Per run and seed, the loop's convergence and `closest`'s validation flights (markdown):
+    the goal is >= 80% of iterations in view, no iteration whose learner was paid a positive
+    reward for the lost state, the last policy's distance to mu_E within 1.5x the best's, and
+    `closest` within the bounds with its tail p90 <= 1.5x and worst <= 3x."""
+    runs = [r for r in records if "run" in r and r.get("convergence")]
+    if not runs:
+        return
+    print("\n| seed | run | in view | collapses | lost rewarded | t best / final | distance final / best"
+          " | `closest`: distance, radius, in view | p90 / worst | goal |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    met = defaultdict(list)
+    for run in sorted(runs, key=lambda r: (r["run"], r["seed"])):
+        c = run["convergence"]
+        f = table[(run["run"], "closest")][run["seed"]]
+        loop = c["in_view_share"] >= 0.8 and c["lost_rewarded"] == 0 and (c["distance_ratio"] or math.inf) <= 1.5
+        goal = loop and meets_tail(f)
+        met[run["run"]].append(goal)
+        print(f"| {run['seed']} | {run['run']} | {c['in_view']} of {c['iterations']} | {c['collapses']} | {c['lost_rewarded']}"
+              f" | {c['t_best']:.2f} / {c['t_final']:.2f} | {c['distance_ratio']:.2f}x"
+              f" | {f['distance']:.2f}x {f['radius']:.2f}x {f['in_view']:.1f}% | {f['p90']:.2f}x / {f['worst']:.2f}x"
+              f" | {'yes' if goal else 'no' + ('' if loop else ' (loop)')} |")
+    for run, goals in sorted(met.items()):
+        print(f"goal ({run}): {sum(goals)} of {len(goals)} seeds")
 
 
 if __name__ == "__main__":

@@ -39,7 +39,7 @@ fn main() -> Result<(), Box<dyn Error>> {
             .map(load)
             .into_iter()
             .collect::<Result<_, _>>()?,
-        _ => vec![load(Task::Combined)?],
+        _ => vec![load(spec.task)?],
     };
     let refs: Vec<&DemonstrationSet> = sets.iter().collect();
     let mut config = spec.config.clone();
@@ -54,7 +54,7 @@ fn main() -> Result<(), Box<dyn Error>> {
         config = serde_json::from_value(value)?;
     }
     config.irl_iterations = Some(iterations);
-    let task = Task::Combined;
+    let task = spec.task;
     let outcome = experiment::run(spec.method, task, &refs, &config, spec.seed, &mut |_| {})?;
     let resolved = &outcome.config;
     let map = FeatureMap::new(resolved.features, resolved.world.camera.height);

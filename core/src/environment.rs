@@ -70,11 +70,11 @@ impl Normalisation {
 #[serde(rename_all = "lowercase")]
 pub enum LostReward {
     /// Each block's lost bit weighs min(its w, the block's lowest bin weight): the lost state
-    /// is paid as the worst state in view, or less (the default).
-    #[default]
+    /// is paid as the worst state in view, or less.
     Worst,
-    /// The lost bits' weights in w, like every other entry (`w · φ`; the loop before the
-    /// choice existed).
+    /// The lost bits' weights in w, like every other entry (`w · φ`, Abbeel & Ng's reward; the
+    /// default).
+    #[default]
     Linear,
 }
 

@@ -69,8 +69,8 @@ pub struct ExperimentConfig {
     pub selection: Option<Selection>,
     /// The projection's step (`line`, Abbeel & Ng's; or `segment`).
     pub projection: Option<ProjectionStep>,
-    /// What the learner is paid for the lost state (`worst`: no more than for the worst state
-    /// in view; or `linear`, w · φ as for every state).
+    /// What the learner is paid for the lost state (`linear`, w · φ as for every state; or
+    /// `worst`: no more than for the worst state in view).
     pub lost_reward: Option<LostReward>,
     /// Monte-Carlo rollouts per feature-expectation estimate (10) [choice].
     pub monte_carlo_episodes: Option<usize>,
@@ -116,7 +116,7 @@ pub struct ResolvedConfig {
     pub projection: ProjectionStep,
     /// What the learner is paid for the lost state (a config stored before it existed ran on
     /// `linear`).
-    #[serde(default = "linear_lost_reward")]
+    #[serde(default)]
     pub lost_reward: LostReward,
     /// Monte-Carlo rollouts.
     pub monte_carlo_episodes: usize,
@@ -140,10 +140,6 @@ pub struct ResolvedConfig {
     /// The device asked of the tch backend, if any.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub device: Option<Device>,
-}
-
-fn linear_lost_reward() -> LostReward {
-    LostReward::Linear
 }
 
 impl ResolvedConfig {

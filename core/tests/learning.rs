@@ -28,7 +28,8 @@ fn one_hot(position: usize) -> Vec<f32> {
 /// clamp it climbs towards 10.
 #[test]
 fn clipped_targets_hold_a_value_within_its_range() {
-    let config = DqnConfig { batch_size: 4, learning_rate: 1e-2, target_sync: 10, ..DqnConfig::default() };
+    let config =
+        DqnConfig { batch_size: 4, learning_rate: 1e-2, target_sync: 10, ..DqnConfig::default() };
     let states: Vec<f32> = (0..4).flat_map(|_| one_hot(2)).collect();
     let value_after = |clip: bool| {
         let mut dqn = Dqn::new(
@@ -587,16 +588,16 @@ fn the_loop_options_default_to_abbeel_and_ngs_and_old_configs_read_back_as_they_
     let resolved = ExperimentConfig::default().resolve(task);
     assert_eq!(resolved.projection, ProjectionStep::Line);
     assert_eq!(resolved.warm_start_from, WarmStartFrom::Last);
-    assert_eq!(resolved.lost_reward, LostReward::Worst);
+    assert_eq!(resolved.lost_reward, LostReward::Linear);
     let parsed: ExperimentConfig = serde_json::from_str(
-        r#"{"projection": "segment", "warm_start_from": "in-view", "lost_reward": "linear"}"#,
+        r#"{"projection": "segment", "warm_start_from": "in-view", "lost_reward": "worst"}"#,
     )
     .unwrap();
     assert_eq!(parsed.resolve(task).projection, ProjectionStep::Segment);
     assert_eq!(parsed.resolve(task).warm_start_from, WarmStartFrom::InView);
-    assert_eq!(parsed.resolve(task).lost_reward, LostReward::Linear);
+    assert_eq!(parsed.resolve(task).lost_reward, LostReward::Worst);
     let mut stored = serde_json::to_value(ExperimentConfig::default().resolve(task)).unwrap();
-    assert_eq!(stored["lost_reward"], "worst");
+    assert_eq!(stored["lost_reward"], "linear");
     for option in ["projection", "warm_start_from", "lost_reward"] {
         stored.as_object_mut().unwrap().remove(option);
     }

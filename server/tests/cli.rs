@@ -254,6 +254,12 @@ fn train_then_evaluate_a_policy() {
             .unwrap();
     assert_eq!(record["iterations"].as_array().unwrap().len(), 3);
     assert_eq!(record["config"]["hidden"], serde_json::json!([16, 8]));
+    // How the loop converged, from the iterations it records.
+    let convergence = &record["convergence"];
+    assert_eq!(convergence["iterations"], 2, "{convergence}");
+    assert_eq!(convergence["t_final"], record["iterations"][2]["t"], "{convergence}");
+    assert!(convergence["in_view"].as_u64().unwrap() <= 2, "{convergence}");
+    assert_eq!(record["config"]["lost_reward"], "linear");
     let policy = path(&directory, "run/policy.safetensors");
     let metrics: Value = serde_json::from_str(&stdout_of(&abs(&[
         "evaluate", "--policy", &policy, "--task", "climb", "--seed", "4", "--json",
@@ -399,19 +405,33 @@ fn a_tiny_reproduction_writes_tables_policies_and_plots() {
         assert!((0.0..=1.0).contains(&rate) && row["worst_in_view_rate"].as_f64().unwrap() <= rate);
     }
     assert_eq!(results["seeds"], serde_json::json!([1]));
-    // Every iteration names what computed it.
+    // Every iteration names what computed it, and each run how its loop converged: the counts
+    // agree with its iterations' own figures.
     for run in results["runs"].as_array().unwrap().iter().filter(|r| r["method"] != "bc") {
-        for iteration in run["iterations"].as_array().unwrap() {
+        let iterations = run["iterations"].as_array().unwrap();
+        for iteration in iterations {
             assert_eq!(iteration["backend"], "native", "{run}");
             assert!(
                 ["avx512", "avx2", "portable"].contains(&iteration["kernel"].as_str().unwrap())
             );
         }
+        let convergence = &run["convergence"];
+        assert_eq!(convergence["iterations"], iterations.len() as u64 - 1, "{run}");
+        let kept = iterations.iter().filter(|i| i["in_view"] == true).count();
+        assert_eq!(convergence["in_view"], kept as u64, "{run}");
+        let last = iterations.last().unwrap();
+        assert_eq!(convergence["t_final"], last["t"], "{run}");
+        assert_eq!(convergence["distance_final"], last["distance"], "{run}");
+        assert!(iterations[0]["in_view"].is_null(), "π⁽⁰⁾ is not learned: {run}");
     }
     assert_eq!(results["across_seeds"].as_array().unwrap().len(), tail.len());
     let report = std::fs::read_to_string(directory.join("out/report.md")).unwrap();
     assert!(report.contains("The tail: 50 further test cases per task"), "{report}");
     assert!(report.contains("| lost steps |") && report.contains("with every UGV in view"));
+    assert!(
+        report.contains("| run | iterations | in view | collapses | lost rewarded |"),
+        "{report}"
+    );
 }
 
 #[test]
@@ -495,6 +515,19 @@ fn a_reproduction_over_seeds_reports_each_seed_and_the_table_across_them() {
     let report = std::fs::read_to_string(directory.join("out/report.md")).unwrap();
     assert!(report.contains("## Across seeds") && report.contains("## Seed 7"), "{report}");
     assert!(report.contains("over every step of the test cases, lost ones included"), "{report}");
+    // The loop's convergence across the seeds: one row per apprenticeship run, one column a seed.
+    assert!(
+        report.contains(
+            "| run | lowest share in view | collapses | seeds paid for losing | seed 3 | seed 7 |"
+        ),
+        "{report}"
+    );
+    for run in
+        results["by_seed"]["3"]["runs"].as_array().unwrap().iter().filter(|r| r["method"] != "bc")
+    {
+        let name = run["name"].as_str().unwrap();
+        assert!(report.contains(&format!("\n| {name} | ")), "{name}: {report}");
+    }
     // Seeds differ, so do their test cases and results.
     assert_ne!(results["by_seed"]["3"]["table2"], results["by_seed"]["7"]["table2"]);
     let twice = stderr_of_failure(&abs(&["reproduce", "--out", &out, "--seeds", "3,3"]));

@@ -187,6 +187,42 @@ fn comparison_end_to_end(database: &Database) {
     let expected: Vec<f64> = local.iterations.iter().map(|i| i.t).collect();
     assert_eq!(remote, expected, "the service runs the same loop as abs train");
     assert_eq!(irl["selected"], local.selected);
+    // How the loop converged: the service reports what the run in process computes, overall
+    // and for each learned iteration, and the page says it in words.
+    assert_eq!(irl["convergence"], local.convergence.to_json(), "{:#}", irl["convergence"]);
+    assert_eq!(irl["convergence"]["iterations"], 2);
+    for (stored, record) in irl["iterations"].as_array().unwrap().iter().zip(&local.iterations) {
+        if record.index == 0 {
+            assert_eq!(stored["in_view"], Value::Null, "π⁽⁰⁾ is not learned");
+            continue;
+        }
+        let figures = abs_core::experiment::iteration_convergence(
+            Task::Combined,
+            &local.config,
+            &local.expert,
+            record,
+        );
+        assert_eq!(stored["in_view"], figures.in_view, "iteration {}", record.index);
+        assert_eq!(stored["distance"], figures.distance, "iteration {}", record.index);
+        assert_eq!(stored["lost_reward"], figures.lost_reward, "iteration {}", record.index);
+    }
+    let page =
+        String::from_utf8(get(&coordinator.url(&format!("/experiments/{}", experiments[0]))).body)
+            .unwrap();
+    let words = format!("{} of 2 iterations kept the UGVs in view", local.convergence.in_view);
+    assert!(page.contains(&words), "{page}");
+    let members = String::from_utf8(
+        get(&coordinator.url(&format!("/comparisons/{}", group["id"].as_str().unwrap()))).body,
+    )
+    .unwrap();
+    assert!(members.contains("<th>iterations in view</th><th>collapses</th>"), "{members}");
+    assert!(
+        members.contains(&format!(
+            "<td data-field=\"in-view\">{} / 2</td><td data-field=\"collapses\">{}</td>",
+            local.convergence.in_view, local.convergence.collapses
+        )),
+        "{members}"
+    );
     // `worst-kind`: μ on each kind of combined sequence, from the worker through the store to
     // the API, the same as in process.
     for (stored, record) in irl["iterations"].as_array().unwrap().iter().zip(&local.iterations) {

@@ -130,7 +130,7 @@ fn studies(database: &Database) {
             .unwrap()["distance_error"]["mean"]
             .as_f64()
             .unwrap();
-        let mut by_role: BTreeMap<String, Vec<(f64, f64)>> = BTreeMap::new();
+        let mut by_role: BTreeMap<String, Vec<(f64, f64, Value)>> = BTreeMap::new();
         for e in comparison["experiments"].as_array().unwrap() {
             let full = get(
                 &coordinator.url(&format!("/api/v1/experiments/{}", e["id"].as_str().unwrap()))
@@ -140,6 +140,7 @@ fn studies(database: &Database) {
             by_role.entry(e["role"].as_str().unwrap().to_owned()).or_default().push((
                 summary["distance_error"]["mean"].as_f64().unwrap(),
                 summary["in_view_rate"].as_f64().unwrap(),
+                full["convergence"].clone(),
             ));
             // The point's values are the experiment's resolved settings.
             let values = &rows.iter().find(|r| r["point"] == point).unwrap()["values"];
@@ -164,6 +165,21 @@ fn studies(database: &Database) {
             assert!(close(row["in_view"]["mean"].as_f64().unwrap(), in_view));
             assert_eq!(row["seeds"].as_array().unwrap().len(), 2);
             assert!(row["p_vs_best"].as_f64().is_some_and(|p| (0.0..=1.0).contains(&p)));
+            // How the loop converged, per seed as each experiment reports it and over the runs.
+            let convergence = &row["convergence"];
+            assert_eq!(convergence["runs"], 2, "{row}");
+            let shares: Vec<f64> =
+                runs.iter().map(|r| r.2["in_view_share"].as_f64().unwrap()).collect();
+            let share = shares.iter().sum::<f64>() / n;
+            assert!(close(convergence["in_view_share"].as_f64().unwrap(), share), "{row}");
+            let lowest = shares.iter().copied().fold(f64::INFINITY, f64::min);
+            assert_eq!(convergence["in_view_share_lowest"].as_f64().unwrap(), lowest, "{row}");
+            let collapses: u64 = runs.iter().map(|r| r.2["collapses"].as_u64().unwrap()).sum();
+            assert_eq!(convergence["collapses"], collapses, "{row}");
+            for seed in row["seeds"].as_array().unwrap() {
+                assert!(runs.iter().any(|r| r.2 == seed["convergence"]), "{seed} in {runs:?}");
+                assert_eq!(seed["convergence"]["iterations"], 2, "{seed}");
+            }
         }
     }
     // The default selection on the combined task deploys the ensemble of the three closest,
@@ -222,6 +238,7 @@ fn studies(database: &Database) {
     // The page, its charts and the export.
     let page = String::from_utf8(get(&coordinator.url(&format!("/sweeps/{id}"))).body).unwrap();
     assert!(page.contains("id=\"grouped\"") && page.contains("features.distance_bins"), "{page}");
+    assert!(page.contains("iterations in view</th>") && page.contains("collapses</th>"), "{page}");
     for chart in
         ["t.svg?role=abs-block", "axes.svg?figure=distance_ratio", "axes.svg?figure=in_view"]
     {

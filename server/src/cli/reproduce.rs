@@ -722,10 +722,18 @@ fn seed_tables(report: &SeedReport, runs: &[&Finished], level: &str, prefix: &st
             "| {} | {} | {} | {} | {} | {} | {} | {} | {:.0} |\n",
             run.spec.name,
             run.outcome.iterations.len().saturating_sub(1),
-            if learned { format!("{} ({:.0}%)", c.in_view, c.in_view_share() * 100.0) } else { "—".into() },
+            if learned {
+                format!("{} ({:.0}%)", c.in_view, c.in_view_share() * 100.0)
+            } else {
+                "—".into()
+            },
             if learned { c.collapses.to_string() } else { "—".into() },
             if learned { c.lost_rewarded.to_string() } else { "—".into() },
-            if learned { format!("{} / {}", figure(c.t_best), figure(c.t_final)) } else { "—".into() },
+            if learned {
+                format!("{} / {}", figure(c.t_best), figure(c.t_final))
+            } else {
+                "—".into()
+            },
             if learned {
                 format!(
                     "{} / {} ({})",
@@ -833,7 +841,10 @@ fn convergence_markdown(finished: &[Finished]) -> String {
             match runs.iter().find(|run| run.seed == *seed) {
                 Some(run) => {
                     let c = &run.outcome.convergence;
-                    text.push_str(&format!(" {} of {} / {} |", c.in_view, c.iterations, c.collapses));
+                    text.push_str(&format!(
+                        " {} of {} / {} |",
+                        c.in_view, c.iterations, c.collapses
+                    ));
                 }
                 None => text.push_str(" — |"),
             }
