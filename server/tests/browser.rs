@@ -412,6 +412,11 @@ fn the_experiment_page_follows_its_iterations_and_cancels() {
     });
     let rows = browser.script("return document.querySelectorAll('#iterations tbody tr').length;");
     assert_eq!(rows, json!(4), "π⁽⁰⁾ and three iterations, appended live");
+    // The convergence paragraph, written live from the events, says what the server writes.
+    let live = browser.text("#convergence").unwrap_or_default();
+    assert!(live.contains("of 3 iterations kept the UGVs in view"), "{live}");
+    let cells = browser.script("return document.querySelector('#iteration-3').children.length;");
+    assert_eq!(cells, json!(6), "iteration, t, distance, in view, seconds, return");
     wait_for(Duration::from_secs(20), "the policy link and evaluation", || {
         let shown = browser.script("return !document.querySelector('#policy').hidden;");
         (shown == json!(true)
@@ -428,6 +433,8 @@ fn the_experiment_page_follows_its_iterations_and_cancels() {
     assert!(String::from_utf8(svg.body).unwrap().contains("<polyline"));
     assert_eq!(browser.script("return window.absMark;"), json!("still here"), "no reload");
     browser.screenshot("experiment");
+    browser.open(&coordinator.url(&format!("/experiments/{id}")));
+    assert_eq!(browser.text("#convergence").unwrap_or_default(), live, "live and served agree");
     drop(worker);
 
     // Cancel from the page.
