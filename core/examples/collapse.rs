@@ -8,6 +8,7 @@
 //! ```
 
 use std::error::Error;
+use std::io::Write;
 
 use abs_core::demonstration::{self, DemonstrationSet, Format, ReadOptions};
 use abs_core::environment::LearningEnv;
@@ -60,6 +61,7 @@ fn main() -> Result<(), Box<dyn Error>> {
     let map = FeatureMap::new(resolved.features, resolved.world.camera.height);
     let mut env = LearningEnv::new(task, resolved.world, map, resolved.dqn.discount);
     let seeds = EpisodeSeeds::new(spec.seed ^ 0xD1A6);
+    let mut out = std::io::stdout().lock();
     for (index, record) in outcome.iterations.iter().enumerate().skip(1) {
         let figures = experiment::iteration_convergence(task, resolved, &outcome.expert, record);
         let curve = &record.dqn;
@@ -85,7 +87,8 @@ fn main() -> Result<(), Box<dyn Error>> {
             }
         }
         let top = counts.iter().max().copied().unwrap_or(0);
-        println!(
+        writeln!(
+            out,
             "it {index:2} in_view {} dist {:6.1} t {:5.2} | return {:8.2} loss {:7.4} eps {:.3} | \
              steps/rollout {:5.1} top-action share {:.2} distinct {} Q max {:8.2} spread {:6.3}",
             figures.in_view,
@@ -99,7 +102,7 @@ fn main() -> Result<(), Box<dyn Error>> {
             counts.iter().filter(|c| **c > 0).count(),
             level / steps.max(1) as f64,
             spread / steps.max(1) as f64,
-        );
+        )?;
     }
     Ok(())
 }

@@ -4,7 +4,7 @@
 //! experiments extended or resumed after they ended.
 
 use anyhow::Result;
-use sqlx::Row;
+use sqlx::{FromRow, Row};
 
 use super::{Tx, now_ms, row_lock};
 
@@ -173,17 +173,7 @@ pub async fn sweep_experiments(
     .bind(sweep)
     .fetch_all(tx.connection())
     .await?;
-    rows.iter()
-        .map(|row| {
-            Ok((
-                row.try_get(0)?,
-                row.try_get(1)?,
-                row.try_get(2)?,
-                row.try_get(3)?,
-                row.try_get(4)?,
-            ))
-        })
-        .collect()
+    Ok(rows.iter().map(FromRow::from_row).collect::<std::result::Result<_, _>>()?)
 }
 
 /// Delete a sweep's own rows (its tags and itself); its comparisons go first.
@@ -360,17 +350,7 @@ pub async fn sweep_checkpoints(
     .bind(sweep)
     .fetch_all(tx.connection())
     .await?;
-    rows.iter()
-        .map(|row| {
-            Ok((
-                row.try_get(0)?,
-                row.try_get(1)?,
-                row.try_get(2)?,
-                row.try_get(3)?,
-                row.try_get(4)?,
-            ))
-        })
-        .collect()
+    Ok(rows.iter().map(FromRow::from_row).collect::<std::result::Result<_, _>>()?)
 }
 
 /// A sweep's figure rows with their grid point (each seed's values, a click from the grouped
@@ -420,17 +400,7 @@ pub async fn sweep_margins(tx: &mut Tx, sweep: i64) -> Result<Vec<(i64, String, 
     .bind(sweep)
     .fetch_all(tx.connection())
     .await?;
-    rows.iter()
-        .map(|row| {
-            Ok((
-                row.try_get(0)?,
-                row.try_get(1)?,
-                row.try_get(2)?,
-                row.try_get(3)?,
-                row.try_get(4)?,
-            ))
-        })
-        .collect()
+    Ok(rows.iter().map(FromRow::from_row).collect::<std::result::Result<_, _>>()?)
 }
 
 /// An experiment's provenance after it ended (a JSON list).
