@@ -55,7 +55,7 @@ impl Normalisation {
 }
 
 /// What the learner is paid for the absorbing lost state, per step of the horizon left
-/// (SPEC §7 leaves it open) [choice].
+/// (the paper leaves it open) [choice].
 ///
 /// The loop's w = μ_E − μ̄ weighs every block's entries so that they sum to zero: μ_E and every
 /// policy's μ put one horizon's mass on each block. Where neither the demonstrations nor μ̄

@@ -10,6 +10,7 @@ use abs_core::evaluation::{AgentSummary, CaseResult, ErrorSteps};
 use abs_core::experiment::{self, Checkpoint, IterationRecord, ResolvedConfig};
 use abs_core::protocol::{self, Baseline, Row};
 use anyhow::anyhow;
+use serde::Deserialize;
 use serde_json::{Value, json};
 
 use super::store::q::Labelled;
@@ -233,13 +234,16 @@ pub(super) async fn experiment_value(
         value["iterations"] = iterations
             .iter()
             .map(|it| -> ViewResult<Value> {
+                // w and μ read once, for the view and for the figures.
+                let w: Value = serde_json::from_str(&it.w).map_err(internal)?;
+                let mu: Value = serde_json::from_str(&it.mu).map_err(internal)?;
                 let figures = match (task, &resolved) {
                     (Some(task), Some(config)) if it.index > 0 => {
                         let record = IterationRecord {
                             index: it.index as usize,
                             t: it.t,
-                            w: serde_json::from_str(&it.w).map_err(internal)?,
-                            mu: serde_json::from_str(&it.mu).map_err(internal)?,
+                            w: Vec::deserialize(&w).map_err(internal)?,
+                            mu: Vec::deserialize(&mu).map_err(internal)?,
                             mu_std: Vec::new(),
                             mu_by_kind: Vec::new(),
                             dqn: Default::default(),
@@ -255,8 +259,8 @@ pub(super) async fn experiment_value(
                     "distance": figures.map(|f| f.distance),
                     "lost_reward": figures.map(|f| f.lost_reward),
                     "index": it.index, "t": it.t,
-                    "w": serde_json::from_str::<Value>(&it.w).map_err(internal)?,
-                    "mu": serde_json::from_str::<Value>(&it.mu).map_err(internal)?,
+                    "w": w,
+                    "mu": mu,
                     "mu_std": serde_json::from_str::<Value>(&it.mu_std).map_err(internal)?,
                     "mu_by_kind": serde_json::from_str::<Value>(&it.mu_by_kind).map_err(internal)?,
                     "dqn": serde_json::from_str::<Value>(&it.dqn).map_err(internal)?,
