@@ -522,11 +522,42 @@ fn a_reproduction_over_seeds_reports_each_seed_and_the_table_across_them() {
         ),
         "{report}"
     );
+    // Each row from its runs' own figures: the lowest share, the collapses in all, the seeds
+    // paid for losing, then per seed the iterations in view of those learned / the collapses.
     for run in
         results["by_seed"]["3"]["runs"].as_array().unwrap().iter().filter(|r| r["method"] != "bc")
     {
         let name = run["name"].as_str().unwrap();
-        assert!(report.contains(&format!("\n| {name} | ")), "{name}: {report}");
+        let of = |seed: &str| {
+            results["by_seed"][seed]["runs"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|r| r["name"] == name)
+                .unwrap()["convergence"]
+                .clone()
+        };
+        let (three, seven) = (of("3"), of("7"));
+        let number = |c: &Value, key: &str| c[key].as_u64().unwrap();
+        let lowest =
+            three["in_view_share"].as_f64().unwrap().min(seven["in_view_share"].as_f64().unwrap());
+        let paid = [&three, &seven].iter().filter(|c| number(c, "lost_rewarded") > 0).count();
+        let cell = |c: &Value| {
+            format!(
+                " {} of {} / {} |",
+                number(c, "in_view"),
+                number(c, "iterations"),
+                number(c, "collapses")
+            )
+        };
+        let row = format!(
+            "\n| {name} | {:.0}% | {} | {paid} of 2 |{}{}\n",
+            lowest * 100.0,
+            number(&three, "collapses") + number(&seven, "collapses"),
+            cell(&three),
+            cell(&seven)
+        );
+        assert!(report.contains(&row), "{row} in {report}");
     }
     // Seeds differ, so do their test cases and results.
     assert_ne!(results["by_seed"]["3"]["table2"], results["by_seed"]["7"]["table2"]);
