@@ -9,7 +9,7 @@
 Reads the example's JSON lines (standard library only) and prints, per seed and run, the fused
 and composite targets' block distances, then each rule's pick with its validation figures as
 ratios to the demonstrator's on the same cases: pooled distance and radius errors, in-view
-share, and the tail (p90 and worst per-case distance error). The bounds are the README's:
+share, and the tail (p90 and worst per-case distance error). The bounds are docs/method.md §9's:
 distance <= 1.25x, radius <= 2.5x, in view >= 99%; the tail goal p90 <= 1.5x, worst <= 3x.
 
 With ``--confirm`` records it prints, per seed and run, each rule's pick on the validation, table

@@ -104,5 +104,7 @@ fn main() -> Result<(), Box<dyn Error>> {
             spread / steps.max(1) as f64,
         )?;
     }
+    writeln!(out, "summary {}", outcome.convergence.to_json())?;
+    writeln!(out, "seconds {:.1}", outcome.seconds)?;
     Ok(())
 }

@@ -1,6 +1,6 @@
-//! The tail study of ABS with block fusion (README "The tail"): where a policy that flies badly
-//! on some worlds is born, and which selection rule avoids it — on training-half flights only,
-//! never on the test cases.
+//! The tail study of ABS with block fusion (docs/results.md "The tail"): where a policy that flies
+//! badly on some worlds is born, and which selection rule avoids it — on training-half flights
+//! only, never on the test cases.
 //!
 //! ```text
 //! cargo run --release -p abs-core --example tail -- SEED [SEED ...] > tail.jsonl

@@ -1,4 +1,4 @@
-//! The synthetic demonstrator of SPEC §4: a seeded stand-in for the human pilot.
+//! The synthetic demonstrator of docs/method.md §4: a seeded stand-in for the human pilot.
 //!
 //! It sees only what the camera view shows (the Table I quantities of past frames) and
 //! remembers the keys it pressed; it never reads the world's ground truth. It flies with the

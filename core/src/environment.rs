@@ -1,12 +1,12 @@
 //! The world as a learner sees it: normalised task states, rewards `w · φ(s)` only, and the
-//! absorbing lost state of SPEC §2.
+//! absorbing lost state of docs/method.md §2.
 //!
 //! Reward of a transition is `w · φ(s′)`. When a UGV leaves the view at step t + 1 the episode
 //! enters the lost state for the rest of the horizon: the transition is terminal and its
 //! reward is `w · φ_lost · Σ_{k < T − t − 1} γ^k`, the lost reward summed over the remaining
 //! horizon, so the learner sees the same semantics as the feature expectations. Reaching the
 //! horizon is a time-limit truncation, not a terminal state. The learner never sees the
-//! evaluation metrics of SPEC §9.
+//! evaluation metrics of docs/method.md §9.
 
 use serde::{Deserialize, Serialize};
 

@@ -1,4 +1,4 @@
-//! Evaluation (SPEC §9): test cases, per-case metrics and trajectories for any agent (a
+//! Evaluation (docs/method.md §9): test cases, per-case metrics and trajectories for any agent (a
 //! learned policy or the demonstrator), and Welch's t-test against the demonstrator.
 //!
 //! Test-case seeds come from their own seed space (the top bit set), and every training or
@@ -137,8 +137,8 @@ pub fn test_cases(task: Task, seed: u64, count: usize) -> Vec<TestCase> {
 
 /// Validation cases for the combined task: `per_kind` of each of `kinds` (see
 /// [`sequence_kinds`](crate::sim::sequence_kinds)), each period's turn drawn from `rng`, with
-/// world seeds from `seed` in the training half of the seed space (never a test case). README
-/// "The tail" decides on these.
+/// world seeds from `seed` in the training half of the seed space (never a test case). The tail
+/// study (docs/results.md "The tail") decides on these.
 pub fn validation_cases(
     kinds: &[[i8; 4]],
     seed: u64,

@@ -1,5 +1,5 @@
-//! One experiment, end to end and in process: the apprenticeship-learning loop of SPEC §7 for
-//! `irl` (composite demonstrations) and `abs` (fused sub-task demonstrations), or behavioural
+//! One experiment, end to end and in process: the apprenticeship-learning loop of docs/method.md §7
+//! for `irl` (composite demonstrations) and `abs` (fused sub-task demonstrations), or behavioural
 //! cloning (`bc`) on the same network. The service will run the same steps as jobs; here they
 //! run one after another on the calling thread.
 
@@ -81,7 +81,7 @@ pub struct ExperimentConfig {
     pub warm_start_from: Option<WarmStartFrom>,
     /// Behavioural-cloning epochs (100).
     pub bc_epochs: Option<usize>,
-    /// The remaining DQN settings (SPEC §8).
+    /// The remaining DQN settings (docs/method.md §8).
     pub dqn: Option<DqnConfig>,
     /// Feature bins.
     pub features: Option<FeatureConfig>,
@@ -151,7 +151,7 @@ impl ResolvedConfig {
 }
 
 impl ExperimentConfig {
-    /// Fill every unset field with the default for `task` (SPEC §7–8).
+    /// Fill every unset field with the default for `task` (docs/method.md §7–8).
     pub fn resolve(&self, task: Task) -> ResolvedConfig {
         let primitive = task != Task::Combined;
         let hidden = self
@@ -189,10 +189,11 @@ impl ExperimentConfig {
 ///
 /// A DQN step can collapse: from a learner whose policy tracked well, 100 episodes under the
 /// next w give a policy that loses the UGVs in most rollouts, and every later iteration that
-/// continues from it loses them too (README "The tail"). Continuing from the last learner whose
-/// policy kept the UGVs in view lets the loop try again from a learner that could. On the
-/// validation flights of README "The tail", with the segment step, the retries under the same w
-/// collapsed again and seed 3 fell outside the bounds, so the last learner stays the default.
+/// continues from it loses them too (docs/results.md "The tail"). Continuing from the last learner
+/// whose policy kept the UGVs in view lets the loop try again from a learner that could. On the
+/// validation flights of docs/results.md "The tail", with the segment step, the retries under the
+/// same w collapsed again and seed 3 fell outside the bounds, so the last learner stays the
+/// default.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
 pub enum WarmStartFrom {
@@ -572,9 +573,9 @@ pub fn stratifies(task: Task, config: &ResolvedConfig) -> bool {
     task == Task::Combined && config.selection == Selection::WorstKind
 }
 
-/// The apprenticeship-learning loop of SPEC §7 as a state machine: it hands out iteration jobs
-/// and takes their results, so the same loop runs in process ([`run`]) or as jobs on workers,
-/// and can be rebuilt from its stored records after a restart ([`Apprenticeship::resume`]).
+/// The apprenticeship-learning loop of docs/method.md §7 as a state machine: it hands out
+/// iteration jobs and takes their results, so the same loop runs in process ([`run`]) or as jobs
+/// on workers, and can be rebuilt from its stored records after a restart ([`Apprenticeship::resume`]).
 #[derive(Debug, Clone)]
 pub struct Apprenticeship {
     method: Method,

@@ -1,4 +1,4 @@
-//! The feature map φ of SPEC §5: binary blocks over the image state, with lost bits.
+//! The feature map φ of docs/method.md §5: binary blocks over the image state, with lost bits.
 //!
 //! - Distance block: the offset `(ugv_x − cx, ugv_y − cy)`, divided by the half image height
 //!   (so both axes are in the same pixels), clipped to ±`distance_range` and binned on a

@@ -1,5 +1,5 @@
-//! Inverse RL pieces of SPEC §6–7: discounted feature expectations, ABS fusion, the projection
-//! method's updates and the final policy selection.
+//! Inverse RL pieces of docs/method.md §6–7: discounted feature expectations, ABS fusion, the
+//! projection method's updates and the final policy selection.
 
 use serde::{Deserialize, Serialize};
 
@@ -145,7 +145,7 @@ pub fn expert_feature_expectation(
     FeatureExpectation::from_sums(&sums, map.dimension())
 }
 
-/// How ABS fuses the sub-tasks' expert feature expectations (SPEC §6).
+/// How ABS fuses the sub-tasks' expert feature expectations (docs/method.md §6).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum Fusion {
@@ -239,7 +239,7 @@ fn difference(a: &[f64], b: &[f64]) -> Vec<f64> {
     a.iter().zip(b).map(|(x, y)| x - y).collect()
 }
 
-/// How the projection method moves μ̄ towards a new policy's μ⁽ⁱ⁾ (SPEC §7).
+/// How the projection method moves μ̄ towards a new policy's μ⁽ⁱ⁾ (docs/method.md §7).
 ///
 /// Abbeel & Ng project μ_E onto the line through μ̄⁽ⁱ⁻¹⁾ and μ⁽ⁱ⁾. Their analysis assumes an
 /// exact RL step, whose policy is at least as good as the expert under w⁽ⁱ⁾; then the
@@ -248,13 +248,13 @@ fn difference(a: &[f64], b: &[f64]) -> Vec<f64> {
 /// hull of the policies found — a feature expectation no mixture of them has, with negative
 /// mass on bins, the lost bits included. Its w then rewards losing the UGVs, every later DQN
 /// learns to lose them, and t stalls for the rest of the run. The segment avoids that. On the
-/// validation flights of README "The tail" (seeds 1 and 5) it made ABS's seed 5 hold, but left
-/// seed 1's worst case at 3.6× the demonstrator's and put the same loop aimed at the composite
+/// validation flights of docs/results.md "The tail" (seeds 1 and 5) it made ABS's seed 5 hold, but
+/// left seed 1's worst case at 3.6× the demonstrator's and put the same loop aimed at the composite
 /// μ_E outside the radius bound on seed 5, so the line stays the default.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum ProjectionStep {
-    /// Abbeel & Ng's step: onto the whole line (the default, SPEC §7).
+    /// Abbeel & Ng's step: onto the whole line (the default, docs/method.md §7).
     #[default]
     Line,
     /// Onto the segment between μ̄⁽ⁱ⁻¹⁾ and μ⁽ⁱ⁾ (the line's ratio clamped to [0, 1]): μ̄ stays
@@ -263,7 +263,7 @@ pub enum ProjectionStep {
     Segment,
 }
 
-/// The projection method's state (SPEC §7, Abbeel & Ng 2004).
+/// The projection method's state (docs/method.md §7, Abbeel & Ng 2004).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Projection {
     /// μ_E.
@@ -314,15 +314,15 @@ impl Projection {
     }
 }
 
-/// How the deployed policy is chosen from π⁽⁰…n⁾ (SPEC §7). Unset, a task takes
+/// How the deployed policy is chosen from π⁽⁰…n⁾ (docs/method.md §7). Unset, a task takes
 /// [`Selection::default_for`] it: `ensemble` on the combined task, `closest` on the others.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Selection {
     /// The policy whose μ is closest to μ_E in L1 (total variation between the occupancy
     /// measures), among those whose Monte-Carlo rollouts lost UGVs no more than the
-    /// demonstrations did (see [`closest_in_view`]). SPEC §7's rule, and the primitive tasks'
-    /// default.
+    /// demonstrations did (see [`closest_in_view`]). docs/method.md §7's rule, and the primitive
+    /// tasks' default.
     Closest,
     /// The same with L2, the loop's own norm (see [`Norm`] for why it is not the default).
     Euclidean,
@@ -334,16 +334,16 @@ pub enum Selection {
     /// between a kind's μ and μ_E, among the policies whose stratified rollouts kept the UGVs
     /// in view (see [`worst_kind_in_view`]). A policy that fails on one kind of sequence cannot
     /// hide it in an average over random draws. On a primitive task, which has one kind of
-    /// scenario, it is `closest`. Not the default: on the test cases of README "The tail" it
-    /// did not meet the goal the default must meet.
+    /// scenario, it is `closest`. Not the default: on the test cases of docs/results.md "The tail"
+    /// it did not meet the goal the default must meet.
     #[serde(rename = "worst-kind")]
     WorstKind,
     /// The [`ENSEMBLE_MEMBERS`] policies `closest` ranks first — the closest in-view μ, then
     /// the closest in-view μ of the rest, and so on, the closest of the others when fewer are in
-    /// view — deployed as one policy that acts on the sum of their Q-values. The combined task's default: on the test cases of README "The tail" it
-    /// met the bounds and the tail goal on every seed of 1–10, for ABS with block fusion and
-    /// composite IRL, where `closest` missed ABS's seed 5. The deployed iteration it reports is
-    /// the closest member's.
+    /// view — deployed as one policy that acts on the sum of their Q-values. The combined task's
+    /// default: on the test cases of docs/results.md "The tail" it met the bounds and the tail goal
+    /// on every seed of 1–10, for ABS with block fusion and composite IRL, where `closest` missed
+    /// ABS's seed 5. The deployed iteration it reports is the closest member's.
     Ensemble,
 }
 
@@ -359,10 +359,10 @@ impl Selection {
 
 /// How the distance between two feature expectations is measured when a policy is selected.
 ///
-/// The loop itself works in L2 (SPEC §7). For selection L1 is the better reading of "closest":
-/// μ is the discounted occupancy of φ's bins, and ‖μ_E − μ‖₁ bounds the difference in return
-/// for every reward with |wᵢ| ≤ 1 — each bin rewarded or penalised by at most one, the natural
-/// box for one-hot bins — where L2 bounds it for the unit ball. L2 also rewards scattering:
+/// The loop itself works in L2 (docs/method.md §7). For selection L1 is the better reading of
+/// "closest": μ is the discounted occupancy of φ's bins, and ‖μ_E − μ‖₁ bounds the difference in
+/// return for every reward with |wᵢ| ≤ 1 — each bin rewarded or penalised by at most one, the
+/// natural box for one-hot bins — where L2 bounds it for the unit ball. L2 also rewards scattering:
 /// a policy that spreads a little of its mass over many bins the expert never visits is
 /// nearer in L2 than one that misplaces the same mass in one lump, though the first overlaps
 /// the expert's visits less (a loosely tracking policy, whose offsets wander over the whole

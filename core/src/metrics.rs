@@ -1,4 +1,4 @@
-//! Per-step evaluation metrics (SPEC §9) and their summary statistics.
+//! Per-step evaluation metrics (docs/method.md §9) and their summary statistics.
 //!
 //! Distance error `‖(cx, cy) − (UGVx, UGVy)‖` in px, radius error `(ra_i − ra_a)²` in px², and
 //! whether every UGV is in view, all of the whole group as it truly is (the reading's
@@ -142,7 +142,7 @@ impl RunningStats {
     }
 }
 
-/// Accumulates step metrics into the summary of SPEC §9.
+/// Accumulates step metrics into the summary of docs/method.md §9.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct MetricsAccumulator {
     /// Distance errors seen.

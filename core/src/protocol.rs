@@ -144,7 +144,7 @@ pub fn plan(protocol: &Protocol) -> Vec<RunSpec> {
 /// One row of Table II or III.
 ///
 /// The errors are over the steps `errors` names (by default those with every UGV in view,
-/// README "Evaluation"); the lost steps, with a UGV out of view, are their own outcome, with
+/// docs/method.md §9); the lost steps, with a UGV out of view, are their own outcome, with
 /// their own test against the demonstrator.
 #[derive(Debug, Clone, Serialize)]
 pub struct Row {

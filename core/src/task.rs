@@ -1,4 +1,4 @@
-//! The four tasks of SPEC §3: their names, state layouts, action tables and horizons.
+//! The four tasks of docs/method.md §3: their names, state layouts, action tables and horizons.
 //!
 //! The numbering of every action table is fixed here, once, and published through the API and
 //! the docs: demonstrations refer to actions by index.
@@ -19,7 +19,7 @@ pub enum Task {
     Climb,
     /// As climb, but UGV2 and UGV3 converge on UGV1 in the second phase.
     Descend,
-    /// Four periods, each one of the patterns 1–4 of SPEC §3.
+    /// Four periods, each one of the patterns 1–4 of docs/method.md §3.
     Combined,
 }
 
@@ -37,7 +37,7 @@ impl Task {
         }
     }
 
-    /// The state variables this task's states carry, in order (Table I; SPEC §3).
+    /// The state variables this task's states carry, in order (Table I; docs/method.md §3).
     pub fn state_layout(self) -> &'static [StateVariable] {
         use StateVariable::*;
         match self {
@@ -104,8 +104,9 @@ impl Task {
         lateral as usize * VERTICAL_MOVES.len() + vertical as usize
     }
 
-    /// The scenario length in control steps (SPEC §2 [choice]: a fixed horizon per task, chosen
-    /// so that the paper's episode counts give the paper's instance counts, SPEC §3).
+    /// The scenario length in control steps (docs/method.md §3 [choice]: a fixed horizon per task,
+    /// chosen so that the paper's episode counts give the paper's instance counts, docs/method.md
+    /// §3).
     pub fn horizon(self) -> usize {
         match self {
             Task::FixedAltitude => 293,
@@ -194,11 +195,11 @@ impl StateVariable {
     }
 }
 
-/// Forward speed of the basic lateral moves, m/s (SPEC §3).
+/// Forward speed of the basic lateral moves, m/s (docs/method.md §3).
 pub const FORWARD_SPEED: f64 = 0.5;
-/// Speed of the "speed-up" lateral moves: 0.5 + 0.3 m/s (SPEC §3).
+/// Speed of the "speed-up" lateral moves: 0.5 + 0.3 m/s (docs/method.md §3).
 pub const FAST_SPEED: f64 = 0.8;
-/// Vertical speed of climb and descend commands, m/s (SPEC §3).
+/// Vertical speed of climb and descend commands, m/s (docs/method.md §3).
 pub const CLIMB_RATE: f64 = 1.0;
 
 /// The eight lateral moves, numbered as in the fixed-altitude action table.

@@ -1,4 +1,4 @@
-//! The worker protocol of DESIGN.md (`proto/abs/v1/worker.proto`), compiled with prost and
+//! The worker protocol of docs/service.md (`proto/abs/v1/worker.proto`), compiled with prost and
 //! tonic, and the one module ([`convert`]) that converts between its types and `abs-core`'s.
 
 /// The generated messages, client and server of package `abs.v1`.

@@ -362,13 +362,13 @@ class Client:
     # Results.
 
     def export(self, id: str, table: str = "iterations", format: str = "csv", out: Optional[Union[str, os.PathLike]] = None):
-        """``GET /experiments/{id}/export``: the table ``iterations``, ``dqn`` or ``steps`` (README
-        has their columns) as CSV or an Arrow IPC file (``format="arrow"``). Written to ``out``
+        """``GET /experiments/{id}/export``: the table ``iterations``, ``dqn`` or ``steps`` (docs/service.md,
+        "Export", has their columns) as CSV or an Arrow IPC file (``format="arrow"``). Written to ``out``
         when given (its path is returned), else read into a pandas DataFrame."""
         return self._table(f"/api/v1/experiments/{_id(id)}/export", {"table": table, "format": format}, out)
 
     def export_sweep(self, id: str, format: str = "csv", out: Optional[Union[str, os.PathLike]] = None):
-        """``GET /sweeps/{id}/export``: the grouped table (README has its columns) as CSV or an Arrow
+        """``GET /sweeps/{id}/export``: the grouped table (docs/service.md, "Sweeps", has its columns) as CSV or an Arrow
         IPC file, written to ``out`` when given, else read into a pandas DataFrame."""
         return self._table(f"/api/v1/sweeps/{_id(id)}/export", {"format": format}, out)
 

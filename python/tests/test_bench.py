@@ -22,3 +22,15 @@ def test_the_vector_env_benchmark_runs_quick():
     for row in rows:
         assert row["native_steps_per_s"] > 0 and row["sync_steps_per_s"] > 0
         assert row["world_steps_per_s"] > 0
+
+
+def test_the_pytorch_peer_benchmark_runs_quick():
+    pytest.importorskip("torch")
+    path = pathlib.Path(__file__).parent.parent / "benchmarks" / "pytorch_dqn_update.py"
+    spec = importlib.util.spec_from_file_location("pytorch_dqn_update", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    rows = module.run(threads=1, updates=5, warm_up=2)
+    assert [row["net"] for row in rows] == ["4-100-50-8", "2-100-50-3", "6-300-300-24"]
+    for row in rows:
+        assert row["updates_per_s"] > 0 and row["act_us"] > 0 and row["threads"] == 1

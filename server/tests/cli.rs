@@ -169,7 +169,7 @@ fn generation_does_not_depend_on_the_thread_count() {
     assert_eq!(std::fs::read(&one).unwrap(), std::fs::read(&two).unwrap());
 }
 
-/// The bundled sets are exactly what the README's commands make, with the paper's sizes.
+/// The bundled sets are exactly what docs/data.md's commands make, with the paper's sizes.
 #[test]
 fn bundled_data_is_reproducible_and_has_the_papers_sizes() {
     let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../data");
@@ -198,7 +198,7 @@ fn bundled_data_is_reproducible_and_has_the_papers_sizes() {
         .unwrap();
         assert!(
             std::fs::read(&bundled).unwrap() == std::fs::read(&regenerated).unwrap(),
-            "data/{task}.json differs from what the simulator makes now: regenerate it as the README says"
+            "data/{task}.json differs from what the simulator makes now: regenerate it as docs/data.md says"
         );
         assert_eq!(stats["episodes"], episodes);
         let steps = stats["steps"].as_f64().unwrap();

@@ -1,4 +1,4 @@
-//! The JSON demonstration format of DESIGN.md:
+//! The JSON demonstration format of docs/data.md:
 //! `{"format_version": 1, "task", "name", "source", "episodes": [{"states", "actions",
 //! "camera"?, "in_view"?}]}`.
 

@@ -1,5 +1,5 @@
 //! Demonstration sets: the in-memory type, its validation, its statistics, and the three file
-//! formats (JSON, CSV, NumPy `.npz`) of DESIGN.md.
+//! formats (JSON, CSV, NumPy `.npz`) of docs/data.md.
 //!
 //! Every reader parses into the same [`DemonstrationSet`] and then runs the same
 //! [`DemonstrationSet::validate`], so a rule holds whatever the format. Errors name the episode
@@ -61,7 +61,7 @@ impl Episode {
 /// A file format for demonstrations.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Format {
-    /// The JSON document of DESIGN.md.
+    /// The JSON document of docs/data.md.
     Json,
     /// A header row, then `episode, step, <layout>, action` rows.
     Csv,
@@ -329,7 +329,7 @@ impl DemonstrationSet {
         }
     }
 
-    /// Check every rule of DESIGN.md; the first violation is returned.
+    /// Check every rule of docs/data.md; the first violation is returned.
     pub fn validate(&self) -> Result<(), Error> {
         let task = self.task;
         let width = task.state_width();
@@ -388,7 +388,7 @@ impl DemonstrationSet {
         self.episodes.iter().map(Episode::steps).sum()
     }
 
-    /// Summary statistics (SPEC §9 metrics over every step that has an action).
+    /// Summary statistics (docs/method.md §9 metrics over every step that has an action).
     ///
     /// Errors come from the camera rows where the file has them, else from the task's own
     /// layout where it carries the needed variables; a metric neither provides is `None`. Where

@@ -1,6 +1,6 @@
 //! Which implementation of the learner trains an experiment: the native learner (this crate's
 //! kernels, on the CPU) or, in a build with the `tch` feature, libtorch through tch on a CPU
-//! or CUDA device. Both compute the same DQN update (SPEC §8) and read and write the same
+//! or CUDA device. Both compute the same DQN update (docs/method.md §8) and read and write the same
 //! learner state and policy files, so a run may warm-start, and a policy be flown, on either.
 
 use serde::{Deserialize, Serialize};

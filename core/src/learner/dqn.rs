@@ -1,4 +1,4 @@
-//! The DQN of SPEC §8: online and target networks, a replay memory, Huber loss, ε-greedy
+//! The DQN of docs/method.md §8: online and target networks, a replay memory, Huber loss, ε-greedy
 //! exploration, and one gradient step per environment step.
 //!
 //! Transitions carry two flags: `terminal` (the absorbing lost state: no bootstrap) and
@@ -16,8 +16,8 @@ use super::backend::Learner;
 use super::mlp::{Mlp, Optimiser, OptimiserKind, Workspace};
 use crate::random::Rng;
 
-/// DQN settings; defaults are the paper's where it gives them (SPEC §8) and marked [choice]
-/// where it does not.
+/// DQN settings; defaults are the paper's where it gives them (docs/method.md §8) and marked
+/// [choice] where it does not.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DqnConfig {
@@ -84,8 +84,8 @@ impl Default for DqnConfig {
 }
 
 /// How a transition's reward follows from the reward weights w: `scale · Σ w[i]` over the
-/// `active` entries of a binary φ (at most two: one per block of SPEC §5), so that a stored
-/// transition can be relabelled when w changes. The scale is 1 for an ordinary step and the
+/// `active` entries of a binary φ (at most two: one per block of docs/method.md §5), so that a
+/// stored transition can be relabelled when w changes. The scale is 1 for an ordinary step and the
 /// remaining horizon's discounted mass for the step into the absorbing lost state.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RewardFeatures {

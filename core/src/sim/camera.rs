@@ -1,4 +1,4 @@
-//! The UAV's body-fixed, down-facing pinhole camera (SPEC §2 [choice]).
+//! The UAV's body-fixed, down-facing pinhole camera (docs/method.md §2 [choice]).
 //!
 //! Frames: world x forward, y left, z up; the UAV's yaw is fixed at 0. The camera looks along
 //! the body's −z axis with the image's top towards the body's +x (forward) and its right

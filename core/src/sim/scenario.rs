@@ -1,4 +1,4 @@
-//! The UGV manoeuvres of SPEC §3 as scripted formation references.
+//! The UGV manoeuvres of docs/method.md §3 as scripted formation references.
 //!
 //! A scenario is a short list of segments. In each, the formation's reference frame moves
 //! forward along its heading at the group speed, turns at a constant yaw rate, and its
@@ -25,7 +25,7 @@ pub struct Segment {
     pub spread_rate: f64,
 }
 
-/// The four patterns of the combined task (SPEC §3), numbered 1–4 as in the paper.
+/// The four patterns of the combined task (docs/method.md §3), numbered 1–4 as in the paper.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub enum Pattern {
     /// 1: UGV2 and UGV3 separate while the group turns left.

@@ -1,4 +1,5 @@
-//! The UAV–UGV world of SPEC §2: a rapier3d rigid-body simulation of one UAV and three UGVs.
+//! The UAV–UGV world of docs/method.md §2: a rapier3d rigid-body simulation of one UAV and three
+//! UGVs.
 //!
 //! The UAV is a dynamic body whose inner velocity controller (like the AR.Drone's own) turns
 //! the commanded velocity into thrust and tilt: to accelerate it tilts, with a first-order
@@ -122,7 +123,7 @@ pub struct WorldConfig {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TimingConfig {
-    /// Seconds per action (SPEC §2 [choice]: 0.5 s).
+    /// Seconds per action (docs/method.md §2 [choice]: 0.5 s).
     pub control_period: f64,
     /// Physics sub-steps per action (10: 50 ms each, well inside the 0.3 s attitude lag).
     pub substeps: usize,
@@ -138,7 +139,7 @@ impl Default for TimingConfig {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ViewConfig {
-    /// `ra_i` as a fraction of the half image height (SPEC §2 [choice]: 0.5, i.e. 90 px).
+    /// `ra_i` as a fraction of the half image height (docs/method.md §2 [choice]: 0.5, i.e. 90 px).
     pub ideal_radius_fraction: f64,
     /// Spread of the UAV's starting altitude around the one that makes `ra_a = ra_i`, as a
     /// fraction (the human starts "about right").
@@ -156,8 +157,8 @@ impl Default for ViewConfig {
 /// What the camera shows after a step: the Table I state and whether every UGV is in view,
 /// and beside it the ground truth the evaluation measures.
 ///
-/// The state holds only what the image shows (SPEC §4): `ugv_x, ugv_y` is the image of the
-/// centre of mass of the UGVs whose image points are inside the image, and `ra_a` the distance
+/// The state holds only what the image shows (docs/method.md §2): `ugv_x, ugv_y` is the image of
+/// the centre of mass of the UGVs whose image points are inside the image, and `ra_a` the distance
 /// from it to the furthest of them. With a calibrated camera of known attitude over flat
 /// ground each such image point gives its UGV's ground position, so that centre is read off
 /// the image. A UGV outside the image gives nothing. With none inside, the reading holds the

@@ -195,7 +195,7 @@ fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
 }
 
 /// `abs bench learner`: DQN updates per second (batch 32, Adam, Huber, target network) for
-/// the networks of SPEC §8, with a replay memory of random transitions, on `backend` (the
+/// the networks of docs/method.md §8, with a replay memory of random transitions, on `backend` (the
 /// native learner on this thread, or tch on `device`).
 pub fn bench_learner(
     updates: usize,

@@ -1,6 +1,6 @@
 //! The coordinator's control plane: every experiment a persisted state machine over the loop
-//! of SPEC §7, driven by jobs that workers lease. Correctness lives in the database, not in
-//! this process: each transition is one transaction that locks what it reads (the experiment
+//! of docs/method.md §7, driven by jobs that workers lease. Correctness lives in the database, not
+//! in this process: each transition is one transaction that locks what it reads (the experiment
 //! row first, then its jobs), every write is conditional on the state it read, and events and
 //! claim wake-ups fan out to every replica through the database. Any number of coordinators
 //! can share one Postgres database and any of them can die; SQLite serves exactly one.

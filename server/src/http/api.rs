@@ -1,4 +1,4 @@
-//! The REST API of DESIGN.md under `/api/v1` (axum): JSON in and out, errors as RFC 9457
+//! The REST API of docs/service.md under `/api/v1` (axum): JSON in and out, errors as RFC 9457
 //! problem documents, bearer-token auth for mutations, Server-Sent Events for progress, and
 //! the health, readiness and Prometheus endpoints.
 

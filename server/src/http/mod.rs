@@ -1,4 +1,4 @@
-//! The HTTP side of the coordinator: the REST API of DESIGN.md under `/api/v1` (`api`), the
+//! The HTTP side of the coordinator: the REST API of docs/service.md under `/api/v1` (`api`), the
 //! server-rendered dashboard (`pages`), the teleoperation WebSocket (`teleop`) and the OpenAPI
 //! document (`openapi`), all over the engine's transitions and views. This module only builds
 //! the router and its guard; handlers parse, call the engine and map the result.

@@ -285,7 +285,7 @@ pub async fn launch(State(state): State<AppState>) -> Result<Response, Problem> 
          <label>Test cases <input name=\"cases\" value=\"5\" size=\"3\"></label>\
          <label>API token <input type=\"password\" name=\"token\" autocomplete=\"off\" placeholder=\"if ABS_API_TOKEN is set\"></label>\
          </fieldset><button type=\"submit\">Launch</button></form>\
-         <h2>Defaults (SPEC §7–8)</h2><p>Combined task:</p><pre class=\"defaults\">{combined}</pre>\
+         <h2>Defaults (docs/method.md §7–8)</h2><p>Combined task:</p><pre class=\"defaults\">{combined}</pre>\
          <p>Primitive tasks (climb shown):</p><pre class=\"defaults\">{primitive}</pre>",
         combined = escape(&combined),
         primitive = escape(&primitive),
