@@ -1,7 +1,9 @@
 //! Diagnosis of the inner DQN's collapse (validation worlds only): trains a protocol run and,
 //! for every iteration, prints its training curve (mean return, loss, episode length) and how
 //! its greedy policy acts: the share of the most common action over its rollouts and the
-//! spread of its Q-values over the states visited.
+//! spread of its Q-values over the states visited; with `se`, the Monte-Carlo standard error of
+//! its μ (the norm of the per-entry spreads over √rollouts), and at the end the run's
+//! convergence summary and wall seconds.
 //!
 //! ```text
 //! cargo run --release -p abs-core --example collapse -- SEED [ITERATIONS] [RUN]
@@ -87,13 +89,18 @@ fn main() -> Result<(), Box<dyn Error>> {
             }
         }
         let top = counts.iter().max().copied().unwrap_or(0);
+        // The Monte-Carlo standard error of this iteration's μ, as a norm: the noise floor t
+        // meets once μ̄ is that close to μ_E.
+        let rollouts = resolved.monte_carlo_episodes as f64;
+        let noise = record.mu_std.iter().map(|s| s * s / rollouts).sum::<f64>().sqrt();
         writeln!(
             out,
-            "it {index:2} in_view {} dist {:6.1} t {:5.2} | return {:8.2} loss {:7.4} eps {:.3} | \
+            "it {index:2} in_view {} dist {:6.1} t {:5.2} se {:5.2} | return {:8.2} loss {:7.4} eps {:.3} | \
              steps/rollout {:5.1} top-action share {:.2} distinct {} Q max {:8.2} spread {:6.3}",
             figures.in_view,
             figures.distance,
             record.t,
+            noise,
             mean(&curve.returns),
             mean(&curve.losses),
             curve.epsilons.last().copied().unwrap_or(0.0),

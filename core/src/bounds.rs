@@ -32,7 +32,7 @@
 //! | `world.camera.vertical_fov_degrees` | 1–179° |
 //! | every other number of `world` | finite, magnitude at most 10⁶ |
 
-use crate::experiment::ResolvedConfig;
+use crate::config::ResolvedConfig;
 use crate::features::FeatureConfig;
 use crate::sim::WorldConfig;
 

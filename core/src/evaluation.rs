@@ -14,17 +14,7 @@ use crate::sim::scenario::{self, Pattern, ScenarioChoice};
 use crate::sim::{CameraReading, World, WorldConfig};
 use crate::task::Task;
 
-const EVALUATION_BIT: u64 = 1 << 63;
-
-/// A world seed for training or demonstrations: never equal to an evaluation seed.
-pub fn training_seed(seed: u64) -> u64 {
-    seed & !EVALUATION_BIT
-}
-
-/// A world seed for evaluation: never equal to a training seed.
-pub fn evaluation_seed(seed: u64) -> u64 {
-    seed | EVALUATION_BIT
-}
+pub use crate::random::{evaluation_seed, training_seed};
 
 /// One test case: a world seed and, for combined, the pattern sequence.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

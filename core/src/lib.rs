@@ -3,6 +3,7 @@
 
 pub mod bounds;
 pub mod cancel;
+pub mod config;
 pub mod convergence;
 pub mod demonstration;
 pub mod demonstrator;

@@ -92,6 +92,20 @@ impl Rng {
     }
 }
 
+/// The top bit of a world seed: set for evaluation, clear for training and demonstrations, so
+/// the two halves of the seed space never meet.
+const EVALUATION_BIT: u64 = 1 << 63;
+
+/// A world seed for training or demonstrations: never equal to an evaluation seed.
+pub fn training_seed(seed: u64) -> u64 {
+    seed & !EVALUATION_BIT
+}
+
+/// A world seed for evaluation: never equal to a training seed.
+pub fn evaluation_seed(seed: u64) -> u64 {
+    seed | EVALUATION_BIT
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -281,3 +281,147 @@ fn every_python_entry_point_is_guarded() {
         .collect();
     assert!(unguarded.is_empty(), "entry points outside guarded(): {unguarded:?}");
 }
+
+/// Every Rust file under `core/src` (its unit tests left out: `tests.rs` files and whatever
+/// follows a file's `#[cfg(test)]`), with its path relative to it.
+fn core_sources() -> Vec<(String, String)> {
+    fn walk(directory: &std::path::Path, base: &std::path::Path, out: &mut Vec<(String, String)>) {
+        for entry in std::fs::read_dir(directory).unwrap() {
+            let path = entry.unwrap().path();
+            if path.is_dir() {
+                walk(&path, base, out);
+            } else if path.extension().is_some_and(|e| e == "rs")
+                && path.file_name().is_some_and(|n| n != "tests.rs")
+            {
+                let relative =
+                    path.strip_prefix(base).unwrap().to_string_lossy().replace('\\', "/");
+                let source = std::fs::read_to_string(&path).unwrap();
+                let code = source.split("#[cfg(test)]").next().unwrap_or("").to_owned();
+                out.push((relative, code));
+            }
+        }
+    }
+    let base = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../core/src");
+    let mut out = Vec::new();
+    walk(&base, &base, &mut out);
+    out.sort();
+    assert!(out.iter().any(|(path, _)| path == "learner/dqn.rs"), "the scan sees core");
+    out
+}
+
+/// The names after `prefix` in `code`: `prefix` followed by a name, or by `{a, b::c}`.
+fn names_after(code: &str, prefix: &str) -> BTreeSet<String> {
+    let word = |text: &str| -> String {
+        text.trim().chars().take_while(|c| c.is_alphanumeric() || *c == '_').collect()
+    };
+    let mut names = BTreeSet::new();
+    for (index, _) in code.match_indices(prefix) {
+        let rest = &code[index + prefix.len()..];
+        if let Some(list) = rest.strip_prefix('{') {
+            for item in list.split('}').next().unwrap_or("").split(',') {
+                names.insert(word(item));
+            }
+        } else {
+            names.insert(word(rest));
+        }
+    }
+    names.remove("");
+    names
+}
+
+/// A cycle in `edges` (node → the nodes it uses), if there is one, as the path around it.
+fn cycle(edges: &HashMap<String, BTreeSet<String>>) -> Option<Vec<String>> {
+    fn visit(
+        node: &str,
+        edges: &HashMap<String, BTreeSet<String>>,
+        path: &mut Vec<String>,
+        done: &mut BTreeSet<String>,
+    ) -> Option<Vec<String>> {
+        if let Some(start) = path.iter().position(|n| n == node) {
+            let mut around = path[start..].to_vec();
+            around.push(node.to_owned());
+            return Some(around);
+        }
+        if done.contains(node) {
+            return None;
+        }
+        path.push(node.to_owned());
+        for next in edges.get(node).into_iter().flatten() {
+            if let Some(found) = visit(next, edges, path, done) {
+                return Some(found);
+            }
+        }
+        path.pop();
+        done.insert(node.to_owned());
+        None
+    }
+    let mut done = BTreeSet::new();
+    let mut nodes: Vec<_> = edges.keys().collect();
+    nodes.sort();
+    nodes.into_iter().find_map(|node| visit(node, edges, &mut Vec::new(), &mut done))
+}
+
+#[test]
+fn core_has_no_import_circles() {
+    let sources = core_sources();
+    // Between core's modules (`crate::<module>`), and between the files of each folder module
+    // (`super::<file>`, `crate::<folder>::<file>`); unit tests may use what they like.
+    let modules: BTreeSet<String> = sources.iter().map(|(path, _)| room_of(path)).collect();
+    let mut between_modules: HashMap<String, BTreeSet<String>> = HashMap::new();
+    let mut inside: HashMap<String, HashMap<String, BTreeSet<String>>> = HashMap::new();
+    for (path, source) in &sources {
+        let code = code_of(source);
+        let module = room_of(path);
+        let used: BTreeSet<String> = names_after(&code, "crate::")
+            .into_iter()
+            .filter(|name| modules.contains(name) && *name != module)
+            .collect();
+        between_modules.entry(module.clone()).or_default().extend(used);
+        if let Some((folder, file)) = path.split_once('/') {
+            let file = file.trim_end_matches(".rs").to_owned();
+            if file == "mod" {
+                continue;
+            }
+            let siblings: BTreeSet<String> = sources
+                .iter()
+                .filter_map(|(p, _)| p.strip_prefix(&format!("{folder}/")))
+                .map(|f| f.trim_end_matches(".rs").to_owned())
+                .filter(|f| f != "mod")
+                .collect();
+            let mut used = names_after(&code, "super::");
+            used.extend(names_after(&code, &format!("crate::{folder}::")));
+            used.retain(|name| siblings.contains(name) && *name != file);
+            inside.entry(folder.to_owned()).or_default().entry(file).or_default().extend(used);
+        }
+    }
+    assert!(
+        between_modules.get("bounds").is_some_and(|used| used.contains("config")),
+        "the scan sees bounds use config"
+    );
+    if let Some(around) = cycle(&between_modules) {
+        panic!("core's modules use each other in a circle: {}", around.join(" → "));
+    }
+    for (folder, files) in &inside {
+        if let Some(around) = cycle(files) {
+            panic!("the files of core's {folder} use each other in a circle: {}", around.join(" → "));
+        }
+    }
+}
+
+#[test]
+fn the_circle_check_finds_a_circle() {
+    let edges: HashMap<String, BTreeSet<String>> = HashMap::from([
+        ("a".to_owned(), BTreeSet::from(["b".to_owned()])),
+        ("b".to_owned(), BTreeSet::from(["c".to_owned()])),
+        ("c".to_owned(), BTreeSet::from(["a".to_owned()])),
+        ("d".to_owned(), BTreeSet::from(["a".to_owned()])),
+    ]);
+    assert_eq!(cycle(&edges), Some(vec!["a", "b", "c", "a"].into_iter().map(String::from).collect()));
+    let acyclic: HashMap<String, BTreeSet<String>> =
+        HashMap::from([("a".to_owned(), BTreeSet::from(["b".to_owned()]))]);
+    assert_eq!(cycle(&acyclic), None);
+    assert_eq!(
+        names_after("use crate::{bounds::check, task};", "crate::"),
+        BTreeSet::from(["bounds".to_owned(), "task".to_owned()])
+    );
+}

@@ -16,6 +16,8 @@ use super::backend::Learner;
 use super::mlp::{Mlp, Optimiser, OptimiserKind, Workspace};
 use crate::random::Rng;
 
+pub use super::mlp::argmax;
+
 /// DQN settings; defaults are the paper's where it gives them (docs/method.md §8) and marked
 /// [choice] where it does not.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -618,16 +620,6 @@ impl Dqn {
     }
 }
 
-/// Index of the largest value (the first on ties).
-pub fn argmax(values: &[f32]) -> usize {
-    let mut best = 0;
-    for (index, value) in values.iter().enumerate() {
-        if *value > values[best] {
-            best = index;
-        }
-    }
-    best
-}
 
 /// Version of the learner-state layout written by [`Dqn::to_bytes`]. Version 2 added the
 /// replay memory's reward features; version 1 states still load, their transitions keeping

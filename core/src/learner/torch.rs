@@ -173,7 +173,7 @@ impl TorchNetworks {
 
     /// The greedy action for one state (the first on ties).
     pub fn greedy(&self, state: &[f32]) -> usize {
-        super::dqn::argmax(&self.q_values(state, 1))
+        super::mlp::argmax(&self.q_values(state, 1))
     }
 
     /// The bootstrap value of each of `rows` next states: the target network's largest value,

@@ -489,6 +489,25 @@ pub async fn document() -> Json<Value> {
 mod tests {
     use super::*;
 
+    /// The document as served is the one recorded in `server/tests/openapi.json`, byte for byte,
+    /// so a change of structure cannot change the API unseen. A change meant to change it records
+    /// the new document with `ABS_RECORD_OPENAPI=1 cargo test -p abs-server -- openapi` and
+    /// commits it beside the change.
+    #[test]
+    fn the_document_is_the_one_recorded() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/openapi.json");
+        let served = serde_json::to_string_pretty(&value()).unwrap() + "\n";
+        if std::env::var_os("ABS_RECORD_OPENAPI").is_some() {
+            std::fs::write(path, &served).unwrap();
+        }
+        let recorded = std::fs::read_to_string(path).unwrap_or_default();
+        assert!(
+            served == recorded,
+            "the OpenAPI document differs from {path}: record it with ABS_RECORD_OPENAPI=1 if the \
+             API is meant to change"
+        );
+    }
+
     #[test]
     fn mutations_need_the_bearer_and_lists_page() {
         let doc = value();
