@@ -34,7 +34,7 @@ use crate::coordinator::views::evaluation_value;
 use crate::coordinator::{Event, FINAL_CASES, Launch, Refusal};
 
 /// The tasks, their layouts, action tables and feature blocks.
-#[utoipa::path(get, path = "/api/v1/tasks", responses((status = 200, description = "The four tasks: state layouts, action tables, feature blocks"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/api/v1/tasks", responses((status = 200, description = "The four tasks: state layouts, action tables, feature blocks")))]
 pub async fn tasks() -> Json<Value> {
     let map = FeatureMap::new(Default::default(), WorldConfig::default().camera.height);
     let items: Vec<Value> = Task::ALL
@@ -122,7 +122,7 @@ pub fn parse_upload(
     Ok(set)
 }
 
-#[utoipa::path(post, path = "/api/v1/demonstrations", request_body(content = Object, description = "A demonstration set: JSON (application/json), CSV (text/csv, with ?task=&name=) or NPZ (application/octet-stream, with ?task=&name=)"), responses((status = 200, description = "Upload a demonstration set (JSON, CSV or NPZ); 201 new, 200 the same content again"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(post, path = "/api/v1/demonstrations", request_body(content = Object, description = "A demonstration set: JSON (application/json), CSV (text/csv, with ?task=&name=) or NPZ (application/octet-stream, with ?task=&name=)"), responses((status = 200, description = "Upload a demonstration set (JSON, CSV or NPZ); 201 new, 200 the same content again")))]
 pub(crate) async fn upload(
     State(state): State<AppState>,
     ApiQuery(query): ApiQuery<UploadQuery>,
@@ -158,7 +158,7 @@ pub(crate) async fn upload(
     Ok(response)
 }
 
-#[utoipa::path(get, path = "/api/v1/demonstrations", responses((status = 200, description = "Demonstration sets, paginated"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/api/v1/demonstrations", responses((status = 200, description = "Demonstration sets, paginated")))]
 pub(crate) async fn list_demonstrations(
     State(state): State<AppState>,
     ApiQuery(paging): ApiQuery<Page>,
@@ -168,7 +168,7 @@ pub(crate) async fn list_demonstrations(
     Ok(Json(page(items, last, size)))
 }
 
-#[utoipa::path(get, path = "/api/v1/demonstrations/{id}", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "A demonstration set's metadata and statistics"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/api/v1/demonstrations/{id}", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "A demonstration set's metadata and statistics")))]
 pub(crate) async fn get_demonstration(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -183,7 +183,7 @@ pub(crate) struct EpisodesQuery {
     dataset_id: Option<String>,
 }
 
-#[utoipa::path(get, path = "/api/v1/demonstrations/{id}/episodes", params(("id" = String, Path, description = "The id"), ("format" = Option<String>, Query, description = "json (the default: the JSON document), csv, npz, imitation (imitation's Hugging Face datasets directory, as a tar archive) or minari (a Minari 0.5 dataset laid out as MINARI_DATASETS_PATH holds it, as a tar archive)"), ("dataset_id" = Option<String>, Query, description = "The Minari dataset id (format=minari; default abs/<task>-v0)")), responses((status = 200, description = "A demonstration set's episodes in the format asked for"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/api/v1/demonstrations/{id}/episodes", params(("id" = String, Path, description = "The id"), ("format" = Option<String>, Query, description = "json (the default: the JSON document), csv, npz, imitation (imitation's Hugging Face datasets directory, as a tar archive) or minari (a Minari 0.5 dataset laid out as MINARI_DATASETS_PATH holds it, as a tar archive)"), ("dataset_id" = Option<String>, Query, description = "The Minari dataset id (format=minari; default abs/<task>-v0)")), responses((status = 200, description = "A demonstration set's episodes in the format asked for")))]
 pub(crate) async fn get_episodes(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -333,7 +333,7 @@ fn stream_archive(
     }
 }
 
-#[utoipa::path(delete, path = "/api/v1/demonstrations/{id}", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "Delete a demonstration set (409 while an unfinished experiment uses it)"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(delete, path = "/api/v1/demonstrations/{id}", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "Delete a demonstration set (409 while an unfinished experiment uses it)")))]
 pub(crate) async fn delete_demonstration(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -419,7 +419,7 @@ fn demonstration_ids(ids: &[String], field: &str) -> ApiResult<Vec<i64>> {
         .collect()
 }
 
-#[utoipa::path(post, path = "/api/v1/experiments", request_body(content = Object, description = "{name, method, task, demonstrations, seed, config, evaluation}"), responses((status = 200, description = "Launch one experiment"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(post, path = "/api/v1/experiments", request_body(content = Object, description = "{name, method, task, demonstrations, seed, config, evaluation}"), responses((status = 200, description = "Launch one experiment")))]
 pub(crate) async fn launch(
     State(state): State<AppState>,
     headers: HeaderMap,
@@ -496,7 +496,7 @@ pub(crate) struct ListQuery {
     tag: Option<String>,
 }
 
-#[utoipa::path(get, path = "/api/v1/experiments", responses((status = 200, description = "Experiments, paginated"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/api/v1/experiments", responses((status = 200, description = "Experiments, paginated")))]
 pub(crate) async fn list_experiments(
     State(state): State<AppState>,
     ApiQuery(query): ApiQuery<ListQuery>,
@@ -509,7 +509,7 @@ pub(crate) async fn list_experiments(
     Ok(Json(page(items, last, size)))
 }
 
-#[utoipa::path(get, path = "/api/v1/experiments/{id}", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "An experiment with its iterations, policy and evaluation"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/api/v1/experiments/{id}", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "An experiment with its iterations, policy and evaluation")))]
 pub(crate) async fn get_experiment(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -518,7 +518,7 @@ pub(crate) async fn get_experiment(
     Ok(Json(state.engine.experiment_view(key, true).await?))
 }
 
-#[utoipa::path(post, path = "/api/v1/experiments/{id}/cancel", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "Cancel an experiment"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(post, path = "/api/v1/experiments/{id}/cancel", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "Cancel an experiment")))]
 pub(crate) async fn cancel(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -550,7 +550,7 @@ struct CaseBody {
     sequence: Option<Vec<i64>>,
 }
 
-#[utoipa::path(post, path = "/api/v1/experiments/{id}/evaluations", request_body(content = Object, description = "{cases: [{seed, sequence}], wait_seconds}"), params(("id" = String, Path, description = "The id")), responses((status = 200, description = "Evaluate the selected policy on given cases"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(post, path = "/api/v1/experiments/{id}/evaluations", request_body(content = Object, description = "{cases: [{seed, sequence}], wait_seconds}"), params(("id" = String, Path, description = "The id")), responses((status = 200, description = "Evaluate the selected policy on given cases")))]
 pub(crate) async fn evaluate(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -608,7 +608,7 @@ pub(crate) struct ExportQuery {
     format: Option<String>,
 }
 
-#[utoipa::path(get, path = "/api/v1/experiments/{id}/export", params(("id" = String, Path, description = "The id"), ("table" = Option<String>, Query, description = "iterations (the default: one row per IRL iteration, with w, mu and mu_std as columns), dqn (one row per DQN training episode) or steps (one row per step of the final evaluation's cases)"), ("format" = Option<String>, Query, description = "csv (the default) or arrow (an Arrow IPC file, Feather v2)")), responses((status = 200, description = "The table"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/api/v1/experiments/{id}/export", params(("id" = String, Path, description = "The id"), ("table" = Option<String>, Query, description = "iterations (the default: one row per IRL iteration, with w, mu and mu_std as columns), dqn (one row per DQN training episode) or steps (one row per step of the final evaluation's cases)"), ("format" = Option<String>, Query, description = "csv (the default) or arrow (an Arrow IPC file, Feather v2)")), responses((status = 200, description = "The table")))]
 pub(crate) async fn export_experiment(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -651,7 +651,7 @@ pub(crate) async fn export_experiment(
         .into_response())
 }
 
-#[utoipa::path(get, path = "/api/v1/experiments/{id}/policy", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "The selected policy as safetensors"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/api/v1/experiments/{id}/policy", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "The selected policy as safetensors")))]
 pub(crate) async fn policy(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -703,7 +703,7 @@ mod tests {
     }
 }
 
-#[utoipa::path(get, path = "/api/v1/experiments/{id}/jobs", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "An experiment's jobs and their attempts"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/api/v1/experiments/{id}/jobs", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "An experiment's jobs and their attempts")))]
 pub(crate) async fn experiment_jobs(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -728,7 +728,7 @@ fn sse_event(event: &Event, floor: Option<i64>) -> SseEvent {
         .data(json!({"experiment": event.experiment_id.map(|e| e.to_string()), "kind": event.kind, "data": data}).to_string())
 }
 
-#[utoipa::path(get, path = "/api/v1/experiments/{id}/events", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "Server-Sent Events: the experiment's progress, replayed from the start (or after Last-Event-ID), then live"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/api/v1/experiments/{id}/events", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "Server-Sent Events: the experiment's progress, replayed from the start (or after Last-Event-ID), then live")))]
 pub(crate) async fn events(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -1069,7 +1069,7 @@ pub(crate) fn charge_more(
 /// A comparison's name, runs by role, and the demonstrator's cases by task.
 pub(crate) type ComparisonPlan = (String, Vec<(String, Launch)>, Vec<(Task, Vec<TestCase>)>);
 
-#[utoipa::path(post, path = "/api/v1/comparisons", request_body(content = Object, description = "{name, demonstrations: {task: [ids]}, seeds, fusions, bc, primitive_irl, config, primitive_config, evaluation}"), responses((status = 200, description = "Launch ABS vs composite IRL (and baselines) as a group"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(post, path = "/api/v1/comparisons", request_body(content = Object, description = "{name, demonstrations: {task: [ids]}, seeds, fusions, bc, primitive_irl, config, primitive_config, evaluation}"), responses((status = 200, description = "Launch ABS vs composite IRL (and baselines) as a group")))]
 pub(crate) async fn launch_comparison(
     State(state): State<AppState>,
     headers: HeaderMap,
@@ -1107,7 +1107,7 @@ pub(crate) async fn launch_comparison(
         .into_response())
 }
 
-#[utoipa::path(delete, path = "/api/v1/experiments/{id}", params(("id" = String, Path, description = "The id")), responses((status = 204, description = "Deleted, with its jobs, attempts, iterations, policies, evaluations and events"), (status = 409, description = "Pending or running (cancel it first), or part of a comparison", content_type = "application/problem+json"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(delete, path = "/api/v1/experiments/{id}", params(("id" = String, Path, description = "The id")), responses((status = 204, description = "Deleted, with its jobs, attempts, iterations, policies, evaluations and events"), (status = 409, description = "Pending or running (cancel it first), or part of a comparison", content_type = "application/problem+json")))]
 pub(crate) async fn delete_experiment(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -1124,7 +1124,7 @@ pub(crate) struct ComparisonListQuery {
     tag: Option<String>,
 }
 
-#[utoipa::path(get, path = "/api/v1/comparisons", responses((status = 200, description = "Comparisons, paginated"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/api/v1/comparisons", responses((status = 200, description = "Comparisons, paginated")))]
 pub(crate) async fn list_comparisons(
     State(state): State<AppState>,
     ApiQuery(query): ApiQuery<ComparisonListQuery>,
@@ -1166,7 +1166,7 @@ pub(crate) async fn patch_labels(
     Ok(Json(state.engine.label(owner, key, body.tags, body.note).await?))
 }
 
-#[utoipa::path(patch, path = "/api/v1/experiments/{id}", params(("id" = String, Path, description = "The id")), request_body(content = Object, description = "{\"tags\": [..], \"note\": \"..\"}: either or both, each replacing what was there (at most 16 tags of 1-64 ASCII letters, digits and -_.:/+; a note of at most 4,000 characters without control characters but line breaks and tabs; a refusal is a 422 naming the field)"), responses((status = 200, description = "The experiment's tags and note"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(patch, path = "/api/v1/experiments/{id}", params(("id" = String, Path, description = "The id")), request_body(content = Object, description = "{\"tags\": [..], \"note\": \"..\"}: either or both, each replacing what was there (at most 16 tags of 1-64 ASCII letters, digits and -_.:/+; a note of at most 4,000 characters without control characters but line breaks and tabs; a refusal is a 422 naming the field)"), responses((status = 200, description = "The experiment's tags and note")))]
 pub(crate) async fn label_experiment(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -1176,7 +1176,7 @@ pub(crate) async fn label_experiment(
     patch_labels(&state, crate::coordinator::Labelled::Experiment, &id, &headers, raw).await
 }
 
-#[utoipa::path(patch, path = "/api/v1/comparisons/{id}", params(("id" = String, Path, description = "The id")), request_body(content = Object, description = "{\"tags\": [..], \"note\": \"..\"}: either or both, each replacing what was there"), responses((status = 200, description = "The comparison's tags and note"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(patch, path = "/api/v1/comparisons/{id}", params(("id" = String, Path, description = "The id")), request_body(content = Object, description = "{\"tags\": [..], \"note\": \"..\"}: either or both, each replacing what was there"), responses((status = 200, description = "The comparison's tags and note")))]
 pub(crate) async fn label_comparison(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -1186,7 +1186,7 @@ pub(crate) async fn label_comparison(
     patch_labels(&state, crate::coordinator::Labelled::Comparison, &id, &headers, raw).await
 }
 
-#[utoipa::path(delete, path = "/api/v1/comparisons/{id}", params(("id" = String, Path, description = "The id")), responses((status = 204, description = "Deleted, with its experiments and everything they own"), (status = 409, description = "An experiment of it is pending or running", content_type = "application/problem+json"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(delete, path = "/api/v1/comparisons/{id}", params(("id" = String, Path, description = "The id")), responses((status = 204, description = "Deleted, with its experiments and everything they own"), (status = 409, description = "An experiment of it is pending or running", content_type = "application/problem+json")))]
 pub(crate) async fn delete_comparison(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -1196,7 +1196,7 @@ pub(crate) async fn delete_comparison(
     Ok(StatusCode::NO_CONTENT.into_response())
 }
 
-#[utoipa::path(get, path = "/api/v1/comparisons/{id}", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "A comparison with Tables II and III"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/api/v1/comparisons/{id}", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "A comparison with Tables II and III")))]
 pub(crate) async fn get_comparison(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -1205,12 +1205,12 @@ pub(crate) async fn get_comparison(
     Ok(Json(state.engine.comparison_view(key).await?))
 }
 
-#[utoipa::path(get, path = "/api/v1/workers", responses((status = 200, description = "Connected workers"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/api/v1/workers", responses((status = 200, description = "Connected workers")))]
 pub(crate) async fn workers(State(state): State<AppState>) -> ApiResult<Json<Value>> {
     Ok(Json(state.engine.workers_view().await?))
 }
 
-#[utoipa::path(get, path = "/readyz", responses((status = 200, description = "Readiness: the database answers"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/readyz", responses((status = 200, description = "Readiness: the database answers")))]
 pub(crate) async fn readyz(State(state): State<AppState>) -> Response {
     if state.engine.ping().await {
         Json(json!({"status": "ready"})).into_response()
@@ -1220,7 +1220,7 @@ pub(crate) async fn readyz(State(state): State<AppState>) -> Response {
     }
 }
 
-#[utoipa::path(get, path = "/metrics", responses((status = 200, description = "Prometheus metrics"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/metrics", responses((status = 200, description = "Prometheus metrics")))]
 pub(crate) async fn metrics(State(state): State<AppState>) -> ApiResult<Response> {
     let counters = &state.engine.counters;
     let mut text = String::new();

@@ -462,7 +462,7 @@ impl SweepPlanner {
     }
 }
 
-#[utoipa::path(post, path = "/api/v1/sweeps", request_body(content = Object, description = "{name, comparison: {the base comparison, as POST /comparisons takes it, without seeds} or experiment: {the base experiment, as POST /experiments takes it, without its seed}, grid: {dotted config path: [values]} (paths are under config unless they start with config, primitive_config, fusions, bc or primitive_irl for a comparison, config or method for an experiment), seeds: [..], random: {count, seed} (optional: draw count distinct points of the grid)}. At most 256 runs (points × seeds) and 1024 experiments; a larger sweep is a 422 naming the product and the limit, with nothing stored"), responses((status = 201, description = "The sweep launched: one comparison per grid point (of one experiment per seed, for a base experiment)"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(post, path = "/api/v1/sweeps", request_body(content = Object, description = "{name, comparison: {the base comparison, as POST /comparisons takes it, without seeds} or experiment: {the base experiment, as POST /experiments takes it, without its seed}, grid: {dotted config path: [values]} (paths are under config unless they start with config, primitive_config, fusions, bc or primitive_irl for a comparison, config or method for an experiment), seeds: [..], random: {count, seed} (optional: draw count distinct points of the grid)}. At most 256 runs (points × seeds) and 1024 experiments; a larger sweep is a 422 naming the product and the limit, with nothing stored"), responses((status = 201, description = "The sweep launched: one comparison per grid point (of one experiment per seed, for a base experiment)")))]
 pub(crate) async fn launch_sweep(
     State(state): State<AppState>,
     headers: HeaderMap,
@@ -534,7 +534,7 @@ pub(crate) struct SweepListQuery {
     tag: Option<String>,
 }
 
-#[utoipa::path(get, path = "/api/v1/sweeps", params(("page_size" = Option<i64>, Query, description = "1-500 (50)"), ("page_token" = Option<String>, Query, description = "The previous page's next_page_token"), ("tag" = Option<String>, Query, description = "Only sweeps with this tag")), responses((status = 200, description = "Sweeps, paginated"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/api/v1/sweeps", params(("page_size" = Option<i64>, Query, description = "1-500 (50)"), ("page_token" = Option<String>, Query, description = "The previous page's next_page_token"), ("tag" = Option<String>, Query, description = "Only sweeps with this tag")), responses((status = 200, description = "Sweeps, paginated")))]
 pub(crate) async fn list_sweeps(
     State(state): State<AppState>,
     ApiQuery(query): ApiQuery<SweepListQuery>,
@@ -548,7 +548,7 @@ pub(crate) async fn list_sweeps(
     Ok(Json(page(items, last, size)))
 }
 
-#[utoipa::path(get, path = "/api/v1/sweeps/{id}", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "A sweep with its grouped table: per grid point, task and role, each figure's mean, sd, min and max over seeds (with n), the ratios to the demonstrator, in-view, the tail (p90, worst), each seed's values and Welch's test against the role's best point"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/api/v1/sweeps/{id}", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "A sweep with its grouped table: per grid point, task and role, each figure's mean, sd, min and max over seeds (with n), the ratios to the demonstrator, in-view, the tail (p90, worst), each seed's values and Welch's test against the role's best point")))]
 pub(crate) async fn get_sweep(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -557,7 +557,7 @@ pub(crate) async fn get_sweep(
     Ok(Json(state.engine.sweep_view(key).await?))
 }
 
-#[utoipa::path(post, path = "/api/v1/sweeps/{id}/cancel", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "Every pending or running experiment of the sweep cancelled"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(post, path = "/api/v1/sweeps/{id}/cancel", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "Every pending or running experiment of the sweep cancelled")))]
 pub(crate) async fn cancel_sweep(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -571,7 +571,7 @@ pub(crate) async fn cancel_sweep(
     ))
 }
 
-#[utoipa::path(post, path = "/api/v1/sweeps/{id}/rerun", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "Every failed or cancelled experiment resumed from its last recorded iteration; those that succeeded are skipped"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(post, path = "/api/v1/sweeps/{id}/rerun", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "Every failed or cancelled experiment resumed from its last recorded iteration; those that succeeded are skipped")))]
 pub(crate) async fn rerun_sweep(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -589,7 +589,7 @@ pub(crate) async fn rerun_sweep(
     Ok(Json(state.engine.rerun_sweep(key).await?).into_response())
 }
 
-#[utoipa::path(delete, path = "/api/v1/sweeps/{id}", params(("id" = String, Path, description = "The id")), responses((status = 204, description = "Deleted, with its comparisons and everything they own"), (status = 409, description = "An experiment of it is pending or running (cancel the sweep first)", content_type = "application/problem+json"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(delete, path = "/api/v1/sweeps/{id}", params(("id" = String, Path, description = "The id")), responses((status = 204, description = "Deleted, with its comparisons and everything they own"), (status = 409, description = "An experiment of it is pending or running (cancel the sweep first)", content_type = "application/problem+json")))]
 pub(crate) async fn delete_sweep(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -599,7 +599,7 @@ pub(crate) async fn delete_sweep(
     Ok(StatusCode::NO_CONTENT.into_response())
 }
 
-#[utoipa::path(patch, path = "/api/v1/sweeps/{id}", params(("id" = String, Path, description = "The id")), request_body(content = Object, description = "{\"tags\": [..], \"note\": \"..\"}: either or both, each replacing what was there"), responses((status = 200, description = "The sweep's tags and note"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(patch, path = "/api/v1/sweeps/{id}", params(("id" = String, Path, description = "The id")), request_body(content = Object, description = "{\"tags\": [..], \"note\": \"..\"}: either or both, each replacing what was there"), responses((status = 200, description = "The sweep's tags and note")))]
 pub(crate) async fn label_sweep(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -614,7 +614,7 @@ pub(crate) struct FormatQuery {
     format: Option<String>,
 }
 
-#[utoipa::path(get, path = "/api/v1/sweeps/{id}/export", params(("id" = String, Path, description = "The id"), ("format" = Option<String>, Query, description = "csv (the default) or arrow (an Arrow IPC file, Feather v2)")), responses((status = 200, description = "The grouped table: one row per grid point, task and role, with each axis as a column"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/api/v1/sweeps/{id}/export", params(("id" = String, Path, description = "The id"), ("format" = Option<String>, Query, description = "csv (the default) or arrow (an Arrow IPC file, Feather v2)")), responses((status = 200, description = "The grouped table: one row per grid point, task and role, with each axis as a column")))]
 pub(crate) async fn export_sweep(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -652,7 +652,7 @@ struct ExtendBody {
     irl_iterations: usize,
 }
 
-#[utoipa::path(post, path = "/api/v1/experiments/{id}/extend", params(("id" = String, Path, description = "The id")), request_body(content = Object, description = "{\"irl_iterations\": N}: the new total of IRL iterations, more than the experiment ran. It goes on from its checkpoint (projection, ε and the learner state it warm-starts from), numbering iterations on, and selects over all of them again"), responses((status = 200, description = "The provenance entry of the extension"), (status = 409, description = "Still going, converged, or its learner state or iteration policies were not kept", content_type = "application/problem+json"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(post, path = "/api/v1/experiments/{id}/extend", params(("id" = String, Path, description = "The id")), request_body(content = Object, description = "{\"irl_iterations\": N}: the new total of IRL iterations, more than the experiment ran. It goes on from its checkpoint (projection, ε and the learner state it warm-starts from), numbering iterations on, and selects over all of them again"), responses((status = 200, description = "The provenance entry of the extension"), (status = 409, description = "Still going, converged, or its learner state or iteration policies were not kept", content_type = "application/problem+json")))]
 pub(crate) async fn extend(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -666,7 +666,7 @@ pub(crate) async fn extend(
     Ok(Json(state.engine.extend(key, Some(body.irl_iterations)).await?))
 }
 
-#[utoipa::path(post, path = "/api/v1/experiments/{id}/resume", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "A failed or cancelled experiment resumed from its last recorded iteration; its provenance entry"), (status = 409, description = "Still going or succeeded, or its learner state was not kept", content_type = "application/problem+json"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(post, path = "/api/v1/experiments/{id}/resume", params(("id" = String, Path, description = "The id")), responses((status = 200, description = "A failed or cancelled experiment resumed from its last recorded iteration; its provenance entry"), (status = 409, description = "Still going or succeeded, or its learner state was not kept", content_type = "application/problem+json")))]
 pub(crate) async fn resume(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -684,7 +684,7 @@ pub(crate) struct CompareQuery {
     b: String,
 }
 
-#[utoipa::path(get, path = "/api/v1/compare", params(("a" = String, Query, description = "An experiment id"), ("b" = String, Query, description = "Another experiment id")), responses((status = 200, description = "Two runs side by side: the config paths that differ, each run's iterations (t, mean return) and final evaluation"), (status = "4XX", description = "A problem document (RFC 9457)", content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/api/v1/compare", params(("a" = String, Query, description = "An experiment id"), ("b" = String, Query, description = "Another experiment id")), responses((status = 200, description = "Two runs side by side: the config paths that differ, each run's iterations (t, mean return) and final evaluation")))]
 pub(crate) async fn compare(
     State(state): State<AppState>,
     ApiQuery(query): ApiQuery<CompareQuery>,
