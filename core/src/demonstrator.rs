@@ -243,8 +243,7 @@ pub fn fly_episode(
     choice: ScenarioChoice,
 ) -> Result<RecordedEpisode, crate::sim::scenario::Error> {
     let mut world = World::new(task, world_config);
-    let mut frame =
-        world.reset_with(crate::random::training_seed(derive_seed(seed, 0)), choice)?;
+    let mut frame = world.reset_with(crate::random::training_seed(derive_seed(seed, 0)), choice)?;
     let mut pilot = Demonstrator::new(
         task,
         demonstrator_config,

@@ -108,7 +108,7 @@ fn server_sources() -> Vec<(String, String)> {
     walk(&base, &base, &mut out);
     out.sort();
     assert!(
-        out.iter().any(|(path, _)| path == "coordinator/store/q.rs"),
+        out.iter().any(|(path, _)| path == "coordinator/store/q/jobs.rs"),
         "the scan sees the server"
     );
     out
@@ -403,7 +403,10 @@ fn core_has_no_import_circles() {
     }
     for (folder, files) in &inside {
         if let Some(around) = cycle(files) {
-            panic!("the files of core's {folder} use each other in a circle: {}", around.join(" → "));
+            panic!(
+                "the files of core's {folder} use each other in a circle: {}",
+                around.join(" → ")
+            );
         }
     }
 }
@@ -416,7 +419,10 @@ fn the_circle_check_finds_a_circle() {
         ("c".to_owned(), BTreeSet::from(["a".to_owned()])),
         ("d".to_owned(), BTreeSet::from(["a".to_owned()])),
     ]);
-    assert_eq!(cycle(&edges), Some(vec!["a", "b", "c", "a"].into_iter().map(String::from).collect()));
+    assert_eq!(
+        cycle(&edges),
+        Some(vec!["a", "b", "c", "a"].into_iter().map(String::from).collect())
+    );
     let acyclic: HashMap<String, BTreeSet<String>> =
         HashMap::from([("a".to_owned(), BTreeSet::from(["b".to_owned()]))]);
     assert_eq!(cycle(&acyclic), None);

@@ -210,7 +210,11 @@ fn nothing_cites_a_document_outside_the_repository() {
             }
         }
     }
-    assert!(found.is_empty(), "citations of documents not in the repository:\n{}", found.join("\n"));
+    assert!(
+        found.is_empty(),
+        "citations of documents not in the repository:\n{}",
+        found.join("\n")
+    );
 }
 
 #[test]
@@ -233,7 +237,10 @@ fn the_link_checks_read_links_and_anchors_as_github_does() {
         slug("The optional libtorch backend (`--features tch`)"),
         "the-optional-libtorch-backend---features-tch"
     );
-    assert_eq!(slug("The tail: where ABS's misses are born"), "the-tail-where-abss-misses-are-born");
+    assert_eq!(
+        slug("The tail: where ABS's misses are born"),
+        "the-tail-where-abss-misses-are-born"
+    );
     let text = "see [a](x.md#b) and `[c](not-a-link)`\n```\n[d](code)\n```\n![pic\n](img.png)";
     assert_eq!(links(text), vec![(1, "x.md#b".to_string()), (6, "img.png".to_string())]);
 }

@@ -620,7 +620,6 @@ impl Dqn {
     }
 }
 
-
 /// Version of the learner-state layout written by [`Dqn::to_bytes`]. Version 2 added the
 /// replay memory's reward features; version 1 states still load, their transitions keeping
 /// the rewards they were stored with.

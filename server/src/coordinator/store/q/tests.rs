@@ -1,0 +1,182 @@
+//! The queries' tests against real databases.
+
+use super::*;
+
+async fn scratch() -> (Store, std::path::PathBuf) {
+    let directory = std::env::temp_dir().join(format!(
+        "abs-store-{}-{}",
+        std::process::id(),
+        uuid::Uuid::new_v4().simple()
+    ));
+    std::fs::create_dir_all(&directory).unwrap();
+    let store =
+        Store::connect(&format!("sqlite://{}", directory.join("abs.db").display())).await.unwrap();
+    store.migrate().await.unwrap();
+    (store, directory)
+}
+
+async fn leased_job(tx: &mut Tx, attempt: &str) -> i64 {
+    let id = insert_job(
+        tx,
+        &NewJob {
+            experiment_id: None,
+            comparison_id: None,
+            kind: "evaluate",
+            iteration: None,
+            candidate: None,
+            spec: "{}",
+            max_attempts: 5,
+            preferred: None,
+        },
+    )
+    .await
+    .unwrap();
+    lease(tx, id, attempt, "w", 60_000, "key").await.unwrap().unwrap();
+    id
+}
+
+async fn expiry(tx: &mut Tx, job: i64) -> i64 {
+    sqlx::query("SELECT lease_expires_at FROM jobs WHERE id = $1")
+        .bind(job)
+        .fetch_one(tx.connection())
+        .await
+        .unwrap()
+        .get::<i64, _>(0)
+}
+
+async fn execute(tx: &mut Tx, sql: &str) {
+    sqlx::query(sql).execute(tx.connection()).await.unwrap_or_else(|e| panic!("{sql}: {e}"));
+}
+
+async fn count(tx: &mut Tx, sql: &str) -> i64 {
+    sqlx::query(sql).fetch_one(tx.connection()).await.unwrap().get::<i64, _>(0)
+}
+
+/// /metrics reads its gauges from indexes: with 100,000 attempts and as many finished jobs
+/// stored, none of its queries reads the attempts, or the jobs beyond those in hand.
+#[tokio::test]
+async fn metrics_read_indexes_not_the_history() {
+    let (store, directory) = scratch().await;
+    let mut tx = store.write().await.unwrap();
+    execute(
+        &mut tx,
+        "WITH RECURSIVE n(i) AS (SELECT 1 UNION ALL SELECT i + 1 FROM n WHERE i < 100000) \
+         INSERT INTO jobs (kind, spec, state, max_attempts, available_at, created_at, \
+         updated_at) SELECT 'evaluate', '{}', 'succeeded', 5, 0, 0, 0 FROM n",
+    )
+    .await;
+    execute(
+        &mut tx,
+        "INSERT INTO attempts (id, job_id, worker_id, started_at, ended_at, outcome, number) \
+         SELECT 'a' || id, id, 'w' || (id % 100), 0, 1, 'succeeded', 1 FROM jobs",
+    )
+    .await;
+    assert_eq!(count(&mut tx, "SELECT COUNT(*) FROM attempts").await, 100_000);
+    for sql in METRICS_QUERIES {
+        let plan: Vec<String> = sqlx::query(&format!("EXPLAIN QUERY PLAN {sql}"))
+            .bind(0i64)
+            .fetch_all(tx.connection())
+            .await
+            .unwrap()
+            .iter()
+            .map(|row| row.get::<String, _>("detail"))
+            .collect();
+        let plan = plan.join("; ");
+        assert!(!plan.contains("attempts"), "{sql}: {plan}");
+        if sql.contains("FROM jobs") || sql.contains("FROM workers") {
+            assert!(plan.contains("USING") && !plan.starts_with("SCAN jobs"), "{sql}: {plan}");
+            assert!(plan.contains("SEARCH"), "{sql} reads only what it counts: {plan}");
+        }
+    }
+    let (_, online) = counts(&mut tx, 0).await.unwrap();
+    assert_eq!(online, 0);
+    tx.commit().await.unwrap();
+    let _ = std::fs::remove_dir_all(directory);
+}
+
+/// Pruning removes offline workers holding no job, old events of deleted experiments or of
+/// none, and learner states nothing can use, and nothing else.
+#[tokio::test]
+async fn pruning_removes_only_what_nothing_needs() {
+    let (store, directory) = scratch().await;
+    let mut tx = store.write().await.unwrap();
+    for sql in [
+        "INSERT INTO experiments (id, name, method, task, seed, config, status, expert, \
+         cancel_requested, created_at, updated_at, learner_attempt) VALUES \
+         (1, 'live', 'irl', 'climb', 1, '{}', 'running', '[]', 0, 0, 0, 'warm'), \
+         (2, 'done', 'irl', 'climb', 1, '{}', 'succeeded', '[]', 0, 0, 0, NULL)",
+        "INSERT INTO jobs (id, experiment_id, kind, spec, state, max_attempts, available_at, \
+         created_at, updated_at, worker_id, current_attempt) VALUES \
+         (10, 1, 'train_iteration', '{}', 'leased', 5, 0, 0, 0, 'old-busy', 'busy')",
+        "INSERT INTO workers (id, host, version, slots, last_seen) VALUES \
+         ('old-idle', 'h', '0', 1, 10), ('old-busy', 'h', '0', 1, 10), ('recent', 'h', '0', 1, 5000)",
+        "INSERT INTO events (experiment_id, kind, data, created_at) VALUES \
+         (99, 'created', '{}', 10), (NULL, 'evaluated', '{}', 10), (NULL, 'evaluated', '{}', 5000), \
+         (1, 'created', '{}', 10)",
+        "INSERT INTO attempts (id, job_id, worker_id, started_at, number) VALUES \
+         ('busy', 10, 'old-busy', 0, 1)",
+        "INSERT INTO learner_states (attempt_id, job_id, experiment_id, bytes, data, created_at) \
+         VALUES ('warm', 9, 1, 1, x'00', 0), ('busy', 10, 1, 1, x'00', 0), \
+         ('stale', 8, 1, 1, x'00', 0), ('ended', 7, 2, 1, x'00', 0), ('lost', 6, 42, 1, x'00', 0)",
+    ] {
+        execute(&mut tx, sql).await;
+    }
+    let removed = prune(&mut tx, 1000, 1000).await.unwrap();
+    assert_eq!(removed, 1 + 2 + 3);
+    assert_eq!(prune(&mut tx, 1000, 1000).await.unwrap(), 0, "nothing left to prune");
+    let names = |rows: Vec<sqlx::any::AnyRow>| -> Vec<String> {
+        rows.iter().map(|row| row.get::<String, _>(0)).collect()
+    };
+    let workers = names(
+        sqlx::query("SELECT id FROM workers ORDER BY id").fetch_all(tx.connection()).await.unwrap(),
+    );
+    assert_eq!(workers, ["old-busy", "recent"]);
+    let states = names(
+        sqlx::query("SELECT attempt_id FROM learner_states ORDER BY attempt_id")
+            .fetch_all(tx.connection())
+            .await
+            .unwrap(),
+    );
+    assert_eq!(states, ["busy", "warm"]);
+    assert_eq!(count(&mut tx, "SELECT COUNT(*) FROM events").await, 2);
+    assert_eq!(count(&mut tx, "SELECT COUNT(*) FROM attempts").await, 1);
+    tx.commit().await.unwrap();
+    let _ = std::fs::remove_dir_all(directory);
+}
+
+/// After a silence, a lease from before it is pushed back by all of it, and one granted
+/// after the outage (before the first tick) only by the moments since it was granted.
+#[tokio::test]
+async fn after_an_outage_a_lease_is_pushed_only_by_the_silence_it_lived_through() {
+    let (store, directory) = scratch().await;
+    let mut tx = store.write().await.unwrap();
+    let before = leased_job(&mut tx, "before").await;
+    let after = leased_job(&mut tx, "after").await;
+    let now: i64 = sqlx::query(&format!("SELECT {}", now_sql(tx.backend())))
+        .fetch_one(tx.connection())
+        .await
+        .unwrap()
+        .get(0);
+    for (job, renewed) in [(before, now - 20_000), (after, now - 500)] {
+        sqlx::query("UPDATE jobs SET lease_renewed_at = $1 WHERE id = $2")
+            .bind(renewed)
+            .bind(job)
+            .execute(tx.connection())
+            .await
+            .unwrap();
+    }
+    sqlx::query("UPDATE control_clock SET last_tick = $1")
+        .bind(now - 10_000)
+        .execute(tx.connection())
+        .await
+        .unwrap();
+    let (old_before, old_after) = (expiry(&mut tx, before).await, expiry(&mut tx, after).await);
+    let pushed = tick(&mut tx, 1_000).await.unwrap();
+    assert!((10_000..11_000).contains(&pushed), "a silence of about 10 s, got {pushed} ms");
+    let moved_before = expiry(&mut tx, before).await - old_before;
+    let moved_after = expiry(&mut tx, after).await - old_after;
+    assert_eq!(moved_before, pushed, "a lease from before the outage lived through it all");
+    assert!((400..1_500).contains(&moved_after), "pushed by {moved_after} ms, not the outage");
+    tx.commit().await.unwrap();
+    let _ = std::fs::remove_dir_all(directory);
+}
