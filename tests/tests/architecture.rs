@@ -108,7 +108,7 @@ fn server_sources() -> Vec<(String, String)> {
     walk(&base, &base, &mut out);
     out.sort();
     assert!(
-        out.iter().any(|(path, _)| path == "coordinator/store/q/jobs.rs"),
+        out.iter().any(|(path, _)| path == "coordinator/store/q/queue.rs"),
         "the scan sees the server"
     );
     out

@@ -1,9 +1,9 @@
 //! The experiment, job, iteration, evaluation, worker and event queries, each inside the
-//! caller's transaction, in one file per table group (`experiments`, `learner_states`,
-//! `iterations`, `jobs`, `evaluations`, `comparisons`, `workers`, `events`, `labels`,
-//! `housekeeping`), all under the one `q::` name. Writes that depend on a state read earlier
-//! say so in their `WHERE` and report whether they matched, so a caller can tell a lost race
-//! from a transition.
+//! caller's transaction, in one file per table group — `experiments`, `learner_states`,
+//! `iterations`, `queue` (jobs and their attempts), `evaluations`, `comparisons`, `workers`,
+//! `event_log`, `labels` and `housekeeping` — all under the one `q::` name. Writes that depend
+//! on a state read earlier say so in their `WHERE` and report whether they matched, so a
+//! caller can tell a lost race from a transition.
 
 use anyhow::Result;
 use sqlx::Row;
@@ -31,24 +31,24 @@ pub async fn notify(tx: &mut Tx, channel: &str, payload: &str) -> Result<()> {
 
 mod comparisons;
 mod evaluations;
-mod events;
+mod event_log;
 mod experiments;
 mod housekeeping;
 mod iterations;
-mod jobs;
 mod labels;
 mod learner_states;
+mod queue;
 mod workers;
 
 pub use comparisons::*;
 pub use evaluations::*;
-pub use events::*;
+pub use event_log::*;
 pub use experiments::*;
 pub use housekeeping::*;
 pub use iterations::*;
-pub use jobs::*;
 pub use labels::*;
 pub use learner_states::*;
+pub use queue::*;
 pub use workers::*;
 
 #[cfg(test)]
