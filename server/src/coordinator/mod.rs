@@ -29,6 +29,7 @@ use serde::{Deserialize, Serialize};
 mod demonstrations;
 pub mod events;
 pub mod jobs;
+mod labels;
 mod machine;
 pub mod store;
 mod sweeps;
@@ -36,7 +37,8 @@ pub mod views;
 
 pub use events::Event;
 use events::{Fanout, Pending};
-pub use machine::{check_set_list, check_tag};
+pub use labels::check_tag;
+pub use machine::check_set_list;
 pub use store::q::Labelled;
 use store::{NewJob, Store, Tx, q};
 
