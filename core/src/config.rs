@@ -56,8 +56,9 @@ pub struct ExperimentConfig {
     pub selection: Option<Selection>,
     /// The projection's step (`line`, Abbeel & Ng's; or `segment`).
     pub projection: Option<ProjectionStep>,
-    /// What the learner is paid for the lost state (`linear`, w · φ as for every state; or
-    /// `worst`: no more than for the worst state in view).
+    /// What the learner is paid for the lost state (`linear`, w · φ as for every state;
+    /// `worst`: no more than for the worst state in view; or `penalty`: a full range of the
+    /// bin weights less than that).
     pub lost_reward: Option<LostReward>,
     /// Monte-Carlo rollouts per feature-expectation estimate (10) [choice].
     pub monte_carlo_episodes: Option<usize>,

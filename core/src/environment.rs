@@ -66,12 +66,22 @@ impl Normalisation {
 /// bits' weights keeps Abbeel & Ng's argument: for w′ ≤ w on the lost bits and demonstrations
 /// that keep the UGVs in view, w·μ ≥ w′·μ for every policy and w′·μ_E = w·μ_E, so a policy at
 /// least as good as the demonstrations under w′ is at least as good under w.
+///
+/// `Penalty` goes one step further: each block's lost bit weighs a whole range of the block's
+/// bin weights below its lowest, so losing the UGVs always costs more than any state in view,
+/// by as much as the best and the worst of them differ. Abbeel & Ng's RL step returns an
+/// extreme point of what the learner can reach for w; when w asks for mass on the outer bins
+/// (where the demonstrations wander and μ̄ does not), the extreme under `Worst` tracks on the
+/// image's edge and crosses it, since crossing costs no more than staying there.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum LostReward {
     /// Each block's lost bit weighs min(its w, the block's lowest bin weight): the lost state
     /// is paid as the worst state in view, or less.
     Worst,
+    /// Each block's lost bit weighs min(its w, lowest − (highest − lowest) of the block's bin
+    /// weights): the lost state costs a full range more than the worst state in view.
+    Penalty,
     /// The lost bits' weights in w, like every other entry (`w · φ`, Abbeel & Ng's reward; the
     /// default).
     #[default]
@@ -83,12 +93,14 @@ impl LostReward {
     pub fn name(self) -> &'static str {
         match self {
             LostReward::Worst => "worst",
+            LostReward::Penalty => "penalty",
             LostReward::Linear => "linear",
         }
     }
 
     /// The weights the learner is rewarded by for the loop's `weights` on `task` (its blocks'
-    /// lost bits lowered under `Worst`; `weights` itself under `Linear`, or when empty).
+    /// lost bits lowered under `Worst` and `Penalty`; `weights` itself under `Linear`, or when
+    /// empty).
     pub fn learner_weights(self, weights: &[f64], map: &FeatureMap, task: Task) -> Vec<f64> {
         let mut learner = weights.to_vec();
         if self == LostReward::Linear || weights.len() != map.dimension() {
@@ -97,9 +109,16 @@ impl LostReward {
         for &block in Block::owned_by(task) {
             let range = map.block_range(block);
             let lost = range.end - 1;
-            let worst_bin =
-                weights[range.start..lost].iter().copied().fold(f64::INFINITY, f64::min);
-            learner[lost] = learner[lost].min(worst_bin);
+            let bins = &weights[range.start..lost];
+            let worst_bin = bins.iter().copied().fold(f64::INFINITY, f64::min);
+            let floor = match self {
+                LostReward::Penalty => {
+                    let best_bin = bins.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                    worst_bin - (best_bin - worst_bin)
+                }
+                _ => worst_bin,
+            };
+            learner[lost] = learner[lost].min(floor);
         }
         learner
     }
@@ -412,6 +431,23 @@ mod tests {
                 }
                 let (lost_reward, worst) = LostReward::lost_and_worst_in_view(&lowered, &map, task);
                 assert!(lost_reward <= worst, "{task}: lost {lost_reward} > worst {worst}");
+                // `penalty` lowers the same bits further: a full bin range below the worst.
+                let penalised = LostReward::Penalty.learner_weights(&w, &map, task);
+                for &block in Block::owned_by(task) {
+                    let range = map.block_range(block);
+                    let end = range.end - 1;
+                    let bins = &w[range.start..end];
+                    let lowest = bins.iter().copied().fold(f64::INFINITY, f64::min);
+                    let highest = bins.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                    assert_eq!(penalised[end], w[end].min(2.0 * lowest - highest), "{task}");
+                    assert!(penalised[end] <= lowered[end], "{task} {block:?}");
+                    assert!(highest > lowest && penalised[end] < lowest, "{task} {block:?}");
+                }
+                for (entry, (old, new)) in w.iter().zip(&penalised).enumerate() {
+                    if !lost.contains(&entry) {
+                        assert_eq!(new, old, "{task} entry {entry}");
+                    }
+                }
                 // An occupancy measure: non-negative, with or without lost mass.
                 let mu: Vec<f64> = (0..map.dimension()).map(|_| rng.uniform()).collect();
                 let mut in_view = mu.clone();

@@ -596,6 +596,9 @@ fn the_loop_options_default_to_abbeel_and_ngs_and_old_configs_read_back_as_they_
     assert_eq!(parsed.resolve(task).projection, ProjectionStep::Segment);
     assert_eq!(parsed.resolve(task).warm_start_from, WarmStartFrom::InView);
     assert_eq!(parsed.resolve(task).lost_reward, LostReward::Worst);
+    let penalty: ExperimentConfig = serde_json::from_str(r#"{"lost_reward": "penalty"}"#).unwrap();
+    assert_eq!(penalty.resolve(task).lost_reward, LostReward::Penalty);
+    assert_eq!(LostReward::Penalty.name(), "penalty");
     let mut stored = serde_json::to_value(ExperimentConfig::default().resolve(task)).unwrap();
     assert_eq!(stored["lost_reward"], "linear");
     for option in ["projection", "warm_start_from", "lost_reward"] {
