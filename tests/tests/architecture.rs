@@ -218,7 +218,7 @@ fn handlers_and_pages_call_the_engine_and_never_each_other_or_the_queries() {
         if path == "http/pages.rs" || path == "http/teleop.rs" {
             assert!(!code.contains("api::"), "{path} uses the API's handlers");
         }
-        if path == "http/api.rs" {
+        if path.starts_with("http/api/") {
             for sibling in ["pages::", "teleop::", "openapi::"] {
                 assert!(!code.contains(sibling), "{path} uses {sibling}");
             }
