@@ -89,8 +89,9 @@ fn the_python_package_depends_on_core_and_never_on_the_coordinator_or_the_worker
     }
 }
 
-/// Every Rust file under `server/src`, with its path relative to it.
-fn server_sources() -> Vec<(String, String)> {
+/// Every Rust file under `crate_dir/src` (relative to the workspace), with its path relative
+/// to that `src` and its text.
+fn rust_sources(crate_dir: &str) -> Vec<(String, String)> {
     fn walk(directory: &std::path::Path, base: &std::path::Path, out: &mut Vec<(String, String)>) {
         for entry in std::fs::read_dir(directory).unwrap() {
             let path = entry.unwrap().path();
@@ -103,10 +104,17 @@ fn server_sources() -> Vec<(String, String)> {
             }
         }
     }
-    let base = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../server/src");
+    let base =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(crate_dir).join("src");
     let mut out = Vec::new();
     walk(&base, &base, &mut out);
     out.sort();
+    out
+}
+
+/// Every Rust file under `server/src`, with its path relative to it.
+fn server_sources() -> Vec<(String, String)> {
+    let out = rust_sources("server");
     assert!(
         out.iter().any(|(path, _)| path == "coordinator/store/q/queue.rs"),
         "the scan sees the server"
@@ -285,26 +293,14 @@ fn every_python_entry_point_is_guarded() {
 /// Every Rust file under `core/src` (its unit tests left out: `tests.rs` files and whatever
 /// follows a file's `#[cfg(test)]`), with its path relative to it.
 fn core_sources() -> Vec<(String, String)> {
-    fn walk(directory: &std::path::Path, base: &std::path::Path, out: &mut Vec<(String, String)>) {
-        for entry in std::fs::read_dir(directory).unwrap() {
-            let path = entry.unwrap().path();
-            if path.is_dir() {
-                walk(&path, base, out);
-            } else if path.extension().is_some_and(|e| e == "rs")
-                && path.file_name().is_some_and(|n| n != "tests.rs")
-            {
-                let relative =
-                    path.strip_prefix(base).unwrap().to_string_lossy().replace('\\', "/");
-                let source = std::fs::read_to_string(&path).unwrap();
-                let code = source.split("#[cfg(test)]").next().unwrap_or("").to_owned();
-                out.push((relative, code));
-            }
-        }
-    }
-    let base = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../core/src");
-    let mut out = Vec::new();
-    walk(&base, &base, &mut out);
-    out.sort();
+    let out: Vec<(String, String)> = rust_sources("core")
+        .into_iter()
+        .filter(|(path, _)| path != "tests.rs" && !path.ends_with("/tests.rs"))
+        .map(|(path, source)| {
+            let code = source.split("#[cfg(test)]").next().unwrap_or("").to_owned();
+            (path, code)
+        })
+        .collect();
     assert!(out.iter().any(|(path, _)| path == "learner/dqn.rs"), "the scan sees core");
     out
 }
