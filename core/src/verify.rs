@@ -181,6 +181,19 @@ pub fn learner_state(bytes: &[u8], task: Task, config: &ResolvedConfig) -> Resul
         .map_err(|e| e.to_string())
 }
 
+/// A learner-state delta fits the job's DQN configuration and network, appends no more
+/// transitions than the memory holds, every number in it finite, and relabels the memory for
+/// the job's weights or not at all.
+pub fn learner_delta(
+    bytes: &[u8],
+    task: Task,
+    config: &ResolvedConfig,
+    weights: &[f64],
+) -> Result<crate::learner::dqn::DeltaSummary, String> {
+    Dqn::check_delta(&config.dqn, &network_sizes(task, &config.hidden), weights, bytes)
+        .map_err(|e| e.to_string())
+}
+
 /// Behavioural cloning's accuracy (a fraction) and time.
 pub fn cloning(accuracy: f64, took: f64) -> Result<(), String> {
     if !(0.0..=1.0).contains(&accuracy) {

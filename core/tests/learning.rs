@@ -685,6 +685,139 @@ fn iterations_resume_from_saved_learner_state_and_records_bit_for_bit() {
     assert!(original.dqn.to_bytes() == resumed.dqn.to_bytes(), "the learners end the same");
 }
 
+/// What an iteration changed (its delta) composes onto the state it started from to give the
+/// state it ended with, byte for byte — through a replay memory that wraps around, and along a
+/// chain of deltas; the check of a delta refuses other weights and numbers that are not
+/// finite; and a delta is a small part of the state it changes.
+#[test]
+fn an_iterations_delta_composes_onto_its_starting_state_exactly() {
+    use abs_core::experiment::{Apprenticeship, run_iteration};
+    use abs_core::learner::StateFormat;
+    let capacity = 500;
+    let config = ExperimentConfig {
+        irl_iterations: Some(6),
+        dqn_episodes: Some(2),
+        monte_carlo_episodes: Some(1),
+        hidden: Some(vec![16, 16]),
+        dqn: Some(DqnConfig { replay_capacity: capacity, warm_up: 50, ..DqnConfig::default() }),
+        ..ExperimentConfig::default()
+    }
+    .resolve(Task::Climb);
+    let sizes = experiment::network_sizes(Task::Climb, &config.hidden);
+    let set = bundled(Task::Climb);
+    let mut state = Apprenticeship::new(Method::Irl, Task::Climb, &[&set], &config, 4).unwrap();
+    let mut states: Vec<Vec<u8>> = Vec::new();
+    let mut deltas: Vec<Vec<u8>> = Vec::new();
+    let mut wrapped = false;
+    let mut job_weights = Vec::new();
+    for _ in 0..5 {
+        let job = state.job(0).unwrap();
+        let warm = states.last().map(|bytes| Dqn::from_bytes(config.dqn.clone(), bytes).unwrap());
+        let output = run_iteration(&job, warm, Learner::Native, &Cancel::never()).unwrap();
+        let after = output.dqn.to_bytes();
+        assert_eq!(Dqn::format_of(&after), Some(StateFormat::State));
+        if let Some(before) = states.last() {
+            let delta = output.dqn.to_delta().unwrap();
+            assert_eq!(Dqn::format_of(&delta), Some(StateFormat::Delta));
+            let summary = Dqn::check_delta(&config.dqn, &sizes, &job.weights, &delta).unwrap();
+            assert!(summary.appended > 0 && summary.appended <= 2 * Task::Climb.horizon());
+            assert_eq!(summary.relabelled.as_deref(), Some(&job.weights[..]));
+            assert!(
+                Dqn::compose(&config.dqn, before, &[&delta]).unwrap() == after,
+                "iteration {}: the delta composes onto its start to give its end",
+                job.index
+            );
+            let mut other = job.weights.clone();
+            other[0] += 1e-12;
+            let refused = Dqn::check_delta(&config.dqn, &sizes, &other, &delta).unwrap_err();
+            assert!(refused.to_string().contains("other weights"), "{refused}");
+            assert!(Dqn::check_state(&config.dqn, &sizes, &delta).is_err(), "a delta is no state");
+            assert!(Dqn::check_delta(&config.dqn, &sizes, &job.weights, &after).is_err());
+            deltas.push(delta);
+            job_weights.clone_from(&job.weights);
+        }
+        wrapped |= output.dqn.memory().len() == capacity;
+        state.record(
+            &job,
+            &output.mu,
+            output.mu_by_kind,
+            output.curve,
+            0.0,
+            Compute::of(Learner::Native),
+        );
+        states.push(after);
+    }
+    assert!(wrapped, "the memory filled and wrapped around");
+    let chain: Vec<&[u8]> = deltas.iter().map(Vec::as_slice).collect();
+    assert!(
+        Dqn::compose(&config.dqn, &states[0], &chain).unwrap() == *states.last().unwrap(),
+        "the whole chain composes onto the first state to give the last"
+    );
+    // A delta with a number that is not finite in its networks is refused, and applying it
+    // changes nothing.
+    let delta = deltas.last().unwrap();
+    let poisoned = poison(delta, "online");
+    let refused = Dqn::check_delta(&config.dqn, &sizes, &job_weights, &poisoned).unwrap_err();
+    assert!(refused.to_string().contains("not finite"), "{refused}");
+    let mut learner = Dqn::from_bytes(config.dqn.clone(), &states[3]).unwrap();
+    assert!(learner.apply_delta(&delta[..delta.len() / 2]).is_err());
+    assert!(learner.to_bytes() == states[3], "a delta that does not read changes nothing");
+    // A full memory of the combined task's default size, and an iteration of the paper's 100
+    // episodes of 131 steps: the delta (13,100 transitions, the networks and the optimiser's
+    // moments) is under a third of the state.
+    let combined = ExperimentConfig::default().resolve(Task::Combined);
+    let mut dqn = experiment::fresh_learner(Task::Combined, &combined, 1, 1);
+    let width = experiment::network_sizes(Task::Combined, &combined.hidden)[0];
+    let row = vec![0.5f32; width];
+    let step = Experience {
+        state: &row,
+        action: 1,
+        reward: 0.5,
+        features: RewardFeatures::UNKNOWN,
+        next_state: &row,
+        terminal: false,
+    };
+    for _ in 0..combined.dqn.replay_capacity {
+        dqn.observe_only(&step);
+    }
+    let full = dqn.to_bytes();
+    let mut next = Dqn::from_bytes(combined.dqn.clone(), &full).unwrap();
+    for _ in 0..100 * Task::Combined.horizon() {
+        next.observe_only(&step);
+    }
+    let delta = next.to_delta().unwrap();
+    assert!(delta.len() * 3 < full.len(), "{} of {} bytes", delta.len(), full.len());
+    assert!(Dqn::compose(&combined.dqn, &full, &[&delta]).unwrap() == next.to_bytes());
+}
+
+/// `bytes` (a saved learner) with the first number of tensor `name` made NaN.
+fn poison(bytes: &[u8], name: &str) -> Vec<u8> {
+    use safetensors::SafeTensors;
+    let tensors = SafeTensors::deserialize(bytes).unwrap();
+    let (_, header) = SafeTensors::read_metadata(bytes).unwrap();
+    let data: Vec<(String, Vec<u8>, safetensors::Dtype, Vec<usize>)> = tensors
+        .tensors()
+        .into_iter()
+        .map(|(tensor, view)| {
+            let mut data = view.data().to_vec();
+            if tensor == name {
+                data[..4].copy_from_slice(&f32::NAN.to_le_bytes());
+            }
+            (tensor, data, view.dtype(), view.shape().to_vec())
+        })
+        .collect();
+    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = data
+        .iter()
+        .map(|(tensor, data, dtype, shape)| {
+            (
+                tensor.clone(),
+                safetensors::tensor::TensorView::new(*dtype, shape.clone(), data).unwrap(),
+            )
+        })
+        .collect();
+    safetensors::serialize(views, header.metadata().clone()).unwrap()
+}
+
 /// Every reward the environment pays can be recomputed from the transition's features; when
 /// the weights change, a learner's memory is relabelled to exactly what the environment now
 /// pays for the same flights, losses included, while transitions of unknown features keep

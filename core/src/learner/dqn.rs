@@ -174,6 +174,12 @@ pub struct ReplayMemory {
     terminal: Vec<bool>,
     next: usize,
     len: usize,
+    /// Transitions pushed since the memory was made or restored (not part of the saved state:
+    /// what a delta carries, [`Dqn::to_delta`]).
+    appended: usize,
+    /// The weights of the last relabelling since the memory was made or restored (not part of
+    /// the saved state).
+    relabelled: Option<Vec<f64>>,
 }
 
 impl ReplayMemory {
@@ -191,6 +197,8 @@ impl ReplayMemory {
             terminal: vec![false; capacity],
             next: 0,
             len: 0,
+            appended: 0,
+            relabelled: None,
         }
     }
 
@@ -216,6 +224,7 @@ impl ReplayMemory {
         self.terminal[slot] = experience.terminal;
         self.next = (self.next + 1) % self.capacity;
         self.len = (self.len + 1).min(self.capacity);
+        self.appended = self.appended.saturating_add(1);
     }
 
     /// The stored rewards, oldest slot first (slot order, not age order once full).
@@ -226,6 +235,7 @@ impl ReplayMemory {
     /// Recompute every stored reward whose features are known for the weights `weights`;
     /// returns how many were recomputed.
     pub fn relabel(&mut self, weights: &[f64]) -> usize {
+        self.relabelled = Some(weights.to_vec());
         let mut relabelled = 0;
         for (reward, features) in self.rewards[..self.len].iter_mut().zip(&self.features) {
             if let Some(value) = features.reward(weights) {
@@ -620,307 +630,5 @@ impl Dqn {
     }
 }
 
-/// Version of the learner-state layout written by [`Dqn::to_bytes`]. Version 2 added the
-/// replay memory's reward features; version 1 states still load, their transitions keeping
-/// the rewards they were stored with.
-pub const DQN_STATE_VERSION: u32 = 2;
-
-/// What can be wrong with a saved learner state.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("learner state: {0}")]
-pub struct StateError(String);
-
-/// A saved learner state's tensors and its `state` header, once it reads as an
-/// abs-dqn-state of a known version saved with `config`.
-fn read_state<'a>(
-    config: &DqnConfig,
-    bytes: &'a [u8],
-) -> Result<(safetensors::SafeTensors<'a>, serde_json::Value), StateError> {
-    use safetensors::SafeTensors;
-    let error = |message: String| StateError(message);
-    let tensors = SafeTensors::deserialize(bytes).map_err(|e| error(e.to_string()))?;
-    let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| error(e.to_string()))?;
-    let metadata = header.metadata().clone().unwrap_or_default();
-    let header: serde_json::Value = metadata
-        .get("state")
-        .and_then(|text| serde_json::from_str(text).ok())
-        .ok_or_else(|| error("no state in the metadata".into()))?;
-    if header["format"] != "abs-dqn-state" {
-        return Err(error("not an abs-dqn-state file".into()));
-    }
-    let version = header["format_version"].as_u64();
-    if !matches!(version, Some(1 | 2)) {
-        return Err(error(format!(
-            "format_version {} is not 1 or {DQN_STATE_VERSION}",
-            header["format_version"]
-        )));
-    }
-    let saved: DqnConfig = serde_json::from_value(header["config"].clone())
-        .map_err(|e| error(format!("config: {e}")))?;
-    if saved != *config {
-        return Err(error("saved with another DQN configuration".into()));
-    }
-    Ok((tensors, header))
-}
-
-fn f32_le(values: &[f32]) -> Vec<u8> {
-    values.iter().flat_map(|v| v.to_le_bytes()).collect()
-}
-
-impl Dqn {
-    /// The learner's whole state — online and target networks, optimiser moments and step
-    /// count, the replay memory's filled part, the update count — as safetensors bytes, so an
-    /// iteration can warm-start from it on another machine exactly as it would in process.
-    /// Scratch buffers are not part of it.
-    pub fn to_bytes(&self) -> Vec<u8> {
-        use safetensors::tensor::{Dtype, TensorView};
-        let memory = &self.memory;
-        let held = memory.len;
-        let width = memory.width;
-        let actions: Vec<u8> =
-            memory.actions[..held].iter().flat_map(|a| a.to_le_bytes()).collect();
-        let terminal: Vec<u8> = memory.terminal[..held].iter().map(|t| u8::from(*t)).collect();
-        let features = &memory.features[..held];
-        let active: Vec<u8> =
-            features.iter().flat_map(|f| f.active).flat_map(|i| i.to_le_bytes()).collect();
-        let scales: Vec<f32> = features.iter().map(|f| f.scale).collect();
-        let (online, target, (first, second, steps)) = self.parts();
-        let parameters = online.parameters().len();
-        let buffers: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)> = vec![
-            ("online", Dtype::F32, vec![parameters], f32_le(online.parameters())),
-            ("target", Dtype::F32, vec![parameters], f32_le(target.parameters())),
-            ("optimiser.first_moment", Dtype::F32, vec![parameters], f32_le(&first)),
-            ("optimiser.second_moment", Dtype::F32, vec![parameters], f32_le(&second)),
-            (
-                "replay.states",
-                Dtype::F32,
-                vec![held, width],
-                f32_le(&memory.states[..held * width]),
-            ),
-            (
-                "replay.next_states",
-                Dtype::F32,
-                vec![held, width],
-                f32_le(&memory.next_states[..held * width]),
-            ),
-            ("replay.actions", Dtype::U32, vec![held], actions),
-            ("replay.rewards", Dtype::F32, vec![held], f32_le(&memory.rewards[..held])),
-            ("replay.terminal", Dtype::U8, vec![held], terminal),
-            ("replay.reward_features", Dtype::U16, vec![held, MAX_ACTIVE], active),
-            ("replay.reward_scales", Dtype::F32, vec![held], f32_le(&scales)),
-        ];
-        let views: Vec<(String, TensorView<'_>)> = buffers
-            .iter()
-            .filter_map(|(name, dtype, shape, bytes)| {
-                TensorView::new(*dtype, shape.clone(), bytes).ok().map(|v| ((*name).to_owned(), v))
-            })
-            .collect();
-        // One metadata entry, so the bytes do not depend on a hash map's order.
-        let header = serde_json::json!({
-            "format": "abs-dqn-state",
-            "format_version": DQN_STATE_VERSION,
-            "layer_sizes": online.sizes(),
-            "config": self.config,
-            "optimiser_steps": steps,
-            "replay_next": memory.next,
-            "updates": self.updates,
-        });
-        let metadata = std::collections::HashMap::from([("state".to_owned(), header.to_string())]);
-        // Every view was built from a buffer of exactly its shape's size, so this cannot fail.
-        safetensors::serialize(views, Some(metadata)).unwrap_or_default()
-    }
-
-    /// Check a learner state someone else wrote (a worker) without building it (no copy of its
-    /// megabytes is made): it reads as a state saved with `config`, its networks have `sizes`
-    /// (inputs, hidden..., actions), every tensor has the shape those give, its replay memory
-    /// fits the configuration, its actions the network, and every number it holds — weights,
-    /// optimiser moments, replay states, rewards and reward scales — is finite.
-    pub fn check_state(
-        config: &DqnConfig,
-        sizes: &[usize],
-        bytes: &[u8],
-    ) -> Result<(), StateError> {
-        use safetensors::tensor::Dtype;
-        let error = |message: String| StateError(message);
-        let (tensors, header) = read_state(config, bytes)?;
-        let version = header["format_version"].as_u64();
-        let saved_sizes: Vec<usize> = serde_json::from_value(header["layer_sizes"].clone())
-            .map_err(|e| error(format!("layer_sizes: {e}")))?;
-        if saved_sizes != sizes || sizes.len() < 2 {
-            return Err(error(format!(
-                "layer sizes {saved_sizes:?}, but the job's network is {sizes:?}"
-            )));
-        }
-        let parameters: usize = sizes.windows(2).map(|pair| pair[0] * pair[1] + pair[1]).sum();
-        let (width, outputs) = (sizes[0], sizes[sizes.len() - 1]);
-        let raw = |name: &str, dtype: Dtype, elements: usize| -> Result<&[u8], StateError> {
-            let view = tensors.tensor(name).map_err(|_| error(format!("no tensor {name}")))?;
-            let size = match dtype {
-                Dtype::U8 => 1,
-                Dtype::U16 => 2,
-                _ => 4,
-            };
-            if view.dtype() != dtype || view.data().len() != elements * size {
-                return Err(error(format!(
-                    "tensor {name} is {:?} of {} bytes, expected {dtype:?} of {elements} values",
-                    view.dtype(),
-                    view.data().len()
-                )));
-            }
-            Ok(view.data())
-        };
-        let finite = |name: &str, elements: usize| -> Result<(), StateError> {
-            let data = raw(name, Dtype::F32, elements)?;
-            if data
-                .chunks_exact(4)
-                .all(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]).is_finite())
-            {
-                Ok(())
-            } else {
-                Err(error(format!("{name} holds a number that is not finite")))
-            }
-        };
-        for name in ["online", "target", "optimiser.first_moment", "optimiser.second_moment"] {
-            finite(name, parameters)?;
-        }
-        let held = tensors
-            .tensor("replay.rewards")
-            .map_err(|_| error("no tensor replay.rewards".into()))?
-            .data()
-            .len()
-            / 4;
-        let capacity = config.replay_capacity.max(1);
-        let next = header["replay_next"].as_u64().unwrap_or(u64::MAX) as usize;
-        if held > capacity || next >= capacity || (held < capacity && next != held % capacity) {
-            return Err(error("replay memory does not fit the configuration".into()));
-        }
-        finite("replay.states", held * width)?;
-        finite("replay.next_states", held * width)?;
-        finite("replay.rewards", held)?;
-        let actions = raw("replay.actions", Dtype::U32, held)?;
-        if actions
-            .chunks_exact(4)
-            .any(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize >= outputs)
-        {
-            return Err(error("replay memory holds an action outside the network".into()));
-        }
-        raw("replay.terminal", Dtype::U8, held)?;
-        if version == Some(2) {
-            raw("replay.reward_features", Dtype::U16, held * MAX_ACTIVE)?;
-            finite("replay.reward_scales", held)?;
-        }
-        for key in ["optimiser_steps", "updates"] {
-            if header[key].as_u64().is_none() {
-                return Err(error(format!("{key} is not a number")));
-            }
-        }
-        Ok(())
-    }
-
-    /// A native learner restored from [`Dqn::to_bytes`] (move it with [`Dqn::on`]); `config`
-    /// must be the one it was saved with (the state's own copy is checked against it). The
-    /// state is the same whichever backend wrote it.
-    pub fn from_bytes(config: DqnConfig, bytes: &[u8]) -> Result<Dqn, StateError> {
-        use safetensors::tensor::Dtype;
-        let error = |message: String| StateError(message);
-        let (tensors, header) = read_state(&config, bytes)?;
-        let version = header["format_version"].as_u64();
-        let number = |key: &str| -> Result<u64, StateError> {
-            header[key].as_u64().ok_or_else(|| error(format!("{key} is not a number")))
-        };
-        let sizes: Vec<usize> = serde_json::from_value(header["layer_sizes"].clone())
-            .map_err(|e| error(format!("layer_sizes: {e}")))?;
-        let raw = |name: &str, dtype: Dtype| -> Result<&[u8], StateError> {
-            let view = tensors.tensor(name).map_err(|_| error(format!("no tensor {name}")))?;
-            if view.dtype() != dtype {
-                return Err(error(format!(
-                    "tensor {name} is {:?}, expected {dtype:?}",
-                    view.dtype()
-                )));
-            }
-            Ok(view.data())
-        };
-        let floats = |name: &str| -> Result<Vec<f32>, StateError> {
-            Ok(raw(name, Dtype::F32)?
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect())
-        };
-        let network = |name: &str| {
-            if sizes.len() < 2 || sizes.contains(&0) {
-                return Err(error(format!("bad layer sizes {sizes:?}")));
-            }
-            Mlp::from_parameters(&sizes, floats(name)?)
-                .ok_or_else(|| error(format!("{name} does not fit layer sizes {sizes:?}")))
-        };
-        let online = network("online")?;
-        let target = network("target")?;
-        let parameters = online.parameters().len();
-        let outputs = online.outputs();
-        let first = floats("optimiser.first_moment")?;
-        let second = floats("optimiser.second_moment")?;
-        if first.len() != parameters || second.len() != parameters {
-            return Err(error("optimiser moments do not fit the network".into()));
-        }
-        let mut native = Native::new(&config, online, target);
-        native.optimiser.restore(first, second, number("optimiser_steps")?);
-        let mut dqn = Dqn::with_native(config, native);
-        dqn.updates = number("updates")?;
-        let states = floats("replay.states")?;
-        let next_states = floats("replay.next_states")?;
-        let rewards = floats("replay.rewards")?;
-        let actions: Vec<u32> = raw("replay.actions", Dtype::U32)?
-            .chunks_exact(4)
-            .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-            .collect();
-        let terminal = raw("replay.terminal", Dtype::U8)?;
-        let held = rewards.len();
-        let features: Vec<RewardFeatures> = if version == Some(1) {
-            vec![RewardFeatures::UNKNOWN; held]
-        } else {
-            let active: Vec<u16> = raw("replay.reward_features", Dtype::U16)?
-                .chunks_exact(2)
-                .map(|b| u16::from_le_bytes([b[0], b[1]]))
-                .collect();
-            let scales = floats("replay.reward_scales")?;
-            if active.len() != held * MAX_ACTIVE || scales.len() != held {
-                return Err(error("replay reward features do not fit the memory".into()));
-            }
-            active
-                .chunks_exact(MAX_ACTIVE)
-                .zip(scales)
-                .map(|(indices, scale)| RewardFeatures {
-                    active: indices.try_into().unwrap_or([INACTIVE; MAX_ACTIVE]),
-                    scale,
-                })
-                .collect()
-        };
-        let memory = &mut dqn.memory;
-        let width = memory.width;
-        let next = number("replay_next")? as usize;
-        if held > memory.capacity
-            || states.len() != held * width
-            || next_states.len() != held * width
-            || actions.len() != held
-            || terminal.len() != held
-            || next >= memory.capacity
-            || (held < memory.capacity && next != held % memory.capacity)
-        {
-            return Err(error("replay memory does not fit the configuration".into()));
-        }
-        if actions.iter().any(|a| *a as usize >= outputs) {
-            return Err(error("replay memory holds an action outside the network".into()));
-        }
-        memory.states[..held * width].copy_from_slice(&states);
-        memory.next_states[..held * width].copy_from_slice(&next_states);
-        memory.actions[..held].copy_from_slice(&actions);
-        memory.rewards[..held].copy_from_slice(&rewards);
-        memory.features[..held].copy_from_slice(&features);
-        for (slot, flag) in memory.terminal[..held].iter_mut().zip(terminal) {
-            *slot = *flag != 0;
-        }
-        memory.len = held;
-        memory.next = next;
-        Ok(dqn)
-    }
-}
+mod state;
+pub use state::{DQN_DELTA_VERSION, DQN_STATE_VERSION, DeltaSummary, StateError, StateFormat};

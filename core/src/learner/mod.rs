@@ -11,6 +11,6 @@ pub mod mlp;
 pub mod torch;
 
 pub use backend::{Backend, Device, Learner};
-pub use dqn::{Dqn, DqnConfig, Experience, ReplayMemory, RewardFeatures};
+pub use dqn::{Dqn, DqnConfig, Experience, ReplayMemory, RewardFeatures, StateFormat};
 pub use kernel::Kernel;
 pub use mlp::{Mlp, Optimiser, OptimiserKind, Workspace};
