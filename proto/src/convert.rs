@@ -98,8 +98,11 @@ pub struct IterationResult {
     pub epsilon: f64,
     /// The policy (abs-policy safetensors).
     pub policy: Vec<u8>,
-    /// The learner state (abs-dqn-state safetensors).
+    /// The learner state (abs-dqn-state safetensors), or a delta (abs-dqn-delta) onto the
+    /// state of the attempt `learner_state_base` names.
     pub learner_state: Vec<u8>,
+    /// The attempt whose learner state a delta applies to; empty with a whole state.
+    pub learner_state_base: String,
     /// Seconds the worker spent.
     pub seconds: f64,
     /// The backend and kernel that computed it.
@@ -119,6 +122,7 @@ pub fn train_iteration_result(result: IterationResult) -> v1::TrainIterationResu
         epsilon: result.epsilon,
         policy: result.policy,
         learner_state: result.learner_state,
+        learner_state_base: result.learner_state_base,
         seconds: result.seconds,
         backend: result.compute.backend,
         kernel: result.compute.kernel,
@@ -187,6 +191,7 @@ pub fn iteration_result(
         epsilon: message.epsilon,
         policy: message.policy,
         learner_state: message.learner_state,
+        learner_state_base: message.learner_state_base,
         seconds: message.seconds,
         compute: Compute { backend: message.backend, kernel: message.kernel },
     })

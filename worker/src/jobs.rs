@@ -15,29 +15,41 @@ use abs_proto::convert::{self, IterationResult};
 use abs_proto::v1;
 use anyhow::{Context, Result, anyhow};
 
+/// What a job came to: the result to report, and for a training job the whole learner state
+/// it ended with (the worker holds it for the next iteration; the result may carry only what
+/// changed).
+pub struct Outcome {
+    /// The result message.
+    pub result: v1::complete_request::Result,
+    /// A training job's learner state, whole.
+    pub learner_state: Option<Vec<u8>>,
+}
+
 /// Run one job's payload to its result; `warm` is the learner state a training job starts
 /// from, when it has one (sent with the job, or held by the worker).
-pub fn run(
-    payload: v1::job::Payload,
-    warm: Option<&[u8]>,
-    cancel: &Cancel,
-) -> Result<v1::complete_request::Result> {
+pub fn run(payload: v1::job::Payload, warm: Option<&[u8]>, cancel: &Cancel) -> Result<Outcome> {
     use v1::complete_request::Result as R;
     Ok(match payload {
         v1::job::Payload::TrainIteration(message) => {
-            R::TrainIteration(train(&message, warm, cancel)?)
+            let (result, state) = train(&message, warm, cancel)?;
+            Outcome { result: R::TrainIteration(result), learner_state: Some(state) }
         }
-        v1::job::Payload::Evaluate(message) => R::Evaluate(evaluate(&message, cancel)?),
-        v1::job::Payload::CloneBehaviour(message) => R::CloneBehaviour(clone(&message, cancel)?),
+        v1::job::Payload::Evaluate(message) => {
+            Outcome { result: R::Evaluate(evaluate(&message, cancel)?), learner_state: None }
+        }
+        v1::job::Payload::CloneBehaviour(message) => {
+            Outcome { result: R::CloneBehaviour(clone(&message, cancel)?), learner_state: None }
+        }
     })
 }
 
-/// One apprenticeship iteration.
+/// One apprenticeship iteration: its result, which carries the learner state as a delta onto
+/// the warm start when that is the smaller, and the whole learner state it ended with.
 pub fn train(
     message: &v1::TrainIteration,
     warm: Option<&[u8]>,
     cancel: &Cancel,
-) -> Result<v1::TrainIterationResult> {
+) -> Result<(v1::TrainIterationResult, Vec<u8>)> {
     let started = Instant::now();
     let job = convert::iteration_job(message).map_err(|e| anyhow!("train_iteration: {e}"))?;
     // Checked again here, before anything is allocated: a job is only as sound as its sender.
@@ -47,6 +59,7 @@ pub fn train(
         Some(bytes) if !bytes.is_empty() => Some(Dqn::from_bytes(job.config.dqn.clone(), bytes)?),
         _ => None,
     };
+    let warmed = warm.is_some() && !message.warm_start_attempt.is_empty();
     let output = experiment::run_iteration(&job, warm, learner, cancel)?;
     let compute = experiment::Compute::of(learner);
     let policy = Policy {
@@ -59,16 +72,26 @@ pub fn train(
             "candidate": job.candidate, "backend": compute.backend, "kernel": compute.kernel,
         }),
     };
-    Ok(convert::train_iteration_result(IterationResult {
+    let whole = output.dqn.to_bytes();
+    // What the iteration changed travels instead of the whole state when it is smaller: the
+    // coordinator composes it onto the state this worker started from.
+    let delta = if warmed { output.dqn.to_delta().filter(|d| d.len() < whole.len()) } else { None };
+    let (learner_state, learner_state_base) = match delta {
+        Some(delta) => (delta, message.warm_start_attempt.clone()),
+        None => (whole.clone(), String::new()),
+    };
+    let result = convert::train_iteration_result(IterationResult {
         mu: output.mu,
         mu_by_kind: output.mu_by_kind,
         curve: output.curve,
         epsilon: output.epsilon,
         policy: policy.to_safetensors()?,
-        learner_state: output.dqn.to_bytes(),
+        learner_state,
+        learner_state_base,
         seconds: started.elapsed().as_secs_f64(),
         compute,
-    }))
+    });
+    Ok((result, whole))
 }
 
 /// Fly test cases with a policy, or with the demonstrator when none is given.

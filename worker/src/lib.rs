@@ -512,7 +512,7 @@ impl Slot {
                 self.report_failure(&lease, "cancelled", false, false).await;
                 return;
             }
-            (Ok(Ok(result)), _) => result,
+            (Ok(Ok(outcome)), _) => outcome,
             (Ok(Err(_)), Some(Stop::Shutdown)) | (Err(_), Some(Stop::Shutdown)) => {
                 self.report_failure(&lease, "the worker is stopping", false, true).await;
                 return;
@@ -527,8 +527,9 @@ impl Slot {
                 return;
             }
         };
-        if let v1::complete_request::Result::TrainIteration(message) = &result {
-            self.cache.insert(attempt.clone(), Arc::new(message.learner_state.clone()));
+        let jobs::Outcome { result, learner_state } = result;
+        if let Some(state) = learner_state {
+            self.cache.insert(attempt.clone(), Arc::new(state));
         }
         // Heartbeats go on while the result travels and is checked (a slow upload or a
         // coordinator that takes its time must not cost the finished job its lease); their
