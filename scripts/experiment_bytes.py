@@ -6,8 +6,8 @@
 For each retention setting, `abs up` on a fresh SQLite directory (one local worker) runs IRL on
 climb (16 iterations) and composite IRL on combined (50 iterations), 100 DQN episodes an
 iteration, with the final evaluation on 5 cases. Once both have ended, each is deleted through
-the API; the bytes each delete frees (the database's size after VACUUM INTO, before and after)
-are its bytes. Prints one JSON line per setting; what is left after both deletes, less the
+the API; the bytes each delete frees (the database's size after VACUUM INTO, with the files of
+its learner-state directory, before and after) are its bytes. Prints one JSON line per setting; what is left after both deletes, less the
 empty store's size, should be 0.
 """
 import json, os, re, shutil, sqlite3, subprocess, tempfile, time, urllib.request
@@ -19,7 +19,9 @@ def req(method, url, body=None):
 def vacuumed(db, out):
     if os.path.exists(out): os.remove(out)
     c = sqlite3.connect(db); c.execute(f"VACUUM INTO '{out}'"); c.close()
-    return os.path.getsize(out)
+    states = db + "-states"
+    files = sum(os.path.getsize(os.path.join(states, f)) for f in os.listdir(states)) if os.path.isdir(states) else 0
+    return os.path.getsize(out) + files
 work = tempfile.mkdtemp(prefix="abs-bytes-")
 procs = {}
 for retention in ["all", "selected"]:

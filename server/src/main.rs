@@ -131,6 +131,11 @@ struct ServeArgs {
     /// [default: 7].
     #[arg(long, env = "ABS_PRUNE_AFTER_DAYS")]
     prune_after_days: Option<u32>,
+    /// The directory learner states are kept in (created if missing; every replica on the
+    /// database must share it), or `database` to keep them in the database [default: beside an
+    /// SQLite file, `PATH-states`; in the database on Postgres].
+    #[arg(long, env = "ABS_STATE_DIR")]
+    state_dir: Option<PathBuf>,
     /// Serve REST and gRPC over TLS with this PEM certificate chain (needs --tls-key).
     #[arg(long, env = "ABS_TLS_CERT", requires = "tls_key")]
     tls_cert: Option<PathBuf>,
@@ -467,6 +472,15 @@ enum BenchCommand {
         /// another build beside this one.
         #[arg(long)]
         coordinator_binary: Option<PathBuf>,
+        /// Where the coordinators keep learner states: `directory` (one scratch directory the
+        /// replicas share), `database`, or `default` (no `--state-dir` given: what a build
+        /// before the flag needs).
+        #[arg(long, default_value = "directory", value_parser = ["directory", "database", "default"])]
+        states_in: String,
+        /// The simulated workers report whole learner states, as builds before deltas did,
+        /// rather than what an iteration changed.
+        #[arg(long)]
+        whole_states: bool,
     },
     /// DQN updates per second (batch 32) on one thread, one line per network.
     Learner {
@@ -507,6 +521,7 @@ struct ServeFile {
     max_event_streams_per_client: Option<usize>,
     retention: Option<String>,
     prune_after_days: Option<u32>,
+    state_dir: Option<PathBuf>,
     tls_cert: Option<PathBuf>,
     tls_key: Option<PathBuf>,
     rate_limit: Option<u32>,
@@ -622,6 +637,7 @@ fn coordinator_options(
     Ok(service::CoordinatorOptions {
         tls,
         client_rate,
+        state_dir: args.state_dir.or(file.state_dir),
         database_url,
         http: args.http.or(file.http).unwrap_or_else(|| ([127, 0, 0, 1], 8080).into()),
         grpc: args.grpc.or(file.grpc).unwrap_or_else(|| ([127, 0, 0, 1], 50051).into()),
@@ -827,6 +843,8 @@ fn main() -> ExitCode {
             postgres,
             states,
             coordinator_binary,
+            states_in,
+            whole_states,
         }) => runtime(move || {
             stoppable(bench::bench_control_plane(bench::ControlPlaneBench {
                 workers,
@@ -834,6 +852,12 @@ fn main() -> ExitCode {
                 postgres,
                 states,
                 coordinator: coordinator_binary,
+                states_in: match states_in.as_str() {
+                    "directory" => bench::StatesIn::Directory,
+                    "database" => bench::StatesIn::Database,
+                    _ => bench::StatesIn::Default,
+                },
+                whole_states,
             }))
         }),
         Command::Sweep(args) => {

@@ -58,6 +58,9 @@ pub struct CoordinatorOptions {
     pub tls: Option<tls::TlsFiles>,
     /// Uploads and launches one client may make per minute (0: no limit).
     pub client_rate: u32,
+    /// Where learner states are kept: a directory, or `database` (none: the store's default,
+    /// beside an SQLite file or in a Postgres database).
+    pub state_dir: Option<PathBuf>,
 }
 
 /// How long a stopping coordinator waits for its servers to drain before it exits anyway.
@@ -161,8 +164,20 @@ impl Coordinator {
         let http = http_listener.local_addr()?;
         let grpc = grpc_listener.local_addr()?;
 
-        let store = Store::connect(&options.database_url).await?;
+        let store = match options.state_dir.as_deref() {
+            None => Store::connect(&options.database_url).await?,
+            Some(path) if path == std::path::Path::new("database") => {
+                Store::connect(&options.database_url).await?.without_state_dir()
+            }
+            Some(path) => Store::connect(&options.database_url).await?.with_state_dir(path)?,
+        };
         store.migrate().await.context("migrating the database")?;
+        match store.state_dir() {
+            Some(directory) => {
+                tracing::info!(directory = %directory.display(), "learner states in a directory")
+            }
+            None => tracing::info!("learner states in the database"),
+        }
         let engine = Engine::new(store, options.settings);
         let (failed, again) =
             engine.recover().await.context("recovering unfinished experiments")?;

@@ -712,6 +712,70 @@ fn the_worker_holding_the_learner_state_gets_the_next_iteration_without_it() {
     assert_no_stuck_states(&coordinator);
 }
 
+/// What an experiment's iterations record, to compare two runs: each iteration's t, w and μ,
+/// and the selected policy's bytes.
+fn outcome(coordinator: &Coordinator, id: &str) -> (Vec<Value>, Vec<u8>) {
+    let experiment = get(&coordinator.url(&format!("/api/v1/experiments/{id}"))).json();
+    assert_eq!(experiment["status"], "succeeded", "{experiment:#}");
+    let iterations = experiment["iterations"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|i| json!({"index": i["index"], "t": i["t"], "w": i["w"], "mu": i["mu"]}))
+        .collect();
+    let policy = get(&coordinator.url(&format!("/api/v1/experiments/{id}/policy")));
+    assert_eq!(policy.status, 200);
+    (iterations, policy.body)
+}
+
+/// Workers report what each warm-started iteration changed (a delta), and the coordinator
+/// stores it onto the chain it composes from, making a state whole again every few deltas.
+/// A worker SIGKILLed mid-chain hands the chain to another, which is sent the state composed
+/// from the chain: the run's iterations, w, μ and policy are exactly an undisturbed run's.
+#[test]
+fn a_worker_killed_mid_chain_leaves_the_run_exactly_as_an_undisturbed_one() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let coordinator = Coordinator::start(&database, &Settings::default());
+    let climb = upload_bundled(&coordinator, "climb");
+    let config = json!({"irl_iterations": 11, "dqn_episodes": 12, "monte_carlo_episodes": 2,
+                        "hidden": [32, 32]});
+    let mut steady = coordinator.worker("steady");
+    let undisturbed = launch(&coordinator, &climb, 6, config.clone());
+    wait_finished(&coordinator, &undisturbed, Duration::from_secs(300));
+    steady.kill9();
+    let deltas = metric(&coordinator, "abs_learner_state_deltas_total");
+    // Every iteration after π⁽⁰⁾'s first successor warm-starts: its state comes as a delta.
+    assert!(deltas >= 9, "{deltas} deltas");
+    assert!(metric(&coordinator, "abs_learner_states_made_whole_total") >= 1);
+    let sent = metric(&coordinator, "abs_learner_states_sent_total");
+
+    let mut doomed = coordinator.worker("doomed");
+    let disturbed = launch(&coordinator, &climb, 6, config);
+    wait_for(Duration::from_secs(300), "a training job deep in the chain", || {
+        jobs(&coordinator, &disturbed).into_iter().find(|job| {
+            job["state"] == "leased"
+                && job["worker"] == "doomed"
+                && job["iteration"].as_u64().unwrap_or(0) >= 5
+        })
+    });
+    doomed.kill9();
+    let _survivor = coordinator.worker("survivor");
+    let finished = wait_finished(&coordinator, &disturbed, Duration::from_secs(300));
+    assert_iterations_once(&finished);
+    assert!(
+        metric(&coordinator, "abs_learner_states_sent_total") > sent,
+        "the survivor was sent the state composed from the chain"
+    );
+    assert_eq!(outcome(&coordinator, &disturbed), outcome(&coordinator, &undisturbed));
+    // Once ended, each keeps only the state its checkpoint warm-starts from, whole or with its
+    // chain; the directory holds nothing else.
+    let directory = database.state_dir().expect("an SQLite file keeps its states beside it");
+    let files = std::fs::read_dir(&directory).unwrap().count();
+    assert!((2..=2 * 8).contains(&files), "{files} files in {}", directory.display());
+    assert_no_stuck_states(&coordinator);
+}
+
 /// An idle worker's claims look at the queue without writing: over several polls the
 /// coordinator begins at most one write transaction (the worker's presence, every 5 s).
 #[test]

@@ -337,6 +337,13 @@ fn worker_results_out_of_bounds_or_not_fitting_the_job_are_failed_attempts_that_
             |r: &mut v1::complete_request::Result| training(r).learner_state = b"junk".to_vec(),
             "learner state"
         );
+        // A delta onto a state the experiment does not hold (or a whole state that names a
+        // base) is refused, whichever this iteration's result carries.
+        refused!(
+            |r: &mut v1::complete_request::Result| training(r).learner_state_base =
+                "00000000-0000-0000-0000-000000000000".into(),
+            "learner_state_base"
+        );
         let job = hand.claim(&kinds).await;
         let result = run_payload(job.payload.clone().unwrap());
         hand.complete(&job, result).await.unwrap();
@@ -1197,6 +1204,23 @@ fn every_benchmark_runs_in_a_seconds_long_mode() {
             3,
         ),
         (control_plane, if server.is_some() { 4 } else { 2 }),
+        // Whole states kept in the database, as builds before deltas ran.
+        (
+            vec![
+                "bench",
+                "control-plane",
+                "--seconds",
+                "1",
+                "--workers",
+                "2",
+                "--states",
+                "small",
+                "--states-in",
+                "database",
+                "--whole-states",
+            ],
+            2,
+        ),
     ];
     for (arguments, expected) in runs {
         let started = Instant::now();

@@ -45,6 +45,7 @@ impl BenchCoordinator {
             event_streams_per_client: crate::http::streams::DEFAULT_PER_CLIENT,
             tls: None,
             client_rate: 0,
+            state_dir: None,
         };
         let coordinator = Coordinator::start(&options).await?;
         load_bundled(&coordinator.engine).await?;
@@ -380,6 +381,21 @@ pub struct ControlPlaneBench {
     /// The `abs` binary the coordinators run (`None`: this one), to measure another build
     /// beside this one.
     pub coordinator: Option<PathBuf>,
+    /// Where the coordinators keep learner states.
+    pub states_in: StatesIn,
+    /// The simulated workers report whole learner states rather than deltas.
+    pub whole_states: bool,
+}
+
+/// Where `abs bench control-plane`'s coordinators keep learner states.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StatesIn {
+    /// One scratch directory the replicas share.
+    Directory,
+    /// The database.
+    Database,
+    /// Wherever the coordinator keeps them by default (no `--state-dir`).
+    Default,
 }
 
 /// The payload a simulated worker reports: a real policy and learner state of the sizes asked
@@ -391,6 +407,10 @@ struct Payload {
     launch: abs_core::experiment::ExperimentConfig,
     policy: Vec<u8>,
     state: Vec<u8>,
+    /// What a warm-started iteration reports instead of `state`: a delta appending `appended`
+    /// transitions (none relabelled: the job's weights change every iteration, and a delta
+    /// that relabels must name them; the bytes are the same size).
+    delta: Vec<u8>,
     dimension: usize,
 }
 
@@ -401,8 +421,9 @@ const BENCH_ITERATIONS: usize = 1_000;
 impl Payload {
     /// A learner of `task` whose replay memory holds `transitions` real transitions (the
     /// world flown with random actions, rewarded and featured as training would), at most
-    /// `capacity`, for experiments of one DQN episode and one rollout an iteration.
-    fn new(task: abs_core::Task, capacity: usize, transitions: usize) -> Payload {
+    /// `capacity`, for experiments of one DQN episode and one rollout an iteration; and the
+    /// delta of an iteration that appends `appended` more.
+    fn new(task: abs_core::Task, capacity: usize, transitions: usize, appended: usize) -> Payload {
         use abs_core::experiment::ExperimentConfig;
         use abs_core::learner::{DqnConfig, Experience};
         let launch = ExperimentConfig {
@@ -424,7 +445,12 @@ impl Payload {
         env.set_weights(&weights);
         let mut stored = 0;
         let mut episode = 0;
-        while stored < transitions {
+        let mut state = Vec::new();
+        while stored < transitions + appended {
+            if stored >= transitions && state.is_empty() {
+                state = dqn.to_bytes();
+                dqn = abs_core::learner::Dqn::from_bytes(config.dqn.clone(), &state).unwrap_or(dqn);
+            }
             episode += 1;
             if env
                 .reset(
@@ -447,7 +473,11 @@ impl Payload {
                     terminal: transition.terminal,
                 });
                 stored += 1;
-                if transition.terminal || transition.truncated || stored >= transitions {
+                if transition.terminal
+                    || transition.truncated
+                    || stored == transitions
+                    || stored >= transitions + appended
+                {
                     break;
                 }
             }
@@ -459,11 +489,15 @@ impl Payload {
             normalisation: abs_core::environment::Normalisation::for_task(task, &config.world),
             provenance: serde_json::json!({"benchmark": true}),
         };
+        if state.is_empty() {
+            state = dqn.to_bytes();
+        }
         Payload {
             task,
             launch,
             policy: policy.to_safetensors().unwrap_or_default(),
-            state: dqn.to_bytes(),
+            delta: dqn.to_delta().unwrap_or_default(),
+            state,
             dimension: map.dimension(),
         }
     }
@@ -523,10 +557,19 @@ struct Replica {
 }
 
 impl Replica {
-    fn start(database_url: &str, binary: &std::path::Path) -> Result<Replica> {
+    fn start(
+        database_url: &str,
+        binary: &std::path::Path,
+        state_dir: Option<&std::path::Path>,
+    ) -> Result<Replica> {
         use std::io::BufRead;
-        let mut child = std::process::Command::new(binary)
-            .args(["serve", "--database-url", database_url, "--http", "127.0.0.1:0"])
+        let mut command = std::process::Command::new(binary);
+        command.args(["serve", "--database-url", database_url, "--http", "127.0.0.1:0"]);
+        if let Some(directory) = state_dir {
+            command.arg("--state-dir").arg(directory);
+        }
+        // (A build before `--state-dir` is run with `--states-in default`.)
+        let mut child = command
             .args(["--grpc", "127.0.0.1:0", "--lease-seconds", "60"])
             .env_remove("ABS_API_TOKEN")
             .env_remove("ABS_WORKER_TOKEN")
@@ -619,6 +662,7 @@ async fn simulated_worker(
     payload: std::sync::Arc<Payload>,
     completions: std::sync::Arc<std::sync::atomic::AtomicU64>,
     stop: CancellationToken,
+    whole_states: bool,
 ) -> Result<()> {
     use abs_proto::v1;
     let channel = tonic::transport::Endpoint::from_shared(format!("http://{grpc}"))?
@@ -643,6 +687,7 @@ async fn simulated_worker(
             Some(v1::job::Payload::TrainIteration(message)) => {
                 // What a worker sends: π⁽⁰⁾ trains nothing; later iterations one episode.
                 let episodes = usize::from(message.iteration > 0);
+                let delta = !whole_states && !message.warm_start_attempt.is_empty();
                 v1::complete_request::Result::TrainIteration(v1::TrainIterationResult {
                     mu: vec![0.0; payload.dimension],
                     mu_std: vec![0.0; payload.dimension],
@@ -653,7 +698,18 @@ async fn simulated_worker(
                     epsilons: vec![message.epsilon; episodes],
                     epsilon: message.epsilon,
                     policy: payload.policy.clone(),
-                    learner_state: payload.state.clone(),
+                    // What a worker sends: the whole state when it started fresh or reports
+                    // whole states, else what the iteration changed.
+                    learner_state: if delta {
+                        payload.delta.clone()
+                    } else {
+                        payload.state.clone()
+                    },
+                    learner_state_base: if delta {
+                        message.warm_start_attempt.clone()
+                    } else {
+                        String::new()
+                    },
                     seconds: 0.001,
                     backend: "bench".into(),
                     kernel: "bench".into(),
@@ -682,10 +738,13 @@ async fn control_plane_run(
     replicas: usize,
     workers: usize,
     payload: std::sync::Arc<Payload>,
-    seconds: f64,
+    bench: &ControlPlaneBench,
+    state_dir: Option<&std::path::Path>,
 ) -> Result<serde_json::Value> {
-    let coordinators =
-        (0..replicas).map(|_| Replica::start(database_url, binary)).collect::<Result<Vec<_>>>()?;
+    let (seconds, whole_states) = (bench.seconds, bench.whole_states);
+    let coordinators = (0..replicas)
+        .map(|_| Replica::start(database_url, binary, state_dir))
+        .collect::<Result<Vec<_>>>()?;
     let http = coordinators[0].http.clone();
     let set = crate::bundled::all()?
         .into_iter()
@@ -727,6 +786,7 @@ async fn control_plane_run(
             payload.clone(),
             completions.clone(),
             stop.clone(),
+            whole_states,
         )));
     }
     // Warm up, then measure.
@@ -771,6 +831,12 @@ async fn control_plane_run(
         "database_cpu_ms_per_job": per_job(database),
         "workers_cpu_ms_per_job": per_job(own),
         "learner_state_bytes": payload.state.len(),
+        "learner_state_delta_bytes": if whole_states { 0 } else { payload.delta.len() },
+        "states_in": match bench.states_in {
+            StatesIn::Directory => "directory",
+            StatesIn::Database => "database",
+            StatesIn::Default => "default",
+        },
         "policy_bytes": payload.policy.len(),
     }))
 }
@@ -787,10 +853,12 @@ pub async fn bench_control_plane(bench: ControlPlaneBench) -> Result<()> {
     }
     for state in &bench.states {
         let payload = std::sync::Arc::new(match state.as_str() {
-            // The climb network with a replay memory of 1,000 transitions.
-            "small" => Payload::new(abs_core::Task::Climb, 1_000, 1_000),
-            // The combined task's learner at the default replay size, full.
-            "default" => Payload::new(abs_core::Task::Combined, 100_000, 100_000),
+            // The climb network with a replay memory of 1,000 transitions, one climb episode's
+            // transitions appended an iteration;
+            "small" => Payload::new(abs_core::Task::Climb, 1_000, 1_000, 120),
+            // the combined task's learner at the default replay size, full, and what an
+            // iteration at the paper's settings appends (100 episodes of 131 steps).
+            "default" => Payload::new(abs_core::Task::Combined, 100_000, 100_000, 13_100),
             other => bail!("--states: {other:?} is not small or default"),
         });
         {
@@ -821,19 +889,27 @@ pub async fn bench_control_plane(bench: ControlPlaneBench) -> Result<()> {
                     Some(path) => path.clone(),
                     None => std::env::current_exe()?,
                 };
+                // One scratch directory the replicas share; SQLite keeps its states in the
+                // database only when asked.
+                let states = directory.join("states");
+                let state_dir = match bench.states_in {
+                    StatesIn::Directory => Some(states.as_path()),
+                    StatesIn::Database => Some(std::path::Path::new("database")),
+                    StatesIn::Default => None,
+                };
                 let result = control_plane_run(
                     &binary,
                     &url,
                     *replicas,
                     workers,
                     payload.clone(),
-                    bench.seconds,
+                    &bench,
+                    state_dir,
                 )
                 .await;
+                let _ = std::fs::remove_dir_all(&directory);
                 match *backend {
-                    "sqlite" => {
-                        let _ = std::fs::remove_dir_all(&directory);
-                    }
+                    "sqlite" => {}
                     _ => {
                         if let Some(server) = &bench.postgres {
                             let _ =

@@ -32,6 +32,13 @@ const CLAIM_POLL: Duration = Duration::from_secs(1);
 /// Claims that find their experiment locked try this many other jobs before waiting.
 const CLAIM_TRIES: usize = 4;
 
+/// Deltas a stored learner state may be from a whole one: the one that would be this deep is
+/// composed and stored whole instead. The combined task's state at the paper's settings is
+/// 8.1 MB and each delta about 2.4 MB; making a state whole costs the coordinator some 30 ms,
+/// so at this depth about 4 ms a completion, and a chain holds at most about three whole
+/// states' worth (`abs bench control-plane`, BENCHMARKS.md "The control plane").
+pub const MAX_DELTA_DEPTH: i64 = 8;
+
 /// The SHA-256 of a lease key, as stored: the key itself is known only to the worker that
 /// claimed the attempt.
 fn key_hash(key: &str) -> String {
@@ -295,11 +302,16 @@ impl Engine {
                             (Vec::new(), attempt)
                         }
                         attempt => {
-                            let bytes = q::learner_state(tx, experiment, attempt.as_deref())
-                                .await?
-                                .ok_or_else(|| {
-                                    anyhow!("experiment {experiment} lost its learner state")
-                                })?;
+                            let bytes = match attempt.as_deref() {
+                                Some(attempt) => {
+                                    let links = q::learner_chain(tx, attempt).await?;
+                                    self.compose(links, &iteration.config.dqn).await?
+                                }
+                                None => q::legacy_learner_state(tx, experiment).await?,
+                            }
+                            .ok_or_else(|| {
+                                anyhow!("experiment {experiment} lost its learner state")
+                            })?;
                             self.counters.states_sent.fetch_add(1, Ordering::Relaxed);
                             (bytes, attempt.unwrap_or_default())
                         }
@@ -516,6 +528,66 @@ impl Engine {
         Ok(false)
     }
 
+    /// The whole learner state a chain of stored links makes (none for an empty chain): the
+    /// first link's bytes, with every delta after it composed on, off the async runtime.
+    async fn compose(
+        &self,
+        links: Vec<q::StateLink>,
+        config: &abs_core::learner::DqnConfig,
+    ) -> Result<Option<Vec<u8>>> {
+        if links.is_empty() {
+            return Ok(None);
+        }
+        let mut parts = self.store.chain_bytes(links).await?;
+        if parts.len() == 1 {
+            return Ok(parts.pop());
+        }
+        let config = config.clone();
+        let whole = tokio::task::spawn_blocking(move || {
+            let deltas: Vec<&[u8]> = parts[1..].iter().map(Vec::as_slice).collect();
+            abs_core::learner::Dqn::compose(&config, &parts[0], &deltas)
+        })
+        .await
+        .map_err(|e| anyhow!("composing a learner state: {e}"))??;
+        Ok(Some(whole))
+    }
+
+    /// Store an attempt's learner state (whole, or a delta onto `base`'s); a delta that makes
+    /// its chain [`MAX_DELTA_DEPTH`] long is composed and stored whole in its place, so no chain
+    /// grows longer and the ones it ends can go.
+    async fn store_state(
+        &self,
+        attempt: &str,
+        job: i64,
+        experiment: i64,
+        state: &[u8],
+        base: Option<&str>,
+        config: &abs_core::learner::DqnConfig,
+    ) -> Result<(), WorkerRefusal> {
+        let Some(depth) =
+            self.store.insert_learner_state(attempt, job, experiment, state, base).await?
+        else {
+            return Err(WorkerRefusal::Invalid(format!(
+                "learner_state_base: the learner state is a delta onto attempt {:?}, whose \
+                 state this experiment does not hold",
+                base.unwrap_or_default()
+            )));
+        };
+        if depth >= MAX_DELTA_DEPTH {
+            let links = {
+                let mut tx = self.store.read().await?;
+                let links = q::learner_chain(&mut tx, attempt).await?;
+                tx.commit().await?;
+                links
+            };
+            if let Some(whole) = self.compose(links, config).await? {
+                self.store.make_whole(attempt, &whole).await?;
+                self.counters.states_made_whole.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+        Ok(())
+    }
+
     async fn forget_state(&self, attempt: &str) {
         if let Err(error) = self.store.delete_learner_state(attempt).await {
             tracing::debug!(error = %format!("{error:#}"), "cannot drop a refused learner state");
@@ -535,6 +607,7 @@ impl Engine {
         match (spec, result) {
             (JobSpec::TrainIteration { job }, R::TrainIteration(mut message)) => {
                 let state = std::mem::take(&mut message.learner_state);
+                let base = std::mem::take(&mut message.learner_state_base);
                 // With several candidates the result waits on its job for the others (without
                 // its learner state, which has its own table).
                 let stored = (job.config.candidates > 1).then(|| message.encode_to_vec());
@@ -542,6 +615,8 @@ impl Engine {
                 let dimension = map.dimension();
                 // Every number is checked before anything is stored: off the async runtime
                 // (a learner state is megabytes).
+                let weights = job.weights.clone();
+                let dqn = job.config.dqn.clone();
                 let (checked, state) = tokio::task::spawn_blocking(move || {
                     let invalid = WorkerRefusal::Invalid;
                     let checked =
@@ -558,17 +633,53 @@ impl Engine {
                     if job.index > 0 {
                         verify::policy(&checked.policy, job.task, &job.config).map_err(invalid)?;
                     }
-                    if !state.is_empty() {
-                        verify::learner_state(&state, job.task, &job.config).map_err(invalid)?;
+                    let delta = abs_core::learner::Dqn::format_of(&state)
+                        == Some(abs_core::learner::StateFormat::Delta);
+                    match (state.is_empty(), delta, base.is_empty()) {
+                        (true, _, true) => {}
+                        (true, _, false) => {
+                            return Err(invalid(
+                                "learner_state_base names a state, but no \
+                                learner state came"
+                                    .into(),
+                            ));
+                        }
+                        (false, true, false) => {
+                            verify::learner_delta(&state, job.task, &job.config, &weights)
+                                .map_err(invalid)?;
+                        }
+                        (false, true, true) => {
+                            return Err(invalid(
+                                "the learner state is a delta, and \
+                                learner_state_base names no state it applies to"
+                                    .into(),
+                            ));
+                        }
+                        (false, false, true) => {
+                            verify::learner_state(&state, job.task, &job.config)
+                                .map_err(invalid)?;
+                        }
+                        (false, false, false) => {
+                            return Err(invalid(
+                                "learner_state_base names a state, but the \
+                                learner state is whole"
+                                    .into(),
+                            ));
+                        }
                     }
-                    Ok::<_, WorkerRefusal>((checked, state))
+                    Ok::<_, WorkerRefusal>((checked, (state, base)))
                 })
                 .await
                 .map_err(|e| anyhow!("checking a result: {e}"))??;
+                let (state, base) = state;
                 if let Some(experiment) = row.experiment_id
                     && !state.is_empty()
                 {
-                    self.store.insert_learner_state(attempt, row.id, experiment, &state).await?;
+                    let base = (!base.is_empty()).then_some(base.as_str());
+                    if base.is_some() {
+                        self.counters.state_deltas.fetch_add(1, Ordering::Relaxed);
+                    }
+                    self.store_state(attempt, row.id, experiment, &state, base, &dqn).await?;
                 }
                 Ok(Checked::Train { result: Box::new(checked), stored })
             }
@@ -958,7 +1069,8 @@ impl Engine {
         }
     }
 
-    /// Prune a minute after the start and every ten minutes, until the coordinator closes.
+    /// Prune a minute after the start and every ten minutes, until the coordinator closes;
+    /// each time, the learner-state files no row names go too.
     pub async fn run_pruner(self: std::sync::Arc<Engine>) {
         let closed = self.closed();
         tokio::pin!(closed);
@@ -973,6 +1085,13 @@ impl Engine {
                 Ok(0) => {}
                 Ok(removed) => tracing::info!(removed, "pruned the history nobody needs"),
                 Err(error) => tracing::warn!(error = %format!("{error:#}"), "pruning failed"),
+            }
+            match self.store.sweep_state_files(store::states::SWEEP_GRACE).await {
+                Ok(0) => {}
+                Ok(removed) => tracing::info!(removed, "removed learner-state files of no row"),
+                Err(error) => {
+                    tracing::warn!(error = %format!("{error:#}"), "sweeping learner states failed");
+                }
             }
         }
     }

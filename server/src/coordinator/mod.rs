@@ -160,6 +160,10 @@ pub struct Counters {
     pub states_sent: AtomicU64,
     /// Learner states a worker already held (only their attempt was sent).
     pub states_reused: AtomicU64,
+    /// Learner states that came as deltas (what an iteration changed).
+    pub state_deltas: AtomicU64,
+    /// Deltas composed and stored whole, ending their chains.
+    pub states_made_whole: AtomicU64,
     /// Workers quarantined.
     pub quarantines: AtomicU64,
 }

@@ -92,6 +92,14 @@ impl Database {
             Database::Postgres(url) => url.clone(),
         }
     }
+
+    /// Where a coordinator on an SQLite file keeps its learner states by default.
+    pub fn state_dir(&self) -> Option<std::path::PathBuf> {
+        match self {
+            Database::Sqlite(dir) => Some(dir.0.join("abs.db-states")),
+            Database::Postgres(_) => None,
+        }
+    }
 }
 
 impl Drop for Database {
@@ -560,7 +568,9 @@ pub fn run_payload(
         abs_proto::v1::job::Payload::TrainIteration(message) => Some(message.warm_start.clone()),
         _ => None,
     };
-    abs_worker::jobs::run(payload, warm.as_deref(), &abs_core::cancel::Cancel::never()).unwrap()
+    abs_worker::jobs::run(payload, warm.as_deref(), &abs_core::cancel::Cancel::never())
+        .unwrap()
+        .result
 }
 
 /// The gRPC health status of a coordinator's worker service (tonic-health's enum as i32).

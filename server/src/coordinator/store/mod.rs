@@ -22,6 +22,7 @@ pub mod postgres;
 pub mod q;
 mod repair;
 pub mod sqlite;
+pub mod states;
 pub mod studies;
 
 /// The migration after which the rows older versions stored without checking are repaired.
@@ -76,6 +77,7 @@ const SQLITE_MIGRATIONS: &[(i64, &str, &str)] = &[
     (7, "labels", include_str!("../../../../migrations/sqlite/0007_labels.sql")),
     (8, "studies", include_str!("../../../../migrations/sqlite/0008_studies.sql")),
     (9, "quarantine", include_str!("../../../../migrations/sqlite/0009_quarantine.sql")),
+    (10, "state_chains", include_str!("../../../../migrations/sqlite/0010_state_chains.sql")),
 ];
 const POSTGRES_MIGRATIONS: &[(i64, &str, &str)] = &[
     (1, "initial", include_str!("../../../../migrations/postgres/0001_initial.sql")),
@@ -87,6 +89,7 @@ const POSTGRES_MIGRATIONS: &[(i64, &str, &str)] = &[
     (7, "labels", include_str!("../../../../migrations/postgres/0007_labels.sql")),
     (8, "studies", include_str!("../../../../migrations/postgres/0008_studies.sql")),
     (9, "quarantine", include_str!("../../../../migrations/postgres/0009_quarantine.sql")),
+    (10, "state_chains", include_str!("../../../../migrations/postgres/0010_state_chains.sql")),
 ];
 
 /// The server-side limits every Postgres connection of the store sets (unless its URL's
@@ -110,12 +113,18 @@ pub struct Store {
     backend: Backend,
     url: String,
     writes: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    /// The directory learner states are kept in (none: in the database).
+    states: Option<std::sync::Arc<states::StateDir>>,
 }
 
 /// A transaction on the store, knowing its dialect.
 pub struct Tx {
     inner: Transaction<'static, Any>,
     backend: Backend,
+    /// The learner-state directory, and the files of the rows this transaction deleted: removed
+    /// once it commits.
+    states: Option<std::sync::Arc<states::StateDir>>,
+    removed_states: Vec<(String, String)>,
 }
 
 impl Tx {
@@ -124,10 +133,23 @@ impl Tx {
         self.backend
     }
 
-    /// Commit.
+    /// Commit; then the files of the learner states it deleted go.
     pub async fn commit(self) -> Result<()> {
         self.inner.commit().await?;
+        if let Some(states) = &self.states
+            && !self.removed_states.is_empty()
+        {
+            states.remove(&self.removed_states);
+        }
         Ok(())
+    }
+
+    /// Note learner-state rows this transaction deleted (attempt and digest): their files go
+    /// when it commits.
+    fn removed(&mut self, states: impl IntoIterator<Item = (String, String)>) {
+        if self.states.is_some() {
+            self.removed_states.extend(states);
+        }
     }
 
     fn connection(&mut self) -> &mut AnyConnection {
@@ -203,12 +225,43 @@ impl Store {
                     .with_context(|| format!("cannot connect to {url}"))?
             }
         };
-        Ok(Store { pool, backend, url: url.to_owned(), writes: Default::default() })
+        // An SQLite file keeps its learner states in a directory beside it.
+        let states = match sqlite::database_path(url) {
+            Some(path) if backend == Backend::Sqlite => {
+                let mut name = path.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+                name.push("-states");
+                Some(std::sync::Arc::new(states::StateDir::open(&path.with_file_name(name))?))
+            }
+            _ => None,
+        };
+        Ok(Store { pool, backend, url: url.to_owned(), writes: Default::default(), states })
+    }
+
+    /// Keep learner states in the directory `root` (created if missing) rather than where
+    /// [`Store::connect`] put them.
+    pub fn with_state_dir(mut self, root: &std::path::Path) -> Result<Store> {
+        self.states = Some(std::sync::Arc::new(states::StateDir::open(root)?));
+        Ok(self)
+    }
+
+    /// Keep learner states in the database.
+    pub fn without_state_dir(mut self) -> Store {
+        self.states = None;
+        self
+    }
+
+    /// The learner-state directory, if states are kept in one.
+    pub fn state_dir(&self) -> Option<&std::path::Path> {
+        self.states.as_deref().map(states::StateDir::root)
+    }
+
+    fn tx(&self, inner: Transaction<'static, Any>) -> Tx {
+        Tx { inner, backend: self.backend, states: self.states.clone(), removed_states: Vec::new() }
     }
 
     /// Begin a transaction that only reads.
     pub async fn read(&self) -> Result<Tx> {
-        Ok(Tx { inner: self.pool.begin().await?, backend: self.backend })
+        Ok(self.tx(self.pool.begin().await?))
     }
 
     /// Begin a transaction that writes: on SQLite it takes the database's write lock at once
@@ -220,7 +273,7 @@ impl Store {
             Backend::Sqlite => self.pool.begin_with("BEGIN IMMEDIATE").await?,
             Backend::Postgres => self.pool.begin().await?,
         };
-        Ok(Tx { inner, backend: self.backend })
+        Ok(self.tx(inner))
     }
 
     /// Write transactions begun so far (for /metrics).
@@ -840,40 +893,162 @@ impl Store {
             .is_some())
     }
 
-    /// Store the learner state a training attempt produced, in a statement of its own before
-    /// the completion's transaction, so the megabytes it weighs are written while no lock is
-    /// held. Storing it twice (a retried completion) keeps the first.
+    /// Store the learner state a training attempt produced — whole, or (`base`) a delta onto
+    /// the state of that attempt of the same experiment — in a statement of its own before the
+    /// completion's transaction, so the megabytes it weighs are written while no lock is held:
+    /// as a file of the learner-state directory first when there is one, else in the row.
+    /// Storing it twice (a retried completion) keeps the first. Returns the stored state's
+    /// depth (deltas from the nearest whole state), or `None` for a delta whose base the
+    /// experiment does not hold (nothing is stored).
     pub async fn insert_learner_state(
         &self,
         attempt: &str,
         job: i64,
         experiment: i64,
         data: &[u8],
-    ) -> Result<()> {
+        base: Option<&str>,
+    ) -> Result<Option<i64>> {
+        let (digest, inline) = self.put_state(attempt, data).await?;
+        let sql = match base {
+            None => {
+                "INSERT INTO learner_states (attempt_id, job_id, experiment_id, bytes, data, \
+                 digest, base_attempt, depth, created_at) VALUES ($1, $2, $3, $4, $5, $6, $7, 0, \
+                 $8) ON CONFLICT (attempt_id) DO NOTHING RETURNING depth"
+            }
+            Some(_) => {
+                "INSERT INTO learner_states (attempt_id, job_id, experiment_id, bytes, data, \
+                 digest, base_attempt, depth, created_at) SELECT $1, $2, $3, $4, $5, $6, $7, \
+                 b.depth + 1, $8 FROM learner_states b WHERE b.attempt_id = $7 \
+                 AND b.experiment_id = $3 ON CONFLICT (attempt_id) DO NOTHING RETURNING depth"
+            }
+        };
+        let inserted: Option<i64> = sqlx::query_scalar(sql)
+            .bind(attempt)
+            .bind(job)
+            .bind(experiment)
+            .bind(data.len() as i64)
+            .bind(inline)
+            .bind(digest.as_deref())
+            .bind(base)
+            .bind(now_ms())
+            .fetch_optional(&self.pool)
+            .await?;
+        if inserted.is_some() {
+            return Ok(inserted);
+        }
+        // Stored before (a retried completion), or a delta onto nothing stored.
+        let stored: Option<(i64, Option<String>)> =
+            sqlx::query_as("SELECT depth, digest FROM learner_states WHERE attempt_id = $1")
+                .bind(attempt)
+                .fetch_optional(&self.pool)
+                .await?;
+        if let (Some(states), Some(written)) = (&self.states, digest)
+            && stored.as_ref().is_none_or(|(_, kept)| kept.as_ref() != Some(&written))
+        {
+            states.remove(&[(attempt.to_owned(), written)]);
+        }
+        Ok(stored.map(|(depth, _)| depth))
+    }
+
+    /// Write a state's bytes where states are kept: a file (its digest returned, nothing for
+    /// the row) or the row itself.
+    async fn put_state(&self, attempt: &str, data: &[u8]) -> Result<(Option<String>, Vec<u8>)> {
+        match &self.states {
+            Some(states) => {
+                let states = states.clone();
+                let (attempt, data) = (attempt.to_owned(), data.to_vec());
+                let digest = tokio::task::spawn_blocking(move || states.write(&attempt, &data))
+                    .await
+                    .context("writing a learner state")??;
+                Ok((Some(digest), Vec::new()))
+            }
+            None => Ok((None, data.to_vec())),
+        }
+    }
+
+    /// Replace a stored delta by the whole state it composes to (`data`), so that its chain
+    /// can go.
+    pub async fn make_whole(&self, attempt: &str, data: &[u8]) -> Result<()> {
+        let old: Option<Option<String>> =
+            sqlx::query_scalar("SELECT digest FROM learner_states WHERE attempt_id = $1")
+                .bind(attempt)
+                .fetch_optional(&self.pool)
+                .await?;
+        let (digest, inline) = self.put_state(attempt, data).await?;
         sqlx::query(
-            "INSERT INTO learner_states (attempt_id, job_id, experiment_id, bytes, data, \
-             created_at) VALUES ($1, $2, $3, $4, $5, $6) ON CONFLICT (attempt_id) DO NOTHING",
+            "UPDATE learner_states SET base_attempt = NULL, depth = 0, bytes = $2, data = $3, \
+             digest = $4 WHERE attempt_id = $1",
         )
         .bind(attempt)
-        .bind(job)
-        .bind(experiment)
         .bind(data.len() as i64)
-        .bind(data.to_vec())
-        .bind(now_ms())
+        .bind(inline)
+        .bind(digest.as_deref())
         .execute(&self.pool)
         .await?;
+        if let (Some(states), Some(Some(old))) = (&self.states, old)
+            && Some(&old) != digest.as_ref()
+        {
+            states.remove(&[(attempt.to_owned(), old)]);
+        }
         Ok(())
     }
 
-    /// Drop a learner state whose completion was refused.
+    /// The bytes of each link of a learner state's chain, read from the directory (checked
+    /// against their digests) or the rows.
+    pub async fn chain_bytes(&self, links: Vec<q::StateLink>) -> Result<Vec<Vec<u8>>> {
+        let states = self.states.clone();
+        tokio::task::spawn_blocking(move || {
+            links
+                .into_iter()
+                .map(|link| match (&link.digest, &states) {
+                    (Some(digest), Some(states)) => states.read(&link.attempt, digest),
+                    (Some(_), None) => bail!(
+                        "the learner state of attempt {} is a file, and this coordinator has \
+                         no learner-state directory (--state-dir)",
+                        link.attempt
+                    ),
+                    (None, _) => Ok(link.data),
+                })
+                .collect()
+        })
+        .await
+        .context("reading a learner state")?
+    }
+
+    /// Remove the learner-state files older than `grace` that no row names (a crash between a
+    /// file and its row, or between a commit and its removals); returns how many went.
+    pub async fn sweep_state_files(&self, grace: Duration) -> Result<usize> {
+        let Some(states) = self.states.clone() else { return Ok(0) };
+        let files = {
+            let states = states.clone();
+            tokio::task::spawn_blocking(move || states.older_than(grace))
+                .await
+                .context("listing the learner states")??
+        };
+        if files.is_empty() {
+            return Ok(0);
+        }
+        let mut tx = self.read().await?;
+        let unnamed = q::unnamed_state_files(&mut tx, &files).await?;
+        tx.commit().await?;
+        states.remove(&unnamed);
+        Ok(unnamed.len())
+    }
+
+    /// Drop a learner state whose completion was refused (unless something keeps it).
     pub async fn delete_learner_state(&self, attempt: &str) -> Result<()> {
-        sqlx::query(
+        let rows = sqlx::query(
             "DELETE FROM learner_states WHERE attempt_id = $1 AND attempt_id NOT IN \
-             (SELECT learner_attempt FROM experiments WHERE learner_attempt IS NOT NULL)",
+             (SELECT learner_attempt FROM experiments WHERE learner_attempt IS NOT NULL) \
+             AND NOT EXISTS (SELECT 1 FROM learner_states c WHERE c.base_attempt = $1) \
+             RETURNING attempt_id, digest",
         )
         .bind(attempt)
-        .execute(&self.pool)
+        .fetch_all(&self.pool)
         .await?;
+        if let Some(states) = &self.states {
+            states.remove(&q::state_files(&rows));
+        }
         Ok(())
     }
 }

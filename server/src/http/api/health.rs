@@ -58,6 +58,16 @@ pub(crate) async fn metrics(State(state): State<AppState>) -> ApiResult<Response
             "Warm starts from a learner state the worker already held.",
             load(&counters.states_reused),
         ),
+        (
+            "abs_learner_state_deltas_total",
+            "Learner states that came from workers as deltas onto the state they started from.",
+            load(&counters.state_deltas),
+        ),
+        (
+            "abs_learner_states_made_whole_total",
+            "Learner-state deltas composed and stored whole, ending their chains.",
+            load(&counters.states_made_whole),
+        ),
         ("abs_stale_attempts_total", "Calls refused for a stale attempt.", load(&counters.stale)),
         (
             "abs_worker_quarantines_total",

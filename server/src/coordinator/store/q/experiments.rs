@@ -216,6 +216,7 @@ pub async fn set_selection(
 /// Delete an experiment with everything it owns: its jobs and their attempts, iterations,
 /// policy, evaluations, learner states, events and demonstration links.
 pub async fn delete_experiment(tx: &mut Tx, id: i64) -> Result<()> {
+    drop_learner_states(tx, id).await?;
     for sql in [
         "DELETE FROM tags WHERE kind = 'experiment' AND owner_id = $1",
         "DELETE FROM attempts WHERE job_id IN (SELECT id FROM jobs WHERE experiment_id = $1)",
@@ -224,7 +225,6 @@ pub async fn delete_experiment(tx: &mut Tx, id: i64) -> Result<()> {
         "DELETE FROM policies WHERE experiment_id = $1",
         "DELETE FROM figures WHERE experiment_id = $1",
         "DELETE FROM evaluations WHERE experiment_id = $1",
-        "DELETE FROM learner_states WHERE experiment_id = $1",
         "DELETE FROM events WHERE experiment_id = $1",
         "DELETE FROM experiment_demonstrations WHERE experiment_id = $1",
         "DELETE FROM experiments WHERE id = $1",

@@ -51,14 +51,6 @@ pub async fn prune(tx: &mut Tx, before: i64, batch: i64) -> Result<u64> {
             .await?
             .rows_affected();
     }
-    for sql in
-        ["DELETE FROM learner_states WHERE attempt_id IN (SELECT attempt_id FROM learner_states s \
-         WHERE NOT EXISTS (SELECT 1 FROM experiments e WHERE e.id = s.experiment_id \
-         AND (e.learner_attempt = s.attempt_id OR (e.status IN ('pending', 'running') \
-         AND EXISTS (SELECT 1 FROM jobs j WHERE j.id = s.job_id \
-         AND j.current_attempt = s.attempt_id)))) LIMIT $1)"]
-    {
-        removed += sqlx::query(sql).bind(batch).execute(tx.connection()).await?.rows_affected();
-    }
+    removed += drop_orphan_learner_states(tx, batch).await?;
     Ok(removed)
 }

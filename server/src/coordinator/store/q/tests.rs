@@ -180,3 +180,103 @@ async fn after_an_outage_a_lease_is_pushed_only_by_the_silence_it_lived_through(
     tx.commit().await.unwrap();
     let _ = std::fs::remove_dir_all(directory);
 }
+
+/// Learner states stored whole and as deltas, in a directory and in the database: a chain
+/// reads back whole state first; a delta onto a state the experiment does not hold is refused;
+/// the state an experiment keeps keeps its chain, and whatever a committed transaction deleted
+/// loses its file; a delta made whole ends its chain; the sweep removes only files no row
+/// names.
+#[tokio::test]
+async fn learner_state_chains_keep_what_they_compose_from_and_nothing_else() {
+    for in_directory in [true, false] {
+        let (store, directory) = scratch().await;
+        let store = if in_directory { store } else { store.without_state_dir() };
+        assert_eq!(store.state_dir().is_some(), in_directory);
+        let files =
+            || -> usize { store.state_dir().map_or(0, |d| std::fs::read_dir(d).unwrap().count()) };
+        let id = |n: u8| format!("00000000-0000-0000-0000-00000000000{n}");
+        assert_eq!(
+            store.insert_learner_state(&id(1), 1, 7, b"whole", None).await.unwrap(),
+            Some(0)
+        );
+        assert_eq!(
+            store.insert_learner_state(&id(2), 2, 7, b"delta 2", Some(&id(1))).await.unwrap(),
+            Some(1)
+        );
+        assert_eq!(
+            store.insert_learner_state(&id(3), 3, 7, b"delta 3", Some(&id(2))).await.unwrap(),
+            Some(2)
+        );
+        // A retried completion keeps what was stored first.
+        assert_eq!(
+            store.insert_learner_state(&id(3), 3, 7, b"delta 3", Some(&id(2))).await.unwrap(),
+            Some(2)
+        );
+        // A delta onto a state of another experiment is not stored, nor its file kept.
+        assert_eq!(
+            store.insert_learner_state(&id(4), 4, 8, b"delta 4", Some(&id(1))).await.unwrap(),
+            None
+        );
+        store.insert_learner_state(&id(5), 5, 7, b"other candidate", None).await.unwrap();
+        assert_eq!(files(), if in_directory { 4 } else { 0 });
+
+        let mut tx = store.read().await.unwrap();
+        let chain = learner_chain(&mut tx, &id(3)).await.unwrap();
+        tx.commit().await.unwrap();
+        let attempts: Vec<&str> = chain.iter().map(|l| l.attempt.as_str()).collect();
+        assert_eq!(attempts, [id(1), id(2), id(3)]);
+        let bytes = store.chain_bytes(chain).await.unwrap();
+        assert_eq!(bytes, [b"whole".to_vec(), b"delta 2".to_vec(), b"delta 3".to_vec()]);
+
+        // The next iteration warm-starts from attempt 3: its chain stays, the other goes.
+        let mut tx = store.write().await.unwrap();
+        set_progress(&mut tx, 7, "{}", Some(&id(3))).await.unwrap();
+        tx.commit().await.unwrap();
+        assert_eq!(files(), if in_directory { 3 } else { 0 });
+        let left = |store: Store| async move {
+            let mut tx = store.read().await.unwrap();
+            let rows = sqlx::query("SELECT attempt_id FROM learner_states ORDER BY attempt_id")
+                .fetch_all(tx.connection())
+                .await
+                .unwrap();
+            tx.commit().await.unwrap();
+            rows.iter().map(|row| row.get::<String, _>(0)).collect::<Vec<_>>()
+        };
+        assert_eq!(left(store.clone()).await, [id(1), id(2), id(3)]);
+
+        // Made whole, attempt 3 needs nothing else; its chain goes at the next progress.
+        store.make_whole(&id(3), b"whole 3").await.unwrap();
+        let mut tx = store.write().await.unwrap();
+        let chain = learner_chain(&mut tx, &id(3)).await.unwrap();
+        assert_eq!(chain.len(), 1);
+        set_progress(&mut tx, 7, "{}", Some(&id(3))).await.unwrap();
+        // Rolled back: nothing deleted, so no file goes.
+        drop(tx);
+        assert_eq!(left(store.clone()).await, [id(1), id(2), id(3)]);
+        assert_eq!(files(), if in_directory { 3 } else { 0 });
+        let mut tx = store.write().await.unwrap();
+        set_progress(&mut tx, 7, "{}", Some(&id(3))).await.unwrap();
+        tx.commit().await.unwrap();
+        assert_eq!(left(store.clone()).await, [id(3)]);
+        assert_eq!(files(), usize::from(in_directory));
+        let mut tx = store.read().await.unwrap();
+        let chain = learner_chain(&mut tx, &id(3)).await.unwrap();
+        tx.commit().await.unwrap();
+        assert_eq!(store.chain_bytes(chain).await.unwrap(), [b"whole 3".to_vec()]);
+
+        if let Some(states) = &store.states {
+            // A file no row names (a crash between the file and its row) is swept; the kept
+            // one is not.
+            states.write(&id(9), b"orphan").unwrap();
+            assert_eq!(files(), 2);
+            assert_eq!(store.sweep_state_files(std::time::Duration::ZERO).await.unwrap(), 1);
+            assert_eq!(files(), 1);
+        }
+        let mut tx = store.write().await.unwrap();
+        drop_learner_states(&mut tx, 7).await.unwrap();
+        tx.commit().await.unwrap();
+        assert!(left(store.clone()).await.is_empty());
+        assert_eq!(files(), 0);
+        let _ = std::fs::remove_dir_all(directory);
+    }
+}
