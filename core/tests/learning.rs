@@ -998,3 +998,15 @@ fn a_large_epsilon_stops_the_loop_after_one_learned_policy_never_before() {
     assert_eq!(recorded, 2, "π⁽⁰⁾ and π⁽¹⁾, then t ≤ ε stops the loop");
     assert_eq!(state.select().0, 1);
 }
+
+/// A delta travels in place of its state only at half the state's size or less.
+#[test]
+fn a_delta_pays_at_half_its_state_or_less() {
+    use abs_core::learner::dqn::delta_pays;
+    assert!(delta_pays(50, 100));
+    assert!(!delta_pays(51, 100));
+    // The bench's climb learner (1,000 transitions, one episode appended) does not pay; the
+    // combined learner at the paper's settings does.
+    assert!(!delta_pays(93_408, 122_440));
+    assert!(delta_pays(2_446_948, 8_095_432));
+}

@@ -136,6 +136,10 @@ struct ServeArgs {
     /// SQLite file, `PATH-states`; in the database on Postgres].
     #[arg(long, env = "ABS_STATE_DIR")]
     state_dir: Option<PathBuf>,
+    /// Learner states smaller than this many bytes stay in the database even with a state
+    /// directory; 0 puts every one in the directory (0–268435456) [default: 262144].
+    #[arg(long, env = "ABS_INLINE_STATE_BYTES")]
+    inline_state_bytes: Option<usize>,
     /// Serve REST and gRPC over TLS with this PEM certificate chain (needs --tls-key).
     #[arg(long, env = "ABS_TLS_CERT", requires = "tls_key")]
     tls_cert: Option<PathBuf>,
@@ -481,6 +485,9 @@ enum BenchCommand {
         /// rather than what an iteration changed.
         #[arg(long)]
         whole_states: bool,
+        /// The coordinators' `--inline-state-bytes` [default: theirs].
+        #[arg(long)]
+        inline_state_bytes: Option<usize>,
     },
     /// DQN updates per second (batch 32) on one thread, one line per network.
     Learner {
@@ -522,6 +529,7 @@ struct ServeFile {
     retention: Option<String>,
     prune_after_days: Option<u32>,
     state_dir: Option<PathBuf>,
+    inline_state_bytes: Option<usize>,
     tls_cert: Option<PathBuf>,
     tls_key: Option<PathBuf>,
     rate_limit: Option<u32>,
@@ -588,6 +596,13 @@ fn coordinator_options(
         (None, None) => None,
         _ => anyhow::bail!("--tls-cert and --tls-key go together: give both or neither"),
     };
+    let inline_state_bytes = args
+        .inline_state_bytes
+        .or(file.inline_state_bytes)
+        .unwrap_or(coordinator::store::INLINE_STATE_BYTES);
+    if inline_state_bytes > 256 << 20 {
+        anyhow::bail!("--inline-state-bytes must be 0 to 268435456, got {inline_state_bytes}");
+    }
     let client_rate = args.rate_limit.or(file.rate_limit).unwrap_or(http::DEFAULT_CLIENT_RATE);
     if client_rate > 100_000 {
         anyhow::bail!("--rate-limit must be 0 to 100000 a minute, got {client_rate}");
@@ -638,6 +653,7 @@ fn coordinator_options(
         tls,
         client_rate,
         state_dir: args.state_dir.or(file.state_dir),
+        inline_state_bytes,
         database_url,
         http: args.http.or(file.http).unwrap_or_else(|| ([127, 0, 0, 1], 8080).into()),
         grpc: args.grpc.or(file.grpc).unwrap_or_else(|| ([127, 0, 0, 1], 50051).into()),
@@ -845,6 +861,7 @@ fn main() -> ExitCode {
             coordinator_binary,
             states_in,
             whole_states,
+            inline_state_bytes,
         }) => runtime(move || {
             stoppable(bench::bench_control_plane(bench::ControlPlaneBench {
                 workers,
@@ -858,6 +875,7 @@ fn main() -> ExitCode {
                     _ => bench::StatesIn::Default,
                 },
                 whole_states,
+                inline_state_bytes,
             }))
         }),
         Command::Sweep(args) => {

@@ -61,6 +61,8 @@ pub struct CoordinatorOptions {
     /// Where learner states are kept: a directory, or `database` (none: the store's default,
     /// beside an SQLite file or in a Postgres database).
     pub state_dir: Option<PathBuf>,
+    /// Learner states smaller than this stay in the database even with a directory.
+    pub inline_state_bytes: usize,
 }
 
 /// How long a stopping coordinator waits for its servers to drain before it exits anyway.
@@ -170,7 +172,8 @@ impl Coordinator {
                 Store::connect(&options.database_url).await?.without_state_dir()
             }
             Some(path) => Store::connect(&options.database_url).await?.with_state_dir(path)?,
-        };
+        }
+        .with_inline_below(options.inline_state_bytes);
         store.migrate().await.context("migrating the database")?;
         match store.state_dir() {
             Some(directory) => {

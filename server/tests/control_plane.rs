@@ -736,7 +736,10 @@ fn outcome(coordinator: &Coordinator, id: &str) -> (Vec<Value>, Vec<u8>) {
 fn a_worker_killed_mid_chain_leaves_the_run_exactly_as_an_undisturbed_one() {
     let _serial = serial();
     let database = Database::sqlite();
-    let coordinator = Coordinator::start(&database, &Settings::default());
+    // Every state in the directory, however small (the climb learner's are kilobytes).
+    let settings =
+        Settings { extra: vec!["--inline-state-bytes".into(), "0".into()], ..Settings::default() };
+    let coordinator = Coordinator::start(&database, &settings);
     let climb = upload_bundled(&coordinator, "climb");
     let config = json!({"irl_iterations": 11, "dqn_episodes": 12, "monte_carlo_episodes": 2,
                         "hidden": [32, 32]});

@@ -44,7 +44,8 @@ pub fn run(payload: v1::job::Payload, warm: Option<&[u8]>, cancel: &Cancel) -> R
 }
 
 /// One apprenticeship iteration: its result, which carries the learner state as a delta onto
-/// the warm start when that is the smaller, and the whole learner state it ended with.
+/// the warm start when that pays ([`abs_core::learner::dqn::delta_pays`]), and the whole
+/// learner state it ended with.
 pub fn train(
     message: &v1::TrainIteration,
     warm: Option<&[u8]>,
@@ -73,9 +74,15 @@ pub fn train(
         }),
     };
     let whole = output.dqn.to_bytes();
-    // What the iteration changed travels instead of the whole state when it is smaller: the
-    // coordinator composes it onto the state this worker started from.
-    let delta = if warmed { output.dqn.to_delta().filter(|d| d.len() < whole.len()) } else { None };
+    // What the iteration changed travels instead of the whole state when that pays (at most
+    // half its size): the coordinator composes it onto the state this worker started from.
+    let delta = match warmed {
+        true => output
+            .dqn
+            .to_delta()
+            .filter(|d| abs_core::learner::dqn::delta_pays(d.len(), whole.len())),
+        false => None,
+    };
     let (learner_state, learner_state_base) = match delta {
         Some(delta) => (delta, message.warm_start_attempt.clone()),
         None => (whole.clone(), String::new()),

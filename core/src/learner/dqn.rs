@@ -631,4 +631,6 @@ impl Dqn {
 }
 
 mod state;
-pub use state::{DQN_DELTA_VERSION, DQN_STATE_VERSION, DeltaSummary, StateError, StateFormat};
+pub use state::{
+    DQN_DELTA_VERSION, DQN_STATE_VERSION, DeltaSummary, StateError, StateFormat, delta_pays,
+};

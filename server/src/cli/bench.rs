@@ -46,6 +46,7 @@ impl BenchCoordinator {
             tls: None,
             client_rate: 0,
             state_dir: None,
+            inline_state_bytes: crate::coordinator::store::INLINE_STATE_BYTES,
         };
         let coordinator = Coordinator::start(&options).await?;
         load_bundled(&coordinator.engine).await?;
@@ -385,6 +386,8 @@ pub struct ControlPlaneBench {
     pub states_in: StatesIn,
     /// The simulated workers report whole learner states rather than deltas.
     pub whole_states: bool,
+    /// The coordinators' `--inline-state-bytes` (`None`: their default).
+    pub inline_state_bytes: Option<usize>,
 }
 
 /// Where `abs bench control-plane`'s coordinators keep learner states.
@@ -561,12 +564,16 @@ impl Replica {
         database_url: &str,
         binary: &std::path::Path,
         state_dir: Option<&std::path::Path>,
+        inline_state_bytes: Option<usize>,
     ) -> Result<Replica> {
         use std::io::BufRead;
         let mut command = std::process::Command::new(binary);
         command.args(["serve", "--database-url", database_url, "--http", "127.0.0.1:0"]);
         if let Some(directory) = state_dir {
             command.arg("--state-dir").arg(directory);
+        }
+        if let Some(bytes) = inline_state_bytes {
+            command.arg("--inline-state-bytes").arg(bytes.to_string());
         }
         // (A build before `--state-dir` is run with `--states-in default`.)
         let mut child = command
@@ -687,7 +694,10 @@ async fn simulated_worker(
             Some(v1::job::Payload::TrainIteration(message)) => {
                 // What a worker sends: π⁽⁰⁾ trains nothing; later iterations one episode.
                 let episodes = usize::from(message.iteration > 0);
-                let delta = !whole_states && !message.warm_start_attempt.is_empty();
+                // Deltas where the real worker sends them: warm-started, and paying.
+                let delta = !whole_states
+                    && !message.warm_start_attempt.is_empty()
+                    && abs_core::learner::dqn::delta_pays(payload.delta.len(), payload.state.len());
                 v1::complete_request::Result::TrainIteration(v1::TrainIterationResult {
                     mu: vec![0.0; payload.dimension],
                     mu_std: vec![0.0; payload.dimension],
@@ -743,7 +753,7 @@ async fn control_plane_run(
 ) -> Result<serde_json::Value> {
     let (seconds, whole_states) = (bench.seconds, bench.whole_states);
     let coordinators = (0..replicas)
-        .map(|_| Replica::start(database_url, binary, state_dir))
+        .map(|_| Replica::start(database_url, binary, state_dir, bench.inline_state_bytes))
         .collect::<Result<Vec<_>>>()?;
     let http = coordinators[0].http.clone();
     let set = crate::bundled::all()?
@@ -831,7 +841,12 @@ async fn control_plane_run(
         "database_cpu_ms_per_job": per_job(database),
         "workers_cpu_ms_per_job": per_job(own),
         "learner_state_bytes": payload.state.len(),
-        "learner_state_delta_bytes": if whole_states { 0 } else { payload.delta.len() },
+        "learner_state_delta_bytes": match whole_states
+            || !abs_core::learner::dqn::delta_pays(payload.delta.len(), payload.state.len())
+        {
+            true => 0,
+            false => payload.delta.len(),
+        },
         "states_in": match bench.states_in {
             StatesIn::Directory => "directory",
             StatesIn::Database => "database",

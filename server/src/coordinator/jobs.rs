@@ -36,7 +36,8 @@ const CLAIM_TRIES: usize = 4;
 /// composed and stored whole instead. The combined task's state at the paper's settings is
 /// 8.1 MB and each delta about 2.4 MB; making a state whole costs the coordinator some 30 ms,
 /// so at this depth about 4 ms a completion, and a chain holds at most about three whole
-/// states' worth (`abs bench control-plane`, BENCHMARKS.md "The control plane").
+/// states' worth (`abs bench control-plane`; BENCHMARKS.md, "Learner states as deltas in a
+/// directory").
 pub const MAX_DELTA_DEPTH: i64 = 8;
 
 /// The SHA-256 of a lease key, as stored: the key itself is known only to the worker that
@@ -210,15 +211,20 @@ impl Engine {
             }
             // Pinned under the experiment's lock: the candidate was read before it, and another
             // claim may have pinned the experiment to another kernel in between.
+            let mut learner = None;
+            // Whether the experiment may still be pending (a training claim read its status).
+            let mut maybe_pending = true;
             if let Some(experiment) = job.experiment_id
                 && job.kind == "train_iteration"
             {
-                let (backend, pinned) = q::pin_kernel(&mut tx, experiment, request.offer).await?;
-                let mine = request.offer.kernel_for(backend.as_deref());
-                if pinned.as_deref().is_some_and(|kernel| kernel != mine) {
+                let pinned = q::pin_kernel(&mut tx, experiment, request.offer).await?;
+                let mine = request.offer.kernel_for(pinned.backend.as_deref());
+                if pinned.kernel.as_deref().is_some_and(|kernel| kernel != mine) {
                     skipped.push(job.id);
                     continue;
                 }
+                learner = Some(pinned.learner_attempt);
+                maybe_pending = pinned.status.as_deref() == Some("pending");
             }
             let attempt = uuid::Uuid::new_v4().to_string();
             // The attempt's secret: only this claim's reply carries it.
@@ -232,6 +238,7 @@ impl Engine {
             };
             let mut pending = Pending::default();
             if let Some(experiment) = job.experiment_id
+                && maybe_pending
                 && q::mark_running(&mut tx, experiment).await?
             {
                 self.emit(&mut tx, &mut pending, Some(experiment), "running", json!({})).await?;
@@ -241,7 +248,7 @@ impl Engine {
             // handler is dropped (the worker's deadline) before its commit leases nothing. One
             // dropped after it, or a reply lost on the way, leaves a lease no worker
             // acknowledges, which runs out without counting as a failure.
-            let payload = self.payload(&mut tx, &job, request.held_states).await;
+            let payload = self.payload(&mut tx, &job, request.held_states, learner).await;
             self.commit(tx, pending).await?;
             self.counters.claims.fetch_add(1, Ordering::Relaxed);
             tracing::info!(
@@ -280,12 +287,14 @@ impl Engine {
         Ok(None)
     }
 
-    /// A leased job's message, read in the claim's transaction.
+    /// A leased job's message, read in the claim's transaction; `learner` is the experiment's
+    /// learner attempt where the claim read it already.
     async fn payload(
         &self,
         tx: &mut Tx,
         job: &JobRow,
         held: &[String],
+        learner: Option<Option<String>>,
     ) -> Result<v1::job::Payload> {
         let spec: JobSpec = serde_json::from_str(&job.spec)?;
         let payload = match spec {
@@ -293,10 +302,16 @@ impl Engine {
                 let experiment =
                     job.experiment_id.ok_or_else(|| anyhow!("training job without experiment"))?;
                 let (warm, reference) = if iteration.index > 0 && iteration.config.warm_start {
-                    let row = q::experiment(tx, experiment)
-                        .await?
-                        .ok_or_else(|| anyhow!("experiment {experiment} is gone"))?;
-                    match row.learner_attempt {
+                    let learner_attempt = match learner {
+                        Some(attempt) => attempt,
+                        None => {
+                            q::experiment(tx, experiment)
+                                .await?
+                                .ok_or_else(|| anyhow!("experiment {experiment} is gone"))?
+                                .learner_attempt
+                        }
+                    };
+                    match learner_attempt {
                         Some(attempt) if held.contains(&attempt) => {
                             self.counters.states_reused.fetch_add(1, Ordering::Relaxed);
                             (Vec::new(), attempt)
@@ -423,10 +438,7 @@ impl Engine {
         let started = std::time::Instant::now();
         // An unlocked look first, so a stale or repeated completion is answered without
         // checking or storing its result.
-        let mut tx = self.store.read().await?;
-        let seen =
-            q::job(&mut tx, id).await?.ok_or_else(|| WorkerRefusal::NoJob(job.to_owned()))?;
-        tx.commit().await?;
+        let seen = self.store.job(id).await?.ok_or_else(|| WorkerRefusal::NoJob(job.to_owned()))?;
         if seen.current_attempt.as_deref() != Some(attempt) {
             return Err(self.stale(job, attempt));
         }

@@ -605,7 +605,10 @@ impl Engine {
         let adopted = state.learner_iteration() == Some(job.index);
         let learner = if adopted { &job_row.current_attempt } else { &row.learner_attempt };
         q::set_progress(tx, row.id, &checkpoint, learner.as_deref()).await?;
-        q::clear_results(tx, row.id, job.index as i64).await?;
+        // Results wait on their jobs only where an iteration has several candidates.
+        if job.config.candidates > 1 {
+            q::clear_results(tx, row.id, job.index as i64).await?;
+        }
         let returns = &record.dqn.returns;
         let figures = (record.index > 0).then(|| state.figures_of(&record));
         self.emit(

@@ -18,6 +18,16 @@ pub const DQN_STATE_VERSION: u32 = 2;
 /// Version of the delta layout written by [`Dqn::to_delta`].
 pub const DQN_DELTA_VERSION: u32 = 1;
 
+/// Whether an iteration's delta (`delta` bytes) is worth sending and storing in place of its
+/// whole state (`whole` bytes): when it is at most half the size. A delta saves its bytes once
+/// but is read again whenever its chain is composed (a worker that lacks the state, a chain
+/// made whole), so one nearly as large as the state it stands for costs more than it saves —
+/// the 1,000-transition climb learner's 93 kB against 122 kB, where the combined learner's
+/// 2.4 MB against 8.1 MB pays.
+pub fn delta_pays(delta: usize, whole: usize) -> bool {
+    delta.saturating_mul(2) <= whole
+}
+
 /// What can be wrong with a saved learner state.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("learner state: {0}")]

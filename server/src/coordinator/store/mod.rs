@@ -115,7 +115,15 @@ pub struct Store {
     writes: std::sync::Arc<std::sync::atomic::AtomicU64>,
     /// The directory learner states are kept in (none: in the database).
     states: Option<std::sync::Arc<states::StateDir>>,
+    /// Learner states smaller than this stay in their rows even with a directory.
+    inline_below: usize,
 }
+
+/// Learner states smaller than this many bytes stay in their database rows even where states
+/// are kept in a directory: for a state of some tens of kilobytes a file's creation, flushes
+/// and rename cost more than its bytes in the row (`abs bench control-plane`; BENCHMARKS.md,
+/// "Learner states as deltas in a directory").
+pub const INLINE_STATE_BYTES: usize = 256 << 10;
 
 /// A transaction on the store, knowing its dialect.
 pub struct Tx {
@@ -234,7 +242,21 @@ impl Store {
             }
             _ => None,
         };
-        Ok(Store { pool, backend, url: url.to_owned(), writes: Default::default(), states })
+        Ok(Store {
+            pool,
+            backend,
+            url: url.to_owned(),
+            writes: Default::default(),
+            states,
+            inline_below: INLINE_STATE_BYTES,
+        })
+    }
+
+    /// Keep learner states smaller than `bytes` in their rows even with a directory (0: every
+    /// state in the directory).
+    pub fn with_inline_below(mut self, bytes: usize) -> Store {
+        self.inline_below = bytes;
+        self
     }
 
     /// Keep learner states in the directory `root` (created if missing) rather than where
@@ -951,10 +973,10 @@ impl Store {
     }
 
     /// Write a state's bytes where states are kept: a file (its digest returned, nothing for
-    /// the row) or the row itself.
+    /// the row) or, without a directory or for a state under the inline size, the row itself.
     async fn put_state(&self, attempt: &str, data: &[u8]) -> Result<(Option<String>, Vec<u8>)> {
         match &self.states {
-            Some(states) => {
+            Some(states) if data.len() >= self.inline_below => {
                 let states = states.clone();
                 let (attempt, data) = (attempt.to_owned(), data.to_vec());
                 let digest = tokio::task::spawn_blocking(move || states.write(&attempt, &data))
@@ -962,7 +984,7 @@ impl Store {
                     .context("writing a learner state")??;
                 Ok((Some(digest), Vec::new()))
             }
-            None => Ok((None, data.to_vec())),
+            _ => Ok((None, data.to_vec())),
         }
     }
 

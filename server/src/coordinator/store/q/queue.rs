@@ -246,18 +246,28 @@ pub async fn waits_for_worker(
     Ok(true)
 }
 
+/// What [`pin_kernel`] returns of the experiment it pinned.
+#[derive(Debug, Clone, Default)]
+pub struct Pinned {
+    /// The experiment's backend.
+    pub backend: Option<String>,
+    /// The kernel its training is pinned to now.
+    pub kernel: Option<String>,
+    /// The attempt whose learner state its next iteration warm-starts from.
+    pub learner_attempt: Option<String>,
+    /// Its status.
+    pub status: Option<String>,
+}
+
 /// Pin a locked experiment's training to the kernel `offer` trains its backend on, unless
 /// something pinned it already (an empty kernel pins nothing); returns the experiment's
-/// backend and the kernel it is pinned to now.
-pub async fn pin_kernel(
-    tx: &mut Tx,
-    experiment: i64,
-    offer: Offer<'_>,
-) -> Result<(Option<String>, Option<String>)> {
+/// backend, the kernel it is pinned to now, its learner's attempt and its status (so the claim
+/// reads the row no more).
+pub async fn pin_kernel(tx: &mut Tx, experiment: i64, offer: Offer<'_>) -> Result<Pinned> {
     let row = sqlx::query(
         "UPDATE experiments SET kernel = COALESCE(kernel, \
          NULLIF(CASE WHEN backend = 'tch' THEN $1 ELSE $2 END, '')) \
-         WHERE id = $3 RETURNING backend, kernel",
+         WHERE id = $3 RETURNING backend, kernel, learner_attempt, status",
     )
     .bind(offer.tch_kernel)
     .bind(offer.kernel)
@@ -265,8 +275,13 @@ pub async fn pin_kernel(
     .fetch_optional(tx.connection())
     .await?;
     Ok(match &row {
-        Some(row) => (row.try_get(0)?, row.try_get(1)?),
-        None => (None, None),
+        Some(row) => Pinned {
+            backend: row.try_get(0)?,
+            kernel: row.try_get(1)?,
+            learner_attempt: row.try_get(2)?,
+            status: row.try_get(3)?,
+        },
+        None => Pinned::default(),
     })
 }
 

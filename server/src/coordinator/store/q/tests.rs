@@ -190,7 +190,8 @@ async fn after_an_outage_a_lease_is_pushed_only_by_the_silence_it_lived_through(
 async fn learner_state_chains_keep_what_they_compose_from_and_nothing_else() {
     for in_directory in [true, false] {
         let (store, directory) = scratch().await;
-        let store = if in_directory { store } else { store.without_state_dir() };
+        let store =
+            if in_directory { store.with_inline_below(0) } else { store.without_state_dir() };
         assert_eq!(store.state_dir().is_some(), in_directory);
         let files =
             || -> usize { store.state_dir().map_or(0, |d| std::fs::read_dir(d).unwrap().count()) };
@@ -279,4 +280,28 @@ async fn learner_state_chains_keep_what_they_compose_from_and_nothing_else() {
         assert_eq!(files(), 0);
         let _ = std::fs::remove_dir_all(directory);
     }
+}
+
+/// With a directory, a learner state under the inline size stays in its row (no file), one of
+/// that size or more goes to the directory, and a chain of both reads back.
+#[tokio::test]
+async fn learner_states_under_the_inline_size_stay_in_their_rows() {
+    let (store, directory) = scratch().await;
+    let store = store.with_inline_below(8);
+    let root = store.state_dir().expect("an SQLite file keeps its states beside it").to_owned();
+    let files = || std::fs::read_dir(&root).unwrap().count();
+    let id = |n: u8| format!("00000000-0000-0000-0000-00000000000{n}");
+    store.insert_learner_state(&id(1), 1, 7, b"8 bytes!", None).await.unwrap();
+    assert_eq!(files(), 1);
+    store.insert_learner_state(&id(2), 2, 7, b"7 bytes", Some(&id(1))).await.unwrap();
+    assert_eq!(files(), 1);
+    let mut tx = store.read().await.unwrap();
+    let chain = learner_chain(&mut tx, &id(2)).await.unwrap();
+    tx.commit().await.unwrap();
+    assert_eq!(chain.iter().map(|l| l.digest.is_some()).collect::<Vec<_>>(), [true, false]);
+    assert_eq!(
+        store.chain_bytes(chain).await.unwrap(),
+        [b"8 bytes!".to_vec(), b"7 bytes".to_vec()]
+    );
+    let _ = std::fs::remove_dir_all(directory);
 }
