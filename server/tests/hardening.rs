@@ -609,6 +609,24 @@ fn lease_settings_that_could_expire_a_healthy_lease_are_refused_at_start() {
     }
 }
 
+/// An inline learner-state size past its bound is refused at start, naming the flag and the
+/// bound.
+#[test]
+fn an_inline_state_size_past_its_bound_is_refused_at_start() {
+    let database = Database::sqlite();
+    let output = Command::new(ABS)
+        .args(["serve", "--database-url", &database.url(), "--http", "127.0.0.1:0"])
+        .args(["--grpc", "127.0.0.1:0", "--inline-state-bytes", "268435457"])
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("--inline-state-bytes must be 0 to 268435456, got 268435457"),
+        "{stderr}"
+    );
+}
+
 /// A figure of a process's memory from /proc, in MiB: `VmHWM` (its peak so far) or `VmRSS`.
 fn memory_mib(pid: u32, field: &str) -> f64 {
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
