@@ -463,11 +463,12 @@ fn a_healthy_job_longer_than_several_leases_is_never_taken_away() {
     let coordinator = Coordinator::start(&database, &settings);
     let climb = upload_bundled(&coordinator, "climb");
     let _worker = coordinator.worker("steady");
-    // Enough episodes for the training job to outlast three leases on the fastest kernel.
+    // Enough episodes for the training job to outlast three leases on the fastest kernel (an
+    // AVX-512 AMD EPYC core trained 600 in under 5 s).
     let launched = post_json(
         &coordinator.url("/api/v1/experiments"),
         &json!({"method": "irl", "task": "climb", "demonstrations": [climb], "seed": 5,
-                "config": {"irl_iterations": 1, "dqn_episodes": 600, "monte_carlo_episodes": 2, "hidden": [64, 64]},
+                "config": {"irl_iterations": 1, "dqn_episodes": 1500, "monte_carlo_episodes": 2, "hidden": [64, 64]},
                 "evaluation": {"cases": 1}}),
     )
     .json();

@@ -122,7 +122,7 @@ pub struct Store {
 /// Learner states smaller than this many bytes stay in their database rows even where states
 /// are kept in a directory: for a state of some tens of kilobytes a file's creation, flushes
 /// and rename cost more than its bytes in the row (`abs bench control-plane`; BENCHMARKS.md,
-/// "Learner states as deltas in a directory").
+/// "Side by side on an AVX-512 machine, with small states in their rows").
 pub const INLINE_STATE_BYTES: usize = 256 << 10;
 
 /// A transaction on the store, knowing its dialect.
