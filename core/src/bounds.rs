@@ -38,6 +38,10 @@ use crate::sim::WorldConfig;
 
 /// Most weights a network may have (counted for the widest task).
 pub const MAX_WEIGHTS: usize = 4_000_000;
+
+/// The most episodes `demonstration_episodes` may ask of a set (a set holds fewer: a stored
+/// set is at most the bytes of one upload, and a budget over a set's size is refused at launch).
+pub const MAX_BUDGET_EPISODES: usize = 1_000_000;
 /// The widest task state (combined: cx, cy, ugv_x, ugv_y, ra_i, ra_a).
 const WIDEST_INPUT: usize = 6;
 /// The largest action table (combined).
@@ -106,6 +110,11 @@ pub fn check(config: &ResolvedConfig) -> Result<(), OutOfRange> {
     count("candidates", config.candidates, 1, 16)?;
     count("monte_carlo_episodes", config.monte_carlo_episodes, 1, 10_000)?;
     count("bc_epochs", config.bc_epochs, 0, 10_000)?;
+    if let Some(budget) = &config.demonstration_episodes {
+        for (field, episodes) in budget.counts() {
+            count(&field, episodes, 1, MAX_BUDGET_EPISODES)?;
+        }
+    }
     let dqn = &config.dqn;
     count("dqn.batch_size", dqn.batch_size, 1, 1_024)?;
     count("dqn.replay_capacity", dqn.replay_capacity, dqn.batch_size, 1_000_000)?;

@@ -3,7 +3,9 @@
 //! unset field given the paper's default for the task, docs/method.md §7–8). [`crate::bounds`]
 //! checks them; [`crate::experiment`] runs them.
 
-use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Deserializer, Serialize};
 
 use crate::environment::LostReward;
 use crate::features::FeatureConfig;
@@ -80,6 +82,71 @@ pub struct ExperimentConfig {
     /// The device the tch backend trains on (`cpu`, `cuda`: any CUDA device, or `cuda:N`);
     /// unset, the worker's own.
     pub device: Option<Device>,
+    /// Learn from a seeded subset of each demonstration set: this many of its episodes (a
+    /// number: every set; an object from task to number: the sets of those tasks), unset: every
+    /// episode ([`EpisodeBudget`]).
+    pub demonstration_episodes: Option<EpisodeBudget>,
+}
+
+/// How many episodes of each demonstration set an experiment learns from: `demonstration_episodes`
+/// as a number (`20`: twenty of every set) or per task (`{"climb": 5}`: five of each climb set,
+/// the other sets whole).
+///
+/// Which episodes: the k-th set the experiment names (0-based, in its order) gives up the
+/// episodes [`chosen_episodes`](crate::demonstration::chosen_episodes) draws from the seed
+/// `derive_seed(derive_seed(seed, 0xDE30), k)` of the experiment's seed, kept in the set's
+/// order. The same seed, sets and budget choose the same episodes on every machine; a budget
+/// larger than a set is refused, never silently cut.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+#[serde(untagged)]
+pub enum EpisodeBudget {
+    /// The same number of every set.
+    Each(usize),
+    /// A number for the sets of each task named; the sets of other tasks whole.
+    PerTask(BTreeMap<Task, usize>),
+}
+
+impl EpisodeBudget {
+    /// How many episodes of a set of `task` to keep; `None`: all of them.
+    pub fn for_task(&self, task: Task) -> Option<usize> {
+        match self {
+            EpisodeBudget::Each(count) => Some(*count),
+            EpisodeBudget::PerTask(counts) => counts.get(&task).copied(),
+        }
+    }
+
+    /// Every number it gives, with the field it comes from (for the bounds' messages).
+    pub fn counts(&self) -> Vec<(String, usize)> {
+        match self {
+            EpisodeBudget::Each(count) => vec![("demonstration_episodes".to_owned(), *count)],
+            EpisodeBudget::PerTask(counts) => counts
+                .iter()
+                .map(|(task, count)| (format!("demonstration_episodes.{task}"), *count))
+                .collect(),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for EpisodeBudget {
+    fn deserialize<D: Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Given {
+            Each(usize),
+            PerTask(BTreeMap<Task, usize>),
+        }
+        Given::deserialize(deserializer)
+            .map(|given| match given {
+                Given::Each(count) => EpisodeBudget::Each(count),
+                Given::PerTask(counts) => EpisodeBudget::PerTask(counts),
+            })
+            .map_err(|_| {
+                serde::de::Error::custom(
+                    "demonstration_episodes must be a whole number of episodes (every set) or an \
+                     object from task (fixed-altitude, climb, descend, combined) to a whole number",
+                )
+            })
+    }
 }
 
 /// Every setting of an experiment, resolved.
@@ -128,6 +195,10 @@ pub struct ResolvedConfig {
     /// The device asked of the tch backend, if any.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub device: Option<Device>,
+    /// How many episodes of each set the experiment learns from; unset (and in a config stored
+    /// before it existed): all of them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub demonstration_episodes: Option<EpisodeBudget>,
 }
 
 impl ExperimentConfig {
@@ -161,6 +232,7 @@ impl ExperimentConfig {
             world: self.world.unwrap_or_default(),
             backend: self.backend.unwrap_or_default(),
             device: self.device,
+            demonstration_episodes: self.demonstration_episodes.clone(),
         }
     }
 }

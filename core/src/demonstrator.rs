@@ -4,7 +4,9 @@
 //! remembers the keys it pressed; it never reads the world's ground truth. It flies with the
 //! task's own action table and behaves like a person at a keyboard: it reacts to a frame that is
 //! one or two control steps old, holds a key a little longer than needed, and now and then
-//! presses late (keeps the previous key) or presses a wrong key.
+//! presses late (keeps the previous key) or presses a wrong key. [`Skill`] names three levels
+//! of those imperfections; `divided_attention` makes them grow on the task that asks for
+//! lateral and vertical control at once.
 
 use crate::math;
 use serde::{Deserialize, Serialize};
@@ -38,6 +40,167 @@ pub struct DemonstratorConfig {
     pub radius_lead_time: f64,
     /// Relative radius error beyond which the pilot climbs or descends.
     pub radius_dead_band: f64,
+    /// Divided attention, 0 to 1: on the combined task (lateral and vertical keys at once) each
+    /// decision revises only one of the two controls with this chance — the lateral key
+    /// ([`LATERAL_ATTENTION`] of the time; the climb or descend key is then let go) or the
+    /// vertical one (the lateral key stays as it was) — and the chances of an older frame, a
+    /// late press and a wrong press are each multiplied by 1 + this. No effect on the other
+    /// tasks; 0 (the default): the pilot handles both controls as well as one.
+    pub divided_attention: f64,
+}
+
+/// Named levels of the demonstrator's skill ([`Skill::config`]); each is a [`DemonstratorConfig`]
+/// that differs from the default in its imperfections only (how the pilot judges the image and
+/// picks keys is the same).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Skill {
+    /// No slips: a one-step reaction delay, never an older frame, no late or wrong presses,
+    /// full attention on both controls.
+    Expert,
+    /// The default pilot's slips (the bundled sets' demonstrator) with divided attention
+    /// [`HUMAN_DIVIDED_ATTENTION`] on the combined task, chosen so that its combined-task
+    /// distance error over its fixed-altitude one is the paper's human ratio, 1.25 (docs/data.md,
+    /// "Skill levels").
+    Human,
+    /// Twice the default's chances of an older frame, a late press and a wrong press, a
+    /// slower correction of lateral offsets, a wider dead band on the radius, and twice the
+    /// human's divided attention.
+    Novice,
+}
+
+/// The `human` level's divided attention (docs/data.md, "Skill levels", for how it was chosen).
+pub const HUMAN_DIVIDED_ATTENTION: f64 = 0.6;
+
+/// With divided attention, the share of one-control decisions that revise the lateral key: a
+/// lateral key matched to the group's motion can stay down, a climb or descend key has to be
+/// let go in time, so the vertical control is watched three times in four.
+pub const LATERAL_ATTENTION: f64 = 0.25;
+
+impl Skill {
+    /// Every level, from the most skilled.
+    pub const ALL: [Skill; 3] = [Skill::Expert, Skill::Human, Skill::Novice];
+
+    /// The level's name, as configs and the API write it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Skill::Expert => "expert",
+            Skill::Human => "human",
+            Skill::Novice => "novice",
+        }
+    }
+
+    /// The pilot of this level.
+    pub fn config(self) -> DemonstratorConfig {
+        let base = DemonstratorConfig::default();
+        match self {
+            Skill::Expert => DemonstratorConfig {
+                extra_delay_probability: 0.0,
+                late_press_probability: 0.0,
+                wrong_press_probability: 0.0,
+                ..base
+            },
+            Skill::Human => {
+                DemonstratorConfig { divided_attention: HUMAN_DIVIDED_ATTENTION, ..base }
+            }
+            Skill::Novice => DemonstratorConfig {
+                extra_delay_probability: 2.0 * base.extra_delay_probability,
+                late_press_probability: 2.0 * base.late_press_probability,
+                wrong_press_probability: 2.0 * base.wrong_press_probability,
+                tracking_time_constant: 1.5 * base.tracking_time_constant,
+                radius_dead_band: 1.5 * base.radius_dead_band,
+                divided_attention: (2.0 * HUMAN_DIVIDED_ATTENTION).min(1.0),
+                ..base
+            },
+        }
+    }
+}
+
+impl std::fmt::Display for Skill {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Skill {
+    type Err = String;
+
+    fn from_str(name: &str) -> Result<Skill, String> {
+        Skill::ALL
+            .into_iter()
+            .find(|skill| skill.name() == name)
+            .ok_or_else(|| format!("unknown skill level {name:?}: expert, human or novice"))
+    }
+}
+
+impl DemonstratorConfig {
+    /// The pilot of `skill` (the default pilot without one) with the settings of `overrides`
+    /// (a JSON object of this struct's fields) in place of its own, checked.
+    pub fn of(skill: Option<Skill>, overrides: Option<&serde_json::Value>) -> Result<Self, String> {
+        let base = skill.map_or_else(DemonstratorConfig::default, Skill::config);
+        let config = match overrides {
+            None => base,
+            Some(serde_json::Value::Object(fields)) => {
+                let mut merged = match serde_json::to_value(base) {
+                    Ok(serde_json::Value::Object(map)) => map,
+                    _ => return Err("demonstrator: the settings do not serialise".to_owned()),
+                };
+                merged.extend(fields.iter().map(|(k, v)| (k.clone(), v.clone())));
+                serde_json::from_value(serde_json::Value::Object(merged))
+                    .map_err(|e| format!("demonstrator: {e}"))?
+            }
+            Some(other) => {
+                return Err(format!("demonstrator: an object of settings, got {other}"));
+            }
+        };
+        config.check()?;
+        Ok(config)
+    }
+
+    /// Check every setting's range; the error names the field.
+    pub fn check(&self) -> Result<(), String> {
+        let unit = [
+            ("extra_delay_probability", self.extra_delay_probability),
+            ("late_press_probability", self.late_press_probability),
+            ("wrong_press_probability", self.wrong_press_probability),
+            ("velocity_smoothing", self.velocity_smoothing),
+            ("divided_attention", self.divided_attention),
+        ];
+        for (field, value) in unit {
+            if !(value.is_finite() && (0.0..=1.0).contains(&value)) {
+                return Err(format!("demonstrator.{field} must be 0 to 1, got {value}"));
+            }
+        }
+        if self.reaction_delay > HISTORY - 2 {
+            return Err(format!(
+                "demonstrator.reaction_delay must be 0 to {}, got {}",
+                HISTORY - 2,
+                self.reaction_delay
+            ));
+        }
+        let positive = [
+            ("tracking_time_constant", self.tracking_time_constant, 100.0),
+            ("assumed_group_radius", self.assumed_group_radius, 100.0),
+            ("radius_lead_time", self.radius_lead_time, 100.0),
+        ];
+        for (field, value, most) in positive {
+            if !(value.is_finite() && value > 0.0 && value <= most) {
+                return Err(format!(
+                    "demonstrator.{field} must be above 0 and at most {most}, got {value}"
+                ));
+            }
+        }
+        let non_negative = [
+            ("key_hold_preference", self.key_hold_preference, 10.0),
+            ("radius_dead_band", self.radius_dead_band, 10.0),
+        ];
+        for (field, value, most) in non_negative {
+            if !(value.is_finite() && (0.0..=most).contains(&value)) {
+                return Err(format!("demonstrator.{field} must be 0 to {most}, got {value}"));
+            }
+        }
+        Ok(())
+    }
 }
 
 impl Default for DemonstratorConfig {
@@ -53,6 +216,7 @@ impl Default for DemonstratorConfig {
             key_hold_preference: 0.06,
             radius_lead_time: 1.0,
             radius_dead_band: 0.06,
+            divided_attention: 0.0,
         }
     }
 }
@@ -103,8 +267,12 @@ impl Demonstrator {
         self.frames[0] = *frame;
         self.seen += 1;
 
+        // Divided attention scales every slip on the task with both controls (by exactly 1
+        // elsewhere, so the other tasks' draws are unchanged).
+        let divided = self.divided_attention();
+        let slip = 1.0 + divided;
         let mut delay = self.config.reaction_delay;
-        if self.rng.chance(self.config.extra_delay_probability) {
+        if self.rng.chance(self.config.extra_delay_probability * slip) {
             delay += 1;
         }
         let delay = delay.min(self.seen - 1).min(HISTORY - 2);
@@ -114,9 +282,9 @@ impl Demonstrator {
         let key_then = self.keys[delay];
 
         let previous_key = self.keys[0];
-        let key = if self.seen > 1 && self.rng.chance(self.config.late_press_probability) {
+        let key = if self.seen > 1 && self.rng.chance(self.config.late_press_probability * slip) {
             previous_key
-        } else if self.rng.chance(self.config.wrong_press_probability) {
+        } else if self.rng.chance(self.config.wrong_press_probability * slip) {
             self.rng.below(self.task.action_count())
         } else {
             self.decide(&current, &previous, key_then)
@@ -142,11 +310,33 @@ impl Demonstrator {
                 self.vertical as usize
             }
             Task::Combined => {
-                self.lateral = self.decide_lateral(current, previous, key_then);
-                self.vertical = self.decide_vertical(current, previous);
+                // With divided attention the pilot sometimes revises one control only; no
+                // draw is made without it, so a pilot without it flies as before.
+                let divided = self.divided_attention();
+                let (lateral, vertical) = if divided > 0.0 && self.rng.chance(divided) {
+                    let lateral = self.rng.chance(LATERAL_ATTENTION);
+                    (lateral, !lateral)
+                } else {
+                    (true, true)
+                };
+                if lateral {
+                    self.lateral = self.decide_lateral(current, previous, key_then);
+                }
+                if vertical {
+                    self.vertical = self.decide_vertical(current, previous);
+                } else {
+                    // A pilot watching the group's position lets the climb or descend key go.
+                    self.vertical = VerticalMove::Hold;
+                }
                 Task::combined_action_index(self.lateral, self.vertical)
             }
         }
+    }
+
+    /// The divided attention this pilot's task asks of it: its setting on the combined task,
+    /// 0 on the others.
+    fn divided_attention(&self) -> f64 {
+        if self.task == Task::Combined { self.config.divided_attention } else { 0.0 }
     }
 
     /// Metres per pixel as the pilot judges it from the group's apparent size.

@@ -24,7 +24,7 @@ use crate::training::{
     train_dqn,
 };
 
-pub use crate::config::{ExperimentConfig, Method, ResolvedConfig, WarmStartFrom};
+pub use crate::config::{EpisodeBudget, ExperimentConfig, Method, ResolvedConfig, WarmStartFrom};
 
 impl ResolvedConfig {
     /// The learner this process runs the experiment's training on, or why it cannot.
@@ -59,6 +59,82 @@ pub enum Error {
     /// A setting out of range (the message names the field).
     #[error("{0}")]
     Config(String),
+    /// `demonstration_episodes` asks for more episodes than a set has.
+    #[error(
+        "demonstration_episodes asks for {asked} episodes of set {position} ({task}, \"{name}\"), which has {has}"
+    )]
+    BudgetOverSet {
+        /// The set's place in the experiment's list (0-based).
+        position: usize,
+        /// Its name.
+        name: String,
+        /// Its task.
+        task: Task,
+        /// Episodes asked for.
+        asked: usize,
+        /// Episodes it has.
+        has: usize,
+    },
+}
+
+/// Which episodes of each set `config.demonstration_episodes` keeps for an experiment of
+/// `seed`: for each set named, in order, `None` (all of them) or the indices kept
+/// ([`EpisodeBudget`]).
+pub fn chosen_episodes(
+    sets: &[&DemonstrationSet],
+    config: &ResolvedConfig,
+    seed: u64,
+) -> Result<Vec<Option<Vec<usize>>>, Error> {
+    chosen_for(
+        sets.iter().map(|set| (set.task, set.name.as_str(), set.episodes.len())),
+        config,
+        seed,
+    )
+}
+
+/// [`chosen_episodes`] from each set's task, name and episode count alone (what a coordinator
+/// shows without reading the sets).
+pub fn chosen_for<'a>(
+    sets: impl Iterator<Item = (Task, &'a str, usize)>,
+    config: &ResolvedConfig,
+    seed: u64,
+) -> Result<Vec<Option<Vec<usize>>>, Error> {
+    let stream = derive_seed(seed, 0xDE30);
+    sets.enumerate()
+        .map(|(position, (task, name, has))| {
+            let Some(asked) = config.demonstration_episodes.as_ref().and_then(|b| b.for_task(task))
+            else {
+                return Ok(None);
+            };
+            crate::demonstration::chosen_episodes(has, asked, derive_seed(stream, position as u64))
+                .map(Some)
+                .ok_or_else(|| Error::BudgetOverSet {
+                    position,
+                    name: name.to_owned(),
+                    task,
+                    asked,
+                    has,
+                })
+        })
+        .collect()
+}
+
+/// The sets an experiment of `seed` learns from: each set named, cut to the episodes
+/// `config.demonstration_episodes` keeps (borrowed whole when it keeps them all).
+pub fn budgeted<'a>(
+    sets: &[&'a DemonstrationSet],
+    config: &ResolvedConfig,
+    seed: u64,
+) -> Result<Vec<std::borrow::Cow<'a, DemonstrationSet>>, Error> {
+    let chosen = chosen_episodes(sets, config, seed)?;
+    Ok(sets
+        .iter()
+        .zip(chosen)
+        .map(|(set, chosen)| match chosen {
+            None => std::borrow::Cow::Borrowed(*set),
+            Some(indices) => std::borrow::Cow::Owned(set.with_episodes(&indices)),
+        })
+        .collect())
 }
 
 /// One iteration of the loop, as recorded.
@@ -236,9 +312,11 @@ pub fn check_config(method: Method, config: &ResolvedConfig) -> Result<(), Error
 
 /// What the μ_E of [`prepare`] depends on besides the sets themselves, as a key: two
 /// experiments with equal keys over the same sets aim at the same μ_E, whatever else their
-/// settings say (a sweep over `dqn_episodes` prepares its target once).
-pub fn target_key(method: Method, task: Task, config: &ResolvedConfig) -> String {
+/// settings say (a sweep over `dqn_episodes` prepares its target once). With a
+/// `demonstration_episodes` budget the seed chooses the episodes, so it is part of the key.
+pub fn target_key(method: Method, task: Task, config: &ResolvedConfig, seed: u64) -> String {
     let fusion = if method == Method::Abs { Some(config.fusion) } else { None };
+    let budget = config.demonstration_episodes.as_ref().map(|budget| (budget, seed));
     serde_json::json!([
         method,
         task,
@@ -246,21 +324,27 @@ pub fn target_key(method: Method, task: Task, config: &ResolvedConfig) -> String
         config.world.camera.height,
         fusion,
         config.dqn.discount,
+        budget,
     ])
     .to_string()
 }
 
-/// Check an experiment before it starts — settings in range, demonstrations that fit the
-/// method and task — and compute the μ_E it aims at (for bc, that of its demonstrations).
+/// Check an experiment of `seed` before it starts — settings in range, demonstrations that fit
+/// the method, task and budget — and compute the μ_E it aims at (for bc, that of its
+/// demonstrations), over the episodes its `demonstration_episodes` keeps.
 pub fn prepare(
     method: Method,
     task: Task,
     sets: &[&DemonstrationSet],
     config: &ResolvedConfig,
+    seed: u64,
 ) -> Result<Vec<f64>, Error> {
     check_config(method, config)?;
+    check_task(method, task, sets)?;
+    let kept = budgeted(sets, config, seed)?;
+    let kept: Vec<&DemonstrationSet> = kept.iter().map(|set| set.as_ref()).collect();
     let map = FeatureMap::new(config.features, config.world.camera.height);
-    expert_target(method, task, sets, &map, config.fusion, config.dqn.discount)
+    expert_target(method, task, &kept, &map, config.fusion, config.dqn.discount)
 }
 
 /// One iteration's work order: everything it takes to run it anywhere, besides the learner
@@ -460,7 +544,7 @@ impl Apprenticeship {
         if method == Method::Bc {
             return Err(Error::Config("behavioural cloning has no apprenticeship loop".into()));
         }
-        let expert = prepare(method, task, sets, config)?;
+        let expert = prepare(method, task, sets, config, seed)?;
         Ok(Apprenticeship::resume(method, task, config.clone(), seed, expert, Vec::new()))
     }
 
@@ -932,7 +1016,9 @@ pub fn run(
     let started = Instant::now();
     if method == Method::Bc {
         check_task(method, task, sets)?;
-        let policy = uncancelled(behavioural_cloning(task, sets, &config, seed, &Cancel::never()));
+        let kept = budgeted(sets, &config, seed)?;
+        let kept: Vec<&DemonstrationSet> = kept.iter().map(|set| set.as_ref()).collect();
+        let policy = uncancelled(behavioural_cloning(task, &kept, &config, seed, &Cancel::never()));
         let seconds = started.elapsed().as_secs_f64();
         return Ok(Outcome {
             training_seconds: seconds,
@@ -1020,7 +1106,9 @@ pub fn run(
 }
 
 /// Behavioural cloning: the same network, trained with softmax cross-entropy to predict the
-/// demonstrated actions from the normalised states. `cancel` is checked before every epoch.
+/// demonstrated actions from the normalised states of `sets` (every episode of them: a caller
+/// with a `demonstration_episodes` budget passes [`budgeted`] sets). `cancel` is checked before
+/// every epoch.
 pub fn behavioural_cloning(
     task: Task,
     sets: &[&DemonstrationSet],

@@ -218,6 +218,14 @@ struct GenerateArgs {
     /// Threads to fly episodes on (default: one per core); the file does not depend on it.
     #[arg(long)]
     threads: Option<usize>,
+    /// The pilot's skill: expert, human or novice (docs/data.md, "Skill levels"); unset, the
+    /// default pilot, the bundled sets'.
+    #[arg(long)]
+    skill: Option<abs_core::demonstrator::Skill>,
+    /// The pilot's settings as a JSON object of `DemonstratorConfig` fields, in place of the
+    /// skill level's (e.g. '{"divided_attention": 0.3}').
+    #[arg(long)]
+    demonstrator: Option<String>,
 }
 
 #[derive(Debug, Args)]
@@ -741,7 +749,15 @@ fn main() -> ExitCode {
     }
     let result = match cli.command {
         Command::Demo(DemoCommand::Generate(args)) => {
-            commands::demo_generate(args.task, args.episodes, args.seed, &args.out, args.threads)
+            commands::demo_generate(&commands::Generate {
+                task: args.task,
+                episodes: args.episodes,
+                seed: args.seed,
+                out: &args.out,
+                threads: args.threads,
+                skill: args.skill,
+                demonstrator: args.demonstrator.as_deref(),
+            })
         }
         Command::Demo(DemoCommand::Stats(args)) => {
             commands::demo_stats(&args.file, args.task, args.json)

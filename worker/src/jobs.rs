@@ -145,9 +145,11 @@ pub fn clone(message: &v1::CloneBehaviour, cancel: &Cancel) -> Result<v1::CloneB
         .map(|bytes| demonstration::read(Format::Json, bytes, &ReadOptions::default()))
         .collect::<Result<_, _>>()?;
     let references: Vec<&DemonstrationSet> = sets.iter().collect();
+    let kept = experiment::budgeted(&references, &config, message.seed)?;
+    let references: Vec<&DemonstrationSet> = kept.iter().map(|set| set.as_ref()).collect();
     let policy = experiment::behavioural_cloning(task, &references, &config, message.seed, cancel)?;
-    let accuracy = sets.iter().map(|set| experiment::accuracy(&policy, set)).sum::<f64>()
-        / sets.len().max(1) as f64;
+    let accuracy = references.iter().map(|set| experiment::accuracy(&policy, set)).sum::<f64>()
+        / references.len().max(1) as f64;
     Ok(v1::CloneBehaviourResult {
         policy: policy.to_safetensors()?,
         accuracy,

@@ -304,7 +304,37 @@ pub enum Error {
     },
 }
 
+/// Which `count` of a set's `total` episodes a seeded subset keeps: distinct indices, drawn
+/// uniformly by a partial Fisher–Yates shuffle on the stream of `seed`, returned in increasing
+/// order. `None` when `count` is more than `total`. The first `k` draws do not depend on
+/// `count`, so a budget of 10 keeps the episodes a budget of 5 keeps and five more.
+pub fn chosen_episodes(total: usize, count: usize, seed: u64) -> Option<Vec<usize>> {
+    if count > total {
+        return None;
+    }
+    let mut order: Vec<usize> = (0..total).collect();
+    let mut rng = crate::random::Rng::new(seed);
+    for i in 0..count {
+        let j = i + rng.below(total - i);
+        order.swap(i, j);
+    }
+    order.truncate(count);
+    order.sort_unstable();
+    Some(order)
+}
+
 impl DemonstrationSet {
+    /// The set with only the episodes at `indices` (in that order); indices out of range are
+    /// skipped.
+    pub fn with_episodes(&self, indices: &[usize]) -> DemonstrationSet {
+        DemonstrationSet {
+            task: self.task,
+            name: self.name.clone(),
+            source: self.source.clone(),
+            episodes: indices.iter().filter_map(|&i| self.episodes.get(i).cloned()).collect(),
+        }
+    }
+
     /// The memory this set takes, counted as [`parsed_bytes`] counts it.
     pub fn parsed_bytes(&self) -> usize {
         let width = self.task.state_width();

@@ -6,20 +6,33 @@ use std::time::Instant;
 
 use abs_core::Task;
 use abs_core::demonstration::{self, DemonstrationSet, Format, ReadOptions, Statistics};
-use abs_core::demonstrator::{GenerateOptions, generate};
+use abs_core::demonstrator::{DemonstratorConfig, GenerateOptions, Skill, generate};
 use abs_core::random::Rng;
 use abs_core::sim::{World, WorldConfig};
 use anyhow::{Context, Result, anyhow, bail};
 use serde_json::json;
 
+/// What `abs demo generate` is asked to make.
+pub struct Generate<'a> {
+    /// The task.
+    pub task: Task,
+    /// Episodes.
+    pub episodes: usize,
+    /// The set's seed.
+    pub seed: u64,
+    /// The file written.
+    pub out: &'a Path,
+    /// Threads to fly on.
+    pub threads: Option<usize>,
+    /// The pilot's skill level.
+    pub skill: Option<Skill>,
+    /// The pilot's settings as a JSON object, over the level's.
+    pub demonstrator: Option<&'a str>,
+}
+
 /// `abs demo generate`.
-pub fn demo_generate(
-    task: Task,
-    episodes: usize,
-    seed: u64,
-    out: &Path,
-    threads: Option<usize>,
-) -> Result<()> {
+pub fn demo_generate(request: &Generate<'_>) -> Result<()> {
+    let Generate { task, episodes, seed, out, threads, skill, demonstrator } = *request;
     if episodes == 0 {
         bail!("--episodes must be at least 1");
     }
@@ -31,7 +44,16 @@ pub fn demo_generate(
         }
         options.threads = threads;
     }
-    let set = generate(&options);
+    let overrides = demonstrator
+        .map(serde_json::from_str::<serde_json::Value>)
+        .transpose()
+        .context("--demonstrator: not JSON")?;
+    options.demonstrator = DemonstratorConfig::of(skill, overrides.as_ref())
+        .map_err(|e| anyhow!("--demonstrator: {e}"))?;
+    let mut set = generate(&options);
+    if let Some(skill) = skill {
+        set.name = format!("{task}-synthetic-{skill}-seed{seed}");
+    }
     let bytes = demonstration::write(format, &set)?;
     write_atomically(out, &bytes)?;
     eprintln!(

@@ -80,6 +80,17 @@ pub fn check_set_list(ids: &[i64], field: &str) -> Result<(), Refusal> {
     Ok(())
 }
 
+/// What a launch aims at: μ_E, and its sets (by id) each with the episodes of it the
+/// experiment learns from (a JSON list of indices; `None`: all of them).
+#[derive(Debug, Clone)]
+struct Target {
+    expert: Vec<f64>,
+    sets: Vec<(i64, Option<String>)>,
+}
+
+/// A launch checked and prepared: its resolved settings and its target.
+type Prepared = (experiment::ResolvedConfig, Target);
+
 /// A launch's settings resolved for its task and checked on their own (no set read).
 fn resolved(launch: &Launch) -> Result<experiment::ResolvedConfig, Refusal> {
     launch.check("demonstrations")?;
@@ -143,27 +154,38 @@ impl Engine {
 
     /// Check a launch and compute what it aims at, off the async runtime (μ_E of large sets
     /// takes a while), before any transaction begins.
-    async fn prepare(
-        &self,
-        launch: &Launch,
-    ) -> Result<(experiment::ResolvedConfig, Vec<f64>), Refusal> {
+    async fn prepare(&self, launch: &Launch) -> Result<Prepared, Refusal> {
         let config = resolved(launch)?;
-        let expert = self.target(launch, &config).await?;
-        Ok((config, expert))
+        let target = self.target(launch, &config).await?;
+        Ok((config, target))
     }
 
-    /// The μ_E `launch` aims at under `config`, from its sets.
+    /// The μ_E `launch` aims at under `config`, from its sets, and the episodes of each set it
+    /// learns from. The sets are taken in the order of their ids (the order every later reader
+    /// of the experiment's sets sees), so a `demonstration_episodes` budget chooses the same
+    /// episodes at launch and in a worker's behavioural cloning.
     async fn target(
         &self,
         launch: &Launch,
         config: &experiment::ResolvedConfig,
-    ) -> Result<Vec<f64>, Refusal> {
-        let sets = self.load_sets(&launch.demonstrations).await?;
-        let (method, task, config) = (launch.method, launch.task, config.clone());
+    ) -> Result<Target, Refusal> {
+        let mut ids = launch.demonstrations.clone();
+        ids.sort_unstable();
+        let sets = self.load_sets(&ids).await?;
+        let (method, task, config, seed) =
+            (launch.method, launch.task, config.clone(), launch.seed);
         tokio::task::spawn_blocking(move || {
             let references: Vec<&DemonstrationSet> = sets.iter().collect();
-            experiment::prepare(method, task, &references, &config)
-                .map_err(|e| Refusal::Unprocessable(e.to_string()))
+            let expert = experiment::prepare(method, task, &references, &config, seed)
+                .map_err(|e| Refusal::Unprocessable(e.to_string()))?;
+            let chosen = experiment::chosen_episodes(&references, &config, seed)
+                .map_err(|e| Refusal::Unprocessable(e.to_string()))?;
+            let sets = ids
+                .into_iter()
+                .zip(chosen)
+                .map(|(id, chosen)| (id, chosen.map(|indices| json!(indices).to_string())))
+                .collect();
+            Ok(Target { expert, sets })
         })
         .await
         .map_err(|e| Refusal::Internal(anyhow!("preparing the launch: {e}")))?
@@ -184,7 +206,7 @@ impl Engine {
         tx: &mut Tx,
         pending: &mut Pending,
         launch: &Launch,
-        (config, expert): (experiment::ResolvedConfig, Vec<f64>),
+        (config, Target { expert, sets }): Prepared,
         comparison: Option<(i64, &str)>,
     ) -> Result<i64, Refusal> {
         let config_json =
@@ -200,7 +222,7 @@ impl Engine {
                 config: &config_json,
                 expert: &json_list(&expert),
                 comparison,
-                demonstrations: &launch.demonstrations,
+                demonstrations: &sets,
                 backend: config.backend.name(),
                 device: device.as_deref(),
             },
@@ -269,8 +291,8 @@ impl Engine {
     async fn prepare_all<'a>(
         &self,
         launches: impl Iterator<Item = &'a Launch> + Clone,
-        done: &mut HashMap<String, Vec<f64>>,
-    ) -> Result<Vec<(experiment::ResolvedConfig, Vec<f64>)>, Refusal> {
+        done: &mut HashMap<String, Target>,
+    ) -> Result<Vec<Prepared>, Refusal> {
         let mut named: Vec<i64> = launches.clone().flat_map(|l| l.demonstrations.clone()).collect();
         named.sort_unstable();
         named.dedup();
@@ -280,18 +302,18 @@ impl Engine {
             let config = resolved(launch)?;
             let key = serde_json::to_string(&(
                 &launch.demonstrations,
-                experiment::target_key(launch.method, launch.task, &config),
+                experiment::target_key(launch.method, launch.task, &config, launch.seed),
             ))
             .map_err(|e| Refusal::Internal(e.into()))?;
-            let expert = match done.get(&key) {
-                Some(expert) => expert.clone(),
+            let target = match done.get(&key) {
+                Some(target) => target.clone(),
                 None => {
-                    let expert = self.target(launch, &config).await?;
-                    done.insert(key, expert.clone());
-                    expert
+                    let target = self.target(launch, &config).await?;
+                    done.insert(key, target.clone());
+                    target
                 }
             };
-            prepared.push((config, expert));
+            prepared.push((config, target));
         }
         Ok(prepared)
     }
@@ -306,7 +328,7 @@ impl Engine {
         name: &str,
         request: &serde_json::Value,
         launches: &[(String, Launch)],
-        prepared: Vec<(experiment::ResolvedConfig, Vec<f64>)>,
+        prepared: Vec<Prepared>,
         demonstrator_cases: &[(Task, Vec<TestCase>)],
     ) -> Result<(i64, Vec<i64>), Refusal> {
         let group = q::insert_comparison(tx, name, &request.to_string()).await?;

@@ -158,13 +158,23 @@ pub(super) async fn experiment_value(
     let trained = done - 1;
     let eta = (trained > 0 && matches!(row.status.as_str(), "pending" | "running"))
         .then(|| spent / trained as f64 * remaining as f64);
-    let demonstrations = q::experiment_demonstrations(tx, row.id).await?;
+    let linked = q::experiment_demonstration_episodes(tx, row.id).await?;
+    let demonstrations: Vec<i64> = linked.iter().map(|(id, _)| *id).collect();
+    // With a `demonstration_episodes` budget: the episodes of each set the experiment learns
+    // from, as recorded at launch.
+    let mut subsets = serde_json::Map::new();
+    for (id, episodes) in &linked {
+        if let Some(episodes) = episodes {
+            subsets.insert(id.to_string(), serde_json::from_str(episodes).map_err(internal)?);
+        }
+    }
     let mut value = json!({
         "id": row.id.to_string(), "name": row.name, "method": row.method, "task": row.task,
         // Stored as the signed 64 bits of the seed.
         "seed": seed_json(row.seed as u64), "status": row.status, "reason": row.reason,
         "comparison": row.comparison_id.map(|c| c.to_string()), "role": row.role,
         "demonstrations": demonstrations.iter().map(i64::to_string).collect::<Vec<_>>(),
+        "demonstration_episodes": if subsets.is_empty() { Value::Null } else { Value::Object(subsets) },
         "progress": {"iteration": (done - 1).max(0), "iterations": if row.method == "bc" { 0 } else { planned }, "t": t, "eta_seconds": eta},
         "created_at": row.created_at, "updated_at": row.updated_at,
         "kernel": row.kernel, "tags": tags, "note": note,

@@ -672,8 +672,9 @@ pub struct NewExperiment<'a> {
     pub expert: &'a str,
     /// Comparison and role.
     pub comparison: Option<(i64, &'a str)>,
-    /// Demonstration ids.
-    pub demonstrations: &'a [i64],
+    /// Demonstration ids, each with the episodes of it the experiment learns from (a JSON list
+    /// of indices; `None`: all of them).
+    pub demonstrations: &'a [(i64, Option<String>)],
     /// The learner backend it asks for.
     pub backend: &'a str,
     /// The device it asks of the tch backend, if any.

@@ -24,13 +24,14 @@ pub async fn insert_experiment(tx: &mut Tx, new: &NewExperiment<'_>) -> Result<i
     .fetch_one(tx.connection())
     .await?;
     let id: i64 = row.try_get(0)?;
-    for demonstration in new.demonstrations {
+    for (demonstration, episodes) in new.demonstrations {
         sqlx::query(
-            "INSERT INTO experiment_demonstrations (experiment_id, demonstration_id) \
-             VALUES ($1, $2) ON CONFLICT DO NOTHING",
+            "INSERT INTO experiment_demonstrations (experiment_id, demonstration_id, episodes) \
+             VALUES ($1, $2, $3) ON CONFLICT DO NOTHING",
         )
         .bind(id)
         .bind(*demonstration)
+        .bind(episodes.as_deref())
         .execute(tx.connection())
         .await?;
     }
@@ -143,6 +144,24 @@ pub async fn experiment_demonstrations(tx: &mut Tx, id: i64) -> Result<Vec<i64>>
     .fetch_all(tx.connection())
     .await?;
     Ok(rows.iter().map(|row| row.get::<i64, _>(0)).collect())
+}
+
+/// An experiment's demonstration sets, by id, each with the episodes of it the experiment
+/// learns from as recorded at launch (a JSON list of indices; `None`: all of them).
+pub async fn experiment_demonstration_episodes(
+    tx: &mut Tx,
+    id: i64,
+) -> Result<Vec<(i64, Option<String>)>> {
+    let rows = sqlx::query(
+        "SELECT demonstration_id, episodes FROM experiment_demonstrations \
+         WHERE experiment_id = $1 ORDER BY demonstration_id",
+    )
+    .bind(id)
+    .fetch_all(tx.connection())
+    .await?;
+    rows.iter()
+        .map(|row| Ok((row.try_get::<i64, _>(0)?, row.try_get::<Option<String>, _>(1)?)))
+        .collect()
 }
 
 /// A demonstration set's data.
