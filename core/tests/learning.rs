@@ -219,6 +219,116 @@ fn behavioural_cloning_fits_its_own_training_demonstrations() {
     assert!(accuracy > majority + 0.05, "accuracy {accuracy}, majority class {majority}");
 }
 
+/// `demonstration_episodes`: μ_E is that of the episodes the budget keeps, per task where it
+/// is given per task, the same for the same seed; a budget over a set's size, or out of
+/// range, is refused naming it; a config without one reads and writes as before.
+#[test]
+fn a_demonstration_budget_aims_at_the_episodes_it_keeps() {
+    let sets = [bundled(Task::FixedAltitude), bundled(Task::Climb), bundled(Task::Descend)];
+    let references: Vec<&DemonstrationSet> = sets.iter().collect();
+    let given = |budget: serde_json::Value| -> experiment::ResolvedConfig {
+        serde_json::from_value::<ExperimentConfig>(
+            serde_json::json!({"demonstration_episodes": budget}),
+        )
+        .unwrap()
+        .resolve(Task::Combined)
+    };
+    let whole = experiment::prepare(
+        Method::Abs,
+        Task::Combined,
+        &references,
+        &ExperimentConfig::default().resolve(Task::Combined),
+        5,
+    )
+    .unwrap();
+    let five = given(serde_json::json!(5));
+    let chosen = experiment::chosen_episodes(&references, &five, 5).unwrap();
+    assert!(chosen.iter().all(|c| c.as_ref().is_some_and(|c| c.len() == 5)), "{chosen:?}");
+    let kept: Vec<DemonstrationSet> =
+        sets.iter().zip(&chosen).map(|(set, c)| set.with_episodes(c.as_ref().unwrap())).collect();
+    let kept_references: Vec<&DemonstrationSet> = kept.iter().collect();
+    let expected = experiment::prepare(
+        Method::Abs,
+        Task::Combined,
+        &kept_references,
+        &ExperimentConfig::default().resolve(Task::Combined),
+        5,
+    )
+    .unwrap();
+    let budgeted = experiment::prepare(Method::Abs, Task::Combined, &references, &five, 5).unwrap();
+    assert_eq!(budgeted, expected);
+    assert_ne!(budgeted, whole);
+    assert_eq!(
+        experiment::prepare(Method::Abs, Task::Combined, &references, &five, 5).unwrap(),
+        budgeted
+    );
+    assert_ne!(
+        experiment::prepare(Method::Abs, Task::Combined, &references, &five, 6).unwrap(),
+        budgeted
+    );
+    // Per task: only the climb set is cut.
+    let climb_only = given(serde_json::json!({"climb": 3}));
+    let chosen = experiment::chosen_episodes(&references, &climb_only, 5).unwrap();
+    assert_eq!(
+        (chosen[0].as_ref(), chosen[1].as_ref().map(Vec::len), chosen[2].as_ref()),
+        (None, Some(3), None)
+    );
+    // Over a set's size: refused, naming the set.
+    let over = given(serde_json::json!(sets[1].episodes.len() + 1));
+    let error =
+        experiment::prepare(Method::Abs, Task::Combined, &references, &over, 5).unwrap_err();
+    assert_eq!(
+        error.to_string(),
+        format!(
+            "demonstration_episodes asks for {} episodes of set 1 (climb, \"{}\"), which has {}",
+            sets[1].episodes.len() + 1,
+            sets[1].name,
+            sets[1].episodes.len()
+        )
+    );
+    // Out of range, or not a budget.
+    let error = experiment::prepare(
+        Method::Abs,
+        Task::Combined,
+        &references,
+        &given(serde_json::json!({"climb": 0})),
+        5,
+    )
+    .unwrap_err();
+    assert_eq!(
+        error.to_string(),
+        "config.demonstration_episodes.climb: must be 1 to 1000000, got 0"
+    );
+    for bad in [
+        serde_json::json!("five"),
+        serde_json::json!(-1),
+        serde_json::json!({"hover": 2}),
+        serde_json::json!(2.5),
+    ] {
+        let error = serde_json::from_value::<ExperimentConfig>(
+            serde_json::json!({"demonstration_episodes": bad}),
+        )
+        .unwrap_err();
+        assert!(
+            error.to_string().contains("demonstration_episodes must be a whole number"),
+            "{bad}: {error}"
+        );
+    }
+    // A config without a budget is written as before, and one stored before it existed reads.
+    let plain = ExperimentConfig::default().resolve(Task::Combined);
+    let text = serde_json::to_string(&plain).unwrap();
+    assert!(!text.contains("demonstration_episodes"));
+    assert_eq!(serde_json::from_str::<experiment::ResolvedConfig>(&text).unwrap(), plain);
+    assert_ne!(
+        experiment::target_key(Method::Abs, Task::Combined, &five, 1),
+        experiment::target_key(Method::Abs, Task::Combined, &five, 2)
+    );
+    assert_eq!(
+        experiment::target_key(Method::Abs, Task::Combined, &plain, 1),
+        experiment::target_key(Method::Abs, Task::Combined, &plain, 2)
+    );
+}
+
 #[test]
 fn experiments_refuse_demonstrations_that_do_not_fit() {
     let climb = bundled(Task::Climb);

@@ -7,7 +7,7 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 
 use abs_core::Task;
-use abs_core::demonstrator::{DemonstratorConfig, GenerateOptions, fly_episode, generate};
+use abs_core::demonstrator::{DemonstratorConfig, GenerateOptions, Skill, fly_episode, generate};
 use abs_core::metrics::{ErrorSteps, MetricsAccumulator, StepMetrics};
 use abs_core::sim::scenario::parse_sequence;
 use abs_core::sim::{ScenarioChoice, World, WorldConfig};
@@ -279,6 +279,73 @@ fn the_demonstrator_keeps_every_ugv_in_view_with_plausible_errors() {
         assert!(in_view >= 0.99, "{task}: in view {in_view}");
         assert!((5.0..60.0).contains(&distance.mean), "{task}: distance {distance:?}");
         assert!(radius.mean < 400.0, "{task}: radius error {radius:?} (20 px off on average)");
+    }
+}
+
+fn set_of(
+    task: Task,
+    pilot: DemonstratorConfig,
+    episodes: usize,
+    seed: u64,
+) -> abs_core::demonstration::DemonstrationSet {
+    let mut options = GenerateOptions::new(task, episodes, seed);
+    options.demonstrator = pilot;
+    options.threads = 2;
+    generate(&options)
+}
+
+/// Divided attention changes only the task with both controls: the human level flies exactly
+/// the default pilot's sub-task sets, and a combined set with larger errors; the levels order
+/// by skill on the combined task, and the expert never slips.
+#[test]
+fn skill_levels_order_on_the_combined_task_and_divided_attention_leaves_the_sub_tasks_alone() {
+    for task in [Task::FixedAltitude, Task::Climb, Task::Descend] {
+        assert_eq!(
+            set_of(task, Skill::Human.config(), 3, 40),
+            set_of(task, DemonstratorConfig::default(), 3, 40),
+            "{task}"
+        );
+    }
+    let distance = |pilot: DemonstratorConfig| {
+        set_of(Task::Combined, pilot, 24, 4_000).statistics().distance_error.unwrap().mean
+    };
+    let [expert, human, novice] = Skill::ALL.map(|skill| distance(skill.config()));
+    let default = distance(DemonstratorConfig::default());
+    assert!(
+        expert < default && default < human && human < novice,
+        "{expert} {default} {human} {novice}"
+    );
+    let expert_pilot = Skill::Expert.config();
+    assert_eq!(
+        (expert_pilot.late_press_probability, expert_pilot.wrong_press_probability),
+        (0.0, 0.0)
+    );
+    assert_eq!("novice".parse::<Skill>(), Ok(Skill::Novice));
+    assert!("ace".parse::<Skill>().unwrap_err().contains("expert, human or novice"));
+}
+
+/// A pilot's settings over a level's: merged field by field, checked, unknown fields refused.
+#[test]
+fn demonstrator_settings_merge_over_a_level_and_are_checked() {
+    let merged = DemonstratorConfig::of(
+        Some(Skill::Expert),
+        Some(&serde_json::json!({"divided_attention": 0.3})),
+    )
+    .unwrap();
+    assert_eq!(merged, DemonstratorConfig { divided_attention: 0.3, ..Skill::Expert.config() });
+    assert_eq!(DemonstratorConfig::of(None, None).unwrap(), DemonstratorConfig::default());
+    for (overrides, says) in [
+        (
+            serde_json::json!({"divided_attention": 1.5}),
+            "demonstrator.divided_attention must be 0 to 1",
+        ),
+        (serde_json::json!({"reaction_delay": 9}), "demonstrator.reaction_delay must be 0 to 2"),
+        (serde_json::json!({"tracking_time_constant": 0.0}), "tracking_time_constant"),
+        (serde_json::json!({"reaction": 1}), "unknown field `reaction`"),
+        (serde_json::json!([1]), "an object of settings"),
+    ] {
+        let error = DemonstratorConfig::of(None, Some(&overrides)).unwrap_err();
+        assert!(error.contains(says), "{overrides}: {error}");
     }
 }
 

@@ -531,6 +531,149 @@ fn extend_refuses_a_converged_run_and_one_whose_learner_was_not_kept() {
     assert_eq!(after["config"]["irl_iterations"], 2);
 }
 
+/// A small budget study: synthetic sets flown by the service (`POST /demonstrations/generate`,
+/// a skill level), a sweep over `demonstration_episodes`, each run's chosen episodes in its
+/// view (nested across budgets, as many as asked), the axis in the sweep's export, and
+/// refusals that store nothing.
+fn budget_study(database: &Database) {
+    let coordinator = Coordinator::start(database, &Settings::default());
+    let _workers = [coordinator.worker("budget-a"), coordinator.worker("budget-b")];
+    let generate = coordinator.url("/api/v1/demonstrations/generate");
+    let sets = coordinator.url("/api/v1/demonstrations");
+    for (body, says) in [
+        (json!({"task": "climb", "episodes": 0}), "episodes"),
+        (json!({"task": "climb", "episodes": 501}), "episodes: 1 to 500"),
+        (json!({"task": "climb", "episodes": 2, "skill": "ace"}), "skill"),
+        (json!({"task": "climb", "episodes": 2, "demonstrator": {"divided": 1}}), "divided"),
+        (
+            json!({"task": "climb", "episodes": 2, "demonstrator": {"divided_attention": 2.0}}),
+            "demonstrator.divided_attention must be 0 to 1",
+        ),
+        (json!({"task": "hover", "episodes": 2}), "task"),
+        (json!({"task": "climb", "episodes": 2, "name": " "}), "name"),
+    ] {
+        let answer = post_json(&generate, &body);
+        assert!(answer.status == 422 || answer.status == 400, "{body}: {}", answer.status);
+        let detail = answer.json()["detail"].as_str().unwrap_or_default().to_owned();
+        assert!(detail.contains(says), "{body}: {detail}");
+    }
+    assert!(get(&sets).json()["items"].as_array().unwrap().is_empty(), "nothing stored");
+
+    let mut ids = BTreeMap::new();
+    for task in ["combined", "fixed-altitude", "climb", "descend"] {
+        let body = json!({"task": task, "episodes": 6, "seed": 11, "skill": "human"});
+        let made = post_json(&generate, &body);
+        assert_eq!(made.status, 201, "{}", String::from_utf8_lossy(&made.body));
+        let made = made.json();
+        assert_eq!(made["episodes"], 6, "{made}");
+        assert_eq!(made["name"], format!("{task}-synthetic-human-seed11"));
+        // The same request again makes the same set: stored once.
+        let again = post_json(&generate, &body);
+        assert_eq!((again.status, &again.json()["id"]), (200, &made["id"]));
+        ids.insert(task, made["id"].as_str().unwrap().to_owned());
+    }
+    // Another skill level flies another set.
+    let expert = post_json(
+        &generate,
+        &json!({"task": "climb", "episodes": 6, "seed": 11, "skill": "expert"}),
+    );
+    assert_eq!(expert.status, 201);
+    assert_ne!(expert.json()["id"].as_str(), Some(ids["climb"].as_str()));
+
+    let base = json!({
+        "demonstrations": {"combined": [ids["combined"]], "climb": [ids["climb"]],
+                           "descend": [ids["descend"]], "fixed-altitude": [ids["fixed-altitude"]]},
+        "fusions": ["block"], "bc": true, "config": tiny(), "evaluation": {"cases": 1}});
+    let sweeps = coordinator.url("/api/v1/sweeps");
+    // A budget larger than a set is refused, naming the set; nothing is stored.
+    let over = post_json(
+        &sweeps,
+        &json!({"comparison": base, "grid": {"demonstration_episodes": [2, 7]}, "seeds": [1]}),
+    );
+    let detail = over.problem(422);
+    assert!(
+        detail.contains("demonstration_episodes asks for 7 episodes")
+            && detail.contains("which has 6"),
+        "{detail}"
+    );
+    for (grid, says) in [
+        (json!({"demonstration_episodes": [0]}), "demonstration_episodes"),
+        (
+            json!({"demonstration_episodes": ["two"]}),
+            "demonstration_episodes must be a whole number",
+        ),
+        (json!({"demonstration_episodes": [{"hover": 2}]}), "demonstration_episodes"),
+    ] {
+        let answer = post_json(&sweeps, &json!({"comparison": base, "grid": grid, "seeds": [1]}));
+        assert!(answer.status == 422 || answer.status == 400, "{grid}: {}", answer.status);
+        let detail = answer.json()["detail"].as_str().unwrap_or_default().to_owned();
+        assert!(detail.contains(says), "{grid}: {detail}");
+    }
+    assert!(get(&sweeps).json()["items"].as_array().unwrap().is_empty(), "no sweep stored");
+    assert!(all_experiments(&coordinator).is_empty(), "no experiment stored");
+
+    let launched = post_json(
+        &sweeps,
+        &json!({"name": "budget", "comparison": base,
+                "grid": {"demonstration_episodes": [2, 4]}, "seeds": [3]}),
+    );
+    assert_eq!(launched.status, 201, "{}", String::from_utf8_lossy(&launched.body));
+    let id = launched.json()["id"].as_str().unwrap().to_owned();
+    let sweep = wait_sweep(&coordinator, &id, Duration::from_secs(600));
+    assert_eq!(sweep["status"], "succeeded", "{sweep}");
+    // Each run learned from as many episodes of each of its sets as its point asked, chosen
+    // by its seed: the 2 of a set are among its 4.
+    let mut chosen: BTreeMap<(String, String), BTreeMap<u64, Vec<u64>>> = BTreeMap::new();
+    for experiment in all_experiments(&coordinator) {
+        let view = get(&coordinator
+            .url(&format!("/api/v1/experiments/{}", experiment["id"].as_str().unwrap())))
+        .json();
+        let budget = view["config"]["demonstration_episodes"].as_u64().expect("a budget");
+        let subsets = view["demonstration_episodes"].as_object().expect("the chosen episodes");
+        let named: Vec<&str> = view["demonstrations"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|d| d.as_str().unwrap())
+            .collect();
+        assert_eq!(subsets.len(), named.len(), "{view}");
+        for (set, episodes) in subsets {
+            let episodes: Vec<u64> =
+                episodes.as_array().unwrap().iter().map(|e| e.as_u64().unwrap()).collect();
+            assert_eq!(episodes.len() as u64, budget, "{view}");
+            assert!(episodes.windows(2).all(|w| w[0] < w[1]) && episodes.iter().all(|e| *e < 6));
+            chosen
+                .entry((view["role"].as_str().unwrap().to_owned(), set.clone()))
+                .or_default()
+                .insert(budget, episodes);
+        }
+    }
+    let roles: std::collections::BTreeSet<&str> =
+        chosen.keys().map(|(role, _)| role.as_str()).collect();
+    assert_eq!(roles.into_iter().collect::<Vec<_>>(), ["abs-block", "bc", "irl"]);
+    for (key, by_budget) in &chosen {
+        let (two, four) = (&by_budget[&2], &by_budget[&4]);
+        assert!(two.iter().all(|e| four.contains(e)), "{key:?}: {two:?} within {four:?}");
+    }
+    let export = get(&coordinator.url(&format!("/api/v1/sweeps/{id}/export?format=csv")));
+    assert_eq!(export.status, 200);
+    let text = String::from_utf8_lossy(&export.body).into_owned();
+    assert!(text.lines().next().unwrap().contains("demonstration_episodes"), "{text}");
+}
+
+#[test]
+fn a_budget_study_on_generated_sets_on_sqlite() {
+    let _serial = serial();
+    budget_study(&Database::sqlite());
+}
+
+#[test]
+fn a_budget_study_on_generated_sets_on_postgres() {
+    let _serial = serial();
+    let Some(database) = Database::postgres() else { return };
+    budget_study(&database);
+}
+
 #[test]
 fn sweeps_group_extend_resume_and_delete_on_sqlite() {
     let _serial = serial();

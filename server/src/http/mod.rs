@@ -216,6 +216,7 @@ pub fn router(state: AppState) -> Router {
     let api = Router::new()
         .route("/tasks", get(api::tasks))
         .route("/demonstrations", post(api::upload).get(api::list_demonstrations))
+        .route("/demonstrations/generate", post(api::generate))
         .route(
             "/demonstrations/{id}",
             get(api::get_demonstration).delete(api::delete_demonstration),
@@ -410,13 +411,14 @@ fn client_of(request: &Request) -> Option<std::net::IpAddr> {
 }
 
 /// Whether a request is one of the expensive ones each client's rate limit counts: an upload,
-/// a launch, a comparison, a sweep, an evaluation request, and what starts runs again (extend,
+/// a generated set, a launch, a comparison, a sweep, an evaluation request, and what starts runs again (extend,
 /// resume, a sweep's re-run). Those that start more than one run are charged the rest in their
 /// handlers.
 fn rate_limited(method: &HttpMethod, path: &str) -> bool {
     method == HttpMethod::POST
         && path.strip_prefix("/api/v1/").is_some_and(|rest| {
             rest == "demonstrations"
+                || rest == "demonstrations/generate"
                 || rest == "experiments"
                 || rest == "comparisons"
                 || rest == "sweeps"

@@ -20,6 +20,7 @@ use super::{api, sweeps};
     paths(
         api::tasks,
         api::upload,
+        api::generate,
         api::list_demonstrations,
         api::get_demonstration,
         api::get_episodes,

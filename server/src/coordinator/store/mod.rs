@@ -78,6 +78,11 @@ const SQLITE_MIGRATIONS: &[(i64, &str, &str)] = &[
     (8, "studies", include_str!("../../../../migrations/sqlite/0008_studies.sql")),
     (9, "quarantine", include_str!("../../../../migrations/sqlite/0009_quarantine.sql")),
     (10, "state_chains", include_str!("../../../../migrations/sqlite/0010_state_chains.sql")),
+    (
+        11,
+        "demonstration_episodes",
+        include_str!("../../../../migrations/sqlite/0011_demonstration_episodes.sql"),
+    ),
 ];
 const POSTGRES_MIGRATIONS: &[(i64, &str, &str)] = &[
     (1, "initial", include_str!("../../../../migrations/postgres/0001_initial.sql")),
@@ -90,6 +95,11 @@ const POSTGRES_MIGRATIONS: &[(i64, &str, &str)] = &[
     (8, "studies", include_str!("../../../../migrations/postgres/0008_studies.sql")),
     (9, "quarantine", include_str!("../../../../migrations/postgres/0009_quarantine.sql")),
     (10, "state_chains", include_str!("../../../../migrations/postgres/0010_state_chains.sql")),
+    (
+        11,
+        "demonstration_episodes",
+        include_str!("../../../../migrations/postgres/0011_demonstration_episodes.sql"),
+    ),
 ];
 
 /// The server-side limits every Postgres connection of the store sets (unless its URL's

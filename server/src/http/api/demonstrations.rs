@@ -127,6 +127,110 @@ pub(crate) async fn upload(
     Ok(response)
 }
 
+/// The most episodes one `POST /demonstrations/generate` flies (about 20 ms of simulation each
+/// on one core of a 2-core EPYC: some ten seconds at most).
+pub const MAX_GENERATED_EPISODES: usize = 500;
+
+/// Episodes a generation is charged one request of the rate limit for.
+const EPISODES_PER_CHARGE: usize = 50;
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(crate) struct GenerateBody {
+    task: Task,
+    episodes: usize,
+    #[serde(default)]
+    seed: Option<Seed>,
+    #[serde(default)]
+    skill: Option<abs_core::demonstrator::Skill>,
+    #[serde(default)]
+    demonstrator: Option<Value>,
+    #[serde(default)]
+    name: Option<String>,
+}
+
+#[utoipa::path(post, tag = "api", path = "/api/v1/demonstrations/generate", request_body(content = Object, description = "{task, episodes (1-500), seed, skill (expert, human or novice), demonstrator (settings over the level's), name}"), responses((status = 200, description = "Fly a synthetic demonstration set on the server, as abs demo generate does, and store it; 201 new, 200 the same content again")))]
+pub(crate) async fn generate(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    extensions: axum::http::Extensions,
+    raw: Body,
+) -> ApiResult<Response> {
+    let bytes = read_body(raw, JSON_BODY_LIMIT, &state.bodies).await?;
+    let request: GenerateBody = parse_json(&headers, &bytes)?;
+    if !(1..=MAX_GENERATED_EPISODES).contains(&request.episodes) {
+        return Err(Problem::unprocessable(format!(
+            "episodes: 1 to {MAX_GENERATED_EPISODES}, got {}",
+            request.episodes
+        )));
+    }
+    if let Some(name) = &request.name {
+        if name.trim().is_empty() {
+            return Err(Problem::unprocessable("name: must not be empty"));
+        }
+        bounded_name("name", name)?;
+    }
+    let pilot = abs_core::demonstrator::DemonstratorConfig::of(
+        request.skill,
+        request.demonstrator.as_ref(),
+    )
+    .map_err(Problem::unprocessable)?;
+    let task = request.task;
+    let rows = request.episodes.saturating_mul(task.horizon() + 1);
+    let memory = demonstration::parsed_bytes(rows, task.state_width(), true)
+        .saturating_add(request.episodes.saturating_mul(demonstration::EPISODE_OVERHEAD));
+    let most = state.engine.settings().request_memory;
+    if memory > most {
+        return Err(Problem::unprocessable(format!(
+            "episodes: {} episodes of {task} take up to {memory} bytes of memory, more than the \
+             {most} a request may use (--max-request-memory)",
+            request.episodes
+        )));
+    }
+    // The guard charged one request; a large set is charged one per 50 episodes.
+    let extra = request.episodes.div_ceil(EPISODES_PER_CHARGE) - 1;
+    if extra > 0
+        && let Some(client) = extensions
+            .get::<axum::extract::ConnectInfo<crate::http::ClientAddr>>()
+            .map(|info| info.0.0.ip())
+        && let Err(wait) = state.client_rate.take_many(client, extra as u32)
+    {
+        return Ok(crate::http::too_many_requests(
+            wait,
+            &format!(
+                "a generation is charged one request per {EPISODES_PER_CHARGE} episodes: {} here",
+                extra + 1
+            ),
+        ));
+    }
+    let _turn = heavy_turn(&state.heavy).await?;
+    let seed = request.seed.map_or(1, |s| s.0);
+    let (skill, name, episodes) = (request.skill, request.name, request.episodes);
+    // Flying the episodes takes a while: off the async runtime, on one thread (the heavy
+    // turns bound how many run at once).
+    let set = tokio::task::spawn_blocking(move || {
+        let mut options = abs_core::demonstrator::GenerateOptions::new(task, episodes, seed);
+        options.threads = 1;
+        options.demonstrator = pilot;
+        let mut set = abs_core::demonstrator::generate(&options);
+        set.name = match (name, skill) {
+            (Some(name), _) => name,
+            (None, Some(skill)) => format!("{task}-synthetic-{skill}-seed{seed}"),
+            (None, None) => set.name,
+        };
+        set
+    })
+    .await
+    .map_err(Problem::internal)?;
+    let (view, id, created) = state.engine.store_demonstration(&set).await?;
+    let status = if created { StatusCode::CREATED } else { StatusCode::OK };
+    let mut response = (status, Json(view)).into_response();
+    if let Ok(location) = HeaderValue::from_str(&format!("/api/v1/demonstrations/{id}")) {
+        response.headers_mut().insert(header::LOCATION, location);
+    }
+    Ok(response)
+}
+
 #[utoipa::path(get, tag = "api", path = "/api/v1/demonstrations", responses((status = 200, description = "Demonstration sets, paginated")))]
 pub(crate) async fn list_demonstrations(
     State(state): State<AppState>,
