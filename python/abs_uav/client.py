@@ -30,6 +30,7 @@ from .policy import Policy
 ROUTES = [
     ("get", "/api/v1/tasks"),
     ("post", "/api/v1/demonstrations"),
+    ("post", "/api/v1/demonstrations/generate"),
     ("get", "/api/v1/demonstrations"),
     ("get", "/api/v1/demonstrations/{id}/episodes"),
     ("post", "/api/v1/experiments"),
@@ -138,6 +139,16 @@ class Client:
         query = {"task": task, "name": name or path.stem}
         with self._request("post", "/api/v1/demonstrations", path.read_bytes(), content_type, query=query) as response:
             return json.loads(response.read())
+
+    def generate_demonstrations(self, task: str, episodes: int, seed: int = 1, skill: Optional[str] = None,
+                                demonstrator: Optional[dict] = None, name: Optional[str] = None) -> dict:
+        """Have the service fly a synthetic set (as ``abs demo generate`` does) and store it: ``skill``
+        ``expert``, ``human`` or ``novice``, ``demonstrator`` settings over the level's; the set's view."""
+        body: Dict[str, Any] = {"task": task, "episodes": episodes, "seed": seed}
+        for key, value in (("skill", skill), ("demonstrator", demonstrator), ("name", name)):
+            if value is not None:
+                body[key] = value
+        return self._json("post", "/api/v1/demonstrations/generate", body)
 
     def demonstrations(self) -> List[dict]:
         return self._json("get", "/api/v1/demonstrations")["items"]

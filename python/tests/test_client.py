@@ -246,3 +246,26 @@ def test_a_sweep_over_one_experiment_from_launch_to_its_grouped_export(service, 
     with pytest.raises(ServiceError) as gone:
         client.sweep(launched["id"])
     assert gone.value.status == 404
+
+
+def test_a_budget_sweep_on_sets_the_service_flies(service):
+    client = Client(service, token=TOKEN)
+    with pytest.raises(ServiceError) as refused:
+        client.generate_demonstrations("climb", 2, skill="ace")
+    assert refused.value.status in (400, 422) and "skill" in refused.value.detail, refused.value.detail
+    made = client.generate_demonstrations("climb", 5, seed=3, skill="novice")
+    assert (made["episodes"], made["name"]) == (5, "climb-synthetic-novice-seed3")
+    tiny = {"irl_iterations": 1, "dqn_episodes": 2, "monte_carlo_episodes": 2, "hidden": [16]}
+    launched = client.launch_sweep(
+        [1], name="python-budget", grid={"demonstration_episodes": [1, 3]},
+        experiment={"method": "irl", "task": "climb", "demonstrations": [made["id"]], "config": tiny,
+                    "evaluation": {"cases": 1}},
+    )
+    view = client.wait_sweep(launched["id"], timeout=300)
+    assert view["counts"]["succeeded"] == 2, view
+    for run in view["experiments"]:
+        experiment = client.experiment(run["id"])
+        kept = experiment["demonstration_episodes"][made["id"]]
+        assert len(kept) == experiment["config"]["demonstration_episodes"], experiment
+    frame = client.export_sweep(launched["id"], "csv")
+    assert sorted(frame[frame["role"] == "irl"]["demonstration_episodes"]) == [1, 3]

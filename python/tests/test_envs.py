@@ -2,6 +2,7 @@
 the reward and info as documented, and bad input."""
 
 import math
+import sys
 
 import gymnasium
 import numpy as np
@@ -386,6 +387,19 @@ def _longest_stall_while(call, seconds=0.6):
 
 
 def test_long_native_calls_release_the_interpreter():
+    # A thread waiting for the lock gets it after the switch interval (5 ms by default), which
+    # bounds the stall a releasing call can cause at its ends; at 0.5 ms a call of 5 ms or more
+    # tells a released lock (stalls of about a millisecond) from a held one (the whole call),
+    # however fast the machine runs the call.
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(0.0005)
+    try:
+        _native_calls_release_the_interpreter()
+    finally:
+        sys.setswitchinterval(interval)
+
+
+def _native_calls_release_the_interpreter():
     # The measure itself: a builtin that keeps the lock stalls the main thread throughout.
     stall, call = _longest_stall_while(lambda: sum(range(2_000_000)), seconds=0.3)
     assert stall > call / 2, f"a call holding the lock stalled the main thread only {stall:.3f} s"
@@ -396,10 +410,10 @@ def test_long_native_calls_release_the_interpreter():
     states = np.tile(np.array([320.0, 180.0, 320.0, 180.0, 90.0, 90.0])[:width], rows).astype("<f8").tobytes()
     lost = bytes(rows)
     stall, call = _longest_stall_while(lambda: abs_uav._native.features_of("combined", states, lost, None))
-    assert call > 0.02, f"the call took {call:.3f} s: too short to tell"
+    assert call > 0.005, f"the call took {call:.3f} s: too short to tell"
     assert stall < call / 2, f"the main thread stalled {stall:.3f} s during a {call:.3f} s call"
     stall, call = _longest_stall_while(lambda: abs_uav._native.VectorEnv("combined", 4096, None, None, None, 1))
-    assert call > 0.02, f"the call took {call:.3f} s: too short to tell"
+    assert call > 0.005, f"the call took {call:.3f} s: too short to tell"
     assert stall < call / 2, f"the main thread stalled {stall:.3f} s during a {call:.3f} s call"
 
 

@@ -822,6 +822,40 @@ fn an_unauthenticated_grpc_message_is_refused_before_it_is_read() {
     assert!(growth < 40.0, "peak memory grew by {growth:.0} MiB for four 150 MiB messages");
 }
 
+/// A generated set is charged one request of the rate limit per 50 episodes, and one that
+/// would not fit the memory a request may use is refused before any episode is flown; neither
+/// stores anything.
+#[test]
+fn a_generated_set_is_charged_by_its_size_and_bounded_by_request_memory() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let settings = Settings {
+        extra: vec![
+            "--rate-limit".into(),
+            "5".into(),
+            "--max-request-memory".into(),
+            "4000000".into(),
+        ],
+        ..Settings::default()
+    };
+    let coordinator = Coordinator::start(&database, &settings);
+    let generate = coordinator.url("/api/v1/demonstrations/generate");
+    let big = post_json(&generate, &json!({"task": "fixed-altitude", "episodes": 500}));
+    let detail = big.problem(422);
+    assert!(
+        detail.contains("500 episodes of fixed-altitude")
+            && detail.contains("--max-request-memory"),
+        "{detail}"
+    );
+    // 5 a minute: the refused one took 1; 120 episodes are charged 3, leaving 1; 60 need 2.
+    let made = post_json(&generate, &json!({"task": "climb", "episodes": 120, "seed": 2}));
+    assert_eq!(made.status, 201, "{}", String::from_utf8_lossy(&made.body));
+    let refused = post_json(&generate, &json!({"task": "climb", "episodes": 60, "seed": 3}));
+    assert!(refused.problem(429).contains("one request per 50 episodes: 2 here"));
+    let stored = get(&coordinator.url("/api/v1/demonstrations")).json();
+    assert_eq!(stored["items"].as_array().unwrap().len(), 1, "{stored}");
+}
+
 /// A comparison is counted by the rate limit once per run it starts, and an evaluation of a
 /// cancelled experiment is refused.
 #[test]

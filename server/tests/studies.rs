@@ -255,6 +255,9 @@ fn studies(database: &Database) {
         get(&coordinator.url(&format!("/sweeps/{id}/charts/axes.svg?figure=nope"))).status,
         400
     );
+    // Without a demonstration_episodes axis there is no budget figure.
+    assert!(!page.contains("budget.svg"));
+    assert_eq!(get(&coordinator.url(&format!("/sweeps/{id}/charts/budget.svg"))).status, 404);
     let csv = String::from_utf8(get(&format!("{sweeps}/{id}/export?format=csv")).body).unwrap();
     assert_eq!(csv.lines().count(), rows.len() + 1);
     assert!(csv.lines().next().unwrap().contains("dqn_episodes,features.distance_bins,task,role"));
@@ -659,6 +662,20 @@ fn budget_study(database: &Database) {
     assert_eq!(export.status, 200);
     let text = String::from_utf8_lossy(&export.body).into_owned();
     assert!(text.lines().next().unwrap().contains("demonstration_episodes"), "{text}");
+    // The figure: the page shows it, one line per method against the budget.
+    let page = String::from_utf8(get(&coordinator.url(&format!("/sweeps/{id}"))).body).unwrap();
+    assert!(
+        page.contains(&format!("/sweeps/{id}/charts/budget.svg?figure=distance_ratio")),
+        "{page}"
+    );
+    let chart =
+        get(&coordinator.url(&format!("/sweeps/{id}/charts/budget.svg?figure=radius_ratio")));
+    assert_eq!((chart.status, chart.content_type.as_str()), (200, "image/svg+xml"));
+    let svg = String::from_utf8(chart.body).unwrap();
+    for role in ["irl (1 seeds)", "abs-block (1 seeds)", "bc (1 seeds)", "episodes of each set"] {
+        assert!(svg.contains(role), "{role}: {svg}");
+    }
+    assert!(!svg.contains("demonstrator ("), "{svg}");
 }
 
 #[test]

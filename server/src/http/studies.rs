@@ -258,7 +258,7 @@ pub async fn sweep(
          <div class=\"charts\"><img class=\"chart\" id=\"chart-t\" alt=\"t per iteration per grid point\" \
          src=\"/sweeps/{key}/charts/t.svg?{query}\">\
          <img class=\"chart\" id=\"chart-axes\" alt=\"the axes against the chosen figure\" \
-         src=\"/sweeps/{key}/charts/axes.svg?{query}\"></div>\
+         src=\"/sweeps/{key}/charts/axes.svg?{query}\">{budget}</div>\
          <h2>Compare two runs</h2><form id=\"compare\" action=\"/compare\" method=\"get\">\
          <label>A <select name=\"a\">{runs}</select></label> <label>B <select name=\"b\">{runs}</select></label> \
          <button type=\"submit\">Compare</button></form></div>",
@@ -270,11 +270,19 @@ pub async fn sweep(
         tags = tags.join(" "),
         note = escape(view["note"].as_str().unwrap_or("")),
         alpha = view["significance"]["alpha"],
+        budget = if budget_axis(&view).is_some() {
+            format!(
+                "<img class=\"chart\" id=\"chart-budget\" alt=\"the chosen figure against the \
+                 demonstration budget, per role\" src=\"/sweeps/{key}/charts/budget.svg?figure={figure}\">"
+            )
+        } else {
+            String::new()
+        },
     );
     Ok(shell(&format!("Sweep {key}"), "sweep.js", &body))
 }
 
-/// `GET /sweeps/{id}/charts/{t.svg|axes.svg}?role=&figure=`.
+/// `GET /sweeps/{id}/charts/{t.svg|axes.svg|budget.svg}?role=&figure=`.
 pub async fn sweep_chart(
     State(state): State<AppState>,
     Path((id, name)): Path<(String, String)>,
@@ -374,10 +382,100 @@ pub async fn sweep_chart(
             }
             svg::small_multiples(&format!("Each axis against the {label}"), label, &panels)
         }
+        "budget.svg" => {
+            let view = state.engine.sweep_view(key).await?;
+            let label = FIGURES.iter().find(|(k, _)| *k == figure).map_or("", |(_, l)| *l);
+            let Some(path) = budget_axis(&view) else {
+                return Err(Problem::not_found_page(
+                    "budget.svg (this sweep has no demonstration_episodes axis)",
+                ));
+            };
+            let pooled = view["axes"].as_array().is_some_and(|axes| axes.len() > 1);
+            let bands = budget_bands(&view, &path, figure, query.role.as_deref());
+            let title = format!(
+                "{label} against the episodes of each set: median, min–max over seeds{}",
+                if pooled { " (pooled over the other axes)" } else { "" }
+            );
+            svg::band_chart(&title, "episodes of each set", label, &bands)
+        }
         other => return Err(Problem::not_found_page(other)),
     };
     Ok(([(header::CONTENT_TYPE, "image/svg+xml"), (header::CACHE_CONTROL, "no-cache")], svg)
         .into_response())
+}
+
+/// The sweep's `demonstration_episodes` axis, as its path is written, when it has one.
+fn budget_axis(view: &Value) -> Option<String> {
+    view["axes"].as_array()?.iter().find_map(|axis| {
+        let path = axis["path"].as_str()?;
+        matches!(path, "demonstration_episodes" | "config.demonstration_episodes")
+            .then(|| path.to_owned())
+    })
+}
+
+/// One band per role (the combined task's, or `role`'s on any task): at each budget, the
+/// median of every seed's `figure` at the points with that budget, the band from their
+/// smallest to their largest, and each seed's own line. Budgets given per task (an object)
+/// are not drawn.
+fn budget_bands(view: &Value, path: &str, figure: &str, role: Option<&str>) -> Vec<svg::Band> {
+    // role -> budget (in whole episodes) -> seed -> values
+    let mut by_role: BTreeMap<String, BTreeMap<u64, BTreeMap<String, Vec<f64>>>> = BTreeMap::new();
+    for row in view["rows"].as_array().into_iter().flatten() {
+        let row_role = row["role"].as_str().unwrap_or("");
+        let wanted = match role {
+            Some(wanted) => wanted == row_role,
+            None => row_role != "demonstrator" && row["task"] == "combined",
+        };
+        let Some(budget) = row["values"][path].as_u64() else { continue };
+        if !wanted {
+            continue;
+        }
+        for seed in row["seeds"].as_array().into_iter().flatten() {
+            if let Some(value) = seed[figure].as_f64().filter(|v| v.is_finite()) {
+                by_role
+                    .entry(row_role.to_owned())
+                    .or_default()
+                    .entry(budget)
+                    .or_default()
+                    .entry(seed["seed"].to_string())
+                    .or_default()
+                    .push(value);
+            }
+        }
+    }
+    by_role
+        .into_iter()
+        .map(|(role, budgets)| {
+            let mut median = Vec::new();
+            let mut band = Vec::new();
+            let mut members: BTreeMap<String, Vec<(f64, f64)>> = BTreeMap::new();
+            for (budget, seeds) in budgets {
+                let x = budget as f64;
+                let mut values: Vec<f64> = seeds.values().flatten().copied().collect();
+                values.sort_by(f64::total_cmp);
+                let Some((&low, &high)) = values.first().zip(values.last()) else { continue };
+                let middle = values.len() / 2;
+                let m = if values.len() % 2 == 1 {
+                    values[middle]
+                } else {
+                    (values[middle - 1] + values[middle]) / 2.0
+                };
+                median.push((x, m));
+                band.push((x, low, high));
+                for (seed, values) in seeds {
+                    let mean = values.iter().sum::<f64>() / values.len() as f64;
+                    members.entry(seed).or_default().push((x, mean));
+                }
+            }
+            let seeds = members.len();
+            svg::Band {
+                name: format!("{role} ({seeds} seeds)"),
+                mean: median,
+                band,
+                members: members.into_values().collect(),
+            }
+        })
+        .collect()
 }
 
 #[derive(Debug, serde::Deserialize)]
