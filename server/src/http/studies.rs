@@ -608,3 +608,42 @@ pub async fn new_sweep(State(state): State<AppState>) -> Result<Response, Proble
     );
     Ok(shell("Launch a sweep", "sweep.js", &body))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    /// The budget figure's bands: every seed of every point with a budget pooled (over the
+    /// other axes), the median and the least and largest, one line per seed, the demonstrator
+    /// and budgets per task left out.
+    #[test]
+    fn budget_bands_pool_the_points_of_a_budget_and_take_the_median() {
+        let row = |budget: Value, other: u64, role: &str, seeds: &[(u64, f64)]| {
+            json!({"role": role, "task": "combined",
+                   "values": {"demonstration_episodes": budget, "dqn_episodes": other},
+                   "seeds": seeds.iter().map(|(s, v)| json!({"seed": s, "distance_ratio": v})).collect::<Vec<_>>()})
+        };
+        let view = json!({"axes": [{"path": "demonstration_episodes"}, {"path": "dqn_episodes"}],
+        "rows": [
+            row(json!(2), 10, "irl", &[(1, 1.0), (2, 3.0)]),
+            row(json!(2), 20, "irl", &[(1, 2.0), (2, 5.0)]),
+            row(json!(4), 10, "irl", &[(1, 0.5)]),
+            row(json!(2), 10, "demonstrator", &[(1, 1.0)]),
+            row(json!({"climb": 2}), 10, "abs-block", &[(1, 9.0)]),
+        ]});
+        assert_eq!(budget_axis(&view).as_deref(), Some("demonstration_episodes"));
+        let bands = budget_bands(&view, "demonstration_episodes", "distance_ratio", None);
+        assert_eq!(bands.len(), 1, "the demonstrator and a per-task budget are not drawn");
+        let irl = &bands[0];
+        assert_eq!(irl.name, "irl (2 seeds)");
+        // Budget 2: 1, 2, 3, 5 pooled over dqn_episodes -> median 2.5, band 1-5.
+        assert_eq!(irl.mean, vec![(2.0, 2.5), (4.0, 0.5)]);
+        assert_eq!(irl.band, vec![(2.0, 1.0, 5.0), (4.0, 0.5, 0.5)]);
+        assert_eq!(irl.members, vec![vec![(2.0, 1.5), (4.0, 0.5)], vec![(2.0, 4.0)]]);
+        let demonstrator =
+            budget_bands(&view, "demonstration_episodes", "distance_ratio", Some("demonstrator"));
+        assert_eq!(demonstrator[0].mean, vec![(2.0, 1.0)]);
+        assert_eq!(budget_axis(&json!({"axes": [{"path": "dqn_episodes"}]})), None);
+    }
+}
