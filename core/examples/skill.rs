@@ -8,6 +8,8 @@
 //! ```
 //! The seeds are the demonstration seeds of the training half (validation), never a test case's.
 
+use std::io::Write;
+
 use abs_core::Task;
 use abs_core::demonstrator::{DemonstratorConfig, GenerateOptions, Skill, generate};
 
@@ -30,14 +32,16 @@ fn errors(task: Task, episodes: usize, seed: u64, pilot: DemonstratorConfig) -> 
     )
 }
 
-fn main() {
+fn main() -> std::io::Result<()> {
+    let mut out = std::io::stdout().lock();
     let mut args = std::env::args().skip(1);
     let episodes: usize = args.next().map_or(40, |a| a.parse().expect("EPISODES: a number"));
     let seed: u64 = args.next().map_or(1000, |a| a.parse().expect("SEED: a number"));
-    println!("{episodes} episodes a set, seed {seed}");
-    println!(
+    writeln!(out, "{episodes} episodes a set, seed {seed}")?;
+    writeln!(
+        out,
         "level    task            distance  radius   in view  | distance/FA  radius/FA  | paper's human: distance/FA radius/FA"
-    );
+    )?;
     let paper_vertical = (PAPER_HUMAN[1].2 + PAPER_HUMAN[2].2) / 2.0;
     let levels: Vec<(&str, DemonstratorConfig)> =
         std::iter::once(("default", DemonstratorConfig::default()))
@@ -53,7 +57,8 @@ fn main() {
         for ((task, (distance, radius, in_view)), (_, paper_distance, paper_radius)) in
             figures.iter().zip(PAPER_HUMAN)
         {
-            println!(
+            writeln!(
+                out,
                 "{name:<8} {:<15} {distance:>8.2} {radius:>8.2} {:>8.4}  | {:>11.2} {:>10.2}  | {:>11.2} {:>10.2}",
                 task.name(),
                 in_view,
@@ -61,33 +66,37 @@ fn main() {
                 radius / fa_radius,
                 paper_distance / PAPER_HUMAN[0].1,
                 paper_radius / PAPER_HUMAN[0].2,
-            );
+            )?;
         }
-        println!(
+        writeln!(
+            out,
             "{name:<8} combined radius over climb's and descend's mean: {:.2} (paper's human {:.2})",
             figures[3].1.1 / vertical,
             PAPER_HUMAN[3].2 / paper_vertical
-        );
+        )?;
     }
     let (fa_distance, _, _) =
         errors(Task::FixedAltitude, episodes, seed, DemonstratorConfig::default());
     let vertical = (errors(Task::Climb, episodes, seed, DemonstratorConfig::default()).1
         + errors(Task::Descend, episodes, seed, DemonstratorConfig::default()).1)
         / 2.0;
-    println!(
+    writeln!(
+        out,
         "\ncombined task, the default pilot's slips with divided attention d (paper's human: distance/FA {:.2}, radius over climb's and descend's {:.2})",
         PAPER_HUMAN[3].1 / PAPER_HUMAN[0].1,
         PAPER_HUMAN[3].2 / paper_vertical
-    );
-    println!("d     distance  radius   in view  distance/FA  radius/vertical");
+    )?;
+    writeln!(out, "d     distance  radius   in view  distance/FA  radius/vertical")?;
     for step in 0..=10 {
         let divided_attention = step as f64 / 10.0;
         let pilot = DemonstratorConfig { divided_attention, ..DemonstratorConfig::default() };
         let (distance, radius, in_view) = errors(Task::Combined, episodes, seed, pilot);
-        println!(
+        writeln!(
+            out,
             "{divided_attention:<4.1} {distance:>9.2} {radius:>8.2} {in_view:>8.4} {:>11.2} {:>10.2}",
             distance / fa_distance,
             radius / vertical
-        );
+        )?;
     }
+    Ok(())
 }

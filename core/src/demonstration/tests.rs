@@ -522,15 +522,15 @@ proptest! {
 /// the larger's, the same for the same seed, and none when more are asked than there are.
 #[test]
 fn chosen_episodes_are_distinct_sorted_nested_and_seeded() {
-    let four = super::chosen_episodes(23, 4, 7).unwrap();
-    let ten = super::chosen_episodes(23, 10, 7).unwrap();
+    let four = chosen_episodes(23, 4, 7).unwrap();
+    let ten = chosen_episodes(23, 10, 7).unwrap();
     assert_eq!(four.len(), 4);
     assert_eq!(ten.len(), 10);
     assert!(ten.windows(2).all(|w| w[0] < w[1]) && ten.iter().all(|i| *i < 23));
     assert!(four.iter().all(|i| ten.contains(i)), "{four:?} within {ten:?}");
-    assert_eq!(super::chosen_episodes(23, 10, 7).unwrap(), ten);
-    assert_ne!(super::chosen_episodes(23, 10, 8).unwrap(), ten);
-    assert_eq!(super::chosen_episodes(5, 5, 1).unwrap(), vec![0, 1, 2, 3, 4]);
-    assert_eq!(super::chosen_episodes(5, 6, 1), None);
-    assert_eq!(super::chosen_episodes(0, 0, 1), Some(Vec::new()));
+    assert_eq!(chosen_episodes(23, 10, 7).unwrap(), ten);
+    assert_ne!(chosen_episodes(23, 10, 8).unwrap(), ten);
+    assert_eq!(chosen_episodes(5, 5, 1).unwrap(), vec![0, 1, 2, 3, 4]);
+    assert_eq!(chosen_episodes(5, 6, 1), None);
+    assert_eq!(chosen_episodes(0, 0, 1), Some(Vec::new()));
 }
