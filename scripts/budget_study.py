@@ -7,11 +7,13 @@ For each skill level the service flies one synthetic set per task (`POST
 /demonstrations/generate`, the largest budget's episodes, the same seed for every level), then
 one sweep (`POST /sweeps`) grids `demonstration_episodes` over the budgets, each point a
 comparison of composite IRL, ABS with block fusion and BC over the seeds, beside the
-demonstrator of that level on the same test cases. When every sweep has finished it prints, per
+demonstrator on the same test cases (the default pilot, the bundled sets': the ratios of every
+level share that denominator). When every sweep has finished it prints, per
 level, budget and role, the demonstrated steps (the episodes each run learned from, counted
 from its recorded choice), the median and range over seeds of the distance and radius ratios
 to the demonstrator, and Welch's test of ABS against composite IRL over the per-seed ratios;
-`--out` writes the same as JSON. Each sweep page (`/sweeps/{id}`) draws the figure.
+`--out` writes the same as JSON. Each sweep page (`/sweeps/{id}`) draws the figure; `--charts DIR`
+saves it.
 
     cargo build --release --bin abs
     python3 scripts/budget_study.py --levels expert,human --budgets 2,5,10,20 --seeds 1,2,3 \\
@@ -127,6 +129,7 @@ def main():
     parser.add_argument("--cases", type=int, default=5, help="test cases per run")
     parser.add_argument("--set-seed", type=int, default=900, help="the demonstration sets' seed")
     parser.add_argument("--out", help="write the results as JSON here")
+    parser.add_argument("--charts", help="save each sweep's budget figures (distance and radius ratio) here as SVG")
     args = parser.parse_args()
     levels = args.levels.split(",")
     budgets = [int(b) for b in args.budgets.split(",")]
@@ -167,6 +170,13 @@ def main():
                     break
                 time.sleep(5)
             views[level] = view
+        if args.charts:
+            os.makedirs(args.charts, exist_ok=True)
+            for level, sweep in sweeps.items():
+                for figure in ("distance_ratio", "radius_ratio"):
+                    with urllib.request.urlopen(f"{url}/sweeps/{sweep}/charts/budget.svg?figure={figure}") as chart:
+                        with open(os.path.join(args.charts, f"budget-{level}-{figure}.svg"), "wb") as out:
+                            out.write(chart.read())
         results = []
         for level, view in views.items():
             for budget in budgets:
