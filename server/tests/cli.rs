@@ -40,6 +40,59 @@ fn path(directory: &Path, file: &str) -> String {
     directory.join(file).to_string_lossy().into_owned()
 }
 
+/// `--skill` flies a level's pilot and names the set after it; `--demonstrator` sets fields
+/// over the level's, and a bad one is refused naming it, with no file written.
+#[test]
+fn generate_takes_a_skill_level_and_checked_settings() {
+    let directory = scratch("skill");
+    let file = path(&directory, "combined.json");
+    let generate = |extra: &[&str]| {
+        let mut arguments = vec![
+            "demo",
+            "generate",
+            "--task",
+            "combined",
+            "--episodes",
+            "2",
+            "--seed",
+            "4",
+            "--out",
+            &file,
+        ];
+        arguments.extend_from_slice(extra);
+        abs(&arguments)
+    };
+    stdout_of(&generate(&["--skill", "human"]));
+    let written: Value = serde_json::from_slice(&std::fs::read(&file).unwrap()).unwrap();
+    assert_eq!(written["name"], "combined-synthetic-human-seed4");
+    let human = std::fs::read(&file).unwrap();
+    stdout_of(&generate(&[
+        "--skill",
+        "expert",
+        "--demonstrator",
+        r#"{"divided_attention": 0.6, "extra_delay_probability": 0.2, "late_press_probability": 0.04, "wrong_press_probability": 0.015}"#,
+    ]));
+    let rebuilt: Value = serde_json::from_slice(&std::fs::read(&file).unwrap()).unwrap();
+    let human: Value = serde_json::from_slice(&human).unwrap();
+    assert_eq!(
+        rebuilt["episodes"], human["episodes"],
+        "the expert with the human's slips flies the human"
+    );
+    std::fs::remove_file(&file).unwrap();
+    for (extra, says) in [
+        (vec!["--skill", "ace"], "expert, human or novice"),
+        (
+            vec!["--demonstrator", r#"{"divided_attention": 3}"#],
+            "demonstrator.divided_attention must be 0 to 1",
+        ),
+        (vec!["--demonstrator", "{nope"], "--demonstrator: not JSON"),
+    ] {
+        let error = stderr_of_failure(&generate(&extra));
+        assert!(error.contains(says), "{extra:?}: {error}");
+        assert!(!std::path::Path::new(&file).exists(), "{extra:?} wrote a file");
+    }
+}
+
 #[test]
 fn generate_then_stats_agree_in_every_format() {
     let directory = scratch("formats");
