@@ -89,7 +89,7 @@ fn generate_takes_a_skill_level_and_checked_settings() {
     ] {
         let error = stderr_of_failure(&generate(&extra));
         assert!(error.contains(says), "{extra:?}: {error}");
-        assert!(!std::path::Path::new(&file).exists(), "{extra:?} wrote a file");
+        assert!(!Path::new(&file).exists(), "{extra:?} wrote a file");
     }
 }
 
