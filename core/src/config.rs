@@ -92,7 +92,8 @@ pub struct ExperimentConfig {
 /// as a number (`20`: twenty of every set) or per task (`{"climb": 5}`: five of each climb set,
 /// the other sets whole).
 ///
-/// Which episodes: the k-th set the experiment names (0-based, in its order) gives up the
+/// Which episodes: the k-th set the experiment names (0-based, in its order; the service
+/// orders an experiment's sets by id) gives up the
 /// episodes [`chosen_episodes`](crate::demonstration::chosen_episodes) draws from the seed
 /// `derive_seed(derive_seed(seed, 0xDE30), k)` of the experiment's seed, kept in the set's
 /// order. The same seed, sets and budget choose the same episodes on every machine; a budget

@@ -85,33 +85,22 @@ pub fn chosen_episodes(
     config: &ResolvedConfig,
     seed: u64,
 ) -> Result<Vec<Option<Vec<usize>>>, Error> {
-    chosen_for(
-        sets.iter().map(|set| (set.task, set.name.as_str(), set.episodes.len())),
-        config,
-        seed,
-    )
-}
-
-/// [`chosen_episodes`] from each set's task, name and episode count alone (what a coordinator
-/// shows without reading the sets).
-pub fn chosen_for<'a>(
-    sets: impl Iterator<Item = (Task, &'a str, usize)>,
-    config: &ResolvedConfig,
-    seed: u64,
-) -> Result<Vec<Option<Vec<usize>>>, Error> {
     let stream = derive_seed(seed, 0xDE30);
-    sets.enumerate()
-        .map(|(position, (task, name, has))| {
-            let Some(asked) = config.demonstration_episodes.as_ref().and_then(|b| b.for_task(task))
+    sets.iter()
+        .enumerate()
+        .map(|(position, set)| {
+            let Some(asked) =
+                config.demonstration_episodes.as_ref().and_then(|b| b.for_task(set.task))
             else {
                 return Ok(None);
             };
+            let has = set.episodes.len();
             crate::demonstration::chosen_episodes(has, asked, derive_seed(stream, position as u64))
                 .map(Some)
                 .ok_or_else(|| Error::BudgetOverSet {
                     position,
-                    name: name.to_owned(),
-                    task,
+                    name: set.name.clone(),
+                    task: set.task,
                     asked,
                     has,
                 })
