@@ -206,8 +206,8 @@ def main():
                 results.append(cell)
         seconds = time.monotonic() - started
         print(f"| level | episodes a set | role | steps | distance ratio: median [min–max] | radius ratio | "
-              f"ABS − IRL distance (p) | radius (p) |")
-        print("|---|---|---|---|---|---|---|---|")
+              f"in view: median (worst seed) | ABS − IRL distance (p) | radius (p) |")
+        print("|---|---|---|---|---|---|---|---|---|")
         for cell in results:
             for role in ROLES:
                 figures = cell["roles"].get(role)
@@ -221,8 +221,10 @@ def main():
                         test = cell.get(f"abs_minus_irl_{figure}")
                         tests[k] = "—" if test is None else f"{test['difference']:+.2f} ({test['p']:.3f})"
                 steps = "—" if figures["steps"] is None else f"{figures['steps']:.0f}"
+                seen = figures["in_view"]
+                in_view = "—" if seen["median"] is None else f"{100 * seen['median']:.1f}% ({100 * seen['min']:.1f}%)"
                 print(f"| {cell['level']} | {cell['budget']} | {role} | {steps} | {show('distance_ratio')} | "
-                      f"{show('radius_ratio')} | {tests[0]} | {tests[1]} |")
+                      f"{show('radius_ratio')} | {in_view} | {tests[0]} | {tests[1]} |")
         print(f"\n{len(levels)} levels × {len(budgets)} budgets × {len(seeds)} seeds in {seconds:.0f} s; sweeps "
               + ", ".join(f"{level} {sweep}" for level, sweep in sweeps.items()))
         if args.out:

@@ -233,39 +233,23 @@ fn a_demonstration_budget_aims_at_the_episodes_it_keeps() {
         .unwrap()
         .resolve(Task::Combined)
     };
-    let whole = experiment::prepare(
-        Method::Abs,
-        Task::Combined,
-        &references,
-        &ExperimentConfig::default().resolve(Task::Combined),
-        5,
-    )
-    .unwrap();
+    let plain = ExperimentConfig::default().resolve(Task::Combined);
+    let aim = |sets: &[&DemonstrationSet], config: &experiment::ResolvedConfig, seed: u64| {
+        experiment::prepare(Method::Abs, Task::Combined, sets, config, seed)
+    };
+    let whole = aim(&references, &plain, 5).unwrap();
     let five = given(serde_json::json!(5));
     let chosen = experiment::chosen_episodes(&references, &five, 5).unwrap();
     assert!(chosen.iter().all(|c| c.as_ref().is_some_and(|c| c.len() == 5)), "{chosen:?}");
     let kept: Vec<DemonstrationSet> =
         sets.iter().zip(&chosen).map(|(set, c)| set.with_episodes(c.as_ref().unwrap())).collect();
     let kept_references: Vec<&DemonstrationSet> = kept.iter().collect();
-    let expected = experiment::prepare(
-        Method::Abs,
-        Task::Combined,
-        &kept_references,
-        &ExperimentConfig::default().resolve(Task::Combined),
-        5,
-    )
-    .unwrap();
-    let budgeted = experiment::prepare(Method::Abs, Task::Combined, &references, &five, 5).unwrap();
+    let expected = aim(&kept_references, &plain, 5).unwrap();
+    let budgeted = aim(&references, &five, 5).unwrap();
     assert_eq!(budgeted, expected);
     assert_ne!(budgeted, whole);
-    assert_eq!(
-        experiment::prepare(Method::Abs, Task::Combined, &references, &five, 5).unwrap(),
-        budgeted
-    );
-    assert_ne!(
-        experiment::prepare(Method::Abs, Task::Combined, &references, &five, 6).unwrap(),
-        budgeted
-    );
+    assert_eq!(aim(&references, &five, 5).unwrap(), budgeted);
+    assert_ne!(aim(&references, &five, 6).unwrap(), budgeted);
     // Per task: only the climb set is cut.
     let climb_only = given(serde_json::json!({"climb": 3}));
     let chosen = experiment::chosen_episodes(&references, &climb_only, 5).unwrap();
@@ -275,8 +259,7 @@ fn a_demonstration_budget_aims_at_the_episodes_it_keeps() {
     );
     // Over a set's size: refused, naming the set.
     let over = given(serde_json::json!(sets[1].episodes.len() + 1));
-    let error =
-        experiment::prepare(Method::Abs, Task::Combined, &references, &over, 5).unwrap_err();
+    let error = aim(&references, &over, 5).unwrap_err();
     assert_eq!(
         error.to_string(),
         format!(
@@ -287,14 +270,7 @@ fn a_demonstration_budget_aims_at_the_episodes_it_keeps() {
         )
     );
     // Out of range, or not a budget.
-    let error = experiment::prepare(
-        Method::Abs,
-        Task::Combined,
-        &references,
-        &given(serde_json::json!({"climb": 0})),
-        5,
-    )
-    .unwrap_err();
+    let error = aim(&references, &given(serde_json::json!({"climb": 0})), 5).unwrap_err();
     assert_eq!(
         error.to_string(),
         "config.demonstration_episodes.climb: must be 1 to 1000000, got 0"
@@ -315,7 +291,6 @@ fn a_demonstration_budget_aims_at_the_episodes_it_keeps() {
         );
     }
     // A config without a budget is written as before, and one stored before it existed reads.
-    let plain = ExperimentConfig::default().resolve(Task::Combined);
     let text = serde_json::to_string(&plain).unwrap();
     assert!(!text.contains("demonstration_episodes"));
     assert_eq!(serde_json::from_str::<experiment::ResolvedConfig>(&text).unwrap(), plain);

@@ -124,6 +124,14 @@ pub fn parsed_bytes(rows: usize, width: usize, camera: bool) -> usize {
     rows.saturating_mul(state + extra)
 }
 
+/// The most memory a stored set of `task` with `steps` actions over `episodes` episodes takes
+/// once read, camera rows included: each episode's final observation a row more, each episode
+/// its [`EPISODE_OVERHEAD`] (what [`DemonstrationSet::parsed_bytes`] would count at most).
+pub fn set_bytes(task: Task, steps: usize, episodes: usize) -> usize {
+    parsed_bytes(steps.saturating_add(episodes), task.state_width(), true)
+        .saturating_add(episodes.saturating_mul(EPISODE_OVERHEAD))
+}
+
 /// Parse and validate a demonstration set from bytes.
 pub fn read(
     format: Format,

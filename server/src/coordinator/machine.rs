@@ -118,15 +118,7 @@ impl Engine {
             let task: Task = row.task.parse().map_err(|_| anyhow!("stored task {}", row.task))?;
             let steps = usize::try_from(row.steps).unwrap_or(usize::MAX);
             let episodes = usize::try_from(row.episodes).unwrap_or(usize::MAX);
-            // Each episode's final observation may be a row more; the camera rows may be kept.
-            memory = memory.saturating_add(
-                demonstration::parsed_bytes(
-                    steps.saturating_add(episodes),
-                    task.state_width(),
-                    true,
-                )
-                .saturating_add(episodes.saturating_mul(demonstration::EPISODE_OVERHEAD)),
-            );
+            memory = memory.saturating_add(demonstration::set_bytes(task, steps, episodes));
         }
         let most = self.settings.request_memory;
         if memory > most {

@@ -118,7 +118,13 @@ pub(crate) async fn upload(
     })
     .await
     .map_err(Problem::internal)??;
-    let (view, id, created) = state.engine.store_demonstration(&set).await?;
+    store(&state, &set).await
+}
+
+/// Store a set made by a request: 201 with its view when new, 200 with the stored one's when
+/// the same content is there already, with its `Location`.
+async fn store(state: &AppState, set: &DemonstrationSet) -> ApiResult<Response> {
+    let (view, id, created) = state.engine.store_demonstration(set).await?;
     let status = if created { StatusCode::CREATED } else { StatusCode::OK };
     let mut response = (status, Json(view)).into_response();
     if let Ok(location) = HeaderValue::from_str(&format!("/api/v1/demonstrations/{id}")) {
@@ -176,9 +182,11 @@ pub(crate) async fn generate(
     )
     .map_err(Problem::unprocessable)?;
     let task = request.task;
-    let rows = request.episodes.saturating_mul(task.horizon() + 1);
-    let memory = demonstration::parsed_bytes(rows, task.state_width(), true)
-        .saturating_add(request.episodes.saturating_mul(demonstration::EPISODE_OVERHEAD));
+    let memory = demonstration::set_bytes(
+        task,
+        request.episodes.saturating_mul(task.horizon()),
+        request.episodes,
+    );
     let most = state.engine.settings().request_memory;
     if memory > most {
         return Err(Problem::unprocessable(format!(
@@ -188,20 +196,12 @@ pub(crate) async fn generate(
         )));
     }
     // The guard charged one request; a large set is charged one per 50 episodes.
-    let extra = request.episodes.div_ceil(EPISODES_PER_CHARGE) - 1;
-    if extra > 0
-        && let Some(client) = extensions
-            .get::<axum::extract::ConnectInfo<crate::http::ClientAddr>>()
-            .map(|info| info.0.0.ip())
-        && let Err(wait) = state.client_rate.take_many(client, extra as u32)
-    {
-        return Ok(crate::http::too_many_requests(
-            wait,
-            &format!(
-                "a generation is charged one request per {EPISODES_PER_CHARGE} episodes: {} here",
-                extra + 1
-            ),
-        ));
+    let charges = request.episodes.div_ceil(EPISODES_PER_CHARGE);
+    let why = format!(
+        "a generation is charged one request per {EPISODES_PER_CHARGE} episodes: {charges} here"
+    );
+    if let Some(refused) = charge(&state, &extensions, charges - 1, &why) {
+        return Ok(refused);
     }
     let _turn = heavy_turn(&state.heavy).await?;
     let seed = request.seed.map_or(1, |s| s.0);
@@ -222,13 +222,7 @@ pub(crate) async fn generate(
     })
     .await
     .map_err(Problem::internal)?;
-    let (view, id, created) = state.engine.store_demonstration(&set).await?;
-    let status = if created { StatusCode::CREATED } else { StatusCode::OK };
-    let mut response = (status, Json(view)).into_response();
-    if let Ok(location) = HeaderValue::from_str(&format!("/api/v1/demonstrations/{id}")) {
-        response.headers_mut().insert(header::LOCATION, location);
-    }
-    Ok(response)
+    store(&state, &set).await
 }
 
 #[utoipa::path(get, tag = "api", path = "/api/v1/demonstrations", responses((status = 200, description = "Demonstration sets, paginated")))]

@@ -69,27 +69,37 @@ pub fn attachment(name: &str) -> String {
     format!("attachment; filename=\"{plain}\"; filename*=UTF-8''{encoded}")
 }
 
-/// Take `runs` − 1 more of the client's rate limit (the guard took one) for a launch that
-/// starts that many runs; the 429 to answer when the client has not that many left.
+/// Take `extra` more of the client's rate limit (the guard took one) for a request that costs
+/// more than one; the 429 to answer, saying `why`, when the client has not that many left.
+pub(crate) fn charge(
+    state: &AppState,
+    extensions: &axum::http::Extensions,
+    extra: usize,
+    why: &str,
+) -> Option<Response> {
+    if extra == 0 {
+        return None;
+    }
+    let extra = u32::try_from(extra).unwrap_or(u32::MAX);
+    let client = extensions
+        .get::<axum::extract::ConnectInfo<super::ClientAddr>>()
+        .map(|info| info.0.0.ip())?;
+    let wait = state.client_rate.take_many(client, extra).err()?;
+    Some(super::too_many_requests(wait, why))
+}
+
+/// Take `runs` − 1 more of the client's rate limit for a launch that starts that many runs.
 pub(crate) fn charge_runs(
     state: &AppState,
     extensions: &axum::http::Extensions,
     runs: usize,
     what: &str,
 ) -> Option<Response> {
-    let runs = u32::try_from(runs).unwrap_or(u32::MAX);
-    let client = extensions
-        .get::<axum::extract::ConnectInfo<super::ClientAddr>>()
-        .map(|info| info.0.0.ip())?;
-    let wait = state.client_rate.take_many(client, runs.saturating_sub(1)).err()?;
-    Some(super::too_many_requests(
-        wait,
-        &format!("this {what} starts {runs} runs, each counted by the rate limit"),
-    ))
+    charge_more(state, extensions, runs.saturating_sub(1), runs, what)
 }
 
 /// Take `extra` more of the client's rate limit for a launch found to start `runs` runs, more
-/// than it was charged for; the 429 to answer when the client has not that many left.
+/// than it was charged for.
 pub(crate) fn charge_more(
     state: &AppState,
     extensions: &axum::http::Extensions,
@@ -97,15 +107,12 @@ pub(crate) fn charge_more(
     runs: usize,
     what: &str,
 ) -> Option<Response> {
-    let extra = u32::try_from(extra).unwrap_or(u32::MAX);
-    let client = extensions
-        .get::<axum::extract::ConnectInfo<super::ClientAddr>>()
-        .map(|info| info.0.0.ip())?;
-    let wait = state.client_rate.take_many(client, extra).err()?;
-    Some(super::too_many_requests(
-        wait,
+    charge(
+        state,
+        extensions,
+        extra,
         &format!("this {what} starts {runs} runs, each counted by the rate limit"),
-    ))
+    )
 }
 
 /// A `?tag=` filter, checked as a tag is.
