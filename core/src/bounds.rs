@@ -8,11 +8,13 @@
 //! | field | range |
 //! |---|---|
 //! | `irl_iterations` | 0–1,000 |
-//! | `dqn_episodes` | 0–100,000 |
+//! | `dqn_episodes`, `first_dqn_episodes` | 0–100,000 |
 //! | `epsilon` | 0–1,000 |
 //! | `hidden` | 1–8 layers of 1–2,048 units, at most 4,000,000 weights (counted with the widest task's 6 inputs and 24 actions) |
 //! | `candidates` | 1–16 |
 //! | `monte_carlo_episodes` | 1–10,000 |
+//! | `monte_carlo_precision` | 0 < κ ≤ 100 |
+//! | `monte_carlo_max_episodes` | `monte_carlo_episodes`–10,000 |
 //! | `bc_epochs` | 0–10,000 |
 //! | `dqn.replay_capacity` | `dqn.batch_size`–1,000,000 |
 //! | `dqn.batch_size` | 1–1,024 |
@@ -86,6 +88,9 @@ fn real(field: &str, value: f64, low: f64, high: f64, open_low: bool) -> Result<
 pub fn check(config: &ResolvedConfig) -> Result<(), OutOfRange> {
     count("irl_iterations", config.irl_iterations, 0, 1_000)?;
     count("dqn_episodes", config.dqn_episodes, 0, 100_000)?;
+    if let Some(first) = config.first_dqn_episodes {
+        count("first_dqn_episodes", first, 0, 100_000)?;
+    }
     real("epsilon", config.epsilon, 0.0, 1_000.0, false)?;
     count("hidden", config.hidden.len(), 1, 8)?;
     for (index, units) in config.hidden.iter().enumerate() {
@@ -109,6 +114,12 @@ pub fn check(config: &ResolvedConfig) -> Result<(), OutOfRange> {
     }
     count("candidates", config.candidates, 1, 16)?;
     count("monte_carlo_episodes", config.monte_carlo_episodes, 1, 10_000)?;
+    if let Some(precision) = config.monte_carlo_precision {
+        real("monte_carlo_precision", precision, 0.0, 100.0, true)?;
+    }
+    if let Some(most) = config.monte_carlo_max_episodes {
+        count("monte_carlo_max_episodes", most, config.monte_carlo_episodes, 10_000)?;
+    }
     count("bc_epochs", config.bc_epochs, 0, 10_000)?;
     if let Some(budget) = &config.demonstration_episodes {
         for (field, episodes) in budget.counts() {
@@ -227,6 +238,11 @@ mod tests {
             ("dqn.replay_capacity", |c| c.dqn.replay_capacity = usize::MAX),
             ("dqn.batch_size", |c| c.dqn.batch_size = 1 << 30),
             ("monte_carlo_episodes", |c| c.monte_carlo_episodes = 1 << 40),
+            ("first_dqn_episodes", |c| c.first_dqn_episodes = Some(1 << 40)),
+            ("monte_carlo_precision", |c| c.monte_carlo_precision = Some(0.0)),
+            ("monte_carlo_precision", |c| c.monte_carlo_precision = Some(f64::NAN)),
+            ("monte_carlo_max_episodes", |c| c.monte_carlo_max_episodes = Some(1 << 40)),
+            ("monte_carlo_max_episodes", |c| c.monte_carlo_max_episodes = Some(5)),
             ("candidates", |c| c.candidates = 1000),
             ("dqn.updates_per_step", |c| c.dqn.updates_per_step = 1 << 20),
             ("dqn.learning_rate", |c| c.dqn.learning_rate = f64::NAN),

@@ -9,7 +9,7 @@ use serde::{Deserialize, Deserializer, Serialize};
 
 use crate::environment::LostReward;
 use crate::features::FeatureConfig;
-use crate::irl::{Fusion, ProjectionStep, Selection};
+use crate::irl::{FeatureExpectation, Fusion, ProjectionStep, Selection};
 use crate::learner::{Backend, Device, DqnConfig};
 use crate::sim::WorldConfig;
 use crate::task::Task;
@@ -46,6 +46,9 @@ pub struct ExperimentConfig {
     pub irl_iterations: Option<usize>,
     /// DQN episodes per iteration (paper: 100).
     pub dqn_episodes: Option<usize>,
+    /// DQN episodes of an iteration whose learner starts fresh: the first, and every one
+    /// without a warm start (unset: `dqn_episodes`) [choice].
+    pub first_dqn_episodes: Option<usize>,
     /// Stop once t ≤ ε (0.1).
     pub epsilon: Option<f64>,
     /// ABS fusion (mean, the paper's).
@@ -64,6 +67,12 @@ pub struct ExperimentConfig {
     pub lost_reward: Option<LostReward>,
     /// Monte-Carlo rollouts per feature-expectation estimate (10) [choice].
     pub monte_carlo_episodes: Option<usize>,
+    /// Roll a policy out again, `monte_carlo_episodes` at a time, until its μ's Monte-Carlo
+    /// standard error (a norm) is at most this fraction of the iteration's t, the length of
+    /// μ_E − μ̄ (unset: `monte_carlo_episodes` rollouts, whatever t is) [choice].
+    pub monte_carlo_precision: Option<f64>,
+    /// The most rollouts `monte_carlo_precision` may ask for (20 × `monte_carlo_episodes`).
+    pub monte_carlo_max_episodes: Option<usize>,
     /// Keep the DQN's weights, replay memory and ε across iterations (on; Algorithm 1
     /// initialises the DQN once).
     pub warm_start: Option<bool>,
@@ -157,6 +166,9 @@ pub struct ResolvedConfig {
     pub irl_iterations: usize,
     /// DQN episodes per iteration.
     pub dqn_episodes: usize,
+    /// DQN episodes of an iteration whose learner starts fresh, when not `dqn_episodes`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub first_dqn_episodes: Option<usize>,
     /// Stopping threshold on t.
     pub epsilon: f64,
     /// ABS fusion.
@@ -176,6 +188,13 @@ pub struct ResolvedConfig {
     pub lost_reward: LostReward,
     /// Monte-Carlo rollouts.
     pub monte_carlo_episodes: usize,
+    /// The standard error, as a fraction of t, that more rollouts are flown for (unset: none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub monte_carlo_precision: Option<f64>,
+    /// The most rollouts of one μ under `monte_carlo_precision` (unset: 20 ×
+    /// `monte_carlo_episodes`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub monte_carlo_max_episodes: Option<usize>,
     /// Warm start across iterations.
     pub warm_start: bool,
     /// Which learner a warm start continues from (a config stored before the choice existed
@@ -217,6 +236,7 @@ impl ExperimentConfig {
         ResolvedConfig {
             irl_iterations: self.irl_iterations.unwrap_or(if primitive { 16 } else { 50 }),
             dqn_episodes,
+            first_dqn_episodes: self.first_dqn_episodes,
             epsilon: self.epsilon.unwrap_or(0.1),
             fusion: self.fusion.unwrap_or_default(),
             hidden,
@@ -225,6 +245,8 @@ impl ExperimentConfig {
             projection: self.projection.unwrap_or_default(),
             lost_reward: self.lost_reward.unwrap_or_default(),
             monte_carlo_episodes: self.monte_carlo_episodes.unwrap_or(10).max(1),
+            monte_carlo_precision: self.monte_carlo_precision,
+            monte_carlo_max_episodes: self.monte_carlo_max_episodes,
             warm_start: self.warm_start.unwrap_or(true),
             warm_start_from: self.warm_start_from.unwrap_or_default(),
             bc_epochs: self.bc_epochs.unwrap_or(100),
@@ -235,6 +257,47 @@ impl ExperimentConfig {
             device: self.device,
             demonstration_episodes: self.demonstration_episodes.clone(),
         }
+    }
+}
+
+impl ResolvedConfig {
+    /// DQN episodes iteration `index` trains: none for π⁽⁰⁾, `first_dqn_episodes` when its
+    /// learner starts fresh (iteration 1, or every iteration without a warm start), else
+    /// `dqn_episodes`.
+    pub fn dqn_episodes_at(&self, index: usize) -> usize {
+        match index {
+            0 => 0,
+            1 => self.first_dqn_episodes.unwrap_or(self.dqn_episodes),
+            _ if !self.warm_start => self.first_dqn_episodes.unwrap_or(self.dqn_episodes),
+            _ => self.dqn_episodes,
+        }
+    }
+
+    /// The most rollouts one μ may take: `monte_carlo_episodes` without a precision, else
+    /// `monte_carlo_max_episodes` (20 × `monte_carlo_episodes` unset), never fewer than
+    /// `monte_carlo_episodes`.
+    pub fn most_rollouts(&self) -> usize {
+        match self.monte_carlo_precision {
+            None => self.monte_carlo_episodes,
+            Some(_) => self
+                .monte_carlo_max_episodes
+                .unwrap_or(20 * self.monte_carlo_episodes)
+                .max(self.monte_carlo_episodes),
+        }
+    }
+
+    /// Whether to fly `monte_carlo_episodes` more rollouts of a policy whose μ after `flown`
+    /// rollouts is `mu`, at an iteration whose t is `margin`: while μ's standard error is above
+    /// `monte_carlo_precision` × t and more stay within [`ResolvedConfig::most_rollouts`]; never
+    /// without a precision or a positive, finite margin.
+    pub fn wants_more_rollouts(&self, mu: &FeatureExpectation, flown: usize, margin: f64) -> bool {
+        let Some(precision) = self.monte_carlo_precision else { return false };
+        if flown + self.monte_carlo_episodes > self.most_rollouts()
+            || !(margin.is_finite() && margin > 0.0)
+        {
+            return false;
+        }
+        mu.standard_error() > precision * margin
     }
 }
 

@@ -18,10 +18,11 @@ use crate::learner::mlp::{Optimiser, Workspace};
 use crate::learner::{Backend, Dqn, Learner, Mlp};
 use crate::policy::Policy;
 use crate::random::{Rng, derive_seed};
+use crate::sim::ScenarioChoice;
 use crate::task::Task;
 use crate::training::{
     EpisodeSeeds, TrainingCurve, feature_expectations_by_kind, policy_feature_expectation,
-    train_dqn,
+    policy_feature_sums, train_dqn,
 };
 
 pub use crate::config::{EpisodeBudget, ExperimentConfig, Method, ResolvedConfig, WarmStartFrom};
@@ -148,6 +149,9 @@ pub struct IterationRecord {
     pub dqn: TrainingCurve,
     /// Wall seconds of the iteration.
     pub seconds: f64,
+    /// The Monte-Carlo rollouts `mu` averages (0 in a record made before they were kept).
+    #[serde(default)]
+    pub rollouts: usize,
     /// What computed it.
     #[serde(flatten)]
     pub compute: Compute,
@@ -355,6 +359,11 @@ pub struct IterationJob {
     pub weights: Vec<f64>,
     /// ε at the start of the iteration.
     pub epsilon: f64,
+    /// t before the iteration, the length of μ_E − μ̄ that `weights` points along (0 for
+    /// iteration 0, and in a job made before it was sent): `monte_carlo_precision` rolls out
+    /// until μ's standard error is that fraction of it.
+    #[serde(default)]
+    pub margin: f64,
 }
 
 /// What one iteration produced.
@@ -432,7 +441,7 @@ pub fn run_iteration(
     let curve = train_dqn(
         &mut dqn,
         &mut env,
-        config.dqn_episodes,
+        config.dqn_episodes_at(index),
         &mut epsilon,
         &|episode| seeds.training(index, episode + candidate * 1_000_000),
         &mut rng,
@@ -440,14 +449,7 @@ pub fn run_iteration(
     )?;
     let training_seconds = training.elapsed().as_secs_f64();
     let rollouts = Instant::now();
-    let mu = policy_feature_expectation(
-        &mut env,
-        &mut |state| dqn.greedy(state),
-        config.monte_carlo_episodes,
-        discount,
-        &|rollout| seeds.rollout(index, rollout),
-        cancel,
-    )?;
+    let mu = precise_feature_expectation(&mut env, &mut |state| dqn.greedy(state), job, cancel)?;
     let mu_by_kind = if stratifies(job.task, config) {
         feature_expectations_by_kind(
             &mut env,
@@ -463,6 +465,40 @@ pub fn run_iteration(
     };
     let rollout_seconds = rollouts.elapsed().as_secs_f64();
     Ok(IterationOutput { mu, mu_by_kind, curve, epsilon, dqn, training_seconds, rollout_seconds })
+}
+
+/// μ of an iteration's policy: `monte_carlo_episodes` rollouts, then as many again while
+/// [`ResolvedConfig::wants_more_rollouts`] asks for them (each rollout's world from the
+/// iteration's rollout seeds, so the first rollouts are the same with or without more).
+fn precise_feature_expectation(
+    env: &mut LearningEnv,
+    policy: &mut dyn FnMut(&[f32]) -> usize,
+    job: &IterationJob,
+    cancel: &Cancel,
+) -> Result<FeatureExpectation, Cancelled> {
+    let config = &job.config;
+    let seeds = EpisodeSeeds::new(job.seed);
+    let discount = config.dqn.discount;
+    let dimension = env.feature_map().dimension();
+    let mut sums = Vec::new();
+    let mut flown = 0;
+    loop {
+        let first = flown;
+        let world = |rollout| (seeds.rollout(job.index, first + rollout), ScenarioChoice::Random);
+        sums.extend(policy_feature_sums(
+            env,
+            policy,
+            config.monte_carlo_episodes,
+            discount,
+            &world,
+            cancel,
+        )?);
+        flown += config.monte_carlo_episodes;
+        let mu = FeatureExpectation::from_sums(&sums, dimension);
+        if !config.wants_more_rollouts(&mu, flown, job.margin) {
+            return Ok(mu);
+        }
+    }
 }
 
 /// Rollouts of each kind of combined sequence an iteration's policy flies for
@@ -687,6 +723,7 @@ impl Apprenticeship {
             candidate,
             weights,
             epsilon,
+            margin: if index > 0 { self.margin() } else { 0.0 },
         })
     }
 
@@ -752,6 +789,7 @@ impl Apprenticeship {
             mu_by_kind,
             dqn: curve,
             seconds,
+            rollouts: mu.trajectories,
             compute,
         };
         if job.index > 0

@@ -104,6 +104,15 @@ impl FeatureExpectation {
         }
         FeatureExpectation { mean, std, trajectories: n }
     }
+
+    /// The Monte-Carlo standard error of `mean` as a norm: √(Σ std² / trajectories); 0 with
+    /// fewer than two trajectories.
+    pub fn standard_error(&self) -> f64 {
+        if self.trajectories < 2 {
+            return 0.0;
+        }
+        (self.std.iter().map(|s| s * s).sum::<f64>() / self.trajectories as f64).sqrt()
+    }
 }
 
 /// μ_E of a demonstration set (eq. 5 and 7): each episode's discounted sum over its task's

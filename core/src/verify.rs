@@ -27,7 +27,7 @@ fn seconds(value: f64) -> Result<(), String> {
 
 /// An iteration's feature expectation, training curve, ε and time: μ and its spread hold one
 /// finite entry per feature, each between 0 and the discounted mass of the horizon, the blocks
-/// the task does not own are empty, `rollouts` is the job's number of Monte-Carlo rollouts;
+/// the task does not own are empty, μ is the mean of the job's number of Monte-Carlo rollouts (with `monte_carlo_precision`, a multiple of `monte_carlo_episodes` up to the most it allows);
 /// `mu_by_kind` holds, for each kind of combined sequence, one entry per feature within the
 /// same bounds when the job flies stratified rollouts ([`crate::experiment::stratifies`]; not
 /// for iteration 0), and nothing otherwise; the curve has one entry per DQN episode at most (none for iteration 0), its returns within
@@ -104,14 +104,24 @@ pub fn iteration(
             ));
         }
     }
-    if mu.trajectories != config.monte_carlo_episodes {
-        return Err(format!(
-            "{} rollouts, but the job asks for {}",
-            mu.trajectories, config.monte_carlo_episodes
-        ));
+    let (fewest, most) = if job.index == 0 {
+        (config.monte_carlo_episodes, config.monte_carlo_episodes)
+    } else {
+        (config.monte_carlo_episodes, config.most_rollouts())
+    };
+    if mu.trajectories < fewest || mu.trajectories > most || !mu.trajectories.is_multiple_of(fewest)
+    {
+        return Err(if fewest == most {
+            format!("{} rollouts, but the job asks for {fewest}", mu.trajectories)
+        } else {
+            format!(
+                "{} rollouts, but the job asks for a multiple of {fewest} up to {most}",
+                mu.trajectories
+            )
+        });
     }
     let episodes = curve.returns.len();
-    let allowed = if job.index == 0 { 0 } else { config.dqn_episodes };
+    let allowed = config.dqn_episodes_at(job.index);
     if episodes > allowed {
         return Err(format!(
             "a training curve of {episodes} episodes, but iteration {} trains {allowed}",
@@ -239,6 +249,7 @@ mod tests {
             candidate: 0,
             weights: if index == 0 { Vec::new() } else { weights },
             epsilon: 1.0,
+            margin: if index == 0 { 0.0 } else { 1.0 },
         }
     }
 

@@ -400,6 +400,7 @@ fn selection_takes_the_closest_policy_in_view_in_l1_or_as_asked_in_l2() {
         mu_by_kind: Vec::new(),
         dqn: Default::default(),
         seconds: 0.0,
+        rollouts: 10,
         compute: Default::default(),
     })
     .collect();
@@ -621,6 +622,7 @@ fn a_learner_whose_policy_lost_the_ugvs_is_not_continued_from_after_one_that_kep
                 candidate: 0,
                 weights: Vec::new(),
                 epsilon: config.dqn.epsilon_start,
+                margin: 0.0,
             };
             let mean = mu(*lost_mass);
             let estimate =
@@ -1094,4 +1096,104 @@ fn a_delta_pays_at_half_its_state_or_less() {
     // combined learner at the paper's settings does.
     assert!(!delta_pays(93_408, 122_440));
     assert!(delta_pays(2_446_948, 8_095_432));
+}
+
+/// `first_dqn_episodes` trains a learner that starts fresh for longer (iteration 1, and every
+/// iteration without a warm start); `monte_carlo_precision` rolls a policy out again,
+/// `monte_carlo_episodes` at a time, while its μ's standard error is above that fraction of the
+/// iteration's t, never past `monte_carlo_max_episodes`, and keeps the first rollouts' worlds;
+/// π⁽⁰⁾, a zero margin or no precision fly exactly `monte_carlo_episodes`. A worker's result is
+/// checked against the same rules.
+#[test]
+fn a_fresh_learner_trains_longer_and_rollouts_grow_until_mu_is_precise_enough() {
+    use abs_core::experiment::{Apprenticeship, run_iteration};
+    use abs_core::training::EpisodeSeeds;
+    let base = ExperimentConfig {
+        irl_iterations: Some(3),
+        dqn_episodes: Some(2),
+        first_dqn_episodes: Some(5),
+        monte_carlo_episodes: Some(2),
+        hidden: Some(vec![16]),
+        ..ExperimentConfig::default()
+    };
+    let set = bundled(Task::FixedAltitude);
+    let run = |config: &ExperimentConfig| {
+        experiment::run(Method::Irl, Task::FixedAltitude, &[&set], config, 3, &mut |_| {}).unwrap()
+    };
+    let episodes = |outcome: &experiment::Outcome| -> Vec<usize> {
+        outcome.iterations.iter().map(|record| record.dqn.returns.len()).collect()
+    };
+    let plain = run(&base);
+    assert_eq!(episodes(&plain), [0, 5, 2, 2]);
+    assert!(plain.iterations.iter().all(|record| record.rollouts == 2));
+    let cold = ExperimentConfig { warm_start: Some(false), ..base.clone() };
+    assert_eq!(episodes(&run(&cold)), [0, 5, 5, 5]);
+
+    let precise = ExperimentConfig {
+        monte_carlo_precision: Some(1e-9),
+        monte_carlo_max_episodes: Some(7),
+        ..base.clone()
+    }
+    .resolve(Task::FixedAltitude);
+    assert_eq!(precise.most_rollouts(), 7);
+    assert_eq!(base.resolve(Task::FixedAltitude).most_rollouts(), 2);
+    let mut state =
+        Apprenticeship::new(Method::Irl, Task::FixedAltitude, &[&set], &precise, 4).unwrap();
+    let first = state.job(0).unwrap();
+    let output = run_iteration(&first, None, Learner::Native, &Cancel::never()).unwrap();
+    assert_eq!(output.mu.trajectories, 2, "π⁽⁰⁾ flies the fixed count");
+    state.record(&first, &output.mu, Vec::new(), output.curve, 0.0, Compute::of(Learner::Native));
+    let job = state.job(0).unwrap();
+    assert_eq!(job.index, 1);
+    assert!(job.margin > 0.0 && job.margin == state.margin(), "{}", job.margin);
+    let flown = |job: &experiment::IterationJob| {
+        run_iteration(job, None, Learner::Native, &Cancel::never()).unwrap()
+    };
+    let grown = flown(&job);
+    // Multiples of monte_carlo_episodes up to the cap: 2, 4, 6 (8 would pass 7).
+    assert_eq!(grown.mu.trajectories, 6);
+    assert_eq!(grown.curve.returns.len(), 5);
+    abs_core::verify::iteration(&job, &grown.mu, &[], &grown.curve, grown.epsilon, 1.0).unwrap();
+    let fixed = flown(&experiment::IterationJob { margin: 0.0, ..job.clone() });
+    assert_eq!(fixed.mu.trajectories, 2);
+    let loose = flown(&experiment::IterationJob {
+        config: ExperimentConfig { monte_carlo_precision: Some(100.0), ..base.clone() }
+            .resolve(Task::FixedAltitude),
+        ..job.clone()
+    });
+    assert_eq!(loose.mu.trajectories, 2, "a standard error far below 100 t needs no more");
+    // The first two rollouts are the same worlds with or without more: the six rollouts' mean
+    // is the first two's and the next four's, weighted.
+    let seeds = EpisodeSeeds::new(job.seed);
+    let map = abs_core::features::FeatureMap::new(precise.features, precise.world.camera.height);
+    let mut env = abs_core::environment::LearningEnv::new(
+        Task::FixedAltitude,
+        precise.world,
+        map,
+        precise.dqn.discount,
+    );
+    let mut dqn = grown.dqn.clone();
+    let sums = abs_core::training::policy_feature_sums(
+        &mut env,
+        &mut |state| dqn.greedy(state),
+        6,
+        precise.dqn.discount,
+        &|rollout| (seeds.rollout(1, rollout), abs_core::sim::ScenarioChoice::Random),
+        &Cancel::never(),
+    )
+    .unwrap();
+    let mean = abs_core::irl::FeatureExpectation::from_sums(&sums, map.dimension()).mean;
+    for (a, b) in mean.iter().zip(&grown.mu.mean) {
+        assert!((a - b).abs() <= 1e-9 * a.abs().max(1.0), "{a} {b}");
+    }
+    assert_eq!(
+        fixed.mu.mean,
+        abs_core::irl::FeatureExpectation::from_sums(&sums[..2], map.dimension()).mean
+    );
+    // A worker that flew more than the rules allow is refused.
+    let mut wrong = grown.mu.clone();
+    wrong.trajectories = 8;
+    let error = abs_core::verify::iteration(&job, &wrong, &[], &grown.curve, grown.epsilon, 1.0)
+        .unwrap_err();
+    assert!(error.contains("8 rollouts"), "{error}");
 }

@@ -42,6 +42,7 @@ pub fn train_iteration(
         epsilon: job.epsilon,
         warm_start,
         warm_start_attempt,
+        margin: job.margin,
     }
 }
 
@@ -57,6 +58,9 @@ pub fn iteration_job(message: &v1::TrainIteration) -> Result<IterationJob, Inval
             expected_dimension(&config)
         )));
     }
+    if !(message.margin.is_finite() && message.margin >= 0.0) {
+        return Err(Invalid(format!("margin is {}: t is finite and at least 0", message.margin)));
+    }
     Ok(IterationJob {
         task,
         config,
@@ -65,6 +69,7 @@ pub fn iteration_job(message: &v1::TrainIteration) -> Result<IterationJob, Inval
         candidate: message.candidate as usize,
         weights: message.weights.clone(),
         epsilon: message.epsilon,
+        margin: message.margin,
     })
 }
 
@@ -298,12 +303,17 @@ mod tests {
                 expected_dimension(&ExperimentConfig::default().resolve(Task::Climb))
             ],
             epsilon: 0.5,
+            margin: 2.5,
         };
         let message = train_iteration(&job, vec![1, 2], "a".into());
         assert_eq!(iteration_job(&message), Ok(job));
         let mut short = message.clone();
         short.weights.pop();
         assert!(iteration_job(&short).unwrap_err().0.contains("weights has"));
+        for margin in [f64::NAN, -1.0, f64::INFINITY] {
+            let bad = v1::TrainIteration { margin, ..message.clone() };
+            assert!(iteration_job(&bad).unwrap_err().0.contains("margin is"), "{margin}");
+        }
         let case_ = TestCase { seed: 5, sequence: Some([1, 2, 3, 4]) };
         assert_eq!(case(&test_case(&case_)), Ok(case_));
         let bad = v1::TestCase { seed: 1, sequence: vec![1, 5, 2, 3] };

@@ -347,6 +347,54 @@ fn slow_experiment(coordinator: &Coordinator, demonstrations: &str, iterations: 
     launched.json()["id"].as_str().unwrap().to_owned()
 }
 
+/// `first_dqn_episodes` and `monte_carlo_precision` run the same through the service as in
+/// process: each job carries the t it trains towards over gRPC, the worker flies more rollouts
+/// while μ's standard error is above that fraction of it, the coordinator takes results whose
+/// rollouts the rules allow, and the view says each iteration's rollouts and episodes.
+#[test]
+fn fresh_learners_train_longer_and_rollouts_grow_through_the_service() {
+    let _serial = serial();
+    let database = Database::sqlite();
+    let coordinator = Coordinator::start(&database, &Settings::default());
+    let _worker = coordinator.worker("precise");
+    let fixed = upload_bundled(&coordinator, "fixed-altitude");
+    let config = json!({"irl_iterations": 3, "dqn_episodes": 2, "first_dqn_episodes": 5,
+                        "monte_carlo_episodes": 2, "monte_carlo_precision": 1e-9,
+                        "monte_carlo_max_episodes": 7, "hidden": [16]});
+    let launched = post_json(
+        &coordinator.url("/api/v1/experiments"),
+        &json!({"method": "irl", "task": "fixed-altitude", "demonstrations": [fixed], "seed": 3,
+                "config": config, "evaluation": {"cases": 1}}),
+    );
+    assert_eq!(launched.status, 201, "{}", String::from_utf8_lossy(&launched.body));
+    let id = launched.json()["id"].as_str().unwrap().to_owned();
+    let finished = wait_finished(&coordinator, &id, Duration::from_secs(300));
+    assert_eq!(finished["status"], "succeeded", "{finished:#}");
+    let iterations = finished["iterations"].as_array().unwrap();
+    let rollouts: Vec<u64> = iterations.iter().map(|i| i["rollouts"].as_u64().unwrap()).collect();
+    // π⁽⁰⁾ flies the fixed count; every later one as many as the cap allows (2, 4, 6).
+    assert_eq!(rollouts, [2, 6, 6, 6]);
+    let episodes: Vec<usize> =
+        iterations.iter().map(|i| i["dqn"]["returns"].as_array().map_or(0, Vec::len)).collect();
+    assert_eq!(episodes, [0, 5, 2, 2]);
+    // The same experiment in process records the same μ, bit for bit on one kernel.
+    let sets = [bundled("fixed-altitude")];
+    let local = abs_core::experiment::run(
+        abs_core::experiment::Method::Irl,
+        Task::FixedAltitude,
+        &[&sets[0]],
+        &serde_json::from_value(config).unwrap(),
+        3,
+        &mut |_| {},
+    )
+    .unwrap();
+    for (served, record) in iterations.iter().zip(&local.iterations) {
+        let mu: Vec<f64> = serde_json::from_value(served["mu"].clone()).unwrap();
+        assert_eq!(mu, record.mu, "iteration {}", record.index);
+        assert_eq!(served["rollouts"], record.rollouts);
+    }
+}
+
 /// The job a worker holds, once it holds a training job past iteration 0.
 fn held_training_job(coordinator: &Coordinator, experiment: &str, worker: &str) -> Value {
     wait_for(Duration::from_secs(120), "a leased training job", || {
@@ -1111,6 +1159,13 @@ fn config_bombs_are_refused_by_name_and_the_coordinator_keeps_answering() {
         (json!({"candidates": 100000}), "candidates"),
         (json!({"irl_iterations": 1_000_000_000u64}), "irl_iterations"),
         (json!({"dqn_episodes": 1_000_000_000u64}), "dqn_episodes"),
+        (json!({"first_dqn_episodes": 1_000_000_000u64}), "first_dqn_episodes"),
+        (json!({"first_dqn_episodes": 0}), "first_dqn_episodes"),
+        (json!({"monte_carlo_precision": -1.0}), "monte_carlo_precision"),
+        (
+            json!({"monte_carlo_precision": 0.5, "monte_carlo_max_episodes": 1_000_000_000u64}),
+            "monte_carlo_max_episodes",
+        ),
         (json!({"bc_epochs": 1_000_000_000u64}), "bc_epochs"),
     ];
     for (config, field) in &bombs {

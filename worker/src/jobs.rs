@@ -176,6 +176,7 @@ mod tests {
             candidate: 0,
             weights: Vec::new(),
             epsilon: 1.0,
+            margin: 0.0,
         };
         let message = convert::train_iteration(&job, Vec::new(), String::new());
         let error = train(&message, None, &Cancel::never()).unwrap_err();

@@ -52,6 +52,7 @@ fn record_of(row: &IterationRow) -> Result<IterationRecord> {
         mu_by_kind: serde_json::from_str(&row.mu_by_kind)?,
         dqn: serde_json::from_str(&row.dqn)?,
         seconds: row.seconds,
+        rollouts: row.rollouts.max(0) as usize,
         compute: Compute { backend: row.backend.clone(), kernel: row.kernel.clone() },
     })
 }
@@ -100,6 +101,9 @@ fn resolved(launch: &Launch) -> Result<experiment::ResolvedConfig, Refusal> {
     }
     if config.dqn_episodes == 0 && launch.method != Method::Bc {
         return Err(Refusal::Unprocessable("config.dqn_episodes must be at least 1".into()));
+    }
+    if config.first_dqn_episodes == Some(0) && launch.method != Method::Bc {
+        return Err(Refusal::Unprocessable("config.first_dqn_episodes must be at least 1".into()));
     }
     Ok(config)
 }
@@ -608,6 +612,7 @@ impl Engine {
             seconds: record.seconds,
             backend: record.compute.backend.clone(),
             kernel: record.compute.kernel.clone(),
+            rollouts: record.rollouts as i64,
         };
         let policy = (job.index > 0).then_some(result.policy.as_slice());
         if !q::insert_iteration(tx, row.id, &iteration, policy, job_row.id).await? {

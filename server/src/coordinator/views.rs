@@ -258,6 +258,7 @@ pub(super) async fn experiment_value(
                             mu_by_kind: Vec::new(),
                             dqn: Default::default(),
                             seconds: it.seconds,
+                            rollouts: it.rollouts as usize,
                             compute: Default::default(),
                         };
                         Some(experiment::iteration_convergence(task, config, &expert, &record))
@@ -275,6 +276,7 @@ pub(super) async fn experiment_value(
                     "mu_by_kind": serde_json::from_str::<Value>(&it.mu_by_kind).map_err(internal)?,
                     "dqn": serde_json::from_str::<Value>(&it.dqn).map_err(internal)?,
                     "seconds": it.seconds,
+                    "rollouts": (it.rollouts > 0).then_some(it.rollouts),
                     "backend": (!it.backend.is_empty()).then_some(&it.backend),
                     "kernel": (!it.kernel.is_empty()).then_some(&it.kernel),
                 }))

@@ -83,6 +83,7 @@ const SQLITE_MIGRATIONS: &[(i64, &str, &str)] = &[
         "demonstration_episodes",
         include_str!("../../../../migrations/sqlite/0011_demonstration_episodes.sql"),
     ),
+    (12, "rollouts", include_str!("../../../../migrations/sqlite/0012_rollouts.sql")),
 ];
 const POSTGRES_MIGRATIONS: &[(i64, &str, &str)] = &[
     (1, "initial", include_str!("../../../../migrations/postgres/0001_initial.sql")),
@@ -100,6 +101,7 @@ const POSTGRES_MIGRATIONS: &[(i64, &str, &str)] = &[
         "demonstration_episodes",
         include_str!("../../../../migrations/postgres/0011_demonstration_episodes.sql"),
     ),
+    (12, "rollouts", include_str!("../../../../migrations/postgres/0012_rollouts.sql")),
 ];
 
 /// The server-side limits every Postgres connection of the store sets (unless its URL's
@@ -714,6 +716,8 @@ pub struct IterationRow {
     pub backend: String,
     /// The kernel that computed it (likewise).
     pub kernel: String,
+    /// The rollouts its μ averages (0 for iterations stored before they were kept).
+    pub rollouts: i64,
 }
 
 /// A stored job.

@@ -12,8 +12,8 @@ pub async fn insert_iteration(
 ) -> Result<bool> {
     Ok(sqlx::query(
         "INSERT INTO iterations (experiment_id, idx, t, w, mu, mu_std, dqn, seconds, policy, \
-         job_id, created_at, backend, kernel, mu_by_kind) \
-         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14) \
+         job_id, created_at, backend, kernel, mu_by_kind, rollouts) \
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15) \
          ON CONFLICT (experiment_id, idx) DO NOTHING",
     )
     .bind(experiment)
@@ -30,6 +30,7 @@ pub async fn insert_iteration(
     .bind(&row.backend)
     .bind(&row.kernel)
     .bind(&row.mu_by_kind)
+    .bind(row.rollouts)
     .execute(tx.connection())
     .await?
     .rows_affected()
@@ -39,7 +40,8 @@ pub async fn insert_iteration(
 /// An experiment's iterations, in order.
 pub async fn iterations(tx: &mut Tx, experiment: i64) -> Result<Vec<IterationRow>> {
     let rows = sqlx::query(
-        "SELECT idx, t, w, mu, mu_std, mu_by_kind, dqn, seconds, backend, kernel FROM iterations \
+        "SELECT idx, t, w, mu, mu_std, mu_by_kind, dqn, seconds, backend, kernel, rollouts \
+         FROM iterations \
          WHERE experiment_id = $1 ORDER BY idx",
     )
     .bind(experiment)
@@ -58,6 +60,7 @@ pub async fn iterations(tx: &mut Tx, experiment: i64) -> Result<Vec<IterationRow
                 seconds: row.try_get("seconds")?,
                 backend: row.try_get::<Option<String>, _>("backend")?.unwrap_or_default(),
                 kernel: row.try_get::<Option<String>, _>("kernel")?.unwrap_or_default(),
+                rollouts: row.try_get::<Option<i64>, _>("rollouts")?.unwrap_or_default(),
             })
         })
         .collect()
