@@ -400,7 +400,8 @@ class Client:
 
     def iterations(self, id: str):
         """The experiment's iterations as a pandas DataFrame: ``index``, ``t``, ``seconds``,
-        ``backend``, ``kernel``, and ``w``, ``mu``, ``mu_std``, ``mu_by_kind``, ``dqn`` as objects."""
+        ``rollouts``, ``in_view``, ``distance``, ``lost_reward``, ``backend``, ``kernel``, and
+        ``w``, ``mu``, ``mu_std``, ``mu_by_kind``, ``dqn`` as objects."""
         import pandas
 
         return pandas.DataFrame(self.experiment(id).get("iterations") or [])
