@@ -44,6 +44,9 @@ pub const MAX_WEIGHTS: usize = 4_000_000;
 /// The most episodes `demonstration_episodes` may ask of a set (a set holds fewer: a stored
 /// set is at most the bytes of one upload, and a budget over a set's size is refused at launch).
 pub const MAX_BUDGET_EPISODES: usize = 1_000_000;
+/// The most rollouts one feature expectation may average (`monte_carlo_episodes`, and what
+/// `monte_carlo_precision` may grow it to).
+pub const MAX_ROLLOUTS: usize = 10_000;
 /// The widest task state (combined: cx, cy, ugv_x, ugv_y, ra_i, ra_a).
 const WIDEST_INPUT: usize = 6;
 /// The largest action table (combined).
@@ -113,12 +116,12 @@ pub fn check(config: &ResolvedConfig) -> Result<(), OutOfRange> {
         });
     }
     count("candidates", config.candidates, 1, 16)?;
-    count("monte_carlo_episodes", config.monte_carlo_episodes, 1, 10_000)?;
+    count("monte_carlo_episodes", config.monte_carlo_episodes, 1, MAX_ROLLOUTS)?;
     if let Some(precision) = config.monte_carlo_precision {
         real("monte_carlo_precision", precision, 0.0, 100.0, true)?;
     }
     if let Some(most) = config.monte_carlo_max_episodes {
-        count("monte_carlo_max_episodes", most, config.monte_carlo_episodes, 10_000)?;
+        count("monte_carlo_max_episodes", most, config.monte_carlo_episodes, MAX_ROLLOUTS)?;
     }
     count("bc_epochs", config.bc_epochs, 0, 10_000)?;
     if let Some(budget) = &config.demonstration_episodes {
@@ -251,6 +254,14 @@ mod tests {
             ("world.uav.max_altitude", |c| c.world.uav.max_altitude = f64::INFINITY),
             ("world.uav.mass", |c| c.world.uav.mass = 1e300),
         ];
+        // Unset, the cap on grown rollouts stays within the bound too.
+        let mut most = base.clone();
+        most.monte_carlo_episodes = MAX_ROLLOUTS;
+        most.monte_carlo_precision = Some(0.5);
+        check(&most).unwrap();
+        assert_eq!(most.most_rollouts(), MAX_ROLLOUTS);
+        most.monte_carlo_episodes = 10;
+        assert_eq!(most.most_rollouts(), 200);
         for (field, bomb) in cases {
             let mut config = base.clone();
             bomb(&mut config);

@@ -71,7 +71,8 @@ pub struct ExperimentConfig {
     /// standard error (a norm) is at most this fraction of the iteration's t, the length of
     /// μ_E − μ̄ (unset: `monte_carlo_episodes` rollouts, whatever t is) [choice].
     pub monte_carlo_precision: Option<f64>,
-    /// The most rollouts `monte_carlo_precision` may ask for (20 × `monte_carlo_episodes`).
+    /// The most rollouts `monte_carlo_precision` may ask for (20 × `monte_carlo_episodes`, at
+    /// most 10,000).
     pub monte_carlo_max_episodes: Option<usize>,
     /// Keep the DQN's weights, replay memory and ε across iterations (on; Algorithm 1
     /// initialises the DQN once).
@@ -274,14 +275,16 @@ impl ResolvedConfig {
     }
 
     /// The most rollouts one μ may take: `monte_carlo_episodes` without a precision, else
-    /// `monte_carlo_max_episodes` (20 × `monte_carlo_episodes` unset), never fewer than
-    /// `monte_carlo_episodes`.
+    /// `monte_carlo_max_episodes` (unset: 20 × `monte_carlo_episodes`, at most
+    /// [`MAX_ROLLOUTS`](crate::bounds::MAX_ROLLOUTS)), never fewer than `monte_carlo_episodes`.
     pub fn most_rollouts(&self) -> usize {
         match self.monte_carlo_precision {
             None => self.monte_carlo_episodes,
             Some(_) => self
                 .monte_carlo_max_episodes
-                .unwrap_or(20 * self.monte_carlo_episodes)
+                .unwrap_or(
+                    self.monte_carlo_episodes.saturating_mul(20).min(crate::bounds::MAX_ROLLOUTS),
+                )
                 .max(self.monte_carlo_episodes),
         }
     }

@@ -104,11 +104,8 @@ pub fn iteration(
             ));
         }
     }
-    let (fewest, most) = if job.index == 0 {
-        (config.monte_carlo_episodes, config.monte_carlo_episodes)
-    } else {
-        (config.monte_carlo_episodes, config.most_rollouts())
-    };
+    let fewest = config.monte_carlo_episodes;
+    let most = if job.index == 0 { fewest } else { config.most_rollouts() };
     if mu.trajectories < fewest || mu.trajectories > most || !mu.trajectories.is_multiple_of(fewest)
     {
         return Err(if fewest == most {

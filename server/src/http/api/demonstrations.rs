@@ -164,6 +164,7 @@ pub(crate) async fn generate(
 ) -> ApiResult<Response> {
     let bytes = read_body(raw, JSON_BODY_LIMIT, &state.bodies).await?;
     let request: GenerateBody = parse_json(&headers, &bytes)?;
+    drop(bytes);
     if !(1..=MAX_GENERATED_EPISODES).contains(&request.episodes) {
         return Err(Problem::unprocessable(format!(
             "episodes: 1 to {MAX_GENERATED_EPISODES}, got {}",
