@@ -224,6 +224,15 @@ impl Default for DemonstratorConfig {
 /// Frames kept: enough for the longest delay and one more for differences.
 const HISTORY: usize = 4;
 
+/// The name a generated set takes: `{task}-synthetic-seed{seed}`, with the pilot's level when
+/// one was named (`{task}-synthetic-{skill}-seed{seed}`).
+pub fn synthetic_name(task: Task, skill: Option<Skill>, seed: u64) -> String {
+    match skill {
+        Some(skill) => format!("{task}-synthetic-{skill}-seed{seed}"),
+        None => format!("{task}-synthetic-seed{seed}"),
+    }
+}
+
 /// A seeded synthetic pilot for one task.
 #[derive(Debug, Clone)]
 pub struct Demonstrator {
@@ -541,7 +550,7 @@ pub fn generate(options: &GenerateOptions) -> DemonstrationSet {
     });
     DemonstrationSet {
         task: options.task,
-        name: format!("{}-synthetic-seed{}", options.task, options.seed),
+        name: synthetic_name(options.task, None, options.seed),
         source: "synthetic".to_owned(),
         episodes: slots.into_iter().map(Option::unwrap_or_default).collect(),
     }

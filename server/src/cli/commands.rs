@@ -51,9 +51,7 @@ pub fn demo_generate(request: &Generate<'_>) -> Result<()> {
     options.demonstrator = DemonstratorConfig::of(skill, overrides.as_ref())
         .map_err(|e| anyhow!("--demonstrator: {e}"))?;
     let mut set = generate(&options);
-    if let Some(skill) = skill {
-        set.name = format!("{task}-synthetic-{skill}-seed{seed}");
-    }
+    set.name = abs_core::demonstrator::synthetic_name(task, skill, seed);
     let bytes = demonstration::write(format, &set)?;
     write_atomically(out, &bytes)?;
     eprintln!(

@@ -214,11 +214,8 @@ pub(crate) async fn generate(
         options.threads = 1;
         options.demonstrator = pilot;
         let mut set = abs_core::demonstrator::generate(&options);
-        set.name = match (name, skill) {
-            (Some(name), _) => name,
-            (None, Some(skill)) => format!("{task}-synthetic-{skill}-seed{seed}"),
-            (None, None) => set.name,
-        };
+        set.name =
+            name.unwrap_or_else(|| abs_core::demonstrator::synthetic_name(task, skill, seed));
         set
     })
     .await
