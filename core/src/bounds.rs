@@ -34,6 +34,7 @@
 //! | `world.camera.vertical_fov_degrees` | 1–179° |
 //! | every other number of `world` | finite, magnitude at most 10⁶ |
 
+pub use crate::config::MAX_ROLLOUTS;
 use crate::config::ResolvedConfig;
 use crate::features::FeatureConfig;
 use crate::sim::WorldConfig;
@@ -44,9 +45,6 @@ pub const MAX_WEIGHTS: usize = 4_000_000;
 /// The most episodes `demonstration_episodes` may ask of a set (a set holds fewer: a stored
 /// set is at most the bytes of one upload, and a budget over a set's size is refused at launch).
 pub const MAX_BUDGET_EPISODES: usize = 1_000_000;
-/// The most rollouts one feature expectation may average (`monte_carlo_episodes`, and what
-/// `monte_carlo_precision` may grow it to).
-pub const MAX_ROLLOUTS: usize = 10_000;
 /// The widest task state (combined: cx, cy, ugv_x, ugv_y, ra_i, ra_a).
 const WIDEST_INPUT: usize = 6;
 /// The largest action table (combined).

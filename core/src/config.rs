@@ -160,6 +160,10 @@ impl<'de> Deserialize<'de> for EpisodeBudget {
     }
 }
 
+/// The most rollouts one feature expectation may average (`monte_carlo_episodes`, and what
+/// `monte_carlo_precision` may grow it to); [`crate::bounds`] checks both against it.
+pub const MAX_ROLLOUTS: usize = 10_000;
+
 /// Every setting of an experiment, resolved.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ResolvedConfig {
@@ -276,15 +280,13 @@ impl ResolvedConfig {
 
     /// The most rollouts one μ may take: `monte_carlo_episodes` without a precision, else
     /// `monte_carlo_max_episodes` (unset: 20 × `monte_carlo_episodes`, at most
-    /// [`MAX_ROLLOUTS`](crate::bounds::MAX_ROLLOUTS)), never fewer than `monte_carlo_episodes`.
+    /// [`MAX_ROLLOUTS`]), never fewer than `monte_carlo_episodes`.
     pub fn most_rollouts(&self) -> usize {
         match self.monte_carlo_precision {
             None => self.monte_carlo_episodes,
             Some(_) => self
                 .monte_carlo_max_episodes
-                .unwrap_or(
-                    self.monte_carlo_episodes.saturating_mul(20).min(crate::bounds::MAX_ROLLOUTS),
-                )
+                .unwrap_or(self.monte_carlo_episodes.saturating_mul(20).min(MAX_ROLLOUTS))
                 .max(self.monte_carlo_episodes),
         }
     }
