@@ -26,6 +26,7 @@
 //! | `dqn.warm_up` | 0–`dqn.replay_capacity` |
 //! | `dqn.huber_delta` | 0 < δ ≤ 1,000 |
 //! | `dqn.updates_per_step` | 1–16 |
+//! | `dqn.warm_start_keep` | 0–1 |
 //! | `features.distance_bins`, `features.radius_bins` | 1–64 |
 //! | `features.distance_range`, `features.radius_range` | 0 < r ≤ 10 |
 //! | `world.timing.control_period` | 0.01–10 s |
@@ -144,6 +145,7 @@ pub fn check(config: &ResolvedConfig) -> Result<(), OutOfRange> {
     count("dqn.warm_up", dqn.warm_up, 0, dqn.replay_capacity)?;
     real("dqn.huber_delta", dqn.huber_delta, 0.0, 1_000.0, true)?;
     count("dqn.updates_per_step", dqn.updates_per_step, 1, 16)?;
+    real("dqn.warm_start_keep", dqn.warm_start_keep, 0.0, 1.0, false)?;
     check_features(&config.features)?;
     if config.backend == crate::learner::Backend::Native
         && let Some(device) = config.device

@@ -388,9 +388,15 @@ pub struct IterationOutput {
 
 /// The learner an experiment starts from at iteration `index` without a warm start.
 pub fn fresh_learner(task: Task, config: &ResolvedConfig, seed: u64, index: usize) -> Dqn {
+    Dqn::from_network(config.dqn.clone(), fresh_network(task, config, seed, index))
+}
+
+/// The network of [`fresh_learner`]; also what a warm start mixes in below
+/// `dqn.warm_start_keep` 1.
+fn fresh_network(task: Task, config: &ResolvedConfig, seed: u64, index: usize) -> Mlp {
     let base = derive_seed(seed, 0x1EA2);
     let mut rng = Rng::new(if index <= 1 { base } else { derive_seed(base, index as u64) });
-    Dqn::new(config.dqn.clone(), &network_sizes(task, &config.hidden), &mut rng)
+    Mlp::new(&network_sizes(task, &config.hidden), &mut rng)
 }
 
 /// Run one iteration: train the DQN (warm-started from `warm`, or fresh) for the reward
@@ -408,8 +414,15 @@ pub fn run_iteration(
     let mut env = LearningEnv::new(job.task, config.world, map, discount);
     let seeds = EpisodeSeeds::new(job.seed);
     let index = job.index;
-    let mut dqn =
-        warm.unwrap_or_else(|| fresh_learner(job.task, config, job.seed, index)).on(learner);
+    let keep = config.dqn.warm_start_keep;
+    let mut dqn = match warm {
+        Some(warm) if index > 0 && keep < 1.0 => {
+            warm.shrunk_towards(&fresh_network(job.task, config, job.seed, index), keep)
+        }
+        Some(warm) => warm,
+        None => fresh_learner(job.task, config, job.seed, index),
+    }
+    .on(learner);
     if index == 0 {
         let actions = job.task.action_count();
         let mut random_rng = Rng::new(derive_seed(job.seed, 0x2A4D));

@@ -1197,3 +1197,68 @@ fn a_fresh_learner_trains_longer_and_rollouts_grow_until_mu_is_precise_enough() 
         .unwrap_err();
     assert!(error.contains("8 rollouts"), "{error}");
 }
+
+/// `dqn.warm_start_keep` below 1 mixes a warm-started network with a fresh one and keeps what
+/// the learner has seen: at 0.5 every parameter lies halfway, the target network is the mix, the
+/// replay memory and update count stay; 1 keeps the network as it was.
+#[test]
+fn a_shrunk_warm_start_mixes_in_a_fresh_network_and_keeps_the_replay_memory() {
+    let config = DqnConfig { batch_size: 4, warm_up: 4, ..DqnConfig::default() };
+    let mut rng = Rng::new(5);
+    let mut learner = Dqn::new(config.clone(), &[LENGTH, 16, 2], &mut rng);
+    for step in 0..20 {
+        let next = one_hot((step + 1) % LENGTH);
+        let experience = Experience {
+            state: &one_hot(step % LENGTH),
+            action: step % 2,
+            reward: 0.1,
+            features: RewardFeatures::UNKNOWN,
+            next_state: &next,
+            terminal: false,
+        };
+        learner.observe(&experience, &mut rng);
+    }
+    assert!(learner.updates() > 0);
+    let fresh = Dqn::new(config.clone(), &[LENGTH, 16, 2], &mut Rng::new(9)).network();
+    let before = learner.network();
+    let mixed = learner.clone().shrunk_towards(&fresh, 0.5);
+    for ((m, b), f) in
+        mixed.network().parameters().iter().zip(before.parameters()).zip(fresh.parameters())
+    {
+        assert_eq!(*m, 0.5 * b + 0.5 * f);
+    }
+    assert_eq!(mixed.memory().len(), learner.memory().len());
+    assert_eq!(mixed.updates(), learner.updates());
+    let kept = learner.clone().shrunk_towards(&fresh, 1.0);
+    assert_eq!(kept.network().parameters(), learner.network().parameters());
+
+    // Through the loop: a warm start below 1 trains from the mix, so its network differs from
+    // the plain warm start's, and repeats itself bit for bit.
+    let set = bundled(Task::FixedAltitude);
+    let run = |keep: f64| {
+        let config = ExperimentConfig {
+            irl_iterations: Some(2),
+            dqn_episodes: Some(3),
+            monte_carlo_episodes: Some(2),
+            hidden: Some(vec![16]),
+            dqn: Some(DqnConfig { warm_start_keep: keep, ..DqnConfig::default() }),
+            ..ExperimentConfig::default()
+        };
+        experiment::run(Method::Irl, Task::FixedAltitude, &[&set], &config, 3, &mut |_| {}).unwrap()
+    };
+    let (plain, shrunk) = (run(1.0), run(0.25));
+    let network = |outcome: &experiment::Outcome, index: usize| {
+        outcome.networks[index].parameters().to_vec()
+    };
+    assert_eq!(network(&plain, 1), network(&shrunk, 1), "iteration 1 starts fresh");
+    assert_ne!(network(&plain, 2), network(&shrunk, 2));
+    assert_eq!(network(&run(0.25), 2), network(&shrunk, 2));
+    let refused = ExperimentConfig {
+        dqn: Some(DqnConfig { warm_start_keep: 1.5, ..DqnConfig::default() }),
+        ..ExperimentConfig::default()
+    };
+    let error = experiment::run(Method::Irl, Task::FixedAltitude, &[&set], &refused, 3, &mut |_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(error.contains("dqn.warm_start_keep"), "{error}");
+}

@@ -60,6 +60,12 @@ pub struct DqnConfig {
     /// is an estimate's error, and clamping it keeps such errors from compounding through the
     /// bootstrap.
     pub clip_targets: bool,
+    /// [choice] The share of a warm-started network that is kept (1: the plain warm start). Below
+    /// 1, each warm start mixes the learner's network with a fresh one, `keep · θ + (1 − keep) ·
+    /// θ_fresh` ("shrink and perturb", Ash & Adams 2020), copies it to the target network and
+    /// restarts the optimiser, keeping the replay memory: a learner trained on many earlier
+    /// rewards regains the plasticity a fresh one has without forgetting what it has seen.
+    pub warm_start_keep: f64,
 }
 
 impl Default for DqnConfig {
@@ -81,6 +87,7 @@ impl Default for DqnConfig {
             updates_per_step: 1,
             double: false,
             clip_targets: false,
+            warm_start_keep: 1.0,
         }
     }
 }
@@ -427,6 +434,25 @@ impl Dqn {
             Learner::Tch(_) => unreachable!("a tch learner resolves only in a build with tch"),
         };
         dqn
+    }
+
+    /// The same learner with its online network mixed with `fresh`: `keep · θ + (1 − keep) ·
+    /// θ_fresh` ([`DqnConfig::warm_start_keep`]), copied to the target network, on a restarted
+    /// optimiser; the replay memory and update count are kept, and so are the backend and device.
+    ///
+    /// # Panics
+    /// If `fresh` has other layer sizes than the learner's network.
+    pub fn shrunk_towards(self, fresh: &Mlp, keep: f64) -> Dqn {
+        assert_eq!(fresh.sizes(), &self.sizes[..], "a fresh network of another shape");
+        let on = self.learner_kind();
+        let mut online = self.network();
+        let keep = keep as f32;
+        for (value, fresh) in online.parameters_mut().iter_mut().zip(fresh.parameters()) {
+            *value = keep * *value + (1.0 - keep) * fresh;
+        }
+        let mut dqn = self;
+        dqn.networks = Networks::Native(Box::new(Native::new(&dqn.config, online.clone(), online)));
+        dqn.on(on)
     }
 
     /// The backend and device the learner computes on.

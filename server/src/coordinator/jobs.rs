@@ -580,8 +580,8 @@ impl Engine {
             self.store.insert_learner_state(attempt, job, experiment, state, base).await?
         else {
             return Err(WorkerRefusal::Invalid(format!(
-                "learner_state_base: the learner state is a delta onto attempt {:?}, whose \
-                 state this experiment does not hold",
+                "learner_state_base: the learner state is a delta onto attempt {:?}, which \
+                 is not the state this experiment's iteration warm-started from",
                 base.unwrap_or_default()
             )));
         };

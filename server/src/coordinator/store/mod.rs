@@ -931,12 +931,14 @@ impl Store {
     }
 
     /// Store the learner state a training attempt produced — whole, or (`base`) a delta onto
-    /// the state of that attempt of the same experiment — in a statement of its own before the
-    /// completion's transaction, so the megabytes it weighs are written while no lock is held:
-    /// as a file of the learner-state directory first when there is one, else in the row.
-    /// Storing it twice (a retried completion) keeps the first. Returns the stored state's
-    /// depth (deltas from the nearest whole state), or `None` for a delta whose base the
-    /// experiment does not hold (nothing is stored).
+    /// the state of that attempt, which must be the one the experiment's iterations warm-start
+    /// from now (its `learner_attempt`, the state the job was sent) — in a statement of its own
+    /// before the completion's transaction, so the megabytes it weighs are written while no lock
+    /// is held: as a file of the learner-state directory first when there is one, else in the
+    /// row. Storing it twice (a retried completion) keeps the first. Returns the stored state's
+    /// depth (deltas from the nearest whole state), or `None` for a delta onto any other state
+    /// (another experiment's, an older link of the chain, another candidate's: nothing is
+    /// stored).
     pub async fn insert_learner_state(
         &self,
         attempt: &str,
@@ -955,8 +957,10 @@ impl Store {
             Some(_) => {
                 "INSERT INTO learner_states (attempt_id, job_id, experiment_id, bytes, data, \
                  digest, base_attempt, depth, created_at) SELECT $1, $2, $3, $4, $5, $6, $7, \
-                 b.depth + 1, $8 FROM learner_states b WHERE b.attempt_id = $7 \
-                 AND b.experiment_id = $3 ON CONFLICT (attempt_id) DO NOTHING RETURNING depth"
+                 b.depth + 1, $8 FROM learner_states b JOIN experiments e \
+                 ON e.id = b.experiment_id AND e.learner_attempt = b.attempt_id \
+                 WHERE b.attempt_id = $7 AND b.experiment_id = $3 \
+                 ON CONFLICT (attempt_id) DO NOTHING RETURNING depth"
             }
         };
         let inserted: Option<i64> = sqlx::query_scalar(sql)

@@ -181,8 +181,34 @@ async fn after_an_outage_a_lease_is_pushed_only_by_the_silence_it_lived_through(
     let _ = std::fs::remove_dir_all(directory);
 }
 
+/// Experiments `ids` (running, nothing else that matters here), whose learner states the
+/// tests store.
+async fn experiments(store: &Store, ids: &[i64]) {
+    let mut tx = store.write().await.unwrap();
+    for id in ids {
+        sqlx::query(
+            "INSERT INTO experiments (id, name, method, task, seed, config, status, expert, \
+             cancel_requested, created_at, updated_at) VALUES \
+             ($1, 'e', 'irl', 'climb', 1, '{}', 'running', '[]', 0, 0, 0)",
+        )
+        .bind(id)
+        .execute(tx.connection())
+        .await
+        .unwrap();
+    }
+    tx.commit().await.unwrap();
+}
+
+/// The next iteration of experiment `id` warm-starts from `attempt`'s learner state.
+async fn warm_from(store: &Store, id: i64, attempt: &str) {
+    let mut tx = store.write().await.unwrap();
+    set_progress(&mut tx, id, "{}", Some(attempt)).await.unwrap();
+    tx.commit().await.unwrap();
+}
+
 /// Learner states stored whole and as deltas, in a directory and in the database: a chain
-/// reads back whole state first; a delta onto a state the experiment does not hold is refused;
+/// reads back whole state first; a delta onto any state but the one the experiment
+/// warm-starts from (another experiment's, an older link, another candidate's) is refused;
 /// the state an experiment keeps keeps its chain, and whatever a committed transaction deleted
 /// loses its file; a delta made whole ends its chain; the sweep removes only files no row
 /// names.
@@ -196,17 +222,31 @@ async fn learner_state_chains_keep_what_they_compose_from_and_nothing_else() {
         let files =
             || -> usize { store.state_dir().map_or(0, |d| std::fs::read_dir(d).unwrap().count()) };
         let id = |n: u8| format!("00000000-0000-0000-0000-00000000000{n}");
+        experiments(&store, &[7, 8]).await;
         assert_eq!(
             store.insert_learner_state(&id(1), 1, 7, b"whole", None).await.unwrap(),
             Some(0)
         );
+        // Before any iteration warm-starts from attempt 1, no delta applies to it.
+        assert_eq!(
+            store.insert_learner_state(&id(2), 2, 7, b"delta 2", Some(&id(1))).await.unwrap(),
+            None
+        );
+        warm_from(&store, 7, &id(1)).await;
         assert_eq!(
             store.insert_learner_state(&id(2), 2, 7, b"delta 2", Some(&id(1))).await.unwrap(),
             Some(1)
         );
+        warm_from(&store, 7, &id(2)).await;
         assert_eq!(
             store.insert_learner_state(&id(3), 3, 7, b"delta 3", Some(&id(2))).await.unwrap(),
             Some(2)
+        );
+        // Attempt 1 is still stored (a link of 2's chain), but the iteration warm-started from
+        // attempt 2: a delta onto 1 is not this iteration's, and nothing of it stays.
+        assert_eq!(
+            store.insert_learner_state(&id(6), 6, 7, b"delta 6", Some(&id(1))).await.unwrap(),
+            None
         );
         // A retried completion keeps what was stored first.
         assert_eq!(
@@ -291,8 +331,10 @@ async fn learner_states_under_the_inline_size_stay_in_their_rows() {
     let root = store.state_dir().expect("an SQLite file keeps its states beside it").to_owned();
     let files = || std::fs::read_dir(&root).unwrap().count();
     let id = |n: u8| format!("00000000-0000-0000-0000-00000000000{n}");
+    experiments(&store, &[7]).await;
     store.insert_learner_state(&id(1), 1, 7, b"8 bytes!", None).await.unwrap();
     assert_eq!(files(), 1);
+    warm_from(&store, 7, &id(1)).await;
     store.insert_learner_state(&id(2), 2, 7, b"7 bytes", Some(&id(1))).await.unwrap();
     assert_eq!(files(), 1);
     let mut tx = store.read().await.unwrap();
