@@ -572,7 +572,7 @@ impl Engine {
         attempt: &str,
         job: i64,
         experiment: i64,
-        state: &[u8],
+        state: Vec<u8>,
         base: Option<&str>,
         config: &abs_core::learner::DqnConfig,
     ) -> Result<(), WorkerRefusal> {
@@ -593,7 +593,7 @@ impl Engine {
                 links
             };
             if let Some(whole) = self.compose(links, config).await? {
-                self.store.make_whole(attempt, &whole).await?;
+                self.store.make_whole(attempt, whole).await?;
                 self.counters.states_made_whole.fetch_add(1, Ordering::Relaxed);
             }
         }
@@ -691,7 +691,7 @@ impl Engine {
                     if base.is_some() {
                         self.counters.state_deltas.fetch_add(1, Ordering::Relaxed);
                     }
-                    self.store_state(attempt, row.id, experiment, &state, base, &dqn).await?;
+                    self.store_state(attempt, row.id, experiment, state, base, &dqn).await?;
                 }
                 Ok(Checked::Train { result: Box::new(checked), stored })
             }

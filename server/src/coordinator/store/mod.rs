@@ -944,9 +944,10 @@ impl Store {
         attempt: &str,
         job: i64,
         experiment: i64,
-        data: &[u8],
+        data: Vec<u8>,
         base: Option<&str>,
     ) -> Result<Option<i64>> {
+        let bytes = data.len() as i64;
         let (digest, inline) = self.put_state(attempt, data).await?;
         let sql = match base {
             None => {
@@ -967,7 +968,7 @@ impl Store {
             .bind(attempt)
             .bind(job)
             .bind(experiment)
-            .bind(data.len() as i64)
+            .bind(bytes)
             .bind(inline)
             .bind(digest.as_deref())
             .bind(base)
@@ -992,36 +993,38 @@ impl Store {
     }
 
     /// Write a state's bytes where states are kept: a file (its digest returned, nothing for
-    /// the row) or, without a directory or for a state under the inline size, the row itself.
-    async fn put_state(&self, attempt: &str, data: &[u8]) -> Result<(Option<String>, Vec<u8>)> {
+    /// the row) or, without a directory or for a state under the inline size, the row itself
+    /// (the bytes handed back, never copied).
+    async fn put_state(&self, attempt: &str, data: Vec<u8>) -> Result<(Option<String>, Vec<u8>)> {
         match &self.states {
             Some(states) if data.len() >= self.inline_below => {
                 let states = states.clone();
-                let (attempt, data) = (attempt.to_owned(), data.to_vec());
+                let attempt = attempt.to_owned();
                 let digest = tokio::task::spawn_blocking(move || states.write(&attempt, &data))
                     .await
                     .context("writing a learner state")??;
                 Ok((Some(digest), Vec::new()))
             }
-            _ => Ok((None, data.to_vec())),
+            _ => Ok((None, data)),
         }
     }
 
     /// Replace a stored delta by the whole state it composes to (`data`), so that its chain
     /// can go.
-    pub async fn make_whole(&self, attempt: &str, data: &[u8]) -> Result<()> {
+    pub async fn make_whole(&self, attempt: &str, data: Vec<u8>) -> Result<()> {
         let old: Option<Option<String>> =
             sqlx::query_scalar("SELECT digest FROM learner_states WHERE attempt_id = $1")
                 .bind(attempt)
                 .fetch_optional(&self.pool)
                 .await?;
+        let bytes = data.len() as i64;
         let (digest, inline) = self.put_state(attempt, data).await?;
         sqlx::query(
             "UPDATE learner_states SET base_attempt = NULL, depth = 0, bytes = $2, data = $3, \
              digest = $4 WHERE attempt_id = $1",
         )
         .bind(attempt)
-        .bind(data.len() as i64)
+        .bind(bytes)
         .bind(inline)
         .bind(digest.as_deref())
         .execute(&self.pool)

@@ -224,41 +224,41 @@ async fn learner_state_chains_keep_what_they_compose_from_and_nothing_else() {
         let id = |n: u8| format!("00000000-0000-0000-0000-00000000000{n}");
         experiments(&store, &[7, 8]).await;
         assert_eq!(
-            store.insert_learner_state(&id(1), 1, 7, b"whole", None).await.unwrap(),
+            store.insert_learner_state(&id(1), 1, 7, b"whole".to_vec(), None).await.unwrap(),
             Some(0)
         );
         // Before any iteration warm-starts from attempt 1, no delta applies to it.
         assert_eq!(
-            store.insert_learner_state(&id(2), 2, 7, b"delta 2", Some(&id(1))).await.unwrap(),
+            store.insert_learner_state(&id(2), 2, 7, b"delta 2".to_vec(), Some(&id(1))).await.unwrap(),
             None
         );
         warm_from(&store, 7, &id(1)).await;
         assert_eq!(
-            store.insert_learner_state(&id(2), 2, 7, b"delta 2", Some(&id(1))).await.unwrap(),
+            store.insert_learner_state(&id(2), 2, 7, b"delta 2".to_vec(), Some(&id(1))).await.unwrap(),
             Some(1)
         );
         warm_from(&store, 7, &id(2)).await;
         assert_eq!(
-            store.insert_learner_state(&id(3), 3, 7, b"delta 3", Some(&id(2))).await.unwrap(),
+            store.insert_learner_state(&id(3), 3, 7, b"delta 3".to_vec(), Some(&id(2))).await.unwrap(),
             Some(2)
         );
         // Attempt 1 is still stored (a link of 2's chain), but the iteration warm-started from
         // attempt 2: a delta onto 1 is not this iteration's, and nothing of it stays.
         assert_eq!(
-            store.insert_learner_state(&id(6), 6, 7, b"delta 6", Some(&id(1))).await.unwrap(),
+            store.insert_learner_state(&id(6), 6, 7, b"delta 6".to_vec(), Some(&id(1))).await.unwrap(),
             None
         );
         // A retried completion keeps what was stored first.
         assert_eq!(
-            store.insert_learner_state(&id(3), 3, 7, b"delta 3", Some(&id(2))).await.unwrap(),
+            store.insert_learner_state(&id(3), 3, 7, b"delta 3".to_vec(), Some(&id(2))).await.unwrap(),
             Some(2)
         );
         // A delta onto a state of another experiment is not stored, nor its file kept.
         assert_eq!(
-            store.insert_learner_state(&id(4), 4, 8, b"delta 4", Some(&id(1))).await.unwrap(),
+            store.insert_learner_state(&id(4), 4, 8, b"delta 4".to_vec(), Some(&id(1))).await.unwrap(),
             None
         );
-        store.insert_learner_state(&id(5), 5, 7, b"other candidate", None).await.unwrap();
+        store.insert_learner_state(&id(5), 5, 7, b"other candidate".to_vec(), None).await.unwrap();
         assert_eq!(files(), if in_directory { 4 } else { 0 });
 
         let mut tx = store.read().await.unwrap();
@@ -286,7 +286,7 @@ async fn learner_state_chains_keep_what_they_compose_from_and_nothing_else() {
         assert_eq!(left(store.clone()).await, [id(1), id(2), id(3)]);
 
         // Made whole, attempt 3 needs nothing else; its chain goes at the next progress.
-        store.make_whole(&id(3), b"whole 3").await.unwrap();
+        store.make_whole(&id(3), b"whole 3".to_vec()).await.unwrap();
         let mut tx = store.write().await.unwrap();
         let chain = learner_chain(&mut tx, &id(3)).await.unwrap();
         assert_eq!(chain.len(), 1);
@@ -332,10 +332,10 @@ async fn learner_states_under_the_inline_size_stay_in_their_rows() {
     let files = || std::fs::read_dir(&root).unwrap().count();
     let id = |n: u8| format!("00000000-0000-0000-0000-00000000000{n}");
     experiments(&store, &[7]).await;
-    store.insert_learner_state(&id(1), 1, 7, b"8 bytes!", None).await.unwrap();
+    store.insert_learner_state(&id(1), 1, 7, b"8 bytes!".to_vec(), None).await.unwrap();
     assert_eq!(files(), 1);
     warm_from(&store, 7, &id(1)).await;
-    store.insert_learner_state(&id(2), 2, 7, b"7 bytes", Some(&id(1))).await.unwrap();
+    store.insert_learner_state(&id(2), 2, 7, b"7 bytes".to_vec(), Some(&id(1))).await.unwrap();
     assert_eq!(files(), 1);
     let mut tx = store.read().await.unwrap();
     let chain = learner_chain(&mut tx, &id(2)).await.unwrap();
