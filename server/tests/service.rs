@@ -347,10 +347,11 @@ fn slow_experiment(coordinator: &Coordinator, demonstrations: &str, iterations: 
     launched.json()["id"].as_str().unwrap().to_owned()
 }
 
-/// `first_dqn_episodes` and `monte_carlo_precision` run the same through the service as in
-/// process: each job carries the t it trains towards over gRPC, the worker flies more rollouts
-/// while μ's standard error is above that fraction of it, the coordinator takes results whose
-/// rollouts the rules allow, and the view says each iteration's rollouts and episodes.
+/// `first_dqn_episodes`, `monte_carlo_precision` and `dqn.warm_start_keep` run the same
+/// through the service as in process: each job carries the t it trains towards over gRPC, the
+/// worker flies more rollouts while μ's standard error is above that fraction of it and mixes a
+/// fresh network into each warm start, the coordinator takes results whose rollouts the rules
+/// allow, and the view says each iteration's rollouts and episodes. A keep above 1 is refused.
 #[test]
 fn fresh_learners_train_longer_and_rollouts_grow_through_the_service() {
     let _serial = serial();
@@ -360,7 +361,15 @@ fn fresh_learners_train_longer_and_rollouts_grow_through_the_service() {
     let fixed = upload_bundled(&coordinator, "fixed-altitude");
     let config = json!({"irl_iterations": 3, "dqn_episodes": 2, "first_dqn_episodes": 5,
                         "monte_carlo_episodes": 2, "monte_carlo_precision": 1e-9,
-                        "monte_carlo_max_episodes": 7, "hidden": [16]});
+                        "monte_carlo_max_episodes": 7, "hidden": [16],
+                        "dqn": {"warm_start_keep": 0.5}});
+    let refused = post_json(
+        &coordinator.url("/api/v1/experiments"),
+        &json!({"method": "irl", "task": "fixed-altitude", "demonstrations": [fixed], "seed": 3,
+                "config": {"dqn": {"warm_start_keep": 1.5}}}),
+    );
+    assert_eq!(refused.status, 422, "{}", String::from_utf8_lossy(&refused.body));
+    assert!(String::from_utf8_lossy(&refused.body).contains("dqn.warm_start_keep"));
     let launched = post_json(
         &coordinator.url("/api/v1/experiments"),
         &json!({"method": "irl", "task": "fixed-altitude", "demonstrations": [fixed], "seed": 3,
