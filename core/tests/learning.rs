@@ -1247,9 +1247,8 @@ fn a_shrunk_warm_start_mixes_in_a_fresh_network_and_keeps_the_replay_memory() {
         experiment::run(Method::Irl, Task::FixedAltitude, &[&set], &config, 3, &mut |_| {}).unwrap()
     };
     let (plain, shrunk) = (run(1.0), run(0.25));
-    let network = |outcome: &experiment::Outcome, index: usize| {
-        outcome.networks[index].parameters().to_vec()
-    };
+    let network =
+        |outcome: &experiment::Outcome, index: usize| outcome.networks[index].parameters().to_vec();
     assert_eq!(network(&plain, 1), network(&shrunk, 1), "iteration 1 starts fresh");
     assert_ne!(network(&plain, 2), network(&shrunk, 2));
     assert_eq!(network(&run(0.25), 2), network(&shrunk, 2));
@@ -1257,8 +1256,9 @@ fn a_shrunk_warm_start_mixes_in_a_fresh_network_and_keeps_the_replay_memory() {
         dqn: Some(DqnConfig { warm_start_keep: 1.5, ..DqnConfig::default() }),
         ..ExperimentConfig::default()
     };
-    let error = experiment::run(Method::Irl, Task::FixedAltitude, &[&set], &refused, 3, &mut |_| {})
-        .unwrap_err()
-        .to_string();
+    let error =
+        experiment::run(Method::Irl, Task::FixedAltitude, &[&set], &refused, 3, &mut |_| {})
+            .unwrap_err()
+            .to_string();
     assert!(error.contains("dqn.warm_start_keep"), "{error}");
 }

@@ -229,33 +229,51 @@ async fn learner_state_chains_keep_what_they_compose_from_and_nothing_else() {
         );
         // Before any iteration warm-starts from attempt 1, no delta applies to it.
         assert_eq!(
-            store.insert_learner_state(&id(2), 2, 7, b"delta 2".to_vec(), Some(&id(1))).await.unwrap(),
+            store
+                .insert_learner_state(&id(2), 2, 7, b"delta 2".to_vec(), Some(&id(1)))
+                .await
+                .unwrap(),
             None
         );
         warm_from(&store, 7, &id(1)).await;
         assert_eq!(
-            store.insert_learner_state(&id(2), 2, 7, b"delta 2".to_vec(), Some(&id(1))).await.unwrap(),
+            store
+                .insert_learner_state(&id(2), 2, 7, b"delta 2".to_vec(), Some(&id(1)))
+                .await
+                .unwrap(),
             Some(1)
         );
         warm_from(&store, 7, &id(2)).await;
         assert_eq!(
-            store.insert_learner_state(&id(3), 3, 7, b"delta 3".to_vec(), Some(&id(2))).await.unwrap(),
+            store
+                .insert_learner_state(&id(3), 3, 7, b"delta 3".to_vec(), Some(&id(2)))
+                .await
+                .unwrap(),
             Some(2)
         );
         // Attempt 1 is still stored (a link of 2's chain), but the iteration warm-started from
         // attempt 2: a delta onto 1 is not this iteration's, and nothing of it stays.
         assert_eq!(
-            store.insert_learner_state(&id(6), 6, 7, b"delta 6".to_vec(), Some(&id(1))).await.unwrap(),
+            store
+                .insert_learner_state(&id(6), 6, 7, b"delta 6".to_vec(), Some(&id(1)))
+                .await
+                .unwrap(),
             None
         );
         // A retried completion keeps what was stored first.
         assert_eq!(
-            store.insert_learner_state(&id(3), 3, 7, b"delta 3".to_vec(), Some(&id(2))).await.unwrap(),
+            store
+                .insert_learner_state(&id(3), 3, 7, b"delta 3".to_vec(), Some(&id(2)))
+                .await
+                .unwrap(),
             Some(2)
         );
         // A delta onto a state of another experiment is not stored, nor its file kept.
         assert_eq!(
-            store.insert_learner_state(&id(4), 4, 8, b"delta 4".to_vec(), Some(&id(1))).await.unwrap(),
+            store
+                .insert_learner_state(&id(4), 4, 8, b"delta 4".to_vec(), Some(&id(1)))
+                .await
+                .unwrap(),
             None
         );
         store.insert_learner_state(&id(5), 5, 7, b"other candidate".to_vec(), None).await.unwrap();
