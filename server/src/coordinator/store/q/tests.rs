@@ -277,6 +277,14 @@ async fn learner_state_chains_keep_what_they_compose_from_and_nothing_else() {
             None
         );
         store.insert_learner_state(&id(5), 5, 7, b"other candidate".to_vec(), None).await.unwrap();
+        assert_eq!(
+            store
+                .insert_learner_state(&id(6), 6, 7, b"delta 6".to_vec(), Some(&id(5)))
+                .await
+                .unwrap(),
+            None,
+            "a delta onto another candidate's state"
+        );
         assert_eq!(files(), if in_directory { 4 } else { 0 });
 
         let mut tx = store.read().await.unwrap();
