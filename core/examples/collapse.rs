@@ -113,7 +113,8 @@ fn main() -> Result<(), Box<dyn Error>> {
             .fold((0, f64::NEG_INFINITY), |a, b| if b.1 > a.1 { b } else { a });
         // The Monte-Carlo standard error of this iteration's μ, as a norm: the noise floor t
         // meets once μ̄ is that close to μ_E.
-        let rollouts = resolved.monte_carlo_episodes as f64;
+        // (The rollouts it averages: more than `monte_carlo_episodes` under a precision.)
+        let rollouts = record.rollouts.max(1) as f64;
         let noise = record.mu_std.iter().map(|s| s * s / rollouts).sum::<f64>().sqrt();
         writeln!(
             out,

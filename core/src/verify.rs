@@ -27,11 +27,13 @@ fn seconds(value: f64) -> Result<(), String> {
 
 /// An iteration's feature expectation, training curve, ε and time: μ and its spread hold one
 /// finite entry per feature, each between 0 and the discounted mass of the horizon, the blocks
-/// the task does not own are empty, μ is the mean of the job's number of Monte-Carlo rollouts (with `monte_carlo_precision`, a multiple of `monte_carlo_episodes` up to the most it allows);
+/// the task does not own are empty, μ is the mean of the job's number of Monte-Carlo rollouts
+/// (with `monte_carlo_precision`, a multiple of `monte_carlo_episodes` up to the most it allows);
 /// `mu_by_kind` holds, for each kind of combined sequence, one entry per feature within the
 /// same bounds when the job flies stratified rollouts ([`crate::experiment::stratifies`]; not
-/// for iteration 0), and nothing otherwise; the curve has one entry per DQN episode at most (none for iteration 0), its returns within
-/// what a unit-norm reward can add up to over the horizon, its losses finite and not negative,
+/// for iteration 0), and nothing otherwise; the curve has one entry per DQN episode at most
+/// (none for iteration 0), its returns within what a unit-norm reward can add up to over the
+/// horizon, its losses finite and not negative,
 /// its ε (and the ε after the iteration) within 0 to 1.
 pub fn iteration(
     job: &IterationJob,
