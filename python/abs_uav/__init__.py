@@ -10,6 +10,8 @@
 - :class:`Client`: the experiment service (``abs up``) from Python.
 """
 
+from typing import Any
+
 from . import _native, datasets
 from .client import Client, ServiceError
 from .demonstrations import Demonstrations, Episode, episode_features, load_trajectories, read_demonstrations
@@ -28,7 +30,7 @@ def demo_world_seed(seed: int, index: int) -> int:
     return _native.demo_world_seed(seed_value(seed), index)
 
 
-def __getattr__(name):
+def __getattr__(name: str) -> Any:
     if name in ("AbsVectorEnv", "make_vec"):
         from . import vector
 

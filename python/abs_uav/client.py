@@ -22,9 +22,14 @@ import ssl
 import urllib.error
 import urllib.parse
 import urllib.request
-from typing import Any, Dict, Iterator, List, Optional, Union
+from typing import IO, Any, Dict, Iterator, List, Optional, Union, cast
 
 from .policy import Policy
+
+#: A JSON object as the service sends and takes it.
+JSON = Dict[str, Any]
+#: A file's path.
+Path = Union[str, "os.PathLike[str]"]
 
 #: Every (method, path) this client calls, as the OpenAPI document names them.
 ROUTES = [
@@ -66,7 +71,7 @@ _CONTENT_TYPES = {".json": "application/json", ".csv": "text/csv", ".npz": "appl
 class ServiceError(Exception):
     """A refusal of the service: ``status`` and its problem document's ``detail``."""
 
-    def __init__(self, status: int, detail: str, problem: Optional[dict] = None):
+    def __init__(self, status: int, detail: str, problem: Optional[JSON] = None):
         super().__init__(f"{status}: {detail}")
         self.status = status
         self.detail = detail
@@ -80,7 +85,7 @@ class Client:
         self,
         url: str = "http://127.0.0.1:8080",
         token: Optional[str] = None,
-        ca: Optional[Union[str, os.PathLike]] = None,
+        ca: Optional[Path] = None,
         timeout: float = 30.0,
     ):
         parsed = urllib.parse.urlparse(url)
@@ -94,7 +99,8 @@ class Client:
     # The transport.
 
     def _request(self, method: str, path: str, body: Optional[bytes] = None, content_type: Optional[str] = None,
-                 query: Optional[dict] = None, timeout: Optional[float] = None, accept: str = "application/json"):
+                 query: Optional[JSON] = None, timeout: Optional[float] = None,
+                 accept: str = "application/json") -> IO[bytes]:
         url = self.url + path
         if query:
             url += "?" + urllib.parse.urlencode({k: v for k, v in query.items() if v is not None})
@@ -105,7 +111,8 @@ class Client:
         if self.token:
             request.add_header("Authorization", f"Bearer {self.token}")
         try:
-            return urllib.request.urlopen(request, timeout=timeout or self.timeout, context=self._context)
+            response: IO[bytes] = urllib.request.urlopen(request, timeout=timeout or self.timeout, context=self._context)
+            return response
         except urllib.error.HTTPError as error:
             text = error.read().decode("utf-8", "replace")
             try:
@@ -115,22 +122,22 @@ class Client:
                 problem, detail = None, text
             raise ServiceError(error.code, detail, problem) from None
 
-    def _json(self, method: str, path: str, payload: Any = None, **kwargs) -> Any:
+    def _json(self, method: str, path: str, payload: Any = None, **kwargs: Any) -> JSON:
         body = None if payload is None else json.dumps(payload, allow_nan=False).encode()
         if body is None and method == "post":
             # An action without a body (cancel, resume, re-run) still says it speaks JSON.
             body = b""
         with self._request(method, path, body, "application/json" if body is not None else None, **kwargs) as response:
             text = response.read()
-        return json.loads(text) if text else None
+        return cast(JSON, json.loads(text)) if text else {}
 
     # Demonstrations and tasks.
 
-    def tasks(self) -> dict:
+    def tasks(self) -> JSON:
         return self._json("get", "/api/v1/tasks")
 
-    def upload_demonstrations(self, path: Union[str, os.PathLike], task: Optional[str] = None,
-                              name: Optional[str] = None) -> dict:
+    def upload_demonstrations(self, path: Path, task: Optional[str] = None,
+                              name: Optional[str] = None) -> JSON:
         """Upload a JSON, CSV or NPZ file (CSV and NPZ with ``task``); the stored set's view."""
         path = pathlib.Path(path)
         content_type = _CONTENT_TYPES.get(path.suffix.lower())
@@ -138,10 +145,10 @@ class Client:
             raise ValueError(f"path: a .json, .csv or .npz file, got {path.name!r}")
         query = {"task": task, "name": name or path.stem}
         with self._request("post", "/api/v1/demonstrations", path.read_bytes(), content_type, query=query) as response:
-            return json.loads(response.read())
+            return cast(JSON, json.loads(response.read()))
 
     def generate_demonstrations(self, task: str, episodes: int, seed: int = 1, skill: Optional[str] = None,
-                                demonstrator: Optional[dict] = None, name: Optional[str] = None) -> dict:
+                                demonstrator: Optional[JSON] = None, name: Optional[str] = None) -> JSON:
         """Have the service fly a synthetic set (as ``abs demo generate`` does) and store it: ``skill``
         ``expert``, ``human`` or ``novice``, ``demonstrator`` settings over the level's; the set's view."""
         body: Dict[str, Any] = {"task": task, "episodes": episodes, "seed": seed}
@@ -150,10 +157,10 @@ class Client:
                 body[key] = value
         return self._json("post", "/api/v1/demonstrations/generate", body)
 
-    def demonstrations(self) -> List[dict]:
-        return self._json("get", "/api/v1/demonstrations")["items"]
+    def demonstrations(self) -> List[JSON]:
+        return cast(List[JSON], self._json("get", "/api/v1/demonstrations")["items"])
 
-    def download_demonstrations(self, id: str, out: Union[str, os.PathLike], format: str = "json",
+    def download_demonstrations(self, id: str, out: Path, format: str = "json",
                                 dataset_id: Optional[str] = None) -> pathlib.Path:
         """``GET /demonstrations/{id}/episodes?format=``: ``json``, ``csv`` or ``npz`` written to the
         file ``out``; ``imitation`` (imitation's Hugging Face ``datasets`` directory) or ``minari`` (a
@@ -199,8 +206,8 @@ class Client:
     # Experiments and comparisons.
 
     def launch_experiment(self, method: str, task: str, demonstrations: List[str], seed: int = 1,
-                          config: Optional[dict] = None, evaluation: Optional[dict] = None,
-                          name: Optional[str] = None) -> dict:
+                          config: Optional[JSON] = None, evaluation: Optional[JSON] = None,
+                          name: Optional[str] = None) -> JSON:
         """``POST /experiments``: ``method`` ``abs`` | ``irl`` | ``bc``; unset config fields take the
         paper's defaults for the task."""
         body: Dict[str, Any] = {"method": method, "task": task, "demonstrations": [str(d) for d in demonstrations],
@@ -210,50 +217,50 @@ class Client:
                 body[key] = value
         return self._json("post", "/api/v1/experiments", body)
 
-    def launch_comparison(self, **body) -> dict:
+    def launch_comparison(self, **body: Any) -> JSON:
         """``POST /comparisons`` with the request's fields (``name``, ``seeds``, ``demonstrations``
         by task, ``bc``, ``primitive_irl``, ``config``, ...)."""
         return self._json("post", "/api/v1/comparisons", body)
 
-    def experiment(self, id: str) -> dict:
+    def experiment(self, id: str) -> JSON:
         return self._json("get", f"/api/v1/experiments/{_id(id)}")
 
-    def experiments(self, tag: Optional[str] = None) -> List[dict]:
+    def experiments(self, tag: Optional[str] = None) -> List[JSON]:
         """The experiments (the first page), or only those tagged ``tag``."""
-        return self._json("get", "/api/v1/experiments", query={"tag": tag})["items"]
+        return cast(List[JSON], self._json("get", "/api/v1/experiments", query={"tag": tag})["items"])
 
-    def comparisons(self, tag: Optional[str] = None) -> List[dict]:
+    def comparisons(self, tag: Optional[str] = None) -> List[JSON]:
         """The comparisons (the first page), or only those tagged ``tag``."""
-        return self._json("get", "/api/v1/comparisons", query={"tag": tag})["items"]
+        return cast(List[JSON], self._json("get", "/api/v1/comparisons", query={"tag": tag})["items"])
 
     def label(self, id: str, tags: Optional[List[str]] = None, note: Optional[str] = None,
-              comparison: bool = False) -> dict:
+              comparison: bool = False) -> JSON:
         """Replace an experiment's (or with ``comparison=True`` a comparison's) tags and/or note;
         returns ``{"id", "tags", "note"}``."""
         body = {key: value for key, value in (("tags", tags), ("note", note)) if value is not None}
         kind = "comparisons" if comparison else "experiments"
         return self._json("patch", f"/api/v1/{kind}/{_id(id)}", body)
 
-    def extend(self, id: str, irl_iterations: int) -> dict:
+    def extend(self, id: str, irl_iterations: int) -> JSON:
         """``POST /experiments/{id}/extend``: continue a finished experiment from its checkpoint
         to ``irl_iterations`` in all."""
         return self._json("post", f"/api/v1/experiments/{_id(id)}/extend", {"irl_iterations": irl_iterations})
 
-    def resume(self, id: str) -> dict:
+    def resume(self, id: str) -> JSON:
         """``POST /experiments/{id}/resume``: restart a failed or cancelled experiment from its last
         recorded iteration."""
         return self._json("post", f"/api/v1/experiments/{_id(id)}/resume")
 
-    def compare(self, a: str, b: str) -> dict:
+    def compare(self, a: str, b: str) -> JSON:
         """``GET /compare``: two experiments' resolved configs as a diff (only what differs), their
         curves and their evaluations side by side."""
         return self._json("get", "/api/v1/compare", query={"a": _id(a), "b": _id(b)})
 
     # Sweeps.
 
-    def launch_sweep(self, seeds: List[int], grid: Optional[dict] = None, comparison: Optional[dict] = None,
-                     experiment: Optional[dict] = None, name: Optional[str] = None,
-                     random: Optional[dict] = None) -> dict:
+    def launch_sweep(self, seeds: List[int], grid: Optional[JSON] = None, comparison: Optional[JSON] = None,
+                     experiment: Optional[JSON] = None, name: Optional[str] = None,
+                     random: Optional[JSON] = None) -> JSON:
         """``POST /sweeps``: a base ``comparison`` (as :meth:`launch_comparison` takes it, without
         seeds) or ``experiment`` (as :meth:`launch_experiment`'s body, without its seed), a ``grid``
         of dotted config paths to lists of values, the ``seeds`` every point runs, and optionally
@@ -265,24 +272,24 @@ class Client:
                 body[key] = value
         return self._json("post", "/api/v1/sweeps", body)
 
-    def sweep(self, id: str) -> dict:
+    def sweep(self, id: str) -> JSON:
         """The sweep with its grouped table (``rows``: per grid point, task and role, each figure's
         mean, sd, min, max and the seeds it rests on), its experiments and counts."""
         return self._json("get", f"/api/v1/sweeps/{_id(id)}")
 
-    def sweeps(self, tag: Optional[str] = None) -> List[dict]:
+    def sweeps(self, tag: Optional[str] = None) -> List[JSON]:
         """The sweeps (the first page), or only those tagged ``tag``."""
-        return self._json("get", "/api/v1/sweeps", query={"tag": tag})["items"]
+        return cast(List[JSON], self._json("get", "/api/v1/sweeps", query={"tag": tag})["items"])
 
-    def label_sweep(self, id: str, tags: Optional[List[str]] = None, note: Optional[str] = None) -> dict:
+    def label_sweep(self, id: str, tags: Optional[List[str]] = None, note: Optional[str] = None) -> JSON:
         """Replace a sweep's tags and/or note."""
         body = {key: value for key, value in (("tags", tags), ("note", note)) if value is not None}
         return self._json("patch", f"/api/v1/sweeps/{_id(id)}", body)
 
-    def cancel_sweep(self, id: str) -> dict:
+    def cancel_sweep(self, id: str) -> JSON:
         return self._json("post", f"/api/v1/sweeps/{_id(id)}/cancel")
 
-    def rerun_sweep(self, id: str) -> dict:
+    def rerun_sweep(self, id: str) -> JSON:
         """Resume the sweep's failed and cancelled runs; those that succeeded are skipped."""
         return self._json("post", f"/api/v1/sweeps/{_id(id)}/rerun")
 
@@ -290,7 +297,7 @@ class Client:
         """Delete a finished (or cancelled) sweep with all its comparisons and experiments."""
         self._json("delete", f"/api/v1/sweeps/{_id(id)}")
 
-    def wait_sweep(self, id: str, poll: float = 1.0, timeout: Optional[float] = None) -> dict:
+    def wait_sweep(self, id: str, poll: float = 1.0, timeout: Optional[float] = None) -> JSON:
         """Poll the sweep until none of its runs is pending or running; returns its view."""
         import time
 
@@ -304,13 +311,13 @@ class Client:
                 raise TimeoutError(f"sweep {id} still has runs going after {timeout} s")
             time.sleep(poll)
 
-    def comparison(self, id: str) -> dict:
+    def comparison(self, id: str) -> JSON:
         return self._json("get", f"/api/v1/comparisons/{_id(id)}")
 
-    def cancel(self, id: str) -> dict:
+    def cancel(self, id: str) -> JSON:
         return self._json("post", f"/api/v1/experiments/{_id(id)}/cancel")
 
-    def evaluate(self, id: str, cases: int = 5, seed: int = 1, agent: Optional[str] = None) -> dict:
+    def evaluate(self, id: str, cases: int = 5, seed: int = 1, agent: Optional[str] = None) -> JSON:
         """``POST /experiments/{id}/evaluations``: the selected policy (or ``agent="demonstrator"``)
         on ``cases`` test cases drawn from ``seed``."""
         body: Dict[str, Any] = {"cases": cases, "seed": seed}
@@ -318,7 +325,7 @@ class Client:
             body["agent"] = agent
         return self._json("post", f"/api/v1/experiments/{_id(id)}/evaluations", body)
 
-    def events(self, id: str, timeout: Optional[float] = None) -> Iterator[dict]:
+    def events(self, id: str, timeout: Optional[float] = None) -> Iterator[JSON]:
         """The experiment's events (``GET /experiments/{id}/events``, Server-Sent Events): each
         ``{"id", "kind", "experiment", "data"}``, replayed from the start and then live; ends
         when the experiment has finished."""
@@ -344,7 +351,7 @@ class Client:
                 if event.get("kind") in _FINISHED:
                     return
 
-    def follow(self, id: str, progress: bool = True) -> dict:
+    def follow(self, id: str, progress: bool = True) -> JSON:
         """Follow an experiment to its end (a tqdm bar over its iterations when tqdm is installed
         and ``progress``); returns its final view."""
         bar = None
@@ -372,18 +379,18 @@ class Client:
 
     # Results.
 
-    def export(self, id: str, table: str = "iterations", format: str = "csv", out: Optional[Union[str, os.PathLike]] = None):
+    def export(self, id: str, table: str = "iterations", format: str = "csv", out: Optional[Path] = None) -> Any:
         """``GET /experiments/{id}/export``: the table ``iterations``, ``dqn`` or ``steps`` (docs/service.md,
         "Export", has their columns) as CSV or an Arrow IPC file (``format="arrow"``). Written to ``out``
         when given (its path is returned), else read into a pandas DataFrame."""
         return self._table(f"/api/v1/experiments/{_id(id)}/export", {"table": table, "format": format}, out)
 
-    def export_sweep(self, id: str, format: str = "csv", out: Optional[Union[str, os.PathLike]] = None):
+    def export_sweep(self, id: str, format: str = "csv", out: Optional[Path] = None) -> Any:
         """``GET /sweeps/{id}/export``: the grouped table (docs/service.md, "Sweeps", has its columns) as CSV or an Arrow
         IPC file, written to ``out`` when given, else read into a pandas DataFrame."""
         return self._table(f"/api/v1/sweeps/{_id(id)}/export", {"format": format}, out)
 
-    def _table(self, path: str, query: dict, out: Optional[Union[str, os.PathLike]]):
+    def _table(self, path: str, query: JSON, out: Optional[Path]) -> Any:
         import io
 
         with self._request("get", path, query=query, accept="*/*") as response:
@@ -398,7 +405,7 @@ class Client:
             return pandas.read_feather(io.BytesIO(data))
         return pandas.read_csv(io.BytesIO(data), keep_default_na=True)
 
-    def iterations(self, id: str):
+    def iterations(self, id: str) -> Any:
         """The experiment's iterations as a pandas DataFrame: ``index``, ``t``, ``seconds``,
         ``rollouts``, ``in_view``, ``distance``, ``lost_reward``, ``backend``, ``kernel``, and
         ``w``, ``mu``, ``mu_std``, ``mu_by_kind``, ``dqn`` as objects."""
@@ -406,7 +413,7 @@ class Client:
 
         return pandas.DataFrame(self.experiment(id).get("iterations") or [])
 
-    def evaluation(self, id: str):
+    def evaluation(self, id: str) -> Any:
         """The final evaluation's per-case figures as a pandas DataFrame (one row per case: its
         world ``seed`` and ``sequence``, the errors' means and spreads, ``in_view_rate``,
         ``lost_steps``, ``steps``)."""
@@ -421,7 +428,7 @@ class Client:
             return Policy(response.read())
 
 
-def _cases_frame(pandas, results: list):
+def _cases_frame(pandas: Any, results: List[JSON]) -> Any:
     rows = []
     for result in results:
         case = result.get("case") or {}

@@ -9,15 +9,15 @@ need imitation (respectively minari 0.5) installed.
 from __future__ import annotations
 
 import os
-from typing import Optional, Union
-
-
+from typing import Any, List, Optional, Union
 
 from .demonstrations import load_trajectories, read_demonstrations
 from .envs import IDS
 
 
-def save_imitation(path: Union[str, os.PathLike], out: Union[str, os.PathLike], task: Optional[str] = None) -> list:
+def save_imitation(
+    path: Union[str, os.PathLike[str]], out: Union[str, os.PathLike[str]], task: Optional[str] = None
+) -> List[Any]:
     """Write the set in ``path`` to the directory ``out`` in imitation's current format; returns
     the trajectories written."""
     from imitation.data import serialize
@@ -28,11 +28,11 @@ def save_imitation(path: Union[str, os.PathLike], out: Union[str, os.PathLike], 
 
 
 def to_minari(
-    path: Union[str, os.PathLike],
+    path: Union[str, os.PathLike[str]],
     dataset_id: str,
     task: Optional[str] = None,
     author: Optional[str] = None,
-):
+) -> Any:
     """The set in ``path`` as a new local Minari dataset ``dataset_id`` (in minari's data
     directory, ``MINARI_DATASETS_PATH``; Arrow storage, minari's ``arrow`` extra), with the
     task's environment (``abs/Climb-v0``, ...) as its environment spec. Demonstration files record no rewards: every step's reward is
@@ -44,7 +44,7 @@ def to_minari(
     from minari.data_collector import EpisodeBuffer
 
     demonstrations = read_demonstrations(path, task)
-    buffers = []
+    buffers: List[Any] = []
     for index, episode in enumerate(demonstrations.episodes):
         steps = len(episode.acts)
         if len(episode.obs) != steps + 1:

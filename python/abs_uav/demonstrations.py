@@ -6,9 +6,10 @@ from __future__ import annotations
 import dataclasses
 import os
 import pathlib
-from typing import List, Optional, Union
+from typing import Any, Dict, List, Optional, Union
 
 import numpy as np
+from numpy.typing import NDArray
 
 from . import _native
 from .envs import settings_json
@@ -23,9 +24,9 @@ class Episode:
     more with the final observation), ``acts`` (action indices), ``in_view`` (per row, when
     the file records it)."""
 
-    obs: np.ndarray
-    acts: np.ndarray
-    in_view: Optional[np.ndarray]
+    obs: NDArray[np.float64]
+    acts: NDArray[np.int64]
+    in_view: Optional[NDArray[np.bool_]]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,7 +39,7 @@ class Demonstrations:
     episodes: List[Episode]
 
 
-def read_demonstrations(path: Union[str, os.PathLike], task: Optional[str] = None) -> Demonstrations:
+def read_demonstrations(path: Union[str, os.PathLike[str]], task: Optional[str] = None) -> Demonstrations:
     """The set in ``path`` (its format from the extension; CSV and NPZ need ``task``), checked
     as every reader of ABS checks it."""
     path = pathlib.Path(path)
@@ -59,7 +60,8 @@ def read_demonstrations(path: Union[str, os.PathLike], task: Optional[str] = Non
     return Demonstrations(task=name, name=set_name, source=source, episodes=out)
 
 
-def episode_features(episode: Episode, task: str, features: Optional[dict] = None) -> np.ndarray:
+def episode_features(episode: Episode, task: str, features: Optional[Dict[str, Any]] = None
+) -> NDArray[np.float64]:
     """phi of every state row of ``episode`` (one row of phi per state), the lost state from the
     first row with a UGV out of view on, as the environments and the learner compute it; the
     default world's image height, and ``features`` the bins (the experiment config's
@@ -74,12 +76,12 @@ def episode_features(episode: Episode, task: str, features: Optional[dict] = Non
 
 
 def load_trajectories(
-    path: Union[str, os.PathLike],
+    path: Union[str, os.PathLike[str]],
     task: Optional[str] = None,
-    weights=None,
-    features: Optional[dict] = None,
+    weights: Any = None,
+    features: Optional[Dict[str, Any]] = None,
     generated_seed: Optional[int] = None,
-) -> list:
+) -> List[Any]:
     """The set in ``path`` as imitation's ``Trajectory`` objects (``imitation.data.types``):
     ``obs`` with each episode's final observation, ``acts``, an empty info per step, and
     ``terminal`` when the episode ended by losing a UGV (the lost state absorbs). With
@@ -104,14 +106,14 @@ def load_trajectories(
             raise ValueError("weights: one finite value per entry of phi")
     if weights is not None and generated_seed is not None:
         raise ValueError("weights, generated_seed: one reward at a time")
-    env = None
+    env: Any = None
     if generated_seed is not None:
         import gymnasium
 
         from .envs import IDS
 
         env = gymnasium.make(IDS[demonstrations.task], features=features_settings).unwrapped
-    trajectories = []
+    trajectories: List[Any] = []
     for index, episode in enumerate(demonstrations.episodes):
         if len(episode.obs) != len(episode.acts) + 1:
             raise ValueError(
@@ -121,7 +123,7 @@ def load_trajectories(
             )
         lost = episode.in_view is not None and not bool(episode.in_view[-1])
         common = dict(obs=episode.obs, acts=episode.acts, infos=np.array([{} for _ in episode.acts]), terminal=lost)
-        if env is not None:
+        if env is not None and generated_seed is not None:
             trajectories.append(TrajectoryWithRew(**common, rews=_true_rewards(env, episode, generated_seed, index)))
             continue
         if weights is None:
@@ -134,7 +136,7 @@ def load_trajectories(
     return trajectories
 
 
-def _true_rewards(env, episode: Episode, generated_seed: int, index: int) -> np.ndarray:
+def _true_rewards(env: Any, episode: Episode, generated_seed: int, index: int) -> NDArray[np.float64]:
     from . import demo_world_seed
 
     obs, _ = env.reset(seed=demo_world_seed(generated_seed, index))

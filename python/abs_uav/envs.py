@@ -33,10 +33,11 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Any, Optional, Sequence
+from typing import Any, Dict, List, Optional, Sequence, SupportsFloat, Tuple, Union
 
 import gymnasium
 import numpy as np
+from numpy.typing import NDArray
 from gymnasium import spaces
 
 from . import _native
@@ -52,9 +53,10 @@ IDS = {
 _SEED_LIMIT = 2**64
 
 
-def task_spec(task: str) -> dict:
+def task_spec(task: str) -> Dict[str, Any]:
     """The task's state layout, action names, horizon and reward terms."""
-    return json.loads(_native.task_spec(task))
+    spec: Dict[str, Any] = json.loads(_native.task_spec(task))
+    return spec
 
 
 def settings_json(name: str, value: Any) -> Optional[str]:
@@ -81,7 +83,7 @@ def _finite(value: Any, path: str) -> None:
         raise ValueError(f"{path}: {value} is not a finite number")
 
 
-def sequence_list(value: Any, field: str = "sequence") -> Optional[list]:
+def sequence_list(value: Any, field: str = "sequence") -> Optional[List[int]]:
     """Four pattern numbers 1-4 as a list of ints (``None`` stays ``None``)."""
     if value is None:
         return None
@@ -99,7 +101,7 @@ def _integer(value: Any, field: str) -> int:
     array = array.reshape(())
     kind = array.dtype.kind
     if kind in "iu":
-        return int(array)
+        return int(array.item())
     if kind == "f":
         number = float(array)
         if not math.isfinite(number):
@@ -122,18 +124,18 @@ def seed_value(seed: Any) -> int:
     """A checked world seed: an integer in ``0 .. 2**64``."""
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
         raise ValueError(f"seed: an integer, got {type(seed).__name__}")
-    seed = int(seed)
-    if not 0 <= seed < _SEED_LIMIT:
-        raise ValueError(f"seed: must be 0 to 2**64 - 1, got {seed}")
-    return seed
+    value = int(seed)
+    if not 0 <= value < _SEED_LIMIT:
+        raise ValueError(f"seed: must be 0 to 2**64 - 1, got {value}")
+    return value
 
 
-def observation_space(native) -> spaces.Box:
+def observation_space(native: Union[_native.Env, _native.VectorEnv]) -> spaces.Box:
     low, high = native.bounds()
     return spaces.Box(np.array(low), np.array(high), dtype=np.float64)
 
 
-class AbsEnv(gymnasium.Env):
+class AbsEnv(gymnasium.Env[NDArray[np.float64], np.int64]):
     """One ABS task as a Gymnasium environment (see the module's documentation)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
@@ -141,11 +143,11 @@ class AbsEnv(gymnasium.Env):
     def __init__(
         self,
         task: str = "combined",
-        world: Optional[dict] = None,
-        features: Optional[dict] = None,
+        world: Optional[Dict[str, Any]] = None,
+        features: Optional[Dict[str, Any]] = None,
         sequence: Optional[Sequence[int]] = None,
         render_mode: Optional[str] = None,
-    ):
+    ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode: one of {self.metadata['render_modes']} or None, got {render_mode!r}")
         self.task = task
@@ -154,14 +156,16 @@ class AbsEnv(gymnasium.Env):
             task, settings_json("world", world), settings_json("features", features), sequence_list(sequence)
         )
         self.observation_space = observation_space(self._native)
-        self.action_space = spaces.Discrete(len(self._spec["actions"]))
+        self.action_space: spaces.Discrete[np.int64] = spaces.Discrete(len(self._spec["actions"]))
         self.render_mode = render_mode
         self.horizon = self._spec["horizon"]
         self.state_names = tuple(self._spec["state"])
         self.action_names = tuple(self._spec["actions"])
         self.feature_dimension = self._native.feature_dimension()
 
-    def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
+    def reset(
+        self, *, seed: Optional[int] = None, options: Optional[Dict[str, Any]] = None
+    ) -> Tuple[NDArray[np.float64], Dict[str, Any]]:
         if seed is not None:
             seed = seed_value(seed)
         super().reset(seed=seed)
@@ -174,12 +178,12 @@ class AbsEnv(gymnasium.Env):
         observation = np.array(self._native.reset(world_seed, sequence), dtype=np.float64)
         return observation, self._info()
 
-    def step(self, action):
-        index = action_index(action, self.action_space.n)
+    def step(self, action: Any) -> Tuple[NDArray[np.float64], SupportsFloat, bool, bool, Dict[str, Any]]:
+        index = action_index(action, int(self.action_space.n))
         observation, reward, terminated, truncated, info = self._native.step(index)
         return np.array(observation, dtype=np.float64), float(reward), terminated, truncated, self._info(info)
 
-    def _info(self, info=None) -> dict:
+    def _info(self, info: Optional[_native._StepInfo] = None) -> Dict[str, Any]:
         distance, radius, in_view, lost, step, active = info or self._native.info()
         return {
             "distance_error": distance,
@@ -190,11 +194,11 @@ class AbsEnv(gymnasium.Env):
             "phi_active": np.array(active, dtype=np.int64),
         }
 
-    def features(self) -> np.ndarray:
+    def features(self) -> NDArray[np.float64]:
         """phi of the current state (its length is ``feature_dimension``)."""
         return np.array(self._native.features(), dtype=np.float64)
 
-    def render(self):
+    def render(self) -> Optional[NDArray[np.uint8]]:  # type: ignore[override]
         if self.render_mode is None:
             gymnasium.logger.warn("render() without a render_mode: make the environment with render_mode='rgb_array'")
             return None

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 import os
-from typing import Any, Callable, Optional, Union
+from typing import Any, Callable, Dict, List, Optional, Union
 
 import numpy as np
 
@@ -25,7 +25,7 @@ def _cases(cases: Any, seed: int) -> str:
         items = list(cases)
     except TypeError:
         raise ValueError(f"cases: 'reproduce', 'tail', a count or a list of cases, got {type(cases).__name__}") from None
-    listed = []
+    listed: List[Dict[str, Any]] = []
     for index, case in enumerate(items):
         if isinstance(case, dict):
             unknown = set(case) - {"seed", "sequence"}
@@ -33,7 +33,7 @@ def _cases(cases: Any, seed: int) -> str:
                 raise ValueError(f"cases[{index}]: unknown field(s) {sorted(unknown)}")
             if "seed" not in case:
                 raise ValueError(f"cases[{index}].seed: missing")
-            entry = {"seed": seed_value(case["seed"])}
+            entry: Dict[str, Any] = {"seed": seed_value(case["seed"])}
             if case.get("sequence") is not None:
                 entry["sequence"] = sequence_list(case["sequence"], f"cases[{index}].sequence")
         else:
@@ -42,7 +42,7 @@ def _cases(cases: Any, seed: int) -> str:
     return json.dumps({"kind": "list", "cases": listed})
 
 
-def _agent(agent: Any, task: str) -> Any:
+def _agent(agent: Any, task: str) -> Union[_native.NativePolicy, Callable[[List[float]], int]]:
     if isinstance(agent, Policy):
         return agent._native
     if isinstance(agent, (str, os.PathLike)):
@@ -51,29 +51,29 @@ def _agent(agent: Any, task: str) -> Any:
     if hasattr(agent, "predict") and not callable(agent):
         model = agent
 
-        def act(state):
+        def predicted(state: List[float]) -> int:
             action, _ = model.predict(np.array(state, dtype=np.float64), deterministic=True)
             return action_index(action, count)
 
-        return act
+        return predicted
     if not callable(agent):
         raise ValueError(f"agent: a callable from observation to action, a Policy or a policy file, got {type(agent).__name__}")
 
-    def act(state):
+    def act(state: List[float]) -> int:
         return action_index(agent(np.array(state, dtype=np.float64)), count)
 
     return act
 
 
 def evaluate(
-    agent: Union[Callable, Policy, str, os.PathLike, Any],
+    agent: Union[Callable[[Any], Any], Policy, str, os.PathLike[str], Any],
     task: str,
     cases: Any = "reproduce",
     seed: int = 1,
     errors: str = "in-view",
-    world: Optional[dict] = None,
+    world: Optional[Dict[str, Any]] = None,
     demonstrator: bool = True,
-) -> dict:
+) -> Dict[str, Any]:
     """Fly ``agent`` on test cases of ``task`` and score it as ``abs evaluate`` does.
 
     ``agent``: a callable from an observation (the task's raw state, as
@@ -94,4 +94,5 @@ def evaluate(
     spec = _cases(cases, seed)
     native_agent = _agent(agent, task)
     text = _native.evaluate(native_agent, task, spec, errors, settings_json("world", world), bool(demonstrator))
-    return json.loads(text)
+    result: Dict[str, Any] = json.loads(text)
+    return result

@@ -13,10 +13,11 @@ same episodes step for step.
 
 from __future__ import annotations
 
-from typing import Any, Optional, Sequence
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import gymnasium
 import numpy as np
+from numpy.typing import NDArray
 from gymnasium import spaces
 from gymnasium.utils import seeding
 
@@ -39,7 +40,7 @@ except ImportError:  # Gymnasium 1.0: next-step autoreset is the only mode.
 _MAJOR = int(gymnasium.__version__.split(".")[0])
 
 
-class AbsVectorEnv(gymnasium.vector.VectorEnv):
+class AbsVectorEnv(gymnasium.vector.VectorEnv[NDArray[np.float64], NDArray[np.int64], NDArray[Any]]):
     """``num_envs`` worlds of one task, stepped natively (see the module's documentation)."""
 
     metadata = {"autoreset_mode": _NEXT_STEP, "render_modes": []}
@@ -48,11 +49,11 @@ class AbsVectorEnv(gymnasium.vector.VectorEnv):
         self,
         task: str,
         num_envs: int,
-        world: Optional[dict] = None,
-        features: Optional[dict] = None,
+        world: Optional[Dict[str, Any]] = None,
+        features: Optional[Dict[str, Any]] = None,
         sequence: Optional[Sequence[int]] = None,
         threads: Optional[int] = None,
-    ):
+    ) -> None:
         if _MAJOR < 1:
             raise RuntimeError(
                 f"AbsVectorEnv follows Gymnasium 1.x's vector API; gymnasium {gymnasium.__version__} is installed"
@@ -82,21 +83,26 @@ class AbsVectorEnv(gymnasium.vector.VectorEnv):
         self.single_action_space = spaces.Discrete(self._actions)
         self.observation_space = gymnasium.vector.utils.batch_space(self.single_observation_space, self.num_envs)
         self.action_space = gymnasium.vector.utils.batch_space(self.single_action_space, self.num_envs)
-        self._generators: list = [None] * self.num_envs
+        self._generators: List[Optional[np.random.Generator]] = [None] * self.num_envs
         self._ended = np.zeros(self.num_envs, dtype=bool)
         self._started = False
 
-    def _generator(self, index: int):
-        if self._generators[index] is None:
-            self._generators[index], _ = seeding.np_random(None)
-        return self._generators[index]
+    def _generator(self, index: int) -> np.random.Generator:
+        generator = self._generators[index]
+        if generator is None:
+            generator, _ = seeding.np_random(None)
+            self._generators[index] = generator
+        return generator
 
     def _draw(self, index: int) -> int:
         return int(self._generator(index).integers(0, 2**63))
 
-    def reset(self, *, seed: Optional[Any] = None, options: Optional[dict] = None):
+    def reset(
+        self, *, seed: Optional[Any] = None, options: Optional[Dict[str, Any]] = None
+    ) -> Tuple[NDArray[np.float64], Dict[str, Any]]:
         if options:
             raise ValueError("options: AbsVectorEnv takes no reset options")
+        seeds: List[Any]
         if seed is None:
             seeds = [None] * self.num_envs
         elif isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
@@ -119,17 +125,19 @@ class AbsVectorEnv(gymnasium.vector.VectorEnv):
         observations, _, _, _, infos = self._unpack(output)
         return observations, infos
 
-    def step(self, actions):
+    def step(
+        self, actions: Any
+    ) -> Tuple[NDArray[np.float64], NDArray[Any], NDArray[Any], NDArray[Any], Dict[str, Any]]:
         if not self._started:
             raise RuntimeError("step before reset: call reset() first")
-        actions = self._checked(actions)
+        checked = self._checked(actions)
         seeds = [self._draw(index) if ended else 0 for index, ended in enumerate(self._ended)]
-        output = self._native.step(actions.tobytes(), seeds)
+        output = self._native.step(checked.tobytes(), seeds)
         observations, rewards, terminated, truncated, infos = self._unpack(output)
         self._ended = terminated | truncated
         return observations, rewards, terminated, truncated, infos
 
-    def _checked(self, actions) -> np.ndarray:
+    def _checked(self, actions: Any) -> NDArray[np.int64]:
         array = np.asarray(actions)
         if array.shape != (self.num_envs,):
             raise ValueError(f"actions: one per environment, shape ({self.num_envs},), got {array.shape}")
@@ -152,7 +160,9 @@ class AbsVectorEnv(gymnasium.vector.VectorEnv):
             raise ValueError(f"actions[{index}]: {array[index]} is outside the action table 0..{self._actions}")
         return np.where(in_table, array, 0).astype("<i8")
 
-    def _unpack(self, output):
+    def _unpack(
+        self, output: _native._VectorStep
+    ) -> Tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_], Dict[str, Any]]:
         obs, rewards, terminated, truncated, distance, radius, in_view, active = output
         n = self.num_envs
         observations = np.frombuffer(obs, dtype="<f8").reshape(n, self._width).copy()
@@ -174,7 +184,7 @@ class AbsVectorEnv(gymnasium.vector.VectorEnv):
         )
 
 
-def make_vec(task: str, num_envs: int, **kwargs) -> AbsVectorEnv:
+def make_vec(task: str, num_envs: int, **kwargs: Any) -> AbsVectorEnv:
     """The native vector environment of ``task`` (the same as ``AbsVectorEnv(task, num_envs)``)."""
     return AbsVectorEnv(task, num_envs, **kwargs)
 

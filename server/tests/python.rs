@@ -7,6 +7,10 @@
 //! which holds torch for Stable-Baselines3, and `~/.cache/abs-imitation`), or
 //! `ABS_PYTHON_GYMNASIUM1` / `ABS_PYTHON_GYMNASIUM0`. Where one is missing the run is skipped
 //! with a message, except under `CI=true`.
+//!
+//! Under Gymnasium 1.x the package's types are checked too: `mypy --strict` over the package
+//! (its settings in `python/pyproject.toml`), and `stubtest`, which imports the installed
+//! native module and checks every name and signature of `abs_uav/_native.pyi` against it.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -73,7 +77,7 @@ fn the_python_package_passes_its_tests_under_gymnasium_1_and_0_29() {
                 "ABS_PYTHON_GYMNASIUM1",
                 "abs-libtorch",
                 1,
-                ", maturin, stable_baselines3, pandas",
+                ", maturin, stable_baselines3, pandas, mypy",
             ),
         ),
         (
@@ -87,7 +91,7 @@ fn the_python_package_passes_its_tests_under_gymnasium_1_and_0_29() {
             "CI must install both Python environments (see .ci/run)"
         );
         eprintln!(
-            "skipped: no Python environments with gymnasium and pytest (and maturin, stable-baselines3, pandas, minari; imitation) (see .ci/run, or set ABS_PYTHON_GYMNASIUM1 and ABS_PYTHON_GYMNASIUM0)"
+            "skipped: no Python environments with gymnasium and pytest (and maturin, stable-baselines3, pandas, minari, mypy; imitation) (see .ci/run, or set ABS_PYTHON_GYMNASIUM1 and ABS_PYTHON_GYMNASIUM0)"
         );
         return;
     }
@@ -111,4 +115,25 @@ fn the_python_package_passes_its_tests_under_gymnasium_1_and_0_29() {
             &format!("pytest ({name})"),
         );
     }
+    check_types(builder, &root);
+}
+
+/// `mypy --strict` over the package's source, and `stubtest` of the installed native module
+/// against its stub (from a directory without the source, so the installed package is the one
+/// imported).
+fn check_types(python: &Path, root: &Path) {
+    let cache = root.join("target/python/mypy-cache");
+    run(
+        Command::new(python)
+            .args(["-m", "mypy", "--config-file", "pyproject.toml", "--cache-dir"])
+            .arg(&cache)
+            .current_dir(root.join("python")),
+        "mypy --strict",
+    );
+    run(
+        Command::new(python)
+            .args(["-m", "mypy.stubtest", "abs_uav._native"])
+            .current_dir(root.join("target/python")),
+        "stubtest abs_uav._native",
+    );
 }
