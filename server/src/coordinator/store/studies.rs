@@ -8,8 +8,8 @@ use sqlx::{FromRow, Row};
 
 use super::{Tx, now_ms, row_lock};
 
-/// A stored sweep.
-#[derive(Debug, Clone)]
+/// A stored sweep (read by column name).
+#[derive(Debug, Clone, FromRow)]
 pub struct SweepRow {
     /// Id.
     pub id: i64,
@@ -26,17 +26,6 @@ pub struct SweepRow {
 }
 
 const SWEEP_COLUMNS: &str = "id, name, request, axes, points, created_at";
-
-fn sweep_of(row: &sqlx::any::AnyRow) -> Result<SweepRow> {
-    Ok(SweepRow {
-        id: row.try_get(0)?,
-        name: row.try_get(1)?,
-        request: row.try_get(2)?,
-        axes: row.try_get(3)?,
-        points: row.try_get(4)?,
-        created_at: row.try_get(5)?,
-    })
-}
 
 /// Insert a sweep; returns its id.
 pub async fn insert_sweep(
@@ -62,22 +51,20 @@ pub async fn insert_sweep(
 
 /// A sweep.
 pub async fn sweep(tx: &mut Tx, id: i64) -> Result<Option<SweepRow>> {
-    let row = sqlx::query(&format!("SELECT {SWEEP_COLUMNS} FROM sweeps WHERE id = $1"))
+    Ok(sqlx::query_as(&format!("SELECT {SWEEP_COLUMNS} FROM sweeps WHERE id = $1"))
         .bind(id)
         .fetch_optional(tx.connection())
-        .await?;
-    row.as_ref().map(sweep_of).transpose()
+        .await?)
 }
 
 /// A sweep, locked for the rest of the transaction (a cancel, delete or re-run of one sweep
 /// applies after another's).
 pub async fn lock_sweep(tx: &mut Tx, id: i64) -> Result<Option<SweepRow>> {
     let lock = row_lock(tx.backend());
-    let row = sqlx::query(&format!("SELECT {SWEEP_COLUMNS} FROM sweeps WHERE id = $1{lock}"))
+    Ok(sqlx::query_as(&format!("SELECT {SWEEP_COLUMNS} FROM sweeps WHERE id = $1{lock}"))
         .bind(id)
         .fetch_optional(tx.connection())
-        .await?;
-    row.as_ref().map(sweep_of).transpose()
+        .await?)
 }
 
 /// A page of sweeps after id `after`, oldest first; `tag` keeps those tagged so.
@@ -94,12 +81,11 @@ pub async fn sweeps(
     };
     let sql =
         format!("SELECT {SWEEP_COLUMNS} FROM sweeps WHERE id > $1{filter} ORDER BY id LIMIT $2");
-    let mut query = sqlx::query(&sql).bind(after).bind(limit);
+    let mut query = sqlx::query_as(&sql).bind(after).bind(limit);
     if let Some(tag) = tag {
         query = query.bind(tag);
     }
-    let rows = query.fetch_all(tx.connection()).await?;
-    rows.iter().map(sweep_of).collect()
+    Ok(query.fetch_all(tx.connection()).await?)
 }
 
 /// The latest `limit` sweeps, newest first (the overview); `tag` keeps those tagged so.
@@ -110,12 +96,11 @@ pub async fn latest_sweeps(tx: &mut Tx, limit: i64, tag: Option<&str>) -> Result
         ""
     };
     let sql = format!("SELECT {SWEEP_COLUMNS} FROM sweeps{filter} ORDER BY id DESC LIMIT $1");
-    let mut query = sqlx::query(&sql).bind(limit);
+    let mut query = sqlx::query_as(&sql).bind(limit);
     if let Some(tag) = tag {
         query = query.bind(tag);
     }
-    let rows = query.fetch_all(tx.connection()).await?;
-    rows.iter().map(sweep_of).collect()
+    Ok(query.fetch_all(tx.connection()).await?)
 }
 
 /// Mark a comparison as grid point `point` (with its values, JSON) of `sweep`.
@@ -187,14 +172,17 @@ pub async fn delete_sweep(tx: &mut Tx, id: i64) -> Result<()> {
     Ok(())
 }
 
-/// One finished evaluation's figures.
-#[derive(Debug, Clone, PartialEq)]
+/// One finished evaluation's figures (a row of `figures`, read by column name).
+#[derive(Debug, Clone, PartialEq, FromRow)]
 pub struct Figures {
     /// The evaluation.
+    #[sqlx(rename = "evaluation_id")]
     pub evaluation: i64,
     /// Its experiment (none for a comparison's demonstrator).
+    #[sqlx(rename = "experiment_id")]
     pub experiment: Option<i64>,
     /// Its comparison.
+    #[sqlx(rename = "comparison_id")]
     pub comparison: Option<i64>,
     /// Task flown.
     pub task: String,
@@ -365,28 +353,7 @@ pub async fn sweep_figures(tx: &mut Tx, sweep: i64) -> Result<Vec<(i64, Figures)
     .bind(sweep)
     .fetch_all(tx.connection())
     .await?;
-    rows.iter()
-        .map(|row| {
-            Ok((
-                row.try_get(0)?,
-                Figures {
-                    evaluation: row.try_get(1)?,
-                    experiment: row.try_get(2)?,
-                    comparison: row.try_get(3)?,
-                    task: row.try_get(4)?,
-                    role: row.try_get(5)?,
-                    seed: row.try_get(6)?,
-                    distance: row.try_get(7)?,
-                    radius: row.try_get(8)?,
-                    in_view: row.try_get(9)?,
-                    lost_share: row.try_get(10)?,
-                    p90: row.try_get(11)?,
-                    worst: row.try_get(12)?,
-                    cases: row.try_get(13)?,
-                },
-            ))
-        })
-        .collect()
+    rows.iter().map(|row| Ok((row.try_get("point")?, Figures::from_row(row)?))).collect()
 }
 
 /// Every recorded t of a sweep's experiments: (point, role, experiment, iteration, t), only
