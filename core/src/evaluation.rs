@@ -44,6 +44,38 @@ impl CaseError {
     }
 }
 
+/// A test case as a client writes it — a REST body's `cases[i]`, a case list from Python, `abs
+/// evaluate --seed S --sequence 1,2,3,4` — before it is checked: `{"seed": S, "sequence": [1,
+/// 2, 3, 4]}`, the seed a number or a decimal string, the sequence optional, no other field.
+/// [`CaseSpec::test_case`] is the one check every front end makes of it.
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CaseSpec {
+    /// The client's world seed (moved into the evaluation half of the seed space when checked).
+    pub seed: crate::random::Seed,
+    /// Pattern numbers, for the combined task.
+    #[serde(default)]
+    pub sequence: Option<Vec<i64>>,
+}
+
+impl CaseSpec {
+    /// The test case this spec names, its seed moved into the evaluation half of the seed space
+    /// ([`evaluation_seed`]) and its sequence's numbers checked ([`TestCase::new`]); what the
+    /// task and world allow is [`TestCase::check`]'s (the service makes it where the experiment
+    /// is known). A refusal names the field (`sequence[2]: ...`); the caller prefixes where the
+    /// case came in (`cases[3].`).
+    pub fn case(&self) -> Result<TestCase, CaseError> {
+        TestCase::new(evaluation_seed(self.seed.0), self.sequence.as_deref())
+    }
+
+    /// [`CaseSpec::case`], checked for `task` in `world` too.
+    pub fn test_case(&self, task: Task, world: &WorldConfig) -> Result<TestCase, CaseError> {
+        let case = self.case()?;
+        case.check(task, world)?;
+        Ok(case)
+    }
+}
+
 impl TestCase {
     /// A case as a client gives it: `seed` as it is, and for the combined task four pattern
     /// numbers, each 1 to 4 (refused naming `sequence[j]`). The seed is not moved into the

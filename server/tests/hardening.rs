@@ -1072,12 +1072,26 @@ fn a_replica_whose_listener_was_cut_still_streams_every_event_once() {
     let second = Coordinator::start(&database, &Settings::default());
     let climb = upload_bundled(&first, "climb");
     let log = EventLog::connect(&second.http);
+    // A launch while the database takes no new connections may be refused (500) when the
+    // replica's pool has no idle connection at that moment: that is the service's answer to a
+    // database it cannot reach, not what this test is about, so the launch is asked again.
     let launch = |coordinator: &Coordinator, label: &str| {
-        let answer = post_json(
-            &coordinator.url("/api/v1/experiments"),
-            &json!({"name": label, "method": "irl", "task": "climb", "demonstrations": [climb], "config": tiny()}),
+        let body = json!({"name": label, "method": "irl", "task": "climb", "demonstrations": [climb], "config": tiny()});
+        let mut answer = post_json(&coordinator.url("/api/v1/experiments"), &body);
+        for _ in 0..10 {
+            if answer.status < 500 {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(200));
+            answer = post_json(&coordinator.url("/api/v1/experiments"), &body);
+        }
+        assert_eq!(
+            answer.status,
+            201,
+            "{}\n{}",
+            String::from_utf8_lossy(&answer.body),
+            coordinator.process.log_text()
         );
-        assert_eq!(answer.status, 201, "{}", String::from_utf8_lossy(&answer.body));
         answer.json()["id"].as_str().unwrap().to_owned()
     };
     // The second replica hears the first (its listener is up).

@@ -480,7 +480,7 @@ pub fn evaluate(
     errors: abs_core::metrics::ErrorSteps,
     as_json: bool,
 ) -> Result<()> {
-    use abs_core::evaluation::{TestCase, demonstrator_agent, evaluation_seed, run_case};
+    use abs_core::evaluation::{CaseSpec, demonstrator_agent, run_case};
     let policy = match agent {
         Agent::Policy(path) => {
             let bytes =
@@ -507,9 +507,8 @@ pub fn evaluate(
         None => None,
     };
     let world = WorldConfig::default();
-    let case = TestCase::new(evaluation_seed(seed), numbers.as_deref())
-        .and_then(|case| case.check(task, &world).map(|()| case))
-        .map_err(|e| anyhow::anyhow!("--{e}"))?;
+    let spec = CaseSpec { seed: abs_core::random::Seed(seed), sequence: numbers };
+    let case = spec.test_case(task, &world).map_err(|e| anyhow::anyhow!("--{e}"))?;
     let result = match policy {
         Some(policy) => {
             let mut actor = abs_core::policy::Actor::new(policy);

@@ -388,35 +388,6 @@ pub(crate) fn page(items: Vec<Value>, last: Option<i64>, size: i64) -> Value {
     out
 }
 
-/// A seed as a request gives it: a JSON number or a decimal string. Responses send seeds above
-/// 2⁵³ − 1 as strings (a JavaScript number would round them), so a client may send back what it
-/// was given.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Seed(pub u64);
-
-impl<'de> Deserialize<'de> for Seed {
-    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Seed, D::Error> {
-        struct Visitor;
-        impl serde::de::Visitor<'_> for Visitor {
-            type Value = Seed;
-            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
-                f.write_str("a seed: a whole number from 0 to 2^64 − 1, as a number or a string")
-            }
-            fn visit_u64<E: serde::de::Error>(self, value: u64) -> Result<Seed, E> {
-                Ok(Seed(value))
-            }
-            fn visit_i64<E: serde::de::Error>(self, value: i64) -> Result<Seed, E> {
-                u64::try_from(value).map(Seed).map_err(|_| E::custom("a seed is not negative"))
-            }
-            fn visit_str<E: serde::de::Error>(self, value: &str) -> Result<Seed, E> {
-                value.parse().map(Seed).map_err(|_| {
-                    E::custom(format!(
-                        "a seed string holds a whole number from 0 to 2^64 − 1, not {:?}",
-                        value.chars().take(40).collect::<String>()
-                    ))
-                })
-            }
-        }
-        deserializer.deserialize_any(Visitor)
-    }
-}
+/// A seed as a request gives it (a JSON number or a decimal string): core's, which test cases
+/// read too.
+pub use abs_core::random::Seed;

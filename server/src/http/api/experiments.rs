@@ -74,17 +74,9 @@ pub(super) struct EvaluateBody {
     /// synthetic demonstrator on the experiment's task and world).
     #[serde(default)]
     pub(super) agent: Option<String>,
-    pub(super) cases: Vec<CaseBody>,
+    pub(super) cases: Vec<abs_core::evaluation::CaseSpec>,
     #[serde(default)]
     pub(super) wait_seconds: Option<u64>,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub(super) struct CaseBody {
-    pub(super) seed: Seed,
-    #[serde(default)]
-    pub(super) sequence: Option<Vec<i64>>,
 }
 
 #[utoipa::path(post, tag = "api", path = "/api/v1/experiments/{id}/evaluations", request_body(content = Object, description = "{cases: [{seed, sequence}], wait_seconds}"), params(("id" = String, Path, description = "The id")), responses((status = 200, description = "Evaluate the selected policy on given cases")))]
@@ -100,15 +92,15 @@ pub(crate) async fn evaluate(
     if request.cases.is_empty() || request.cases.len() > 100 {
         return Err(Problem::unprocessable("cases: give 1 to 100 cases"));
     }
-    let mut cases = Vec::new();
-    for (index, case) in request.cases.iter().enumerate() {
-        // Test cases live in the evaluation half of the seed space.
-        let seed = abs_core::evaluation::evaluation_seed(case.seed.0);
-        cases.push(
-            TestCase::new(seed, case.sequence.as_deref())
-                .map_err(|e| Problem::unprocessable(format!("cases[{index}].{e}")))?,
-        );
-    }
+    // Each case's numbers here; what the experiment's task and world allow where it is read.
+    let cases = request
+        .cases
+        .iter()
+        .enumerate()
+        .map(|(index, case)| {
+            case.case().map_err(|e| Problem::unprocessable(format!("cases[{index}].{e}")))
+        })
+        .collect::<ApiResult<Vec<TestCase>>>()?;
     let demonstrator = match request.agent.as_deref() {
         None | Some("policy") => false,
         Some("demonstrator") => true,
