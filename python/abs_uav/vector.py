@@ -13,7 +13,7 @@ same episodes step for step.
 
 from __future__ import annotations
 
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import TYPE_CHECKING, Any, Dict, List, Optional, Sequence, Tuple
 
 import gymnasium
 import numpy as np
@@ -40,7 +40,13 @@ except ImportError:  # Gymnasium 1.0: next-step autoreset is the only mode.
 _MAJOR = int(gymnasium.__version__.split(".")[0])
 
 
-class AbsVectorEnv(gymnasium.vector.VectorEnv[NDArray[np.float64], NDArray[np.int64], NDArray[Any]]):
+if TYPE_CHECKING:
+    _Base = gymnasium.vector.VectorEnv[NDArray[np.float64], NDArray[np.int64], NDArray[Any]]
+else:  # Gymnasium 0.29's VectorEnv takes no type parameters (the class refuses it there).
+    _Base = gymnasium.vector.VectorEnv
+
+
+class AbsVectorEnv(_Base):
     """``num_envs`` worlds of one task, stepped natively (see the module's documentation)."""
 
     metadata = {"autoreset_mode": _NEXT_STEP, "render_modes": []}

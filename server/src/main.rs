@@ -10,13 +10,11 @@ mod auth;
 mod bundled;
 mod cli;
 mod coordinator;
-mod datasets;
-mod export;
+mod formats;
 mod grpc;
 mod http;
 mod metrics;
 mod service;
-mod svg;
 mod tls;
 
 use cli::{bench, commands, reproduce};

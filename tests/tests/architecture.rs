@@ -185,17 +185,15 @@ fn the_coordinators_rooms_point_one_way() {
     // Which rooms each room may use; `main` (the binary) uses them all.
     let allowed: HashMap<&str, &[&str]> = HashMap::from([
         ("auth", &[][..]),
-        ("svg", &[][..]),
         ("bundled", &[][..]),
         ("metrics", &[][..]),
-        ("datasets", &[][..]),
-        ("export", &[][..]),
+        ("formats", &[][..]),
         ("tls", &["http"][..]),
         ("coordinator", &["metrics"][..]),
         ("grpc", &["coordinator", "auth", "metrics"][..]),
-        ("http", &["coordinator", "auth", "svg", "metrics", "datasets", "export"][..]),
+        ("http", &["coordinator", "auth", "formats", "metrics"][..]),
         ("service", &["coordinator", "http", "grpc", "bundled", "tls"][..]),
-        ("cli", &["coordinator", "http", "service", "svg", "bundled", "datasets"][..]),
+        ("cli", &["coordinator", "http", "service", "formats", "bundled"][..]),
     ]);
     for (path, source) in server_sources() {
         let room = room_of(&path);
@@ -223,7 +221,7 @@ fn handlers_and_pages_call_the_engine_and_never_each_other_or_the_queries() {
         assert!(!code.contains("store::q") && !code.contains("q::"), "{path} calls queries");
         assert!(!code.contains(".store()"), "{path} reaches into the store");
         assert!(!code.contains("Tx"), "{path} opens transactions");
-        if path == "http/pages.rs" || path == "http/teleop.rs" {
+        if path.starts_with("http/pages/") || path == "http/teleop.rs" {
             assert!(!code.contains("api::"), "{path} uses the API's handlers");
         }
         if path.starts_with("http/api/") {
@@ -254,31 +252,32 @@ fn the_store_knows_nothing_of_the_engine_above_it() {
 /// `RuntimeError`, never as PyO3's `PanicException`.
 #[test]
 fn every_python_entry_point_is_guarded() {
-    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../python/src/lib.rs");
-    let source = std::fs::read_to_string(path).unwrap();
-    let lines: Vec<&str> = source.lines().collect();
     let mut entries = Vec::new();
-    let mut in_methods = false;
-    let mut pending_function = false;
-    for (index, line) in lines.iter().enumerate() {
-        if line.starts_with("#[pymethods]") {
-            in_methods = true;
-        } else if in_methods && *line == "}" {
-            in_methods = false;
-        } else if line.starts_with("#[pyfunction]") {
-            pending_function = true;
-        }
-        let method = in_methods && line.starts_with("    fn ");
-        let function = pending_function && line.starts_with("fn ");
-        if method || function {
-            pending_function = false;
-            // The body: up to the line that closes it at the function's own indentation.
-            let indent = line.len() - line.trim_start().len();
-            let close = format!("{}}}", " ".repeat(indent));
-            let end = (index..lines.len()).find(|&j| lines[j] == close).unwrap();
-            let name =
-                line.trim_start().trim_start_matches("fn ").split(['(', '<']).next().unwrap();
-            entries.push((name.to_owned(), lines[index..=end].join("\n")));
+    for (path, source) in rust_sources("python") {
+        let lines: Vec<&str> = source.lines().collect();
+        let mut in_methods = false;
+        let mut pending_function = false;
+        for (index, line) in lines.iter().enumerate() {
+            if line.starts_with("#[pymethods]") {
+                in_methods = true;
+            } else if in_methods && *line == "}" {
+                in_methods = false;
+            } else if line.starts_with("#[pyfunction]") {
+                pending_function = true;
+            }
+            let method = in_methods && line.starts_with("    fn ");
+            let function =
+                pending_function && (line.starts_with("fn ") || line.starts_with("pub(crate) fn "));
+            if method || function {
+                pending_function = false;
+                // The body: up to the line that closes it at the function's own indentation.
+                let indent = line.len() - line.trim_start().len();
+                let close = format!("{}}}", " ".repeat(indent));
+                let end = (index..lines.len()).find(|&j| lines[j] == close).unwrap();
+                let name = line.trim_start().trim_start_matches("pub(crate) ");
+                let name = name.trim_start_matches("fn ").split(['(', '<']).next().unwrap();
+                entries.push((format!("{path}: {name}"), lines[index..=end].join("\n")));
+            }
         }
     }
     assert!(entries.len() > 20, "found {} entry points", entries.len());

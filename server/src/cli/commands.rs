@@ -88,7 +88,7 @@ pub fn demo_stats(file: &Path, task: Option<Task>, as_json: bool) -> Result<()> 
 }
 
 /// `abs demo convert`: a file format from `to` or the output's extension, or one of the
-/// dataset directories of [`crate::datasets`].
+/// dataset directories of [`crate::formats::datasets`].
 pub fn demo_convert(
     input: &Path,
     output: &Path,
@@ -96,7 +96,7 @@ pub fn demo_convert(
     to: Option<&str>,
     dataset_id: Option<&str>,
 ) -> Result<()> {
-    use crate::datasets;
+    use crate::formats::datasets;
     let target = match to {
         Some("imitation") => None,
         Some("minari") => None,
@@ -420,7 +420,7 @@ pub fn train(
     )];
     std::fs::write(
         out.join("t-per-iteration.svg"),
-        crate::svg::line_chart("t per IRL iteration", "iteration", "t", &series),
+        crate::formats::svg::line_chart("t per IRL iteration", "iteration", "t", &series),
     )?;
     eprintln!(
         "trained {} on {} in {:.0} s; policy from iteration {} in {}",

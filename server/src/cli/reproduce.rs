@@ -28,7 +28,7 @@ use anyhow::{Context, Result};
 use serde_json::json;
 
 use crate::bundled;
-use crate::svg;
+use crate::formats::svg;
 
 struct Finished {
     /// The protocol seed the run belongs to.

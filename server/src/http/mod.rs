@@ -25,7 +25,6 @@ pub mod pages;
 pub mod problem;
 pub mod rate;
 pub mod streams;
-pub mod studies;
 pub mod sweeps;
 pub mod teleop;
 
@@ -261,11 +260,11 @@ pub fn router(state: AppState) -> Router {
         .route("/launch", get(pages::launch))
         .route("/comparisons/{id}", get(pages::comparison))
         .route("/comparisons/{id}/charts/{name}", get(pages::comparison_chart))
-        .route("/sweeps/new", get(studies::new_sweep))
-        .route("/sweeps/{id}", get(studies::sweep))
-        .route("/sweeps/{id}/charts/{name}", get(studies::sweep_chart))
-        .route("/compare", get(studies::compare))
-        .route("/compare/charts/{name}", get(studies::compare_chart))
+        .route("/sweeps/new", get(pages::studies::new_sweep))
+        .route("/sweeps/{id}", get(pages::studies::sweep))
+        .route("/sweeps/{id}/charts/{name}", get(pages::studies::sweep_chart))
+        .route("/compare", get(pages::studies::compare))
+        .route("/compare/charts/{name}", get(pages::studies::compare_chart))
         .route("/experiments/{id}", get(pages::experiment))
         .route("/experiments/{id}/charts/{name}", get(pages::chart))
         .route("/demonstrations", get(pages::demonstrations))

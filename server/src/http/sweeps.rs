@@ -630,7 +630,7 @@ pub(crate) async fn export_sweep(
     let turn = heavy_turn(&state.heavy).await?;
     let view = state.engine.sweep_view(key).await?;
     let bytes = tokio::task::spawn_blocking(move || -> anyhow::Result<Vec<u8>> {
-        let table = crate::export::sweep_table(&view)?;
+        let table = crate::formats::export::sweep_table(&view)?;
         if extension == "csv" { Ok(table.csv()) } else { table.arrow() }
     })
     .await

@@ -145,10 +145,10 @@ pub(crate) async fn export_experiment(
 ) -> ApiResult<Response> {
     let key = id_of(&id, "experiment")?;
     let table = query.table.unwrap_or_else(|| "iterations".to_owned());
-    if !crate::export::TABLES.contains(&table.as_str()) {
+    if !crate::formats::export::TABLES.contains(&table.as_str()) {
         return Err(Problem::bad_request(format!(
             "table: {}, got {table:?}",
-            crate::export::TABLES.join(", ")
+            crate::formats::export::TABLES.join(", ")
         )));
     }
     let format = query.format.unwrap_or_else(|| "csv".to_owned());
@@ -161,7 +161,7 @@ pub(crate) async fn export_experiment(
     let view = state.engine.experiment_view(key, true).await?;
     let name = table.clone();
     let bytes = tokio::task::spawn_blocking(move || -> anyhow::Result<Vec<u8>> {
-        let table = crate::export::table(&view, &name)?;
+        let table = crate::formats::export::table(&view, &name)?;
         if extension == "csv" { Ok(table.csv()) } else { table.arrow() }
     })
     .await

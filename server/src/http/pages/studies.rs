@@ -10,11 +10,11 @@ use axum::http::header;
 use axum::response::{IntoResponse, Response};
 use serde_json::Value;
 
-use super::AppState;
-use super::pages::{escape, shell};
-use super::problem::{ApiQuery, Problem};
+use super::{escape, shell};
 use crate::coordinator::store::parse_id;
-use crate::svg;
+use crate::formats::svg;
+use crate::http::AppState;
+use crate::http::problem::{ApiQuery, Problem};
 
 /// The figures a sweep's table and small multiples may show: key, label.
 pub const FIGURES: &[(&str, &str)] = &[
@@ -604,7 +604,7 @@ pub async fn new_sweep(State(state): State<AppState>) -> Result<Response, Proble
          <label>API token <input type=\"password\" name=\"token\" autocomplete=\"off\" placeholder=\"if ABS_API_TOKEN is set\"></label> \
          <button type=\"submit\">Launch</button></form>",
         spec = escape(&spec),
-        runs = super::sweeps::MAX_SWEEP_RUNS,
+        runs = crate::http::sweeps::MAX_SWEEP_RUNS,
     );
     Ok(shell("Launch a sweep", "sweep.js", &body))
 }

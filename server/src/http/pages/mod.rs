@@ -10,29 +10,39 @@ use abs_core::Task;
 use abs_core::experiment::ExperimentConfig;
 use serde_json::Value;
 
-use super::AppState;
-use super::problem::Problem;
 use crate::coordinator::store::{now_ms, parse_id};
-use crate::svg;
+use crate::formats::svg;
+use crate::http::AppState;
+use crate::http::problem::Problem;
+
+pub mod studies;
 
 /// The assets: name, content type, bytes.
 const ASSETS: &[(&str, &str, &str)] = &[
-    ("overview.js", "text/javascript; charset=utf-8", include_str!("../../../web/overview.js")),
-    ("launch.js", "text/javascript; charset=utf-8", include_str!("../../../web/launch.js")),
-    ("comparison.js", "text/javascript; charset=utf-8", include_str!("../../../web/comparison.js")),
-    ("experiment.js", "text/javascript; charset=utf-8", include_str!("../../../web/experiment.js")),
+    ("overview.js", "text/javascript; charset=utf-8", include_str!("../../../../web/overview.js")),
+    ("launch.js", "text/javascript; charset=utf-8", include_str!("../../../../web/launch.js")),
+    (
+        "comparison.js",
+        "text/javascript; charset=utf-8",
+        include_str!("../../../../web/comparison.js"),
+    ),
+    (
+        "experiment.js",
+        "text/javascript; charset=utf-8",
+        include_str!("../../../../web/experiment.js"),
+    ),
     (
         "demonstrations.js",
         "text/javascript; charset=utf-8",
-        include_str!("../../../web/demonstrations.js"),
+        include_str!("../../../../web/demonstrations.js"),
     ),
-    ("replay.js", "text/javascript; charset=utf-8", include_str!("../../../web/replay.js")),
-    ("teleop.js", "text/javascript; charset=utf-8", include_str!("../../../web/teleop.js")),
-    ("camera.js", "text/javascript; charset=utf-8", include_str!("../../../web/camera.js")),
-    ("remove.js", "text/javascript; charset=utf-8", include_str!("../../../web/remove.js")),
-    ("sweep.js", "text/javascript; charset=utf-8", include_str!("../../../web/sweep.js")),
-    ("style.css", "text/css; charset=utf-8", include_str!("../../../web/style.css")),
-    ("icon.svg", "image/svg+xml", include_str!("../../../web/icon.svg")),
+    ("replay.js", "text/javascript; charset=utf-8", include_str!("../../../../web/replay.js")),
+    ("teleop.js", "text/javascript; charset=utf-8", include_str!("../../../../web/teleop.js")),
+    ("camera.js", "text/javascript; charset=utf-8", include_str!("../../../../web/camera.js")),
+    ("remove.js", "text/javascript; charset=utf-8", include_str!("../../../../web/remove.js")),
+    ("sweep.js", "text/javascript; charset=utf-8", include_str!("../../../../web/sweep.js")),
+    ("style.css", "text/css; charset=utf-8", include_str!("../../../../web/style.css")),
+    ("icon.svg", "image/svg+xml", include_str!("../../../../web/icon.svg")),
 ];
 
 /// What every page's head links: the style sheet and the icon (compiled in, like the rest).
@@ -78,7 +88,7 @@ pub const OVERVIEW_ROWS: i64 = 200;
 /// `GET /`: experiments with status and progress, and the workers online.
 pub async fn overview(
     State(state): State<AppState>,
-    super::problem::ApiQuery(page): super::problem::ApiQuery<OverviewPage>,
+    crate::http::problem::ApiQuery(page): crate::http::problem::ApiQuery<OverviewPage>,
 ) -> Result<Response, Problem> {
     let before = page.before.unwrap_or(i64::MAX);
     let tag = page.tag.as_deref();
