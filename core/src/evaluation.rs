@@ -688,6 +688,38 @@ mod tests {
     }
 
     #[test]
+    fn a_case_spec_reads_as_clients_write_it_and_is_checked_once() {
+        let world = WorldConfig::default();
+        let spec = |text: &str| serde_json::from_str::<CaseSpec>(text);
+        // A seed as a number or a decimal string; the sequence optional.
+        let numbered = spec(r#"{"seed": 7, "sequence": [1, 2, 3, 4]}"#).unwrap();
+        let texted = spec(r#"{"seed": "7", "sequence": [1, 2, 3, 4]}"#).unwrap();
+        assert_eq!(numbered, texted);
+        let case = numbered.test_case(Task::Combined, &world).unwrap();
+        assert_eq!(case, TestCase { seed: evaluation_seed(7), sequence: Some([1, 2, 3, 4]) });
+        let big = spec(r#"{"seed": "18446744073709551615"}"#).unwrap();
+        assert_eq!(big.case().unwrap().seed, u64::MAX);
+        // What is not a case is refused by serde, naming the field.
+        for (text, says) in [
+            (r#"{"seed": 7, "sequnce": [1, 2, 3, 4]}"#, "unknown field `sequnce`"),
+            (r#"{"sequence": [1, 2, 3, 4]}"#, "missing field `seed`"),
+            (r#"{"seed": -1}"#, "not negative"),
+            (r#"{"seed": "x"}"#, "whole number"),
+            (r#"{"seed": 1, "sequence": [1.5]}"#, "i64"),
+        ] {
+            let error = spec(text).unwrap_err().to_string();
+            assert!(error.contains(says), "{text}: {error}");
+        }
+        // What the patterns, the task and the world allow, by TestCase's checks.
+        let nine = spec(r#"{"seed": 1, "sequence": [1, 2, 9, 4]}"#).unwrap();
+        assert_eq!(nine.case().unwrap_err().field, "sequence[2]");
+        assert!(numbered.test_case(Task::Climb, &world).unwrap_err().problem.contains("combined"));
+        let widening = spec(r#"{"seed": 1, "sequence": [1, 3, 1, 3]}"#).unwrap();
+        assert!(widening.case().is_ok());
+        assert_eq!(widening.test_case(Task::Combined, &world).unwrap_err().field, "sequence");
+    }
+
+    #[test]
     fn the_demonstrator_flies_every_case_in_view() {
         let config = WorldConfig::default();
         for task in Task::ALL {
