@@ -79,6 +79,23 @@ def test_bad_agents_and_cases_raise_value_error():
         abs_uav.Policy(b"not a policy")
 
 
+def test_the_native_module_reads_a_case_list_as_every_front_end_does():
+    # Below the Python checks: core's CaseSpec reads each case (serde, naming the field) and
+    # TestCase's checks refuse what the task and world do not allow.
+    def refused(cases, task="combined"):
+        with pytest.raises(ValueError) as error:
+            abs_uav._native.evaluate(lambda state: 0, task, json.dumps({"kind": "list", "cases": cases}))
+        return str(error.value)
+
+    assert "cases[1]" in refused([{"seed": 1}, {"seed": 2, "sequnce": [1, 2, 3, 4]}])
+    assert "unknown field" in refused([{"seed": 2, "sequnce": [1, 2, 3, 4]}])
+    assert "cases[0].seed" in refused([{"seed": -3}])
+    assert "cases[0].sequence[2]" in refused([{"seed": 1, "sequence": [1, 2, 9, 4]}])
+    assert "combined task only" in refused([{"seed": 1, "sequence": [1, 2, 3, 4]}], task="climb")
+    flown = json.loads(abs_uav._native.evaluate(lambda state: 0, "climb", json.dumps({"kind": "list", "cases": [{"seed": "5"}]}), demonstrator=False))
+    assert len(flown["agent"]["cases"]) == 1
+
+
 def test_a_policy_of_another_task_is_refused(climb_policy):
     with pytest.raises(ValueError, match="flies climb"):
         abs_uav.evaluate(str(climb_policy), "descend", cases=1)
