@@ -24,6 +24,32 @@ struct Frame {
 }
 
 impl Frame {
+    /// The 720 × 400 plot of a chart whose legend takes `right` pixels, its ranges fitting
+    /// `points` (the finite ones; y from 0 or below, 5% of headroom; a unit square when none).
+    fn around(points: impl Iterator<Item = (f64, f64)>, right: f64) -> Frame {
+        let (mut x_low, mut x_high, mut y_low, mut y_high) =
+            (f64::INFINITY, f64::NEG_INFINITY, 0.0f64, f64::NEG_INFINITY);
+        for (x, y) in points.filter(|(x, y)| x.is_finite() && y.is_finite()) {
+            x_low = x_low.min(x);
+            x_high = x_high.max(x);
+            y_low = y_low.min(y);
+            y_high = y_high.max(y);
+        }
+        if !x_low.is_finite() {
+            (x_low, x_high, y_high) = (0.0, 1.0, 1.0);
+        }
+        Frame {
+            width: 720.0,
+            height: 400.0,
+            left: 60.0,
+            right,
+            top: 30.0,
+            bottom: 40.0,
+            x_range: (x_low, x_high.max(x_low + 1.0)),
+            y_range: (y_low, y_high.max(y_low + 1e-9) * 1.05),
+        }
+    }
+
     fn x(&self, value: f64) -> f64 {
         let (low, high) = self.x_range;
         self.left + (value - low) / (high - low).max(1e-12) * (self.width - self.left - self.right)
@@ -126,28 +152,7 @@ pub fn line_chart(
     y_label: &str,
     series: &[(String, Vec<(f64, f64)>)],
 ) -> String {
-    let points = series.iter().flat_map(|(_, points)| points.iter());
-    let (mut x_low, mut x_high, mut y_low, mut y_high) =
-        (f64::INFINITY, f64::NEG_INFINITY, 0.0f64, f64::NEG_INFINITY);
-    for (x, y) in points {
-        x_low = x_low.min(*x);
-        x_high = x_high.max(*x);
-        y_low = y_low.min(*y);
-        y_high = y_high.max(*y);
-    }
-    if !x_low.is_finite() {
-        (x_low, x_high, y_high) = (0.0, 1.0, 1.0);
-    }
-    let frame = Frame {
-        width: 720.0,
-        height: 400.0,
-        left: 60.0,
-        right: 170.0,
-        top: 30.0,
-        bottom: 40.0,
-        x_range: (x_low, x_high.max(x_low + 1.0)),
-        y_range: (y_low, y_high.max(y_low + 1e-9) * 1.05),
-    };
+    let frame = Frame::around(series.iter().flat_map(|(_, points)| points.iter().copied()), 170.0);
     let mut body = String::new();
     frame.axes(&mut body, title, x_label, y_label);
     for (index, (name, points)) in series.iter().enumerate() {
@@ -179,38 +184,11 @@ pub struct Band {
 
 /// Mean lines with a shaded band and every member's line, one colour per series.
 pub fn band_chart(title: &str, x_label: &str, y_label: &str, series: &[Band]) -> String {
-    let (mut x_low, mut x_high, mut y_low, mut y_high) =
-        (f64::INFINITY, f64::NEG_INFINITY, 0.0f64, f64::NEG_INFINITY);
-    let mut see = |x: f64, y: f64| {
-        if x.is_finite() && y.is_finite() {
-            x_low = x_low.min(x);
-            x_high = x_high.max(x);
-            y_low = y_low.min(y);
-            y_high = y_high.max(y);
-        }
-    };
-    for band in series {
-        for (x, low, high) in &band.band {
-            see(*x, *low);
-            see(*x, *high);
-        }
-        for (x, y) in band.members.iter().flatten().chain(&band.mean) {
-            see(*x, *y);
-        }
-    }
-    if !x_low.is_finite() {
-        (x_low, x_high, y_high) = (0.0, 1.0, 1.0);
-    }
-    let frame = Frame {
-        width: 720.0,
-        height: 400.0,
-        left: 60.0,
-        right: 200.0,
-        top: 30.0,
-        bottom: 40.0,
-        x_range: (x_low, x_high.max(x_low + 1.0)),
-        y_range: (y_low, y_high.max(y_low + 1e-9) * 1.05),
-    };
+    let points = series.iter().flat_map(|band| {
+        let edges = band.band.iter().flat_map(|&(x, low, high)| [(x, low), (x, high)]);
+        edges.chain(band.members.iter().flatten().chain(&band.mean).copied())
+    });
+    let frame = Frame::around(points, 200.0);
     let mut body = String::new();
     frame.axes(&mut body, title, x_label, y_label);
     let line = |points: &[(f64, f64)]| -> String {
@@ -537,4 +515,29 @@ pub fn circles(title: &str, image: (f64, f64), panels: &[CirclePanel], every: us
         height - 10.0
     );
     document(width, height, &body)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_chart_fits_its_finite_points_and_draws_a_unit_square_without_any() {
+        let points = [(1.0, 2.0), (f64::NAN, 50.0), (3.0, 1.0), (4.0, f64::INFINITY)];
+        let frame = Frame::around(points.into_iter(), 170.0);
+        assert_eq!(frame.x_range, (1.0, 3.0));
+        assert_eq!(frame.y_range, (0.0, 2.0 * 1.05));
+        let empty = Frame::around(std::iter::empty(), 200.0);
+        assert_eq!((empty.x_range, empty.y_range, empty.right), ((0.0, 1.0), (0.0, 1.05), 200.0));
+        // A band's edges count: the chart's top is the band's, not the mean's.
+        let band = Band {
+            name: "abs".into(),
+            mean: vec![(0.0, 1.0), (1.0, 1.0)],
+            band: vec![(0.0, 0.5, 4.0), (1.0, 0.5, 1.5)],
+            members: vec![],
+        };
+        let svg = band_chart("t", "iteration", "t", &[band]);
+        let top = Frame::around([(0.0, 4.0)].into_iter(), 200.0);
+        assert!(svg.contains(&format!("{:.1}", top.y(4.0))), "{svg}");
+    }
 }
