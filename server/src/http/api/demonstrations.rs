@@ -1,6 +1,7 @@
 //! Demonstration sets: the task tables, upload, the list, one set, its episodes in every format, delete.
 
 use super::*;
+use crate::formats::datasets;
 
 /// The tasks, their layouts, action tables and feature blocks.
 #[utoipa::path(get, tag = "api", path = "/api/v1/tasks", responses((status = 200, description = "The four tasks: state layouts, action tables, feature blocks")))]
@@ -265,8 +266,7 @@ pub(crate) async fn get_episodes(
         return Err(Problem::bad_request("dataset_id: only with format=minari"));
     }
     if let Some(dataset_id) = &query.dataset_id {
-        crate::formats::datasets::check_dataset_id(dataset_id)
-            .map_err(|e| Problem::bad_request(e.to_string()))?;
+        datasets::check_dataset_id(dataset_id).map_err(|e| Problem::bad_request(e.to_string()))?;
     }
     // Every format is made in a heavy turn (the stored set read, parsed and converted), held
     // until its response is sent in full.
@@ -361,12 +361,11 @@ pub(super) fn stream_archive(
             return;
         }
     };
-    let id = dataset_id
-        .map_or_else(|| crate::formats::datasets::default_dataset_id(set.task), str::to_owned);
+    let id = dataset_id.map_or_else(|| datasets::default_dataset_id(set.task), str::to_owned);
     // imitation's dataset is one Arrow stream of the whole set (its size that of the set);
     // Minari's is a pair of files per episode, made one episode at a time.
     let imitation = if format == "imitation" {
-        match crate::formats::datasets::imitation(&set) {
+        match datasets::imitation(&set) {
             Ok(dataset) => Some(dataset),
             Err(error) => {
                 let _ = ready.send(Err(refuse(error)));
@@ -374,7 +373,7 @@ pub(super) fn stream_archive(
             }
         }
     } else {
-        if let Err(error) = crate::formats::datasets::check_minari(&set, &id) {
+        if let Err(error) = datasets::check_minari(&set, &id) {
             let _ = ready.send(Err(refuse(error)));
             return;
         }
@@ -384,10 +383,10 @@ pub(super) fn stream_archive(
         return;
     }
     let top = if imitation.is_some() { format!("demonstrations-{key}") } else { String::new() };
-    let mut archive = crate::formats::datasets::TarFiles::new(writer, &top);
+    let mut archive = datasets::TarFiles::new(writer, &top);
     let written = match &imitation {
         Some(dataset) => dataset.write_to(&mut archive),
-        None => crate::formats::datasets::minari_into(&set, &id, &mut archive),
+        None => datasets::minari_into(&set, &id, &mut archive),
     };
     // A failure (the client gone or stalled) leaves the body unfinished: a cut connection.
     let finished = written
