@@ -129,13 +129,13 @@ struct ServeArgs {
     /// [default: 7].
     #[arg(long, env = "ABS_PRUNE_AFTER_DAYS")]
     prune_after_days: Option<u32>,
-    /// The directory learner states are kept in (created if missing; every replica on the
-    /// database must share it), or `database` to keep them in the database [default: beside an
-    /// SQLite file, `PATH-states`; in the database on Postgres].
+    /// The directory learner states and iterations' policies are kept in (created if missing;
+    /// every replica on the database must share it), or `database` to keep them in the
+    /// database [default: beside an SQLite file, `PATH-states`; in the database on Postgres].
     #[arg(long, env = "ABS_STATE_DIR")]
     state_dir: Option<PathBuf>,
-    /// Learner states smaller than this many bytes stay in the database even with a state
-    /// directory; 0 puts every one in the directory (0–268435456) [default: 262144].
+    /// Learner states and policies smaller than this many bytes stay in the database even with
+    /// a state directory; 0 puts every one in the directory (0–268435456) [default: 262144].
     #[arg(long, env = "ABS_INLINE_STATE_BYTES")]
     inline_state_bytes: Option<usize>,
     /// Serve REST and gRPC over TLS with this PEM certificate chain (needs --tls-key).

@@ -629,6 +629,7 @@ impl Engine {
                 // (a learner state is megabytes).
                 let weights = job.weights.clone();
                 let dqn = job.config.dqn.clone();
+                let trained = job.index > 0;
                 let (checked, state) = tokio::task::spawn_blocking(move || {
                     let invalid = WorkerRefusal::Invalid;
                     let checked =
@@ -684,6 +685,13 @@ impl Engine {
                 .await
                 .map_err(|e| anyhow!("checking a result: {e}"))??;
                 let (state, base) = state;
+                let mut checked = checked;
+                // A policy recorded from the result in hand goes to its file now, with no lock
+                // held (with several candidates it is written when its iteration is recorded).
+                if stored.is_none() && trained {
+                    let policy = std::mem::take(&mut checked.policy);
+                    checked.policy = self.store.put_policy(attempt, policy).await?;
+                }
                 if let Some(experiment) = row.experiment_id
                     && !state.is_empty()
                 {

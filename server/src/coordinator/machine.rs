@@ -615,7 +615,8 @@ impl Engine {
             rollouts: record.rollouts as i64,
         };
         let policy = (job.index > 0).then_some(result.policy.as_slice());
-        if !q::insert_iteration(tx, row.id, &iteration, policy, job_row.id).await? {
+        let trained_by = job_row.current_attempt.as_deref();
+        if !q::insert_iteration(tx, row.id, &iteration, policy, trained_by, job_row.id).await? {
             return Err(anyhow!("iteration {} of experiment {} recorded twice", job.index, row.id));
         }
         let checkpoint = serde_json::to_string(&state.checkpoint())?;

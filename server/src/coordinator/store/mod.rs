@@ -84,6 +84,7 @@ const SQLITE_MIGRATIONS: &[(i64, &str, &str)] = &[
         include_str!("../../../../migrations/sqlite/0011_demonstration_episodes.sql"),
     ),
     (12, "rollouts", include_str!("../../../../migrations/sqlite/0012_rollouts.sql")),
+    (13, "policy_files", include_str!("../../../../migrations/sqlite/0013_policy_files.sql")),
 ];
 const POSTGRES_MIGRATIONS: &[(i64, &str, &str)] = &[
     (1, "initial", include_str!("../../../../migrations/postgres/0001_initial.sql")),
@@ -102,6 +103,7 @@ const POSTGRES_MIGRATIONS: &[(i64, &str, &str)] = &[
         include_str!("../../../../migrations/postgres/0011_demonstration_episodes.sql"),
     ),
     (12, "rollouts", include_str!("../../../../migrations/postgres/0012_rollouts.sql")),
+    (13, "policy_files", include_str!("../../../../migrations/postgres/0013_policy_files.sql")),
 ];
 
 /// The server-side limits every Postgres connection of the store sets (unless its URL's
@@ -125,10 +127,65 @@ pub struct Store {
     backend: Backend,
     url: String,
     writes: std::sync::Arc<std::sync::atomic::AtomicU64>,
-    /// The directory learner states are kept in (none: in the database).
-    states: Option<std::sync::Arc<states::StateDir>>,
-    /// Learner states smaller than this stay in their rows even with a directory.
+    /// The directory learner states are kept in (none: in the database), and its `policies/`
+    /// folder, where iterations' policies are kept.
+    states: Option<Blobs>,
+    /// Learner states and policies smaller than this stay in their rows even with a directory.
     inline_below: usize,
+}
+
+/// The learner-state directory and its folder of iterations' policies.
+#[derive(Debug, Clone)]
+struct Blobs {
+    states: std::sync::Arc<states::StateDir>,
+    policies: std::sync::Arc<states::StateDir>,
+}
+
+/// Where a policy trained by `attempt` is kept: a file of `policies` (written now unless
+/// [`Store::put_policy`] wrote it before the transaction; its digest returned) or, with no
+/// folder (no directory, or a policy under the inline size) or no attempt, the row (`None`).
+async fn policy_file(
+    policies: Option<std::sync::Arc<states::StateDir>>,
+    attempt: Option<&str>,
+    bytes: &[u8],
+) -> Result<Option<String>> {
+    let (Some(policies), Some(attempt)) = (policies, attempt) else { return Ok(None) };
+    let digest = states::digest(bytes);
+    let (attempt, bytes, wanted) = (attempt.to_owned(), bytes.to_vec(), digest.clone());
+    tokio::task::spawn_blocking(move || {
+        if policies.holds(&attempt, &wanted) {
+            return Ok(());
+        }
+        policies.write(&attempt, &bytes).map(|_| ())
+    })
+    .await
+    .context("writing a policy")??;
+    Ok(Some(digest))
+}
+
+/// The policy file of `attempt` whose digest is `digest`, checked against it.
+async fn read_policy(
+    policies: Option<std::sync::Arc<states::StateDir>>,
+    attempt: String,
+    digest: String,
+) -> Result<Vec<u8>> {
+    let Some(policies) = policies else {
+        bail!(
+            "the policy of attempt {attempt} is a file, and this coordinator has no \
+             learner-state directory (--state-dir)"
+        )
+    };
+    tokio::task::spawn_blocking(move || policies.read(&attempt, &digest))
+        .await
+        .context("reading a policy")?
+}
+
+impl Blobs {
+    fn open(root: &std::path::Path) -> Result<Blobs> {
+        let states = states::StateDir::open(root)?;
+        let policies = states::StateDir::open(&root.join(states::POLICIES))?;
+        Ok(Blobs { states: std::sync::Arc::new(states), policies: std::sync::Arc::new(policies) })
+    }
 }
 
 /// Learner states smaller than this many bytes stay in their database rows even where states
@@ -141,10 +198,12 @@ pub const INLINE_STATE_BYTES: usize = 256 << 10;
 pub struct Tx {
     inner: Transaction<'static, Any>,
     backend: Backend,
-    /// The learner-state directory, and the files of the rows this transaction deleted: removed
-    /// once it commits.
-    states: Option<std::sync::Arc<states::StateDir>>,
+    /// The learner-state directory, and the files of the rows this transaction deleted or
+    /// emptied (learner states, iterations' policies): removed once it commits.
+    states: Option<Blobs>,
+    inline_below: usize,
     removed_states: Vec<(String, String)>,
+    removed_policies: Vec<(String, String)>,
 }
 
 impl Tx {
@@ -156,12 +215,23 @@ impl Tx {
     /// Commit; then the files of the learner states it deleted go.
     pub async fn commit(self) -> Result<()> {
         self.inner.commit().await?;
-        if let Some(states) = &self.states
-            && !self.removed_states.is_empty()
-        {
-            states.remove(&self.removed_states);
+        if let Some(blobs) = &self.states {
+            if !self.removed_states.is_empty() {
+                blobs.states.remove(&self.removed_states);
+            }
+            if !self.removed_policies.is_empty() {
+                blobs.policies.remove(&self.removed_policies);
+            }
         }
         Ok(())
+    }
+
+    /// Note policy files (attempt and digest) whose rows this transaction deleted or emptied:
+    /// they go when it commits.
+    fn removed_policies(&mut self, files: impl IntoIterator<Item = (String, String)>) {
+        if self.states.is_some() {
+            self.removed_policies.extend(files);
+        }
     }
 
     /// Note learner-state rows this transaction deleted (attempt and digest): their files go
@@ -170,6 +240,16 @@ impl Tx {
         if self.states.is_some() {
             self.removed_states.extend(states);
         }
+    }
+
+    /// The policy folder, when policies of `bytes` bytes are kept as files.
+    fn policy_folder(&self, bytes: usize) -> Option<std::sync::Arc<states::StateDir>> {
+        (bytes >= self.inline_below).then(|| self.policies()).flatten()
+    }
+
+    /// The policy folder, whatever the size: where a row that names a file finds it.
+    fn policies(&self) -> Option<std::sync::Arc<states::StateDir>> {
+        Some(self.states.as_ref()?.policies.clone())
     }
 
     fn connection(&mut self) -> &mut AnyConnection {
@@ -250,7 +330,7 @@ impl Store {
             Some(path) if backend == Backend::Sqlite => {
                 let mut name = path.file_name().map(|n| n.to_os_string()).unwrap_or_default();
                 name.push("-states");
-                Some(std::sync::Arc::new(states::StateDir::open(&path.with_file_name(name))?))
+                Some(Blobs::open(&path.with_file_name(name))?)
             }
             _ => None,
         };
@@ -274,7 +354,7 @@ impl Store {
     /// Keep learner states in the directory `root` (created if missing) rather than where
     /// [`Store::connect`] put them.
     pub fn with_state_dir(mut self, root: &std::path::Path) -> Result<Store> {
-        self.states = Some(std::sync::Arc::new(states::StateDir::open(root)?));
+        self.states = Some(Blobs::open(root)?);
         Ok(self)
     }
 
@@ -286,11 +366,18 @@ impl Store {
 
     /// The learner-state directory, if states are kept in one.
     pub fn state_dir(&self) -> Option<&std::path::Path> {
-        self.states.as_deref().map(states::StateDir::root)
+        self.states.as_ref().map(|blobs| blobs.states.root())
     }
 
     fn tx(&self, inner: Transaction<'static, Any>) -> Tx {
-        Tx { inner, backend: self.backend, states: self.states.clone(), removed_states: Vec::new() }
+        Tx {
+            inner,
+            backend: self.backend,
+            states: self.states.clone(),
+            inline_below: self.inline_below,
+            removed_states: Vec::new(),
+            removed_policies: Vec::new(),
+        }
     }
 
     /// Begin a transaction that only reads.
@@ -984,10 +1071,10 @@ impl Store {
                 .bind(attempt)
                 .fetch_optional(&self.pool)
                 .await?;
-        if let (Some(states), Some(written)) = (&self.states, digest)
+        if let (Some(blobs), Some(written)) = (&self.states, digest)
             && stored.as_ref().is_none_or(|(_, kept)| kept.as_ref() != Some(&written))
         {
-            states.remove(&[(attempt.to_owned(), written)]);
+            blobs.states.remove(&[(attempt.to_owned(), written)]);
         }
         Ok(stored.map(|(depth, _)| depth))
     }
@@ -997,8 +1084,8 @@ impl Store {
     /// (the bytes handed back, never copied).
     async fn put_state(&self, attempt: &str, data: Vec<u8>) -> Result<(Option<String>, Vec<u8>)> {
         match &self.states {
-            Some(states) if data.len() >= self.inline_below => {
-                let states = states.clone();
+            Some(blobs) if data.len() >= self.inline_below => {
+                let states = blobs.states.clone();
                 let attempt = attempt.to_owned();
                 let digest = tokio::task::spawn_blocking(move || states.write(&attempt, &data))
                     .await
@@ -1029,10 +1116,10 @@ impl Store {
         .bind(digest.as_deref())
         .execute(&self.pool)
         .await?;
-        if let (Some(states), Some(Some(old))) = (&self.states, old)
+        if let (Some(blobs), Some(Some(old))) = (&self.states, old)
             && Some(&old) != digest.as_ref()
         {
-            states.remove(&[(attempt.to_owned(), old)]);
+            blobs.states.remove(&[(attempt.to_owned(), old)]);
         }
         Ok(())
     }
@@ -1040,7 +1127,7 @@ impl Store {
     /// The bytes of each link of a learner state's chain, read from the directory (checked
     /// against their digests) or the rows.
     pub async fn chain_bytes(&self, links: Vec<q::StateLink>) -> Result<Vec<Vec<u8>>> {
-        let states = self.states.clone();
+        let states = self.states.as_ref().map(|blobs| blobs.states.clone());
         tokio::task::spawn_blocking(move || {
             links
                 .into_iter()
@@ -1059,24 +1146,53 @@ impl Store {
         .context("reading a learner state")?
     }
 
-    /// Remove the learner-state files older than `grace` that no row names (a crash between a
-    /// file and its row, or between a commit and its removals); returns how many went.
+    /// Remove the learner-state and policy files older than `grace` that no row names (a
+    /// crash between a file and its row, or between a commit and its removals, a candidate's
+    /// policy written before its completion was refused); returns how many went.
     pub async fn sweep_state_files(&self, grace: Duration) -> Result<usize> {
-        let Some(states) = self.states.clone() else { return Ok(0) };
-        let files = {
-            let states = states.clone();
-            tokio::task::spawn_blocking(move || states.older_than(grace))
-                .await
-                .context("listing the learner states")??
-        };
-        if files.is_empty() {
-            return Ok(0);
+        let Some(blobs) = self.states.clone() else { return Ok(0) };
+        let mut swept = 0;
+        for (dir, policies) in [(blobs.states, false), (blobs.policies, true)] {
+            let files = {
+                let dir = dir.clone();
+                tokio::task::spawn_blocking(move || dir.older_than(grace))
+                    .await
+                    .context("listing the learner states")??
+            };
+            if files.is_empty() {
+                continue;
+            }
+            let mut tx = self.read().await?;
+            let unnamed = if policies {
+                q::unnamed_policy_files(&mut tx, &files).await?
+            } else {
+                q::unnamed_state_files(&mut tx, &files).await?
+            };
+            tx.commit().await?;
+            dir.remove(&unnamed);
+            swept += unnamed.len();
         }
-        let mut tx = self.read().await?;
-        let unnamed = q::unnamed_state_files(&mut tx, &files).await?;
-        tx.commit().await?;
-        states.remove(&unnamed);
-        Ok(unnamed.len())
+        Ok(swept)
+    }
+
+    /// Write a trained policy as a file of the policy folder before the transaction that
+    /// records its iteration, so its flushes happen with no lock held (the recording names the
+    /// file); nothing without a directory or for a policy under the inline size. Hands the
+    /// bytes back.
+    pub async fn put_policy(&self, attempt: &str, policy: Vec<u8>) -> Result<Vec<u8>> {
+        match &self.states {
+            Some(blobs) if policy.len() >= self.inline_below => {
+                let policies = blobs.policies.clone();
+                let attempt = attempt.to_owned();
+                tokio::task::spawn_blocking(move || {
+                    policies.write(&attempt, &policy)?;
+                    Ok::<_, anyhow::Error>(policy)
+                })
+                .await
+                .context("writing a policy")?
+            }
+            _ => Ok(policy),
+        }
     }
 
     /// Drop a learner state whose completion was refused (unless something keeps it).
@@ -1090,8 +1206,8 @@ impl Store {
         .bind(attempt)
         .fetch_all(&self.pool)
         .await?;
-        if let Some(states) = &self.states {
-            states.remove(&q::state_files(&rows));
+        if let Some(blobs) = &self.states {
+            blobs.states.remove(&q::state_files(&rows));
         }
         Ok(())
     }

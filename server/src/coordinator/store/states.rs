@@ -1,6 +1,7 @@
 //! Where the bytes of learner states live when not in the database: a directory with one file
 //! per stored state (a whole state or a delta), named by the attempt that produced it and the
-//! checksum its row keeps ([`digest`]). A file is written and flushed to disk before its row
+//! checksum its row keeps ([`digest`]); its folder [`POLICIES`] keeps iterations' policies the
+//! same way. A file is written and flushed to disk before its row
 //! is inserted, checked against the digest whenever it is read, and removed once the
 //! transaction that deleted its row commits ([`super::Tx::commit`]); files a crash left without
 //! a row are swept after a grace period ([`StateDir::sweep`]).
@@ -14,6 +15,10 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, SystemTime};
 
 use anyhow::{Context, Result, bail};
+
+/// The folder of the learner-state directory that keeps iterations' policies, named the same
+/// way (by the attempt that trained one and its checksum).
+pub const POLICIES: &str = "policies";
 
 /// How long a file without a row is kept before the sweep removes it: longer than any write
 /// takes to reach its row.
@@ -76,6 +81,12 @@ impl StateDir {
         };
         write().with_context(|| format!("cannot write the learner state {}", path.display()))?;
         Ok(digest)
+    }
+
+    /// Whether the file of `attempt`'s state of digest `digest` is in place (written whole:
+    /// a file gets its name only once flushed).
+    pub fn holds(&self, attempt: &str, digest: &str) -> bool {
+        file_name(attempt, digest).is_ok_and(|name| self.root.join(name).is_file())
     }
 
     /// The state of `attempt` whose digest is `digest` (its row's), checked against it.

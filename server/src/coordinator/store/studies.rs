@@ -405,7 +405,7 @@ pub async fn reopen(tx: &mut Tx, id: i64, config: &str, history: &str) -> Result
         // The deployed policy goes back to its iteration (the retention may have dropped it
         // there), so the new selection can choose it again.
         "UPDATE iterations SET policy = (SELECT data FROM policies p WHERE p.experiment_id = $1) \
-         WHERE experiment_id = $1 AND policy IS NULL \
+         WHERE experiment_id = $1 AND policy IS NULL AND policy_digest IS NULL \
          AND idx = (SELECT iteration FROM policies p WHERE p.experiment_id = $1)",
         "DELETE FROM policies WHERE experiment_id = $1",
         "DELETE FROM figures WHERE experiment_id = $1",
@@ -426,7 +426,7 @@ pub async fn reopen(tx: &mut Tx, id: i64, config: &str, history: &str) -> Result
 pub async fn iterations_without_policy(tx: &mut Tx, experiment: i64) -> Result<i64> {
     Ok(sqlx::query_scalar(
         "SELECT COUNT(*) FROM iterations i WHERE i.experiment_id = $1 AND i.idx > 0 \
-         AND i.policy IS NULL AND NOT EXISTS (SELECT 1 FROM policies p \
+         AND i.policy IS NULL AND i.policy_digest IS NULL AND NOT EXISTS (SELECT 1 FROM policies p \
          WHERE p.experiment_id = i.experiment_id AND p.iteration = i.idx)",
     )
     .bind(experiment)

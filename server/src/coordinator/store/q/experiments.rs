@@ -236,6 +236,7 @@ pub async fn set_selection(
 /// policy, evaluations, learner states, events and demonstration links.
 pub async fn delete_experiment(tx: &mut Tx, id: i64) -> Result<()> {
     drop_learner_states(tx, id).await?;
+    drop_iteration_policies(tx, id).await?;
     for sql in [
         "DELETE FROM tags WHERE kind = 'experiment' AND owner_id = $1",
         "DELETE FROM attempts WHERE job_id IN (SELECT id FROM jobs WHERE experiment_id = $1)",

@@ -2,18 +2,32 @@
 
 use super::*;
 
-/// Insert an iteration; `Ok(false)` if it was already recorded.
+/// Insert an iteration; `Ok(false)` if it was already recorded. Its policy, trained by
+/// `attempt`, goes in the row or, with a learner-state directory and at least the inline size,
+/// as a file of its policy folder that the row names.
 pub async fn insert_iteration(
     tx: &mut Tx,
     experiment: i64,
     row: &IterationRow,
     policy: Option<&[u8]>,
+    attempt: Option<&str>,
     job: i64,
 ) -> Result<bool> {
+    let digest = match policy {
+        Some(bytes) => {
+            super::super::policy_file(tx.policy_folder(bytes.len()), attempt, bytes).await?
+        }
+        None => None,
+    };
+    let (inline, file_attempt) = match &digest {
+        Some(_) => (None, attempt),
+        None => (policy.map(<[u8]>::to_vec), None),
+    };
     Ok(sqlx::query(
         "INSERT INTO iterations (experiment_id, idx, t, w, mu, mu_std, dqn, seconds, policy, \
-         job_id, created_at, backend, kernel, mu_by_kind, rollouts) \
-         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15) \
+         job_id, created_at, backend, kernel, mu_by_kind, rollouts, policy_attempt, \
+         policy_digest) \
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17) \
          ON CONFLICT (experiment_id, idx) DO NOTHING",
     )
     .bind(experiment)
@@ -24,13 +38,15 @@ pub async fn insert_iteration(
     .bind(&row.mu_std)
     .bind(&row.dqn)
     .bind(row.seconds)
-    .bind(policy.map(<[u8]>::to_vec))
+    .bind(inline)
     .bind(job)
     .bind(now_ms())
     .bind(&row.backend)
     .bind(&row.kernel)
     .bind(&row.mu_by_kind)
     .bind(row.rollouts)
+    .bind(file_attempt)
+    .bind(digest.as_deref())
     .execute(tx.connection())
     .await?
     .rows_affected()
@@ -80,14 +96,75 @@ pub async fn iteration_count(tx: &mut Tx, experiment: i64) -> Result<(i64, Optio
     Ok((row.try_get(0)?, row.try_get(1)?, row.try_get::<Option<f64>, _>(2)?.unwrap_or(0.0)))
 }
 
-/// An iteration's policy.
+/// An iteration's policy: from its row, or from the file the row names (checked against its
+/// digest).
 pub async fn iteration_policy(tx: &mut Tx, experiment: i64, index: i64) -> Result<Option<Vec<u8>>> {
-    let row = sqlx::query("SELECT policy FROM iterations WHERE experiment_id = $1 AND idx = $2")
-        .bind(experiment)
-        .bind(index)
-        .fetch_optional(tx.connection())
-        .await?;
-    Ok(row.and_then(|row| row.get::<Option<Vec<u8>>, _>(0)))
+    let row = sqlx::query(
+        "SELECT policy, policy_attempt, policy_digest FROM iterations \
+         WHERE experiment_id = $1 AND idx = $2",
+    )
+    .bind(experiment)
+    .bind(index)
+    .fetch_optional(tx.connection())
+    .await?;
+    let Some(row) = row else { return Ok(None) };
+    match (row.get::<Option<String>, _>(1), row.get::<Option<String>, _>(2)) {
+        (Some(attempt), Some(digest)) => {
+            let folder = tx.policies();
+            Ok(Some(super::super::read_policy(folder, attempt, digest).await?))
+        }
+        _ => Ok(row.get::<Option<Vec<u8>>, _>(0)),
+    }
+}
+
+/// The policy files (attempt, digest) of an experiment's iterations.
+pub async fn iteration_policy_files(tx: &mut Tx, experiment: i64) -> Result<Vec<(String, String)>> {
+    let rows = sqlx::query(
+        "SELECT policy_attempt, policy_digest FROM iterations \
+         WHERE experiment_id = $1 AND policy_digest IS NOT NULL",
+    )
+    .bind(experiment)
+    .fetch_all(tx.connection())
+    .await?;
+    Ok(state_files(&rows))
+}
+
+/// Drop the policies an experiment's iterations keep, in their rows or as files (the deployed
+/// one is kept apart).
+pub async fn drop_iteration_policies(tx: &mut Tx, id: i64) -> Result<()> {
+    let files = iteration_policy_files(tx, id).await?;
+    sqlx::query(
+        "UPDATE iterations SET policy = NULL, policy_attempt = NULL, policy_digest = NULL \
+         WHERE experiment_id = $1 AND (policy IS NOT NULL OR policy_digest IS NOT NULL)",
+    )
+    .bind(id)
+    .execute(tx.connection())
+    .await?;
+    tx.removed_policies(files);
+    Ok(())
+}
+
+/// Which of `files` (attempt, digest) no iteration names: the sweep's leftover policies.
+pub async fn unnamed_policy_files(
+    tx: &mut Tx,
+    files: &[(String, String)],
+) -> Result<Vec<(String, String)>> {
+    let mut unnamed = Vec::new();
+    for chunk in files.chunks(500) {
+        let marks: Vec<String> = (1..=chunk.len()).map(|i| format!("${i}")).collect();
+        let sql = format!(
+            "SELECT policy_attempt, policy_digest FROM iterations WHERE policy_attempt IN ({})",
+            marks.join(", ")
+        );
+        let mut query = sqlx::query(&sql);
+        for (attempt, _) in chunk {
+            query = query.bind(attempt);
+        }
+        let named: std::collections::HashSet<(String, String)> =
+            state_files(&query.fetch_all(tx.connection()).await?).into_iter().collect();
+        unnamed.extend(chunk.iter().filter(|file| !named.contains(*file)).cloned());
+    }
+    Ok(unnamed)
 }
 
 /// Store an experiment's deployed policy.

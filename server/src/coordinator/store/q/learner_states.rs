@@ -129,17 +129,6 @@ pub async fn set_progress(
     Ok(())
 }
 
-/// Drop the policies an experiment's iterations keep (the deployed one is kept apart).
-pub async fn drop_iteration_policies(tx: &mut Tx, id: i64) -> Result<()> {
-    sqlx::query(
-        "UPDATE iterations SET policy = NULL WHERE experiment_id = $1 AND policy IS NOT NULL",
-    )
-    .bind(id)
-    .execute(tx.connection())
-    .await?;
-    Ok(())
-}
-
 /// Drop every learner state of an experiment (it has ended, selected its policy, or goes).
 pub async fn drop_learner_states(tx: &mut Tx, id: i64) -> Result<()> {
     let rows = sqlx::query(

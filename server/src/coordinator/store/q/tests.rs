@@ -48,6 +48,14 @@ async fn execute(tx: &mut Tx, sql: &str) {
     sqlx::query(sql).execute(tx.connection()).await.unwrap_or_else(|e| panic!("{sql}: {e}"));
 }
 
+/// The files in `directory` (not its folders).
+fn files_in(directory: &std::path::Path) -> usize {
+    std::fs::read_dir(directory)
+        .unwrap()
+        .filter(|entry| entry.as_ref().unwrap().path().is_file())
+        .count()
+}
+
 async fn count(tx: &mut Tx, sql: &str) -> i64 {
     sqlx::query(sql).fetch_one(tx.connection()).await.unwrap().get::<i64, _>(0)
 }
@@ -219,8 +227,7 @@ async fn learner_state_chains_keep_what_they_compose_from_and_nothing_else() {
         let store =
             if in_directory { store.with_inline_below(0) } else { store.without_state_dir() };
         assert_eq!(store.state_dir().is_some(), in_directory);
-        let files =
-            || -> usize { store.state_dir().map_or(0, |d| std::fs::read_dir(d).unwrap().count()) };
+        let files = || -> usize { store.state_dir().map_or(0, files_in) };
         let id = |n: u8| format!("00000000-0000-0000-0000-00000000000{n}");
         experiments(&store, &[7, 8]).await;
         assert_eq!(
@@ -334,7 +341,7 @@ async fn learner_state_chains_keep_what_they_compose_from_and_nothing_else() {
         if let Some(states) = &store.states {
             // A file no row names (a crash between the file and its row) is swept; the kept
             // one is not.
-            states.write(&id(9), b"orphan").unwrap();
+            states.states.write(&id(9), b"orphan").unwrap();
             assert_eq!(files(), 2);
             assert_eq!(store.sweep_state_files(std::time::Duration::ZERO).await.unwrap(), 1);
             assert_eq!(files(), 1);
@@ -355,7 +362,7 @@ async fn learner_states_under_the_inline_size_stay_in_their_rows() {
     let (store, directory) = scratch().await;
     let store = store.with_inline_below(8);
     let root = store.state_dir().expect("an SQLite file keeps its states beside it").to_owned();
-    let files = || std::fs::read_dir(&root).unwrap().count();
+    let files = || files_in(&root);
     let id = |n: u8| format!("00000000-0000-0000-0000-00000000000{n}");
     experiments(&store, &[7]).await;
     store.insert_learner_state(&id(1), 1, 7, b"8 bytes!".to_vec(), None).await.unwrap();
@@ -371,5 +378,90 @@ async fn learner_states_under_the_inline_size_stay_in_their_rows() {
         store.chain_bytes(chain).await.unwrap(),
         [b"8 bytes!".to_vec(), b"7 bytes".to_vec()]
     );
+    let _ = std::fs::remove_dir_all(directory);
+}
+
+/// An iteration of experiment `experiment` at `index` with `policy`, trained by `attempt`.
+async fn iteration_with(store: &Store, experiment: i64, index: i64, policy: &[u8], attempt: &str) {
+    let row = IterationRow {
+        index,
+        t: 1.0,
+        w: "[]".into(),
+        mu: "[]".into(),
+        mu_std: "[]".into(),
+        mu_by_kind: "[]".into(),
+        dqn: "{}".into(),
+        seconds: 0.0,
+        backend: String::new(),
+        kernel: String::new(),
+        rollouts: 1,
+    };
+    let mut tx = store.write().await.unwrap();
+    assert!(
+        insert_iteration(&mut tx, experiment, &row, Some(policy), Some(attempt), 1).await.unwrap()
+    );
+    tx.commit().await.unwrap();
+}
+
+async fn policy_of(store: &Store, experiment: i64, index: i64) -> Result<Option<Vec<u8>>> {
+    let mut tx = store.read().await.unwrap();
+    let policy = iteration_policy(&mut tx, experiment, index).await;
+    tx.commit().await.unwrap();
+    policy
+}
+
+/// With a directory, an iteration's policy of the inline size or more is a file of the
+/// policy folder that its row names (written before the transaction or in it), one under it
+/// stays in the row; a file reads back checked; the retention's drop and an experiment's
+/// deletion remove the files of the rows they empty once they commit; the sweep removes only
+/// the policy files no iteration names.
+#[tokio::test]
+async fn iteration_policies_of_the_inline_size_are_files_that_go_with_their_rows() {
+    let (store, directory) = scratch().await;
+    let store = store.with_inline_below(8);
+    let root = store.state_dir().unwrap().join(super::super::states::POLICIES);
+    let files = || files_in(&root);
+    let id = |n: u8| format!("00000000-0000-0000-0000-00000000000{n}");
+    experiments(&store, &[7, 8]).await;
+    iteration_with(&store, 7, 1, b"8 bytes!", &id(1)).await;
+    assert_eq!(files(), 1, "written in the transaction");
+    assert_eq!(store.put_policy(&id(2), b"9 bytes!!".to_vec()).await.unwrap(), b"9 bytes!!");
+    assert_eq!(files(), 2, "written before it");
+    iteration_with(&store, 7, 2, b"9 bytes!!", &id(2)).await;
+    assert_eq!(files(), 2, "the file written before is the one named");
+    iteration_with(&store, 7, 3, b"7 bytes", &id(3)).await;
+    iteration_with(&store, 8, 1, b"8 bytes?", &id(4)).await;
+    assert_eq!(files(), 3);
+    let mut tx = store.read().await.unwrap();
+    let inline = count(&mut tx, "SELECT COUNT(*) FROM iterations WHERE policy IS NOT NULL").await;
+    tx.commit().await.unwrap();
+    assert_eq!(inline, 1, "only the small policy is in its row");
+    for (experiment, index, bytes) in
+        [(7, 1, &b"8 bytes!"[..]), (7, 2, b"9 bytes!!"), (7, 3, b"7 bytes"), (8, 1, b"8 bytes?")]
+    {
+        assert_eq!(policy_of(&store, experiment, index).await.unwrap().unwrap(), bytes);
+    }
+    // A damaged file is refused, not handed on.
+    let digest = super::super::states::digest(b"8 bytes?");
+    std::fs::write(root.join(format!("{}.{digest}", id(4))), b"8 bytez?").unwrap();
+    let damaged = policy_of(&store, 8, 1).await.unwrap_err().to_string();
+    assert!(damaged.contains("is damaged"), "{damaged}");
+    // A policy written for a completion that never recorded it is swept; the named ones stay.
+    store.put_policy(&id(5), b"orphaned".to_vec()).await.unwrap();
+    assert_eq!(files(), 4);
+    assert_eq!(store.sweep_state_files(std::time::Duration::ZERO).await.unwrap(), 1);
+    assert_eq!(files(), 3);
+    // The retention drops experiment 7's policies, rows and files alike.
+    let mut tx = store.write().await.unwrap();
+    drop_iteration_policies(&mut tx, 7).await.unwrap();
+    assert_eq!(files(), 3, "nothing goes before the commit");
+    tx.commit().await.unwrap();
+    assert_eq!(files(), 1);
+    assert_eq!(policy_of(&store, 7, 1).await.unwrap(), None);
+    assert_eq!(policy_of(&store, 7, 3).await.unwrap(), None);
+    let mut tx = store.write().await.unwrap();
+    delete_experiment(&mut tx, 8).await.unwrap();
+    tx.commit().await.unwrap();
+    assert_eq!(files(), 0);
     let _ = std::fs::remove_dir_all(directory);
 }
