@@ -14,9 +14,7 @@ pub async fn insert_iteration(
     job: i64,
 ) -> Result<bool> {
     let digest = match policy {
-        Some(bytes) => {
-            super::super::policy_file(tx.policy_folder(bytes.len()), attempt, bytes).await?
-        }
+        Some(bytes) => policy_file(tx.policy_folder(bytes.len()), attempt, bytes).await?,
         None => None,
     };
     let (inline, file_attempt) = match &digest {
@@ -111,7 +109,7 @@ pub async fn iteration_policy(tx: &mut Tx, experiment: i64, index: i64) -> Resul
     match (row.get::<Option<String>, _>(1), row.get::<Option<String>, _>(2)) {
         (Some(attempt), Some(digest)) => {
             let folder = tx.policies();
-            Ok(Some(super::super::read_policy(folder, attempt, digest).await?))
+            Ok(Some(read_policy(folder, attempt, digest).await?))
         }
         _ => Ok(row.get::<Option<Vec<u8>>, _>(0)),
     }

@@ -8,13 +8,13 @@
 use anyhow::Result;
 use sqlx::Row;
 
-#[cfg(test)]
-use super::Store;
 use super::{
     Backend, EVALUATION_COLUMNS, EXPERIMENT_COLUMNS, EvaluationRow, EventRow, ExperimentRow,
     IterationRow, JOB_COLUMNS, JobRow, NewExperiment, NewJob, Tx, WorkerRow, now_ms, now_sql,
-    row_lock,
+    policy_file, read_policy, row_lock,
 };
+#[cfg(test)]
+use super::{Store, states};
 
 /// Send a notification to every coordinator's listener when the transaction commits
 /// (Postgres; nothing on SQLite, where there is one coordinator).

@@ -419,7 +419,7 @@ async fn policy_of(store: &Store, experiment: i64, index: i64) -> Result<Option<
 async fn iteration_policies_of_the_inline_size_are_files_that_go_with_their_rows() {
     let (store, directory) = scratch().await;
     let store = store.with_inline_below(8);
-    let root = store.state_dir().unwrap().join(super::super::states::POLICIES);
+    let root = store.state_dir().unwrap().join(states::POLICIES);
     let files = || files_in(&root);
     let id = |n: u8| format!("00000000-0000-0000-0000-00000000000{n}");
     experiments(&store, &[7, 8]).await;
@@ -442,7 +442,7 @@ async fn iteration_policies_of_the_inline_size_are_files_that_go_with_their_rows
         assert_eq!(policy_of(&store, experiment, index).await.unwrap().unwrap(), bytes);
     }
     // A damaged file is refused, not handed on.
-    let digest = super::super::states::digest(b"8 bytes?");
+    let digest = states::digest(b"8 bytes?");
     std::fs::write(root.join(format!("{}.{digest}", id(4))), b"8 bytez?").unwrap();
     let damaged = policy_of(&store, 8, 1).await.unwrap_err().to_string();
     assert!(damaged.contains("is damaged"), "{damaged}");
