@@ -147,22 +147,8 @@ pub async fn unnamed_policy_files(
     tx: &mut Tx,
     files: &[(String, String)],
 ) -> Result<Vec<(String, String)>> {
-    let mut unnamed = Vec::new();
-    for chunk in files.chunks(500) {
-        let marks: Vec<String> = (1..=chunk.len()).map(|i| format!("${i}")).collect();
-        let sql = format!(
-            "SELECT policy_attempt, policy_digest FROM iterations WHERE policy_attempt IN ({})",
-            marks.join(", ")
-        );
-        let mut query = sqlx::query(&sql);
-        for (attempt, _) in chunk {
-            query = query.bind(attempt);
-        }
-        let named: std::collections::HashSet<(String, String)> =
-            state_files(&query.fetch_all(tx.connection()).await?).into_iter().collect();
-        unnamed.extend(chunk.iter().filter(|file| !named.contains(*file)).cloned());
-    }
-    Ok(unnamed)
+    let select = "SELECT policy_attempt, policy_digest FROM iterations WHERE policy_attempt";
+    unnamed_files(tx, files, select).await
 }
 
 /// Store an experiment's deployed policy.

@@ -197,13 +197,20 @@ pub async fn unnamed_state_files(
     tx: &mut Tx,
     files: &[(String, String)],
 ) -> Result<Vec<(String, String)>> {
+    unnamed_files(tx, files, "SELECT attempt_id, digest FROM learner_states WHERE attempt_id").await
+}
+
+/// Which of `files` (attempt, digest) the rows of `select` (a query of attempt and digest up to
+/// the attempt's column, the `IN` list added here) do not name.
+pub(super) async fn unnamed_files(
+    tx: &mut Tx,
+    files: &[(String, String)],
+    select: &str,
+) -> Result<Vec<(String, String)>> {
     let mut unnamed = Vec::new();
     for chunk in files.chunks(500) {
         let marks: Vec<String> = (1..=chunk.len()).map(|i| format!("${i}")).collect();
-        let sql = format!(
-            "SELECT attempt_id, digest FROM learner_states WHERE attempt_id IN ({})",
-            marks.join(", ")
-        );
+        let sql = format!("{select} IN ({})", marks.join(", "));
         let mut query = sqlx::query(&sql);
         for (attempt, _) in chunk {
             query = query.bind(attempt);
