@@ -4,7 +4,7 @@
 //! same way. A file is written and flushed to disk before its row
 //! is inserted, checked against the digest whenever it is read, and removed once the
 //! transaction that deleted its row commits ([`super::Tx::commit`]); files a crash left without
-//! a row are swept after a grace period ([`StateDir::sweep`]).
+//! a row are swept after a grace period ([`super::Store::sweep_state_files`]).
 //!
 //! The default beside an SQLite database (`abs.db` keeps its states in `abs.db-states/`); on
 //! Postgres the states stay in the database unless `--state-dir` names a directory, which every
